@@ -1,0 +1,1 @@
+"""Held-out evaluation, cross-validation, model comparison, residual statistics, uncertainty maps."""

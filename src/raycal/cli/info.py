@@ -1,0 +1,31 @@
+"""``raycal info MODEL.json``: what a model file holds."""
+from __future__ import annotations
+
+HELP = "show a model file's kind, image size, parameters and uncertainty"
+
+
+def add_arguments(p):
+    p.add_argument("model", help="model file (raycal-model/1 JSON)")
+
+
+def run(args) -> dict:
+    import numpy as np
+
+    from ..io.modelfile import load
+    m = load(args.model)
+    out = {"model": m.kind, "image_size": list(m.image_size), "central": bool(m.central),
+           "parameters": m.param_dict()}
+    if m.covariance is not None:
+        out["sigma"] = dict(zip(m.names(), np.sqrt(np.clip(np.diag(m.covariance), 0, None)).tolist()))
+    if m.metadata:
+        out["metadata"] = m.metadata
+    return out
+
+
+def format_text(r):
+    print(f"{r['model']}  {r['image_size'][0]}x{r['image_size'][1]}  "
+          f"{'central' if r['central'] else 'non-central'}")
+    sig = r.get("sigma", {})
+    for k, v in r["parameters"].items():
+        s = f"  ± {sig[k]:.3g}" if k in sig else ""
+        print(f"  {k:>12s} = {v:.10g}{s}")

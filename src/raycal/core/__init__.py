@@ -1,0 +1,1 @@
+"""Compiled C++ extension modules (built from cpp/python/*.cpp)."""

@@ -1,0 +1,1 @@
+"""Finding targets in images, with a covariance for every detected point."""

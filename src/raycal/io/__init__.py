@@ -1,0 +1,1 @@
+"""File formats and interop: the model file (:mod:`.modelfile`), OpenCV (:mod:`.opencv`)."""

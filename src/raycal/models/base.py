@@ -1,0 +1,233 @@
+"""The camera-model interface every raycal model implements.
+
+A model maps camera-frame points to pixels (``project``) and pixels to Plücker lines leaving the
+camera (``backproject``), both broadcasting over leading array dimensions, in float64, NaN outside
+the valid domain, with optional analytic Jacobians. Conventions (../shared/CONVENTIONS.md §1):
+pixel (0, 0) is the centre of the top-left pixel, camera frame x right, y down, z forward; a line
+is ``[d, m]`` with ``|d| = 1`` and ``m = P × d``.
+
+Two base classes:
+
+* :class:`CameraModel` — the general (possibly non-central) interface.
+* :class:`CentralModel` — a central camera. A subclass implements ``_project(P, want_jac)`` on
+  ``(N, 3)`` points and ``_unproject(uv)`` giving directions on ``(N, 2)`` pixels; the base class
+  derives back-projection Jacobians analytically from the projection Jacobians by the implicit
+  function theorem: for a unit direction ``d`` with ``π(d) = uv`` and ``π`` homogeneous of degree 0
+  (``J_X d = 0``), ``∂d/∂uv = J_X⁺`` and ``∂d/∂θ = −J_X⁺ J_θ`` (``J_X⁺`` the Moore–Penrose inverse of
+  the 2×3 point Jacobian, whose rows span the tangent plane of the unit sphere at ``d``).
+
+Parameters are a named float64 vector with bounds; ``config`` holds fixed, non-estimated settings
+(for example the polynomial degree). ``covariance`` is an optional parameter covariance.
+"""
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+
+def _as_points(points) -> tuple[np.ndarray, tuple[int, ...]]:
+    P = np.asarray(points, dtype=np.float64)
+    if P.shape[-1] != 3:
+        raise ValueError(f"points must have shape (..., 3), got {P.shape}")
+    return P.reshape(-1, 3), P.shape[:-1]
+
+
+def _as_pixels(pixels) -> tuple[np.ndarray, tuple[int, ...]]:
+    q = np.asarray(pixels, dtype=np.float64)
+    if q.shape[-1] != 2:
+        raise ValueError(f"pixels must have shape (..., 2), got {q.shape}")
+    return q.reshape(-1, 2), q.shape[:-1]
+
+
+class CameraModel:
+    """Abstract camera model. See the module docstring for the contract.
+
+    Subclasses set the class attributes ``kind`` (registry name), ``param_names`` (or override
+    :meth:`names`), ``central`` and implement :meth:`project` / :meth:`backproject` or, for central
+    models, derive from :class:`CentralModel`.
+    """
+
+    kind: ClassVar[str] = "abstract"
+    central: ClassVar[bool] = True
+    param_names: ClassVar[tuple[str, ...]] = ()
+    #: test values beside the model: a typical parameter vector (used by the generic tests)
+    example: ClassVar[dict[str, Any] | None] = None
+
+    def __init__(self, params, image_size, config: dict | None = None, covariance=None,
+                 metadata: dict | None = None):
+        self.config = dict(self.default_config())
+        if config:
+            unknown = set(config) - set(self.config)
+            if unknown:
+                raise ValueError(f"{self.kind}: unknown config keys {sorted(unknown)}")
+            self.config.update(config)
+        self._configure()
+        p = np.array(params, dtype=np.float64).reshape(-1)
+        if p.size != len(self.names()):
+            raise ValueError(f"{self.kind}: expected {len(self.names())} parameters "
+                             f"{list(self.names())}, got {p.size}")
+        self.params = p
+        w, h = image_size
+        self.image_size = (int(w), int(h))
+        self.covariance = None if covariance is None else np.array(covariance, dtype=np.float64)
+        self.metadata = dict(metadata or {})
+
+    # -- parameters ---------------------------------------------------------------------------
+    @classmethod
+    def default_config(cls) -> dict:
+        """Fixed settings of the model (not estimated); JSON-serialisable."""
+        return {}
+
+    def _configure(self) -> None:
+        """Hook run after ``config`` is set (e.g. to build parameter names from a degree)."""
+
+    def names(self) -> tuple[str, ...]:
+        """Parameter names, in parameter-vector order."""
+        return self.param_names
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of each parameter (``±inf`` where free)."""
+        n = len(self.names())
+        return np.full(n, -np.inf), np.full(n, np.inf)
+
+    @property
+    def n_params(self) -> int:
+        return len(self.names())
+
+    def param_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in zip(self.names(), self.params)}
+
+    def with_params(self, params, covariance=None) -> "CameraModel":
+        """A copy with a new parameter vector (clamped to the bounds)."""
+        lo, hi = self.bounds()
+        p = np.clip(np.asarray(params, dtype=np.float64), lo, hi)
+        m = self.copy()
+        m.params = p
+        m.covariance = None if covariance is None else np.array(covariance, dtype=np.float64)
+        m._params_changed()
+        return m
+
+    def _params_changed(self) -> None:
+        """Hook: invalidate caches derived from the parameters."""
+
+    def copy(self) -> "CameraModel":
+        import copy
+        return copy.deepcopy(self)
+
+    # -- the interface -------------------------------------------------------------------------
+    def project(self, points, jacobians: bool = False):
+        """Camera-frame points ``(..., 3)`` → pixels ``(..., 2)``, NaN where invalid.
+
+        With ``jacobians=True`` returns ``(pixels, J_point (..., 2, 3), J_params (..., 2, P))``.
+        """
+        raise NotImplementedError
+
+    def backproject(self, pixels, jacobians: bool = False):
+        """Pixels ``(..., 2)`` → Plücker lines ``(..., 6)`` ``[d, m]``, ``|d| = 1``, NaN where invalid.
+
+        With ``jacobians=True`` returns ``(lines, J_pixel (..., 6, 2), J_params (..., 6, P))``.
+        """
+        raise NotImplementedError
+
+    def valid_pixels(self, pixels) -> np.ndarray:
+        """Boolean mask of pixels where back projection is defined (inside the image and the
+        model's valid region)."""
+        L = self.backproject(pixels)
+        return np.all(np.isfinite(L), axis=-1)
+
+    def valid_points(self, points) -> np.ndarray:
+        """Boolean mask of camera-frame points the model can project."""
+        q = self.project(points)
+        return np.all(np.isfinite(q), axis=-1)
+
+    def in_image(self, pixels, margin: float = 0.0) -> np.ndarray:
+        q = np.asarray(pixels, dtype=np.float64)
+        w, h = self.image_size
+        return ((q[..., 0] >= -0.5 - margin) & (q[..., 0] <= w - 0.5 + margin)
+                & (q[..., 1] >= -0.5 - margin) & (q[..., 1] <= h - 0.5 + margin))
+
+    def valid_region(self) -> np.ndarray | None:
+        """Optional explicit valid region (e.g. a circle or mask); ``None`` = the whole image."""
+        return None
+
+    # -- serialisation -------------------------------------------------------------------------
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Large arrays stored in the model file's sidecar ``.npz`` (surface control points,
+        look-up tables). Default: none."""
+        return {}
+
+    @classmethod
+    def from_parts(cls, params, image_size, config, covariance, arrays, metadata):
+        """Rebuild from the parts written by :func:`raycal.io.modelfile.save`."""
+        if arrays:
+            raise ValueError(f"{cls.kind} takes no arrays, file has {sorted(arrays)}")
+        return cls(params, image_size, config=config, covariance=covariance, metadata=metadata)
+
+    @classmethod
+    def example_model(cls) -> "CameraModel":
+        """A typical instance (test values beside the model), used by the generic model tests."""
+        if cls.example is None:
+            raise NotImplementedError(f"{cls.kind} has no example")
+        ex = cls.example
+        return cls(ex["params"], ex["image_size"], config=ex.get("config"))
+
+    def __repr__(self) -> str:
+        ps = ", ".join(f"{k}={v:.6g}" for k, v in list(self.param_dict().items())[:8])
+        more = "" if self.n_params <= 8 else f", ... ({self.n_params} params)"
+        return f"<{self.kind} {self.image_size[0]}x{self.image_size[1]} {ps}{more}>"
+
+    # -- OpenCV interop (overridden where a model has an OpenCV equivalent) ----------------------
+    def to_opencv(self) -> dict:
+        raise NotImplementedError(f"{self.kind} has no OpenCV equivalent")
+
+
+class CentralModel(CameraModel):
+    """A central camera: every ray passes through the camera-frame origin."""
+
+    central = True
+
+    def _project(self, P: np.ndarray, want_jac: bool):
+        """``(N, 3)`` points → ``uv (N, 2)`` (NaN where invalid) and, if ``want_jac``,
+        ``J_P (N, 2, 3)``, ``J_theta (N, 2, P)``. Subclasses implement this."""
+        raise NotImplementedError
+
+    def _unproject(self, uv: np.ndarray) -> np.ndarray:
+        """``(N, 2)`` pixels → directions ``(N, 3)`` (any positive scale), NaN where invalid."""
+        raise NotImplementedError
+
+    def project(self, points, jacobians: bool = False):
+        P, shape = _as_points(points)
+        if not jacobians:
+            uv = self._project(P, False)[0]
+            return uv.reshape(shape + (2,))
+        uv, JP, Jt = self._project(P, True)
+        n = self.n_params
+        return (uv.reshape(shape + (2,)), JP.reshape(shape + (2, 3)), Jt.reshape(shape + (2, n)))
+
+    def unproject(self, pixels) -> np.ndarray:
+        """Pixels → unit direction vectors ``(..., 3)``."""
+        q, shape = _as_pixels(pixels)
+        d = self._unproject(q)
+        d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+        return d.reshape(shape + (3,))
+
+    def backproject(self, pixels, jacobians: bool = False):
+        q, shape = _as_pixels(pixels)
+        d = self._unproject(q)
+        d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+        L = np.concatenate([d, np.zeros_like(d)], axis=-1)
+        if not jacobians:
+            return L.reshape(shape + (6,))
+        n = self.n_params
+        Jq = np.full((len(q), 6, 2), np.nan)
+        Jt = np.full((len(q), 6, n), np.nan)
+        ok = np.all(np.isfinite(d), axis=-1)
+        if ok.any():
+            _, JP, JT = self._project(d[ok], True)
+            Jpinv = np.linalg.pinv(JP)            # (k, 3, 2)
+            Jq[ok, :3] = Jpinv
+            Jq[ok, 3:] = 0.0
+            Jt[ok, :3] = -Jpinv @ JT
+            Jt[ok, 3:] = 0.0
+        return (L.reshape(shape + (6,)), Jq.reshape(shape + (6, 2)), Jt.reshape(shape + (6, n)))

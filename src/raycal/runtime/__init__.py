@@ -1,0 +1,1 @@
+"""Python face of the embeddable C++ runtime: Rectifier, direction vectors."""

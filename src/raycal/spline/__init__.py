@@ -1,0 +1,1 @@
+"""Cubic B-spline curves and tensor-product surfaces: evaluation, least-squares fitting with covariance, inversion."""

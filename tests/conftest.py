@@ -1,0 +1,34 @@
+"""Shared fixtures. ``shared_data`` points at ../shared/data and skips cleanly when it is absent."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    if not DATA.is_dir():
+        pytest.skip(f"real data folder {DATA} is absent (tests that need it skip)")
+    return DATA
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+def numeric_jacobian(f, x, eps=1e-6):
+    """Central finite differences of ``f: (n,) -> (m,)`` at ``x``; returns ``(m, n)``."""
+    x = np.asarray(x, dtype=np.float64)
+    cols = []
+    for k in range(x.size):
+        h = eps * max(1.0, abs(x[k]))
+        xp = x.copy(); xp[k] += h
+        xm = x.copy(); xm[k] -= h
+        cols.append((np.asarray(f(xp)) - np.asarray(f(xm))) / (2 * h))
+    return np.stack(cols, -1)
