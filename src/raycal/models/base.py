@@ -130,6 +130,35 @@ class CameraModel:
         """
         raise NotImplementedError
 
+    # -- uncertainty (first order from the parameter covariance; models may override) ----------
+    def backproject_cov(self, pixels, pixel_cov=None):
+        """Lines ``(..., 6)`` and their covariance ``(..., 6, 6)`` from the parameter covariance
+        (``self.covariance``) and optional pixel covariances ``(..., 2, 2)``, to first order.
+        The surface model overrides this with its own control-point covariance."""
+        q, shape = _as_pixels(pixels)
+        L, Jq, Jt = self.backproject(q, jacobians=True)
+        C = np.zeros((len(q), 6, 6))
+        if self.covariance is not None:
+            C += Jt @ self.covariance @ np.swapaxes(Jt, -1, -2)
+        if pixel_cov is not None:
+            S = np.broadcast_to(np.asarray(pixel_cov, dtype=np.float64), shape + (2, 2)).reshape(-1, 2, 2)
+            C += Jq @ S @ np.swapaxes(Jq, -1, -2)
+        return L.reshape(shape + (6,)), C.reshape(shape + (6, 6))
+
+    def project_cov(self, points, point_cov=None):
+        """Pixels ``(..., 2)`` and their covariance ``(..., 2, 2)`` from the parameter covariance
+        and optional point covariances ``(..., 3, 3)``, to first order (the surface model uses
+        the unscented transform instead)."""
+        P, shape = _as_points(points)
+        q, JP, Jt = self.project(P, jacobians=True)
+        C = np.zeros((len(P), 2, 2))
+        if self.covariance is not None:
+            C += Jt @ self.covariance @ np.swapaxes(Jt, -1, -2)
+        if point_cov is not None:
+            S = np.broadcast_to(np.asarray(point_cov, dtype=np.float64), shape + (3, 3)).reshape(-1, 3, 3)
+            C += JP @ S @ np.swapaxes(JP, -1, -2)
+        return q.reshape(shape + (2,)), C.reshape(shape + (2, 2))
+
     def valid_pixels(self, pixels) -> np.ndarray:
         """Boolean mask of pixels where back projection is defined (inside the image and the
         model's valid region)."""

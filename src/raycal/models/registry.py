@@ -54,6 +54,13 @@ def _scan() -> None:
 def get(name: str) -> type:
     """The class registered under ``name``; :class:`NotBuiltError` for planned but missing
     names, :class:`InputError` for unknown ones."""
+    if name.endswith("+ff"):
+        get(name[:-3])                      # the base model must exist
+        if "free-function" not in _REGISTRY:
+            _scan()
+        if "free-function" in _REGISTRY:
+            return _REGISTRY["free-function"]
+        raise NotBuiltError(f"model {name!r}: the free-function layer is not implemented yet")
     if name not in _REGISTRY:
         _scan()
     if name in _REGISTRY:
