@@ -1,0 +1,153 @@
+"""Plücker lines ``L = [d; m]`` (CONVENTIONS.md §1): ``d`` the direction, ``m = P × d`` for any
+point ``P`` on the line, so ``d · m = 0``. All functions broadcast over leading dimensions.
+
+Thesis references (000): two points (2.1.2)–(2.1.4), constraint (2.1.5), Förstner's
+orthogonalisation (2.1.6)–(2.1.7), dual matrix (2.1.8) (the sign of (2.1.8) is right; (5.2.1)'s
+``+S(d)`` is an erratum), line–plane intersection (2.1.10), translation (2.1.11)–(2.1.12).
+Note the thesis writes ``m = X × Y`` for the line from X to Y, which equals ``X × d`` with
+``d = Y − X``: the same convention as ours.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .so3 import skew
+
+
+def from_point_direction(P, d, normalise: bool = True) -> np.ndarray:
+    """Line through ``P`` with direction ``d``: ``[d, P × d]`` (``|d| = 1`` if ``normalise``)."""
+    P = np.asarray(P, dtype=np.float64)
+    d = np.asarray(d, dtype=np.float64)
+    if normalise:
+        d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    return np.concatenate([d, np.cross(P, d)], axis=-1)
+
+
+def from_points(X, Y) -> np.ndarray:
+    """Line from ``X`` towards ``Y`` (Euclidean-normalised)."""
+    X = np.asarray(X, dtype=np.float64)
+    return from_point_direction(X, np.asarray(Y, dtype=np.float64) - X)
+
+
+def direction(L):
+    return np.asarray(L)[..., :3]
+
+
+def moment(L):
+    return np.asarray(L)[..., 3:]
+
+
+def euclidean_normalise(L) -> np.ndarray:
+    """``L / |d|`` (so that ``|d| = 1``)."""
+    L = np.asarray(L, dtype=np.float64)
+    return L / np.linalg.norm(L[..., :3], axis=-1, keepdims=True)
+
+
+def spherical_normalise(L) -> np.ndarray:
+    """``L / |L|``."""
+    L = np.asarray(L, dtype=np.float64)
+    return L / np.linalg.norm(L, axis=-1, keepdims=True)
+
+
+def constraint(L) -> np.ndarray:
+    """The Plücker constraint ``d · m`` (zero for a valid line)."""
+    L = np.asarray(L, dtype=np.float64)
+    return np.sum(L[..., :3] * L[..., 3:], axis=-1)
+
+
+def enforce_constraint(L, eps: float = 1e-12) -> np.ndarray:
+    """The nearest valid line to an arbitrary 6-vector (Förstner's orthogonalisation, 000
+    (2.1.6)–(2.1.7)), returned Euclidean-normalised.
+
+    ``d`` and ``m`` are rotated symmetrically in their common plane until orthogonal, keeping their
+    norms. Where ``|m| ≈ 0`` (central rays) the line is only normalised (the correction is
+    unnecessary, 000 L1777) and where ``d ∥ m`` the direction is kept and ``m`` dropped.
+    """
+    L = np.asarray(L, dtype=np.float64)
+    d, m = L[..., :3], L[..., 3:]
+    nd = np.linalg.norm(d, axis=-1, keepdims=True)
+    nm = np.linalg.norm(m, axis=-1, keepdims=True)
+    dn = d / nd
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mn = m / nm
+        # rotate dn, mn apart symmetrically: a = (dn + mn)/2 stays, the perpendicular part is
+        # rescaled so that the two become orthogonal unit vectors
+        s = dn + mn
+        t = dn - mn
+        ns = np.linalg.norm(s, axis=-1, keepdims=True)
+        nt = np.linalg.norm(t, axis=-1, keepdims=True)
+        d_new = (s / ns + t / nt) / np.sqrt(2.0)
+        m_new = (s / ns - t / nt) / np.sqrt(2.0)
+    out_d = d_new * 1.0
+    out_m = m_new * (nm / nd)
+    small = (nm[..., 0] <= eps * nd[..., 0]) | (ns[..., 0] <= eps) | (nt[..., 0] <= eps) \
+        | ~np.all(np.isfinite(out_m), axis=-1)
+    out_d = np.where(small[..., None], dn, out_d)
+    out_m = np.where(small[..., None], 0.0, out_m)
+    return np.concatenate([out_d, out_m], axis=-1)
+
+
+def dual_matrix(L) -> np.ndarray:
+    """The dual Plücker matrix ``Γ̄ = [[−S(d), −m], [mᵀ, 0]]`` (4×4, 000 (2.1.8)):
+    ``Γ̄ [X; 1] = 0`` for every point ``X`` on the line."""
+    L = np.asarray(L, dtype=np.float64)
+    d, m = L[..., :3], L[..., 3:]
+    top = np.concatenate([-skew(d), -m[..., :, None]], axis=-1)
+    bottom = np.concatenate([m, np.zeros(m.shape[:-1] + (1,))], axis=-1)[..., None, :]
+    return np.concatenate([top, bottom], axis=-2)
+
+
+def foot_point(L) -> np.ndarray:
+    """The point of the line closest to the origin: ``d × m / |d|²``."""
+    L = np.asarray(L, dtype=np.float64)
+    d, m = L[..., :3], L[..., 3:]
+    return np.cross(d, m) / np.sum(d * d, axis=-1, keepdims=True)
+
+
+def point_at(L, s) -> np.ndarray:
+    """The point at signed distance ``s`` along a Euclidean-normalised line from its foot point."""
+    L = np.asarray(L, dtype=np.float64)
+    return foot_point(L) + np.asarray(s, dtype=np.float64)[..., None] * L[..., :3]
+
+
+def point_distance(L, X) -> np.ndarray:
+    """Distance of points ``X`` from lines ``L``: ``|X × d − m| / |d|``."""
+    L = np.asarray(L, dtype=np.float64)
+    d, m = L[..., :3], L[..., 3:]
+    return np.linalg.norm(np.cross(X, d) - m, axis=-1) / np.linalg.norm(d, axis=-1)
+
+
+def intersect_plane(L, plane) -> np.ndarray:
+    """Intersection with planes ``[v, v_h]`` (``v · X + v_h = 0``): 000 (2.1.10),
+    ``X = (v × m − d v_h) / (v · d)``. NaN where the line is parallel to the plane."""
+    L = np.asarray(L, dtype=np.float64)
+    plane = np.asarray(plane, dtype=np.float64)
+    d, m = L[..., :3], L[..., 3:]
+    v, vh = plane[..., :3], plane[..., 3:4]
+    den = np.sum(v * d, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        X = (np.cross(v, m) - d * vh) / den
+    return np.where(np.abs(den) > 1e-15, X, np.nan)
+
+
+def transform(L, R, t) -> np.ndarray:
+    """The line after the rigid motion ``X ↦ R X + t``: ``d' = R d``, ``m' = R m + t × R d``."""
+    L = np.asarray(L, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    d2 = np.einsum("...ij,...j->...i", R, L[..., :3])
+    m2 = np.einsum("...ij,...j->...i", R, L[..., 3:]) + np.cross(t, d2)
+    return np.concatenate([d2, m2], axis=-1)
+
+
+def closest_point(L, weights=None) -> np.ndarray:
+    """Least-squares point closest to a bundle of lines (unweighted, or with per-line weights):
+    minimises ``Σ w_i |(I − d_i d_iᵀ)(X − F_i)|²``. The uncertainty-weighted caustic centre of
+    000 (2.4.61)–(2.4.69) builds on this as its start value."""
+    L = euclidean_normalise(np.asarray(L, dtype=np.float64).reshape(-1, 6))
+    w = np.ones(len(L)) if weights is None else np.asarray(weights, dtype=np.float64)
+    d = L[:, :3]
+    F = foot_point(L)
+    Pm = np.eye(3) - d[:, :, None] * d[:, None, :]
+    A = np.einsum("n,nij->ij", w, Pm)
+    b = np.einsum("n,nij,nj->i", w, Pm, F)
+    return np.linalg.solve(A, b)
