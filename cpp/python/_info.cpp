@@ -1,5 +1,6 @@
 // raycal.core._info: build information of the compiled core.
 #include <nanobind/nanobind.h>
+#include <nanobind/stl/string.h>
 #include <string>
 #include "raycal/version.hpp"
 
