@@ -1,0 +1,383 @@
+"""OpenCV's Brown–Conrady family: ``pinhole`` (5 coefficients), ``rational`` (8),
+``rational-thinprism`` (12) and ``rational-tilted`` (14), exactly ``cv2.projectPoints``.
+
+Maths (OpenCV's order of coefficients ``k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 tau_x tau_y``)::
+
+    x = X/Z,  y = Y/Z,  s = x² + y²
+    R = (1 + k1 s + k2 s² + k3 s³) / (1 + k4 s + k5 s² + k6 s³)
+    x'' = x R + 2 p1 x y + p2 (s + 2x²) + s1 s + s2 s²
+    y'' = y R + p1 (s + 2y²) + 2 p2 x y + s3 s + s4 s²
+    [x''', y''', 1] ∝ T(tau_x, tau_y) [x'', y'', 1]          (OpenCV's tilted sensor)
+    u = fx x''' + cx,  v = fy y''' + cy
+
+``T = P_z(R_xy) R_xy`` with ``R_xy = R_y(tau_y) R_x(tau_x)`` as in OpenCV's
+``computeTiltProjectionMatrix``.
+
+Valid domain: ``Z > 0`` and ``r = √s < r_max``, the first radius where the radial map
+``r ↦ r R(r²)`` stops increasing (or the denominator vanishes); ``r_max`` is computed once per
+parameter set from the roots of ``d(rR)/dr`` (a polynomial in ``s``) and cached. Outside: NaN.
+
+Back projection inverts K and the tilt in closed form, then solves ``distort(x, y) = (x'', y'')``
+by a safeguarded 2-D Newton iteration: it starts at the distorted point (pulled inside ``r_max``),
+backtracks each step until the residual decreases without leaving ``r < r_max``, and accepts the
+solution only if the residual is at round-off level and the distortion Jacobian there is
+orientation-preserving (locally monotonic). Everything else is NaN — unlike ``cv2.undistortPoints``,
+which runs a fixed number of fixed-point iterations and silently returns wrong rays near the border
+of strongly distorted images.
+
+Parameters are clamped to ``fx, fy ≥ 1e-6`` and ``|tau| ≤ 1.5`` rad by ``with_params``.
+"""
+from __future__ import annotations
+
+from typing import ClassVar
+
+import numpy as np
+from numpy.polynomial import polynomial as npoly
+
+from .base import CentralModel
+from .registry import register
+
+DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
+              "s1", "s2", "s3", "s4", "tau_x", "tau_y")
+MIN_FOCAL = 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# shared helpers (also used by mei.py)
+# --------------------------------------------------------------------------------------------
+def smallest_positive_root(coeffs_ascending) -> float:
+    """Smallest positive real root of a polynomial (ascending coefficients); ``inf`` if none."""
+    c = np.trim_zeros(np.asarray(coeffs_ascending, dtype=np.float64), "b")
+    if c.size <= 1:
+        return np.inf
+    roots = npoly.polyroots(c)
+    real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))].real
+    real = real[real > 0]
+    return float(real.min()) if real.size else np.inf
+
+
+def radial_limit_s(k) -> float:
+    """Limit ``s_max = r_max²`` of the rational radial map ``r ↦ r N(s)/M(s)``, ``s = r²``.
+
+    ``k = (k1, k2, k3, k4, k5, k6)``. ``d(rN/M)/dr = [N M + 2s (N' M − N M')] / M²``; the limit is
+    the smallest positive root of the numerator or of ``M``."""
+    k1, k2, k3, k4, k5, k6 = (float(v) for v in k)
+    N = np.array([1.0, k1, k2, k3])
+    M = np.array([1.0, k4, k5, k6])
+    num = npoly.polyadd(npoly.polymul(N, M),
+                        2.0 * npoly.polymulx(npoly.polysub(npoly.polymul(npoly.polyder(N), M),
+                                                           npoly.polymul(N, npoly.polyder(M)))))
+    return min(smallest_positive_root(num), smallest_positive_root(M))
+
+
+def distort_brown(x, y, d, want_param_jac=False):
+    """Radial (rational), tangential and thin-prism distortion of normalised ``(x, y)``.
+
+    ``d``: the first 12 OpenCV coefficients ``k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4``.
+    Returns ``xd, yd, J (n, 2, 2)`` w.r.t. ``(x, y)`` and, if asked, ``Jd (n, 2, 12)``."""
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[:12]
+    s = x * x + y * y
+    N = 1.0 + s * (k1 + s * (k2 + s * k3))
+    M = 1.0 + s * (k4 + s * (k5 + s * k6))
+    R = N / M
+    Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s)
+    Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s)
+    Rs = (Ns * M - N * Ms) / (M * M)
+    xy = x * y
+    xd = x * R + 2.0 * p1 * xy + p2 * (s + 2.0 * x * x) + s1 * s + s2 * s * s
+    yd = y * R + p1 * (s + 2.0 * y * y) + 2.0 * p2 * xy + s3 * s + s4 * s * s
+    J = np.empty(x.shape + (2, 2))
+    px = s1 + 2.0 * s2 * s
+    py = s3 + 2.0 * s4 * s
+    J[..., 0, 0] = R + 2.0 * x * x * Rs + 2.0 * p1 * y + 6.0 * p2 * x + 2.0 * x * px
+    J[..., 0, 1] = 2.0 * xy * Rs + 2.0 * p1 * x + 2.0 * p2 * y + 2.0 * y * px
+    J[..., 1, 0] = 2.0 * xy * Rs + 2.0 * p1 * x + 2.0 * p2 * y + 2.0 * x * py
+    J[..., 1, 1] = R + 2.0 * y * y * Rs + 6.0 * p1 * y + 2.0 * p2 * x + 2.0 * y * py
+    if not want_param_jac:
+        return xd, yd, J, None
+    Jd = np.zeros(x.shape + (2, 12))
+    s2_, s3_ = s * s, s * s * s
+    dR = {0: s / M, 1: s2_ / M, 4: s3_ / M,
+          5: -R * s / M, 6: -R * s2_ / M, 7: -R * s3_ / M}
+    for j, v in dR.items():
+        Jd[..., 0, j] = x * v
+        Jd[..., 1, j] = y * v
+    Jd[..., 0, 2] = 2.0 * xy
+    Jd[..., 1, 2] = s + 2.0 * y * y
+    Jd[..., 0, 3] = s + 2.0 * x * x
+    Jd[..., 1, 3] = 2.0 * xy
+    Jd[..., 0, 8] = s
+    Jd[..., 0, 9] = s2_
+    Jd[..., 1, 10] = s
+    Jd[..., 1, 11] = s2_
+    return xd, yd, J, Jd
+
+
+def newton_undistort(target, distort, s_max, max_iter=50):
+    """Solve ``distort(p) = target`` for normalised points ``p`` with ``|p|² < s_max``.
+
+    ``distort(p (k, 2)) -> (f (k, 2), J (k, 2, 2))``. Safeguarded Newton: start at the target
+    (pulled inside the monotonic disc), backtrack each step (halving up to 30 times) until the
+    residual decreases and the iterate stays inside ``s_max``. A solution is accepted only if its
+    residual is at round-off level and ``det J > 0`` there; otherwise the row is NaN."""
+    t = np.asarray(target, dtype=np.float64)
+    n = len(t)
+    out = np.full((n, 2), np.nan)
+    ok0 = np.all(np.isfinite(t), axis=-1)
+    if not ok0.any():
+        return out
+    idx = np.flatnonzero(ok0)
+    tt = t[idx]
+    p = tt.copy()
+    if np.isfinite(s_max):
+        r2 = np.sum(p * p, -1)
+        lim = 0.9 * s_max
+        big = r2 > lim
+        p[big] *= np.sqrt(lim / r2[big])[:, None]
+    f, J = distort(p)
+    res = tt - f
+    nres = np.linalg.norm(res, axis=-1)
+    scale = 1.0 + np.linalg.norm(tt, axis=-1)
+    active = np.isfinite(nres)
+    for _ in range(max_iter):
+        active &= nres > 4e-16 * scale
+        a = np.flatnonzero(active)
+        if a.size == 0:
+            break
+        Ja = J[a]
+        det = Ja[:, 0, 0] * Ja[:, 1, 1] - Ja[:, 0, 1] * Ja[:, 1, 0]
+        ra = res[a]
+        step = np.stack([(Ja[:, 1, 1] * ra[:, 0] - Ja[:, 0, 1] * ra[:, 1]) / det,
+                         (-Ja[:, 1, 0] * ra[:, 0] + Ja[:, 0, 0] * ra[:, 1]) / det], -1)
+        bad = ~np.all(np.isfinite(step), -1)
+        # limit a single step to the size of the domain (damping far from the solution)
+        sn = np.linalg.norm(step, axis=-1)
+        cap = 0.5 * (1.0 + np.linalg.norm(p[a], axis=-1))
+        step *= np.minimum(1.0, cap / np.where(sn > 0, sn, 1.0))[:, None]
+        tfac = np.ones(a.size)
+        pending = ~bad
+        accepted = np.zeros(a.size, bool)
+        for _h in range(30):
+            b = np.flatnonzero(pending)
+            if b.size == 0:
+                break
+            pn = p[a[b]] + tfac[b, None] * step[b]
+            fn, Jn = distort(pn)
+            rn = tt[a[b]] - fn
+            nn = np.linalg.norm(rn, axis=-1)
+            inside = np.sum(pn * pn, -1) < s_max
+            good = inside & np.isfinite(nn) & (nn < nres[a[b]])
+            g = b[good]
+            rows = a[g]
+            p[rows] = pn[good]
+            f[rows] = fn[good]
+            J[rows] = Jn[good]
+            res[rows] = rn[good]
+            nres[rows] = nn[good]
+            accepted[g] = True
+            pending[g] = False
+            tfac[b[~good]] *= 0.5
+        active[a[~accepted]] = False       # no decrease possible: converged or stuck
+    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+    conv = (nres <= 1e-13 * scale) & (det > 0) & (np.sum(p * p, -1) < s_max)
+    out[idx[conv]] = p[conv]
+    return out
+
+
+def tilt_matrix(tau_x, tau_y, want_jac=False):
+    """OpenCV's ``computeTiltProjectionMatrix``: ``T = P_z(R_xy) R_xy``, ``R_xy = R_y R_x``.
+    With ``want_jac`` also ``dT/dtau_x`` and ``dT/dtau_y``."""
+    cx, sx = np.cos(tau_x), np.sin(tau_x)
+    cy, sy = np.cos(tau_y), np.sin(tau_y)
+    Rx = np.array([[1, 0, 0], [0, cx, sx], [0, -sx, cx]], dtype=np.float64)
+    Ry = np.array([[cy, 0, -sy], [0, 1, 0], [sy, 0, cy]], dtype=np.float64)
+    Rxy = Ry @ Rx
+
+    def pz(R, const=1.0):
+        return np.array([[R[2, 2], 0, -R[0, 2]], [0, R[2, 2], -R[1, 2]], [0, 0, const]])
+
+    Pz = pz(Rxy)
+    T = Pz @ Rxy
+    if not want_jac:
+        return T
+    dRx = np.array([[0, 0, 0], [0, -sx, cx], [0, -cx, -sx]], dtype=np.float64)
+    dRy = np.array([[-sy, 0, -cy], [0, 0, 0], [cy, 0, -sy]], dtype=np.float64)
+    out = []
+    for dR in (Ry @ dRx, dRy @ Rx):
+        out.append(pz(dR, 0.0) @ Rxy + Pz @ dR)
+    return T, out[0], out[1]
+
+
+# --------------------------------------------------------------------------------------------
+class BrownModel(CentralModel):
+    """Base of the OpenCV Brown–Conrady family; ``n_dist`` coefficients in OpenCV's order."""
+
+    n_dist: ClassVar[int] = 14
+    units = "px (fx, fy, cx, cy); unitless (distortion); rad (tau_x, tau_y)"
+
+    def bounds(self):
+        n = self.n_params
+        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+        lo[:2] = MIN_FOCAL
+        if self.n_dist == 14:
+            lo[-2:], hi[-2:] = -1.5, 1.5
+        return lo, hi
+
+    # -- parameter-derived quantities (cached per parameter vector) -------------------------
+    def _params_changed(self) -> None:
+        self._cache = None
+
+    def _derived(self):
+        key = self.params.tobytes()
+        c = getattr(self, "_cache", None)
+        if c is None or c[0] != key:
+            d = self.dist14()
+            s_max = radial_limit_s(d[[0, 1, 4, 5, 6, 7]])
+            T = tilt_matrix(d[12], d[13], want_jac=True) if self.n_dist == 14 else None
+            c = (key, s_max, T)
+            self._cache = c
+        return c[1], c[2]
+
+    @property
+    def r_max(self) -> float:
+        """Normalised radius where the radial distortion stops being monotonic (``inf``: never)."""
+        return float(np.sqrt(self._derived()[0]))
+
+    def dist14(self) -> np.ndarray:
+        d = np.zeros(14)
+        d[:self.n_dist] = self.params[4:]
+        return d
+
+    # -- projection ---------------------------------------------------------------------------
+    def _project(self, P, want_jac):
+        fx, fy, cx, cy = self.params[:4]
+        d = self.dist14()
+        s_max, tilt = self._derived()
+        X, Y, Z = P[:, 0], P[:, 1], P[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iz = 1.0 / Z
+            x, y = X * iz, Y * iz
+            valid = (Z > 0) & (x * x + y * y < s_max)
+            x = np.where(valid, x, np.nan)
+            y = np.where(valid, y, np.nan)
+            xd, yd, Jxy, Jd = distort_brown(x, y, d, want_jac)
+            if tilt is not None:
+                T, dTx, dTy = tilt
+                v0 = T[0, 0] * xd + T[0, 1] * yd + T[0, 2]
+                v1 = T[1, 0] * xd + T[1, 1] * yd + T[1, 2]
+                v2 = T[2, 0] * xd + T[2, 1] * yd + T[2, 2]
+                v2 = np.where(v2 > 0, v2, np.nan)
+                xt, yt = v0 / v2, v1 / v2
+            else:
+                xt, yt = xd, yd
+            uv = np.stack([fx * xt + cx, fy * yt + cy], -1)
+        if not want_jac:
+            return uv, None, None
+        n = len(P)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            Jn = np.zeros((n, 2, 3))          # d(x, y)/dP
+            Jn[:, 0, 0] = iz
+            Jn[:, 1, 1] = iz
+            Jn[:, 0, 2] = -x * iz
+            Jn[:, 1, 2] = -y * iz
+            if tilt is not None:
+                Jt = np.empty((n, 2, 2))      # d(xt, yt)/d(xd, yd)
+                for i, vi in ((0, v0), (1, v1)):
+                    for j in range(2):
+                        Jt[:, i, j] = (T[i, j] * v2 - vi * T[2, j]) / (v2 * v2)
+                Jtau = np.empty((n, 2, 2))    # d(xt, yt)/d(tau_x, tau_y)
+                for j, dT in enumerate((dTx, dTy)):
+                    dv = [dT[i, 0] * xd + dT[i, 1] * yd + dT[i, 2] for i in range(3)]
+                    Jtau[:, 0, j] = (dv[0] * v2 - v0 * dv[2]) / (v2 * v2)
+                    Jtau[:, 1, j] = (dv[1] * v2 - v1 * dv[2]) / (v2 * v2)
+                Jxy = Jt @ Jxy
+                Jd = Jt @ Jd
+            F = np.array([fx, fy])[None, :, None]
+            JP = F * (Jxy @ Jn)
+            Jth = np.zeros((n, 2, self.n_params))
+            Jth[:, 0, 0] = xt
+            Jth[:, 1, 1] = yt
+            Jth[:, 0, 2] = 1.0
+            Jth[:, 1, 3] = 1.0
+            m = min(self.n_dist, 12)
+            Jth[:, :, 4:4 + m] = F * Jd[:, :, :m]
+            if tilt is not None:
+                Jth[:, :, 16:18] = F * Jtau
+        bad = ~valid
+        JP[bad] = np.nan
+        Jth[bad] = np.nan
+        return uv, JP, Jth
+
+    # -- back projection ----------------------------------------------------------------------
+    def _unproject(self, uv):
+        fx, fy, cx, cy = self.params[:4]
+        d = self.dist14()
+        s_max, tilt = self._derived()
+        xt = (uv[:, 0] - cx) / fx
+        yt = (uv[:, 1] - cy) / fy
+        if tilt is not None:
+            w = np.linalg.solve(tilt[0], np.stack([xt, yt, np.ones_like(xt)], 0))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                w2 = np.where(w[2] > 0, w[2], np.nan)
+                xt, yt = w[0] / w2, w[1] / w2
+
+        def f(p):
+            a, b, J, _ = distort_brown(p[:, 0], p[:, 1], d)
+            return np.stack([a, b], -1), J
+
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            p = newton_undistort(np.stack([xt, yt], -1), f, s_max)
+        return np.concatenate([p, np.ones((len(p), 1))], -1)
+
+    # -- OpenCV interop -----------------------------------------------------------------------
+    def to_opencv(self) -> dict:
+        fx, fy, cx, cy = (float(v) for v in self.params[:4])
+        return {"kind": "pinhole",
+                "K": np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
+                "dist": self.params[4:].copy(),
+                "image_size": tuple(self.image_size)}
+
+
+@register("pinhole")
+class Pinhole(BrownModel):
+    """OpenCV 5-coefficient pinhole: ``fx fy cx cy k1 k2 p1 p2 k3``."""
+
+    n_dist = 5
+    param_names = ("fx", "fy", "cx", "cy") + DIST_NAMES[:5]
+    example = {"params": [812.4, 810.9, 641.7, 398.2, -0.291, 0.0864, 6.1e-4, -3.2e-4, -0.0107],
+               "image_size": [1280, 800]}
+
+
+@register("rational")
+class Rational(BrownModel):
+    """OpenCV 8-coefficient rational model: ``... k3 k4 k5 k6`` (CALIB_RATIONAL_MODEL)."""
+
+    n_dist = 8
+    param_names = ("fx", "fy", "cx", "cy") + DIST_NAMES[:8]
+    example = {"params": [1003.2, 1002.7, 648.3, 481.9, 0.6, -0.02, 2.1e-4, -4.4e-4, 0.001,
+                          0.95, 0.11, -0.002],
+               "image_size": [1296, 972]}
+
+
+@register("rational-thinprism")
+class RationalThinPrism(BrownModel):
+    """OpenCV 12-coefficient model: rational + thin prism ``s1 s2 s3 s4``."""
+
+    n_dist = 12
+    param_names = ("fx", "fy", "cx", "cy") + DIST_NAMES[:12]
+    example = {"params": [1003.2, 1002.7, 648.3, 481.9, 0.6, -0.02, 2.1e-4, -4.4e-4, 0.001,
+                          0.95, 0.11, -0.002, 1.3e-3, -2.1e-4, -8.7e-4, 1.5e-4],
+               "image_size": [1296, 972]}
+
+
+@register("rational-tilted")
+class RationalTilted(BrownModel):
+    """OpenCV 14-coefficient model: rational + thin prism + tilted sensor ``tau_x tau_y``
+    (Scheimpflug, CALIB_TILTED_MODEL)."""
+
+    n_dist = 14
+    param_names = ("fx", "fy", "cx", "cy") + DIST_NAMES[:14]
+    example = {"params": [1003.2, 1002.7, 648.3, 481.9, 0.6, -0.02, 2.1e-4, -4.4e-4, 0.001,
+                          0.95, 0.11, -0.002, 1.3e-3, -2.1e-4, -8.7e-4, 1.5e-4,
+                          0.0121, -0.0083],
+               "image_size": [1296, 972]}
