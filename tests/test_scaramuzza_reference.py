@@ -1,0 +1,115 @@
+"""``scaramuzza`` against published OCamCalib / Improved-OCamCalib results.
+
+For every camera in ``../shared/data/ocamcalib/*/reference.json`` and every corner set there, the
+stored model and extrinsics (``RRfin`` columns ``r1 r2 t`` in mm, OCamCalib camera frame) with the
+board points of the matching ``<method>.obs.json`` reproduce the stored ``rms_per_point_px`` to
+1e-6 relative. What OCamCalib computes (``reprojectpoints``/``world2cam``): ``xx = RRfin · [X; Y; 1]``
+(board in mm), projection through the polynomial root *with* the affine ``c, d, e``, error
+against the 1-based corner coordinates. Urban's Improved OCamCalib stores ``xc``/``yc`` swapped
+(``xc`` = column); the test checks that the swap is exactly that and builds the model from the
+stored values accordingly.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from raycal.models.scaramuzza import Scaramuzza, from_ocamcalib
+
+CAMERAS = ["Fisheye2", "KaidanOmni", "Ladybug", "MiniOmni"]
+
+
+def _cases(shared_data):
+    out = []
+    for cam in CAMERAS:
+        ref = json.loads((shared_data / "ocamcalib" / cam / "reference.json").read_text())
+        for method, r in ref["results"].items():
+            out.append((cam, method, r))
+    return out
+
+
+def _model_from_stored(r, image_size):
+    ms = r["model_as_stored"]
+    urban = "Urban" in r["tool"]
+    xc, yc = (ms["yc"], ms["xc"]) if urban else (ms["xc"], ms["yc"])   # (row, col)
+    # the stored centre, read with the tool's convention, is the documented row/column
+    assert xc == r["center_row_1based"] and yc == r["center_col_1based"]
+    return from_ocamcalib(ms["ss"], xc, yc, ms["c"], ms["d"], ms["e"], image_size)
+
+
+def _reprojection(model, r, obs):
+    tgt = obs["targets"]["board"]
+    pts = dict(zip(tgt["ids"], np.asarray(tgt["points"], dtype=np.float64) * 1000.0))   # mm
+    views = obs["views"]
+    assert len(views) == len(r["extrinsics_RRfin_r1_r2_t_mm"])
+    err = []
+    for v, RR in zip(views, r["extrinsics_RRfin_r1_r2_t_mm"]):
+        RR = np.asarray(RR, dtype=np.float64)          # rows; columns r1 r2 t
+        B = np.array([pts[i] for i in v["ids"]])
+        M = np.stack([B[:, 0], B[:, 1], np.ones(len(B))])
+        xoc = RR @ M                                    # OCamCalib camera frame (x rows, y cols, z back)
+        P = np.stack([xoc[1], xoc[0], -xoc[2]], -1)     # raycal camera frame
+        q = model.project(P)
+        err.append(np.sum((q - np.asarray(v["pixels"])) ** 2, -1))
+    return np.concatenate(err)
+
+
+@pytest.mark.parametrize("cam", CAMERAS)
+def test_ocamcalib_reference_rms(shared_data, cam):
+    ref = json.loads((shared_data / "ocamcalib" / cam / "reference.json").read_text())
+    assert len(ref["results"]) >= 5
+    for method, r in ref["results"].items():
+        obs = json.loads((shared_data / "ocamcalib" / cam / f"{method}.obs.json").read_text())
+        model = _model_from_stored(r, tuple(obs["image_size"]))
+        e2 = _reprojection(model, r, obs)
+        assert e2.size == r["n_points"] and np.all(np.isfinite(e2)), method
+        rms = float(np.sqrt(np.mean(e2)))
+        assert rms == pytest.approx(r["rms_per_point_px"], rel=1e-6), (cam, method, rms)
+        # per-coordinate RMS is the per-point RMS / sqrt(2)
+        assert rms / np.sqrt(2) == pytest.approx(r["rms_per_coord_px"], rel=1e-6)
+
+
+def test_without_affine_does_not_match(shared_data):
+    """The stored RMS needs the affine c, d, e (OCamCalib's world2cam), not the bare
+    polynomial: dropping it changes the Urban results by far more than the tolerance."""
+    cam = "Fisheye2"
+    ref = json.loads((shared_data / "ocamcalib" / cam / "reference.json").read_text())
+    r = ref["results"]["urban_subpixel"]
+    obs = json.loads((shared_data / "ocamcalib" / cam / "urban_subpixel.obs.json").read_text())
+    m = _model_from_stored(r, tuple(obs["image_size"]))
+    p = m.params.copy()
+    p[2:5] = [1.0, 0.0, 0.0]
+    m0 = Scaramuzza(p, m.image_size, config=m.config)
+    rms0 = float(np.sqrt(np.mean(_reprojection(m0, r, obs))))
+    assert abs(rms0 / r["rms_per_point_px"] - 1) > 0.1
+
+
+def test_stored_inverse_polynomial_vs_root(shared_data):
+    """Urban's stored ``pol`` (world2cam_fast: ρ = polyval(pol, atan(z_oc/n))) approximates the
+    root projection; our Chebyshev inverse polynomial is at least as accurate over the image."""
+    cam = "Fisheye2"
+    ref = json.loads((shared_data / "ocamcalib" / cam / "reference.json").read_text())
+    r = ref["results"]["urban_subpixel"]
+    obs = json.loads((shared_data / "ocamcalib" / cam / "urban_subpixel.obs.json").read_text())
+    m = _model_from_stored(r, tuple(obs["image_size"]))
+    pol = np.asarray(r["model_as_stored"]["pol_inverse"], dtype=np.float64)
+    # rays of the pixels inside the image disc the corners occupy
+    allpx = np.concatenate([np.asarray(v["pixels"]) for v in obs["views"]])
+    d = m.unproject(allpx)
+    P = d * 2000.0
+    exact = m.project(P)
+    xoc = np.stack([P[:, 1], P[:, 0], -P[:, 2]], -1)
+    n = np.hypot(xoc[:, 0], xoc[:, 1])
+    rho = np.polyval(pol, np.arctan(xoc[:, 2] / n))
+    cx, cy, c, dd, e = m.params[:5]
+    u, v = xoc[:, 0] / n * rho, xoc[:, 1] / n * rho
+    fast = np.stack([e * u + v + cx, c * u + dd * v + cy], -1)
+    err_stored = np.linalg.norm(fast - exact, axis=-1).max()
+    np.testing.assert_allclose(exact, allpx, atol=1e-9)         # round trip of the corners
+    mp = Scaramuzza(m.params, m.image_size, config=dict(m.config, projection="inverse-poly"))
+    err_ours = np.linalg.norm(mp.project(P) - exact, axis=-1).max()
+    assert err_stored < 0.5                                     # stored pol is a usable approximation
+    assert err_ours <= max(err_stored, mp.inverse_poly_report["max_err_px"] * 1.01)
+    assert mp.inverse_poly_report["max_err_px"] <= 1e-6
