@@ -1,0 +1,343 @@
+"""Initialisation at any field of view: a linear generic central back-projection, then conversion.
+
+**Stage 0 — the back-projection model** (OCamCalib's linear method, Scaramuzza 2006, generalised
+to 3-D targets). Centred, normalised pixel ``p = (q − c) / N`` (``N`` = half image diagonal) has
+the ray ``d(p) ∝ (p_x, p_y, f(ρ))``, ``ρ = |p|``, ``f(ρ) = a0 + a2 ρ² + a3 ρ³ + a4 ρ⁴`` — valid at
+any field of view (``f < 0`` beyond 90°).
+
+**Stage 1 — radial constraint, per view.** ``[p_x, p_y, f] × (R X + t) = 0``; its third row
+``p_y (r₁·X + t₁) − p_x (r₂·X + t₂) = 0`` does not involve ``f`` and is linear in the first two
+rows of ``[R | t]``: 8 unknowns up to scale for a 3-D target, 6 for a planar one (in the plane's
+own frame, ``X = (x, y, 0)``; the missing ``r₃₁, r₃₂`` follow from the orthonormality of the first
+two columns of R, two solutions). The scale sign makes the points lie along the rays.
+
+**Stage 2 — linear in the polynomial and the depths.** The other rows,
+``f(ρ) (r₁·X + t₁) − p_x t₃ = p_x (r₃·X)`` and the same with ``r₂, p_y``, are linear in
+``a0, a2, a3, a4`` and each view's ``t₃``; solved jointly over all views. The planar sign ambiguity
+is resolved per view by the stage-2 residual of that view.
+
+**Centre** ``c``: coarse-to-fine grid search minimising the angular residual of stages 1–2.
+
+**Conversion**: the requested model is fitted to the initial rays at the observed pixels (its own
+projection error in pixels, raycal's LM, several focal-length starts), and every pose is then
+re-estimated with the converted model (:mod:`raycal.calibrate.pose`).
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from ..errors import DegenerateError
+from ..geometry import so3
+from ..solver.problem import ResidualProblem
+
+DEGREE = 4
+
+
+def plane_frame(X):
+    """For points on a plane: ``(o, Q, xy)`` with ``X = o + Q [x, y, 0]`` (``Q`` a rotation);
+    ``None`` if not planar."""
+    o = X.mean(axis=0)
+    U, s, Vt = np.linalg.svd(X - o, full_matrices=True)
+    if len(X) >= 4 and s[2] > 1e-6 * max(s[0], 1e-300):
+        return None
+    Q = Vt.T.copy()
+    if np.linalg.det(Q) < 0:
+        Q[:, 2] *= -1
+    xy = (X - o) @ Q[:, :2]
+    return o, Q, xy
+
+
+class PolyBackprojection:
+    """The stage-0 generic central model: pixel → ray ``(p, f(|p|))``, ``p = (q − c)/N``."""
+
+    def __init__(self, c, N, a):
+        self.c = np.asarray(c, float)
+        self.N = float(N)
+        self.a = np.asarray(a, float)         # a0, a2, a3, a4
+
+    def f(self, rho):
+        a = self.a
+        return a[0] + sum(a[k - 1] * rho ** k for k in range(2, DEGREE + 1))
+
+    def rays(self, q):
+        p = (np.asarray(q, float) - self.c) / self.N
+        rho = np.linalg.norm(p, axis=-1)
+        d = np.concatenate([p, self.f(rho)[..., None]], axis=-1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    @property
+    def focal_px(self):
+        """Pixels per unit tangent at the centre (pinhole focal length near the axis)."""
+        return self.a[0] * self.N
+
+
+def _stage1(p, X):
+    """Radial-constraint candidates for one view: list of (R rows 1,2 known; returns full R, t1, t2)
+    hypotheses ``(R, t12)`` — R complete (third row from orthonormality), ``t3`` unknown."""
+    pf = plane_frame(X)
+    u, v = p[:, 0], p[:, 1]
+    cands = []
+    if pf is None:
+        M = np.stack([v * X[:, 0], v * X[:, 1], v * X[:, 2], -u * X[:, 0], -u * X[:, 1], -u * X[:, 2],
+                      v, -u], -1)
+        h = np.linalg.svd(M)[2][-1]
+        r1, r2, t1, t2 = h[0:3], h[3:6], h[6], h[7]
+        s = 0.5 * (np.linalg.norm(r1) + np.linalg.norm(r2))
+        r1, r2, t1, t2 = r1 / s, r2 / s, t1 / s, t2 / s
+        A = X @ r1 + t1
+        B = X @ r2 + t2
+        if np.sum(A * u + B * v) < 0:
+            r1, r2, t1, t2 = -r1, -r2, -t1, -t2
+        U, _, Vt = np.linalg.svd(np.stack([r1, r2]), full_matrices=False)
+        R12 = U @ Vt
+        R = np.stack([R12[0], R12[1], np.cross(R12[0], R12[1])])
+        cands.append((R, np.array([t1, t2]), np.zeros(3), np.eye(3)))
+        return cands
+    o, Q, xy = pf
+    x, y = xy[:, 0], xy[:, 1]
+    M = np.stack([v * x, v * y, -u * x, -u * y, v, -u], -1)
+    h = np.linalg.svd(M)[2][-1]
+    r11, r12, r21, r22, t1, t2 = h
+    Aq = r11 * r12 + r21 * r22
+    Bq = r11 ** 2 + r21 ** 2
+    Cq = r12 ** 2 + r22 ** 2
+    disc = np.sqrt((Cq - Bq) ** 2 + 4 * Aq ** 2)
+    r31sq = max(0.5 * ((Cq - Bq) + disc), 0.0)
+    r31 = np.sqrt(r31sq)
+    if r31 > 1e-9 * np.sqrt(Bq + Cq):
+        r32 = -Aq / r31
+    else:
+        r32 = np.sqrt(max(Bq - Cq, 0.0))
+    for sgn3 in (1.0, -1.0):
+        c1 = np.array([r11, r21, sgn3 * r31])
+        c2 = np.array([r12, r22, sgn3 * r32])
+        lam = 1.0 / np.sqrt(0.5 * (c1 @ c1 + c2 @ c2))
+        c1, c2, tt = c1 * lam, c2 * lam, np.array([t1, t2]) * lam
+        A = c1[0] * x + c2[0] * y + tt[0]
+        B = c1[1] * x + c2[1] * y + tt[1]
+        if np.sum(A * u + B * v) < 0:
+            c1, c2, tt = -c1, -c2, -tt
+        U, _, Vt = np.linalg.svd(np.stack([c1, c2], 1), full_matrices=False)
+        C12 = U @ Vt
+        Rp = np.stack([C12[:, 0], C12[:, 1], np.cross(C12[:, 0], C12[:, 1])], 1)
+        cands.append((Rp, tt, o, Q))
+    return cands
+
+
+def _stage2_rows(p, X, R, t12, o, Q):
+    """Rows of the stage-2 system for one view: ``(M_poly (2K, DEG), m_t3 (2K,), rhs (2K,))``."""
+    Xl = (X - o) @ Q if o is not None else X      # plane/own frame coordinates
+    Y = Xl @ R.T
+    A = Y[:, 0] + t12[0]
+    B = Y[:, 1] + t12[1]
+    Z = Y[:, 2]
+    rho = np.linalg.norm(p, axis=1)
+    basis = np.stack([np.ones_like(rho)] + [rho ** k for k in range(2, DEGREE + 1)], -1)
+    M = np.concatenate([basis * A[:, None], basis * B[:, None]])
+    mt = np.concatenate([-p[:, 0], -p[:, 1]])
+    rhs = np.concatenate([p[:, 0] * Z, p[:, 1] * Z])
+    return M, mt, rhs
+
+
+def _solve_stage2(rows, degree_cols=DEGREE):
+    V = len(rows)
+    n = degree_cols + V
+    Ms, bs = [], []
+    for j, (M, mt, rhs) in enumerate(rows):
+        full = np.zeros((len(M), n))
+        full[:, :degree_cols] = M[:, :degree_cols]
+        full[:, degree_cols + j] = mt
+        Ms.append(full)
+        bs.append(rhs)
+    M = np.concatenate(Ms)
+    b = np.concatenate(bs)
+    sc = np.linalg.norm(M, axis=0)
+    sc[sc == 0] = 1
+    x = np.linalg.lstsq(M / sc, b, rcond=None)[0] / sc
+    res = M @ x - b
+    return x[:degree_cols], x[degree_cols:], res
+
+
+def _pose_from(R, t12, t3, o, Q):
+    """Camera pose of the object frame from the view-frame pose (plane frame if planar)."""
+    t = np.array([t12[0], t12[1], t3])
+    if o is None or (np.allclose(o, 0) and np.allclose(Q, np.eye(3))):
+        return R, t
+    Rw = R @ Q.T
+    return Rw, t - Rw @ o
+
+
+def _angular_cost(poly, views, poses):
+    err = []
+    for (X, q), (R, t) in zip(views, poses):
+        d = poly.rays(q)
+        Y = X @ R.T + t
+        Y = Y / np.linalg.norm(Y, axis=1, keepdims=True)
+        err.append(np.sum(np.cross(d, Y) ** 2, axis=1))
+    return float(np.mean(np.concatenate(err)))
+
+
+def _fit_at_centre(views, c, N):
+    """Stages 1–2 at a given centre: ``(poly, poses, cost)`` or ``None``."""
+    pv = [((q - c) / N, X) for X, q in views]
+    cands = [_stage1(p, X) for p, X in pv]
+    chosen = []
+    for (p, X), cl in zip(pv, cands):
+        if len(cl) == 1:
+            chosen.append(cl[0])
+            continue
+        best, bc = None, np.inf
+        for cand in cl:
+            M, mt, rhs = _stage2_rows(p, X, *cand)
+            _, _, res = _solve_stage2([(M, mt, rhs)], degree_cols=2)
+            rc = float(res @ res)
+            # positive a0 required: points in front at the centre
+            a, t3, _ = _solve_stage2([(M, mt, rhs)], degree_cols=2)
+            if a[0] <= 0:
+                rc *= 1e6
+            if rc < bc:
+                best, bc = cand, rc
+        chosen.append(best)
+    rows = [_stage2_rows(p, X, *cand) for (p, X), cand in zip(pv, chosen)]
+    a, t3, _ = _solve_stage2(rows)
+    if not np.all(np.isfinite(a)) or a[0] <= 0:
+        return None
+    poses = []
+    for cand, tz in zip(chosen, t3):
+        R, t12, o, Q = cand
+        poses.append(_pose_from(R, t12, tz, o if o is not None else None, Q))
+    poly = PolyBackprojection(c, N, a)
+    return poly, poses, _angular_cost(poly, views, poses)
+
+
+def generic_init(views, image_size, *, search_centre=True):
+    """Linear generic initialisation from ``views`` = list of ``(X_obj (K,3), pixels (K,2))``.
+
+    Returns ``(PolyBackprojection, poses (V, 6))``. Raises :class:`DegenerateError`."""
+    w, h = image_size
+    N = 0.5 * np.hypot(w, h)
+    c0 = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    best = _fit_at_centre(views, c0, N)
+    if search_centre:
+        span = 0.15 * np.array([w, h])
+        c_best = c0
+        for _ in range(5):
+            grid = [c_best + np.array([i, j]) * span / 2 for i in (-2, -1, 0, 1, 2) for j in (-2, -1, 0, 1, 2)]
+            for c in grid:
+                r = _fit_at_centre(views, c, N)
+                if r is not None and (best is None or r[2] < best[2]):
+                    best, c_best = r, c
+            span = span / 2.5
+    if best is None:
+        raise DegenerateError("the linear initialisation found no camera in front of the targets; "
+                              "check the target geometry and the point ids")
+    poly, poses, _ = best
+    P = np.array([np.concatenate([so3.log(R), t]) for R, t in poses])
+    return poly, P
+
+
+# -- conversion to a requested model ---------------------------------------------------------------
+
+_CX, _CY = ("cx", "u0", "xc"), ("cy", "v0", "yc")
+_FOCAL = ("fx", "fy", "f", "gamma1", "gamma2")
+_DIST_PREFIX = ("k", "p", "s", "tau")
+
+
+def _start_params(cls, image_size, centre, focal):
+    """A neutral starting vector for ``cls``: centre and focal set, distortion-like terms 0."""
+    if getattr(cls, "example", None) is not None:
+        p = np.array(cls.example["params"], dtype=np.float64)
+        cfg = cls.example.get("config")
+    else:
+        p, cfg = None, None
+    m = cls(p if p is not None else np.zeros(len(cls.param_names)), image_size, config=cfg)
+    names = m.names()
+    p = m.params.copy()
+    for i, n in enumerate(names):
+        if n in _CX:
+            p[i] = centre[0]
+        elif n in _CY:
+            p[i] = centre[1]
+        elif n in _FOCAL:
+            p[i] = focal
+        elif re.fullmatch(r"(k|p|s)\d+|tau_[xy]", n):
+            p[i] = 0.0
+    return m, p
+
+
+class _RayFitProblem(ResidualProblem):
+    """Fit a model to (pixel, direction) pairs: residual ``q − π_θ(d)`` (global params only)."""
+
+    def __init__(self, model, d, q):
+        self.model = model.copy()
+        self.n_global = model.n_params
+        self.n_local = 0
+        self.n_blocks = 1
+        self.dim = 2
+        self.d, self.q = d, q
+
+    def evaluate(self, g, L, jac, blocks=None):
+        m = self.model
+        m.params = np.asarray(g, float).copy()
+        m._params_changed()
+        if jac:
+            uv, _, Jt = m.project(self.d, jacobians=True)
+            return [(self.q - uv, -Jt, np.zeros((len(uv), 2, 0)))]
+        return [(self.q - m.project(self.d), None, None)]
+
+
+
+def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=None, fixed=()):
+    """Fit model ``cls`` to pixels and their unit rays; returns ``(model, rms_px)``.
+
+    Tries several focal-length starts (the effective focal of the requested model near the
+    axis may differ from the pinhole one by a factor, e.g. ``1 + ξ`` for the unified model)."""
+    if hasattr(cls, "fit_rays"):
+        m = cls.fit_rays(pixels, dirs, image_size)
+        r = m.project(dirs) - pixels
+        return m, float(np.sqrt(np.nanmean(np.sum(r ** 2, 1))))
+    from ..solver import solve
+    best = None
+    for fs in (1.0, 0.7, 1.5, 2.2, 3.0):
+        try:
+            m, p0 = _start_params(cls, image_size, centre, focal * fs)
+            if config:
+                m = cls(p0, image_size, config=config)
+                p0 = m.params
+            else:
+                m = m.with_params(p0)
+        except (ValueError, TypeError):
+            continue
+        q0 = m.project(dirs)
+        ok = np.all(np.isfinite(q0), axis=1)
+        if ok.sum() < max(10, m.n_params):
+            continue
+        prob = _RayFitProblem(m, dirs[ok], pixels[ok])
+        free = np.array([n not in fixed for n in m.names()])
+        lo, hi = m.bounds()
+        # first the "linear" parameters (centre, focal), then everything
+        core = np.array([n in _CX + _CY + _FOCAL for n in m.names()]) & free
+        g = m.params.copy()
+        try:
+            if core.any():
+                sol = solve(prob, g, None, free=core, bounds=(lo, hi), loss="cauchy", loss_scale=3.0,
+                            reject=False, sigma_known=False, covariance=False, max_iter=50)
+                g = sol.g
+            sol = solve(prob, g, None, free=free, bounds=(lo, hi), loss="cauchy", loss_scale=3.0,
+                        reject=False, sigma_known=False, covariance=False, max_iter=100)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            continue
+        mm = m.with_params(sol.g)
+        r = mm.project(dirs) - pixels
+        n_ok = np.all(np.isfinite(r), axis=1)
+        if n_ok.sum() < 0.5 * len(r):
+            continue
+        rms = float(np.sqrt(np.mean(np.sum(r[n_ok] ** 2, 1)))) * (len(r) / n_ok.sum())
+        if best is None or rms < best[1]:
+            best = (mm, rms)
+    if best is None:
+        raise DegenerateError(f"model {cls.kind!r} cannot represent the initial rays "
+                              f"(no start converged); it may not suit this camera's field of view")
+    return best

@@ -1,0 +1,126 @@
+"""Reprojection residuals of a camera model and per-view target poses (the calibration problem).
+
+Global parameters: the model's parameter vector ``θ``. Local parameters per view: the pose
+``[r | t]`` (rotation vector, translation; ``X_cam = R(r) X_obj + t``, derivatives with respect
+to the rotation vector itself, :mod:`raycal.geometry.so3`). Residual of point k of view v:
+``e = q_obs − π(R X + t; θ)``; ``∂e/∂θ = −J_θ``, ``∂e/∂r = −J_X ∂(R X)/∂r``, ``∂e/∂t = −J_X``.
+Whitening: ``W = L⁻¹`` with ``cov_px = L Lᵀ`` (Cholesky), so ``W e`` has unit covariance.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import so3
+from ..solver.problem import ResidualProblem
+
+
+def wrap_rotvec(r):
+    """Rotation vectors with angle in [0, π] (same rotation)."""
+    r = np.array(r, dtype=np.float64)
+    th = np.linalg.norm(r, axis=-1, keepdims=True)
+    big = th[..., 0] > np.pi
+    if np.any(big):
+        r[big] = r[big] * (1.0 - 2.0 * np.pi / th[big])
+    return r
+
+
+def sqrt_info_from_cov(cov):
+    """``(K, 2, 2)`` covariances → whitening ``W = L⁻¹`` (``cov = L Lᵀ``)."""
+    if cov is None:
+        return None
+    Lc = np.linalg.cholesky(np.asarray(cov, dtype=np.float64))
+    return np.linalg.inv(Lc)
+
+
+class ReprojectionProblem(ResidualProblem):
+    """``views``: list of ``(X_obj (K,3), pixels (K,2), cov (K,2,2) | None)``; ``model``: a
+    template whose parameters are replaced by ``g`` at every evaluation."""
+
+    n_local = 6
+    dim = 2
+
+    def __init__(self, model, views):
+        self.model = model
+        self.n_global = model.n_params
+        self.views = [(np.asarray(X, float), np.asarray(q, float)) for X, q, _ in views]
+        self.W = [sqrt_info_from_cov(c) for _, _, c in views]
+        self.n_blocks = len(views)
+        self._m = model.copy()
+
+    def _with(self, g):
+        m = self._m
+        if not np.array_equal(m.params, g):
+            m.params = np.array(g, dtype=np.float64)
+            m._params_changed()
+        return m
+
+    def sqrt_info(self, b):
+        return self.W[b]
+
+    def normalize_local(self, L):
+        L = L.copy()
+        L[:, :3] = wrap_rotvec(L[:, :3])
+        return L
+
+    def evaluate(self, g, L, jac, blocks=None):
+        blocks = range(self.n_blocks) if blocks is None else list(blocks)
+        if not blocks:
+            return []
+        m = self._with(g)
+        Xs = [self.views[b][0] for b in blocks]
+        sizes = [len(X) for X in Xs]
+        R = np.concatenate([np.repeat(L[b][None, :3], n, 0) for b, n in zip(blocks, sizes)])
+        t = np.concatenate([np.repeat(L[b][None, 3:], n, 0) for b, n in zip(blocks, sizes)])
+        X = np.concatenate(Xs)
+        obs = np.concatenate([self.views[b][1] for b in blocks])
+        if jac:
+            Y, JR, _ = so3.transform(R, t, X, jacobian=True)
+            uv, JP, Jt = m.project(Y, jacobians=True)
+        else:
+            Y = so3.transform(R, t, X)
+            uv = m.project(Y)
+        r = obs - uv
+        out = []
+        s = 0
+        for b, n in zip(blocks, sizes):
+            sl = slice(s, s + n)
+            s += n
+            if jac:
+                Jl = -np.concatenate([JP[sl] @ JR[sl], JP[sl]], axis=2)
+                out.append((r[sl], -Jt[sl], Jl))
+            else:
+                out.append((r[sl], None, None))
+        return out
+
+
+class FixedModelPoseProblem(ResidualProblem):
+    """The pose of one view with fixed intrinsics: global parameters = the pose (6), no blocks
+    of local parameters (the same engine, used for resection and held-out evaluation)."""
+
+    n_local = 0
+    dim = 2
+    n_blocks = 1
+
+    def __init__(self, model, X, q, cov=None):
+        self.model = model
+        self.n_global = 6
+        self.X = np.asarray(X, float)
+        self.q = np.asarray(q, float)
+        self.W = sqrt_info_from_cov(cov)
+
+    def sqrt_info(self, b):
+        return self.W
+
+    def normalize_global(self, g):
+        g = g.copy()
+        g[:3] = wrap_rotvec(g[:3])
+        return g
+
+    def evaluate(self, g, L, jac, blocks=None):
+        r_, t_ = g[:3], g[3:]
+        if jac:
+            Y, JR, _ = so3.transform(np.broadcast_to(r_, self.X.shape), t_, self.X, jacobian=True)
+            uv, JP, _ = self.model.project(Y, jacobians=True)
+            return [(self.q - uv, -np.concatenate([JP @ JR, JP], axis=2), np.zeros((len(Y), 2, 0)))]
+        Y = so3.transform(np.broadcast_to(r_, self.X.shape), t_, self.X)
+        return [(self.q - self.model.project(Y), None, None)]

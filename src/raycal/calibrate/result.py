@@ -1,0 +1,53 @@
+"""The outcome of a calibration: model with covariance, poses, residuals, fit statistics."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class CalibrationResult:
+    model: object                   # the calibrated model, ``covariance`` set
+    poses: np.ndarray               # (V, 6) rvec | tvec per view of the input, NaN rows if rejected
+    residuals: list                 # per view (K, 2) observed − predicted (NaN where unprojectable)
+    inliers: list                   # per view (K,) bool
+    rms_px: float                   # per-point RMS over inliers (CONVENTIONS §1)
+    n_points: int                   # points used (inliers)
+    n_outliers: int                 # points rejected (incl. those of rejected views)
+    converged: bool
+    sigma0: float                   # a-posteriori σ of unit weight (px if no σ given)
+    view_rms: np.ndarray            # (V,) per-point RMS of each view's inliers (NaN if rejected)
+    views_used: int = 0
+    pose_cov: np.ndarray | None = None     # (V, 6, 6)
+    sigma_known: bool = False
+    init_rms_px: float = float("nan")      # fit of the requested model to the initial rays
+    info: dict = field(default_factory=dict)
+
+    @property
+    def rejected_views(self) -> list[int]:
+        return [i for i in range(len(self.poses)) if not np.all(np.isfinite(self.poses[i]))]
+
+    def to_json(self) -> dict:
+        """The ``raycal calibrate --json`` object (CONVENTIONS §3)."""
+        return {"model": self.model.kind, "rms_px": float(self.rms_px), "views": int(self.views_used),
+                "points": int(self.n_points), "outliers": int(self.n_outliers),
+                "converged": bool(self.converged)}
+
+    def summary(self) -> str:
+        m = self.model
+        lines = [f"model {m.kind}  {m.image_size[0]}x{m.image_size[1]}  "
+                 f"views {self.views_used}/{len(self.poses)}  points {self.n_points}  "
+                 f"outliers {self.n_outliers}  converged {self.converged}",
+                 f"RMS {self.rms_px:.4f} px per point ({self.rms_px / np.sqrt(2):.4f} per coordinate), "
+                 f"sigma0 {self.sigma0:.4g}" + ("" if self.sigma_known else " px (estimated)")]
+        sd = (np.sqrt(np.clip(np.diag(m.covariance), 0, None)) if m.covariance is not None
+              else np.full(m.n_params, np.nan))
+        for n, v, s in zip(m.names(), m.params, sd):
+            lines.append(f"  {n:>10s} = {v: .8g}  ± {s:.3g}")
+        if self.rejected_views:
+            lines.append(f"rejected views: {self.rejected_views}")
+        worst = np.argsort(np.nan_to_num(self.view_rms, nan=-1))[::-1][:3]
+        lines.append("worst views: " + ", ".join(f"{i} ({self.view_rms[i]:.3f} px)" for i in worst
+                                                   if np.isfinite(self.view_rms[i])))
+        return "\n".join(lines)

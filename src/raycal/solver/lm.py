@@ -1,0 +1,287 @@
+"""Sparse Levenberg–Marquardt over global + per-block parameters (Schur complement).
+
+Normal equations of the whitened, IRLS-weighted problem (``J = [Jg | Jl_1 … Jl_B]``)::
+
+    [ A    B_1 … B_B ] [δg ]   [bg ]       A   = Σ Jgᵀ Ω Jg,   B_b = Jgᵀ Ω Jl_b,
+    [ B_bᵀ D_b       ] [δl_b] = [bl_b]     D_b = Jl_bᵀ Ω Jl_b, b = −Jᵀ Ω r,
+
+(Ω = Wᵀ diag(w) W the whitening and robust weights). The local blocks are eliminated:
+``S = A − Σ B_b D_b⁻¹ B_bᵀ``, ``S δg = bg − Σ B_b D_b⁻¹ bl_b``, ``δl_b = D_b⁻¹ (bl_b − B_bᵀ δg)``.
+Marquardt damping adds ``λ diag(H)`` (plus a tiny floor). Fixed parameters are masked out; bounds
+are enforced by projection. After convergence the solution covariance is, with unit weights on the
+inliers, ``Cov(g) = σ0² S⁻¹`` and ``Cov(l_b) = σ0² (D_b⁻¹ + D_b⁻¹ B_bᵀ S⁻¹ B_b D_b⁻¹)`` where
+``σ0² = Σ |W r|² / (n_obs − n_free)`` if σ is unknown (no ``sqrt_info``), else ``σ0² := 1``
+(``sigma0`` is still reported, as a check of the given σ).
+
+Outlier rejection (:func:`solve`): rounds of robust LM, then points with ``|W r| > k σ̂``
+(``k² = χ²₂(1 − p)``) are dropped, repeated until the inlier set is stable; blocks left with fewer
+than ``min_block_inliers`` points are deactivated. A final plain least-squares polish on the inliers
+makes the covariance exact for Gaussian inlier noise.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+
+from . import loss as _loss
+from .problem import ResidualProblem, Solution
+
+
+def _safe_inv_spd(M):
+    try:
+        c = sla.cho_factor(M, lower=True, check_finite=False)
+        return sla.cho_solve(c, np.eye(len(M)), check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return np.linalg.pinv(M, hermitian=True)
+
+
+def _solve_spd(M, b):
+    d = np.sqrt(np.maximum(np.diag(M), 1e-300))
+    Ms = M / d[:, None] / d[None, :]
+    try:
+        c = sla.cho_factor(Ms, lower=True, check_finite=False)
+        x = sla.cho_solve(c, b / d, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        x = np.linalg.lstsq(Ms, b / d, rcond=1e-14)[0]
+    return x / d
+
+
+class _State:
+    """Residuals, weights and normal-equation pieces at one parameter point."""
+
+    r: list
+    wn: list
+    cost: float
+    n: int
+    parts: dict
+
+
+def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free):
+    B = problem.n_blocks
+    d = problem.dim
+    blocks = [b for b in range(B) if active[b]]
+    outs = problem.evaluate(g, L, jac, blocks)
+    st = _State()
+    st.r = [None] * B
+    st.wn = [None] * B
+    st.cost = 0.0
+    st.n = 0
+    st.parts = {}
+    nf = int(free.sum())
+    nl = problem.n_local
+    for b, out in zip(blocks, outs):
+        r, Jg, Jl = out
+        r = np.asarray(r, dtype=np.float64).reshape(-1, d)
+        W = problem.sqrt_info(b)
+        rw = r if W is None else np.einsum("kij,kj->ki", W, r)
+        wn = np.linalg.norm(rw, axis=1)
+        st.r[b] = r
+        st.wn[b] = wn
+        use = masks[b] & np.isfinite(wn)
+        s = (wn[use] / sigma) ** 2
+        st.cost += sigma ** 2 * float(np.sum(_loss.rho(s, loss, c)))
+        st.n += int(use.sum())
+        if not jac:
+            continue
+        w = _loss.weight(s, loss, c)
+        sw = np.sqrt(w)[:, None]
+        ru = rw[use] * sw
+        Jg = np.asarray(Jg)[use][:, :, free] if nf else np.zeros((int(use.sum()), d, 0))
+        Jl = np.asarray(Jl)[use] if nl else np.zeros((int(use.sum()), d, 0))
+        if W is not None:
+            Wu = W[use]
+            Jg = Wu @ Jg
+            Jl = Wu @ Jl
+        mrows = Jg.shape[0] * d
+        Jg = (Jg * sw[:, :, None]).reshape(mrows, nf)
+        Jl = (Jl * sw[:, :, None]).reshape(mrows, nl)
+        ru = ru.reshape(-1)
+        st.parts[b] = (Jg.T @ Jg, Jg.T @ Jl, Jl.T @ Jl, -Jg.T @ ru, -Jl.T @ ru)
+    return st
+
+
+def _step(problem, st, lam, nf, nl):
+    """Damped Schur solve; returns δg (free), {b: δl_b}, predicted cost decrease."""
+    A = np.zeros((nf, nf))
+    bg = np.zeros(nf)
+    terms = {}
+    for b, (Ab, Bb, Db, gb, lb) in st.parts.items():
+        A += Ab
+        bg += gb
+    dA = np.diag(A).copy()
+    Ad = A + np.diag(lam * dA + 1e-12 * max(dA.max() if nf else 0.0, 1e-300))
+    S = Ad.copy()
+    rhs = bg.copy()
+    for b, (Ab, Bb, Db, gb, lb) in st.parts.items():
+        if nl:
+            dD = np.diag(Db)
+            Dd = Db + np.diag(lam * dD + 1e-12 * max(dD.max(), 1e-300))
+            Dinv = _safe_inv_spd(Dd)
+            BD = Bb @ Dinv
+            S -= BD @ Bb.T
+            rhs -= BD @ lb
+            terms[b] = (Dinv, Bb, lb)
+    dg = _solve_spd(S, rhs) if nf else np.zeros(0)
+    dl = {}
+    pred = float(dg @ bg)
+    dlam = float(dg @ (lam * dA * dg))
+    for b, (Dinv, Bb, lb) in terms.items():
+        dl[b] = Dinv @ (lb - Bb.T @ dg)
+        pred += float(dl[b] @ lb)
+    # predicted decrease of 2× cost model: 2 δᵀb − δᵀHδ  = δᵀb + δᵀ λ diag δ  (δ solves (H+λD)δ=b)
+    return dg, dl, 0.5 * (pred + dlam)
+
+
+def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=None, active=None,
+                        masks=None, loss="linear", loss_scale=2.0, sigma=1.0, max_iter=100,
+                        tol=1e-10, lam0=1e-3):
+    """One robust LM run at fixed inlier masks and fixed noise scale ``sigma``.
+
+    Returns ``(g, L, state, iterations, converged)``."""
+    g = np.array(g, dtype=np.float64)
+    L = np.array(L, dtype=np.float64).reshape(problem.n_blocks, problem.n_local)
+    ng, nl = problem.n_global, problem.n_local
+    free = np.ones(ng, bool) if free is None else np.asarray(free, bool)
+    nf = int(free.sum())
+    lo, hi = (np.full(ng, -np.inf), np.full(ng, np.inf)) if bounds is None else bounds
+    active = np.ones(problem.n_blocks, bool) if active is None else active
+    st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free)
+    lam = lam0
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        dg, dl, pred = _step(problem, st, lam, nf, nl)
+        g_new = g.copy()
+        g_new[free] += dg
+        g_new = problem.normalize_global(np.clip(g_new, lo, hi))
+        L_new = L.copy()
+        for b, v in dl.items():
+            L_new[b] += v
+        L_new = problem.normalize_local(L_new)
+        st_new = _evaluate(problem, g_new, L_new, active, masks, True, loss, loss_scale, sigma, free)
+        ok = np.isfinite(st_new.cost) and st_new.cost <= st.cost and st_new.n == st.n
+        if ok:
+            rel = (st.cost - st_new.cost) / max(st.cost, 1e-300)
+            g, L, st = g_new, L_new, st_new
+            lam = max(lam / 3.0, 1e-12)
+            if rel < tol or (pred <= 1e-14 * max(st.cost, 1e-300)):
+                converged = True
+                break
+        else:
+            lam *= 5.0
+            if lam > 1e12:
+                converged = pred <= 1e-10 * max(st.cost, 1e-300)
+                break
+    return g, L, st, it, converged
+
+
+def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, active=None,
+          loss="huber", loss_scale=2.0, outlier_p=1e-4, max_outlier_rounds=6,
+          min_block_inliers=None, max_iter=100, tol=1e-10, reject=True,
+          sigma_known=None, covariance=True) -> Solution:
+    """Robust solve with iterative outlier rejection, final least-squares polish and covariance.
+
+    ``free``: mask of estimated global parameters (others fixed at ``g0``). ``bounds``: ``(lo, hi)``.
+    ``active``: initially used blocks. ``sigma_known``: whitening gives true covariances (default:
+    the problem has ``sqrt_info`` for every block)."""
+    from scipy.stats import chi2
+    ng, nl, B, d = problem.n_global, problem.n_local, problem.n_blocks, problem.dim
+    g = np.array(g0, dtype=np.float64)
+    L = np.zeros((B, nl)) if L0 is None else np.array(L0, dtype=np.float64).reshape(B, nl)
+    free = np.ones(ng, bool) if free is None else np.asarray(free, bool).copy()
+    active = np.ones(B, bool) if active is None else np.asarray(active, bool).copy()
+    if min_block_inliers is None:
+        min_block_inliers = max(1, (nl + d - 1) // d + 1)
+    if sigma_known is None:
+        sigma_known = all(problem.sqrt_info(b) is not None for b in range(B))
+    first = problem.evaluate(g, L, False, [b for b in range(B) if active[b]])
+    masks = [None] * B
+    for b, out in zip([b for b in range(B) if active[b]], first):
+        masks[b] = np.all(np.isfinite(np.asarray(out[0]).reshape(-1, d)), axis=1)
+    for b in range(B):
+        if masks[b] is None:
+            masks[b] = np.zeros(0, bool)
+    k = float(np.sqrt(chi2.ppf(1.0 - outlier_p, d)))
+    history = []
+    total_it = 0
+    converged = False
+    rounds = max_outlier_rounds if reject else 1
+    for rnd in range(rounds):
+        # noise scale for the robust loss
+        if sigma_known:
+            sig = 1.0
+        else:
+            st0 = _evaluate(problem, g, L, active, masks, False, "linear", 1.0, 1.0, free)
+            allw = np.concatenate([st0.wn[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
+            sig = max(_loss.robust_sigma(allw, d), 1e-12)
+        g, L, st, it, converged = levenberg_marquardt(
+            problem, g, L, free=free, bounds=bounds, active=active, masks=masks, loss=loss,
+            loss_scale=loss_scale, sigma=sig, max_iter=max_iter, tol=tol)
+        total_it += it
+        if not reject:
+            break
+        # new inlier sets
+        allw = np.concatenate([st.wn[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
+        sig = 1.0 if sigma_known else max(_loss.robust_sigma(allw, d), 1e-12)
+        changed = False
+        for b in range(B):
+            if not active[b]:
+                continue
+            wn = st.wn[b]
+            new = np.isfinite(wn) & (wn <= k * sig)
+            if new.sum() < min_block_inliers:
+                active[b] = False
+                changed = True
+                continue
+            if not np.array_equal(new, masks[b]):
+                changed = True
+                masks[b] = new
+        history.append({"round": rnd, "sigma": sig, "iterations": it,
+                        "inliers": int(sum(masks[b].sum() for b in range(B) if active[b]))})
+        if not changed:
+            break
+    # final plain least-squares polish on the inliers
+    g, L, st, it, conv2 = levenberg_marquardt(
+        problem, g, L, free=free, bounds=bounds, active=active, masks=masks, loss="linear",
+        sigma=1.0, max_iter=max_iter, tol=tol)
+    total_it += it
+    converged = conv2
+    n_obs = d * st.n
+    n_free = int(free.sum()) + nl * int(active.sum())
+    dof = max(n_obs - n_free, 1)
+    ssq = sum(float(np.sum(st.wn[b][masks[b]] ** 2)) for b in range(B) if active[b])
+    sigma0 = float(np.sqrt(ssq / dof))
+    cov_g = cov_l = None
+    if covariance:
+        cov_g, cov_l = _covariance(problem, g, L, active, masks, free, 1.0 if sigma_known else sigma0 ** 2)
+    Lout = L.copy()
+    Lout[~active] = np.nan
+    inl = [masks[b] if active[b] else np.zeros_like(masks[b]) for b in range(B)]
+    return Solution(g=g, L=Lout, converged=bool(converged), iterations=total_it, cost=st.cost,
+                    residuals=[st.r[b] for b in range(B)], whitened_norm=[st.wn[b] for b in range(B)],
+                    inliers=inl, active=active, sigma0=sigma0, sigma_known=bool(sigma_known),
+                    n_obs=n_obs, n_free=n_free, cov_global=cov_g, cov_local=cov_l, history=history)
+
+
+def _covariance(problem, g, L, active, masks, free, scale):
+    ng, nl, B = problem.n_global, problem.n_local, problem.n_blocks
+    st = _evaluate(problem, g, L, active, masks, True, "linear", 1.0, 1.0, free)
+    nf = int(free.sum())
+    A = np.zeros((nf, nf))
+    Dinvs = {}
+    for b, (Ab, Bb, Db, _, _) in st.parts.items():
+        A += Ab
+    S = A.copy()
+    for b, (Ab, Bb, Db, _, _) in st.parts.items():
+        if nl:
+            Dinv = _safe_inv_spd(Db)
+            Dinvs[b] = (Dinv, Bb)
+            S -= Bb @ Dinv @ Bb.T
+    Sinv = _safe_inv_spd(S) if nf else np.zeros((0, 0))
+    cov_g = np.zeros((ng, ng))
+    cov_g[np.ix_(free, free)] = scale * Sinv
+    cov_l = np.full((B, nl, nl), np.nan)
+    for b, (Dinv, Bb) in Dinvs.items():
+        X = Dinv @ Bb.T                   # (nl, nf)
+        cov_l[b] = scale * (Dinv + X @ Sinv @ X.T)
+    return cov_g, cov_l
