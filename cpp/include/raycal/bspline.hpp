@@ -1,0 +1,124 @@
+// raycal C++ core: B-spline basis functions and tensor-product surface evaluation.
+// Header-only, dependency-free C++17. Mirrors src/raycal/spline/basis.py and tensor.py:
+// clamped knot vectors on [0, 1], degree p <= kMaxDegree, basis and derivatives by the
+// Cox–de Boor recursion in the form of Piegl & Tiller's algorithm A2.3 (000 (2.3.1), (2.3.7) with
+// the sign typo corrected), surface control grid stored row-major as ctrl[(j * nu + i) * dim + k]
+// (row j follows v, column i follows u).
+#pragma once
+#include <algorithm>
+#include <cstddef>
+
+namespace raycal {
+namespace bspline {
+
+inline constexpr int kMaxDegree = 7;
+
+// Knot span s with t[s] <= u < t[s+1], clamped to [p, n_ctrl - 1] (last span closed).
+inline int find_span(const double* t, int n_ctrl, int p, double u) {
+  if (u >= t[n_ctrl]) return n_ctrl - 1;
+  if (u <= t[p]) return p;
+  int lo = p, hi = n_ctrl;  // t[lo] <= u < t[hi]
+  while (hi - lo > 1) {
+    int mid = (lo + hi) / 2;
+    if (u < t[mid]) hi = mid; else lo = mid;
+  }
+  return lo;
+}
+
+// Non-zero basis functions and derivatives: ders[k * (p + 1) + r] = d^k N_{s-p+r,p}(u) / du^k
+// for k = 0..nder (nder <= p). Piegl & Tiller A2.3.
+inline void ders_basis(const double* t, int span, double u, int p, int nder, double* ders) {
+  double ndu[kMaxDegree + 1][kMaxDegree + 1];
+  double left[kMaxDegree + 1], right[kMaxDegree + 1];
+  ndu[0][0] = 1.0;
+  for (int j = 1; j <= p; ++j) {
+    left[j] = u - t[span + 1 - j];
+    right[j] = t[span + j] - u;
+    double saved = 0.0;
+    for (int r = 0; r < j; ++r) {
+      ndu[j][r] = right[r + 1] + left[j - r];
+      double temp = ndu[r][j - 1] / ndu[j][r];
+      ndu[r][j] = saved + right[r + 1] * temp;
+      saved = left[j - r] * temp;
+    }
+    ndu[j][j] = saved;
+  }
+  for (int r = 0; r <= p; ++r) ders[r] = ndu[r][p];
+  double a[2][kMaxDegree + 1];
+  for (int r = 0; r <= p; ++r) {
+    int s1 = 0, s2 = 1;
+    a[0][0] = 1.0;
+    for (int k = 1; k <= nder; ++k) {
+      double d = 0.0;
+      int rk = r - k, pk = p - k;
+      if (r >= k) {
+        a[s2][0] = a[s1][0] / ndu[pk + 1][rk];
+        d = a[s2][0] * ndu[rk][pk];
+      }
+      int j1 = rk >= -1 ? 1 : -rk;
+      int j2 = (r - 1 <= pk) ? k - 1 : p - r;
+      for (int j = j1; j <= j2; ++j) {
+        a[s2][j] = (a[s1][j] - a[s1][j - 1]) / ndu[pk + 1][rk + j];
+        d += a[s2][j] * ndu[rk + j][pk];
+      }
+      if (r <= pk) {
+        a[s2][k] = -a[s1][k - 1] / ndu[pk + 1][r];
+        d += a[s2][k] * ndu[r][pk];
+      }
+      ders[k * (p + 1) + r] = d;
+      std::swap(s1, s2);
+    }
+  }
+  double f = p;
+  for (int k = 1; k <= nder; ++k) {
+    for (int r = 0; r <= p; ++r) ders[k * (p + 1) + r] *= f;
+    f *= (p - k);
+  }
+}
+
+// A tensor-product surface view (non-owning).
+struct Surface {
+  const double* ctrl;   // (nv, nu, dim) row-major
+  int nu, nv, dim, p;
+  const double* ku;     // nu + p + 1 knots
+  const double* kv;     // nv + p + 1 knots
+};
+
+// S, S_u, S_v at (u, v): out[0..dim) = S, out[dim..2dim) = S_u, out[2dim..3dim) = S_v
+// (nder = 0 writes only S). dim <= 16.
+inline void eval(const Surface& s, double u, double v, int nder, double* out) {
+  const int p = s.p, dim = s.dim;
+  double bu[2 * (kMaxDegree + 1)], bv[2 * (kMaxDegree + 1)];
+  int su = find_span(s.ku, s.nu, p, u), sv = find_span(s.kv, s.nv, p, v);
+  ders_basis(s.ku, su, u, p, nder, bu);
+  ders_basis(s.kv, sv, v, p, nder, bv);
+  const int nout = nder ? 3 * dim : dim;
+  for (int k = 0; k < nout; ++k) out[k] = 0.0;
+  for (int j = 0; j <= p; ++j) {
+    const double* row = s.ctrl + (static_cast<std::ptrdiff_t>(sv - p + j) * s.nu + (su - p)) * dim;
+    // sum over i of basis_u * P, and of basis_u' * P, for this row
+    double t0[16], t1[16];
+    for (int k = 0; k < dim; ++k) { t0[k] = 0.0; t1[k] = 0.0; }
+    for (int i = 0; i <= p; ++i) {
+      const double* P = row + i * dim;
+      const double b0 = bu[i];
+      for (int k = 0; k < dim; ++k) t0[k] += b0 * P[k];
+      if (nder) {
+        const double b1 = bu[p + 1 + i];
+        for (int k = 0; k < dim; ++k) t1[k] += b1 * P[k];
+      }
+    }
+    const double w0 = bv[j];
+    for (int k = 0; k < dim; ++k) out[k] += w0 * t0[k];
+    if (nder) {
+      const double w1 = bv[p + 1 + j];
+      for (int k = 0; k < dim; ++k) {
+        out[dim + k] += w0 * t1[k];
+        out[2 * dim + k] += w1 * t0[k];
+      }
+    }
+  }
+}
+
+}  // namespace bspline
+}  // namespace raycal
