@@ -1,0 +1,360 @@
+"""Chessboard corner detection with consistent ids, rejection of wrong grids and per-corner covariance.
+
+Pipeline (:func:`detect_chessboard`)
+    1. Candidates, in order, until one passes the checks of step 2: OpenCV's
+       ``findChessboardCornersSB`` (``CALIB_CB_EXHAUSTIVE | CALIB_CB_ACCURACY``) on the image, the
+       classic ``findChessboardCorners`` (adaptive threshold, normalisation), and both again on the
+       image upsampled ×2 (small squares in fisheye and catadioptric images). Upsampled coordinates
+       map back with ``x = (x' − 0.5)/2`` (pixel centres at integers, CONVENTIONS §1).
+    2. Checks on the grid of ``rows × cols`` corners: every cell has the same orientation (no fold or
+       crossing), the grid is smooth (second differences along rows and columns small against the
+       spacing), the squares alternate in brightness with clear contrast, and the symmetric
+       refinement of :mod:`.refine` converges for every corner within a fraction of the local
+       spacing. A failed check rejects the candidate (a wrong or mirrored detection is never returned).
+    3. Ids: among the symmetries of the grid (180° rotation, the two mirror flips, and the transposes
+       when ``cols == rows``) the one is chosen for which the square between corners 0, 1, cols,
+       cols+1 is dark (the board convention of :mod:`raycal.targets`) and whose handedness matches
+       ``mirrored`` (``False``: the board is seen directly, object x→y turns clockwise in the image as
+       image x→y does; ``True``: seen through one mirror, as in catadioptric cameras; ``None``: either).
+       When ``cols + rows`` is even the board is 180°-symmetric and colour cannot tell the two
+       rotations apart; the rotation whose first row points most along +x in the image is chosen
+       (deterministic, documented ambiguity).
+    4. Sub-pixel refinement by point symmetry with a window of half the local square size, and the
+       propagated covariance (:mod:`.refine`, :mod:`.covariance`).
+
+Partial boards (``partial=True``)
+    When the full board is not found, ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` gives the
+    largest visible sub-grid. Without markers its position on the board is unknown, so its ids are
+    assigned as if its first corner were corner 0 (with the colour parity kept). For single-camera
+    calibration this is exact: a shift of the board in its own plane is absorbed by the view's pose.
+    Such detections carry ``extra["partial"] = True``; do not use them where absolute board
+    coordinates matter (rigs of several cameras, 3-D targets).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .covariance import noise_sigma
+from .refine import refine_symmetric, xjunction_ok
+
+
+@dataclass
+class Detection:
+    """One detected target in one image: point ids, pixels ``(K, 2)`` and covariances ``(K, 2, 2)`` px²."""
+    ids: np.ndarray
+    pixels: np.ndarray
+    cov_px: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+
+_E = cv2.CALIB_CB_EXHAUSTIVE
+_A = cv2.CALIB_CB_ACCURACY
+_CLASSIC = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+
+
+def to_gray(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        if img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
+        else:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        f = img.astype(np.float64)
+        lo, hi = np.nanmin(f), np.nanmax(f)
+        img = np.clip((f - lo) / max(hi - lo, 1e-12) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return img
+
+
+def _candidates(gray, cols, rows):
+    """Yield ``(method, (rows, cols, 2) grid)`` candidates from OpenCV's detectors."""
+    size = (cols, rows)
+    ok, c = cv2.findChessboardCornersSB(gray, size, _E | _A)
+    if ok:
+        yield "sb", c.reshape(rows, cols, 2).astype(np.float64)
+    ok, c = cv2.findChessboardCorners(gray, size, _CLASSIC)
+    if ok:
+        yield "classic", c.reshape(rows, cols, 2).astype(np.float64)
+    up = cv2.resize(gray, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
+    ok, c = cv2.findChessboardCornersSB(up, size, _E | _A)
+    if ok:
+        yield "sb-x2", (c.reshape(rows, cols, 2).astype(np.float64) - 0.5) / 2.0
+    ok, c = cv2.findChessboardCorners(up, size, _CLASSIC)
+    if ok:
+        yield "classic-x2", (c.reshape(rows, cols, 2).astype(np.float64) - 0.5) / 2.0
+
+
+def _partial_candidates(gray, cols, rows):
+    for scale in (1, 2):
+        img = gray if scale == 1 else cv2.resize(gray, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
+        try:
+            ok, c, meta = cv2.findChessboardCornersSBWithMeta(img, (3, 3), _E | _A | cv2.CALIB_CB_LARGER)
+        except cv2.error:
+            continue
+        if not ok or meta is None:
+            continue
+        rr, cc = meta.shape
+        if rr * cc != len(c):
+            continue
+        g = c.reshape(rr, cc, 2).astype(np.float64)
+        if scale == 2:
+            g = (g - 0.5) / 2.0
+        yield f"sb-larger{'-x2' if scale == 2 else ''}", g
+
+
+def _cell_cross(g):
+    a = g[:-1, 1:] - g[:-1, :-1]      # along a row (c+1)
+    b = g[1:, :-1] - g[:-1, :-1]      # along a column (r+1)
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def grid_is_consistent(g, max_turn_deg: float = 60.0, max_ratio: float = 2.5) -> bool:
+    """No folded cell; along every row and column successive steps turn by less than
+    ``max_turn_deg`` and change length by less than ``max_ratio`` (wrong orderings jump or fold back,
+    while even strong fisheye or mirror distortion bends a row by well under 60° per square)."""
+    cr = _cell_cross(g)
+    if not (np.all(cr > 0) or np.all(cr < 0)):
+        return False
+    cmin = np.cos(np.radians(max_turn_deg))
+    for axis in (0, 1):
+        gg = np.moveaxis(g, axis, 0)
+        st = gg[1:] - gg[:-1]
+        ln = np.linalg.norm(st, axis=-1)
+        if np.any(ln <= 1e-6):
+            return False
+        if gg.shape[0] < 3:
+            continue
+        cos = np.sum(st[1:] * st[:-1], -1) / (ln[1:] * ln[:-1])
+        ratio = ln[1:] / ln[:-1]
+        if np.any(cos < cmin) or np.any(ratio > max_ratio) or np.any(ratio < 1.0 / max_ratio):
+            return False
+    return True
+
+
+def square_parity(gray, g) -> tuple[int, float]:
+    """Brightness order of the interior squares: ``(+1, contrast)`` when the squares (i, j) with even
+    i + j are the dark ones, ``(-1, contrast)`` when the odd ones are, ``(0, contrast)`` when the
+    pattern is not a clean alternation. Judged locally (every pair of adjacent squares must differ
+    in the same sense for ≥ 90 % of the pairs), so illumination gradients and vignetting do not
+    matter; contrast is the median difference in grey levels."""
+    centres = 0.25 * (g[:-1, :-1] + g[:-1, 1:] + g[1:, :-1] + g[1:, 1:])
+    vals = []
+    for t in (0.0, 0.3):
+        for corner in (g[:-1, :-1], g[:-1, 1:], g[1:, :-1], g[1:, 1:]):
+            p = centres + t * (corner - centres)
+            x = np.clip(np.round(p[..., 0]).astype(int), 0, gray.shape[1] - 1)
+            y = np.clip(np.round(p[..., 1]).astype(int), 0, gray.shape[0] - 1)
+            vals.append(gray[y, x].astype(np.float64))
+    v = np.median(np.stack(vals), 0)
+    i, j = np.mgrid[0:v.shape[0], 0:v.shape[1]]
+    sgn = np.where((i + j) % 2 == 0, 1.0, -1.0)
+    # difference "odd minus even" for horizontally and vertically adjacent pairs
+    dh = (v[:, 1:] - v[:, :-1]) * sgn[:, :-1]
+    dv = (v[1:, :] - v[:-1, :]) * sgn[:-1, :]
+    d = np.r_[dh.ravel(), dv.ravel()]
+    if d.size == 0:
+        return 0, 0.0
+    contrast = float(np.median(np.abs(d)))
+    if np.mean(d > 0) >= 0.9:
+        return 1, contrast
+    if np.mean(d < 0) >= 0.9:
+        return -1, contrast
+    return 0, contrast
+
+
+def _orientations(g):
+    """All index symmetries of a (rows, cols) grid that keep its shape, as (name, grid, parity flip)."""
+    rows, cols = g.shape[:2]
+    out = [("identity", g, 0), ("rot180", g[::-1, ::-1], (rows + cols) % 2),
+           ("flip-c", g[:, ::-1], cols % 2), ("flip-r", g[::-1, :], rows % 2)]
+    if rows == cols:
+        t = np.transpose(g, (1, 0, 2))
+        out += [("transpose", t, 0), ("anti-transpose", t[::-1, ::-1], 0),
+                ("rot90", t[:, ::-1], cols % 2), ("rot270", t[::-1, :], rows % 2)]
+    return out
+
+
+def canonical_order(gray, g, mirrored: bool | None = False):
+    """Reorder grid ``g (rows, cols, 2)`` to the board's id convention; None when impossible."""
+    parity, contrast = square_parity(gray, g)
+    if parity == 0:
+        return None
+    best = None
+    for name, gg, flip in _orientations(g):
+        # parity of square (0, 0) after the reindexing: dark when parity * (-1)^flip == +1
+        if parity * (-1 if flip else 1) != 1:
+            continue
+        hand = np.sign(np.median(_cell_cross(gg)))
+        if mirrored is not None and hand != (-1 if mirrored else 1):
+            continue
+        row = gg[0, -1] - gg[0, 0]
+        score = row[0] / max(np.hypot(*row), 1e-12)
+        if best is None or score > best[0] + 1e-9:
+            best = (score, name, gg)
+    if best is None:
+        return None
+    return best[1], best[2]
+
+
+def _local_spacing(g):
+    """Per-corner minimum distance to its 4-neighbours in the grid, ``(rows, cols)``."""
+    rows, cols = g.shape[:2]
+    d = np.full((rows, cols), np.inf)
+    dc = np.linalg.norm(g[:, 1:] - g[:, :-1], axis=-1)
+    dr = np.linalg.norm(g[1:] - g[:-1], axis=-1)
+    d[:, 1:] = np.minimum(d[:, 1:], dc)
+    d[:, :-1] = np.minimum(d[:, :-1], dc)
+    d[1:] = np.minimum(d[1:], dr)
+    d[:-1] = np.minimum(d[:-1], dr)
+    return d
+
+
+def _predict_from_neighbours(px, good):
+    """Predict every corner from good neighbours along rows/columns (linear extrapolation or the
+    mid-point between two neighbours); NaN where nothing can be predicted."""
+    rows, cols = good.shape
+    pred = np.full((rows, cols, 2), np.nan)
+    for r in range(rows):
+        for c in range(cols):
+            cand = []
+            for dr, dc in ((0, 1), (1, 0)):
+                a, b = (r - dr, c - dc), (r + dr, c + dc)
+                a2, b2 = (r - 2 * dr, c - 2 * dc), (r + 2 * dr, c + 2 * dc)
+                inb = lambda q: 0 <= q[0] < rows and 0 <= q[1] < cols and good[q]
+                if inb(a) and inb(b):
+                    cand.append(0.5 * (px[a] + px[b]))
+                elif inb(a) and inb(a2):
+                    cand.append(2 * px[a] - px[a2])
+                elif inb(b) and inb(b2):
+                    cand.append(2 * px[b] - px[b2])
+            if cand:
+                pred[r, c] = np.mean(cand, 0)
+    return pred
+
+
+def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.0):
+    """Refine all corners of a grid; returns (pixels (rows, cols, 2), cov (rows, cols, 2, 2), ok).
+
+    Corners whose refinement fails or does not end on an X-junction are re-initialised from their
+    refined neighbours and refined once more; those still failing are marked not ok."""
+    rows, cols = g.shape[:2]
+    sp = _local_spacing(g)
+    rad = np.clip(window * sp, 2.0, max_radius).ravel()
+    maxs = np.maximum(0.25 * sp.ravel(), 1.0)
+    res = refine_symmetric(gray_f, g.reshape(-1, 2), rad, sigma_n=sigma_n, max_shift=float(maxs.max()))
+    shift = np.linalg.norm(res.pixels - g.reshape(-1, 2), axis=-1)
+    ok = res.ok & (shift <= maxs) & xjunction_ok(gray_f, res.pixels, rad, sigma_n=sigma_n)
+    px = res.pixels.reshape(rows, cols, 2).copy()
+    cov = res.cov.reshape(rows, cols, 2, 2).copy()
+    ok = ok.reshape(rows, cols)
+    sres = res.sigma_res.reshape(rows, cols).copy()
+    if ok.sum() >= 3:
+        # second chance from the neighbours' prediction, for failed corners and for corners that sit
+        # far from where their neighbours put them (a detector start point on the wrong feature)
+        pred = _predict_from_neighbours(px, ok)
+        dev = np.linalg.norm(px - pred, axis=-1)
+        redo = np.all(np.isfinite(pred), -1) & (~ok | (dev > 0.2 * sp))
+        if redo.any():
+            r2 = rad.reshape(rows, cols)[redo]
+            res2 = refine_symmetric(gray_f, pred[redo], r2, sigma_n=sigma_n, max_shift=float(maxs.max()))
+            ok2 = res2.ok & (np.linalg.norm(res2.pixels - pred[redo], axis=-1) <= maxs.reshape(rows, cols)[redo])
+            ok2 &= xjunction_ok(gray_f, res2.pixels, r2, sigma_n=sigma_n)
+            better = ok2 & (~ok[redo] | (res2.sigma_res < sres[redo]))
+            idx = np.argwhere(redo)[better]
+            px[tuple(idx.T)] = res2.pixels[better]
+            cov[tuple(idx.T)] = res2.cov[better]
+            sres[tuple(idx.T)] = res2.sigma_res[better]
+            ok[tuple(idx.T)] = True
+    return px, cov, ok
+
+
+def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float = 12.0) -> bool:
+    """Does the board continue beyond the grid? For each of the four sides, extrapolate the row of
+    corners one step outwards and test for X-junctions there; more than half X-junctions on a side
+    means the grid is a sub-board (the stated board size is too small)."""
+    rows, cols = ok.shape
+    sp = _local_spacing(px)
+    h, w = gray_f.shape
+    for side in range(4):
+        g = np.rot90(px, side, axes=(0, 1))
+        o = np.rot90(ok, side)
+        s_ = np.rot90(sp, side)
+        if g.shape[0] < 2:
+            continue
+        good = o[0] & o[1]
+        if good.sum() < 2:
+            continue
+        pred = 2 * g[0][good] - g[1][good]
+        rad = np.clip(window * s_[0][good], 2.0, max_radius)
+        inside = (pred[:, 0] > 2) & (pred[:, 0] < w - 3) & (pred[:, 1] > 2) & (pred[:, 1] < h - 3)
+        if inside.sum() < 2:
+            continue
+        res = refine_symmetric(gray_f, pred[inside], rad[inside], sigma_n=sigma_n,
+                               max_shift=float(max(0.25 * s_[0][good].min(), 1.0)))
+        xj = res.ok & xjunction_ok(gray_f, res.pixels, rad[inside], sigma_n=sigma_n)
+        if xj.sum() > 0.5 * good.sum():
+            return True
+    return False
+
+
+def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = False,
+                      partial: bool = False, refine: bool = True,
+                      min_fraction: float = 0.8) -> Detection | None:
+    """Find a chessboard of ``cols × rows`` inner corners; ``None`` when no consistent board is found.
+
+    ``image``: 2-D grey or BGR array. Ids ``r * cols + c`` follow the target convention of
+    :func:`raycal.targets.chessboard`. With ``refine=False`` OpenCV's own corners are returned
+    (still with the covariance of the symmetric estimator). Corners that cannot be refined to an
+    X-junction are left out (the detection then holds a subset of the ids; ``extra["dropped"]``
+    counts them); a board with fewer than ``min_fraction`` good corners is rejected.
+    """
+    gray = to_gray(image)
+    gray_f = gray.astype(np.float64)
+    sigma_n = noise_sigma(gray)
+    tried = []
+    gens = [_candidates(gray, cols, rows)]
+    if partial:
+        gens.append(_partial_candidates(gray, cols, rows))
+    for gen in gens:
+        for method, g in gen:
+            tried.append(method)
+            rr, cc = g.shape[:2]
+            if (rr, cc) != (rows, cols):
+                if not (rr <= rows and cc <= cols) and (cc <= rows and rr <= cols):
+                    g = np.transpose(g, (1, 0, 2))
+                rr, cc = g.shape[:2]
+                if rr > rows or cc > cols or rr < 2 or cc < 2:
+                    continue
+            if not grid_is_consistent(g):
+                continue
+            co = canonical_order(gray, g, mirrored)
+            if co is None:
+                continue
+            orient, g = co
+            if g.shape[:2] != (rr, cc):     # transposed square grid keeps its shape
+                continue
+            px, cov, ok = refine_grid(gray_f, g, sigma_n)
+            if ok.mean() < min_fraction or ok.sum() < 4:
+                continue
+            if not grid_is_consistent(np.where(ok[..., None], px, g)):
+                continue
+            if not partial and grid_extends(gray_f, np.where(ok[..., None], px, g), ok, sigma_n):
+                continue
+            if not refine:
+                px = g
+            r, c = np.mgrid[0:rr, 0:cc]
+            ids = (r * cols + c)[ok].astype(np.int64)
+            px = px[ok]
+            cov = cov[ok]
+            return Detection(ids, px, cov,
+                             {"method": method, "orientation": orient, "sigma_n": sigma_n,
+                              "partial": (rr, cc) != (rows, cols),
+                              "dropped": int((~ok).sum())})
+    return None
