@@ -245,7 +245,8 @@ class CentralModel(CameraModel):
         q, shape = _as_pixels(pixels)
         d = self._unproject(q)
         d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-        L = np.concatenate([d, np.zeros_like(d)], axis=-1)
+        # m = 0 for a central ray; the whole line is NaN where the pixel is invalid
+        L = np.concatenate([d, np.where(np.isfinite(d), 0.0, np.nan)], axis=-1)
         if not jacobians:
             return L.reshape(shape + (6,))
         n = self.n_params
