@@ -15,7 +15,10 @@ Maths (OpenCV's order of coefficients ``k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 tau_
 
 Valid domain: ``Z > 0`` and ``r = √s < r_max``, the first radius where the radial map
 ``r ↦ r R(r²)`` stops increasing (or the denominator vanishes); ``r_max`` is computed once per
-parameter set from the roots of ``d(rR)/dr`` (a polynomial in ``s``) and cached. Outside: NaN.
+parameter set from the roots of ``d(rR)/dr`` (a polynomial in ``s``) and cached. Strong tangential
+or thin-prism terms can fold the 2-D map just inside ``r_max``; points where the distortion's
+Jacobian determinant is ``≤ 0`` are therefore also outside the domain (each pixel then has one
+preimage, the one back projection finds). Outside: NaN.
 
 Back projection inverts K and the tilt in closed form, then solves ``distort(x, y) = (x'', y'')``
 by a safeguarded 2-D Newton iteration: it starts at the distorted point (pulled inside ``r_max``),
@@ -261,6 +264,12 @@ class BrownModel(CentralModel):
             x = np.where(valid, x, np.nan)
             y = np.where(valid, y, np.nan)
             xd, yd, Jxy, Jd = distort_brown(x, y, d, want_jac)
+            # orientation-preserving distortion only: where tangential/prism terms fold the map
+            # near r_max a pixel has two preimages; the one with det J <= 0 is not in the domain
+            fold = Jxy[:, 0, 0] * Jxy[:, 1, 1] - Jxy[:, 0, 1] * Jxy[:, 1, 0] <= 0
+            valid &= ~fold
+            xd = np.where(fold, np.nan, xd)
+            yd = np.where(fold, np.nan, yd)
             if tilt is not None:
                 T, dTx, dTy = tilt
                 v0 = T[0, 0] * xd + T[0, 1] * yd + T[0, 2]

@@ -12,7 +12,8 @@ Maths (parameters ``xi fx fy s cx cy k1 k2 p1 p2``)::
 Valid domain: ``Z + xi ρ > 0`` and, for the map to be one-to-one, ``Z > −w ρ`` with
 ``w = min(xi, 1/xi)`` (equal to the first condition when ``xi ≤ 1``; for ``xi > 1`` a ray with
 ``−ρ/xi ≥ Z`` would meet the sphere's far side, equivalently ``|m|² ≥ 1/(xi² − 1)``), and ``|m|``
-below the radius where ``r ↦ r (1 + k1 r² + k2 r⁴)`` stops increasing (cached per parameter vector).
+below the radius where ``r ↦ r (1 + k1 r² + k2 r⁴)`` stops increasing (cached per parameter vector),
+where also the distortion's Jacobian determinant must be positive (tangential terms can fold it).
 
 Back projection: invert the affine part, undistort by the safeguarded Newton iteration of
 :func:`raycal.models.brown.newton_undistort`, then lift to the sphere in closed form::
@@ -78,6 +79,10 @@ class Mei(CentralModel):
             mx = np.where(valid, mx, np.nan)
             my = np.where(valid, my, np.nan)
             xd, yd, Jm, Jd = distort_brown(mx, my, self._d12(), want_jac)
+            fold = Jm[:, 0, 0] * Jm[:, 1, 1] - Jm[:, 0, 1] * Jm[:, 1, 0] <= 0
+            valid &= ~fold
+            xd = np.where(fold, np.nan, xd)
+            yd = np.where(fold, np.nan, yd)
             uv = np.stack([fx * xd + sk * yd + cx, fy * yd + cy], -1)
         if not want_jac:
             return uv, None, None
