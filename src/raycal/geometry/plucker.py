@@ -151,3 +151,65 @@ def closest_point(L, weights=None) -> np.ndarray:
     A = np.einsum("n,nij->ij", w, Pm)
     b = np.einsum("n,nij,nj->i", w, Pm, F)
     return np.linalg.solve(A, b)
+
+
+def nearest_valid(L, rho: float = 1.0, jacobian: bool = False):
+    """The minimum-norm correction of an arbitrary 6-vector onto the Plücker quadric in the
+    conditioned coordinates ``[d, m/ρ]``, Euclidean-normalised (used by the surface model; the
+    same formula as ``cpp/include/raycal/surface_project.hpp``)::
+
+        m~ = m/ρ, c = d·m~, S = |d|² + |m~|², λ = 2c / (S + √(S² − 4c²))
+        a = d − λ m~, b = m~ − λ d,   L = [a/|a|, ρ b/|a|]
+
+    (the Lagrange conditions of ``min |Δd|² + |Δm~|²`` s.t. ``(d+Δd)·(m~+Δm~) = 0``). Unlike
+    Förstner's symmetric rotation (:func:`enforce_constraint`), which turns ``d`` by half the
+    angular violation whatever the magnitudes, it moves the part that is small relative to ``ρ``
+    (e.g. ``m`` of a nearly central ray) and is smooth at ``m = 0``. With ``jacobian=True`` also
+    returns ``∂L/∂L' (…, 6, 6)``.
+    """
+    L = np.asarray(L, dtype=np.float64)
+    d = L[..., :3]
+    mt = L[..., 3:] / rho
+    c = np.sum(d * mt, -1)[..., None]
+    S = (np.sum(d * d, -1) + np.sum(mt * mt, -1))[..., None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = np.sqrt(S * S - 4 * c * c)
+        lam = 2 * c / (S + q)
+        a = d - lam * mt
+        b = mt - lam * d
+        n = np.linalg.norm(a, axis=-1, keepdims=True)
+        out = np.concatenate([a / n, rho * b / n], -1)
+    if not jacobian:
+        return out
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sq = S + q
+        lc = 2 / sq + 8 * c * c / (sq * sq * q)
+        lS = -2 * c / (sq * sq) * (1 + S / q)
+        gd = lc * mt + 2 * lS * d
+        gm = lc * d + 2 * lS * mt
+        I = np.eye(3)
+        lam2 = lam[..., None]
+        Da = np.concatenate([I - mt[..., :, None] * gd[..., None, :],
+                             -mt[..., :, None] * gm[..., None, :] - lam2 * I], -1)
+        Db = np.concatenate([-d[..., :, None] * gd[..., None, :] - lam2 * I,
+                             I - d[..., :, None] * gm[..., None, :]], -1)
+        ah = a / n
+        adot = np.einsum("...i,...ij->...j", ah, Da)
+        n2 = n[..., None]
+        Jd = (Da - ah[..., :, None] * adot[..., None, :]) / n2
+        Jm = rho * (Db / n2 - b[..., :, None] * adot[..., None, :] / n2 ** 2)
+        J = np.concatenate([Jd, Jm], -2)
+        J[..., 3:] /= rho
+    return out, J
+
+
+def tangent_basis(L) -> np.ndarray:
+    """An orthonormal basis ``J (…, 6, 4)`` of the tangent space of the valid, spherically
+    normalised lines at ``L``: ``null([L, L̄]ᵀ)`` with ``L̄ = [m; d]`` (000 (2.4.78), (5.1.49)).
+    The reduced 4-D coordinates of a nearby line ``L'`` are ``Jᵀ (L'/|L'| − L/|L|)``."""
+    L = np.asarray(L, dtype=np.float64)
+    Ls = L / np.linalg.norm(L, axis=-1, keepdims=True)
+    Lb = np.concatenate([Ls[..., 3:], Ls[..., :3]], -1)
+    M = np.stack([Ls, Lb], -1)                               # (…, 6, 2)
+    U, _, _ = np.linalg.svd(M, full_matrices=True)
+    return U[..., :, 2:]
