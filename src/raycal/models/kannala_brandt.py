@@ -86,6 +86,7 @@ class KannalaBrandt(CentralModel):
             Zs = np.where(small, Z, 1.0)
             # g = θ_d / r, with its limit 1/Z on the axis
             g = np.where(small, 1.0 / Zs, td / rs)
+            g = np.where(valid, g, np.nan)
             uv = np.stack([fx * g * X + cx, fy * g * Y + cy], -1)
         if not want_jac:
             return uv, None, None
