@@ -30,29 +30,37 @@ def newton_invert(g, valid, target, m0, max_iter: int = 60):
     m = np.array(m0, dtype=np.float64, copy=True)
     n = len(m)
     active = np.all(np.isfinite(m), -1) & np.all(np.isfinite(target), -1)
-    active &= valid(m) if n else active
+    if n and active.any():
+        # pull starting points that fall outside the valid region towards the centre
+        inside = np.zeros(n, bool)
+        inside[active] = valid(m[active])
+        for _ in range(40):
+            out = active & ~inside
+            if not out.any():
+                break
+            m[out] *= 0.8
+            inside[out] = valid(m[out])
+        active &= inside
     res = np.full(n, np.inf)
+    Jcur = np.full((n, 2, 2), np.nan)
+    vcur = np.full((n, 2), np.nan)
     if active.any():
-        val, _ = g(m[active])
-        res[active] = np.linalg.norm(val - target[active], axis=-1)
-    done = active & (res <= STOP_PX)
-    work = active & ~done
+        vcur[active], Jcur[active] = g(m[active])
+        res[active] = np.linalg.norm(vcur[active] - target[active], axis=-1)
+    work = active & (res > STOP_PX)
     for _ in range(max_iter):
         if not work.any():
             break
         idx = np.nonzero(work)[0]
-        val, J = g(m[idx])
-        r = val - target[idx]
+        J = Jcur[idx]
+        r = vcur[idx] - target[idx]
         det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             step = np.stack([(-J[:, 1, 1] * r[:, 0] + J[:, 0, 1] * r[:, 1]) / det,
                              (J[:, 1, 0] * r[:, 0] - J[:, 0, 0] * r[:, 1]) / det], -1)
-        good = np.isfinite(step).all(-1)
+        pending = np.isfinite(step).all(-1)
         t = np.ones(len(idx))
         accepted = np.zeros(len(idx), bool)
-        new_m = m[idx].copy()
-        new_res = res[idx].copy()
-        pending = good.copy()
         for _ in range(30):
             if not pending.any():
                 break
@@ -61,21 +69,21 @@ def newton_invert(g, valid, target, m0, max_iter: int = 60):
             ok = valid(cand)
             cres = np.full(len(k), np.inf)
             if ok.any():
-                v2, _ = g(cand[ok])
+                v2, J2 = g(cand[ok])
                 cres[ok] = np.linalg.norm(v2 - target[idx[k[ok]]], axis=-1)
+                acc_ok = cres[ok] < res[idx[k[ok]]]
+                sel = idx[k[ok][acc_ok]]
+                vcur[sel] = v2[acc_ok]
+                Jcur[sel] = J2[acc_ok]
             acc = ok & (cres < res[idx[k]])
-            new_m[k[acc]] = cand[acc]
-            new_res[k[acc]] = cres[acc]
+            m[idx[k[acc]]] = cand[acc]
+            res[idx[k[acc]]] = cres[acc]
             accepted[k[acc]] = True
             pending[k[acc]] = False
             t[k[~acc]] *= 0.5
-        m[idx] = new_m
-        res[idx] = new_res
-        fail = ~accepted
         # no descent possible: stop (accepted below only if already at round-off level)
-        work[idx[fail]] = False
-        conv = accepted & (new_res <= STOP_PX)
-        work[idx[conv]] = False
+        work[idx[~accepted]] = False
+        work[idx[accepted & (res[idx] <= STOP_PX)]] = False
     ok = active & (res <= ACCEPT_PX)
     if ok.any():
         _, J = g(m[ok])
@@ -90,6 +98,7 @@ class PlaneAPModel(CentralModel):
     """Base of ``pixel = g(m(P); θ)`` models. Subclasses implement
 
     * ``_plane(P, want_jac) -> (m (N, 2), J_m_P (N, 2, 3) | None, ok (N,))``
+    * optionally ``_plane_param_jac(P) -> (N, 2, P)`` when the plane map has parameters
     * ``_lift(m) -> directions (N, 3)`` (NaN where invalid)
     * ``_g(m, want_jac) -> (pixels (N, 2), J_g_m (N, 2, 2), J_g_θ (N, 2, P) | None)``
     * ``_g_valid(m) -> bool (N,)`` — the plane region where ``g`` is defined
@@ -101,6 +110,9 @@ class PlaneAPModel(CentralModel):
 
     def _lift(self, m):
         raise NotImplementedError
+
+    def _plane_param_jac(self, P):
+        return None
 
     def _g(self, m, want_jac):
         raise NotImplementedError
@@ -135,6 +147,9 @@ class PlaneAPModel(CentralModel):
             jp = Jg @ Jm[ok]
             jp[~good] = np.nan
             Jgt = Jgt.copy()
+            Jmt = self._plane_param_jac(P[ok])
+            if Jmt is not None:
+                Jgt += Jg @ Jmt
             Jgt[~good] = np.nan
             JP[ok] = jp
             Jt[ok] = Jgt
@@ -319,11 +334,13 @@ def tensor_terms_phi(terms, n_ap, Bx, dBx, By, dBy, scale=1.0):
     n = Bx.shape[1]
     Phi = np.zeros((n, 2, n_ap))
     dPhi = np.zeros((n, 2, 2, n_ap))
-    for j, axis, i, k, sign in terms:
-        c = sign * scale
-        Phi[:, axis, j] += c * Bx[i] * By[k]
-        dPhi[:, axis, 0, j] += c * dBx[i] * By[k]
-        dPhi[:, axis, 1, j] += c * Bx[i] * dBy[k]
+    t = np.asarray(terms, dtype=np.float64)
+    j, axis, i, k = (t[:, c].astype(int) for c in range(4))
+    c = (t[:, 4] * scale)[:, None]
+    # each (param, axis) pair occurs once in every table, so fancy assignment is exact
+    Phi[:, axis, j] = (c * Bx[i] * By[k]).T
+    dPhi[:, axis, 0, j] = (c * dBx[i] * By[k]).T
+    dPhi[:, axis, 1, j] = (c * Bx[i] * dBy[k]).T
     return Phi, dPhi
 
 
