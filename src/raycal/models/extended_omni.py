@@ -66,13 +66,15 @@ from .registry import register
 # ------------------------------------------------------------------------------------------------
 # thesis equations as functions
 # ------------------------------------------------------------------------------------------------
-def w2c_collinearity(P, M, CS, f, Hv, xo=0.0, yo=0.0):
-    """Eq 3.7/3.8: object points ``P (N, 3)`` → image ``(x_p, y_p)`` (photogrammetric frame)."""
+def w2c_collinearity(P, M, CS, f, Hv, xo=0.0, yo=0.0, R=1.0):
+    """Eq 3.7/3.8: object points ``P (N, 3)`` → image ``(x_p, y_p)`` (photogrammetric frame).
+    Eq 3.8 is printed for the unit sphere of Eq 3.5; a sphere of radius ``R`` (Eq 3.1) divides
+    ``f + H_v`` by ``R`` (Eq 3.37)."""
     D = np.asarray(P, dtype=np.float64) - np.asarray(CS, dtype=np.float64)
     M = np.asarray(M, dtype=np.float64)
     r = D @ M[0]
     s = D @ M[1]
-    q = D @ M[2] - np.linalg.norm(D, axis=-1) * (f + Hv)
+    q = D @ M[2] - np.linalg.norm(D, axis=-1) * (f + Hv) / R
     return np.stack([xo - f * r / q, yo - f * s / q], -1)
 
 
@@ -102,7 +104,7 @@ def c2w_collinearity(xp, yp, M, CS, f, Hv, Zp, xo=0.0, yo=0.0, R=1.0):
     den = M[0, 2] * dx + M[1, 2] * dy + M[2, 2] * gf
     dz = Zp - CS[2]
     return np.stack([CS[0] + dz * num_x / den, CS[1] + dz * num_y / den,
-                     np.full(np.shape(dx), float(Zp))], -1)
+                     np.broadcast_to(np.asarray(Zp, dtype=np.float64), np.shape(dx))], -1)
 
 
 def c2w_direction(xp, yp, f, Hv, xo=0.0, yo=0.0, R=1.0):
