@@ -343,6 +343,10 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
             px, cov, ok = refine_grid(gray_f, g, sigma_n)
             if ok.mean() < min_fraction or ok.sum() < 4:
                 continue
+            # a border row or column that is mostly not X-junctions: the grid includes the board's
+            # outline (L- and T-junctions against the white margin), i.e. the size is wrong
+            if min(ok[0].mean(), ok[-1].mean(), ok[:, 0].mean(), ok[:, -1].mean()) < 0.5:
+                continue
             if not grid_is_consistent(np.where(ok[..., None], px, g)):
                 continue
             if not partial and grid_extends(gray_f, np.where(ok[..., None], px, g), ok, sigma_n):
