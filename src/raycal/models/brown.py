@@ -120,70 +120,84 @@ def newton_undistort(target, distort, s_max, max_iter=50):
     """Solve ``distort(p) = target`` for normalised points ``p`` with ``|p|² < s_max``.
 
     ``distort(p (k, 2)) -> (f (k, 2), J (k, 2, 2))``. Safeguarded Newton: start at the target
-    (pulled inside the monotonic disc), backtrack each step (halving up to 30 times) until the
-    residual decreases and the iterate stays inside ``s_max``. A solution is accepted only if its
-    residual is at round-off level and ``det J > 0`` there; otherwise the row is NaN."""
+    (pulled inside the monotonic disc), cap the step length, backtrack (halving up to 12 times)
+    until the residual decreases and the iterate stays inside ``s_max``; a row stops when its
+    residual is at round-off level or no decrease is possible. A solution is accepted only if its
+    residual is ``≤ 1e-13 (1 + |target|)`` and ``det J > 0`` there (locally monotonic); otherwise
+    the row is NaN. Rows are compacted as they finish, so the cost follows the hard rows."""
     t = np.asarray(target, dtype=np.float64)
-    n = len(t)
-    out = np.full((n, 2), np.nan)
-    ok0 = np.all(np.isfinite(t), axis=-1)
-    if not ok0.any():
+    out = np.full((len(t), 2), np.nan)
+    idx = np.flatnonzero(np.all(np.isfinite(t), axis=-1))
+    if idx.size == 0:
         return out
-    idx = np.flatnonzero(ok0)
-    tt = t[idx]
-    p = tt.copy()
+    T = t[idx]
+    Pc = T.copy()
     if np.isfinite(s_max):
-        r2 = np.sum(p * p, -1)
+        r2 = np.sum(Pc * Pc, -1)
         lim = 0.9 * s_max
         big = r2 > lim
-        p[big] *= np.sqrt(lim / r2[big])[:, None]
-    f, J = distort(p)
-    res = tt - f
-    nres = np.linalg.norm(res, axis=-1)
-    scale = 1.0 + np.linalg.norm(tt, axis=-1)
-    active = np.isfinite(nres)
-    for _ in range(max_iter):
-        active &= nres > 4e-16 * scale
-        a = np.flatnonzero(active)
-        if a.size == 0:
+        Pc[big] *= np.sqrt(lim / r2[big])[:, None]
+    F, J = distort(Pc)
+    R = T - F
+    NR = np.hypot(R[:, 0], R[:, 1])
+    S = 1.0 + np.hypot(T[:, 0], T[:, 1])
+
+    def finish(sel):
+        det = J[sel, 0, 0] * J[sel, 1, 1] - J[sel, 0, 1] * J[sel, 1, 0]
+        p = Pc[sel]
+        ok = (NR[sel] <= 1e-13 * S[sel]) & (det > 0) & (np.sum(p * p, -1) < s_max)
+        out[idx[sel][ok]] = p[ok]
+
+    live = np.ones(idx.size, bool)          # rows still iterating (finished rows are compacted
+    for it in range(max_iter + 1):          # away once they are a quarter of the working set)
+        stop = live & ~(NR > 1e-15 * S)
+        if it == max_iter:
+            stop = live.copy()
+        if stop.any():
+            finish(stop)
+            live &= ~stop
+        if not live.any():
             break
-        Ja = J[a]
-        det = Ja[:, 0, 0] * Ja[:, 1, 1] - Ja[:, 0, 1] * Ja[:, 1, 0]
-        ra = res[a]
-        step = np.stack([(Ja[:, 1, 1] * ra[:, 0] - Ja[:, 0, 1] * ra[:, 1]) / det,
-                         (-Ja[:, 1, 0] * ra[:, 0] + Ja[:, 0, 0] * ra[:, 1]) / det], -1)
-        bad = ~np.all(np.isfinite(step), -1)
-        # limit a single step to the size of the domain (damping far from the solution)
-        sn = np.linalg.norm(step, axis=-1)
-        cap = 0.5 * (1.0 + np.linalg.norm(p[a], axis=-1))
+        if live.sum() < 0.75 * live.size:
+            idx, T, Pc, F, J, R, NR, S = (a[live] for a in (idx, T, Pc, F, J, R, NR, S))
+            live = np.ones(idx.size, bool)
+        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        step = np.stack([(J[:, 1, 1] * R[:, 0] - J[:, 0, 1] * R[:, 1]) / det,
+                         (-J[:, 1, 0] * R[:, 0] + J[:, 0, 0] * R[:, 1]) / det], -1)
+        sn = np.hypot(step[:, 0], step[:, 1])
+        cap = 0.5 * (1.0 + np.hypot(Pc[:, 0], Pc[:, 1]))
         step *= np.minimum(1.0, cap / np.where(sn > 0, sn, 1.0))[:, None]
-        tfac = np.ones(a.size)
-        pending = ~bad
-        accepted = np.zeros(a.size, bool)
-        for _h in range(30):
-            b = np.flatnonzero(pending)
-            if b.size == 0:
+        step[~np.isfinite(step)] = 0.0
+        trial = Pc + step
+        Fn, Jn = distort(trial)
+        Rn = T - Fn
+        Nn = np.hypot(Rn[:, 0], Rn[:, 1])
+        good = live & (np.sum(trial * trial, -1) < s_max) & (Nn < NR)
+        bad = np.flatnonzero(live & ~good)
+        tf = 1.0
+        for _h in range(12):
+            if bad.size == 0:
                 break
-            pn = p[a[b]] + tfac[b, None] * step[b]
-            fn, Jn = distort(pn)
-            rn = tt[a[b]] - fn
-            nn = np.linalg.norm(rn, axis=-1)
-            inside = np.sum(pn * pn, -1) < s_max
-            good = inside & np.isfinite(nn) & (nn < nres[a[b]])
-            g = b[good]
-            rows = a[g]
-            p[rows] = pn[good]
-            f[rows] = fn[good]
-            J[rows] = Jn[good]
-            res[rows] = rn[good]
-            nres[rows] = nn[good]
-            accepted[g] = True
-            pending[g] = False
-            tfac[b[~good]] *= 0.5
-        active[a[~accepted]] = False       # no decrease possible: converged or stuck
-    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
-    conv = (nres <= 1e-13 * scale) & (det > 0) & (np.sum(p * p, -1) < s_max)
-    out[idx[conv]] = p[conv]
+            tf *= 0.5
+            tb = Pc[bad] + tf * step[bad]
+            fb, jb = distort(tb)
+            rb = T[bad] - fb
+            nb = np.hypot(rb[:, 0], rb[:, 1])
+            gb = (np.sum(tb * tb, -1) < s_max) & (nb < NR[bad])
+            g = bad[gb]
+            trial[g], Fn[g], Jn[g], Rn[g], Nn[g] = tb[gb], fb[gb], jb[gb], rb[gb], nb[gb]
+            good[g] = True
+            bad = bad[~gb]
+        Pc = np.where(good[:, None], trial, Pc)
+        F = np.where(good[:, None], Fn, F)
+        J = np.where(good[:, None, None], Jn, J)
+        R = np.where(good[:, None], Rn, R)
+        NR = np.where(good, Nn, NR)
+        # a live row without any decrease is finished (converged to round-off, or stuck)
+        nodec = live & ~good
+        if nodec.any():
+            finish(nodec)
+            live &= ~nodec
     return out
 
 
