@@ -86,8 +86,8 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
         _fail(path, "field 'model' must be a model name string")
     try:
         cls = registry.get(kind)
-    except InputError as e:
-        _fail(path, f"field 'model': {e}")
+    except InputError as e:          # keeps NotBuiltError distinguishable (exit status 2 either way)
+        raise type(e)(f"{path}: field 'model': {e}") from None
     size = d.get("image_size")
     if (not isinstance(size, list) or len(size) != 2
             or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in size)):
