@@ -120,7 +120,7 @@ NB_MODULE(_spline, m) {
 
   m.def("project", [](In ctrl, In ku, In kv, int p, double rho, In R, In C, In w0, double dw,
                       In seeds, In X, int max_iter, double tol_step, double tol_angle, double dedup,
-                      int fallback, int threads) {
+                      int fallback, int threads, int max_all) {
     auto s = make_surface(ctrl, ku, kv, p);
     if (s.dim != 6) throw std::invalid_argument("a Plücker surface has 6-D control points");
     if (seeds.ndim() != 4 || seeds.shape(0) != seeds.shape(1) || seeds.shape(3) != 2)
@@ -139,18 +139,21 @@ NB_MODULE(_spline, m) {
     size_t n = X.shape(0);
     auto uv = owned<double>({n, 2});
     auto ns = owned<int32_t>({n});
+    auto all = owned<double>({max_all > 0 ? n : 0, size_t(std::max(max_all, 1)), 2});
+    double* ao = all.data();
     double* uo = uv.data();
     int32_t* no = ns.data();
     const double* x = X.data();
     {
       nb::gil_scoped_release rel;
       parallel_for(n, threads, [&](size_t a, size_t b) {
-        for (size_t i = a; i < b; ++i) no[i] = raycal::surface::project_one(s, rho, t, x + 3 * i, o, uo + 2 * i);
+        for (size_t i = a; i < b; ++i) no[i] = raycal::surface::project_one(s, rho, t, x + 3 * i, o, uo + 2 * i,
+                                                                       max_all > 0 ? ao + 2 * max_all * i : nullptr, max_all);
       });
     }
-    return nb::make_tuple(uv, ns);
+    return nb::make_tuple(uv, ns, all);
   }, "ctrl"_a, "knots_u"_a, "knots_v"_a, "p"_a, "rho"_a, "R"_a, "C"_a, "w0"_a, "dw"_a, "seeds"_a,
      "X"_a, "max_iter"_a = 40, "tol_step"_a = 1e-13, "tol_angle"_a = 1e-9, "dedup"_a = 1e-7,
-     "fallback"_a = 6, "threads"_a = 0,
+     "fallback"_a = 6, "threads"_a = 0, "max_all"_a = 0,
      "forward projection: (u, v) (N, 2), NaN where no solution, and the number of distinct solutions");
 }

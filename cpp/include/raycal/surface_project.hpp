@@ -186,10 +186,12 @@ inline void table_key(const SeedTable& t, const double* X, double& wx, double& w
   if (rxy > 0.0) { wx = th * a / rxy; wy = th * b / rxy; } else { wx = 0.0; wy = 0.0; }
 }
 
-// Project one point: uv (2) of the best accepted solution (NaN if none); returns the number of
-// distinct accepted solutions found.
+// Project one point: uv (2) of the accepted solution reached from the first successful seed
+// (NaN if none); returns the number of distinct accepted solutions found, and writes up to
+// max_all of them to all_uv (2 * max_all, NaN-padded) if non-null.
 inline int project_one(const bspline::Surface& s, double rho, const SeedTable& t, const double* X,
-                       const Options& o, double* uv) {
+                       const Options& o, double* uv, double* all_uv = nullptr, int max_all = 0) {
+  for (int k = 0; k < 2 * max_all; ++k) all_uv[k] = std::numeric_limits<double>::quiet_NaN();
   uv[0] = uv[1] = std::numeric_limits<double>::quiet_NaN();
   if (!(std::isfinite(X[0]) && std::isfinite(X[1]) && std::isfinite(X[2]))) return 0;
   double wx, wy;
@@ -206,11 +208,12 @@ inline int project_one(const bspline::Surface& s, double rho, const SeedTable& t
   auto record = [&](double u, double v, double rel) {
     for (int k = 0; k < nsol; ++k)
       if (std::fabs(sols[k][0] - u) < o.dedup && std::fabs(sols[k][1] - v) < o.dedup) {
-        if (rel < best_rel) { best_rel = rel; uv[0] = u; uv[1] = v; }
         return;
       }
     if (nsol < kMaxSol) { sols[nsol][0] = u; sols[nsol][1] = v; ++nsol; }
-    if (rel < best_rel) { best_rel = rel; uv[0] = u; uv[1] = v; }
+    // the answer is the solution reached from the first (nearest-direction) seed that succeeds;
+    // all exact solutions are equally valid for the model, later ones are only counted
+    if (nsol == 1) { best_rel = rel; uv[0] = u; uv[1] = v; }
   };
   for (int k = 0; k < t.K; ++k) {
     double u = cell[2 * k], v = cell[2 * k + 1];
@@ -242,6 +245,7 @@ inline int project_one(const bspline::Surface& s, double rho, const SeedTable& t
       if (solve_from(s, rho, X, u, v, o, o.max_iter, &rel)) record(u, v, rel);
     }
   }
+  for (int k = 0; k < std::min(nsol, max_all); ++k) { all_uv[2 * k] = sols[k][0]; all_uv[2 * k + 1] = sols[k][1]; }
   return nsol;
 }
 

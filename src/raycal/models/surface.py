@@ -413,7 +413,7 @@ class SurfaceModel(CameraModel):
         seeds = np.full((grid * grid, max_seeds, 2), np.nan)
         seeds[:, 0] = uv[nearest]
         if max_seeds > 1:
-            sep = 4.0 / min(ns_u, ns_v) * 4          # distinct: far apart in (u, v)
+            sep = 4.0 / min(ns_u, ns_v)              # distinct: > 4 samples apart in (u, v)
             groups = tree.query_ball_point(centres, r=1.5 * dw)
             for c, g in enumerate(groups):
                 if len(g) < 2:
@@ -440,27 +440,34 @@ class SurfaceModel(CameraModel):
             self.rebuild_seeds()
         return self._seeds["C"].copy()
 
-    def project_uv(self, points, threads: int = 0, max_iter: int = 40, fallback: int = 6):
-        """Forward projection in spline coordinates: ``(uv (n, 2), n_solutions (n,))``."""
+    def project_uv(self, points, threads: int = 0, max_iter: int = 40, fallback: int = 6,
+                   max_all: int = 0):
+        """Forward projection in spline coordinates: ``(uv (n, 2), n_solutions (n,))`` and,
+        with ``max_all > 0``, all distinct solutions ``(n, max_all, 2)`` (NaN-padded)."""
         P, shape = _as_points(points)
         if self._seeds is None:
             self.rebuild_seeds()
         s = self._seeds
-        uv, ns = _core().project(self._ctrl, self._knots_u, self._knots_v,
-                                 int(self.config["degree"]), float(self.config["rho"]),
-                                 s["R"], s["C"], s["w0"], s["dw"], s["seeds"],
-                                 np.ascontiguousarray(P), max_iter, 1e-13, 1e-9, 1e-7,
-                                 fallback, threads)
+        uv, ns, allv = _core().project(self._ctrl, self._knots_u, self._knots_v,
+                                       int(self.config["degree"]), float(self.config["rho"]),
+                                       s["R"], s["C"], s["w0"], s["dw"], s["seeds"],
+                                       np.ascontiguousarray(P), max_iter, 1e-13, 1e-9, 1e-7,
+                                       fallback, threads, max_all)
         ok = self._valid_uv(uv)
         uv[~ok] = np.nan
         ns = np.where(ok, ns, 0)
+        if max_all > 0:
+            bad = ~self._valid_uv(allv)
+            allv[bad] = np.nan
+            return uv.reshape(shape + (2,)), ns.reshape(shape), allv.reshape(shape + (max_all, 2))
         return uv.reshape(shape + (2,)), ns.reshape(shape)
 
-    def project_all(self, points, threads: int = 0):
-        """Pixels of the best solution and the number of distinct solutions found (> 1 where the
-        camera is not injective, e.g. a point seen twice through a mirror)."""
-        uv, ns = self.project_uv(points, threads)
-        return self.to_pixels(uv), ns
+    def project_all(self, points, threads: int = 0, max_solutions: int = 4):
+        """Every distinct projection found: ``(pixels (n, max_solutions, 2), count (n,))``,
+        the first being :meth:`project`'s answer. ``count > 1`` where the model is not injective
+        (a point seen twice through a mirror, or folds of an under-resolved surface)."""
+        _, ns, allv = self.project_uv(points, threads, max_all=max_solutions)
+        return self.to_pixels(allv), ns
 
     def project(self, points, jacobians: bool = False):
         P, shape = _as_points(points)
