@@ -135,3 +135,30 @@ def test_broadcasting_shapes():
     uv2, JP, Jt = m.project(P, jacobians=True)
     assert JP.shape == (4, 5, 2, 3) and Jt.shape == (4, 5, 2, 16)
     np.testing.assert_array_equal(uv, uv2)
+
+
+def test_random_strong_lenses_every_valid_point_is_recovered():
+    """20 random strongly distorted 14-coefficient lenses (radial up to ±0.8, decentering and
+    prism terms of a few 1e-3, tilts of a few degrees): every point the model projects is found
+    again by back projection (no NaN, no wrong sheet) up to 3 normalised units off axis."""
+    rng = np.random.default_rng(5)
+    cls = registry.get("rational-tilted")
+    for trial in range(20):
+        d = np.zeros(14)
+        d[[0, 1, 4]] = rng.normal(0, [0.4, 0.3, 0.1])
+        if trial % 2:
+            d[5:8] = rng.normal(0, [0.4, 0.2, 0.05])
+        d[2:4] = rng.normal(0, 3e-3, 2)
+        d[8:12] = rng.normal(0, 2e-3, 4)
+        d[12:] = rng.normal(0, 0.05, 2)
+        m = cls(np.r_[600, 610, 640, 400, d], (1280, 800))
+        r = min(0.999 * m.r_max, 3.0) * np.sqrt(rng.uniform(0, 1, 2000))
+        ph = rng.uniform(-np.pi, np.pi, 2000)
+        P = np.stack([r * np.cos(ph), r * np.sin(ph), np.ones_like(r)], -1)
+        q = m.project(P)
+        ok = np.all(np.isfinite(q), -1)
+        assert ok.mean() > 0.5
+        L = m.backproject(q[ok])
+        assert np.all(np.isfinite(L)), f"trial {trial}: valid points not recovered"
+        Pn = P[ok] / np.linalg.norm(P[ok], axis=-1, keepdims=True)
+        assert np.linalg.norm(L[:, :3] - Pn, axis=-1).max() < 1e-9

@@ -21,8 +21,9 @@ Jacobian determinant is ``≤ 0`` are therefore also outside the domain (each pi
 preimage, the one back projection finds). Outside: NaN.
 
 Back projection inverts K and the tilt in closed form, then solves ``distort(x, y) = (x'', y'')``
-by a safeguarded 2-D Newton iteration: it starts at the distorted point (pulled inside ``r_max``),
-backtracks each step until the residual decreases without leaving ``r < r_max``, and accepts the
+by a safeguarded 2-D Newton iteration: it starts at the exact (1-D, bracketed) inverse of the
+radial part, backtracks each step until the residual decreases without leaving ``r < r_max`` or
+crossing a fold (``det J ≤ 0``) of the tangential/prism terms, and accepts the
 solution only if the residual is at round-off level and the distortion Jacobian there is
 orientation-preserving (locally monotonic). Everything else is NaN — unlike ``cv2.undistortPoints``,
 which runs a fixed number of fixed-point iterations and silently returns wrong rays near the border
@@ -116,12 +117,59 @@ def distort_brown(x, y, d, want_param_jac=False):
     return xd, yd, J, Jd
 
 
-def newton_undistort(target, distort, s_max, max_iter=50):
+def radial_inverse(rd, k, s_max, iters=100):
+    """Radius ``r ∈ [0, r_max)`` with ``r N(r²)/M(r²) = rd`` (rational radial map, ``k`` =
+    ``k1 k2 k3 k4 k5 k6``) by bracketed Newton (bisection when a step leaves the bracket);
+    NaN where ``rd`` is beyond the image of the monotonic interval."""
+    k1, k2, k3, k4, k5, k6 = (float(v) for v in k)
+
+    def fd(r):
+        s = r * r
+        N = 1.0 + s * (k1 + s * (k2 + s * k3))
+        M = 1.0 + s * (k4 + s * (k5 + s * k6))
+        Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s)
+        Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s)
+        return r * N / M, N / M + 2.0 * s * (Ns * M - N * Ms) / (M * M)
+
+    rd = np.asarray(rd, dtype=np.float64)
+    if np.isfinite(s_max):
+        r_hi = np.sqrt(s_max)
+    else:                                   # monotonic everywhere: grow a bracket
+        r_hi = 1.0
+        top = float(np.nanmax(rd)) if rd.size else 0.0
+        for _ in range(60):
+            if fd(np.array(r_hi))[0] >= top:
+                break
+            r_hi *= 2.0
+    f_hi = fd(np.array(r_hi))[0]
+    ok = np.isfinite(rd) & (rd >= 0) & (rd < f_hi)
+    lo = np.zeros_like(rd)
+    hi = np.full_like(rd, r_hi)
+    r = np.where(ok, np.minimum(rd, 0.5 * r_hi), 0.0)
+    for _ in range(iters):
+        f, df = fd(r)
+        f = f - rd
+        lo = np.where(f < 0, r, lo)
+        hi = np.where(f > 0, r, hi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rn = r - f / df
+        out = ~((rn > lo) & (rn < hi)) | ~np.isfinite(rn)
+        rn = np.where(out, 0.5 * (lo + hi), rn)
+        done = np.abs(rn - r) <= 1e-15 * (1 + r)
+        r = rn
+        if np.all(done | ~ok):
+            break
+    return np.where(ok, r, np.nan)
+
+
+def newton_undistort(target, distort, s_max, max_iter=50, radial=None):
     """Solve ``distort(p) = target`` for normalised points ``p`` with ``|p|² < s_max``.
 
-    ``distort(p (k, 2)) -> (f (k, 2), J (k, 2, 2))``. Safeguarded Newton: start at the target
-    (pulled inside the monotonic disc), cap the step length, backtrack (halving up to 12 times)
-    until the residual decreases and the iterate stays inside ``s_max``; a row stops when its
+    ``distort(p (k, 2)) -> (f (k, 2), J (k, 2, 2))``. Safeguarded Newton: start at the exact
+    inverse of the radial part (``radial`` = its ``k1..k6``; else at the target), pulled inside
+    the monotonic disc; cap the step length; backtrack (halving up to 12 times) until the residual
+    decreases, the iterate stays inside ``s_max`` and on the orientation-preserving sheet
+    (``det J > 0``, never crossing a fold of the tangential terms); a row stops when its
     residual is at round-off level or no decrease is possible. A solution is accepted only if its
     residual is ``≤ 1e-13 (1 + |target|)`` and ``det J > 0`` there (locally monotonic); otherwise
     the row is NaN. Rows are compacted as they finish, so the cost follows the hard rows."""
@@ -132,6 +180,11 @@ def newton_undistort(target, distort, s_max, max_iter=50):
         return out
     T = t[idx]
     Pc = T.copy()
+    if radial is not None:                  # start: invert the radial part exactly
+        rd = np.hypot(T[:, 0], T[:, 1])
+        r0 = radial_inverse(rd, radial, s_max)
+        sc = np.where(np.isfinite(r0) & (rd > 0), r0 / np.where(rd > 0, rd, 1.0), 1.0)
+        Pc *= sc[:, None]
     if np.isfinite(s_max):
         r2 = np.sum(Pc * Pc, -1)
         lim = 0.9 * s_max
@@ -172,7 +225,10 @@ def newton_undistort(target, distort, s_max, max_iter=50):
         Fn, Jn = distort(trial)
         Rn = T - Fn
         Nn = np.hypot(Rn[:, 0], Rn[:, 1])
-        good = live & (np.sum(trial * trial, -1) < s_max) & (Nn < NR)
+        # stay on the orientation-preserving sheet once on it (never cross a fold)
+        det_n = Jn[:, 0, 0] * Jn[:, 1, 1] - Jn[:, 0, 1] * Jn[:, 1, 0]
+        sheet = (det_n > 0) | (det <= 0)
+        good = live & (np.sum(trial * trial, -1) < s_max) & (Nn < NR) & sheet
         bad = np.flatnonzero(live & ~good)
         tf = 1.0
         for _h in range(12):
@@ -183,7 +239,8 @@ def newton_undistort(target, distort, s_max, max_iter=50):
             fb, jb = distort(tb)
             rb = T[bad] - fb
             nb = np.hypot(rb[:, 0], rb[:, 1])
-            gb = (np.sum(tb * tb, -1) < s_max) & (nb < NR[bad])
+            db = jb[:, 0, 0] * jb[:, 1, 1] - jb[:, 0, 1] * jb[:, 1, 0]
+            gb = (np.sum(tb * tb, -1) < s_max) & (nb < NR[bad]) & ((db > 0) | (det[bad] <= 0))
             g = bad[gb]
             trial[g], Fn[g], Jn[g], Rn[g], Nn[g] = tb[gb], fb[gb], jb[gb], rb[gb], nb[gb]
             good[g] = True
@@ -349,7 +406,7 @@ class BrownModel(CentralModel):
             return np.stack([a, b], -1), J
 
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            p = newton_undistort(np.stack([xt, yt], -1), f, s_max)
+            p = newton_undistort(np.stack([xt, yt], -1), f, s_max, radial=d[[0, 1, 4, 5, 6, 7]])
         return np.concatenate([p, np.ones((len(p), 1))], -1)
 
     # -- OpenCV interop -----------------------------------------------------------------------

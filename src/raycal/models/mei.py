@@ -122,7 +122,7 @@ class Mei(CentralModel):
             return np.stack([a, b], -1), J
 
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            m = newton_undistort(np.stack([xd, yd], -1), f, s_max)
+            m = newton_undistort(np.stack([xd, yd], -1), f, s_max, radial=(d[0], d[1], 0, 0, 0, 0))
             r2 = np.sum(m * m, -1)
             disc = 1.0 + (1.0 - xi * xi) * r2
             fac = (xi + np.sqrt(np.where(disc >= 0, disc, np.nan))) / (1.0 + r2)
