@@ -59,7 +59,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._plane_ap import PlaneAPModel
+from ._plane_ap import PlaneAPModel, brown_ap, radial_s_limit  # noqa: F401 (re-exported)
 from .registry import register
 
 
@@ -181,42 +181,6 @@ def physical_limits(alpha, Rs=1.0):
     W = Rs * np.sin(alpha / 2)
     fmax = -Rs * np.sin(alpha / 2) * np.tan(alpha / 2)
     return {"Hv": Hv, "W": W, "f_max": fmax, "a2": (fmax + Hv) / Rs}
-
-
-def radial_s_limit(A1, A2, A3) -> float:
-    """First positive root ``s = ρ²`` of ``d(ρ(1 + K))/dρ = 1 + 3A1 s + 5A2 s² + 7A3 s³``."""
-    c = np.trim_zeros(np.array([1.0, 3 * A1, 5 * A2, 7 * A3]), "b")
-    if c.size <= 1:
-        return np.inf
-    r = np.roots(c[::-1])
-    r = r[np.abs(r.imag) <= 1e-9 * np.maximum(1.0, np.abs(r))].real
-    r = r[r > 0]
-    return float(r.min()) if r.size else np.inf
-
-
-def brown_ap(m, A1, A2, A3, B1, B2, want_jac=False):
-    """Brown radial + tangential APs (001 Eq 2.11–2.13, tangential in the thesis's B1/B2 order)
-    on plane coordinates ``m (N, 2)``: ``m_d``, ``∂m_d/∂m (N, 2, 2)``, ``∂m_d/∂(A1, A2, A3, B1, B2)``."""
-    x, y = m[:, 0], m[:, 1]
-    s = x * x + y * y
-    K = s * (A1 + s * (A2 + s * A3))
-    md = np.stack([x * (1 + K) + 2 * B2 * x * y + B1 * (s + 2 * x * x),
-                   y * (1 + K) + 2 * B1 * x * y + B2 * (s + 2 * y * y)], -1)
-    if not want_jac:
-        return md, None, None
-    Kp = A1 + s * (2 * A2 + 3 * A3 * s)
-    J = np.empty((len(m), 2, 2))
-    J[:, 0, 0] = 1 + K + 2 * x * x * Kp + 2 * B2 * y + 6 * B1 * x
-    J[:, 0, 1] = 2 * x * y * Kp + 2 * B2 * x + 2 * B1 * y
-    J[:, 1, 0] = 2 * x * y * Kp + 2 * B1 * y + 2 * B2 * x
-    J[:, 1, 1] = 1 + K + 2 * y * y * Kp + 2 * B1 * x + 6 * B2 * y
-    Jp = np.empty((len(m), 2, 5))
-    Jp[:, 0, 0], Jp[:, 1, 0] = x * s, y * s
-    Jp[:, 0, 1], Jp[:, 1, 1] = x * s * s, y * s * s
-    Jp[:, 0, 2], Jp[:, 1, 2] = x * s ** 3, y * s ** 3
-    Jp[:, 0, 3], Jp[:, 1, 3] = s + 2 * x * x, 2 * x * y
-    Jp[:, 0, 4], Jp[:, 1, 4] = 2 * x * y, s + 2 * y * y
-    return md, J, Jp
 
 
 # ------------------------------------------------------------------------------------------------
