@@ -54,6 +54,9 @@ def test_theta_max_is_where_theta_d_stops_increasing():
     assert m0.theta_max == np.pi
     q = m0.project([[0.0, 0.0, -1.0], [1e-3, 0.0, -1.0], [0.0, 0.0, 0.0]])
     assert np.all(np.isnan(q[0])) and np.all(np.isfinite(q[1])) and np.all(np.isnan(q[2]))
+    # just off the negative axis: θ_d ≈ π, far from the centre, in the ray's own azimuth
+    q = m0.project([[3e-12, 4e-12, -1.0]])[0]
+    np.testing.assert_allclose((q - [640, 512]) / 300, np.pi * np.array([0.6, 0.8]), rtol=1e-9)
 
 
 def test_cache_follows_parameters():

@@ -80,7 +80,7 @@ class KannalaBrandt(CentralModel):
         valid = (theta < self.theta_max) & (rho2 > 0) & ((r > 0) | (Z > 0))
         th = np.where(valid, theta, np.nan)
         td, dtd = _poly(th, k)
-        small = r <= 1e-9 * np.sqrt(rho2)          # near the optical axis (Z > 0 there)
+        small = (r <= 1e-9 * np.sqrt(rho2)) & (Z > 0)     # on/near the forward optical axis
         with np.errstate(divide="ignore", invalid="ignore"):
             rs = np.where(small, 1.0, r)
             Zs = np.where(small, Z, 1.0)
