@@ -79,24 +79,36 @@ def distort_brown(x, y, d, want_param_jac=False):
 
     ``d``: the first 12 OpenCV coefficients ``k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4``.
     Returns ``xd, yd, J (n, 2, 2)`` w.r.t. ``(x, y)`` and, if asked, ``Jd (n, 2, 12)``."""
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[:12]
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = (float(v) for v in d[:12])
     s = x * x + y * y
-    N = 1.0 + s * (k1 + s * (k2 + s * k3))
-    M = 1.0 + s * (k4 + s * (k5 + s * k6))
-    R = N / M
-    Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s)
-    Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s)
-    Rs = (Ns * M - N * Ms) / (M * M)
     xy = x * y
-    xd = x * R + 2.0 * p1 * xy + p2 * (s + 2.0 * x * x) + s1 * s + s2 * s * s
-    yd = y * R + p1 * (s + 2.0 * y * y) + 2.0 * p2 * xy + s3 * s + s4 * s * s
+    N = 1.0 + s * (k1 + s * (k2 + s * k3))
+    Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s)
+    if k4 == 0.0 and k5 == 0.0 and k6 == 0.0:      # polynomial radial part: M = 1
+        M, R, Rs = 1.0, N, Ns
+    else:
+        M = 1.0 + s * (k4 + s * (k5 + s * k6))
+        R = N / M
+        Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s)
+        Rs = (Ns * M - N * Ms) / (M * M)
+    xd = x * R + 2.0 * p1 * xy + p2 * (s + 2.0 * x * x)
+    yd = y * R + p1 * (s + 2.0 * y * y) + 2.0 * p2 * xy
     J = np.empty(x.shape + (2, 2))
-    px = s1 + 2.0 * s2 * s
-    py = s3 + 2.0 * s4 * s
-    J[..., 0, 0] = R + 2.0 * x * x * Rs + 2.0 * p1 * y + 6.0 * p2 * x + 2.0 * x * px
-    J[..., 0, 1] = 2.0 * xy * Rs + 2.0 * p1 * x + 2.0 * p2 * y + 2.0 * y * px
-    J[..., 1, 0] = 2.0 * xy * Rs + 2.0 * p1 * x + 2.0 * p2 * y + 2.0 * x * py
-    J[..., 1, 1] = R + 2.0 * y * y * Rs + 6.0 * p1 * y + 2.0 * p2 * x + 2.0 * y * py
+    Rs2xy = 2.0 * xy * Rs
+    tang = 2.0 * p1 * x + 2.0 * p2 * y
+    J[..., 0, 0] = R + 2.0 * x * x * Rs + 2.0 * p1 * y + 6.0 * p2 * x
+    J[..., 0, 1] = Rs2xy + tang
+    J[..., 1, 0] = Rs2xy + tang
+    J[..., 1, 1] = R + 2.0 * y * y * Rs + 6.0 * p1 * y + 2.0 * p2 * x
+    if s1 != 0.0 or s2 != 0.0 or s3 != 0.0 or s4 != 0.0:     # thin prism
+        xd = xd + s * (s1 + s2 * s)
+        yd = yd + s * (s3 + s4 * s)
+        px = 2.0 * (s1 + 2.0 * s2 * s)
+        py = 2.0 * (s3 + 2.0 * s4 * s)
+        J[..., 0, 0] += x * px
+        J[..., 0, 1] += y * px
+        J[..., 1, 0] += x * py
+        J[..., 1, 1] += y * py
     if not want_param_jac:
         return xd, yd, J, None
     Jd = np.zeros(x.shape + (2, 12))
