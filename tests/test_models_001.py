@@ -194,3 +194,227 @@ def test_extended_omni_valid_domain_beyond_180(rng):
     q = m.project(d)
     assert np.all(np.isfinite(q[:2])) and np.all(np.isnan(q[2:]))
     assert np.degrees(2 * phis[1]) > 180
+
+
+# ------------------------------------------------------------------------------------------------
+# angular projections
+# ------------------------------------------------------------------------------------------------
+def test_angular_closed_forms_and_fov(rng):
+    """Each classical projection follows its r(θ), back-projects in closed form, and the
+    equidistant/stereographic/equisolid ones keep working beyond 90° (FoV > 180°)."""
+    f = 300.0
+    t = np.radians(np.linspace(0.5, 175, 80))
+    d = np.stack([np.sin(t), 0 * t, np.cos(t)], -1)
+    cases = {"equidistant": f * t, "stereographic": 2 * f * np.tan(t / 2),
+             "equisolid": 2 * f * np.sin(t / 2)}
+    for name, r in cases.items():
+        m = get(name)([f, f, 0.0, 0.0], (100, 100))
+        np.testing.assert_allclose(m.project(d)[:, 0], r, rtol=1e-12)
+        np.testing.assert_allclose(m.backproject(np.stack([r, 0 * r], -1))[:, :3], d, atol=1e-12)
+    orth = get("orthographic")([f, f, 0.0, 0.0], (100, 100))
+    q = orth.project(d)
+    assert np.all(np.isfinite(q[t < np.pi / 2])) and np.all(np.isnan(q[t >= np.pi / 2]))
+    assert np.isnan(orth.backproject([[1.01 * f, 0.0]])).all()
+
+
+def test_modified_orthogonal_special_cases(rng):
+    """c sin(α θ): α = 1 is orthographic, α = ½ with c = 2f equisolid; the extension is inverted
+    by the bracketed Newton exactly, and beyond its fold the pixels are NaN."""
+    d = _dirs(rng, 500, np.radians(85))
+    f = 400.0
+    mo = get("modified-orthogonal")([f, 1.0, 10.0, 20.0, 1.0, 0.0, 0.0], (100, 100))
+    orth = get("orthographic")([f, f, 10.0, 20.0], (100, 100))
+    np.testing.assert_allclose(mo.project(d), orth.project(d), atol=1e-9)
+    mo2 = get("modified-orthogonal")([2 * f, 1.0, 10.0, 20.0, 0.5, 0.0, 0.0], (100, 100))
+    eqs = get("equisolid")([f, f, 10.0, 20.0], (100, 100))
+    np.testing.assert_allclose(mo2.project(d), eqs.project(d), atol=1e-9)
+    # folding extension: r'(θ) = 0 inside (0, π)
+    m = get("modified-orthogonal")([600.0, 1.0, 0.0, 0.0, 0.5, 3.0, -0.8], (100, 100))
+    tmax = m.theta_max
+    assert 0.5 < tmax < np.pi
+    rmax = m._radial(np.array([tmax]), False)[0][0]
+    r = np.linspace(0, 0.999 * rmax, 300)
+    L = m.backproject(np.stack([r, 0 * r], -1))
+    np.testing.assert_allclose(m.project(L[:, :3])[:, 0], r, atol=1e-9)
+    assert np.isnan(m.backproject([[1.001 * rmax, 0.0]])).all()
+
+
+# ------------------------------------------------------------------------------------------------
+# distortion (AP) models of §2.4.3
+# ------------------------------------------------------------------------------------------------
+def test_brown_fraser_equals_opencv(rng):
+    """Brown–Fraser with C2 = 0 is OpenCV's 5-coefficient model (k = A, p1 = B2, p2 = B1)."""
+    cv2 = pytest.importorskip("cv2")
+    Cy, Sxy, xh, yh, A1, A2, A3, B1, B2 = 980.0, 1.003, 641.0, 479.0, -0.3, 0.11, -0.02, 5e-4, -4e-4
+    m = get("brown-fraser")([Cy, Sxy, xh, yh, A1, A2, A3, B1, B2, 0.0], (1280, 960))
+    P = np.concatenate([rng.uniform(-0.6, 0.6, (10000, 2)), np.ones((10000, 1))], -1)
+    P *= rng.uniform(1, 10, (10000, 1))
+    q = m.project(P)
+    ok = np.all(np.isfinite(q), -1)
+    assert ok.mean() > 0.99
+    K = np.array([[Sxy * Cy, 0, xh], [0, Cy, yh], [0, 0, 1.0]])
+    qc, _ = cv2.projectPoints(P[ok], np.zeros(3), np.zeros(3), K, np.array([A1, A2, B2, B1, A3]))
+    assert np.abs(qc.reshape(-1, 2) - q[ok]).max() <= 1e-6
+
+
+def test_brown_fryer_is_rescaled_brown_fraser(rng):
+    """Balancing at ρ0 only rescales: Fryer(Cy, A, B) = Fraser(Cy (1 − K0), A/(1 − K0), B/(1 − K0))."""
+    p = [1000.0, 1.001, 640.0, 480.0, -0.25, 0.08, -0.01, 3e-4, -2e-4]
+    rho0 = 0.4
+    fr = get("brown-fryer")(p, (1280, 960), config={"rho0": rho0})
+    s0 = rho0 ** 2
+    k0 = p[4] * s0 + p[5] * s0 ** 2 + p[6] * s0 ** 3
+    g = 1 - k0
+    bf = get("brown-fraser")([p[0] * g, p[1], p[2], p[3]] + [v / g for v in p[4:9]] + [0.0],
+                             (1280, 960))
+    P = np.concatenate([rng.uniform(-0.5, 0.5, (2000, 2)), np.ones((2000, 1))], -1)
+    np.testing.assert_allclose(fr.project(P), bf.project(P), atol=1e-9)
+    # the balanced radial correction vanishes at ρ0
+    ring = np.array([[rho0, 0.0, 1.0], [0.0, rho0, 1.0]])
+    q = get("brown-fryer")(p[:7] + [0.0, 0.0], (1280, 960), config={"rho0": rho0}).project(ring)
+    np.testing.assert_allclose(q, [[640.0 + 1.001 * 1000 * rho0, 480.0], [640.0, 480.0 + 1000 * rho0]],
+                               atol=1e-9)
+
+
+def test_border_inversion_never_silently_wrong(rng):
+    """Strong barrel distortion whose radial map folds inside the image: every pixel either
+    back-projects to a ray that re-projects onto it (≤ 1e-9 px) or is NaN; pixels beyond the fold
+    are NaN, where cv2.undistortPoints returns a wrong ray."""
+    cv2 = pytest.importorskip("cv2")
+    p = [900.0, 1.0, 640.0, 480.0, -0.55, 0.0, 0.0, 0.0, 0.0, 0.0]
+    m = get("brown-fraser")(p, (1280, 960))
+    s_lim = m.s_limit
+    rd_max = np.sqrt(s_lim) * (1 - 0.55 * s_lim) * 900.0
+    assert rd_max < 600                                   # fold inside the image
+    x, y = np.meshgrid(np.linspace(-0.5, 1279.5, 81), np.linspace(-0.5, 959.5, 61))
+    q = np.stack([x.ravel(), y.ravel()], -1)
+    L = m.backproject(q)
+    ok = np.all(np.isfinite(L), -1)
+    rad = np.hypot(q[:, 0] - 640, q[:, 1] - 480)
+    assert np.all(~ok[rad > rd_max * 1.0001]) and np.all(ok[rad < rd_max * 0.999])
+    np.testing.assert_allclose(m.project(L[ok, :3]), q[ok], atol=1e-9)
+    corner = np.array([[[1279.0, 959.0]]])
+    K = np.array([[900.0, 0, 640.0], [0, 900.0, 480.0], [0, 0, 1]])
+    und = cv2.undistortPoints(corner, K, np.array([-0.55, 0, 0, 0, 0.0])).reshape(1, 2)
+    reproj = m.project(np.array([[und[0, 0], und[0, 1], 1.0]]))
+    assert not np.allclose(reproj, corner[0], atol=1e-3)     # OpenCV's answer is wrong there
+
+
+def test_tschebycheff_matrices_match_eq_2_23():
+    """Order 3: the a/b coefficient matrices built from P_i are those printed in Eq 2.23,
+    indexed [x-degree][y-degree]."""
+    from raycal.models.tschebycheff import tschebycheff_terms
+    terms, n = tschebycheff_terms(3)
+    assert n == 13
+    P = np.arange(1.0, 14.0)                 # P_i = i + 1, all distinct
+    a = np.zeros((4, 4))
+    b = np.zeros((4, 4))
+    for j, axis, i, k, sign in terms:
+        (a if axis == 0 else b)[i, k] += sign * P[j]
+    P0, P1, P2, P3, P4, P5, P6, P7, P8, P9, P10, P11, P12 = P
+    np.testing.assert_array_equal(a, [[0, P0, P4, P11], [0, P3, P9, 0], [P1, P7, 0, 0], [P5, 0, 0, 0]])
+    np.testing.assert_array_equal(b, [[0, 0, -P3, P12], [P0, -P1, P10, 0], [P2, P8, 0, 0], [P6, 0, 0, 0]])
+    assert get("tschebycheff").example_model().n_params == 17
+
+
+def _design(model, q):
+    """Pixel Jacobian w.r.t. all parameters at the undistorted points of a planar grid."""
+    L = model.backproject(q)
+    _, _, Jt = model.project(L[:, :3], jacobians=True)
+    return Jt.reshape(-1, model.n_params)
+
+
+def test_tschebycheff_reading_is_not_degenerate():
+    """With the [x-degree][y-degree] reading the 17 parameters are identifiable from one
+    fronto-parallel view (full rank); the transposed reading makes P0 a pure scale, exactly
+    degenerate with C_y and S_xy."""
+    m = get("tschebycheff").example_model()
+    x, y = np.meshgrid(np.linspace(0, 1279, 15), np.linspace(0, 959, 11))
+    q = np.stack([x.ravel(), y.ravel()], -1)
+    A = _design(m, q)
+    A = A / np.linalg.norm(A, axis=0)
+    sv = np.linalg.svd(A, compute_uv=False)
+    assert sv[-1] / sv[0] > 1e-4
+    # transposed reading of P0 (dx ∝ T1(ξ), dy ∝ T1(η)) lies in the span of the C_y, S_xy, x_h,
+    # y_h columns (at zero distortion, where those columns are exact)
+    m = m.with_params(np.r_[m.params[:4], np.zeros(13)])
+    L = m.backproject(q)
+    u = np.stack([m.params[0] * m.params[1] * L[:, 0] / L[:, 2] + m.params[2],
+                  m.params[0] * L[:, 1] / L[:, 2] + m.params[3]], -1)
+    xi, eta = m.normalised(u)
+    col = np.stack([xi, eta], -1).reshape(-1)
+    B = _design(m, q)[:, :4]
+    res = col - B @ np.linalg.lstsq(B, col, rcond=None)[0]
+    assert np.linalg.norm(res) < 1e-9 * np.linalg.norm(col)
+
+
+def _gram(model, xi, eta, w):
+    x0, y0, bx, by = model._norm
+    u = np.stack([xi * bx + x0, eta * by + y0], -1)
+    Phi = model.basis(u)                                # (N, 2, n_ap)
+    return np.einsum("nai,naj,n->ij", Phi, Phi, w)
+
+
+def test_bases_are_orthogonal():
+    """The AP bases are orthogonal over the normalised image: Chebyshev (weight 1/√(1−ξ²)) via
+    Gauss–Chebyshev nodes, Legendre via Gauss–Legendre nodes, Fourier on a uniform periodic grid."""
+    n = 12
+    xc = np.cos((2 * np.arange(n) + 1) * np.pi / (2 * n))
+    XI, ETA = np.meshgrid(xc, xc)
+    for name in ("tschebycheff",):
+        m = get(name).example_model()
+        G = _gram(m, XI.ravel(), ETA.ravel(), np.ones(XI.size))
+        off = G - np.diag(np.diag(G))
+        assert np.abs(off).max() < 1e-10 * np.abs(np.diag(G)).max()
+    xl, wl = np.polynomial.legendre.leggauss(n)
+    XI, ETA = np.meshgrid(xl, xl)
+    W = np.outer(wl, wl).ravel()
+    m = get("legendre").example_model()
+    G = _gram(m, XI.ravel(), ETA.ravel(), W)
+    # coupled columns (a1..a4) share no (axis, m, n) term, so G is diagonal as well
+    off = G - np.diag(np.diag(G))
+    assert np.abs(off).max() < 1e-10 * np.abs(np.diag(G)).max()
+    g = np.linspace(-1, 1, 32, endpoint=False)
+    XI, ETA = np.meshgrid(g, g)
+    for cfg in ({"M": 1, "N": 1}, {"M": 2, "N": 2}):
+        m = get("fourier")(np.r_[1000.0, 1.0, 640.0, 480.0, np.zeros(16 if cfg["M"] == 1 else 48)],
+                           (1280, 960), config=cfg)
+        G = _gram(m, XI.ravel(), ETA.ravel(), np.ones(XI.size))
+        off = G - np.diag(np.diag(G))
+        assert np.abs(off).max() < 1e-9 * np.abs(np.diag(G)).max()
+
+
+def test_legendre_and_fourier_parameter_sets():
+    """Counts and order of the published sets: Legendre 34 (Mx = 4, Ny = 3) with the coupling
+    printed in Eq 2.31; Fourier 16 (M = N = 1, Eq 2.34 order) and 48 (M = N = 2)."""
+    from raycal.models.fourier import fourier_pairs
+    from raycal.models.legendre import legendre_terms
+    terms, n = legendre_terms(4, 3)
+    assert n == 34
+    dy = [(j + 1, mm, nn, s) for j, axis, mm, nn, s in terms if axis == 1][:7]
+    # Δy = a2 P10 − a1 P01 + a20 P20 − a3 P11 − a4 P02 + a21 P30 + a22 P21 + …
+    assert dy == [(2, 1, 0, 1.0), (1, 0, 1, -1.0), (20, 2, 0, 1.0), (3, 1, 1, -1.0),
+                  (4, 0, 2, -1.0), (21, 3, 0, 1.0), (22, 2, 1, 1.0)]
+    assert get("legendre").example_model().n_params == 37
+    assert fourier_pairs(1, 1) == [(1, 0), (0, 1), (1, -1), (1, 1)]
+    assert 4 * len(fourier_pairs(2, 2)) == 48
+
+
+# ------------------------------------------------------------------------------------------------
+# scaramuzza extras (the published-residual test is tests/test_scaramuzza_reference.py)
+# ------------------------------------------------------------------------------------------------
+def test_scaramuzza_ocamcalib_conversion_and_inverse_poly(rng):
+    from raycal.models.scaramuzza import Scaramuzza, from_ocamcalib
+    m = Scaramuzza.example_model()
+    oc = m.to_ocamcalib()
+    m2 = from_ocamcalib(oc["ss"], oc["xc"], oc["yc"], oc["c"], oc["d"], oc["e"], m.image_size)
+    np.testing.assert_allclose(m2.params, m.params, rtol=1e-13)
+    assert oc["xc"] == m.params[1] + 1 and oc["yc"] == m.params[0] + 1      # xc is the row
+    with pytest.raises(Exception):
+        from_ocamcalib([-200.0, 0.1, 1e-3], 240, 380, 1, 0, 0, (748, 480))   # a1 must be 0
+    fast = Scaramuzza(m.params, m.image_size, config=dict(m.config, projection="inverse-poly"))
+    rep = fast.inverse_poly_report
+    assert rep["max_err_px"] <= 1e-6 and rep["psi_max_deg"] > 90
+    d = _dirs(rng, 3000, np.radians(rep["psi_max_deg"] * 0.999))
+    err = np.linalg.norm(fast.project(d) - m.project(d), axis=-1)
+    assert np.nanmax(err) <= rep["max_err_px"] * 1.5
