@@ -1,0 +1,527 @@
+// raycal rectification: undistort / rectify whole images with a map computed on the fly from
+// separable free-function tables (ff_tables.hpp). Header-only, dependency-free C++17.
+//
+// For output pixel (x, y) the source position is (x + dx(x, y), y + dy(x, y)) with (dx, dy) the
+// table field; the output is the bilinear interpolation of the source there (float weights, so no
+// 1/32-pixel quantisation as in fixed-point remaps), rounded to the nearest integer. Source
+// positions outside [0, W-1] x [0, H-1], or output pixels outside the optional per-row valid span
+// [span[2y], span[2y+1]), get the fill value. Types: uint8_t and uint16_t, any channel count
+// (1 and 3 are specialised). Rows are split over std::thread workers (threads > 1); each worker
+// keeps three row buffers, so the whole map is never materialised (memory = the tables).
+#pragma once
+#include <algorithm>
+#include <cmath>
+#include <cstddef>
+#include <cstdint>
+#include <thread>
+#include <cstring>
+#include <vector>
+
+#include "raycal/ff_tables.hpp"
+
+#if defined(__SSE2__) || defined(_M_X64)
+#include <emmintrin.h>
+#define RAYCAL_SSE2 1
+#endif
+#if (defined(__GNUC__) || defined(__clang__)) && (defined(__x86_64__) || defined(__i386__)) && !defined(RAYCAL_NO_AVX2)
+#include <immintrin.h>
+#define RAYCAL_AVX2_DISPATCH 1   // AVX2 kernels compiled with a target attribute, chosen at run time
+#endif
+
+#if defined(__GNUC__) || defined(__clang__) || defined(_MSC_VER)
+#define RAYCAL_RESTRICT __restrict
+#else
+#define RAYCAL_RESTRICT
+#endif
+
+namespace raycal {
+
+template <class T>
+struct ImageView {
+  T* data = nullptr;
+  int width = 0, height = 0, channels = 1;
+  std::ptrdiff_t stride = 0;  // elements per row
+};
+
+namespace detail {
+
+template <class T>
+inline T round_sat(float v) {
+  const float hi = static_cast<float>(sizeof(T) == 1 ? 255 : 65535);
+  v = v < 0.f ? 0.f : (v > hi ? hi : v);
+  return static_cast<T>(static_cast<int>(v + 0.5f));
+}
+
+// Bilinear weights in fixed point with 10 fractional bits (1/1024 px: the coordinate
+// quantisation error is <= 1/2048 px, far below the 1/32 px of OpenCV's CV_16SC2 maps); all
+// arithmetic after the coordinate is integer (int32 for 8-bit, int64 for 16-bit images).
+constexpr int kFracBits = 10;
+constexpr int kOne = 1 << kFracBits;
+
+template <class T> struct Acc { using type = int32_t; };
+template <> struct Acc<uint16_t> { using type = int64_t; };
+
+template <class T, int C>
+inline void remap_row_fixed(const ImageView<const T>& src, T* RAYCAL_RESTRICT out,
+                            const float* RAYCAL_RESTRICT dx, const float* RAYCAL_RESTRICT dy,
+                            int x0, int x1, float yf, T fill) {
+  // locals: stores through T* (a char type for 8-bit) would otherwise force reloads of src.*
+  using A = typename Acc<T>::type;
+  const T* RAYCAL_RESTRICT base = src.data;
+  const int sw = src.width, sh = src.height;
+  const float wmax = static_cast<float>(sw - 1), hmax = static_cast<float>(sh - 1);
+  const std::ptrdiff_t st = src.stride;
+  const int xlast = (sw - 2) << kFracBits, ylast = (sh - 2) << kFracBits;
+  const A half = A(1) << (2 * kFracBits - 1);
+  for (int x = x0; x < x1; ++x) {
+    const float sx = x + dx[x], sy = yf + dy[x];
+    T* o = out + static_cast<std::ptrdiff_t>(x) * C;
+    if (!(sx >= 0.f && sy >= 0.f && sx <= wmax && sy <= hmax)) {
+      for (int c = 0; c < C; ++c) o[c] = fill;
+      continue;
+    }
+    const int X = static_cast<int>(sx * kOne + 0.5f), Y = static_cast<int>(sy * kOne + 0.5f);
+    const int Xc = X < xlast ? X : xlast, Yc = Y < ylast ? Y : ylast;
+    const int ix = Xc >> kFracBits, iy = Yc >> kFracBits;
+    const A fx = (Xc & (kOne - 1)) + (X - Xc), fy = (Yc & (kOne - 1)) + (Y - Yc);
+    const T* p = base + iy * st + static_cast<std::ptrdiff_t>(ix) * C;
+    for (int c = 0; c < C; ++c) {
+      const A a = p[c], b = p[c + C], d = p[st + c], e = p[st + c + C];
+      const A top = (a << kFracBits) + fx * (b - a), bot = (d << kFracBits) + fx * (e - d);
+      o[c] = static_cast<T>(((top << kFracBits) + fy * (bot - top) + half) >> (2 * kFracBits));
+    }
+  }
+}
+
+template <class T>
+inline void remap_row_generic(const ImageView<const T>& src, T* out, const float* dx, const float* dy,
+                              int x0, int x1, float yf, T fill) {
+  const int C = src.channels;
+  const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
+  const std::ptrdiff_t st = src.stride;
+  for (int x = x0; x < x1; ++x) {
+    const float sx = x + dx[x], sy = yf + dy[x];
+    T* o = out + static_cast<std::ptrdiff_t>(x) * C;
+    if (!(sx >= 0.f && sy >= 0.f && sx <= wmax && sy <= hmax)) {
+      for (int c = 0; c < C; ++c) o[c] = fill;
+      continue;
+    }
+    int ix = std::min(static_cast<int>(sx), src.width - 2), iy = std::min(static_cast<int>(sy), src.height - 2);
+    const float fx = sx - ix, fy = sy - iy;
+    const T* p = src.data + iy * st + static_cast<std::ptrdiff_t>(ix) * C;
+    for (int c = 0; c < C; ++c) {
+      const float a = p[c], b = p[c + C], d = p[st + c], e = p[st + c + C];
+      const float top = a + fx * (b - a), bot = d + fx * (e - d);
+      o[c] = round_sat<T>(top + fy * (bot - top));
+    }
+  }
+}
+
+#if RAYCAL_SSE2
+// SSE2 kernels, four output pixels per step: coordinates, validity and 10-bit fixed-point
+// weights in vector registers, 2x2 neighbourhoods fetched with scalar loads, horizontal blend
+// with _mm_madd_epi16 (exact integers), vertical blend and rounding in float.
+inline void remap_row_u8c1_sse2(const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out,
+                                const float* RAYCAL_RESTRICT dx, const float* RAYCAL_RESTRICT dy,
+                                int x0, int x1, float yf, uint8_t fill) {
+  const uint8_t* RAYCAL_RESTRICT base = src.data;
+  const std::ptrdiff_t st = src.stride;
+  const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
+  const __m128 vw = _mm_set1_ps(wmax), vh = _mm_set1_ps(hmax), zero = _mm_setzero_ps();
+  const __m128 cw = _mm_set1_ps(wmax - 1.0f / 1024), ch = _mm_set1_ps(hmax - 1.0f / 1024);
+  const __m128 one = _mm_set1_ps(1024.f), halfp = _mm_set1_ps(0.5f), inv = _mm_set1_ps(1.0f / 1024);
+  const __m128i mask10 = _mm_set1_epi32(1023), k1024 = _mm_set1_epi32(1024), zi = _mm_setzero_si128();
+  const __m128i vfill = _mm_set1_epi32(fill);
+  alignas(16) int32_t IX[4], IY[4];
+  int x = x0;
+  for (; x + 4 <= x1; x += 4) {
+    __m128 sx = _mm_add_ps(_mm_cvtepi32_ps(_mm_setr_epi32(x, x + 1, x + 2, x + 3)), _mm_loadu_ps(dx + x));
+    __m128 sy = _mm_add_ps(_mm_set1_ps(yf), _mm_loadu_ps(dy + x));
+    __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(sx, zero), _mm_cmpge_ps(sy, zero)),
+                           _mm_and_ps(_mm_cmple_ps(sx, vw), _mm_cmple_ps(sy, vh)));
+    sx = _mm_min_ps(_mm_max_ps(sx, zero), cw);
+    sy = _mm_min_ps(_mm_max_ps(sy, zero), ch);
+    __m128i X = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(sx, one), halfp));
+    __m128i Y = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(sy, one), halfp));
+    __m128i fx = _mm_and_si128(X, mask10), fy = _mm_and_si128(Y, mask10);
+    _mm_store_si128(reinterpret_cast<__m128i*>(IX), _mm_srli_epi32(X, 10));
+    _mm_store_si128(reinterpret_cast<__m128i*>(IY), _mm_srli_epi32(Y, 10));
+    uint64_t top = 0, bot = 0;
+    for (int j = 0; j < 4; ++j) {
+      const uint8_t* p = base + IY[j] * st + IX[j];
+      uint16_t t, b;
+      std::memcpy(&t, p, 2); std::memcpy(&b, p + st, 2);
+      top |= static_cast<uint64_t>(t) << (16 * j);
+      bot |= static_cast<uint64_t>(b) << (16 * j);
+    }
+    __m128i T = _mm_unpacklo_epi8(_mm_cvtsi64_si128(static_cast<long long>(top)), zi);
+    __m128i B = _mm_unpacklo_epi8(_mm_cvtsi64_si128(static_cast<long long>(bot)), zi);
+    __m128i wx = _mm_or_si128(_mm_sub_epi32(k1024, fx), _mm_slli_epi32(fx, 16));
+    __m128 tf = _mm_cvtepi32_ps(_mm_madd_epi16(T, wx));
+    __m128 bf = _mm_cvtepi32_ps(_mm_madd_epi16(B, wx));
+    __m128 wy = _mm_mul_ps(_mm_cvtepi32_ps(fy), inv);
+    __m128 v = _mm_mul_ps(_mm_add_ps(tf, _mm_mul_ps(wy, _mm_sub_ps(bf, tf))), inv);
+    __m128i r = _mm_cvtps_epi32(v);
+    __m128i oki = _mm_castps_si128(ok);
+    r = _mm_or_si128(_mm_and_si128(oki, r), _mm_andnot_si128(oki, vfill));
+    r = _mm_packs_epi32(r, r);
+    r = _mm_packus_epi16(r, r);
+    int32_t w4 = _mm_cvtsi128_si32(r);
+    std::memcpy(out + x, &w4, 4);
+  }
+  if (x < x1) remap_row_fixed<uint8_t, 1>(src, out, dx, dy, x, x1, yf, fill);
+}
+
+inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out,
+                                const float* RAYCAL_RESTRICT dx, const float* RAYCAL_RESTRICT dy,
+                                int x0, int x1, float yf, uint8_t fill) {
+  const uint8_t* RAYCAL_RESTRICT base = src.data;
+  const std::ptrdiff_t st = src.stride;
+  const std::ptrdiff_t limit = st * src.height - 8;   // an 8-byte load must stay inside the image
+  const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
+  const __m128 vw = _mm_set1_ps(wmax), vh = _mm_set1_ps(hmax), zero = _mm_setzero_ps();
+  const __m128 cw = _mm_set1_ps(wmax - 1.0f / 1024), ch = _mm_set1_ps(hmax - 1.0f / 1024);
+  const __m128 one = _mm_set1_ps(1024.f), halfp = _mm_set1_ps(0.5f), inv = _mm_set1_ps(1.0f / 1024);
+  const __m128i mask10 = _mm_set1_epi32(1023), zi = _mm_setzero_si128();
+  alignas(16) int32_t IX[4], IY[4], OK[4];
+  alignas(16) float FX[4], FY[4];
+  int x = x0;
+  for (; x + 4 <= x1; x += 4) {
+    __m128 sx = _mm_add_ps(_mm_cvtepi32_ps(_mm_setr_epi32(x, x + 1, x + 2, x + 3)), _mm_loadu_ps(dx + x));
+    __m128 sy = _mm_add_ps(_mm_set1_ps(yf), _mm_loadu_ps(dy + x));
+    __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(sx, zero), _mm_cmpge_ps(sy, zero)),
+                           _mm_and_ps(_mm_cmple_ps(sx, vw), _mm_cmple_ps(sy, vh)));
+    sx = _mm_min_ps(_mm_max_ps(sx, zero), cw);
+    sy = _mm_min_ps(_mm_max_ps(sy, zero), ch);
+    __m128i X = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(sx, one), halfp));
+    __m128i Y = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(sy, one), halfp));
+    _mm_store_ps(FX, _mm_mul_ps(_mm_cvtepi32_ps(_mm_and_si128(X, mask10)), inv));
+    _mm_store_ps(FY, _mm_mul_ps(_mm_cvtepi32_ps(_mm_and_si128(Y, mask10)), inv));
+    _mm_store_si128(reinterpret_cast<__m128i*>(IX), _mm_srli_epi32(X, 10));
+    _mm_store_si128(reinterpret_cast<__m128i*>(IY), _mm_srli_epi32(Y, 10));
+    _mm_store_si128(reinterpret_cast<__m128i*>(OK), _mm_castps_si128(ok));
+    for (int j = 0; j < 4; ++j) {
+      uint8_t* o = out + static_cast<std::ptrdiff_t>(x + j) * 3;
+      if (!OK[j]) { o[0] = o[1] = o[2] = fill; continue; }
+      const std::ptrdiff_t off = IY[j] * st + static_cast<std::ptrdiff_t>(IX[j]) * 3;
+      if (off + st > limit) {  // bottom-right corner: scalar
+        remap_row_fixed<uint8_t, 3>(src, out, dx, dy, x + j, x + j + 1, yf, fill);
+        continue;
+      }
+      const uint8_t* p = base + off;
+      __m128i t = _mm_unpacklo_epi8(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(p)), zi);
+      __m128i b = _mm_unpacklo_epi8(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(p + st)), zi);
+      __m128 ta = _mm_cvtepi32_ps(_mm_unpacklo_epi16(t, zi));
+      __m128 tb = _mm_cvtepi32_ps(_mm_unpacklo_epi16(_mm_srli_si128(t, 6), zi));
+      __m128 ba = _mm_cvtepi32_ps(_mm_unpacklo_epi16(b, zi));
+      __m128 bb = _mm_cvtepi32_ps(_mm_unpacklo_epi16(_mm_srli_si128(b, 6), zi));
+      const __m128 wx = _mm_set1_ps(FX[j]), wy = _mm_set1_ps(FY[j]);
+      __m128 top = _mm_add_ps(ta, _mm_mul_ps(wx, _mm_sub_ps(tb, ta)));
+      __m128 bo = _mm_add_ps(ba, _mm_mul_ps(wx, _mm_sub_ps(bb, ba)));
+      __m128i r = _mm_cvtps_epi32(_mm_add_ps(top, _mm_mul_ps(wy, _mm_sub_ps(bo, top))));
+      r = _mm_packs_epi32(r, r);
+      r = _mm_packus_epi16(r, r);
+      const int32_t w4 = _mm_cvtsi128_si32(r);
+      std::memcpy(o, &w4, 3);
+    }
+  }
+  if (x < x1) remap_row_fixed<uint8_t, 3>(src, out, dx, dy, x, x1, yf, fill);
+}
+#endif
+
+#if RAYCAL_AVX2_DISPATCH
+// AVX2 kernels, eight output pixels per step; exact integer bilinear blend with 10-bit weights
+// (result = round((a·(1-fx)(1-fy) + ...)·2^20) / 2^20), neighbourhoods via 32-bit gathers.
+__attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
+    const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
+    const float* RAYCAL_RESTRICT u1x, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT u1y,
+    float ft, int x0, int x1, float yf, uint8_t fill, int C) {
+  // offsets of this row: dx = u0x + ft (u1x - u0x) (the two bracketing table rows), same for dy
+  const __m256 vt = _mm256_set1_ps(ft);
+  alignas(32) float bx[8], by[8];
+  auto scalar_block = [&](int xa, int xb) {
+    for (int j = xa; j < xb; ++j) { bx[j - xa] = u0x[j] + ft * (u1x[j] - u0x[j]); by[j - xa] = u0y[j] + ft * (u1y[j] - u0y[j]); }
+    if (C == 1) remap_row_fixed<uint8_t, 1>(src, out, bx - xa, by - xa, xa, xb, yf, fill);
+    else remap_row_fixed<uint8_t, 3>(src, out, bx - xa, by - xa, xa, xb, yf, fill);
+  };
+  const uint8_t* base = src.data;
+  const int st = static_cast<int>(src.stride);
+  const long long size = static_cast<long long>(src.stride) * src.height;
+  const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
+  const __m256 vw = _mm256_set1_ps(wmax), vh = _mm256_set1_ps(hmax), zero = _mm256_setzero_ps();
+  const __m256 cw = _mm256_set1_ps(wmax - 1.0f / 1024), ch = _mm256_set1_ps(hmax - 1.0f / 1024);
+  const __m256 one = _mm256_set1_ps(1024.f), halfp = _mm256_set1_ps(0.5f);
+  const __m256i m10 = _mm256_set1_epi32(1023), m8 = _mm256_set1_epi32(255), rnd = _mm256_set1_epi32(1 << 19);
+  const __m256i vfill = _mm256_set1_epi32(fill), vst = _mm256_set1_epi32(st), vC = _mm256_set1_epi32(C);
+  const __m256 lane = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);
+  // a block is safe when every 4-byte load stays inside the image
+  const int reach = C == 1 ? 4 : 8;
+  const __m256i vlimit = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - reach - st, 0x7fffffff)));
+  int x = x0;
+  for (; x + 8 <= x1; x += 8) {
+    const __m256 a0 = _mm256_loadu_ps(u0x + x), a1 = _mm256_loadu_ps(u1x + x);
+    const __m256 b0 = _mm256_loadu_ps(u0y + x), b1 = _mm256_loadu_ps(u1y + x);
+    __m256 sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(static_cast<float>(x)), lane),
+                              _mm256_fmadd_ps(vt, _mm256_sub_ps(a1, a0), a0));
+    __m256 sy = _mm256_add_ps(_mm256_set1_ps(yf), _mm256_fmadd_ps(vt, _mm256_sub_ps(b1, b0), b0));
+    __m256 ok = _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(sx, zero, _CMP_GE_OQ), _mm256_cmp_ps(sy, zero, _CMP_GE_OQ)),
+                              _mm256_and_ps(_mm256_cmp_ps(sx, vw, _CMP_LE_OQ), _mm256_cmp_ps(sy, vh, _CMP_LE_OQ)));
+    const int okbits = _mm256_movemask_ps(ok);
+    if (okbits == 0) { std::memset(out + static_cast<std::ptrdiff_t>(x) * C, fill, 8 * static_cast<size_t>(C)); continue; }
+    sx = _mm256_min_ps(_mm256_max_ps(sx, zero), cw);
+    sy = _mm256_min_ps(_mm256_max_ps(sy, zero), ch);
+    __m256i X = _mm256_cvttps_epi32(_mm256_fmadd_ps(sx, one, halfp));
+    __m256i Y = _mm256_cvttps_epi32(_mm256_fmadd_ps(sy, one, halfp));
+    __m256i fx = _mm256_and_si256(X, m10), fy = _mm256_and_si256(Y, m10);
+    __m256i off = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(Y, 10), vst),
+                                   _mm256_mullo_epi32(_mm256_srli_epi32(X, 10), vC));
+    if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) {   // bottom-right corner: scalar
+      scalar_block(x, x + 8);
+      continue;
+    }
+    __m256i oki = _mm256_castps_si256(ok);
+#define RAYCAL_BLEND8(a, b, d, e, out_)                                                                     \
+  do {                                                                                                    \
+    __m256i top_ = _mm256_add_epi32(_mm256_slli_epi32(a, 10), _mm256_mullo_epi32(fx, _mm256_sub_epi32(b, a))); \
+    __m256i bot_ = _mm256_add_epi32(_mm256_slli_epi32(d, 10), _mm256_mullo_epi32(fx, _mm256_sub_epi32(e, d))); \
+    __m256i v_ = _mm256_add_epi32(_mm256_slli_epi32(top_, 10), _mm256_mullo_epi32(fy, _mm256_sub_epi32(bot_, top_))); \
+    v_ = _mm256_srli_epi32(_mm256_add_epi32(v_, rnd), 20);                                                  \
+    out_ = _mm256_blendv_epi8(vfill, v_, oki);                                                            \
+  } while (0)
+    if (C == 1) {
+      // (a, b) and (d, e) as 16-bit loads (scalar loads beat vpgatherdd on many x86 cores)
+      alignas(32) int32_t OFF[8];
+      _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
+      __m128i t16 = _mm_setzero_si128(), b16 = _mm_setzero_si128();
+      uint16_t u;
+#define RAYCAL_LD(j)                                                         \
+      std::memcpy(&u, base + OFF[j], 2); t16 = _mm_insert_epi16(t16, u, j);  \
+      std::memcpy(&u, base + OFF[j] + st, 2); b16 = _mm_insert_epi16(b16, u, j);
+      RAYCAL_LD(0) RAYCAL_LD(1) RAYCAL_LD(2) RAYCAL_LD(3) RAYCAL_LD(4) RAYCAL_LD(5) RAYCAL_LD(6) RAYCAL_LD(7)
+#undef RAYCAL_LD
+      const __m256i g0 = _mm256_cvtepu16_epi32(t16), g1 = _mm256_cvtepu16_epi32(b16);
+      const __m256i a = _mm256_and_si256(g0, m8), b = _mm256_and_si256(_mm256_srli_epi32(g0, 8), m8);
+      const __m256i d = _mm256_and_si256(g1, m8), e = _mm256_and_si256(_mm256_srli_epi32(g1, 8), m8);
+      __m256i v;
+      RAYCAL_BLEND8(a, b, d, e, v);
+      __m128i p16 = _mm_packs_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+      _mm_storel_epi64(reinterpret_cast<__m128i*>(out + x), _mm_packus_epi16(p16, p16));
+    } else {
+      // RGB: per pixel, the 2x2 neighbourhood is two 8-byte loads (top row a0 a1 a2 b0 b1 b2 ..,
+      // bottom row d.. e..) in one register; a byte shuffle makes (a_c, b_c) int16 pairs and one
+      // vpmaddwd gives the horizontal blends of all three channels of both rows (no gathers:
+      // they are slow on many x86 cores).
+      alignas(32) int32_t OFF[8], FXs[8], FYs[8], OKs[8];
+      _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
+      _mm256_store_si256(reinterpret_cast<__m256i*>(FXs), fx);
+      _mm256_store_si256(reinterpret_cast<__m256i*>(FYs), fy);
+      _mm256_store_si256(reinterpret_cast<__m256i*>(OKs), oki);
+      const __m256i shuf = _mm256_setr_epi8(0, -1, 3, -1, 1, -1, 4, -1, 2, -1, 5, -1, -1, -1, -1, -1,
+                                            0, -1, 3, -1, 1, -1, 4, -1, 2, -1, 5, -1, -1, -1, -1, -1);
+      const __m128i rnd4 = _mm_set1_epi32(1 << 19);
+      uint8_t* o = out + static_cast<std::ptrdiff_t>(x) * 3;
+      for (int j = 0; j < 8; ++j, o += 3) {
+        if (!OKs[j]) { o[0] = o[1] = o[2] = fill; continue; }
+        const uint8_t* p = base + OFF[j];
+        const __m128i t = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(p));
+        const __m128i b = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(p + st));
+        const __m256i tb = _mm256_shuffle_epi8(_mm256_set_m128i(b, t), shuf);
+        const int w = (1024 - FXs[j]) | (FXs[j] << 16);
+        const __m256i h = _mm256_madd_epi16(tb, _mm256_set1_epi32(w));
+        const __m128i top = _mm256_castsi256_si128(h), bot = _mm256_extracti128_si256(h, 1);
+        __m128i v = _mm_add_epi32(_mm_slli_epi32(top, 10), _mm_mullo_epi32(_mm_set1_epi32(FYs[j]), _mm_sub_epi32(bot, top)));
+        v = _mm_srli_epi32(_mm_add_epi32(v, rnd4), 20);
+        v = _mm_packus_epi16(_mm_packs_epi32(v, v), v);
+        const int32_t w4 = _mm_cvtsi128_si32(v);
+        if (x + j + 1 < x1) std::memcpy(o, &w4, 4);   // the 4th byte is rewritten by the next pixel
+        else std::memcpy(o, &w4, 3);
+      }
+    }
+  }
+  if (x < x1) scalar_block(x, x1);
+}
+
+inline bool cpu_has_avx2() {
+  static const bool has = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+  return has;
+}
+#endif
+
+template <class T>
+inline void remap_row(const ImageView<const T>& src, T* out, const float* dx, const float* dy,
+                      int a, int b, float yf, T fill) {
+  const int C = src.channels;
+#if RAYCAL_SSE2
+  if constexpr (sizeof(T) == 1) {
+    if (C == 1) { remap_row_u8c1_sse2(src, out, dx, dy, a, b, yf, fill); return; }
+    if (C == 3) { remap_row_u8c3_sse2(src, out, dx, dy, a, b, yf, fill); return; }
+  }
+#endif
+  if (C == 1) remap_row_fixed<T, 1>(src, out, dx, dy, a, b, yf, fill);
+  else if (C == 3) remap_row_fixed<T, 3>(src, out, dx, dy, a, b, yf, fill);
+  else remap_row_generic<T>(src, out, dx, dy, a, b, yf, fill);
+}
+
+// Per-thread row state: the column interpolation index/weight of every output pixel (computed
+// once), and the node values of the two table rows bracketing the current output row (computed
+// once per table row: the node field of row y is the linear interpolation of those two, because
+// LV is linearly interpolated and the field is linear in LV).
+struct RowState {
+  std::vector<int32_t> kx, lo;
+  std::vector<float> tx, lv, n0x, n0y, n1x, n1y, dxn, dyn, dx, dy, tlx, tly, u0x, u0y, u1x, u1y;
+  int cached = -1;
+  explicit RowState(const ff::Tables& map, int W)
+      : kx(W), tx(W), lv(map.n), n0x(map.ncol), n0y(map.ncol), n1x(map.ncol), n1y(map.ncol),
+        dxn(map.ncol), dyn(map.ncol), dx(W), dy(W),
+        tlx(static_cast<size_t>(map.n) * map.ncol), tly(static_cast<size_t>(map.n) * map.ncol),
+        u0x(W), u0y(W), u1x(W), u1y(W) {
+    // transposed copies (term-major) so a table row's node values are n vectorisable axpys
+    for (int k = 0; k < map.ncol; ++k)
+      for (int i = 0; i < map.n; ++i) {
+        tlx[static_cast<size_t>(i) * map.ncol + k] = map.lhx[static_cast<size_t>(k) * map.n + i];
+        tly[static_cast<size_t>(i) * map.ncol + k] = map.lhy[static_cast<size_t>(k) * map.n + i];
+      }
+    for (int x = 0; x < W; ++x) {
+      int k; double t;
+      ff::axis_weight(x, map.width, map.step, map.ncol, k, t);
+      kx[x] = k; tx[x] = static_cast<float>(t);
+    }
+    // lo[k] .. lo[k + 1]: the output pixels interpolated in node interval k
+    lo.assign(static_cast<size_t>(std::max(map.ncol, 2)), W);
+    lo[0] = 0;
+    for (int x = W - 1; x >= 0; --x) lo[static_cast<size_t>(kx[x])] = std::min(lo[static_cast<size_t>(kx[x])], x);
+    for (int k = static_cast<int>(lo.size()) - 2; k >= 0; --k) lo[k] = std::min(lo[k], lo[k + 1]);
+    lo.back() = W;
+  }
+  void node_row_t(const ff::Tables& map, int l, float* RAYCAL_RESTRICT ox, float* RAYCAL_RESTRICT oy) const {
+    const int nc = map.ncol;
+    const float* v = map.lv + static_cast<size_t>(l) * map.n;
+    std::fill(ox, ox + nc, 0.f); std::fill(oy, oy + nc, 0.f);
+    for (int i = 0; i < map.n; ++i) {
+      const float w = v[i];
+      const float* RAYCAL_RESTRICT a = tlx.data() + static_cast<size_t>(i) * nc;
+      const float* RAYCAL_RESTRICT b = tly.data() + static_cast<size_t>(i) * nc;
+      for (int k = 0; k < nc; ++k) { ox[k] += a[k] * w; oy[k] += b[k] * w; }
+    }
+  }
+  // upsample node values (ncol) to every output pixel (W) by linear interpolation in x
+  void upsample(const ff::Tables& map, const float* X, float* RAYCAL_RESTRICT ox, int W) const {
+    if (map.ncol < 2) { std::fill(ox, ox + W, X[0]); return; }
+    const float* t_ = tx.data();
+    for (int k = 0; k + 1 < map.ncol; ++k) {
+      const float ax = X[k], bx = X[k + 1] - X[k];
+      const int e = lo[static_cast<size_t>(k) + 1];
+      int x = lo[k];
+#if RAYCAL_SSE2
+      if (e - x == map.step) {
+        const __m128 va = _mm_set1_ps(ax), vb = _mm_set1_ps(bx);
+        for (; x + 4 <= e; x += 4) _mm_storeu_ps(ox + x, _mm_add_ps(va, _mm_mul_ps(_mm_loadu_ps(t_ + x), vb)));
+      }
+#endif
+      for (; x < e; ++x) ox[x] = ax + t_[x] * bx;
+    }
+  }
+  // dx, dy of output row y: linear interpolation between the upsampled offset rows of the two
+  // table rows bracketing y (recomputed only when y enters a new table interval).
+  float ft = 0.f;
+  void prepare(const ff::Tables& map, int y, int W) {
+    int l; double t;
+    ff::axis_weight(y, map.height, map.step, map.nrow, l, t);
+    ft = static_cast<float>(t);
+    if (l == cached) return;
+    const int l1 = map.nrow > 1 ? l + 1 : l;
+    if (cached >= 0 && l == cached + 1) {
+      u0x.swap(u1x); u0y.swap(u1y);
+    } else {
+      node_row_t(map, l, n0x.data(), n0y.data());
+      upsample(map, n0x.data(), u0x.data(), W); upsample(map, n0y.data(), u0y.data(), W);
+    }
+    node_row_t(map, l1, n1x.data(), n1y.data());
+    upsample(map, n1x.data(), u1x.data(), W); upsample(map, n1y.data(), u1y.data(), W);
+    cached = l;
+  }
+  void row(const ff::Tables& map, int y, int W) {
+    prepare(map, y, W);
+    const float* RAYCAL_RESTRICT a = u0x.data(); const float* RAYCAL_RESTRICT b = u1x.data();
+    const float* RAYCAL_RESTRICT c = u0y.data(); const float* RAYCAL_RESTRICT d = u1y.data();
+    float* RAYCAL_RESTRICT ox = dx.data();
+    float* RAYCAL_RESTRICT oy = dy.data();
+    for (int x = 0; x < W; ++x) { ox[x] = a[x] + ft * (b[x] - a[x]); oy[x] = c[x] + ft * (d[x] - c[x]); }
+  }
+};
+
+template <class T>
+inline void rectify_rows(const ff::Tables& map, const ImageView<const T>& src, ImageView<T>& dst,
+                         const int32_t* spans, T fill, int y0, int y1) {
+  const int W = dst.width, C = dst.channels;
+  RowState st(map, W);
+#if RAYCAL_AVX2_DISPATCH
+  const bool avx2 = cpu_has_avx2();
+#endif
+  for (int y = y0; y < y1; ++y) {
+    T* out = dst.data + static_cast<std::ptrdiff_t>(y) * dst.stride;
+    int a = 0, b = W;
+    if (spans) { a = std::max(0, static_cast<int>(spans[2 * y])); b = std::min(W, static_cast<int>(spans[2 * y + 1])); }
+    if (b <= a) { std::fill(out, out + static_cast<std::ptrdiff_t>(W) * C, fill); continue; }
+    std::fill(out, out + static_cast<std::ptrdiff_t>(a) * C, fill);
+    std::fill(out + static_cast<std::ptrdiff_t>(b) * C, out + static_cast<std::ptrdiff_t>(W) * C, fill);
+    const float yf = static_cast<float>(y);
+#if RAYCAL_AVX2_DISPATCH
+    if constexpr (sizeof(T) == 1) {
+      if ((C == 1 || C == 3) && avx2) {
+        st.prepare(map, y, W);
+        remap_row_u8_avx2(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft,
+                          a, b, yf, fill, C);
+        continue;
+      }
+    }
+#endif
+    st.row(map, y, W);
+    remap_row<T>(src, out, st.dx.data(), st.dy.data(), a, b, yf, fill);
+  }
+}
+
+}  // namespace detail
+
+// Rectify src into dst (dst.width x dst.height must equal the map's domain; same channels).
+// Returns false on mismatched arguments. threads <= 0 means hardware concurrency.
+template <class T>
+inline bool rectify(const ff::Tables& map, const ImageView<const T>& src, ImageView<T>& dst,
+                    const int32_t* spans = nullptr, T fill = 0, int threads = 1) {
+  if (dst.width != map.width || dst.height != map.height || src.channels != dst.channels ||
+      src.width < 2 || src.height < 2 || !src.data || !dst.data)
+    return false;
+  if (threads <= 0) {
+    unsigned h = std::thread::hardware_concurrency();
+    threads = h ? static_cast<int>(h) : 1;
+  }
+  threads = std::max(1, std::min(threads, dst.height));
+  if (threads == 1) {
+    detail::rectify_rows<T>(map, src, dst, spans, fill, 0, dst.height);
+    return true;
+  }
+  std::vector<std::thread> pool;
+  pool.reserve(static_cast<size_t>(threads));
+  const int H = dst.height;
+  for (int t = 0; t < threads; ++t) {
+    const int y0 = static_cast<int>(static_cast<long long>(H) * t / threads);
+    const int y1 = static_cast<int>(static_cast<long long>(H) * (t + 1) / threads);
+    pool.emplace_back([&, y0, y1]() { detail::rectify_rows<T>(map, src, dst, spans, fill, y0, y1); });
+  }
+  for (auto& th : pool) th.join();
+  return true;
+}
+
+// The equivalent dense float maps (source x, y per output pixel), for OpenCV users (cv::remap).
+inline void dense_maps(const ff::Tables& map, float* mapx, float* mapy) {
+  const int W = map.width;
+  detail::RowState st(map, W);
+  for (int y = 0; y < map.height; ++y) {
+    float* mx = mapx + static_cast<std::ptrdiff_t>(y) * W;
+    float* my = mapy + static_cast<std::ptrdiff_t>(y) * W;
+    st.row(map, y, W);
+    for (int x = 0; x < W; ++x) { mx[x] = x + st.dx[x]; my[x] = y + st.dy[x]; }
+  }
+}
+
+}  // namespace raycal
