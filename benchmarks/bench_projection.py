@@ -12,7 +12,8 @@ analogue of the other sphere models, double-sphere and eucm, which OpenCV lacks 
 OpenCV column times cv2.omnidir on the unified model with matching xi = 1, so it is a speed
 reference only). OpenCV's undistortion runs with its default iteration criteria, as users call it.
 Timings are best-of-``repeat``; ratios are raycal throughput / OpenCV throughput (> 1: raycal
-faster). Round-trip error: max |project(backproject(q)) − q| over the valid pixels, for OpenCV
+faster). OpenCV's Python ``projectPoints`` variants always compute their Jacobians as well, so
+raycal's projection is timed both without and with (point and parameter) Jacobians. Round-trip error: max |project(backproject(q)) − q| over the valid pixels, for OpenCV
 through its own projectPoints (only where the true ray has z > 0.1, since OpenCV returns z = 1
 normalised coordinates).
 """
@@ -86,6 +87,7 @@ def run(n, repeat, seed=0):
         cv_proj, cv_unproj, exact = opencv_pair(m)
 
         t_p, _ = best(lambda: m.project(P), repeat)
+        t_pj, _ = best(lambda: m.project(P, jacobians=True), repeat)
         t_b, _ = best(lambda: m.backproject(q), repeat)
         t_pc, _ = best(lambda: cv_proj(P), repeat)
         t_bc, und = best(lambda: cv_unproj(q), repeat)
@@ -99,7 +101,7 @@ def run(n, repeat, seed=0):
             err_cv = float("nan")
         k = len(q)
         rows.append([name, f"{ok.mean():.3f}",
-                     f"{k / t_p / 1e6:.2f}", f"{k / t_pc / 1e6:.2f}", t_pc / t_p,
+                     f"{k / t_p / 1e6:.2f}", f"{k / t_pc / 1e6:.2f}", t_pc / t_p, t_pc / t_pj,
                      f"{k / t_b / 1e6:.2f}", f"{k / t_bc / 1e6:.2f}", t_bc / t_b,
                      f"{err_rc:.1e}", "n/a" if not exact else f"{err_cv:.1e}"])
         print(rows[-1], file=sys.stderr)
@@ -114,13 +116,17 @@ def main(argv=None):
     a = ap.parse_args(argv)
     rows = run(a.n, a.repeat)
     header = ["model", "valid px", "project Mpt/s", "OpenCV project Mpt/s", "project ratio",
+              "project+Jacobians ratio",
               "backproject Mpt/s", "OpenCV undistort Mpt/s", "backproject ratio",
               "raycal round trip px", "OpenCV round trip px"]
     body = (f"{a.n} uniform pixels per model (its `example`), best of {a.repeat}. Ratio = raycal "
             "throughput / OpenCV throughput in the same run (> 1: raycal faster). References: "
             "cv2.projectPoints/undistortPoints (pinhole family), cv2.fisheye (kannala-brandt), "
             "cv2.omnidir (mei); double-sphere and eucm have no OpenCV model, their OpenCV columns "
-            "time cv2.omnidir as the nearest analogue (speed only). Round trip: max "
+            "time cv2.omnidir as the nearest analogue (speed only). OpenCV's Python "
+            "projectPoints functions always compute their Jacobians too (the binding requests "
+            "the output), so 'project+Jacobians ratio' (raycal with point and parameter "
+            "Jacobians) is the like-for-like column. Round trip: max "
             "|project(backproject(q)) − q| over the valid pixels (OpenCV: its undistortion with "
             "default criteria, reprojected by OpenCV, rays with z > 0.1).\n\n"
             + table(header, rows))
