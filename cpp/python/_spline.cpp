@@ -123,8 +123,8 @@ NB_MODULE(_spline, m) {
                       int fallback, int threads, int max_all) {
     auto s = make_surface(ctrl, ku, kv, p);
     if (s.dim != 6) throw std::invalid_argument("a Plücker surface has 6-D control points");
-    if (seeds.ndim() != 4 || seeds.shape(0) != seeds.shape(1) || seeds.shape(3) != 2)
-      throw std::invalid_argument("seeds must be (G, G, K, 2)");
+    if (seeds.ndim() != 4 || seeds.shape(0) != seeds.shape(1) || seeds.shape(3) != 8)
+      throw std::invalid_argument("seeds must be (G, G, K, 8)");
     raycal::surface::SeedTable t;
     for (int k = 0; k < 9; ++k) t.R[k] = R.data()[k];
     for (int k = 0; k < 3; ++k) t.C[k] = C.data()[k];

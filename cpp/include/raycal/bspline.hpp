@@ -84,10 +84,12 @@ struct Surface {
   const double* kv;     // nv + p + 1 knots
 };
 
-// S, S_u, S_v at (u, v): out[0..dim) = S, out[dim..2dim) = S_u, out[2dim..3dim) = S_v
-// (nder = 0 writes only S). dim <= 16.
-inline void eval(const Surface& s, double u, double v, int nder, double* out) {
-  const int p = s.p, dim = s.dim;
+// S, S_u, S_v at (u, v) for a compile-time dimension DIM (DIM = 0: runtime s.dim <= 16):
+// out[0..dim) = S, out[dim..2dim) = S_u, out[2dim..3dim) = S_v (nder = 0 writes only S).
+template <int DIM = 0>
+inline void eval_t(const Surface& s, double u, double v, int nder, double* out) {
+  const int p = s.p;
+  const int dim = DIM ? DIM : s.dim;
   double bu[2 * (kMaxDegree + 1)], bv[2 * (kMaxDegree + 1)];
   int su = find_span(s.ku, s.nu, p, u), sv = find_span(s.kv, s.nv, p, v);
   ders_basis(s.ku, su, u, p, nder, bu);
@@ -96,7 +98,6 @@ inline void eval(const Surface& s, double u, double v, int nder, double* out) {
   for (int k = 0; k < nout; ++k) out[k] = 0.0;
   for (int j = 0; j <= p; ++j) {
     const double* row = s.ctrl + (static_cast<std::ptrdiff_t>(sv - p + j) * s.nu + (su - p)) * dim;
-    // sum over i of basis_u * P, and of basis_u' * P, for this row
     double t0[16], t1[16];
     for (int k = 0; k < dim; ++k) { t0[k] = 0.0; t1[k] = 0.0; }
     for (int i = 0; i <= p; ++i) {
@@ -118,6 +119,10 @@ inline void eval(const Surface& s, double u, double v, int nder, double* out) {
       }
     }
   }
+}
+
+inline void eval(const Surface& s, double u, double v, int nder, double* out) {
+  if (s.dim == 6) eval_t<6>(s, u, v, nder, out); else eval_t<0>(s, u, v, nder, out);
 }
 
 }  // namespace bspline

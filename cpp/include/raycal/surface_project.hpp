@@ -81,7 +81,7 @@ struct SeedTable {
   double dw;          // cell size (rad)
   int G;              // G x G cells
   int K;              // seeds per cell
-  const double* seeds;  // (G, G, K, 2): (u, v), NaN = unused; index [(iy * G + ix) * K + k]
+  const double* seeds;  // (G, G, K, 8): u, v, w_x, w_y, d(u,v)/dw (2x2 row-major); NaN = unused
 };
 
 struct Options {
@@ -95,7 +95,7 @@ struct Options {
 // Line and its (u, v) Jacobian: L (6), JL (6x2 row-major) = dL/d(u, v).
 inline bool line_and_jac(const bspline::Surface& s, double rho, double u, double v, double* L, double* JL) {
   double ev[18], Jc[36];
-  bspline::eval(s, u, v, JL ? 1 : 0, ev);
+  bspline::eval_t<6>(s, u, v, JL ? 1 : 0, ev);
   if (!correct(ev, rho, L, JL ? Jc : nullptr)) return false;
   if (JL) {
     for (int i = 0; i < 6; ++i) {
@@ -122,6 +122,7 @@ inline bool solve_from(const bspline::Surface& s, double rho, const double* X, d
   residual(X, L, r);
   double cost = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
   double mu = 1e-8;
+  bool polish = false;
   for (int it = 0; it < max_iter; ++it) {
     // J = [S(X), -I] JL  (3x2); S(X) d = X x d
     double J[3][2];
@@ -163,8 +164,10 @@ inline bool solve_from(const bspline::Surface& s, double rho, const double* X, d
       mu *= 10.0;
     }
     if (!accepted) break;
-    if (std::fabs(du) < o.tol_step && std::fabs(dv) < o.tol_step) break;
-    if (cost == 0.0) break;
+    const double sm = std::max(std::fabs(du), std::fabs(dv));
+    if (sm < o.tol_step || cost == 0.0) break;
+    // quadratic convergence: one more step after a small one reaches round-off
+    if (sm < 1e-6) { if (polish) break; polish = true; }
   }
   // acceptance: relative distance and direction guard
   const double F[3] = {L[1] * L[5] - L[2] * L[4], L[2] * L[3] - L[0] * L[5], L[0] * L[4] - L[1] * L[3]};
@@ -200,7 +203,7 @@ inline int project_one(const bspline::Surface& s, double rho, const SeedTable& t
   int iy = static_cast<int>(std::floor((wy - t.w0[1]) / t.dw));
   ix = std::min(t.G - 1, std::max(0, ix));
   iy = std::min(t.G - 1, std::max(0, iy));
-  const double* cell = t.seeds + (static_cast<std::ptrdiff_t>(iy) * t.G + ix) * t.K * 2;
+  const double* cell = t.seeds + (static_cast<std::ptrdiff_t>(iy) * t.G + ix) * t.K * 8;
   constexpr int kMaxSol = 16;
   double sols[kMaxSol][2];
   double best_rel = std::numeric_limits<double>::infinity();
@@ -216,8 +219,11 @@ inline int project_one(const bspline::Surface& s, double rho, const SeedTable& t
     if (nsol == 1) { best_rel = rel; uv[0] = u; uv[1] = v; }
   };
   for (int k = 0; k < t.K; ++k) {
-    double u = cell[2 * k], v = cell[2 * k + 1];
-    if (!std::isfinite(u)) continue;
+    const double* sd = cell + 8 * k;
+    if (!std::isfinite(sd[0])) continue;
+    const double ex = wx - sd[2], ey = wy - sd[3];
+    double u = std::min(1.0, std::max(0.0, sd[0] + sd[4] * ex + sd[5] * ey));
+    double v = std::min(1.0, std::max(0.0, sd[1] + sd[6] * ex + sd[7] * ey));
     double rel;
     if (solve_from(s, rho, X, u, v, o, o.max_iter, &rel)) record(u, v, rel);
   }

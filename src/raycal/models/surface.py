@@ -375,13 +375,13 @@ class SurfaceModel(CameraModel):
         ns_u = int(np.clip(per_span * (nu - 3), 48, 400))
         ns_v = int(np.clip(per_span * (nv - 3), 48, 400))
         U, V = np.meshgrid(np.linspace(0, 1, ns_u), np.linspace(0, 1, ns_v))
-        uv = np.stack([U.ravel(), V.ravel()], -1)
-        ok = self._valid_uv(uv)
-        L, _ = self._eval_lines(uv, False)
-        ok &= np.all(np.isfinite(L), -1)
-        if not ok.any():
+        uv_all = np.stack([U.ravel(), V.ravel()], -1)
+        ok_all = self._valid_uv(uv_all)
+        L_all, _ = self._eval_lines(uv_all, False)
+        ok_all &= np.all(np.isfinite(L_all), -1)
+        if not ok_all.any():
             raise InputError("surface model: no valid ray to build the projection table from")
-        uv, L = uv[ok], L[ok]
+        L = L_all[ok_all]
         d = L[:, :3]
         try:
             C = plucker.closest_point(L)
@@ -395,11 +395,23 @@ class SurfaceModel(CameraModel):
         e1 /= np.linalg.norm(e1)
         e2 = np.cross(a, e1)
         R = np.stack([e1, e2, a])
-        y = d @ R.T
+        y = L_all[:, :3] @ R.T
         rxy = np.hypot(y[:, 0], y[:, 1])
         th = np.arctan2(rxy, y[:, 2])
         with np.errstate(invalid="ignore", divide="ignore"):
-            w = np.where(rxy[:, None] > 0, th[:, None] * y[:, :2] / rxy[:, None], 0.0)
+            w_all = np.where(rxy[:, None] > 0, th[:, None] * y[:, :2] / np.maximum(rxy, 1e-300)[:, None], 0.0)
+        w_all[~ok_all] = np.nan
+        # local inverse Jacobian d(u, v)/dw of every sample (first-order seed correction)
+        Wg = w_all.reshape(ns_v, ns_u, 2)
+        dWu = np.gradient(Wg, 1.0 / (ns_u - 1), axis=1)
+        dWv = np.gradient(Wg, 1.0 / (ns_v - 1), axis=0)
+        Jw = np.stack([dWu, dWv], -1).reshape(-1, 2, 2)           # dw/d(u, v)
+        det = Jw[:, 0, 0] * Jw[:, 1, 1] - Jw[:, 0, 1] * Jw[:, 1, 0]
+        good = np.isfinite(det) & (np.abs(det) > 1e-12)
+        Ji = np.zeros_like(Jw)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            Ji[good] = np.linalg.inv(Jw[good])
+        uv, w, Ji = uv_all[ok_all], w_all[ok_all], Ji[ok_all]
         lo, hi = w.min(0), w.max(0)
         ext = float(max(hi - lo)) * 1.04 + 1e-9
         dw = ext / grid
@@ -410,28 +422,35 @@ class SurfaceModel(CameraModel):
         centres = np.stack([CX.ravel(), CY.ravel()], -1)
         tree = cKDTree(w)
         _, nearest = tree.query(centres)
-        seeds = np.full((grid * grid, max_seeds, 2), np.nan)
-        seeds[:, 0] = uv[nearest]
+        chosen_idx = np.full((grid * grid, max_seeds), -1)
+        chosen_idx[:, 0] = nearest
         if max_seeds > 1:
-            sep = 4.0 / min(ns_u, ns_v)              # distinct: > 4 samples apart in (u, v)
-            groups = tree.query_ball_point(centres, r=1.5 * dw)
+            sep = 6.0 / min(ns_u, ns_v)              # distinct: > 6 samples apart in (u, v)
+            groups = tree.query_ball_point(centres, r=0.75 * dw)
             for c, g in enumerate(groups):
                 if len(g) < 2:
                     continue
+                g = np.asarray(g)
                 cand = uv[g]
-                far = np.abs(cand - seeds[c, 0]).max(-1) > sep
+                far = np.abs(cand - uv[nearest[c]]).max(-1) > sep
                 if not far.any():
                     continue
-                chosen = [seeds[c, 0]]
+                chosen = [nearest[c]]
                 for k in np.flatnonzero(far):
-                    if all(np.abs(cand[k] - s).max() > sep for s in chosen):
-                        chosen.append(cand[k])
+                    if all(np.abs(cand[k] - uv[j]).max() > sep for j in chosen):
+                        chosen.append(g[k])
                         if len(chosen) == max_seeds:
                             break
-                seeds[c, :len(chosen)] = chosen
+                chosen_idx[c, :len(chosen)] = chosen
+        # per seed: u, v, w_x, w_y, d(u,v)/dw (row-major); the C++ core starts at
+        # uv + J (w(X) − w_s)
+        seeds = np.full((grid * grid, max_seeds, 8), np.nan)
+        used = chosen_idx >= 0
+        j = chosen_idx[used]
+        seeds[used] = np.concatenate([uv[j], w[j], Ji[j].reshape(-1, 4)], -1)
         self._seeds = dict(R=np.ascontiguousarray(R), C=np.ascontiguousarray(C, dtype=float),
                            w0=np.ascontiguousarray(w0, dtype=float), dw=float(dw),
-                           seeds=np.ascontiguousarray(seeds.reshape(grid, grid, max_seeds, 2)))
+                           seeds=np.ascontiguousarray(seeds.reshape(grid, grid, max_seeds, 8)))
         return self._seeds
 
     def caustic_centre(self) -> np.ndarray:
