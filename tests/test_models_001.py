@@ -418,3 +418,32 @@ def test_scaramuzza_ocamcalib_conversion_and_inverse_poly(rng):
     d = _dirs(rng, 3000, np.radians(rep["psi_max_deg"] * 0.999))
     err = np.linalg.norm(fast.project(d) - m.project(d), axis=-1)
     assert np.nanmax(err) <= rep["max_err_px"] * 1.5
+
+
+def test_scaramuzza_root_selection_on_folding_polynomial(rng):
+    """When ψ(ρ) = atan2(ρ, −f(ρ)) folds inside the image, the projection takes the one root in
+    [0, ρ_lim] even where f(ρ) = mρ has further positive roots beyond the fold (OCamCalib's
+    uniqueness rule would return NaN there); rays beyond the fold angle are NaN."""
+    from raycal.models.scaramuzza import Scaramuzza
+    m = Scaramuzza([320.0, 240.0, 1.0, 0.0, 0.0, -200.0, 150.0, 0.0, -120.0], (640, 480),
+                   config={"rho_scale": 400.0})
+    rl = m.rho_lim
+    ss = m.ss
+    hval = np.polynomial.polynomial.polyval(rl, [-ss[0]] + [(k - 1) * ss[k] for k in range(1, 5)])
+    assert rl < 400 and abs(hval) < 1e-6 * 200      # the fold, inside the image
+    rho = np.linspace(1.0, 0.999 * rl, 200)
+    q = np.stack([320.0 + rho, 240.0 + 0 * rho], -1)
+    d = m.unproject(q)
+    np.testing.assert_allclose(m.project(d * 5.0), q, atol=1e-9)
+    # several positive real roots exist for these rays
+    nroots = []
+    for dk in d[::20]:
+        mm = dk[2] / np.hypot(dk[0], dk[1])
+        r = np.roots([ss[4], ss[3], ss[2], mm, ss[0]])
+        nroots.append(np.sum((np.abs(r.imag) < 1e-9) & (r.real > 0)))
+    assert max(nroots) >= 2
+    # rays beyond the fold angle do not project; pixels beyond ρ_lim do not back-project
+    psi_max = np.arctan2(rl, -m._f(rl))
+    beyond = np.array([[np.sin(psi_max + 0.05), 0.0, np.cos(psi_max + 0.05)]])
+    assert np.isnan(m.project(beyond)).all()
+    assert np.isnan(m.backproject([[320.0 + 1.01 * rl, 240.0]])).all()
