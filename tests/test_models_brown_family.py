@@ -162,3 +162,22 @@ def test_random_strong_lenses_every_valid_point_is_recovered():
         assert np.all(np.isfinite(L)), f"trial {trial}: valid points not recovered"
         Pn = P[ok] / np.linalg.norm(P[ok], axis=-1, keepdims=True)
         assert np.linalg.norm(L[:, :3] - Pn, axis=-1).max() < 1e-9
+
+
+def test_jacobians_with_strong_tilt_prism_and_rational_terms(rng):
+    """Point and parameter Jacobians vs central differences for a strongly tilted (5°/4°)
+    14-coefficient lens, over the whole monotonic disc."""
+    d = [-0.05, 0.31, -1.2e-3, 2.2e-3, -0.12, 0.21, 0.42, 0.05, 4.1e-3, -1.1e-3, -3.3e-3, 6e-4,
+         0.085, -0.061]
+    m = registry.get("rational-tilted")(np.r_[812.4, 790.3, 641.7, 398.2, d], (1280, 800))
+    r = min(0.95 * m.r_max, 1.5) * np.sqrt(rng.uniform(0, 1, 40))
+    ph = rng.uniform(-np.pi, np.pi, 40)
+    z = rng.uniform(0.5, 5, 40)
+    P = np.stack([r * np.cos(ph) * z, r * np.sin(ph) * z, z], -1)
+    uv, JP, Jt = m.project(P, jacobians=True)
+    assert np.all(np.isfinite(uv))
+    for k in range(len(P)):
+        Jn = numeric_jacobian(lambda X: m.project(X[None])[0], P[k])
+        np.testing.assert_allclose(JP[k], Jn, rtol=1e-6, atol=1e-6 * max(1, np.abs(Jn).max()))
+        Jtn = numeric_jacobian(lambda th: m.with_params(th).project(P[k][None])[0], m.params)
+        np.testing.assert_allclose(Jt[k], Jtn, rtol=1e-6, atol=1e-6 * max(1, np.abs(Jtn).max()))

@@ -86,3 +86,17 @@ def test_focal_lengths_clamped_positive():
     p = m.params.copy()
     p[0] = -1.0
     assert m.with_params(p).params[0] > 0
+
+
+def test_jacobians_beyond_90_degrees(rng):
+    m = KB([295.2, 295.0, 640.1, 511.7, 0.0181, -0.0052, 0.00087, -6.1e-5], (1280, 1024))
+    th = rng.uniform(np.radians(85), np.radians(120), 30)
+    ph = rng.uniform(-np.pi, np.pi, 30)
+    P = _dirs(th, ph) * rng.uniform(0.5, 5, (30, 1))
+    uv, JP, Jt = m.project(P, jacobians=True)
+    assert np.all(np.isfinite(uv))
+    for k in range(len(P)):
+        Jn = numeric_jacobian(lambda X: m.project(X[None])[0], P[k])
+        np.testing.assert_allclose(JP[k], Jn, rtol=1e-6, atol=1e-6 * max(1, np.abs(Jn).max()))
+        Jtn = numeric_jacobian(lambda p: m.with_params(p).project(P[k][None])[0], m.params)
+        np.testing.assert_allclose(Jt[k], Jtn, rtol=1e-6, atol=1e-6 * max(1, np.abs(Jtn).max()))

@@ -101,3 +101,28 @@ def test_bounds_clamp():
     p = m.params.copy()
     p[0] = -0.3
     assert m.with_params(p).params[0] == 0.0
+
+
+@pytest.mark.parametrize("name,params", [
+    ("mei", [1.63, 640.0, 655.0, 1.3, 630.0, 410.0, 0.12, -0.03, 2e-3, -1.5e-3]),
+    ("mei", [0.55, 640.0, 655.0, 0.0, 630.0, 410.0, -0.2, 0.05, -1e-3, 1e-3]),
+    ("double-sphere", [300.0, 300.0, 640.0, 400.0, 0.4, 0.35]),
+    ("double-sphere", [250.0, 251.0, 640.0, 400.0, -0.3, 0.7]),
+    ("eucm", [400.0, 401.0, 640.0, 400.0, 0.35, 0.8]),
+    ("eucm", [300.0, 301.0, 640.0, 400.0, 0.75, 1.6]),
+])
+def test_jacobians_beyond_the_examples(name, params, rng):
+    """Analytic point/parameter Jacobians vs central differences on other parameter regimes
+    (xi > 1 and < 1 with skew, alpha below and above 0.5), over rays up to the domain edge."""
+    from conftest import numeric_jacobian
+    m = registry.get(name)(params, (1280, 800))
+    d = _unit(rng, 400)
+    P = d * rng.uniform(0.5, 5, (len(d), 1))
+    uv, JP, Jt = m.project(P, jacobians=True)
+    ok = np.all(np.isfinite(uv), -1) & np.all(np.abs(uv) < 5e3, -1)
+    assert ok.sum() > 100
+    for k in np.flatnonzero(ok)[:40]:
+        Jn = numeric_jacobian(lambda X: m.project(X[None])[0], P[k])
+        np.testing.assert_allclose(JP[k], Jn, rtol=1e-6, atol=1e-6 * max(1, np.abs(Jn).max()))
+        Jtn = numeric_jacobian(lambda th: m.with_params(th).project(P[k][None])[0], m.params)
+        np.testing.assert_allclose(Jt[k], Jtn, rtol=1e-6, atol=1e-6 * max(1, np.abs(Jtn).max()))
