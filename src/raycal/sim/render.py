@@ -1,0 +1,320 @@
+"""Photometric rendering of planar calibration targets through any camera model.
+
+``render_target(camera, target, rvec, tvec, ...)`` renders the target posed by
+``X_cam = R(rvec) X_obj + tvec`` (CONVENTIONS.md §1) into an 8-bit grey (or raw mosaic) image:
+
+1. Every pixel is split into ``supersample × supersample`` sub-pixel samples at offsets
+   ``(i + ½)/s − ½`` (a box filter over the pixel's footprint, centred on the pixel centre).
+2. Each sample is back-projected (``camera.backproject``: central or not, ray-traced mirrors
+   included) and its line intersected with the target plane ``v · X + v_h = 0`` (``v = R e_z``,
+   ``v_h = −v · t``; :func:`raycal.geometry.plucker.intersect_plane`); the hit must lie on the
+   forward side of the ray. The object coordinates ``Rᵀ(X − t)`` select the reflectance.
+3. The samples are averaged (anti-aliasing), then optional optical blur (Gaussian, σ in px),
+   vignetting (gain ``1 − v (ρ/ρ_max)²`` about the image centre, ρ_max the half diagonal),
+   sensor noise (Gaussian, σ in grey levels) and an optional colour-filter mosaic
+   (``"RGGB"``, ``"BGGR"``, ``"GRBG"``, ``"GBRG"`` Bayer or ``"RCCB"``, with per-channel gains
+   of a grey target) are applied, and the image is rounded to uint8.
+
+Appearance (shared with :mod:`raycal.targets`):
+
+* ``chessboard`` (extra ``rows``, ``cols``, ``spacing`` = s): inner corners ``cols × rows``,
+  ``(cols+1) × (rows+1)`` squares, corner id 0 at the object origin, the square
+  ``x ∈ (−s, 0), y ∈ (−s, 0)`` black, colours alternating, one white square of margin around.
+* ``charuco`` (extra ``squares_x``, ``squares_y``, ``square_length``, ``marker_length``,
+  ``dictionary``, e.g. ``"DICT_4X4_50"``): exactly as ``cv2.aruco.CharucoBoard.generateImage``
+  draws it, the board's outer corner at the object origin, x along ``squares_x``, y down the
+  board image; inner corner ``id = r (squares_x − 1) + c`` at ``((c+1) L, (r+1) L)`` (OpenCV's
+  ``getChessboardCorners``); one white square of margin around.
+* ``circles`` (extra ``rows``, ``cols``, ``spacing``, ``radius``): dark filled circles of radius
+  ``radius`` centred at the target points, on white extending ``spacing`` beyond the outer
+  circles.
+* ``points`` (any planar point field, extra ``radius``): dark dots on white, margin ``2·radius``.
+
+Outside the target the scene is a uniform grey background; pixels without a ray are black.
+``result.ids`` / ``result.pixels`` are the exact images of the visible target points
+(``camera.project`` of ``R X + t``): corners, or circle/marker centres (the centre's projection,
+not the centroid of the imaged ellipse).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import plucker, so3
+
+BLACK, WHITE, BACKGROUND = 0.12, 0.88, 0.45
+
+MOSAICS = {
+    # gains of a grey target through each filter: 2×2 pattern, row-major
+    "RGGB": [[0.55, 1.0], [1.0, 0.45]],
+    "BGGR": [[0.45, 1.0], [1.0, 0.55]],
+    "GRBG": [[1.0, 0.55], [0.45, 1.0]],
+    "GBRG": [[1.0, 0.45], [0.55, 1.0]],
+    "RCCB": [[0.55, 1.0], [1.0, 0.45]],          # clear pixels ≈ full sensitivity
+}
+
+
+@dataclass
+class RenderResult:
+    image: np.ndarray          # (H, W) uint8
+    ids: np.ndarray            # (K,) int64 visible point ids
+    pixels: np.ndarray         # (K, 2) exact image positions
+    coverage: np.ndarray       # (H, W) bool: pixel centre sees the target (incl. margin)
+    mosaic: str | None = None
+
+
+# -- reflectance of the target in its own frame ------------------------------------------------
+class _Pattern:
+    def __init__(self, target):
+        self.kind = target.kind
+        ex = target.extra
+        self.points = np.asarray(target.points, dtype=np.float64)
+        if self.kind == "chessboard":
+            self.s = float(ex["spacing"])
+            self.cols, self.rows = int(ex["cols"]), int(ex["rows"])
+        elif self.kind == "charuco":
+            self._init_charuco(ex)
+        elif self.kind in ("circles", "points"):
+            self.radius = float(ex.get("radius", 0.25 * float(ex.get("spacing", 0.02))))
+            margin = float(ex.get("spacing", 4 * self.radius))
+            lo = self.points[:, :2].min(0) - self.radius - margin
+            hi = self.points[:, :2].max(0) + self.radius + margin
+            self.box = (lo, hi)
+            from scipy.spatial import cKDTree
+            self.tree = cKDTree(self.points[:, :2])
+        else:
+            raise InputError(f"render: target kind {self.kind!r} cannot be rendered")
+
+    def _init_charuco(self, ex):
+        import cv2
+        self.sx, self.sy = int(ex["squares_x"]), int(ex["squares_y"])
+        self.L = float(ex["square_length"])
+        dname = ex.get("dictionary", "DICT_4X4_50")
+        dic = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dname) if isinstance(dname, str) else int(dname))
+        board = cv2.aruco.CharucoBoard((self.sx, self.sy), self.L, float(ex["marker_length"]), dic)
+        self.ppsq = int(ex.get("texture_px_per_square", 120))
+        img = board.generateImage((self.sx * self.ppsq, self.sy * self.ppsq), marginSize=0, borderBits=1)
+        self.tex = img.astype(np.float64) / 255.0
+
+    def reflectance(self, x, y, wx=None, wy=None, wr=None):
+        """Reflectance at object coordinates; NaN outside the target (→ background).
+
+        ``wx``, ``wy``: the width, in object units, of one sub-sample's footprint across
+        edges of constant x and of constant y (from the local image-to-object Jacobian), and
+        ``wr`` across a radial edge: edges inside a footprint are box-filtered analytically
+        (a linear ramp), so edge positions are not quantised to the sub-sample grid."""
+        out = np.full(x.shape, np.nan)
+        if self.kind in ("chessboard", "charuco"):
+            if self.kind == "chessboard":
+                s = self.s
+                u, v = x / s, y / s
+                lo_u, hi_u, lo_v, hi_v = -1, self.cols, -1, self.rows      # square index range
+            else:
+                s = self.L
+                u, v = x / s, y / s
+                lo_u, hi_u, lo_v, hi_v = 0, self.sx, 0, self.sy
+            i, j = np.floor(u), np.floor(v)
+            board = (u >= lo_u) & (u < hi_u) & (v >= lo_v) & (v < hi_v)
+            margin = (u >= lo_u - 1) & (u < hi_u + 1) & (v >= lo_v - 1) & (v < hi_v + 1)
+            out = np.where(margin, WHITE, out)
+            Su = np.where(i % 2 == 0, 1.0, -1.0)
+            Sv = np.where(j % 2 == 0, 1.0, -1.0)
+            if wx is not None:
+                for S, w_, c, lo, hi in ((Su, wx, u, lo_u, hi_u), (Sv, wy, v, lo_v, hi_v)):
+                    wu = w_ / s
+                    k = np.rint(c)
+                    dl = np.abs(c - k)
+                    inner = (k > lo) & (k < hi)               # only edges between squares
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        ramp = np.where(inner & (dl < wu / 2), 2 * dl / np.where(wu > 0, wu, 1.0), 1.0)
+                    S *= ramp
+            P = Su * Sv                                        # +1 on black squares
+            val = 0.5 * (WHITE + BLACK) - 0.5 * (WHITE - BLACK) * P
+            if self.kind == "charuco":
+                # markers (from OpenCV's drawing) inside the white squares, bilinear texture
+                white_sq = ((i + j) % 2 != 0)
+                n = self.ppsq
+                tu = np.clip(u * n - 0.5, 0, self.sx * n - 1.000001)
+                tv = np.clip(v * n - 0.5, 0, self.sy * n - 1.000001)
+                tu = np.nan_to_num(tu); tv = np.nan_to_num(tv)
+                iu, iv = tu.astype(np.int64), tv.astype(np.int64)
+                au, av = tu - iu, tv - iv
+                T = self.tex
+                tex = ((1 - av) * ((1 - au) * T[iv, iu] + au * T[iv, iu + 1])
+                       + av * ((1 - au) * T[iv + 1, iu] + au * T[iv + 1, iu + 1]))
+                # keep a border of half a marker-margin untouched so corners stay analytic
+                fu, fv = u - i, v - j
+                inside = (fu > 0.05) & (fu < 0.95) & (fv > 0.05) & (fv < 0.95)
+                val = np.where(white_sq & inside, BLACK + (WHITE - BLACK) * tex, val)
+            out = np.where(board, val, out)
+        else:
+            lo, hi = self.box
+            inside = (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
+            out = np.where(inside, WHITE, out)
+            xy = np.stack([np.nan_to_num(x, nan=1e9), np.nan_to_num(y, nan=1e9)], -1)
+            dist, _ = self.tree.query(xy.reshape(-1, 2))
+            dist = dist.reshape(x.shape) - self.radius          # signed distance to the rim
+            if wr is not None:
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    f = np.clip(0.5 - dist / np.where(wr > 0, wr, 1e-300), 0.0, 1.0)   # dark fraction
+                f = np.where(wr > 0, f, (dist <= 0).astype(float))
+            else:
+                f = (dist <= 0).astype(float)
+            out = np.where(inside, WHITE - (WHITE - BLACK) * f, out)
+        return out
+
+
+def _plane(rvec, tvec):
+    R = so3.exp(np.asarray(rvec, dtype=np.float64))
+    t = np.asarray(tvec, dtype=np.float64)
+    v = R[:, 2]
+    return R, t, np.concatenate([v, [-v @ t]])
+
+
+def visible_points(camera, target, rvec, tvec):
+    """Ids and exact pixels of the target points that project into the image."""
+    R, t, _ = _plane(rvec, tvec)
+    Xc = np.asarray(target.points) @ R.T + t
+    uv = camera.project(Xc)
+    ok = np.all(np.isfinite(uv), -1) & camera.in_image(uv)
+    if ok.any():
+        ok[ok] &= camera.valid_pixels(uv[ok])
+    return np.asarray(target.ids)[ok].astype(np.int64), uv[ok]
+
+
+def _object_coords(camera, q, R, t, plane):
+    """Exact object-plane coordinates ``(N, 2)`` of the rays of pixels ``q`` (NaN: no hit)."""
+    L = camera.backproject(q)
+    P = plucker.intersect_plane(L, plane)
+    fwd = np.sum((P - plucker.foot_point(L)) * L[:, :3], -1) > 0
+    Po = (P - t) @ R                                  # Rᵀ (P − t)
+    Po[~fwd] = np.nan
+    return Po[:, :2], ~np.all(np.isfinite(L), -1)
+
+
+def render_target(camera, target, rvec, tvec, *, supersample: int = 4, blur_sigma: float = 0.0,
+                  noise_sigma: float = 0.0, vignetting: float = 0.0, mosaic: str | None = None,
+                  seed: int = 0, background: float = BACKGROUND, exact_rays: bool = False,
+                  chunk_rows: int = 32) -> RenderResult:
+    """Render ``target`` at pose ``(rvec, tvec)`` through ``camera``; see the module docstring.
+
+    Rays are traced exactly on the lattice of pixel corners and pixel centres' neighbours (one
+    ray per pixel, at integer + ½ positions, plus the last row/column); the object-plane
+    coordinates of the sub-pixel samples are interpolated bilinearly inside lattice cells whose
+    four corners all hit the target plane (error ≈ h²/8 · |∂²x/∂q²|, about 1e-4 px for a board
+    seen by a 1200 px pinhole), and traced exactly elsewhere (mask borders, mirror tips,
+    horizons). ``exact_rays=True`` traces every sample.
+
+    The optical blur is applied on the supersampled image before the box average, so the
+    result approximates the area integral of the blurred irradiance; without blur a box filter
+    of ``s × s`` samples quantises edge positions to ``1/s`` px (use ``blur_sigma ≥ 0.5`` or a
+    larger ``supersample`` for hundredth-pixel work).
+    """
+    if mosaic is not None and mosaic not in MOSAICS:
+        raise InputError(f"render: mosaic must be one of {sorted(MOSAICS)}, got {mosaic!r}")
+    ss = int(supersample)
+    if ss < 1:
+        raise InputError("render: supersample must be >= 1")
+    w, h = camera.image_size
+    R, t, plane = _plane(rvec, tvec)
+    pat = _Pattern(target)
+    off = (np.arange(ss) + 0.5) / ss - 0.5               # sub-sample offsets in a pixel
+    big = np.empty((h * ss, w * ss), np.float32)
+    noray_px = np.zeros((h, w), bool)
+    cover = np.zeros((h, w), bool)
+    # lattice at pixel corners: x = -0.5 .. w-0.5 (w+1 values)
+    lx = np.arange(w + 1) - 0.5
+    for y0 in range(0, h, chunk_rows):
+        y1 = min(h, y0 + chunk_rows)
+        ly = np.arange(y0, y1 + 1) - 0.5
+        LX, LY = np.meshgrid(lx, ly)
+        # sub-sample positions of rows y0..y1-1
+        sx = (np.arange(w)[:, None] + off[None]).ravel()          # (w*ss,)
+        sy = (np.arange(y0, y1)[:, None] + off[None]).ravel()     # (nr*ss,)
+        SX, SY = np.meshgrid(sx, sy)
+        if exact_rays:
+            O, noray = _object_coords(camera, np.stack([SX.ravel(), SY.ravel()], -1), R, t, plane)
+            O = O.reshape(SX.shape + (2,))
+            noray = noray.reshape(SX.shape)
+        else:
+            Ol, nrl = _object_coords(camera, np.stack([LX.ravel(), LY.ravel()], -1), R, t, plane)
+            Ol = Ol.reshape(LX.shape + (2,))
+            # cell index and fractional position of each sub-sample
+            fx = sx + 0.5
+            fy = sy - y0 + 0.5
+            ix = np.minimum(np.floor(fx).astype(np.int64), w - 1)
+            iy = np.minimum(np.floor(fy).astype(np.int64), y1 - y0 - 1)
+            ax = (fx - ix)[None, :, None]
+            ay = (fy - iy)[:, None, None]
+            o00 = Ol[iy][:, ix]
+            o01 = Ol[iy][:, ix + 1]
+            o10 = Ol[iy + 1][:, ix]
+            o11 = Ol[iy + 1][:, ix + 1]
+            O = (1 - ay) * ((1 - ax) * o00 + ax * o01) + ay * ((1 - ax) * o10 + ax * o11)
+            Gx = (1 - ay) * (o01 - o00) + ay * (o11 - o10)        # ∂(x, y)_obj / ∂q_x
+            Gy = (1 - ax) * (o10 - o00) + ax * (o11 - o01)        # ∂(x, y)_obj / ∂q_y
+            bad = ~np.all(np.isfinite(O), -1)
+            noray = np.zeros(SX.shape, bool)
+            if bad.any():
+                Oe, nre = _object_coords(camera, np.stack([SX[bad], SY[bad]], -1), R, t, plane)
+                O[bad] = Oe
+                noray[bad] = nre
+                Gx[bad] = 0.0
+                Gy[bad] = 0.0
+        if exact_rays:
+            # local Jacobian from neighbouring samples (one sub-sample apart)
+            Gx = np.gradient(O, axis=1) * ss
+            Gy = np.gradient(O, axis=0) * ss
+        # footprint of one sub-sample (a 1/ss px square) across x- and y-edges, in object units
+        wx = (np.abs(Gx[..., 0]) + np.abs(Gy[..., 0])) / ss
+        wy = (np.abs(Gx[..., 1]) + np.abs(Gy[..., 1])) / ss
+        wr = np.sqrt(np.maximum(wx * wy, 0.0))
+        wx, wy, wr = (np.nan_to_num(a, nan=0.0) for a in (wx, wy, wr))
+        refl = pat.reflectance(O[..., 0], O[..., 1], wx, wy, wr)
+        val = np.where(np.isnan(refl), background, refl)
+        val = np.where(noray, 0.0, val)
+        big[y0 * ss:y1 * ss] = val
+        c = ss // 2
+        cover[y0:y1] = np.isfinite(refl[c::ss, c::ss])
+    if blur_sigma > 0:
+        import cv2
+        sg = float(blur_sigma) * ss
+        big = cv2.GaussianBlur(big, (0, 0), sigmaX=sg, sigmaY=sg, borderType=cv2.BORDER_REPLICATE)
+    img = big.reshape(h, ss, w, ss).mean(axis=(1, 3), dtype=np.float64)
+    if vignetting:
+        yy, xx = np.mgrid[0:h, 0:w]
+        rho2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+        img = img * (1.0 - float(vignetting) * rho2)
+    if mosaic is not None:
+        g = np.asarray(MOSAICS[mosaic])
+        img = img * np.tile(g, (h // 2 + 1, w // 2 + 1))[:h, :w]
+    img = img * 255.0
+    if noise_sigma > 0:
+        img = img + np.random.default_rng(seed).normal(0.0, float(noise_sigma), img.shape)
+    image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    ids, px = visible_points(camera, target, rvec, tvec)
+    return RenderResult(image, ids, px, cover, mosaic)
+
+
+def charuco_target(squares_x: int, squares_y: int, square_length: float, marker_length: float,
+                   dictionary: str = "DICT_4X4_50", name: str = "board"):
+    """A ChArUco :class:`~raycal.observations.Target` whose points are OpenCV's chessboard
+    corners (``id = r (squares_x − 1) + c`` at ``((c+1) L, (r+1) L, 0)``)."""
+    from ..observations import Target
+    r, c = np.mgrid[0:squares_y - 1, 0:squares_x - 1]
+    pts = np.stack([(c.ravel() + 1) * square_length, (r.ravel() + 1) * square_length,
+                    np.zeros(c.size)], -1)
+    return Target(name, "charuco", np.arange(c.size, dtype=np.int64), pts,
+                  {"squares_x": int(squares_x), "squares_y": int(squares_y),
+                   "square_length": float(square_length), "marker_length": float(marker_length),
+                   "dictionary": dictionary})
+
+
+def circles_target(cols: int, rows: int, spacing: float, radius: float, name: str = "board"):
+    """A grid of circles: id ``r * cols + c`` at ``(c s, r s, 0)``."""
+    from ..observations import chessboard_target, Target
+    t = chessboard_target(cols, rows, spacing, name)
+    return Target(name, "circles", t.ids, t.points,
+                  {"rows": int(rows), "cols": int(cols), "spacing": float(spacing), "radius": float(radius)})

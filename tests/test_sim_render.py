@@ -1,0 +1,118 @@
+"""Photometric rendering checked by independent detectors (OpenCV) against the exact corners."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from raycal.observations import chessboard_target
+from raycal.sim import presets, render
+
+
+@pytest.fixture(scope="module")
+def pinhole():
+    return presets.camera("thesis-pinhole")
+
+
+def _match(found, truth):
+    d = np.linalg.norm(found[:, None] - truth[None], axis=-1)
+    return d[np.arange(len(found)), d.argmin(1)]
+
+
+@pytest.mark.parametrize("pose", [((0.25, -0.3, 0.1), (-0.15, -0.1, 0.8)),
+                                  ((0.0, 0.0, 0.0), (-0.16, -0.1, 0.7))], ids=["oblique", "fronto"])
+def test_chessboard_sb_within_005px(pinhole, pose):
+    tg = chessboard_target(9, 6, 0.04)
+    res = render.render_target(pinhole, tg, *pose, supersample=2, blur_sigma=0.7, noise_sigma=0.5, seed=3)
+    assert res.image.shape == (768, 1024) and res.image.dtype == np.uint8
+    assert len(res.ids) == 54
+    ok, corners = cv2.findChessboardCornersSB(res.image, (9, 6), flags=cv2.CALIB_CB_ACCURACY)
+    assert ok
+    e = _match(corners.reshape(-1, 2), res.pixels)
+    assert np.median(e) <= 0.05, f"median {np.median(e):.4f} px"
+    assert e.max() < 0.15
+    # corner id 0 at the object origin, id = r*cols + c: order of SB's output matches ours
+    # (up to the board's 180° symmetry)
+    c = corners.reshape(-1, 2)
+    direct = np.linalg.norm(c - res.pixels, axis=-1).max()
+    flipped = np.linalg.norm(c[::-1] - res.pixels, axis=-1).max()
+    assert min(direct, flipped) < 0.2
+
+
+def test_chessboard_appearance_convention(pinhole):
+    """The square x∈(−s,0), y∈(−s,0) is black, a white margin square surrounds the board."""
+    tg = chessboard_target(4, 3, 0.05)
+    rv, tv = (0.0, 0.0, 0.0), (-0.075, -0.05, 1.0)
+    res = render.render_target(pinhole, tg, rv, tv, supersample=2)
+    f = 1200.0
+    def px(x, y):
+        u = f * (x + tv[0]) / tv[2] + 512.0
+        v = f * (y + tv[1]) / tv[2] + 384.0
+        return res.image[int(round(v)), int(round(u))]
+    s = 0.05
+    assert px(-s / 2, -s / 2) < 60                 # black
+    assert px(s / 2, -s / 2) > 200                 # white neighbour
+    assert px(s / 2, s / 2) < 60                   # alternating
+    assert px(-1.5 * s, -1.5 * s) > 200            # margin square is white
+    assert abs(int(px(-3 * s, 0.0)) - round(255 * render.BACKGROUND)) <= 1   # background beyond
+
+
+def test_charuco_detected_with_opencv_ids(pinhole):
+    tg = render.charuco_target(7, 5, 0.04, 0.03, "DICT_4X4_50")
+    res = render.render_target(pinhole, tg, (0.2, -0.25, 0.05), (-0.14, -0.1, 0.75), supersample=2,
+                               blur_sigma=0.6)
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    board = cv2.aruco.CharucoBoard((7, 5), 0.04, 0.03, d)
+    det = cv2.aruco.CharucoDetector(board)
+    cc, ci, _, mi = det.detectBoard(res.image)
+    assert mi is not None and len(mi) >= 15
+    assert ci is not None and len(ci) >= 20
+    truth = dict(zip(res.ids.tolist(), res.pixels))
+    err = np.array([np.linalg.norm(c - truth[int(i)]) for c, i in zip(cc.reshape(-1, 2), ci.ravel())])
+    assert np.median(err) < 0.1, f"charuco median {np.median(err):.3f} px"
+    # OpenCV's own corner positions agree with our target definition
+    np.testing.assert_allclose(board.getChessboardCorners(), tg.points, atol=1e-12)
+
+
+def test_circles_grid_centres(pinhole):
+    tg = render.circles_target(6, 5, 0.04, 0.01)
+    res = render.render_target(pinhole, tg, (0.1, -0.15, 0.0), (-0.1, -0.08, 0.8), supersample=2, blur_sigma=0.6)
+    ok, centres = cv2.findCirclesGrid(res.image, (6, 5), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
+    assert ok
+    e = _match(centres.reshape(-1, 2), res.pixels)
+    # blob centroids are biased by perspective (the imaged centre is not the ellipse centre);
+    # the bias here is tiny (≈0.01–0.03 px), the check is that the geometry is right
+    assert np.median(e) < 0.1
+
+
+def test_render_through_noncentral_mirror():
+    cam = presets.camera("thesis-hypercatadioptric")
+    tg = chessboard_target(6, 5, 0.04)
+    # a board behind the pinhole (rays go backwards), facing the mirror
+    rv, tv = (np.pi, 0.0, 0.0), (-0.1, 0.08, -0.5)
+    res = render.render_target(cam, tg, rv, tv, supersample=1, chunk_rows=64)
+    assert len(res.ids) > 10
+    # the exact corner pixels see the board: pixel values around them mix black and white
+    for q in res.pixels[:5]:
+        x, y = int(round(q[0])), int(round(q[1]))
+        patch = res.image[y - 3:y + 4, x - 3:x + 4].astype(int)
+        assert patch.max() - patch.min() > 80
+    assert res.coverage.sum() > 1000
+
+
+def test_mosaic_vignetting_noise_determinism(pinhole):
+    tg = chessboard_target(5, 4, 0.05)
+    pose = ((0.1, 0.1, 0.0), (-0.1, -0.08, 1.0))
+    a = render.render_target(pinhole, tg, *pose, supersample=1, noise_sigma=2.0, seed=7)
+    b = render.render_target(pinhole, tg, *pose, supersample=1, noise_sigma=2.0, seed=7)
+    c = render.render_target(pinhole, tg, *pose, supersample=1, noise_sigma=2.0, seed=8)
+    assert np.array_equal(a.image, b.image) and not np.array_equal(a.image, c.image)
+    flat = render.render_target(pinhole, tg, *pose, supersample=1)
+    vig = render.render_target(pinhole, tg, *pose, supersample=1, vignetting=0.5)
+    assert vig.image[0, 0] < 0.6 * flat.image[0, 0] + 1 and vig.image[384, 512] == flat.image[384, 512]
+    m = render.render_target(pinhole, tg, *pose, supersample=1, mosaic="RGGB")
+    # background pixels: R (0,0) darker than G (0,1) darker ... B (1,1) darkest
+    g = m.image[0:2, 0:2].astype(float) / flat.image[0:2, 0:2]
+    np.testing.assert_allclose(g, render.MOSAICS["RGGB"], atol=0.02)
+    with pytest.raises(Exception):
+        render.render_target(pinhole, tg, *pose, mosaic="XYZW")
