@@ -425,20 +425,23 @@ class SurfaceModel(CameraModel):
         chosen_idx = np.full((grid * grid, max_seeds), -1)
         chosen_idx[:, 0] = nearest
         if max_seeds > 1:
-            sep = 6.0 / min(ns_u, ns_v)              # distinct: > 6 samples apart in (u, v)
-            groups = tree.query_ball_point(centres, r=0.75 * dw)
+            # another sheet: a sample pointing into the cell whose (u, v) the nearest sample's
+            # local linearisation does not predict (the map folds or wraps there)
+            sep = 4.0 / min(ns_u, ns_v)
+            groups = tree.query_ball_point(centres, r=1.5 * dw)
             for c, g in enumerate(groups):
                 if len(g) < 2:
                     continue
                 g = np.asarray(g)
-                cand = uv[g]
-                far = np.abs(cand - uv[nearest[c]]).max(-1) > sep
+                n0 = nearest[c]
+                pred = uv[n0] + (w[g] - w[n0]) @ Ji[n0].T
+                far = np.abs(uv[g] - pred).max(-1) > sep
                 if not far.any():
                     continue
-                chosen = [nearest[c]]
-                for k in np.flatnonzero(far):
-                    if all(np.abs(cand[k] - uv[j]).max() > sep for j in chosen):
-                        chosen.append(g[k])
+                chosen = [n0]
+                for k in g[far]:
+                    if all(np.abs(uv[k] - uv[j]).max() > sep for j in chosen):
+                        chosen.append(k)
                         if len(chosen) == max_seeds:
                             break
                 chosen_idx[c, :len(chosen)] = chosen
