@@ -5,8 +5,8 @@
 //   dx(x, y) = sum_i LHx_i(x) * LV_i(y),   dy(x, y) = sum_i LHy_i(x) * LV_i(y),   i < n
 //
 // Tables are sampled at step s on cell-centred nodes x_k = (k + 1/2) s - 1/2, k < ceil(W/s), and
-// linearly interpolated between nodes (linear extrapolation from the end nodes up to the image
-// border [-1/2, W - 1/2], constant beyond) -- exactly the arithmetic of
+// linearly interpolated between nodes (linear extrapolation from the end nodes up to one step
+// beyond the image border, [-1/2 - s, W - 1/2 + s], constant beyond) -- exactly the arithmetic of
 // raycal.calibrate.ff_tables.SeparableTables. Layout: lhx[k * n + i], lhy[k * n + i],
 // lv[l * n + i] (float32, row-major), so one node's n values are contiguous.
 //
@@ -45,7 +45,7 @@ inline Tables make_tables(int width, int height, int step, int n, const float* l
 // Index i0 and weight t of the linear interpolation along one axis at pixel coordinate c.
 inline void axis_weight(double c, int length, int step, int count, int& i0, double& t) {
   if (count < 2) { i0 = 0; t = 0.0; return; }
-  double cc = std::min(std::max(c, -0.5), length - 0.5);
+  double cc = std::min(std::max(c, -0.5 - step), length - 0.5 + step);
   double k = (cc + 0.5) / step - 0.5;
   int i = static_cast<int>(std::floor(k));
   i = std::min(std::max(i, 0), count - 2);

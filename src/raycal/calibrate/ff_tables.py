@@ -9,7 +9,7 @@ functions ``LH^f``, ``LH^g``. The tables are sampled at a step ``s`` (the thesis
 resolution", 001 L2075) on cell-centred nodes ``x_k = (k + ½)s − ½``, ``k = 0..⌈W/s⌉−1`` (and the
 same for rows), so a 1280-wide image at ``s = 4`` has exactly 320 column nodes as in Table 7.2.
 Between nodes each table is linearly interpolated (linear extrapolation from the end nodes up to
-the image border ``[−½, W−½]``, constant beyond), so the field is the bilinear interpolant of its
+one step beyond the image border, ``[−½ − s, W − ½ + s]``, constant beyond), so the field is the bilinear interpolant of its
 node values ``D(x_k, y_l) = Σᵢ LH(x_k)ᵢ LV(y_l)ᵢ``; the C++ runtime (``cpp/include/raycal/ff_tables.hpp``)
 implements exactly the same arithmetic.
 
@@ -50,10 +50,13 @@ def node_coords(length: int, step: int) -> np.ndarray:
 
 def _axis_interp(c, length, step, count):
     """Index ``i0`` and weight ``t`` for linear interpolation at coordinates ``c`` (pixels):
-    value = (1 − t)·T[i0] + t·T[i0 + 1]; ``dt/dc`` is ``1/s`` inside ``[−½, L−½]``, 0 outside."""
+    value = (1 − t)·T[i0] + t·T[i0 + 1]; ``dt/dc`` is ``1/s`` inside ``[−½ − s, L − ½ + s]``
+    (linear extrapolation one step beyond the image border, so the border itself is smooth),
+    0 outside (constant)."""
     c = np.asarray(c, dtype=np.float64)
-    cc = np.clip(c, -0.5, length - 0.5)
-    inside = (c >= -0.5) & (c <= length - 0.5)
+    lo, hi = -0.5 - step, length - 0.5 + step
+    cc = np.clip(c, lo, hi)
+    inside = (c >= lo) & (c <= hi)
     if count == 1:
         return np.zeros(c.shape, int), np.zeros(c.shape), np.zeros(c.shape)
     k = (cc + 0.5) / step - 0.5
