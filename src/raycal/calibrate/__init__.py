@@ -121,7 +121,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     for i in np.flatnonzero(used):
         X, q, cov = data[i]
         try:
-            pose, inl, _ = estimate_pose(m0, X, q, cov)
+            pose, inl, _ = estimate_pose(m0, X, q, cov, candidates=[poses[i]])
             if np.all(np.isfinite(pose)):
                 poses[i] = pose
         except (DegenerateError, np.linalg.LinAlgError):

@@ -142,22 +142,29 @@ def _stage2_rows(p, X, R, t12, o, Q):
 
 
 def _solve_stage2(rows, degree_cols=DEGREE):
-    V = len(rows)
-    n = degree_cols + V
-    Ms, bs = [], []
-    for j, (M, mt, rhs) in enumerate(rows):
-        full = np.zeros((len(M), n))
-        full[:, :degree_cols] = M[:, :degree_cols]
-        full[:, degree_cols + j] = mt
-        Ms.append(full)
-        bs.append(rhs)
-    M = np.concatenate(Ms)
-    b = np.concatenate(bs)
-    sc = np.linalg.norm(M, axis=0)
-    sc[sc == 0] = 1
-    x = np.linalg.lstsq(M / sc, b, rcond=None)[0] / sc
-    res = M @ x - b
-    return x[:degree_cols], x[degree_cols:], res
+    """Joint least squares for the polynomial ``a`` and each view's ``t₃``, with the ``t₃``
+    eliminated in closed form (normal equations; the arrow structure makes this a
+    ``degree_cols``-square system). Returns ``(a, t3 (V,), residual vector)``."""
+    N = np.zeros((degree_cols, degree_cols))
+    rhs = np.zeros(degree_cols)
+    parts = []
+    for M, mt, b in rows:
+        M = M[:, :degree_cols]
+        mm = float(mt @ mt)
+        Mm = M.T @ mt
+        Mb = M.T @ b
+        mb = float(mt @ b)
+        N += M.T @ M - np.outer(Mm, Mm) / mm
+        rhs += Mb - Mm * mb / mm
+        parts.append((M, mt, b, mm, Mm, mb))
+    sc = np.sqrt(np.maximum(np.diag(N), 1e-300))
+    try:
+        a = np.linalg.solve(N / sc[:, None] / sc[None, :], rhs / sc) / sc
+    except np.linalg.LinAlgError:
+        a = np.full(degree_cols, np.nan)
+    t3 = np.array([(mb - Mm @ a) / mm for (_, _, _, mm, Mm, mb) in parts])
+    res = np.concatenate([M @ a + mt * t - b for (M, mt, b, _, _, _), t in zip(parts, t3)])
+    return a, t3, res
 
 
 def _pose_from(R, t12, t3, o, Q):
@@ -191,11 +198,10 @@ def _fit_at_centre(views, c, N):
         best, bc = None, np.inf
         for cand in cl:
             M, mt, rhs = _stage2_rows(p, X, *cand)
-            _, _, res = _solve_stage2([(M, mt, rhs)], degree_cols=2)
+            a, _, res = _solve_stage2([(M, mt, rhs)], degree_cols=2)
             rc = float(res @ res)
             # positive a0 required: points in front at the centre
-            a, t3, _ = _solve_stage2([(M, mt, rhs)], degree_cols=2)
-            if a[0] <= 0:
+            if not a[0] > 0:
                 rc *= 1e6
             if rc < bc:
                 best, bc = cand, rc
@@ -223,13 +229,16 @@ def generic_init(views, image_size, *, search_centre=True):
     if search_centre:
         span = 0.15 * np.array([w, h])
         c_best = c0
-        for _ in range(5):
-            grid = [c_best + np.array([i, j]) * span / 2 for i in (-2, -1, 0, 1, 2) for j in (-2, -1, 0, 1, 2)]
+        steps = (-2, -1, 0, 1, 2)
+        for level in range(6):
+            grid = [c_best + np.array([i, j]) * span / 2 for i in steps for j in steps
+                    if level == 0 or (i, j) != (0, 0)]
             for c in grid:
                 r = _fit_at_centre(views, c, N)
                 if r is not None and (best is None or r[2] < best[2]):
                     best, c_best = r, c
-            span = span / 2.5
+            steps = (-1, 0, 1)
+            span = span / (2.0 if level else 4.0)
     if best is None:
         raise DegenerateError("the linear initialisation found no camera in front of the targets; "
                               "check the target geometry and the point ids")

@@ -28,64 +28,64 @@ def _rotation_to_axis(m):
     return so3.exp(v / s * np.arctan2(s, c))
 
 
-def pose_from_bearings(d, X, *, ransac=True, thresh_rad=None, planar=None):
-    """Pose ``(rvec, tvec)`` with ``d ∝ R X + t`` from unit bearings ``d (K,3)`` and object points.
-
-    Returns ``(rvec, tvec, inlier mask)``; raises :class:`DegenerateError` if it cannot."""
+def _pnp_candidates(d, X, ransac=True, thresh_rad=None):
+    """Pose hypotheses ``(rvec, tvec)`` from bearings ``d`` by PnP in a rotated virtual pinhole."""
     import cv2
-    d = np.asarray(d, float)
-    X = np.asarray(X, float)
     ok = np.all(np.isfinite(d), axis=1)
     if ok.sum() < 4:
-        raise DegenerateError("fewer than 4 points with valid rays in the view")
+        return []
     m = d[ok].mean(axis=0)
     if np.linalg.norm(m) < 1e-6:
-        raise DegenerateError("view rays span the whole sphere; cannot seed its pose")
+        return []
     Q = _rotation_to_axis(m / np.linalg.norm(m))
     e = d @ Q.T
     use = ok & (e[:, 2] > 0.05)
     if use.sum() < 4:
-        raise DegenerateError("too few rays in front of the view's mean direction")
+        return []
     xy = e[use, :2] / e[use, 2:3]
     Xu = X[use]
-    if thresh_rad is None:
-        thresh_rad = 0.004
     K = np.eye(3)
-    inl_mask = np.zeros(len(d), bool)
-    success = False
+    out = []
+
+    def add(rv, tv):
+        Rp = so3.exp(np.asarray(rv, float).ravel())
+        out.append((so3.log(Q.T @ Rp), Q.T @ np.asarray(tv, float).ravel()))
+
+    flags = [cv2.SOLVEPNP_SQPNP] if hasattr(cv2, "SOLVEPNP_SQPNP") else []
+    flags += [cv2.SOLVEPNP_EPNP, cv2.SOLVEPNP_ITERATIVE]
+    for fl in flags:
+        try:
+            okk, rv, tv = cv2.solvePnP(Xu.reshape(-1, 1, 3), xy.reshape(-1, 1, 2), K, None, flags=fl)
+            if okk:
+                add(rv, tv)
+                break
+        except cv2.error:
+            continue
     if ransac and use.sum() >= 6:
+        # threshold: an angle, widened by the stretch of the tangent plane at the widest ray
+        cosmax = float(np.min(e[use, 2]))
+        th = (thresh_rad if thresh_rad is not None else 0.01) / max(cosmax, 0.1) ** 2
         try:
-            success, rv, tv, inl = cv2.solvePnPRansac(
-                Xu.reshape(-1, 1, 3), xy.reshape(-1, 1, 2), K, None, iterationsCount=200,
-                reprojectionError=float(thresh_rad), confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+            okk, rv, tv, inl = cv2.solvePnPRansac(
+                Xu.reshape(-1, 1, 3), xy.reshape(-1, 1, 2), K, None, iterationsCount=300,
+                reprojectionError=float(th), confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+            if okk and inl is not None and len(inl) >= 6:
+                ii = inl.ravel()
+                okk, rv, tv = cv2.solvePnP(Xu[ii].reshape(-1, 1, 3), xy[ii].reshape(-1, 1, 2), K, None,
+                                           rv, tv, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+                if okk:
+                    add(rv, tv)
         except cv2.error:
-            success = False
-        if success and inl is not None and len(inl) >= 4:
-            idx = np.flatnonzero(use)[inl.ravel()]
-            inl_mask[idx] = True
-            try:
-                success, rv, tv = cv2.solvePnP(X[inl_mask].reshape(-1, 1, 3),
-                                               (e[inl_mask, :2] / e[inl_mask, 2:3]).reshape(-1, 1, 2),
-                                               K, None, rv, tv, useExtrinsicGuess=True,
-                                               flags=cv2.SOLVEPNP_ITERATIVE)
-            except cv2.error:
-                pass
-        else:
-            success = False
-    if not success:
-        flags = cv2.SOLVEPNP_SQPNP if hasattr(cv2, "SOLVEPNP_SQPNP") else cv2.SOLVEPNP_EPNP
-        try:
-            success, rv, tv = cv2.solvePnP(Xu.reshape(-1, 1, 3), xy.reshape(-1, 1, 2), K, None,
-                                           flags=flags)
-        except cv2.error:
-            success = False
-        inl_mask = use.copy()
-        if not success:
-            raise DegenerateError("no pose found for the view (PnP failed)")
-    Rp = so3.exp(np.asarray(rv, float).ravel())
-    R = Q.T @ Rp
-    t = Q.T @ np.asarray(tv, float).ravel()
-    return so3.log(R), t, inl_mask
+            pass
+    return out
+
+
+def _median_error(model, X, q, pose):
+    Y = so3.transform(pose[:3], pose[3:], X)
+    uv = model.project(Y)
+    e = np.linalg.norm(uv - q, axis=1)
+    e[~np.isfinite(e)] = 1e9
+    return float(np.median(e))
 
 
 def refine_pose(model, X, q, rvec, tvec, cov=None, robust=True):
@@ -99,15 +99,23 @@ def refine_pose(model, X, q, rvec, tvec, cov=None, robust=True):
                  reject=robust, covariance=False)
 
 
-def estimate_pose(model, X, q, cov=None, *, robust=True):
+def estimate_pose(model, X, q, cov=None, *, robust=True, candidates=()):
     """Robust pose of one view: ``(pose (6,), inliers (K,), residuals (K,2))``.
 
-    Works for any model whose ``backproject`` gives directions (central or not; for a
-    non-central model the seed ignores the small ray offsets and LM removes their effect)."""
+    Hypotheses: PnP on the model's bearing vectors (plain and RANSAC) and any given
+    ``candidates`` (6-vectors); the one with the smallest median pixel error is refined by LM.
+    Works for any model whose ``backproject`` gives directions (for a non-central model the seed
+    ignores the small ray offsets and LM removes their effect)."""
     X = np.asarray(X, float)
     q = np.asarray(q, float)
-    L = model.backproject(q)
-    d = L[:, :3]
-    rv, tv, _ = pose_from_bearings(d, X, ransac=robust)
-    sol = refine_pose(model, X, q, rv, tv, cov, robust=robust)
+    d = model.backproject(q)[:, :3]
+    hyps = [np.concatenate(h) for h in _pnp_candidates(d, X, ransac=robust)]
+    hyps += [np.asarray(c, float) for c in candidates if np.all(np.isfinite(c))]
+    if not hyps:
+        raise DegenerateError("no pose hypothesis for the view (too few valid rays)")
+    errs = [_median_error(model, X, q, h) for h in hyps]
+    best = hyps[int(np.argmin(errs))]
+    sol = refine_pose(model, X, q, best[:3], best[3:], cov, robust=robust)
+    if not np.all(np.isfinite(sol.g)) or _median_error(model, X, q, sol.g) > min(errs) + 1e-9:
+        sol = refine_pose(model, X, q, best[:3], best[3:], cov, robust=False)
     return sol.g, sol.inliers[0], sol.residuals[0]

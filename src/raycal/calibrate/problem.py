@@ -20,7 +20,9 @@ def wrap_rotvec(r):
     th = np.linalg.norm(r, axis=-1, keepdims=True)
     big = th[..., 0] > np.pi
     if np.any(big):
-        r[big] = r[big] * (1.0 - 2.0 * np.pi / th[big])
+        t = th[big]
+        tw = np.mod(t + np.pi, 2 * np.pi) - np.pi          # wrapped angle in [-π, π)
+        r[big] = r[big] * (tw / t)
     return r
 
 

@@ -78,6 +78,10 @@ def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free):
         st.r[b] = r
         st.wn[b] = wn
         use = masks[b] & np.isfinite(wn)
+        if jac:
+            use &= np.all(np.isfinite(np.asarray(Jg).reshape(len(r), -1)), axis=1)
+            if nl:
+                use &= np.all(np.isfinite(np.asarray(Jl).reshape(len(r), -1)), axis=1)
         s = (wn[use] / sigma) ** 2
         st.cost += sigma ** 2 * float(np.sum(_loss.rho(s, loss, c)))
         st.n += int(use.sum())
@@ -220,9 +224,12 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
         total_it += it
         if not reject:
             break
-        # new inlier sets
+        # new inlier sets: |W r| > k σ̂, σ̂ the RMS (per coordinate) of the current inliers —
+        # sigma clipping, which tolerates heavier-than-Gaussian tails (model error) better than
+        # a median-based σ
         allw = np.concatenate([st.wn[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
-        sig = 1.0 if sigma_known else max(_loss.robust_sigma(allw, d), 1e-12)
+        allw = allw[np.isfinite(allw)]
+        sig = 1.0 if sigma_known else max(float(np.sqrt(np.mean(allw ** 2) / d)) if allw.size else 1.0, 1e-12)
         changed = False
         for b in range(B):
             if not active[b]:
