@@ -41,9 +41,10 @@ anywhere; both agree inside the image. Rays beyond 90° (``f(ρ) > 0``) — and 
 beyond 180° — are supported wherever ``ψ`` keeps increasing.
 
 Inverse polynomial (OCamCalib's ``world2cam_fast``/``pol``): with ``config["projection"] =
-"inverse-poly"`` the root is replaced by a fitted ``ρ(ψ)`` in a Chebyshev basis on
-``[0, ψ(ρ_lim)]``; its degree rises until the max error on a dense check set is below
-``config["inverse_tol_px"]`` (pixels); :attr:`Scaramuzza.inverse_poly_report` gives degree and
+"inverse-poly"`` the root is replaced by ``ρ(ψ)`` interpolated in a Chebyshev basis at
+Chebyshev nodes of ``[0, ψ(ρ_lim)]`` (exact roots at the nodes); its degree rises (8 … 96) until
+the max error against the exact root on 2001 check angles is below
+``config["inverse_tol_px"]`` (pixels, default 1e-6); :attr:`Scaramuzza.inverse_poly_report` gives degree and
 max/RMS error. Jacobians in that mode are those of the exact model at the fitted root.
 
 Jacobians (implicit function theorem on ``G(s) = f(s n) + Z s``): ``G_s = n f'(ρ) + Z``
@@ -231,19 +232,26 @@ class Scaramuzza(CentralModel):
         if cache["inv"] is not None:
             return cache["inv"]
         rl = self.rho_lim
-        rho = np.linspace(0.0, rl, 4001)
-        psi = np.arctan2(rho, -self._f(rho))
-        psi_max = float(psi[-1])
-        chk_r = np.linspace(0.0, rl, 10007)
-        chk_p = np.arctan2(chk_r, -self._f(chk_r))
+        psi_max = float(np.arctan2(rl, -self._f(rl)))
+
+        def rho_of(x):                      # x ∈ [−1, 1] ↦ ψ ∈ [0, ψ_max] ↦ exact root ρ(ψ)
+            psi = 0.5 * (np.asarray(x) + 1.0) * psi_max
+            d = np.stack([np.sin(psi), np.zeros_like(psi), np.cos(psi)], -1)
+            rho = self._solve_s(d) * np.sin(psi)
+            return np.where(psi >= psi_max, rl, np.nan_to_num(rho, nan=rl))
+
+        chk = np.linspace(-1.0, 1.0, 2001)
+        ref = rho_of(chk)
         gain = 1.0 + float(np.max(np.abs(self.params[2:5])))
         tol = float(self.config["inverse_tol_px"])
         best = None
-        for deg in range(6, 61, 2):
-            fit = C.Chebyshev.fit(psi, rho, deg, domain=[0.0, psi_max])
-            err = np.abs(fit(chk_p) - chk_r) * gain
+        for deg in (8, 12, 16, 24, 32, 48, 64, 96):
+            coef = C.chebinterpolate(rho_of, deg)
+            fit = C.Chebyshev(coef, domain=[0.0, psi_max])
+            err = np.abs(C.chebval(chk, coef) - ref) * gain
             rep = {"degree": deg, "max_err_px": float(err.max()),
-                   "rms_err_px": float(np.sqrt(np.mean(err ** 2))), "psi_max_deg": float(np.degrees(psi_max))}
+                   "rms_err_px": float(np.sqrt(np.mean(err ** 2))),
+                   "psi_max_deg": float(np.degrees(psi_max))}
             if best is None or rep["max_err_px"] < best[1]["max_err_px"]:
                 best = (fit, rep)
             if rep["max_err_px"] <= tol:
