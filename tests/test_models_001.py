@@ -447,3 +447,20 @@ def test_scaramuzza_root_selection_on_folding_polynomial(rng):
     beyond = np.array([[np.sin(psi_max + 0.05), 0.0, np.cos(psi_max + 0.05)]])
     assert np.isnan(m.project(beyond)).all()
     assert np.isnan(m.backproject([[320.0 + 1.01 * rl, 240.0]])).all()
+
+
+def test_extended_omni_from_physical_limits(rng):
+    """Eq 3.32–3.36: a camera built from an opening angle α (f = f_max, H_v = R_s cos(π − α/2))
+    sees exactly up to α/2 off-axis: the radius peaks there, and rays beyond are NaN."""
+    alpha = np.radians(230.0)
+    Rs, S0 = 1.0, 250.0
+    lim = eo.physical_limits(alpha, Rs)
+    m = get("extended-omni").from_physical(lim["f_max"], lim["Hv"], (1280, 960), 640.0, 480.0,
+                                           Rs=Rs, S0=S0)
+    assert m.params[1] == pytest.approx(-1 / np.cos(alpha / 2))
+    phi = np.array([0.9, 0.999, 1.001]) * alpha / 2
+    d = np.stack([np.sin(phi), 0 * phi, np.cos(phi)], -1)
+    q = m.project(d)
+    assert np.all(np.isfinite(q[:2])) and np.isnan(q[2]).all()
+    r = eo.angular_radius(np.linspace(0, alpha / 2, 2001), m.params[0], m.params[1])
+    assert np.argmax(r) == len(r) - 1 and np.all(np.diff(r) > 0)

@@ -277,6 +277,12 @@ class ExtendedOmni(PlaneAPModel):
             Jt[:, :, 4:] = a1 * Jp
         return pix, a1 * J, Jt
 
+    @classmethod
+    def from_physical(cls, f, Hv, image_size, xo, yo, Rs=1.0, S0=1.0, aps=(0, 0, 0, 0, 0)):
+        """From the thesis's physical parameters (Eq 3.36/3.37): ``a1 = f S0``,
+        ``a2 = (f + H_v)/R_s``. Use :func:`physical_limits` for values from an opening angle."""
+        return cls([f * S0, (f + Hv) / Rs, xo, yo, *aps], image_size)
+
     # runtime helpers
     def c2w_coefficients(self):
         """``(C1, C2, C3)`` of Eq 3.42 in pixel units (``a1`` in px)."""

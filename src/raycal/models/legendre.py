@@ -26,8 +26,6 @@ from __future__ import annotations
 
 from typing import ClassVar
 
-import numpy as np
-
 from ._plane_ap import LinearAPModel, leg_basis, tensor_terms_phi
 from .registry import register
 
@@ -58,7 +56,12 @@ class Legendre(LinearAPModel):
 
     intrinsic_names = ("Cy", "xh", "yh")
     example: ClassVar[dict] = {
-        "params": [1005.0, 641.7, 481.2] + [0.0] * 34,
+        # a few pixels of smooth distortion, decaying with the term order
+        "params": [1005.0, 641.7, 481.2,
+                   0.8, 0.256, -1.206, -0.594, -0.273, -0.541, 0.03, 0.619, -0.211, -0.248,
+                   0.184, 0.126, 0.035, -0.294, -0.009, 0.199, -0.367, -0.119, -0.475, -0.309,
+                   -0.425, -0.052, -0.272, 0.056, 0.031, -0.036, -0.472, -0.098, -0.009, 0.019,
+                   -0.255, -0.077, -0.155, -0.124],
         "image_size": [1280, 960],
         "config": {"mx": 4, "ny": 3},
     }
@@ -83,10 +86,3 @@ class Legendre(LinearAPModel):
         Ly, dLy = leg_basis(eta, self.config["ny"])
         return tensor_terms_phi(self._terms, self._n_ap, Lx, dLx, Ly, dLy,
                                 float(self.config["scale"]))
-
-
-# realistic, non-trivial test values: a few pixels of smooth distortion
-_rng = np.random.default_rng(7)
-Legendre.example["params"] = ([1005.0, 641.7, 481.2]
-                              + list(np.round(_rng.normal(0, 1, 34) / (1 + np.arange(34) / 6), 3)))
-del _rng
