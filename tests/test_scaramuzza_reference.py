@@ -110,6 +110,6 @@ def test_stored_inverse_polynomial_vs_root(shared_data):
     np.testing.assert_allclose(exact, allpx, atol=1e-9)         # round trip of the corners
     mp = Scaramuzza(m.params, m.image_size, config=dict(m.config, projection="inverse-poly"))
     err_ours = np.linalg.norm(mp.project(P) - exact, axis=-1).max()
-    assert err_stored < 0.5                                     # stored pol is a usable approximation
+    assert err_stored < 0.01                                    # stored pol: ~2e-3 px at the corners
     assert err_ours <= max(err_stored, mp.inverse_poly_report["max_err_px"] * 1.01)
     assert mp.inverse_poly_report["max_err_px"] <= 1e-6
