@@ -65,7 +65,7 @@ def _resolve(model):
 
 
 def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0, reject=True,
-              outlier_p=1e-4, max_iter=100, ff_options=None, search_centre=True) -> CalibrationResult:
+              outlier_p=1e-4, max_iter=200, ff_options=None, search_centre=True) -> CalibrationResult:
     """Calibrate ``model`` (a registered name, a class, or an instance used as the initial guess)
     from :class:`~raycal.observations.Observations`.
 

@@ -168,7 +168,7 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
             rel = (st.cost - st_new.cost) / max(st.cost, 1e-300)
             g, L, st = g_new, L_new, st_new
             lam = max(lam / 3.0, 1e-12)
-            if rel < tol or (pred <= 1e-14 * max(st.cost, 1e-300)):
+            if rel < tol or (pred <= tol * max(st.cost, 1e-300)):
                 converged = True
                 break
         else:
@@ -181,7 +181,7 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
 
 def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, active=None,
           loss="huber", loss_scale=2.0, outlier_p=1e-4, max_outlier_rounds=6,
-          min_block_inliers=None, max_iter=100, tol=1e-10, reject=True,
+          min_block_inliers=None, max_iter=200, tol=1e-10, reject=True,
           sigma_known=None, covariance=True) -> Solution:
     """Robust solve with iterative outlier rejection, final least-squares polish and covariance.
 

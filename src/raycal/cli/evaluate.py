@@ -1,0 +1,35 @@
+"""``raycal evaluate MODEL.json OBS.json``: held-out error with the intrinsics fixed."""
+from __future__ import annotations
+
+HELP = "held-out reprojection error: intrinsics fixed, each view's pose re-estimated robustly"
+
+
+def add_arguments(p):
+    p.add_argument("model", metavar="MODEL.json", help="model file")
+    p.add_argument("observations", metavar="OBS.json", help="observation file (held-out views)")
+    p.add_argument("--per-view", action="store_true", help="text output: list each view's RMS")
+
+
+def run(args) -> dict:
+    from .. import observations
+    from ..analysis.evaluate import evaluate
+    from ..io.modelfile import load
+    model = load(args.model)
+    obs = observations.load(args.observations)
+    ev = evaluate(model, obs)
+    out = {"rms_px": ev["rms_px"], "views": ev["views"], "points": ev["points"]}
+    if not args.json:
+        out["_detail"] = ev
+        out["_per_view"] = args.per_view
+    return out
+
+
+def format_text(r):
+    d = r["_detail"]
+    print(f"held-out RMS {d['rms_px']:.4f} px per point over {d['points']} points in {d['views']} views "
+          f"(inliers of the robust poses: {d['rms_inliers_px']:.4f} px, {d['outliers']} outliers)")
+    if d["failed_views"]:
+        print(f"views that could not be posed: {d['failed_views']}")
+    if r["_per_view"]:
+        for v in d["per_view"]:
+            print(f"  view {v['view']:3d} {v['image']}: {v['rms_px']:.4f} px ({v['points']} points)")

@@ -1,0 +1,207 @@
+"""End-to-end calibration: generic wide-angle initialisation, pose of rays beyond 90°, planar
+and 3-D targets, fixed parameters, per-point covariances, degeneracy errors, a reduced Monte
+Carlo check of the predicted covariance, and the published OCamCalib corners."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from raycal.calibrate import calibrate
+from raycal.calibrate.init import generic_init
+from raycal.calibrate.pose import estimate_pose
+from raycal.calibrate.synthetic import simulate_views
+from raycal.errors import DegenerateError, InputError, NotBuiltError
+from raycal.geometry import so3
+from raycal.models import registry
+from raycal.observations import Observations, Target, View
+
+
+def kb190():
+    # equidistant-like fisheye: 195° across the 1024 px width
+    return registry.get("kannala-brandt")([300.0, 300.5, 511.2, 383.7, 0.012, -0.004, 0.0008, -5e-5],
+                                          (1024, 768))
+
+
+def mei_truth():
+    cls = registry.get("mei")
+    names = cls.param_names
+    vals = {"xi": 0.9, "fx": 560.0, "fy": 561.0, "s": 0.0, "cx": 640.5, "cy": 400.2, "k1": -0.12,
+            "k2": 0.03, "p1": 2e-4, "p2": -1e-4}
+    return cls([vals[n] for n in names], (1280, 800))
+
+
+def test_generic_init_wide_fisheye_recovers_focal_and_poses():
+    truth = kb190()
+    obs, P = simulate_views(truth, n_views=10, sigma_px=0.1, seed=3)
+    poly, P0 = generic_init([(obs.object_points(v), v.pixels) for v in obs.views], obs.image_size)
+    assert abs(poly.c[0] - 511.2) < 3 and abs(poly.c[1] - 383.7) < 3
+    # rays beyond 90° are in the data
+    d = poly.rays(np.concatenate([v.pixels for v in obs.views]))
+    assert np.degrees(np.arccos(d[:, 2].min())) > 90
+    for p, pt in zip(P0, P):
+        dR = so3.log(so3.exp(p[:3]) @ so3.exp(pt[:3]).T)
+        assert np.degrees(np.linalg.norm(dR)) < 3
+        assert np.linalg.norm(p[3:] - pt[3:]) < 0.05 * np.linalg.norm(pt[3:])
+
+
+def test_pose_of_view_beyond_90_degrees():
+    truth = kb190()
+    obs, P = simulate_views(truth, n_views=40, sigma_px=0.1, seed=5)
+    worst = []
+    for v, p in zip(obs.views, P):
+        X = obs.object_points(v)
+        Y = so3.transform(p[:3], p[3:], X)
+        ang = np.degrees(np.arctan2(np.linalg.norm(Y[:, :2], axis=1), Y[:, 2]))
+        worst.append(ang.max())
+    i = int(np.argmax(worst))
+    assert worst[i] > 90
+    v = obs.views[i]
+    pose, inl, r = estimate_pose(truth, obs.object_points(v), v.pixels)
+    assert np.degrees(np.linalg.norm(so3.log(so3.exp(pose[:3]) @ so3.exp(P[i][:3]).T))) < 0.5
+    assert np.sqrt(np.mean(np.sum(r[inl] ** 2, 1))) < 0.25
+
+
+@pytest.mark.parametrize("make", [kb190, mei_truth])
+def test_calibrate_recovers_truth(make):
+    truth = make()
+    obs, P = simulate_views(truth, n_views=14, sigma_px=0.1, seed=11)
+    res = calibrate(obs, truth.kind)
+    assert res.converged
+    assert 0.1 < res.rms_px < 0.16                        # √2 σ for 2-D noise of σ = 0.1 px
+    assert 0.085 < res.sigma0 < 0.115
+    sd = np.sqrt(np.diag(res.model.covariance))
+    free = sd > 0
+    z = (res.model.params - truth.params)[free] / sd[free]
+    assert np.all(np.abs(z) < 4.5), z
+    assert res.n_outliers <= 2
+
+
+def test_outliers_and_known_sigma():
+    truth = kb190()
+    obs, _ = simulate_views(truth, n_views=10, sigma_px=0.2, seed=2, give_sigma=True)
+    obs.views[1].pixels[5] += [15.0, -9.0]
+    obs.views[4].pixels[0] += [-30.0, 2.0]
+    res = calibrate(obs, "kannala-brandt")
+    assert not res.inliers[1][5] and not res.inliers[4][0]
+    assert res.sigma_known and 0.85 < res.sigma0 < 1.15     # σ given: σ0 ≈ 1
+    assert res.rms_px < 0.35
+
+
+def test_fixed_parameters_stay():
+    truth = kb190()
+    obs, _ = simulate_views(truth, n_views=8, sigma_px=0.1, seed=4)
+    start = truth.with_params(truth.params * np.array([1.01, 0.99, 1, 1, 1, 1, 1, 1]))
+    res = calibrate(obs, start, fixed=("k3", "k4"))
+    assert res.model.params[6] == start.params[6] and res.model.params[7] == start.params[7]
+    i = list(res.model.names()).index("k4")
+    assert res.model.covariance[i, i] == 0
+    with pytest.raises(InputError, match="not parameters"):
+        calibrate(obs, "kannala-brandt", fixed=("nope",))
+
+
+def test_cube_target_non_planar():
+    truth = mei_truth()
+    rng = np.random.default_rng(0)
+    # three faces of a cube (0.3 m), 5×5 points each
+    g = np.linspace(0.03, 0.27, 5)
+    A, B = np.meshgrid(g, g)
+    a, b = A.ravel(), B.ravel()
+    z = np.zeros_like(a)
+    pts = np.concatenate([np.stack([a, b, z], 1), np.stack([a, z, b], 1), np.stack([z, a, b], 1)])
+    tgt = Target("cube", "points", np.arange(len(pts)), pts)
+    views, Ps = [], []
+    while len(views) < 8:
+        rv = rng.normal(size=3)
+        R = so3.exp(rv)
+        # look at the cube corner from the octant of (1,1,1)
+        c = np.array([0.15, 0.15, 0.15])
+        dirc = np.array([1.0, 1.0, 1.0]) / np.sqrt(3) + rng.normal(0, 0.2, 3)
+        cam = c + rng.uniform(0.6, 1.0) * dirc / np.linalg.norm(dirc)
+        zc = (c - cam) / np.linalg.norm(c - cam)
+        xc = np.cross([0, 0, 1.0], zc); xc /= np.linalg.norm(xc)
+        yc = np.cross(zc, xc)
+        Rw = np.stack([xc, yc, zc])                 # rows: camera axes in the object frame
+        off = so3.exp(rng.normal(0, 0.5, 3) * np.array([0.6, 0.6, 0.1]))
+        R = off @ Rw
+        t = -R @ cam
+        uv = truth.project(pts @ R.T + t)
+        ok = np.all(np.isfinite(uv), 1) & truth.in_image(uv, margin=-2)
+        if ok.sum() < 40:
+            continue
+        views.append(View(f"v{len(views)}", "cube", tgt.ids[ok], uv[ok] + rng.normal(0, 0.1, (ok.sum(), 2))))
+        Ps.append(np.r_[so3.log(R), t])
+    obs = Observations(truth.image_size, {"cube": tgt}, views)
+    assert not tgt.planar
+    res = calibrate(obs, "mei")
+    assert res.rms_px < 0.2
+    sd = np.sqrt(np.diag(res.model.covariance))
+    free = sd > 0
+    z = (res.model.params - truth.params)[free] / sd[free]
+    assert np.all(np.abs(z) < 4.5), z
+
+
+def test_degenerate_inputs():
+    truth = kb190()
+    obs, _ = simulate_views(truth, n_views=2, sigma_px=0.1, seed=1)
+    with pytest.raises(DegenerateError, match="at least 3"):
+        calibrate(obs, "kannala-brandt")
+    # parallel boards: same orientation, different positions
+    pin = registry.get("pinhole")([600.0, 600.0, 320.0, 240.0, 0, 0, 0, 0, 0], (640, 480))
+    from raycal.observations import chessboard_target
+    tgt = chessboard_target(8, 6, 0.03)
+    views = []
+    for k, t in enumerate([[-0.1, -0.05, 0.6], [0.0, -0.05, 0.7], [-0.05, 0.0, 0.8], [0.0, 0.0, 0.65]]):
+        uv = pin.project(tgt.points @ so3.exp(np.array([0.3, 0.2, 0.1])).T + np.array(t))
+        views.append(View(f"v{k}", "board", tgt.ids, uv + 0.05 * np.random.default_rng(k).normal(size=uv.shape)))
+    with pytest.raises(DegenerateError, match="parallel"):
+        calibrate(Observations((640, 480), {"board": tgt}, views), "pinhole")
+
+
+def test_unbuilt_and_unknown_models():
+    truth = kb190()
+    obs, _ = simulate_views(truth, n_views=4, sigma_px=0.1, seed=1)
+    with pytest.raises(InputError, match="unknown model"):
+        calibrate(obs, "no-such-model")
+    try:
+        import raycal.calibrate.freefunction  # noqa: F401
+    except ModuleNotFoundError:
+        with pytest.raises(NotBuiltError):
+            calibrate(obs, "kannala-brandt+ff")
+
+
+def test_reduced_monte_carlo_coverage_and_trace_ratio():
+    """A 20-seed version of benchmarks/bench_calibrate_mc.py (KB 195°, σ = 0.1 px)."""
+    truth = kb190()
+    est, covs = [], []
+    for seed in range(20):
+        obs, _ = simulate_views(truth, n_views=8, sigma_px=0.1, seed=100 + seed)
+        res = calibrate(obs, truth, search_centre=False)
+        est.append(res.model.params)
+        covs.append(res.model.covariance)
+    est, covs = np.array(est), np.array(covs)
+    z = (est - truth.params) / np.sqrt(np.einsum("sii->si", covs))
+    assert np.mean(np.abs(z) < 3) >= 0.95
+    # projection of fixed rays: predicted vs empirical spread
+    q = np.stack(np.meshgrid(np.linspace(100, 920, 5), np.linspace(80, 680, 4)), -1).reshape(-1, 2)
+    P = truth.backproject(q)[:, :3]
+    proj, pred = [], []
+    for p, C in zip(est, covs):
+        m = truth.with_params(p, covariance=C)
+        uv, Cq = m.project_cov(P)
+        proj.append(uv)
+        pred.append(Cq)
+    proj = np.array(proj)
+    emp = np.trace(np.mean([np.cov(proj[:, i].T) for i in range(len(q))], axis=0))
+    prd = np.trace(np.mean(np.array(pred), axis=(0, 1)))
+    assert 0.6 < prd / emp < 1.6, prd / emp       # 20 seeds: the ratio's own spread is ~±25 %
+
+
+@pytest.mark.parametrize("cam,model,limit", [("Fisheye2", "mei", 0.0944), ("KaidanOmni", "kannala-brandt", 0.313),
+                                             ("MiniOmni", "mei", 0.5211), ("Ladybug", "scaramuzza", 0.3963)])
+def test_ocamcalib_published_corners(shared_data, cam, model, limit):
+    """Plain least squares over all published corners, as the published RMS is defined."""
+    from raycal import observations
+    obs = observations.load(shared_data / "ocamcalib" / cam / "urban_subpixel.obs.json")
+    res = calibrate(obs, model, loss="linear", reject=False)
+    assert res.n_outliers == 0
+    assert res.rms_px <= limit
