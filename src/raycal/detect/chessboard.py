@@ -272,6 +272,12 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
             cov[tuple(idx.T)] = res2.cov[better]
             sres[tuple(idx.T)] = res2.sigma_res[better]
             ok[tuple(idx.T)] = True
+    # corners whose symmetry residual is anomalous within the board: inflate by the excess
+    if ok.sum() >= 4:
+        ref = np.median(sres[ok] ** 2)
+        excess = np.where(ok, sres ** 2 / max(ref, 1e-12), 1.0)
+        f = np.where(excess > 4.0, excess, 1.0)
+        cov = cov * f[..., None, None]
     return px, cov, ok
 
 

@@ -28,10 +28,14 @@ Covariance
 
     which reduces to Förstner's ``σ_n² N⁻¹`` (structure tensor ``N``) for an ideal symmetric pattern
     without interpolation; ``σ_n`` comes from :func:`raycal.detect.covariance.noise_sigma`.
-    The residuals also give an a-posteriori noise level
-    ``σ̂² = Σ w_k r_k² / Σ w_k (1 + Σ_j b_kj²)``; where the symmetry model fails (a corner that is not
-    an X-junction, occlusion, strong curvature) σ̂ exceeds σ_n and the covariance is inflated by
-    ``max(1, σ̂²/σ_n²)`` so that it stays honest.
+    The residuals also give an a-posteriori noise level ``σ̂² = Σ w_k r_k² / E₁`` (``E₁`` the
+    expected weighted residual energy for unit white pixel noise, through the interpolation and the
+    pre-smoothing). Measured on rendered boards, σ̂ stays well above σ_n even without noise (the
+    pixel integration and the interpolation are not exactly symmetric) while that asymmetry moves
+    the estimate much less than noise of the same energy would; inflating every covariance by
+    ``σ̂²/σ_n²`` therefore overstates the error (mean squared Mahalanobis ≈ 0.5 instead of 2).
+    The default keeps ``σ_n²``; :func:`raycal.detect.chessboard.refine_grid` inflates only corners
+    whose σ̂ is anomalous within their board (occlusion, specularity, a wrong feature).
 """
 from __future__ import annotations
 
@@ -66,13 +70,73 @@ def _bilinear(img, x, y):
     return v, x0, y0, (w00, w10, w01, w11)
 
 
+def _cubic_w(f):
+    """Keys cubic-convolution weights (a = −1/2) for taps at −1, 0, 1, 2 given the fraction f."""
+    a = -0.5
+    def k(t):
+        t = np.abs(t)
+        return np.where(t <= 1, (a + 2) * t ** 3 - (a + 3) * t ** 2 + 1,
+                        np.where(t < 2, a * t ** 3 - 5 * a * t ** 2 + 8 * a * t - 4 * a, 0.0))
+    return [k(f + 1), k(f), k(1 - f), k(2 - f)]
+
+
+def _interp(img, x, y):
+    """Bicubic (Keys) samples; returns value, tap origin (x0−1, y0−1) and the 4×4 weights
+    ``[(dy, dx, weight)]``. Points must be at least 2 px inside the image."""
+    h, w = img.shape
+    x0 = np.clip(np.floor(x).astype(np.int64), 1, w - 3)
+    y0 = np.clip(np.floor(y).astype(np.int64), 1, h - 3)
+    wx = _cubic_w(x - x0)
+    wy = _cubic_w(y - y0)
+    v = np.zeros(np.shape(x))
+    taps = []
+    for j in range(4):
+        for i in range(4):
+            wt = wy[j] * wx[i]
+            v = v + wt * img[y0 - 1 + j, x0 - 1 + i]
+            taps.append((j - 1, i - 1, wt))
+    return v, x0, y0, taps
+
+
+def gaussian_kernel(sigma: float) -> np.ndarray:
+    """Normalised 1-D Gaussian taps, radius ``ceil(3σ)``."""
+    r = max(1, int(np.ceil(3.0 * sigma)))
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
+
+
+def smooth(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Separable Gaussian smoothing with replicated borders."""
+    if sigma <= 0:
+        return np.asarray(img, dtype=np.float64)
+    import cv2
+    k = gaussian_kernel(sigma)
+    return cv2.sepFilter2D(np.asarray(img, dtype=np.float64), cv2.CV_64F, k, k,
+                           borderType=cv2.BORDER_REPLICATE)
+
+
+def _taps(img, x, y, interp):
+    """Interpolated samples and their taps ``[(dy, dx, weight)]`` relative to (x0, y0)."""
+    if interp == "cubic":
+        return _interp(img, x, y)
+    v, x0, y0, (w00, w10, w01, w11) = _bilinear(img, x, y)
+    return v, x0, y0, [(0, 0, w00), (0, 1, w10), (1, 0, w01), (1, 1, w11)]
+
+
 def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 30,
-                     max_shift: float = 2.0, tol: float = 1e-5) -> RefineResult:
+                     max_shift: float = 2.0, tol: float = 1e-5, presmooth: float = 0.7,
+                     interp: str = "cubic", inflate: bool = False) -> RefineResult:
     """Refine X-junctions at ``pixels (N, 2)`` with per-corner window ``radius (N,)`` (px).
 
-    ``image``: 2-D array (grey levels). Returns refined pixels and their covariance (see module).
+    ``image``: 2-D array (grey levels). The estimator works on the image smoothed by a Gaussian of
+    ``presmooth`` px (symmetric, so it keeps the point symmetry) and interpolates ``Ĩ(2c − p)``
+    bicubically (``interp="cubic"``, Keys) or bilinearly; the covariance propagates the noise of
+    the raw pixels through the interpolation and the smoothing. ``inflate``: scale the covariance
+    by ``max(1, σ̂²/σ_n²)`` (see module).
     """
-    img = np.asarray(image, dtype=np.float64)
+    raw = np.asarray(image, dtype=np.float64)
+    img = smooth(raw, presmooth)
     h, w = img.shape
     c = np.array(pixels, dtype=np.float64).reshape(-1, 2)
     n = len(c)
@@ -83,10 +147,11 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     ky, kx = np.mgrid[-rmax:rmax + 1, -rmax:rmax + 1]
     kx = kx.ravel().astype(np.float64)
     ky = ky.ravel().astype(np.float64)
+    lo = 2.0 if interp == "cubic" else 0.0
     c0 = c.copy()
     base = np.round(c)
-    converged = np.zeros(n, bool)
-    for _ in range(max_iter):
+
+    def evaluate(c, base, full):
         px = base[:, 0:1] + kx
         py = base[:, 1:2] + ky
         dx = px - c[:, 0:1]
@@ -96,18 +161,21 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         d2 = (dx * dx + dy * dy) / rad[:, None] ** 2
         wt = np.clip(1.0 - d2, 0.0, None) ** 2
         inside = ((px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
-                  & (qx >= 0) & (qx < w - 1) & (qy >= 0) & (qy < h - 1))
+                  & (qx >= lo) & (qx < w - 1 - lo) & (qy >= lo) & (qy < h - 1 - lo))
         wt = np.where(inside, wt, 0.0)
         pxi = np.clip(px, 0, w - 1).astype(np.int64)
         pyi = np.clip(py, 0, h - 1).astype(np.int64)
-        qxc = np.clip(qx, 0, w - 1.000001)
-        qyc = np.clip(qy, 0, h - 1.000001)
-        iq, _, _, _ = _bilinear(img, qxc, qyc)
-        gxq, _, _, _ = _bilinear(gx_img, qxc, qyc)
-        gyq, _, _, _ = _bilinear(gy_img, qxc, qyc)
+        qxc = np.clip(qx, lo, w - 1.000001 - lo)
+        qyc = np.clip(qy, lo, h - 1.000001 - lo)
+        iq, qx0, qy0, taps = _taps(img, qxc, qyc, interp)
+        gxq = _taps(gx_img, qxc, qyc, "linear")[0]
+        gyq = _taps(gy_img, qxc, qyc, "linear")[0]
         r = img[pyi, pxi] - iq
-        jx = -2.0 * gxq
-        jy = -2.0 * gyq
+        return wt, r, -2.0 * gxq, -2.0 * gyq, (pxi, pyi, qx0, qy0, taps)
+
+    converged = np.zeros(n, bool)
+    for _ in range(max_iter):
+        wt, r, jx, jy, _ = evaluate(c, base, False)
         a = np.sum(wt * jx * jx, 1)
         b = np.sum(wt * jx * jy, 1)
         d = np.sum(wt * jy * jy, 1)
@@ -128,56 +196,59 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         if converged.all():
             break
     # final evaluation at the solution: residuals, Jacobian, propagation matrix
-    px = base[:, 0:1] + kx
-    py = base[:, 1:2] + ky
-    dx = px - c[:, 0:1]
-    dy = py - c[:, 1:2]
-    qx = c[:, 0:1] - dx
-    qy = c[:, 1:2] - dy
-    d2 = (dx * dx + dy * dy) / rad[:, None] ** 2
-    wt = np.clip(1.0 - d2, 0.0, None) ** 2
-    inside = ((px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
-              & (qx >= 0) & (qx < w - 1) & (qy >= 0) & (qy < h - 1))
-    wt = np.where(inside, wt, 0.0)
-    pxi = np.clip(px, 0, w - 1).astype(np.int64)
-    pyi = np.clip(py, 0, h - 1).astype(np.int64)
-    qxc = np.clip(qx, 0, w - 1.000001)
-    qyc = np.clip(qy, 0, h - 1.000001)
-    iq, qx0, qy0, bw = _bilinear(img, qxc, qyc)
-    gxq, _, _, _ = _bilinear(gx_img, qxc, qyc)
-    gyq, _, _, _ = _bilinear(gy_img, qxc, qyc)
-    r = img[pyi, pxi] - iq
-    jx = -2.0 * gxq
-    jy = -2.0 * gyq
+    wt, r, jx, jy, (pxi, pyi, qx0, qy0, taps) = evaluate(c, base, True)
     m = np.stack([np.stack([np.sum(wt * jx * jx, 1), np.sum(wt * jx * jy, 1)], -1),
                   np.stack([np.sum(wt * jx * jy, 1), np.sum(wt * jy * jy, 1)], -1)], -2)
-    # pixel coefficient vectors B_i on a local patch around base
-    side = 2 * rmax + 7
-    off = rmax + 3
+    kern = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
+    kr = (len(kern) - 1) // 2
+    off = rmax + 4 + kr
+    side = 2 * off + 1
     npatch = side * side
     bcoef = np.zeros((n, npatch, 2))
     rows = np.repeat(np.arange(n), kx.size)
+    bx = base[:, 0:1].astype(np.int64)
+    by = base[:, 1:2].astype(np.int64)
 
     def _acc(ix, iy, coef):
-        li = (iy - base[:, 1:2].astype(np.int64) + off) * side + (ix - base[:, 0:1].astype(np.int64) + off)
+        li = (iy - by + off) * side + (ix - bx + off)
         li = np.clip(li, 0, npatch - 1)
         np.add.at(bcoef[..., 0], (rows, li.ravel()), (coef * wt * jx).ravel())
         np.add.at(bcoef[..., 1], (rows, li.ravel()), (coef * wt * jy).ravel())
 
     _acc(pxi, pyi, 1.0)
-    _acc(qx0, qy0, -bw[0])
-    _acc(qx0 + 1, qy0, -bw[1])
-    _acc(qx0, qy0 + 1, -bw[2])
-    _acc(qx0 + 1, qy0 + 1, -bw[3])
+    for (ddy, ddx, tw) in taps:
+        _acc(qx0 + ddx, qy0 + ddy, -tw)
+    if kr > 0:
+        # the smoothing is a symmetric convolution: the coefficients on raw pixels are the
+        # coefficients on smoothed pixels convolved with the same kernel (its adjoint)
+        import cv2
+        bc = bcoef.reshape(n, side, side, 2)
+        for t in range(n):
+            for comp in range(2):
+                bc[t, :, :, comp] = cv2.sepFilter2D(np.ascontiguousarray(bc[t, :, :, comp]), cv2.CV_64F,
+                                                    kern, kern, borderType=cv2.BORDER_CONSTANT)
+        bcoef = bc.reshape(n, npatch, 2)
     bbt = np.einsum("npi,npj->nij", bcoef, bcoef)
     ok = converged & (np.linalg.det(m) > 0) & (np.abs(c - c0).max(1) <= max_shift)
     ok &= (c[:, 0] >= 0) & (c[:, 0] <= w - 1) & (c[:, 1] >= 0) & (c[:, 1] <= h - 1)
     minv = np.linalg.inv(np.where(ok[:, None, None], m, np.eye(2)))
     cov = minv @ bbt @ minv
-    bsq = sum(b_ * b_ for b_ in bw)
-    denom = np.sum(wt * (1.0 + bsq), 1)
+    # expected Σ w r² for unit white pixel noise: ‖row of A‖² = Σ_ab c_a c_b K(x_a − x_b), K the
+    # autocorrelation of the smoothing kernel (separable)
+    k2 = np.convolve(kern, kern)
+    k2r = (len(k2) - 1) // 2
+    pts = [(pxi, pyi, np.ones(pxi.shape))] + [(qx0 + ddx, qy0 + ddy, -tw) for (ddy, ddx, tw) in taps]
+    norm2 = np.zeros(pxi.shape)
+    for xa, ya, ca in pts:
+        for xb, yb, cb_ in pts:
+            ddx = np.abs(xa - xb)
+            ddy = np.abs(ya - yb)
+            kk = np.where((ddx <= k2r) & (ddy <= k2r),
+                          k2[np.clip(ddx + k2r, 0, 2 * k2r)] * k2[np.clip(ddy + k2r, 0, 2 * k2r)], 0.0)
+            norm2 += ca * cb_ * kk
+    denom = np.sum(wt * norm2, 1)
     sres = np.sqrt(np.sum(wt * r * r, 1) / np.maximum(denom, 1e-300))
-    scale = np.maximum(sigma_n ** 2, sres ** 2)
+    scale = np.maximum(sigma_n ** 2, sres ** 2) if inflate else np.full(n, sigma_n ** 2)
     cov = cov * scale[:, None, None]
     cov = np.where(ok[:, None, None], cov, np.nan)
     return RefineResult(c, cov, ok, sres, rad)
