@@ -25,7 +25,8 @@ thesis-conic-catadioptric      000 §5.1.3.2: pinhole 1024×768, f = 2 mm (5 µm
                                400 px), aligned cone α = 120°, optical centre 200 mm from the
                                tip; boards on rings, mean distance ≈ 0.97 m
 thesis-mpc                     001 Table 6.1: perspective MPC, 1280×720, 3.75 µm, 5.2 mm
-                               (1387 px), HFOV ≈ 45°
+                               (1387 px); the thesis's HFOV ≈ 45°, VFOV ≈ 24.9° do not
+                               match its own sensor and focal length (49.7°, 29.2° here)
 thesis-nrc                     001 Table 6.2: fisheye NRC, 1280×960, HFOV ≈ 192°, VFOV ≈ 144°
 thesis-mpc-blobs               001 §7.3: thesis-mpc plus a pair of cone-like y-blobs
                                (≈350 px, ≈8 px, cubic in the radial distance)
@@ -35,7 +36,7 @@ panomorph                      000 §3.2.1.1 / §6.2: a panomorph-like lens, 182
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -75,7 +76,44 @@ def _thesis_conic_cata():
     return mirror_camera({"type": "cone", "half_angle": 60.0}, cam, (1024, 768), 0.200)
 
 
+def _thesis_fisheye190():
+    # equidistant r = f θ with θ = 95° at the left/right image border (x = -0.5, 1023.5)
+    f = 512.0 / np.radians(95.0)
+    return _model("equidistant", [f, f, 511.5, 383.5], (1024, 768), {"theta_max_deg": 95.0})
+
+
+MPC_F = 5.2e-3 / 3.75e-6            # 1386.67 px (001 Table 6.1)
+
+
+def _thesis_mpc():
+    # Tschebycheff model (001 Eq 2.21-2.24), the thesis's initial model for perspective
+    # cameras; a moderate barrel-like distortion of a few pixels at the border
+    p = [MPC_F, 1.0, 643.1, 357.6,
+         0.4, -1.5, 0.6, -0.8, 0.9, -6.0, 0.5, -0.7, 0.4, -4.5, 0.3, 0.25, -0.35]
+    return _model("tschebycheff", p, (1280, 720), {"degree": 3})
+
+
+def _thesis_nrc():
+    # extended omnidirectional model (001 ch. 3): r = a1 sin φ/(a2 + cos φ) with
+    # r(96°) = 640 px (HFOV 192°) and r(72°) = 480 px (VFOV 144°) → a2 = 1.6075, a1 = 967.3,
+    # plus small Brown APs
+    s96, c96, s72, c72 = np.sin(np.radians(96)), np.cos(np.radians(96)), np.sin(np.radians(72)), np.cos(np.radians(72))
+    a2 = (4 / 3 * s72 * c96 - s96 * c72) / (s96 - 4 / 3 * s72)
+    a1 = 640.0 * (a2 + c96) / s96
+    return _model("extended-omni", [a1, a2, 641.3, 478.2, -0.012, 0.003, -0.0004, 2e-4, -1.5e-4], (1280, 960))
+
+
+def _thesis_mpc_blobs():
+    from .blobs import thesis_pair, wrap
+    base = _thesis_mpc()
+    return wrap(base, thesis_pair(base.image_size))
+
+
 CAMERAS = {
+    "thesis-fisheye190": _thesis_fisheye190,
+    "thesis-mpc": _thesis_mpc,
+    "thesis-nrc": _thesis_nrc,
+    "thesis-mpc-blobs": _thesis_mpc_blobs,
     "thesis-pinhole": _thesis_pinhole,
     "thesis-hypercatadioptric": _thesis_hyper,
     "thesis-conic": _thesis_conic,
@@ -100,3 +138,101 @@ def camera(name: str):
     if name not in CAMERAS:
         raise NotBuiltError(f"preset {name!r} is not built yet")
     return CAMERAS[name]()
+
+
+# -- scenes ---------------------------------------------------------------------------------
+@dataclass
+class Scene:
+    """How a preset's boards are laid out: inner corners, square size (m), default view count,
+    sphere/ring radii (m) around the camera origin, maximum tilt, and the generator."""
+    cols: int
+    rows: int
+    spacing: float
+    views: int
+    radii: tuple
+    max_tilt_deg: float = 40.0
+    min_visible: float = 1.0
+    generator: str = "hemispheres"          # or "rings", "coverage"
+    source: str = ""
+
+
+SCENES = {
+    "thesis-pinhole": Scene(9, 6, 0.04, 20, (0.6, 0.8, 1.0), 45.0, 1.0, "hemispheres",
+                            "000 Table 4.2.1 camera; boards 9x6 corners, 40 mm"),
+    "thesis-hypercatadioptric": Scene(7, 5, 0.04, 30, (0.45, 0.6, 0.75), 35.0, 1.0, "rings",
+                                      "000 §4.2.1.2 camera; boards on rings around the mirror"),
+    "thesis-conic": Scene(7, 5, 0.04, 30, (0.6, 0.8, 1.0), 35.0, 1.0, "rings",
+                          "000 §4.2.1.3 camera; boards on rings"),
+    "thesis-conic-realistic": Scene(7, 5, 0.04, 30, (0.6, 0.8, 1.0), 35.0, 1.0, "rings",
+                                    "000 §4.2.1.4 camera; boards on rings"),
+    # 000 §5.1.3.1 (L2391): 115 planes on three hemispheres, mean distance 713 mm, 40 mm squares
+    "thesis-fisheye190": Scene(8, 6, 0.04, 115, (0.5, 0.7, 0.94), 40.0, 1.0, "hemispheres",
+                               "000 §5.1.3.1: 115 boards on three hemispheres, 40 mm squares"),
+    # 000 §5.1.3.2 (L2418): 87 planes, mean distance 970 mm, 40 mm squares, on rings (L3094)
+    "thesis-conic-catadioptric": Scene(8, 6, 0.04, 87, (0.75, 0.97, 1.19), 35.0, 1.0, "rings",
+                                       "000 §5.1.3.2: 87 boards on rings, 40 mm squares"),
+    # 001 §6: bundle-block calibrations use about 40 images (L1913)
+    "thesis-mpc": Scene(11, 8, 0.06, 40, (1.6, 2.0, 2.5), 40.0, 1.0, "hemispheres",
+                        "001 Table 6.1 camera; 40 board views (001 L1913)"),
+    "thesis-nrc": Scene(9, 7, 0.05, 40, (0.45, 0.6, 0.8), 45.0, 1.0, "hemispheres",
+                        "001 Table 6.2 camera; 40 board views"),
+    "thesis-mpc-blobs": Scene(11, 8, 0.06, 40, (1.6, 2.0, 2.5), 40.0, 1.0, "hemispheres",
+                              "001 §7.3: MPC + blobs; 40 board views"),
+    # 000 §6.2 (L3262): 218 images, 50 mm squares, hemispheres at ≈75, 100, 125 cm
+    "panomorph": Scene(9, 6, 0.05, 218, (0.75, 1.0, 1.25), 40.0, 1.0, "hemispheres",
+                       "000 §6.2: 218 boards on hemispheres at 0.75/1.0/1.25 m, 50 mm squares"),
+}
+
+
+@dataclass
+class SimResult:
+    preset: str
+    camera: object
+    observations: object                 # raycal.observations.Observations
+    poses: np.ndarray                    # (V, 6) [rvec | tvec], X_cam = R X_obj + t
+    truth: object                        # raycal.sim.observe.Truth
+    images: list | None = None
+    target: object = None
+    noise: object = None
+    seed: int = 0
+
+
+def scene(name: str) -> Scene:
+    camera(name)                          # validates the name
+    return SCENES[name]
+
+
+def simulate(name: str, views: int | None = None, noise=None, seed: int = 0, images: bool = False,
+             *, outliers: float = 0.0, partial: float = 0.0, render_kw: dict | None = None) -> SimResult:
+    """Simulate preset ``name``: its true camera, ``views`` boards (default: the thesis's count)
+    placed by the preset's generator, observations with optional pixel ``noise`` (σ in px, or
+    ``(σ_major, σ_minor[, θ])`` anisotropic), optional outliers/partial views, and with
+    ``images=True`` the rendered images (uint8). Deterministic for a given ``seed``."""
+    from ..observations import chessboard_target
+    from . import observe as _obs
+    from . import poses as _poses
+    cam = camera(name)
+    sc = SCENES[name]
+    n = int(views if views is not None else sc.views)
+    if n < 1:
+        raise InputError("simulate: --views must be at least 1")
+    target = chessboard_target(sc.cols, sc.rows, sc.spacing)
+    rng = np.random.default_rng(seed)
+    pose_seed = int(rng.integers(2 ** 31))
+    obs_seed = int(rng.integers(2 ** 31))
+    gen = _poses.rings if sc.generator == "rings" else _poses.hemispheres
+    P = gen(cam, target, n, sc.radii, max_tilt_deg=sc.max_tilt_deg, min_visible=sc.min_visible,
+            seed=pose_seed)
+    names_ = [f"view{v:03d}.png" for v in range(len(P))]
+    obs, truth = _obs.observe(cam, target, P, noise=noise, outliers=outliers, partial=partial,
+                              seed=obs_seed, image_names=names_,
+                              source=f"raycal simulate {name} (seed {seed}; {sc.source})")
+    imgs = None
+    if images:
+        from .render import render_target
+        kw = {"supersample": 2, "blur_sigma": 0.7, "noise_sigma": 1.0}
+        kw.update(render_kw or {})
+        imgs = []
+        for k, p in enumerate(truth.poses):
+            imgs.append(render_target(cam, target, p[:3], p[3:], seed=obs_seed + k, **kw).image)
+    return SimResult(name, cam, obs, truth.poses, truth, imgs, target, noise, seed)

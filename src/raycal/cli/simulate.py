@@ -1,0 +1,60 @@
+"""``raycal simulate PRESET``: a thesis camera with exact ground truth (CONVENTIONS.md §3).
+
+Writes ``DIR/truth.json`` (the true camera as a model file), ``DIR/observations.json``
+(``raycal-observations/1``), ``DIR/poses.json`` (``raycal-sim-truth/1``: true poses, exact pixels,
+outlier flags) and with ``--images`` ``DIR/images/viewNNN.png``. Deterministic for a seed; every
+file is written atomically.
+"""
+from __future__ import annotations
+
+HELP = "simulate a thesis camera preset: true model, observations, poses (and images)"
+
+
+def add_arguments(p):
+    from ..sim.presets import names
+    p.add_argument("preset", help="one of: " + ", ".join(names()))
+    p.add_argument("--views", type=int, default=None, help="number of board views (default: the thesis's)")
+    p.add_argument("--noise", type=float, default=None, help="pixel noise sigma (px, isotropic)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--images", action="store_true", help="also render the images")
+    p.add_argument("--outliers", type=float, default=0.0, help="fraction of gross-error points")
+    p.add_argument("--partial", type=float, default=0.0, help="probability of a cropped view")
+    p.add_argument("-o", "--output", required=True, help="output folder")
+
+
+def run(args) -> dict:
+    import math
+    from pathlib import Path
+
+    from .. import observations as obsio
+    from ..errors import InputError
+    from ..io.atomic import atomic_write_bytes
+    from ..io.modelfile import save
+    from ..sim import presets
+    from ..sim.observe import write_truth
+
+    if args.preset not in presets.names():
+        raise InputError(f"unknown preset {args.preset!r}; presets: {', '.join(presets.names())}")
+    if args.views is not None and args.views < 1:
+        raise InputError("--views must be at least 1")
+    if args.noise is not None and not (math.isfinite(args.noise) and args.noise >= 0):
+        raise InputError("--noise must be a non-negative number of pixels")
+    if not 0 <= args.outliers < 1 or not 0 <= args.partial <= 1:
+        raise InputError("--outliers must be in [0, 1) and --partial in [0, 1]")
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"-o {out}: exists and is not a folder")
+    res = presets.simulate(args.preset, views=args.views, noise=args.noise, seed=args.seed,
+                           images=args.images, outliers=args.outliers, partial=args.partial)
+    out.mkdir(parents=True, exist_ok=True)
+    if res.images is not None:
+        import cv2
+        for v, img in zip(res.observations.views, res.images):
+            ok, buf = cv2.imencode(".png", img)
+            atomic_write_bytes(out / "images" / v.image, buf.tobytes())
+    save(res.camera, out / "truth.json")
+    obsio.save(res.observations, out / "observations.json")
+    write_truth(out / "poses.json", res.observations, res.truth, preset=args.preset, seed=args.seed,
+                noise_px=args.noise, model_file="truth.json")
+    return {"preset": args.preset, "views": len(res.observations.views),
+            "points": res.observations.n_points}
