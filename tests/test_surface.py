@@ -1,0 +1,264 @@
+"""The surface model (000 ch. 4) against the thesis's own experiments and Monte Carlo."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import raycal
+from raycal.errors import InputError
+from raycal.geometry import plucker
+from raycal.geometry.uncertain_lines import from_reduced, reduced_to_cov
+from raycal.models.surface import SurfaceModel, fill_gaps
+
+presets = pytest.importorskip("raycal.sim.presets")
+
+
+def thesis_square(dd, w=1024, h=768):
+    """The largest centred square with sides a multiple of d_d (000 L1742): (134, 6)-(890, 762)
+    for d_d = 84."""
+    k = int((min(w, h) - 1) // dd)
+    half = k * dd / 2
+    return (w / 2 - half, h / 2 - half, w / 2 + half, h / 2 + half)
+
+
+def pixel_grid(region, step=1.0):
+    x0, y0, x1, y1 = region
+    X, Y = np.meshgrid(np.arange(np.ceil(x0), x1 + 1e-9, step), np.arange(np.ceil(y0), y1 + 1e-9, step))
+    return np.stack([X.ravel(), Y.ravel()], -1)
+
+
+def phi_e(model, truth, q):
+    La, Lt = model.backproject(q), truth.backproject(q)
+    ok = np.all(np.isfinite(La), -1) & np.all(np.isfinite(Lt), -1)
+    c = np.clip(np.sum(La[ok, :3] * Lt[ok, :3], -1), -1, 1)
+    return np.degrees(np.arccos(c)), La[ok], Lt[ok]
+
+
+def points_at(model, q, dist=10.0):
+    """Points ``dist`` m from the caustic centre along the model's rays (000 L2137-2146)."""
+    L = model.backproject(q)
+    ok = np.all(np.isfinite(L), -1)
+    C = model.caustic_centre()
+    F, d = plucker.foot_point(L[ok]), L[ok, :3]
+    b = np.sum((F - C) * d, -1)
+    c = np.sum((F - C) ** 2, -1) - dist ** 2
+    return q[ok], F + (-b + np.sqrt(b * b - c))[:, None] * d
+
+
+def test_pinhole_table_4_2_1_reproduced():
+    """d_d = 84, 4×4 control points over (134, 6)-(890, 762): |φ_e| mean 0.0032°, std 0.0010°,
+    max 0.0050° (L1760), every pixel."""
+    t = presets.camera("thesis-pinhole")
+    reg = thesis_square(84)
+    assert reg == (134.0, 6.0, 890.0, 762.0)
+    m = SurfaceModel.from_model(t, region=reg, spacing=84, control=(4, 4))
+    a, _, _ = phi_e(m, t, pixel_grid(reg))
+    assert round(a.mean(), 4) <= 0.0032 and round(a.std(), 4) == 0.0010 and a.max() <= 0.0050
+
+
+def test_hypercatadioptric_4x4_matches_thesis_and_reports_d_e():
+    """d_d = 84, 4×4: φ_e mean 1.2624°, std 0.7015°, max 2.7209°; d_e mean 0.0261 mm (L1809-1811)."""
+    t = presets.camera("thesis-hypercatadioptric")
+    reg = thesis_square(84)
+    m = SurfaceModel.from_model(t, region=reg, spacing=84, control=(4, 4))
+    a, La, Lt = phi_e(m, t, pixel_grid(reg, 2.0))
+    np.testing.assert_allclose([a.mean(), a.std(), a.max()], [1.2624, 0.7015, 2.7209], rtol=0.01)
+    from raycal.geometry.uncertain_lines import caustic_centre
+    Lall = t.backproject(pixel_grid((0, 0, 1023, 767), 8.0))
+    Pc, _ = caustic_centre(Lall[np.all(np.isfinite(Lall), -1)])     # over the whole image
+    np.testing.assert_allclose(Pc, [0, 0, 0.05128], atol=2e-5)          # (0, 0, 51.28) mm
+    foot = lambda L: plucker.foot_point(L) + np.sum((Pc - plucker.foot_point(L)) * L[:, :3], -1)[:, None] * L[:, :3]
+    de = np.linalg.norm(foot(La) - foot(Lt), axis=-1) * 1e3
+    assert 0.5 * 0.0261 < de.mean() < 2 * 0.0261 and de.max() < 2 * 0.0641
+
+
+def test_realistic_conic_16x16_within_one_percent():
+    """Masked conic, d_d = 30, 16×16: mean + 2σ of |φ_e| over the valid pixels ≤ 0.573° (1 %,
+    L1892-1941)."""
+    t = presets.camera("thesis-conic-realistic")
+    reg = thesis_square(30)
+    m = SurfaceModel.from_model(t, region=reg, spacing=30, control=(16, 16))
+    assert m.mask is not None
+    q = pixel_grid(reg, 2.0)
+    a, _, _ = phi_e(m, t, q)
+    assert a.mean() + 2 * a.std() <= 0.573
+    # the mask follows the camera: masked pixels back-project to NaN
+    valid_t = t.valid_pixels(q)
+    valid_m = m.valid_pixels(q)
+    assert np.mean(valid_t == valid_m) > 0.99
+
+
+@pytest.mark.parametrize("name", ["thesis-pinhole", "thesis-hypercatadioptric"])
+def test_forward_projection_round_trip(name):
+    """d_d = 42, 8×8 (L2148): back-project, point at 10 m, forward-project: ≤ 1e-6 px, no failures."""
+    t = presets.camera(name)
+    reg = thesis_square(42)
+    m = SurfaceModel.from_model(t, region=reg, spacing=42, control=(8, 8))
+    q, P = points_at(m, pixel_grid(reg, 7.0))
+    q2 = m.project(P)
+    err = np.linalg.norm(q2 - q, axis=-1)
+    assert np.all(np.isfinite(err)) and err.max() <= 1e-6
+    # the wrong-direction guard (L2148): a point behind the ray's foot point lies on the same
+    # line, but the pixel must not be returned for it
+    L = m.backproject(q)
+    back = plucker.foot_point(L) - 10.0 * L[:, :3]
+    q3 = m.project(back)
+    assert np.all(~(np.linalg.norm(q3 - q, axis=-1) < 1.0))
+
+
+def test_conic_forward_projection_failures_below_one_percent():
+    """Conic (L2166): thesis 3.2 % failures at 12×12; here at 40×40 control points, a failure is
+    a pixel not among the solutions found to 1e-3 px."""
+    t = presets.camera("thesis-conic")
+    reg = thesis_square(4)
+    m = SurfaceModel.from_model(t, region=reg, spacing=8, control=(40, 40))
+    q, P = points_at(m, pixel_grid(reg, 9.0))
+    qa, ns = m.project_all(P)
+    err = np.nanmin(np.linalg.norm(qa - q[:, None], axis=-1), axis=1)
+    fail = ~(err <= 1e-3)
+    assert fail.mean() < 0.01
+    assert (ns > 1).any()          # folds of the surface near the mirror tip are reported
+
+
+def _uncertain_pinhole(sigma_r=1e-4, shape=(9, 10), control=(5, 5)):
+    t = presets.camera("thesis-pinhole")
+    reg = (100.0, 50.0, 910.0, 770.0)
+    xs = np.linspace(reg[0], reg[2], shape[1])
+    ys = np.linspace(reg[1], reg[3], shape[0])
+    X, Y = np.meshgrid(xs, ys)
+    L = t.backproject(np.stack([X, Y], -1))
+    # non-central data: shift each ray by a few mm so that m != 0 (the uncertain-ray case)
+    L = plucker.transform(L, np.eye(3), np.array([0.003, -0.002, 0.001]))
+    Cr = np.diag([1.0, 0.5, 2.0, 1.5]) * sigma_r ** 2
+    C6 = reduced_to_cov(L, np.broadcast_to(Cr, shape + (4, 4)))
+    m = SurfaceModel.from_rays(L, t.image_size, reg, control, cov=C6)
+    return m, L, Cr
+
+
+def test_backprojected_ray_covariance_against_monte_carlo():
+    """Uncertain rays on the grid (6×6 covariances) → Σ of every back-projected ray, through the
+    constraint correction, vs 10,000 Monte Carlo refits (covError ≤ 3 %)."""
+    from raycal.core import _spline
+    rng = np.random.default_rng(5)
+    m, L, Cr = _uncertain_pinhole()
+    q = np.array([[130.0, 80.0], [505.5, 410.2], [880.0, 700.0], [300.0, 650.0]])
+    Lq, Cq = m.backproject_cov(q)
+    runs = 10000
+    chol = np.linalg.cholesky(Cr)
+    s = m.surface()
+    uv = np.ascontiguousarray(m.to_uv(q))
+    out = np.empty((runs, len(q), 6))
+    for r in range(runs):
+        Ln = from_reduced(L, rng.normal(size=L.shape[:2] + (4,)) @ chol.T)
+        ctrl = np.ascontiguousarray(np.einsum("ja,abd,ib->jid", s.A_Iv, Ln, s.A_Iu))
+        out[r] = _spline.backproject(ctrl, m._knots_u, m._knots_v, 3, m.config["rho"], uv, False)[0]
+    D = out - out.mean(0)
+    C_mc = np.einsum("rnk,rnl->nkl", D, D) / runs
+    err = np.linalg.norm(Cq - C_mc, axis=(1, 2)) / np.linalg.norm(C_mc, axis=(1, 2))
+    assert err.mean() <= 0.03, err
+    np.testing.assert_allclose(out.mean(0), Lq, atol=1e-5)
+    # control-point covariance blocks and the literal (4.2.20)-(4.2.24) agree with the fast form
+    SS = s.point_cov(uv[:2, 0], uv[:2, 1])
+    C_lit = np.stack([s.point_cov_active(uv[k:k + 1, 0], uv[k:k + 1, 1])[0] for k in range(2)])
+    np.testing.assert_allclose(SS, C_lit, rtol=1e-8, atol=1e-20)
+
+
+def test_unscented_forward_projection_against_monte_carlo():
+    """UT with κ = 0 (W0 = 0, Wi = 1/6, L2187) vs 10,000-sample MC: r_σ (4.3.10) in [0.9, 1.1]
+    over the image, hypercatadioptric camera."""
+    rng = np.random.default_rng(6)
+    t = presets.camera("thesis-hypercatadioptric")
+    reg = thesis_square(42)
+    m = SurfaceModel.from_model(t, region=reg, spacing=42, control=(8, 8))
+    x0, y0, x1, y1 = reg
+    q, P = points_at(m, pixel_grid((x0 + 40, y0 + 40, x1 - 40, y1 - 40), 100.0), dist=1.0)
+    S = np.diag([4e-6, 9e-6, 1e-6])                 # σ = 2, 3, 1 mm at 1 m
+    qm, Cut = m.project_cov(P, S)
+    runs = 10000
+    samp = P[:, None, :] + rng.normal(size=(len(P), runs, 3)) @ np.linalg.cholesky(S).T
+    qs = m.project(samp.reshape(-1, 3)).reshape(len(P), runs, 2)
+    D = qs - qm[:, None, :]                          # about the projected mean, as (4.3.9)
+    C_mc = np.einsum("nrk,nrl->nkl", D, D) / runs
+    s_ut = np.sqrt(np.linalg.eigvalsh(Cut))
+    s_mc = np.sqrt(np.linalg.eigvalsh(C_mc))
+    r_sigma = np.mean(np.minimum(s_ut, s_mc) / np.maximum(s_ut, s_mc), -1)
+    assert r_sigma.min() >= 0.9 and r_sigma.max() <= 1.1
+
+
+def test_gap_filling_rules():
+    """(4.2.5) extrapolation along x and (4.2.6) interpolation are exact on linear data; covariances
+    follow the same combinations; rows without data are filled along columns."""
+    x = np.arange(8.0)
+    Q = np.stack(np.broadcast_arrays(2 * x + 1, -x, 0 * x + 3), -1)[None].repeat(3, 0).copy()
+    ok = np.ones((3, 8), bool)
+    ok[0, :2] = ok[0, 6:] = False
+    ok[1, 3:5] = False
+    ok[2] = False
+    cov = np.broadcast_to(np.eye(3), (3, 8, 3, 3)).copy()
+    F, C = fill_gaps(np.where(ok[..., None], Q, np.nan), ok, cov)
+    np.testing.assert_allclose(F, Q, atol=1e-12)
+    np.testing.assert_allclose(C[0, 0], (1 + 2) ** 2 * np.eye(3) + 2 ** 2 * np.eye(3))
+    np.testing.assert_allclose(C[1, 3], (2 / 3) ** 2 * np.eye(3) + (1 / 3) ** 2 * np.eye(3))
+    with pytest.raises(InputError):
+        fill_gaps(Q, np.zeros((3, 8), bool))
+
+
+class _MirrorSymmetric(raycal.models.base.CameraModel):
+    """A non-injective central camera: pixels x and 2·cx − x see the same ray."""
+
+    def __init__(self):
+        super().__init__([], (400, 300))
+
+    def backproject(self, pixels, jacobians=False):
+        q = np.asarray(pixels, float)
+        d = np.stack([np.abs(q[..., 0] - 200) / 250 + 0.1, (q[..., 1] - 150) / 250,
+                      np.ones(q.shape[:-1])], -1)
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        return np.concatenate([d, 0 * d], -1)
+
+
+def test_multiple_solutions_detected_for_non_injective_camera():
+    m = SurfaceModel.from_model(_MirrorSymmetric(), region=(210.0, 10.0, 390.0, 290.0), spacing=10,
+                                control=(6, 6), mask_step=0)
+    # a second copy on the left half: one model over the whole image is a fold at x = 200
+    m2 = SurfaceModel.from_model(_MirrorSymmetric(), region=(10.0, 10.0, 390.0, 290.0), spacing=5,
+                                 control=(6, 40), mask_step=0)
+    q = np.array([[300.0, 100.0], [350.0, 200.0], [260.0, 50.0]])
+    L = m.backproject(q)
+    P = 5 * L[:, :3]
+    qa, ns = m2.project_all(P)
+    assert np.all(ns >= 2)
+    for k in range(3):
+        found = qa[k][np.all(np.isfinite(qa[k]), -1)]
+        assert np.min(np.abs(found[:, 0] - q[k, 0])) < 0.05
+        assert np.min(np.abs(found[:, 0] - (400 - q[k, 0]))) < 0.05
+
+
+def test_uncertain_model_file_round_trip(tmp_path):
+    m, _, _ = _uncertain_pinhole()
+    raycal.save(m, tmp_path / "s.json")
+    m2 = raycal.load(tmp_path / "s.json")
+    q = np.array([[200.0, 300.0], [700.0, 100.0]])
+    for a, b in zip(m.backproject_cov(q), m2.backproject_cov(q)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(m.project(5 * m.backproject(q)[:, :3]), m2.project(5 * m2.backproject(q)[:, :3]))
+
+
+def test_masked_model_file_round_trip(tmp_path):
+    t = presets.camera("thesis-conic-realistic")
+    m = SurfaceModel.from_model(t, region=thesis_square(48), spacing=48, control=(8, 8), mask_step=4)
+    raycal.save(m, tmp_path / "c.json")
+    m2 = raycal.load(tmp_path / "c.json")
+    np.testing.assert_array_equal(m2.mask, m.mask)
+    q = pixel_grid(thesis_square(48), 37.0)
+    np.testing.assert_array_equal(m2.backproject(q), m.backproject(q))
+
+
+def test_bad_input():
+    t = presets.camera("thesis-pinhole")
+    with pytest.raises(InputError):
+        SurfaceModel.from_model(t, region=(0, 0, 100, 100), spacing=50, control=(6, 6))
+    with pytest.raises(InputError):
+        SurfaceModel.from_rays(np.zeros((5, 5, 5)), (10, 10), (0, 0, 4, 4), (4, 4))
+    with pytest.raises(InputError):
+        SurfaceModel.from_rays(np.full((5, 5, 6), np.nan), (10, 10), (0, 0, 4, 4), (4, 4))
