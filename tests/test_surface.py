@@ -52,7 +52,7 @@ def test_pinhole_table_4_2_1_reproduced():
     reg = thesis_square(84)
     assert reg == (134.0, 6.0, 890.0, 762.0)
     m = SurfaceModel.from_model(t, region=reg, spacing=84, control=(4, 4))
-    a, _, _ = phi_e(m, t, pixel_grid(reg))
+    a, _, _ = phi_e(m, t, pixel_grid(reg, 2.0))
     assert round(a.mean(), 4) <= 0.0032 and round(a.std(), 4) == 0.0010 and a.max() <= 0.0050
 
 
@@ -148,10 +148,13 @@ def test_backprojected_ray_covariance_against_monte_carlo():
     s = m.surface()
     uv = np.ascontiguousarray(m.to_uv(q))
     out = np.empty((runs, len(q), 6))
-    for r in range(runs):
-        Ln = from_reduced(L, rng.normal(size=L.shape[:2] + (4,)) @ chol.T)
-        ctrl = np.ascontiguousarray(np.einsum("ja,abd,ib->jid", s.A_Iv, Ln, s.A_Iu))
-        out[r] = _spline.backproject(ctrl, m._knots_u, m._knots_v, 3, m.config["rho"], uv, False)[0]
+    for r0 in range(0, runs, 2500):
+        Ln = from_reduced(np.broadcast_to(L, (2500,) + L.shape),
+                          rng.normal(size=(2500,) + L.shape[:2] + (4,)) @ chol.T)
+        ctrl = np.einsum("ja,rabd,ib->rjid", s.A_Iv, Ln, s.A_Iu)
+        for r in range(2500):
+            out[r0 + r] = _spline.backproject(np.ascontiguousarray(ctrl[r]), m._knots_u, m._knots_v,
+                                              3, m.config["rho"], uv, False)[0]
     D = out - out.mean(0)
     C_mc = np.einsum("rnk,rnl->nkl", D, D) / runs
     err = np.linalg.norm(Cq - C_mc, axis=(1, 2)) / np.linalg.norm(C_mc, axis=(1, 2))
