@@ -196,7 +196,7 @@ def with_coverage(camera, target, k: int = 3, radii=(0.5, 0.7, 0.94), *, max_vie
     while cnt.min() < k and len(poses) < max_views:
         need = q[cnt == cnt.min()]
         new = hemispheres(camera, target, min(batch, max_views - len(poses)), radii,
-                          seed=int(rng.integers(2 ** 31)), aim=need, min_visible=kw.pop("min_visible", 0.6), **kw)
+                          seed=int(rng.integers(2 ** 31)), aim=need, min_visible=kw.pop("min_visible", 0.25), **kw)
         poses = np.concatenate([poses, new])
         cnt = cnt + coverage(camera, target, new, q)
         it += 1
@@ -207,17 +207,17 @@ def virtual_plane_set(camera, big_target, target, n: int, *, distance: float | N
                       radii=(0.5, 0.7), seed: int = 0, **kw):
     """One large board (the virtual image plane, 000 §5.1.3) facing the camera along the ray of
     the image centre (or of the valid pixel nearest to it), at ``distance`` (default: where it
-    spans ≈ 80 % of the smaller image side for a central view), then ``n`` further boards of
+    spans ≈ 80 % of the image width), then ``n`` further boards of
     ``target`` aimed at pixels inside the big board's image region. Returns
     ``(big_pose (6,), poses (n, 6))``."""
     q, L, _ = valid_grid(camera)
     w, h = camera.image_size
     k = int(np.argmin(np.hypot(q[:, 0] - (w - 1) / 2, q[:, 1] - (h - 1) / 2)))
     P = np.asarray(big_target.points)
-    size = float(np.max(P.max(0) - P.min(0)))
+    size = float(P[:, 0].max() - P[:, 0].min())
     if distance is None:
-        # angle subtended by 80 % of the smaller side, from neighbouring rays
-        e = np.array([[0.0, 0.0], [0.4 * min(w, h), 0.0]]) + q[k]
+        # the board's width spans ≈ 80 % of the image width (angle between two rays)
+        e = np.array([[0.0, 0.0], [0.4 * w, 0.0]]) + q[k]
         Ls = camera.backproject(e)
         ang = np.arccos(np.clip(Ls[0, :3] @ Ls[1, :3], -1, 1)) * 2
         distance = size / 2 / np.tan(max(ang, 1e-3) / 2) if np.isfinite(ang) else 1.0

@@ -109,7 +109,13 @@ def _thesis_mpc_blobs():
     return wrap(base, thesis_pair(base.image_size))
 
 
+def _panomorph():
+    from .panomorph import thesis_like
+    return thesis_like()
+
+
 CAMERAS = {
+    "panomorph": _panomorph,
     "thesis-fisheye190": _thesis_fisheye190,
     "thesis-mpc": _thesis_mpc,
     "thesis-nrc": _thesis_nrc,
