@@ -1,0 +1,196 @@
+"""3-D test stands for single-shot calibration (001 §2.5, §6.3; brief §3.3) and their markers.
+
+Both stands are :class:`~raycal.observations.Target` objects of kind ``points`` in the *stand
+frame*, whose origin is the camera fixture (001 L858–860): a camera mounted in the fixture sits at
+the origin looking along +z, so the stand pose is the identity up to the mounting tolerance
+(:func:`mounting_pose`). Extra keys of the target (kept in observation files):
+
+* ``radius`` — marker radius (m); ``normals`` — each marker's unit normal (facing the fixture);
+* ``groups`` — ``{"g0": [ids...], ...}``: general control points in sets of 4 and, on the
+  perspective stand, coded point groups of 8 (001 L1836, L843–850);
+* ``codes`` — per marker a 12-bit ring code (its id, in a cyclic-shift-free form) for coded
+  markers; :func:`render_stand` draws the ring around the dot.
+
+**Multi-plane perspective stand** (ME4P2, 001 L1812–1841; Table 6.4: z1 = 1000 mm,
+h = 240 mm, x1 = 400…500 mm): ``planes`` vertical plates at depths ``z1 + k·h/(planes−1)``
+staggered sideways like steps, each carrying a grid of markers; the thesis gives no point count
+(brief D18), so the default (5 plates × 5 × 5 markers + an 8-point coded group each: 165 points) is our choice.
+
+**Spherical-helix fisheye stand** (ME4E3, 001 L1856–1874): 215 points on a spherical spiral
+around the camera covering polar angles up to ``theta_end`` (default 100°), at radii between
+0.37 m and 0.5 m (the thesis's GSD distances; the truncated-icosahedron facets are approximated by
+a smooth radius modulation); ≥ 150 of them are visible to the NRC fisheye preset (tested).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import plucker, so3
+from ..observations import Target
+
+
+def _ring_code(i: int, bits: int = 12) -> int:
+    """A ring code for id ``i``: a start bit, then the id; the start bit makes rotations of the
+    ring distinguishable (bit 0 always set, bit 1 always clear)."""
+    return (1 | ((i & ((1 << (bits - 2)) - 1)) << 2)) & ((1 << bits) - 1)
+
+
+def _finish(name, P, N, radius, group_size=4, coded=None):
+    ids = np.arange(len(P), dtype=np.int64)
+    groups = {f"g{k}": ids[k * group_size:(k + 1) * group_size].tolist()
+              for k in range((len(P) + group_size - 1) // group_size)}
+    extra = {"radius": float(radius), "normals": N.tolist(), "groups": groups,
+             "codes": [_ring_code(int(i)) for i in ids]}
+    if coded:
+        extra["coded_groups"] = coded
+    return Target(name, "points", ids, np.asarray(P, dtype=np.float64), extra)
+
+
+def multi_plane_stand(planes: int = 5, cols: int = 5, rows: int = 5, spacing: float = 0.045,
+                      z1: float = 1.0, h: float = 0.24, x1: float = 0.45, radius: float = 0.004,
+                      name: str = "stand") -> Target:
+    """The multi-plane perspective stand (see the module docstring). Plate ``k`` is centred at
+    ``x = (k − (planes−1)/2) · 2 x1/(planes−1)`` … scaled so the outer plates sit at ``±x1``,
+    depth ``z1 + h k/(planes − 1)``; every plate faces the fixture (normal −z). Each plate adds a
+    coded group of 8 points on a circle below its grid. Plates do not overlap in a centred
+    camera's image (occlusion between plates is not modelled)."""
+    P, N, coded = [], [], {}
+    for k in range(planes):
+        xc = 0.0 if planes == 1 else (-x1 + 2 * x1 * k / (planes - 1))
+        z = z1 + (h * k / (planes - 1) if planes > 1 else 0.0)
+        yc = 0.05 * ((k % 2) * 2 - 1)
+        start = len(P)
+        for r in range(rows):
+            for c in range(cols):
+                P.append([xc + (c - (cols - 1) / 2) * spacing, yc + (r - (rows - 1) / 2) * spacing, z])
+                N.append([0.0, 0.0, -1.0])
+        # coded group: 8 points on a circle (radius 35 mm) below the plate's grid, the circle
+        # rotated per plate so every group's geometry is unique
+        ang = np.arange(8) * np.pi / 4 + 0.3 * k
+        gy = yc + ((rows - 1) / 2 + 1.6) * spacing
+        g = []
+        for a in ang:
+            g.append(len(P))
+            P.append([xc + 0.035 * np.cos(a), gy + 0.035 * np.sin(a), z])
+            N.append([0.0, 0.0, -1.0])
+        coded[f"c{k}"] = g
+    return _finish(name, np.array(P), np.array(N), radius, 4, coded)
+
+
+def spherical_helix_stand(n: int = 215, theta_end_deg: float = 100.0, r_min: float = 0.37,
+                          r_max: float = 0.5, radius: float = 0.004, name: str = "stand") -> Target:
+    """The spherical-helix fisheye stand: ``n`` points on a spiral of equal area spacing
+    (Saff–Kuijlaars on the cap ``θ ≤ theta_end``), radius modulated between ``r_min`` and ``r_max``. Normals face the fixture."""
+    te = np.radians(theta_end_deg)
+    k = np.arange(n) + 0.5
+    cos_t = 1 - (1 - np.cos(te)) * k / n                  # equal-area steps on the cap
+    th = np.arccos(cos_t)
+    # one continuous helix (Saff–Kuijlaars): φ_k = φ_{k−1} + 3.6 / (√n_eq sin θ_k), n_eq the
+    # number of points on the full sphere at this density
+    n_eq = n * 2 / (1 - np.cos(te))
+    phi = np.cumsum(3.6 / (np.sqrt(n_eq) * np.maximum(np.sin(th), 1e-3)))
+    phi -= phi[0]
+    rr = 0.5 * (r_min + r_max) + 0.5 * (r_max - r_min) * np.cos(5 * phi) * np.sin(th)
+    d = np.stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), np.cos(th)], -1)
+    P = rr[:, None] * d
+    return _finish(name, P, -d, radius, 4)
+
+
+def mounting_pose(seed: int = 0, rot_deg: float = 0.2, trans_m: float = 0.0005) -> np.ndarray:
+    """A random camera mounting in the fixture: ``[rvec | tvec]`` of ``X_cam = R X_stand + t``
+    with rotation ≤ ``rot_deg`` and translation ≤ ``trans_m`` per axis."""
+    rng = np.random.default_rng(seed)
+    r = np.radians(rot_deg) * rng.uniform(-1, 1, 3)
+    t = trans_m * rng.uniform(-1, 1, 3)
+    return np.concatenate([r, t])
+
+
+def visible_markers(camera, target, pose) -> np.ndarray:
+    """Boolean mask: the marker projects into the camera's valid image and faces the camera
+    (its normal points towards the line of sight's origin)."""
+    R = so3.exp(np.asarray(pose[:3])); t = np.asarray(pose[3:])
+    X = np.asarray(target.points) @ R.T + t
+    Nn = np.asarray(target.extra["normals"]) @ R.T
+    uv = camera.project(X)
+    ok = np.all(np.isfinite(uv), -1) & camera.in_image(uv)
+    if ok.any():
+        L = camera.backproject(uv[ok])
+        F = plucker.foot_point(L)
+        ok[ok] &= np.sum(Nn[ok] * (F - X[ok]), -1) > 0
+    return ok
+
+
+def render_stand(camera, target, pose, *, supersample: int = 6, coded: bool = False,
+                 background: float = 0.08, bright: float = 0.92, blur_sigma: float = 0.0,
+                 noise_sigma: float = 0.0, seed: int = 0):
+    """Render the stand's markers (bright discs on a dark background, as the active/retro-
+    reflective points of 001 L829, L1867; ``coded``: with a 12-sector ring code between 1.6 and
+    2.4 radii) through any camera. Each marker is ray-cast in the pixel box around its image
+    (exact rays at the pixel corners, ``supersample²`` interpolated samples per pixel). Returns a :class:`raycal.sim.render.RenderResult`
+    whose ``ids``/``pixels`` are the visible markers' exact centre projections."""
+    from .render import RenderResult
+    w, h = camera.image_size
+    img = np.full((h, w), background)
+    cover = np.zeros((h, w), bool)
+    R = so3.exp(np.asarray(pose[:3])); t = np.asarray(pose[3:])
+    X = np.asarray(target.points) @ R.T + t
+    Nn = np.asarray(target.extra["normals"]) @ R.T
+    rad = float(target.extra["radius"])
+    outer = 2.4 * rad if coded else rad
+    vis = visible_markers(camera, target, pose)
+    off = (np.arange(supersample) + 0.5) / supersample - 0.5
+    for i in np.nonzero(vis)[0]:
+        n = Nn[i]
+        a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0]); a /= np.linalg.norm(a)
+        b = np.cross(n, a)
+        ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+        rim = X[i] + outer * 1.05 * (np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b)
+        uv = camera.project(rim)
+        if not np.all(np.isfinite(uv)):
+            continue
+        x0, y0 = np.floor(uv.min(0)).astype(int) - 1
+        x1, y1 = np.ceil(uv.max(0)).astype(int) + 1
+        x0, y0 = max(x0, 0), max(y0, 0)
+        x1, y1 = min(x1, w - 1), min(y1, h - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        # exact rays on the pixel-corner lattice of the box, marker-plane coordinates of the
+        # sub-samples by bilinear interpolation (the map is smooth at this scale)
+        lx = np.arange(x0, x1 + 2) - 0.5
+        ly = np.arange(y0, y1 + 2) - 0.5
+        LX, LY = np.meshgrid(lx, ly)
+        L = camera.backproject(np.stack([LX.ravel(), LY.ravel()], -1))
+        Pp = plucker.intersect_plane(L, np.concatenate([n, [-n @ X[i]]]))
+        v = Pp - X[i]
+        U = np.stack([v @ a, v @ b], -1).reshape(LX.shape + (2,))
+        fx = (np.arange(x1 - x0 + 1)[:, None] + 0.5 + off).ravel()
+        fy = (np.arange(y1 - y0 + 1)[:, None] + 0.5 + off).ravel()
+        ix = np.minimum(np.floor(fx).astype(int), x1 - x0)
+        iy = np.minimum(np.floor(fy).astype(int), y1 - y0)
+        ax_ = (fx - ix)[None, :, None]
+        ay_ = (fy - iy)[:, None, None]
+        Ui = ((1 - ay_) * ((1 - ax_) * U[iy][:, ix] + ax_ * U[iy][:, ix + 1])
+              + ay_ * ((1 - ax_) * U[iy + 1][:, ix] + ax_ * U[iy + 1][:, ix + 1]))
+        u1, u2 = Ui[..., 0].ravel(), Ui[..., 1].ravel()
+        xs, ys = fx, fy
+        r = np.hypot(u1, u2)
+        val = np.where(r <= rad, 1.0, 0.0)
+        if coded:
+            code = int(target.extra["codes"][i])
+            sector = (np.floor((np.arctan2(u2, u1) % (2 * np.pi)) / (2 * np.pi) * 12).astype(int)) % 12
+            bit = (code >> sector) & 1
+            val = np.where((r >= 1.6 * rad) & (r <= 2.4 * rad) & (bit == 1), 1.0, val)
+        val = np.nan_to_num(val).reshape(len(ys) // supersample, supersample, len(xs) // supersample, supersample)
+        frac = val.mean(axis=(1, 3))
+        patch = img[y0:y1 + 1, x0:x1 + 1]
+        img[y0:y1 + 1, x0:x1 + 1] = np.maximum(patch, background + (bright - background) * frac)
+        cover[y0:y1 + 1, x0:x1 + 1] |= frac > 0
+    if blur_sigma > 0:
+        import cv2
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=blur_sigma, sigmaY=blur_sigma)
+    img = img * 255.0
+    if noise_sigma > 0:
+        img = img + np.random.default_rng(seed).normal(0, noise_sigma, img.shape)
+    image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    uvc = camera.project(X[vis])
+    return RenderResult(image, np.asarray(target.ids)[vis], uvc, cover)

@@ -1,0 +1,87 @@
+"""3-D test stands (001 §6.3): geometry, visibility, rendered markers and ring codes."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from raycal.geometry import so3
+from raycal.observations import Observations, View, to_dict, parse
+from raycal.sim import observe, presets, stands
+
+
+def test_spherical_helix_215_points_150_visible():
+    st = stands.spherical_helix_stand()
+    assert len(st.ids) == 215 and st.kind == "points" and not st.planar
+    r = np.linalg.norm(st.points, axis=-1)
+    assert r.min() >= 0.37 - 1e-12 and r.max() <= 0.5 + 1e-12
+    # evenly spread: nearest-neighbour distances within a factor 2 of each other
+    d = np.linalg.norm(st.points[:, None] - st.points[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    nn = d.min(1)
+    assert nn.max() / nn.min() < 2.0
+    nrc = presets.camera("thesis-nrc")
+    for seed in range(3):
+        vis = stands.visible_markers(nrc, st, stands.mounting_pose(seed))
+        assert vis.sum() >= 150
+    assert all(len(g) == 4 for g in list(st.extra["groups"].values())[:-1])
+
+
+def test_multi_plane_stand_depths_and_groups():
+    st = stands.multi_plane_stand()
+    z = np.unique(np.round(st.points[:, 2], 9))
+    np.testing.assert_allclose(z, 1.0 + 0.24 * np.arange(5) / 4)
+    # outer plates centred at x = ±x1 = ±0.45 m (Table 6.4: x1 = 400…500 mm)
+    np.testing.assert_allclose(st.points[:25, 0].mean(), -0.45)
+    np.testing.assert_allclose(st.points[-33:-8, 0].mean(), 0.45)
+    assert len(st.extra["coded_groups"]) == 5 and all(len(g) == 8 for g in st.extra["coded_groups"].values())
+    mpc = presets.camera("thesis-mpc")
+    assert stands.visible_markers(mpc, st, stands.mounting_pose(0)).sum() > 140
+
+
+def test_rendered_markers_centres_and_codes():
+    nrc = presets.camera("thesis-nrc")
+    st = stands.spherical_helix_stand()
+    pose = stands.mounting_pose(1)
+    res = stands.render_stand(nrc, st, pose, coded=False)
+    assert len(res.ids) >= 150
+    n, lab, stats, cents = cv2.connectedComponentsWithStats((res.image > 128).astype(np.uint8))
+    # moment centroids of the bright discs against the exact centre projections
+    img = res.image.astype(float) - res.image.min()
+    errs = []
+    for k in range(1, n):
+        x, y, w, h, a = stats[k]
+        if a < 20 or x < 3 or y < 3 or x + w > img.shape[1] - 3 or y + h > img.shape[0] - 3:
+            continue
+        sub = img[y - 2:y + h + 2, x - 2:x + w + 2]
+        yy, xx = np.mgrid[y - 2:y + h + 2, x - 2:x + w + 2]
+        c = np.array([(sub * xx).sum(), (sub * yy).sum()]) / sub.sum()
+        errs.append(np.linalg.norm(res.pixels - c, axis=-1).min())
+    errs = np.array(errs)
+    assert len(errs) >= 140
+    assert np.median(errs) < 0.1                       # centroid vs projected centre (small bias)
+    # ring codes: sample the sector centres of a few coded markers and read the bits back
+    mpc = presets.camera("thesis-mpc")
+    ps = stands.multi_plane_stand()
+    pose = stands.mounting_pose(2)
+    rc = stands.render_stand(mpc, ps, pose, coded=True)
+    R = so3.exp(pose[:3]); t = pose[3:]
+    for i in rc.ids[::17]:
+        X = ps.points[i] @ R.T + t
+        nrm = np.asarray(ps.extra["normals"][i]) @ R.T
+        a = np.cross(nrm, [1.0, 0, 0]); a /= np.linalg.norm(a)
+        b = np.cross(nrm, a)
+        ang = (np.arange(12) + 0.5) / 12 * 2 * np.pi
+        S = X + 0.004 * 2.0 * (np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b)
+        uv = np.rint(mpc.project(S)).astype(int)
+        bits = (rc.image[uv[:, 1], uv[:, 0]] > 128).astype(int)
+        code = int(sum(int(v) << k for k, v in enumerate(bits)))
+        assert code == ps.extra["codes"][i]
+
+
+def test_stand_observations_roundtrip():
+    nrc = presets.camera("thesis-nrc")
+    st = stands.spherical_helix_stand()
+    obs, truth = observe.observe(nrc, st, stands.mounting_pose(0)[None], noise=0.05, seed=1)
+    assert obs.views[0].n >= 150
+    back = parse(to_dict(obs))
+    assert back.targets["stand"].kind == "points" and back.targets["stand"].extra["groups"]["g0"] == [0, 1, 2, 3]
