@@ -38,6 +38,7 @@ from typing import ClassVar
 import numpy as np
 from numpy.polynomial import polynomial as npoly
 
+from . import _native
 from .base import CentralModel
 from .registry import register
 
@@ -215,7 +216,7 @@ def newton_undistort(target, distort, s_max, max_iter=50, radial=None):
 
     live = np.ones(idx.size, bool)          # rows still iterating (finished rows are compacted
     for it in range(max_iter + 1):          # away once they are a quarter of the working set)
-        stop = live & ~(NR > 1e-15 * S)
+        stop = live & ~(NR > 4e-16 * S)
         if it == max_iter:
             stop = live.copy()
         if stop.any():
@@ -420,6 +421,30 @@ class BrownModel(CentralModel):
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             p = newton_undistort(np.stack([xt, yt], -1), f, s_max, radial=d[[0, 1, 4, 5, 6, 7]])
         return np.concatenate([p, np.ones((len(p), 1))], -1)
+
+    # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
+    def project(self, points, jacobians: bool = False):
+        nat = _native.get()
+        if jacobians or nat is None:
+            return super().project(points, jacobians)
+        P, shape = _native.as_rows(points, 3)
+        coef = np.concatenate([self.params[:4], self.dist14()])
+        uv = nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P)
+        return uv.reshape(shape + (2,))
+
+    def backproject(self, pixels, jacobians: bool = False):
+        nat = _native.get()
+        if jacobians or nat is None:
+            return super().backproject(pixels, jacobians)
+        q, shape = _native.as_rows(pixels, 2)
+        coef = np.concatenate([self.params[:4], self.dist14()])
+        L = nat.brown_backproject(coef, self.n_dist == 14, self._derived()[0], q)
+        return L.reshape(shape + (6,))
+
+    def unproject(self, pixels):
+        if _native.get() is None:
+            return super().unproject(pixels)
+        return self.backproject(pixels)[..., :3]
 
     # -- OpenCV interop -----------------------------------------------------------------------
     def to_opencv(self) -> dict:

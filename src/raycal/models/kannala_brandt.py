@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _native
 from .base import CentralModel
 from .brown import MIN_FOCAL, smallest_positive_root
 from .registry import register
@@ -155,6 +156,26 @@ class KannalaBrandt(CentralModel):
             s = np.where(td > 0, np.sin(th) / np.where(td > 0, td, 1.0), 1.0)
         s = np.where(np.isfinite(th), s, np.nan)
         return np.stack([s * mx, s * my, np.cos(th)], -1)
+
+    # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
+    def project(self, points, jacobians: bool = False):
+        nat = _native.get()
+        if jacobians or nat is None:
+            return super().project(points, jacobians)
+        P, shape = _native.as_rows(points, 3)
+        return nat.kb_project(self.params, self.theta_max, P).reshape(shape + (2,))
+
+    def backproject(self, pixels, jacobians: bool = False):
+        nat = _native.get()
+        if jacobians or nat is None:
+            return super().backproject(pixels, jacobians)
+        q, shape = _native.as_rows(pixels, 2)
+        return nat.kb_backproject(self.params, self.theta_max, q).reshape(shape + (6,))
+
+    def unproject(self, pixels):
+        if _native.get() is None:
+            return super().unproject(pixels)
+        return self.backproject(pixels)[..., :3]
 
     def to_opencv(self) -> dict:
         fx, fy, cx, cy = (float(v) for v in self.params[:4])

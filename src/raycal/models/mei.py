@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _native
 from .base import CentralModel
 from .brown import MIN_FOCAL, distort_brown, newton_undistort, radial_limit_s
 from .registry import register
@@ -130,6 +131,26 @@ class Mei(CentralModel):
             ok = D[:, 2] > -w + 1e-12          # |D| = 1: the projection's validity, with margin
         D[~ok] = np.nan
         return D
+
+    # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
+    def project(self, points, jacobians: bool = False):
+        nat = _native.get()
+        if jacobians or nat is None:
+            return super().project(points, jacobians)
+        P, shape = _native.as_rows(points, 3)
+        return nat.mei_project(self.params, self._derived()[0], P).reshape(shape + (2,))
+
+    def backproject(self, pixels, jacobians: bool = False):
+        nat = _native.get()
+        if jacobians or nat is None:
+            return super().backproject(pixels, jacobians)
+        q, shape = _native.as_rows(pixels, 2)
+        return nat.mei_backproject(self.params, self._derived()[0], q).reshape(shape + (6,))
+
+    def unproject(self, pixels):
+        if _native.get() is None:
+            return super().unproject(pixels)
+        return self.backproject(pixels)[..., :3]
 
     def to_opencv(self) -> dict:
         xi, fx, fy, sk, cx, cy = (float(v) for v in self.params[:6])

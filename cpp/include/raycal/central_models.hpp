@@ -1,0 +1,572 @@
+// raycal C++ core: the OpenCV-equivalent central camera models — the Brown–Conrady family
+// (pinhole 5 / rational 8 / rational-thinprism 12 / rational-tilted 14 coefficients, exactly
+// cv2.projectPoints), Kannala–Brandt (cv2.fisheye, extended beyond 90°) and Mei's unified model
+// (cv2.omnidir) — forward projection and exact, safeguarded back projection. Header-only, C++17,
+// no dependencies. The Python classes in src/raycal/models/{brown,kannala_brandt,mei}.py are the
+// reference implementation; this header follows them operation by operation (same valid domain,
+// same NaN pattern, results equal to round-off).
+//
+// Brown family (coefficients in OpenCV's order k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 tau_x tau_y):
+//   x = X/Z, y = Y/Z, s = x² + y²,  R = (1 + k1 s + k2 s² + k3 s³) / (1 + k4 s + k5 s² + k6 s³)
+//   x'' = x R + 2 p1 x y + p2 (s + 2x²) + s1 s + s2 s²
+//   y'' = y R + p1 (s + 2y²) + 2 p2 x y + s3 s + s4 s²
+//   [x''', y''', 1] ∝ T(tau) [x'', y'', 1],  u = fx x''' + cx,  v = fy y''' + cy
+// Valid domain: Z > 0, s < s_max (the first s where r ↦ r R(r²) stops increasing or the
+// denominator vanishes, see radial_limit_s), det ∂(x'', y'')/∂(x, y) > 0 (no fold), T·w > 0.
+// Back projection: invert K and T in closed form; solve distort(p) = target by Newton started at
+// the exact (bracketed 1-D) inverse of the radial part, with step cap, backtracking that keeps
+// the iterate inside s_max and on the orientation-preserving sheet; accepted only if the residual
+// is <= 1e-13 (1 + |target|) and det J > 0 there. Otherwise NaN.
+//
+// Kannala–Brandt: θ = atan2(√(X²+Y²), Z), θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸),
+//   u = fx θ_d X/r + cx, v = fy θ_d Y/r + cy; valid for θ < θ_max (first stationary point of
+//   θ_d, or π), not on the negative axis. Back projection: bracketed Newton for θ.
+//
+// Mei: m = (X, Y)/(Z + xi |P|), radial-tangential distortion (k1 k2 p1 p2) of m, then
+//   u = fx x_d + s y_d + cx, v = fy y_d + cy; valid for Z + xi|P| > 0, Z > −w|P|
+//   (w = min(xi, 1/xi)), |m|² < s_max, det J > 0. Back projection: Newton as above, then the
+//   closed-form lift to the sphere.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstddef>
+#include <limits>
+
+namespace raycal {
+namespace central {
+
+inline constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
+inline constexpr double kInf = std::numeric_limits<double>::infinity();
+
+// |(a, b)|: the plain formula where it cannot over/underflow, std::hypot otherwise (same value
+// to an ulp, several times faster).
+inline double hyp(double a, double b) {
+  const double s = a * a + b * b;
+  if (s > 1e-290 && s < 1e290) return std::sqrt(s);
+  return std::hypot(a, b);
+}
+
+// ------------------------------------------------------------------------------------------
+// Brown–Conrady distortion
+// ------------------------------------------------------------------------------------------
+struct BrownDistortion {
+  double k1 = 0, k2 = 0, p1 = 0, p2 = 0, k3 = 0, k4 = 0, k5 = 0, k6 = 0;
+  double s1 = 0, s2 = 0, s3 = 0, s4 = 0;
+  bool rational = false, prism = false;
+
+  // c: the first 12 OpenCV coefficients (k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4)
+  static BrownDistortion from12(const double* c) {
+    BrownDistortion d;
+    d.k1 = c[0]; d.k2 = c[1]; d.p1 = c[2]; d.p2 = c[3]; d.k3 = c[4];
+    d.k4 = c[5]; d.k5 = c[6]; d.k6 = c[7];
+    d.s1 = c[8]; d.s2 = c[9]; d.s3 = c[10]; d.s4 = c[11];
+    d.rational = !(d.k4 == 0.0 && d.k5 == 0.0 && d.k6 == 0.0);
+    d.prism = (d.s1 != 0.0 || d.s2 != 0.0 || d.s3 != 0.0 || d.s4 != 0.0);
+    return d;
+  }
+
+  // (x, y) -> (xd, yd) and J = ∂(xd, yd)/∂(x, y), row-major [J00 J01 J10 J11]
+  inline void apply(double x, double y, double& xd, double& yd, double* J) const {
+    const double s = x * x + y * y;
+    const double xy = x * y;
+    const double N = 1.0 + s * (k1 + s * (k2 + s * k3));
+    const double Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
+    double R, Rs;
+    if (!rational) {
+      R = N;
+      Rs = Ns;
+    } else {
+      const double M = 1.0 + s * (k4 + s * (k5 + s * k6));
+      R = N / M;
+      const double Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s);
+      Rs = (Ns * M - N * Ms) / (M * M);
+    }
+    xd = x * R + 2.0 * p1 * xy + p2 * (s + 2.0 * x * x);
+    yd = y * R + p1 * (s + 2.0 * y * y) + 2.0 * p2 * xy;
+    const double Rs2xy = 2.0 * xy * Rs;
+    const double tang = 2.0 * p1 * x + 2.0 * p2 * y;
+    J[0] = R + 2.0 * x * x * Rs + 2.0 * p1 * y + 6.0 * p2 * x;
+    J[1] = Rs2xy + tang;
+    J[2] = Rs2xy + tang;
+    J[3] = R + 2.0 * y * y * Rs + 6.0 * p1 * y + 2.0 * p2 * x;
+    if (prism) {
+      xd = xd + s * (s1 + s2 * s);
+      yd = yd + s * (s3 + s4 * s);
+      const double px = 2.0 * (s1 + 2.0 * s2 * s);
+      const double py = 2.0 * (s3 + 2.0 * s4 * s);
+      J[0] += x * px;
+      J[1] += y * px;
+      J[2] += x * py;
+      J[3] += y * py;
+    }
+  }
+};
+
+// Smallest positive root of the polynomial c[0] + c[1] s + ... + c[n-1] s^(n-1), found as the
+// first sign change on a geometric scan of (1e-12, 1e6] refined by bisection; +inf if none.
+// (The Python reference uses the companion-matrix eigenvalues; the two differ only for a root of
+// even multiplicity, where the map touches but does not cross the monotonic limit.)
+inline double smallest_positive_root(const double* c, int n) {
+  auto f = [&](double s) {
+    double v = 0.0;
+    for (int i = n - 1; i >= 0; --i) v = v * s + c[i];
+    return v;
+  };
+  double a = 0.0, fa = f(0.0);
+  for (double b = 1e-12; b <= 1e6 * 1.0000001; b *= 1.02) {
+    const double fb = f(b);
+    if (fb == 0.0) return b;
+    if ((fa < 0) != (fb < 0)) {
+      double lo = a, hi = b;
+      for (int it = 0; it < 200 && hi - lo > 1e-17 * hi; ++it) {
+        const double mid = 0.5 * (lo + hi);
+        if ((f(mid) < 0) == (fa < 0)) lo = mid; else hi = mid;
+      }
+      return 0.5 * (lo + hi);
+    }
+    a = b;
+    fa = fb;
+  }
+  return kInf;
+}
+
+// s_max = r_max² of the rational radial map r ↦ r N(s)/M(s), k = k1 k2 k3 k4 k5 k6: the smallest
+// positive root of N M + 2s (N' M − N M') (the derivative's numerator) or of M.
+inline double radial_limit_s(const double* k) {
+  const double N[4] = {1.0, k[0], k[1], k[2]}, M[4] = {1.0, k[3], k[4], k[5]};
+  const double dN[3] = {k[0], 2 * k[1], 3 * k[2]}, dM[3] = {k[3], 2 * k[4], 3 * k[5]};
+  double num[7] = {0, 0, 0, 0, 0, 0, 0};
+  for (int i = 0; i < 4; ++i)
+    for (int j = 0; j < 4; ++j) num[i + j] += N[i] * M[j];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 4; ++j) num[i + j + 1] += 2.0 * (dN[i] * M[j] - N[j] * dM[i]);
+  return std::min(smallest_positive_root(num, 7), smallest_positive_root(M, 4));
+}
+
+// OpenCV's computeTiltProjectionMatrix: T = P_z(R_xy) R_xy, R_xy = R_y(tau_y) R_x(tau_x).
+inline void tilt_matrix(double tau_x, double tau_y, double* T) {
+  const double cx = std::cos(tau_x), sx = std::sin(tau_x), cy = std::cos(tau_y), sy = std::sin(tau_y);
+  const double Rx[9] = {1, 0, 0, 0, cx, sx, 0, -sx, cx};
+  const double Ry[9] = {cy, 0, -sy, 0, 1, 0, sy, 0, cy};
+  double R[9];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      double v = 0;
+      for (int l = 0; l < 3; ++l) v += Ry[3 * i + l] * Rx[3 * l + j];
+      R[3 * i + j] = v;
+    }
+  const double P[9] = {R[8], 0, -R[2], 0, R[8], -R[5], 0, 0, 1};
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      double v = 0;
+      for (int l = 0; l < 3; ++l) v += P[3 * i + l] * R[3 * l + j];
+      T[3 * i + j] = v;
+    }
+}
+
+inline bool invert3(const double* A, double* B) {
+  const double c00 = A[4] * A[8] - A[5] * A[7], c01 = A[5] * A[6] - A[3] * A[8],
+               c02 = A[3] * A[7] - A[4] * A[6];
+  const double det = A[0] * c00 + A[1] * c01 + A[2] * c02;
+  if (!(det != 0.0) || !std::isfinite(det)) return false;
+  const double id = 1.0 / det;
+  B[0] = c00 * id; B[1] = (A[2] * A[7] - A[1] * A[8]) * id; B[2] = (A[1] * A[5] - A[2] * A[4]) * id;
+  B[3] = c01 * id; B[4] = (A[0] * A[8] - A[2] * A[6]) * id; B[5] = (A[2] * A[3] - A[0] * A[5]) * id;
+  B[6] = c02 * id; B[7] = (A[1] * A[6] - A[0] * A[7]) * id; B[8] = (A[0] * A[4] - A[1] * A[3]) * id;
+  return true;
+}
+
+// ------------------------------------------------------------------------------------------
+// exact inverse of the rational radial map (start of the 2-D Newton iteration)
+// ------------------------------------------------------------------------------------------
+struct RadialInverse {
+  double k1, k2, k3, k4, k5, k6;
+  double r_hi = 1.0, f_hi = kInf;  // bracket [0, r_hi] and its image bound
+  bool rational = true;
+  // stop when the Newton step is below tol (1 + r): the iterate is then within ~step² of the
+  // root, and it only starts the 2-D iteration, which converges to round-off by itself
+  double tol = 1e-15;
+
+  inline void fd(double r, double& f, double& df) const {
+    const double s = r * r;
+    if (!rational) {
+      const double N = 1.0 + s * (k1 + s * (k2 + s * k3));
+      const double Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
+      f = r * N;
+      df = N + 2.0 * s * Ns;
+      return;
+    }
+    const double N = 1.0 + s * (k1 + s * (k2 + s * k3));
+    const double M = 1.0 + s * (k4 + s * (k5 + s * k6));
+    const double Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
+    const double Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s);
+    f = r * N / M;
+    df = N / M + 2.0 * s * (Ns * M - N * Ms) / (M * M);
+  }
+
+  // k = k1 k2 k3 k4 k5 k6; top = the largest distorted radius of the batch (used only when the
+  // map is monotonic everywhere, to grow the bracket as the reference does)
+  RadialInverse(const double* k, double s_max, double top) : k1(k[0]), k2(k[1]), k3(k[2]),
+      k4(k[3]), k5(k[4]), k6(k[5]) {
+    rational = !(k4 == 0.0 && k5 == 0.0 && k6 == 0.0);
+    double f, df;
+    if (std::isfinite(s_max)) {
+      r_hi = std::sqrt(s_max);
+    } else {
+      r_hi = 1.0;
+      for (int i = 0; i < 60; ++i) {
+        fd(r_hi, f, df);
+        if (f >= top) break;
+        r_hi *= 2.0;
+      }
+    }
+    fd(r_hi, f, df);
+    f_hi = f;
+  }
+
+  inline double solve(double rd, int iters = 100) const {
+    if (!(std::isfinite(rd) && rd >= 0 && rd < f_hi)) return kNaN;
+    double lo = 0.0, hi = r_hi, r = std::min(rd, 0.5 * r_hi);
+    for (int i = 0; i < iters; ++i) {
+      double f, df;
+      fd(r, f, df);
+      f -= rd;
+      if (f < 0) lo = r;
+      if (f > 0) hi = r;
+      double rn = r - f / df;
+      if (!(rn > lo && rn < hi) || !std::isfinite(rn)) rn = 0.5 * (lo + hi);
+      const bool done = std::abs(rn - r) <= tol * (1 + r);
+      r = rn;
+      if (done) break;
+    }
+    return r;
+  }
+};
+
+// Solve dist(p) = (tx, ty) with |p|² < s_max; see the file comment. Returns false (p = NaN) when
+// no acceptable solution exists. ri: the radial part's inverse (nullptr: start at the target).
+inline bool newton_undistort(const BrownDistortion& dist, double s_max, const RadialInverse* ri,
+                             double tx, double ty, double& px, double& py, int max_iter = 50) {
+  px = py = kNaN;
+  if (!(std::isfinite(tx) && std::isfinite(ty))) return false;
+  double x = tx, y = ty;
+  if (ri) {
+    const double rd = hyp(tx, ty);
+    const double r0 = ri->solve(rd);
+    const double sc = (std::isfinite(r0) && rd > 0) ? r0 / rd : 1.0;
+    x *= sc;
+    y *= sc;
+  }
+  if (std::isfinite(s_max)) {
+    const double r2 = x * x + y * y, lim = 0.9 * s_max;
+    if (r2 > lim) {
+      const double f = std::sqrt(lim / r2);
+      x *= f;
+      y *= f;
+    }
+  }
+  // squared norms throughout (sqrt is monotonic: the same decisions without its latency)
+  double Fx, Fy, J[4];
+  dist.apply(x, y, Fx, Fy, J);
+  double Rx = tx - Fx, Ry = ty - Fy;
+  double NR2 = Rx * Rx + Ry * Ry;
+  const double S = 1.0 + std::hypot(tx, ty);
+  const double stop2 = (4e-16 * S) * (4e-16 * S), accept2 = (1e-13 * S) * (1e-13 * S);
+
+  auto finish = [&]() {
+    const double det = J[0] * J[3] - J[1] * J[2];
+    if (NR2 <= accept2 && det > 0 && x * x + y * y < s_max) {
+      px = x;
+      py = y;
+      return true;
+    }
+    return false;
+  };
+
+  for (int it = 0; it <= max_iter; ++it) {
+    if (!(NR2 > stop2) || it == max_iter) return finish();
+    const double det = J[0] * J[3] - J[1] * J[2];
+    double sx = (J[3] * Rx - J[1] * Ry) / det;
+    double sy = (-J[2] * Rx + J[0] * Ry) / det;
+    // step cap 0.5 (1 + |p|); sn² <= 0.25 (1 + |p|²) already implies sn <= cap
+    const double sn2 = sx * sx + sy * sy, p2 = x * x + y * y;
+    if (!(sn2 <= 0.25 * (1.0 + p2))) {
+      const double sn = hyp(sx, sy);
+      const double cap = 0.5 * (1.0 + std::sqrt(p2));
+      const double sc = std::min(1.0, cap / (sn > 0 ? sn : 1.0));
+      sx *= sc;
+      sy *= sc;
+    }
+    if (!std::isfinite(sx)) sx = 0.0;
+    if (!std::isfinite(sy)) sy = 0.0;
+    double ax = x + sx, ay = y + sy, Gx, Gy, Jn[4];
+    dist.apply(ax, ay, Gx, Gy, Jn);
+    double Ux = tx - Gx, Uy = ty - Gy, Nn2 = Ux * Ux + Uy * Uy;
+    auto good_at = [&](double qx, double qy, double nn2, const double* jq) {
+      const double dq = jq[0] * jq[3] - jq[1] * jq[2];
+      return (qx * qx + qy * qy < s_max) && (nn2 < NR2) && ((dq > 0) || (det <= 0));
+    };
+    bool good = good_at(ax, ay, Nn2, Jn);
+    if (!good) {
+      // already acceptable on the monotonic sheet: backtracking could only polish round-off
+      if (NR2 <= accept2 && det > 0) return finish();
+      double tf = 1.0;
+      for (int h = 0; h < 12; ++h) {
+        tf *= 0.5;
+        ax = x + tf * sx;
+        ay = y + tf * sy;
+        dist.apply(ax, ay, Gx, Gy, Jn);
+        Ux = tx - Gx;
+        Uy = ty - Gy;
+        Nn2 = Ux * Ux + Uy * Uy;
+        if (good_at(ax, ay, Nn2, Jn)) {
+          good = true;
+          break;
+        }
+      }
+    }
+    if (!good) return finish();
+    x = ax;
+    y = ay;
+    Rx = Ux;
+    Ry = Uy;
+    NR2 = Nn2;
+    J[0] = Jn[0]; J[1] = Jn[1]; J[2] = Jn[2]; J[3] = Jn[3];
+  }
+  return finish();
+}
+
+// ------------------------------------------------------------------------------------------
+// Brown family camera
+// ------------------------------------------------------------------------------------------
+struct BrownCamera {
+  double fx, fy, cx, cy;
+  BrownDistortion dist;
+  double radial[6];            // k1 k2 k3 k4 k5 k6
+  double s_max = kInf;         // radial monotonic limit (r_max²)
+  bool tilted = false;
+  double T[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, Tinv[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+
+  // c: fx fy cx cy followed by the 14 OpenCV coefficients (zeros for absent ones)
+  static BrownCamera make(const double* c, bool tilted) {
+    BrownCamera m;
+    m.fx = c[0]; m.fy = c[1]; m.cx = c[2]; m.cy = c[3];
+    m.dist = BrownDistortion::from12(c + 4);
+    const double* d = c + 4;
+    const double rk[6] = {d[0], d[1], d[4], d[5], d[6], d[7]};
+    std::copy(rk, rk + 6, m.radial);
+    m.s_max = radial_limit_s(m.radial);
+    m.tilted = tilted;
+    if (tilted) {
+      tilt_matrix(d[12], d[13], m.T);
+      invert3(m.T, m.Tinv);
+    }
+    return m;
+  }
+
+  inline void project(const double* P, double* uv) const {
+    const double X = P[0], Y = P[1], Z = P[2];
+    uv[0] = uv[1] = kNaN;
+    const double iz = 1.0 / Z;
+    const double x = X * iz, y = Y * iz;
+    if (!(Z > 0 && x * x + y * y < s_max)) return;
+    double xd, yd, J[4];
+    dist.apply(x, y, xd, yd, J);
+    if (!(J[0] * J[3] - J[1] * J[2] > 0)) return;
+    double xt = xd, yt = yd;
+    if (tilted) {
+      const double v0 = T[0] * xd + T[1] * yd + T[2];
+      const double v1 = T[3] * xd + T[4] * yd + T[5];
+      const double v2 = T[6] * xd + T[7] * yd + T[8];
+      if (!(v2 > 0)) return;
+      xt = v0 / v2;
+      yt = v1 / v2;
+    }
+    uv[0] = fx * xt + cx;
+    uv[1] = fy * yt + cy;
+  }
+
+  // distorted-normalised target of a pixel (K and tilt inverted); NaN if behind the tilt plane
+  inline void target(const double* uv, double& xt, double& yt) const {
+    xt = (uv[0] - cx) / fx;
+    yt = (uv[1] - cy) / fy;
+    if (tilted) {
+      const double w0 = Tinv[0] * xt + Tinv[1] * yt + Tinv[2];
+      const double w1 = Tinv[3] * xt + Tinv[4] * yt + Tinv[5];
+      const double w2 = Tinv[6] * xt + Tinv[7] * yt + Tinv[8];
+      const double w2p = w2 > 0 ? w2 : kNaN;
+      xt = w0 / w2p;
+      yt = w1 / w2p;
+    }
+  }
+
+  // radial inverse for a batch whose largest distorted radius is top
+  RadialInverse radial_inverse(double top) const { return RadialInverse(radial, s_max, top); }
+
+  // unit direction of a pixel; false (NaN) outside the valid domain
+  inline bool unproject(const double* uv, const RadialInverse& ri, double* d) const {
+    double xt, yt, x, y;
+    target(uv, xt, yt);
+    if (!newton_undistort(dist, s_max, &ri, xt, yt, x, y)) {
+      d[0] = d[1] = d[2] = kNaN;
+      return false;
+    }
+    const double n = std::sqrt(x * x + y * y + 1.0);
+    d[0] = x / n;
+    d[1] = y / n;
+    d[2] = 1.0 / n;
+    return true;
+  }
+};
+
+// ------------------------------------------------------------------------------------------
+// Kannala–Brandt (OpenCV fisheye)
+// ------------------------------------------------------------------------------------------
+struct KannalaBrandtCamera {
+  double fx, fy, cx, cy, k[4];
+  double theta_max = M_PI, td_max = kInf;
+
+  inline void poly(double th, double& td, double& dtd) const {
+    const double t2 = th * th;
+    const double D = 1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])));
+    dtd = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])));
+    td = th * D;
+  }
+
+  // c: fx fy cx cy k1 k2 k3 k4; theta_max < 0: compute it (first root of dθ_d/dθ, or π)
+  static KannalaBrandtCamera make(const double* c, double theta_max = -1.0) {
+    KannalaBrandtCamera m;
+    m.fx = c[0]; m.fy = c[1]; m.cx = c[2]; m.cy = c[3];
+    for (int i = 0; i < 4; ++i) m.k[i] = c[4 + i];
+    if (theta_max < 0) {
+      const double q[5] = {1.0, 3 * m.k[0], 5 * m.k[1], 7 * m.k[2], 9 * m.k[3]};
+      theta_max = std::min(std::sqrt(smallest_positive_root(q, 5)), M_PI);
+    }
+    m.theta_max = theta_max;
+    double dtd;
+    m.poly(theta_max, m.td_max, dtd);
+    return m;
+  }
+
+  inline void project(const double* P, double* uv) const {
+    const double X = P[0], Y = P[1], Z = P[2];
+    uv[0] = uv[1] = kNaN;
+    const double r2 = X * X + Y * Y;
+    const double r = std::sqrt(r2);
+    const double rho2 = r2 + Z * Z;
+    const double theta = std::atan2(r, Z);
+    if (!(theta < theta_max && rho2 > 0 && (r > 0 || Z > 0))) return;
+    double td, dtd;
+    poly(theta, td, dtd);
+    const bool small = (r <= 1e-9 * std::sqrt(rho2)) && (Z > 0);
+    const double g = small ? 1.0 / Z : td / r;
+    uv[0] = fx * g * X + cx;
+    uv[1] = fy * g * Y + cy;
+  }
+
+  // θ with θ_d(θ) = t in [0, θ_max); NaN where none exists
+  inline double solve_theta(double t) const {
+    if (!(std::isfinite(t) && t >= 0 && t < td_max * (1 - 1e-12))) return kNaN;
+    double lo = 0.0, hi = theta_max, th = std::min(std::max(t, 0.0), theta_max);
+    for (int i = 0; i < 100; ++i) {
+      double f, df;
+      poly(th, f, df);
+      f -= t;
+      if (f < 0) lo = th;
+      if (f > 0) hi = th;
+      double tn = th - f / df;
+      if (!(tn > lo && tn < hi) || !std::isfinite(tn)) tn = 0.5 * (lo + hi);
+      const bool done = std::abs(tn - th) <= 1e-16 * (1 + th);
+      th = tn;
+      if (done) break;
+    }
+    double f, df;
+    poly(th, f, df);
+    return std::abs(f - t) <= 1e-13 * (1 + t) ? th : kNaN;
+  }
+
+  inline bool unproject(const double* uv, double* d) const {
+    const double mx = (uv[0] - cx) / fx, my = (uv[1] - cy) / fy;
+    const double td = hyp(mx, my);
+    const double th = solve_theta(td);
+    if (!std::isfinite(th)) {
+      d[0] = d[1] = d[2] = kNaN;
+      return false;
+    }
+    const double s = td > 0 ? std::sin(th) / td : 1.0;
+    const double D0 = s * mx, D1 = s * my, D2 = std::cos(th);
+    const double n = std::sqrt(D0 * D0 + D1 * D1 + D2 * D2);
+    d[0] = D0 / n;
+    d[1] = D1 / n;
+    d[2] = D2 / n;
+    return true;
+  }
+};
+
+// ------------------------------------------------------------------------------------------
+// Mei unified model (OpenCV omnidir)
+// ------------------------------------------------------------------------------------------
+struct MeiCamera {
+  double xi, fx, fy, sk, cx, cy;
+  BrownDistortion dist;
+  double radial[6];
+  double s_max = kInf, w = 0.0;
+
+  // c: xi fx fy s cx cy k1 k2 p1 p2
+  static MeiCamera make(const double* c) {
+    MeiCamera m;
+    m.xi = c[0]; m.fx = c[1]; m.fy = c[2]; m.sk = c[3]; m.cx = c[4]; m.cy = c[5];
+    const double d12[12] = {c[6], c[7], c[8], c[9], 0, 0, 0, 0, 0, 0, 0, 0};
+    m.dist = BrownDistortion::from12(d12);
+    const double rk[6] = {c[6], c[7], 0, 0, 0, 0};
+    std::copy(rk, rk + 6, m.radial);
+    const double s_dist = radial_limit_s(m.radial);
+    const double s_xi = m.xi > 1 ? 1.0 / (m.xi * m.xi - 1.0) : kInf;
+    m.s_max = std::min(s_dist, s_xi);
+    m.w = m.xi > 0 ? std::min(m.xi, 1.0 / m.xi) : 0.0;
+    return m;
+  }
+
+  inline void project(const double* P, double* uv) const {
+    const double X = P[0], Y = P[1], Z = P[2];
+    uv[0] = uv[1] = kNaN;
+    const double rho = std::sqrt(X * X + Y * Y + Z * Z);
+    const double den = Z + xi * rho;
+    const double mx = X / den, my = Y / den;
+    if (!(den > 0 && Z > -w * rho && mx * mx + my * my < s_max)) return;
+    double xd, yd, J[4];
+    dist.apply(mx, my, xd, yd, J);
+    if (!(J[0] * J[3] - J[1] * J[2] > 0)) return;
+    uv[0] = fx * xd + sk * yd + cx;
+    uv[1] = fy * yd + cy;
+  }
+
+  inline void target(const double* uv, double& xd, double& yd) const {
+    yd = (uv[1] - cy) / fy;
+    xd = (uv[0] - cx - sk * yd) / fx;
+  }
+
+  RadialInverse radial_inverse(double top) const { return RadialInverse(radial, s_max, top); }
+
+  inline bool unproject(const double* uv, const RadialInverse& ri, double* d) const {
+    double xd, yd, x, y;
+    target(uv, xd, yd);
+    d[0] = d[1] = d[2] = kNaN;
+    if (!newton_undistort(dist, s_max, &ri, xd, yd, x, y)) return false;
+    const double r2 = x * x + y * y;
+    const double disc = 1.0 + (1.0 - xi * xi) * r2;
+    if (!(disc >= 0)) return false;
+    const double fac = (xi + std::sqrt(disc)) / (1.0 + r2);
+    const double D0 = fac * x, D1 = fac * y, D2 = fac - xi;
+    if (!(D2 > -w + 1e-12)) return false;
+    const double n = std::sqrt(D0 * D0 + D1 * D1 + D2 * D2);
+    d[0] = D0 / n;
+    d[1] = D1 / n;
+    d[2] = D2 / n;
+    return true;
+  }
+};
+
+}  // namespace central
+}  // namespace raycal

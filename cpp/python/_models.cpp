@@ -1,0 +1,179 @@
+// raycal.core._models: batch forward and back projection of the OpenCV-equivalent central models
+// (cpp/include/raycal/central_models.hpp) on (N, 3) / (N, 2) float64 arrays. The GIL is released
+// and batches of more than 2 × 8192 points are split over std::threads (threads = 0: automatic).
+// Back projection returns Plücker lines (N, 6) [d, m] with |d| = 1 and m = 0, all NaN where the
+// pixel is outside the model's valid domain.
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+
+#include <algorithm>
+#include <cmath>
+#include <stdexcept>
+#include <thread>
+#include <vector>
+
+#include "raycal/central_models.hpp"
+#include "raycal/version.hpp"
+
+namespace nb = nanobind;
+using namespace nb::literals;
+namespace rc = raycal::central;
+
+using In = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;
+using Out = nb::ndarray<nb::numpy, double>;
+
+static constexpr size_t kChunk = 8192;
+
+template <class F>
+static void parallel_for(size_t n, int threads, F&& f) {
+  if (threads <= 0) threads = static_cast<int>(raycal::default_threads());
+  threads = static_cast<int>(std::min<size_t>(threads, std::max<size_t>(1, n / (2 * kChunk))));
+  if (threads <= 1) {
+    f(size_t(0), n);
+    return;
+  }
+  std::vector<std::thread> pool;
+  size_t chunk = (n + threads - 1) / threads;
+  for (int t = 1; t < threads; ++t) {
+    size_t a = t * chunk, b = std::min(n, a + chunk);
+    if (a >= b) break;
+    pool.emplace_back([&f, a, b] { f(a, b); });
+  }
+  f(size_t(0), std::min(n, chunk));
+  for (auto& th : pool) th.join();
+}
+
+static Out owned(size_t n, size_t k) {
+  double* data = new double[std::max<size_t>(n * k, 1)];
+  nb::capsule owner(data, [](void* p) noexcept { delete[] static_cast<double*>(p); });
+  size_t shape[2] = {n, k};
+  return Out(data, 2, shape, owner);
+}
+
+static size_t rows(const In& a, size_t k, const char* what) {
+  if (a.ndim() != 2 || a.shape(1) != k)
+    throw std::invalid_argument(std::string(what) + " must have shape (N, " + std::to_string(k) + ")");
+  return a.shape(0);
+}
+
+static void need(const In& c, size_t k, const char* what) {
+  if (c.ndim() != 1 || c.shape(0) != k)
+    throw std::invalid_argument(std::string(what) + " must have " + std::to_string(k) + " entries");
+}
+
+template <class Cam>
+static Out project_batch(const Cam& cam, const In& P, int threads) {
+  size_t n = rows(P, 3, "points");
+  Out out = owned(n, 2);
+  double* o = out.data();
+  const double* p = P.data();
+  {
+    nb::gil_scoped_release rel;
+    parallel_for(n, threads, [&](size_t a, size_t b) {
+      for (size_t i = a; i < b; ++i) cam.project(p + 3 * i, o + 2 * i);
+    });
+  }
+  return out;
+}
+
+static inline void line_from(bool ok, double* L) {
+  const double m = ok ? 0.0 : rc::kNaN;
+  L[3] = L[4] = L[5] = m;
+}
+
+// Newton-based models: the radial inverse's bracket needs the batch's largest distorted radius
+// when the radial map is monotonic everywhere (as in the Python reference).
+template <class Cam>
+static Out backproject_newton(const Cam& cam, const In& uv, int threads) {
+  size_t n = rows(uv, 2, "pixels");
+  Out out = owned(n, 6);
+  double* o = out.data();
+  const double* q = uv.data();
+  {
+    nb::gil_scoped_release rel;
+    double top = 0.0;
+    bool any = false;
+    if (!std::isfinite(cam.s_max)) {
+      for (size_t i = 0; i < n; ++i) {
+        double tx, ty;
+        cam.target(q + 2 * i, tx, ty);
+        if (std::isfinite(tx) && std::isfinite(ty)) {
+          const double r = std::hypot(tx, ty);
+          if (!any || r > top) top = r;
+          any = true;
+        }
+      }
+    }
+    const rc::RadialInverse ri = cam.radial_inverse(top);
+    parallel_for(n, threads, [&](size_t a, size_t b) {
+      for (size_t i = a; i < b; ++i) line_from(cam.unproject(q + 2 * i, ri, o + 6 * i), o + 6 * i);
+    });
+  }
+  return out;
+}
+
+static rc::BrownCamera brown(const In& coef, bool tilted, double s_max) {
+  need(coef, 18, "coef (fx fy cx cy + 14 OpenCV coefficients)");
+  rc::BrownCamera cam = rc::BrownCamera::make(coef.data(), tilted);
+  if (!std::isnan(s_max)) cam.s_max = s_max;
+  return cam;
+}
+
+static rc::KannalaBrandtCamera kb(const In& coef, double theta_max) {
+  need(coef, 8, "coef (fx fy cx cy k1 k2 k3 k4)");
+  return rc::KannalaBrandtCamera::make(coef.data(), std::isnan(theta_max) ? -1.0 : theta_max);
+}
+
+static rc::MeiCamera mei(const In& coef, double s_max) {
+  need(coef, 10, "coef (xi fx fy s cx cy k1 k2 p1 p2)");
+  rc::MeiCamera cam = rc::MeiCamera::make(coef.data());
+  if (!std::isnan(s_max)) cam.s_max = s_max;
+  return cam;
+}
+
+NB_MODULE(_models, m) {
+  m.doc() = "Batch projection / exact back projection of the Brown, Kannala-Brandt and Mei models";
+  const double nan = rc::kNaN;
+
+  m.def("brown_project", [](In coef, bool tilted, double s_max, In P, int threads) {
+    return project_batch(brown(coef, tilted, s_max), P, threads);
+  }, "coef"_a, "tilted"_a, "s_max"_a, "points"_a, "threads"_a = 0,
+     "Brown family projection; coef = fx fy cx cy k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 tau_x "
+     "tau_y; s_max = NaN computes the radial limit in C++.");
+  m.def("brown_backproject", [](In coef, bool tilted, double s_max, In uv, int threads) {
+    return backproject_newton(brown(coef, tilted, s_max), uv, threads);
+  }, "coef"_a, "tilted"_a, "s_max"_a, "pixels"_a, "threads"_a = 0);
+  m.def("kb_project", [](In coef, double theta_max, In P, int threads) {
+    return project_batch(kb(coef, theta_max), P, threads);
+  }, "coef"_a, "theta_max"_a, "points"_a, "threads"_a = 0);
+  m.def("kb_backproject", [](In coef, double theta_max, In uv, int threads) {
+    const auto cam = kb(coef, theta_max);
+    size_t n = rows(uv, 2, "pixels");
+    Out out = owned(n, 6);
+    double* o = out.data();
+    const double* q = uv.data();
+    {
+      nb::gil_scoped_release rel;
+      parallel_for(n, threads, [&](size_t a, size_t b) {
+        for (size_t i = a; i < b; ++i) line_from(cam.unproject(q + 2 * i, o + 6 * i), o + 6 * i);
+      });
+    }
+    return out;
+  }, "coef"_a, "theta_max"_a, "pixels"_a, "threads"_a = 0);
+  m.def("mei_project", [](In coef, double s_max, In P, int threads) {
+    return project_batch(mei(coef, s_max), P, threads);
+  }, "coef"_a, "s_max"_a, "points"_a, "threads"_a = 0);
+  m.def("mei_backproject", [](In coef, double s_max, In uv, int threads) {
+    return backproject_newton(mei(coef, s_max), uv, threads);
+  }, "coef"_a, "s_max"_a, "pixels"_a, "threads"_a = 0);
+  m.def("radial_limit_s", [](In k) {
+    need(k, 6, "k (k1 k2 k3 k4 k5 k6)");
+    return rc::radial_limit_s(k.data());
+  }, "k"_a);
+  m.def("tilt_matrix", [](double tx, double ty) {
+    Out out = owned(3, 3);
+    rc::tilt_matrix(tx, ty, out.data());
+    return out;
+  });
+  (void)nan;
+}

@@ -1,0 +1,52 @@
+"""Access to the compiled central-model kernels (``raycal.core._models``, built from
+``cpp/include/raycal/central_models.hpp``).
+
+The Brown family, Kannala–Brandt and Mei models use them for projection and back projection
+without Jacobians when the module is importable; the NumPy code in those model files stays the
+reference implementation (the tests assert both agree to round-off, NaN pattern included) and is
+used for every Jacobian, when the module is not built, when ``RAYCAL_NATIVE=0`` is set in the
+environment, or inside :func:`python_only`.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+
+import numpy as np
+
+try:  # pragma: no cover - depends on the build
+    from ..core import _models as _core
+except ImportError:  # pragma: no cover
+    _core = None
+
+_enabled = os.environ.get("RAYCAL_NATIVE", "1") != "0"
+
+
+def get():
+    """The compiled module, or ``None`` (not built, or disabled)."""
+    return _core if _enabled else None
+
+
+def available() -> bool:
+    return _core is not None
+
+
+@contextlib.contextmanager
+def python_only():
+    """Run the enclosed code with the NumPy reference implementation."""
+    global _enabled
+    old = _enabled
+    _enabled = False
+    try:
+        yield
+    finally:
+        _enabled = old
+
+
+def as_rows(a, k: int) -> tuple[np.ndarray, tuple[int, ...]]:
+    """``(..., k)`` array → contiguous float64 ``(N, k)`` and the leading shape."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape[-1] != k:
+        what = "points" if k == 3 else "pixels"
+        raise ValueError(f"{what} must have shape (..., {k}), got {a.shape}")
+    return np.ascontiguousarray(a.reshape(-1, k)), a.shape[:-1]
