@@ -187,11 +187,33 @@ def _fill_missing(F, ok):
     return out
 
 
-def fit_separable(Fx, Fy, width, height, step, n, basis="svd", valid=None, iters=25) -> SeparableTables:
+def top_svd(F, k=None):
+    """Leading singular triplets of ``F`` (m × N, m ≤ N typical) via the m × m Gram matrix
+    (``eigh``; exact to ~√ε·σ_max, ample for tables whose accuracy target is ≥ 1e-6 of the
+    field's amplitude), much cheaper than a full SVD for the wide node matrices."""
+    F = np.asarray(F, dtype=np.float64)
+    if F.shape[0] > F.shape[1]:
+        V, S, Ut = top_svd(F.T, k)
+        return Ut.T, S, V.T
+    lam, U = np.linalg.eigh(F @ F.T)
+    order = np.argsort(lam)[::-1]
+    lam, U = np.clip(lam[order], 0, None), U[:, order]
+    S = np.sqrt(lam)
+    keep = S > S[0] * 1e-7 if S.size and S[0] > 0 else np.zeros(S.size, bool)
+    if k is not None:
+        keep[k:] = False
+    U, S = U[:, keep], S[keep]
+    Wt = (U.T @ F) / S[:, None] if S.size else np.zeros((0, F.shape[1]))
+    return U, S, Wt
+
+
+def fit_separable(Fx, Fy, width, height, step, n, basis="svd", valid=None, iters=25,
+                  svd=None) -> SeparableTables:
     """Fit tables of rank ``n`` to node values ``Fx``, ``Fy`` ``(nrow, ncol)`` (the field at
     :func:`node_grid`). ``valid`` (bool, same shape) marks nodes that count; invalid ones are
     filled smoothly and, for ``svd``, re-imputed from the current approximation (EM low-rank
-    completion, ``iters`` rounds) so they do not bias the fit."""
+    completion, ``iters`` rounds) so they do not bias the fit. ``svd``: a precomputed
+    :func:`top_svd` of ``[Fx | Fy]`` (reused across ranks when all nodes are valid)."""
     Fx = np.asarray(Fx, dtype=np.float64)
     Fy = np.asarray(Fy, dtype=np.float64)
     nr, nc = Fx.shape
@@ -220,15 +242,16 @@ def fit_separable(Fx, Fy, width, height, step, n, basis="svd", valid=None, iters
     F = np.hstack([Fx, Fy])
     V = np.hstack([valid, valid])
     k = min(n, min(F.shape))
-    for it in range(iters if not V.all() else 1):
-        U, S, Wt = np.linalg.svd(F, full_matrices=False)
-        approx = (U[:, :k] * S[:k]) @ Wt[:k]
-        if V.all():
-            break
-        F = np.where(V, F, approx)
-    U, S, Wt = np.linalg.svd(F, full_matrices=False)
+    if V.all():
+        U, S, Wt = svd if svd is not None else top_svd(F)
+    else:
+        for it in range(iters):
+            U, S, Wt = top_svd(F, k)
+            F = np.where(V, F, (U[:, :k] * S[:k]) @ Wt[:k])
+        U, S, Wt = top_svd(F, k)
+    k = min(k, len(S))
     LV = np.zeros((nr, n)); LH = np.zeros((2 * nc, n))
-    # scale the shared row functions to unit max so float32 tables keep their precision
+    # scale the shared row functions to unit RMS so float32 tables keep their precision
     LV[:, :k] = U[:, :k] * math.sqrt(nr)
     LH[:, :k] = (Wt[:k].T * S[:k]) / math.sqrt(nr)
     return SeparableTables(width, height, step, LH[:nc], LH[nc:], LV, "svd")
