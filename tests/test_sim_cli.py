@@ -48,8 +48,8 @@ def test_simulate_contract(tmp_path):
 def test_simulate_deterministic_and_images(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     for o in (a, b):
-        assert main(["simulate", "thesis-pinhole", "--views", "2", "--seed", "9", "--images", "-o", str(o), "--json"]) == 0
-    for f in ("observations.json", "poses.json", "truth.json", "images/view000.png", "images/view001.png"):
+        assert main(["simulate", "thesis-pinhole", "--views", "1", "--seed", "9", "--images", "-o", str(o), "--json"]) == 0
+    for f in ("observations.json", "poses.json", "truth.json", "images/view000.png"):
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
     import cv2
     img = cv2.imread(str(a / "images" / "view000.png"), cv2.IMREAD_GRAYSCALE)

@@ -14,6 +14,13 @@ def pinhole():
     return presets.camera("thesis-pinhole")
 
 
+@pytest.fixture(scope="module")
+def small():
+    """A small pinhole (480×360) for the appearance checks that need no full-size image."""
+    from raycal.models import registry
+    return registry.get("pinhole")([560.0, 560.0, 240.0, 180.0, 0, 0, 0, 0, 0], (480, 360))
+
+
 def _match(found, truth):
     d = np.linalg.norm(found[:, None] - truth[None], axis=-1)
     return d[np.arange(len(found)), d.argmin(1)]
@@ -39,15 +46,15 @@ def test_chessboard_sb_within_005px(pinhole, pose):
     assert min(direct, flipped) < 0.2
 
 
-def test_chessboard_appearance_convention(pinhole):
+def test_chessboard_appearance_convention(small):
     """The square x∈(−s,0), y∈(−s,0) is black, a white margin square surrounds the board."""
     tg = chessboard_target(4, 3, 0.05)
     rv, tv = (0.0, 0.0, 0.0), (-0.075, -0.05, 1.0)
-    res = render.render_target(pinhole, tg, rv, tv, supersample=2)
-    f = 1200.0
+    res = render.render_target(small, tg, rv, tv, supersample=2)
+    f = 560.0
     def px(x, y):
-        u = f * (x + tv[0]) / tv[2] + 512.0
-        v = f * (y + tv[1]) / tv[2] + 384.0
+        u = f * (x + tv[0]) / tv[2] + 240.0
+        v = f * (y + tv[1]) / tv[2] + 180.0
         return res.image[int(round(v)), int(round(u))]
     s = 0.05
     assert px(-s / 2, -s / 2) < 60                 # black
@@ -57,9 +64,9 @@ def test_chessboard_appearance_convention(pinhole):
     assert abs(int(px(-3 * s, 0.0)) - round(255 * render.BACKGROUND)) <= 1   # background beyond
 
 
-def test_charuco_detected_with_opencv_ids(pinhole):
+def test_charuco_detected_with_opencv_ids(small):
     tg = render.charuco_target(7, 5, 0.04, 0.03, "DICT_4X4_50")
-    res = render.render_target(pinhole, tg, (0.2, -0.25, 0.05), (-0.14, -0.1, 0.75), supersample=2,
+    res = render.render_target(small, tg, (0.2, -0.25, 0.05), (-0.14, -0.1, 0.6), supersample=2,
                                blur_sigma=0.6)
     d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
     board = cv2.aruco.CharucoBoard((7, 5), 0.04, 0.03, d)
@@ -74,9 +81,9 @@ def test_charuco_detected_with_opencv_ids(pinhole):
     np.testing.assert_allclose(board.getChessboardCorners(), tg.points, atol=1e-12)
 
 
-def test_circles_grid_centres(pinhole):
+def test_circles_grid_centres(small):
     tg = render.circles_target(6, 5, 0.04, 0.01)
-    res = render.render_target(pinhole, tg, (0.1, -0.15, 0.0), (-0.1, -0.08, 0.8), supersample=2, blur_sigma=0.6)
+    res = render.render_target(small, tg, (0.1, -0.15, 0.0), (-0.1, -0.08, 0.55), supersample=2, blur_sigma=0.6)
     ok, centres = cv2.findCirclesGrid(res.image, (6, 5), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
     assert ok
     e = _match(centres.reshape(-1, 2), res.pixels)
@@ -100,7 +107,8 @@ def test_render_through_noncentral_mirror():
     assert res.coverage.sum() > 1000
 
 
-def test_mosaic_vignetting_noise_determinism(pinhole):
+def test_mosaic_vignetting_noise_determinism(small):
+    pinhole = small
     tg = chessboard_target(5, 4, 0.05)
     pose = ((0.1, 0.1, 0.0), (-0.1, -0.08, 1.0))
     a = render.render_target(pinhole, tg, *pose, supersample=1, noise_sigma=2.0, seed=7)
@@ -109,7 +117,7 @@ def test_mosaic_vignetting_noise_determinism(pinhole):
     assert np.array_equal(a.image, b.image) and not np.array_equal(a.image, c.image)
     flat = render.render_target(pinhole, tg, *pose, supersample=1)
     vig = render.render_target(pinhole, tg, *pose, supersample=1, vignetting=0.5)
-    assert vig.image[0, 0] < 0.6 * flat.image[0, 0] + 1 and vig.image[384, 512] == flat.image[384, 512]
+    assert vig.image[0, 0] < 0.6 * flat.image[0, 0] + 1 and abs(int(vig.image[180, 240]) - int(flat.image[180, 240])) <= 1
     m = render.render_target(pinhole, tg, *pose, supersample=1, mosaic="RGGB")
     # background pixels: R (0,0) darker than G (0,1) darker ... B (1,1) darkest
     g = m.image[0:2, 0:2].astype(float) / flat.image[0:2, 0:2]

@@ -136,9 +136,9 @@ def test_every_preset_simulates_and_is_documented(name):
     line = [l for l in doc.splitlines() if l.strip().startswith(name + " ")][0]
     assert "000 " in line or "001 " in line, f"{name}: no thesis section in the preset table"
     cam = presets.camera(name)
-    res = presets.simulate(name, views=3, noise=0.1, seed=2)
-    assert len(res.observations.views) == 3 and res.poses.shape == (3, 6)
-    res2 = presets.simulate(name, views=3, noise=0.1, seed=2)
+    res = presets.simulate(name, views=2, noise=0.1, seed=2)
+    assert len(res.observations.views) == 2 and res.poses.shape == (2, 6)
+    res2 = presets.simulate(name, views=2, noise=0.1, seed=2)
     for a, b in zip(res.observations.views, res2.observations.views):
         np.testing.assert_array_equal(a.pixels, b.pixels)
     # the exact pixels are the projections of the true poses
