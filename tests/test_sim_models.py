@@ -79,3 +79,18 @@ def test_blobs_reject_noninvertible():
     base = presets.camera("thesis-mpc")
     with pytest.raises(ValueError):
         wrap(base, [{"centre": [600.0, 300.0], "radius": 20.0, "amplitude": [0.0, 15.0]}])
+
+
+def test_ray_data_noise_matches_sigma():
+    from raycal.sim.rays import grid, ray_data
+    cam = presets.camera("thesis-conic-realistic")
+    q = grid(cam, 48)
+    assert len(q) > 100 and cam.valid_pixels(q).all()
+    L0 = ray_data(cam, q)
+    np.testing.assert_array_equal(L0, cam.backproject(q))
+    Ln = ray_data(cam, q, 0.5, seed=3)
+    ok = np.all(np.isfinite(Ln), -1)
+    # reproject the noisy rays: their pixels scatter around q with sigma 0.5
+    P = np.cross(Ln[ok, :3], Ln[ok, 3:]) + 2.0 * Ln[ok, :3]
+    e = cam.project(P) - q[ok]
+    assert abs(e.std() - 0.5) < 0.06 and abs(e.mean()) < 0.06
