@@ -300,11 +300,14 @@ def section_speed(n_points):
         best[key] = min(best.get(key, np.inf), time.perf_counter() - t0)
         return out
 
-    for _ in range(3):
-        qc = timeit("cv2.projectPoints", lambda: cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, D)[0])
-        timeit("cv2.undistortPoints", lambda: cv2.undistortPoints(q.reshape(-1, 1, 2), K, D))
-        qs = timeit("surface project", lambda: m.project(P))
-        timeit("surface backproject", lambda: m.backproject(q))
+    sizes = sorted({min(10 ** 5, len(P)), len(P)})
+    for n in sizes:
+        Pn, qn = P[:n], q[:n]
+        for _ in range(3):
+            qc = timeit(("cv2.projectPoints", n), lambda: cv2.projectPoints(Pn.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, D)[0])
+            timeit(("cv2.undistortPoints", n), lambda: cv2.undistortPoints(qn.reshape(-1, 1, 2), K, D))
+            qs = timeit(("surface project", n), lambda: m.project(Pn))
+            timeit(("surface backproject", n), lambda: m.backproject(qn))
     # the thesis's method: multi-start Nelder-Mead on the cost (4.3.8) (32×32 seeds, L2166),
     # here only a 8x8 seed grid and 30 points, so a lower bound of its cost
     from scipy.optimize import minimize
@@ -321,17 +324,22 @@ def section_speed(n_points):
         res = [minimize(cost, s0, args=(X,), method="Nelder-Mead", options={"maxiter": 10}) for s0 in seeds]
         b = min(res, key=lambda r: r.fun)
         minimize(cost, b.x, args=(X,), method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-20})
-    t_nm = (time.perf_counter() - t0) / nm * len(P)
-    ref = best["cv2.projectPoints"]
+    t_nm = (time.perf_counter() - t0) / nm
     err = np.linalg.norm(qs - qc.reshape(-1, 2), axis=-1)
-    rows = [[k, f"{v:.3f}", f"{v / ref:.2f}"] for k, v in best.items()]
-    rows.append(["Nelder–Mead multi-start (extrapolated from 30 points)", f"{t_nm:.0f}", f"{t_nm / ref:.0f}"])
-    body = (f"{len(P):,} points (0.3–30 m along the rational example camera's rays, "
-            f"{w}×{h}), surface model with 30×25 control points fitted to it; best of 3 runs, "
-            f"{__import__('raycal.core._info', fromlist=['x']).default_threads()} threads. Targets: forward ≤ 20×, "
-            f"back ≤ 5× cv2.projectPoints. Surface vs cv2 pixels: max difference {err.max():.2g} px "
-            f"(the surface's approximation of the rational camera), {np.mean(np.isnan(qs)):.2%} unprojected.\n\n")
-    return body + table(["operation", "seconds", "× cv2.projectPoints"], rows)
+    rows = []
+    for (k, n), v in best.items():
+        rows.append([k, f"{n:,}", f"{v:.3f}", f"{v / best[('cv2.projectPoints', n)]:.2f}"])
+    for n in sizes:
+        rows.append(["Nelder–Mead multi-start, 8×8 seeds (Python, extrapolated from 30 points)", f"{n:,}",
+                     f"{t_nm * n:.0f}", f"{t_nm * n / best[('cv2.projectPoints', n)]:.0f}"])
+    body = (f"Points 0.3–30 m along the rational example camera's rays ({w}×{h}), surface model with "
+            f"30×25 control points fitted to it; best of 3 runs, "
+            f"{__import__('raycal.core._info', fromlist=['x']).default_threads()} threads on a shared machine. "
+            "Targets: forward ≤ 20×, back ≤ 5× cv2.projectPoints (which also fills its 2N×18 Jacobian "
+            "array, so its time per point grows with N). Surface vs cv2 pixels: "
+            f"max difference {err.max():.2g} px (the surface's approximation of the rational camera), "
+            f"{np.mean(np.isnan(qs)):.2%} unprojected.\n\n")
+    return body + table(["operation", "points", "seconds", "× cv2.projectPoints (same points)"], rows)
 
 
 def section_ut(samples, quick):

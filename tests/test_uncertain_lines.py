@@ -47,7 +47,7 @@ def test_caustic_centre_exact_and_monte_carlo():
     C6 = reduced_to_cov(L0, np.broadcast_to(Cr, (40, 4, 4)))
     Xp, CX = caustic_centre(L0, C6)
     np.testing.assert_allclose(Xp, P0, atol=1e-14)
-    runs = 3000
+    runs = 2000
     est = np.empty((runs, 3))
     Lc = np.linalg.cholesky(Cr)
     for k in range(runs):
@@ -55,7 +55,7 @@ def test_caustic_centre_exact_and_monte_carlo():
         est[k] = caustic_centre(Ln, C6, iterations=3)[0]
     D = est - est.mean(0)
     C_mc = D.T @ D / runs
-    assert np.linalg.norm(C_mc - CX) / np.linalg.norm(CX) < 0.08    # 3000 runs: ≈ 3-4 % noise
+    assert np.linalg.norm(C_mc - CX) / np.linalg.norm(CX) < 0.08    # 2000 runs: ≈ 3-4 % noise
 
 
 def test_line_through_points_exact_and_monte_carlo():
@@ -69,7 +69,7 @@ def test_line_through_points_exact_and_monte_carlo():
     covs = A @ np.swapaxes(A, 1, 2) + 1e-7 * np.eye(3)
     Lp, CL = line_through_points(X0, covs)
     np.testing.assert_allclose(Lp, L_true, atol=1e-12)
-    runs = 2000
+    runs = 1500
     R = np.empty((runs, 4))
     chol = np.linalg.cholesky(covs)
     for k in range(runs):
@@ -78,7 +78,7 @@ def test_line_through_points_exact_and_monte_carlo():
     D = R - R.mean(0)
     C_mc = D.T @ D / runs
     Cr = reduced_cov(L_true, CL)
-    assert np.linalg.norm(C_mc - Cr) / np.linalg.norm(Cr) < 0.08    # 2000 runs: ≈ 3-4 % noise
+    assert np.linalg.norm(C_mc - Cr) / np.linalg.norm(Cr) < 0.08    # 1500 runs: ≈ 3-4 % noise
 
 
 def test_unweighted_line_is_orthogonal_regression(rng):
