@@ -73,3 +73,13 @@ def test_simulate_bad_input(tmp_path):
     (tmp_path / "f").write_text("")
     r = _run(["simulate", "thesis-pinhole", "-o", str(tmp_path / "f")])
     assert r.returncode == 2
+
+
+def test_simulate_any_model_file(tmp_path):
+    from raycal.sim import presets
+    raycal.save(presets.camera("panomorph"), tmp_path / "m.json")
+    assert main(["simulate", str(tmp_path / "m.json"), "--views", "2", "-o", str(tmp_path / "s")]) == 0
+    m = raycal.load(tmp_path / "s" / "truth.json")
+    assert m.kind == "panomorph"
+    obs = obsio.load(tmp_path / "s" / "observations.json")
+    assert len(obs.views) == 2 and obs.image_size == (2592, 1944)

@@ -12,7 +12,8 @@ HELP = "simulate a thesis camera preset: true model, observations, poses (and im
 
 def add_arguments(p):
     from ..sim.presets import names
-    p.add_argument("preset", help="one of: " + ", ".join(names()))
+    p.add_argument("preset", help="one of: " + ", ".join(names()) + "; or a model file (.json) "
+                   "to use any raycal model as the true camera")
     p.add_argument("--views", type=int, default=None, help="number of board views (default: the thesis's)")
     p.add_argument("--noise", type=float, default=None, help="pixel noise sigma (px, isotropic)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -33,8 +34,14 @@ def run(args) -> dict:
     from ..sim import presets
     from ..sim.observe import write_truth
 
+    source = args.preset
     if args.preset not in presets.names():
-        raise InputError(f"unknown preset {args.preset!r}; presets: {', '.join(presets.names())}")
+        if args.preset.endswith(".json") and Path(args.preset).is_file():
+            from ..io.modelfile import load
+            source = load(args.preset)
+        else:
+            raise InputError(f"unknown preset {args.preset!r}; presets: {', '.join(presets.names())} "
+                             "(or give a model file ending in .json)")
     if args.views is not None and args.views < 1:
         raise InputError("--views must be at least 1")
     if args.noise is not None and not (math.isfinite(args.noise) and args.noise >= 0):
@@ -44,7 +51,7 @@ def run(args) -> dict:
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise InputError(f"-o {out}: exists and is not a folder")
-    res = presets.simulate(args.preset, views=args.views, noise=args.noise, seed=args.seed,
+    res = presets.simulate(source, views=args.views, noise=args.noise, seed=args.seed,
                            images=args.images, outliers=args.outliers, partial=args.partial)
     out.mkdir(parents=True, exist_ok=True)
     if res.images is not None:

@@ -190,6 +190,11 @@ SCENES = {
 }
 
 
+#: the scene for an arbitrary model given to :func:`simulate` instead of a preset name
+DEFAULT_SCENE = Scene(9, 6, 0.04, 20, (0.6, 0.8, 1.0), 40.0, 1.0, "hemispheres",
+                      "any model; boards 9x6 corners, 40 mm, on three hemispheres")
+
+
 @dataclass
 class SimResult:
     preset: str
@@ -210,15 +215,20 @@ def scene(name: str) -> Scene:
 
 def simulate(name: str, views: int | None = None, noise=None, seed: int = 0, images: bool = False,
              *, outliers: float = 0.0, partial: float = 0.0, render_kw: dict | None = None) -> SimResult:
-    """Simulate preset ``name``: its true camera, ``views`` boards (default: the thesis's count)
+    """Simulate preset ``name`` (or any camera model passed instead of a name, with
+    :data:`DEFAULT_SCENE`): its true camera, ``views`` boards (default: the thesis's count)
     placed by the preset's generator, observations with optional pixel ``noise`` (σ in px, or
     ``(σ_major, σ_minor[, θ])`` anisotropic), optional outliers/partial views, and with
     ``images=True`` the rendered images (uint8). Deterministic for a given ``seed``."""
     from ..observations import chessboard_target
     from . import observe as _obs
     from . import poses as _poses
-    cam = camera(name)
-    sc = SCENES[name]
+    if isinstance(name, str):
+        cam = camera(name)
+        sc = SCENES[name]
+    else:                                   # any raycal model as ground truth
+        cam, sc = name, DEFAULT_SCENE
+        name = cam.kind
     n = int(views if views is not None else sc.views)
     if n < 1:
         raise InputError("simulate: --views must be at least 1")
