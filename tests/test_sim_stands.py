@@ -23,7 +23,7 @@ def test_spherical_helix_215_points_150_visible():
     for seed in range(3):
         vis = stands.visible_markers(nrc, st, stands.mounting_pose(seed))
         assert vis.sum() >= 150
-    assert all(len(g) == 4 for g in list(st.extra["groups"].values())[:-1])
+    assert all(len(g) == 4 for g in st.extra["point_sets"][:-1])
 
 
 def test_multi_plane_stand_depths_and_groups():
@@ -33,7 +33,14 @@ def test_multi_plane_stand_depths_and_groups():
     # outer plates centred at x = ±x1 = ±0.45 m (Table 6.4: x1 = 400…500 mm)
     np.testing.assert_allclose(st.points[:25, 0].mean(), -0.45)
     np.testing.assert_allclose(st.points[-33:-8, 0].mean(), 0.45)
-    assert len(st.extra["coded_groups"]) == 5 and all(len(g) == 8 for g in st.extra["coded_groups"].values())
+    g = st.extra["groups"]
+    assert sorted(x["code"] for x in g) == list(range(10)) and all(len(x["ids"]) == 4 for x in g)
+    # the groups are the shared coded-group geometry (raycal.targets.coded)
+    from raycal.targets.coded import coded_group_points
+    for x in g:
+        P = st.points[x["ids"]]
+        q = coded_group_points(x["code"], 0.045 * 1.5)
+        np.testing.assert_allclose(P[:, :2] - P[0, :2], q - q[0], atol=1e-12)
     mpc = presets.camera("thesis-mpc")
     assert stands.visible_markers(mpc, st, stands.mounting_pose(0)).sum() > 140
 
@@ -42,7 +49,7 @@ def test_rendered_markers_centres_and_codes():
     nrc = presets.camera("thesis-nrc")
     st = stands.spherical_helix_stand()
     pose = stands.mounting_pose(1)
-    res = stands.render_stand(nrc, st, pose, coded=False)
+    res = stands.render_stand(nrc, st, pose, coded=False, active=True)
     assert len(res.ids) >= 150
     n, lab, stats, cents = cv2.connectedComponentsWithStats((res.image > 128).astype(np.uint8))
     # moment centroids of the bright discs against the exact centre projections
@@ -63,7 +70,9 @@ def test_rendered_markers_centres_and_codes():
     mpc = presets.camera("thesis-mpc")
     ps = stands.multi_plane_stand()
     pose = stands.mounting_pose(2)
-    rc = stands.render_stand(mpc, ps, pose, coded=True)
+    rc = stands.render_stand(mpc, ps, pose, coded=True, active=True)
+    dark = stands.render_stand(mpc, ps, pose, coded=False)
+    assert np.median(dark.image) > 200 and dark.image.min() < 60        # dark dots on white
     R = so3.exp(pose[:3]); t = pose[3:]
     for i in rc.ids[::17]:
         X = ps.points[i] @ R.T + t
@@ -75,7 +84,7 @@ def test_rendered_markers_centres_and_codes():
         uv = np.rint(mpc.project(S)).astype(int)
         bits = (rc.image[uv[:, 1], uv[:, 0]] > 128).astype(int)
         code = int(sum(int(v) << k for k, v in enumerate(bits)))
-        assert code == ps.extra["codes"][i]
+        assert code == ps.extra["ring_codes"][i]
 
 
 def test_stand_observations_roundtrip():
@@ -84,4 +93,4 @@ def test_stand_observations_roundtrip():
     obs, truth = observe.observe(nrc, st, stands.mounting_pose(0)[None], noise=0.05, seed=1)
     assert obs.views[0].n >= 150
     back = parse(to_dict(obs))
-    assert back.targets["stand"].kind == "points" and back.targets["stand"].extra["groups"]["g0"] == [0, 1, 2, 3]
+    assert back.targets["stand"].kind == "points" and back.targets["stand"].extra["point_sets"][0] == [0, 1, 2, 3]

@@ -6,15 +6,20 @@ the origin looking along +z, so the stand pose is the identity up to the mountin
 (:func:`mounting_pose`). Extra keys of the target (kept in observation files):
 
 * ``radius`` — marker radius (m); ``normals`` — each marker's unit normal (facing the fixture);
-* ``groups`` — ``{"g0": [ids...], ...}``: general control points in sets of 4 and, on the
-  perspective stand, coded point groups of 8 (001 L1836, L843–850);
-* ``codes`` — per marker a 12-bit ring code (its id, in a cyclic-shift-free form) for coded
-  markers; :func:`render_stand` draws the ring around the dot.
+* ``point_sets`` — general control points in sets of 4 (001 L1836): ``[[ids], ...]``;
+* ``groups`` — coded point groups in the format of :mod:`raycal.targets.coded` (``[{"code",
+  "ids"}, ...]``, four dots each whose barycentric geometry names the code); the perspective
+  stand carries two per plate (the thesis's "coded point groups in sets of 8", 001 L1836);
+* ``ring_codes`` — per marker a 12-bit ring code (its id with a start bit) for ring-coded
+  markers; :func:`render_stand` draws the ring around the dot with ``coded=True``.
+
+Appearance: as :mod:`raycal.targets` — dark dots on white; ``render_stand(..., active=True)``
+draws bright dots on black instead (the active/retro-reflective points of 001 L829, L1867).
 
 **Multi-plane perspective stand** (ME4P2, 001 L1812–1841; Table 6.4: z1 = 1000 mm,
 h = 240 mm, x1 = 400…500 mm): ``planes`` vertical plates at depths ``z1 + k·h/(planes−1)``
 staggered sideways like steps, each carrying a grid of markers; the thesis gives no point count
-(brief D18), so the default (5 plates × 5 × 5 markers + an 8-point coded group each: 165 points) is our choice.
+(brief D18), so the default (5 plates × 5 × 5 markers + two 4-dot coded groups each: 165 points) is our choice.
 
 **Spherical-helix fisheye stand** (ME4E3, 001 L1856–1874): 215 points on a spherical spiral
 around the camera covering polar angles up to ``theta_end`` (default 100°), at radii between
@@ -35,14 +40,13 @@ def _ring_code(i: int, bits: int = 12) -> int:
     return (1 | ((i & ((1 << (bits - 2)) - 1)) << 2)) & ((1 << bits) - 1)
 
 
-def _finish(name, P, N, radius, group_size=4, coded=None):
+def _finish(name, P, N, radius, groups=None):
     ids = np.arange(len(P), dtype=np.int64)
-    groups = {f"g{k}": ids[k * group_size:(k + 1) * group_size].tolist()
-              for k in range((len(P) + group_size - 1) // group_size)}
-    extra = {"radius": float(radius), "normals": N.tolist(), "groups": groups,
-             "codes": [_ring_code(int(i)) for i in ids]}
-    if coded:
-        extra["coded_groups"] = coded
+    sets = [ids[k:k + 4].tolist() for k in range(0, len(P), 4)]
+    extra = {"radius": float(radius), "normals": np.asarray(N).tolist(), "point_sets": sets,
+             "ring_codes": [_ring_code(int(i)) for i in ids]}
+    if groups:
+        extra["groups"] = groups
     return Target(name, "points", ids, np.asarray(P, dtype=np.float64), extra)
 
 
@@ -51,10 +55,10 @@ def multi_plane_stand(planes: int = 5, cols: int = 5, rows: int = 5, spacing: fl
                       name: str = "stand") -> Target:
     """The multi-plane perspective stand (see the module docstring). Plate ``k`` is centred at
     ``x = (k − (planes−1)/2) · 2 x1/(planes−1)`` … scaled so the outer plates sit at ``±x1``,
-    depth ``z1 + h k/(planes − 1)``; every plate faces the fixture (normal −z). Each plate adds a
-    coded group of 8 points on a circle below its grid. Plates do not overlap in a centred
+    depth ``z1 + h k/(planes − 1)``; every plate faces the fixture (normal −z). Each plate adds two
+    coded groups (:mod:`raycal.targets.coded`, 8 dots) below its grid. Plates do not overlap in a centred
     camera's image (occlusion between plates is not modelled)."""
-    P, N, coded = [], [], {}
+    P, N, coded = [], [], []
     for k in range(planes):
         xc = 0.0 if planes == 1 else (-x1 + 2 * x1 * k / (planes - 1))
         z = z1 + (h * k / (planes - 1) if planes > 1 else 0.0)
@@ -64,17 +68,20 @@ def multi_plane_stand(planes: int = 5, cols: int = 5, rows: int = 5, spacing: fl
             for c in range(cols):
                 P.append([xc + (c - (cols - 1) / 2) * spacing, yc + (r - (rows - 1) / 2) * spacing, z])
                 N.append([0.0, 0.0, -1.0])
-        # coded group: 8 points on a circle (radius 35 mm) below the plate's grid, the circle
-        # rotated per plate so every group's geometry is unique
-        ang = np.arange(8) * np.pi / 4 + 0.3 * k
-        gy = yc + ((rows - 1) / 2 + 1.6) * spacing
-        g = []
-        for a in ang:
-            g.append(len(P))
-            P.append([xc + 0.035 * np.cos(a), gy + 0.035 * np.sin(a), z])
-            N.append([0.0, 0.0, -1.0])
-        coded[f"c{k}"] = g
-    return _finish(name, np.array(P), np.array(N), radius, 4, coded)
+        # two coded groups (raycal.targets.coded, codes 2k and 2k+1) below the plate's grid
+        from ..targets.coded import coded_group_points
+        gy = yc + ((rows - 1) / 2 + 1.3) * spacing
+        for j, code in enumerate((2 * k, 2 * k + 1)):
+            q = coded_group_points(code % 10, 1.5 * spacing)
+            ox = xc + (j - 0.5) * 1.8 * spacing - 0.75 * spacing
+            oy = gy + (0.0 if code % 2 == 0 else 1.3 * spacing)
+            ids = []
+            for u, v in q:
+                ids.append(len(P))
+                P.append([ox + u, oy + v, z])
+                N.append([0.0, 0.0, -1.0])
+            coded.append({"code": int(code % 10), "ids": ids})
+    return _finish(name, np.array(P), np.array(N), radius, coded)
 
 
 def spherical_helix_stand(n: int = 215, theta_end_deg: float = 100.0, r_min: float = 0.37,
@@ -93,7 +100,7 @@ def spherical_helix_stand(n: int = 215, theta_end_deg: float = 100.0, r_min: flo
     rr = 0.5 * (r_min + r_max) + 0.5 * (r_max - r_min) * np.cos(5 * phi) * np.sin(th)
     d = np.stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), np.cos(th)], -1)
     P = rr[:, None] * d
-    return _finish(name, P, -d, radius, 4)
+    return _finish(name, P, -d, radius)
 
 
 def mounting_pose(seed: int = 0, rot_deg: float = 0.2, trans_m: float = 0.0005) -> np.ndarray:
@@ -121,15 +128,15 @@ def visible_markers(camera, target, pose) -> np.ndarray:
 
 
 def render_stand(camera, target, pose, *, supersample: int = 6, coded: bool = False,
-                 background: float = 0.08, bright: float = 0.92, blur_sigma: float = 0.0,
-                 noise_sigma: float = 0.0, seed: int = 0):
-    """Render the stand's markers (bright discs on a dark background, as the active/retro-
-    reflective points of 001 L829, L1867; ``coded``: with a 12-sector ring code between 1.6 and
-    2.4 radii) through any camera. Each marker is ray-cast in the pixel box around its image
+                 active: bool = False, blur_sigma: float = 0.0, noise_sigma: float = 0.0, seed: int = 0):
+    """Render the stand's markers through any camera: dark discs on white (the shared target
+    appearance) or, with ``active``, bright discs on black (001 L829, L1867); ``coded``: with a
+    12-sector ring code (``ring_codes``) between 1.6 and 2.4 radii. Each marker is ray-cast in the pixel box around its image
     (exact rays at the pixel corners, ``supersample²`` interpolated samples per pixel). Returns a :class:`raycal.sim.render.RenderResult`
     whose ``ids``/``pixels`` are the visible markers' exact centre projections."""
     from .render import RenderResult
     w, h = camera.image_size
+    background, bright = (0.08, 0.92) if active else (0.88, 0.12)
     img = np.full((h, w), background)
     cover = np.zeros((h, w), bool)
     R = so3.exp(np.asarray(pose[:3])); t = np.asarray(pose[3:])
@@ -176,14 +183,15 @@ def render_stand(camera, target, pose, *, supersample: int = 6, coded: bool = Fa
         r = np.hypot(u1, u2)
         val = np.where(r <= rad, 1.0, 0.0)
         if coded:
-            code = int(target.extra["codes"][i])
+            code = int(target.extra["ring_codes"][i])
             sector = (np.floor((np.arctan2(u2, u1) % (2 * np.pi)) / (2 * np.pi) * 12).astype(int)) % 12
             bit = (code >> sector) & 1
             val = np.where((r >= 1.6 * rad) & (r <= 2.4 * rad) & (bit == 1), 1.0, val)
         val = np.nan_to_num(val).reshape(len(ys) // supersample, supersample, len(xs) // supersample, supersample)
         frac = val.mean(axis=(1, 3))
         patch = img[y0:y1 + 1, x0:x1 + 1]
-        img[y0:y1 + 1, x0:x1 + 1] = np.maximum(patch, background + (bright - background) * frac)
+        mark = background + (bright - background) * frac
+        img[y0:y1 + 1, x0:x1 + 1] = np.maximum(patch, mark) if active else np.minimum(patch, mark)
         cover[y0:y1 + 1, x0:x1 + 1] |= frac > 0
     if blur_sigma > 0:
         import cv2
