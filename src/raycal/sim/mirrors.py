@@ -18,7 +18,8 @@ in ``config`` (so it saves as a model file and loads back bit-exactly):
       and the outer one ``F2 = (0, 0, −a − c)`` (000 (3.2.16)–(3.2.17), shifted to the vertex).
     * ``paraboloid`` (``f``): ``z = r²/(4 f)``, focus ``(0, 0, f)`` (000 (3.2.15)).
     * ``cone`` (``half_angle`` in degrees, the thesis's opening angle α is twice it):
-      ``r = z tan(half_angle)``, ``z ≥ 0``.
+      ``r = z tan(half_angle)``, ``z ≥ 0``. The ray through the tip itself has no normal and is
+      NaN (the mapping is discontinuous there, 000 L1837).
     * ``sphere`` (``radius``): ``r² + (z − R)² = R²``, front hemisphere ``z ≤ R``.
 
     Optional ``rim_radius`` (m): the mirror ends at this distance from its axis.
@@ -246,8 +247,6 @@ class Catadioptric(CameraModel):
     def backproject(self, pixels, jacobians: bool = False):
         q, shape = _as_pixels(pixels)
         L = self._lines(q)
-        if self.central:
-            L[:, 3:] = np.where(np.isfinite(L[:, 3:]), L[:, 3:], np.nan)
         if not jacobians:
             return L.reshape(shape + (6,))
         h = 1e-3
