@@ -39,7 +39,9 @@ def plane_frame(X):
     """For points on a plane: ``(o, Q, xy)`` with ``X = o + Q [x, y, 0]`` (``Q`` a rotation);
     ``None`` if not planar."""
     o = X.mean(axis=0)
-    U, s, Vt = np.linalg.svd(X - o, full_matrices=True)
+    U, s, Vt = np.linalg.svd(X - o, full_matrices=False)
+    if Vt.shape[0] < 3:
+        return None
     if len(X) >= 4 and s[2] > 1e-6 * max(s[0], 1e-300):
         return None
     Q = Vt.T.copy()
@@ -73,6 +75,16 @@ class PolyBackprojection:
         return self.a[0] * self.N
 
 
+def _null_vector(M):
+    """Unit vector minimising |M h| (smallest right singular vector, via the small Gram matrix)."""
+    sc = np.linalg.norm(M, axis=0)
+    sc[sc == 0] = 1.0
+    Ms = M / sc
+    w, V = np.linalg.eigh(Ms.T @ Ms)
+    h = V[:, 0] / sc
+    return h / np.linalg.norm(h)
+
+
 def _stage1(p, X):
     """Radial-constraint candidates for one view: list of (R rows 1,2 known; returns full R, t1, t2)
     hypotheses ``(R, t12)`` — R complete (third row from orthonormality), ``t3`` unknown."""
@@ -82,7 +94,7 @@ def _stage1(p, X):
     if pf is None:
         M = np.stack([v * X[:, 0], v * X[:, 1], v * X[:, 2], -u * X[:, 0], -u * X[:, 1], -u * X[:, 2],
                       v, -u], -1)
-        h = np.linalg.svd(M)[2][-1]
+        h = _null_vector(M)
         r1, r2, t1, t2 = h[0:3], h[3:6], h[6], h[7]
         s = 0.5 * (np.linalg.norm(r1) + np.linalg.norm(r2))
         r1, r2, t1, t2 = r1 / s, r2 / s, t1 / s, t2 / s
@@ -98,7 +110,7 @@ def _stage1(p, X):
     o, Q, xy = pf
     x, y = xy[:, 0], xy[:, 1]
     M = np.stack([v * x, v * y, -u * x, -u * y, v, -u], -1)
-    h = np.linalg.svd(M)[2][-1]
+    h = _null_vector(M)
     r11, r12, r21, r22, t1, t2 = h
     Aq = r11 * r12 + r21 * r22
     Bq = r11 ** 2 + r21 ** 2

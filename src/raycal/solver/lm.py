@@ -188,7 +188,6 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
     ``free``: mask of estimated global parameters (others fixed at ``g0``). ``bounds``: ``(lo, hi)``.
     ``active``: initially used blocks. ``sigma_known``: whitening gives true covariances (default:
     the problem has ``sqrt_info`` for every block)."""
-    from scipy.stats import chi2
     ng, nl, B, d = problem.n_global, problem.n_local, problem.n_blocks, problem.dim
     g = np.array(g0, dtype=np.float64)
     L = np.zeros((B, nl)) if L0 is None else np.array(L0, dtype=np.float64).reshape(B, nl)
@@ -205,7 +204,7 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
     for b in range(B):
         if masks[b] is None:
             masks[b] = np.zeros(0, bool)
-    k = float(np.sqrt(chi2.ppf(1.0 - outlier_p, d)))
+    k = float(np.sqrt(_loss.chi2_quantile(1.0 - outlier_p, d)))
     history = []
     total_it = 0
     converged = False

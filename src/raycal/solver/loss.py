@@ -48,9 +48,16 @@ def robust_sigma(norms: np.ndarray, dim: int = 2) -> float:
 
     For isotropic Gaussian noise of σ per coordinate, ``|r|`` follows a χ distribution with
     ``dim`` degrees of freedom; its median is ``σ √(χ²_dim⁻¹(½))`` (√(2 ln 2) = 1.1774 for 2-D)."""
-    from scipy.stats import chi2
     norms = np.asarray(norms, dtype=np.float64)
     norms = norms[np.isfinite(norms)]
     if norms.size == 0:
         return 1.0
-    return float(np.median(norms) / np.sqrt(chi2.ppf(0.5, dim)))
+    return float(np.median(norms) / np.sqrt(chi2_quantile(0.5, dim)))
+
+
+def chi2_quantile(p: float, dim: int) -> float:
+    """``χ²_dim⁻¹(p)``; closed form ``−2 ln(1 − p)`` for ``dim = 2`` (no scipy.stats import)."""
+    if dim == 2:
+        return float(-2.0 * np.log1p(-p))
+    from scipy.stats import chi2
+    return float(chi2.ppf(p, dim))
