@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 from .covariance import noise_sigma
-from .refine import refine_symmetric, xjunction_ok
+from .refine import prepare, refine_symmetric, xjunction_ok
 
 
 @dataclass
@@ -239,7 +239,7 @@ def _predict_from_neighbours(px, good):
     return pred
 
 
-def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.0):
+def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.0, prep=None):
     """Refine all corners of a grid; returns (pixels (rows, cols, 2), cov (rows, cols, 2, 2), ok).
 
     Corners whose refinement fails or does not end on an X-junction are re-initialised from their
@@ -248,7 +248,8 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
     sp = _local_spacing(g)
     rad = np.clip(window * sp, 2.0, max_radius).ravel()
     maxs = np.maximum(0.25 * sp.ravel(), 1.0)
-    res = refine_symmetric(gray_f, g.reshape(-1, 2), rad, sigma_n=sigma_n, max_shift=float(maxs.max()))
+    prep = prep if prep is not None else prepare(gray_f)
+    res = refine_symmetric(prep, g.reshape(-1, 2), rad, sigma_n=sigma_n, max_shift=float(maxs.max()))
     shift = np.linalg.norm(res.pixels - g.reshape(-1, 2), axis=-1)
     ok = res.ok & (shift <= maxs) & xjunction_ok(gray_f, res.pixels, rad, sigma_n=sigma_n)
     px = res.pixels.reshape(rows, cols, 2).copy()
@@ -263,7 +264,7 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
         redo = np.all(np.isfinite(pred), -1) & (~ok | (dev > 0.2 * sp))
         if redo.any():
             r2 = rad.reshape(rows, cols)[redo]
-            res2 = refine_symmetric(gray_f, pred[redo], r2, sigma_n=sigma_n, max_shift=float(maxs.max()))
+            res2 = refine_symmetric(prep, pred[redo], r2, sigma_n=sigma_n, max_shift=float(maxs.max()))
             ok2 = res2.ok & (np.linalg.norm(res2.pixels - pred[redo], axis=-1) <= maxs.reshape(rows, cols)[redo])
             ok2 &= xjunction_ok(gray_f, res2.pixels, r2, sigma_n=sigma_n)
             better = ok2 & (~ok[redo] | (res2.sigma_res < sres[redo]))
@@ -281,13 +282,15 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
     return px, cov, ok
 
 
-def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float = 12.0) -> bool:
+def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float = 12.0,
+                 prep=None) -> bool:
     """Does the board continue beyond the grid? For each of the four sides, extrapolate the row of
     corners one step outwards and test for X-junctions there; more than half X-junctions on a side
     means the grid is a sub-board (the stated board size is too small)."""
     rows, cols = ok.shape
     sp = _local_spacing(px)
     h, w = gray_f.shape
+    prep = prep if prep is not None else prepare(gray_f)
     for side in range(4):
         g = np.rot90(px, side, axes=(0, 1))
         o = np.rot90(ok, side)
@@ -302,8 +305,8 @@ def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float
         inside = (pred[:, 0] > 2) & (pred[:, 0] < w - 3) & (pred[:, 1] > 2) & (pred[:, 1] < h - 3)
         if inside.sum() < 2:
             continue
-        res = refine_symmetric(gray_f, pred[inside], rad[inside], sigma_n=sigma_n,
-                               max_shift=float(max(0.25 * s_[0][good].min(), 1.0)))
+        res = refine_symmetric(prep, pred[inside], rad[inside], sigma_n=sigma_n, quadratic=False,
+                               max_iter=10, max_shift=float(max(0.25 * s_[0][good].min(), 1.0)))
         xj = res.ok & xjunction_ok(gray_f, res.pixels, rad[inside], sigma_n=sigma_n)
         if xj.sum() > 0.5 * good.sum():
             return True
@@ -324,6 +327,7 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
     gray = to_gray(image)
     gray_f = gray.astype(np.float64)
     sigma_n = noise_sigma(gray)
+    prep = prepare(gray_f)
     tried = []
     gens = [_candidates(gray, cols, rows)]
     if partial:
@@ -346,7 +350,7 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
             orient, g = co
             if g.shape[:2] != (rr, cc):     # transposed square grid keeps its shape
                 continue
-            px, cov, ok = refine_grid(gray_f, g, sigma_n)
+            px, cov, ok = refine_grid(gray_f, g, sigma_n, prep=prep)
             if ok.mean() < min_fraction or ok.sum() < 4:
                 continue
             # a border row or column that is mostly not X-junctions: the grid includes the board's
@@ -355,7 +359,7 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
                 continue
             if not grid_is_consistent(np.where(ok[..., None], px, g)):
                 continue
-            if not partial and grid_extends(gray_f, np.where(ok[..., None], px, g), ok, sigma_n):
+            if not partial and grid_extends(gray_f, np.where(ok[..., None], px, g), ok, sigma_n, prep=prep):
                 continue
             if not refine:
                 px = g

@@ -95,6 +95,7 @@ def _interp(img, x, y):
             wt = wy[j] * wx[i]
             v = v + wt * img[y0 - 1 + j, x0 - 1 + i]
             taps.append((j - 1, i - 1, wt))
+    _interp.last_weights = (wx, wy)
     return v, x0, y0, taps
 
 
@@ -116,6 +117,21 @@ def smooth(img: np.ndarray, sigma: float) -> np.ndarray:
                            borderType=cv2.BORDER_REPLICATE)
 
 
+@dataclass
+class Prepared:
+    """An image smoothed once for several refinements, with its central-difference gradients."""
+    img: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    presmooth: float
+
+
+def prepare(image, presmooth: float = 0.7) -> Prepared:
+    img = smooth(np.asarray(image, dtype=np.float64), presmooth)
+    gy, gx = np.gradient(img)
+    return Prepared(img, gx, gy, float(presmooth))
+
+
 def _taps(img, x, y, interp):
     """Interpolated samples and their taps ``[(dy, dx, weight)]`` relative to (x0, y0)."""
     if interp == "cubic":
@@ -125,40 +141,47 @@ def _taps(img, x, y, interp):
 
 
 def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 30,
-                     max_shift: float = 2.0, tol: float = 1e-5, presmooth: float = 0.7,
-                     interp: str = "cubic", inflate: bool = False) -> RefineResult:
+                     max_shift: float = 2.0, tol: float = 1e-4, presmooth: float = 0.7,
+                     interp: str = "cubic", quadratic: bool = True, settle: float = 0.02,
+                     inflate: bool = False) -> RefineResult:
     """Refine X-junctions at ``pixels (N, 2)`` with per-corner window ``radius (N,)`` (px).
 
     ``image``: 2-D array (grey levels). The estimator works on the image smoothed by a Gaussian of
     ``presmooth`` px (symmetric, so it keeps the point symmetry) and interpolates ``Ĩ(2c − p)``
     bicubically (``interp="cubic"``, Keys) or bilinearly; the covariance propagates the noise of
-    the raw pixels through the interpolation and the smoothing. ``inflate``: scale the covariance
-    by ``max(1, σ̂²/σ_n²)`` (see module).
+    the raw pixels through the interpolation and the smoothing. ``quadratic``: also estimate the
+    second-order warp of the symmetry (see module); ``inflate``: scale the covariance by
+    ``max(1, σ̂²/σ_n²)``.
     """
-    raw = np.asarray(image, dtype=np.float64)
-    img = smooth(raw, presmooth)
+    prep = image if isinstance(image, Prepared) and image.presmooth == presmooth \
+        else prepare(image, presmooth)
+    img, gx_img, gy_img = prep.img, prep.gx, prep.gy
     h, w = img.shape
     c = np.array(pixels, dtype=np.float64).reshape(-1, 2)
     n = len(c)
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,)).copy()
     rad = np.clip(rad, 1.5, None)
     rmax = int(np.ceil(rad.max())) if n else 2
-    gy_img, gx_img = np.gradient(img)
     ky, kx = np.mgrid[-rmax:rmax + 1, -rmax:rmax + 1]
     kx = kx.ravel().astype(np.float64)
     ky = ky.ravel().astype(np.float64)
     lo = 2.0 if interp == "cubic" else 0.0
     c0 = c.copy()
     base = np.round(c)
+    npar = 8 if quadratic else 2
+    quad = np.zeros((n, 6))           # partner offset q(δ) = [a0 u² + a1 uv + a2 v², a3 u² + ...], u = δ/R
 
-    def evaluate(c, base, full):
+    def evaluate(c, base, quad):
         px = base[:, 0:1] + kx
         py = base[:, 1:2] + ky
         dx = px - c[:, 0:1]
         dy = py - c[:, 1:2]
-        qx = c[:, 0:1] - dx
-        qy = c[:, 1:2] - dy
-        d2 = (dx * dx + dy * dy) / rad[:, None] ** 2
+        u = dx / rad[:, None]
+        v = dy / rad[:, None]
+        mono = np.stack([u * u, u * v, v * v], -1)                       # (n, K, 3)
+        qx = c[:, 0:1] - dx + np.matmul(mono, quad[:, :3, None])[..., 0]
+        qy = c[:, 1:2] - dy + np.matmul(mono, quad[:, 3:, None])[..., 0]
+        d2 = u * u + v * v
         wt = np.clip(1.0 - d2, 0.0, None) ** 2
         inside = ((px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
                   & (qx >= lo) & (qx < w - 1 - lo) & (qy >= lo) & (qy < h - 1 - lo))
@@ -171,49 +194,68 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         gxq = _taps(gx_img, qxc, qyc, "linear")[0]
         gyq = _taps(gy_img, qxc, qyc, "linear")[0]
         r = img[pyi, pxi] - iq
-        return wt, r, -2.0 * gxq, -2.0 * gyq, (pxi, pyi, qx0, qy0, taps)
+        # Jacobian of r. Partner point π = c − δ + q(δ), δ = p − c: ∂π/∂c = 2 I − ∂q/∂δ
+        a_ = quad / rad[:, None]
+        dqx_dx = 2 * a_[:, 0:1] * u + a_[:, 1:2] * v
+        dqx_dy = a_[:, 1:2] * u + 2 * a_[:, 2:3] * v
+        dqy_dx = 2 * a_[:, 3:4] * u + a_[:, 4:5] * v
+        dqy_dy = a_[:, 4:5] * u + 2 * a_[:, 5:6] * v
+        cols = [-(gxq * (2 - dqx_dx) - gyq * dqy_dx), -(-gxq * dqx_dy + gyq * (2 - dqy_dy))]
+        if quadratic:
+            cols += [-gxq * mono[..., j] for j in range(3)] + [-gyq * mono[..., j] for j in range(3)]
+        jac = np.stack(cols, -1)                                        # (n, K, npar)
+        return wt, r, jac, (pxi, pyi, qx0, qy0, taps)
 
     converged = np.zeros(n, bool)
+    last = np.full(n, np.inf)
+    eye = np.eye(npar)
     for _ in range(max_iter):
-        wt, r, jx, jy, _ = evaluate(c, base, False)
-        a = np.sum(wt * jx * jx, 1)
-        b = np.sum(wt * jx * jy, 1)
-        d = np.sum(wt * jy * jy, 1)
-        ex = np.sum(wt * jx * r, 1)
-        ey = np.sum(wt * jy * r, 1)
-        det = a * d - b * b
-        good = det > 1e-12 * np.maximum(a * d, 1e-300)
-        det = np.where(good, det, 1.0)
-        stepx = -(d * ex - b * ey) / det
-        stepy = -(-b * ex + a * ey) / det
-        stepx = np.where(good & ~converged, np.clip(stepx, -1.0, 1.0), 0.0)
-        stepy = np.where(good & ~converged, np.clip(stepy, -1.0, 1.0), 0.0)
-        c[:, 0] += stepx
-        c[:, 1] += stepy
-        converged |= good & (stepx * stepx + stepy * stepy < tol * tol)
+        wt, r, jac, _ = evaluate(c, base, quad)
+        jw = jac * wt[..., None]
+        mm = np.matmul(jw.transpose(0, 2, 1), jac)
+        g = np.matmul(jw.transpose(0, 2, 1), r[..., None])[..., 0]
+        scale = np.sqrt(np.maximum(np.einsum("nii->ni", mm), 1e-300))
+        mmn = mm / scale[:, :, None] / scale[:, None, :] + 1e-3 * eye      # slight LM damping
+        good = np.linalg.cond(mmn) < 1e10
+        mmn = np.where(good[:, None, None], mmn, eye)
+        step = -np.linalg.solve(mmn, (g / scale)[..., None])[..., 0] / scale
+        step = np.where((good & ~converged)[:, None], step, 0.0)
+        step[:, :2] = np.clip(step[:, :2], -1.0, 1.0)
+        c += step[:, :2]
+        if quadratic:
+            quad += np.clip(step[:, 2:], -0.5, 0.5)
+        # converged when the step is below tol or far below the noise-level uncertainty
+        # σ_n·sqrt(tr M⁻¹_cc): in flat real-image patches the estimate wanders at that scale
+        minv_it = np.linalg.inv(mmn)[:, :2, :2] / scale[:, :2, None] / scale[:, None, :2]
+        sd_it = sigma_n * np.sqrt(np.maximum(np.trace(minv_it, axis1=1, axis2=2), 0.0))
+        lim = np.maximum(tol, 0.02 * sd_it)
+        converged |= good & (np.sum(step[:, :2] ** 2, 1) < lim * lim)
+        last = np.where(converged, 0.0, np.sqrt(np.sum(step[:, :2] ** 2, 1)))
         moved = np.abs(c - base).max(1) > 0.5
         base[moved] = np.round(c[moved])
         if converged.all():
             break
     # final evaluation at the solution: residuals, Jacobian, propagation matrix
-    wt, r, jx, jy, (pxi, pyi, qx0, qy0, taps) = evaluate(c, base, True)
-    m = np.stack([np.stack([np.sum(wt * jx * jx, 1), np.sum(wt * jx * jy, 1)], -1),
-                  np.stack([np.sum(wt * jx * jy, 1), np.sum(wt * jy * jy, 1)], -1)], -2)
+    wt, r, jac, (pxi, pyi, qx0, qy0, taps) = evaluate(c, base, quad)
+    m = np.matmul((jac * wt[..., None]).transpose(0, 2, 1), jac)
     kern = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
     kr = (len(kern) - 1) // 2
     off = rmax + 4 + kr
     side = 2 * off + 1
     npatch = side * side
-    bcoef = np.zeros((n, npatch, 2))
+    bcoef = np.zeros((n, npatch, npar))
     rows = np.repeat(np.arange(n), kx.size)
     bx = base[:, 0:1].astype(np.int64)
     by = base[:, 1:2].astype(np.int64)
 
+    flat = bcoef.reshape(n * npatch, npar)
+
     def _acc(ix, iy, coef):
         li = (iy - by + off) * side + (ix - bx + off)
-        li = np.clip(li, 0, npatch - 1)
-        np.add.at(bcoef[..., 0], (rows, li.ravel()), (coef * wt * jx).ravel())
-        np.add.at(bcoef[..., 1], (rows, li.ravel()), (coef * wt * jy).ravel())
+        li = (np.clip(li, 0, npatch - 1) + (np.arange(n) * npatch)[:, None]).ravel()
+        cw = (coef * wt).ravel()
+        for j in range(npar):
+            flat[:, j] += np.bincount(li, weights=cw * jac[..., j].ravel(), minlength=n * npatch)
 
     _acc(pxi, pyi, 1.0)
     for (ddy, ddx, tw) in taps:
@@ -222,30 +264,46 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         # the smoothing is a symmetric convolution: the coefficients on raw pixels are the
         # coefficients on smoothed pixels convolved with the same kernel (its adjoint)
         import cv2
-        bc = bcoef.reshape(n, side, side, 2)
+        bc = bcoef.reshape(n, side, side, npar)
         for t in range(n):
-            for comp in range(2):
+            for comp in range(npar):
                 bc[t, :, :, comp] = cv2.sepFilter2D(np.ascontiguousarray(bc[t, :, :, comp]), cv2.CV_64F,
                                                     kern, kern, borderType=cv2.BORDER_CONSTANT)
-        bcoef = bc.reshape(n, npatch, 2)
-    bbt = np.einsum("npi,npj->nij", bcoef, bcoef)
-    ok = converged & (np.linalg.det(m) > 0) & (np.abs(c - c0).max(1) <= max_shift)
+        bcoef = bc.reshape(n, npatch, npar)
+    bbt = np.matmul(bcoef.transpose(0, 2, 1), bcoef)
+    sc = np.sqrt(np.maximum(np.einsum("nii->ni", m), 1e-300))
+    mn = m / sc[:, :, None] / sc[:, None, :]
+    # settled: converged, or still moving by less than ``settle`` px per iteration (flat real-image
+    # patches make the 8-parameter fit wander at that scale; the covariance is far larger)
+    ok = (converged | (last < settle)) & (np.linalg.cond(mn) < 1e10) & (np.abs(c - c0).max(1) <= max_shift)
     ok &= (c[:, 0] >= 0) & (c[:, 0] <= w - 1) & (c[:, 1] >= 0) & (c[:, 1] <= h - 1)
-    minv = np.linalg.inv(np.where(ok[:, None, None], m, np.eye(2)))
-    cov = minv @ bbt @ minv
+    minv = np.linalg.inv(np.where(ok[:, None, None], mn, eye)) / sc[:, :, None] / sc[:, None, :]
+    cov = (minv @ bbt @ minv)[:, :2, :2]
     # expected Σ w r² for unit white pixel noise: ‖row of A‖² = Σ_ab c_a c_b K(x_a − x_b), K the
     # autocorrelation of the smoothing kernel (separable)
     k2 = np.convolve(kern, kern)
     k2r = (len(k2) - 1) // 2
-    pts = [(pxi, pyi, np.ones(pxi.shape))] + [(qx0 + ddx, qy0 + ddy, -tw) for (ddy, ddx, tw) in taps]
-    norm2 = np.zeros(pxi.shape)
-    for xa, ya, ca in pts:
-        for xb, yb, cb_ in pts:
-            ddx = np.abs(xa - xb)
-            ddy = np.abs(ya - yb)
-            kk = np.where((ddx <= k2r) & (ddy <= k2r),
-                          k2[np.clip(ddx + k2r, 0, 2 * k2r)] * k2[np.clip(ddy + k2r, 0, 2 * k2r)], 0.0)
-            norm2 += ca * cb_ * kk
+
+    def _k(d):
+        d = np.abs(d)
+        return np.where(d <= k2r, k2[np.clip(d + k2r, 0, 2 * k2r)], 0.0)
+
+    # the taps form a separable block, so ‖A_k‖² = k(0)² + S_x S_y − 2 C_x C_y with
+    # S = wᵀ K w over the tap block and C = Σ w k(p − tap)
+    if interp == "cubic":
+        wx, wy = _interp.last_weights
+        offs = [-1, 0, 1, 2]
+    else:
+        fx = np.clip(c[:, 0:1] - (pxi - c[:, 0:1]), lo, w - 1.000001 - lo) - qx0
+        fy = np.clip(c[:, 1:2] - (pyi - c[:, 1:2]), lo, h - 1.000001 - lo) - qy0
+        wx, wy = [1 - fx, fx], [1 - fy, fy]
+        offs = [0, 1]
+    kmat = _k(np.subtract.outer(offs, offs))
+    sx = sum(kmat[i, j] * wx[i] * wx[j] for i in range(len(offs)) for j in range(len(offs)))
+    sy = sum(kmat[i, j] * wy[i] * wy[j] for i in range(len(offs)) for j in range(len(offs)))
+    cx_ = sum(wx[i] * _k(pxi - (qx0 + offs[i])) for i in range(len(offs)))
+    cy_ = sum(wy[i] * _k(pyi - (qy0 + offs[i])) for i in range(len(offs)))
+    norm2 = k2[k2r] ** 2 + sx * sy - 2.0 * cx_ * cy_
     denom = np.sum(wt * norm2, 1)
     sres = np.sqrt(np.sum(wt * r * r, 1) / np.maximum(denom, 1e-300))
     scale = np.maximum(sigma_n ** 2, sres ** 2) if inflate else np.full(n, sigma_n ** 2)
