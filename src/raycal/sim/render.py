@@ -241,20 +241,20 @@ def render_target(camera, target, rvec, tvec, *, supersample: int = 4, blur_sigm
         else:
             Ol, nrl = _object_coords(camera, np.stack([LX.ravel(), LY.ravel()], -1), R, t, plane)
             Ol = Ol.reshape(LX.shape + (2,))
-            # cell index and fractional position of each sub-sample
-            fx = sx + 0.5
-            fy = sy - y0 + 0.5
-            ix = np.minimum(np.floor(fx).astype(np.int64), w - 1)
-            iy = np.minimum(np.floor(fy).astype(np.int64), y1 - y0 - 1)
-            ax = (fx - ix)[None, :, None]
-            ay = (fy - iy)[:, None, None]
-            o00 = Ol[iy][:, ix]
-            o01 = Ol[iy][:, ix + 1]
-            o10 = Ol[iy + 1][:, ix]
-            o11 = Ol[iy + 1][:, ix + 1]
-            O = (1 - ay) * ((1 - ax) * o00 + ax * o01) + ay * ((1 - ax) * o10 + ax * o11)
-            Gx = (1 - ay) * (o01 - o00) + ay * (o11 - o10)        # ∂(x, y)_obj / ∂q_x
-            Gy = (1 - ax) * (o10 - o00) + ax * (o11 - o01)        # ∂(x, y)_obj / ∂q_y
+            # the sub-samples sit at the same fractions f_k = (k + ½)/s of every lattice cell, so
+            # the bilinear interpolation is separable: first along x, then along y
+            f = ((np.arange(ss) + 0.5) / ss)[:, None]
+            A0, A1 = Ol[:, :-1, None], Ol[:, 1:, None]               # (nr+1, w, 1, 2)
+            Ox = A0 * (1 - f) + A1 * f                                # (nr+1, w, ss, 2)
+            Dx = np.broadcast_to(A1 - A0, Ox.shape)                   # ∂/∂q_x along the cell
+            fy = f[:, :, None, None]
+            O = Ox[:-1, None] * (1 - fy) + Ox[1:, None] * fy          # (nr, ss, w, ss, 2)
+            Gx = Dx[:-1, None] * (1 - fy) + Dx[1:, None] * fy
+            Gy = np.broadcast_to((Ox[1:] - Ox[:-1])[:, None], O.shape)
+            shp = (len(sy), len(sx), 2)
+            O = O.reshape(shp)
+            Gx = Gx.reshape(shp)
+            Gy = np.ascontiguousarray(Gy).reshape(shp)
             bad = ~np.all(np.isfinite(O), -1)
             noray = np.zeros(SX.shape, bool)
             if bad.any():
