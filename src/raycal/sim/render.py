@@ -250,11 +250,11 @@ def render_target(camera, target, rvec, tvec, *, supersample: int = 4, blur_sigm
             fy = f[:, :, None, None]
             O = Ox[:-1, None] * (1 - fy) + Ox[1:, None] * fy          # (nr, ss, w, ss, 2)
             Gx = Dx[:-1, None] * (1 - fy) + Dx[1:, None] * fy
-            Gy = np.broadcast_to((Ox[1:] - Ox[:-1])[:, None], O.shape)
+            Gy = np.repeat((Ox[1:] - Ox[:-1])[:, None], ss, axis=1)
             shp = (len(sy), len(sx), 2)
             O = O.reshape(shp)
             Gx = Gx.reshape(shp)
-            Gy = np.ascontiguousarray(Gy).reshape(shp)
+            Gy = Gy.reshape(shp)
             bad = ~np.all(np.isfinite(O), -1)
             noray = np.zeros(SX.shape, bool)
             if bad.any():
