@@ -111,6 +111,8 @@ def test_thesis_hypercatadioptric_noncentral_and_caustic_centre():
     # the dense pixel grid is 51.269 mm (the thesis value depends on its pixel sample)
     np.testing.assert_allclose(Pc[:2] * 1000, 0.0, atol=1e-3)
     assert abs(Pc[2] * 1000 - 51.28) < 0.02
+    np.testing.assert_allclose(m.caustic_centre(2.0), Pc, atol=1e-12)
+    assert m.metadata["preset"] == "thesis-hypercatadioptric" and "4.2.1.2" in m.metadata["reproduces"]
 
 
 def test_conic_tip_maps_to_x512_and_realistic_masks():

@@ -147,6 +147,16 @@ class Catadioptric(CameraModel):
         F1, _ = _hyperboloid_foci(float(m["a"]), float(m["b"]))
         return self._R @ F1 + self._t - self._origin
 
+    def caustic_centre(self, step: float = 2.0) -> np.ndarray:
+        """The caustic centre (000 L1680, L1756): the least-squares point closest to the rays of
+        all valid pixels on a grid of ``step`` px (model frame, metres)."""
+        w, h = self.image_size
+        x, y = np.meshgrid(np.arange(0, w, float(step)), np.arange(0, h, float(step)))
+        L = self.backproject(np.stack([x.ravel(), y.ravel()], -1))
+        L = L[np.all(np.isfinite(L), -1)]
+        from ..geometry.plucker import closest_point
+        return closest_point(L)
+
     def _inner_rays(self, q: np.ndarray) -> np.ndarray:
         fx, fy, cx, cy = self._K
         a = (q[:, 0] - cx) / fx

@@ -143,7 +143,9 @@ def camera(name: str):
         raise InputError(f"unknown preset {name!r}; presets: {', '.join(ALL)}")
     if name not in CAMERAS:
         raise NotBuiltError(f"preset {name!r} is not built yet")
-    return CAMERAS[name]()
+    m = CAMERAS[name]()
+    m.metadata = dict(m.metadata, preset=name, reproduces=SCENES[name].source.split(";")[0])
+    return m
 
 
 # -- scenes ---------------------------------------------------------------------------------
