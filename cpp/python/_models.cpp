@@ -1,6 +1,6 @@
 // raycal.core._models: batch forward and back projection of the OpenCV-equivalent central models
 // (cpp/include/raycal/central_models.hpp) on (N, 3) / (N, 2) float64 arrays. The GIL is released
-// and batches of more than 2 × 8192 points are split over std::threads (threads = 0: automatic).
+// and batches of more than 2 × 131072 points are split over std::threads (threads = 0: automatic).
 // Back projection returns Plücker lines (N, 6) [d, m] with |d| = 1 and m = 0, all NaN where the
 // pixel is outside the model's valid domain.
 #include <nanobind/nanobind.h>
@@ -22,7 +22,9 @@ namespace rc = raycal::central;
 using In = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;
 using Out = nb::ndarray<nb::numpy, double>;
 
-static constexpr size_t kChunk = 8192;
+// automatic threading only for large batches: on a loaded machine waking threads for a few
+// milliseconds of work costs more than it gains
+static constexpr size_t kChunk = 131072;
 
 template <class F>
 static void parallel_for(size_t n, int threads, F&& f) {
@@ -106,7 +108,10 @@ static Out backproject_newton(const Cam& cam, const In& uv, int threads) {
     }
     const rc::RadialInverse ri = cam.radial_inverse(top);
     parallel_for(n, threads, [&](size_t a, size_t b) {
-      for (size_t i = a; i < b; ++i) line_from(cam.unproject(q + 2 * i, ri, o + 6 * i), o + 6 * i);
+      constexpr int B = 8;
+      size_t i = a;
+      for (; i + B <= b; i += B) cam.template backproject_block<B>(q + 2 * i, ri, o + 6 * i);
+      for (; i < b; ++i) line_from(cam.unproject(q + 2 * i, ri, o + 6 * i), o + 6 * i);
     });
   }
   return out;
@@ -155,7 +160,9 @@ NB_MODULE(_models, m) {
     {
       nb::gil_scoped_release rel;
       parallel_for(n, threads, [&](size_t a, size_t b) {
-        for (size_t i = a; i < b; ++i) line_from(cam.unproject(q + 2 * i, o + 6 * i), o + 6 * i);
+        size_t i = a;
+        for (; i + 8 <= b; i += 8) cam.backproject_block8(q + 2 * i, o + 6 * i);
+        for (; i < b; ++i) line_from(cam.unproject(q + 2 * i, o + 6 * i), o + 6 * i);
       });
     }
     return out;

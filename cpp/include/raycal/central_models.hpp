@@ -36,6 +36,12 @@
 namespace raycal {
 namespace central {
 
+#if defined(__GNUC__)
+#define RAYCAL_CENTRAL_INLINE __attribute__((always_inline)) inline
+#else
+#define RAYCAL_CENTRAL_INLINE inline
+#endif
+
 inline constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 inline constexpr double kInf = std::numeric_limits<double>::infinity();
 
@@ -68,33 +74,44 @@ struct BrownDistortion {
 
   // (x, y) -> (xd, yd) and J = ∂(xd, yd)/∂(x, y), row-major [J00 J01 J10 J11]
   inline void apply(double x, double y, double& xd, double& yd, double* J) const {
-    const double s = x * x + y * y;
-    const double xy = x * y;
-    const double N = 1.0 + s * (k1 + s * (k2 + s * k3));
-    const double Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
-    double R, Rs;
-    if (!rational) {
+    if (rational) {
+      if (prism) apply_t<true, true>(x, y, xd, yd, J); else apply_t<true, false>(x, y, xd, yd, J);
+    } else {
+      if (prism) apply_t<false, true>(x, y, xd, yd, J); else apply_t<false, false>(x, y, xd, yd, J);
+    }
+  }
+
+  // the same with the rational denominator / thin-prism terms switched at compile time (a
+  // zero coefficient set gives bit-identical results either way)
+  template <bool RAT, bool PRISM, class T = double>
+  RAYCAL_CENTRAL_INLINE void apply_t(T x, T y, T& xd, T& yd, T* J) const {
+    const T s = x * x + y * y;
+    const T xy = x * y;
+    const T N = 1.0 + s * (k1 + s * (k2 + s * k3));
+    const T Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
+    T R, Rs;
+    if (!RAT) {
       R = N;
       Rs = Ns;
     } else {
-      const double M = 1.0 + s * (k4 + s * (k5 + s * k6));
+      const T M = 1.0 + s * (k4 + s * (k5 + s * k6));
       R = N / M;
-      const double Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s);
+      const T Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s);
       Rs = (Ns * M - N * Ms) / (M * M);
     }
     xd = x * R + 2.0 * p1 * xy + p2 * (s + 2.0 * x * x);
     yd = y * R + p1 * (s + 2.0 * y * y) + 2.0 * p2 * xy;
-    const double Rs2xy = 2.0 * xy * Rs;
-    const double tang = 2.0 * p1 * x + 2.0 * p2 * y;
+    const T Rs2xy = 2.0 * xy * Rs;
+    const T tang = 2.0 * p1 * x + 2.0 * p2 * y;
     J[0] = R + 2.0 * x * x * Rs + 2.0 * p1 * y + 6.0 * p2 * x;
     J[1] = Rs2xy + tang;
     J[2] = Rs2xy + tang;
     J[3] = R + 2.0 * y * y * Rs + 6.0 * p1 * y + 2.0 * p2 * x;
-    if (prism) {
+    if (PRISM) {
       xd = xd + s * (s1 + s2 * s);
       yd = yd + s * (s3 + s4 * s);
-      const double px = 2.0 * (s1 + 2.0 * s2 * s);
-      const double py = 2.0 * (s3 + 2.0 * s4 * s);
+      const T px = 2.0 * (s1 + 2.0 * s2 * s);
+      const T py = 2.0 * (s3 + 2.0 * s4 * s);
       J[0] += x * px;
       J[1] += y * px;
       J[2] += x * py;
@@ -189,18 +206,23 @@ struct RadialInverse {
   double tol = 1e-15;
 
   inline void fd(double r, double& f, double& df) const {
-    const double s = r * r;
-    if (!rational) {
-      const double N = 1.0 + s * (k1 + s * (k2 + s * k3));
-      const double Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
+    if (rational) fd_t<true>(r, f, df); else fd_t<false>(r, f, df);
+  }
+
+  template <bool RAT, class T = double>
+  RAYCAL_CENTRAL_INLINE void fd_t(T r, T& f, T& df) const {
+    const T s = r * r;
+    if (!RAT) {
+      const T N = 1.0 + s * (k1 + s * (k2 + s * k3));
+      const T Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
       f = r * N;
       df = N + 2.0 * s * Ns;
       return;
     }
-    const double N = 1.0 + s * (k1 + s * (k2 + s * k3));
-    const double M = 1.0 + s * (k4 + s * (k5 + s * k6));
-    const double Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
-    const double Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s);
+    const T N = 1.0 + s * (k1 + s * (k2 + s * k3));
+    const T M = 1.0 + s * (k4 + s * (k5 + s * k6));
+    const T Ns = k1 + s * (2.0 * k2 + 3.0 * k3 * s);
+    const T Ms = k4 + s * (2.0 * k5 + 3.0 * k6 * s);
     f = r * N / M;
     df = N / M + 2.0 * s * (Ns * M - N * Ms) / (M * M);
   }
@@ -337,6 +359,300 @@ inline bool newton_undistort(const BrownDistortion& dist, double s_max, const Ra
   return finish();
 }
 
+// The same iteration on a block of B independent targets advanced in lockstep, written without
+// data-dependent branches so that the compiler vectorises across the lanes and the CPU overlaps
+// their long dependency chains. It takes full Newton steps only; a lane that would need a step
+// cap, backtracking or a non-finite step is re-solved by the scalar newton_undistort from the
+// start, which takes exactly the same full steps up to that point. (Only the radial start is
+// looser: the 1-D iteration stops at a step of 1e-6, whose square is below round-off; the 2-D
+// iteration then converges to the same point to round-off.)
+template <int B, bool RAT, bool PRISM>
+inline void newton_undistort_block_t(const BrownDistortion& dist, double s_max,
+                                     const RadialInverse& ri, const double* tx, const double* ty,
+                                     double* px, double* py, bool* okv, int max_iter) {
+  alignas(64) double r[B], rd[B], lo[B], hi[B], act[B], fin[B], rok[B];
+  const bool smax_finite = std::isfinite(s_max);
+  const double lim = 0.9 * s_max;
+  for (int l = 0; l < B; ++l) {
+    fin[l] = (std::isfinite(tx[l]) && std::isfinite(ty[l])) ? 1.0 : 0.0;
+    rd[l] = hyp(tx[l], ty[l]);
+    act[l] = (fin[l] != 0.0 && rd[l] >= 0 && rd[l] < ri.f_hi) ? 1.0 : 0.0;
+    rok[l] = act[l];
+    lo[l] = 0.0;
+    hi[l] = ri.r_hi;
+    r[l] = act[l] != 0.0 ? std::min(rd[l], 0.5 * ri.r_hi) : 0.0;
+  }
+  // 1. radial inverse, lockstep (lanes that are done keep their value)
+  for (int i = 0; i < 100; ++i) {
+    double nact = 0.0;
+    for (int l = 0; l < B; ++l) {
+      const double rl = r[l];
+      double f, df;
+      ri.fd_t<RAT>(rl, f, df);
+      f -= rd[l];
+      const bool a = act[l] != 0.0;
+      lo[l] = (a && f < 0) ? rl : lo[l];
+      hi[l] = (a && f > 0) ? rl : hi[l];
+      double rn = rl - f / df;
+      rn = (rn > lo[l] && rn < hi[l]) ? rn : 0.5 * (lo[l] + hi[l]);
+      const bool done = std::abs(rn - rl) <= 1e-6 * (1 + rl);
+      r[l] = a ? rn : rl;
+      act[l] = (a && !done) ? 1.0 : 0.0;
+      nact += act[l];
+    }
+    if (nact == 0.0) break;
+  }
+  // 2. 2-D Newton with full steps; live: still iterating; fb: scalar fallback
+  alignas(64) double x[B], y[B], Rx[B], Ry[B], NR2[B], J0[B], J1[B], J2[B], J3[B], stop2[B],
+      acc2[B], live[B], fb[B];
+  for (int l = 0; l < B; ++l) {
+    const double sc = (rok[l] != 0.0 && rd[l] > 0) ? r[l] / rd[l] : 1.0;
+    double xl = tx[l] * sc, yl = ty[l] * sc;
+    if (smax_finite) {
+      const double r2 = xl * xl + yl * yl;
+      const double f = r2 > lim ? std::sqrt(lim / r2) : 1.0;
+      xl *= f;
+      yl *= f;
+    }
+    x[l] = xl;
+    y[l] = yl;
+    double Fx, Fy, Jl[4];
+    dist.apply_t<RAT, PRISM>(xl, yl, Fx, Fy, Jl);
+    J0[l] = Jl[0]; J1[l] = Jl[1]; J2[l] = Jl[2]; J3[l] = Jl[3];
+    Rx[l] = tx[l] - Fx;
+    Ry[l] = ty[l] - Fy;
+    NR2[l] = Rx[l] * Rx[l] + Ry[l] * Ry[l];
+    const double S = 1.0 + hyp(tx[l], ty[l]);
+    stop2[l] = (4e-16 * S) * (4e-16 * S);
+    acc2[l] = (1e-13 * S) * (1e-13 * S);
+    live[l] = fin[l];
+    fb[l] = 0.0;
+  }
+  for (int l = 0; l < B; ++l)        // a lane whose radial start failed: scalar path
+    if (fin[l] != 0.0 && rok[l] == 0.0) { fb[l] = 1.0; live[l] = 0.0; }
+  for (int it = 0; it < max_iter; ++it) {
+    double nlive = 0.0;
+    for (int l = 0; l < B; ++l) {
+      const bool lv = live[l] != 0.0 && NR2[l] > stop2[l];
+      const double det = J0[l] * J3[l] - J1[l] * J2[l];
+      const double sx = (J3[l] * Rx[l] - J1[l] * Ry[l]) / det;
+      const double sy = (-J2[l] * Rx[l] + J0[l] * Ry[l]) / det;
+      const double sn2 = sx * sx + sy * sy, p2 = x[l] * x[l] + y[l] * y[l];
+      const bool plain = sn2 <= 0.25 * (1.0 + p2);     // no cap needed, finite step
+      const double ax = x[l] + sx, ay = y[l] + sy;
+      double Gx, Gy, Jn[4];
+      dist.apply_t<RAT, PRISM>(ax, ay, Gx, Gy, Jn);
+      const double Ux = tx[l] - Gx, Uy = ty[l] - Gy, Nn2 = Ux * Ux + Uy * Uy;
+      const double dq = Jn[0] * Jn[3] - Jn[1] * Jn[2];
+      const bool good = plain && (ax * ax + ay * ay < s_max) && (Nn2 < NR2[l]) &&
+                        ((dq > 0) || (det <= 0));
+      const bool upd = lv && good;
+      const bool stopok = lv && !good && !plain ? false : (NR2[l] <= acc2[l] && det > 0);
+      // refused step: finished if already acceptable (as the scalar shortcut), else fallback
+      fb[l] = (lv && !good && !stopok) ? 1.0 : fb[l];
+      x[l] = upd ? ax : x[l];
+      y[l] = upd ? ay : y[l];
+      Rx[l] = upd ? Ux : Rx[l];
+      Ry[l] = upd ? Uy : Ry[l];
+      NR2[l] = upd ? Nn2 : NR2[l];
+      J0[l] = upd ? Jn[0] : J0[l];
+      J1[l] = upd ? Jn[1] : J1[l];
+      J2[l] = upd ? Jn[2] : J2[l];
+      J3[l] = upd ? Jn[3] : J3[l];
+      live[l] = upd ? 1.0 : 0.0;
+      nlive += live[l];
+    }
+    if (nlive == 0.0) break;
+  }
+  for (int l = 0; l < B; ++l) {
+    px[l] = py[l] = kNaN;
+    okv[l] = false;
+    if (fin[l] == 0.0) continue;
+    if (fb[l] != 0.0 || (live[l] != 0.0 && NR2[l] > stop2[l])) {   // refused step or max_iter
+      okv[l] = newton_undistort(dist, s_max, &ri, tx[l], ty[l], px[l], py[l], max_iter);
+      continue;
+    }
+    const double det = J0[l] * J3[l] - J1[l] * J2[l];
+    if (NR2[l] <= acc2[l] && det > 0 && x[l] * x[l] + y[l] * y[l] < s_max) {
+      px[l] = x[l];
+      py[l] = y[l];
+      okv[l] = true;
+    }
+  }
+}
+
+#if defined(__GNUC__) && !defined(__clang__) && (defined(__x86_64__) || defined(__i386__))
+#define RAYCAL_CENTRAL_VECTOR 1
+// The lockstep iteration on W lanes in GCC vector types: the same arithmetic, element by element
+// (no FMA contraction), as newton_undistort_block_t. Compiled twice — SSE2 (W = 2) and AVX2
+// (W = 4) — and chosen at run time from the CPU's features.
+template <int W>
+struct Lanes {
+  typedef double D __attribute__((vector_size(8 * W)));
+  typedef long long M __attribute__((vector_size(8 * W)));
+};
+
+template <class Mv, int W>
+__attribute__((always_inline)) inline bool any_lane(Mv m) {
+  long long a = 0;
+  for (int l = 0; l < W; ++l) a |= m[l];
+  return a != 0;
+}
+
+template <bool RAT, bool PRISM, int W>
+__attribute__((always_inline)) inline void newton_undistort_vec(const BrownDistortion& dist, double s_max, const RadialInverse& ri,
+                                const double* tx_, const double* ty_, double* px, double* py,
+                                bool* okv, int max_iter) {
+  using V = typename Lanes<W>::D;
+  using M = typename Lanes<W>::M;
+  V tx, ty, rd, S;
+  M fin, rok;
+  for (int l = 0; l < W; ++l) {
+    tx[l] = tx_[l];
+    ty[l] = ty_[l];
+    const bool f = std::isfinite(tx[l]) && std::isfinite(ty[l]);
+    fin[l] = f ? -1 : 0;
+    rd[l] = hyp(tx[l], ty[l]);
+    rok[l] = (f && rd[l] >= 0 && rd[l] < ri.f_hi) ? -1 : 0;
+    S[l] = 1.0 + hyp(tx[l], ty[l]);
+  }
+  const V zero = {}, one = zero + 1.0;
+  V lo = zero, hi = zero + ri.r_hi, half = zero + 0.5 * ri.r_hi;
+  V r = rok ? ((rd < half) ? rd : half) : zero;
+  M act = rok;
+  for (int i = 0; i < 100 && any_lane<M, W>(act); ++i) {      // 1. radial inverse
+    V f, df;
+    ri.fd_t<RAT, V>(r, f, df);
+    f -= rd;
+    lo = (act & (f < 0)) ? r : lo;
+    hi = (act & (f > 0)) ? r : hi;
+    V rn = r - f / df;
+    rn = ((rn > lo) & (rn < hi)) ? rn : 0.5 * (lo + hi);
+    V d = rn - r;
+    d = (d < 0) ? -d : d;
+    const M done = d <= 1e-6 * (1 + r);
+    r = act ? rn : r;
+    act = act & ~done;
+  }
+  const V sc = (rok & (rd > 0)) ? r / rd : one;
+  V x = tx * sc, y = ty * sc;
+  if (std::isfinite(s_max)) {
+    const double lim = 0.9 * s_max;
+    for (int l = 0; l < W; ++l) {
+      const double r2 = x[l] * x[l] + y[l] * y[l];
+      if (r2 > lim) {
+        const double f = std::sqrt(lim / r2);
+        x[l] *= f;
+        y[l] *= f;
+      }
+    }
+  }
+  V Fx, Fy, J[4];
+  dist.apply_t<RAT, PRISM, V>(x, y, Fx, Fy, J);
+  V Rx = tx - Fx, Ry = ty - Fy;
+  V NR2 = Rx * Rx + Ry * Ry;
+  const V stop2 = (4e-16 * S) * (4e-16 * S), acc2 = (1e-13 * S) * (1e-13 * S);
+  M live = rok, fb = fin & ~rok;
+  for (int it = 0; it < max_iter && any_lane<M, W>(live); ++it) {     // 2. full Newton steps
+    const M lv = live & (NR2 > stop2);
+    const V det = J[0] * J[3] - J[1] * J[2];
+    const V sx = (J[3] * Rx - J[1] * Ry) / det;
+    const V sy = (-J[2] * Rx + J[0] * Ry) / det;
+    const M plain = (sx * sx + sy * sy) <= 0.25 * (1.0 + (x * x + y * y));
+    const V ax = x + sx, ay = y + sy;
+    V Gx, Gy, Jn[4];
+    dist.apply_t<RAT, PRISM, V>(ax, ay, Gx, Gy, Jn);
+    const V Ux = tx - Gx, Uy = ty - Gy, Nn2 = Ux * Ux + Uy * Uy;
+    const V dq = Jn[0] * Jn[3] - Jn[1] * Jn[2];
+    const M good = plain & ((ax * ax + ay * ay) < s_max) & (Nn2 < NR2) & ((dq > 0) | (det <= 0));
+    const M upd = lv & good;
+    const M acceptable = (NR2 <= acc2) & (det > 0);
+    fb = fb | (lv & ~good & ~(plain & acceptable));
+    x = upd ? ax : x;
+    y = upd ? ay : y;
+    Rx = upd ? Ux : Rx;
+    Ry = upd ? Uy : Ry;
+    NR2 = upd ? Nn2 : NR2;
+    for (int k = 0; k < 4; ++k) J[k] = upd ? Jn[k] : J[k];
+    live = upd;
+  }
+  for (int l = 0; l < W; ++l) {
+    px[l] = py[l] = kNaN;
+    okv[l] = false;
+    if (!fin[l]) continue;
+    if (fb[l] || (live[l] && NR2[l] > stop2[l])) {      // refused step or max_iter: scalar
+      okv[l] = newton_undistort(dist, s_max, &ri, tx[l], ty[l], px[l], py[l], max_iter);
+      continue;
+    }
+    const double det = J[0][l] * J[3][l] - J[1][l] * J[2][l];
+    if (NR2[l] <= acc2[l] && det > 0 && x[l] * x[l] + y[l] * y[l] < s_max) {
+      px[l] = x[l];
+      py[l] = y[l];
+      okv[l] = true;
+    }
+  }
+}
+
+#define RAYCAL_CENTRAL_KERNEL(NAME, TARGET, W)                                                   \
+  template <bool RAT, bool PRISM>                                                                \
+  __attribute__((target(TARGET))) void NAME(const BrownDistortion& dist, double s_max,           \
+                                            const RadialInverse& ri, const double* tx,           \
+                                            const double* ty, double* px, double* py, bool* ok,  \
+                                            int max_iter) {                                      \
+    for (int g = 0; g < 8; g += W)                                                               \
+      newton_undistort_vec<RAT, PRISM, W>(dist, s_max, ri, tx + g, ty + g, px + g, py + g,       \
+                                          ok + g, max_iter);                                     \
+  }
+RAYCAL_CENTRAL_KERNEL(newton8_sse2, "sse2,no-fma", 2)
+RAYCAL_CENTRAL_KERNEL(newton8_avx2, "avx2,no-fma", 4)
+#undef RAYCAL_CENTRAL_KERNEL
+
+// 0: SSE2, 1: AVX2 (8-lane AVX-512 code measured slower than AVX2 here: not used)
+inline int vector_isa() {
+  static const int isa = [] {
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx2")) return 1;
+    return 0;
+  }();
+  return isa;
+}
+
+template <bool RAT, bool PRISM>
+inline void newton8(const BrownDistortion& dist, double s_max, const RadialInverse& ri,
+                    const double* tx, const double* ty, double* px, double* py, bool* ok,
+                    int max_iter, int isa) {
+  if (isa >= 1) newton8_avx2<RAT, PRISM>(dist, s_max, ri, tx, ty, px, py, ok, max_iter);
+  else newton8_sse2<RAT, PRISM>(dist, s_max, ri, tx, ty, px, py, ok, max_iter);
+}
+#endif
+
+template <int B>
+inline void newton_undistort_block(const BrownDistortion& dist, double s_max,
+                                   const RadialInverse& ri, const double* tx, const double* ty,
+                                   double* px, double* py, bool* okv, int isa = 99,
+                                   int max_iter = 50) {
+#ifdef RAYCAL_CENTRAL_VECTOR
+  if (B == 8 && isa >= 0) {
+    if (isa > vector_isa()) isa = vector_isa();
+    if (dist.rational) {
+      if (dist.prism) newton8<true, true>(dist, s_max, ri, tx, ty, px, py, okv, max_iter, isa);
+      else newton8<true, false>(dist, s_max, ri, tx, ty, px, py, okv, max_iter, isa);
+    } else {
+      if (dist.prism) newton8<false, true>(dist, s_max, ri, tx, ty, px, py, okv, max_iter, isa);
+      else newton8<false, false>(dist, s_max, ri, tx, ty, px, py, okv, max_iter, isa);
+    }
+    return;
+  }
+#endif
+  if (dist.rational) {
+    if (dist.prism) newton_undistort_block_t<B, true, true>(dist, s_max, ri, tx, ty, px, py, okv, max_iter);
+    else newton_undistort_block_t<B, true, false>(dist, s_max, ri, tx, ty, px, py, okv, max_iter);
+  } else {
+    if (dist.prism) newton_undistort_block_t<B, false, true>(dist, s_max, ri, tx, ty, px, py, okv, max_iter);
+    else newton_undistort_block_t<B, false, false>(dist, s_max, ri, tx, ty, px, py, okv, max_iter);
+  }
+}
+
 // ------------------------------------------------------------------------------------------
 // Brown family camera
 // ------------------------------------------------------------------------------------------
@@ -404,6 +720,27 @@ struct BrownCamera {
   // radial inverse for a batch whose largest distorted radius is top
   RadialInverse radial_inverse(double top) const { return RadialInverse(radial, s_max, top); }
 
+  // B pixels (uv: B x 2) -> B Plücker lines (L: B x 6), NaN outside the valid domain
+  template <int B>
+  inline void backproject_block(const double* uv, const RadialInverse& ri, double* L) const {
+    double tx[B], ty[B], x[B], y[B];
+    bool ok[B];
+    for (int l = 0; l < B; ++l) target(uv + 2 * l, tx[l], ty[l]);
+    newton_undistort_block<B>(dist, s_max, ri, tx, ty, x, y, ok);
+    for (int l = 0; l < B; ++l) {
+      double* o = L + 6 * l;
+      if (!ok[l]) {
+        o[0] = o[1] = o[2] = o[3] = o[4] = o[5] = kNaN;
+        continue;
+      }
+      const double n = std::sqrt(x[l] * x[l] + y[l] * y[l] + 1.0);
+      o[0] = x[l] / n;
+      o[1] = y[l] / n;
+      o[2] = 1.0 / n;
+      o[3] = o[4] = o[5] = 0.0;
+    }
+  }
+
   // unit direction of a pixel; false (NaN) outside the valid domain
   inline bool unproject(const double* uv, const RadialInverse& ri, double* d) const {
     double xt, yt, x, y;
@@ -427,12 +764,31 @@ struct KannalaBrandtCamera {
   double fx, fy, cx, cy, k[4];
   double theta_max = M_PI, td_max = kInf;
 
-  inline void poly(double th, double& td, double& dtd) const {
-    const double t2 = th * th;
-    const double D = 1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])));
+  template <class T = double>
+  RAYCAL_CENTRAL_INLINE void poly(T th, T& td, T& dtd) const {
+    const T t2 = th * th;
+    const T D = 1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])));
     dtd = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])));
     td = th * D;
   }
+
+  // the ray of an undistorted angle th for the normalised pixel (mx, my) at radius td
+  inline bool ray(double th, double mx, double my, double td, double* d) const {
+    if (!std::isfinite(th)) {
+      d[0] = d[1] = d[2] = kNaN;
+      return false;
+    }
+    const double s = td > 0 ? std::sin(th) / td : 1.0;
+    const double D0 = s * mx, D1 = s * my, D2 = std::cos(th);
+    const double n = std::sqrt(D0 * D0 + D1 * D1 + D2 * D2);
+    d[0] = D0 / n;
+    d[1] = D1 / n;
+    d[2] = D2 / n;
+    return true;
+  }
+
+  // 8 pixels -> 8 Plücker lines; the θ iterations of solve_theta in lockstep
+  void backproject_block8(const double* uv, double* L) const;
 
   // c: fx fy cx cy k1 k2 k3 k4; theta_max < 0: compute it (first root of dθ_d/dθ, or π)
   static KannalaBrandtCamera make(const double* c, double theta_max = -1.0) {
@@ -477,7 +833,9 @@ struct KannalaBrandtCamera {
       if (f > 0) hi = th;
       double tn = th - f / df;
       if (!(tn > lo && tn < hi) || !std::isfinite(tn)) tn = 0.5 * (lo + hi);
-      const bool done = std::abs(tn - th) <= 1e-16 * (1 + th);
+      // the reference's 1e-16 (1 + θ) is below one ulp for θ > 1, where Newton then ends in a
+      // last-ulp cycle that runs to the iteration limit; a few ulps stop at the same root
+      const bool done = std::abs(tn - th) <= 1e-16 * (1 + th) + 8.9e-16 * th;
       th = tn;
       if (done) break;
     }
@@ -489,20 +847,84 @@ struct KannalaBrandtCamera {
   inline bool unproject(const double* uv, double* d) const {
     const double mx = (uv[0] - cx) / fx, my = (uv[1] - cy) / fy;
     const double td = hyp(mx, my);
-    const double th = solve_theta(td);
-    if (!std::isfinite(th)) {
-      d[0] = d[1] = d[2] = kNaN;
-      return false;
-    }
-    const double s = td > 0 ? std::sin(th) / td : 1.0;
-    const double D0 = s * mx, D1 = s * my, D2 = std::cos(th);
-    const double n = std::sqrt(D0 * D0 + D1 * D1 + D2 * D2);
-    d[0] = D0 / n;
-    d[1] = D1 / n;
-    d[2] = D2 / n;
-    return true;
+    return ray(solve_theta(td), mx, my, td, d);
   }
 };
+
+
+// KannalaBrandtCamera::backproject_block8: solve_theta on 8 lanes in lockstep (vector types where
+// available, as newton_undistort_block), identical arithmetic element by element.
+template <class V, class M, int W>
+RAYCAL_CENTRAL_INLINE void kb_theta_vec(const KannalaBrandtCamera& c, const double* t_, double* th_) {
+  V t, th, lo = {}, hi;
+  M act;
+  for (int l = 0; l < W; ++l) {
+    t[l] = t_[l];
+    const bool ok = std::isfinite(t[l]) && t[l] >= 0 && t[l] < c.td_max * (1 - 1e-12);
+    act[l] = ok ? -1 : 0;
+    th[l] = std::min(std::max(ok ? t[l] : 0.0, 0.0), c.theta_max);
+    hi[l] = c.theta_max;
+  }
+  const M ok = act;
+  // a few lockstep rounds; a lane still iterating after them (slow bracketing, or a last-ulp
+  // oscillation that runs to the iteration limit) is re-solved alone by solve_theta
+  for (int i = 0; i < 12; ++i) {
+    long long any = 0;
+    for (int l = 0; l < W; ++l) any |= act[l];
+    if (!any) break;
+    V f, df;
+    c.poly<V>(th, f, df);
+    f -= t;
+    lo = (act & (f < 0)) ? th : lo;
+    hi = (act & (f > 0)) ? th : hi;
+    V tn = th - f / df;
+    tn = ((tn > lo) & (tn < hi)) ? tn : 0.5 * (lo + hi);
+    V d = tn - th;
+    d = (d < 0) ? -d : d;
+    const M done = d <= 1e-16 * (1 + th) + 8.9e-16 * th;
+    th = act ? tn : th;
+    act = act & ~done;
+  }
+  V f, df;
+  c.poly<V>(th, f, df);
+  V e = f - t;
+  e = (e < 0) ? -e : e;
+  for (int l = 0; l < W; ++l)
+    th_[l] = act[l] ? c.solve_theta(t[l]) : (ok[l] && e[l] <= 1e-13 * (1 + t[l])) ? th[l] : kNaN;
+}
+
+#ifdef RAYCAL_CENTRAL_VECTOR
+#define RAYCAL_KB_KERNEL(NAME, TARGET, W)                                                          \
+  __attribute__((target(TARGET))) inline void NAME(const KannalaBrandtCamera& c, const double* t, \
+                                                   double* th) {                                  \
+    for (int g = 0; g < 8; g += W)                                                                \
+      kb_theta_vec<Lanes<W>::D, Lanes<W>::M, W>(c, t + g, th + g);                                \
+  }
+RAYCAL_KB_KERNEL(kb_theta8_sse2, "sse2,no-fma", 2)
+RAYCAL_KB_KERNEL(kb_theta8_avx2, "avx2,no-fma", 4)
+#undef RAYCAL_KB_KERNEL
+#endif
+
+inline void KannalaBrandtCamera::backproject_block8(const double* uv, double* L) const {
+  double mx[8], my[8], td[8], th[8];
+  for (int l = 0; l < 8; ++l) {
+    mx[l] = (uv[2 * l] - cx) / fx;
+    my[l] = (uv[2 * l + 1] - cy) / fy;
+    td[l] = hyp(mx[l], my[l]);
+  }
+#ifdef RAYCAL_CENTRAL_VECTOR
+  const int isa = vector_isa();
+  if (isa >= 1) kb_theta8_avx2(*this, td, th);
+  else kb_theta8_sse2(*this, td, th);
+#else
+  for (int l = 0; l < 8; ++l) th[l] = solve_theta(td[l]);
+#endif
+  for (int l = 0; l < 8; ++l) {
+    double* o = L + 6 * l;
+    const bool ok = ray(th[l], mx[l], my[l], td[l], o);
+    o[3] = o[4] = o[5] = ok ? 0.0 : kNaN;
+  }
+}
 
 // ------------------------------------------------------------------------------------------
 // Mei unified model (OpenCV omnidir)
@@ -548,6 +970,35 @@ struct MeiCamera {
   }
 
   RadialInverse radial_inverse(double top) const { return RadialInverse(radial, s_max, top); }
+
+  template <int B>
+  inline void backproject_block(const double* uv, const RadialInverse& ri, double* L) const {
+    double tx[B], ty[B], x[B], y[B];
+    bool ok[B];
+    for (int l = 0; l < B; ++l) target(uv + 2 * l, tx[l], ty[l]);
+    newton_undistort_block<B>(dist, s_max, ri, tx, ty, x, y, ok);
+    for (int l = 0; l < B; ++l) {
+      double* o = L + 6 * l;
+      const bool good = ok[l] && lift(x[l], y[l], o);
+      if (!good) o[0] = o[1] = o[2] = kNaN;
+      o[3] = o[4] = o[5] = good ? 0.0 : kNaN;
+    }
+  }
+
+  // undistorted m -> unit ray on the sphere; false outside the valid domain
+  inline bool lift(double x, double y, double* d) const {
+    const double r2 = x * x + y * y;
+    const double disc = 1.0 + (1.0 - xi * xi) * r2;
+    if (!(disc >= 0)) return false;
+    const double fac = (xi + std::sqrt(disc)) / (1.0 + r2);
+    const double D0 = fac * x, D1 = fac * y, D2 = fac - xi;
+    if (!(D2 > -w + 1e-12)) return false;
+    const double n = std::sqrt(D0 * D0 + D1 * D1 + D2 * D2);
+    d[0] = D0 / n;
+    d[1] = D1 / n;
+    d[2] = D2 / n;
+    return true;
+  }
 
   inline bool unproject(const double* uv, const RadialInverse& ri, double* d) const {
     double xd, yd, x, y;
