@@ -514,7 +514,7 @@ __attribute__((always_inline)) inline void newton_undistort_vec(const BrownDisto
     fin[l] = f ? -1 : 0;
     rd[l] = hyp(tx[l], ty[l]);
     rok[l] = (f && rd[l] >= 0 && rd[l] < ri.f_hi) ? -1 : 0;
-    S[l] = 1.0 + hyp(tx[l], ty[l]);
+    S[l] = 1.0 + rd[l];
   }
   const V zero = {}, one = zero + 1.0;
   V lo = zero, hi = zero + ri.r_hi, half = zero + 0.5 * ri.r_hi;
