@@ -364,8 +364,9 @@ inline bool newton_undistort(const BrownDistortion& dist, double s_max, const Ra
 // their long dependency chains. It takes full Newton steps only; a lane that would need a step
 // cap, backtracking or a non-finite step is re-solved by the scalar newton_undistort from the
 // start, which takes exactly the same full steps up to that point. (Only the radial start is
-// looser: the 1-D iteration stops at a step of 1e-6, whose square is below round-off; the 2-D
-// iteration then converges to the same point to round-off.)
+// looser: the 1-D iteration stops at a step of 1e-6 (1e-3 in the vector kernels), leaving an error
+// of about its square, which the 2-D Newton iteration removes with the tangential terms; both
+// converge to the same point to round-off.)
 template <int B, bool RAT, bool PRISM>
 inline void newton_undistort_block_t(const BrownDistortion& dist, double s_max,
                                      const RadialInverse& ri, const double* tx, const double* ty,
@@ -530,7 +531,7 @@ __attribute__((always_inline)) inline void newton_undistort_vec(const BrownDisto
     rn = ((rn > lo) & (rn < hi)) ? rn : 0.5 * (lo + hi);
     V d = rn - r;
     d = (d < 0) ? -d : d;
-    const M done = d <= 1e-6 * (1 + r);
+    const M done = d <= 1e-3 * (1 + r);
     r = act ? rn : r;
     act = act & ~done;
   }
@@ -552,9 +553,9 @@ __attribute__((always_inline)) inline void newton_undistort_vec(const BrownDisto
   V Rx = tx - Fx, Ry = ty - Fy;
   V NR2 = Rx * Rx + Ry * Ry;
   const V stop2 = (4e-16 * S) * (4e-16 * S), acc2 = (1e-13 * S) * (1e-13 * S);
-  M live = rok, fb = fin & ~rok;
+  M live = rok & (NR2 > stop2), fb = fin & ~rok;   // live: not yet converged
   for (int it = 0; it < max_iter && any_lane<M, W>(live); ++it) {     // 2. full Newton steps
-    const M lv = live & (NR2 > stop2);
+    const M lv = live;
     const V det = J[0] * J[3] - J[1] * J[2];
     const V sx = (J[3] * Rx - J[1] * Ry) / det;
     const V sy = (-J[2] * Rx + J[0] * Ry) / det;
@@ -574,7 +575,7 @@ __attribute__((always_inline)) inline void newton_undistort_vec(const BrownDisto
     Ry = upd ? Uy : Ry;
     NR2 = upd ? Nn2 : NR2;
     for (int k = 0; k < 4; ++k) J[k] = upd ? Jn[k] : J[k];
-    live = upd;
+    live = upd & (NR2 > stop2);
   }
   for (int l = 0; l < W; ++l) {
     px[l] = py[l] = kNaN;
