@@ -31,8 +31,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._report import table, write_section  # noqa: E402
-from raycal.models import registry  # noqa: E402
+from raycal.models import _native, registry  # noqa: E402
 
+#: models whose non-Jacobian paths run the compiled kernels (raycal.core._models)
+NATIVE = {"pinhole", "rational", "rational-thinprism", "rational-tilted", "kannala-brandt", "mei"}
 MODELS = ["pinhole", "rational", "rational-thinprism", "rational-tilted", "kannala-brandt",
           "mei", "double-sphere", "eucm"]
 Z3 = np.zeros(3)
@@ -89,6 +91,10 @@ def run(n, repeat, seed=0):
         t_p, _ = best(lambda: m.project(P), repeat)
         t_pj, _ = best(lambda: m.project(P, jacobians=True), repeat)
         t_b, _ = best(lambda: m.backproject(q), repeat)
+        native = _native.available() and name in NATIVE
+        if native:                          # the NumPy reference implementation of the same model
+            with _native.python_only():
+                t_bpy, _ = best(lambda: m.backproject(q), repeat)
         t_pc, _ = best(lambda: cv_proj(P), repeat)
         t_bc, und = best(lambda: cv_unproj(q), repeat)
 
@@ -103,6 +109,7 @@ def run(n, repeat, seed=0):
         rows.append([name, f"{ok.mean():.3f}",
                      f"{k / t_p / 1e6:.2f}", f"{k / t_pc / 1e6:.2f}", t_pc / t_p, t_pc / t_pj,
                      f"{k / t_b / 1e6:.2f}", f"{k / t_bc / 1e6:.2f}", t_bc / t_b,
+                     f"{t_bc / t_bpy:.3g}" if native else "n/a",
                      f"{err_rc:.1e}", "n/a" if not exact else f"{err_cv:.1e}"])
         print(rows[-1], file=sys.stderr)
     return rows
@@ -118,6 +125,7 @@ def main(argv=None):
     header = ["model", "valid px", "project Mpt/s", "OpenCV project Mpt/s", "project ratio",
               "project+Jacobians ratio",
               "backproject Mpt/s", "OpenCV undistort Mpt/s", "backproject ratio",
+              "NumPy-reference backproject ratio",
               "raycal round trip px", "OpenCV round trip px"]
     body = (f"{a.n} uniform pixels per model (its `example`), best of {a.repeat}. Ratio = raycal "
             "throughput / OpenCV throughput in the same run (> 1: raycal faster). References: "
@@ -126,7 +134,11 @@ def main(argv=None):
             "time cv2.omnidir as the nearest analogue (speed only). OpenCV's Python "
             "projectPoints functions always compute their Jacobians too (the binding requests "
             "the output), so 'project+Jacobians ratio' (raycal with point and parameter "
-            "Jacobians) is the like-for-like column. Round trip: max "
+            "Jacobians) is the like-for-like column. The Brown family, kannala-brandt and mei "
+            "project and back-project without Jacobians through the compiled kernels "
+            "(cpp/include/raycal/central_models.hpp, single thread at this batch size, "
+            "exact safeguarded Newton); 'NumPy-reference backproject ratio' times their NumPy "
+            "reference implementation against the same OpenCV run. Round trip: max "
             "|project(backproject(q)) − q| over the valid pixels (OpenCV: its undistortion with "
             "default criteria, reprojected by OpenCV, rays with z > 0.1).\n\n"
             + table(header, rows))
