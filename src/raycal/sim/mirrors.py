@@ -45,9 +45,11 @@ inside the rim), the normal is ``n ∝ A X + b`` and the reflected direction is
 
 Forward projection (exact to round-off): Gauss–Newton on the pixel ``q`` of the residual
 ``e(q) = r(q) × u(q)``, ``u = (P − X(q))/|P − X(q)|`` (zero iff the reflected ray passes through
-``P`` on its forward side), with central-difference Jacobians of the exact back projection and
-Levenberg damping. Starts come from a table of back-projected rays on a coarse pixel grid: the
-``n_starts`` grid pixels whose rays point most nearly at ``P``. The best converged solution
+``P`` on its forward side), with forward-difference Jacobians of the exact back projection (they only steer; the
+solution is where the exact residual vanishes) and Levenberg damping. Starts come from a table of back-projected rays on a coarse pixel grid: the
+``n_starts`` grid pixels whose rays point most nearly at ``P`` (further starts only for points
+the previous ones did not solve; points whose nearest table ray is more than four local grid
+spacings + 0.05 rad away are outside the field of view and skipped). The best converged solution
 wins; a point is NaN if no start converges (``|e| < 1e-12``) with ``(P − X) · r > 0``.
 
 Jacobians (``jacobians=True``): back projection by central differences of the exact map (step
@@ -276,7 +278,20 @@ class Catadioptric(CameraModel):
             q = np.stack([x.ravel(), y.ravel()], -1)
             X, r = self._trace(q)
             ok = np.all(np.isfinite(r), -1) & ~self._masked(q)
-            self._table = (q[ok], X[ok], r[ok])
+            # local angular spacing of the table: the largest angle to a valid grid neighbour
+            R3 = np.where(ok[:, None], r, np.nan).reshape(gy, gx, 3)
+            sp = np.zeros((gy, gx))
+            for sl_a, sl_b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                               ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
+                c = np.arccos(np.clip(np.sum(R3[sl_a] * R3[sl_b], -1), -1, 1))
+                c = np.nan_to_num(c, nan=0.0)
+                sp[sl_a] = np.maximum(sp[sl_a], c)
+                sp[sl_b] = np.maximum(sp[sl_b], c)
+            from scipy.spatial import cKDTree
+            from ..geometry.plucker import closest_point
+            Lt = np.concatenate([r[ok], np.cross(X[ok], r[ok])], -1)
+            C = closest_point(Lt) if ok.sum() >= 2 else np.zeros(3)
+            self._table = (q[ok], X[ok], r[ok], sp.ravel()[ok], cKDTree(r[ok]), C)
         return self._table
 
     def _residual(self, q, P):
@@ -295,18 +310,23 @@ class Catadioptric(CameraModel):
         cost[~np.isfinite(cost)] = np.inf
         h = 1e-4
         active = np.isfinite(cost)
-        for _ in range(iters):
+        w, hh = self.image_size
+        far = 0.25 * max(w, hh)
+        for it in range(iters):
+            if it >= 12:
+                # hopeless: still far from a solution after 12 steps (a converging point is at
+                # round-off by now), or wandering far outside the image
+                out = ((q[:, 0] < -far) | (q[:, 0] > w + far) | (q[:, 1] < -far) | (q[:, 1] > hh + far))
+                active &= ~((cost > 1e-8) | out)
             if not active.any():
                 break
             idx = np.nonzero(active)[0]
             qa, Pa = q[idx], P[idx]
-            J = np.empty((len(idx), 3, 2))
-            for k in range(2):
-                dq = np.zeros(2); dq[k] = h
-                ep = self._residual(qa + dq, Pa)[0]
-                em = self._residual(qa - dq, Pa)[0]
-                J[:, :, k] = (ep - em) / (2 * h)
             ea = e[idx]
+            J = np.empty((len(idx), 3, 2))
+            for k in range(2):           # forward differences: the Jacobian only steers
+                dq = np.zeros(2); dq[k] = h
+                J[:, :, k] = (self._residual(qa + dq, Pa)[0] - ea) / h
             JtJ = np.einsum("nki,nkj->nij", J, J)
             g = np.einsum("nki,nk->ni", J, ea)
             # scale-aware damping (Levenberg–Marquardt on the diagonal)
@@ -333,7 +353,10 @@ class Catadioptric(CameraModel):
             cost[ib] = cn[better]
             lam[ib] = np.maximum(lam[ib] * 0.1, 1e-12)
             lam[idx[~better]] *= 10.0
-            done = (better & (stepsz < 1e-13)) | (cost[idx] < 1e-30) | (lam[idx] > 1e8) | bad
+            # converged: a tiny step, or no further decrease at the round-off floor of the
+            # residual (|e| < 1e-12 rad); failed: the damping ran away
+            done = ((better & (stepsz < 1e-11)) | (cost[idx] < 1e-30) | (~better & (cost[idx] < 1e-24))
+                    | (lam[idx] > 1e8) | bad)
             active[idx[done]] = False
         return q, cost
 
@@ -343,32 +366,41 @@ class Catadioptric(CameraModel):
         uv = np.full((len(P), 2), np.nan)
         fin = np.all(np.isfinite(Pc), -1)
         if fin.any():
-            qt, Xt, rt = self._start_table()
+            qt, Xt, rt, spt, tree, C = self._start_table()
             Pf = Pc[fin]
             n_st = int(self.config["n_starts"])
-            # rank the table's rays by their angle to the point (chunked)
-            starts = np.empty((len(Pf), n_st), dtype=np.int64)
-            chunk = max(1, 2_000_000 // max(len(qt), 1))
-            for i in range(0, len(Pf), chunk):
-                V = Pf[i:i + chunk, None, :] - Xt[None]
-                V /= np.linalg.norm(V, axis=-1, keepdims=True)
-                cosang = np.einsum("nkj,kj->nk", V, rt)
-                k = min(n_st, cosang.shape[1])
-                part = np.argpartition(-cosang, k - 1, axis=1)[:, :k]
-                order = np.argsort(-np.take_along_axis(cosang, part, 1), axis=1)
-                starts[i:i + chunk, :k] = np.take_along_axis(part, order, 1)
-                starts[i:i + chunk, k:] = starts[i:i + chunk, :1]
+            # candidate starts: the table rays nearest in direction to P as seen from the
+            # table's caustic centre C (k-d tree), then ranked by their exact angle to P as seen
+            # from their own mirror points
+            k = min(max(8, 2 * n_st), len(qt))
+            U = Pf - C
+            U /= np.linalg.norm(U, axis=-1, keepdims=True)
+            _, cand = tree.query(U, k=k)
+            cand = np.asarray(cand).reshape(len(Pf), k)
+            V = Pf[:, None, :] - Xt[cand]
+            V /= np.linalg.norm(V, axis=-1, keepdims=True)
+            cosang = np.einsum("nkj,nkj->nk", V, rt[cand])
+            order = np.argsort(-cosang, axis=1)[:, :n_st]
+            starts = np.take_along_axis(cand, order, 1)
+            if starts.shape[1] < n_st:
+                starts = np.concatenate([starts, np.repeat(starts[:, :1], n_st - starts.shape[1], 1)], 1)
+            best_cos = np.take_along_axis(cosang, order[:, :1], 1)[:, 0]
             best_q = np.full((len(Pf), 2), np.nan)
             best_c = np.full(len(Pf), np.inf)
+            # points far outside the field of view (no table ray within a few grid spacings,
+            # plus a parallax margin for near points) cannot converge: skip them
+            ang = np.arccos(np.clip(best_cos, -1, 1))
+            todo = ang < 4.0 * spt[starts[:, 0]] + 0.05
             for j in range(n_st):
-                q, c = self._solve(qt[starts[:, j]], Pf)
-                _, X, r, u, _ = self._residual(q, Pf)
-                fwd = np.sum((Pf - X) * r, -1) > 0
-                ok = fwd & (c < 1e-24) & (c < best_c)
-                best_q[ok] = q[ok]
-                best_c[ok] = c[ok]
-                if np.all(best_c < 1e-28):
+                idx = np.nonzero(todo & ~(best_c < 1e-28))[0]
+                if len(idx) == 0:
                     break
+                q, c = self._solve(qt[starts[idx, j]], Pf[idx])
+                _, X, r, u, _ = self._residual(q, Pf[idx])
+                fwd = np.sum((Pf[idx] - X) * r, -1) > 0
+                ok = fwd & (c < 1e-24) & (c < best_c[idx])
+                best_q[idx[ok]] = q[ok]
+                best_c[idx[ok]] = c[ok]
             best_q[self._masked(best_q) | ~np.isfinite(best_c)] = np.nan
             uv[fin] = best_q
         if not jacobians:

@@ -91,12 +91,20 @@ class _Accept:
         ok = np.all(np.isfinite(uv), -1) & self.camera.in_image(uv)
         return ok
 
-    def visible_fraction(self, poses) -> np.ndarray:
+    def visible_fraction(self, poses, sample: bool = False) -> np.ndarray:
         """Fraction of target points inside the image for each pose ``(B, 6)`` (one batched
-        projection: ray-traced cameras pay their per-call overhead once)."""
+        projection: ray-traced cameras pay their per-call overhead once). ``sample``: estimate
+        it from ≤ 25 points (the bounding-box corners and an even subset) as a cheap pre-filter."""
         poses = np.atleast_2d(poses)
         R = so3.exp(poses[:, :3])
-        X = np.einsum("bij,nj->bni", R, np.asarray(self.target.points)) + poses[:, None, 3:]
+        pts = np.asarray(self.target.points)
+        if sample and len(pts) > 25:
+            lo, hi = pts.min(0), pts.max(0)
+            corner_idx = [int(np.argmin(np.linalg.norm(pts - c, axis=-1)))
+                          for c in (lo, hi, [lo[0], hi[1], 0], [hi[0], lo[1], 0])]
+            idx = np.unique(np.concatenate([corner_idx, np.linspace(0, len(pts) - 1, 21).astype(int)]))
+            pts = pts[idx]
+        X = np.einsum("bij,nj->bni", R, pts) + poses[:, None, 3:]
         uv = self.camera.project(X.reshape(-1, 3)).reshape(len(poses), -1, 2)
         ok = np.all(np.isfinite(uv), -1) & self.camera.in_image(uv)
         return ok.mean(-1)
@@ -145,11 +153,16 @@ def hemispheres(camera, target, n: int, radii=(0.5, 0.7, 0.94), *, max_tilt_deg:
             rv, tv = pose_on_ray(L[k], rho, target, tilt, rng.uniform(0, 2 * np.pi), rng.uniform(-np.pi, np.pi))
             cands.append(np.concatenate([rv, tv]))
         cands = np.array(cands)
-        frac = acc.visible_fraction(cands)
-        for c, f in zip(cands, frac):
-            tries += 1
-            if len(out) < n and acc(c[:3], c[3:], f):
-                out.append(c)
+        frac = acc.visible_fraction(cands, sample=True)
+        keep = frac >= min(min_visible, 1.0) - 0.15 if min_visible < 1.0 else frac >= 1.0
+        tries += len(cands) - int(keep.sum())
+        if keep.any():
+            cands = cands[keep]
+            frac = acc.visible_fraction(cands)
+            for c, f in zip(cands, frac):
+                tries += 1
+                if len(out) < n and acc(c[:3], c[3:], f):
+                    out.append(c)
     if len(out) < n:
         raise DegenerateError(f"pose generator: only {len(out)} of {n} boards fit the camera's view "
                               f"after {tries} tries; use a smaller board, other radii or fewer views")
@@ -229,3 +242,36 @@ def virtual_plane_set(camera, big_target, target, n: int, *, distance: float | N
         raise DegenerateError("virtual plane: the big board is not visible")
     rest = hemispheres(camera, target, n, radii, aim=aim, seed=seed, min_visible=kw.pop("min_visible", 0.8), **kw)
     return big, rest
+
+
+def balanced(camera, target, n: int, radii=(0.5, 0.7, 0.94), *, first: float = 0.5,
+             edge_visible: float = 0.5, seed: int = 0, batch: int = 4, **kw):
+    """Exactly ``n`` boards with even image coverage (000 L3090: every pixel seen by several
+    boards): the first ``first · n`` on :func:`hemispheres` (fully visible, aimed anywhere), the
+    rest aimed in batches at the grid pixels with the lowest coverage so far, accepting boards
+    that are at least ``edge_visible`` inside the image (so the image border gets covered).
+    Returns ``(V, 6)``."""
+    rng = np.random.default_rng(seed)
+    q, _, _ = valid_grid(camera)
+    n0 = max(1, int(round(first * n)))
+    P = hemispheres(camera, target, n0, radii, seed=int(rng.integers(2 ** 31)), **kw)
+    cnt = coverage(camera, target, P, q)
+    kw = dict(kw)
+    kw.pop("min_visible", None)
+    while len(P) < n:
+        lo = cnt.min()
+        need = q[cnt <= lo + 0]
+        if len(need) < 8:
+            need = q[cnt <= np.partition(cnt, 7)[7]]
+        m = min(batch, n - len(P))
+        try:
+            new = hemispheres(camera, target, m, radii, seed=int(rng.integers(2 ** 31)), aim=need,
+                              min_visible=edge_visible, max_tries=60 * m, **kw)
+        except DegenerateError:
+            # the least-covered pixels cannot host a board: widen the pool
+            need = q[cnt <= np.percentile(cnt, 30)]
+            new = hemispheres(camera, target, m, radii, seed=int(rng.integers(2 ** 31)), aim=need,
+                              min_visible=edge_visible, **kw)
+        P = np.concatenate([P, new])
+        cnt = cnt + coverage(camera, target, new, q)
+    return P
