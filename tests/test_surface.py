@@ -265,3 +265,43 @@ def test_bad_input():
         SurfaceModel.from_rays(np.zeros((5, 5, 5)), (10, 10), (0, 0, 4, 4), (4, 4))
     with pytest.raises(InputError):
         SurfaceModel.from_rays(np.full((5, 5, 6), np.nan), (10, 10), (0, 0, 4, 4), (4, 4))
+
+
+def _python_backproject(m, q):
+    """The NumPy reference of SurfaceModel.backproject: (4.2.1)-(4.2.2), the domain and mask
+    test, the spline by design matrices, the metric constraint correction."""
+    uv = m.to_uv(q)
+    ok = m._valid_uv(uv)
+    out = np.full((len(q), 6), np.nan)
+    if ok.any():
+        uvc = np.clip(uv[ok], 0.0, 1.0)
+        S = m.surface()(uvc[:, 0], uvc[:, 1])
+        out[ok] = plucker.nearest_valid(S, float(m.config["rho"]))
+    return out
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_cpp_backprojection_matches_python_reference(masked, rng):
+    """The one-pass C++ back projection (per-span power-basis table) equals the NumPy reference
+    to 1e-12 everywhere, including region borders, knots, the mask and invalid input."""
+    if masked:
+        t = presets.camera("thesis-conic-realistic")
+        m = SurfaceModel.from_model(t, region=thesis_square(48), spacing=48, control=(14, 11),
+                                    mask_step=6.0)
+        assert m.mask is not None
+    else:
+        m = SurfaceModel.example_model()
+    x0, y0, x1, y1 = m.region
+    q = np.concatenate([
+        np.stack([rng.uniform(x0 - 20, x1 + 20, 20000), rng.uniform(y0 - 20, y1 + 20, 20000)], -1),
+        m.to_pixels(np.stack(np.meshgrid(m._knots_u, m._knots_v), -1).reshape(-1, 2)),   # knots
+        [[x0, y0], [x1, y1], [x0, y1], [x1, y0], [np.nan, y0], [np.inf, 1.0]],
+    ])
+    L = m.backproject(q)
+    R = _python_backproject(m, q)
+    np.testing.assert_array_equal(np.isnan(L), np.isnan(R))
+    assert np.isfinite(L).any(axis=-1).sum() > 15000 * (0.5 if masked else 0.9)
+    np.testing.assert_allclose(L, R, atol=1e-12, rtol=0)
+    # the Jacobian path (the per-query Cox-de Boor evaluator) agrees too
+    Lj = m.backproject(q[-600:], jacobians=True)[0]
+    np.testing.assert_allclose(Lj, R[-600:], atol=1e-12, rtol=0)

@@ -118,6 +118,58 @@ NB_MODULE(_spline, m) {
   }, "ctrl"_a, "knots_u"_a, "knots_v"_a, "p"_a, "rho"_a, "uv"_a, "jac"_a = false, "threads"_a = 0,
      "lines (N, 6) at (u, v) and optionally dL/d(u, v) (N, 6, 2)");
 
+  m.def("backproject_pixels", [](In ctrl, In ku, In kv, int p, double rho, In q, In region,
+                                 nb::ndarray<const uint8_t, nb::c_contig, nb::device::cpu> mask,
+                                 double mask_step, int threads) {
+    // The whole of SurfaceModel.backproject (no Jacobians) in one pass: pixel -> (u, v) (4.2.1)-
+    // (4.2.2), the domain and mask test of SurfaceModel._valid_uv, clamping to [0, 1], the
+    // spline from its per-span power-basis table, the metric constraint correction. NaN rows
+    // where invalid.
+    auto s = make_surface(ctrl, ku, kv, p);
+    if (s.dim != 6) throw std::invalid_argument("a Plücker surface has 6-D control points");
+    if (q.ndim() != 2 || q.shape(1) != 2) throw std::invalid_argument("pixels must be (N, 2)");
+    if (region.ndim() != 1 || region.shape(0) != 4) throw std::invalid_argument("region must be (4,)");
+    const bool use_mask = mask.ndim() == 2 && mask.shape(0) > 0 && mask.shape(1) > 0;
+    if (use_mask && !(mask_step > 0.0)) throw std::invalid_argument("mask_step must be positive");
+    const double x0 = region.data()[0], y0 = region.data()[1];
+    const double wx = region.data()[2] - x0, wy = region.data()[3] - y0;
+    const int mh = use_mask ? static_cast<int>(mask.shape(0)) : 0;
+    const int mw = use_mask ? static_cast<int>(mask.shape(1)) : 0;
+    const uint8_t* mk = use_mask ? mask.data() : nullptr;
+    size_t n = q.shape(0);
+    auto out = owned<double>({n, 6});
+    double* o = out.data();
+    const double* qq = q.data();
+    {
+      nb::gil_scoped_release rel;
+      const raycal::bspline::SpanTable tab(s);
+      parallel_for(n, threads, [&](size_t a, size_t b) {
+        constexpr double eps = 1e-12;
+        for (size_t i = a; i < b; ++i) {
+          double* L = o + 6 * i;
+          const double u = (qq[2 * i] - x0) / wx, v = (qq[2 * i + 1] - y0) / wy;
+          bool ok = std::isfinite(u) && std::isfinite(v) && u >= -eps && u <= 1 + eps && v >= -eps && v <= 1 + eps;
+          if (ok && mk) {
+            const double px = x0 + u * wx, py = y0 + v * wy;
+            const double fx = std::nearbyint((px - x0) / mask_step), fy = std::nearbyint((py - y0) / mask_step);
+            const int ix = static_cast<int>(std::min<double>(mw - 1, std::max(0.0, fx)));
+            const int iy = static_cast<int>(std::min<double>(mh - 1, std::max(0.0, fy)));
+            ok = mk[static_cast<size_t>(iy) * mw + ix] != 0;
+          }
+          if (ok) {
+            double ev[6];
+            tab.eval<6>(std::min(1.0, std::max(0.0, u)), std::min(1.0, std::max(0.0, v)), ev);
+            ok = raycal::surface::correct(ev, rho, L, nullptr);
+          }
+          if (!ok) for (int k = 0; k < 6; ++k) L[k] = NAN;
+        }
+      });
+    }
+    return out;
+  }, "ctrl"_a, "knots_u"_a, "knots_v"_a, "p"_a, "rho"_a, "pixels"_a, "region"_a, "mask"_a,
+     "mask_step"_a, "threads"_a = 0,
+     "back projection of pixels (N, 2) -> lines (N, 6), NaN outside the region or the mask");
+
   m.def("project", [](In ctrl, In ku, In kv, int p, double rho, In R, In C, In w0, double dw,
                       In seeds, In X, int max_iter, double tol_step, double tol_angle, double dedup,
                       int fallback, int threads, int max_all) {

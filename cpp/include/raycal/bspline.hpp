@@ -7,6 +7,7 @@
 #pragma once
 #include <algorithm>
 #include <cstddef>
+#include <vector>
 
 namespace raycal {
 namespace bspline {
@@ -44,7 +45,7 @@ inline void ders_basis(const double* t, int span, double u, int p, int nder, dou
     ndu[j][j] = saved;
   }
   for (int r = 0; r <= p; ++r) ders[r] = ndu[r][p];
-  double a[2][kMaxDegree + 1];
+  double a[2][kMaxDegree + 1] = {};
   for (int r = 0; r <= p; ++r) {
     int s1 = 0, s2 = 1;
     a[0][0] = 1.0;
@@ -124,6 +125,85 @@ inline void eval_t(const Surface& s, double u, double v, int nder, double* out) 
 inline void eval(const Surface& s, double u, double v, int nder, double* out) {
   if (s.dim == 6) eval_t<6>(s, u, v, nder, out); else eval_t<0>(s, u, v, nder, out);
 }
+
+
+// Per-span power-basis form of a surface (fast batch evaluation). On the knot span
+// [t_s, t_{s+1}) of u (length h_u) every basis function is a cubic (degree p) polynomial in the
+// local coordinate a = (u - t_s)/h_u in [0, 1]: N(u) = sum_k N^(k)(t_s) h_u^k / k! a^k (the
+// Taylor expansion is exact). Per span pair (su, sv) the surface is therefore
+//   S(u, v) = sum_{k,l <= p} C[su, sv, l, k] a^k b^l,
+// C = sum over the (p+1)^2 active control points of (Taylor coefficients in u) x (in v) x P.
+// Evaluation is one span lookup and a 2-D Horner scheme: no Cox-de Boor recursion per query.
+// Agrees with eval() to round-off (the coefficients are O(|P|) because a is normalised).
+struct SpanTable {
+  int p = 3, dim = 6, nsu = 0, nsv = 0;     // spans in u and v
+  const double* ku = nullptr;
+  const double* kv = nullptr;
+  int nu = 0, nv = 0;
+  std::vector<double> coef;                 // (nsv, nsu, p+1 (l), p+1 (k), dim)
+
+  explicit SpanTable(const Surface& s) : p(s.p), dim(s.dim), ku(s.ku), kv(s.kv), nu(s.nu), nv(s.nv) {
+    nsu = s.nu - s.p;
+    nsv = s.nv - s.p;
+    const int q = p + 1;
+    coef.assign(static_cast<size_t>(nsu) * nsv * q * q * dim, 0.0);
+    std::vector<double> Tu(static_cast<size_t>(nsu) * q * q), Tv(static_cast<size_t>(nsv) * q * q);
+    auto taylor = [&](const double* t, int ns, std::vector<double>& T) {
+      double ders[(kMaxDegree + 1) * (kMaxDegree + 1)];
+      for (int j = 0; j < ns; ++j) {
+        const int span = p + j;
+        const double h = t[span + 1] - t[span];
+        ders_basis(t, span, t[span], p, p, ders);
+        double f = 1.0;  // h^k / k!
+        for (int k = 0; k <= p; ++k) {
+          for (int r = 0; r <= p; ++r) T[(static_cast<size_t>(j) * q + k) * q + r] = ders[k * q + r] * f;
+          f *= h / (k + 1);
+        }
+      }
+    };
+    taylor(ku, nsu, Tu);
+    taylor(kv, nsv, Tv);
+    for (int jv = 0; jv < nsv; ++jv)
+      for (int ju = 0; ju < nsu; ++ju) {
+        double* C = coef.data() + (static_cast<size_t>(jv) * nsu + ju) * q * q * dim;
+        for (int l = 0; l <= p; ++l)
+          for (int k = 0; k <= p; ++k) {
+            double* c = C + (l * q + k) * dim;
+            for (int j = 0; j <= p; ++j) {
+              const double wv = Tv[(static_cast<size_t>(jv) * q + l) * q + j];
+              if (wv == 0.0) continue;
+              const double* row = s.ctrl + (static_cast<std::ptrdiff_t>(jv + j) * s.nu + ju) * dim;
+              for (int i = 0; i <= p; ++i) {
+                const double w = wv * Tu[(static_cast<size_t>(ju) * q + k) * q + i];
+                if (w == 0.0) continue;
+                for (int d = 0; d < dim; ++d) c[d] += w * row[i * dim + d];
+              }
+            }
+          }
+      }
+  }
+
+  // S(u, v) into out[0..dim) for u, v in [0, 1] (the same spans as find_span).
+  template <int DIM>
+  inline void eval(double u, double v, double* out) const {
+    const int su = find_span(ku, nu, p, u), sv = find_span(kv, nv, p, v);
+    const double a = (u - ku[su]) / (ku[su + 1] - ku[su]);
+    const double b = (v - kv[sv]) / (kv[sv + 1] - kv[sv]);
+    const int q = p + 1;
+    const double* C = coef.data() + (static_cast<size_t>(sv - p) * nsu + (su - p)) * q * q * DIM;
+    double acc[DIM];
+    for (int d = 0; d < DIM; ++d) acc[d] = 0.0;
+    for (int l = p; l >= 0; --l) {
+      const double* c = C + l * q * DIM;
+      double row[DIM];
+      for (int d = 0; d < DIM; ++d) row[d] = c[p * DIM + d];
+      for (int k = p - 1; k >= 0; --k)
+        for (int d = 0; d < DIM; ++d) row[d] = row[d] * a + c[k * DIM + d];
+      for (int d = 0; d < DIM; ++d) acc[d] = acc[d] * b + row[d];
+    }
+    for (int d = 0; d < DIM; ++d) out[d] = acc[d];
+  }
+};
 
 }  // namespace bspline
 }  // namespace raycal

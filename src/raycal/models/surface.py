@@ -174,6 +174,10 @@ class SurfaceModel(CameraModel):
 
     def _params_changed(self) -> None:
         self._ctrl = np.ascontiguousarray(self.ctrl)
+        self._region_arr = np.ascontiguousarray(self.region, dtype=np.float64)
+        m = getattr(self, "mask", None)
+        self._mask_u8 = (np.zeros((0, 0), np.uint8) if m is None
+                         else np.ascontiguousarray(m, dtype=np.uint8))
         # seeds are only start values: they stay valid for nearby parameters (with_params in an
         # optimiser); call rebuild_seeds() after large changes
 
@@ -300,6 +304,14 @@ class SurfaceModel(CameraModel):
 
     def backproject(self, pixels, jacobians: bool = False):
         q, shape = _as_pixels(pixels)
+        if not jacobians:
+            # one C++ pass (pixel -> (u, v), _valid_uv, clamp, per-span power-basis spline,
+            # constraint correction); identical to the path below to round-off (tested ≤ 1e-12)
+            return _core().backproject_pixels(
+                self._ctrl, self._knots_u, self._knots_v, int(self.config["degree"]),
+                float(self.config["rho"]), np.ascontiguousarray(q, dtype=np.float64),
+                self._region_arr, self._mask_u8, float(self.config["mask_step"] or 0.0)
+            ).reshape(shape + (6,))
         uv = self.to_uv(q)
         ok = self._valid_uv(uv)
         uvc = np.where(ok[:, None], np.clip(uv, 0.0, 1.0), np.nan)
