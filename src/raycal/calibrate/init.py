@@ -266,16 +266,31 @@ _FOCAL = ("fx", "fy", "f", "gamma1", "gamma2")
 _DIST_PREFIX = ("k", "p", "s", "tau")
 
 
-def _start_params(cls, image_size, centre, focal):
-    """A neutral starting vector for ``cls``: centre and focal set, distortion-like terms 0."""
-    if getattr(cls, "example", None) is not None:
-        p = np.array(cls.example["params"], dtype=np.float64)
-        cfg = cls.example.get("config")
-    else:
-        p, cfg = None, None
-    m = cls(p if p is not None else np.zeros(len(cls.param_names)), image_size, config=cfg)
-    names = m.names()
-    p = m.params.copy()
+def model_names(cls, image_size, config=None):
+    """Parameter names of ``cls`` under ``config`` (they may depend on it, e.g. a degree)."""
+    tmp = cls.__new__(cls)
+    tmp.config = dict(cls.default_config())
+    tmp.config.update(config or {})
+    tmp.image_size = tuple(image_size)
+    tmp._configure()
+    return tuple(tmp.names())
+
+
+def _start_params(cls, image_size, centre, focal, config=None):
+    """A neutral starting model of ``cls``: centre and focal set, small (distortion-like)
+    coefficients zeroed; other parameters from the class's example values (by name)."""
+    ex = getattr(cls, "example", None) or {}
+    cfg = dict(ex.get("config") or {})
+    cfg.update(config or {})
+    names = model_names(cls, image_size, cfg)
+    exvals = {}
+    if ex:
+        try:
+            exm = cls.example_model()
+            exvals = dict(zip(exm.names(), exm.params))
+        except (ValueError, TypeError, NotImplementedError):
+            exvals = {}
+    p = np.array([exvals.get(n, 0.0) for n in names], dtype=np.float64)
     for i, n in enumerate(names):
         if n in _CX:
             p[i] = centre[0]
@@ -283,9 +298,10 @@ def _start_params(cls, image_size, centre, focal):
             p[i] = centre[1]
         elif n in _FOCAL:
             p[i] = focal
-        elif re.fullmatch(r"(k|p|s)\d+|tau_[xy]", n):
+        elif re.fullmatch(r"(k|p|s)\d+|tau_[xy]", n) and abs(p[i]) < 1.0:
             p[i] = 0.0
-    return m, p
+    m = cls(p, image_size, config=cfg or None)
+    return m, m.with_params(p).params
 
 
 class _RayFitProblem(ResidualProblem):
@@ -323,32 +339,39 @@ def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=No
     best = None
     for fs in (1.0, 0.7, 1.5, 2.2, 3.0):
         try:
-            m, p0 = _start_params(cls, image_size, centre, focal * fs)
-            if config:
-                m = cls(p0, image_size, config=config)
-                p0 = m.params
-            else:
-                m = m.with_params(p0)
+            m, p0 = _start_params(cls, image_size, centre, focal * fs, config)
+            m = m.with_params(p0)
         except (ValueError, TypeError):
             continue
         q0 = m.project(dirs)
         ok = np.all(np.isfinite(q0), axis=1)
         if ok.sum() < max(10, m.n_params):
             continue
-        prob = _RayFitProblem(m, dirs[ok], pixels[ok])
         free = np.array([n not in fixed for n in m.names()])
         lo, hi = m.bounds()
-        # first the "linear" parameters (centre, focal), then everything
         core = np.array([n in _CX + _CY + _FOCAL for n in m.names()]) & free
+        theta = np.degrees(np.arccos(np.clip(dirs[:, 2], -1, 1)))
         g = m.params.copy()
+        sol = None
         try:
-            if core.any():
-                sol = solve(prob, g, None, free=core, bounds=(lo, hi), loss="cauchy", loss_scale=3.0,
-                            reject=False, sigma_known=False, covariance=False, max_iter=50)
+            # widen the field step by step: centre and focal on the central rays first, then
+            # everything on ever wider rays (distortion is weak near the axis at any FOV)
+            for stage, lim in enumerate((30.0, 55.0, 80.0, 181.0)):
+                sel = ok & (theta <= lim)
+                if sel.sum() < max(20, 2 * m.n_params) and lim < 181.0:
+                    continue
+                mm = m.with_params(g)
+                okk = sel & np.all(np.isfinite(mm.project(dirs)), axis=1)
+                if okk.sum() < max(10, m.n_params):
+                    continue
+                prob = _RayFitProblem(mm, dirs[okk], pixels[okk])
+                mask = core if (stage == 0 and core.any()) else free
+                sol = solve(prob, g, None, free=mask, bounds=(lo, hi), loss="cauchy", loss_scale=3.0,
+                            reject=False, sigma_known=False, covariance=False, max_iter=60)
                 g = sol.g
-            sol = solve(prob, g, None, free=free, bounds=(lo, hi), loss="cauchy", loss_scale=3.0,
-                        reject=False, sigma_known=False, covariance=False, max_iter=100)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            continue
+        if sol is None:
             continue
         mm = m.with_params(sol.g)
         r = mm.project(dirs) - pixels
