@@ -124,11 +124,12 @@ class _Accept:
 
 def hemispheres(camera, target, n: int, radii=(0.5, 0.7, 0.94), *, max_tilt_deg: float = 40.0,
                 min_visible: float = 1.0, min_angle_deg: float = 3.0, min_offset: float = 0.05,
-                seed: int = 0, max_tries: int | None = None, aim=None):
+                seed: int = 0, max_tries: int | None = None, aim=None, allow_fewer: bool = False):
     """``n`` board poses on spheres of the given radii (cycled) around the camera origin, aimed
     at pixels drawn uniformly over the valid image (or from ``aim``, an ``(M, 2)`` pixel pool).
     ``min_visible``: fraction of the board's points that must project into the image.
-    Returns ``(V, 6)`` rows ``[rvec | tvec]``."""
+    Returns ``(V, 6)`` rows ``[rvec | tvec]`` (with ``allow_fewer``, possibly fewer than ``n``
+    instead of raising)."""
     rng = np.random.default_rng(seed)
     q, L, _ = valid_grid(camera)
     if aim is not None:
@@ -163,10 +164,10 @@ def hemispheres(camera, target, n: int, radii=(0.5, 0.7, 0.94), *, max_tilt_deg:
                 tries += 1
                 if len(out) < n and acc(c[:3], c[3:], f):
                     out.append(c)
-    if len(out) < n:
+    if len(out) < n and not allow_fewer:
         raise DegenerateError(f"pose generator: only {len(out)} of {n} boards fit the camera's view "
                               f"after {tries} tries; use a smaller board, other radii or fewer views")
-    return np.array(out)
+    return np.array(out).reshape(-1, 6)
 
 
 def rings(camera, target, n: int, radii=(0.75, 0.97, 1.19), **kw):
@@ -254,8 +255,9 @@ def balanced(camera, target, n: int, radii=(0.5, 0.7, 0.94), *, first: float = 0
     rng = np.random.default_rng(seed)
     q, _, _ = valid_grid(camera)
     n0 = max(1, int(round(first * n)))
-    P = hemispheres(camera, target, n0, radii, seed=int(rng.integers(2 ** 31)), **kw)
-    cnt = coverage(camera, target, P, q)
+    P = hemispheres(camera, target, n0, radii, seed=int(rng.integers(2 ** 31)), allow_fewer=True,
+                    max_tries=100 * n0, **kw)
+    cnt = coverage(camera, target, P, q) if len(P) else np.zeros(len(q), np.int64)
     kw = dict(kw)
     kw.pop("min_visible", None)
     while len(P) < n:

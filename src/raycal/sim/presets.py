@@ -152,7 +152,8 @@ def camera(name: str):
 @dataclass
 class Scene:
     """How a preset's boards are laid out: inner corners, square size (m), default view count,
-    sphere/ring radii (m) around the camera origin, maximum tilt, and the generator."""
+    sphere/ring radii (m) around the camera origin, maximum tilt, and the layout (hemispheres or
+    rings; both built by :func:`raycal.sim.poses.balanced`)."""
     cols: int
     rows: int
     spacing: float
@@ -167,22 +168,22 @@ class Scene:
 SCENES = {
     "thesis-pinhole": Scene(9, 6, 0.04, 20, (0.6, 0.8, 1.0), 45.0, 1.0, "hemispheres",
                             "000 Table 4.2.1 camera; boards 9x6 corners, 40 mm"),
-    "thesis-hypercatadioptric": Scene(7, 5, 0.04, 30, (0.45, 0.6, 0.75), 35.0, 1.0, "rings",
+    "thesis-hypercatadioptric": Scene(12, 9, 0.04, 50, (0.45, 0.6, 0.75), 35.0, 1.0, "rings",
                                       "000 §4.2.1.2 camera; boards on rings around the mirror"),
-    "thesis-conic": Scene(7, 5, 0.04, 30, (0.6, 0.8, 1.0), 35.0, 1.0, "rings",
+    "thesis-conic": Scene(12, 9, 0.04, 60, (0.6, 0.8, 1.0), 35.0, 1.0, "rings",
                           "000 §4.2.1.3 camera; boards on rings"),
-    "thesis-conic-realistic": Scene(7, 5, 0.04, 30, (0.6, 0.8, 1.0), 35.0, 1.0, "rings",
+    "thesis-conic-realistic": Scene(12, 9, 0.04, 40, (0.6, 0.8, 1.0), 35.0, 1.0, "rings",
                                     "000 §4.2.1.4 camera; boards on rings"),
     # 000 §5.1.3.1 (L2391): 115 planes on three hemispheres, mean distance 713 mm, 40 mm squares
-    "thesis-fisheye190": Scene(8, 6, 0.04, 115, (0.5, 0.7, 0.94), 40.0, 1.0, "hemispheres",
+    "thesis-fisheye190": Scene(10, 8, 0.04, 115, (0.5, 0.7, 0.94), 40.0, 1.0, "hemispheres",
                                "000 §5.1.3.1: 115 boards on three hemispheres, 40 mm squares"),
     # 000 §5.1.3.2 (L2418): 87 planes, mean distance 970 mm, 40 mm squares, on rings (L3094)
-    "thesis-conic-catadioptric": Scene(8, 6, 0.04, 87, (0.75, 0.97, 1.19), 35.0, 1.0, "rings",
+    "thesis-conic-catadioptric": Scene(15, 11, 0.04, 87, (0.75, 0.97, 1.19), 40.0, 1.0, "rings",
                                        "000 §5.1.3.2: 87 boards on rings, 40 mm squares"),
     # 001 §6: bundle-block calibrations use about 40 images (L1913)
     "thesis-mpc": Scene(11, 8, 0.06, 40, (1.6, 2.0, 2.5), 40.0, 1.0, "hemispheres",
                         "001 Table 6.1 camera; 40 board views (001 L1913)"),
-    "thesis-nrc": Scene(9, 7, 0.05, 40, (0.45, 0.6, 0.8), 45.0, 1.0, "hemispheres",
+    "thesis-nrc": Scene(11, 8, 0.05, 40, (0.45, 0.6, 0.8), 45.0, 1.0, "hemispheres",
                         "001 Table 6.2 camera; 40 board views"),
     "thesis-mpc-blobs": Scene(11, 8, 0.06, 40, (1.6, 2.0, 2.5), 40.0, 1.0, "hemispheres",
                               "001 §7.3: MPC + blobs; 40 board views"),
@@ -190,7 +191,6 @@ SCENES = {
     "panomorph": Scene(9, 6, 0.05, 218, (0.75, 1.0, 1.25), 40.0, 1.0, "hemispheres",
                        "000 §6.2: 218 boards on hemispheres at 0.75/1.0/1.25 m, 50 mm squares"),
 }
-
 
 #: the scene for an arbitrary model given to :func:`simulate` instead of a preset name
 DEFAULT_SCENE = Scene(9, 6, 0.04, 20, (0.6, 0.8, 1.0), 40.0, 1.0, "hemispheres",
@@ -238,9 +238,11 @@ def simulate(name: str, views: int | None = None, noise=None, seed: int = 0, ima
     rng = np.random.default_rng(seed)
     pose_seed = int(rng.integers(2 ** 31))
     obs_seed = int(rng.integers(2 ** 31))
-    gen = _poses.rings if sc.generator == "rings" else _poses.hemispheres
-    P = gen(cam, target, n, sc.radii, max_tilt_deg=sc.max_tilt_deg, min_visible=sc.min_visible,
-            seed=pose_seed)
+    # a third of the boards fully visible anywhere in the view, the rest aimed at the
+    # least-covered pixels (≥ 30 % visible) so the whole image gets covered (000 L3090);
+    # for ring-shaped catadioptric images this puts the boards on rings (000 L3094)
+    P = _poses.balanced(cam, target, n, sc.radii, first=0.3, edge_visible=0.3,
+                        max_tilt_deg=sc.max_tilt_deg, min_visible=sc.min_visible, seed=pose_seed)
     names_ = [f"view{v:03d}.png" for v in range(len(P))]
     obs, truth = _obs.observe(cam, target, P, noise=noise, outliers=outliers, partial=partial,
                               seed=obs_seed, image_names=names_,
