@@ -31,9 +31,23 @@ TOL_01 = 0.0573       # 0.1 %
 TOL_1 = 0.573         # 1 %
 
 
-def square(dd, w=1024, h=768):
+TOL_001 = 5.73e-3     # 0.01 %
+
+
+def square_max(dd, w=1024, h=768):
+    """Reading 'max-area': the largest centred square whose side is a multiple of d_d."""
     k = int((min(w, h) - 1) // dd)
     half = k * dd / 2
+    return (w / 2 - half, h / 2 - half, w / 2 + half, h / 2 + half)
+
+
+def square(dd, w=1024, h=768):
+    """The thesis's data grid (adopted reading, see section 'Readings of the tolerance claims'):
+    data points symmetric about the principal point (w/2, h/2), which lies at the centre of a
+    grid cell, ``y = h/2 ± (j + ½) d_d`` inside the image, so an even number of points per axis;
+    d_d = 84 gives the thesis's (134, 6)-(890, 762) (L1742)."""
+    j = int(np.floor((h / 2) / dd - 0.5))
+    half = (j + 0.5) * dd
     return (w / 2 - half, h / 2 - half, w / 2 + half, h / 2 + half)
 
 
@@ -96,13 +110,112 @@ def section_accuracy(step):
         verdict = "" if tol is None else ("meets" if m2s <= tol else "misses")
         rows.append([name, dd, f"{n}x{n}", f"{a.mean():.4g}", f"{a.std():.4g}", f"{a.max():.4g}",
                      f"{m2s:.3g}", ref, verdict, extra, f"{tb:.1f}"])
-    body = ("Surface models built from the presets' exact rays over the largest centred square with "
-            "sides a multiple of d_d (L1742; d_d = 84 gives the thesis's (134, 6)-(890, 762)), "
+    body = ("Surface models built from the presets' exact rays on the cell-centred data grid "
+            "(an even number of data points per axis, symmetric about the principal point; d_d = 84 "
+            "gives the thesis's (134, 6)-(890, 762), L1742; see 'Readings' below), "
             f"|φ_e| (4.2.4) over every {step:g}-th pixel that is valid in the camera. Hypercatadioptric "
             f"caustic centre (all image rays): {np.round(Pc_h * 1e3, 3).tolist()} mm (thesis "
             "(0, 0, 51.28) mm); thesis d_e at 84/4×4: mean 0.0261, std 0.0141, max 0.0641 mm.\n\n")
     body += table(["camera", "d_d", "control", "mean °", "std °", "max °", "mean+2σ °", "thesis",
                    "tolerance", "d_e", "build s"], rows)
+    return body
+
+
+def _fit_direct(t, reg, dd, nc, norm="euclid", moment_scale=1.0):
+    """Surface fitted to the camera's rays on the d_d grid over ``reg`` without the model class
+    (for readings the class does not offer): ``norm`` 'euclid' (|d| = 1, the thesis's L1688) or
+    'sphere' (|L| = 1 with moments in units of ``moment_scale`` m, e.g. 1e-3 for mm)."""
+    xs, ys = SurfaceModel.data_grid(reg, dd)
+    X, Y = np.meshgrid(xs, ys)
+    L = plucker.euclidean_normalise(plucker.nearest_valid(t.backproject(np.stack([X, Y], -1))))
+    L[..., 3:] /= moment_scale
+    if norm == "sphere":
+        L = L / np.linalg.norm(L, axis=-1, keepdims=True)
+    s = fit_surface(L, (nc, nc))
+    return s, (xs, ys)
+
+
+def _phi_direct(t, s, reg, q):
+    x0, y0, x1, y1 = reg
+    S = s((q[:, 0] - x0) / (x1 - x0), (q[:, 1] - y0) / (y1 - y0))
+    La = plucker.nearest_valid(S)
+    Lt = t.backproject(q)
+    ok = np.all(np.isfinite(La), -1) & np.all(np.isfinite(Lt), -1)
+    return np.degrees(np.arccos(np.clip(np.sum(La[ok, :3] * Lt[ok, :3], -1), -1, 1)))
+
+
+def section_readings(step):
+    """Task: why do the 0.001 % / 0.1 % parameter choices of L1801 and L1813 not reproduce?
+    Every reading of the construction is applied to the thesis's 4×4 cases (which must still
+    match L1760/L1809) and to its three chosen parameter sets."""
+    cams = {n: camera(n) for n in ("thesis-pinhole", "thesis-hypercatadioptric")}
+    claims = [("thesis-pinhole", 84, 4, None), ("thesis-hypercatadioptric", 84, 4, None),
+              ("thesis-pinhole", 90, 6, TOL_0001), ("thesis-hypercatadioptric", 72, 8, TOL_01),
+              ("thesis-hypercatadioptric", 56, 12, TOL_0001)]
+
+    def pixels(reg, inset=0.0):
+        x0, y0, x1, y1 = reg
+        return grid((x0 + inset, y0 + inset, x1 - inset, y1 - inset), step)
+
+    readings = [
+        ("max-area square, n+1 control, every pixel (previous)", square_max, 0, "euclid", 1.0, "all"),
+        ("max-area, evaluated at the data points only", square_max, 0, "euclid", 1.0, "data"),
+        ("max-area, interior pixels only (≥ d_d from the border)", square_max, 0, "euclid", 1.0, "inset"),
+        ("max-area, '6×6' read as n = 6 (n+1 = 7 control points)", square_max, 1, "euclid", 1.0, "all"),
+        ("max-area, spherically normalised data (moments in m)", square_max, 0, "sphere", 1.0, "all"),
+        ("max-area, spherically normalised data (moments in mm)", square_max, 0, "sphere", 1e-3, "all"),
+        ("cell-centred grid (principal point at a cell centre), every pixel — adopted", square, 0, "euclid", 1.0, "all"),
+    ]
+    rows = []
+    for label, sq, dn, norm, ms, ev in readings:
+        r = [label]
+        for name, dd, n, tol in claims:
+            t = cams[name]
+            reg = sq(dd)
+            s, (xs, ys) = _fit_direct(t, reg, dd, n + dn, norm, ms)
+            if ev == "data":
+                X, Y = np.meshgrid(xs, ys)
+                q = np.stack([X.ravel(), Y.ravel()], -1)
+            else:
+                q = pixels(reg, dd if ev == "inset" else 0.0)
+            a = _phi_direct(t, s, reg, q)
+            if tol is None:
+                r.append(f"{a.mean():.4g} / {a.std():.4g} / {a.max():.4g}")
+            else:
+                v = a.mean() + 2 * a.std()
+                r.append(f"{v:.3g} ({'meets' if v <= tol else 'misses'})")
+        rows.append(r)
+    body = ("Each reading of §4.2.1's construction applied to the two 4×4 cases (mean / std / max "
+            "|φ_e| °; thesis: pinhole 0.0032 / 0.0010 / 0.0050 (L1760), hypercatadioptric 1.2624 / "
+            "0.7015 / 2.7209 (L1809)) and to the three parameter choices (mean + 2σ °, the "
+            "criterion of L1779; tolerances 0.001 % = 5.7e-4°, 0.1 % = 0.0573°). Evaluated on every "
+            f"{step:g}-th pixel of the region. The caustic-centre convention affects only d_e "
+            "(reproduced at 84/4×4 in the accuracy table), and whether the fitted vector is "
+            "constraint-corrected before φ_e changes |φ_e| by < 1 % (constraint table), so neither "
+            "is a candidate.\n\n")
+    body += table(["reading", "pinhole 84/4×4", "hyper 84/4×4", "pinhole 90/6×6 (≤ 5.7e-4)",
+                   "hyper 72/8×8 (≤ 0.0573)", "hyper 56/12×12 (≤ 5.7e-4)"], rows)
+    # minimality under the adopted grid: the thesis picks the smallest n+1 (and the largest d_d)
+    rows = []
+    for name, dd, n, tol, lab in [("thesis-pinhole", 90, 5, TOL_0001, "0.001 %"), ("thesis-pinhole", 90, 6, TOL_0001, "0.001 %"),
+                                  ("thesis-pinhole", 96, 6, TOL_0001, "0.001 %"),
+                                  ("thesis-hypercatadioptric", 72, 7, TOL_01, "0.1 %"), ("thesis-hypercatadioptric", 72, 8, TOL_01, "0.1 %"),
+                                  ("thesis-hypercatadioptric", 80, 8, TOL_01, "0.1 %"),
+                                  ("thesis-hypercatadioptric", 56, 11, TOL_001, "0.01 %"), ("thesis-hypercatadioptric", 56, 12, TOL_001, "0.01 %"),
+                                  ("thesis-hypercatadioptric", 60, 12, TOL_001, "0.01 %"),
+                                  ("thesis-hypercatadioptric", 64, 12, TOL_001, "0.01 %"),
+                                  ("thesis-hypercatadioptric", 56, 14, TOL_0001, "0.001 %"),
+                                  ("thesis-hypercatadioptric", 28, 12, TOL_0001, "0.001 %")]:
+        t = cams[name]
+        reg = square(dd)
+        s, (xs, _) = _fit_direct(t, reg, dd, n)
+        a = _phi_direct(t, s, reg, pixels(reg))
+        v = a.mean() + 2 * a.std()
+        rows.append([name, dd, f"{n}×{n}", len(xs), str(tuple(reg)), f"{v:.3g}", lab, "meets" if v <= {"0.001 %": TOL_0001, "0.1 %": TOL_01, "0.01 %": TOL_001}[lab] else "misses"])
+    body += ("\n\nThe adopted grid, neighbouring choices: the thesis takes the smallest control "
+             "grid and then the largest d_d that meet the tolerance, so its choice should just "
+             "meet it while one control point fewer, or a coarser grid, misses.\n\n")
+    body += table(["camera", "d_d", "control", "data points/axis", "region", "mean+2σ °", "tolerance", ""], rows)
     return body
 
 
@@ -125,10 +238,10 @@ def section_sweep(step):
                     break
             rows.append([name, dd, "-" if found is None else found[0],
                          "-" if found is None else f"{found[1]:.3g}"])
-    body = ("Smallest n + 1 (square grids, even counts) meeting the 0.001 % tolerance. The "
-            "thesis reads 6 at d_d = 90 (pinhole) and 12 at d_d = 56 (hypercatadioptric) off its "
-            "figures; the same construction that reproduces its 4×4 numbers to four digits needs "
-            "more control points.\n\n")
+    body = ("Smallest n + 1 (square grids, even counts) meeting the 0.001 % tolerance on the "
+            "cell-centred grid. The thesis reads 6 at d_d = 90 (pinhole, reproduced) and 12 at "
+            "d_d = 56 (hypercatadioptric: not reproduced, 12 meets 0.01 % instead; see "
+            "'Readings').\n\n")
     return body + table(["camera", "d_d", "min n+1", "mean+2σ °"], rows)
 
 
@@ -388,6 +501,7 @@ def main():
     parts = []
     t0 = time.time()
     for title, f in [("Back-projection accuracy (§4.2.1)", lambda: section_accuracy(step)),
+                     ("Readings of the tolerance claims (L1779-1813)", lambda: section_readings(4.0 if args.quick else 2.0)),
                      ("Control grid for 0.001 % (Figs. 4.2.8, 4.2.11)", lambda: section_sweep(step * 2)),
                      ("Constraint enforcement", lambda: section_constraint(step)),
                      ("Uncertain splines and rays vs Monte Carlo (Table 4.2.2)", lambda: section_mc(runs)),

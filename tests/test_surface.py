@@ -14,11 +14,22 @@ presets = pytest.importorskip("raycal.sim.presets")
 
 
 def thesis_square(dd, w=1024, h=768):
-    """The largest centred square with sides a multiple of d_d (000 L1742): (134, 6)-(890, 762)
-    for d_d = 84."""
-    k = int((min(w, h) - 1) // dd)
-    half = k * dd / 2
+    """The thesis's data grid (000 L1742): data points symmetric about the principal point,
+    which lies at the centre of a grid cell, ``y = h/2 ± (j + ½) d_d`` inside the image (an even
+    number of points per axis): (134, 6)-(890, 762) for d_d = 84. The largest square with sides a
+    multiple of d_d gives the same region at d_d = 84 but not at 90 or 72, where it misses the
+    thesis's tolerance claims (benchmarks/bench_surface.py, 'Readings of the tolerance claims')."""
+    j = int(np.floor((h / 2) / dd - 0.5))
+    half = (j + 0.5) * dd
     return (w / 2 - half, h / 2 - half, w / 2 + half, h / 2 + half)
+
+
+def mean_2sigma(name, dd, n, step=4.0):
+    t = presets.camera(name)
+    reg = thesis_square(dd)
+    m = SurfaceModel.from_model(t, region=reg, spacing=dd, control=(n, n), mask_step=0.0)
+    a, _, _ = phi_e(m, t, pixel_grid(reg, step))
+    return a.mean() + 2 * a.std()
 
 
 def pixel_grid(region, step=1.0):
@@ -70,6 +81,31 @@ def test_hypercatadioptric_4x4_matches_thesis_and_reports_d_e():
     foot = lambda L: plucker.foot_point(L) + np.sum((Pc - plucker.foot_point(L)) * L[:, :3], -1)[:, None] * L[:, :3]
     de = np.linalg.norm(foot(La) - foot(Lt), axis=-1) * 1e3
     assert 0.5 * 0.0261 < de.mean() < 2 * 0.0261 and de.max() < 2 * 0.0641
+
+
+def test_pinhole_6x6_at_90_meets_0001_percent():
+    """L1779-1801: mean + 2σ of |φ_e| ≤ 5.7e-4° (0.001 %) with n + 1 = 6 at d_d = 90, and 6 is
+    the smallest control grid that does (Fig. 4.2.8)."""
+    assert thesis_square(90) == (197.0, 69.0, 827.0, 699.0)
+    assert mean_2sigma("thesis-pinhole", 90, 6) <= 5.7e-4
+    assert mean_2sigma("thesis-pinhole", 90, 5) > 5.7e-4
+
+
+def test_hypercatadioptric_8x8_at_72_meets_01_percent():
+    """L1813: 8 control points at d_d = 72 meet 0.1 % (0.0573°); 7 do not (Fig. 4.2.11)."""
+    assert mean_2sigma("thesis-hypercatadioptric", 72, 8) <= 0.0573
+    assert mean_2sigma("thesis-hypercatadioptric", 72, 7) > 0.0573
+
+
+def test_hypercatadioptric_12x12_at_56_meets_001_not_0001_percent():
+    """L1813 claims 12 control points at d_d = 56 meet 0.001 % (5.7e-4°). That does not
+    reproduce under any reading tried (benchmark 'Readings'): the construction gives mean + 2σ
+    = 5.5e-3°, and even 14×14 (interpolating every data point) gives 2.7e-3°, so d_d = 56
+    under-samples this ray field for 0.001 %. 12 is, however, exactly the smallest grid meeting
+    0.01 % (5.73e-3°) at d_d = 56 — the thesis's choice matches a ten times looser tolerance."""
+    v12 = mean_2sigma("thesis-hypercatadioptric", 56, 12)
+    assert 5.7e-4 < v12 <= 5.73e-3
+    assert mean_2sigma("thesis-hypercatadioptric", 56, 11) > 5.73e-3
 
 
 def test_realistic_conic_16x16_within_one_percent():
