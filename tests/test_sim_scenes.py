@@ -156,9 +156,9 @@ def test_unknown_preset():
 def test_balanced_covers_the_image_with_exact_count():
     cam = presets.camera("thesis-fisheye190")
     tg = chessboard_target(10, 8, 0.04)
-    P = poses.balanced(cam, tg, 60, (0.5, 0.7, 0.94), seed=2)
-    assert P.shape == (60, 6)
+    P = poses.balanced(cam, tg, 115, (0.5, 0.7, 0.94), seed=2)
+    assert P.shape == (115, 6)
     c = poses.coverage(cam, tg, P)
-    plain = poses.coverage(cam, tg, poses.hemispheres(cam, tg, 60, (0.5, 0.7, 0.94), seed=2))
+    plain = poses.coverage(cam, tg, poses.hemispheres(cam, tg, 115, (0.5, 0.7, 0.94), seed=2))
     # aiming at the least-covered pixels reaches the image border that fully visible boards miss
-    assert (c >= 2).mean() > 0.9 and (c >= 2).mean() > (plain >= 2).mean() + 0.2
+    assert (c >= 2).mean() > 0.95 and (c >= 2).mean() > (plain >= 2).mean() + 0.2
