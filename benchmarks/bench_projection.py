@@ -95,6 +95,9 @@ def run(n, repeat, seed=0):
         if native:                          # the NumPy reference implementation of the same model
             with _native.python_only():
                 t_bpy, _ = best(lambda: m.backproject(q), repeat)
+            saved, _native.threads = _native.threads, 1     # the compiled kernel on one thread
+            t_b1, _ = best(lambda: m.backproject(q), repeat)
+            _native.threads = saved
         t_pc, _ = best(lambda: cv_proj(P), repeat)
         t_bc, und = best(lambda: cv_unproj(q), repeat)
 
@@ -109,6 +112,7 @@ def run(n, repeat, seed=0):
         rows.append([name, f"{ok.mean():.3f}",
                      f"{k / t_p / 1e6:.2f}", f"{k / t_pc / 1e6:.2f}", t_pc / t_p, t_pc / t_pj,
                      f"{k / t_b / 1e6:.2f}", f"{k / t_bc / 1e6:.2f}", t_bc / t_b,
+                     f"{t_bc / t_b1:.3g}" if native else "n/a",
                      f"{t_bc / t_bpy:.3g}" if native else "n/a",
                      f"{err_rc:.1e}", "n/a" if not exact else f"{err_cv:.1e}"])
         print(rows[-1], file=sys.stderr)
@@ -125,7 +129,7 @@ def main(argv=None):
     header = ["model", "valid px", "project Mpt/s", "OpenCV project Mpt/s", "project ratio",
               "project+Jacobians ratio",
               "backproject Mpt/s", "OpenCV undistort Mpt/s", "backproject ratio",
-              "NumPy-reference backproject ratio",
+              "1-thread backproject ratio", "NumPy-reference backproject ratio",
               "raycal round trip px", "OpenCV round trip px"]
     body = (f"{a.n} uniform pixels per model (its `example`), best of {a.repeat}. Ratio = raycal "
             "throughput / OpenCV throughput in the same run (> 1: raycal faster). References: "
@@ -136,9 +140,11 @@ def main(argv=None):
             "the output), so 'project+Jacobians ratio' (raycal with point and parameter "
             "Jacobians) is the like-for-like column. The Brown family, kannala-brandt and mei "
             "project and back-project without Jacobians through the compiled kernels "
-            "(cpp/include/raycal/central_models.hpp, single thread at this batch size, "
-            "exact safeguarded Newton); 'NumPy-reference backproject ratio' times their NumPy "
-            "reference implementation against the same OpenCV run. Round trip: max "
+            "(cpp/include/raycal/central_models.hpp, exact safeguarded Newton, 8-pixel SIMD "
+            "blocks; automatic threads: both cores at this batch size); '1-thread backproject "
+            "ratio' is the same kernel on one thread (OpenCV's undistortion is single-threaded) "
+            "and 'NumPy-reference backproject ratio' their NumPy reference implementation, "
+            "against the same OpenCV run. Round trip: max "
             "|project(backproject(q)) − q| over the valid pixels (OpenCV: its undistortion with "
             "default criteria, reprojected by OpenCV, rays with z > 0.1).\n\n"
             + table(header, rows))

@@ -140,3 +140,26 @@ def test_bad_shapes_raise():
         m.backproject(np.zeros((3, 3)))
     with pytest.raises(ValueError):
         m.project(np.zeros((3, 2)))
+
+
+def test_threaded_batches_equal_single_thread():
+    """Large batches are split over threads; every row is computed independently, so the
+    results are bit-identical to one thread (forward and back, Brown, KB and Mei)."""
+    core = _native.get() or pytest.skip("native disabled")
+    rng = np.random.default_rng(4)
+    for name in ("rational-tilted", "kannala-brandt", "mei"):
+        m = registry.get(name).example_model()
+        w, h = m.image_size
+        q = rng.uniform([-200, -200], [w + 200, h + 200], (70001, 2))
+        saved = _native.threads
+        try:
+            _native.threads = 1
+            L1 = m.backproject(q)
+            P = np.where(np.isfinite(L1[:, :3]), L1[:, :3], 1.0) * 2.0
+            q1 = m.project(P)
+            _native.threads = 2
+            np.testing.assert_array_equal(m.backproject(q), L1)
+            np.testing.assert_array_equal(m.project(P), q1)
+        finally:
+            _native.threads = saved
+    assert core is not None

@@ -1,6 +1,6 @@
 // raycal.core._models: batch forward and back projection of the OpenCV-equivalent central models
 // (cpp/include/raycal/central_models.hpp) on (N, 3) / (N, 2) float64 arrays. The GIL is released
-// and batches of more than 2 × 131072 points are split over std::threads (threads = 0: automatic).
+// and batches of at least 2 × 32768 points are split over std::threads (threads = 0: automatic).
 // Back projection returns Plücker lines (N, 6) [d, m] with |d| = 1 and m = 0, all NaN where the
 // pixel is outside the model's valid domain.
 #include <nanobind/nanobind.h>
@@ -22,14 +22,16 @@ namespace rc = raycal::central;
 using In = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;
 using Out = nb::ndarray<nb::numpy, double>;
 
-// automatic threading only for large batches: on a loaded machine waking threads for a few
-// milliseconds of work costs more than it gains
-static constexpr size_t kChunk = 131072;
+// automatic threading from 2 x 32768 points (a few milliseconds of work per thread)
+static constexpr size_t kChunk = 32768;
 
 template <class F>
 static void parallel_for(size_t n, int threads, F&& f) {
+  // automatic (threads <= 0): only for large batches; an explicit count is honoured down to
+  // 4096 points per thread
+  const size_t per = threads <= 0 ? 2 * kChunk : 4096;
   if (threads <= 0) threads = static_cast<int>(raycal::default_threads());
-  threads = static_cast<int>(std::min<size_t>(threads, std::max<size_t>(1, n / (2 * kChunk))));
+  threads = static_cast<int>(std::min<size_t>(threads, std::max<size_t>(1, n / per)));
   if (threads <= 1) {
     f(size_t(0), n);
     return;
@@ -78,11 +80,6 @@ static Out project_batch(const Cam& cam, const In& P, int threads) {
   return out;
 }
 
-static inline void line_from(bool ok, double* L) {
-  const double m = ok ? 0.0 : rc::kNaN;
-  L[3] = L[4] = L[5] = m;
-}
-
 // Newton-based models: the radial inverse's bracket needs the batch's largest distorted radius
 // when the radial map is monotonic everywhere (as in the Python reference).
 template <class Cam>
@@ -111,7 +108,13 @@ static Out backproject_newton(const Cam& cam, const In& uv, int threads) {
       constexpr int B = 8;
       size_t i = a;
       for (; i + B <= b; i += B) cam.template backproject_block<B>(q + 2 * i, ri, o + 6 * i);
-      for (; i < b; ++i) line_from(cam.unproject(q + 2 * i, ri, o + 6 * i), o + 6 * i);
+      if (i < b) {                  // the tail through the same block code (rows independent)
+        double qq[2 * B], oo[6 * B];
+        std::fill(qq, qq + 2 * B, rc::kNaN);
+        std::copy(q + 2 * i, q + 2 * b, qq);
+        cam.template backproject_block<B>(qq, ri, oo);
+        std::copy(oo, oo + 6 * (b - i), o + 6 * i);
+      }
     });
   }
   return out;
@@ -162,7 +165,13 @@ NB_MODULE(_models, m) {
       parallel_for(n, threads, [&](size_t a, size_t b) {
         size_t i = a;
         for (; i + 8 <= b; i += 8) cam.backproject_block8(q + 2 * i, o + 6 * i);
-        for (; i < b; ++i) line_from(cam.unproject(q + 2 * i, o + 6 * i), o + 6 * i);
+        if (i < b) {
+          double qq[16], oo[48];
+          std::fill(qq, qq + 16, rc::kNaN);
+          std::copy(q + 2 * i, q + 2 * b, qq);
+          cam.backproject_block8(qq, oo);
+          std::copy(oo, oo + 6 * (b - i), o + 6 * i);
+        }
       });
     }
     return out;

@@ -20,6 +20,9 @@ except ImportError:  # pragma: no cover
     _core = None
 
 _enabled = os.environ.get("RAYCAL_NATIVE", "1") != "0"
+#: worker threads of the compiled kernels: 0 = automatic (all cores for batches of at least
+#: 65536 points, one thread below), n = at most n
+threads = int(os.environ.get("RAYCAL_THREADS", "0"))
 
 
 def get():

@@ -429,7 +429,7 @@ class BrownModel(CentralModel):
             return super().project(points, jacobians)
         P, shape = _native.as_rows(points, 3)
         coef = np.concatenate([self.params[:4], self.dist14()])
-        uv = nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P)
+        uv = nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P, _native.threads)
         return uv.reshape(shape + (2,))
 
     def backproject(self, pixels, jacobians: bool = False):
@@ -438,7 +438,7 @@ class BrownModel(CentralModel):
             return super().backproject(pixels, jacobians)
         q, shape = _native.as_rows(pixels, 2)
         coef = np.concatenate([self.params[:4], self.dist14()])
-        L = nat.brown_backproject(coef, self.n_dist == 14, self._derived()[0], q)
+        L = nat.brown_backproject(coef, self.n_dist == 14, self._derived()[0], q, _native.threads)
         return L.reshape(shape + (6,))
 
     def unproject(self, pixels):

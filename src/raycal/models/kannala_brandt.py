@@ -163,14 +163,14 @@ class KannalaBrandt(CentralModel):
         if jacobians or nat is None:
             return super().project(points, jacobians)
         P, shape = _native.as_rows(points, 3)
-        return nat.kb_project(self.params, self.theta_max, P).reshape(shape + (2,))
+        return nat.kb_project(self.params, self.theta_max, P, _native.threads).reshape(shape + (2,))
 
     def backproject(self, pixels, jacobians: bool = False):
         nat = _native.get()
         if jacobians or nat is None:
             return super().backproject(pixels, jacobians)
         q, shape = _native.as_rows(pixels, 2)
-        return nat.kb_backproject(self.params, self.theta_max, q).reshape(shape + (6,))
+        return nat.kb_backproject(self.params, self.theta_max, q, _native.threads).reshape(shape + (6,))
 
     def unproject(self, pixels):
         if _native.get() is None:

@@ -138,14 +138,14 @@ class Mei(CentralModel):
         if jacobians or nat is None:
             return super().project(points, jacobians)
         P, shape = _native.as_rows(points, 3)
-        return nat.mei_project(self.params, self._derived()[0], P).reshape(shape + (2,))
+        return nat.mei_project(self.params, self._derived()[0], P, _native.threads).reshape(shape + (2,))
 
     def backproject(self, pixels, jacobians: bool = False):
         nat = _native.get()
         if jacobians or nat is None:
             return super().backproject(pixels, jacobians)
         q, shape = _native.as_rows(pixels, 2)
-        return nat.mei_backproject(self.params, self._derived()[0], q).reshape(shape + (6,))
+        return nat.mei_backproject(self.params, self._derived()[0], q, _native.threads).reshape(shape + (6,))
 
     def unproject(self, pixels):
         if _native.get() is None:
