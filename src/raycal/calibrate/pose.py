@@ -116,6 +116,6 @@ def estimate_pose(model, X, q, cov=None, *, robust=True, candidates=()):
     errs = [_median_error(model, X, q, h) for h in hyps]
     best = hyps[int(np.argmin(errs))]
     sol = refine_pose(model, X, q, best[:3], best[3:], cov, robust=robust)
-    if not np.all(np.isfinite(sol.g)) or _median_error(model, X, q, sol.g) > min(errs) + 1e-9:
+    if not np.all(np.isfinite(sol.g)) or _median_error(model, X, q, sol.g) > 2.0 * min(errs) + 0.5:
         sol = refine_pose(model, X, q, best[:3], best[3:], cov, robust=False)
     return sol.g, sol.inliers[0], sol.residuals[0]
