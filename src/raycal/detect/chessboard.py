@@ -273,11 +273,14 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
             cov[tuple(idx.T)] = res2.cov[better]
             sres[tuple(idx.T)] = res2.sigma_res[better]
             ok[tuple(idx.T)] = True
-    # corners whose symmetry residual is anomalous within the board: inflate by the excess
+    # corners whose symmetry residual is anomalous within the board: more than 5× the board’s
+    # median is not a clean X-junction (an L/T-junction against a dark background, an occlusion):
+    # dropped; between 2× and 5× the covariance is inflated by the excess
     if ok.sum() >= 4:
-        ref = np.median(sres[ok] ** 2)
-        excess = np.where(ok, sres ** 2 / max(ref, 1e-12), 1.0)
-        f = np.where(excess > 4.0, excess, 1.0)
+        ref = np.median(sres[ok])
+        ratio = np.where(ok, sres / max(ref, 1e-12), 1.0)
+        ok = ok & (ratio <= 5.0)
+        f = np.where(ratio > 2.0, ratio ** 2, 1.0)
         cov = cov * f[..., None, None]
     return px, cov, ok
 

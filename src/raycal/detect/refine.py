@@ -70,31 +70,30 @@ def _bilinear(img, x, y):
     return v, x0, y0, (w00, w10, w01, w11)
 
 
-def _cubic_w(f):
-    """Keys cubic-convolution weights (a = −1/2) for taps at −1, 0, 1, 2 given the fraction f."""
-    a = -0.5
-    def k(t):
-        t = np.abs(t)
-        return np.where(t <= 1, (a + 2) * t ** 3 - (a + 3) * t ** 2 + 1,
-                        np.where(t < 2, a * t ** 3 - 5 * a * t ** 2 + 8 * a * t - 4 * a, 0.0))
-    return [k(f + 1), k(f), k(1 - f), k(2 - f)]
+def _cubic_w(f, a=-0.5):
+    """Keys cubic-convolution weights (a = −1/2) of the taps at −1, 0, 1, 2 for fraction f ∈ [0, 1)."""
+    f2 = f * f
+    f3 = f2 * f
+    return [a * (f3 - 2 * f2 + f), (a + 2) * f3 - (a + 3) * f2 + 1,
+            -(a + 2) * f3 + (2 * a + 3) * f2 - a * f, -a * (f3 - f2)]
+
+
+_TAP_DY, _TAP_DX = [t.ravel() for t in np.mgrid[-1:3, -1:3]]
 
 
 def _interp(img, x, y):
-    """Bicubic (Keys) samples; returns value, tap origin (x0−1, y0−1) and the 4×4 weights
-    ``[(dy, dx, weight)]``. Points must be at least 2 px inside the image."""
+    """Bicubic (Keys) samples; returns value, (x0, y0) = floor of the point, and the 4×4 taps
+    ``[(dy, dx, weight)]`` relative to (x0, y0). Points must be at least 2 px inside the image."""
     h, w = img.shape
     x0 = np.clip(np.floor(x).astype(np.int64), 1, w - 3)
     y0 = np.clip(np.floor(y).astype(np.int64), 1, h - 3)
     wx = _cubic_w(x - x0)
     wy = _cubic_w(y - y0)
-    v = np.zeros(np.shape(x))
-    taps = []
-    for j in range(4):
-        for i in range(4):
-            wt = wy[j] * wx[i]
-            v = v + wt * img[y0 - 1 + j, x0 - 1 + i]
-            taps.append((j - 1, i - 1, wt))
+    flat = img.ravel()
+    idx = (y0 * w + x0)[..., None] + (_TAP_DY * w + _TAP_DX)
+    wts = np.stack([wy[j] * wx[i] for j in range(4) for i in range(4)], -1)
+    v = np.sum(flat[idx] * wts, -1)
+    taps = [(int(_TAP_DY[t]), int(_TAP_DX[t]), wts[..., t]) for t in range(16)]
     _interp.last_weights = (wx, wy)
     return v, x0, y0, taps
 
@@ -141,7 +140,7 @@ def _taps(img, x, y, interp):
 
 
 def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 30,
-                     max_shift: float = 2.0, tol: float = 1e-4, presmooth: float = 0.7,
+                     max_shift: float = 2.0, tol: float = 1e-3, presmooth: float = 0.7,
                      interp: str = "cubic", quadratic: bool = True, settle: float = 0.02,
                      inflate: bool = False) -> RefineResult:
     """Refine X-junctions at ``pixels (N, 2)`` with per-corner window ``radius (N,)`` (px).
@@ -171,7 +170,7 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     npar = 8 if quadratic else 2
     quad = np.zeros((n, 6))           # partner offset q(δ) = [a0 u² + a1 uv + a2 v², a3 u² + ...], u = δ/R
 
-    def evaluate(c, base, quad):
+    def evaluate(c, base, quad, rad):
         px = base[:, 0:1] + kx
         py = base[:, 1:2] + ky
         dx = px - c[:, 0:1]
@@ -210,7 +209,10 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     last = np.full(n, np.inf)
     eye = np.eye(npar)
     for _ in range(max_iter):
-        wt, r, jac, _ = evaluate(c, base, quad)
+        act = np.flatnonzero(~converged)
+        if act.size == 0:
+            break
+        wt, r, jac, _ = evaluate(c[act], base[act], quad[act], rad[act])
         jw = jac * wt[..., None]
         mm = np.matmul(jw.transpose(0, 2, 1), jac)
         g = np.matmul(jw.transpose(0, 2, 1), r[..., None])[..., 0]
@@ -219,24 +221,23 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         good = np.linalg.cond(mmn) < 1e10
         mmn = np.where(good[:, None, None], mmn, eye)
         step = -np.linalg.solve(mmn, (g / scale)[..., None])[..., 0] / scale
-        step = np.where((good & ~converged)[:, None], step, 0.0)
+        step = np.where(good[:, None], step, 0.0)
         step[:, :2] = np.clip(step[:, :2], -1.0, 1.0)
-        c += step[:, :2]
+        c[act] += step[:, :2]
         if quadratic:
-            quad += np.clip(step[:, 2:], -0.5, 0.5)
+            quad[act] += np.clip(step[:, 2:], -0.5, 0.5)
         # converged when the step is below tol or far below the noise-level uncertainty
         # σ_n·sqrt(tr M⁻¹_cc): in flat real-image patches the estimate wanders at that scale
         minv_it = np.linalg.inv(mmn)[:, :2, :2] / scale[:, :2, None] / scale[:, None, :2]
         sd_it = sigma_n * np.sqrt(np.maximum(np.trace(minv_it, axis1=1, axis2=2), 0.0))
         lim = np.maximum(tol, 0.02 * sd_it)
-        converged |= good & (np.sum(step[:, :2] ** 2, 1) < lim * lim)
-        last = np.where(converged, 0.0, np.sqrt(np.sum(step[:, :2] ** 2, 1)))
+        stepn = np.sqrt(np.sum(step[:, :2] ** 2, 1))
+        converged[act] = good & (stepn < lim)
+        last[act] = np.where(good, stepn, np.inf)
         moved = np.abs(c - base).max(1) > 0.5
         base[moved] = np.round(c[moved])
-        if converged.all():
-            break
     # final evaluation at the solution: residuals, Jacobian, propagation matrix
-    wt, r, jac, (pxi, pyi, qx0, qy0, taps) = evaluate(c, base, quad)
+    wt, r, jac, (pxi, pyi, qx0, qy0, taps) = evaluate(c, base, quad, rad)
     m = np.matmul((jac * wt[..., None]).transpose(0, 2, 1), jac)
     kern = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
     kr = (len(kern) - 1) // 2

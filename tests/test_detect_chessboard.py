@@ -1,0 +1,231 @@
+"""Chessboard detection: real images against published corners, rendered images against the truth,
+id conventions, wrong sizes, and the honesty of the per-corner covariance."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from raycal import targets
+from raycal.detect import detect_chessboard
+from raycal.detect.covariance import mahalanobis2, noise_sigma
+from raycal.geometry import so3
+
+
+# ---------------------------------------------------------------- rendering helpers (H3's renderer)
+class Window:
+    """A pixel window of a camera (renders only the region around a board, for speed)."""
+
+    def __init__(self, cam, x0, y0, w, h):
+        self.cam, self.off, self.image_size = cam, np.array([x0, y0], float), (int(w), int(h))
+
+    def project(self, P):
+        return self.cam.project(P) - self.off
+
+    def backproject(self, uv):
+        return self.cam.backproject(np.asarray(uv, float) + self.off)
+
+    def in_image(self, uv):
+        uv = np.asarray(uv)
+        w, h = self.image_size
+        return (uv[..., 0] >= -0.5) & (uv[..., 0] <= w - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= h - 0.5)
+
+    def valid_pixels(self, uv):
+        return self.cam.valid_pixels(np.asarray(uv, float) + self.off)
+
+
+def facing_pose(cam, pixel, dist, target, tilt, roll):
+    """Pose putting the target's centre ``dist`` along the ray of ``pixel``, facing the camera."""
+    L = cam.backproject(np.array([pixel], float))[0]
+    d, m = L[:3], L[3:]
+    centre = np.cross(d, m) + dist * d
+    z = d / np.linalg.norm(d)
+    a = np.array([0, 1.0, 0]) if abs(z[1]) < 0.9 else np.array([1.0, 0, 0])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], 1) @ so3.exp(np.array([tilt[0], tilt[1], roll]))
+    return so3.log(R), centre - R @ target.points.mean(0)
+
+
+def render_view(cam, target, rvec, tvec, margin=40, **kw):
+    from raycal.sim.render import render_target
+    uv = cam.project(target.points @ so3.exp(rvec).T + tvec)
+    lo = np.floor(np.nanmin(uv, 0) - margin)
+    hi = np.ceil(np.nanmax(uv, 0) + margin)
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, np.array(cam.image_size) - 1)
+    win = Window(cam, lo[0], lo[1], hi[0] - lo[0] + 1, hi[1] - lo[1] + 1)
+    return render_target(win, target, rvec, tvec, **kw)
+
+
+def fisheye190():
+    """The 190° equidistant fisheye preset, or the same camera as an equidistant Kannala–Brandt
+    model (000 §5.1.3.1: 190° across 1024 px) while the preset is not built."""
+    from raycal.errors import NotBuiltError
+    from raycal.sim import presets
+    try:
+        return presets.camera("thesis-fisheye190")
+    except NotBuiltError:
+        from raycal.models import registry
+        f = 512.0 / np.radians(95.0)
+        return registry.get("kannala-brandt")([f, f, 511.5, 383.5, 0, 0, 0, 0], (1024, 768))
+
+
+def errors_of(det, res):
+    truth = dict(zip(res.ids.tolist(), res.pixels))
+    assert set(det.ids.tolist()) <= set(truth)
+    return np.array([det.pixels[k] - truth[int(i)] for k, i in enumerate(det.ids)])
+
+
+# ---------------------------------------------------------------- real images
+def test_opencv_left_images_complete(shared_data):
+    files = sorted((shared_data / "opencv_samples").glob("left*.jpg"))
+    assert len(files) == 13
+    for f in files:
+        det = detect_chessboard(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), 9, 6)
+        assert det is not None, f.name
+        assert det.n == 54 and sorted(det.ids.tolist()) == list(range(54)), f.name
+        assert np.all(np.isfinite(det.cov_px)) and np.all(np.linalg.eigvalsh(det.cov_px) > 0)
+
+
+def test_ocamcalib_fisheye_catadioptric(shared_data):
+    found = total = 0
+    medians = []
+    for sub in ("Fisheye2", "KaidanOmni", "MiniOmni", "Ladybug"):
+        d = json.loads((shared_data / "ocamcalib" / sub / "urban_subpixel.obs.json").read_text())
+        tgt = next(iter(d["targets"].values()))
+        pts = np.array(tgt["points"])
+        nx, ny = len(np.unique(pts[:, 0])), len(np.unique(pts[:, 1]))
+        for v in d["views"]:
+            total += 1
+            img = cv2.imread(str(shared_data / "ocamcalib" / sub / v["image"]), cv2.IMREAD_GRAYSCALE)
+            det = detect_chessboard(img, nx, ny, mirrored=None)
+            if det is None:
+                continue
+            ref = np.array(v["pixels"])
+            dist = np.linalg.norm(det.pixels[:, None] - ref[None], axis=-1)
+            nn = dist.argmin(1)
+            # one-to-one and complete
+            assert len(set(nn.tolist())) == det.n, (sub, v["image"])
+            found += 1
+            medians.append(np.median(dist[np.arange(det.n), nn]))
+            # the reference ids of our corners follow one symmetry of the grid: corners adjacent
+            # in our numbering are adjacent on the reference board
+            if det.n == nx * ny:
+                ob = pts[np.array(v["ids"])[nn]][np.argsort(det.ids)].reshape(ny, nx, 3)
+                sp = float(tgt["spacing"])
+                assert np.allclose(np.linalg.norm(np.diff(ob, axis=1), axis=-1), sp), (sub, v["image"])
+                assert np.allclose(np.linalg.norm(np.diff(ob, axis=0), axis=-1), sp), (sub, v["image"])
+    assert found >= 0.9 * total, f"{found}/{total} boards found"
+    assert np.median(medians) <= 0.3, np.median(medians)
+    assert np.max(medians) <= 0.3
+
+
+def test_wrong_size_rejected(shared_data):
+    img = cv2.imread(str(shared_data / "opencv_samples" / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
+    for cols, rows in ((8, 6), (9, 7)):
+        assert detect_chessboard(img, cols, rows) is None, (cols, rows)
+
+
+def test_ids_follow_the_board_not_the_image(shared_data):
+    """180° image rotation keeps every id on its physical corner (9×6 is not 180°-symmetric);
+    a mirrored image gives the mirrored numbering unless told it is mirrored."""
+    img = cv2.imread(str(shared_data / "opencv_samples" / "left02.jpg"), cv2.IMREAD_GRAYSCALE)
+    h, w = img.shape
+    a = detect_chessboard(img, 9, 6)
+    b = detect_chessboard(img[::-1, ::-1].copy(), 9, 6)
+    pa = a.pixels[np.argsort(a.ids)]
+    pb = b.pixels[np.argsort(b.ids)]
+    back = np.stack([w - 1 - pb[:, 0], h - 1 - pb[:, 1]], -1)
+    assert np.max(np.linalg.norm(back - pa, axis=1)) < 0.05
+    fl = img[:, ::-1].copy()
+    c = detect_chessboard(fl, 9, 6, mirrored=True)
+    pc = c.pixels[np.argsort(c.ids)]
+    assert np.max(np.linalg.norm(np.stack([w - 1 - pc[:, 0], pc[:, 1]], -1) - pa, axis=1)) < 0.05
+    d = detect_chessboard(fl, 9, 6, mirrored=False)
+    assert d is not None and np.max(np.abs(d.pixels[np.argsort(d.ids)] - pc)) > 1.0
+
+
+def test_noise_sigma_estimate():
+    rng = np.random.default_rng(3)
+    y, x = np.mgrid[0:300, 0:400]
+    clean = 60 + 0.2 * x + 0.1 * y + 120 * ((x // 40 + y // 40) % 2)
+    for s in (1.0, 2.0, 5.0):
+        img = clean + rng.normal(0, s, clean.shape)
+        assert abs(noise_sigma(img) - s) < 0.1 * s
+
+
+# ---------------------------------------------------------------- rendered images
+def _rendered_cases():
+    from raycal.sim import presets
+    cases = []
+    rng = np.random.default_rng(7)
+    tgt = targets.chessboard(9, 6, 0.03)
+    pin = presets.camera("thesis-pinhole")
+    for k, px in enumerate([(400, 300), (600, 420)]):
+        cases.append(("pinhole", False, pin, tgt, facing_pose(pin, px, 0.6, tgt, rng.normal(0, 0.4, 2), rng.uniform(-1, 1))))
+    fe = fisheye190()
+    for k, px in enumerate([(300, 250), (800, 500)]):
+        cases.append(("fisheye190", False, fe, tgt, facing_pose(fe, px, 0.35, tgt, rng.normal(0, 0.3, 2), rng.uniform(-1, 1))))
+    cat = presets.camera("thesis-conic-catadioptric")
+    tc = targets.chessboard(9, 6, 0.04)
+    for k, px in enumerate([(512, 200), (700, 300)]):
+        cases.append(("catadioptric", True, cat, tc, facing_pose(cat, px, 0.9, tc, rng.normal(0, 0.2, 2), rng.uniform(-0.5, 0.5))))
+    return cases
+
+
+def test_rendered_accuracy_and_honest_covariance():
+    """Done-when: σ = 2 grey levels, pinhole / 190° fisheye / catadioptric: median ≤ 0.03 px,
+    p99 ≤ 0.15 px, mean squared Mahalanobis error in [1.6, 2.6]. Optics blur 0.8 px (a sharp
+    lens; an unblurred box-sampled image is aliased, see BENCHMARKS.md)."""
+    pytest.importorskip("raycal.sim.render")
+    errs, m2 = [], []
+    for k, (name, mirrored, cam, tgt, (rv, tv)) in enumerate(_rendered_cases()):
+        res = render_view(cam, tgt, rv, tv, blur_sigma=0.8, noise_sigma=2.0, seed=11 + k)
+        assert len(res.ids) == 54, (name, "test pose must show the whole board")
+        # ids must come out right: direct views, and the cone mirror's single reflection
+        det = detect_chessboard(res.image, 9, 6, mirrored=mirrored)
+        assert det is not None, name
+        assert det.n >= 0.9 * len(res.ids), name
+        e = errors_of(det, res)
+        errs.append(np.linalg.norm(e, axis=1))
+        m2.append(mahalanobis2(e, det.cov_px))
+        assert np.median(errs[-1]) <= 0.03, (name, np.median(errs[-1]))
+    errs = np.concatenate(errs)
+    m2 = np.concatenate(m2)
+    assert np.median(errs) <= 0.03
+    assert np.percentile(errs, 99) <= 0.15
+    assert 1.6 <= m2.mean() <= 2.6, m2.mean()
+
+
+def test_covariance_monte_carlo():
+    """Same image, independent noise draws: the scatter of the refined corners matches the
+    predicted covariance (trace ratio within 25 %)."""
+    pytest.importorskip("raycal.sim.render")
+    from raycal.detect.chessboard import _local_spacing
+    from raycal.detect.refine import refine_symmetric
+    from raycal.sim import presets
+    cam = presets.camera("thesis-pinhole")
+    tgt = targets.chessboard(5, 4, 0.03)
+    rv, tv = facing_pose(cam, (500, 380), 0.5, tgt, (0.3, -0.2), 0.4)
+    res = render_view(cam, tgt, rv, tv, blur_sigma=0.8, noise_sigma=0.0)
+    clean = res.image.astype(float)
+    g = res.pixels
+    rad = np.clip(0.5 * _local_spacing(g.reshape(4, 5, 2)).ravel(), 2, 12)
+    rng = np.random.default_rng(5)
+    sols, covs = [], []
+    for _ in range(25):
+        r = refine_symmetric(clean + rng.normal(0, 2.0, clean.shape), g, rad, sigma_n=2.0)
+        assert r.ok.all()
+        sols.append(r.pixels)
+        covs.append(r.cov)
+    sols = np.array(sols)
+    d = sols - sols.mean(0)
+    emp = np.einsum("kni,knj->nij", d, d) / (len(sols) - 1)
+    pred = np.mean(covs, 0)
+    ratio = np.trace(emp, axis1=1, axis2=2).sum() / np.trace(pred, axis1=1, axis2=2).sum()
+    assert 0.75 <= ratio <= 1.25, ratio
