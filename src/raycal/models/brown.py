@@ -30,6 +30,12 @@ which runs a fixed number of fixed-point iterations and silently returns wrong r
 of strongly distorted images.
 
 Parameters are clamped to ``fx, fy ≥ 1e-6`` and ``|tau| ≤ 1.5`` rad by ``with_params``.
+
+Projection and back projection without Jacobians run in the compiled kernels of
+``cpp/include/raycal/central_models.hpp`` (``raycal.core._models``, via :mod:`._native`) when
+they are built; this NumPy code is the reference implementation, used for every Jacobian and
+when the kernels are absent or disabled (``RAYCAL_NATIVE=0``); the two agree to round-off with
+the same NaN pattern (``tests/test_native_models.py``).
 """
 from __future__ import annotations
 

@@ -21,6 +21,12 @@ Back projection: ``θ_d = |(x_d, y_d)|``; ``θ`` solves ``θ_d(θ) = θ_d`` by a
 (safeguarded) Newton iteration on ``[0, θ_max]`` — Newton steps that leave the bracket are replaced
 by bisection, so it always converges where a solution exists; pixels with
 ``θ_d ≥ θ_d(θ_max)`` are NaN. The ray is ``(sin θ x_d/θ_d, sin θ y_d/θ_d, cos θ)``.
+
+Projection and back projection without Jacobians run in the compiled kernels of
+``cpp/include/raycal/central_models.hpp`` (``raycal.core._models``, via :mod:`._native`) when
+they are built; this NumPy code is the reference implementation, used for every Jacobian and
+when the kernels are absent or disabled (``RAYCAL_NATIVE=0``); the two agree to round-off with
+the same NaN pattern (``tests/test_native_models.py``).
 """
 from __future__ import annotations
 
@@ -163,14 +169,16 @@ class KannalaBrandt(CentralModel):
         if jacobians or nat is None:
             return super().project(points, jacobians)
         P, shape = _native.as_rows(points, 3)
-        return nat.kb_project(self.params, self.theta_max, P, _native.threads).reshape(shape + (2,))
+        uv = nat.kb_project(self.params, self.theta_max, P, _native.threads)
+        return uv.reshape(shape + (2,))
 
     def backproject(self, pixels, jacobians: bool = False):
         nat = _native.get()
         if jacobians or nat is None:
             return super().backproject(pixels, jacobians)
         q, shape = _native.as_rows(pixels, 2)
-        return nat.kb_backproject(self.params, self.theta_max, q, _native.threads).reshape(shape + (6,))
+        L = nat.kb_backproject(self.params, self.theta_max, q, _native.threads)
+        return L.reshape(shape + (6,))
 
     def unproject(self, pixels):
         if _native.get() is None:

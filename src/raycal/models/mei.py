@@ -22,6 +22,12 @@ Back projection: invert the affine part, undistort by the safeguarded Newton ite
 
 NaN where Newton does not converge inside the monotonic disc or the lifted ray is outside the
 valid domain. ``xi ≥ 0``, ``fx, fy > 0`` are enforced by the bounds.
+
+Projection and back projection without Jacobians run in the compiled kernels of
+``cpp/include/raycal/central_models.hpp`` (``raycal.core._models``, via :mod:`._native`) when
+they are built; this NumPy code is the reference implementation, used for every Jacobian and
+when the kernels are absent or disabled (``RAYCAL_NATIVE=0``); the two agree to round-off with
+the same NaN pattern (``tests/test_native_models.py``).
 """
 from __future__ import annotations
 
@@ -138,14 +144,16 @@ class Mei(CentralModel):
         if jacobians or nat is None:
             return super().project(points, jacobians)
         P, shape = _native.as_rows(points, 3)
-        return nat.mei_project(self.params, self._derived()[0], P, _native.threads).reshape(shape + (2,))
+        uv = nat.mei_project(self.params, self._derived()[0], P, _native.threads)
+        return uv.reshape(shape + (2,))
 
     def backproject(self, pixels, jacobians: bool = False):
         nat = _native.get()
         if jacobians or nat is None:
             return super().backproject(pixels, jacobians)
         q, shape = _native.as_rows(pixels, 2)
-        return nat.mei_backproject(self.params, self._derived()[0], q, _native.threads).reshape(shape + (6,))
+        L = nat.mei_backproject(self.params, self._derived()[0], q, _native.threads)
+        return L.reshape(shape + (6,))
 
     def unproject(self, pixels):
         if _native.get() is None:
