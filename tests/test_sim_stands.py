@@ -94,3 +94,16 @@ def test_stand_observations_roundtrip():
     assert obs.views[0].n >= 150
     back = parse(to_dict(obs))
     assert back.targets["stand"].kind == "points" and back.targets["stand"].extra["point_sets"][0] == [0, 1, 2, 3]
+
+
+def test_render_target_dispatches_3d_point_fields():
+    from raycal.sim import render
+    from raycal.targets.coded import stand_target
+    nrc = presets.camera("thesis-nrc")
+    st = stands.spherical_helix_stand()
+    plain = stand_target(st.points, radius=0.004)           # H5's constructor: no normals
+    res = render.render_target(nrc, plain, np.zeros(3), np.zeros(3), supersample=2)
+    assert len(res.ids) >= 150
+    # dark dots on white at the exact centres
+    uv = np.rint(res.pixels[:20]).astype(int)
+    assert np.all(res.image[uv[:, 1], uv[:, 0]] < 100) and np.median(res.image) > 200

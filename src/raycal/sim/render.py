@@ -28,7 +28,9 @@ Appearance (shared with :mod:`raycal.targets`):
 * ``circles`` (extra ``rows``, ``cols``, ``spacing``, ``radius``): dark filled circles of radius
   ``radius`` centred at the target points, on white extending ``spacing`` beyond the outer
   circles.
-* ``points`` (any planar point field, extra ``radius``): dark dots on white, margin ``2·radius``.
+* ``points`` (extra ``radius``): a planar field renders as dark dots on white (margin ``2·radius``);
+  a 3-D field (a test stand) is handed to :func:`raycal.sim.stands.render_stand` (dark discs on
+  white, each facing the camera or along ``extra["normals"]``; no mosaic/vignetting there).
 
 Outside the target the scene is a uniform grey background; pixels without a ray are black.
 ``result.ids`` / ``result.pixels`` are the exact images of the visible target points
@@ -214,6 +216,13 @@ def render_target(camera, target, rvec, tvec, *, supersample: int = 4, blur_sigm
     """
     if mosaic is not None and mosaic not in MOSAICS:
         raise InputError(f"render: mosaic must be one of {sorted(MOSAICS)}, got {mosaic!r}")
+    if target.kind == "points" and not target.planar:
+        # a 3-D point field (test stand): every marker on its own small disc
+        from .stands import render_stand
+        res = render_stand(camera, target, np.concatenate([np.ravel(rvec), np.ravel(tvec)]),
+                           supersample=max(int(supersample), 2), blur_sigma=blur_sigma,
+                           noise_sigma=noise_sigma, seed=seed)
+        return res
     ss = int(supersample)
     if ss < 1:
         raise InputError("render: supersample must be >= 1")

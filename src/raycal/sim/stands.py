@@ -112,12 +112,22 @@ def mounting_pose(seed: int = 0, rot_deg: float = 0.2, trans_m: float = 0.0005) 
     return np.concatenate([r, t])
 
 
+def marker_normals(target, pose) -> np.ndarray:
+    """The markers' unit normals in the camera frame: ``extra["normals"]`` rotated, or, for a
+    point field without normals, each marker facing the camera origin."""
+    R = so3.exp(np.asarray(pose[:3])); t = np.asarray(pose[3:])
+    if "normals" in target.extra:
+        return np.asarray(target.extra["normals"], dtype=np.float64) @ R.T
+    X = np.asarray(target.points) @ R.T + t
+    return -X / np.linalg.norm(X, axis=-1, keepdims=True)
+
+
 def visible_markers(camera, target, pose) -> np.ndarray:
     """Boolean mask: the marker projects into the camera's valid image and faces the camera
     (its normal points towards the line of sight's origin)."""
     R = so3.exp(np.asarray(pose[:3])); t = np.asarray(pose[3:])
     X = np.asarray(target.points) @ R.T + t
-    Nn = np.asarray(target.extra["normals"]) @ R.T
+    Nn = marker_normals(target, pose)
     uv = camera.project(X)
     ok = np.all(np.isfinite(uv), -1) & camera.in_image(uv)
     if ok.any():
@@ -141,8 +151,8 @@ def render_stand(camera, target, pose, *, supersample: int = 6, coded: bool = Fa
     cover = np.zeros((h, w), bool)
     R = so3.exp(np.asarray(pose[:3])); t = np.asarray(pose[3:])
     X = np.asarray(target.points) @ R.T + t
-    Nn = np.asarray(target.extra["normals"]) @ R.T
-    rad = float(target.extra["radius"])
+    Nn = marker_normals(target, pose)
+    rad = float(target.extra.get("radius", 0.004))
     outer = 2.4 * rad if coded else rad
     vis = visible_markers(camera, target, pose)
     off = (np.arange(supersample) + 0.5) / supersample - 0.5
