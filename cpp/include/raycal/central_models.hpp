@@ -482,7 +482,8 @@ inline void newton_undistort_block_t(const BrownDistortion& dist, double s_max,
   }
 }
 
-#if defined(__GNUC__) && !defined(__clang__) && (defined(__x86_64__) || defined(__i386__))
+#if defined(__GNUC__) && !defined(__clang__) && (defined(__x86_64__) || defined(__i386__)) && \
+    !defined(RAYCAL_CENTRAL_NO_VECTOR)
 #define RAYCAL_CENTRAL_VECTOR 1
 // The lockstep iteration on W lanes in GCC vector types: the same arithmetic, element by element
 // (no FMA contraction), as newton_undistort_block_t. Compiled twice — SSE2 (W = 2) and AVX2
@@ -632,6 +633,7 @@ inline void newton_undistort_block(const BrownDistortion& dist, double s_max,
                                    const RadialInverse& ri, const double* tx, const double* ty,
                                    double* px, double* py, bool* okv, int isa = 99,
                                    int max_iter = 50) {
+  (void)isa;
 #ifdef RAYCAL_CENTRAL_VECTOR
   if (B == 8 && isa >= 0) {
     if (isa > vector_isa()) isa = vector_isa();
