@@ -176,6 +176,10 @@ class Rectifier:
         sw, sh = self.source_size
         spacing = max(1.0, min(w, h) / 240)
         pts = check_grid(w, h, spacing, offset=spacing / 3)
+        # plus every pixel of the outermost rows and columns (corners are the hardest)
+        bx, by = np.arange(w, dtype=float), np.arange(h, dtype=float)
+        pts = np.concatenate([pts, np.stack([bx, np.zeros(w)], 1), np.stack([bx, np.full(w, h - 1.0)], 1),
+                              np.stack([np.zeros(h), by], 1), np.stack([np.full(h, w - 1.0), by], 1)])
         exact = self.exact_map(pts)
         proj = np.all(np.isfinite(exact), 1)
         okc = proj & self._inside(exact, 0.0)          # accuracy matters where the source is seen
