@@ -191,7 +191,7 @@ def section_readings(step):
             "criterion of L1779; tolerances 0.001 % = 5.7e-4°, 0.1 % = 0.0573°). Evaluated on every "
             f"{step:g}-th pixel of the region. The caustic-centre convention affects only d_e "
             "(reproduced at 84/4×4 in the accuracy table), and whether the fitted vector is "
-            "constraint-corrected before φ_e changes |φ_e| by < 1 % (constraint table), so neither "
+            "constraint-corrected before φ_e changes |φ_e| of these two cameras by < 1 % (constraint table), so neither "
             "is a candidate.\n\n")
     body += table(["reading", "pinhole 84/4×4", "hyper 84/4×4", "pinhole 90/6×6 (≤ 5.7e-4)",
                    "hyper 72/8×8 (≤ 0.0573)", "hyper 56/12×12 (≤ 5.7e-4)"], rows)
@@ -413,6 +413,7 @@ def section_speed(n_points):
         best[key] = min(best.get(key, np.inf), time.perf_counter() - t0)
         return out
 
+    from raycal.core import _spline
     sizes = sorted({min(10 ** 5, len(P)), len(P)})
     for n in sizes:
         Pn, qn = P[:n], q[:n]
@@ -421,6 +422,8 @@ def section_speed(n_points):
             timeit(("cv2.undistortPoints", n), lambda: cv2.undistortPoints(qn.reshape(-1, 1, 2), K, D))
             qs = timeit(("surface project", n), lambda: m.project(Pn))
             timeit(("surface backproject", n), lambda: m.backproject(qn))
+            timeit(("surface backproject, 1 thread", n), lambda: _spline.backproject_pixels(
+                m._ctrl, m._knots_u, m._knots_v, 3, m.config["rho"], qn, m._region_arr, m._mask_u8, 0.0, 1))
     # the thesis's method: multi-start Nelder-Mead on the cost (4.3.8) (32×32 seeds, L2166),
     # here only a 8x8 seed grid and 30 points, so a lower bound of its cost
     from scipy.optimize import minimize
@@ -448,8 +451,15 @@ def section_speed(n_points):
     body = (f"Points 0.3–30 m along the rational example camera's rays ({w}×{h}), surface model with "
             f"30×25 control points fitted to it; best of 3 runs, "
             f"{__import__('raycal.core._info', fromlist=['x']).default_threads()} threads on a shared machine. "
-            "Targets: forward ≤ 20×, back ≤ 5× cv2.projectPoints (which also fills its 2N×18 Jacobian "
-            "array, so its time per point grows with N). Surface vs cv2 pixels: "
+            "Targets: forward ≤ 20×, back ≤ 5× the time of cv2.projectPoints (which also fills its "
+            "2N×18 Jacobian array, so its time per point grows with N); the column is "
+            "time / time of cv2.projectPoints, so values below 1 are faster than OpenCV. "
+            f"At {sizes[-1]:,} points: forward {best[('surface project', sizes[-1])] / best[('cv2.projectPoints', sizes[-1])]:.2f}×, "
+            f"back {best[('surface backproject', sizes[-1])] / best[('cv2.projectPoints', sizes[-1])]:.2f}× "
+            f"({best[('surface backproject', sizes[-1])] / best[('cv2.undistortPoints', sizes[-1])]:.2f}× cv2.undistortPoints). "
+            "Back projection is one C++ pass per point (pixel → (u, v), domain and mask test, the "
+            "spline from a per-span power-basis table, constraint correction; GIL released). "
+            "Surface vs cv2 pixels: "
             f"max difference {err.max():.2g} px (the surface's approximation of the rational camera), "
             f"{np.mean(np.isnan(qs)):.2%} unprojected.\n\n")
     return body + table(["operation", "points", "seconds", "× cv2.projectPoints (same points)"], rows)
