@@ -354,21 +354,39 @@ def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=No
         g = m.params.copy()
         sol = None
         try:
-            # widen the field step by step: centre and focal on the central rays first, then
-            # everything on ever wider rays (distortion is weak near the axis at any FOV)
-            for stage, lim in enumerate((30.0, 55.0, 80.0, 181.0)):
-                sel = ok & (theta <= lim)
-                if sel.sum() < max(20, 2 * m.n_params) and lim < 181.0:
-                    continue
+            # centre and focal on the central rays first (distortion is weak near the axis at
+            # any FOV), then all parameters on the rays the current fit already explains
+            # roughly, growing the set until it holds every ray (a pinhole start on a 180°
+            # lens would otherwise be dominated by the rays near 90°; widening by fixed angle
+            # bands would let the distortion overfit a narrow band and extrapolate wildly)
+            diag = float(np.hypot(*image_size))
+            lim0 = max(30.0, float(np.percentile(theta[ok], 40)))
+            sel = ok & (theta <= lim0)
+            if sel.sum() >= 20 and core.any():
                 mm = m.with_params(g)
                 okk = sel & np.all(np.isfinite(mm.project(dirs)), axis=1)
-                if okk.sum() < max(10, m.n_params):
-                    continue
-                prob = _RayFitProblem(mm, dirs[okk], pixels[okk])
-                mask = core if (stage == 0 and core.any()) else free
-                sol = solve(prob, g, None, free=mask, bounds=(lo, hi), loss="cauchy", loss_scale=3.0,
-                            reject=False, sigma_known=False, covariance=False, max_iter=60)
+                sol = solve(_RayFitProblem(mm, dirs[okk], pixels[okk]), g, None, free=core,
+                            bounds=(lo, hi), loss="linear", reject=False, sigma_known=False,
+                            covariance=False, max_iter=60)
                 g = sol.g
+            prev = -1
+            for _ in range(5):
+                mm = m.with_params(g)
+                e = np.linalg.norm(mm.project(dirs) - pixels, axis=1)
+                fin = ok & np.isfinite(e)
+                if fin.sum() < max(10, m.n_params):
+                    break
+                thr = max(0.02 * diag, 5.0 * float(np.median(e[fin])))
+                okk = fin & (e <= thr)
+                if okk.sum() <= prev:
+                    break
+                sol = solve(_RayFitProblem(mm, dirs[okk], pixels[okk]), g, None, free=free,
+                            bounds=(lo, hi), loss="linear", reject=False, sigma_known=False,
+                            covariance=False, max_iter=60)
+                g = sol.g
+                prev = int(okk.sum())
+                if okk.sum() == fin.sum():
+                    break
         except (np.linalg.LinAlgError, ValueError, FloatingPointError):
             continue
         if sol is None:

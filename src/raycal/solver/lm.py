@@ -162,8 +162,14 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
         for b, v in dl.items():
             L_new[b] += v
         L_new = problem.normalize_local(L_new)
-        st_new = _evaluate(problem, g_new, L_new, active, masks, True, loss, loss_scale, sigma, free)
-        ok = np.isfinite(st_new.cost) and st_new.cost <= st.cost and st_new.n == st.n
+        ok = bool(np.all(np.isfinite(g_new)) and np.all(np.isfinite(L_new[active])))
+        if ok:
+            try:
+                st_new = _evaluate(problem, g_new, L_new, active, masks, True, loss, loss_scale,
+                                   sigma, free)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError, ZeroDivisionError):
+                ok = False            # the trial point is outside the model's domain
+        ok = ok and np.isfinite(st_new.cost) and st_new.cost <= st.cost and st_new.n == st.n
         if ok:
             rel = (st.cost - st_new.cost) / max(st.cost, 1e-300)
             g, L, st = g_new, L_new, st_new
