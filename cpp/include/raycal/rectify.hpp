@@ -332,9 +332,12 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
         __m128i v = _mm_add_epi32(_mm_slli_epi32(top, 10), _mm_mullo_epi32(_mm_set1_epi32(FYs[j]), _mm_sub_epi32(bot, top)));
         v = _mm_srli_epi32(_mm_add_epi32(v, rnd4), 20);
         v = _mm_packus_epi16(_mm_packs_epi32(v, v), v);
-        const int32_t w4 = _mm_cvtsi128_si32(v);
-        if (x + j + 1 < x1) std::memcpy(o, &w4, 4);   // the 4th byte is rewritten by the next pixel
-        else std::memcpy(o, &w4, 3);
+        if (x + j + 1 < x1) {
+          _mm_storeu_si32(o, v);                        // the 4th byte is rewritten by the next pixel
+        } else {
+          const int32_t w4 = _mm_cvtsi128_si32(v);
+          std::memcpy(o, &w4, 3);
+        }
       }
     }
   }
