@@ -227,11 +227,12 @@ class Catadioptric(CameraModel):
             best = best - ds
             X = o + best[:, None] * d
         n = X @ A + b
-        n = n / np.linalg.norm(n, axis=-1, keepdims=True)
-        r = d - 2 * np.sum(d * n, -1, keepdims=True) * n
-        Xc = X @ R.T + t
-        rc = r @ R.T
-        rc = rc / np.linalg.norm(rc, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):     # NaN where no hit / cone tip
+            n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+            r = d - 2 * np.sum(d * n, -1, keepdims=True) * n
+            Xc = X @ R.T + t
+            rc = r @ R.T
+            rc = rc / np.linalg.norm(rc, axis=-1, keepdims=True)
         return Xc, rc
 
     def _masked(self, q: np.ndarray) -> np.ndarray:
