@@ -51,7 +51,7 @@ def facing_pose(cam, pixel, dist, target, tilt, roll):
     return so3.log(R), centre - R @ target.points.mean(0)
 
 
-def render_view(cam, target, rvec, tvec, margin=40, **kw):
+def render_view(cam, target, rvec, tvec, margin=40, return_window=False, **kw):
     from raycal.sim.render import render_target
     uv = cam.project(target.points @ so3.exp(rvec).T + tvec)
     lo = np.floor(np.nanmin(uv, 0) - margin)
@@ -59,7 +59,8 @@ def render_view(cam, target, rvec, tvec, margin=40, **kw):
     lo = np.maximum(lo, 0)
     hi = np.minimum(hi, np.array(cam.image_size) - 1)
     win = Window(cam, lo[0], lo[1], hi[0] - lo[0] + 1, hi[1] - lo[1] + 1)
-    return render_target(win, target, rvec, tvec, **kw)
+    res = render_target(win, target, rvec, tvec, **kw)
+    return (res, win) if return_window else res
 
 
 def fisheye190():

@@ -12,6 +12,9 @@ ones) doubles the number of codes; an odd number of mirrors in the optical path 
 
 The triples are separated by at least 0.08 in every weight and have ``λ2 ≥ 0.1``, which leaves
 ±0.04 for the affine approximation and the point noise; 10 codes in all (:data:`CODES`).
+A stand must keep a clear zone around every group: no other dot within 1.3× the group's radius
+of its centre (the decoder, :func:`raycal.detect.coded.decode_groups`, checks it to reject chance
+configurations of plain points).
 """
 from __future__ import annotations
 

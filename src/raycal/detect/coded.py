@@ -1,0 +1,137 @@
+"""Coded point groups and matching of detected points to a test stand (001 §2.5.3).
+
+Pipeline for a 3-D test stand (kind ``points`` with ``extra["groups"]``, see
+:mod:`raycal.targets.coded`):
+
+1. :func:`decode_groups` tries every image point as the interior dot of a group with three of its
+   six nearest neighbours as the triangle, reads its barycentric weights — affine invariants, so a
+   small group needs no pose — and the turning sense of the vertices, and matches them to the code
+   table within ±``tol``. Stands should keep other points at least one group side away from a
+   group (a clear zone), so that the group's dots are among each other's nearest neighbours.
+2. :func:`pose_from_groups` estimates an approximate pose from the decoded groups (4 points each,
+   ≥ 2 groups or 1 group plus the planar P4P) through a central camera model's rays.
+3. :func:`match_points` projects every stand point with the camera and that pose and assigns
+   each detected point the id of the nearest projection when the two are mutual nearest
+   neighbours within ``max_dist`` px (001 L843-850: minimum distance between measured and projected
+   control points). Iterate 2–3 with all matched points for a better pose when distortion is large.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import DegenerateError
+from ..targets.coded import TRIPLES
+
+
+def _bary(p, a, b, c):
+    T = np.array([[a[0] - c[0], b[0] - c[0]], [a[1] - c[1], b[1] - c[1]]])
+    l1, l2 = np.linalg.solve(T, p - c)
+    return np.array([l1, l2, 1 - l1 - l2])
+
+
+def decode_groups(pixels, *, max_size: float = np.inf, tol: float = 0.04, mirrored: bool = False):
+    """Decode coded groups among ``pixels (N, 2)``.
+
+    Returns a list of ``(code, indices)`` with ``indices`` the 4 rows of ``pixels`` in the order
+    V0, V1, V2, D of :func:`raycal.targets.coded_group_points`. Candidate groups spanning more than
+    ``max_size`` px, whose weights match no code within ``tol``, whose code appears twice or that
+    share a point with a better-matching candidate are left out.
+    """
+    from itertools import combinations
+
+    from scipy.spatial import cKDTree
+    P = np.asarray(pixels, float).reshape(-1, 2)
+    if len(P) < 4:
+        return []
+    tree = cKDTree(P)
+    k = min(len(P), 7)
+    _, nn = tree.query(P, k=k)
+    out = []
+    for d in range(len(P)):                  # every point as the candidate interior dot D
+        best = None
+        for tri in combinations(nn[d][1:], 3):
+            pts = P[list(tri) + [d]]
+            if np.max(np.linalg.norm(pts[:, None] - pts[None], axis=-1)) > max_size:
+                continue
+            try:
+                lam = _bary(P[d], *P[list(tri)])
+            except np.linalg.LinAlgError:
+                continue
+            if not np.all(lam > 0):
+                continue
+            # clear zone: no other point within 1.3× the group's radius about its centre
+            cen = pts.mean(0)
+            rr = 1.3 * np.max(np.linalg.norm(pts - cen, axis=1))
+            if len(tree.query_ball_point(cen, rr)) != 4:
+                continue
+            order = np.argsort(-lam)
+            dev = np.max(np.abs(TRIPLES - lam[order]), axis=1)
+            t = int(np.argmin(dev))
+            if dev[t] <= tol and (best is None or dev[t] < best[0]):
+                best = (dev[t], t, [tri[o] for o in order])
+        if best is None:
+            continue
+        dev, t, v = best
+        a_, b_ = P[v[1]] - P[v[0]], P[v[2]] - P[v[0]]
+        cross = a_[0] * b_[1] - a_[1] * b_[0]
+        odd = (cross < 0) != bool(mirrored)
+        out.append((dev, 2 * t + int(odd), [int(v[0]), int(v[1]), int(v[2]), int(d)]))
+    # best matches first; a point belongs to one group and a code is read once
+    out.sort(key=lambda x: x[0])
+    used, codes, res = set(), set(), []
+    for dev, code, idx in out:
+        if code in codes or used.intersection(idx):
+            continue
+        used.update(idx)
+        codes.add(code)
+        res.append((code, idx))
+    return res
+
+
+def pose_from_groups(pixels, groups, target, camera):
+    """Approximate pose ``(rvec, tvec)`` from decoded groups through a central camera's rays."""
+    import cv2
+    gmap = {int(g["code"]): g["ids"] for g in target.extra.get("groups", [])}
+    obj, img = [], []
+    P = np.asarray(pixels, float)
+    for code, idx in groups:
+        if code in gmap:
+            obj.append(target.lookup(gmap[code]))
+            img.append(P[idx])
+    if not obj:
+        raise DegenerateError("coded points: no decoded group belongs to the stand; check the codes")
+    obj = np.vstack(obj)
+    img = np.vstack(img)
+    L = camera.backproject(img)
+    d = L[:, :3]
+    if not np.all(np.isfinite(d)) or np.any(d[:, 2] <= 0.05):
+        raise DegenerateError("coded points: the groups' rays are not all in front of the camera; "
+                              "give an approximate pose instead")
+    xy = d[:, :2] / d[:, 2:3]
+    flag = cv2.SOLVEPNP_SQPNP if len(obj) >= 4 else cv2.SOLVEPNP_ITERATIVE
+    ok, rv, tv = cv2.solvePnP(obj, xy, np.eye(3), None, flags=flag)
+    if not ok:
+        raise DegenerateError("coded points: the pose from the coded groups failed")
+    return rv.ravel(), tv.ravel()
+
+
+def match_points(pixels, target, camera, rvec, tvec, max_dist: float = 5.0) -> np.ndarray:
+    """Ids for ``pixels (N, 2)`` by mutual nearest projected stand point within ``max_dist`` px;
+    ``-1`` where unmatched."""
+    from scipy.spatial import cKDTree
+    from ..geometry import so3
+    P = np.asarray(pixels, float).reshape(-1, 2)
+    uv = camera.project(np.asarray(target.points) @ so3.exp(np.asarray(rvec, float)).T
+                        + np.asarray(tvec, float))
+    good = np.all(np.isfinite(uv), 1)
+    ids = np.full(len(P), -1, np.int64)
+    if not good.any() or not len(P):
+        return ids
+    tp = cKDTree(uv[good])
+    tq = cKDTree(P)
+    d1, j = tp.query(P)
+    _, back = tq.query(uv[good][j])
+    gid = np.asarray(target.ids)[good]
+    mutual = (back == np.arange(len(P))) & (d1 <= max_dist)
+    ids[mutual] = gid[j[mutual]]
+    return ids
