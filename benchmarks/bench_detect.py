@@ -1,0 +1,168 @@
+"""Detection accuracy: raycal's point-symmetry refinement against OpenCV's own ``cornerSubPix``
+and ``findChessboardCornersSB`` output on the same rendered images (pinhole, 190° fisheye,
+catadioptric; sensor noise σ = 2 grey levels; optics blur 0 and 0.8 px), the honesty of raycal's
+covariances, circular markers, and the real-image checks (OpenCV samples, OCamCalib vs the
+published urban_subpixel corners).
+
+    PYTHONPATH=src python benchmarks/bench_detect.py [--views N]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _report import table, write_section  # noqa: E402
+from raycal import targets  # noqa: E402
+from raycal.detect import detect_chessboard  # noqa: E402
+from raycal.detect.circles import correct_centres, detect_circle_grid  # noqa: E402
+from raycal.detect.covariance import mahalanobis2  # noqa: E402
+from raycal.sim import presets  # noqa: E402
+from test_detect_chessboard import facing_pose, fisheye190, render_view  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data"
+
+
+def nn_err(px, truth):
+    d = np.linalg.norm(px[:, None] - truth[None], axis=-1)
+    return d.min(1)
+
+
+def opencv_methods(img, cols, rows):
+    out = {}
+    t = time.perf_counter()
+    ok, c = cv2.findChessboardCornersSB(img, (cols, rows), cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+    out["OpenCV SB (ACCURACY)"] = (c.reshape(-1, 2) if ok else None, time.perf_counter() - t)
+    t = time.perf_counter()
+    ok, c = cv2.findChessboardCorners(img, (cols, rows), cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if ok:
+        c = cv2.cornerSubPix(img, c, (5, 5), (-1, -1),
+                             (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4))
+    out["OpenCV classic + cornerSubPix 11×11"] = (c.reshape(-1, 2) if ok else None, time.perf_counter() - t)
+    return out
+
+
+def cases(n):
+    rng = np.random.default_rng(2026)
+    tgt = targets.chessboard(9, 6, 0.03)
+    tc = targets.chessboard(9, 6, 0.04)
+    pin, fe, cat = presets.camera("thesis-pinhole"), fisheye190(), presets.camera("thesis-conic-catadioptric")
+    out = []
+    for k in range(n):
+        px = (rng.uniform(350, 670), rng.uniform(250, 510))
+        out.append(("pinhole", False, pin, tgt, facing_pose(pin, px, 0.6, tgt, rng.normal(0, 0.4, 2), rng.uniform(-1, 1))))
+        px = (rng.uniform(200, 820), rng.uniform(180, 580))
+        out.append(("fisheye190", False, fe, tgt, facing_pose(fe, px, 0.35, tgt, rng.normal(0, 0.3, 2), rng.uniform(-1, 1))))
+        ang = rng.uniform(0, 2 * np.pi)
+        px = (512 + 190 * np.cos(ang), 384 + 190 * np.sin(ang))
+        out.append(("catadioptric", True, cat, tc, facing_pose(cat, px, 0.9, tc, rng.normal(0, 0.2, 2), rng.uniform(-0.5, 0.5))))
+    return out
+
+
+def chessboard_study(n, blur):
+    acc = {}
+    for k, (name, mir, cam, tgt, (rv, tv)) in enumerate(cases(n)):
+        res = render_view(cam, tgt, rv, tv, blur_sigma=blur, noise_sigma=2.0, seed=100 + k)
+        if len(res.ids) != 54:
+            continue
+        img = res.image
+        t = time.perf_counter()
+        det = detect_chessboard(img, 9, 6, mirrored=mir)
+        tr = time.perf_counter() - t
+        row = acc.setdefault(name, {})
+        if det is not None:
+            truth = dict(zip(res.ids.tolist(), res.pixels))
+            e = np.array([det.pixels[i] - truth[int(d)] for i, d in enumerate(det.ids)])
+            row.setdefault("raycal", []).append((np.linalg.norm(e, axis=1), tr, mahalanobis2(e, det.cov_px)))
+        for meth, (px, dt) in opencv_methods(img, 9, 6).items():
+            if px is not None:
+                row.setdefault(meth, []).append((nn_err(px, res.pixels), dt, None))
+    rows = []
+    for name, d in acc.items():
+        ref_t = np.mean([x[1] for x in d.get("OpenCV SB (ACCURACY)", [])]) if d.get("OpenCV SB (ACCURACY)") else np.nan
+        for meth, lst in d.items():
+            e = np.concatenate([x[0] for x in lst])
+            m2 = np.concatenate([x[2] for x in lst]) if lst[0][2] is not None else None
+            rows.append([name, meth, f"{len(lst)}/{n}", float(np.median(e)), float(np.percentile(e, 99)),
+                         float(m2.mean()) if m2 is not None else "—",
+                         float(np.mean([x[1] for x in lst]) / ref_t)])
+    return rows
+
+
+def circle_study():
+    rows = []
+    tgt = targets.circle_grid(6, 5, 0.03, 0.009)
+    cam = presets.camera("thesis-pinhole")
+    res = render_view(cam, tgt, np.zeros(3), np.array([-0.065, -0.04, 0.6]), margin=60, blur_sigma=0.8,
+                      noise_sigma=2.0, seed=3)
+    for meth in ("correlation", "ellipse", "combined"):
+        det = detect_circle_grid(res.image, tgt, method=meth)
+        truth = dict(zip(res.ids.tolist(), res.pixels))
+        e = np.array([np.linalg.norm(det.pixels[i] - truth[int(d)]) for i, d in enumerate(det.ids)])
+        rows.append(["pinhole fronto-parallel", meth, "—", float(np.median(e)), float(e.max())])
+    fe = fisheye190()
+    rv, tv = facing_pose(fe, (250, 250), 0.3, tgt, (0.7, 0.3), 0.4)
+    res, win = render_view(fe, tgt, rv, tv, margin=60, return_window=True, blur_sigma=0.8, noise_sigma=2.0, seed=4)
+    truth = dict(zip(res.ids.tolist(), res.pixels))
+    det = detect_circle_grid(res.image, tgt)
+    for lab, d in (("none", det), ("true pose", correct_centres(det, win, tgt, rv, tv)),
+                   ("pose 0.01 rad / 1 % off", correct_centres(det, win, tgt, rv + 0.01, tv * 1.01))):
+        e = np.array([np.linalg.norm(d.pixels[i] - truth[int(k)]) for i, k in enumerate(d.ids)])
+        rows.append(["190° fisheye, ~45° oblique", "combined", lab, float(np.median(e)), float(e.max())])
+    return rows
+
+
+def real_study():
+    rows = []
+    files = sorted((DATA / "opencv_samples").glob("left*.jpg"))
+    complete = sum(1 for f in files if (lambda d: d is not None and d.n == 54)(
+        detect_chessboard(cv2.imread(str(f), 0), 9, 6)))
+    rows.append(["OpenCV samples left (9×6)", f"{complete}/{len(files)} complete", "—"])
+    for sub in ("Fisheye2", "KaidanOmni", "MiniOmni", "Ladybug"):
+        d = json.loads((DATA / "ocamcalib" / sub / "urban_subpixel.obs.json").read_text())
+        pts = np.array(next(iter(d["targets"].values()))["points"])
+        nx, ny = len(np.unique(pts[:, 0])), len(np.unique(pts[:, 1]))
+        found, meds = 0, []
+        for v in d["views"]:
+            det = detect_chessboard(cv2.imread(str(DATA / "ocamcalib" / sub / v["image"]), 0), nx, ny, mirrored=None)
+            if det is not None:
+                found += 1
+                meds.append(np.median(nn_err(det.pixels, np.array(v["pixels"]))))
+        rows.append([f"OCamCalib {sub} ({nx}×{ny})", f"{found}/{len(d['views'])} boards",
+                     f"{np.median(meds):.3f}" if meds else "—"])
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--views", type=int, default=4, help="views per camera")
+    a = ap.parse_args()
+    body = ["Rendered 9×6 chessboards (H3's renderer, supersample 4, σ = 2 grey levels), errors against "
+            "the exact projections of the corners; OpenCV errors are to the nearest true corner. "
+            "Mahalanobis: mean of eᵀC⁻¹e with raycal's per-corner covariance (ideal 2). "
+            "Time: ratio to OpenCV SB on the same image.\n"]
+    hdr = ["camera", "method", "found", "median px", "p99 px", "mean Mahalanobis²", "time / SB"]
+    for blur in (0.8, 0.0):
+        body.append(f"\n**Optics blur σ = {blur} px**\n")
+        body.append(table(hdr, chessboard_study(a.views, blur)))
+    body.append("\nWith blur 0 the box-sampled image is aliased (edge sharper than the pixel grid); raycal's "
+                "error stays small but its noise-only covariance then understates it (Mahalanobis above 2).\n")
+    body.append("\n**Circular markers** (6×5 grid, r = 9 mm, σ = 2, blur 0.8 px)\n")
+    body.append(table(["scene", "method", "bias correction", "median px", "max px"], circle_study()))
+    body.append("\n**Real images**: boards found and median distance to the published urban_subpixel corners\n")
+    body.append(table(["data", "found", "median px vs urban_subpixel"], real_study()))
+    write_section("detect", "Target detection (issue 5)", "\n".join(body))
+    print("\n".join(body))
+
+
+if __name__ == "__main__":
+    main()
