@@ -195,6 +195,32 @@ def section_readings(step):
             "is a candidate.\n\n")
     body += table(["reading", "pinhole 84/4×4", "hyper 84/4×4", "pinhole 90/6×6 (≤ 5.7e-4)",
                    "hyper 72/8×8 (≤ 0.0573)", "hyper 56/12×12 (≤ 5.7e-4)"], rows)
+    # other readings of the hypercatadioptric geometry (000 §4.2.1.2, brief §2.1)
+    from raycal.sim.mirrors import hyperbolic
+    from raycal.sim.presets import PINHOLE_000
+    a = 0.0125
+    b20 = float(np.sqrt(0.020 ** 2 - a * a))
+    rows_g = []
+    for label, b, off in [("√(a²+b²) = 20 mm, camera 10 mm beyond F2 (preset)", b20, 0.010),
+                          ("camera 10 mm nearer the mirror than F2", b20, -0.010),
+                          ("b = 20 mm (instead of √(a²+b²))", 0.020, 0.010),
+                          ("camera at F2 (central)", b20, 0.0)]:
+        t = hyperbolic(a, b, PINHOLE_000, (1024, 768), camera_offset=off, origin=[0.0, 0.0, 0.0])
+        Lall = t.backproject(grid((0, 0, 1023, 767), 16.0))
+        Pc = caustic_centre(Lall[np.all(np.isfinite(Lall), -1)])[0] * 1e3
+        r = [label, f"{Pc[2]:.2f}"]
+        for dd, n, tol in [(84, 4, None), (72, 8, TOL_01), (56, 12, TOL_0001)]:
+            reg = square(dd)
+            sf, _ = _fit_direct(t, reg, dd, n)
+            av = _phi_direct(t, sf, reg, pixels(reg))
+            r.append(f"{av.mean():.4g} / {av.std():.4g} / {av.max():.4g}" if tol is None else
+                     f"{av.mean() + 2 * av.std():.3g} ({'meets' if av.mean() + 2 * av.std() <= tol else 'misses'})")
+        rows_g.append(r)
+    body += ("\n\nOther readings of the hypercatadioptric geometry (cell-centred grid): only the preset "
+             "reproduces the caustic centre (thesis z = 51.28 mm, L1811) and the 4×4 numbers "
+             "(1.2624 / 0.7015 / 2.7209), and no geometry brings 12×12/56 within 0.001 %.\n\n")
+    body += table(["geometry", "caustic centre z mm", "84/4×4 mean / std / max °", "72/8×8 (≤ 0.0573)",
+                   "56/12×12 (≤ 5.7e-4)"], rows_g)
     # minimality under the adopted grid: the thesis picks the smallest n+1 (and the largest d_d)
     rows = []
     for name, dd, n, tol, lab in [("thesis-pinhole", 90, 5, TOL_0001, "0.001 %"), ("thesis-pinhole", 90, 6, TOL_0001, "0.001 %"),
