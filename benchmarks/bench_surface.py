@@ -164,6 +164,9 @@ def section_readings(step):
         ("max-area, '6×6' read as n = 6 (n+1 = 7 control points)", square_max, 1, "euclid", 1.0, "all"),
         ("max-area, spherically normalised data (moments in m)", square_max, 0, "sphere", 1.0, "all"),
         ("max-area, spherically normalised data (moments in mm)", square_max, 0, "sphere", 1e-3, "all"),
+        ("max-area, criterion mean |φ_e| instead of mean + 2σ", square_max, 0, "euclid", 1.0, "mean"),
+        ("max-area, criterion max |φ_e|", square_max, 0, "euclid", 1.0, "max"),
+        ("cell-centred, criterion max |φ_e|", square, 0, "euclid", 1.0, "max"),
         ("cell-centred grid (principal point at a cell centre), every pixel — adopted", square, 0, "euclid", 1.0, "all"),
     ]
     rows = []
@@ -182,7 +185,7 @@ def section_readings(step):
             if tol is None:
                 r.append(f"{a.mean():.4g} / {a.std():.4g} / {a.max():.4g}")
             else:
-                v = a.mean() + 2 * a.std()
+                v = {"mean": a.mean(), "max": a.max()}.get(ev, a.mean() + 2 * a.std())
                 r.append(f"{v:.3g} ({'meets' if v <= tol else 'misses'})")
         rows.append(r)
     body = ("Each reading of §4.2.1's construction applied to the two 4×4 cases (mean / std / max "
@@ -233,15 +236,23 @@ def section_readings(step):
                                   ("thesis-hypercatadioptric", 56, 14, TOL_0001, "0.001 %"),
                                   ("thesis-hypercatadioptric", 28, 12, TOL_0001, "0.001 %")]:
         t = cams[name]
+        tolv = {"0.001 %": TOL_0001, "0.1 %": TOL_01, "0.01 %": TOL_001}[lab]
         reg = square(dd)
         s, (xs, _) = _fit_direct(t, reg, dd, n)
         a = _phi_direct(t, s, reg, pixels(reg))
         v = a.mean() + 2 * a.std()
-        rows.append([name, dd, f"{n}×{n}", len(xs), str(tuple(reg)), f"{v:.3g}", lab, "meets" if v <= {"0.001 %": TOL_0001, "0.1 %": TOL_01, "0.01 %": TOL_001}[lab] else "misses"])
-    body += ("\n\nThe adopted grid, neighbouring choices: the thesis takes the smallest control "
-             "grid and then the largest d_d that meet the tolerance, so its choice should just "
-             "meet it while one control point fewer, or a coarser grid, misses.\n\n")
-    body += table(["camera", "d_d", "control", "data points/axis", "region", "mean+2σ °", "tolerance", ""], rows)
+        reg2 = square_max(dd)
+        s2, _ = _fit_direct(t, reg2, dd, n)
+        v2 = _phi_direct(t, s2, reg2, pixels(reg2)).mean()
+        rows.append([name, dd, f"{n}×{n}", len(xs), str(tuple(reg)), lab, f"{v:.3g}", "meets" if v <= tolv else "misses",
+                     f"{v2:.3g}", "meets" if v2 <= tolv else "misses"])
+    body += ("\n\nNeighbouring choices under the adopted reading (cell-centred grid, mean + 2σ) and "
+             "under the only other reading that meets two claims (max-area square, criterion = mean): "
+             "the thesis takes the smallest control grid and then the largest d_d that meet the "
+             "tolerance, so its choice should meet it while one control point fewer, or a coarser "
+             "grid, misses.\n\n")
+    body += table(["camera", "d_d", "control", "data points/axis", "region (adopted)", "tolerance",
+                   "adopted: mean+2σ °", "", "max-area: mean °", ""], rows)
     return body
 
 
