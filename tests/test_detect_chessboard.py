@@ -230,3 +230,22 @@ def test_covariance_monte_carlo():
     pred = np.mean(covs, 0)
     ratio = np.trace(emp, axis1=1, axis2=2).sum() / np.trace(pred, axis1=1, axis2=2).sum()
     assert 0.75 <= ratio <= 1.25, ratio
+
+
+def test_partial_board(shared_data):
+    """A board cut by the image border: refused by default, found with ``partial=True``; its ids are
+    relative to the visible part but keep the board's grid geometry (neighbours stay neighbours,
+    same handedness), which is all a single-camera calibration needs."""
+    img = cv2.imread(str(shared_data / "opencv_samples" / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
+    full = detect_chessboard(img, 9, 6)
+    crop = img[:, :390].copy()
+    assert detect_chessboard(crop, 9, 6) is None
+    part = detect_chessboard(crop, 9, 6, partial=True)
+    assert part is not None and part.extra["partial"] and part.n >= 20
+    d = np.linalg.norm(part.pixels[:, None] - full.pixels[None], axis=-1)
+    assert d.min(1).max() < 0.05
+    fid = dict(zip(part.ids.tolist(), full.ids[d.argmin(1)].tolist()))
+    for i, j in fid.items():
+        if i + 1 in fid and (i + 1) % 9 != 0:
+            (r1, c1), (r2, c2) = divmod(j, 9), divmod(fid[i + 1], 9)
+            assert abs(r1 - r2) + abs(c1 - c2) == 1

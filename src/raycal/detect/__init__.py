@@ -80,7 +80,8 @@ def probe_chessboard_size(image, cols: int, rows: int) -> tuple[int, int] | None
         if (cc, rr) in seen or cc < 2 or rr < 2 or (cc, rr) == (cols, rows):
             continue
         seen.add((cc, rr))
-        if detect_chessboard(image, cc, rr, mirrored=None) is not None:
+        ok, _ = cv2.findChessboardCornersSB(image, (cc, rr), cv2.CALIB_CB_EXHAUSTIVE)
+        if ok and detect_chessboard(image, cc, rr, mirrored=None) is not None:
             return cc, rr
     return None
 

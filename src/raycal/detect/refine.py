@@ -9,33 +9,47 @@ Model
     (Curvature of the edges by strong distortion breaks the symmetry only at second order in the
     window radius; the window is therefore scaled to the local square size.)
 
+Second order
+    Where lens distortion or perspective bends the edges, the local image is ``f(u) = c + A u +
+    ½ Q(u, u) + O(u³)`` and the partner of ``p = f(u)`` is ``f(−u) = 2c − p + Q(u, u) + O(u⁴)``
+    (the odd third-order terms cancel). With ``quadratic=True`` (default) the partner is
+    ``2c − p + q(δ)``, ``q`` a quadratic form in ``δ/R`` (6 coefficients estimated with ``c``), which
+    removes the curvature bias (on a 190° fisheye the mean squared Mahalanobis error drops from
+    ≈15 to ≈2).
+
 Estimator
     For integer pixels ``p_k`` in a window around the current estimate, with ``δ_k = p_k − c``,
 
-        r_k(c) = I(p_k) − Ĩ(2c − p_k),      ĉ = argmin_c Σ_k w_k r_k(c)²,
+        r_k(c, q) = I(p_k) − Ĩ(2c − p_k + q(δ_k)),      (ĉ, q̂) = argmin Σ_k w_k r_k²,
 
-    ``Ĩ`` the bilinear interpolation of the image and ``w_k = (1 − |δ_k|²/R²)²`` (biweight, ``R`` the
-    window radius). Gauss–Newton with ``∂r_k/∂c = −2 ∇Ĩ(2c − p_k)``.
+    ``Ĩ`` the bicubic (Keys) interpolation of the image pre-smoothed by a 0.7 px Gaussian (symmetric,
+    so the symmetry is kept) and ``w_k = (1 − |δ_k|²/R²)²`` (biweight, ``R`` the window radius).
+    Damped Gauss–Newton with ``∂r/∂c = −∇Ĩᵀ (2 I − ∂q/∂δ)`` and ``∂r/∂q = −∇Ĩᵀ ∂q/∂coeffs``.
 
 Covariance
     The estimate is a function of the pixel values; to first order
-    ``dĉ = −M⁻¹ Σ_k w_k J_k dr_k`` with ``M = Σ w_k J_k J_kᵀ`` and
-    ``dr_k = dI(p_k) − Σ_j b_kj dI(q_kj)`` (``b_kj`` the bilinear weights of the four pixels ``q_kj``
-    around ``2c − p_k``). Collecting the coefficient vector ``B_i`` (2-vector) of every pixel ``i``,
-    independent pixel noise of variance ``σ_n²`` gives
+    ``dθ̂ = −M⁻¹ Σ_k w_k J_k dr_k`` with ``M = Σ w_k J_k J_kᵀ`` (all 8 parameters) and
+    ``dr_k = dI(p_k) − Σ_j b_kj dI(q_kj)`` (``b_kj`` the interpolation weights of the pixels
+    ``q_kj`` around the partner point), both through the pre-smoothing kernel. Collecting the
+    coefficient vector ``B_i`` of every raw pixel ``i``, independent pixel noise of variance
+    ``σ_n²`` gives
 
-        Cov(ĉ) = σ_n² · M⁻¹ (Σ_i B_i B_iᵀ) M⁻¹,
+        Cov(θ̂) = σ_n² · M⁻¹ (Σ_i B_i B_iᵀ) M⁻¹,    Cov(ĉ) = its 2×2 centre block,
 
     which reduces to Förstner's ``σ_n² N⁻¹`` (structure tensor ``N``) for an ideal symmetric pattern
-    without interpolation; ``σ_n`` comes from :func:`raycal.detect.covariance.noise_sigma`.
+    without interpolation, smoothing or warp; ``σ_n`` comes from
+    :func:`raycal.detect.covariance.noise_sigma`. Checked by Monte Carlo (tests): empirical /
+    predicted variance ≈ 0.8–0.9, mean squared Mahalanobis error ≈ 2 on rendered boards.
+
     The residuals also give an a-posteriori noise level ``σ̂² = Σ w_k r_k² / E₁`` (``E₁`` the
     expected weighted residual energy for unit white pixel noise, through the interpolation and the
-    pre-smoothing). Measured on rendered boards, σ̂ stays well above σ_n even without noise (the
-    pixel integration and the interpolation are not exactly symmetric) while that asymmetry moves
-    the estimate much less than noise of the same energy would; inflating every covariance by
-    ``σ̂²/σ_n²`` therefore overstates the error (mean squared Mahalanobis ≈ 0.5 instead of 2).
-    The default keeps ``σ_n²``; :func:`raycal.detect.chessboard.refine_grid` inflates only corners
-    whose σ̂ is anomalous within their board (occlusion, specularity, a wrong feature).
+    pre-smoothing). On adequately sampled images σ̂ ≈ σ_n. On aliased images (edges sharper than
+    the pixel grid, or JPEG) σ̂ exceeds σ_n, but that asymmetry moves the estimate far less than
+    noise of the same energy would, so inflating every covariance by ``σ̂²/σ_n²`` would overstate
+    the error; the default keeps ``σ_n²`` (``inflate=False``), and
+    :func:`raycal.detect.chessboard.refine_grid` inflates only corners whose σ̂ is anomalous within
+    their board (occlusion, specularity, a wrong feature). Known limit: on unblurred box-sampled
+    renders the aliasing bias (≈0.01 px) exceeds the noise-only covariance (Mahalanobis ≈ 3–5).
 """
 from __future__ import annotations
 
