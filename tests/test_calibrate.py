@@ -205,3 +205,19 @@ def test_ocamcalib_published_corners(shared_data, cam, model, limit):
     res = calibrate(obs, model, loss="linear", reject=False)
     assert res.n_outliers == 0
     assert res.rms_px <= limit
+
+
+def test_opencv_left_images_raycal_detection_pinhole(shared_data):
+    """OpenCV's stereo sample (left camera): raycal's own detection + raycal pinhole must reach
+    at least OpenCV's published 0.3926 px (its 5-coefficient fit on its own corners)."""
+    from raycal.detect import detect_images
+    from raycal.targets import chessboard
+    paths = sorted((shared_data / "opencv_samples").glob("left*.jpg"))
+    obs = detect_images(paths, chessboard(9, 6, 0.025))
+    assert len(obs.views) == len(paths)
+    res = calibrate(obs, "pinhole")
+    assert res.n_outliers == 0
+    assert res.rms_px <= 0.3926
+    # the detector's covariances are used as weights; the variance-factor test reports if
+    # they disagree with the residuals (the covariance is then rescaled, never left optimistic)
+    assert res.model.covariance is not None

@@ -82,7 +82,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
             raise
         base = calibrate(obs, model[:-3], fixed=fixed, config=config, loss=loss,
                          loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter)
-        return ff.refine(base, obs=obs, **(ff_options or {}))
+        return ff.refine(base, **(ff_options or {}))
     from .init import fit_model_to_rays, generic_init
     from .pose import estimate_pose
     from .problem import ReprojectionProblem
@@ -164,12 +164,14 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     m.metadata = dict(m.metadata, rms_px=rms, views=int(sol.active.sum()), points=n_in,
                       outliers=n_all - n_in, sigma0=sol.sigma0, tool="raycal calibrate")
     info["history"] = sol.history
+    if sol.message:
+        info["note"] = sol.message
     info["iterations"] = sol.iterations
     return CalibrationResult(model=m, poses=sol.L, residuals=residuals, inliers=inliers, rms_px=rms,
                              n_points=n_in, n_outliers=n_all - n_in, converged=sol.converged,
                              sigma0=sol.sigma0, view_rms=vr, views_used=int(sol.active.sum()),
                              pose_cov=sol.cov_local, sigma_known=sol.sigma_known,
-                             init_rms_px=init_rms, info=info)
+                             init_rms_px=init_rms, info=info, observations=obs)
 
 
 __all__ = ["calibrate", "CalibrationResult"]

@@ -23,6 +23,7 @@ class CalibrationResult:
     sigma_known: bool = False
     init_rms_px: float = float("nan")      # fit of the requested model to the initial rays
     info: dict = field(default_factory=dict)
+    observations: object = None            # the Observations calibrated on (views align with poses)
 
     @property
     def rejected_views(self) -> list[int]:
@@ -45,6 +46,8 @@ class CalibrationResult:
               else np.full(m.n_params, np.nan))
         for n, v, s in zip(m.names(), m.params, sd):
             lines.append(f"  {n:>10s} = {v: .8g}  ± {s:.3g}")
+        if self.info.get("note"):
+            lines.append("note: " + self.info["note"])
         if self.rejected_views:
             lines.append(f"rejected views: {self.rejected_views}")
         worst = np.argsort(np.nan_to_num(self.view_rms, nan=-1))[::-1][:3]

@@ -216,13 +216,13 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
     converged = False
     rounds = max_outlier_rounds if reject else 1
     for rnd in range(rounds):
-        # noise scale for the robust loss
+        # noise scale for the robust loss: estimated from the residuals, also when covariances
+        # are given (then σ̂ ≈ 1 if they are right; mis-scaled ones must not reject everything)
+        st0 = _evaluate(problem, g, L, active, masks, False, "linear", 1.0, 1.0, free)
+        allw = np.concatenate([st0.wn[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
+        sig = max(_loss.robust_sigma(allw, d), 1e-12)
         if sigma_known:
-            sig = 1.0
-        else:
-            st0 = _evaluate(problem, g, L, active, masks, False, "linear", 1.0, 1.0, free)
-            allw = np.concatenate([st0.wn[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
-            sig = max(_loss.robust_sigma(allw, d), 1e-12)
+            sig = max(sig, 1.0)
         g, L, st, it, converged = levenberg_marquardt(
             problem, g, L, free=free, bounds=bounds, active=active, masks=masks, loss=loss,
             loss_scale=loss_scale, sigma=sig, max_iter=max_iter, tol=tol)
@@ -234,7 +234,9 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
         # a median-based σ
         allw = np.concatenate([st.wn[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
         allw = allw[np.isfinite(allw)]
-        sig = 1.0 if sigma_known else max(float(np.sqrt(np.mean(allw ** 2) / d)) if allw.size else 1.0, 1e-12)
+        sig = max(float(np.sqrt(np.mean(allw ** 2) / d)) if allw.size else 1.0, 1e-12)
+        if sigma_known:
+            sig = max(sig, 1.0)
         changed = False
         for b in range(B):
             if not active[b]:
@@ -263,16 +265,26 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
     dof = max(n_obs - n_free, 1)
     ssq = sum(float(np.sum(st.wn[b][masks[b]] ** 2)) for b in range(B) if active[b])
     sigma0 = float(np.sqrt(ssq / dof))
+    # variance-factor test: given covariances that the residuals contradict (σ0² outside
+    # 1 ± 4·√(2/dof)) are rescaled by σ0², and the solution says so
+    scale = sigma0 ** 2
+    cov_ok = True
+    if sigma_known:
+        cov_ok = abs(sigma0 ** 2 - 1.0) <= 4.0 * np.sqrt(2.0 / dof)
+        scale = 1.0 if cov_ok else sigma0 ** 2
     cov_g = cov_l = None
     if covariance:
-        cov_g, cov_l = _covariance(problem, g, L, active, masks, free, 1.0 if sigma_known else sigma0 ** 2)
+        cov_g, cov_l = _covariance(problem, g, L, active, masks, free, scale)
     Lout = L.copy()
     Lout[~active] = np.nan
     inl = [masks[b] if active[b] else np.zeros_like(masks[b]) for b in range(B)]
     return Solution(g=g, L=Lout, converged=bool(converged), iterations=total_it, cost=st.cost,
                     residuals=[st.r[b] for b in range(B)], whitened_norm=[st.wn[b] for b in range(B)],
                     inliers=inl, active=active, sigma0=sigma0, sigma_known=bool(sigma_known),
-                    n_obs=n_obs, n_free=n_free, cov_global=cov_g, cov_local=cov_l, history=history)
+                    n_obs=n_obs, n_free=n_free, cov_global=cov_g, cov_local=cov_l, history=history,
+                    message="" if cov_ok else (f"the given point covariances disagree with the "
+                                               f"residuals (sigma0 = {sigma0:.3g}); covariance "
+                                               f"scaled by sigma0²"))
 
 
 def _covariance(problem, g, L, active, masks, free, scale):
