@@ -121,3 +121,18 @@ def test_coded_groups_identify_and_match():
     assert set(gmap) <= set(dict(decode_groups(flipped, max_size=120, mirrored=True)))
     unflagged = dict(decode_groups(flipped, max_size=120))
     assert {c ^ 1 for c in gmap} <= set(unflagged)           # handedness flips the code parity
+
+
+def test_stand_end_to_end_rendered():
+    """A rendered 3-D stand (H3's render_stand, dark dots): blobs measured, coded groups decoded,
+    pose from the groups, every dot matched — all ids right (errors to the true centre ≪ 1 px)."""
+    sim_stands = pytest.importorskip("raycal.sim.stands")
+    from raycal.detect.coded import detect_stand
+    cam = presets.camera("thesis-pinhole")
+    st = _stand()
+    rv, tv = np.array([0.1, -0.08, 0.03]), np.array([0.0, 0.0, 1.0])
+    res = sim_stands.render_stand(cam, st, np.r_[rv, tv], blur_sigma=0.8, noise_sigma=2.0, seed=2)
+    det = detect_stand(res.image, st, cam)
+    assert det is not None and det.n >= 0.85 * len(res.ids)
+    e = np.linalg.norm(errors_of(det, res), axis=1)
+    assert e.max() < 0.1 and np.median(e) < 0.03

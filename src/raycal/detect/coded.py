@@ -135,3 +135,69 @@ def match_points(pixels, target, camera, rvec, tvec, max_dist: float = 5.0) -> n
     mutual = (back == np.arange(len(P))) & (d1 <= max_dist)
     ids[mutual] = gid[j[mutual]]
     return ids
+
+
+def _pose_from_points(obj, img, camera, rvec=None, tvec=None):
+    import cv2
+    L = camera.backproject(np.asarray(img, float))
+    d = L[:, :3]
+    good = np.all(np.isfinite(d), 1) & (d[:, 2] > 0.05)
+    if good.sum() < 4:
+        raise DegenerateError("coded points: fewer than 4 usable rays for the pose")
+    xy = d[good, :2] / d[good, 2:3]
+    if rvec is None:
+        ok, rv, tv = cv2.solvePnP(obj[good], xy, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+    else:
+        ok, rv, tv = cv2.solvePnP(obj[good], xy, np.eye(3), None, np.array(rvec, float).reshape(3, 1),
+                                  np.array(tvec, float).reshape(3, 1), True, cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise DegenerateError("coded points: pose estimation failed")
+    return rv.ravel(), tv.ravel()
+
+
+def detect_stand(image, target, camera, pose=None, *, method: str = "combined",
+                 mirrored: bool = False, max_dist: float | None = None, rounds: int = 2):
+    """Dark dots of a 3-D stand (kind ``points``): measure every blob (:mod:`.circles`), decode the
+    coded groups, take the pose from them (or ``pose = (rvec, tvec)``), match all dots to the
+    stand by projection, re-estimate the pose from all matches and match again (``rounds``).
+
+    ``camera``: a central model (its rays give the pose). Returns a
+    :class:`raycal.detect.Detection` or None.
+    """
+    from .chessboard import Detection, to_gray
+    from .circles import find_blobs, measure_marker
+    from .covariance import noise_sigma
+    gray = to_gray(image)
+    blobs, radii = find_blobs(gray, r_min=1.5)
+    if len(blobs) < 4:
+        return None
+    img = gray.astype(np.float64)
+    sn = noise_sigma(gray)
+    cen, cov, keep = [], [], []
+    for b, r in zip(blobs, radii):
+        c, C = measure_marker(img, b, r, sn, method)
+        if c is not None and np.all(np.isfinite(C)):
+            cen.append(c)
+            cov.append(C)
+    if len(cen) < 4:
+        return None
+    cen = np.array(cen)
+    cov = np.array(cov)
+    if pose is None:
+        groups = decode_groups(cen, max_size=40 * float(np.median(radii)), mirrored=mirrored)
+        rv, tv = pose_from_groups(cen, groups, target, camera)
+    else:
+        rv, tv = np.asarray(pose[0], float), np.asarray(pose[1], float)
+    md = max_dist if max_dist is not None else 2.0 * float(np.median(radii))
+    ids = match_points(cen, target, camera, rv, tv, max_dist=md)
+    for _ in range(rounds):
+        m = ids >= 0
+        if m.sum() < 6:
+            break
+        rv, tv = _pose_from_points(target.lookup(ids[m]), cen[m], camera, rv, tv)
+        ids = match_points(cen, target, camera, rv, tv, max_dist=md)
+    m = ids >= 0
+    if m.sum() < 4:
+        return None
+    return Detection(ids[m], cen[m], cov[m], {"method": f"stand-{method}", "sigma_n": sn,
+                                              "rvec": rv.tolist(), "tvec": tv.tolist()})
