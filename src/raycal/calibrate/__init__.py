@@ -89,6 +89,11 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     from ..solver import solve
 
     cls, start = _resolve(model)
+    if config:
+        unknown = sorted(set(config) - set(cls.default_config()))
+        if unknown:
+            raise InputError(f"model {cls.kind!r} has no setting {unknown}; its settings: "
+                             f"{sorted(cls.default_config()) or 'none'}")
     data = _view_data(obs)
     V = len(data)
     if V == 0:

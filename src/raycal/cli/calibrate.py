@@ -19,6 +19,8 @@ def add_arguments(p):
                    help="robust loss (default huber)")
     p.add_argument("--no-reject", action="store_true", help="keep every point (no outlier rejection)")
     p.add_argument("--folds", type=int, default=4, help="--model auto: number of cross-validation folds")
+    p.add_argument("--config", action="append", default=[], metavar="KEY=VALUE",
+                   help="model setting, e.g. --config degree=6 for scaramuzza (repeatable; JSON values)")
     p.add_argument("--uncertainty-plot", metavar="PNG", help="also write a projection-uncertainty map")
 
 
@@ -35,7 +37,23 @@ def run(args) -> dict:
         name = sel["model"]
         extra["selection"] = sel["table"]
     fixed = tuple(s.strip() for s in args.fix.split(",") if s.strip())
-    res = calibrate(obs, name, fixed=fixed, loss=args.loss, reject=not args.no_reject)
+    config = {}
+    for kv in args.config:
+        import json
+        from ..errors import InputError
+        if "=" not in kv:
+            raise InputError(f"--config {kv!r}: expected KEY=VALUE, e.g. degree=6")
+        k, v = kv.split("=", 1)
+        try:
+            config[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            config[k.strip()] = v
+    try:
+        res = calibrate(obs, name, fixed=fixed, config=config or None, loss=args.loss,
+                        reject=not args.no_reject)
+    except (TypeError, KeyError) as e:
+        from ..errors import InputError
+        raise InputError(f"--config {config}: not valid for model {name!r} ({e})") from None
     save(res.model, args.output)
     if args.uncertainty_plot and res.model.covariance is not None:
         from ..analysis.uncertainty import plot_uncertainty
