@@ -6,6 +6,9 @@ API
     ``detect_circle_grid(image, target, ...) -> Detection | None``  (:mod:`.circles`)
     ``detect_image(image, target) -> Detection | None``             dispatch on ``target.kind``
     ``detect_images(paths, target) -> Observations``               one view per detected image
+    ``detect_stand(image, target, camera, pose=None)``              3-D dot stands with coded groups
+                                                                   (:mod:`.coded`)
+    ``correct_centres(det, camera, target, rvec, tvec)``            ellipse-centre bias (:mod:`.circles`)
 
 A :class:`Detection` holds ``ids (K,)``, ``pixels (K, 2)`` and ``cov_px (K, 2, 2)`` (px², estimated
 from the image: :mod:`.covariance`, :mod:`.refine`). Pixel convention: CONVENTIONS §1 (integer
@@ -22,7 +25,7 @@ from ..observations import Observations, Target, View
 from .chessboard import Detection, detect_chessboard  # noqa: F401
 
 __all__ = ["Detection", "detect_chessboard", "detect_charuco", "detect_circle_grid", "detect_image",
-           "detect_images", "read_gray", "probe_chessboard_size"]
+           "detect_images", "detect_stand", "correct_centres", "read_gray", "probe_chessboard_size"]
 
 
 def detect_charuco(image, target, **kw):
@@ -33,6 +36,16 @@ def detect_charuco(image, target, **kw):
 def detect_circle_grid(image, target, **kw):
     from .circles import detect_circle_grid as f
     return f(image, target, **kw)
+
+
+def detect_stand(image, target, camera, pose=None, **kw):
+    from .coded import detect_stand as f
+    return f(image, target, camera, pose, **kw)
+
+
+def correct_centres(det, camera, target, rvec, tvec):
+    from .circles import correct_centres as f
+    return f(det, camera, target, rvec, tvec)
 
 
 def read_gray(path) -> np.ndarray:
