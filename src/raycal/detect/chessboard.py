@@ -331,13 +331,11 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
     gray_f = gray.astype(np.float64)
     sigma_n = noise_sigma(gray)
     prep = prepare(gray_f)
-    tried = []
     gens = [_candidates(gray, cols, rows)]
     if partial:
         gens.append(_partial_candidates(gray, cols, rows))
     for gen in gens:
         for method, g in gen:
-            tried.append(method)
             rr, cc = g.shape[:2]
             if (rr, cc) != (rows, cols):
                 if not (rr <= rows and cc <= cols) and (cc <= rows and rr <= cols):
