@@ -196,7 +196,8 @@ def test_refine_lowers_held_out_error():
     res = CalibrationResult(model=base, poses=np.array(poses), residuals=res_list, inliers=inl,
                             rms_px=rms0, n_points=sum(map(len, inl)), n_outliers=0, converged=True,
                             sigma0=1.0, view_rms=np.zeros(len(inl)))
-    out = ff.refine(res, obs, passes=1)
+    # (the held-out choice of the field scale and the table search are exercised in the benchmark)
+    out = ff.refine(res, obs, guard=False, n=16, step=8)
     m = out.model
     assert m.kind == "pinhole+ff" and isinstance(m, FreeFunctionModel)
     assert out.rms_px < 0.2 < rms0

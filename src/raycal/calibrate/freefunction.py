@@ -83,7 +83,7 @@ class LocalField:
             s, h = self.params["sigma"], self.params["half"]
             return (_window_1d(x[:, None] - P[None, :, 0], s, h),
                     _window_1d(y[:, None] - P[None, :, 1], s, h))
-        L = self.params["length"]
+        L = self.params["length"]            # "gp" and "joint": squared-exponential factors
         return _sqexp_1d(x[:, None] - P[None, :, 0], L), _sqexp_1d(y[:, None] - P[None, :, 1], L)
 
     def _combine(self, num_x, num_y, den):
@@ -290,6 +290,86 @@ def fit_local_field(points, residuals, image_size, sigma2=None, groups=None, met
     return f
 
 
+# -- joint estimation of the field and the poses -------------------------------------------------------
+def _pose_jacobians(model, pose, X, eps=1e-6):
+    """Projection ``u (K, 2)`` and ``∂u/∂pose (K, 2, 6)`` (central differences; additive on the
+    rotation vector and the translation)."""
+    from ..geometry import so3
+    u = model.project(so3.transform(pose[:3], pose[3:], X))
+    A = np.empty(u.shape + (6,))
+    for j in range(6):
+        dp = np.zeros(6)
+        dp[j] = eps
+        up = model.project(so3.transform(*np.split(pose + dp, [3]), X))
+        um = model.project(so3.transform(*np.split(pose - dp, [3]), X))
+        A[..., j] = (up - um) / (2 * eps)
+    return u, A
+
+
+def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=5, use=None):
+    """The local field and every view's pose estimated together (Gauss–Newton on
+    ``r_k = q_k − X(P_k; pose_v) − Φ(u_k) c``): the field is an expansion in Gaussian radial basis
+    functions on a square grid (``spacing`` px, width = spacing) with a zero-mean Gaussian prior
+    on ``c`` (ridge; the GP view of the field, amplitude from the residuals, noise from
+    nearest-neighbour differences or the given σ²). Estimating poses and field jointly removes
+    the part of the local distortion each view's pose would otherwise absorb (which makes the
+    residuals of a plain calibration disagree between views). Returns ``(LocalField, poses)``."""
+    w, h = image_size
+    spacing = float(spacing or max(8.0, min(w, h) / 10.0))
+    cx = np.arange(-spacing, w + spacing, spacing)
+    cy = np.arange(-spacing, h + spacing, spacing)
+    C = np.stack(np.meshgrid(cx, cy), -1).reshape(-1, 2)
+    K = len(C)
+    poses = np.array(poses, dtype=np.float64)
+    act = [i for i in range(len(data)) if np.all(np.isfinite(poses[i]))]
+    coef = np.zeros((K, 2))
+    field = LocalField("gp", C, coef, np.zeros(K), {"length": spacing})
+    for it in range(iters):
+        rows_A, rows_r, rows_P, owner = [], [], [], []
+        for v in act:
+            X, q, _ = data[v]
+            u, A = _pose_jacobians(base, poses[v], X)
+            sel = np.all(np.isfinite(u), 1) & np.all(np.isfinite(q), 1)
+            if use is not None:
+                sel &= use[v]
+            if sel.sum() == 0:
+                continue
+            rows_A.append(A[sel]); rows_r.append(q[sel] - u[sel]); rows_P.append(u[sel])
+            owner.append(np.full(int(sel.sum()), act.index(v)))
+        A = np.concatenate(rows_A); r = np.concatenate(rows_r); U = np.concatenate(rows_P)
+        own = np.concatenate(owner)
+        N, V = len(U), len(act)
+        Kx, Ky = field._kernels(U[:, 0], U[:, 1])
+        Phi = Kx * Ky                                                    # (N, K)
+        if it == 0:
+            s2 = noise_variance(U, r) if sigma2 is None else float(np.mean(sigma2))
+            a2 = max(float(np.mean(r ** 2)) - s2, 1e-6)
+        # unknowns: [δpose (6V) | c_x (K) | c_y (K)]
+        M = np.zeros((2 * N, 6 * V + 2 * K))
+        for j in range(6):
+            M[0::2, 6 * own + j] = A[:, 0, j]
+            M[1::2, 6 * own + j] = A[:, 1, j]
+        M[0::2, 6 * V:6 * V + K] = Phi
+        M[1::2, 6 * V + K:] = Phi
+        b = r.reshape(-1)
+        reg = np.zeros(6 * V + 2 * K)
+        reg[6 * V:] = s2 / a2
+        NtN = M.T @ M
+        # Levenberg damping of the pose block: the field and a common change of all poses are
+        # nearly interchangeable; damping keeps the Gauss–Newton steps in the linear range
+        reg[:6 * V] = 0.1 * np.diag(NtN)[:6 * V]
+        NtN[np.diag_indices_from(NtN)] += reg + 1e-12
+        x = np.linalg.solve(NtN, M.T @ b)
+        dp = x[:6 * V].reshape(V, 6)
+        for k, v in enumerate(act):
+            poses[v] = poses[v] + dp[k]
+        coef = np.stack([x[6 * V:6 * V + K], x[6 * V + K:]], 1)
+        field = LocalField("gp", C, coef, np.zeros(K), {"length": spacing, "noise2": s2, "amplitude2": a2,
+                                                         "method_detail": "joint"})
+    field.method = "joint"
+    return field, poses
+
+
 # -- tables from a field ----------------------------------------------------------------------------
 def build_tables(field, image_size, threshold_px=0.01, degrees=(2, 4, 6, 8, 10, 12, 14, 16, 20, 24, 32),
                  steps=(16, 8, 4, 2), basis="svd", n=None, step=None):
@@ -360,8 +440,38 @@ def _predict(model, pose, X):
     return model.project(so3.transform(pose[:3], pose[3:], X))
 
 
-def refine(result, obs=None, *, method="auto", threshold_px=0.01, n=None, step=None, basis="svd",
-           passes=2, folds=5, seed=0):
+def _joint_cv(base, data, poses, image_size, folds=3, spacing=None):
+    """View-wise k-fold check of the joint field: per-point RMS of held-out views (poses
+    re-estimated from their own points) with and without the field fitted on the other views."""
+    from ..models.freefunction import FreeFunctionModel
+    from .pose import refine_pose
+    act = [i for i in range(len(data)) if np.all(np.isfinite(poses[i]))]
+    ssw, ssn, cnt = 0.0, 0.0, 0
+    for k in range(folds):
+        test = act[k::folds]
+        use = [i in act and i not in test for i in range(len(data))]
+        d_tr = [d if use[i] else d for i, d in enumerate(data)]
+        P = poses.copy()
+        P[[i for i in range(len(data)) if not use[i]]] = np.nan
+        f, _ = joint_field(base, d_tr, P, image_size, iters=4, spacing=spacing)
+        u2d, d2u, _ = build_tables(f, image_size, n=16, step=8)
+        m = FreeFunctionModel.wrap(base, u2d, d2u)
+        for i in test:
+            X, q, cov = data[i]
+            for mod, acc in ((m, 0), (base, 1)):
+                sol = refine_pose(mod, X, q, poses[i, :3], poses[i, 3:], cov, robust=True)
+                r = q - _predict(mod, sol.g, X)
+                ok = np.all(np.isfinite(r), 1)      # every point scores (rejection would hide the field)
+                if acc == 0:
+                    ssw += float(np.sum(r[ok] ** 2)); cnt += int(ok.sum())
+                else:
+                    ssn += float(np.sum(r[ok] ** 2))
+    cnt = max(cnt, 1)
+    return float(np.sqrt(ssw / cnt)), float(np.sqrt(ssn / cnt))
+
+
+def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=None, basis="svd",
+           passes=3, folds=5, seed=0, guard=True):
     """The free-function refinement of a calibration (001 §4.4): local field from the residuals
     of ``result.model`` (chosen by held-out error, see :func:`fit_local_field`), tables (least
     memory within ``threshold_px`` of the field), the ``X+ff`` model, every view's pose
@@ -386,7 +496,47 @@ def refine(result, obs=None, *, method="auto", threshold_px=0.01, n=None, step=N
     fields = []
     model = base
     info = {"passes": []}
-    for p in range(max(1, passes)):
+    # poses of a plain least-squares calibration are pulled by the very local distortion the
+    # refinement looks for (each view's pose absorbs part of it, so residuals disagree between
+    # views); re-estimate every pose robustly (Huber + rejection) with the base model first, so
+    # the residuals show the local field consistently
+    for i, (X, q, cov) in enumerate(data):
+        if np.all(np.isfinite(poses[i])):
+            sol = refine_pose(base, X, q, poses[i, :3], poses[i, 3:], cov, robust=True)
+            if np.all(np.isfinite(sol.g)):
+                poses[i] = sol.g
+    if method == "joint":
+        # RBF spacing (= the field's length scale) by view-wise k-fold held-out error, against
+        # the zero field
+        nact = len([i for i in range(len(data)) if np.all(np.isfinite(poses[i]))])
+        m0 = min(w, h)
+        cands = [m0 / 6.0, m0 / 10.0, m0 / 16.0]
+        spacing, cv_tab = cands[1], []
+        if guard and nact >= 6:
+            best = None
+            for sp in cands:
+                cw, cn = _joint_cv(base, data, poses, (w, h), folds=3, spacing=sp)
+                cv_tab.append({"spacing": sp, "with_field_rms_px": cw, "without_rms_px": cn})
+                if best is None or cw < best[0]:
+                    best = (cw, sp, cn)
+            spacing = best[1]
+            info["cv_views"] = cv_tab
+        f, poses = joint_field(base, data, poses, (w, h), spacing=spacing)
+        info["passes"].append({"method": "joint", "length": f.params["length"],
+                               "noise2": f.params["noise2"], "amplitude2": f.params["amplitude2"]})
+        if cv_tab and not best[0] < best[2]:
+            f = LocalField("zero", np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+            info["passes"][-1]["method"] = "zero (held-out views not improved)"
+        u2d, d2u, tinfo = build_tables(f, (w, h), threshold_px=threshold_px, basis=basis, n=n, step=step)
+        model = FreeFunctionModel.wrap(base, u2d, d2u)
+        for i, (X, q, cov) in enumerate(data):
+            if np.all(np.isfinite(poses[i])):
+                sol = refine_pose(model, X, q, poses[i, :3], poses[i, 3:], cov, robust=True)
+                if np.all(np.isfinite(sol.g)):
+                    poses[i] = sol.g
+                    inliers[i] = np.asarray(sol.inliers[0], bool)
+        passes = 0
+    for p in range(max(0, passes)):
         U, R, S2, G = [], [], [], []
         for i, (X, q, cov) in enumerate(data):
             if not np.all(np.isfinite(poses[i])):

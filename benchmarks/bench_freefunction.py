@@ -1,0 +1,296 @@
+"""Free-function refinement (001 ch. 4, §7): the blob experiment on held-out control points, the
+thesis's field-fit tables 7.1–7.4 as field-fit numbers beside held-out ones, Table 7.2 memory,
+and real data: X vs X+ff on held-out views.
+
+    PYTHONPATH=src python benchmarks/bench_freefunction.py [--quick] [--no-real]
+
+* Blob camera (preset ``thesis-mpc-blobs``: the thesis-mpc Tschebycheff camera plus two
+  350 px / 8 px cubic y-blobs, 001 §7.3), 40 board views, pixel noise 0.01 px. 30 % of every
+  view's control points are held out; ``tschebycheff`` is calibrated on the rest by plain least
+  squares (the thesis's adjustment, no outlier rejection) and refined to ``tschebycheff+ff``
+  (degree 16, step 4, as Table 7.4); both are scored on the held-out points with the poses of
+  their own calibration. Field-fit numbers (Table 7.4's kind): the tables against the field they
+  were fitted to, and the refined model against the true camera over every pixel.
+* Table 7.1 kind: FF degrees 4–16 fitted to "Tschebycheff field + Gaussian local field" (the
+  MPC camera's distortion field plus the Eq 4.21 pulse field of the blob camera's residuals).
+* Table 7.3 kind: FF degrees 16 / 32 fitted to the NRC fisheye's (``thesis-nrc``) AP field.
+* Real data: ``babelcalib/ov_plane`` train → test and ``ocamcalib/Fisheye2`` (urban_subpixel,
+  3-fold over views): held-out RMS of X and X+ff with poses re-estimated per held-out view.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchmarks._report import table, write_section  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _split(obs, frac, seed):
+    from raycal.observations import Observations, View
+    rng = np.random.default_rng(seed)
+    tr, te = [], []
+    for v in obs.views:
+        m = rng.random(v.n) < frac
+        for sel, out in ((~m, tr), (m, te)):
+            out.append(View(v.image, v.target, v.ids[sel], v.pixels[sel],
+                            None if v.cov_px is None else v.cov_px[sel], dict(v.extra)))
+    mk = lambda vs: Observations(obs.image_size, obs.targets, vs, obs.units, obs.source, dict(obs.extra))
+    return mk(tr), mk(te)
+
+
+def _heldout_points(model, poses, test):
+    from raycal.geometry import so3
+    E = []
+    for i, v in enumerate(test.views):
+        if v.n == 0 or not np.all(np.isfinite(poses[i])):
+            continue
+        X = test.object_points(v)
+        E.append(v.pixels - model.project(so3.transform(poses[i, :3], poses[i, 3:], X)))
+    E = np.concatenate(E)
+    E = E[np.all(np.isfinite(E), 1)]
+    return {"rmse_x": float(np.sqrt(np.mean(E[:, 0] ** 2))), "rmse_y": float(np.sqrt(np.mean(E[:, 1] ** 2))),
+            "max_x": float(np.max(np.abs(E[:, 0]))), "max_y": float(np.max(np.abs(E[:, 1]))), "n": len(E)}
+
+
+def _vs_truth(model, truth, spacing=4.0):
+    """Reprojection difference of the model against the true camera over every pixel (rays
+    of the truth re-projected by the model)."""
+    from raycal.calibrate.ff_tables import check_grid
+    w, h = truth.image_size
+    q = check_grid(w, h, spacing, offset=1.0)
+    L = truth.backproject(q)
+    ok = np.all(np.isfinite(L), 1)
+    P = np.cross(L[ok, :3], L[ok, 3:]) + 5.0 * L[ok, :3]
+    e = model.project(P) - q[ok]
+    e = e[np.all(np.isfinite(e), 1)]
+    return {"rmse_x": float(np.sqrt(np.mean(e[:, 0] ** 2))), "rmse_y": float(np.sqrt(np.mean(e[:, 1] ** 2))),
+            "max_x": float(np.max(np.abs(e[:, 0]))), "max_y": float(np.max(np.abs(e[:, 1])))}
+
+
+def _row(label, d, extra=""):
+    return [label, f"{d['rmse_x']:.3f}", f"{d['rmse_y']:.3f}", f"{d['max_x']:.3f}", f"{d['max_y']:.3f}", extra]
+
+
+def blob_experiment(views, noise, seed):
+    from raycal.calibrate import calibrate
+    from raycal.calibrate.ff_tables import check_grid, closed_loop_error, fit_errors
+    from raycal.calibrate.freefunction import refine
+    from raycal.sim import presets
+    sim = presets.simulate("thesis-mpc-blobs", views=views, noise=noise, seed=seed)
+    truth = sim.camera
+    train, test = _split(sim.observations, 0.3, seed + 1)
+    t0 = time.time()
+    res = calibrate(train, "tschebycheff", loss="linear", reject=False)
+    t_cal = time.time() - t0
+    t0 = time.time()
+    ref16 = refine(res, train, n=16, step=4)
+    t_ff = time.time() - t0
+    refa = refine(res, train)
+    rows = [_row("tschebycheff (held-out points)", _heldout_points(res.model, res.poses, test),
+                 f"calibration RMS {res.rms_px:.3f} px"),
+            _row("tschebycheff+ff deg 16, step 4 (held-out points)", _heldout_points(ref16.model, ref16.poses, test),
+                 f"RMS {ref16.rms_px:.3f} px, field {ref16.info['free_function']['passes'][-1]['method']}"),
+            _row(f"tschebycheff+ff auto n={refa.model.u2d.n}, step {refa.model.u2d.step} (held-out points)",
+                 _heldout_points(refa.model, refa.poses, test), f"{refa.model.u2d.memory()['runtime_bytes']} B")]
+    # field-fit numbers: tables vs the field they were fitted to; model vs the truth
+    m = ref16.model
+    w, h = m.image_size
+    pts = check_grid(w, h, 2.0, offset=0.7)
+    est_field = None
+    vs_truth = [_row("tschebycheff vs true camera (all pixels)", _vs_truth(res.model, truth)),
+                _row("tschebycheff+ff deg 16 vs true camera (all pixels)", _vs_truth(m, truth))]
+    loop = closed_loop_error(m.u2d, m.d2u, pts)
+    # U2D / D2U separately against the exact inverse of the U2D tables
+    d = pts + m.u2d(pts)
+    inside = (d[:, 0] >= 0) & (d[:, 0] <= w - 1) & (d[:, 1] >= 0) & (d[:, 1] <= h - 1)
+    u_exact = m.undistort_pixels(d[inside])
+    d2u_err = (d[inside] + m.d2u(d[inside])) - u_exact
+    info = {"calibrate_s": t_cal, "refine_s": t_ff, "points_train": train.n_points, "points_test": test.n_points,
+            "closed_loop": loop, "d2u_max_x": float(np.max(np.abs(d2u_err[:, 0]))),
+            "d2u_max_y": float(np.max(np.abs(d2u_err[:, 1]))),
+            "memory": m.u2d.memory()}
+    return rows, vs_truth, info, sim, res
+
+
+def table_7_1(res, obs):
+    """FF degrees 4–16 fitted to the MPC camera's Tschebycheff field + the Eq 4.21 pulse field of
+    the blob calibration's residuals (field-fit numbers)."""
+    from raycal.calibrate.ff_tables import check_grid, fit_errors, fit_separable, node_grid
+    from raycal.calibrate.freefunction import gaussian_pulses
+    from raycal.geometry import so3
+    from raycal.sim import presets
+    mpc = presets.camera("thesis-mpc")
+    w, h = mpc.image_size
+    U, R = [], []
+    for i, v in enumerate(obs.views):
+        if not np.all(np.isfinite(res.poses[i])):
+            continue
+        X = obs.object_points(v)
+        u = res.model.project(so3.transform(res.poses[i, :3], res.poses[i, 3:], X))
+        U.append(u); R.append(v.pixels - u)
+    U, R = np.concatenate(U), np.concatenate(R)
+    ok = np.all(np.isfinite(R), 1)
+    pulses = gaussian_pulses(U[ok], R[ok])
+    K = None
+
+    def tsch_field(q):
+        # distortion of the Tschebycheff camera: distorted pixel − ideal pinhole pixel of the same ray
+        L = mpc.backproject(q)
+        Cy, Sxy, xh, yh = mpc.params[:4]
+        d = L[:, :3]
+        ideal = np.stack([Sxy * Cy * d[:, 0] / d[:, 2] + xh, Cy * d[:, 1] / d[:, 2] + yh], 1)
+        return q - ideal
+
+    def field(q):
+        q = np.asarray(q, float).reshape(-1, 2)
+        return tsch_field(q) + pulses(q)
+
+    _, _, G = node_grid(w, h, 4)
+    F = field(G.reshape(-1, 2)).reshape(G.shape)
+    pts = check_grid(w, h, 3.0, offset=1.1)
+    ref = field(pts)
+    rows = []
+    thesis = {4: (0.042, 0.029, 0.204, 0.113), 6: (0.023, 0.022, 0.104, 0.089), 8: (0.017, 0.016, 0.080, 0.068),
+              10: (0.011, 0.013, 0.053, 0.052), 12: (0.008, 0.010, 0.037, 0.044), 14: (0.005, 0.007, 0.024, 0.029),
+              16: (0.003, 0.005, 0.014, 0.021)}
+    for n in (4, 6, 8, 10, 12, 14, 16):
+        out = [f"FF degree {n}"]
+        for basis in ("svd", "chebyshev"):
+            t = fit_separable(F[..., 0], F[..., 1], w, h, 4, n, basis)
+            e = fit_errors(t, lambda q: ref if q is pts else field(q), pts)
+            out.append(f"{e['rmse_x']:.3f} / {e['rmse_y']:.3f} / {e['max_x']:.3f} / {e['max_y']:.3f}")
+        out.append(" / ".join(f"{v:.3f}" for v in thesis[n]))
+        rows.append(out)
+    amp = np.sqrt(np.mean(np.sum(ref ** 2, 1)))
+    return rows, float(amp)
+
+
+def table_7_3():
+    from raycal.calibrate.ff_tables import check_grid, fit_errors, fit_field
+    from raycal.sim import presets
+    nrc = presets.camera("thesis-nrc")
+    names = list(nrc.names())
+    p0 = nrc.params.copy()
+    for k in ("A1", "A2", "A3", "B1", "B2"):
+        p0[names.index(k)] = 0.0
+    uni = nrc.with_params(p0)
+    w, h = nrc.image_size
+
+    def field(q):                    # AP distortion: pixel with APs − unified pixel of the same ray
+        L = uni.backproject(q)
+        return nrc.project(L[:, :3]) - q
+
+    pts = check_grid(w, h, 3.0, offset=1.1)
+    ok = np.all(np.isfinite(field(pts)), 1)
+    pts = pts[ok]
+    rows = []
+    thesis = {16: (0.012, 0.016, 0.061, 0.123), 32: (0.001, 0.001, 0.014, 0.022)}
+    for n in (16, 32):
+        t = fit_field(lambda q: np.nan_to_num(field(q)), w, h, n, 4, "svd")
+        e = fit_errors(t, field, pts)
+        rows.append([f"FF degree {n}", f"{e['rmse_x']:.3f} / {e['rmse_y']:.3f} / {e['max_x']:.3f} / {e['max_y']:.3f}",
+                     " / ".join(f"{v:.3f}" for v in thesis[n])])
+    return rows
+
+
+def _heldout_views(model, obs):
+    from raycal.calibrate.pose import estimate_pose
+    E = []
+    for v in obs.views:
+        try:
+            _, inl, r = estimate_pose(model, obs.object_points(v), v.pixels, v.cov_px)
+        except Exception:
+            continue
+        E.append(r[inl & np.all(np.isfinite(r), 1)])
+    E = np.concatenate(E)
+    return float(np.sqrt(np.mean(np.sum(E ** 2, 1)))), len(E)
+
+
+def real_data():
+    from raycal.calibrate import calibrate
+    from raycal.calibrate.freefunction import refine
+    from raycal.observations import load
+    rows = []
+    sets = []
+    if (DATA / "babelcalib" / "ov_plane" / "train.obs.json").exists():
+        sets.append(("babelcalib/ov_plane", "kannala-brandt", load(DATA / "babelcalib/ov_plane/train.obs.json"),
+                     load(DATA / "babelcalib/ov_plane/test.obs.json")))
+    f2 = DATA / "ocamcalib" / "Fisheye2" / "urban_subpixel.obs.json"
+    if f2.exists():
+        o = load(f2)
+        V = len(o.views)
+        for k in range(3):
+            te = [i for i in range(V) if i % 3 == k]
+            tr = [i for i in range(V) if i % 3 != k]
+            sets.append((f"ocamcalib/Fisheye2 fold {k + 1}/3", "kannala-brandt", o.subset(tr), o.subset(te)))
+    for name, model, tr, te in sets:
+        t0 = time.time()
+        try:
+            r = calibrate(tr, model)
+            rf = refine(r, tr)
+        except Exception as e:            # report, never hide
+            rows.append([name, model, f"failed: {e}", "", "", "", ""])
+            continue
+        a, na = _heldout_views(r.model, te)
+        b, nb = _heldout_views(rf.model, te)
+        rows.append([name, model, f"{r.rms_px:.4f}", f"{a:.4f}", f"{rf.rms_px:.4f}", f"{b:.4f}",
+                     f"{rf.info['free_function']['passes'][-1]['method']}, {time.time() - t0:.0f} s"])
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="12 views instead of 40")
+    ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--noise", type=float, default=0.01)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    from raycal.calibrate.ff_tables import eq420_percent, table7_2_bytes
+    views = 12 if a.quick else 40
+    body = ""
+    rows, vs_truth, info, sim, res = blob_experiment(views, a.noise, a.seed)
+    hdr = ["model", "RMSE x", "RMSE y", "max x", "max y", "note"]
+    body += (f"### Blob camera (thesis-mpc-blobs, {views} views, noise {a.noise} px; "
+             f"{info['points_train']} training / {info['points_test']} held-out control points)\n\n"
+             "Held-out control points (30 % of each view, never used for fitting; poses of each model's own "
+             "calibration). Thesis Table 7.4: Tschebycheff RMSE 0.151 / 2.272, max 0.416 / 8.202; FF degree 16 "
+             "0.002 / 0.016, max 0.013 / 0.103 (px).\n\n")
+    body += table(hdr, rows)
+    body += "\nField-fit numbers over every pixel (model vs the true camera, rays re-projected):\n\n"
+    body += table(hdr, vs_truth)
+    cl = info["closed_loop"]
+    body += (f"\nD2U (from the U2D tables, 001 Eq 4.9–4.13) max error vs the exact inverse: x {info['d2u_max_x']:.4f}, "
+             f"y {info['d2u_max_y']:.4f} px (thesis 0.014 / 0.102); U2D→D2U closed loop over the whole image: "
+             f"RMSE {cl['rmse_x']:.4f} / {cl['rmse_y']:.4f}, max {cl['max_x']:.4f} / {cl['max_y']:.4f} px "
+             f"(001 L1391 target 0.01–0.02 px). Tables n = 16, step 4: {info['memory']['lh_bytes']} B of LH "
+             f"tables (Table 7.2: 41 KB), {info['memory']['runtime_bytes']} B with LV. Calibration "
+             f"{info['calibrate_s']:.0f} s, refinement {info['refine_s']:.0f} s.\n\n")
+    r71, amp = table_7_1(res, sim.observations)
+    body += (f"### Table 7.1 kind: field fit of FF tables (step 4) to the MPC Tschebycheff field + Eq 4.21 "
+             f"pulse field (field RMS {amp:.2f} px)\n\nRMSE x / RMSE y / max x / max y in px, against the input "
+             "field over the whole image.\n\n")
+    body += table(["degree", "truncated SVD (optimal rank n)", "Chebyshev basis LV (Optimization 1)", "thesis Table 7.1"], r71)
+    body += "\n### Table 7.3 kind: field fit to the NRC fisheye's AP field (thesis-nrc, step 4)\n\n"
+    body += table(["degree", "raycal RMSE x / y / max x / y", "thesis Table 7.3"], table_7_3())
+    mem = [[n, f"{table7_2_bytes(1280, n, 4) / 1000:.2f}", f"{eq420_percent(1280, 960, n, 4):.3f} %", 2 * n]
+           for n in (4, 6, 8, 10, 12, 14, 16)]
+    body += "\n### Table 7.2: memory (1280×960, step 4) and operations\n\n"
+    body += table(["degree", "LH tables KB (thesis 10.2 … 41)", "Eq 4.20 share of a full map", "ops/pixel"], mem)
+    if not a.no_real:
+        body += ("\n### Real data: X vs X+ff, held-out views (poses re-estimated per view from its own points)\n\n")
+        body += table(["set", "X", "X train RMS", "X held-out RMS", "X+ff train RMS", "X+ff held-out RMS", "note"],
+                      real_data())
+    write_section("freefunction", "Free-function refinement (bench_freefunction)", body)
+    print(body)
+
+
+if __name__ == "__main__":
+    main()
