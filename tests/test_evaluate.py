@@ -115,3 +115,13 @@ def test_babelcalib_plane_held_out_beats_opencv(shared_data):
     theirs = evaluate(cvm, te)["rms_px"]
     assert ours <= theirs, (ours, theirs)
     assert ours < 0.5
+
+
+def test_model_auto_picks_lowest_held_out_error():
+    from raycal.analysis import select_model
+    truth = kb()
+    obs, _ = simulate_views(truth, n_views=6, sigma_px=0.1, seed=12)
+    sel = select_model(obs, ["pinhole", "kannala-brandt"], k=3)
+    table = {t["model"]: t["cv_rms_px"] for t in sel["table"]}
+    assert sel["model"] == "kannala-brandt"
+    assert table["kannala-brandt"] < 0.3 and table["pinhole"] > 2 * table["kannala-brandt"]
