@@ -148,8 +148,28 @@ def babelcalib_section(log):
     return rows, summary
 
 
+def rich_section(log, degree=6):
+    """Higher-degree OCamCalib polynomial (``--config degree=N``) on the OCamCalib sets."""
+    rows = []
+    for cam, target in TARGETS.items():
+        obs = observations.load(DATA / "ocamcalib" / cam / "urban_subpixel.obs.json")
+        res, dt, err = _run(lambda: calibrate(obs, "scaramuzza", config={"degree": degree},
+                                              loss="linear", reject=False))
+        rows.append([cam, f"scaramuzza degree {degree}", f"{res.rms_px:.4f}" if res else err,
+                     res.n_outliers if res else "", res.converged if res else "", target,
+                     bool(res and res.n_outliers == 0 and res.rms_px <= target), f"{dt:.1f}"])
+        log(str(rows[-1]))
+    body = ("Plain least squares over all `urban_subpixel` corners (published RMS definition).\n\n"
+            + table(["camera", "model", "all points LS", "unprojectable", "converged", "target", "holds",
+                     "seconds"], rows))
+    write_section("calibrate_real_rich", "Calibration on real data: rich polynomial model", body)
+
+
 def main():
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    if "--rich" in sys.argv:
+        rich_section(log)
+        return
     o_rows, o_sum, timing = ocamcalib_section(log)
     b_rows, b_sum = babelcalib_section(log)
     body = ["### OCamCalib sets, `urban_subpixel` corners (per-point RMS, px)\n",
