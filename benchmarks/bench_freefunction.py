@@ -69,7 +69,16 @@ def _vs_truth(model, truth, spacing=4.0):
     L = truth.backproject(q)
     ok = np.all(np.isfinite(L), 1)
     P = np.cross(L[ok, :3], L[ok, 3:]) + 5.0 * L[ok, :3]
-    e = model.project(P) - q[ok]
+    # the camera frame of a calibration is defined up to a small rotation traded against the
+    # principal point and distortion terms: align it first (3 rotation parameters)
+    from scipy.optimize import least_squares
+    from raycal.geometry import so3
+    sub = slice(None, None, max(1, len(P) // 4000))
+    def res(rv):
+        e = model.project(P[sub] @ so3.exp(rv).T) - q[ok][sub]
+        return np.nan_to_num(e.ravel(), nan=100.0)
+    rv = least_squares(res, np.zeros(3)).x
+    e = model.project(P @ so3.exp(rv).T) - q[ok]
     e = e[np.all(np.isfinite(e), 1)]
     return {"rmse_x": float(np.sqrt(np.mean(e[:, 0] ** 2))), "rmse_y": float(np.sqrt(np.mean(e[:, 1] ** 2))),
             "max_x": float(np.max(np.abs(e[:, 0]))), "max_y": float(np.max(np.abs(e[:, 1])))}
@@ -264,7 +273,8 @@ def main():
              "calibration). Thesis Table 7.4: Tschebycheff RMSE 0.151 / 2.272, max 0.416 / 8.202; FF degree 16 "
              "0.002 / 0.016, max 0.013 / 0.103 (px).\n\n")
     body += table(hdr, rows)
-    body += "\nField-fit numbers over every pixel (model vs the true camera, rays re-projected):\n\n"
+    body += ("\nOver every pixel (rays of the true camera re-projected by the model, after the best "
+             "aligning rotation of the camera frame):\n\n")
     body += table(hdr, vs_truth)
     cl = info["closed_loop"]
     body += (f"\nD2U (from the U2D tables, 001 Eq 4.9–4.13) max error vs the exact inverse: x {info['d2u_max_x']:.4f}, "

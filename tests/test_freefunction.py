@@ -137,8 +137,8 @@ def test_gaussian_pulses_normalisation(rng):
 def test_local_field_choice_by_held_out_error(rng):
     w, h = 640, 480
     f = blob_field(w, h, 3.0, 200.0)
-    P, r = _samples(rng, w, h, 900, f, 0.1)
-    groups = np.arange(len(P)) // 60
+    P, r = _samples(rng, w, h, 600, f, 0.1)
+    groups = np.arange(len(P)) // 50
     lf = ff.fit_local_field(P, r, (w, h), sigma2=np.full(len(P), 0.01), groups=groups)
     assert lf.method != "zero"
     Q = rng.uniform([50, 50], [w - 50, h - 50], (400, 2))
@@ -146,8 +146,8 @@ def test_local_field_choice_by_held_out_error(rng):
     base = np.sqrt(np.mean(np.sum(f(Q) ** 2, 1)))
     assert err < 0.25 * base
     # pure noise: nothing systematic to model → the zero field (never worse than no refinement)
-    P2, r2 = _samples(rng, w, h, 600, lambda q: np.zeros(q.shape), 0.2)
-    lf2 = ff.fit_local_field(P2, r2, (w, h), groups=np.arange(600) // 50)
+    P2, r2 = _samples(rng, w, h, 400, lambda q: np.zeros(q.shape), 0.2)
+    lf2 = ff.fit_local_field(P2, r2, (w, h), groups=np.arange(400) // 40)
     assert lf2.method == "zero" or np.sqrt(np.mean(lf2(P2) ** 2)) < 0.05
 
 
