@@ -259,12 +259,21 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="12 views instead of 40")
     ap.add_argument("--no-real", action="store_true")
+    ap.add_argument("--real-only", action="store_true", help="only the real-data comparison (own section)")
     ap.add_argument("--noise", type=float, default=0.01)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     from raycal.calibrate.ff_tables import eq420_percent, table7_2_bytes
     views = 12 if a.quick else 40
     body = ""
+    if a.real_only:
+        body = ("Held-out views (poses re-estimated per view from its own points); X+ff refined by "
+                "`refine()` (joint field + poses, scale chosen by view-wise k-fold against the zero field).\n\n")
+        body += table(["set", "X", "X train RMS", "X held-out RMS", "X+ff train RMS", "X+ff held-out RMS", "note"],
+                      real_data())
+        write_section("freefunction-real", "Free-function refinement on real data (bench_freefunction --real-only)", body)
+        print(body)
+        return
     rows, vs_truth, info, sim, res = blob_experiment(views, a.noise, a.seed)
     hdr = ["model", "RMSE x", "RMSE y", "max x", "max y", "note"]
     body += (f"### Blob camera (thesis-mpc-blobs, {views} views, noise {a.noise} px; "

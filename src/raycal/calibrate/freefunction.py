@@ -306,7 +306,7 @@ def _pose_jacobians(model, pose, X, eps=1e-6):
     return u, A
 
 
-def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=5, use=None):
+def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=6, use=None):
     """The local field and every view's pose estimated together (Gauss–Newton on
     ``r_k = q_k − X(P_k; pose_v) − Φ(u_k) c``): the field is an expansion in Gaussian radial basis
     functions on a square grid (``spacing`` px, width = spacing) with a zero-mean Gaussian prior
@@ -344,6 +344,11 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
         if it == 0:
             s2 = noise_variance(U, r) if sigma2 is None else float(np.mean(sigma2))
             a2 = max(float(np.mean(r ** 2)) - s2, 1e-6)
+        elif sigma2 is None:
+            # the nearest-neighbour estimate also holds the view-to-view (pose) disagreement the
+            # joint fit removes: re-estimate the noise from the current fit's residuals
+            e = r - Phi @ coef
+            s2 = max(float(np.mean(e ** 2)), 1e-8)
         # unknowns: [δpose (6V) | c_x (K) | c_y (K)]
         M = np.zeros((2 * N, 6 * V + 2 * K))
         for j in range(6):
@@ -357,7 +362,7 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
         NtN = M.T @ M
         # Levenberg damping of the pose block: the field and a common change of all poses are
         # nearly interchangeable; damping keeps the Gauss–Newton steps in the linear range
-        reg[:6 * V] = 0.1 * np.diag(NtN)[:6 * V]
+        reg[:6 * V] = 0.1 / (1 + it) ** 2 * np.diag(NtN)[:6 * V]
         NtN[np.diag_indices_from(NtN)] += reg + 1e-12
         x = np.linalg.solve(NtN, M.T @ b)
         dp = x[:6 * V].reshape(V, 6)
