@@ -202,8 +202,12 @@ def table_7_3():
     pts = pts[ok]
     rows = []
     thesis = {16: (0.012, 0.016, 0.061, 0.123), 32: (0.001, 0.001, 0.014, 0.022)}
+    from raycal.calibrate.ff_tables import fit_separable, node_grid
+    _, _, G = node_grid(w, h, 4)
+    F = field(G.reshape(-1, 2)).reshape(G.shape)
+    valid = np.all(np.isfinite(F), -1)            # outside the fisheye's image circle: not fitted
     for n in (16, 32):
-        t = fit_field(lambda q: np.nan_to_num(field(q)), w, h, n, 4, "svd")
+        t = fit_separable(F[..., 0], F[..., 1], w, h, 4, n, "svd", valid=valid)
         e = fit_errors(t, field, pts)
         rows.append([f"FF degree {n}", f"{e['rmse_x']:.3f} / {e['rmse_y']:.3f} / {e['max_x']:.3f} / {e['max_y']:.3f}",
                      " / ".join(f"{v:.3f}" for v in thesis[n])])

@@ -92,11 +92,30 @@ class LocalField:
             return num_x / d, num_y / d
         return num_x, num_y
 
+    def _poly(self, x, y):
+        """Unpenalised low-order part of the joint field: Chebyshev tensor terms
+        ``T_i(x̂) T_j(ŷ)``, ``i + j ≤ d``, on coordinates normalised to the image."""
+        w, h, d = self.params["poly_domain"]
+        xs = np.polynomial.chebyshev.chebvander((2 * np.asarray(x, float) + 1) / w - 1, d)
+        ys = np.polynomial.chebyshev.chebvander((2 * np.asarray(y, float) + 1) / h - 1, d)
+        return xs, ys
+
+    def _poly_terms(self):
+        d = self.params["poly_domain"][2]
+        return [(i, j) for i in range(d + 1) for j in range(d + 1 - i)]
+
+    def _poly_eval(self, q):
+        xs, ys = self._poly(q[:, 0], q[:, 1])
+        B = np.stack([xs[:, i] * ys[:, j] for i, j in self._poly_terms()], 1)
+        return B @ self.params["poly_coef"]
+
     def __call__(self, xy):
         q = np.asarray(xy, dtype=np.float64)
         shape = q.shape[:-1]
         q = q.reshape(-1, 2)
         out = np.zeros((len(q), 2))
+        if "poly_coef" in self.params:
+            out += self._poly_eval(q)
         if self.method == "zero" or len(self.points) == 0:
             return out.reshape(shape + (2,))
         for a in range(0, len(q), 2048):
@@ -105,7 +124,9 @@ class LocalField:
             K = Kx * Ky
             nx, ny = K @ self.coef[:, 0], K @ self.coef[:, 1]
             den = K @ self.weights if self.method == "pulses" else None
-            out[a:b, 0], out[a:b, 1] = self._combine(nx, ny, den)
+            fx, fy = self._combine(nx, ny, den)
+            out[a:b, 0] += fx
+            out[a:b, 1] += fy
         return out.reshape(shape + (2,))
 
     def grid(self, xs, ys):
@@ -117,7 +138,13 @@ class LocalField:
         ny = (Ky * self.coef[:, 1]) @ Kx.T
         den = (Ky * self.weights) @ Kx.T if self.method == "pulses" else None
         fx, fy = self._combine(nx, ny, den)
-        return np.stack([fx, fy], -1)
+        out = np.stack([fx, fy], -1)
+        if "poly_coef" in self.params:
+            px, py = self._poly(xs, ys)
+            pc = self.params["poly_coef"]
+            for t, (i, j) in enumerate(self._poly_terms()):
+                out += (py[:, j][:, None] * px[:, i][None, :])[..., None] * pc[t]
+        return out
 
 
 def _weights(n, sigma2):
@@ -323,7 +350,12 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
     poses = np.array(poses, dtype=np.float64)
     act = [i for i in range(len(data)) if np.all(np.isfinite(poses[i]))]
     coef = np.zeros((K, 2))
-    field = LocalField("gp", C, coef, np.zeros(K), {"length": spacing})
+    deg = 3
+    pd = (float(w), float(h), deg)
+    terms = [(i, j) for i in range(deg + 1) for j in range(deg + 1 - i)]
+    T = len(terms)
+    pcoef = np.zeros((T, 2))
+    field = LocalField("gp", C, coef, np.zeros(K), {"length": spacing, "poly_domain": pd, "poly_coef": pcoef})
     for it in range(iters):
         rows_A, rows_r, rows_P, owner = [], [], [], []
         for v in act:
@@ -341,24 +373,30 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
         N, V = len(U), len(act)
         Kx, Ky = field._kernels(U[:, 0], U[:, 1])
         Phi = Kx * Ky                                                    # (N, K)
+        px, py = field._poly(U[:, 0], U[:, 1])
+        Pb = np.stack([px[:, i] * py[:, j] for i, j in terms], 1)       # (N, T)
         if it == 0:
             s2 = noise_variance(U, r) if sigma2 is None else float(np.mean(sigma2))
             a2 = max(float(np.mean(r ** 2)) - s2, 1e-6)
         elif sigma2 is None:
             # the nearest-neighbour estimate also holds the view-to-view (pose) disagreement the
             # joint fit removes: re-estimate the noise from the current fit's residuals
-            e = r - Phi @ coef
+            e = r - Phi @ coef - Pb @ pcoef
             s2 = max(float(np.mean(e ** 2)), 1e-8)
-        # unknowns: [δpose (6V) | c_x (K) | c_y (K)]
-        M = np.zeros((2 * N, 6 * V + 2 * K))
+        # unknowns: [δpose (6V) | c_x (K) | c_y (K) | poly_x (T) | poly_y (T)]; the polynomial
+        # part (a global, Tschebycheff-like field) carries no prior, so a large smooth difference
+        # between the base model and the camera is not shrunk away
+        M = np.zeros((2 * N, 6 * V + 2 * K + 2 * T))
         for j in range(6):
             M[0::2, 6 * own + j] = A[:, 0, j]
             M[1::2, 6 * own + j] = A[:, 1, j]
         M[0::2, 6 * V:6 * V + K] = Phi
-        M[1::2, 6 * V + K:] = Phi
+        M[1::2, 6 * V + K:6 * V + 2 * K] = Phi
+        M[0::2, 6 * V + 2 * K:6 * V + 2 * K + T] = Pb
+        M[1::2, 6 * V + 2 * K + T:] = Pb
         b = r.reshape(-1)
-        reg = np.zeros(6 * V + 2 * K)
-        reg[6 * V:] = s2 / a2
+        reg = np.zeros(M.shape[1])
+        reg[6 * V:6 * V + 2 * K] = s2 / a2
         NtN = M.T @ M
         # Levenberg damping of the pose block: the field and a common change of all poses are
         # nearly interchangeable; damping keeps the Gauss–Newton steps in the linear range
@@ -368,9 +406,10 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
         dp = x[:6 * V].reshape(V, 6)
         for k, v in enumerate(act):
             poses[v] = poses[v] + dp[k]
-        coef = np.stack([x[6 * V:6 * V + K], x[6 * V + K:]], 1)
+        coef = np.stack([x[6 * V:6 * V + K], x[6 * V + K:6 * V + 2 * K]], 1)
+        pcoef = np.stack([x[6 * V + 2 * K:6 * V + 2 * K + T], x[6 * V + 2 * K + T:]], 1)
         field = LocalField("gp", C, coef, np.zeros(K), {"length": spacing, "noise2": s2, "amplitude2": a2,
-                                                         "method_detail": "joint"})
+                                                         "poly_domain": pd, "poly_coef": pcoef})
     field.method = "joint"
     return field, poses
 
