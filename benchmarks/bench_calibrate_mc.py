@@ -45,10 +45,20 @@ def truths():
     return {"kannala-brandt 195°": kb, "mei": mei}
 
 
-def study(truth, seeds, n_views, log):
+def study(truth, seeds, n_views, log, fixed_geometry=True):
+    """``fixed_geometry``: one set of board poses, new noise per seed (what the covariance
+    predicts); otherwise new poses and noise per seed (a mixture over geometries)."""
+    from raycal.observations import Observations, View
     est, cov, t_all, fails = [], [], [], 0
+    obs0, _ = simulate_views(truth, n_views=n_views, sigma_px=0.0, seed=1000)
+    rng = np.random.default_rng(7)
     for s in range(seeds):
-        obs, _ = simulate_views(truth, n_views=n_views, sigma_px=0.1, seed=1000 + s)
+        if fixed_geometry:
+            views = [View(v.image, v.target, v.ids, v.pixels + rng.normal(0, 0.1, v.pixels.shape))
+                     for v in obs0.views]
+            obs = Observations(obs0.image_size, obs0.targets, views)
+        else:
+            obs, _ = simulate_views(truth, n_views=n_views, sigma_px=0.1, seed=1000 + s)
         t = time.perf_counter()
         try:
             res = calibrate(obs, truth.kind)
@@ -95,13 +105,19 @@ def main():
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     out = {}
     for name, truth in truths().items():
-        out[name] = study(truth, a.seeds, a.views, log)
-        log(f"{name}: {out[name]}")
+        for mode in ("fixed geometry", "random geometry"):
+            key = f"{name}, {mode}"
+            out[key] = study(truth, a.seeds, a.views, log, fixed_geometry=(mode == "fixed geometry"))
+            log(f"{key}: {out[key]}")
     rows = [[n, r["ok"], r["fails"], r["coverage_3sigma"], r["seeds_all_within_3sigma"],
              r["projection_trace_ratio"], r["param_variance_ratio"], r["max_bias_in_se"], r["median_s"]]
             for n, r in out.items()]
     body = (f"{a.seeds} seeds per truth, {a.views} views of a 9×6 board, σ = 0.1 px, σ unknown to the "
-            "solver (estimated). Targets: ≥ 95 % within 3σ̂; projection trace ratio 0.8–1.25.\n\n"
+            "solver (estimated). *Fixed geometry*: one set of board poses, new noise per seed — "
+            "the quantity the predicted covariance describes. *Random geometry*: new poses per seed "
+            "as well (a mixture over geometries; weak geometries are nonlinear, so first-order "
+            "covariances under-predict their spread). Targets: ≥ 95 % within 3σ̂; projection trace "
+            "ratio 0.8–1.25.\n\n"
             + table(["truth", "seeds ok", "failures", "param within 3σ̂", "seeds all params within 3σ̂",
                      "projection trace ratio (pred/MC)", "param variance ratio", "max |bias| / s.e.",
                      "median s / calibration"], rows))
