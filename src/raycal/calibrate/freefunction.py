@@ -370,6 +370,13 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
             owner.append(np.full(int(sel.sum()), act.index(v)))
         A = np.concatenate(rows_A); r = np.concatenate(rows_r); U = np.concatenate(rows_P)
         own = np.concatenate(owner)
+        if it > 0:
+            # the pixel is u + Δ(u): its pose Jacobian is (I + ∂Δ/∂u) ∂u/∂pose (without this
+            # term the iteration settles where the field and the poses only seem consistent)
+            e = 0.5
+            Jd = np.stack([(field(U + [e, 0]) - field(U - [e, 0])) / (2 * e),
+                           (field(U + [0, e]) - field(U - [0, e])) / (2 * e)], -1)
+            A = (np.eye(2) + Jd) @ A
         N, V = len(U), len(act)
         Kx, Ky = field._kernels(U[:, 0], U[:, 1])
         Phi = Kx * Ky                                                    # (N, K)
@@ -387,9 +394,10 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
         # part (a global, Tschebycheff-like field) carries no prior, so a large smooth difference
         # between the base model and the camera is not shrunk away
         M = np.zeros((2 * N, 6 * V + 2 * K + 2 * T))
-        for j in range(6):
-            M[0::2, 6 * own + j] = A[:, 0, j]
-            M[1::2, 6 * own + j] = A[:, 1, j]
+        rows = np.arange(N)
+        for j in range(6):                      # paired (row, column) indexing: one entry per point
+            M[2 * rows, 6 * own + j] = A[:, 0, j]
+            M[2 * rows + 1, 6 * own + j] = A[:, 1, j]
         M[0::2, 6 * V:6 * V + K] = Phi
         M[1::2, 6 * V + K:6 * V + 2 * K] = Phi
         M[0::2, 6 * V + 2 * K:6 * V + 2 * K + T] = Pb
