@@ -89,6 +89,14 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     from ..solver import solve
 
     cls, start = _resolve(model)
+    if cls.kind == "surface" and start is None:
+        raise NotBuiltError("calibrating the surface model directly from board observations "
+                            "(000 chapter 5) is not built yet; calibrate a parametric model "
+                            "(e.g. --model auto) and build the surface model from it with "
+                            "`raycal convert MODEL.json --to surface`")
+    if not cls.estimable:
+        raise InputError(f"model {cls.kind!r} is a simulated ground-truth camera, not a model to "
+                         "estimate; choose a camera model such as kannala-brandt, mei or scaramuzza")
     if config:
         unknown = sorted(set(config) - set(cls.default_config()))
         if unknown:

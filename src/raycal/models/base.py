@@ -51,6 +51,8 @@ class CameraModel:
     kind: ClassVar[str] = "abstract"
     central: ClassVar[bool] = True
     param_names: ClassVar[tuple[str, ...]] = ()
+    #: False for simulators (ray-traced mirrors, blob wrappers) that calibration must not fit
+    estimable: ClassVar[bool] = True
     #: test values beside the model: a typical parameter vector (used by the generic tests)
     example: ClassVar[dict[str, Any] | None] = None
 

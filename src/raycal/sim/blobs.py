@@ -50,6 +50,7 @@ class Blobs(CameraModel):
     """Any model plus local blob distortion; see the module docstring."""
 
     central = False
+    estimable = False          # a simulator: ground truth, never fitted
     example = {
         "params": [812.4, 810.9, 641.7, 398.2, -0.291, 0.0864, 6.1e-4, -3.2e-4, -0.0107],
         "image_size": [1280, 800],

@@ -75,6 +75,7 @@ class Catadioptric(CameraModel):
     """A ray-traced catadioptric camera; see the module docstring."""
 
     central = False
+    estimable = False          # a simulator: ground truth, never fitted
     param_names = ()
 
     @classmethod
