@@ -53,3 +53,29 @@ def as_rows(a, k: int) -> tuple[np.ndarray, tuple[int, ...]]:
         what = "points" if k == 3 else "pixels"
         raise ValueError(f"{what} must have shape (..., {k}), got {a.shape}")
     return np.ascontiguousarray(a.reshape(-1, k)), a.shape[:-1]
+
+
+class NativeCentral:
+    """Mixin for a :class:`~raycal.models.base.CentralModel` with compiled kernels: projection and
+    back projection without Jacobians go to ``_native_project(nat, P)`` /
+    ``_native_backproject(nat, q)`` (``(N, 3)``/``(N, 2)`` contiguous rows → ``(N, 2)``/``(N, 6)``);
+    everything else falls through to the NumPy reference of the model class."""
+
+    def project(self, points, jacobians: bool = False):
+        nat = get()
+        if jacobians or nat is None:
+            return super().project(points, jacobians)
+        P, shape = as_rows(points, 3)
+        return self._native_project(nat, P).reshape(shape + (2,))
+
+    def backproject(self, pixels, jacobians: bool = False):
+        nat = get()
+        if jacobians or nat is None:
+            return super().backproject(pixels, jacobians)
+        q, shape = as_rows(pixels, 2)
+        return self._native_backproject(nat, q).reshape(shape + (6,))
+
+    def unproject(self, pixels):
+        if get() is None:
+            return super().unproject(pixels)
+        return self.backproject(pixels)[..., :3]

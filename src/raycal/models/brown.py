@@ -302,7 +302,7 @@ def tilt_matrix(tau_x, tau_y, want_jac=False):
 
 
 # --------------------------------------------------------------------------------------------
-class BrownModel(CentralModel):
+class BrownModel(_native.NativeCentral, CentralModel):
     """Base of the OpenCV Brown–Conrady family; ``n_dist`` coefficients in OpenCV's order."""
 
     n_dist: ClassVar[int] = 14
@@ -429,28 +429,13 @@ class BrownModel(CentralModel):
         return np.concatenate([p, np.ones((len(p), 1))], -1)
 
     # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
-    def project(self, points, jacobians: bool = False):
-        nat = _native.get()
-        if jacobians or nat is None:
-            return super().project(points, jacobians)
-        P, shape = _native.as_rows(points, 3)
+    def _native_project(self, nat, P):
         coef = np.concatenate([self.params[:4], self.dist14()])
-        uv = nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P, _native.threads)
-        return uv.reshape(shape + (2,))
+        return nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P, _native.threads)
 
-    def backproject(self, pixels, jacobians: bool = False):
-        nat = _native.get()
-        if jacobians or nat is None:
-            return super().backproject(pixels, jacobians)
-        q, shape = _native.as_rows(pixels, 2)
+    def _native_backproject(self, nat, q):
         coef = np.concatenate([self.params[:4], self.dist14()])
-        L = nat.brown_backproject(coef, self.n_dist == 14, self._derived()[0], q, _native.threads)
-        return L.reshape(shape + (6,))
-
-    def unproject(self, pixels):
-        if _native.get() is None:
-            return super().unproject(pixels)
-        return self.backproject(pixels)[..., :3]
+        return nat.brown_backproject(coef, self.n_dist == 14, self._derived()[0], q, _native.threads)
 
     # -- OpenCV interop -----------------------------------------------------------------------
     def to_opencv(self) -> dict:

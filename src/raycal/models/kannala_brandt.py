@@ -47,7 +47,7 @@ def _poly(theta, k):
 
 
 @register("kannala-brandt")
-class KannalaBrandt(CentralModel):
+class KannalaBrandt(_native.NativeCentral, CentralModel):
     """OpenCV fisheye (Kannala–Brandt, 4 radial coefficients); see the module docstring."""
 
     param_names = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
@@ -164,26 +164,11 @@ class KannalaBrandt(CentralModel):
         return np.stack([s * mx, s * my, np.cos(th)], -1)
 
     # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
-    def project(self, points, jacobians: bool = False):
-        nat = _native.get()
-        if jacobians or nat is None:
-            return super().project(points, jacobians)
-        P, shape = _native.as_rows(points, 3)
-        uv = nat.kb_project(self.params, self.theta_max, P, _native.threads)
-        return uv.reshape(shape + (2,))
+    def _native_project(self, nat, P):
+        return nat.kb_project(self.params, self.theta_max, P, _native.threads)
 
-    def backproject(self, pixels, jacobians: bool = False):
-        nat = _native.get()
-        if jacobians or nat is None:
-            return super().backproject(pixels, jacobians)
-        q, shape = _native.as_rows(pixels, 2)
-        L = nat.kb_backproject(self.params, self.theta_max, q, _native.threads)
-        return L.reshape(shape + (6,))
-
-    def unproject(self, pixels):
-        if _native.get() is None:
-            return super().unproject(pixels)
-        return self.backproject(pixels)[..., :3]
+    def _native_backproject(self, nat, q):
+        return nat.kb_backproject(self.params, self.theta_max, q, _native.threads)
 
     def to_opencv(self) -> dict:
         fx, fy, cx, cy = (float(v) for v in self.params[:4])

@@ -40,7 +40,7 @@ from .registry import register
 
 
 @register("mei")
-class Mei(CentralModel):
+class Mei(_native.NativeCentral, CentralModel):
     """OpenCV omnidir (unified model + radial-tangential distortion); see the module docstring."""
 
     param_names = ("xi", "fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2")
@@ -139,26 +139,11 @@ class Mei(CentralModel):
         return D
 
     # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
-    def project(self, points, jacobians: bool = False):
-        nat = _native.get()
-        if jacobians or nat is None:
-            return super().project(points, jacobians)
-        P, shape = _native.as_rows(points, 3)
-        uv = nat.mei_project(self.params, self._derived()[0], P, _native.threads)
-        return uv.reshape(shape + (2,))
+    def _native_project(self, nat, P):
+        return nat.mei_project(self.params, self._derived()[0], P, _native.threads)
 
-    def backproject(self, pixels, jacobians: bool = False):
-        nat = _native.get()
-        if jacobians or nat is None:
-            return super().backproject(pixels, jacobians)
-        q, shape = _native.as_rows(pixels, 2)
-        L = nat.mei_backproject(self.params, self._derived()[0], q, _native.threads)
-        return L.reshape(shape + (6,))
-
-    def unproject(self, pixels):
-        if _native.get() is None:
-            return super().unproject(pixels)
-        return self.backproject(pixels)[..., :3]
+    def _native_backproject(self, nat, q):
+        return nat.mei_backproject(self.params, self._derived()[0], q, _native.threads)
 
     def to_opencv(self) -> dict:
         xi, fx, fy, sk, cx, cy = (float(v) for v in self.params[:6])
