@@ -64,34 +64,47 @@ class ReprojectionProblem(ResidualProblem):
         L[:, :3] = wrap_rotvec(L[:, :3])
         return L
 
-    def evaluate(self, g, L, jac, blocks=None):
-        blocks = range(self.n_blocks) if blocks is None else list(blocks)
+    def _stack(self, blocks):
+        key = tuple(blocks)
+        if getattr(self, "_stack_key", None) != key:
+            sizes = np.array([len(self.views[b][0]) for b in blocks], dtype=np.int64)
+            self._stack_key = key
+            self._stack_val = (np.concatenate([self.views[b][0] for b in blocks]),
+                               np.concatenate([self.views[b][1] for b in blocks]), sizes,
+                               np.repeat(np.arange(len(blocks)), sizes))
+        return self._stack_val
+
+    def evaluate_stacked(self, g, L, jac, blocks=None):
+        """All ``blocks`` at once: ``(r (N, 2), Jg (N, 2, n), Jl (N, 2, 6), sizes)``.
+
+        The rotation (and its left Jacobian) is computed once per view, not per point."""
+        blocks = list(range(self.n_blocks)) if blocks is None else list(blocks)
         if not blocks:
-            return []
+            return np.zeros((0, 2)), np.zeros((0, 2, self.n_global)), np.zeros((0, 2, 6)), \
+                np.zeros(0, np.int64)
         m = self._with(g)
-        Xs = [self.views[b][0] for b in blocks]
-        sizes = [len(X) for X in Xs]
-        R = np.concatenate([np.repeat(L[b][None, :3], n, 0) for b, n in zip(blocks, sizes)])
-        t = np.concatenate([np.repeat(L[b][None, 3:], n, 0) for b, n in zip(blocks, sizes)])
-        X = np.concatenate(Xs)
-        obs = np.concatenate([self.views[b][1] for b in blocks])
+        X, obs, sizes, rep = self._stack(blocks)
+        Lb = np.asarray(L, dtype=np.float64)[blocks]
+        R = so3.exp(Lb[:, :3])[rep]
+        Y = np.einsum("...ij,...j->...i", R, X)
         if jac:
-            Y, JR, _ = so3.transform(R, t, X, jacobian=True)
+            JR = -so3.skew(Y) @ so3.left_jacobian(Lb[:, :3])[rep]
+            Y = Y + Lb[rep, 3:]
             uv, JP, Jt = m.project(Y, jacobians=True)
-        else:
-            Y = so3.transform(R, t, X)
-            uv = m.project(Y)
-        r = obs - uv
+            Jl = -np.concatenate([JP @ JR, JP], axis=2)
+            return obs - uv, -Jt, Jl, sizes
+        Y = Y + Lb[rep, 3:]
+        return obs - m.project(Y), None, None, sizes
+
+    def evaluate(self, g, L, jac, blocks=None):
+        blocks = list(range(self.n_blocks)) if blocks is None else list(blocks)
+        r, Jg, Jl, sizes = self.evaluate_stacked(g, L, jac, blocks)
         out = []
         s = 0
-        for b, n in zip(blocks, sizes):
+        for n in sizes:
             sl = slice(s, s + n)
             s += n
-            if jac:
-                Jl = -np.concatenate([JP[sl] @ JR[sl], JP[sl]], axis=2)
-                out.append((r[sl], -Jt[sl], Jl))
-            else:
-                out.append((r[sl], None, None))
+            out.append((r[sl], Jg[sl], Jl[sl]) if jac else (r[sl], None, None))
         return out
 
 

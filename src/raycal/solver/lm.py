@@ -47,91 +47,168 @@ def _solve_spd(M, b):
 
 
 class _State:
-    """Residuals, weights and normal-equation pieces at one parameter point."""
+    """Residuals, weights and normal-equation pieces at one parameter point.
+
+    ``A (nf, nf)``, ``bg (nf,)``: global normal matrix and gradient; ``Bb (P, nf, nl)``,
+    ``Db (P, nl, nl)``, ``lb (P, nl)``: the blocks ``pb`` (indices into the problem's blocks)."""
 
     r: list
     wn: list
     cost: float
     n: int
-    parts: dict
+
+
+def _stacked(problem, g, L, jac, blocks):
+    """All blocks' residuals and Jacobians stacked: ``(r (N, d), Jg, Jl, sizes)``."""
+    f = getattr(problem, "evaluate_stacked", None)
+    if f is not None:
+        return f(g, L, jac, blocks)
+    d = problem.dim
+    outs = problem.evaluate(g, L, jac, blocks)
+    rs = [np.asarray(o[0], dtype=np.float64).reshape(-1, d) for o in outs]
+    sizes = np.array([len(r) for r in rs], dtype=np.int64)
+    if len(outs) == 1:                 # one block (pose, ray fit): no copies
+        if not jac:
+            return rs[0], None, None, sizes
+        K = len(rs[0])
+        return (rs[0], np.asarray(outs[0][1], dtype=np.float64).reshape(K, d, -1),
+                np.asarray(outs[0][2], dtype=np.float64).reshape(K, d, problem.n_local), sizes)
+    r = np.concatenate(rs) if rs else np.zeros((0, d))
+    if not jac:
+        return r, None, None, sizes
+    Jg = np.concatenate([np.asarray(o[1], dtype=np.float64).reshape(len(rr), d, -1)
+                         for o, rr in zip(outs, rs)])
+    Jl = np.concatenate([np.asarray(o[2], dtype=np.float64).reshape(len(rr), d, problem.n_local)
+                         for o, rr in zip(outs, rs)])
+    return r, Jg, Jl, sizes
+
+
+def _stacked_W(problem, blocks, sizes):
+    Ws = [problem.sqrt_info(b) for b in blocks]
+    if all(W is None for W in Ws):
+        return None
+    d = problem.dim
+    return np.concatenate([np.broadcast_to(np.eye(d), (n, d, d)) if W is None else np.asarray(W)
+                           for W, n in zip(Ws, sizes)])
 
 
 def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free):
     B = problem.n_blocks
     d = problem.dim
     blocks = [b for b in range(B) if active[b]]
-    outs = problem.evaluate(g, L, jac, blocks)
+    r, Jg, Jl, sizes = _stacked(problem, g, L, jac, blocks)
     st = _State()
     st.r = [None] * B
     st.wn = [None] * B
-    st.cost = 0.0
     st.n = 0
-    st.parts = {}
     nf = int(free.sum())
     nl = problem.n_local
-    for b, out in zip(blocks, outs):
-        r, Jg, Jl = out
-        r = np.asarray(r, dtype=np.float64).reshape(-1, d)
-        W = problem.sqrt_info(b)
-        rw = r if W is None else np.einsum("kij,kj->ki", W, r)
-        wn = np.linalg.norm(rw, axis=1)
-        st.r[b] = r
-        st.wn[b] = wn
-        use = masks[b] & np.isfinite(wn)
-        if jac:
-            use &= np.all(np.isfinite(np.asarray(Jg).reshape(len(r), -1)), axis=1)
-            if nl:
-                use &= np.all(np.isfinite(np.asarray(Jl).reshape(len(r), -1)), axis=1)
-        s = (wn[use] / sigma) ** 2
-        st.cost += sigma ** 2 * float(np.sum(_loss.rho(s, loss, c)))
-        st.n += int(use.sum())
-        if not jac:
-            continue
-        w = _loss.weight(s, loss, c)
-        sw = np.sqrt(w)[:, None]
-        ru = rw[use] * sw
-        Jg = np.asarray(Jg)[use][:, :, free] if nf else np.zeros((int(use.sum()), d, 0))
-        Jl = np.asarray(Jl)[use] if nl else np.zeros((int(use.sum()), d, 0))
-        if W is not None:
-            Wu = W[use]
-            Jg = Wu @ Jg
-            Jl = Wu @ Jl
-        mrows = Jg.shape[0] * d
-        Jg = (Jg * sw[:, :, None]).reshape(mrows, nf)
-        Jl = (Jl * sw[:, :, None]).reshape(mrows, nl)
-        ru = ru.reshape(-1)
-        st.parts[b] = (Jg.T @ Jg, Jg.T @ Jl, Jl.T @ Jl, -Jg.T @ ru, -Jl.T @ ru)
+    W = _stacked_W(problem, blocks, sizes)
+    rw = r if W is None else np.einsum("kij,kj->ki", W, r)
+    wn = np.linalg.norm(rw, axis=1)
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    for b, s0, s1 in zip(blocks, starts, ends):
+        st.r[b] = r[s0:s1]
+        st.wn[b] = wn[s0:s1]
+    use = (np.concatenate([masks[b] for b in blocks]) if blocks else np.zeros(0, bool)) \
+        & np.isfinite(wn)
+    if jac:
+        if not np.isfinite(Jg).all():
+            use &= np.all(np.isfinite(Jg.reshape(len(r), -1)), axis=1)
+        if nl and not np.isfinite(Jl).all():
+            use &= np.all(np.isfinite(Jl.reshape(len(r), -1)), axis=1)
+    s = (wn[use] / sigma) ** 2
+    rh = _loss.rho(s, loss, c)
+    # used points per block (for the per-block sums, kept in the order of the original loop)
+    nuse = np.add.reduceat(use.astype(np.int64), starts) if len(r) else np.zeros(len(blocks), int)
+    nuse[sizes == 0] = 0
+    ue = np.cumsum(nuse)
+    us = ue - nuse
+    st.cost = 0.0
+    for a0, a1 in zip(us, ue):
+        st.cost += sigma ** 2 * float(np.sum(rh[a0:a1]))
+    st.n = int(use.sum())
+    if not jac:
+        return st
+    w = _loss.weight(s, loss, c)
+    sw = np.sqrt(w)[:, None]
+    alluse = st.n == len(r)            # skip the copies of fancy indexing when nothing is masked
+    ru = (rw if alluse else rw[use]) * sw
+    if nf:
+        Jg = Jg if alluse else Jg[use]
+        Jg = Jg if nf == len(free) else Jg[:, :, free]
+    else:
+        Jg = np.zeros((st.n, d, 0))
+    Jl = (Jl if alluse else Jl[use]) if nl else np.zeros((st.n, d, 0))
+    if W is not None:
+        Wu = W if alluse else W[use]
+        Jg = Wu @ Jg
+        Jl = Wu @ Jl
+    if loss != "linear":               # unit weights otherwise (multiplying by 1 is exact)
+        Jg = Jg * sw[:, :, None]
+        Jl = Jl * sw[:, :, None]
+    mrows = Jg.shape[0] * d
+    Jg2 = Jg.reshape(mrows, nf)
+    ru2 = ru.reshape(-1)
+    st.A = Jg2.T @ Jg2
+    st.bg = -Jg2.T @ ru2
+    pb = np.array([b for b, k in zip(blocks, nuse) if k > 0], dtype=np.int64)
+    st.pb = pb
+    if nl and len(pb):
+        nz = nuse > 0
+        idx = us[nz]
+        st.Bb = np.add.reduceat(np.einsum("kdi,kdj->kij", Jg, Jl), idx, axis=0)
+        st.Db = np.add.reduceat(np.einsum("kdi,kdj->kij", Jl, Jl), idx, axis=0)
+        st.lb = -np.add.reduceat(np.einsum("kdi,kd->ki", Jl, ru), idx, axis=0)
+    else:
+        st.Bb = np.zeros((len(pb), nf, nl))
+        st.Db = np.zeros((len(pb), nl, nl))
+        st.lb = np.zeros((len(pb), nl))
     return st
 
 
+def _batch_inv_spd(M):
+    """Inverses of a stack of SPD matrices (per-matrix fallback as :func:`_safe_inv_spd`)."""
+    if len(M) == 0:
+        return M.copy()
+    try:
+        np.linalg.cholesky(M)
+        return np.linalg.inv(M)
+    except np.linalg.LinAlgError:
+        return np.stack([_safe_inv_spd(m) for m in M])
+
+
 def _step(problem, st, lam, nf, nl):
-    """Damped Schur solve; returns δg (free), {b: δl_b}, predicted cost decrease."""
-    A = np.zeros((nf, nf))
-    bg = np.zeros(nf)
-    terms = {}
-    for b, (Ab, Bb, Db, gb, lb) in st.parts.items():
-        A += Ab
-        bg += gb
+    """Damped Schur solve; returns δg (free), δl (P, nl) for the blocks ``st.pb``, predicted
+    cost decrease."""
+    A = st.A
+    bg = st.bg
     dA = np.diag(A).copy()
     Ad = A + np.diag(lam * dA + 1e-12 * max(dA.max() if nf else 0.0, 1e-300))
     S = Ad.copy()
     rhs = bg.copy()
-    for b, (Ab, Bb, Db, gb, lb) in st.parts.items():
-        if nl:
-            dD = np.diag(Db)
-            Dd = Db + np.diag(lam * dD + 1e-12 * max(dD.max(), 1e-300))
-            Dinv = _safe_inv_spd(Dd)
-            BD = Bb @ Dinv
-            S -= BD @ Bb.T
-            rhs -= BD @ lb
-            terms[b] = (Dinv, Bb, lb)
+    Dinv = None
+    if nl and len(st.pb):
+        Db = st.Db
+        dD = np.diagonal(Db, axis1=1, axis2=2)
+        fl = 1e-12 * np.maximum(dD.max(axis=1), 1e-300)
+        Dd = Db.copy()
+        ii = np.arange(nl)
+        Dd[:, ii, ii] += lam * dD + fl[:, None]
+        Dinv = _batch_inv_spd(Dd)
+        BD = st.Bb @ Dinv
+        S -= np.einsum("bij,bkj->ik", BD, st.Bb)
+        rhs -= np.einsum("bij,bj->i", BD, st.lb)
     dg = _solve_spd(S, rhs) if nf else np.zeros(0)
-    dl = {}
     pred = float(dg @ bg)
     dlam = float(dg @ (lam * dA * dg))
-    for b, (Dinv, Bb, lb) in terms.items():
-        dl[b] = Dinv @ (lb - Bb.T @ dg)
-        pred += float(dl[b] @ lb)
+    if Dinv is not None:
+        v = st.lb - np.einsum("bij,i->bj", st.Bb, dg)
+        dl = np.einsum("bij,bj->bi", Dinv, v)
+        pred += float(np.sum(dl * st.lb))
+    else:
+        dl = np.zeros((len(st.pb), nl))
     # predicted decrease of 2× cost model: 2 δᵀb − δᵀHδ  = δᵀb + δᵀ λ diag δ  (δ solves (H+λD)δ=b)
     return dg, dl, 0.5 * (pred + dlam)
 
@@ -159,8 +236,8 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
         g_new[free] += dg
         g_new = problem.normalize_global(np.clip(g_new, lo, hi))
         L_new = L.copy()
-        for b, v in dl.items():
-            L_new[b] += v
+        if len(st.pb) and nl:
+            L_new[st.pb] += dl
         L_new = problem.normalize_local(L_new)
         ok = bool(np.all(np.isfinite(g_new)) and np.all(np.isfinite(L_new[active])))
         if ok:
@@ -291,21 +368,16 @@ def _covariance(problem, g, L, active, masks, free, scale):
     ng, nl, B = problem.n_global, problem.n_local, problem.n_blocks
     st = _evaluate(problem, g, L, active, masks, True, "linear", 1.0, 1.0, free)
     nf = int(free.sum())
-    A = np.zeros((nf, nf))
-    Dinvs = {}
-    for b, (Ab, Bb, Db, _, _) in st.parts.items():
-        A += Ab
-    S = A.copy()
-    for b, (Ab, Bb, Db, _, _) in st.parts.items():
-        if nl:
-            Dinv = _safe_inv_spd(Db)
-            Dinvs[b] = (Dinv, Bb)
-            S -= Bb @ Dinv @ Bb.T
+    S = st.A.copy()
+    Dinv = None
+    if nl and len(st.pb):
+        Dinv = _batch_inv_spd(st.Db)
+        S -= np.einsum("bij,bjk,blk->il", st.Bb, Dinv, st.Bb)
     Sinv = _safe_inv_spd(S) if nf else np.zeros((0, 0))
     cov_g = np.zeros((ng, ng))
     cov_g[np.ix_(free, free)] = scale * Sinv
     cov_l = np.full((B, nl, nl), np.nan)
-    for b, (Dinv, Bb) in Dinvs.items():
-        X = Dinv @ Bb.T                   # (nl, nf)
-        cov_l[b] = scale * (Dinv + X @ Sinv @ X.T)
+    if Dinv is not None:
+        X = Dinv @ np.swapaxes(st.Bb, 1, 2)          # (P, nl, nf)
+        cov_l[st.pb] = scale * (Dinv + X @ Sinv @ np.swapaxes(X, 1, 2))
     return cov_g, cov_l
