@@ -85,10 +85,15 @@ def _null_vector(M):
     return h / np.linalg.norm(h)
 
 
-def _stage1(p, X):
+_NOT_GIVEN = object()
+
+
+def _stage1(p, X, pf=_NOT_GIVEN):
     """Radial-constraint candidates for one view: list of (R rows 1,2 known; returns full R, t1, t2)
-    hypotheses ``(R, t12)`` — R complete (third row from orthonormality), ``t3`` unknown."""
-    pf = plane_frame(X)
+    hypotheses ``(R, t12)`` — R complete (third row from orthonormality), ``t3`` unknown.
+    ``pf``: :func:`plane_frame` of ``X`` if already known (it does not depend on the centre)."""
+    if pf is _NOT_GIVEN:
+        pf = plane_frame(X)
     u, v = p[:, 0], p[:, 1]
     cands = []
     if pf is None:
@@ -138,15 +143,20 @@ def _stage1(p, X):
     return cands
 
 
-def _stage2_rows(p, X, R, t12, o, Q):
+def _stage2_basis(p):
+    rho = np.linalg.norm(p, axis=1)
+    return np.stack([np.ones_like(rho)] + [rho ** k for k in range(2, DEGREE + 1)], -1)
+
+
+def _stage2_rows(p, X, R, t12, o, Q, basis=None):
     """Rows of the stage-2 system for one view: ``(M_poly (2K, DEG), m_t3 (2K,), rhs (2K,))``."""
     Xl = (X - o) @ Q if o is not None else X      # plane/own frame coordinates
     Y = Xl @ R.T
     A = Y[:, 0] + t12[0]
     B = Y[:, 1] + t12[1]
     Z = Y[:, 2]
-    rho = np.linalg.norm(p, axis=1)
-    basis = np.stack([np.ones_like(rho)] + [rho ** k for k in range(2, DEGREE + 1)], -1)
+    if basis is None:
+        basis = _stage2_basis(p)
     M = np.concatenate([basis * A[:, None], basis * B[:, None]])
     mt = np.concatenate([-p[:, 0], -p[:, 1]])
     rhs = np.concatenate([p[:, 0] * Z, p[:, 1] * Z])
@@ -198,27 +208,33 @@ def _angular_cost(poly, views, poses):
     return float(np.mean(np.concatenate(err)))
 
 
-def _fit_at_centre(views, c, N):
-    """Stages 1–2 at a given centre: ``(poly, poses, cost)`` or ``None``."""
+def _fit_at_centre(views, c, N, pfs=None):
+    """Stages 1–2 at a given centre: ``(poly, poses, cost)`` or ``None``. ``pfs``: the views'
+    :func:`plane_frame` (computed here if not given)."""
     pv = [((q - c) / N, X) for X, q in views]
-    cands = [_stage1(p, X) for p, X in pv]
+    if pfs is None:
+        pfs = [plane_frame(X) for X, _ in views]
+    cands = [_stage1(p, X, pf) for (p, X), pf in zip(pv, pfs)]
     chosen = []
+    rows = []
     for (p, X), cl in zip(pv, cands):
+        basis = _stage2_basis(p)
         if len(cl) == 1:
             chosen.append(cl[0])
+            rows.append(_stage2_rows(p, X, *cl[0], basis=basis))
             continue
-        best, bc = None, np.inf
+        best, bc, brow = None, np.inf, None
         for cand in cl:
-            M, mt, rhs = _stage2_rows(p, X, *cand)
+            M, mt, rhs = _stage2_rows(p, X, *cand, basis=basis)
             a, _, res = _solve_stage2([(M, mt, rhs)], degree_cols=2)
             rc = float(res @ res)
             # positive a0 required: points in front at the centre
             if not a[0] > 0:
                 rc *= 1e6
             if rc < bc:
-                best, bc = cand, rc
+                best, bc, brow = cand, rc, (M, mt, rhs)
         chosen.append(best)
-    rows = [_stage2_rows(p, X, *cand) for (p, X), cand in zip(pv, chosen)]
+        rows.append(brow if brow is not None else _stage2_rows(p, X, *best, basis=basis))
     a, t3, _ = _solve_stage2(rows)
     if not np.all(np.isfinite(a)) or a[0] <= 0:
         return None
@@ -237,7 +253,8 @@ def generic_init(views, image_size, *, search_centre=True):
     w, h = image_size
     N = 0.5 * np.hypot(w, h)
     c0 = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    best = _fit_at_centre(views, c0, N)
+    pfs = [plane_frame(X) for X, _ in views]
+    best = _fit_at_centre(views, c0, N, pfs)
     if search_centre:
         span = 0.15 * np.array([w, h])
         c_best = c0
@@ -246,7 +263,7 @@ def generic_init(views, image_size, *, search_centre=True):
             grid = [c_best + np.array([i, j]) * span / 2 for i in steps for j in steps
                     if level == 0 or (i, j) != (0, 0)]
             for c in grid:
-                r = _fit_at_centre(views, c, N)
+                r = _fit_at_centre(views, c, N, pfs)
                 if r is not None and (best is None or r[2] < best[2]):
                     best, c_best = r, c
             steps = (-1, 0, 1)
@@ -317,8 +334,9 @@ class _RayFitProblem(ResidualProblem):
 
     def evaluate(self, g, L, jac, blocks=None):
         m = self.model
-        m.params = np.asarray(g, float).copy()
-        m._params_changed()
+        if not np.array_equal(m.params, g):       # derived quantities only when θ changed
+            m.params = np.asarray(g, float).copy()
+            m._params_changed()
         if jac:
             uv, _, Jt = m.project(self.d, jacobians=True)
             return [(self.q - uv, -Jt, np.zeros((len(uv), 2, 0)))]

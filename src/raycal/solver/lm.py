@@ -92,6 +92,14 @@ def _stacked_W(problem, blocks, sizes):
                            for W, n in zip(Ws, sizes)])
 
 
+def _whiten(W, r):
+    return r if W is None else np.einsum("kij,kj->ki", W, r)
+
+
+def _whitened_norm(problem, blocks, r, sizes):
+    return np.linalg.norm(_whiten(_stacked_W(problem, blocks, sizes), r), axis=1)
+
+
 def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free):
     B = problem.n_blocks
     d = problem.dim
@@ -104,7 +112,7 @@ def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free):
     nf = int(free.sum())
     nl = problem.n_local
     W = _stacked_W(problem, blocks, sizes)
-    rw = r if W is None else np.einsum("kij,kj->ki", W, r)
+    rw = _whiten(W, r)
     wn = np.linalg.norm(rw, axis=1)
     ends = np.cumsum(sizes)
     starts = ends - sizes
@@ -280,10 +288,15 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
         min_block_inliers = max(1, (nl + d - 1) // d + 1)
     if sigma_known is None:
         sigma_known = all(problem.sqrt_info(b) is not None for b in range(B))
-    first = problem.evaluate(g, L, False, [b for b in range(B) if active[b]])
+    blocks0 = [b for b in range(B) if active[b]]
+    r0, _, _, sizes0 = _stacked(problem, g, L, False, blocks0)
     masks = [None] * B
-    for b, out in zip([b for b in range(B) if active[b]], first):
-        masks[b] = np.all(np.isfinite(np.asarray(out[0]).reshape(-1, d)), axis=1)
+    wn0 = {}
+    ok0 = np.all(np.isfinite(r0), axis=1)
+    wnall = _whitened_norm(problem, blocks0, r0, sizes0)
+    for b, s0, s1 in zip(blocks0, np.cumsum(sizes0) - sizes0, np.cumsum(sizes0)):
+        masks[b] = ok0[s0:s1]
+        wn0[b] = wnall[s0:s1]
     for b in range(B):
         if masks[b] is None:
             masks[b] = np.zeros(0, bool)
@@ -295,8 +308,11 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
     for rnd in range(rounds):
         # noise scale for the robust loss: estimated from the residuals, also when covariances
         # are given (then σ̂ ≈ 1 if they are right; mis-scaled ones must not reject everything)
-        st0 = _evaluate(problem, g, L, active, masks, False, "linear", 1.0, 1.0, free)
-        allw = np.concatenate([st0.wn[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
+        if rnd == 0:            # the residuals at the start point are known already
+            wnr = wn0
+        else:
+            wnr = _evaluate(problem, g, L, active, masks, False, "linear", 1.0, 1.0, free).wn
+        allw = np.concatenate([wnr[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
         sig = max(_loss.robust_sigma(allw, d), 1e-12)
         if sigma_known:
             sig = max(sig, 1.0)
@@ -351,7 +367,8 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
         scale = 1.0 if cov_ok else sigma0 ** 2
     cov_g = cov_l = None
     if covariance:
-        cov_g, cov_l = _covariance(problem, g, L, active, masks, free, scale)
+        # the polish is plain least squares at unit σ: its final state holds the normal matrix
+        cov_g, cov_l = _covariance(problem, g, L, active, masks, free, scale, st)
     Lout = L.copy()
     Lout[~active] = np.nan
     inl = [masks[b] if active[b] else np.zeros_like(masks[b]) for b in range(B)]
@@ -364,9 +381,10 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
                                                f"scaled by sigma0²"))
 
 
-def _covariance(problem, g, L, active, masks, free, scale):
+def _covariance(problem, g, L, active, masks, free, scale, st=None):
     ng, nl, B = problem.n_global, problem.n_local, problem.n_blocks
-    st = _evaluate(problem, g, L, active, masks, True, "linear", 1.0, 1.0, free)
+    if st is None or not hasattr(st, "A"):
+        st = _evaluate(problem, g, L, active, masks, True, "linear", 1.0, 1.0, free)
     nf = int(free.sum())
     S = st.A.copy()
     Dinv = None
