@@ -562,7 +562,7 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
         # the zero field
         nact = len([i for i in range(len(data)) if np.all(np.isfinite(poses[i]))])
         m0 = min(w, h)
-        cands = [m0 / 6.0, m0 / 10.0, m0 / 16.0]
+        cands = [m0 / 6.0, m0 / 10.0, m0 / 16.0, m0 / 24.0]
         spacing, cv_tab = cands[1], []
         if guard and nact >= 6:
             best = None
