@@ -8,7 +8,8 @@
    (intrinsics fixed, robust per-view pose) — every raycal model and every OpenCV calibrator.
 3. Timing: each calibrator's wall time; ratios raycal / OpenCV on the same data.
 
-Run: ``PYTHONPATH=src python benchmarks/bench_calibrate_real.py``
+Run: ``PYTHONPATH=src python benchmarks/bench_calibrate_real.py`` (``--timing``: refresh only the
+timing table, best of 3 runs each).
 """
 from __future__ import annotations
 
@@ -165,10 +166,63 @@ def rich_section(log, degree=6):
     write_section("calibrate_real_rich", "Calibration on real data: rich polynomial model", body)
 
 
+TIMING_HEAD = "### Timing (same corners, same run): raycal (all-points LS, incl. initialisation) / OpenCV\n"
+
+
+def timing_rows(log, repeats=3):
+    """raycal (kannala-brandt, mei, pinhole; plain LS incl. initialisation) and every OpenCV
+    calibrator on each OCamCalib set's corners; the best of ``repeats`` runs of each (the
+    machine is shared)."""
+    rows = []
+    for cam in TARGETS:
+        obs = observations.load(DATA / "ocamcalib" / cam / "urban_subpixel.obs.json")
+        cv = {}
+        for cname, f in OPENCV.items():
+            best = None
+            for _ in range(repeats):
+                res, _, err = _run(lambda: f(obs))
+                if res is None:
+                    break
+                best = res[2] if best is None else min(best, res[2])
+            if best is not None:
+                cv[cname] = best
+        for name in ("kannala-brandt", "mei", "pinhole"):
+            ts = []
+            for _ in range(repeats):
+                res, t_r, err = _run(lambda: calibrate(obs, name, loss="linear", reject=False))
+                ts.append(t_r)
+            t_r = min(ts)
+            txt = f"{t_r:.2f}" if res is not None else f"{t_r:.2f} ({err})"
+            for cname, dt_cv in cv.items():
+                rows.append([cam, name, cname, txt, f"{dt_cv:.3f}", f"{t_r / dt_cv:.1f}"])
+            log(f"timing {cam} {name}: {txt} s")
+    return rows
+
+
+def timing_only(log):
+    """Refresh only the timing table of the ``calibrate_real`` section (the rest is kept)."""
+    from _report import REPORT
+    rows = timing_rows(log)
+    text = REPORT.read_text()
+    a = text.index("<!-- begin calibrate_real -->")
+    b = text.index("<!-- end calibrate_real -->")
+    sec = text[a:b]
+    body = sec.split("\n", 3)[3]                    # after marker, title, blank line
+    body = body.split("\n", 2)[2] if body.startswith("*") else body   # drop the old stamp
+    head = body[:body.index(TIMING_HEAD)] if TIMING_HEAD in body else body + "\n"
+    body = (head + TIMING_HEAD + "\nBest of 3 runs each; the other tables of this section are from "
+            "the last full run.\n\n" + table(["camera", "raycal model", "OpenCV", "raycal s", "OpenCV s",
+                                             "ratio"], rows))
+    write_section("calibrate_real", "Calibration on real data (raycal vs published and OpenCV)", body)
+
+
 def main():
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     if "--rich" in sys.argv:
         rich_section(log)
+        return
+    if "--timing" in sys.argv:
+        timing_only(log)
         return
     o_rows, o_sum, timing = ocamcalib_section(log)
     b_rows, b_sum = babelcalib_section(log)
@@ -189,7 +243,7 @@ def main():
             "\n" + table(["split", "best raycal", "test RMS", "best OpenCV", "test RMS", "raycal ≤ OpenCV"],
                          [[k, s["best_raycal"], s["test_rms"], s["best_opencv"], s["opencv_test_rms"], s["holds"]]
                           for k, s in b_sum.items()]),
-            "\n### Timing (same corners, same run): raycal (all-points LS, incl. initialisation) / OpenCV\n",
+            "\n" + TIMING_HEAD,
             table(["camera", "raycal model", "OpenCV", "raycal s", "OpenCV s", "ratio"], timing)]
     write_section("calibrate_real", "Calibration on real data (raycal vs published and OpenCV)", "\n".join(body))
     print(json.dumps({"ocamcalib": o_sum, "babelcalib": b_sum}, indent=1))

@@ -75,6 +75,14 @@ class PolyBackprojection:
         return self.a[0] * self.N
 
 
+def _cross(a, b):
+    """``a × b`` over the last axis of 3-vectors, the same operations as ``np.cross`` (same bits)
+    without its axis bookkeeping (it dominated the initialisation's small-array overhead)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
 def _null_vector(M):
     """Unit vector minimising |M h| (smallest right singular vector, via the small Gram matrix)."""
     sc = np.linalg.norm(M, axis=0)
@@ -109,7 +117,7 @@ def _stage1(p, X, pf=_NOT_GIVEN):
             r1, r2, t1, t2 = -r1, -r2, -t1, -t2
         U, _, Vt = np.linalg.svd(np.stack([r1, r2]), full_matrices=False)
         R12 = U @ Vt
-        R = np.stack([R12[0], R12[1], np.cross(R12[0], R12[1])])
+        R = np.stack([R12[0], R12[1], _cross(R12[0], R12[1])])
         cands.append((R, np.array([t1, t2]), np.zeros(3), np.eye(3)))
         return cands
     o, Q, xy = pf
@@ -138,7 +146,7 @@ def _stage1(p, X, pf=_NOT_GIVEN):
             c1, c2, tt = -c1, -c2, -tt
         U, _, Vt = np.linalg.svd(np.stack([c1, c2], 1), full_matrices=False)
         C12 = U @ Vt
-        Rp = np.stack([C12[:, 0], C12[:, 1], np.cross(C12[:, 0], C12[:, 1])], 1)
+        Rp = np.stack([C12[:, 0], C12[:, 1], _cross(C12[:, 0], C12[:, 1])], 1)
         cands.append((Rp, tt, o, Q))
     return cands
 
@@ -204,7 +212,7 @@ def _angular_cost(poly, views, poses):
         d = poly.rays(q)
         Y = X @ R.T + t
         Y = Y / np.linalg.norm(Y, axis=1, keepdims=True)
-        err.append(np.sum(np.cross(d, Y) ** 2, axis=1))
+        err.append(np.sum(_cross(d, Y) ** 2, axis=1))
     return float(np.mean(np.concatenate(err)))
 
 
