@@ -32,3 +32,15 @@ def numeric_jacobian(f, x, eps=1e-6):
         xm = x.copy(); xm[k] -= h
         cols.append((np.asarray(f(xp)) - np.asarray(f(xm))) / (2 * h))
     return np.stack(cols, -1)
+
+
+def cli_env(**extra) -> dict:
+    """Environment for ``python -m raycal`` subprocesses: the same raycal the tests import (the
+    installed package in CI, ``src/`` in a development checkout), not whatever ``src/`` holds."""
+    import os
+
+    import raycal
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(Path(raycal.__file__).resolve().parents[1])
+    env.update(extra)
+    return env

@@ -14,6 +14,7 @@ from raycal.analysis.compare import compare, compare_fields
 from raycal.errors import InputError
 from raycal.models import registry
 from raycal.sim import presets
+from conftest import cli_env
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = ("pixels", "mean_deg", "std_deg", "p95_deg", "max_deg", "mean_mm", "max_mm", "mean_px", "max_px")
@@ -64,7 +65,7 @@ def test_size_mismatch_and_cli(tmp_path):
         compare(_pin(1200.0), registry.get("pinhole")([1200.0, 1200.0, 640, 360, 0, 0, 0, 0, 0], (1280, 720)))
     raycal.save(presets.camera("thesis-mpc"), tmp_path / "a.json")
     raycal.save(presets.camera("thesis-mpc-blobs"), tmp_path / "b.json")
-    env = {"PYTHONPATH": str(ROOT / "src"), "PATH": "/usr/bin:/bin"}
+    env = cli_env()
     r = subprocess.run([sys.executable, "-m", "raycal", "compare", str(tmp_path / "a.json"), str(tmp_path / "b.json"),
                         "--distance", "5", "--json"], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr

@@ -8,12 +8,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from conftest import cli_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(*args):
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
+    env = cli_env()
     return subprocess.run([sys.executable, "-m", "raycal", "detect", *map(str, args)],
                           capture_output=True, text=True, env=env, cwd=ROOT)
 

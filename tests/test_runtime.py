@@ -14,6 +14,7 @@ import pytest
 import raycal
 from raycal.models import registry
 from raycal.runtime.rectify import Rectifier, reference_remap
+from conftest import cli_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,7 +137,7 @@ def test_directions_match_extended_omni():
 
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "raycal", *args], capture_output=True, text=True,
-                          cwd=ROOT, env={"PYTHONPATH": str(ROOT / "src"), "PATH": "/usr/bin:/bin"})
+                          cwd=ROOT, env=cli_env())
 
 
 def test_cli_undistort(tmp_path):

@@ -12,12 +12,13 @@ import raycal
 from raycal import observations as obsio
 from raycal.cli.main import main
 from raycal.geometry import so3
+from conftest import cli_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(args):
-    env = {"PYTHONPATH": str(ROOT / "src"), "PATH": "/usr/bin:/bin"}
+    env = cli_env()
     return subprocess.run([sys.executable, "-m", "raycal"] + args, capture_output=True, text=True,
                           env=env, cwd=ROOT)
 
