@@ -132,10 +132,13 @@ class FixedModelPoseProblem(ResidualProblem):
         return g
 
     def evaluate(self, g, L, jac, blocks=None):
-        r_, t_ = g[:3], g[3:]
+        # the rotation (and its left Jacobian) once, repeated per point: the same values as
+        # so3.transform on the broadcast rotation vector, without K evaluations of exp
+        r_, t_ = g[None, :3], g[3:]
+        K = len(self.X)
+        Y = np.einsum("...ij,...j->...i", np.repeat(so3.exp(r_), K, 0), self.X)
         if jac:
-            Y, JR, _ = so3.transform(np.broadcast_to(r_, self.X.shape), t_, self.X, jacobian=True)
-            uv, JP, _ = self.model.project(Y, jacobians=True)
-            return [(self.q - uv, -np.concatenate([JP @ JR, JP], axis=2), np.zeros((len(Y), 2, 0)))]
-        Y = so3.transform(np.broadcast_to(r_, self.X.shape), t_, self.X)
-        return [(self.q - self.model.project(Y), None, None)]
+            JR = -so3.skew(Y) @ np.repeat(so3.left_jacobian(r_), K, 0)
+            uv, JP, _ = self.model.project(Y + t_, jacobians=True)
+            return [(self.q - uv, -np.concatenate([JP @ JR, JP], axis=2), np.zeros((K, 2, 0)))]
+        return [(self.q - self.model.project(Y + t_), None, None)]
