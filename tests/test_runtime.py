@@ -61,10 +61,9 @@ def test_output_matches_float64_remap(pin_rect, channels, dtype):
     ref = reference_remap(img, mx, my)
     scale = 1 if dtype == np.uint8 else 257            # grey levels of 8-bit
     diff = np.abs(out.astype(float) - ref) / scale
-    # rounding (½) + the 1/2048 px coordinate quantisation times the steepest local difference
-    f = img.astype(float) / scale
-    grad = max(np.abs(np.diff(f, axis=0)).max(), np.abs(np.diff(f, axis=1)).max())
-    assert diff.max() <= 0.5 + grad / 2048 * 2 + 1e-3, (diff.max(), grad)
+    # exact fractional weights (no coordinate quantisation): only the final rounding (½) remains,
+    # plus float round-off (≤ ~1e-4 grey levels for 8-bit)
+    assert diff.max() <= 0.5 + 1e-3, diff.max()
     assert diff.mean() < 0.26
     # against the exact (float64 model) map: the tables' ≤ threshold map error only
     yy, xx = np.mgrid[0:h, 0:w]

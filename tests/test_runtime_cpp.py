@@ -12,8 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("flags", [["-O2"], ["-O2", "-DRAYCAL_NO_AVX2", "-mno-sse2"]],
-                         ids=["native-dispatch", "portable-scalar"])
+@pytest.mark.parametrize("flags", [["-O2"], ["-O2", "-DRAYCAL_NO_AVX2"], ["-O2", "-DRAYCAL_NO_AVX2", "-mno-sse2"]],
+                         ids=["native-dispatch", "sse2", "portable-scalar"])
 def test_cpp_runtime_program(tmp_path, flags):
     gxx = shutil.which("g++")
     if gxx is None:

@@ -14,6 +14,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <thread>
+#include <utility>
 #include <cstring>
 #include <vector>
 
@@ -52,27 +53,23 @@ inline T round_sat(float v) {
   return static_cast<T>(static_cast<int>(v + 0.5f));
 }
 
-// Bilinear weights in fixed point with 10 fractional bits (1/1024 px: the coordinate
-// quantisation error is <= 1/2048 px, far below the 1/32 px of OpenCV's CV_16SC2 maps); all
-// arithmetic after the coordinate is integer (int32 for 8-bit, int64 for 16-bit images).
-constexpr int kFracBits = 10;
-constexpr int kOne = 1 << kFracBits;
-
-template <class T> struct Acc { using type = int32_t; };
-template <> struct Acc<uint16_t> { using type = int64_t; };
+// Scalar bilinear kernel (tails, image corners, no-SIMD builds): exact fractional weights
+// fx = sx - floor(sx) (no coordinate quantisation), blended in float for 8-bit images and in
+// double for 16-bit ones, so the only error is the final rounding (+ ~1e-5 grey levels).
+template <class T> struct Blend { using type = float; };
+template <> struct Blend<uint16_t> { using type = double; };
 
 template <class T, int C>
 inline void remap_row_fixed(const ImageView<const T>& src, T* RAYCAL_RESTRICT out,
                             const float* RAYCAL_RESTRICT dx, const float* RAYCAL_RESTRICT dy,
                             int x0, int x1, float yf, T fill) {
   // locals: stores through T* (a char type for 8-bit) would otherwise force reloads of src.*
-  using A = typename Acc<T>::type;
+  using F = typename Blend<T>::type;
   const T* RAYCAL_RESTRICT base = src.data;
   const int sw = src.width, sh = src.height;
   const float wmax = static_cast<float>(sw - 1), hmax = static_cast<float>(sh - 1);
   const std::ptrdiff_t st = src.stride;
-  const int xlast = (sw - 2) << kFracBits, ylast = (sh - 2) << kFracBits;
-  const A half = A(1) << (2 * kFracBits - 1);
+  const F hi = static_cast<F>(sizeof(T) == 1 ? 255 : 65535);
   for (int x = x0; x < x1; ++x) {
     const float sx = x + dx[x], sy = yf + dy[x];
     T* o = out + static_cast<std::ptrdiff_t>(x) * C;
@@ -80,15 +77,15 @@ inline void remap_row_fixed(const ImageView<const T>& src, T* RAYCAL_RESTRICT ou
       for (int c = 0; c < C; ++c) o[c] = fill;
       continue;
     }
-    const int X = static_cast<int>(sx * kOne + 0.5f), Y = static_cast<int>(sy * kOne + 0.5f);
-    const int Xc = X < xlast ? X : xlast, Yc = Y < ylast ? Y : ylast;
-    const int ix = Xc >> kFracBits, iy = Yc >> kFracBits;
-    const A fx = (Xc & (kOne - 1)) + (X - Xc), fy = (Yc & (kOne - 1)) + (Y - Yc);
+    const int ix = std::min(static_cast<int>(sx), sw - 2), iy = std::min(static_cast<int>(sy), sh - 2);
+    const F fx = static_cast<F>(sx) - static_cast<F>(ix), fy = static_cast<F>(sy) - static_cast<F>(iy);
     const T* p = base + iy * st + static_cast<std::ptrdiff_t>(ix) * C;
     for (int c = 0; c < C; ++c) {
-      const A a = p[c], b = p[c + C], d = p[st + c], e = p[st + c + C];
-      const A top = (a << kFracBits) + fx * (b - a), bot = (d << kFracBits) + fx * (e - d);
-      o[c] = static_cast<T>(((top << kFracBits) + fy * (bot - top) + half) >> (2 * kFracBits));
+      const F a = p[c], b = p[c + C], d = p[st + c], e = p[st + c + C];
+      const F top = a + fx * (b - a), bot = d + fx * (e - d);
+      F v = top + fy * (bot - top);
+      v = v < F(0) ? F(0) : (v > hi ? hi : v);
+      o[c] = static_cast<T>(static_cast<int>(v + F(0.5)));
     }
   }
 }
@@ -118,9 +115,9 @@ inline void remap_row_generic(const ImageView<const T>& src, T* out, const float
 }
 
 #if RAYCAL_SSE2
-// SSE2 kernels, four output pixels per step: coordinates, validity and 10-bit fixed-point
-// weights in vector registers, 2x2 neighbourhoods fetched with scalar loads, horizontal blend
-// with _mm_madd_epi16 (exact integers), vertical blend and rounding in float.
+// SSE2 kernels (builds / CPUs without AVX2), four output pixels per step: coordinates, validity
+// and exact float weights fx = sx - floor(sx) in vector registers, 2x2 neighbourhoods fetched
+// with scalar loads, blend and rounding in float (no coordinate quantisation).
 inline void remap_row_u8c1_sse2(const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out,
                                 const float* RAYCAL_RESTRICT dx, const float* RAYCAL_RESTRICT dy,
                                 int x0, int x1, float yf, uint8_t fill) {
@@ -128,9 +125,8 @@ inline void remap_row_u8c1_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
   const std::ptrdiff_t st = src.stride;
   const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
   const __m128 vw = _mm_set1_ps(wmax), vh = _mm_set1_ps(hmax), zero = _mm_setzero_ps();
-  const __m128 cw = _mm_set1_ps(wmax - 1.0f / 1024), ch = _mm_set1_ps(hmax - 1.0f / 1024);
-  const __m128 one = _mm_set1_ps(1024.f), halfp = _mm_set1_ps(0.5f), inv = _mm_set1_ps(1.0f / 1024);
-  const __m128i mask10 = _mm_set1_epi32(1023), k1024 = _mm_set1_epi32(1024), zi = _mm_setzero_si128();
+  const __m128 w2 = _mm_set1_ps(wmax - 1.f), h2 = _mm_set1_ps(hmax - 1.f);
+  const __m128i zi = _mm_setzero_si128();
   const __m128i vfill = _mm_set1_epi32(fill);
   alignas(16) int32_t IX[4], IY[4];
   int x = x0;
@@ -139,13 +135,13 @@ inline void remap_row_u8c1_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
     __m128 sy = _mm_add_ps(_mm_set1_ps(yf), _mm_loadu_ps(dy + x));
     __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(sx, zero), _mm_cmpge_ps(sy, zero)),
                            _mm_and_ps(_mm_cmple_ps(sx, vw), _mm_cmple_ps(sy, vh)));
-    sx = _mm_min_ps(_mm_max_ps(sx, zero), cw);
-    sy = _mm_min_ps(_mm_max_ps(sy, zero), ch);
-    __m128i X = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(sx, one), halfp));
-    __m128i Y = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(sy, one), halfp));
-    __m128i fx = _mm_and_si128(X, mask10), fy = _mm_and_si128(Y, mask10);
-    _mm_store_si128(reinterpret_cast<__m128i*>(IX), _mm_srli_epi32(X, 10));
-    _mm_store_si128(reinterpret_cast<__m128i*>(IY), _mm_srli_epi32(Y, 10));
+    sx = _mm_min_ps(_mm_max_ps(sx, zero), vw);
+    sy = _mm_min_ps(_mm_max_ps(sy, zero), vh);
+    const __m128 ixf = _mm_min_ps(_mm_cvtepi32_ps(_mm_cvttps_epi32(sx)), w2);
+    const __m128 iyf = _mm_min_ps(_mm_cvtepi32_ps(_mm_cvttps_epi32(sy)), h2);
+    const __m128 fx = _mm_sub_ps(sx, ixf), wy = _mm_sub_ps(sy, iyf);
+    _mm_store_si128(reinterpret_cast<__m128i*>(IX), _mm_cvttps_epi32(ixf));
+    _mm_store_si128(reinterpret_cast<__m128i*>(IY), _mm_cvttps_epi32(iyf));
     uint64_t top = 0, bot = 0;
     for (int j = 0; j < 4; ++j) {
       const uint8_t* p = base + IY[j] * st + IX[j];
@@ -156,11 +152,12 @@ inline void remap_row_u8c1_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
     }
     __m128i T = _mm_unpacklo_epi8(_mm_cvtsi64_si128(static_cast<long long>(top)), zi);
     __m128i B = _mm_unpacklo_epi8(_mm_cvtsi64_si128(static_cast<long long>(bot)), zi);
-    __m128i wx = _mm_or_si128(_mm_sub_epi32(k1024, fx), _mm_slli_epi32(fx, 16));
-    __m128 tf = _mm_cvtepi32_ps(_mm_madd_epi16(T, wx));
-    __m128 bf = _mm_cvtepi32_ps(_mm_madd_epi16(B, wx));
-    __m128 wy = _mm_mul_ps(_mm_cvtepi32_ps(fy), inv);
-    __m128 v = _mm_mul_ps(_mm_add_ps(tf, _mm_mul_ps(wy, _mm_sub_ps(bf, tf))), inv);
+    const __m128i m16 = _mm_set1_epi32(0xffff);
+    const __m128 ta = _mm_cvtepi32_ps(_mm_and_si128(T, m16)), tb = _mm_cvtepi32_ps(_mm_srli_epi32(T, 16));
+    const __m128 ba = _mm_cvtepi32_ps(_mm_and_si128(B, m16)), bb = _mm_cvtepi32_ps(_mm_srli_epi32(B, 16));
+    __m128 tf = _mm_add_ps(ta, _mm_mul_ps(fx, _mm_sub_ps(tb, ta)));
+    __m128 bf = _mm_add_ps(ba, _mm_mul_ps(fx, _mm_sub_ps(bb, ba)));
+    __m128 v = _mm_add_ps(tf, _mm_mul_ps(wy, _mm_sub_ps(bf, tf)));
     __m128i r = _mm_cvtps_epi32(v);
     __m128i oki = _mm_castps_si128(ok);
     r = _mm_or_si128(_mm_and_si128(oki, r), _mm_andnot_si128(oki, vfill));
@@ -180,9 +177,8 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
   const std::ptrdiff_t limit = st * src.height - 8;   // an 8-byte load must stay inside the image
   const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
   const __m128 vw = _mm_set1_ps(wmax), vh = _mm_set1_ps(hmax), zero = _mm_setzero_ps();
-  const __m128 cw = _mm_set1_ps(wmax - 1.0f / 1024), ch = _mm_set1_ps(hmax - 1.0f / 1024);
-  const __m128 one = _mm_set1_ps(1024.f), halfp = _mm_set1_ps(0.5f), inv = _mm_set1_ps(1.0f / 1024);
-  const __m128i mask10 = _mm_set1_epi32(1023), zi = _mm_setzero_si128();
+  const __m128 w2 = _mm_set1_ps(wmax - 1.f), h2 = _mm_set1_ps(hmax - 1.f);
+  const __m128i zi = _mm_setzero_si128();
   alignas(16) int32_t IX[4], IY[4], OK[4];
   alignas(16) float FX[4], FY[4];
   int x = x0;
@@ -191,14 +187,14 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
     __m128 sy = _mm_add_ps(_mm_set1_ps(yf), _mm_loadu_ps(dy + x));
     __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(sx, zero), _mm_cmpge_ps(sy, zero)),
                            _mm_and_ps(_mm_cmple_ps(sx, vw), _mm_cmple_ps(sy, vh)));
-    sx = _mm_min_ps(_mm_max_ps(sx, zero), cw);
-    sy = _mm_min_ps(_mm_max_ps(sy, zero), ch);
-    __m128i X = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(sx, one), halfp));
-    __m128i Y = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(sy, one), halfp));
-    _mm_store_ps(FX, _mm_mul_ps(_mm_cvtepi32_ps(_mm_and_si128(X, mask10)), inv));
-    _mm_store_ps(FY, _mm_mul_ps(_mm_cvtepi32_ps(_mm_and_si128(Y, mask10)), inv));
-    _mm_store_si128(reinterpret_cast<__m128i*>(IX), _mm_srli_epi32(X, 10));
-    _mm_store_si128(reinterpret_cast<__m128i*>(IY), _mm_srli_epi32(Y, 10));
+    sx = _mm_min_ps(_mm_max_ps(sx, zero), vw);
+    sy = _mm_min_ps(_mm_max_ps(sy, zero), vh);
+    const __m128 ixf = _mm_min_ps(_mm_cvtepi32_ps(_mm_cvttps_epi32(sx)), w2);
+    const __m128 iyf = _mm_min_ps(_mm_cvtepi32_ps(_mm_cvttps_epi32(sy)), h2);
+    _mm_store_ps(FX, _mm_sub_ps(sx, ixf));
+    _mm_store_ps(FY, _mm_sub_ps(sy, iyf));
+    _mm_store_si128(reinterpret_cast<__m128i*>(IX), _mm_cvttps_epi32(ixf));
+    _mm_store_si128(reinterpret_cast<__m128i*>(IY), _mm_cvttps_epi32(iyf));
     _mm_store_si128(reinterpret_cast<__m128i*>(OK), _mm_castps_si128(ok));
     for (int j = 0; j < 4; ++j) {
       uint8_t* o = out + static_cast<std::ptrdiff_t>(x + j) * 3;
@@ -230,115 +226,131 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
 #endif
 
 #if RAYCAL_AVX2_DISPATCH
-// AVX2 kernels, eight output pixels per step; exact integer bilinear blend with 10-bit weights
-// (result = round((a·(1-fx)(1-fy) + ...)·2^20) / 2^20), neighbourhoods via 32-bit gathers.
+// AVX2 kernel, eight output pixels per step, all channels of a pixel with one set of weights.
+// Weights are the exact float fractions fx = sx - floor(sx), fy = sy - floor(sy) (no coordinate
+// quantisation); the blend is three FMAs per channel, so the only error left is the final
+// rounding (<= 0.5 grey levels + float round-off ~ 1e-5). Neighbourhoods come from 32-bit
+// gathers: for RGB, [a0 a1 a2 b0] at off and [a2 b0 b1 b2] at off + 2, same for the next row
+// (four gathers per eight pixels, never reading outside the 2x2 neighbourhood's bytes);
+// channels are split into SoA lanes with byte shuffles and re-interleaved for a 24-byte store.
+// helpers of the AVX2 kernel: bilinear blend of eight pixels from int32 corner values a, b (top
+// row), d, e (bottom row) with float weights, rounded to nearest; clamp to 0..255
+__attribute__((target("avx2,fma"))) inline __m256i bilinear8(__m256 fx, __m256 fy, __m256i ta, __m256i tb,
+                                                             __m256i ba, __m256i bb) {
+  const __m256 a = _mm256_cvtepi32_ps(ta), b = _mm256_cvtepi32_ps(tb);
+  const __m256 d = _mm256_cvtepi32_ps(ba), e = _mm256_cvtepi32_ps(bb);
+  const __m256 top = _mm256_fmadd_ps(fx, _mm256_sub_ps(b, a), a), bot = _mm256_fmadd_ps(fx, _mm256_sub_ps(e, d), d);
+  return _mm256_cvtps_epi32(_mm256_fmadd_ps(fy, _mm256_sub_ps(bot, top), top));
+}
+__attribute__((target("avx2,fma"))) inline __m256i shuf_pair(__m128i lo, __m128i hi, __m256i sh) {
+  return _mm256_shuffle_epi8(_mm256_set_m128i(hi, lo), sh);
+}
+__attribute__((target("avx2,fma"))) inline __m256i sat8(__m256i v) {
+  return _mm256_min_epi32(_mm256_max_epi32(v, _mm256_setzero_si256()), _mm256_set1_epi32(255));
+}
+
+template <int C>
 __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
     const float* RAYCAL_RESTRICT u1x, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT u1y,
-    float ft, int x0, int x1, float yf, uint8_t fill, int C) {
+    float ft, int x0, int x1, float yf, uint8_t fill) {
   // offsets of this row: dx = u0x + ft (u1x - u0x) (the two bracketing table rows), same for dy
   const __m256 vt = _mm256_set1_ps(ft);
   alignas(32) float bx[8], by[8];
   auto scalar_block = [&](int xa, int xb) {
     for (int j = xa; j < xb; ++j) { bx[j - xa] = u0x[j] + ft * (u1x[j] - u0x[j]); by[j - xa] = u0y[j] + ft * (u1y[j] - u0y[j]); }
-    if (C == 1) remap_row_fixed<uint8_t, 1>(src, out, bx - xa, by - xa, xa, xb, yf, fill);
-    else remap_row_fixed<uint8_t, 3>(src, out, bx - xa, by - xa, xa, xb, yf, fill);
+    remap_row_fixed<uint8_t, C>(src, out, bx - xa, by - xa, xa, xb, yf, fill);
   };
-  const uint8_t* base = src.data;
-  const int st = static_cast<int>(src.stride);
+  const uint8_t* bytes = src.data;
+  const std::ptrdiff_t st = src.stride;
   const long long size = static_cast<long long>(src.stride) * src.height;
   const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
   const __m256 vw = _mm256_set1_ps(wmax), vh = _mm256_set1_ps(hmax), zero = _mm256_setzero_ps();
-  const __m256 cw = _mm256_set1_ps(wmax - 1.0f / 1024), ch = _mm256_set1_ps(hmax - 1.0f / 1024);
-  const __m256 one = _mm256_set1_ps(1024.f), halfp = _mm256_set1_ps(0.5f);
-  const __m256i m10 = _mm256_set1_epi32(1023), m8 = _mm256_set1_epi32(255), rnd = _mm256_set1_epi32(1 << 19);
-  const __m256i vfill = _mm256_set1_epi32(fill), vst = _mm256_set1_epi32(st), vC = _mm256_set1_epi32(C);
+  const __m256i vW2 = _mm256_set1_epi32(src.width - 2), vH2 = _mm256_set1_epi32(src.height - 2);
+  const __m256i vfill = _mm256_set1_epi32(fill), vst = _mm256_set1_epi32(static_cast<int>(st));
   const __m256 lane = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);
-  // a block is safe when every 4-byte load stays inside the image
-  const int reach = C == 1 ? 4 : 8;
-  const __m256i vlimit = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - reach - st, 0x7fffffff)));
+  // byte k of each dword -> int32 lane
+  // (pshufb indices are relative to the 128-bit lane: dword k of a lane starts at byte 4k)
+  const __m256i S0 = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(0x80808000u)), _mm256_setr_epi32(0, 4, 8, 12, 0, 4, 8, 12));
+  const __m256i S1 = _mm256_add_epi32(S0, _mm256_set1_epi32(1)), S2 = _mm256_add_epi32(S0, _mm256_set1_epi32(2));
+  // an 8-byte load at off (bottom row) must stay inside the image; else that block is scalar
+  const __m256i vlimit = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 8 - st, 0x7fffffff)));
   int x = x0;
   for (; x + 8 <= x1; x += 8) {
     const __m256 a0 = _mm256_loadu_ps(u0x + x), a1 = _mm256_loadu_ps(u1x + x);
     const __m256 b0 = _mm256_loadu_ps(u0y + x), b1 = _mm256_loadu_ps(u1y + x);
+    // same float operations as RowState::row / dense_maps, so maps() and the output agree
     __m256 sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(static_cast<float>(x)), lane),
-                              _mm256_fmadd_ps(vt, _mm256_sub_ps(a1, a0), a0));
-    __m256 sy = _mm256_add_ps(_mm256_set1_ps(yf), _mm256_fmadd_ps(vt, _mm256_sub_ps(b1, b0), b0));
-    __m256 ok = _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(sx, zero, _CMP_GE_OQ), _mm256_cmp_ps(sy, zero, _CMP_GE_OQ)),
-                              _mm256_and_ps(_mm256_cmp_ps(sx, vw, _CMP_LE_OQ), _mm256_cmp_ps(sy, vh, _CMP_LE_OQ)));
+                              _mm256_add_ps(a0, _mm256_mul_ps(vt, _mm256_sub_ps(a1, a0))));
+    __m256 sy = _mm256_add_ps(_mm256_set1_ps(yf), _mm256_add_ps(b0, _mm256_mul_ps(vt, _mm256_sub_ps(b1, b0))));
+    const __m256 ok = _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(sx, zero, _CMP_GE_OQ), _mm256_cmp_ps(sy, zero, _CMP_GE_OQ)),
+                                    _mm256_and_ps(_mm256_cmp_ps(sx, vw, _CMP_LE_OQ), _mm256_cmp_ps(sy, vh, _CMP_LE_OQ)));
     const int okbits = _mm256_movemask_ps(ok);
     if (okbits == 0) { std::memset(out + static_cast<std::ptrdiff_t>(x) * C, fill, 8 * static_cast<size_t>(C)); continue; }
-    sx = _mm256_min_ps(_mm256_max_ps(sx, zero), cw);
-    sy = _mm256_min_ps(_mm256_max_ps(sy, zero), ch);
-    __m256i X = _mm256_cvttps_epi32(_mm256_fmadd_ps(sx, one, halfp));
-    __m256i Y = _mm256_cvttps_epi32(_mm256_fmadd_ps(sy, one, halfp));
-    __m256i fx = _mm256_and_si256(X, m10), fy = _mm256_and_si256(Y, m10);
-    __m256i off = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(Y, 10), vst),
-                                   _mm256_mullo_epi32(_mm256_srli_epi32(X, 10), vC));
-    if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) {   // bottom-right corner: scalar
-      scalar_block(x, x + 8);
-      continue;
-    }
-    __m256i oki = _mm256_castps_si256(ok);
-#define RAYCAL_BLEND8(a, b, d, e, out_)                                                                     \
-  do {                                                                                                    \
-    __m256i top_ = _mm256_add_epi32(_mm256_slli_epi32(a, 10), _mm256_mullo_epi32(fx, _mm256_sub_epi32(b, a))); \
-    __m256i bot_ = _mm256_add_epi32(_mm256_slli_epi32(d, 10), _mm256_mullo_epi32(fx, _mm256_sub_epi32(e, d))); \
-    __m256i v_ = _mm256_add_epi32(_mm256_slli_epi32(top_, 10), _mm256_mullo_epi32(fy, _mm256_sub_epi32(bot_, top_))); \
-    v_ = _mm256_srli_epi32(_mm256_add_epi32(v_, rnd), 20);                                                  \
-    out_ = _mm256_blendv_epi8(vfill, v_, oki);                                                            \
-  } while (0)
-    if (C == 1) {
-      // (a, b) and (d, e) as 16-bit loads (scalar loads beat vpgatherdd on many x86 cores)
-      alignas(32) int32_t OFF[8];
-      _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
-      __m128i t16 = _mm_setzero_si128(), b16 = _mm_setzero_si128();
-      uint16_t u;
-#define RAYCAL_LD(j)                                                         \
-      std::memcpy(&u, base + OFF[j], 2); t16 = _mm_insert_epi16(t16, u, j);  \
-      std::memcpy(&u, base + OFF[j] + st, 2); b16 = _mm_insert_epi16(b16, u, j);
-      RAYCAL_LD(0) RAYCAL_LD(1) RAYCAL_LD(2) RAYCAL_LD(3) RAYCAL_LD(4) RAYCAL_LD(5) RAYCAL_LD(6) RAYCAL_LD(7)
-#undef RAYCAL_LD
-      const __m256i g0 = _mm256_cvtepu16_epi32(t16), g1 = _mm256_cvtepu16_epi32(b16);
-      const __m256i a = _mm256_and_si256(g0, m8), b = _mm256_and_si256(_mm256_srli_epi32(g0, 8), m8);
-      const __m256i d = _mm256_and_si256(g1, m8), e = _mm256_and_si256(_mm256_srli_epi32(g1, 8), m8);
-      __m256i v;
-      RAYCAL_BLEND8(a, b, d, e, v);
-      __m128i p16 = _mm_packs_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+    sx = _mm256_min_ps(_mm256_max_ps(sx, zero), vw);   // NaN -> 0 (max returns the 2nd operand)
+    sy = _mm256_min_ps(_mm256_max_ps(sy, zero), vh);
+    const __m256i ix = _mm256_min_epi32(_mm256_cvttps_epi32(sx), vW2);
+    const __m256i iy = _mm256_min_epi32(_mm256_cvttps_epi32(sy), vH2);
+    const __m256 fx = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(ix)), fy = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(iy));
+    // pixel order inside the vectors below is 0 1 4 5 2 3 6 7 (what the in-lane shuffles give)
+    const __m256i perm = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
+    const __m256 pfx = _mm256_permutevar8x32_ps(fx, perm), pfy = _mm256_permutevar8x32_ps(fy, perm);
+    const __m256i oki = _mm256_permutevar8x32_epi32(_mm256_castps_si256(ok), perm);
+    const __m256i off = _mm256_add_epi32(_mm256_mullo_epi32(iy, vst),
+                                         C == 1 ? ix : _mm256_add_epi32(ix, _mm256_add_epi32(ix, ix)));
+    if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { scalar_block(x, x + 8); continue; }
+    alignas(32) int32_t OFF[8];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
+    // 8-byte loads (scalar loads: gathers are slow on many x86 cores): q(row, 0) = pixels 0..3
+    // of that row as [p0 p1 | p2 p3], q(row, 4) = pixels 4..7
+    auto q4 = [&](const uint8_t* r, int j) {
+      const __m128i l = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + OFF[j]))),
+                                                      reinterpret_cast<const double*>(r + OFF[j + 1])));
+      const __m128i h = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + OFF[j + 2]))),
+                                                      reinterpret_cast<const double*>(r + OFF[j + 3])));
+      return std::make_pair(l, h);
+    };
+    const auto t0 = q4(bytes, 0), t4 = q4(bytes, 4), r0 = q4(bytes + st, 0), r4 = q4(bytes + st, 4);
+    __m256i w;
+    if constexpr (C == 1) {
+      // per lane (two pixels p, p'): dwords a_p b_p a_p' b_p'
+      const __m256i sh = _mm256_setr_epi8(0, -1, -1, -1, 1, -1, -1, -1, 8, -1, -1, -1, 9, -1, -1, -1,
+                                          0, -1, -1, -1, 1, -1, -1, -1, 8, -1, -1, -1, 9, -1, -1, -1);
+      const __m256 T0 = _mm256_castsi256_ps(shuf_pair(t0.first, t0.second, sh)), T4 = _mm256_castsi256_ps(shuf_pair(t4.first, t4.second, sh));
+      const __m256 B0 = _mm256_castsi256_ps(shuf_pair(r0.first, r0.second, sh)), B4 = _mm256_castsi256_ps(shuf_pair(r4.first, r4.second, sh));
+      const __m256i a = _mm256_castps_si256(_mm256_shuffle_ps(T0, T4, 0x88)), bb = _mm256_castps_si256(_mm256_shuffle_ps(T0, T4, 0xdd));
+      const __m256i d = _mm256_castps_si256(_mm256_shuffle_ps(B0, B4, 0x88)), e = _mm256_castps_si256(_mm256_shuffle_ps(B0, B4, 0xdd));
+      w = sat8(bilinear8(pfx, pfy, a, bb, d, e));
+      w = _mm256_blendv_epi8(vfill, w, oki);
+      w = _mm256_permutevar8x32_epi32(w, _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7));   // back to 0..7
+      const __m128i p16 = _mm_packs_epi32(_mm256_castsi256_si128(w), _mm256_extracti128_si256(w, 1));
       _mm_storel_epi64(reinterpret_cast<__m128i*>(out + x), _mm_packus_epi16(p16, p16));
     } else {
-      // RGB: per pixel, the 2x2 neighbourhood is two 8-byte loads (top row a0 a1 a2 b0 b1 b2 ..,
-      // bottom row d.. e..) in one register; a byte shuffle makes (a_c, b_c) int16 pairs and one
-      // vpmaddwd gives the horizontal blends of all three channels of both rows (no gathers:
-      // they are slow on many x86 cores).
-      alignas(32) int32_t OFF[8], FXs[8], FYs[8], OKs[8];
-      _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
-      _mm256_store_si256(reinterpret_cast<__m256i*>(FXs), fx);
-      _mm256_store_si256(reinterpret_cast<__m256i*>(FYs), fy);
-      _mm256_store_si256(reinterpret_cast<__m256i*>(OKs), oki);
-      const __m256i shuf = _mm256_setr_epi8(0, -1, 3, -1, 1, -1, 4, -1, 2, -1, 5, -1, -1, -1, -1, -1,
-                                            0, -1, 3, -1, 1, -1, 4, -1, 2, -1, 5, -1, -1, -1, -1, -1);
-      const __m128i rnd4 = _mm_set1_epi32(1 << 19);
+      // per lane (pixels p, p'): dwords [a0 a1 a2 b0]_p [.]_p' [a2 b0 b1 b2]_p [.]_p'
+      const __m256i sh = _mm256_setr_epi8(0, 1, 2, 3, 8, 9, 10, 11, 2, 3, 4, 5, 10, 11, 12, 13,
+                                          0, 1, 2, 3, 8, 9, 10, 11, 2, 3, 4, 5, 10, 11, 12, 13);
+      const __m256i T0 = shuf_pair(t0.first, t0.second, sh), T4 = shuf_pair(t4.first, t4.second, sh);
+      const __m256i B0 = shuf_pair(r0.first, r0.second, sh), B4 = shuf_pair(r4.first, r4.second, sh);
+      const __m256i g0 = _mm256_unpacklo_epi64(T0, T4), g2 = _mm256_unpackhi_epi64(T0, T4);
+      const __m256i h0 = _mm256_unpacklo_epi64(B0, B4), h2 = _mm256_unpackhi_epi64(B0, B4);
+      // channel c: a_c, b_c (top row), d_c, e_c (bottom row)
+      const __m256i v0 = bilinear8(pfx, pfy, _mm256_shuffle_epi8(g0, S0), _mm256_srli_epi32(g0, 24),
+                                   _mm256_shuffle_epi8(h0, S0), _mm256_srli_epi32(h0, 24));
+      const __m256i v1 = bilinear8(pfx, pfy, _mm256_shuffle_epi8(g0, S1), _mm256_shuffle_epi8(g2, S2),
+                                   _mm256_shuffle_epi8(h0, S1), _mm256_shuffle_epi8(h2, S2));
+      const __m256i v2 = bilinear8(pfx, pfy, _mm256_shuffle_epi8(g2, S0), _mm256_srli_epi32(g2, 24),
+                                   _mm256_shuffle_epi8(h2, S0), _mm256_srli_epi32(h2, 24));
+      // saturate to 0..255, pack [R G B 0] per dword, fill invalid pixels, drop the 4th bytes
+      w = _mm256_or_si256(_mm256_or_si256(sat8(v0), _mm256_slli_epi32(sat8(v1), 8)), _mm256_slli_epi32(sat8(v2), 16));
+      w = _mm256_blendv_epi8(_mm256_set1_epi32(fill * 0x010101), w, oki);
+      w = _mm256_permutevar8x32_epi32(w, _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7));   // back to 0..7
+      const __m256i pk = _mm256_shuffle_epi8(w, _mm256_setr_epi8(0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1,
+                                                                0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1));
       uint8_t* o = out + static_cast<std::ptrdiff_t>(x) * 3;
-      for (int j = 0; j < 8; ++j, o += 3) {
-        if (!OKs[j]) { o[0] = o[1] = o[2] = fill; continue; }
-        const uint8_t* p = base + OFF[j];
-        const __m128i t = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(p));
-        const __m128i b = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(p + st));
-        const __m256i tb = _mm256_shuffle_epi8(_mm256_set_m128i(b, t), shuf);
-        const int w = (1024 - FXs[j]) | (FXs[j] << 16);
-        const __m256i h = _mm256_madd_epi16(tb, _mm256_set1_epi32(w));
-        const __m128i top = _mm256_castsi256_si128(h), bot = _mm256_extracti128_si256(h, 1);
-        __m128i v = _mm_add_epi32(_mm_slli_epi32(top, 10), _mm_mullo_epi32(_mm_set1_epi32(FYs[j]), _mm_sub_epi32(bot, top)));
-        v = _mm_srli_epi32(_mm_add_epi32(v, rnd4), 20);
-        v = _mm_packus_epi16(_mm_packs_epi32(v, v), v);
-        if (x + j + 1 < x1) {
-          _mm_storeu_si32(o, v);                        // the 4th byte is rewritten by the next pixel
-        } else {
-          const int32_t w4 = _mm_cvtsi128_si32(v);
-          std::memcpy(o, &w4, 3);
-        }
-      }
+      const __m128i l0 = _mm256_castsi256_si128(pk), l1 = _mm256_extracti128_si256(pk, 1);
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(o), l0);          // bytes 12..15 rewritten next
+      _mm_storel_epi64(reinterpret_cast<__m128i*>(o + 12), l1);
+      _mm_storeu_si32(o + 20, _mm_srli_si128(l1, 8));
     }
   }
   if (x < x1) scalar_block(x, x1);
@@ -473,8 +485,10 @@ inline void rectify_rows(const ff::Tables& map, const ImageView<const T>& src, I
     if constexpr (sizeof(T) == 1) {
       if ((C == 1 || C == 3) && avx2) {
         st.prepare(map, y, W);
-        remap_row_u8_avx2(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft,
-                          a, b, yf, fill, C);
+        if (C == 1)
+          remap_row_u8_avx2<1>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, yf, fill);
+        else
+          remap_row_u8_avx2<3>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, yf, fill);
         continue;
       }
     }
