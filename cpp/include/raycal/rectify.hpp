@@ -249,6 +249,19 @@ __attribute__((target("avx2,fma"))) inline __m256i sat8(__m256i v) {
   return _mm256_min_epi32(_mm256_max_epi32(v, _mm256_setzero_si256()), _mm256_set1_epi32(255));
 }
 
+// RGB: from per-pixel dwords g0 = [a0 a1 a2 b0], g2 = [a2 b0 b1 b2] (top row) and h0, h2
+// (bottom row), blend the three channels and pack each pixel as a [R G B 0] dword
+__attribute__((target("avx2,fma"))) inline __m256i rgb_blend(__m256 fx, __m256 fy, __m256i g0, __m256i g2, __m256i h0,
+                                                             __m256i h2, __m256i S0, __m256i S1, __m256i S2) {
+  const __m256i v0 = bilinear8(fx, fy, _mm256_shuffle_epi8(g0, S0), _mm256_srli_epi32(g0, 24),
+                               _mm256_shuffle_epi8(h0, S0), _mm256_srli_epi32(h0, 24));
+  const __m256i v1 = bilinear8(fx, fy, _mm256_shuffle_epi8(g0, S1), _mm256_shuffle_epi8(g2, S2),
+                               _mm256_shuffle_epi8(h0, S1), _mm256_shuffle_epi8(h2, S2));
+  const __m256i v2 = bilinear8(fx, fy, _mm256_shuffle_epi8(g2, S0), _mm256_srli_epi32(g2, 24),
+                               _mm256_shuffle_epi8(h2, S0), _mm256_srli_epi32(h2, 24));
+  return _mm256_or_si256(_mm256_or_si256(sat8(v0), _mm256_slli_epi32(sat8(v1), 8)), _mm256_slli_epi32(sat8(v2), 16));
+}
+
 template <int C>
 __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
@@ -275,6 +288,9 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
   const __m256i S1 = _mm256_add_epi32(S0, _mm256_set1_epi32(1)), S2 = _mm256_add_epi32(S0, _mm256_set1_epi32(2));
   // an 8-byte load at off (bottom row) must stay inside the image; else that block is scalar
   const __m256i vlimit = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 8 - st, 0x7fffffff)));
+  const __m256i ident = _mm256_setr_epi8(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15,
+                                         0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const __m256i vlimit16 = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 16 - st, 0x7fffffff)));
   int x = x0;
   for (; x + 8 <= x1; x += 8) {
     const __m256 a0 = _mm256_loadu_ps(u0x + x), a1 = _mm256_loadu_ps(u1x + x);
@@ -292,58 +308,86 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     const __m256i ix = _mm256_min_epi32(_mm256_cvttps_epi32(sx), vW2);
     const __m256i iy = _mm256_min_epi32(_mm256_cvttps_epi32(sy), vH2);
     const __m256 fx = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(ix)), fy = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(iy));
-    // pixel order inside the vectors below is 0 1 4 5 2 3 6 7 (what the in-lane shuffles give)
-    const __m256i perm = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
-    const __m256 pfx = _mm256_permutevar8x32_ps(fx, perm), pfy = _mm256_permutevar8x32_ps(fy, perm);
-    const __m256i oki = _mm256_permutevar8x32_epi32(_mm256_castps_si256(ok), perm);
     const __m256i off = _mm256_add_epi32(_mm256_mullo_epi32(iy, vst),
                                          C == 1 ? ix : _mm256_add_epi32(ix, _mm256_add_epi32(ix, ix)));
     if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { scalar_block(x, x + 8); continue; }
-    alignas(32) int32_t OFF[8];
-    _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
-    // 8-byte loads (scalar loads: gathers are slow on many x86 cores): q(row, 0) = pixels 0..3
-    // of that row as [p0 p1 | p2 p3], q(row, 4) = pixels 4..7
-    auto q4 = [&](const uint8_t* r, int j) {
-      const __m128i l = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + OFF[j]))),
-                                                      reinterpret_cast<const double*>(r + OFF[j + 1])));
-      const __m128i h = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + OFF[j + 2]))),
-                                                      reinterpret_cast<const double*>(r + OFF[j + 3])));
-      return std::make_pair(l, h);
-    };
-    const auto t0 = q4(bytes, 0), t4 = q4(bytes, 4), r0 = q4(bytes + st, 0), r4 = q4(bytes + st, 4);
+    // Fast path (most blocks when the map is locally ~1:1): the neighbourhoods of the block lie
+    // in one 16-byte window per source row (mono: one window for all eight pixels; RGB: one per
+    // four pixels = 128-bit lane), so two 16-byte loads per row and byte shuffles replace the
+    // sixteen 8-byte loads. dw = offset within the window; same source row throughout.
+    const __m256i bidx = C == 1 ? _mm256_setzero_si256() : _mm256_setr_epi32(0, 0, 0, 0, 4, 4, 4, 4);
+    const __m256i dw = _mm256_sub_epi32(off, _mm256_permutevar8x32_epi32(off, bidx));
+    const __m256i diy = _mm256_sub_epi32(iy, _mm256_permutevar8x32_epi32(iy, bidx));
+    const __m256i span = _mm256_set1_epi32(C == 1 ? 14 : 10);
+    const __m256i bad = _mm256_or_si256(_mm256_or_si256(_mm256_cmpgt_epi32(dw, span), _mm256_cmpgt_epi32(_mm256_setzero_si256(), dw)),
+                                        _mm256_or_si256(diy, _mm256_cmpgt_epi32(off, vlimit16)));
+    __m256 F = fx, G = fy;
+    __m256i K = _mm256_castps_si256(ok);
+    bool permuted = false;
     __m256i w;
+    if (_mm256_testz_si256(bad, bad)) {
+      const int o0 = _mm256_cvtsi256_si32(off);
+      const int o4 = C == 1 ? o0 : _mm256_extract_epi32(off, 4);
+      const __m256i T = shuf_pair(_mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + o0)),
+                                  _mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + o4)), ident);
+      const __m256i B = shuf_pair(_mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + st + o0)),
+                                  _mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + st + o4)), ident);
+      if constexpr (C == 1) {
+        const __m256i ca = _mm256_add_epi32(dw, _mm256_set1_epi32(static_cast<int>(0x80808000u)));
+        const __m256i cb = _mm256_add_epi32(ca, _mm256_set1_epi32(1));
+        w = bilinear8(F, G, _mm256_shuffle_epi8(T, ca), _mm256_shuffle_epi8(T, cb),
+                      _mm256_shuffle_epi8(B, ca), _mm256_shuffle_epi8(B, cb));
+      } else {
+        const __m256i c0 = _mm256_add_epi32(_mm256_mullo_epi32(dw, _mm256_set1_epi32(0x01010101)), _mm256_set1_epi32(0x03020100));
+        const __m256i c2 = _mm256_add_epi32(c0, _mm256_set1_epi32(0x02020202));
+        w = rgb_blend(F, G, _mm256_shuffle_epi8(T, c0), _mm256_shuffle_epi8(T, c2),
+                      _mm256_shuffle_epi8(B, c0), _mm256_shuffle_epi8(B, c2), S0, S1, S2);
+      }
+    } else {
+      // general path: 8-byte loads per pixel and row (gathers are slow on many x86 cores);
+      // the pixel order inside the vectors is then 0 1 4 5 2 3 6 7 (what the in-lane shuffles give)
+      const __m256i perm = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
+      F = _mm256_permutevar8x32_ps(fx, perm); G = _mm256_permutevar8x32_ps(fy, perm);
+      K = _mm256_permutevar8x32_epi32(K, perm);
+      permuted = true;
+      alignas(32) int32_t OFF[8];
+      _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
+      // q4(row, j) = 8 bytes at pixels j .. j+3 of that row as [p_j p_j+1 | p_j+2 p_j+3]
+      auto q4 = [&](const uint8_t* r, int j) {
+        const __m128i l = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + OFF[j]))),
+                                                        reinterpret_cast<const double*>(r + OFF[j + 1])));
+        const __m128i h = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + OFF[j + 2]))),
+                                                        reinterpret_cast<const double*>(r + OFF[j + 3])));
+        return std::make_pair(l, h);
+      };
+      const auto t0 = q4(bytes, 0), t4 = q4(bytes, 4), r0 = q4(bytes + st, 0), r4 = q4(bytes + st, 4);
+      if constexpr (C == 1) {
+        // per lane (two pixels p, p'): dwords a_p b_p a_p' b_p'
+        const __m256i sh = _mm256_setr_epi8(0, -1, -1, -1, 1, -1, -1, -1, 8, -1, -1, -1, 9, -1, -1, -1,
+                                            0, -1, -1, -1, 1, -1, -1, -1, 8, -1, -1, -1, 9, -1, -1, -1);
+        const __m256 T0 = _mm256_castsi256_ps(shuf_pair(t0.first, t0.second, sh)), T4 = _mm256_castsi256_ps(shuf_pair(t4.first, t4.second, sh));
+        const __m256 B0 = _mm256_castsi256_ps(shuf_pair(r0.first, r0.second, sh)), B4 = _mm256_castsi256_ps(shuf_pair(r4.first, r4.second, sh));
+        const __m256i a = _mm256_castps_si256(_mm256_shuffle_ps(T0, T4, 0x88)), bb = _mm256_castps_si256(_mm256_shuffle_ps(T0, T4, 0xdd));
+        const __m256i d = _mm256_castps_si256(_mm256_shuffle_ps(B0, B4, 0x88)), e = _mm256_castps_si256(_mm256_shuffle_ps(B0, B4, 0xdd));
+        w = bilinear8(F, G, a, bb, d, e);
+      } else {
+        // per lane (pixels p, p'): dwords [a0 a1 a2 b0]_p [.]_p' [a2 b0 b1 b2]_p [.]_p'
+        const __m256i sh = _mm256_setr_epi8(0, 1, 2, 3, 8, 9, 10, 11, 2, 3, 4, 5, 10, 11, 12, 13,
+                                            0, 1, 2, 3, 8, 9, 10, 11, 2, 3, 4, 5, 10, 11, 12, 13);
+        const __m256i T0 = shuf_pair(t0.first, t0.second, sh), T4 = shuf_pair(t4.first, t4.second, sh);
+        const __m256i B0 = shuf_pair(r0.first, r0.second, sh), B4 = shuf_pair(r4.first, r4.second, sh);
+        w = rgb_blend(F, G, _mm256_unpacklo_epi64(T0, T4), _mm256_unpackhi_epi64(T0, T4),
+                      _mm256_unpacklo_epi64(B0, B4), _mm256_unpackhi_epi64(B0, B4), S0, S1, S2);
+      }
+    }
     if constexpr (C == 1) {
-      // per lane (two pixels p, p'): dwords a_p b_p a_p' b_p'
-      const __m256i sh = _mm256_setr_epi8(0, -1, -1, -1, 1, -1, -1, -1, 8, -1, -1, -1, 9, -1, -1, -1,
-                                          0, -1, -1, -1, 1, -1, -1, -1, 8, -1, -1, -1, 9, -1, -1, -1);
-      const __m256 T0 = _mm256_castsi256_ps(shuf_pair(t0.first, t0.second, sh)), T4 = _mm256_castsi256_ps(shuf_pair(t4.first, t4.second, sh));
-      const __m256 B0 = _mm256_castsi256_ps(shuf_pair(r0.first, r0.second, sh)), B4 = _mm256_castsi256_ps(shuf_pair(r4.first, r4.second, sh));
-      const __m256i a = _mm256_castps_si256(_mm256_shuffle_ps(T0, T4, 0x88)), bb = _mm256_castps_si256(_mm256_shuffle_ps(T0, T4, 0xdd));
-      const __m256i d = _mm256_castps_si256(_mm256_shuffle_ps(B0, B4, 0x88)), e = _mm256_castps_si256(_mm256_shuffle_ps(B0, B4, 0xdd));
-      w = sat8(bilinear8(pfx, pfy, a, bb, d, e));
-      w = _mm256_blendv_epi8(vfill, w, oki);
-      w = _mm256_permutevar8x32_epi32(w, _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7));   // back to 0..7
+      w = _mm256_blendv_epi8(vfill, sat8(w), K);
+      if (permuted) w = _mm256_permutevar8x32_epi32(w, _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7));   // back to 0..7
       const __m128i p16 = _mm_packs_epi32(_mm256_castsi256_si128(w), _mm256_extracti128_si256(w, 1));
       _mm_storel_epi64(reinterpret_cast<__m128i*>(out + x), _mm_packus_epi16(p16, p16));
     } else {
-      // per lane (pixels p, p'): dwords [a0 a1 a2 b0]_p [.]_p' [a2 b0 b1 b2]_p [.]_p'
-      const __m256i sh = _mm256_setr_epi8(0, 1, 2, 3, 8, 9, 10, 11, 2, 3, 4, 5, 10, 11, 12, 13,
-                                          0, 1, 2, 3, 8, 9, 10, 11, 2, 3, 4, 5, 10, 11, 12, 13);
-      const __m256i T0 = shuf_pair(t0.first, t0.second, sh), T4 = shuf_pair(t4.first, t4.second, sh);
-      const __m256i B0 = shuf_pair(r0.first, r0.second, sh), B4 = shuf_pair(r4.first, r4.second, sh);
-      const __m256i g0 = _mm256_unpacklo_epi64(T0, T4), g2 = _mm256_unpackhi_epi64(T0, T4);
-      const __m256i h0 = _mm256_unpacklo_epi64(B0, B4), h2 = _mm256_unpackhi_epi64(B0, B4);
-      // channel c: a_c, b_c (top row), d_c, e_c (bottom row)
-      const __m256i v0 = bilinear8(pfx, pfy, _mm256_shuffle_epi8(g0, S0), _mm256_srli_epi32(g0, 24),
-                                   _mm256_shuffle_epi8(h0, S0), _mm256_srli_epi32(h0, 24));
-      const __m256i v1 = bilinear8(pfx, pfy, _mm256_shuffle_epi8(g0, S1), _mm256_shuffle_epi8(g2, S2),
-                                   _mm256_shuffle_epi8(h0, S1), _mm256_shuffle_epi8(h2, S2));
-      const __m256i v2 = bilinear8(pfx, pfy, _mm256_shuffle_epi8(g2, S0), _mm256_srli_epi32(g2, 24),
-                                   _mm256_shuffle_epi8(h2, S0), _mm256_srli_epi32(h2, 24));
-      // saturate to 0..255, pack [R G B 0] per dword, fill invalid pixels, drop the 4th bytes
-      w = _mm256_or_si256(_mm256_or_si256(sat8(v0), _mm256_slli_epi32(sat8(v1), 8)), _mm256_slli_epi32(sat8(v2), 16));
-      w = _mm256_blendv_epi8(_mm256_set1_epi32(fill * 0x010101), w, oki);
-      w = _mm256_permutevar8x32_epi32(w, _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7));   // back to 0..7
+      w = _mm256_blendv_epi8(_mm256_set1_epi32(fill * 0x010101), w, K);
+      if (permuted) w = _mm256_permutevar8x32_epi32(w, _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7));   // back to 0..7
       const __m256i pk = _mm256_shuffle_epi8(w, _mm256_setr_epi8(0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1,
                                                                 0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, -1, -1, -1, -1));
       uint8_t* o = out + static_cast<std::ptrdiff_t>(x) * 3;
