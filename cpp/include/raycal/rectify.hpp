@@ -404,6 +404,51 @@ inline bool cpu_has_avx2() {
   static const bool has = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
   return has;
 }
+
+// linear upsampling of node values X (nc) to W pixels, ox[x] = X[k] + t (X[k+1] - X[k]) with
+// k = kx[x], t = tx[x]: eight pixels span at most eight nodes (kx steps by <= 1), so a
+// permute of the eight values from X[kx[x]] gives them. scratch: 2 (nc + 8) floats.
+__attribute__((target("avx2,fma"))) inline void upsample_avx2(const float* X, int nc, const int32_t* kx, const float* tx,
+                                                              float* scratch, float* ox, int W) {
+  float* Xp = scratch;
+  float* D = scratch + nc + 8;
+  for (int k = 0; k < nc; ++k) Xp[k] = X[k];
+  for (int k = nc; k < nc + 8; ++k) Xp[k] = X[nc - 1];
+  for (int k = 0; k + 1 < nc; ++k) D[k] = X[k + 1] - X[k];
+  for (int k = nc - 1; k < nc + 8; ++k) D[k] = 0.f;
+  int x = 0;
+  for (; x + 8 <= W; x += 8) {
+    const int k0 = kx[x];
+    const __m256i K = _mm256_sub_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(kx + x)), _mm256_set1_epi32(k0));
+    const __m256 a = _mm256_permutevar8x32_ps(_mm256_loadu_ps(Xp + k0), K);
+    const __m256 d = _mm256_permutevar8x32_ps(_mm256_loadu_ps(D + k0), K);
+    _mm256_storeu_ps(ox + x, _mm256_add_ps(a, _mm256_mul_ps(_mm256_loadu_ps(tx + x), d)));
+  }
+  for (; x < W; ++x) ox[x] = Xp[kx[x]] + tx[x] * D[kx[x]];
+}
+
+// node values of one table row, ox[k] = sum_i v[i] tlx[i][k] (same for y), eight columns at a
+// time accumulated in registers over the n terms
+__attribute__((target("avx2,fma"))) inline void node_row_avx2(const float* v, int n, int nc, const float* tlx,
+                                                              const float* tly, float* ox, float* oy) {
+  int k = 0;
+  for (; k + 8 <= nc; k += 8) {
+    __m256 ax = _mm256_setzero_ps(), ay = _mm256_setzero_ps();
+    for (int i = 0; i < n; ++i) {
+      const __m256 w = _mm256_broadcast_ss(v + i);
+      const size_t o = static_cast<size_t>(i) * nc + k;
+      ax = _mm256_fmadd_ps(_mm256_loadu_ps(tlx + o), w, ax);
+      ay = _mm256_fmadd_ps(_mm256_loadu_ps(tly + o), w, ay);
+    }
+    _mm256_storeu_ps(ox + k, ax);
+    _mm256_storeu_ps(oy + k, ay);
+  }
+  for (; k < nc; ++k) {
+    float sx = 0.f, sy = 0.f;
+    for (int i = 0; i < n; ++i) { sx += tlx[static_cast<size_t>(i) * nc + k] * v[i]; sy += tly[static_cast<size_t>(i) * nc + k] * v[i]; }
+    ox[k] = sx; oy[k] = sy;
+  }
+}
 #endif
 
 template <class T>
@@ -428,12 +473,13 @@ inline void remap_row(const ImageView<const T>& src, T* out, const float* dx, co
 struct RowState {
   std::vector<int32_t> kx, lo;
   std::vector<float> tx, lv, n0x, n0y, n1x, n1y, dxn, dyn, dx, dy, tlx, tly, u0x, u0y, u1x, u1y;
+  std::vector<float> pad;   // scratch of the AVX2 upsampling: node values and differences, + 8
   int cached = -1;
   explicit RowState(const ff::Tables& map, int W)
       : kx(W), tx(W), lv(map.n), n0x(map.ncol), n0y(map.ncol), n1x(map.ncol), n1y(map.ncol),
         dxn(map.ncol), dyn(map.ncol), dx(W), dy(W),
         tlx(static_cast<size_t>(map.n) * map.ncol), tly(static_cast<size_t>(map.n) * map.ncol),
-        u0x(W), u0y(W), u1x(W), u1y(W) {
+        u0x(W), u0y(W), u1x(W), u1y(W), pad(2 * (static_cast<size_t>(map.ncol) + 8)) {
     // transposed copies (term-major) so a table row's node values are n vectorisable axpys
     for (int k = 0; k < map.ncol; ++k)
       for (int i = 0; i < map.n; ++i) {
@@ -455,6 +501,9 @@ struct RowState {
   void node_row_t(const ff::Tables& map, int l, float* RAYCAL_RESTRICT ox, float* RAYCAL_RESTRICT oy) const {
     const int nc = map.ncol;
     const float* v = map.lv + static_cast<size_t>(l) * map.n;
+#if RAYCAL_AVX2_DISPATCH
+    if (cpu_has_avx2()) { node_row_avx2(v, map.n, nc, tlx.data(), tly.data(), ox, oy); return; }
+#endif
     std::fill(ox, ox + nc, 0.f); std::fill(oy, oy + nc, 0.f);
     for (int i = 0; i < map.n; ++i) {
       const float w = v[i];
@@ -464,8 +513,11 @@ struct RowState {
     }
   }
   // upsample node values (ncol) to every output pixel (W) by linear interpolation in x
-  void upsample(const ff::Tables& map, const float* X, float* RAYCAL_RESTRICT ox, int W) const {
+  void upsample(const ff::Tables& map, const float* X, float* RAYCAL_RESTRICT ox, int W) {
     if (map.ncol < 2) { std::fill(ox, ox + W, X[0]); return; }
+#if RAYCAL_AVX2_DISPATCH
+    if (cpu_has_avx2()) { upsample_avx2(X, map.ncol, kx.data(), tx.data(), pad.data(), ox, W); return; }
+#endif
     const float* t_ = tx.data();
     for (int k = 0; k + 1 < map.ncol; ++k) {
       const float ax = X[k], bx = X[k + 1] - X[k];
