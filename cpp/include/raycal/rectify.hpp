@@ -245,9 +245,6 @@ __attribute__((target("avx2,fma"))) inline __m256i bilinear8(__m256 fx, __m256 f
 __attribute__((target("avx2,fma"))) inline __m256i shuf_pair(__m128i lo, __m128i hi, __m256i sh) {
   return _mm256_shuffle_epi8(_mm256_set_m128i(hi, lo), sh);
 }
-__attribute__((target("avx2,fma"))) inline __m256i sat8(__m256i v) {
-  return _mm256_min_epi32(_mm256_max_epi32(v, _mm256_setzero_si256()), _mm256_set1_epi32(255));
-}
 
 // RGB: from per-pixel dwords g0 = [a0 a1 a2 b0], g2 = [a2 b0 b1 b2] (top row) and h0, h2
 // (bottom row), blend the three channels and pack each pixel as a [R G B 0] dword
@@ -259,7 +256,9 @@ __attribute__((target("avx2,fma"))) inline __m256i rgb_blend(__m256 fx, __m256 f
                                _mm256_shuffle_epi8(h0, S1), _mm256_shuffle_epi8(h2, S2));
   const __m256i v2 = bilinear8(fx, fy, _mm256_shuffle_epi8(g2, S0), _mm256_srli_epi32(g2, 24),
                                _mm256_shuffle_epi8(h2, S0), _mm256_srli_epi32(h2, 24));
-  return _mm256_or_si256(_mm256_or_si256(sat8(v0), _mm256_slli_epi32(sat8(v1), 8)), _mm256_slli_epi32(sat8(v2), 16));
+  // no clamping needed: each v is a convex combination of values in 0..255 computed with
+  // FMAs, so it lies in [-1e-4, 255 + 1e-4] and rounds into 0..255
+  return _mm256_or_si256(_mm256_or_si256(v0, _mm256_slli_epi32(v1, 8)), _mm256_slli_epi32(v2, 16));
 }
 
 template <int C>
@@ -381,7 +380,7 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       }
     }
     if constexpr (C == 1) {
-      w = _mm256_blendv_epi8(vfill, sat8(w), K);
+      w = _mm256_blendv_epi8(vfill, w, K);   // in 0..255 (convex combination), packs saturate anyway
       if (permuted) w = _mm256_permutevar8x32_epi32(w, _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7));   // back to 0..7
       const __m128i p16 = _mm_packs_epi32(_mm256_castsi256_si128(w), _mm256_extracti128_si256(w, 1));
       _mm_storel_epi64(reinterpret_cast<__m128i*>(out + x), _mm_packus_epi16(p16, p16));
