@@ -186,10 +186,17 @@ def canonical_order(gray, g, mirrored: bool | None = False):
     parity, contrast = square_parity(gray, g)
     if parity == 0:
         return None
+    # parity of square (0, 0) after the reindexing: dark when parity * (-1)^flip == +1
+    return pick_orientation(g, mirrored, lambda gg, flip: parity * (-1 if flip else 1) == 1)
+
+
+def pick_orientation(g, mirrored: bool | None, accept=lambda gg, flip: True):
+    """Among the index symmetries of grid ``g`` that ``accept`` and whose handedness matches
+    ``mirrored`` (None: either), the one whose first row runs most nearly along +x, as
+    ``(name, grid)``; None when no symmetry qualifies. Deterministic, so ids are consistent."""
     best = None
     for name, gg, flip in _orientations(g):
-        # parity of square (0, 0) after the reindexing: dark when parity * (-1)^flip == +1
-        if parity * (-1 if flip else 1) != 1:
+        if not accept(gg, flip):
             continue
         hand = np.sign(np.median(_cell_cross(gg)))
         if mirrored is not None and hand != (-1 if mirrored else 1):
@@ -198,9 +205,7 @@ def canonical_order(gray, g, mirrored: bool | None = False):
         score = row[0] / max(np.hypot(*row), 1e-12)
         if best is None or score > best[0] + 1e-9:
             best = (score, name, gg)
-    if best is None:
-        return None
-    return best[1], best[2]
+    return None if best is None else (best[1], best[2])
 
 
 def _local_spacing(g):

@@ -272,27 +272,17 @@ def detect_circle_grid(image, target, *, method: str = "combined", mirrored: boo
     ``camera`` and ``pose = (rvec, tvec)`` the centres are bias-corrected (:func:`correct_centres`).
     """
     import cv2
-    from .chessboard import _cell_cross, _orientations
+    from .chessboard import pick_orientation
     gray = to_gray(image)
     cols, rows = int(target.extra["cols"]), int(target.extra["rows"])
     ok, centres = cv2.findCirclesGrid(gray, (cols, rows), flags=cv2.CALIB_CB_SYMMETRIC_GRID)
     if not ok:
         return None
     g = centres.reshape(rows, cols, 2).astype(np.float64)
-    best = None
-    for name, gg, _ in _orientations(g):
-        if gg.shape[:2] != (rows, cols):
-            continue
-        hand = np.sign(np.median(_cell_cross(gg)))
-        if mirrored is not None and hand != (-1 if mirrored else 1):
-            continue
-        row = gg[0, -1] - gg[0, 0]
-        score = row[0] / max(np.hypot(*row), 1e-12)
-        if best is None or score > best[0] + 1e-9:
-            best = (score, name, gg)
+    best = pick_orientation(g, mirrored, lambda gg, flip: gg.shape[:2] == (rows, cols))
     if best is None:
         return None
-    g = best[2]
+    g = best[1]
     img = gray.astype(np.float64)
     sigma_n = noise_sigma(gray)
     blobs, radii = find_blobs(gray)
@@ -316,7 +306,7 @@ def detect_circle_grid(image, target, *, method: str = "combined", mirrored: boo
     if len(ids) < 4:
         return None
     det = Detection(np.array(ids, np.int64), np.array(px), np.array(cov),
-                    {"method": f"circles-{method}", "orientation": best[1], "sigma_n": sigma_n})
+                    {"method": f"circles-{method}", "orientation": best[0], "sigma_n": sigma_n})
     if camera is not None and pose is not None:
         det = correct_centres(det, camera, target, *pose)
     return det
