@@ -94,15 +94,21 @@ def newton_invert(g, valid, target, m0, max_iter: int = 60):
     return m
 
 
-def radial_s_limit(A1, A2, A3) -> float:
-    """First positive root ``s = ρ²`` of ``d(ρ(1 + K))/dρ = 1 + 3A1 s + 5A2 s² + 7A3 s³``."""
-    c = np.trim_zeros(np.array([1.0, 3 * A1, 5 * A2, 7 * A3]), "b")
+def first_positive_root(asc) -> float:
+    """Smallest positive real root of the polynomial with ascending coefficients ``asc``
+    (``inf`` when there is none)."""
+    c = np.trim_zeros(np.asarray(asc, dtype=np.float64), "b")
     if c.size <= 1:
         return np.inf
     r = np.roots(c[::-1])
     r = r[np.abs(r.imag) <= 1e-9 * np.maximum(1.0, np.abs(r))].real
     r = r[r > 0]
     return float(r.min()) if r.size else np.inf
+
+
+def radial_s_limit(A1, A2, A3) -> float:
+    """First positive root ``s = ρ²`` of ``d(ρ(1 + K))/dρ = 1 + 3A1 s + 5A2 s² + 7A3 s³``."""
+    return first_positive_root([1.0, 3 * A1, 5 * A2, 7 * A3])
 
 
 def brown_ap(m, A1, A2, A3, B1, B2, want_jac=False):

@@ -63,17 +63,8 @@ from numpy.polynomial import chebyshev as C
 
 from ..errors import InputError
 from .base import CentralModel
+from ._plane_ap import first_positive_root as _first_positive_root
 from .registry import register
-
-
-def _first_positive_root(asc) -> float:
-    c = np.trim_zeros(np.asarray(asc, dtype=np.float64), "b")
-    if c.size <= 1:
-        return np.inf
-    r = np.roots(c[::-1])
-    r = r[np.abs(r.imag) <= 1e-9 * np.maximum(1.0, np.abs(r))].real
-    r = r[r > 0]
-    return float(r.min()) if r.size else np.inf
 
 
 @register("scaramuzza")
