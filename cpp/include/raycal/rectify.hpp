@@ -287,8 +287,6 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
   const __m256i S1 = _mm256_add_epi32(S0, _mm256_set1_epi32(1)), S2 = _mm256_add_epi32(S0, _mm256_set1_epi32(2));
   // an 8-byte load at off (bottom row) must stay inside the image; else that block is scalar
   const __m256i vlimit = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 8 - st, 0x7fffffff)));
-  const __m256i ident = _mm256_setr_epi8(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15,
-                                         0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   const __m256i vlimit16 = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 16 - st, 0x7fffffff)));
   int x = x0;
   for (; x + 8 <= x1; x += 8) {
@@ -298,18 +296,18 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     __m256 sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(static_cast<float>(x)), lane),
                               _mm256_add_ps(a0, _mm256_mul_ps(vt, _mm256_sub_ps(a1, a0))));
     __m256 sy = _mm256_add_ps(_mm256_set1_ps(yf), _mm256_add_ps(b0, _mm256_mul_ps(vt, _mm256_sub_ps(b1, b0))));
-    const __m256 ok = _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(sx, zero, _CMP_GE_OQ), _mm256_cmp_ps(sy, zero, _CMP_GE_OQ)),
-                                    _mm256_and_ps(_mm256_cmp_ps(sx, vw, _CMP_LE_OQ), _mm256_cmp_ps(sy, vh, _CMP_LE_OQ)));
+    // clamp into the image (NaN -> 0: max returns its 2nd operand); a pixel is valid iff the
+    // clamp left it unchanged (0 <= s <= max, not NaN)
+    const __m256 cx = _mm256_min_ps(_mm256_max_ps(sx, zero), vw), cy = _mm256_min_ps(_mm256_max_ps(sy, zero), vh);
+    const __m256 ok = _mm256_and_ps(_mm256_cmp_ps(cx, sx, _CMP_EQ_OQ), _mm256_cmp_ps(cy, sy, _CMP_EQ_OQ));
     const int okbits = _mm256_movemask_ps(ok);
     if (okbits == 0) { std::memset(out + static_cast<std::ptrdiff_t>(x) * C, fill, 8 * static_cast<size_t>(C)); continue; }
-    sx = _mm256_min_ps(_mm256_max_ps(sx, zero), vw);   // NaN -> 0 (max returns the 2nd operand)
-    sy = _mm256_min_ps(_mm256_max_ps(sy, zero), vh);
+    sx = cx; sy = cy;
     const __m256i ix = _mm256_min_epi32(_mm256_cvttps_epi32(sx), vW2);
     const __m256i iy = _mm256_min_epi32(_mm256_cvttps_epi32(sy), vH2);
     const __m256 fx = _mm256_sub_ps(sx, _mm256_cvtepi32_ps(ix)), fy = _mm256_sub_ps(sy, _mm256_cvtepi32_ps(iy));
     const __m256i off = _mm256_add_epi32(_mm256_mullo_epi32(iy, vst),
                                          C == 1 ? ix : _mm256_add_epi32(ix, _mm256_add_epi32(ix, ix)));
-    if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { scalar_block(x, x + 8); continue; }
     // Fast path (most blocks when the map is locally ~1:1): the neighbourhoods of the block lie
     // in one 16-byte window per source row (mono: one window for all eight pixels; RGB: one per
     // four pixels = 128-bit lane), so two 16-byte loads per row and byte shuffles replace the
@@ -327,10 +325,16 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     if (_mm256_testz_si256(bad, bad)) {
       const int o0 = _mm256_cvtsi256_si32(off);
       const int o4 = C == 1 ? o0 : _mm256_extract_epi32(off, 4);
-      const __m256i T = shuf_pair(_mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + o0)),
-                                  _mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + o4)), ident);
-      const __m256i B = shuf_pair(_mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + st + o0)),
-                                  _mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + st + o4)), ident);
+      __m256i T, B;
+      if constexpr (C == 1) {
+        T = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + o0)));
+        B = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + st + o0)));
+      } else {
+        T = _mm256_set_m128i(_mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + o4)),
+                             _mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + o0)));
+        B = _mm256_set_m128i(_mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + st + o4)),
+                             _mm_loadu_si128(reinterpret_cast<const __m128i*>(bytes + st + o0)));
+      }
       if constexpr (C == 1) {
         const __m256i ca = _mm256_add_epi32(dw, _mm256_set1_epi32(static_cast<int>(0x80808000u)));
         const __m256i cb = _mm256_add_epi32(ca, _mm256_set1_epi32(1));
@@ -349,6 +353,7 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       F = _mm256_permutevar8x32_ps(fx, perm); G = _mm256_permutevar8x32_ps(fy, perm);
       K = _mm256_permutevar8x32_epi32(K, perm);
       permuted = true;
+      if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { scalar_block(x, x + 8); continue; }
       alignas(32) int32_t OFF[8];
       _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
       // q4(row, j) = 8 bytes at pixels j .. j+3 of that row as [p_j p_j+1 | p_j+2 p_j+3]
