@@ -15,7 +15,8 @@ def select_model(obs, candidates=None, *, k=4, seed=0, log=None) -> dict:
     from ..models import registry
     cands = list(candidates or CANDIDATES)
     table = []
-    for name in cands:
+    from ..progress import track
+    for name in track(cands, desc="models"):
         try:
             registry.get(name)
         except NotBuiltError:

@@ -81,7 +81,8 @@ def run(args) -> dict:
                      threshold_px=args.threshold, threads=args.threads, fill=args.fill)
     w, h = model.image_size
     written = 0
-    for p in paths:
+    from ..progress import track
+    for p in track(paths, desc="undistort"):
         img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise InputError(f"image {p}: cannot be read as an image (wrong format or damaged file)")

@@ -6,7 +6,7 @@
   "model": "kannala-brandt",
   "image_size": [1280, 800],
   "parameters": {"fx": 400.1, "fy": 400.0, ...},     # names and values, model order
-  "units": {"parameters": "px (focal lengths, centre); unitless (distortion)"},
+  "units": {"pixels": "px", "lengths": "m", "parameters": {"fx": "px", "k1": "1", ...}},
   "config": {...},                                   # fixed, non-estimated settings
   "covariance": [[...], ...] | null,                 # parameter covariance, model order
   "arrays": {"file": "model.npz", "sha256": "...", "names": ["control_points", ...]} | absent,
@@ -47,6 +47,8 @@ def to_dict(model) -> dict:
         "model": model.kind,
         "image_size": list(model.image_size),
         "parameters": model.param_dict(),
+        "units": {"pixels": "px (CONVENTIONS §1: (0, 0) is the centre of the top-left pixel)",
+                  "lengths": "m", "parameters": model.param_units()},
         "config": model.config,
         "covariance": None if model.covariance is None else model.covariance.tolist(),
         "metadata": model.metadata,
@@ -100,6 +102,8 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
             _fail(path, f"parameter {k!r} must be a number, got {type(v).__name__}")
         if not math.isfinite(v):
             _fail(path, f"parameter {k!r} is not finite")
+    if not isinstance(d.get("units", {}), dict):
+        _fail(path, "field 'units' must be an object")
     config = d.get("config", {})
     if not isinstance(config, dict):
         _fail(path, "field 'config' must be an object")

@@ -93,6 +93,12 @@ class CameraModel:
         n = len(self.names())
         return np.full(n, -np.inf), np.full(n, np.inf)
 
+    def param_units(self) -> dict[str, str]:
+        """Unit of each parameter, written to the model file: ``px`` for focal lengths and the
+        principal point (``fx fy cx cy``), ``1`` (dimensionless) otherwise. Models with other
+        units (mm, radians, ...) override this."""
+        return {n: ("px" if n in ("fx", "fy", "cx", "cy", "f") else "1") for n in self.names()}
+
     @property
     def n_params(self) -> int:
         return len(self.names())

@@ -253,6 +253,7 @@ def simulate(name: str, views: int | None = None, noise=None, seed: int = 0, ima
         kw = {"supersample": 2, "blur_sigma": 0.7, "noise_sigma": 1.0}
         kw.update(render_kw or {})
         imgs = []
-        for k, p in enumerate(truth.poses):
+        from ..progress import track
+        for k, p in track(list(enumerate(truth.poses)), desc="render"):
             imgs.append(render_target(cam, target, p[:3], p[3:], seed=obs_seed + k, **kw).image)
     return SimResult(name, cam, obs, truth.poses, truth, imgs, target, noise, seed)
