@@ -229,12 +229,12 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
 // AVX2 kernel, eight output pixels per step, all channels of a pixel with one set of weights.
 // Weights are the exact float fractions fx = sx - floor(sx), fy = sy - floor(sy) (no coordinate
 // quantisation); the blend is three FMAs per channel, so the only error left is the final
-// rounding (<= 0.5 grey levels + float round-off ~ 1e-5). Neighbourhoods come from 32-bit
-// gathers: for RGB, [a0 a1 a2 b0] at off and [a2 b0 b1 b2] at off + 2, same for the next row
-// (four gathers per eight pixels, never reading outside the 2x2 neighbourhood's bytes);
-// channels are split into SoA lanes with byte shuffles and re-interleaved for a 24-byte store.
+// rounding (<= 0.5 grey levels + float round-off ~ 1e-5). Each pixel's 2x2 neighbourhood is
+// described per source row by the dwords [a0 a1 a2 b0] and [a2 b0 b1 b2] (RGB; mono: a, b),
+// taken with byte shuffles from 16-byte windows (fast path) or 8-byte loads (general path);
+// channels are split into SoA lanes and re-interleaved for one 24-byte store.
 // helpers of the AVX2 kernel: bilinear blend of eight pixels from int32 corner values a, b (top
-// row), d, e (bottom row) with float weights, rounded to nearest; clamp to 0..255
+// row), d, e (bottom row) with float weights, rounded to nearest (convex: stays in 0..255)
 __attribute__((target("avx2,fma"))) inline __m256i bilinear8(__m256 fx, __m256 fy, __m256i ta, __m256i tb,
                                                              __m256i ba, __m256i bb) {
   const __m256 a = _mm256_cvtepi32_ps(ta), b = _mm256_cvtepi32_ps(tb);
