@@ -409,26 +409,20 @@ inline bool cpu_has_avx2() {
   return has;
 }
 
-// linear upsampling of node values X (nc) to W pixels, ox[x] = X[k] + t (X[k+1] - X[k]) with
-// k = kx[x], t = tx[x]: eight pixels span at most eight nodes (kx steps by <= 1), so a
-// permute of the eight values from X[kx[x]] gives them. scratch: 2 (nc + 8) floats.
-__attribute__((target("avx2,fma"))) inline void upsample_avx2(const float* X, int nc, const int32_t* kx, const float* tx,
-                                                              float* scratch, float* ox, int W) {
-  float* Xp = scratch;
-  float* D = scratch + nc + 8;
-  for (int k = 0; k < nc; ++k) Xp[k] = X[k];
-  for (int k = nc; k < nc + 8; ++k) Xp[k] = X[nc - 1];
-  for (int k = 0; k + 1 < nc; ++k) D[k] = X[k + 1] - X[k];
-  for (int k = nc - 1; k < nc + 8; ++k) D[k] = 0.f;
+// linear upsampling of node values X (nc, padded to nc + 9 with X[nc - 1]) to W pixels,
+// ox[x] = X[k] + t (X[k+1] - X[k]) with k = kx[x], t = tx[x]: eight pixels span at most eight
+// nodes (kx steps by <= 1), so permutes of the eight values from X[kx[x]] and X[kx[x] + 1] give them.
+__attribute__((target("avx2,fma"))) inline void upsample_avx2(const float* X, const int32_t* kx, const float* tx,
+                                                              float* ox, int W) {
   int x = 0;
   for (; x + 8 <= W; x += 8) {
     const int k0 = kx[x];
     const __m256i K = _mm256_sub_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(kx + x)), _mm256_set1_epi32(k0));
-    const __m256 a = _mm256_permutevar8x32_ps(_mm256_loadu_ps(Xp + k0), K);
-    const __m256 d = _mm256_permutevar8x32_ps(_mm256_loadu_ps(D + k0), K);
+    const __m256 a = _mm256_permutevar8x32_ps(_mm256_loadu_ps(X + k0), K);
+    const __m256 d = _mm256_sub_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(X + k0 + 1), K), a);
     _mm256_storeu_ps(ox + x, _mm256_add_ps(a, _mm256_mul_ps(_mm256_loadu_ps(tx + x), d)));
   }
-  for (; x < W; ++x) ox[x] = Xp[kx[x]] + tx[x] * D[kx[x]];
+  for (; x < W; ++x) ox[x] = X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]]);
 }
 
 // node values of one table row, ox[k] = sum_i v[i] tlx[i][k] (same for y), eight columns at a
@@ -477,13 +471,12 @@ inline void remap_row(const ImageView<const T>& src, T* out, const float* dx, co
 struct RowState {
   std::vector<int32_t> kx, lo;
   std::vector<float> tx, lv, n0x, n0y, n1x, n1y, dxn, dyn, dx, dy, tlx, tly, u0x, u0y, u1x, u1y;
-  std::vector<float> pad;   // scratch of the AVX2 upsampling: node values and differences, + 8
   int cached = -1;
   explicit RowState(const ff::Tables& map, int W)
-      : kx(W), tx(W), lv(map.n), n0x(map.ncol), n0y(map.ncol), n1x(map.ncol), n1y(map.ncol),
+      : kx(W), tx(W), lv(map.n), n0x(map.ncol + 9), n0y(map.ncol + 9), n1x(map.ncol + 9), n1y(map.ncol + 9),
         dxn(map.ncol), dyn(map.ncol), dx(W), dy(W),
         tlx(static_cast<size_t>(map.n) * map.ncol), tly(static_cast<size_t>(map.n) * map.ncol),
-        u0x(W), u0y(W), u1x(W), u1y(W), pad(2 * (static_cast<size_t>(map.ncol) + 8)) {
+        u0x(W), u0y(W), u1x(W), u1y(W) {
     // transposed copies (term-major) so a table row's node values are n vectorisable axpys
     for (int k = 0; k < map.ncol; ++k)
       for (int i = 0; i < map.n; ++i) {
@@ -502,7 +495,14 @@ struct RowState {
     for (int k = static_cast<int>(lo.size()) - 2; k >= 0; --k) lo[k] = std::min(lo[k], lo[k + 1]);
     lo.back() = W;
   }
+  // node values of table row l into ox, oy (ncol values, then 9 copies of the last: padding
+  // for the AVX2 upsampling)
   void node_row_t(const ff::Tables& map, int l, float* RAYCAL_RESTRICT ox, float* RAYCAL_RESTRICT oy) const {
+    node_row_core(map, l, ox, oy);
+    const int nc = map.ncol;
+    for (int k = nc; k < nc + 9; ++k) { ox[k] = ox[nc - 1]; oy[k] = oy[nc - 1]; }
+  }
+  void node_row_core(const ff::Tables& map, int l, float* RAYCAL_RESTRICT ox, float* RAYCAL_RESTRICT oy) const {
     const int nc = map.ncol;
     const float* v = map.lv + static_cast<size_t>(l) * map.n;
 #if RAYCAL_AVX2_DISPATCH
@@ -517,10 +517,10 @@ struct RowState {
     }
   }
   // upsample node values (ncol) to every output pixel (W) by linear interpolation in x
-  void upsample(const ff::Tables& map, const float* X, float* RAYCAL_RESTRICT ox, int W) {
+  void upsample(const ff::Tables& map, const float* X, float* RAYCAL_RESTRICT ox, int W) const {
     if (map.ncol < 2) { std::fill(ox, ox + W, X[0]); return; }
 #if RAYCAL_AVX2_DISPATCH
-    if (cpu_has_avx2()) { upsample_avx2(X, map.ncol, kx.data(), tx.data(), pad.data(), ox, W); return; }
+    if (cpu_has_avx2()) { upsample_avx2(X, kx.data(), tx.data(), ox, W); return; }
 #endif
     const float* t_ = tx.data();
     for (int k = 0; k + 1 < map.ncol; ++k) {
