@@ -333,7 +333,7 @@ def _pose_jacobians(model, pose, X, eps=1e-6):
     return u, A
 
 
-def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=6, use=None):
+def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=40, use=None, tol=1e-3):
     """The local field and every view's pose estimated together (Gauss–Newton on
     ``r_k = q_k − X(P_k; pose_v) − Φ(u_k) c``): the field is an expansion in Gaussian radial basis
     functions on a square grid (``spacing`` px, width = spacing) with a zero-mean Gaussian prior
@@ -356,6 +356,7 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
     T = len(terms)
     pcoef = np.zeros((T, 2))
     field = LocalField("gp", C, coef, np.zeros(K), {"length": spacing, "poly_domain": pd, "poly_coef": pcoef})
+    prev_cost = None
     for it in range(iters):
         rows_A, rows_r, rows_P, owner = [], [], [], []
         for v in act:
@@ -389,7 +390,18 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
             # the nearest-neighbour estimate also holds the view-to-view (pose) disagreement the
             # joint fit removes: re-estimate the noise from the current fit's residuals
             e = r - Phi @ coef - Pb @ pcoef
-            s2 = max(float(np.mean(e ** 2)), 1e-8)
+            # nearest-neighbour differences of the CURRENT residuals: the smooth misfit left by
+            # a not yet converged field is not counted as noise (the plain mean of e² is, and
+            # an inflated σ² strengthens the prior, which keeps the misfit: a self-sustaining bias)
+            s2 = max(noise_variance(U, e), 1e-8)
+        if it > 0:
+            # iterate to convergence: the field and a common pose change are strongly coupled,
+            # so a fixed few Gauss–Newton steps stop far from the optimum (001 blob camera:
+            # 6 steps leave 0.045 px y-RMSE on held-out points, converged 0.024 px)
+            cost = float(np.mean((r - Phi @ coef - Pb @ pcoef) ** 2))
+            if it >= 3 and prev_cost is not None and prev_cost - cost <= tol * prev_cost:
+                break
+            prev_cost = cost
         # unknowns: [δpose (6V) | c_x (K) | c_y (K) | poly_x (T) | poly_y (T)]; the polynomial
         # part (a global, Tschebycheff-like field) carries no prior, so a large smooth difference
         # between the base model and the camera is not shrunk away
@@ -505,7 +517,7 @@ def _joint_cv(base, data, poses, image_size, folds=3, spacing=None):
         d_tr = [d if use[i] else d for i, d in enumerate(data)]
         P = poses.copy()
         P[[i for i in range(len(data)) if not use[i]]] = np.nan
-        f, _ = joint_field(base, d_tr, P, image_size, iters=4, spacing=spacing)
+        f, _ = joint_field(base, d_tr, P, image_size, spacing=spacing)
         u2d, d2u, _ = build_tables(f, image_size, n=16, step=8)
         m = FreeFunctionModel.wrap(base, u2d, d2u)
         for i in test:
@@ -520,6 +532,30 @@ def _joint_cv(base, data, poses, image_size, folds=3, spacing=None):
                     ssn += float(np.sum(r[ok] ** 2))
     cnt = max(cnt, 1)
     return float(np.sqrt(ssw / cnt)), float(np.sqrt(ssn / cnt))
+
+
+def _joint_cv_points(base, data, poses, image_size, spacing, folds=3, seed=0):
+    """Point-wise k-fold check of the joint field at the calibration's own coverage: each fold
+    holds out a random 1/k of every view's points, field and poses are fitted jointly on the
+    rest (``joint_field(use=...)``), and the held-out points are scored with those poses.
+    Returns the held-out per-point RMS (px). Whole held-out views (:func:`_joint_cv`) also lose
+    the coverage of a third of the views, which favours over-smooth fields; this criterion
+    measures the interpolation error where the calibration has data."""
+    rng = np.random.default_rng(seed)
+    lab = [rng.permutation(len(d[1])) % folds for d in data]
+    ss, cnt = 0.0, 0
+    for k in range(folds):
+        use = [lb != k for lb in lab]
+        f, P = joint_field(base, data, poses, image_size, spacing=spacing, use=use)
+        for i, (X, q, _) in enumerate(data):
+            te = ~use[i]
+            if not te.any() or not np.all(np.isfinite(P[i])):
+                continue
+            u = _predict(base, P[i], X[te])
+            r = q[te] - u - f(u)
+            ok = np.all(np.isfinite(r), 1)
+            ss += float(np.sum(r[ok] ** 2)); cnt += int(ok.sum())
+    return float(np.sqrt(ss / max(cnt, 1)))
 
 
 def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=None, basis="svd",
@@ -565,14 +601,19 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
         cands = [m0 / 6.0, m0 / 10.0, m0 / 16.0, m0 / 24.0]
         spacing, cv_tab = cands[1], []
         if guard and nact >= 6:
+            # the scale by point-wise k-fold error at the calibration's coverage; then whether
+            # the field helps at all by whole held-out views (poses from their own points)
             best = None
             for sp in cands:
-                cw, cn = _joint_cv(base, data, poses, (w, h), folds=3, spacing=sp)
-                cv_tab.append({"spacing": sp, "with_field_rms_px": cw, "without_rms_px": cn})
-                if best is None or cw < best[0]:
-                    best = (cw, sp, cn)
+                cp = _joint_cv_points(base, data, poses, (w, h), sp, folds=3, seed=seed)
+                cv_tab.append({"spacing": sp, "held_out_points_rms_px": cp})
+                if best is None or cp < best[0]:
+                    best = (cp, sp)
             spacing = best[1]
-            info["cv_views"] = cv_tab
+            cw, cn = _joint_cv(base, data, poses, (w, h), folds=3, spacing=spacing)
+            best = (cw, spacing, cn)
+            info["cv_points"] = cv_tab
+            info["cv_views"] = [{"spacing": spacing, "with_field_rms_px": cw, "without_rms_px": cn}]
         f, poses = joint_field(base, data, poses, (w, h), spacing=spacing)
         info["passes"].append({"method": "joint", "length": f.params["length"],
                                "noise2": f.params["noise2"], "amplitude2": f.params["amplitude2"]})
