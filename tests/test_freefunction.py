@@ -220,3 +220,41 @@ def test_ff_model_file_roundtrip(tmp_path):
     P = np.array([[0.1, -0.2, 1.0]])
     u = m.base.project(P)
     np.testing.assert_allclose(m.project(P), u + m.u2d(u), atol=1e-12)
+
+
+def test_joint_field_converges_on_blob_camera():
+    """001 §7.3 blob camera (thesis-mpc-blobs: Tschebycheff + 350 px / 8 px y-blobs), Tschebycheff
+    calibrated on 70 % of the points: the joint field + pose fit must iterate to convergence —
+    its noise estimate reaches the true 0.01 px noise (a stopped-early fit reads its own misfit
+    as noise and shrinks the field) and held-out points of the same views fall to 0.03 px y-RMSE
+    (Tschebycheff alone: > 1 px)."""
+    from raycal.calibrate import calibrate
+    from raycal.calibrate.pose import refine_pose
+    from raycal.geometry import so3
+    from raycal.observations import Observations, View
+    from raycal.sim import presets
+    sim = presets.simulate("thesis-mpc-blobs", views=40, noise=0.01, seed=0)
+    rng = np.random.default_rng(1)
+    tr, te = [], []
+    for v in sim.observations.views:
+        m = rng.random(v.n) < 0.3
+        tr.append(View(v.image, v.target, v.ids[~m], v.pixels[~m], None, dict(v.extra)))
+        te.append((sim.observations.object_points(v)[m], v.pixels[m]))
+    o = sim.observations
+    train = Observations(o.image_size, o.targets, tr, o.units, o.source, dict(o.extra))
+    res = calibrate(train, "tschebycheff", loss="linear", reject=False)
+    data = ff._view_arrays(train, res)
+    poses = np.array(res.poses)
+    for i, (X, q, cov) in enumerate(data):
+        poses[i] = refine_pose(res.model, X, q, poses[i, :3], poses[i, 3:], cov, robust=True).g
+    w, h = res.model.image_size
+    f, P = ff.joint_field(res.model, data, poses, (w, h), spacing=min(w, h) / 16)
+    assert 0.5e-4 < f.params["noise2"] < 2e-4, f.params["noise2"]
+    E, E0 = [], []
+    for i, (X, q) in enumerate(te):
+        u = res.model.project(so3.transform(P[i, :3], P[i, 3:], X))
+        E.append(q - u - f(u))
+        E0.append(q - res.model.project(so3.transform(res.poses[i, :3], res.poses[i, 3:], X)))
+    E, E0 = np.concatenate(E), np.concatenate(E0)
+    assert np.sqrt(np.mean(E0[:, 1] ** 2)) > 1.0
+    assert np.sqrt(np.mean(E[:, 1] ** 2)) <= 0.03, np.sqrt(np.mean(E[:, 1] ** 2))
