@@ -272,7 +272,8 @@ def main():
     body = ""
     if a.real_only:
         body = ("Held-out views (poses re-estimated per view from its own points); X+ff refined by "
-                "`refine()` (joint field + poses, scale chosen by view-wise k-fold against the zero field).\n\n")
+                "`refine()` (joint field + poses iterated to convergence, scale chosen by point-wise k-fold, "
+                "field kept only if whole held-out views improve on the zero field).\n\n")
         body += table(["set", "X", "X train RMS", "X held-out RMS", "X+ff train RMS", "X+ff held-out RMS", "note"],
                       real_data())
         write_section("freefunction-real", "Free-function refinement on real data (bench_freefunction --real-only)", body)

@@ -340,7 +340,11 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
     on ``c`` (ridge; the GP view of the field, amplitude from the residuals, noise from
     nearest-neighbour differences or the given σ²). Estimating poses and field jointly removes
     the part of the local distortion each view's pose would otherwise absorb (which makes the
-    residuals of a plain calibration disagree between views). Returns ``(LocalField, poses)``."""
+    residuals of a plain calibration disagree between views). Iterated until the mean squared
+    residual falls by less than ``tol`` (relative) per step, at most ``iters`` steps; the noise
+    σ² (when not given) is re-estimated each step from nearest-neighbour differences of the
+    current residuals. ``use`` (per view, boolean per point) restricts the fit to those points.
+    Returns ``(LocalField, poses)``."""
     w, h = image_size
     spacing = float(spacing or max(8.0, min(w, h) / 10.0))
     cx = np.arange(-spacing, w + spacing, spacing)
