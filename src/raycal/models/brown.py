@@ -45,6 +45,7 @@ import numpy as np
 from numpy.polynomial import polynomial as npoly
 
 from . import _native
+from ._roots import bracketed_newton
 from .base import CentralModel
 from .registry import register
 
@@ -162,22 +163,8 @@ def radial_inverse(rd, k, s_max, iters=100):
             r_hi *= 2.0
     f_hi = fd(np.array(r_hi))[0]
     ok = np.isfinite(rd) & (rd >= 0) & (rd < f_hi)
-    lo = np.zeros_like(rd)
-    hi = np.full_like(rd, r_hi)
-    r = np.where(ok, np.minimum(rd, 0.5 * r_hi), 0.0)
-    for _ in range(iters):
-        f, df = fd(r)
-        f = f - rd
-        lo = np.where(f < 0, r, lo)
-        hi = np.where(f > 0, r, hi)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rn = r - f / df
-        out = ~((rn > lo) & (rn < hi)) | ~np.isfinite(rn)
-        rn = np.where(out, 0.5 * (lo + hi), rn)
-        done = np.abs(rn - r) <= 1e-15 * (1 + r)
-        r = rn
-        if np.all(done | ~ok):
-            break
+    r = bracketed_newton(fd, rd, np.where(ok, np.minimum(rd, 0.5 * r_hi), 0.0), ok, r_hi,
+                         iters, 1e-15)
     return np.where(ok, r, np.nan)
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _native
+from ._roots import bracketed_newton
 from .base import CentralModel
 from .brown import MIN_FOCAL, smallest_positive_root
 from .registry import register
@@ -132,22 +133,8 @@ class KannalaBrandt(_native.NativeCentral, CentralModel):
         tdmax = _poly(np.array(tmax), k)[0]
         t = np.asarray(td_target, dtype=np.float64)
         ok = np.isfinite(t) & (t >= 0) & (t < tdmax * (1 - 1e-12))
-        lo = np.zeros_like(t)
-        hi = np.full_like(t, tmax)
-        th = np.clip(np.where(ok, t, 0.0), 0.0, tmax)
-        for _ in range(100):
-            f, df = _poly(th, k)
-            f = f - t
-            lo = np.where(f < 0, th, lo)
-            hi = np.where(f > 0, th, hi)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tn = th - f / df
-            out = ~((tn > lo) & (tn < hi)) | ~np.isfinite(tn)
-            tn = np.where(out, 0.5 * (lo + hi), tn)
-            done = np.abs(tn - th) <= 1e-16 * (1 + th)
-            th = tn
-            if np.all(done | ~ok):
-                break
+        th = bracketed_newton(lambda x: _poly(x, k), t, np.clip(np.where(ok, t, 0.0), 0.0, tmax),
+                              ok, tmax, 100, 1e-16)
         f = _poly(th, k)[0] - t
         ok &= np.abs(f) <= 1e-13 * (1 + t)
         return np.where(ok, th, np.nan)
