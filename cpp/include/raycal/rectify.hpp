@@ -61,8 +61,8 @@ template <> struct Blend<uint16_t> { using type = double; };
 
 template <class T, int C>
 inline void remap_row_fixed(const ImageView<const T>& src, T* RAYCAL_RESTRICT out,
-                            const float* RAYCAL_RESTRICT dx, const float* RAYCAL_RESTRICT dy,
-                            int x0, int x1, float yf, T fill) {
+                            const float* RAYCAL_RESTRICT mx, const float* RAYCAL_RESTRICT my,
+                            int x0, int x1, T fill) {
   // locals: stores through T* (a char type for 8-bit) would otherwise force reloads of src.*
   using F = typename Blend<T>::type;
   const T* RAYCAL_RESTRICT base = src.data;
@@ -71,7 +71,7 @@ inline void remap_row_fixed(const ImageView<const T>& src, T* RAYCAL_RESTRICT ou
   const std::ptrdiff_t st = src.stride;
   const F hi = static_cast<F>(sizeof(T) == 1 ? 255 : 65535);
   for (int x = x0; x < x1; ++x) {
-    const float sx = x + dx[x], sy = yf + dy[x];
+    const float sx = mx[x], sy = my[x];
     T* o = out + static_cast<std::ptrdiff_t>(x) * C;
     if (!(sx >= 0.f && sy >= 0.f && sx <= wmax && sy <= hmax)) {
       for (int c = 0; c < C; ++c) o[c] = fill;
@@ -91,13 +91,13 @@ inline void remap_row_fixed(const ImageView<const T>& src, T* RAYCAL_RESTRICT ou
 }
 
 template <class T>
-inline void remap_row_generic(const ImageView<const T>& src, T* out, const float* dx, const float* dy,
-                              int x0, int x1, float yf, T fill) {
+inline void remap_row_generic(const ImageView<const T>& src, T* out, const float* mx, const float* my,
+                              int x0, int x1, T fill) {
   const int C = src.channels;
   const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
   const std::ptrdiff_t st = src.stride;
   for (int x = x0; x < x1; ++x) {
-    const float sx = x + dx[x], sy = yf + dy[x];
+    const float sx = mx[x], sy = my[x];
     T* o = out + static_cast<std::ptrdiff_t>(x) * C;
     if (!(sx >= 0.f && sy >= 0.f && sx <= wmax && sy <= hmax)) {
       for (int c = 0; c < C; ++c) o[c] = fill;
@@ -119,8 +119,8 @@ inline void remap_row_generic(const ImageView<const T>& src, T* out, const float
 // and exact float weights fx = sx - floor(sx) in vector registers, 2x2 neighbourhoods fetched
 // with scalar loads, blend and rounding in float (no coordinate quantisation).
 inline void remap_row_u8c1_sse2(const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out,
-                                const float* RAYCAL_RESTRICT dx, const float* RAYCAL_RESTRICT dy,
-                                int x0, int x1, float yf, uint8_t fill) {
+                                const float* RAYCAL_RESTRICT mx, const float* RAYCAL_RESTRICT my,
+                                int x0, int x1, uint8_t fill) {
   const uint8_t* RAYCAL_RESTRICT base = src.data;
   const std::ptrdiff_t st = src.stride;
   const float wmax = static_cast<float>(src.width - 1), hmax = static_cast<float>(src.height - 1);
@@ -131,8 +131,7 @@ inline void remap_row_u8c1_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
   alignas(16) int32_t IX[4], IY[4];
   int x = x0;
   for (; x + 4 <= x1; x += 4) {
-    __m128 sx = _mm_add_ps(_mm_cvtepi32_ps(_mm_setr_epi32(x, x + 1, x + 2, x + 3)), _mm_loadu_ps(dx + x));
-    __m128 sy = _mm_add_ps(_mm_set1_ps(yf), _mm_loadu_ps(dy + x));
+    __m128 sx = _mm_loadu_ps(mx + x), sy = _mm_loadu_ps(my + x);
     __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(sx, zero), _mm_cmpge_ps(sy, zero)),
                            _mm_and_ps(_mm_cmple_ps(sx, vw), _mm_cmple_ps(sy, vh)));
     sx = _mm_min_ps(_mm_max_ps(sx, zero), vw);
@@ -166,12 +165,12 @@ inline void remap_row_u8c1_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
     int32_t w4 = _mm_cvtsi128_si32(r);
     std::memcpy(out + x, &w4, 4);
   }
-  if (x < x1) remap_row_fixed<uint8_t, 1>(src, out, dx, dy, x, x1, yf, fill);
+  if (x < x1) remap_row_fixed<uint8_t, 1>(src, out, mx, my, x, x1, fill);
 }
 
 inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out,
-                                const float* RAYCAL_RESTRICT dx, const float* RAYCAL_RESTRICT dy,
-                                int x0, int x1, float yf, uint8_t fill) {
+                                const float* RAYCAL_RESTRICT mx, const float* RAYCAL_RESTRICT my,
+                                int x0, int x1, uint8_t fill) {
   const uint8_t* RAYCAL_RESTRICT base = src.data;
   const std::ptrdiff_t st = src.stride;
   const std::ptrdiff_t limit = st * src.height - 8;   // an 8-byte load must stay inside the image
@@ -183,8 +182,7 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
   alignas(16) float FX[4], FY[4];
   int x = x0;
   for (; x + 4 <= x1; x += 4) {
-    __m128 sx = _mm_add_ps(_mm_cvtepi32_ps(_mm_setr_epi32(x, x + 1, x + 2, x + 3)), _mm_loadu_ps(dx + x));
-    __m128 sy = _mm_add_ps(_mm_set1_ps(yf), _mm_loadu_ps(dy + x));
+    __m128 sx = _mm_loadu_ps(mx + x), sy = _mm_loadu_ps(my + x);
     __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(sx, zero), _mm_cmpge_ps(sy, zero)),
                            _mm_and_ps(_mm_cmple_ps(sx, vw), _mm_cmple_ps(sy, vh)));
     sx = _mm_min_ps(_mm_max_ps(sx, zero), vw);
@@ -201,7 +199,7 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
       if (!OK[j]) { o[0] = o[1] = o[2] = fill; continue; }
       const std::ptrdiff_t off = IY[j] * st + static_cast<std::ptrdiff_t>(IX[j]) * 3;
       if (off + st > limit) {  // bottom-right corner: scalar
-        remap_row_fixed<uint8_t, 3>(src, out, dx, dy, x + j, x + j + 1, yf, fill);
+        remap_row_fixed<uint8_t, 3>(src, out, mx, my, x + j, x + j + 1, fill);
         continue;
       }
       const uint8_t* p = base + off;
@@ -221,7 +219,7 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
       std::memcpy(o, &w4, 3);
     }
   }
-  if (x < x1) remap_row_fixed<uint8_t, 3>(src, out, dx, dy, x, x1, yf, fill);
+  if (x < x1) remap_row_fixed<uint8_t, 3>(src, out, mx, my, x, x1, fill);
 }
 #endif
 
@@ -261,18 +259,31 @@ __attribute__((target("avx2,fma"))) inline __m256i rgb_blend(__m256 fx, __m256 f
   return _mm256_or_si256(_mm256_or_si256(v0, _mm256_slli_epi32(v1, 8)), _mm256_slli_epi32(v2, 16));
 }
 
+// the scalar kernel on pixels xa .. xb - 1 (at most 8) of a row given by two table rows
+template <int C>
+inline void remap_block_scalar(const ImageView<const uint8_t>& src, uint8_t* out, const float* u0x, const float* u1x,
+                               const float* u0y, const float* u1y, float ft, int xa, int xb, uint8_t fill) {
+  float bx[8], by[8];
+  for (int j = xa; j < xb; ++j) { bx[j - xa] = u0x[j] + ft * (u1x[j] - u0x[j]); by[j - xa] = u0y[j] + ft * (u1y[j] - u0y[j]); }
+  remap_row_fixed<uint8_t, C>(src, out, bx - xa, by - xa, xa, xb, fill);
+}
+// 8 bytes at byte offsets off[0..3] of row r as two registers l = [p0 p1], h = [p2 p3]
+__attribute__((target("avx2,fma"))) inline void quad8(const uint8_t* r, const int32_t* off, __m128i& l, __m128i& h) {
+  l = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + off[0]))),
+                                                  reinterpret_cast<const double*>(r + off[1])));
+  h = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + off[2]))),
+                                                  reinterpret_cast<const double*>(r + off[3])));
+}
+
 template <int C>
 __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
     const float* RAYCAL_RESTRICT u1x, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT u1y,
-    float ft, int x0, int x1, float yf, uint8_t fill) {
-  // offsets of this row: dx = u0x + ft (u1x - u0x) (the two bracketing table rows), same for dy
+    float ft, int x0, int x1, uint8_t fill) {
+  // source positions of this row: sx = u0x + ft (u1x - u0x) (the two bracketing table rows,
+  // absolute positions), same for sy
   const __m256 vt = _mm256_set1_ps(ft);
-  alignas(32) float bx[8], by[8];
-  auto scalar_block = [&](int xa, int xb) {
-    for (int j = xa; j < xb; ++j) { bx[j - xa] = u0x[j] + ft * (u1x[j] - u0x[j]); by[j - xa] = u0y[j] + ft * (u1y[j] - u0y[j]); }
-    remap_row_fixed<uint8_t, C>(src, out, bx - xa, by - xa, xa, xb, yf, fill);
-  };
+
   const uint8_t* bytes = src.data;
   const std::ptrdiff_t st = src.stride;
   const long long size = static_cast<long long>(src.stride) * src.height;
@@ -280,7 +291,6 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
   const __m256 vw = _mm256_set1_ps(wmax), vh = _mm256_set1_ps(hmax), zero = _mm256_setzero_ps();
   const __m256i vW2 = _mm256_set1_epi32(src.width - 2), vH2 = _mm256_set1_epi32(src.height - 2);
   const __m256i vfill = _mm256_set1_epi32(fill), vst = _mm256_set1_epi32(static_cast<int>(st));
-  const __m256 lane = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);
   // byte k of each dword -> int32 lane
   // (pshufb indices are relative to the 128-bit lane: dword k of a lane starts at byte 4k)
   const __m256i S0 = _mm256_add_epi32(_mm256_set1_epi32(static_cast<int>(0x80808000u)), _mm256_setr_epi32(0, 4, 8, 12, 0, 4, 8, 12));
@@ -293,9 +303,8 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     const __m256 a0 = _mm256_loadu_ps(u0x + x), a1 = _mm256_loadu_ps(u1x + x);
     const __m256 b0 = _mm256_loadu_ps(u0y + x), b1 = _mm256_loadu_ps(u1y + x);
     // same float operations as RowState::row / dense_maps, so maps() and the output agree
-    __m256 sx = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(static_cast<float>(x)), lane),
-                              _mm256_add_ps(a0, _mm256_mul_ps(vt, _mm256_sub_ps(a1, a0))));
-    __m256 sy = _mm256_add_ps(_mm256_set1_ps(yf), _mm256_add_ps(b0, _mm256_mul_ps(vt, _mm256_sub_ps(b1, b0))));
+    __m256 sx = _mm256_add_ps(a0, _mm256_mul_ps(vt, _mm256_sub_ps(a1, a0)));
+    __m256 sy = _mm256_add_ps(b0, _mm256_mul_ps(vt, _mm256_sub_ps(b1, b0)));
     // clamp into the image (NaN -> 0: max returns its 2nd operand); a pixel is valid iff the
     // clamp left it unchanged (0 <= s <= max, not NaN)
     const __m256 cx = _mm256_min_ps(_mm256_max_ps(sx, zero), vw), cy = _mm256_min_ps(_mm256_max_ps(sy, zero), vh);
@@ -309,20 +318,21 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     const __m256i off = _mm256_add_epi32(_mm256_mullo_epi32(iy, vst),
                                          C == 1 ? ix : _mm256_add_epi32(ix, _mm256_add_epi32(ix, ix)));
     // Fast path (most blocks when the map is locally ~1:1): the neighbourhoods of the block lie
-    // in one 16-byte window per source row (mono: one window for all eight pixels; RGB: one per
-    // four pixels = 128-bit lane), so two 16-byte loads per row and byte shuffles replace the
-    // sixteen 8-byte loads. dw = offset within the window; same source row throughout.
+    // in one 16-byte window of the image buffer per corner row (mono: one window for all eight
+    // pixels; RGB: one per four pixels = 128-bit lane), so two 16-byte loads and byte shuffles
+    // replace the sixteen 8-byte loads. dw = byte offset of the top-left corner in the window
+    // (unsigned <= span: the right neighbour is inside it too); the bottom corners are at the
+    // same dw in the window one stride later (no row test is needed: the byte offsets decide).
     const __m256i bidx = C == 1 ? _mm256_setzero_si256() : _mm256_setr_epi32(0, 0, 0, 0, 4, 4, 4, 4);
     const __m256i dw = _mm256_sub_epi32(off, _mm256_permutevar8x32_epi32(off, bidx));
-    const __m256i diy = _mm256_sub_epi32(iy, _mm256_permutevar8x32_epi32(iy, bidx));
     const __m256i span = _mm256_set1_epi32(C == 1 ? 14 : 10);
-    const __m256i bad = _mm256_or_si256(_mm256_or_si256(_mm256_cmpgt_epi32(dw, span), _mm256_cmpgt_epi32(_mm256_setzero_si256(), dw)),
-                                        _mm256_or_si256(diy, _mm256_cmpgt_epi32(off, vlimit16)));
+    const __m256i good = _mm256_andnot_si256(_mm256_cmpgt_epi32(off, vlimit16),
+                                             _mm256_cmpeq_epi32(_mm256_max_epu32(dw, span), span));
     __m256 F = fx, G = fy;
     __m256i K = _mm256_castps_si256(ok);
     bool permuted = false;
     __m256i w;
-    if (_mm256_testz_si256(bad, bad)) {
+    if (_mm256_testc_si256(good, _mm256_set1_epi32(-1))) {
       const int o0 = _mm256_cvtsi256_si32(off);
       const int o4 = C == 1 ? o0 : _mm256_extract_epi32(off, 4);
       __m256i T, B;
@@ -353,24 +363,18 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       F = _mm256_permutevar8x32_ps(fx, perm); G = _mm256_permutevar8x32_ps(fy, perm);
       K = _mm256_permutevar8x32_epi32(K, perm);
       permuted = true;
-      if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { scalar_block(x, x + 8); continue; }
+      if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { remap_block_scalar<C>(src, out, u0x, u1x, u0y, u1y, ft, x, x + 8, fill); continue; }
       alignas(32) int32_t OFF[8];
       _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
-      // q4(row, j) = 8 bytes at pixels j .. j+3 of that row as [p_j p_j+1 | p_j+2 p_j+3]
-      auto q4 = [&](const uint8_t* r, int j) {
-        const __m128i l = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + OFF[j]))),
-                                                        reinterpret_cast<const double*>(r + OFF[j + 1])));
-        const __m128i h = _mm_castpd_si128(_mm_loadh_pd(_mm_castsi128_pd(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(r + OFF[j + 2]))),
-                                                        reinterpret_cast<const double*>(r + OFF[j + 3])));
-        return std::make_pair(l, h);
-      };
-      const auto t0 = q4(bytes, 0), t4 = q4(bytes, 4), r0 = q4(bytes + st, 0), r4 = q4(bytes + st, 4);
+      __m128i t0l, t0h, t4l, t4h, r0l, r0h, r4l, r4h;
+      quad8(bytes, OFF, t0l, t0h); quad8(bytes, OFF + 4, t4l, t4h);
+      quad8(bytes + st, OFF, r0l, r0h); quad8(bytes + st, OFF + 4, r4l, r4h);
       if constexpr (C == 1) {
         // per lane (two pixels p, p'): dwords a_p b_p a_p' b_p'
         const __m256i sh = _mm256_setr_epi8(0, -1, -1, -1, 1, -1, -1, -1, 8, -1, -1, -1, 9, -1, -1, -1,
                                             0, -1, -1, -1, 1, -1, -1, -1, 8, -1, -1, -1, 9, -1, -1, -1);
-        const __m256 T0 = _mm256_castsi256_ps(shuf_pair(t0.first, t0.second, sh)), T4 = _mm256_castsi256_ps(shuf_pair(t4.first, t4.second, sh));
-        const __m256 B0 = _mm256_castsi256_ps(shuf_pair(r0.first, r0.second, sh)), B4 = _mm256_castsi256_ps(shuf_pair(r4.first, r4.second, sh));
+        const __m256 T0 = _mm256_castsi256_ps(shuf_pair(t0l, t0h, sh)), T4 = _mm256_castsi256_ps(shuf_pair(t4l, t4h, sh));
+        const __m256 B0 = _mm256_castsi256_ps(shuf_pair(r0l, r0h, sh)), B4 = _mm256_castsi256_ps(shuf_pair(r4l, r4h, sh));
         const __m256i a = _mm256_castps_si256(_mm256_shuffle_ps(T0, T4, 0x88)), bb = _mm256_castps_si256(_mm256_shuffle_ps(T0, T4, 0xdd));
         const __m256i d = _mm256_castps_si256(_mm256_shuffle_ps(B0, B4, 0x88)), e = _mm256_castps_si256(_mm256_shuffle_ps(B0, B4, 0xdd));
         w = bilinear8(F, G, a, bb, d, e);
@@ -378,8 +382,8 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
         // per lane (pixels p, p'): dwords [a0 a1 a2 b0]_p [.]_p' [a2 b0 b1 b2]_p [.]_p'
         const __m256i sh = _mm256_setr_epi8(0, 1, 2, 3, 8, 9, 10, 11, 2, 3, 4, 5, 10, 11, 12, 13,
                                             0, 1, 2, 3, 8, 9, 10, 11, 2, 3, 4, 5, 10, 11, 12, 13);
-        const __m256i T0 = shuf_pair(t0.first, t0.second, sh), T4 = shuf_pair(t4.first, t4.second, sh);
-        const __m256i B0 = shuf_pair(r0.first, r0.second, sh), B4 = shuf_pair(r4.first, r4.second, sh);
+        const __m256i T0 = shuf_pair(t0l, t0h, sh), T4 = shuf_pair(t4l, t4h, sh);
+        const __m256i B0 = shuf_pair(r0l, r0h, sh), B4 = shuf_pair(r4l, r4h, sh);
         w = rgb_blend(F, G, _mm256_unpacklo_epi64(T0, T4), _mm256_unpackhi_epi64(T0, T4),
                       _mm256_unpacklo_epi64(B0, B4), _mm256_unpackhi_epi64(B0, B4), S0, S1, S2);
       }
@@ -401,7 +405,7 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       _mm_storeu_si32(o + 20, _mm_srli_si128(l1, 8));
     }
   }
-  if (x < x1) scalar_block(x, x1);
+  if (x < x1) remap_block_scalar<C>(src, out, u0x, u1x, u0y, u1y, ft, x, x1, fill);
 }
 
 inline bool cpu_has_avx2() {
@@ -409,20 +413,24 @@ inline bool cpu_has_avx2() {
   return has;
 }
 
-// linear upsampling of node values X (nc, padded to nc + 9 with X[nc - 1]) to W pixels,
-// ox[x] = X[k] + t (X[k+1] - X[k]) with k = kx[x], t = tx[x]: eight pixels span at most eight
-// nodes (kx steps by <= 1), so permutes of the eight values from X[kx[x]] and X[kx[x] + 1] give them.
+// linear upsampling of node values X (nc, padded to nc + 9 with X[nc - 1]) to W pixels plus a
+// position, ox[x] = X[k] + t (X[k+1] - X[k]) + c + (plus_x ? x : 0) with k = kx[x], t = tx[x]:
+// eight pixels span at most eight nodes (kx steps by <= 1), so permutes of the eight values from
+// X[kx[x]] and X[kx[x] + 1] give them.
 __attribute__((target("avx2,fma"))) inline void upsample_avx2(const float* X, const int32_t* kx, const float* tx,
-                                                              float* ox, int W) {
+                                                              float* ox, int W, float c, bool plus_x) {
+  const __m256 lane = plus_x ? _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7) : _mm256_setzero_ps();
+  const __m256 eight = _mm256_set1_ps(plus_x ? 8.f : 0.f);
+  __m256 base = _mm256_add_ps(_mm256_set1_ps(c), lane);   // c + x (exact integers in float)
   int x = 0;
-  for (; x + 8 <= W; x += 8) {
+  for (; x + 8 <= W; x += 8, base = _mm256_add_ps(base, eight)) {
     const int k0 = kx[x];
     const __m256i K = _mm256_sub_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(kx + x)), _mm256_set1_epi32(k0));
     const __m256 a = _mm256_permutevar8x32_ps(_mm256_loadu_ps(X + k0), K);
     const __m256 d = _mm256_sub_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(X + k0 + 1), K), a);
-    _mm256_storeu_ps(ox + x, _mm256_add_ps(a, _mm256_mul_ps(_mm256_loadu_ps(tx + x), d)));
+    _mm256_storeu_ps(ox + x, _mm256_add_ps(_mm256_add_ps(a, _mm256_mul_ps(_mm256_loadu_ps(tx + x), d)), base));
   }
-  for (; x < W; ++x) ox[x] = X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]]);
+  for (; x < W; ++x) ox[x] = (X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]])) + (c + (plus_x ? static_cast<float>(x) : 0.f));
 }
 
 // node values of one table row, ox[k] = sum_i v[i] tlx[i][k] (same for y), eight columns at a
@@ -450,18 +458,18 @@ __attribute__((target("avx2,fma"))) inline void node_row_avx2(const float* v, in
 #endif
 
 template <class T>
-inline void remap_row(const ImageView<const T>& src, T* out, const float* dx, const float* dy,
-                      int a, int b, float yf, T fill) {
+inline void remap_row(const ImageView<const T>& src, T* out, const float* mx, const float* my,
+                      int a, int b, T fill) {
   const int C = src.channels;
 #if RAYCAL_SSE2
   if constexpr (sizeof(T) == 1) {
-    if (C == 1) { remap_row_u8c1_sse2(src, out, dx, dy, a, b, yf, fill); return; }
-    if (C == 3) { remap_row_u8c3_sse2(src, out, dx, dy, a, b, yf, fill); return; }
+    if (C == 1) { remap_row_u8c1_sse2(src, out, mx, my, a, b, fill); return; }
+    if (C == 3) { remap_row_u8c3_sse2(src, out, mx, my, a, b, fill); return; }
   }
 #endif
-  if (C == 1) remap_row_fixed<T, 1>(src, out, dx, dy, a, b, yf, fill);
-  else if (C == 3) remap_row_fixed<T, 3>(src, out, dx, dy, a, b, yf, fill);
-  else remap_row_generic<T>(src, out, dx, dy, a, b, yf, fill);
+  if (C == 1) remap_row_fixed<T, 1>(src, out, mx, my, a, b, fill);
+  else if (C == 3) remap_row_fixed<T, 3>(src, out, mx, my, a, b, fill);
+  else remap_row_generic<T>(src, out, mx, my, a, b, fill);
 }
 
 // Per-thread row state: the column interpolation index/weight of every output pixel (computed
@@ -470,11 +478,11 @@ inline void remap_row(const ImageView<const T>& src, T* out, const float* dx, co
 // LV is linearly interpolated and the field is linear in LV).
 struct RowState {
   std::vector<int32_t> kx, lo;
-  std::vector<float> tx, lv, n0x, n0y, n1x, n1y, dxn, dyn, dx, dy, tlx, tly, u0x, u0y, u1x, u1y;
+  std::vector<float> tx, n0x, n0y, n1x, n1y, mx, my, tlx, tly, u0x, u0y, u1x, u1y;
   int cached = -1;
   explicit RowState(const ff::Tables& map, int W)
-      : kx(W), tx(W), lv(map.n), n0x(map.ncol + 9), n0y(map.ncol + 9), n1x(map.ncol + 9), n1y(map.ncol + 9),
-        dxn(map.ncol), dyn(map.ncol), dx(W), dy(W),
+      : kx(W), tx(W), n0x(map.ncol + 9), n0y(map.ncol + 9), n1x(map.ncol + 9), n1y(map.ncol + 9),
+        mx(W), my(W),
         tlx(static_cast<size_t>(map.n) * map.ncol), tly(static_cast<size_t>(map.n) * map.ncol),
         u0x(W), u0y(W), u1x(W), u1y(W) {
     // transposed copies (term-major) so a table row's node values are n vectorisable axpys
@@ -516,51 +524,55 @@ struct RowState {
       for (int k = 0; k < nc; ++k) { ox[k] += a[k] * w; oy[k] += b[k] * w; }
     }
   }
-  // upsample node values (ncol) to every output pixel (W) by linear interpolation in x
-  void upsample(const ff::Tables& map, const float* X, float* RAYCAL_RESTRICT ox, int W) const {
-    if (map.ncol < 2) { std::fill(ox, ox + W, X[0]); return; }
+  // upsample node values (ncol) to every output pixel (W) by linear interpolation in x, plus
+  // the position c (+ x): ox[x] = node field + c + x
+  void upsample(const ff::Tables& map, const float* X, float* RAYCAL_RESTRICT ox, int W, float c, bool plus_x) const {
 #if RAYCAL_AVX2_DISPATCH
-    if (cpu_has_avx2()) { upsample_avx2(X, kx.data(), tx.data(), ox, W); return; }
+    if (map.ncol >= 2 && cpu_has_avx2()) { upsample_avx2(X, kx.data(), tx.data(), ox, W, c, plus_x); return; }
 #endif
     const float* t_ = tx.data();
-    for (int k = 0; k + 1 < map.ncol; ++k) {
-      const float ax = X[k], bx = X[k + 1] - X[k];
-      const int e = lo[static_cast<size_t>(k) + 1];
-      int x = lo[k];
-#if RAYCAL_SSE2
-      if (e - x == map.step) {
-        const __m128 va = _mm_set1_ps(ax), vb = _mm_set1_ps(bx);
-        for (; x + 4 <= e; x += 4) _mm_storeu_ps(ox + x, _mm_add_ps(va, _mm_mul_ps(_mm_loadu_ps(t_ + x), vb)));
+    if (map.ncol < 2) {
+      std::fill(ox, ox + W, X[0]);
+    } else {
+      for (int k = 0; k + 1 < map.ncol; ++k) {
+        const float ax = X[k], bx = X[k + 1] - X[k];
+        const int e = lo[static_cast<size_t>(k) + 1];
+        for (int x = lo[k]; x < e; ++x) ox[x] = ax + t_[x] * bx;
       }
-#endif
-      for (; x < e; ++x) ox[x] = ax + t_[x] * bx;
     }
+    for (int x = 0; x < W; ++x) ox[x] += c + (plus_x ? static_cast<float>(x) : 0.f);
   }
-  // dx, dy of output row y: linear interpolation between the upsampled offset rows of the two
-  // table rows bracketing y (recomputed only when y enters a new table interval).
+  // Source positions (x + dx, y + dy) of output row y: linear interpolation, weight ft, between
+  // the upsampled rows u0, u1 of the two table rows l, l + 1 bracketing y, stored as absolute
+  // positions (x + dx_l(x), y_l + dy_l(x) with y_l = (l + 1/2) s - 1/2 and y_l + s for row l + 1),
+  // so that y = y_l + ft s makes the interpolation the position itself. Recomputed only when y
+  // enters a new table interval (row l + 1 of one interval is row l of the next).
   float ft = 0.f;
   void prepare(const ff::Tables& map, int y, int W) {
     int l; double t;
     ff::axis_weight(y, map.height, map.step, map.nrow, l, t);
-    ft = static_cast<float>(t);
+    const double yl = (l + 0.5) * map.step - 0.5;
+    ft = static_cast<float>((y - yl) / map.step);   // = t (also for a single table row)
     if (l == cached) return;
     const int l1 = map.nrow > 1 ? l + 1 : l;
     if (cached >= 0 && l == cached + 1) {
       u0x.swap(u1x); u0y.swap(u1y);
     } else {
       node_row_t(map, l, n0x.data(), n0y.data());
-      upsample(map, n0x.data(), u0x.data(), W); upsample(map, n0y.data(), u0y.data(), W);
+      upsample(map, n0x.data(), u0x.data(), W, 0.f, true);
+      upsample(map, n0y.data(), u0y.data(), W, static_cast<float>(yl), false);
     }
     node_row_t(map, l1, n1x.data(), n1y.data());
-    upsample(map, n1x.data(), u1x.data(), W); upsample(map, n1y.data(), u1y.data(), W);
+    upsample(map, n1x.data(), u1x.data(), W, 0.f, true);
+    upsample(map, n1y.data(), u1y.data(), W, static_cast<float>(yl + map.step), false);
     cached = l;
   }
   void row(const ff::Tables& map, int y, int W) {
     prepare(map, y, W);
     const float* RAYCAL_RESTRICT a = u0x.data(); const float* RAYCAL_RESTRICT b = u1x.data();
     const float* RAYCAL_RESTRICT c = u0y.data(); const float* RAYCAL_RESTRICT d = u1y.data();
-    float* RAYCAL_RESTRICT ox = dx.data();
-    float* RAYCAL_RESTRICT oy = dy.data();
+    float* RAYCAL_RESTRICT ox = mx.data();
+    float* RAYCAL_RESTRICT oy = my.data();
     for (int x = 0; x < W; ++x) { ox[x] = a[x] + ft * (b[x] - a[x]); oy[x] = c[x] + ft * (d[x] - c[x]); }
   }
 };
@@ -580,21 +592,20 @@ inline void rectify_rows(const ff::Tables& map, const ImageView<const T>& src, I
     if (b <= a) { std::fill(out, out + static_cast<std::ptrdiff_t>(W) * C, fill); continue; }
     std::fill(out, out + static_cast<std::ptrdiff_t>(a) * C, fill);
     std::fill(out + static_cast<std::ptrdiff_t>(b) * C, out + static_cast<std::ptrdiff_t>(W) * C, fill);
-    const float yf = static_cast<float>(y);
 #if RAYCAL_AVX2_DISPATCH
     if constexpr (sizeof(T) == 1) {
       if ((C == 1 || C == 3) && avx2) {
         st.prepare(map, y, W);
         if (C == 1)
-          remap_row_u8_avx2<1>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, yf, fill);
+          remap_row_u8_avx2<1>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, fill);
         else
-          remap_row_u8_avx2<3>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, yf, fill);
+          remap_row_u8_avx2<3>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, fill);
         continue;
       }
     }
 #endif
     st.row(map, y, W);
-    remap_row<T>(src, out, st.dx.data(), st.dy.data(), a, b, yf, fill);
+    remap_row<T>(src, out, st.mx.data(), st.my.data(), a, b, fill);
   }
 }
 
@@ -634,10 +645,9 @@ inline void dense_maps(const ff::Tables& map, float* mapx, float* mapy) {
   const int W = map.width;
   detail::RowState st(map, W);
   for (int y = 0; y < map.height; ++y) {
-    float* mx = mapx + static_cast<std::ptrdiff_t>(y) * W;
-    float* my = mapy + static_cast<std::ptrdiff_t>(y) * W;
     st.row(map, y, W);
-    for (int x = 0; x < W; ++x) { mx[x] = x + st.dx[x]; my[x] = y + st.dy[x]; }
+    std::copy(st.mx.begin(), st.mx.end(), mapx + static_cast<std::ptrdiff_t>(y) * W);
+    std::copy(st.my.begin(), st.my.end(), mapy + static_cast<std::ptrdiff_t>(y) * W);
   }
 }
 
