@@ -256,6 +256,36 @@ def section_readings(step):
     return body
 
 
+def section_limit(step):
+    """The approximation limit of a control grid: the least-squares fit to ever denser data over
+    the region of d_d = 56 converges to the best surface of that spline space, so no data
+    spacing can do better than the d_d -> 0 column."""
+    t = camera("thesis-hypercatadioptric")
+    reg = square(56)
+    q = grid(reg, step)
+    rows, best = [], {}
+    for n in (12, 14, 16, 20):
+        row = [f"{n}x{n}"]
+        for dd in (56.0, 28.0, 14.0, 7.0):
+            if (reg[2] - reg[0]) / dd + 1 < n:
+                row.append("—")
+                continue
+            m = SurfaceModel.from_model(t, region=reg, spacing=dd, control=(n, n), mask_step=0.0)
+            a, _, _ = phi_stats(m, t, q)
+            v = a.mean() + 2 * a.std()
+            best[n] = v
+            row.append(f"{v:.3g}" + (" (meets)" if v <= TOL_0001 else ""))
+        rows.append(row)
+    body = ("Hypercatadioptric preset, region of d_d = 56 "
+            f"{tuple(float(v) for v in reg)}, mean + 2σ of |φ_e| (°) over every {step:g}-th pixel, "
+            "for control grids (rows) fitted to data at spacing d_d (columns). L1813 claims 12×12 at "
+            f"d_d = 56 meets 0.001 % (5.7e-4°): the 12×12 space cannot (its limit, {best[12]:.3g}°, is "
+            f"{best[12] / TOL_0001:.1f}× the tolerance); of these grids only 20×20 meets 0.001 %. 0.01 % (5.73e-3°) is met by 12×12 "
+            "at d_d = 56 with the thesis's margin pattern (see the tables above).\n\n")
+    body += table(["control", "d_d = 56", "28", "14", "7"], rows)
+    return body
+
+
 def section_sweep(step):
     """Figs. 4.2.8 / 4.2.11: the smallest control grid meeting 0.001 % (mean + 2σ ≤ 5.7e-4°)."""
     rows = []
@@ -549,6 +579,7 @@ def main():
     t0 = time.time()
     for title, f in [("Back-projection accuracy (§4.2.1)", lambda: section_accuracy(step)),
                      ("Readings of the tolerance claims (L1779-1813)", lambda: section_readings(4.0 if args.quick else 2.0)),
+                     ("Approximation limit of the 12×12 claim (L1813)", lambda: section_limit(step * 2)),
                      ("Control grid for 0.001 % (Figs. 4.2.8, 4.2.11)", lambda: section_sweep(step * 2)),
                      ("Constraint enforcement", lambda: section_constraint(step)),
                      ("Uncertain splines and rays vs Monte Carlo (Table 4.2.2)", lambda: section_mc(runs)),

@@ -108,6 +108,23 @@ def test_hypercatadioptric_12x12_at_56_meets_001_not_0001_percent():
     assert mean_2sigma("thesis-hypercatadioptric", 56, 11) > 5.73e-3
 
 
+def test_hypercatadioptric_12x12_cannot_reach_0001_percent_at_any_spacing():
+    """Why L1813's 0.001 % claim is out of reach, independent of d_d: fitted to the rays at
+    every 14th pixel (16 times the data of d_d = 56) over the same region, the 12×12 cubic
+    spline is the least-squares best of its space, and its mean + 2σ still exceeds 5.7e-4° by
+    about eight times; halving the spacing again changes it by < 1 %. The thesis's construction
+    cannot meet the claim with 12 control points (bench_surface 'Approximation limit')."""
+    t = presets.camera("thesis-hypercatadioptric")
+    reg = thesis_square(56)
+    vals = []
+    for dd in (14.0, 7.0):
+        m = SurfaceModel.from_model(t, region=reg, spacing=dd, control=(12, 12), mask_step=0.0)
+        a, _, _ = phi_e(m, t, pixel_grid(reg, 4.0))
+        vals.append(a.mean() + 2 * a.std())
+    assert vals[0] > 5 * 5.7e-4
+    assert abs(vals[1] - vals[0]) < 0.01 * vals[0]
+
+
 def test_realistic_conic_16x16_within_one_percent():
     """Masked conic, d_d = 30, 16×16: mean + 2σ of |φ_e| over the valid pixels ≤ 0.573° (1 %,
     L1892-1941)."""
