@@ -263,8 +263,8 @@ __attribute__((target("avx2,fma"))) inline __m256i rgb_blend(__m256 fx, __m256 f
 template <int C>
 inline void remap_block_scalar(const ImageView<const uint8_t>& src, uint8_t* out, const float* u0x, const float* u1x,
                                const float* u0y, const float* u1y, float ft, int xa, int xb, uint8_t fill) {
-  float bx[8], by[8];
-  for (int j = xa; j < xb; ++j) { bx[j - xa] = u0x[j] + ft * (u1x[j] - u0x[j]); by[j - xa] = u0y[j] + ft * (u1y[j] - u0y[j]); }
+  float bx[8], by[8];   // fused like the vector kernel, so the positions are bit-identical
+  for (int j = xa; j < xb; ++j) { bx[j - xa] = std::fma(ft, u1x[j] - u0x[j], u0x[j]); by[j - xa] = std::fma(ft, u1y[j] - u0y[j], u0y[j]); }
   remap_row_fixed<uint8_t, C>(src, out, bx - xa, by - xa, xa, xb, fill);
 }
 // 8 bytes at byte offsets off[0..3] of row r as two registers l = [p0 p1], h = [p2 p3]
@@ -303,8 +303,10 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     const __m256 a0 = _mm256_loadu_ps(u0x + x), a1 = _mm256_loadu_ps(u1x + x);
     const __m256 b0 = _mm256_loadu_ps(u0y + x), b1 = _mm256_loadu_ps(u1y + x);
     // same float operations as RowState::row / dense_maps, so maps() and the output agree
-    __m256 sx = _mm256_add_ps(a0, _mm256_mul_ps(vt, _mm256_sub_ps(a1, a0)));
-    __m256 sy = _mm256_add_ps(b0, _mm256_mul_ps(vt, _mm256_sub_ps(b1, b0)));
+    // fused multiply-add written out (not left to contraction): RowState::row computes the
+    // same, so maps() and the output use bit-identical positions
+    __m256 sx = _mm256_fmadd_ps(vt, _mm256_sub_ps(a1, a0), a0);
+    __m256 sy = _mm256_fmadd_ps(vt, _mm256_sub_ps(b1, b0), b0);
     // clamp into the image (NaN -> 0: max returns its 2nd operand); a pixel is valid iff the
     // clamp left it unchanged (0 <= s <= max, not NaN)
     const __m256 cx = _mm256_min_ps(_mm256_max_ps(sx, zero), vw), cy = _mm256_min_ps(_mm256_max_ps(sy, zero), vh);
@@ -431,6 +433,17 @@ __attribute__((target("avx2,fma"))) inline void upsample_avx2(const float* X, co
     _mm256_storeu_ps(ox + x, _mm256_add_ps(_mm256_add_ps(a, _mm256_mul_ps(_mm256_loadu_ps(tx + x), d)), base));
   }
   for (; x < W; ++x) ox[x] = (X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]])) + (c + (plus_x ? static_cast<float>(x) : 0.f));
+}
+
+// out[x] = a[x] + t (b[x] - a[x]) fused, as in the remap kernel
+__attribute__((target("avx2,fma"))) inline void lerp_rows_avx2(const float* a, const float* b, float t, float* out, int W) {
+  const __m256 vt = _mm256_set1_ps(t);
+  int x = 0;
+  for (; x + 8 <= W; x += 8) {
+    const __m256 va = _mm256_loadu_ps(a + x);
+    _mm256_storeu_ps(out + x, _mm256_fmadd_ps(vt, _mm256_sub_ps(_mm256_loadu_ps(b + x), va), va));
+  }
+  for (; x < W; ++x) out[x] = std::fma(t, b[x] - a[x], a[x]);
 }
 
 // node values of one table row, ox[k] = sum_i v[i] tlx[i][k] (same for y), eight columns at a
@@ -573,6 +586,9 @@ struct RowState {
     const float* RAYCAL_RESTRICT c = u0y.data(); const float* RAYCAL_RESTRICT d = u1y.data();
     float* RAYCAL_RESTRICT ox = mx.data();
     float* RAYCAL_RESTRICT oy = my.data();
+#if RAYCAL_AVX2_DISPATCH
+    if (cpu_has_avx2()) { lerp_rows_avx2(a, b, ft, ox, W); lerp_rows_avx2(c, d, ft, oy, W); return; }
+#endif
     for (int x = 0; x < W; ++x) { ox[x] = a[x] + ft * (b[x] - a[x]); oy[x] = c[x] + ft * (d[x] - c[x]); }
   }
 };
@@ -629,13 +645,15 @@ inline bool rectify(const ff::Tables& map, const ImageView<const T>& src, ImageV
     return true;
   }
   std::vector<std::thread> pool;
-  pool.reserve(static_cast<size_t>(threads));
+  pool.reserve(static_cast<size_t>(threads - 1));
   const int H = dst.height;
-  for (int t = 0; t < threads; ++t) {
+  auto band = [&](int t) {
     const int y0 = static_cast<int>(static_cast<long long>(H) * t / threads);
     const int y1 = static_cast<int>(static_cast<long long>(H) * (t + 1) / threads);
-    pool.emplace_back([&, y0, y1]() { detail::rectify_rows<T>(map, src, dst, spans, fill, y0, y1); });
-  }
+    detail::rectify_rows<T>(map, src, dst, spans, fill, y0, y1);
+  };
+  for (int t = 1; t < threads; ++t) pool.emplace_back(band, t);
+  band(0);   // the calling thread takes the first band
   for (auto& th : pool) th.join();
   return true;
 }

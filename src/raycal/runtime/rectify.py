@@ -9,7 +9,10 @@ optionally rotated by ``R``); the exact source position is ``model.project(d)``.
 offset field ``F(x, y) = model.project(d(x, y)) − (x, y)`` is fitted by separable free-function
 tables (``raycal.calibrate.ff_tables``: truncated SVD, the optimal rank-n separable
 approximation), choosing the degree ``n`` and step ``s`` of least memory whose maximum error
-against the exact map over a dense check grid is within ``threshold_px`` (001 L1455). The C++
+against the exact map over a dense check grid is within ``threshold_px`` (001 L1455). The steps
+tried include 12, 6 and 3 between the powers of two: a map that needs step 4 at step 8's
+accuracy floor often meets the threshold at step 6 with less memory, and then costs the runtime
+half the table work per frame. The C++
 runtime then computes the map on the fly from the tables while it interpolates (bilinear), so the
 memory is the tables (tens of KB) instead of a full map (MB). Output pixels whose ray the model
 cannot project are excluded with per-row valid spans.
@@ -91,7 +94,7 @@ class Rectifier:
 
     def __init__(self, model, view="pinhole", size=None, focal="center", center=None, R=None,
                  threshold_px=0.02, n=None, step=None, degrees=(2, 4, 6, 8, 12, 16, 24, 32),
-                 steps=(16, 8, 4, 2), threads=1, fill=0, distance=10.0):
+                 steps=(16, 12, 8, 6, 4, 3, 2), threads=1, fill=0, distance=10.0):
         if view not in VIEWS:
             raise InputError(f"unknown target view {view!r}; choose one of {', '.join(VIEWS)}")
         self.model = model
