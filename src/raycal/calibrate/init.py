@@ -352,6 +352,11 @@ class _RayFitProblem(ResidualProblem):
 
 
 
+def _same_point(g, h, rtol=1e-8):
+    """Parameter vectors equal to ``rtol`` relative, element by element (exactly where 0)."""
+    return bool(np.all(np.abs(g - h) <= rtol * np.maximum(np.abs(g), np.abs(h))))
+
+
 def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=None, fixed=()):
     """Fit model ``cls`` to pixels and their unit rays; returns ``(model, rms_px)``.
 
@@ -363,6 +368,7 @@ def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=No
         return m, float(np.sqrt(np.nanmean(np.sum(r ** 2, 1))))
     from ..solver import solve
     best = None
+    seen = []
     for fs in (1.0, 0.7, 1.5, 2.2, 3.0):
         try:
             m, p0 = _start_params(cls, image_size, centre, focal * fs, config)
@@ -395,6 +401,12 @@ def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=No
                             bounds=(lo, hi), loss="linear", reject=False, sigma_known=False,
                             covariance=False, max_iter=60)
                 g = sol.g
+            # the rest of this start is a deterministic function of g: a start whose centre /
+            # focal stage converged to the point of an earlier start (the focal is free there,
+            # so it usually does) would repeat that start's work and reach its result
+            if any(_same_point(g, h) for h in seen):
+                continue
+            seen.append(g.copy())
             prev = -1
             for _ in range(5):
                 mm = m.with_params(g)
