@@ -299,6 +299,8 @@ def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float
     sp = _local_spacing(px)
     h, w = gray_f.shape
     prep = prep if prep is not None else prepare(gray_f)
+    # the four sides' probes are refined in one batch (corners are independent in the estimator)
+    preds, rads, shifts, sides, need = [], [], [], [], []
     for side in range(4):
         g = np.rot90(px, side, axes=(0, 1))
         o = np.rot90(ok, side)
@@ -313,12 +315,18 @@ def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float
         inside = (pred[:, 0] > 2) & (pred[:, 0] < w - 3) & (pred[:, 1] > 2) & (pred[:, 1] < h - 3)
         if inside.sum() < 2:
             continue
-        res = refine_symmetric(prep, pred[inside], rad[inside], sigma_n=sigma_n, quadratic=False,
-                               max_iter=10, max_shift=float(max(0.25 * s_[0][good].min(), 1.0)))
-        xj = res.ok & xjunction_ok(gray_f, res.pixels, rad[inside], sigma_n=sigma_n)
-        if xj.sum() > 0.5 * good.sum():
-            return True
-    return False
+        preds.append(pred[inside])
+        rads.append(rad[inside])
+        shifts.append(np.full(int(inside.sum()), float(max(0.25 * s_[0][good].min(), 1.0))))
+        sides.append(np.full(int(inside.sum()), len(need)))
+        need.append(0.5 * good.sum())
+    if not preds:
+        return False
+    pred, rad, side_of = np.concatenate(preds), np.concatenate(rads), np.concatenate(sides)
+    res = refine_symmetric(prep, pred, rad, sigma_n=sigma_n, quadratic=False, max_iter=10,
+                           max_shift=np.concatenate(shifts), want_cov=False)
+    xj = res.ok & xjunction_ok(gray_f, res.pixels, rad, sigma_n=sigma_n)
+    return bool(np.any(np.bincount(side_of, weights=xj, minlength=len(need)) > np.array(need)))
 
 
 def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = False,

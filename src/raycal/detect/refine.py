@@ -56,6 +56,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse as _sparse
 
 
 @dataclass
@@ -145,40 +146,108 @@ def prepare(image, presmooth: float = 0.7) -> Prepared:
     return Prepared(img, gx, gy, float(presmooth))
 
 
-def _taps(img, x, y, interp):
-    """Interpolated samples and their taps ``[(dy, dx, weight)]`` relative to (x0, y0)."""
-    if interp == "cubic":
-        return _interp(img, x, y)
-    v, x0, y0, (w00, w10, w01, w11) = _bilinear(img, x, y)
-    return v, x0, y0, [(0, 0, w00), (0, 1, w10), (1, 0, w01), (1, 1, w11)]
+def _sample(prep, x, y, cubic):
+    """Image value at ``(x, y)`` (Keys bicubic, or bilinear) and the bilinear gradient, in one pass.
+
+    Returns ``v``, ``(gx, gy)``, ``(x0, y0)`` (tap origin), the 1-D tap weights ``wx, wy`` (lists of
+    arrays: cubic at offsets −1..2, linear at 0..1) and the tap offsets. The points must lie in the
+    valid domain of :func:`_interp` / :func:`_bilinear` (the caller clips); the values equal those
+    functions' to round-off (the 2-D taps are summed row by row). Every tap is one flat ``take`` and
+    the sums are unrolled (NumPy reductions over a short trailing axis are slow)."""
+    img = prep.img
+    h, w = img.shape
+    fx0 = np.floor(x).astype(np.int64)
+    fy0 = np.floor(y).astype(np.int64)
+    # bilinear gradient (same arithmetic as _bilinear)
+    bx0 = np.clip(fx0, 0, w - 2)
+    by0 = np.clip(fy0, 0, h - 2)
+    fx = x - bx0
+    fy = y - by0
+    w00 = (1 - fx) * (1 - fy)
+    w10 = fx * (1 - fy)
+    w01 = (1 - fx) * fy
+    w11 = fx * fy
+    i00 = by0 * w + bx0
+    grads = []
+    for gimg in (prep.gx, prep.gy):
+        gf = gimg.ravel()
+        grads.append(w00 * gf.take(i00) + w10 * gf.take(i00 + 1) + w01 * gf.take(i00 + w)
+                     + w11 * gf.take(i00 + (w + 1)))
+    flat = img.ravel()
+    if cubic:
+        x0 = np.clip(fx0, 1, w - 3)
+        y0 = np.clip(fy0, 1, h - 3)
+        wx = _cubic_w(x - x0)
+        wy = _cubic_w(y - y0)
+        i0 = y0 * w + x0
+        v = 0.0
+        for j in range(4):
+            ir = i0 + (j - 1) * w
+            row = (wx[0] * flat.take(ir - 1) + wx[1] * flat.take(ir) + wx[2] * flat.take(ir + 1)
+                   + wx[3] * flat.take(ir + 2))
+            v = v + wy[j] * row
+        return v, grads, x0, y0, wx, wy, (-1, 0, 1, 2)
+    v = (w00 * flat.take(i00) + w10 * flat.take(i00 + 1) + w01 * flat.take(i00 + w)
+         + w11 * flat.take(i00 + (w + 1)))
+    return v, grads, bx0, by0, [1 - fx, fx], [1 - fy, fy], (0, 1)
+
+
+def _sym_cond_ok(a, limit=1e10):
+    """``cond₂(a) < limit`` for a stack of symmetric positive semi-definite matrices (eigenvalues)."""
+    fin = np.all(np.isfinite(a), axis=(-2, -1))
+    ev = np.linalg.eigvalsh(np.where(fin[:, None, None], a, np.eye(a.shape[-1])))
+    return fin & (ev[:, -1] < limit * ev[:, 0])
+
+
+def _smooth_patches(bc, kern):
+    """Convolve every patch of ``bc (m, side, side, channels)`` with the separable kernel, zeros
+    outside each patch (``BORDER_CONSTANT``), in one OpenCV call on a strip of zero-padded patches."""
+    import cv2
+    m, side, _, nc = bc.shape
+    kr = (len(kern) - 1) // 2
+    sp = side + 2 * kr
+    strip = np.zeros((m, sp, sp, nc))
+    strip[:, kr:kr + side, kr:kr + side] = bc
+    out = cv2.sepFilter2D(strip.reshape(m * sp, sp, nc), cv2.CV_64F, kern, kern,
+                          borderType=cv2.BORDER_CONSTANT)
+    return out.reshape(m, sp, sp, nc)[:, kr:kr + side, kr:kr + side]
 
 
 def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 30,
-                     max_shift: float = 2.0, tol: float = 1e-3, presmooth: float = 0.7,
+                     max_shift=2.0, tol: float = 1e-3, presmooth: float = 0.7,
                      interp: str = "cubic", quadratic: bool = True, settle: float = 0.02,
-                     inflate: bool = False) -> RefineResult:
+                     inflate: bool = False, want_cov: bool = True) -> RefineResult:
     """Refine X-junctions at ``pixels (N, 2)`` with per-corner window ``radius (N,)`` (px).
 
-    ``image``: 2-D array (grey levels). The estimator works on the image smoothed by a Gaussian of
-    ``presmooth`` px (symmetric, so it keeps the point symmetry) and interpolates ``Ĩ(2c − p)``
-    bicubically (``interp="cubic"``, Keys) or bilinearly; the covariance propagates the noise of
-    the raw pixels through the interpolation and the smoothing. ``quadratic``: also estimate the
-    second-order warp of the symmetry (see module); ``inflate``: scale the covariance by
-    ``max(1, σ̂²/σ_n²)``.
+    ``image``: 2-D array (grey levels) or a :class:`Prepared` one. The estimator works on the image
+    smoothed by a Gaussian of ``presmooth`` px (symmetric, so it keeps the point symmetry) and
+    interpolates ``Ĩ(2c − p)`` bicubically (``interp="cubic"``, Keys) or bilinearly; the covariance
+    propagates the noise of the raw pixels through the interpolation and the smoothing.
+    ``quadratic``: also estimate the second-order warp of the symmetry (see module); ``inflate``:
+    scale the covariance by ``max(1, σ̂²/σ_n²)``; ``max_shift``: scalar or ``(N,)``;
+    ``want_cov=False`` skips the noise propagation (``cov`` and ``sigma_res`` are then NaN; the
+    positions and ``ok`` are unchanged).
+
+    All corners are solved together (vectorised over corners and window pixels; a corner leaves the
+    iteration when it has converged). The window of offsets is the disc ``|k| ≤ R_max + 1`` (pixels
+    outside it have zero weight for every corner, since ``|c − base|∞ ≤ 1/2``).
     """
     prep = image if isinstance(image, Prepared) and image.presmooth == presmooth \
         else prepare(image, presmooth)
-    img, gx_img, gy_img = prep.img, prep.gx, prep.gy
+    img = prep.img
     h, w = img.shape
+    cubic = interp == "cubic"
     c = np.array(pixels, dtype=np.float64).reshape(-1, 2)
     n = len(c)
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,)).copy()
     rad = np.clip(rad, 1.5, None)
+    max_shift = np.broadcast_to(np.asarray(max_shift, dtype=np.float64), (n,))
     rmax = int(np.ceil(rad.max())) if n else 2
     ky, kx = np.mgrid[-rmax:rmax + 1, -rmax:rmax + 1]
-    kx = kx.ravel().astype(np.float64)
-    ky = ky.ravel().astype(np.float64)
-    lo = 2.0 if interp == "cubic" else 0.0
+    disc = (kx * kx + ky * ky <= (rmax + 1) ** 2).ravel()
+    kx = kx.ravel()[disc].astype(np.float64)
+    ky = ky.ravel()[disc].astype(np.float64)
+    lo = 2.0 if cubic else 0.0
     c0 = c.copy()
     base = np.round(c)
     npar = 8 if quadratic else 2
@@ -191,9 +260,12 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         dy = py - c[:, 1:2]
         u = dx / rad[:, None]
         v = dy / rad[:, None]
-        mono = np.stack([u * u, u * v, v * v], -1)                       # (n, K, 3)
-        qx = c[:, 0:1] - dx + np.matmul(mono, quad[:, :3, None])[..., 0]
-        qy = c[:, 1:2] - dy + np.matmul(mono, quad[:, 3:, None])[..., 0]
+        qx = c[:, 0:1] - dx
+        qy = c[:, 1:2] - dy
+        if quadratic:
+            mono = np.stack([u * u, u * v, v * v], -1)                   # (n, K, 3)
+            qx = qx + np.matmul(mono, quad[:, :3, None])[..., 0]
+            qy = qy + np.matmul(mono, quad[:, 3:, None])[..., 0]
         d2 = u * u + v * v
         wt = np.clip(1.0 - d2, 0.0, None) ** 2
         inside = ((px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
@@ -203,21 +275,23 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         pyi = np.clip(py, 0, h - 1).astype(np.int64)
         qxc = np.clip(qx, lo, w - 1.000001 - lo)
         qyc = np.clip(qy, lo, h - 1.000001 - lo)
-        iq, qx0, qy0, taps = _taps(img, qxc, qyc, interp)
-        gxq = _taps(gx_img, qxc, qyc, "linear")[0]
-        gyq = _taps(gy_img, qxc, qyc, "linear")[0]
-        r = img[pyi, pxi] - iq
+        iq, (gxq, gyq), qx0, qy0, wx, wy, offs = _sample(prep, qxc, qyc, cubic)
+        r = img.ravel().take(pyi * w + pxi) - iq
         # Jacobian of r. Partner point π = c − δ + q(δ), δ = p − c: ∂π/∂c = 2 I − ∂q/∂δ
-        a_ = quad / rad[:, None]
-        dqx_dx = 2 * a_[:, 0:1] * u + a_[:, 1:2] * v
-        dqx_dy = a_[:, 1:2] * u + 2 * a_[:, 2:3] * v
-        dqy_dx = 2 * a_[:, 3:4] * u + a_[:, 4:5] * v
-        dqy_dy = a_[:, 4:5] * u + 2 * a_[:, 5:6] * v
-        cols = [-(gxq * (2 - dqx_dx) - gyq * dqy_dx), -(-gxq * dqx_dy + gyq * (2 - dqy_dy))]
         if quadratic:
-            cols += [-gxq * mono[..., j] for j in range(3)] + [-gyq * mono[..., j] for j in range(3)]
-        jac = np.stack(cols, -1)                                        # (n, K, npar)
-        return wt, r, jac, (pxi, pyi, qx0, qy0, taps)
+            a_ = quad / rad[:, None]
+            dqx_dx = 2 * a_[:, 0:1] * u + a_[:, 1:2] * v
+            dqx_dy = a_[:, 1:2] * u + 2 * a_[:, 2:3] * v
+            dqy_dx = 2 * a_[:, 3:4] * u + a_[:, 4:5] * v
+            dqy_dy = a_[:, 4:5] * u + 2 * a_[:, 5:6] * v
+            jac = np.empty(u.shape + (npar,))
+            jac[..., 0] = -(gxq * (2 - dqx_dx) - gyq * dqy_dx)
+            jac[..., 1] = -(-gxq * dqx_dy + gyq * (2 - dqy_dy))
+            jac[..., 2:5] = -gxq[..., None] * mono
+            jac[..., 5:8] = -gyq[..., None] * mono
+        else:
+            jac = np.stack([-2.0 * gxq, -2.0 * gyq], -1)
+        return wt, r, jac, (pxi, pyi, qx0, qy0, wx, wy, offs)
 
     converged = np.zeros(n, bool)
     last = np.full(n, np.inf)
@@ -227,14 +301,15 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         if act.size == 0:
             break
         wt, r, jac, _ = evaluate(c[act], base[act], quad[act], rad[act])
-        jw = jac * wt[..., None]
-        mm = np.matmul(jw.transpose(0, 2, 1), jac)
-        g = np.matmul(jw.transpose(0, 2, 1), r[..., None])[..., 0]
+        jwt = (jac * wt[..., None]).transpose(0, 2, 1)
+        mm = np.matmul(jwt, jac)
+        g = np.matmul(jwt, r[..., None])[..., 0]
         scale = np.sqrt(np.maximum(np.einsum("nii->ni", mm), 1e-300))
         mmn = mm / scale[:, :, None] / scale[:, None, :] + 1e-3 * eye      # slight LM damping
-        good = np.linalg.cond(mmn) < 1e10
+        good = _sym_cond_ok(mmn)
         mmn = np.where(good[:, None, None], mmn, eye)
-        step = -np.linalg.solve(mmn, (g / scale)[..., None])[..., 0] / scale
+        minv = np.linalg.inv(mmn)
+        step = -np.matmul(minv, (g / scale)[..., None])[..., 0] / scale
         step = np.where(good[:, None], step, 0.0)
         step[:, :2] = np.clip(step[:, :2], -1.0, 1.0)
         c[act] += step[:, :2]
@@ -242,7 +317,7 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
             quad[act] += np.clip(step[:, 2:], -0.5, 0.5)
         # converged when the step is below tol or far below the noise-level uncertainty
         # σ_n·sqrt(tr M⁻¹_cc): in flat real-image patches the estimate wanders at that scale
-        minv_it = np.linalg.inv(mmn)[:, :2, :2] / scale[:, :2, None] / scale[:, None, :2]
+        minv_it = minv[:, :2, :2] / scale[:, :2, None] / scale[:, None, :2]
         sd_it = sigma_n * np.sqrt(np.maximum(np.trace(minv_it, axis1=1, axis2=2), 0.0))
         lim = np.maximum(tol, 0.02 * sd_it)
         stepn = np.sqrt(np.sum(step[:, :2] ** 2, 1))
@@ -251,47 +326,50 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         moved = np.abs(c - base).max(1) > 0.5
         base[moved] = np.round(c[moved])
     # final evaluation at the solution: residuals, Jacobian, propagation matrix
-    wt, r, jac, (pxi, pyi, qx0, qy0, taps) = evaluate(c, base, quad, rad)
+    wt, r, jac, (pxi, pyi, qx0, qy0, wx, wy, offs) = evaluate(c, base, quad, rad)
     m = np.matmul((jac * wt[..., None]).transpose(0, 2, 1), jac)
+    sc = np.sqrt(np.maximum(np.einsum("nii->ni", m), 1e-300))
+    mn = m / sc[:, :, None] / sc[:, None, :]
+    # settled: converged, or still moving by less than ``settle`` px per iteration (flat real-image
+    # patches make the 8-parameter fit wander at that scale; the covariance is far larger)
+    ok = (converged | (last < settle)) & _sym_cond_ok(mn) & (np.abs(c - c0).max(1) <= max_shift)
+    ok &= (c[:, 0] >= 0) & (c[:, 0] <= w - 1) & (c[:, 1] >= 0) & (c[:, 1] <= h - 1)
+    if not want_cov:
+        nan = np.full(n, np.nan)
+        return RefineResult(c, np.full((n, 2, 2), np.nan), ok, nan, rad)
     kern = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
     kr = (len(kern) - 1) // 2
     off = rmax + 4 + kr
     side = 2 * off + 1
     npatch = side * side
-    bcoef = np.zeros((n, npatch, npar))
-    rows = np.repeat(np.arange(n), kx.size)
     bx = base[:, 0:1].astype(np.int64)
     by = base[:, 1:2].astype(np.int64)
-
-    flat = bcoef.reshape(n * npatch, npar)
-
-    def _acc(ix, iy, coef):
-        li = (iy - by + off) * side + (ix - bx + off)
-        li = (np.clip(li, 0, npatch - 1) + (np.arange(n) * npatch)[:, None]).ravel()
-        cw = (coef * wt).ravel()
-        for j in range(npar):
-            flat[:, j] += np.bincount(li, weights=cw * jac[..., j].ravel(), minlength=n * npatch)
-
-    _acc(pxi, pyi, 1.0)
-    for (ddy, ddx, tw) in taps:
-        _acc(qx0 + ddx, qy0 + ddy, -tw)
+    # coefficient vector B_i of every raw pixel i on the parameters: +w J at the window pixel,
+    # −(tap weight) w J at each interpolation tap of its partner point; one scatter for all taps
+    nt = len(offs)
+    nk = wt.size
+    li = np.empty((nk, 1 + nt * nt), np.int64)
+    coef = np.empty((nk, 1 + nt * nt))
+    li[:, 0] = ((pyi - by + off) * side + (pxi - bx + off)).ravel()
+    coef[:, 0] = wt.ravel()
+    t0 = (qy0 - by + off) * side + (qx0 - bx + off)
+    for j in range(nt):
+        for i in range(nt):
+            col = 1 + j * nt + i
+            li[:, col] = (t0 + (offs[j] * side + offs[i])).ravel()
+            coef[:, col] = (-(wy[j] * wx[i]) * wt).ravel()
+    li = np.clip(li, 0, npatch - 1) + np.repeat(np.arange(n) * npatch, nk // max(n, 1))[:, None]
+    # sparse (n·npatch × n·K) map from window residuals to raw pixels, one column per window pixel
+    # (its 1 + T entries); times the Jacobian rows gives every B_i
+    amap = _sparse.csc_matrix((coef.ravel(), li.ravel(), np.arange(0, li.size + 1, li.shape[1])),
+                              shape=(n * npatch, nk))
+    bcoef = np.asarray(amap @ jac.reshape(nk, npar)).reshape(n, side, side, npar)
     if kr > 0:
         # the smoothing is a symmetric convolution: the coefficients on raw pixels are the
         # coefficients on smoothed pixels convolved with the same kernel (its adjoint)
-        import cv2
-        bc = bcoef.reshape(n, side, side, npar)
-        for t in range(n):
-            for comp in range(npar):
-                bc[t, :, :, comp] = cv2.sepFilter2D(np.ascontiguousarray(bc[t, :, :, comp]), cv2.CV_64F,
-                                                    kern, kern, borderType=cv2.BORDER_CONSTANT)
-        bcoef = bc.reshape(n, npatch, npar)
+        bcoef = _smooth_patches(bcoef, kern)
+    bcoef = bcoef.reshape(n, npatch, npar)
     bbt = np.matmul(bcoef.transpose(0, 2, 1), bcoef)
-    sc = np.sqrt(np.maximum(np.einsum("nii->ni", m), 1e-300))
-    mn = m / sc[:, :, None] / sc[:, None, :]
-    # settled: converged, or still moving by less than ``settle`` px per iteration (flat real-image
-    # patches make the 8-parameter fit wander at that scale; the covariance is far larger)
-    ok = (converged | (last < settle)) & (np.linalg.cond(mn) < 1e10) & (np.abs(c - c0).max(1) <= max_shift)
-    ok &= (c[:, 0] >= 0) & (c[:, 0] <= w - 1) & (c[:, 1] >= 0) & (c[:, 1] <= h - 1)
     minv = np.linalg.inv(np.where(ok[:, None, None], mn, eye)) / sc[:, :, None] / sc[:, None, :]
     cov = (minv @ bbt @ minv)[:, :2, :2]
     # expected Σ w r² for unit white pixel noise: ‖row of A‖² = Σ_ab c_a c_b K(x_a − x_b), K the
@@ -305,19 +383,16 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
 
     # the taps form a separable block, so ‖A_k‖² = k(0)² + S_x S_y − 2 C_x C_y with
     # S = wᵀ K w over the tap block and C = Σ w k(p − tap)
-    if interp == "cubic":
-        wx, wy = _interp.last_weights
-        offs = [-1, 0, 1, 2]
-    else:
+    if not cubic:
+        # the clipped fractions, as the original bilinear formula used them
         fx = np.clip(c[:, 0:1] - (pxi - c[:, 0:1]), lo, w - 1.000001 - lo) - qx0
         fy = np.clip(c[:, 1:2] - (pyi - c[:, 1:2]), lo, h - 1.000001 - lo) - qy0
         wx, wy = [1 - fx, fx], [1 - fy, fy]
-        offs = [0, 1]
     kmat = _k(np.subtract.outer(offs, offs))
-    sx = sum(kmat[i, j] * wx[i] * wx[j] for i in range(len(offs)) for j in range(len(offs)))
-    sy = sum(kmat[i, j] * wy[i] * wy[j] for i in range(len(offs)) for j in range(len(offs)))
-    cx_ = sum(wx[i] * _k(pxi - (qx0 + offs[i])) for i in range(len(offs)))
-    cy_ = sum(wy[i] * _k(pyi - (qy0 + offs[i])) for i in range(len(offs)))
+    sx = sum(kmat[i, j] * wx[i] * wx[j] for i in range(nt) for j in range(nt))
+    sy = sum(kmat[i, j] * wy[i] * wy[j] for i in range(nt) for j in range(nt))
+    cx_ = sum(wx[i] * _k(pxi - (qx0 + offs[i])) for i in range(nt))
+    cy_ = sum(wy[i] * _k(pyi - (qy0 + offs[i])) for i in range(nt))
     norm2 = k2[k2r] ** 2 + sx * sy - 2.0 * cx_ * cy_
     denom = np.sum(wt * norm2, 1)
     sres = np.sqrt(np.sum(wt * r * r, 1) / np.maximum(denom, 1e-300))
