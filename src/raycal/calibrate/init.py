@@ -254,6 +254,142 @@ def _fit_at_centre(views, c, N, pfs=None):
     return poly, poses, _angular_cost(poly, views, poses)
 
 
+class _PlanarPack:
+    """All views of planar targets stacked (what does not depend on the centre), for
+    :func:`_fit_at_centre_planar`: points ``q``, plane coordinates ``xy``, ``Xl`` (the points in
+    their plane frame), view index per point ``rep`` and the views' first rows ``starts``."""
+
+    def __init__(self, views, pfs):
+        sizes = np.array([len(q) for _, q in views], dtype=np.int64)
+        self.V = len(views)
+        self.sizes = sizes
+        self.starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self.rep = np.repeat(np.arange(self.V), sizes)
+        self.q = np.concatenate([np.asarray(q, float) for _, q in views])
+        self.X = np.concatenate([np.asarray(X, float) for X, _ in views])
+        self.o = np.stack([pf[0] for pf in pfs])
+        self.Q = np.stack([pf[1] for pf in pfs])
+        self.xy = np.concatenate([pf[2] for pf in pfs])
+        self.Xl = np.concatenate([(np.asarray(X, float) - pf[0]) @ pf[1] for (X, _), pf in zip(views, pfs)])
+        # _pose_from's test, per view: the plane frame is the object frame
+        self.own = np.array([np.all(np.abs(pf[0]) <= 1e-8) and np.all(np.abs(pf[1] - np.eye(3)) <= 1e-8 + 1e-5 * np.eye(3))
+                             for pf in pfs])
+
+    def sum(self, a):
+        """Per-view sums over the points (first axis)."""
+        return np.add.reduceat(a, self.starts, axis=0)
+
+
+def _fit_at_centre_planar(pk, c, N):
+    """:func:`_fit_at_centre` for planar targets, every view at once (the same equations,
+    vectorised over the views; sums in another order, so equal to round-off)."""
+    rep, V = pk.rep, pk.V
+    p = (pk.q - c) / N
+    u, v = p[:, 0], p[:, 1]
+    x, y = pk.xy[:, 0], pk.xy[:, 1]
+    # stage 1: null vector of M per view (column-scaled Gram matrix, smallest eigenvector)
+    M = np.stack([v * x, v * y, -u * x, -u * y, v, -u], -1)
+    sc = np.sqrt(pk.sum(M * M))
+    sc[sc == 0] = 1.0
+    Ms = M / sc[rep]
+    G = pk.sum(Ms[:, :, None] * Ms[:, None, :])
+    _, EV = np.linalg.eigh(G)
+    h = EV[:, :, 0] / sc
+    h = h / np.linalg.norm(h, axis=1, keepdims=True)
+    r11, r12, r21, r22, t1, t2 = h.T
+    Aq = r11 * r12 + r21 * r22
+    Bq = r11 ** 2 + r21 ** 2
+    Cq = r12 ** 2 + r22 ** 2
+    disc = np.sqrt((Cq - Bq) ** 2 + 4 * Aq ** 2)
+    r31 = np.sqrt(np.maximum(0.5 * ((Cq - Bq) + disc), 0.0))
+    big = r31 > 1e-9 * np.sqrt(Bq + Cq)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r32 = np.where(big, -Aq / np.where(big, r31, 1.0), np.sqrt(np.maximum(Bq - Cq, 0.0)))
+    basis = _stage2_basis(p)
+    pp = u * u + v * v
+    mm = pk.sum(pp)                                    # m_tᵀ m_t per view
+    cands = []
+    for sgn3 in (1.0, -1.0):
+        c1 = np.stack([r11, r21, sgn3 * r31], -1)
+        c2 = np.stack([r12, r22, sgn3 * r32], -1)
+        lam = 1.0 / np.sqrt(0.5 * (np.sum(c1 * c1, 1) + np.sum(c2 * c2, 1)))
+        c1, c2, tt = c1 * lam[:, None], c2 * lam[:, None], np.stack([t1, t2], -1) * lam[:, None]
+        A = c1[rep, 0] * x + c2[rep, 0] * y + tt[rep, 0]
+        B = c1[rep, 1] * x + c2[rep, 1] * y + tt[rep, 1]
+        flip = pk.sum(A * u + B * v) < 0
+        sg = np.where(flip, -1.0, 1.0)[:, None]
+        c1, c2, tt = c1 * sg, c2 * sg, tt * sg
+        Uu, _, Vt = np.linalg.svd(np.stack([c1, c2], 2), full_matrices=False)
+        C12 = Uu @ Vt
+        Rp = np.stack([C12[:, :, 0], C12[:, :, 1], _cross(C12[:, :, 0], C12[:, :, 1])], 2)
+        # stage-2 pieces of this candidate, per point: rows (basis·A, −p_x, p_x Z) and (basis·B, −p_y, p_y Z)
+        Y = np.einsum("kij,kj->ki", Rp[rep], pk.Xl)
+        A = Y[:, 0] + tt[rep, 0]
+        B = Y[:, 1] + tt[rep, 1]
+        Z = Y[:, 2]
+        AB = A * A + B * B
+        Ap = A * u + B * v
+        MtM = pk.sum(basis[:, :, None] * basis[:, None, :] * AB[:, None, None])   # (V, 4, 4)
+        Mm = -pk.sum(basis * Ap[:, None])
+        Mb = pk.sum(basis * (Ap * Z)[:, None])
+        mb = -pk.sum(pp * Z)
+        bb = pk.sum(pp * Z * Z)
+        cands.append(dict(R=Rp, t12=tt, A=A, B=B, Z=Z, MtM=MtM, Mm=Mm, Mb=Mb, mb=mb, bb=bb))
+
+    def solve_views(cd, k):
+        """Per-view 2-column system (the sign test): residual |M a + m t − b|² per view and a0."""
+        Nn = cd["MtM"][:, :k, :k] - cd["Mm"][:, :k, None] * cd["Mm"][:, None, :k] / mm[:, None, None]
+        rh = cd["Mb"][:, :k] - cd["Mm"][:, :k] * (cd["mb"] / mm)[:, None]
+        s2 = np.sqrt(np.maximum(np.diagonal(Nn, axis1=1, axis2=2), 1e-300))
+        Ns = Nn / s2[:, :, None] / s2[:, None, :]
+        try:
+            a = np.linalg.solve(Ns, (rh / s2)[:, :, None])[:, :, 0] / s2
+        except np.linalg.LinAlgError:          # a singular view: NaN for it only
+            a = np.full((V, k), np.nan)
+            for i in range(V):
+                try:
+                    a[i] = np.linalg.solve(Ns[i], rh[i] / s2[i]) / s2[i]
+                except np.linalg.LinAlgError:
+                    pass
+        t = (cd["mb"] - np.sum(cd["Mm"][:, :k] * a, 1)) / mm
+        # |M a + m t − b|² expanded: aᵀMᵀMa + t² mm + bb + 2t aᵀMm − 2aᵀMb − 2t mb
+        MtMa = np.einsum("vij,vj->vi", cd["MtM"][:, :k, :k], a)
+        rc = (np.sum(a * MtMa, 1) + t * t * mm + cd["bb"] + 2 * t * np.sum(a * cd["Mm"][:, :k], 1)
+              - 2 * np.sum(a * cd["Mb"][:, :k], 1) - 2 * t * cd["mb"])
+        return a, rc
+
+    rcs = []
+    for cd in cands:
+        a2, rc = solve_views(cd, 2)
+        rcs.append(np.where(a2[:, 0] > 0, rc, rc * 1e6))
+    pick1 = (rcs[1] < rcs[0]) | (~(rcs[0] < np.inf) & (rcs[1] < np.inf))
+    sel = {k: np.where(pick1.reshape((-1,) + (1,) * (cands[0][k].ndim - 1)), cands[1][k], cands[0][k])
+           for k in ("R", "t12", "MtM", "Mm", "Mb", "mb")}
+    # joint stage 2: polynomial and every t₃ (t₃ eliminated)
+    Nn = np.sum(sel["MtM"] - sel["Mm"][:, :, None] * sel["Mm"][:, None, :] / mm[:, None, None], 0)
+    rh = np.sum(sel["Mb"] - sel["Mm"] * (sel["mb"] / mm)[:, None], 0)
+    s4 = np.sqrt(np.maximum(np.diag(Nn), 1e-300))
+    try:
+        a = np.linalg.solve(Nn / s4[:, None] / s4[None, :], rh / s4) / s4
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(a)) or a[0] <= 0:
+        return None
+    t3 = (sel["mb"] - sel["Mm"] @ a) / mm
+    R, t12 = sel["R"], sel["t12"]
+    tv = np.concatenate([t12, t3[:, None]], 1)
+    Rw = R @ np.swapaxes(pk.Q, 1, 2)
+    tw = tv - np.einsum("vij,vj->vi", Rw, pk.o)
+    Rw = np.where(pk.own[:, None, None], R, Rw)
+    tw = np.where(pk.own[:, None], tv, tw)
+    poly = PolyBackprojection(c, N, a)
+    d = poly.rays(pk.q)
+    Yc = np.einsum("kij,kj->ki", Rw[rep], pk.X) + tw[rep]
+    Yc = Yc / np.linalg.norm(Yc, axis=1, keepdims=True)
+    cost = float(np.mean(np.sum(_cross(d, Yc) ** 2, axis=1)))
+    return poly, list(zip(Rw, tw)), cost
+
+
 def generic_init(views, image_size, *, search_centre=True):
     """Linear generic initialisation from ``views`` = list of ``(X_obj (K,3), pixels (K,2))``.
 
@@ -262,7 +398,15 @@ def generic_init(views, image_size, *, search_centre=True):
     N = 0.5 * np.hypot(w, h)
     c0 = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     pfs = [plane_frame(X) for X, _ in views]
-    best = _fit_at_centre(views, c0, N, pfs)
+    if all(pf is not None for pf in pfs):           # planar targets: all views at once
+        pk = _PlanarPack(views, pfs)
+
+        def fit(c):
+            return _fit_at_centre_planar(pk, c, N)
+    else:
+        def fit(c):
+            return _fit_at_centre(views, c, N, pfs)
+    best = fit(c0)
     if search_centre:
         span = 0.15 * np.array([w, h])
         c_best = c0
@@ -271,7 +415,7 @@ def generic_init(views, image_size, *, search_centre=True):
             grid = [c_best + np.array([i, j]) * span / 2 for i in steps for j in steps
                     if level == 0 or (i, j) != (0, 0)]
             for c in grid:
-                r = _fit_at_centre(views, c, N, pfs)
+                r = fit(c)
                 if r is not None and (best is None or r[2] < best[2]):
                     best, c_best = r, c
             steps = (-1, 0, 1)

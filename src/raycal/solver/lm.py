@@ -187,36 +187,23 @@ def _batch_inv_spd(M):
         return np.stack([_safe_inv_spd(m) for m in M])
 
 
-def _damping(dH, lam):
-    """Marquardt damping ``λ diag(H) + 10⁻¹² diag(H)`` per parameter (rows of ``dH``: one
-    diagonal each), with an absolute floor ``10⁻³⁰ max diag(H)`` only for parameters without
-    curvature. The safeguard is relative to each parameter's own curvature: a floor relative
-    to the *largest* diagonal (as before) damps parameters of small curvature — badly scaled
-    ones, e.g. high-order polynomial coefficients — by a constant amount, which turned
-    Gauss–Newton's quadratic convergence into a linear one (cost ×0.45 per iteration)."""
-    dH = np.asarray(dH, dtype=np.float64)
-    if dH.size == 0:
-        return dH.copy()
-    top = np.maximum(dH.max(axis=-1, keepdims=True), 1e-300)
-    return np.maximum((lam + 1e-12) * dH, 1e-30 * top)
-
-
 def _step(problem, st, lam, nf, nl):
     """Damped Schur solve; returns δg (free), δl (P, nl) for the blocks ``st.pb``, predicted
     cost decrease."""
     A = st.A
     bg = st.bg
     dA = np.diag(A).copy()
-    Ad = A + np.diag(_damping(dA, lam))
+    Ad = A + np.diag(lam * dA + 1e-12 * max(dA.max() if nf else 0.0, 1e-300))
     S = Ad.copy()
     rhs = bg.copy()
     Dinv = None
     if nl and len(st.pb):
         Db = st.Db
         dD = np.diagonal(Db, axis1=1, axis2=2)
+        fl = 1e-12 * np.maximum(dD.max(axis=1), 1e-300)
         Dd = Db.copy()
         ii = np.arange(nl)
-        Dd[:, ii, ii] += _damping(dD, lam)
+        Dd[:, ii, ii] += lam * dD + fl[:, None]
         Dinv = _batch_inv_spd(Dd)
         BD = st.Bb @ Dinv
         S -= np.einsum("bij,bkj->ik", BD, st.Bb)
