@@ -258,3 +258,39 @@ def test_joint_field_converges_on_blob_camera():
     E, E0 = np.concatenate(E), np.concatenate(E0)
     assert np.sqrt(np.mean(E0[:, 1] ** 2)) > 1.0
     assert np.sqrt(np.mean(E[:, 1] ** 2)) <= 0.03, np.sqrt(np.mean(E[:, 1] ** 2))
+
+
+def test_joint_step_structured_equals_dense_normal_equations(rng):
+    """The structured Gauss–Newton step (field block factorised once, poses from their Schur
+    complement) solves the same damped normal equations as the dense assembly."""
+    N, V, F = 300, 5, 40
+    own = np.sort(rng.integers(0, V - 1, N))          # the last view has no points: δpose = 0
+    A = rng.normal(size=(N, 2, 6))
+    B = rng.normal(size=(N, F))
+    r = rng.normal(size=(N, 2))
+    reg_f = np.r_[np.full(F - 5, 0.3), np.zeros(5)] + 1e-12
+    damp = 0.05 * rng.random((V, 6)) + 1e-12
+    dp, c = ff._joint_normal_solve(A, own, V, B, r, reg_f, damp)
+    dp0, c0 = ff._joint_normal_solve_dense(A, own, V, B, r, reg_f, damp)
+    np.testing.assert_allclose(dp, dp0, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(c, c0, rtol=1e-9, atol=1e-12)
+    assert np.all(dp[V - 1] == 0.0)
+
+
+def test_stacked_pose_jacobians_match_finite_differences(rng):
+    from raycal.geometry import so3
+    m = registry.get("tschebycheff").example_model()
+    poses = np.array([[0.1, -0.2, 0.05, 0.02, -0.01, 1.2], [-0.3, 0.1, 0.2, -0.05, 0.03, 0.9]])
+    X = np.c_[rng.uniform(-0.15, 0.15, (40, 2)), np.zeros(40)]
+    own = np.repeat([0, 1], 20)
+    u, J = ff._pose_jacobians_stacked(m, poses, X, own)
+    assert np.all(np.isfinite(J)) and np.all(np.isfinite(u))
+    eps = 1e-6
+    for k in range(2):
+        Xk = X[own == k]
+        np.testing.assert_allclose(u[own == k], m.project(so3.transform(poses[k, :3], poses[k, 3:], Xk)), atol=1e-12)
+        for j in range(6):
+            d = np.zeros(6); d[j] = eps
+            up = m.project(so3.transform(*np.split(poses[k] + d, [3]), Xk))
+            um = m.project(so3.transform(*np.split(poses[k] - d, [3]), Xk))
+            np.testing.assert_allclose(J[own == k, :, j], (up - um) / (2 * eps), rtol=1e-6, atol=1e-4)
