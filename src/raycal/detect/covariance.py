@@ -38,21 +38,39 @@ def _conv3(img: np.ndarray, k: np.ndarray) -> np.ndarray:
     return out
 
 
+def _median(r: np.ndarray) -> float:
+    """``np.median`` of an array; by counting for non-negative integers (same value, O(n))."""
+    r = r.ravel()
+    if r.dtype.kind not in "iu" or r.size == 0:
+        return float(np.median(r))
+    cum = np.cumsum(np.bincount(r))
+    n = r.size
+    lo = int(np.searchsorted(cum, (n - 1) // 2 + 1))
+    hi = int(np.searchsorted(cum, n // 2 + 1))
+    return 0.5 * (lo + hi)
+
+
 def noise_sigma(image, mask=None) -> float:
     """Robust σ_n (grey levels) of the additive noise of a single-channel image.
 
     ``mask`` (optional, same shape, bool) restricts the estimate to a region, e.g. around a target.
     Returns at least the 8-bit quantisation noise 1/√12 for integer images.
     """
-    img = np.asarray(image, dtype=np.float64)
-    if img.ndim != 2 or min(img.shape) < 5:
+    raw = np.asarray(image)
+    if raw.ndim != 2 or min(raw.shape) < 5:
         raise ValueError("noise_sigma needs a 2-D image of at least 5×5 pixels")
-    r = np.abs(_conv3(img, _LAP))
+    if raw.dtype == np.uint8:
+        # integer responses |I * L| ≤ 16·255: exact in float32, median from their histogram
+        import cv2
+        r = np.abs(cv2.filter2D(raw, cv2.CV_32F, _LAP.astype(np.float32),
+                                borderType=cv2.BORDER_REFLECT)[1:-1, 1:-1]).astype(np.int32)
+    else:
+        r = np.abs(_conv3(raw.astype(np.float64), _LAP))
     if mask is not None:
         m = np.asarray(mask, bool)[1:-1, 1:-1]
         if m.sum() >= 50:
             r = r[m]
-    s = 1.482602218505602 * float(np.median(r)) / 6.0
+    s = 1.482602218505602 * _median(r) / 6.0
     if np.issubdtype(np.asarray(image).dtype, np.integer):
         s = max(s, 1.0 / np.sqrt(12.0))
     return s

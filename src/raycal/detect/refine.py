@@ -147,18 +147,45 @@ def prepare(image, presmooth: float = 0.7) -> Prepared:
 
 
 def _sample(prep, x, y, cubic):
-    """Image value at ``(x, y)`` (Keys bicubic, or bilinear) and the bilinear gradient, in one pass.
+    """Image value at ``(x, y)`` (Keys bicubic, or bilinear) and the bilinear interpolation of the
+    central-difference gradient images, in one pass.
 
     Returns ``v``, ``(gx, gy)``, ``(x0, y0)`` (tap origin), the 1-D tap weights ``wx, wy`` (lists of
     arrays: cubic at offsets −1..2, linear at 0..1) and the tap offsets. The points must lie in the
-    valid domain of :func:`_interp` / :func:`_bilinear` (the caller clips); the values equal those
-    functions' to round-off (the 2-D taps are summed row by row). Every tap is one flat ``take`` and
-    the sums are unrolled (NumPy reductions over a short trailing axis are slow)."""
+    valid domain of :func:`_interp` (cubic: at least 2 px inside) or :func:`_bilinear`; the values
+    equal those functions' to round-off. Every tap is one flat ``take`` and the sums are unrolled
+    (NumPy reductions over a short trailing axis are slow). In the cubic case the gradient needs no
+    samples of its own: the four central differences around the point, ``(I[·, x+1] − I[·, x−1])/2``
+    (``np.gradient`` in the interior), use only pixels of the 4×4 tap block."""
     img = prep.img
     h, w = img.shape
+    flat = img.ravel()
     fx0 = np.floor(x).astype(np.int64)
     fy0 = np.floor(y).astype(np.int64)
-    # bilinear gradient (same arithmetic as _bilinear)
+    if cubic:
+        x0 = np.clip(fx0, 1, w - 3)
+        y0 = np.clip(fy0, 1, h - 3)
+        fx = x - x0
+        fy = y - y0
+        wx = _cubic_w(fx)
+        wy = _cubic_w(fy)
+        i0 = y0 * w + x0
+        p = [[flat.take(i0 + ((j - 1) * w + (i - 1))) for i in range(4)] for j in range(4)]
+        v = 0.0
+        for j in range(4):
+            v = v + wy[j] * (wx[0] * p[j][0] + wx[1] * p[j][1] + wx[2] * p[j][2] + wx[3] * p[j][3])
+        # bilinear weights of the gradient samples at (x0, y0) … (x0 + 1, y0 + 1): block index + 1
+        gx = 0.5 * ((1 - fy) * ((1 - fx) * (p[1][2] - p[1][0]) + fx * (p[1][3] - p[1][1]))
+                    + fy * ((1 - fx) * (p[2][2] - p[2][0]) + fx * (p[2][3] - p[2][1])))
+        gy = 0.5 * ((1 - fy) * ((1 - fx) * (p[2][1] - p[0][1]) + fx * (p[2][2] - p[0][2]))
+                    + fy * ((1 - fx) * (p[3][1] - p[1][1]) + fx * (p[3][2] - p[1][2])))
+        if np.any((x0 < 2) | (x0 > w - 4) | (y0 < 2) | (y0 > h - 4)):
+            # within a pixel of the border np.gradient is one-sided: sample the gradient images
+            gb = _bilinear(prep.gx, x, y)[0], _bilinear(prep.gy, x, y)[0]
+            edge = (x0 < 2) | (x0 > w - 4) | (y0 < 2) | (y0 > h - 4)
+            gx = np.where(edge, gb[0], gx)
+            gy = np.where(edge, gb[1], gy)
+        return v, (gx, gy), x0, y0, wx, wy, (-1, 0, 1, 2)
     bx0 = np.clip(fx0, 0, w - 2)
     by0 = np.clip(fy0, 0, h - 2)
     fx = x - bx0
@@ -168,28 +195,11 @@ def _sample(prep, x, y, cubic):
     w01 = (1 - fx) * fy
     w11 = fx * fy
     i00 = by0 * w + bx0
-    grads = []
-    for gimg in (prep.gx, prep.gy):
-        gf = gimg.ravel()
-        grads.append(w00 * gf.take(i00) + w10 * gf.take(i00 + 1) + w01 * gf.take(i00 + w)
-                     + w11 * gf.take(i00 + (w + 1)))
-    flat = img.ravel()
-    if cubic:
-        x0 = np.clip(fx0, 1, w - 3)
-        y0 = np.clip(fy0, 1, h - 3)
-        wx = _cubic_w(x - x0)
-        wy = _cubic_w(y - y0)
-        i0 = y0 * w + x0
-        v = 0.0
-        for j in range(4):
-            ir = i0 + (j - 1) * w
-            row = (wx[0] * flat.take(ir - 1) + wx[1] * flat.take(ir) + wx[2] * flat.take(ir + 1)
-                   + wx[3] * flat.take(ir + 2))
-            v = v + wy[j] * row
-        return v, grads, x0, y0, wx, wy, (-1, 0, 1, 2)
-    v = (w00 * flat.take(i00) + w10 * flat.take(i00 + 1) + w01 * flat.take(i00 + w)
-         + w11 * flat.take(i00 + (w + 1)))
-    return v, grads, bx0, by0, [1 - fx, fx], [1 - fy, fy], (0, 1)
+    out = []
+    for im in (flat, prep.gx.ravel(), prep.gy.ravel()):
+        out.append(w00 * im.take(i00) + w10 * im.take(i00 + 1) + w01 * im.take(i00 + w)
+                   + w11 * im.take(i00 + (w + 1)))
+    return out[0], (out[1], out[2]), bx0, by0, [1 - fx, fx], [1 - fy, fy], (0, 1)
 
 
 def _sym_cond_ok(a, limit=1e10):
