@@ -100,20 +100,60 @@ def _whitened_norm(problem, blocks, r, sizes):
     return np.linalg.norm(_whiten(_stacked_W(problem, blocks, sizes), r), axis=1)
 
 
-def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free):
+class _Raw:
+    """The problem's output at one parameter point for the blocks ``blocks``: stacked residuals,
+    Jacobians (``None`` without ``jac``), sizes, whitening, whitened residuals and their norms.
+    Independent of inlier masks, loss and noise scale, so one evaluation serves every
+    normal-equation assembly at that point (the next rejection round, the polish)."""
+
+    __slots__ = ("blocks", "r", "Jg", "Jl", "sizes", "W", "rw", "wn")
+
+    def __init__(self, problem, g, L, blocks, jac):
+        self.blocks = list(blocks)
+        self.r, self.Jg, self.Jl, self.sizes = _stacked(problem, g, L, jac, self.blocks)
+        self.W = _stacked_W(problem, self.blocks, self.sizes)
+        self.rw = _whiten(self.W, self.r)
+        self.wn = np.linalg.norm(self.rw, axis=1)
+
+    def subset(self, blocks):
+        """The same point restricted to ``blocks`` (a subset of ``self.blocks``, same order)."""
+        blocks = list(blocks)
+        if blocks == self.blocks:
+            return self
+        if not set(blocks) <= set(self.blocks):
+            return None
+        keep_b = np.isin(self.blocks, blocks)
+        rows = np.repeat(keep_b, self.sizes)
+        out = _Raw.__new__(_Raw)
+        out.blocks = blocks
+        out.sizes = self.sizes[keep_b]
+        for k in ("r", "Jg", "Jl", "W", "rw", "wn"):
+            v = getattr(self, k)
+            setattr(out, k, None if v is None else v[rows])
+        return out
+
+
+def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free, raw=None):
+    """Residuals, robust cost and (``jac``) the normal-equation pieces at ``(g, L)``. ``raw``:
+    a :class:`_Raw` of this very point (with Jacobians if ``jac``) to assemble from instead of
+    evaluating the problem again."""
     B = problem.n_blocks
     d = problem.dim
     blocks = [b for b in range(B) if active[b]]
-    r, Jg, Jl, sizes = _stacked(problem, g, L, jac, blocks)
+    if raw is not None:
+        raw = raw.subset(blocks)
+        if raw is not None and jac and raw.Jg is None:
+            raw = None
+    if raw is None:
+        raw = _Raw(problem, g, L, blocks, jac)
+    r, Jg, Jl, sizes, W, rw, wn = raw.r, raw.Jg, raw.Jl, raw.sizes, raw.W, raw.rw, raw.wn
     st = _State()
+    st.raw = raw
     st.r = [None] * B
     st.wn = [None] * B
     st.n = 0
     nf = int(free.sum())
     nl = problem.n_local
-    W = _stacked_W(problem, blocks, sizes)
-    rw = _whiten(W, r)
-    wn = np.linalg.norm(rw, axis=1)
     ends = np.cumsum(sizes)
     starts = ends - sizes
     for b, s0, s1 in zip(blocks, starts, ends):
@@ -223,9 +263,11 @@ def _step(problem, st, lam, nf, nl):
 
 def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=None, active=None,
                         masks=None, loss="linear", loss_scale=2.0, sigma=1.0, max_iter=100,
-                        tol=1e-10, lam0=1e-3):
+                        tol=1e-10, lam0=1e-3, raw=None):
     """One robust LM run at fixed inlier masks and fixed noise scale ``sigma``.
 
+    ``raw``: the problem's residuals and Jacobians at ``(g, L)`` if already known (the ``raw``
+    attribute of a returned state), so the start point is not evaluated again.
     Returns ``(g, L, state, iterations, converged)``."""
     g = np.array(g, dtype=np.float64)
     L = np.array(L, dtype=np.float64).reshape(problem.n_blocks, problem.n_local)
@@ -234,7 +276,7 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
     nf = int(free.sum())
     lo, hi = (np.full(ng, -np.inf), np.full(ng, np.inf)) if bounds is None else bounds
     active = np.ones(problem.n_blocks, bool) if active is None else active
-    st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free)
+    st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free, raw=raw)
     lam = lam0
     converged = False
     it = 0
@@ -289,11 +331,14 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
     if sigma_known is None:
         sigma_known = all(problem.sqrt_info(b) is not None for b in range(B))
     blocks0 = [b for b in range(B) if active[b]]
-    r0, _, _, sizes0 = _stacked(problem, g, L, False, blocks0)
+    # the start point with Jacobians: its residuals give the first masks and noise scale, and
+    # the first LM run starts from the same evaluation
+    raw = _Raw(problem, g, L, blocks0, True)
+    r0, sizes0 = raw.r, raw.sizes
     masks = [None] * B
     wn0 = {}
     ok0 = np.all(np.isfinite(r0), axis=1)
-    wnall = _whitened_norm(problem, blocks0, r0, sizes0)
+    wnall = raw.wn
     for b, s0, s1 in zip(blocks0, np.cumsum(sizes0) - sizes0, np.cumsum(sizes0)):
         masks[b] = ok0[s0:s1]
         wn0[b] = wnall[s0:s1]
@@ -310,15 +355,16 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
         # are given (then σ̂ ≈ 1 if they are right; mis-scaled ones must not reject everything)
         if rnd == 0:            # the residuals at the start point are known already
             wnr = wn0
-        else:
-            wnr = _evaluate(problem, g, L, active, masks, False, "linear", 1.0, 1.0, free).wn
+        else:                   # those of the point the last round ended at
+            wnr = st.wn
         allw = np.concatenate([wnr[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
         sig = max(_loss.robust_sigma(allw, d), 1e-12)
         if sigma_known:
             sig = max(sig, 1.0)
         g, L, st, it, converged = levenberg_marquardt(
             problem, g, L, free=free, bounds=bounds, active=active, masks=masks, loss=loss,
-            loss_scale=loss_scale, sigma=sig, max_iter=max_iter, tol=tol)
+            loss_scale=loss_scale, sigma=sig, max_iter=max_iter, tol=tol, raw=raw)
+        raw = st.raw
         total_it += it
         if not reject:
             break
@@ -347,12 +393,14 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
                         "inliers": int(sum(masks[b].sum() for b in range(B) if active[b]))})
         if not changed:
             break
-    # final plain least-squares polish on the inliers
-    g, L, st, it, conv2 = levenberg_marquardt(
-        problem, g, L, free=free, bounds=bounds, active=active, masks=masks, loss="linear",
-        sigma=1.0, max_iter=max_iter, tol=tol)
-    total_it += it
-    converged = conv2
+    # final plain least-squares polish on the inliers (not needed after a converged plain
+    # least-squares run without rejection: it would restart the same minimisation at its end)
+    if reject or loss != "linear" or not converged:
+        g, L, st, it, conv2 = levenberg_marquardt(
+            problem, g, L, free=free, bounds=bounds, active=active, masks=masks, loss="linear",
+            sigma=1.0, max_iter=max_iter, tol=tol, raw=raw)
+        total_it += it
+        converged = conv2
     n_obs = d * st.n
     n_free = int(free.sum()) + nl * int(active.sum())
     dof = max(n_obs - n_free, 1)
