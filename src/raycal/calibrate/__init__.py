@@ -24,6 +24,9 @@ from ..geometry import so3
 from .result import CalibrationResult
 
 MIN_VIEW_POINTS = 6
+#: a view's start pose needs no RANSAC when a plain PnP hypothesis or the linear initialisation
+#: explains half its points to this many pixels (the joint refinement starts from it anyway)
+RANSAC_SKIP_PX = 1.0
 
 
 def _view_data(obs):
@@ -134,7 +137,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     for i in np.flatnonzero(used):
         X, q, cov = data[i]
         try:
-            pose, inl, _ = estimate_pose(m0, X, q, cov, candidates=[poses[i]])
+            pose, inl, _ = estimate_pose(m0, X, q, cov, candidates=[poses[i]],
+                                         ransac_skip_px=RANSAC_SKIP_PX)
             if np.all(np.isfinite(pose)):
                 poses[i] = pose
         except (DegenerateError, np.linalg.LinAlgError):

@@ -28,8 +28,9 @@ def _rotation_to_axis(m):
     return so3.exp(v / s * np.arctan2(s, c))
 
 
-def _pnp_candidates(d, X, ransac=True, thresh_rad=None):
-    """Pose hypotheses ``(rvec, tvec)`` from bearings ``d`` by PnP in a rotated virtual pinhole."""
+def _pnp_candidates(d, X, ransac=True, thresh_rad=None, plain=True):
+    """Pose hypotheses ``(rvec, tvec)`` from bearings ``d`` by PnP in a rotated virtual pinhole:
+    on all points (``plain``) and by RANSAC (``ransac``)."""
     import cv2
     ok = np.all(np.isfinite(d), axis=1)
     if ok.sum() < 4:
@@ -53,7 +54,7 @@ def _pnp_candidates(d, X, ransac=True, thresh_rad=None):
 
     flags = [cv2.SOLVEPNP_SQPNP] if hasattr(cv2, "SOLVEPNP_SQPNP") else []
     flags += [cv2.SOLVEPNP_EPNP, cv2.SOLVEPNP_ITERATIVE]
-    for fl in flags:
+    for fl in (flags if plain else []):
         try:
             okk, rv, tv = cv2.solvePnP(Xu.reshape(-1, 1, 3), xy.reshape(-1, 1, 2), K, None, flags=fl)
             if okk:
@@ -99,21 +100,33 @@ def refine_pose(model, X, q, rvec, tvec, cov=None, robust=True):
                  reject=robust, covariance=False)
 
 
-def estimate_pose(model, X, q, cov=None, *, robust=True, candidates=()):
+def estimate_pose(model, X, q, cov=None, *, robust=True, candidates=(), ransac_skip_px=None):
     """Robust pose of one view: ``(pose (6,), inliers (K,), residuals (K,2))``.
 
     Hypotheses: PnP on the model's bearing vectors (plain and RANSAC) and any given
     ``candidates`` (6-vectors); the one with the smallest median pixel error is refined by LM.
+    ``ransac_skip_px``: no RANSAC if a plain hypothesis or a candidate already has a median
+    error at most this (pixels): such a start lies in the basin of the robust refinement, which
+    reaches the same pose (``None``: always RANSAC, for a final pose as in held-out evaluation).
     Works for any model whose ``backproject`` gives directions (for a non-central model the seed
     ignores the small ray offsets and LM removes their effect)."""
     X = np.asarray(X, float)
     q = np.asarray(q, float)
     d = model.backproject(q)[:, :3]
-    hyps = [np.concatenate(h) for h in _pnp_candidates(d, X, ransac=robust)]
-    hyps += [np.asarray(c, float) for c in candidates if np.all(np.isfinite(c))]
+    if robust and ransac_skip_px is not None:
+        hyps = [np.concatenate(h) for h in _pnp_candidates(d, X, ransac=False)]
+        hyps += [np.asarray(c, float) for c in candidates if np.all(np.isfinite(c))]
+        errs = [_median_error(model, X, q, h) for h in hyps]
+        if not (errs and min(errs) <= ransac_skip_px):
+            hr = [np.concatenate(h) for h in _pnp_candidates(d, X, ransac=True, plain=False)]
+            hyps += hr
+            errs += [_median_error(model, X, q, h) for h in hr]
+    else:
+        hyps = [np.concatenate(h) for h in _pnp_candidates(d, X, ransac=robust)]
+        hyps += [np.asarray(c, float) for c in candidates if np.all(np.isfinite(c))]
+        errs = [_median_error(model, X, q, h) for h in hyps]
     if not hyps:
         raise DegenerateError("no pose hypothesis for the view (too few valid rays)")
-    errs = [_median_error(model, X, q, h) for h in hyps]
     best = hyps[int(np.argmin(errs))]
     sol = refine_pose(model, X, q, best[:3], best[3:], cov, robust=robust)
     if not np.all(np.isfinite(sol.g)) or _median_error(model, X, q, sol.g) > 2.0 * min(errs) + 0.5:
