@@ -343,7 +343,7 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
     gray = to_gray(image)
     gray_f = gray.astype(np.float64)
     sigma_n = noise_sigma(gray)
-    prep = prepare(gray_f)
+    prep = None                     # smoothed image, made when the first candidate gets refined
     gens = [_candidates(gray, cols, rows)]
     if partial:
         gens.append(_partial_candidates(gray, cols, rows))
@@ -364,6 +364,7 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
             orient, g = co
             if g.shape[:2] != (rr, cc):     # transposed square grid keeps its shape
                 continue
+            prep = prep if prep is not None else prepare(gray_f)
             px, cov, ok = refine_grid(gray_f, g, sigma_n, prep=prep)
             if ok.mean() < min_fraction or ok.sum() < 4:
                 continue

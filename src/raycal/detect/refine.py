@@ -131,22 +131,36 @@ def smooth(img: np.ndarray, sigma: float) -> np.ndarray:
                            borderType=cv2.BORDER_REPLICATE)
 
 
-@dataclass
 class Prepared:
-    """An image smoothed once for several refinements, with its central-difference gradients."""
-    img: np.ndarray
-    gx: np.ndarray
-    gy: np.ndarray
-    presmooth: float
+    """An image smoothed once for several refinements; its central-difference gradients
+    (``np.gradient``) ``gx``, ``gy`` are computed on first use (bicubic sampling derives them from
+    its own taps and needs them only at the border)."""
+
+    def __init__(self, img, gx=None, gy=None, presmooth: float = 0.7):
+        self.img = img
+        self._g = (gx, gy) if gx is not None and gy is not None else None
+        self.presmooth = float(presmooth)
+
+    def _grad(self):
+        if self._g is None:
+            gy, gx = np.gradient(self.img)
+            self._g = (gx, gy)
+        return self._g
+
+    @property
+    def gx(self):
+        return self._grad()[0]
+
+    @property
+    def gy(self):
+        return self._grad()[1]
 
 
 def prepare(image, presmooth: float = 0.7) -> Prepared:
-    img = smooth(np.asarray(image, dtype=np.float64), presmooth)
-    gy, gx = np.gradient(img)
-    return Prepared(img, gx, gy, float(presmooth))
+    return Prepared(smooth(np.asarray(image, dtype=np.float64), presmooth), presmooth=presmooth)
 
 
-def _sample(prep, x, y, cubic):
+def _sample(prep, x, y, cubic, interior=False):
     """Image value at ``(x, y)`` (Keys bicubic, or bilinear) and the bilinear interpolation of the
     central-difference gradient images, in one pass.
 
@@ -163,8 +177,11 @@ def _sample(prep, x, y, cubic):
     fx0 = np.floor(x).astype(np.int64)
     fy0 = np.floor(y).astype(np.int64)
     if cubic:
-        x0 = np.clip(fx0, 1, w - 3)
-        y0 = np.clip(fy0, 1, h - 3)
+        if interior:            # caller guarantees 2 ≤ x ≤ w − 3, 2 ≤ y ≤ h − 3
+            x0, y0 = fx0, fy0
+        else:
+            x0 = np.clip(fx0, 1, w - 3)
+            y0 = np.clip(fy0, 1, h - 3)
         fx = x - x0
         fy = y - y0
         wx = _cubic_w(fx)
@@ -175,11 +192,13 @@ def _sample(prep, x, y, cubic):
         for j in range(4):
             v = v + wy[j] * (wx[0] * p[j][0] + wx[1] * p[j][1] + wx[2] * p[j][2] + wx[3] * p[j][3])
         # bilinear weights of the gradient samples at (x0, y0) … (x0 + 1, y0 + 1): block index + 1
-        gx = 0.5 * ((1 - fy) * ((1 - fx) * (p[1][2] - p[1][0]) + fx * (p[1][3] - p[1][1]))
-                    + fy * ((1 - fx) * (p[2][2] - p[2][0]) + fx * (p[2][3] - p[2][1])))
-        gy = 0.5 * ((1 - fy) * ((1 - fx) * (p[2][1] - p[0][1]) + fx * (p[2][2] - p[0][2]))
-                    + fy * ((1 - fx) * (p[3][1] - p[1][1]) + fx * (p[3][2] - p[1][2])))
-        if np.any((x0 < 2) | (x0 > w - 4) | (y0 < 2) | (y0 > h - 4)):
+        ex, ey = 1 - fx, 1 - fy
+        b00, b10, b01, b11 = ex * ey, fx * ey, ex * fy, fx * fy
+        gx = 0.5 * (b00 * (p[1][2] - p[1][0]) + b10 * (p[1][3] - p[1][1])
+                    + b01 * (p[2][2] - p[2][0]) + b11 * (p[2][3] - p[2][1]))
+        gy = 0.5 * (b00 * (p[2][1] - p[0][1]) + b10 * (p[2][2] - p[0][2])
+                    + b01 * (p[3][1] - p[1][1]) + b11 * (p[3][2] - p[1][2]))
+        if not interior and np.any((x0 < 2) | (x0 > w - 4) | (y0 < 2) | (y0 > h - 4)):
             # within a pixel of the border np.gradient is one-sided: sample the gradient images
             gb = _bilinear(prep.gx, x, y)[0], _bilinear(prep.gy, x, y)[0]
             edge = (x0 < 2) | (x0 > w - 4) | (y0 < 2) | (y0 > h - 4)
@@ -278,14 +297,25 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
             qy = qy + np.matmul(mono, quad[:, 3:, None])[..., 0]
         d2 = u * u + v * v
         wt = np.clip(1.0 - d2, 0.0, None) ** 2
-        inside = ((px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
-                  & (qx >= lo) & (qx < w - 1 - lo) & (qy >= lo) & (qy < h - 1 - lo))
-        wt = np.where(inside, wt, 0.0)
-        pxi = np.clip(px, 0, w - 1).astype(np.int64)
-        pyi = np.clip(py, 0, h - 1).astype(np.int64)
-        qxc = np.clip(qx, lo, w - 1.000001 - lo)
-        qyc = np.clip(qy, lo, h - 1.000001 - lo)
-        iq, (gxq, gyq), qx0, qy0, wx, wy, offs = _sample(prep, qxc, qyc, cubic)
+        # interior corners: every disc pixel (|k| ≤ R_max + 1, so |δ| ≤ R_max + 3/2) and its partner
+        # (|q(δ)| ≤ Σ|a|·max u²) lie inside the image, so the masks and clips below are no-ops
+        reach = rmax + 1.5 + np.abs(quad).reshape(-1, 2, 3).sum(2) * (((rmax + 1.5) / rad) ** 2)[:, None]
+        interior = bool(np.all((base >= rmax + 1) & (base <= np.array([w, h]) - 1 - (rmax + 1))
+                               & (c - reach >= lo + 1e-6)
+                               & (c + reach <= np.array([w, h]) - 1.000001 - lo - 1e-6)))
+        if interior:
+            pxi = px.astype(np.int64)
+            pyi = py.astype(np.int64)
+            qxc, qyc = qx, qy
+        else:
+            inside = ((px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+                      & (qx >= lo) & (qx < w - 1 - lo) & (qy >= lo) & (qy < h - 1 - lo))
+            wt = np.where(inside, wt, 0.0)
+            pxi = np.clip(px, 0, w - 1).astype(np.int64)
+            pyi = np.clip(py, 0, h - 1).astype(np.int64)
+            qxc = np.clip(qx, lo, w - 1.000001 - lo)
+            qyc = np.clip(qy, lo, h - 1.000001 - lo)
+        iq, (gxq, gyq), qx0, qy0, wx, wy, offs = _sample(prep, qxc, qyc, cubic, interior)
         r = img.ravel().take(pyi * w + pxi) - iq
         # Jacobian of r. Partner point π = c − δ + q(δ), δ = p − c: ∂π/∂c = 2 I − ∂q/∂δ
         if quadratic:
