@@ -388,16 +388,16 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     # −(tap weight) w J at each interpolation tap of its partner point; one scatter for all taps
     nt = len(offs)
     nk = wt.size
+    wxa = np.stack([a.ravel() for a in wx], -1)                          # (nK, nt)
+    wya = np.stack([a.ravel() for a in wy], -1)
+    wtf = wt.ravel()
+    tap_off = (np.asarray(offs)[:, None] * side + np.asarray(offs)[None, :]).ravel()   # dy-major
     li = np.empty((nk, 1 + nt * nt), np.int64)
     coef = np.empty((nk, 1 + nt * nt))
     li[:, 0] = ((pyi - by + off) * side + (pxi - bx + off)).ravel()
-    coef[:, 0] = wt.ravel()
-    t0 = (qy0 - by + off) * side + (qx0 - bx + off)
-    for j in range(nt):
-        for i in range(nt):
-            col = 1 + j * nt + i
-            li[:, col] = (t0 + (offs[j] * side + offs[i])).ravel()
-            coef[:, col] = (-(wy[j] * wx[i]) * wt).ravel()
+    coef[:, 0] = wtf
+    li[:, 1:] = ((qy0 - by + off) * side + (qx0 - bx + off)).reshape(nk, 1) + tap_off
+    coef[:, 1:] = (wya[:, :, None] * wxa[:, None, :]).reshape(nk, nt * nt) * (-wtf)[:, None]
     li = np.clip(li, 0, npatch - 1) + np.repeat(np.arange(n) * npatch, nk // max(n, 1))[:, None]
     # sparse (n·npatch × n·K) map from window residuals to raw pixels, one column per window pixel
     # (its 1 + T entries); times the Jacobian rows gives every B_i
@@ -429,8 +429,11 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         fy = np.clip(c[:, 1:2] - (pyi - c[:, 1:2]), lo, h - 1.000001 - lo) - qy0
         wx, wy = [1 - fx, fx], [1 - fy, fy]
     kmat = _k(np.subtract.outer(offs, offs))
-    sx = sum(kmat[i, j] * wx[i] * wx[j] for i in range(nt) for j in range(nt))
-    sy = sum(kmat[i, j] * wy[i] * wy[j] for i in range(nt) for j in range(nt))
+    if not cubic:
+        wxa = np.stack([a.ravel() for a in wx], -1)
+        wya = np.stack([a.ravel() for a in wy], -1)
+    sx = np.sum((wxa @ kmat) * wxa, -1).reshape(wt.shape)                 # wxᵀ K wx
+    sy = np.sum((wya @ kmat) * wya, -1).reshape(wt.shape)
     cx_ = sum(wx[i] * _k(pxi - (qx0 + offs[i])) for i in range(nt))
     cy_ = sum(wy[i] * _k(pyi - (qy0 + offs[i])) for i in range(nt))
     norm2 = k2[k2r] ** 2 + sx * sy - 2.0 * cx_ * cy_
