@@ -224,3 +224,78 @@ def test_opencv_left_images_raycal_detection_pinhole(shared_data):
     # the detector's covariances are used as weights; the variance-factor test reports if
     # they disagree with the residuals (the covariance is then rescaled, never left optimistic)
     assert res.model.covariance is not None
+
+
+def test_batched_planar_initialisation_equals_per_view():
+    """The all-views-at-once stages 1–2 (planar targets) give the per-view code's polynomial,
+    poses and cost (to round-off) at any centre, and the same centre from the grid search."""
+    from raycal.calibrate import init as I
+    truth = kb190()
+    obs, _ = simulate_views(truth, n_views=8, sigma_px=0.1, seed=7)
+    views = [(obs.object_points(v), np.asarray(v.pixels, float)) for v in obs.views]
+    w, h = obs.image_size
+    N = 0.5 * np.hypot(w, h)
+    pfs = [I.plane_frame(X) for X, _ in views]
+    pk = I._PlanarPack(views, pfs)
+    for c in ([511.5, 383.5], [470.0, 410.0], [560.0, 350.0]):
+        a = I._fit_at_centre(views, np.array(c), N, pfs)
+        b = I._fit_at_centre_planar(pk, np.array(c), N)
+        np.testing.assert_allclose(b[0].a, a[0].a, rtol=1e-9)
+        for (Ra, ta), (Rb, tb) in zip(a[1], b[1]):
+            np.testing.assert_allclose(Rb, Ra, atol=1e-11)
+            np.testing.assert_allclose(tb, ta, atol=1e-11 * np.linalg.norm(ta))
+        assert abs(b[2] - a[2]) <= 1e-9 * a[2]
+
+
+def test_duplicate_focal_starts_skipped_same_fit(monkeypatch):
+    """A focal start whose centre/focal stage lands on an earlier start's point is skipped: the
+    fit is that of running every start."""
+    from raycal.calibrate import init as I
+    truth = mei_truth()
+    obs, _ = simulate_views(truth, n_views=6, sigma_px=0.0, seed=2)
+    q = np.concatenate([v.pixels for v in obs.views])
+    d = truth.unproject(q)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    cls = type(truth)
+    kw = dict(centre=np.array([645.0, 395.0]), focal=500.0)
+    calls = []
+    import raycal.solver as S
+    real = S.solve
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+    monkeypatch.setattr(S, "solve", counting)
+    m1, rms1 = I.fit_model_to_rays(cls, obs.image_size, q, d, **kw)
+    n1 = len(calls)
+    monkeypatch.setattr(I, "_same_point", lambda g, h, rtol=0: False)
+    m2, rms2 = I.fit_model_to_rays(cls, obs.image_size, q, d, **kw)
+    n2 = len(calls) - n1
+    assert n1 < n2
+    np.testing.assert_allclose(m1.params, m2.params, rtol=1e-7, atol=1e-9)
+    assert abs(rms1 - rms2) <= 1e-6 * max(rms2, 1e-3)
+
+
+def test_pose_start_without_ransac_when_plain_pnp_fits():
+    """calibrate()'s start poses skip RANSAC when a plain hypothesis fits to 1 px (same pose);
+    with 15 % gross outliers the plain PnP is off, RANSAC still runs and the pose is right."""
+    from raycal.calibrate.pose import _median_error, _pnp_candidates
+    truth = kb190()
+    obs, P = simulate_views(truth, n_views=3, sigma_px=0.1, seed=9)
+    v = obs.views[0]
+    X = obs.object_points(v)
+    q = np.array(v.pixels, float)
+    a = estimate_pose(truth, X, q)[0]
+    b = estimate_pose(truth, X, q, ransac_skip_px=1.0)[0]
+    np.testing.assert_allclose(b, a, atol=1e-7)
+    rng = np.random.default_rng(4)
+    bad = rng.choice(len(q), 8, replace=False)
+    q2 = q.copy()
+    q2[bad] += rng.uniform(-80, 80, size=(len(bad), 2))
+    d = truth.backproject(q2)[:, :3]
+    assert min(_median_error(truth, X, q2, np.concatenate(h))
+               for h in _pnp_candidates(d, X, ransac=False)) > 1.0
+    pose, inl, _ = estimate_pose(truth, X, q2, ransac_skip_px=1.0)
+    ang = np.degrees(np.linalg.norm(so3.log(so3.exp(pose[:3]) @ so3.exp(P[0][:3]).T)))
+    assert ang < 0.5
+    assert not inl[bad].any()

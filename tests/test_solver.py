@@ -171,3 +171,43 @@ def test_covariance_matches_monte_carlo():
     ratio = np.mean(pred) / np.var(est)
     assert 0.8 < ratio < 1.25, ratio
     assert abs(np.mean(est) - 2.0) < 4 * np.std(est) / np.sqrt(300)
+
+
+class _Counting(LinearBlocks):
+    """LinearBlocks made nonlinear (r = y − (A g + C l) − 0.05 (A g)²) that counts evaluations."""
+
+    calls = 0
+
+    def evaluate(self, g, Lp, jac, blocks=None):
+        self.calls += 1
+        blocks = range(self.n_blocks) if blocks is None else blocks
+        out = []
+        for b in blocks:
+            u = self.A[b] @ g
+            r = self.y[b] - (u + self.C[b] @ Lp[b]) - 0.05 * u ** 2
+            Jg = -(self.A[b] * (1.0 + 0.1 * u)[..., None])
+            out.append((r, Jg, -self.C[b]) if jac else (r, None, None))
+        return out
+
+
+def test_evaluations_reused_without_changing_the_solution(rng, monkeypatch):
+    """The start point, each rejection round's start and the polish assemble the normal
+    equations from the evaluation already made at that point: the same solution as evaluating
+    afresh (to round-off), with fewer problem evaluations."""
+    import raycal.solver.lm as lm
+    A, C, y, g, Lp = _linear(rng, B=6, K=40)
+    y[2][5] += 25.0                                   # an outlier for the rejection rounds
+    sols, calls = [], []
+    for reuse in (True, False):
+        if not reuse:
+            monkeypatch.setattr(lm._Raw, "subset", lambda self, blocks: None)
+        prob = _Counting(A, C, y)
+        sols.append(solve(prob, np.zeros(4), np.zeros((6, 3)), loss="huber", reject=True))
+        calls.append(prob.calls)
+    a, b = sols
+    assert not a.inliers[2][5] and a.inliers[2].sum() == 39
+    np.testing.assert_allclose(a.g, b.g, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.L, b.L, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.cov_global, b.cov_global, rtol=1e-10)
+    assert [x.sum() for x in a.inliers] == [x.sum() for x in b.inliers]
+    assert calls[0] < calls[1], calls
