@@ -26,6 +26,18 @@ def wrap_rotvec(r):
     return r
 
 
+def _exp_and_left_jacobian(r):
+    """``(so3.exp(r), so3.left_jacobian(r))`` from one angle, one set of coefficients and one
+    ``[r]×²`` (the same formulas and operations, so the same bits)."""
+    r = np.asarray(r, dtype=np.float64)
+    a, b, c = so3._coeffs(np.linalg.norm(r, axis=-1))
+    K = so3.skew(r)
+    K2 = K @ K
+    eye = np.eye(3)
+    return (eye + a[..., None, None] * K + b[..., None, None] * K2,
+            eye + b[..., None, None] * K + c[..., None, None] * K2)
+
+
 def sqrt_info_from_cov(cov):
     """``(K, 2, 2)`` covariances → whitening ``W = L⁻¹`` (``cov = L Lᵀ``)."""
     if cov is None:
@@ -85,10 +97,13 @@ class ReprojectionProblem(ResidualProblem):
         m = self._with(g)
         X, obs, sizes, rep = self._stack(blocks)
         Lb = np.asarray(L, dtype=np.float64)[blocks]
-        R = so3.exp(Lb[:, :3])[rep]
-        Y = np.einsum("...ij,...j->...i", R, X)
         if jac:
-            JR = -so3.skew(Y) @ so3.left_jacobian(Lb[:, :3])[rep]
+            Rb, Jb = _exp_and_left_jacobian(Lb[:, :3])
+        else:
+            Rb = so3.exp(Lb[:, :3])
+        Y = np.einsum("...ij,...j->...i", Rb[rep], X)
+        if jac:
+            JR = -so3.skew(Y) @ Jb[rep]
             Y = Y + Lb[rep, 3:]
             uv, JP, Jt = m.project(Y, jacobians=True)
             Jl = -np.concatenate([JP @ JR, JP], axis=2)
@@ -136,9 +151,13 @@ class FixedModelPoseProblem(ResidualProblem):
         # so3.transform on the broadcast rotation vector, without K evaluations of exp
         r_, t_ = g[None, :3], g[3:]
         K = len(self.X)
-        Y = np.einsum("...ij,...j->...i", np.repeat(so3.exp(r_), K, 0), self.X)
         if jac:
-            JR = -so3.skew(Y) @ np.repeat(so3.left_jacobian(r_), K, 0)
+            R1, J1 = _exp_and_left_jacobian(r_)
+        else:
+            R1 = so3.exp(r_)
+        Y = np.einsum("...ij,...j->...i", np.repeat(R1, K, 0), self.X)
+        if jac:
+            JR = -so3.skew(Y) @ np.repeat(J1, K, 0)
             uv, JP, _ = self.model.project(Y + t_, jacobians=True)
             return [(self.q - uv, -np.concatenate([JP @ JR, JP], axis=2), np.zeros((K, 2, 0)))]
         return [(self.q - self.model.project(Y + t_), None, None)]
