@@ -292,9 +292,9 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         qx = c[:, 0:1] - dx
         qy = c[:, 1:2] - dy
         if quadratic:
-            mono = np.stack([u * u, u * v, v * v], -1)                   # (n, K, 3)
-            qx = qx + np.matmul(mono, quad[:, :3, None])[..., 0]
-            qy = qy + np.matmul(mono, quad[:, 3:, None])[..., 0]
+            mono = np.stack([u * u, u * v, v * v], 1)                    # (n, 3, K)
+            qx = qx + np.matmul(quad[:, None, :3], mono)[:, 0]
+            qy = qy + np.matmul(quad[:, None, 3:], mono)[:, 0]
         d2 = u * u + v * v
         wt = np.clip(1.0 - d2, 0.0, None) ** 2
         # interior corners: every disc pixel (|k| ≤ R_max + 1, so |δ| ≤ R_max + 3/2) and its partner
@@ -324,13 +324,13 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
             dqx_dy = a_[:, 1:2] * u + 2 * a_[:, 2:3] * v
             dqy_dx = 2 * a_[:, 3:4] * u + a_[:, 4:5] * v
             dqy_dy = a_[:, 4:5] * u + 2 * a_[:, 5:6] * v
-            jac = np.empty(u.shape + (npar,))
-            jac[..., 0] = -(gxq * (2 - dqx_dx) - gyq * dqy_dx)
-            jac[..., 1] = -(-gxq * dqx_dy + gyq * (2 - dqy_dy))
-            jac[..., 2:5] = -gxq[..., None] * mono
-            jac[..., 5:8] = -gyq[..., None] * mono
+            jac = np.empty((u.shape[0], npar, u.shape[1]))                # (n, npar, K)
+            jac[:, 0] = -(gxq * (2 - dqx_dx) - gyq * dqy_dx)
+            jac[:, 1] = -(-gxq * dqx_dy + gyq * (2 - dqy_dy))
+            jac[:, 2:5] = -gxq[:, None] * mono
+            jac[:, 5:8] = -gyq[:, None] * mono
         else:
-            jac = np.stack([-2.0 * gxq, -2.0 * gyq], -1)
+            jac = np.stack([-2.0 * gxq, -2.0 * gyq], 1)
         return wt, r, jac, (pxi, pyi, qx0, qy0, wx, wy, offs)
 
     converged = np.zeros(n, bool)
@@ -341,9 +341,9 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         if act.size == 0:
             break
         wt, r, jac, _ = evaluate(c[act], base[act], quad[act], rad[act])
-        jwt = (jac * wt[..., None]).transpose(0, 2, 1)
-        mm = np.matmul(jwt, jac)
-        g = np.matmul(jwt, r[..., None])[..., 0]
+        jw = jac * wt[:, None, :]
+        mm = np.matmul(jw, jac.transpose(0, 2, 1))
+        g = np.matmul(jw, r[..., None])[..., 0]
         scale = np.sqrt(np.maximum(np.einsum("nii->ni", mm), 1e-300))
         mmn = mm / scale[:, :, None] / scale[:, None, :] + 1e-3 * eye      # slight LM damping
         good = _sym_cond_ok(mmn)
@@ -367,7 +367,7 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         base[moved] = np.round(c[moved])
     # final evaluation at the solution: residuals, Jacobian, propagation matrix
     wt, r, jac, (pxi, pyi, qx0, qy0, wx, wy, offs) = evaluate(c, base, quad, rad)
-    m = np.matmul((jac * wt[..., None]).transpose(0, 2, 1), jac)
+    m = np.matmul(jac * wt[:, None, :], jac.transpose(0, 2, 1))
     sc = np.sqrt(np.maximum(np.einsum("nii->ni", m), 1e-300))
     mn = m / sc[:, :, None] / sc[:, None, :]
     # settled: converged, or still moving by less than ``settle`` px per iteration (flat real-image
@@ -403,7 +403,7 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     # (its 1 + T entries); times the Jacobian rows gives every B_i
     amap = _sparse.csc_matrix((coef.ravel(), li.ravel(), np.arange(0, li.size + 1, li.shape[1])),
                               shape=(n * npatch, nk))
-    bcoef = np.asarray(amap @ jac.reshape(nk, npar)).reshape(n, side, side, npar)
+    bcoef = np.asarray(amap @ jac.transpose(0, 2, 1).reshape(nk, npar)).reshape(n, side, side, npar)
     if kr > 0:
         # the smoothing is a symmetric convolution: the coefficients on raw pixels are the
         # coefficients on smoothed pixels convolved with the same kernel (its adjoint)
