@@ -258,8 +258,9 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     positions and ``ok`` are unchanged).
 
     All corners are solved together (vectorised over corners and window pixels; a corner leaves the
-    iteration when it has converged). The window of offsets is the disc ``|k| ≤ R_max + 1`` (pixels
-    outside it have zero weight for every corner, since ``|c − base|∞ ≤ 1/2``).
+    iteration when it has converged). The window of offsets ``k`` around the rounded estimate
+    ``base`` is the disc ``|k| ≤ R_max + 1/√2``: pixels outside it have zero weight for every corner,
+    since ``|c − base|∞ ≤ 1/2`` at every evaluation.
     """
     prep = image if isinstance(image, Prepared) and image.presmooth == presmooth \
         else prepare(image, presmooth)
@@ -273,7 +274,7 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     max_shift = np.broadcast_to(np.asarray(max_shift, dtype=np.float64), (n,))
     rmax = int(np.ceil(rad.max())) if n else 2
     ky, kx = np.mgrid[-rmax:rmax + 1, -rmax:rmax + 1]
-    disc = (kx * kx + ky * ky <= (rmax + 1) ** 2).ravel()
+    disc = (kx * kx + ky * ky <= (rmax + 0.7072) ** 2).ravel()
     kx = kx.ravel()[disc].astype(np.float64)
     ky = ky.ravel()[disc].astype(np.float64)
     lo = 2.0 if cubic else 0.0
@@ -297,7 +298,7 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
             qy = qy + np.matmul(quad[:, None, 3:], mono)[:, 0]
         d2 = u * u + v * v
         wt = np.clip(1.0 - d2, 0.0, None) ** 2
-        # interior corners: every disc pixel (|k| ≤ R_max + 1, so |δ| ≤ R_max + 3/2) and its partner
+        # interior corners: every disc pixel (|k| ≤ R_max + 1, |δ| ≤ R_max + 3/2) and its partner
         # (|q(δ)| ≤ Σ|a|·max u²) lie inside the image, so the masks and clips below are no-ops
         reach = rmax + 1.5 + np.abs(quad).reshape(-1, 2, 3).sum(2) * (((rmax + 1.5) / rad) ** 2)[:, None]
         interior = bool(np.all((base >= rmax + 1) & (base <= np.array([w, h]) - 1 - (rmax + 1))
