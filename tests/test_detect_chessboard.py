@@ -249,3 +249,57 @@ def test_partial_board(shared_data):
         if i + 1 in fid and (i + 1) % 9 != 0:
             (r1, c1), (r2, c2) = divmod(j, 9), divmod(fid[i + 1], 9)
             assert abs(r1 - r2) + abs(c1 - c2) == 1
+
+
+# ---------------------------------------------------------------- implementation identities (speed paths)
+def test_sample_gradient_from_taps_equals_gradient_images():
+    """The bicubic sampler takes its gradient from its own 4×4 taps; it must equal the bilinear
+    interpolation of np.gradient's images everywhere, including the one-sided border columns."""
+    from raycal.detect.refine import _bilinear, _interp, _sample, prepare
+    rng = np.random.default_rng(4)
+    prep = prepare(rng.normal(100, 30, (40, 50)))
+    x = np.r_[rng.uniform(2, 50 - 3.000001, 200), 2.0, 46.999, 1.2, 47.5]
+    y = np.r_[rng.uniform(2, 40 - 3.000001, 200), 36.5, 2.0, 20.0, 10.0]
+    for interior in (False, True):
+        sel = slice(None, 202) if interior else slice(None)
+        v, (gx, gy), *_ = _sample(prep, x[sel], y[sel], True, interior)
+        assert np.allclose(v, _interp(prep.img, x[sel], y[sel])[0], rtol=0, atol=1e-9)
+        assert np.allclose(gx, _bilinear(prep.gx, x[sel], y[sel])[0], rtol=0, atol=1e-9)
+        assert np.allclose(gy, _bilinear(prep.gy, x[sel], y[sel])[0], rtol=0, atol=1e-9)
+
+
+def test_refinement_same_at_the_border_and_inside():
+    """A corner near the image border (masked, clipped path) and the same corner in the image
+    padded so that it is interior (fast path without masks) refine to the same result."""
+    pytest.importorskip("raycal.sim.render")
+    from raycal.detect.refine import refine_symmetric
+    from raycal.sim import presets
+    cam = presets.camera("thesis-pinhole")
+    tgt = targets.chessboard(5, 4, 0.03)
+    rv, tv = facing_pose(cam, (500, 380), 0.5, tgt, (0.3, -0.2), 0.4)
+    res = render_view(cam, tgt, rv, tv, margin=4, blur_sigma=0.8, noise_sigma=2.0, seed=9)
+    img = res.image.astype(float)
+    pad = 30
+    big = np.pad(img, pad, mode="edge")
+    start = res.pixels + 0.3
+    a = refine_symmetric(img, start, 6.0, sigma_n=2.0)
+    b = refine_symmetric(big, start + pad, 6.0, sigma_n=2.0)
+    # the padded copy differs only outside the original image, where the border corners' windows
+    # have zero weight in the masked path; interior corners must agree to round-off
+    h, w = img.shape
+    inner = np.all((start > 12) & (start < np.array([w, h]) - 12), 1)
+    assert inner.sum() >= 4
+    assert np.array_equal(a.ok[inner], b.ok[inner])
+    assert np.max(np.abs(a.pixels[inner] - (b.pixels[inner] - pad))) < 1e-9
+    assert np.allclose(a.cov[inner], b.cov[inner], rtol=1e-8, atol=0)
+
+
+def test_noise_sigma_integer_fast_path_is_exact():
+    """uint8 images take the filter2D + histogram-median path; same value as the float path."""
+    from raycal.detect.covariance import _LAP, _conv3
+    rng = np.random.default_rng(8)
+    for shape in ((5, 5), (7, 10), (120, 97)):
+        img = np.clip(rng.normal(120, 25, shape), 0, 255).astype(np.uint8)
+        ref = max(1.482602218505602 * float(np.median(np.abs(_conv3(img.astype(float), _LAP)))) / 6.0,
+                  1.0 / np.sqrt(12.0))
+        assert noise_sigma(img) == ref
