@@ -280,6 +280,19 @@ class _PlanarPack:
         return np.add.reduceat(a, self.starts, axis=0)
 
 
+_TRI6 = np.tril_indices(6)
+_TRI4 = np.tril_indices(4)
+
+
+def _sym_from_tril(vals, n):
+    """``(V, n(n+1)/2)`` lower-triangle entries (``np.tril_indices`` order) → ``(V, n, n)``."""
+    i, j = np.tril_indices(n)
+    out = np.empty((len(vals), n, n))
+    out[:, i, j] = vals
+    out[:, j, i] = vals
+    return out
+
+
 def _fit_at_centre_planar(pk, c, N):
     """:func:`_fit_at_centre` for planar targets, every view at once (the same equations,
     vectorised over the views; sums in another order, so equal to round-off)."""
@@ -292,7 +305,7 @@ def _fit_at_centre_planar(pk, c, N):
     sc = np.sqrt(pk.sum(M * M))
     sc[sc == 0] = 1.0
     Ms = M / sc[rep]
-    G = pk.sum(Ms[:, :, None] * Ms[:, None, :])
+    G = _sym_from_tril(pk.sum(Ms[:, _TRI6[0]] * Ms[:, _TRI6[1]]), 6)   # products are symmetric
     _, EV = np.linalg.eigh(G)
     h = EV[:, :, 0] / sc
     h = h / np.linalg.norm(h, axis=1, keepdims=True)
@@ -306,6 +319,7 @@ def _fit_at_centre_planar(pk, c, N):
     with np.errstate(divide="ignore", invalid="ignore"):
         r32 = np.where(big, -Aq / np.where(big, r31, 1.0), np.sqrt(np.maximum(Bq - Cq, 0.0)))
     basis = _stage2_basis(p)
+    b2 = basis[:, _TRI4[0]] * basis[:, _TRI4[1]]      # basis_i basis_j, i ≥ j (both candidates)
     pp = u * u + v * v
     mm = pk.sum(pp)                                    # m_tᵀ m_t per view
     cands = []
@@ -329,7 +343,7 @@ def _fit_at_centre_planar(pk, c, N):
         Z = Y[:, 2]
         AB = A * A + B * B
         Ap = A * u + B * v
-        MtM = pk.sum(basis[:, :, None] * basis[:, None, :] * AB[:, None, None])   # (V, 4, 4)
+        MtM = _sym_from_tril(pk.sum(b2 * AB[:, None]), 4)                      # (V, 4, 4)
         Mm = -pk.sum(basis * Ap[:, None])
         Mb = pk.sum(basis * (Ap * Z)[:, None])
         mb = -pk.sum(pp * Z)
