@@ -292,6 +292,8 @@ def test_refinement_same_at_the_border_and_inside():
     assert np.array_equal(a.ok[inner], b.ok[inner])
     assert np.max(np.abs(a.pixels[inner] - (b.pixels[inner] - pad))) < 1e-9
     assert np.allclose(a.cov[inner], b.cov[inner], rtol=1e-8, atol=0)
+    empty = refine_symmetric(img, np.zeros((0, 2)), 6.0, sigma_n=2.0)
+    assert empty.pixels.shape == (0, 2) and empty.cov.shape == (0, 2, 2) and empty.ok.shape == (0,)
 
 
 def test_noise_sigma_integer_fast_path_is_exact():

@@ -272,6 +272,8 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,)).copy()
     rad = np.clip(rad, 1.5, None)
     max_shift = np.broadcast_to(np.asarray(max_shift, dtype=np.float64), (n,))
+    if n == 0:
+        return RefineResult(c, np.zeros((0, 2, 2)), np.zeros(0, bool), np.zeros(0), rad)
     rmax = int(np.ceil(rad.max())) if n else 2
     ky, kx = np.mgrid[-rmax:rmax + 1, -rmax:rmax + 1]
     disc = (kx * kx + ky * ky <= (rmax + 0.7072) ** 2).ravel()
