@@ -37,17 +37,33 @@ def nn_err(px, truth):
     return d.min(1)
 
 
-def opencv_methods(img, cols, rows):
-    out = {}
-    t = time.perf_counter()
+REPS = 3   # timing: best of REPS interleaved runs per image (the machine is shared)
+
+
+def _sb(img, cols, rows):
     ok, c = cv2.findChessboardCornersSB(img, (cols, rows), cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
-    out["OpenCV SB (ACCURACY)"] = (c.reshape(-1, 2) if ok else None, time.perf_counter() - t)
-    t = time.perf_counter()
+    return c.reshape(-1, 2) if ok else None
+
+
+def _classic(img, cols, rows):
     ok, c = cv2.findChessboardCorners(img, (cols, rows), cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if ok:
         c = cv2.cornerSubPix(img, c, (5, 5), (-1, -1),
                              (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4))
-    out["OpenCV classic + cornerSubPix 11×11"] = (c.reshape(-1, 2) if ok else None, time.perf_counter() - t)
+    return c.reshape(-1, 2) if ok else None
+
+
+def timed_methods(img, cols, rows, mirrored):
+    """``{method: (result, best time)}`` for raycal and the OpenCV references, runs interleaved."""
+    fns = {"raycal": lambda: detect_chessboard(img, cols, rows, mirrored=mirrored),
+           "OpenCV SB (ACCURACY)": lambda: _sb(img, cols, rows),
+           "OpenCV classic + cornerSubPix 11×11": lambda: _classic(img, cols, rows)}
+    out = {k: (None, np.inf) for k in fns}
+    for _ in range(REPS):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            r = f()
+            out[k] = (r, min(out[k][1], time.perf_counter() - t))
     return out
 
 
@@ -74,16 +90,14 @@ def chessboard_study(n, blur):
         res = render_view(cam, tgt, rv, tv, blur_sigma=blur, noise_sigma=2.0, seed=100 + k)
         if len(res.ids) != 54:
             continue
-        img = res.image
-        t = time.perf_counter()
-        det = detect_chessboard(img, 9, 6, mirrored=mir)
-        tr = time.perf_counter() - t
+        tm = timed_methods(res.image, 9, 6, mir)
         row = acc.setdefault(name, {})
+        det, tr = tm.pop("raycal")
         if det is not None:
             truth = dict(zip(res.ids.tolist(), res.pixels))
             e = np.array([det.pixels[i] - truth[int(d)] for i, d in enumerate(det.ids)])
             row.setdefault("raycal", []).append((np.linalg.norm(e, axis=1), tr, mahalanobis2(e, det.cov_px)))
-        for meth, (px, dt) in opencv_methods(img, 9, 6).items():
+        for meth, (px, dt) in tm.items():
             if px is not None:
                 row.setdefault(meth, []).append((nn_err(px, res.pixels), dt, None))
     rows = []
@@ -149,7 +163,8 @@ def main():
     body = ["Rendered 9×6 chessboards (H3's renderer, supersample 4, σ = 2 grey levels), errors against "
             "the exact projections of the corners; OpenCV errors are to the nearest true corner. "
             "Mahalanobis: mean of eᵀC⁻¹e with raycal's per-corner covariance (ideal 2). "
-            "Time: ratio to OpenCV SB on the same image.\n"]
+            f"Time: best of {REPS} interleaved runs per image, mean over the found images, as a ratio "
+            "to OpenCV SB's mean on the same images.\n"]
     hdr = ["camera", "method", "found", "median px", "p99 px", "mean Mahalanobis²", "time / SB"]
     for blur in (0.8, 0.0):
         body.append(f"\n**Optics blur σ = {blur} px**\n")
