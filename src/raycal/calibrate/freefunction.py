@@ -318,6 +318,77 @@ def fit_local_field(points, residuals, image_size, sigma2=None, groups=None, met
 
 
 # -- joint estimation of the field and the poses -------------------------------------------------------
+#: BLAS threads while :func:`joint_field` runs (``None``: leave the BLAS library as it is). Its
+#: linear algebra is hundreds of medium-sized (≤ ~2000) factorisations and products: on a busy
+#: machine a multi-threaded OpenBLAS waits for its descheduled threads at every synchronisation
+#: (2 cores shared with other processes: Cholesky of 1180 × 1180 in 0.12–0.7 s threaded against
+#: 0.02 s on one thread), while one thread loses at most the core count on an idle machine.
+JOINT_BLAS_THREADS = 1
+_BLAS_LIBS = None
+
+
+def _openblas_libs():
+    """``(set, get)`` thread-count functions of the OpenBLAS libraries loaded in this process
+    (numpy's and scipy's builds; Linux, via ``/proc/self/maps``); empty when none is found."""
+    global _BLAS_LIBS
+    if _BLAS_LIBS is not None:
+        return _BLAS_LIBS
+    import ctypes
+    import os
+    import scipy.linalg  # noqa: F401  (loads scipy's BLAS, which the joint field uses)
+    libs, paths = [], set()
+    try:
+        with open("/proc/self/maps") as fh:
+            for line in fh:
+                f = line.split()
+                if len(f) >= 6 and "openblas" in os.path.basename(f[-1]).lower():
+                    paths.add(f[-1])
+    except OSError:
+        pass
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for pre in ("scipy_openblas", "openblas"):
+            for suf in ("64_", ""):
+                try:
+                    fs, fg = getattr(lib, f"{pre}_set_num_threads{suf}"), getattr(lib, f"{pre}_get_num_threads{suf}")
+                except AttributeError:
+                    continue
+                fg.restype = ctypes.c_int
+                libs.append((fs, fg))
+                break
+            else:
+                continue
+            break
+    _BLAS_LIBS = libs
+    return libs
+
+
+class _blas_threads:
+    """Context manager: at most ``n`` OpenBLAS threads inside, the previous counts restored after
+    (no-op for ``n = None`` or another BLAS)."""
+
+    def __init__(self, n):
+        self.n, self.prev = n, []
+
+    def __enter__(self):
+        if self.n is not None:
+            for fs, fg in _openblas_libs():
+                k = int(fg())
+                self.prev.append((fs, k))
+                if k > self.n:
+                    fs(int(self.n))
+        return self
+
+    def __exit__(self, *exc):
+        for fs, k in self.prev:
+            fs(k)
+        self.prev = []
+        return False
+
+
 def _pose_jacobians_stacked(model, poses, X, own):
     """Projection ``u (N, 2)`` and ``∂u/∂pose (N, 2, 6)`` (additive on the rotation vector and
     the translation) for the points ``X (N, 3)`` of many views at
@@ -430,7 +501,14 @@ def joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=
     Each step solves the damped normal equations by their structure (:func:`_joint_normal_solve`:
     the field basis is shared by x and y, the poses are block-diagonal, so the field block is
     factorised once and the poses solved from their Schur complement) and evaluates the pose
-    Jacobians of all views in one projection call (:func:`_pose_jacobians_stacked`)."""
+    Jacobians of all views in one projection call (:func:`_pose_jacobians_stacked`), with at most
+    ``JOINT_BLAS_THREADS`` BLAS threads."""
+    with _blas_threads(JOINT_BLAS_THREADS):
+        return _joint_field(base, data, poses, image_size, sigma2, spacing, iters, use, tol)
+
+
+def _joint_field(base, data, poses, image_size, sigma2=None, spacing=None, iters=40, use=None, tol=1e-3):
+    """The body of :func:`joint_field`."""
     w, h = image_size
     spacing = float(spacing or max(8.0, min(w, h) / 10.0))
     cx = np.arange(-spacing, w + spacing, spacing)
