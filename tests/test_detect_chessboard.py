@@ -305,3 +305,20 @@ def test_noise_sigma_integer_fast_path_is_exact():
         ref = max(1.482602218505602 * float(np.median(np.abs(_conv3(img.astype(float), _LAP)))) / 6.0,
                   1.0 / np.sqrt(12.0))
         assert noise_sigma(img) == ref
+
+
+def test_patch_smoothing_equals_per_patch_filtering():
+    """The covariance smooths all coefficient patches in one call (stacked, padded only when a
+    patch's border rows are not zero); it must equal filtering each patch on its own."""
+    from raycal.detect.refine import _smooth_patches, gaussian_kernel
+    k = gaussian_kernel(0.7)
+    rng = np.random.default_rng(1)
+    for zero_border in (True, False):
+        b = rng.random((5, 21, 21, 3))
+        if zero_border:
+            b[:, :3] = 0
+            b[:, -3:] = 0
+        ref = np.stack([np.stack([cv2.sepFilter2D(np.ascontiguousarray(b[t, :, :, c]), cv2.CV_64F, k, k,
+                                                  borderType=cv2.BORDER_CONSTANT) for c in range(3)], -1)
+                        for t in range(5)])
+        assert np.max(np.abs(_smooth_patches(b, k) - ref)) < 1e-12

@@ -230,10 +230,16 @@ def _sym_cond_ok(a, limit=1e10):
 
 def _smooth_patches(bc, kern):
     """Convolve every patch of ``bc (m, side, side, channels)`` with the separable kernel, zeros
-    outside each patch (``BORDER_CONSTANT``), in one OpenCV call on a strip of zero-padded patches."""
+    outside each patch (``BORDER_CONSTANT``), in one OpenCV call on the patches stacked into a
+    strip (zero-padded between patches unless their own border rows are already zero)."""
     import cv2
     m, side, _, nc = bc.shape
     kr = (len(kern) - 1) // 2
+    if not (bc[:, :kr].any() or bc[:, side - kr:].any()):
+        # every patch has kr zero rows at top and bottom: stacked directly, neighbours cannot mix
+        out = cv2.sepFilter2D(np.ascontiguousarray(bc).reshape(m * side, side, nc), cv2.CV_64F,
+                              kern, kern, borderType=cv2.BORDER_CONSTANT)
+        return out.reshape(m, side, side, nc)
     sp = side + 2 * kr
     strip = np.zeros((m, sp, sp, nc))
     strip[:, kr:kr + side, kr:kr + side] = bc
