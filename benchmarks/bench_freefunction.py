@@ -2,7 +2,7 @@
 thesis's field-fit tables 7.1–7.4 as field-fit numbers beside held-out ones, Table 7.2 memory,
 and real data: X vs X+ff on held-out views.
 
-    PYTHONPATH=src python benchmarks/bench_freefunction.py [--quick] [--no-real]
+    PYTHONPATH=src python benchmarks/bench_freefunction.py [--quick] [--no-real] [--no-baseline]
 
 * Blob camera (preset ``thesis-mpc-blobs``: the thesis-mpc Tschebycheff camera plus two
   350 px / 8 px cubic y-blobs, 001 §7.3), 40 board views, pixel noise 0.01 px. 30 % of every
@@ -16,6 +16,9 @@ and real data: X vs X+ff on held-out views.
 * Table 7.3 kind: FF degrees 16 / 32 fitted to the NRC fisheye's (``thesis-nrc``) AP field.
 * Real data: ``babelcalib/ov_plane`` train → test and ``ocamcalib/Fisheye2`` (urban_subpixel,
   3-fold over views): held-out RMS of X and X+ff with poses re-estimated per held-out view.
+* ``refine()`` wall time against the previous implementation (``freefunction.py`` of git revision
+  ``BASELINE_REV``: dense normal equations, per-view finite-difference pose Jacobians), both run
+  on the same input in the same process, with the baseline's results beside the current ones.
 """
 from __future__ import annotations
 
@@ -31,6 +34,42 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from benchmarks._report import table, write_section  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+BASELINE_REV = "1fa2476"          # last revision with the dense joint-field solver
+_BASELINE = {}
+
+
+def baseline_refine():
+    """``refine`` of ``src/raycal/calibrate/freefunction.py`` at ``BASELINE_REV`` (loaded from git
+    into a private module beside the current one), or ``None`` when git or the revision is
+    unavailable."""
+    if "refine" in _BASELINE:
+        return _BASELINE["refine"]
+    import importlib.util
+    import subprocess
+    import tempfile
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "show", f"{BASELINE_REV}:src/raycal/calibrate/freefunction.py"],
+                             cwd=root, capture_output=True, text=True, check=True).stdout
+    except Exception:
+        _BASELINE["refine"] = None
+        return None
+    import raycal.calibrate  # noqa: F401  (the package the baseline's relative imports resolve in)
+    name = "raycal.calibrate._freefunction_baseline"
+    path = Path(tempfile.mkdtemp()) / "freefunction_baseline.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    _BASELINE["refine"] = mod.refine
+    return mod.refine
+
+
+def _timed(fn, *a, **k):
+    t0 = time.perf_counter()
+    out = fn(*a, **k)
+    return out, time.perf_counter() - t0
 
 
 def _split(obs, frac, seed):
@@ -88,7 +127,7 @@ def _row(label, d, extra=""):
     return [label, f"{d['rmse_x']:.3f}", f"{d['rmse_y']:.3f}", f"{d['max_x']:.3f}", f"{d['max_y']:.3f}", extra]
 
 
-def blob_experiment(views, noise, seed):
+def blob_experiment(views, noise, seed, baseline=True):
     from raycal.calibrate import calibrate
     from raycal.calibrate.ff_tables import check_grid, closed_loop_error, fit_errors
     from raycal.calibrate.freefunction import refine
@@ -99,16 +138,21 @@ def blob_experiment(views, noise, seed):
     t0 = time.time()
     res = calibrate(train, "tschebycheff", loss="linear", reject=False)
     t_cal = time.time() - t0
-    t0 = time.time()
-    ref16 = refine(res, train, n=16, step=4)
-    t_ff = time.time() - t0
+    ref16, t_ff = _timed(refine, res, train, n=16, step=4)
+    base_refine = baseline_refine() if baseline else None
+    ref16_b, t_ff_b = _timed(base_refine, res, train, n=16, step=4) if base_refine else (None, None)
     refa = refine(res, train)
     rows = [_row("tschebycheff (held-out points)", _heldout_points(res.model, res.poses, test),
                  f"calibration RMS {res.rms_px:.3f} px"),
             _row("tschebycheff+ff deg 16, step 4 (held-out points)", _heldout_points(ref16.model, ref16.poses, test),
-                 f"RMS {ref16.rms_px:.3f} px, field {ref16.info['free_function']['passes'][-1]['method']}"),
-            _row(f"tschebycheff+ff auto n={refa.model.u2d.n}, step {refa.model.u2d.step} (held-out points)",
-                 _heldout_points(refa.model, refa.poses, test), f"{refa.model.u2d.memory()['runtime_bytes']} B")]
+                 f"RMS {ref16.rms_px:.3f} px, field {ref16.info['free_function']['passes'][-1]['method']}, "
+                 f"refine() {t_ff:.1f} s")]
+    if ref16_b is not None:
+        rows.append(_row(f"same, previous implementation ({BASELINE_REV})",
+                         _heldout_points(ref16_b.model, ref16_b.poses, test),
+                         f"RMS {ref16_b.rms_px:.3f} px, refine() {t_ff_b:.1f} s"))
+    rows.append(_row(f"tschebycheff+ff auto n={refa.model.u2d.n}, step {refa.model.u2d.step} (held-out points)",
+                     _heldout_points(refa.model, refa.poses, test), f"{refa.model.u2d.memory()['runtime_bytes']} B"))
     # field-fit numbers: tables vs the field they were fitted to; model vs the truth
     m = ref16.model
     w, h = m.image_size
@@ -122,7 +166,7 @@ def blob_experiment(views, noise, seed):
     inside = (d[:, 0] >= 0) & (d[:, 0] <= w - 1) & (d[:, 1] >= 0) & (d[:, 1] <= h - 1)
     u_exact = m.undistort_pixels(d[inside])
     d2u_err = (d[inside] + m.d2u(d[inside])) - u_exact
-    info = {"calibrate_s": t_cal, "refine_s": t_ff, "points_train": train.n_points, "points_test": test.n_points,
+    info = {"calibrate_s": t_cal, "refine_s": t_ff, "refine_baseline_s": t_ff_b, "points_train": train.n_points, "points_test": test.n_points,
             "closed_loop": loop, "d2u_max_x": float(np.max(np.abs(d2u_err[:, 0]))),
             "d2u_max_y": float(np.max(np.abs(d2u_err[:, 1]))),
             "memory": m.u2d.memory()}
@@ -227,7 +271,7 @@ def _heldout_views(model, obs):
     return float(np.sqrt(np.mean(np.sum(E ** 2, 1)))), len(E)
 
 
-def real_data():
+def real_data(baseline=True):
     from raycal.calibrate import calibrate
     from raycal.calibrate.freefunction import refine
     from raycal.observations import load
@@ -244,19 +288,32 @@ def real_data():
             te = [i for i in range(V) if i % 3 == k]
             tr = [i for i in range(V) if i % 3 != k]
             sets.append((f"ocamcalib/Fisheye2 fold {k + 1}/3", "kannala-brandt", o.subset(tr), o.subset(te)))
+    base_refine = baseline_refine() if baseline else None
+    tot = [0.0, 0.0]
     for name, model, tr, te in sets:
-        t0 = time.time()
         try:
             r = calibrate(tr, model)
-            rf = refine(r, tr)
+            rf, t_new = _timed(refine, r, tr)
+            rb, t_old = _timed(base_refine, r, tr) if base_refine else (None, None)
         except Exception as e:            # report, never hide
-            rows.append([name, model, f"failed: {e}", "", "", "", ""])
+            rows.append([name, model, f"failed: {e}", "", "", "", "", ""])
             continue
         a, na = _heldout_views(r.model, te)
         b, nb = _heldout_views(rf.model, te)
-        rows.append([name, model, f"{r.rms_px:.4f}", f"{a:.4f}", f"{rf.rms_px:.4f}", f"{b:.4f}",
-                     f"{rf.info['free_function']['passes'][-1]['method']}, {time.time() - t0:.0f} s"])
-    return rows
+        note = f"{rf.info['free_function']['passes'][-1]['method']}"
+        timing = f"{t_new:.1f} s"
+        if rb is not None:
+            bb, _ = _heldout_views(rb.model, te)
+            note += f"; previous ({BASELINE_REV}): held-out {bb:.4f}"
+            timing += f" vs {t_old:.1f} s ({t_old / t_new:.1f}×)"
+            tot[0] += t_new
+            tot[1] += t_old
+        rows.append([name, model, f"{r.rms_px:.4f}", f"{a:.4f}", f"{rf.rms_px:.4f}", f"{b:.4f}", note, timing])
+    return rows, tot
+
+
+REAL_HDR = ["set", "X", "X train RMS", "X held-out RMS", "X+ff train RMS", "X+ff held-out RMS", "note",
+            "refine() wall time (vs previous)"]
 
 
 def main():
@@ -264,6 +321,8 @@ def main():
     ap.add_argument("--quick", action="store_true", help="12 views instead of 40")
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--real-only", action="store_true", help="only the real-data comparison (own section)")
+    ap.add_argument("--no-baseline", action="store_true",
+                    help="do not time the previous refine() implementation (git revision BASELINE_REV)")
     ap.add_argument("--noise", type=float, default=0.01)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
@@ -274,12 +333,15 @@ def main():
         body = ("Held-out views (poses re-estimated per view from its own points); X+ff refined by "
                 "`refine()` (joint field + poses iterated to convergence, scale chosen by point-wise k-fold, "
                 "field kept only if whole held-out views improve on the zero field).\n\n")
-        body += table(["set", "X", "X train RMS", "X held-out RMS", "X+ff train RMS", "X+ff held-out RMS", "note"],
-                      real_data())
+        rows, tot = real_data(not a.no_baseline)
+        body += table(REAL_HDR, rows)
+        if tot[1]:
+            body += (f"\nrefine() in total {tot[0]:.1f} s vs {tot[1]:.1f} s for the previous implementation "
+                     f"({BASELINE_REV}), {tot[1] / tot[0]:.1f}× faster (same inputs, same process).\n")
         write_section("freefunction-real", "Free-function refinement on real data (bench_freefunction --real-only)", body)
         print(body)
         return
-    rows, vs_truth, info, sim, res = blob_experiment(views, a.noise, a.seed)
+    rows, vs_truth, info, sim, res = blob_experiment(views, a.noise, a.seed, not a.no_baseline)
     hdr = ["model", "RMSE x", "RMSE y", "max x", "max y", "note"]
     body += (f"### Blob camera (thesis-mpc-blobs, {views} views, noise {a.noise} px; "
              f"{info['points_train']} training / {info['points_test']} held-out control points)\n\n"
@@ -296,7 +358,11 @@ def main():
              f"RMSE {cl['rmse_x']:.4f} / {cl['rmse_y']:.4f}, max {cl['max_x']:.4f} / {cl['max_y']:.4f} px "
              f"(001 L1391 target 0.01–0.02 px). Tables n = 16, step 4: {info['memory']['lh_bytes']} B of LH "
              f"tables (Table 7.2: 41 KB), {info['memory']['runtime_bytes']} B with LV. Calibration "
-             f"{info['calibrate_s']:.0f} s, refinement {info['refine_s']:.0f} s.\n\n")
+             f"{info['calibrate_s']:.0f} s, refinement (n = 16, step 4) {info['refine_s']:.1f} s"
+             + (f" vs {info['refine_baseline_s']:.1f} s for the previous implementation ({BASELINE_REV}; dense "
+                f"normal equations, per-view finite-difference pose Jacobians) in the same run: "
+                f"{info['refine_baseline_s'] / info['refine_s']:.1f}× faster"
+                if info["refine_baseline_s"] else "") + ".\n\n")
     r71, amp = table_7_1(res, sim.observations)
     body += (f"### Table 7.1 kind: field fit of FF tables (step 4) to the MPC Tschebycheff field + Eq 4.21 "
              f"pulse field (field RMS {amp:.2f} px)\n\nRMSE x / RMSE y / max x / max y in px, against the input "
@@ -310,8 +376,7 @@ def main():
     body += table(["degree", "LH tables KB (thesis 10.2 … 41)", "Eq 4.20 share of a full map", "ops/pixel"], mem)
     if not a.no_real:
         body += ("\n### Real data: X vs X+ff, held-out views (poses re-estimated per view from its own points)\n\n")
-        body += table(["set", "X", "X train RMS", "X held-out RMS", "X+ff train RMS", "X+ff held-out RMS", "note"],
-                      real_data())
+        body += table(REAL_HDR, real_data(not a.no_baseline)[0])
     write_section("freefunction", "Free-function refinement (bench_freefunction)", body)
     print(body)
 

@@ -431,8 +431,9 @@ def _joint_normal_solve(A, own, V, B, r, reg_f, damp):
 
     G is factorised once (Cholesky, G = LLᵀ) and the field eliminated: the pose Schur complement
     ``S = H_pp − Σ_c H_pc G⁻¹ H_pcᵀ`` (6V × 6V) gives δpose, then ``field_c = G⁻¹(Bᵀr_c − H_pcᵀ δpose)``.
-    ``damp (V, 6)`` is added to the diagonal of ``H_pp`` (the Levenberg term, plus 1e-12).
-    Returns ``(δpose (V, 6), field (F, 2))``; ``None`` when G is not positive definite."""
+    ``damp (V, 6)`` is added to the diagonal of ``H_pp`` (the Levenberg term, plus 1e-12);
+    ``A (N, 2, 6)`` are the pose Jacobians of the points, ``own (N,)`` their views in ascending
+    order (each view's points contiguous), ``r (N, 2)`` their residuals. Returns ``(δpose (V, 6), field (F, 2))``; ``None`` when G is not positive definite."""
     import scipy.linalg as sla
     N, F = B.shape
     own = np.asarray(own)
