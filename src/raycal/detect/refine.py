@@ -397,21 +397,26 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     # −(tap weight) w J at each interpolation tap of its partner point; one scatter for all taps
     nt = len(offs)
     nk = wt.size
-    wxa = np.stack([a.ravel() for a in wx], -1)                          # (nK, nt)
-    wya = np.stack([a.ravel() for a in wy], -1)
-    wtf = wt.ravel()
-    tap_off = (np.asarray(offs)[:, None] * side + np.asarray(offs)[None, :]).ravel()   # dy-major
+    # sparse (n·npatch × n·K) map from window residuals to raw pixels, one CSC column per window
+    # pixel: entry 0 the pixel itself (+w), entries 1 + j·nt + i the partner's taps (−w·wy_j·wx_i);
+    # written column by column into the strided slots (no temporaries of the full size)
     li = np.empty((nk, 1 + nt * nt), np.int64)
     coef = np.empty((nk, 1 + nt * nt))
     li[:, 0] = ((pyi - by + off) * side + (pxi - bx + off)).ravel()
-    coef[:, 0] = wtf
-    li[:, 1:] = ((qy0 - by + off) * side + (qx0 - bx + off)).reshape(nk, 1) + tap_off
-    coef[:, 1:] = (wya[:, :, None] * wxa[:, None, :]).reshape(nk, nt * nt) * (-wtf)[:, None]
-    li = np.clip(li, 0, npatch - 1) + np.repeat(np.arange(n) * npatch, nk // max(n, 1))[:, None]
-    # sparse (n·npatch × n·K) map from window residuals to raw pixels, one column per window pixel
-    # (its 1 + T entries); times the Jacobian rows gives every B_i
+    coef[:, 0] = wt.ravel()
+    t0 = ((qy0 - by + off) * side + (qx0 - bx + off)).ravel()
+    nwt = -wt
+    for j in range(nt):
+        a_ = (wy[j] * nwt).ravel()
+        for i in range(nt):
+            t = 1 + j * nt + i
+            np.add(t0, offs[j] * side + offs[i], out=li[:, t])
+            np.multiply(a_, wx[i].ravel(), out=coef[:, t])
+    np.clip(li, 0, npatch - 1, out=li)
+    li.reshape(n, -1)[...] += (np.arange(n) * npatch)[:, None]
     amap = _sparse.csc_matrix((coef.ravel(), li.ravel(), np.arange(0, li.size + 1, li.shape[1])),
                               shape=(n * npatch, nk))
+    # times the Jacobian rows gives every B_i
     bcoef = np.asarray(amap @ jac.transpose(0, 2, 1).reshape(nk, npar)).reshape(n, side, side, npar)
     if kr > 0:
         # the smoothing is a symmetric convolution: the coefficients on raw pixels are the
@@ -438,13 +443,27 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         fy = np.clip(c[:, 1:2] - (pyi - c[:, 1:2]), lo, h - 1.000001 - lo) - qy0
         wx, wy = [1 - fx, fx], [1 - fy, fy]
     kmat = _k(np.subtract.outer(offs, offs))
-    if not cubic:
-        wxa = np.stack([a.ravel() for a in wx], -1)
-        wya = np.stack([a.ravel() for a in wy], -1)
-    sx = np.sum((wxa @ kmat) * wxa, -1).reshape(wt.shape)                 # wxᵀ K wx
-    sy = np.sum((wya @ kmat) * wya, -1).reshape(wt.shape)
-    cx_ = sum(wx[i] * _k(pxi - (qx0 + offs[i])) for i in range(nt))
-    cy_ = sum(wy[i] * _k(pyi - (qy0 + offs[i])) for i in range(nt))
+
+    def _wkw(wv):                                # wᵀ K w, K symmetric
+        out = 0.0
+        for i in range(nt):
+            out = out + kmat[i, i] * (wv[i] * wv[i])
+            for j in range(i + 1, nt):
+                out = out + (2.0 * kmat[i, j]) * (wv[i] * wv[j])
+        return out
+
+    # k(p − tap) by table look-up: tab[mid + d] = k(d)
+    mid = 2 * rmax + 2 * k2r + 8
+    tab = np.zeros(2 * mid + 1)
+    dd = np.arange(-k2r, k2r + 1)
+    tab[mid + dd] = k2[k2r + np.abs(dd)]
+
+    def _wk(wv, pi, q0):                         # Σ_i w_i k(p − (q0 + o_i))
+        d = pi - q0 + mid
+        return sum(wv[i] * tab.take(np.clip(d - offs[i], 0, 2 * mid)) for i in range(nt))
+
+    sx, sy = _wkw(wx), _wkw(wy)
+    cx_, cy_ = _wk(wx, pxi, qx0), _wk(wy, pyi, qy0)
     norm2 = k2[k2r] ** 2 + sx * sy - 2.0 * cx_ * cy_
     denom = np.sum(wt * norm2, 1)
     sres = np.sqrt(np.sum(wt * r * r, 1) / np.maximum(denom, 1e-300))
