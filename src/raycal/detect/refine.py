@@ -50,6 +50,15 @@ Covariance
     :func:`raycal.detect.chessboard.refine_grid` inflates only corners whose σ̂ is anomalous within
     their board (occlusion, specularity, a wrong feature). Known limit: on unblurred box-sampled
     renders the aliasing bias (≈0.01 px) exceeds the noise-only covariance (Mahalanobis ≈ 3–5).
+
+Implementation
+    All corners are solved together (NumPy over corners × window pixels). What keeps it fast, none
+    of which changes a result beyond round-off (identity tests in ``tests/test_detect_chessboard.py``):
+    the window is the disc ``|k| ≤ R_max + 1/√2`` around the rounded estimate (the exact extent of
+    nonzero weights); corners whose window and partners provably lie inside the image skip the
+    masks and clips; every bicubic tap is one flat ``take`` and the bilinear gradient is formed
+    from the same 4×4 taps; the noise propagation is one sparse (CSC) product and one batched
+    smoothing call; :func:`raycal.detect.chessboard.grid_extends` asks for no covariance.
 """
 from __future__ import annotations
 
