@@ -173,6 +173,35 @@ def blob_experiment(views, noise, seed, baseline=True):
     return rows, vs_truth, info, sim, res
 
 
+def blob_readings(views, noise, seed):
+    """001 L2151 leaves the blob profile open ("smooth cone-like functions ... based on the third
+    power of the radial distance", "effective size around 350 px"): the same experiment as the
+    blob camera under three readings, Tschebycheff and Tschebycheff+ff (n = 16, step 4) on
+    held-out points, and the blob field's own RMS over the image."""
+    from raycal.calibrate import calibrate
+    from raycal.calibrate.freefunction import refine
+    from raycal.sim import presets
+    from raycal.sim.blobs import _blob_terms, thesis_pair, wrap
+    base = presets.camera("thesis-mpc")
+    w, h = base.image_size
+    yy, xx = np.mgrid[0:h:2, 0:w:2]
+    grid = np.stack([xx.ravel(), yy.ravel()], 1).astype(float)
+    rows = []
+    for label, size, profile in (("smooth 1 − 3s² + 2s³, diameter 350 px (adopted)", 350.0, "smooth"),
+                                 ("smooth, half maximum at 350 px (diameter 700 px)", 700.0, "smooth"),
+                                 ("cone 1 − s³ (kink at the rim), diameter 350 px", 350.0, "cone")):
+        blobs = thesis_pair(base.image_size, size, 8.0, profile)
+        sim = presets.simulate(wrap(base, blobs), views=views, noise=noise, seed=seed, scene="thesis-mpc-blobs")
+        train, test = _split(sim.observations, 0.3, seed + 1)
+        res = calibrate(train, "tschebycheff", loss="linear", reject=False)
+        ref = refine(res, train, n=16, step=4)
+        a, b = _heldout_points(res.model, res.poses, test), _heldout_points(ref.model, ref.poses, test)
+        field = float(np.sqrt(np.mean(_blob_terms(grid, blobs)[0][:, 1] ** 2)))
+        rows.append([label, f"{field:.3f}", f"{a['rmse_y']:.3f}", f"{a['max_y']:.3f}", f"{b['rmse_y']:.3f}",
+                     f"{b['max_y']:.3f}"])
+    return rows
+
+
 def table_7_1(res, obs):
     """FF degrees 4–16 fitted to the MPC camera's Tschebycheff field + the Eq 4.21 pulse field of
     the blob calibration's residuals (field-fit numbers)."""
@@ -363,6 +392,15 @@ def main():
                 f"normal equations, per-view finite-difference pose Jacobians) in the same run: "
                 f"{info['refine_baseline_s'] / info['refine_s']:.1f}× faster"
                 if info["refine_baseline_s"] else "") + ".\n\n")
+    body += ("### Readings of the blob description (L2151)\n\nThe thesis gives the blobs' profile only in words. "
+             "Same experiment (scene, split, noise) under three readings; y in px on held-out points. "
+             "Thesis Table 7.4: Tschebycheff RMSE y 2.272, max 8.202; FF degree 16 RMSE y 0.016, max 0.103. "
+             "The cone reading's squared volume is 2.6× the smooth one's and brings the Tschebycheff "
+             "residual nearest the thesis, but its kink at the rim is not resolved by a field estimated "
+             "from 40 boards of 11 × 8 corners.\n\n")
+    body += table(["blob profile", "blob field RMS y (image)", "Tschebycheff RMSE y", "max y",
+                   "Tschebycheff+ff 16 RMSE y", "max y"], blob_readings(views, a.noise, a.seed))
+    body += "\n"
     r71, amp = table_7_1(res, sim.observations)
     body += (f"### Table 7.1 kind: field fit of FF tables (step 4) to the MPC Tschebycheff field + Eq 4.21 "
              f"pulse field (field RMS {amp:.2f} px)\n\nRMSE x / RMSE y / max x / max y in px, against the input "

@@ -75,6 +75,37 @@ def test_blobs_on_a_raytraced_mirror_and_file_roundtrip(tmp_path):
     assert np.abs(m.project(P) - q).max() < 1e-9
 
 
+def test_cone_profile_blob_values_jacobian_and_inverse():
+    """The other reading of 001 L2151, w(s) = 1 − s³: exact values along a radius, ∂Δ/∂p against
+    central differences (away from the rim's kink), exact inverse, and the stricter invertibility
+    bound (g = 3)."""
+    from raycal.sim.blobs import _blob_terms
+    base = presets.camera("thesis-mpc")
+    blobs = thesis_pair(base.image_size, profile="cone")
+    c = np.asarray(blobs[0]["centre"])
+    s = np.array([0.0, 0.25, 0.5, 0.9, 1.2])
+    q = c + np.stack([s * 175.0, np.zeros_like(s)], 1)
+    D, J = _blob_terms(q, blobs)
+    np.testing.assert_allclose(D[:, 1], 8.0 * np.where(s < 1, 1 - s ** 3, 0.0), atol=1e-12)
+    rng = np.random.default_rng(3)
+    p = c + rng.uniform(-150, 150, (200, 2))
+    p = p[np.abs(np.linalg.norm(p - c, axis=1) - 175.0) > 1.0]
+    _, J = _blob_terms(p, blobs)
+    h = 1e-5
+    for k in range(2):
+        e = np.zeros(2); e[k] = h
+        num = (_blob_terms(p + e, blobs)[0] - _blob_terms(p - e, blobs)[0]) / (2 * h)
+        np.testing.assert_allclose(J[..., k], num, atol=1e-8)
+    m = wrap(base, blobs)
+    qq = rng.uniform([0, 0], [1279, 719], (2000, 2))
+    L = m.backproject(qq)
+    P = np.cross(L[:, :3], L[:, 3:]) + 2.0 * L[:, :3]
+    assert np.abs(m.project(P) - qq).max() < 1e-9
+    with pytest.raises(ValueError):      # g|A|/R = 3 · 55 / 175 ≥ 0.9, fine for the smooth profile
+        wrap(base, [{"centre": [600.0, 300.0], "radius": 175.0, "amplitude": [0.0, 55.0], "profile": "cone"}])
+    wrap(base, [{"centre": [600.0, 300.0], "radius": 175.0, "amplitude": [0.0, 55.0]}])
+
+
 def test_blobs_reject_noninvertible():
     base = presets.camera("thesis-mpc")
     with pytest.raises(ValueError):

@@ -10,11 +10,16 @@ has a centre ``c_k`` (px), a radius ``R_k`` (px; the "effective size" ≈ 350 px
     pixel = p + Δ(p),   p = base.project(P)
 
 ``w`` is a smooth cone-like bump, cubic in the radial distance from the centre (value 1 and zero
-slope at the centre, 0 with zero slope at the rim), so Δ is C¹. The thesis's pair of blobs acts
-in y only (``A = (0, ±8)`` px). Back projection inverts ``p + Δ(p) = q`` by fixed-point iteration
-``p ← q − Δ(p)`` (a contraction: ``|∂Δ/∂p| ≤ 1.5 |A|/R ≈ 0.07``), polished by Newton steps with
-the analytic ``∂Δ/∂p`` — exact to round-off — then uses the base model's rays; the blobs must
-satisfy ``Σ 1.5 |A_k| / R_k < 1`` (checked). The wrapper is central iff the base is.
+slope at the centre, 0 with zero slope at the rim), so Δ is C¹. The thesis describes its blobs
+only as "smooth cone-like functions ... based on the third power of the radial distance" with an
+"effective size" of 350 px (L2151); a blob's optional ``"profile": "cone"`` gives the other
+reading of that sentence, ``w(s) = 1 − s³`` (C⁰: a kink of slope 3|A|/R at the rim), which has
+2.6 times the squared volume (benchmarks/bench_freefunction.py compares the readings). The
+thesis's pair of blobs acts in y only (``A = (0, ±8)`` px). Back projection inverts
+``p + Δ(p) = q`` by fixed-point iteration ``p ← q − Δ(p)`` (a contraction: ``|∂Δ/∂p| ≤ g |A|/R``
+with ``g`` = 1.5 smooth, 3 cone, ≈ 0.07 / 0.14 for the thesis's blobs), polished by Newton steps
+with the analytic ``∂Δ/∂p`` — exact to round-off — then uses the base model's rays; the blobs
+must satisfy ``Σ g |A_k| / R_k < 0.9`` (checked). The wrapper is central iff the base is.
 Parameters: the base model's (Jacobians chain through ``I + ∂Δ/∂p``).
 """
 from __future__ import annotations
@@ -23,6 +28,10 @@ import numpy as np
 
 from ..models.base import CameraModel, _as_pixels, _as_points
 from ..models.registry import register
+
+
+#: blob profiles and the bound g of |dw/ds| (the contraction constant of the inversion is g|A|/R)
+PROFILES = {"smooth": 1.5, "cone": 3.0}
 
 
 def _blob_terms(q, blobs):
@@ -37,9 +46,14 @@ def _blob_terms(q, blobs):
         r = np.hypot(v[..., 0], v[..., 1])
         s = r / R
         inside = s < 1
-        w = np.where(inside, 1 - 3 * s ** 2 + 2 * s ** 3, 0.0)
-        # dw/dp = w'(s) / R * v / r = (−6 s + 6 s²)/R * v/r = 6 (s − 1) v / R²
-        dw = np.where(inside[..., None], 6.0 * (s - 1.0)[..., None] * v / R ** 2, 0.0)
+        if b.get("profile", "smooth") == "cone":
+            # w = 1 − s³, dw/dp = −3 s² / R * v / r = −3 s v / R²
+            w = np.where(inside, 1 - s ** 3, 0.0)
+            dw = np.where(inside[..., None], -3.0 * s[..., None] * v / R ** 2, 0.0)
+        else:
+            w = np.where(inside, 1 - 3 * s ** 2 + 2 * s ** 3, 0.0)
+            # dw/dp = w'(s) / R * v / r = (−6 s + 6 s²)/R * v/r = 6 (s − 1) v / R²
+            dw = np.where(inside[..., None], 6.0 * (s - 1.0)[..., None] * v / R ** 2, 0.0)
         D += w[..., None] * A
         J += A[:, None] * dw[..., None, :]
     return D, J
@@ -79,11 +93,13 @@ class Blobs(CameraModel):
         self.base = from_dict(base, "<blobs.base>")
         k = 0.0
         for b in self.config["blobs"]:
-            if set(b) != {"centre", "radius", "amplitude"} or float(b["radius"]) <= 0:
-                raise ValueError("blobs: each blob needs centre [x, y], radius > 0 and amplitude [ax, ay]")
-            k += 1.5 * float(np.linalg.norm(b["amplitude"])) / float(b["radius"])
+            if not ({"centre", "radius", "amplitude"} <= set(b) <= {"centre", "radius", "amplitude", "profile"}) \
+                    or float(b["radius"]) <= 0 or b.get("profile", "smooth") not in PROFILES:
+                raise ValueError("blobs: each blob needs centre [x, y], radius > 0, amplitude [ax, ay] and "
+                                 f"optionally profile ({' or '.join(PROFILES)})")
+            k += PROFILES[b.get("profile", "smooth")] * float(np.linalg.norm(b["amplitude"])) / float(b["radius"])
         if k >= 0.9:
-            raise ValueError(f"blobs: the blob field is not invertible (Σ 1.5|A|/R = {k:.2f} ≥ 0.9)")
+            raise ValueError(f"blobs: the blob field is not invertible (Σ g|A|/R = {k:.2f} ≥ 0.9)")
         self.central = self.base.central
 
     def names(self):
@@ -146,14 +162,18 @@ def wrap(base, blobs) -> Blobs:
     bd = to_dict(base)
     bd["covariance"] = None
     cfg = {"base": bd, "blobs": [{"centre": [float(c) for c in b["centre"]], "radius": float(b["radius"]),
-                                  "amplitude": [float(a) for a in b["amplitude"]]} for b in blobs]}
+                                  "amplitude": [float(a) for a in b["amplitude"]],
+                                  **({"profile": b["profile"]} if b.get("profile", "smooth") != "smooth" else {})}
+                                 for b in blobs]}
     return Blobs(base.params, base.image_size, config=cfg)
 
 
-def thesis_pair(image_size, size_px: float = 350.0, amplitude_px: float = 8.0):
+def thesis_pair(image_size, size_px: float = 350.0, amplitude_px: float = 8.0, profile: str = "smooth"):
     """The pair of y-blobs of 001 §7.3: diameter ``size_px``, amplitudes ``±amplitude_px``, centred
-    at a third and two thirds of the image width on the horizontal mid-line."""
+    at a third and two thirds of the image width on the horizontal mid-line; ``profile`` "smooth"
+    (the adopted reading) or "cone" (see the module docstring)."""
     w, h = image_size
     R = size_px / 2
-    return [{"centre": [w / 3, h / 2], "radius": R, "amplitude": [0.0, amplitude_px]},
-            {"centre": [2 * w / 3, h / 2], "radius": R, "amplitude": [0.0, -amplitude_px]}]
+    extra = {} if profile == "smooth" else {"profile": profile}
+    return [{"centre": [w / 3, h / 2], "radius": R, "amplitude": [0.0, amplitude_px], **extra},
+            {"centre": [2 * w / 3, h / 2], "radius": R, "amplitude": [0.0, -amplitude_px], **extra}]

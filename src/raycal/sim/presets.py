@@ -216,12 +216,14 @@ def scene(name: str) -> Scene:
 
 
 def simulate(name: str, views: int | None = None, noise=None, seed: int = 0, images: bool = False,
-             *, outliers: float = 0.0, partial: float = 0.0, render_kw: dict | None = None) -> SimResult:
+             *, outliers: float = 0.0, partial: float = 0.0, render_kw: dict | None = None,
+             scene: str | None = None) -> SimResult:
     """Simulate preset ``name`` (or any camera model passed instead of a name, with
-    :data:`DEFAULT_SCENE`): its true camera, ``views`` boards (default: the thesis's count)
-    placed by the preset's generator, observations with optional pixel ``noise`` (σ in px, or
-    ``(σ_major, σ_minor[, θ])`` anisotropic), optional outliers/partial views, and with
-    ``images=True`` the rendered images (uint8). Deterministic for a given ``seed``."""
+    :data:`DEFAULT_SCENE`, or with the scene of preset ``scene``): its true camera, ``views``
+    boards (default: the thesis's count) placed by the preset's generator, observations with
+    optional pixel ``noise`` (σ in px, or ``(σ_major, σ_minor[, θ])`` anisotropic), optional
+    outliers/partial views, and with ``images=True`` the rendered images (uint8). Deterministic
+    for a given ``seed``."""
     from ..observations import chessboard_target
     from . import observe as _obs
     from . import poses as _poses
@@ -229,7 +231,9 @@ def simulate(name: str, views: int | None = None, noise=None, seed: int = 0, ima
         cam = camera(name)
         sc = SCENES[name]
     else:                                   # any raycal model as ground truth
-        cam, sc = name, DEFAULT_SCENE
+        if scene is not None and scene not in SCENES:
+            raise InputError(f"simulate: unknown scene {scene!r}; choose a preset name")
+        cam, sc = name, (DEFAULT_SCENE if scene is None else SCENES[scene])
         name = cam.kind
     n = int(views if views is not None else sc.views)
     if n < 1:
