@@ -275,6 +275,21 @@ __attribute__((target("avx2,fma"))) inline void quad8(const uint8_t* r, const in
                                                   reinterpret_cast<const double*>(r + off[3])));
 }
 
+// RGB fast path: channel c of pixel j has its corners at bytes dw_j + c (left) and dw_j + 3 + c
+// (right) of the top window T and the bottom window B; idx = dw + 0x80808000 (bytes 1-3 zero the
+// rest of each dword). Result: [R G B 0] per pixel, like rgb_blend.
+__attribute__((target("avx2,fma"))) inline __m256i rgb_from_windows(__m256 fx, __m256 fy, __m256i T, __m256i B, __m256i idx) {
+  const __m256i one = _mm256_set1_epi32(1), three = _mm256_set1_epi32(3);
+  __m256i out = _mm256_setzero_si256();
+  for (int c = 0; c < 3; ++c, idx = _mm256_add_epi32(idx, one)) {
+    const __m256i r = _mm256_add_epi32(idx, three);
+    const __m256i v = bilinear8(fx, fy, _mm256_shuffle_epi8(T, idx), _mm256_shuffle_epi8(T, r),
+                                _mm256_shuffle_epi8(B, idx), _mm256_shuffle_epi8(B, r));
+    out = _mm256_or_si256(out, _mm256_slli_epi32(v, 8 * c));
+  }
+  return out;
+}
+
 template <int C>
 __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
@@ -353,10 +368,8 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
         w = bilinear8(F, G, _mm256_shuffle_epi8(T, ca), _mm256_shuffle_epi8(T, cb),
                       _mm256_shuffle_epi8(B, ca), _mm256_shuffle_epi8(B, cb));
       } else {
-        const __m256i c0 = _mm256_add_epi32(_mm256_mullo_epi32(dw, _mm256_set1_epi32(0x01010101)), _mm256_set1_epi32(0x03020100));
-        const __m256i c2 = _mm256_add_epi32(c0, _mm256_set1_epi32(0x02020202));
-        w = rgb_blend(F, G, _mm256_shuffle_epi8(T, c0), _mm256_shuffle_epi8(T, c2),
-                      _mm256_shuffle_epi8(B, c0), _mm256_shuffle_epi8(B, c2), S0, S1, S2);
+        // each channel's four corners straight from the windows (byte dw + c, dw + 3 + c)
+        w = rgb_from_windows(F, G, T, B, _mm256_add_epi32(dw, _mm256_set1_epi32(static_cast<int>(0x80808000u))));
       }
     } else {
       // general path: 8-byte loads per pixel and row (gathers are slow on many x86 cores);
