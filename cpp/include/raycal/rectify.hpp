@@ -7,7 +7,7 @@
 // positions outside [0, W-1] x [0, H-1], or output pixels outside the optional per-row valid span
 // [span[2y], span[2y+1]), get the fill value. Types: uint8_t and uint16_t, any channel count
 // (1 and 3 are specialised). Rows are split over std::thread workers (threads > 1); each worker
-// keeps three row buffers, so the whole map is never materialised (memory = the tables).
+// keeps a few row buffers, so the whole map is never materialised (memory = the tables).
 #pragma once
 #include <algorithm>
 #include <cmath>
