@@ -61,6 +61,28 @@ def test_pose_of_view_beyond_90_degrees():
     assert np.sqrt(np.mean(np.sum(r[inl] ** 2, 1))) < 0.25
 
 
+def test_pose_with_a_third_gross_outliers():
+    """30 % of a view's points replaced by uniform random pixels: the robust pose equals the pose
+    from the untouched points alone (0.05°, 0.1 % of the distance) and flags the replaced points. (Sigma clipping from the RMS of all points
+    used to keep them — the outliers inflate the RMS — and the final least-squares polish then
+    pulled the pose 30–80° away.)"""
+    truth = kb190()
+    obs, P = simulate_views(truth, n_views=6, sigma_px=0.1, seed=7)
+    rng = np.random.default_rng(0)
+    w, h = obs.image_size
+    for v, p in zip(obs.views, P):
+        q = v.pixels.copy()
+        bad = rng.random(len(q)) < 0.3
+        q[bad] = rng.uniform([0, 0], [w - 1, h - 1], (bad.sum(), 2))
+        X = obs.object_points(v)
+        pose, inl, _ = estimate_pose(truth, X, q)
+        clean, _, _ = estimate_pose(truth, X[~bad], q[~bad])      # the same view without them
+        assert np.degrees(np.linalg.norm(so3.log(so3.exp(pose[:3]) @ so3.exp(clean[:3]).T))) < 0.05
+        assert np.linalg.norm(pose[3:] - clean[3:]) < 1e-3 * np.linalg.norm(clean[3:])
+        far = np.linalg.norm(q - v.pixels, axis=1) > 5.0
+        assert not np.any(inl & far)
+
+
 @pytest.mark.parametrize("make", [kb190, mei_truth])
 def test_calibrate_recovers_truth(make):
     truth = make()

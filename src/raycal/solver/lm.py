@@ -312,6 +312,12 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
     return g, L, st, it, converged
 
 
+#: sigma clipping trusts the RMS of the inliers unless it exceeds this many robust (median-based)
+#: σ — for Gaussian residuals the ratio is ≈ 1, for heavy-tailed model error 1.5–2.5; beyond 3
+#: the RMS is dominated by gross outliers
+GROSS_RMS_FACTOR = 3.0
+
+
 def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, active=None,
           loss="huber", loss_scale=2.0, outlier_p=1e-4, max_outlier_rounds=6,
           min_block_inliers=None, max_iter=200, tol=1e-10, reject=True,
@@ -370,10 +376,16 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
             break
         # new inlier sets: |W r| > k σ̂, σ̂ the RMS (per coordinate) of the current inliers —
         # sigma clipping, which tolerates heavier-than-Gaussian tails (model error) better than
-        # a median-based σ
+        # a median-based σ — but at most GROSS_RMS_FACTOR robust (median) σ: in the first round
+        # the inliers are all points, and gross outliers (a fifth of the points hundreds of
+        # pixels off) would inflate the RMS until nothing is rejected and the final
+        # least-squares polish is pulled away
         allw = np.concatenate([st.wn[b][masks[b]] for b in range(B) if active[b]] or [np.zeros(0)])
         allw = allw[np.isfinite(allw)]
-        sig = max(float(np.sqrt(np.mean(allw ** 2) / d)) if allw.size else 1.0, 1e-12)
+        sig = float(np.sqrt(np.mean(allw ** 2) / d)) if allw.size else 1.0
+        if allw.size:
+            sig = min(sig, GROSS_RMS_FACTOR * _loss.robust_sigma(allw, d))
+        sig = max(sig, 1e-12)
         if sigma_known:
             sig = max(sig, 1.0)
         changed = False
