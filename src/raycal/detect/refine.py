@@ -77,6 +77,11 @@ class RefineResult:
     radius: np.ndarray     # (N,) window radius used (px)
 
 
+def _bilinear_weights(fx, fy):
+    """Weights of the corners (x0, y0), (x0+1, y0), (x0, y0+1), (x0+1, y0+1) at fractions fx, fy."""
+    return (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+
+
 def _bilinear(img, x, y):
     """Bilinear samples and the four (flat index, weight) pairs; points must be inside [0, W-1)×[0, H-1)."""
     h, w = img.shape
@@ -84,12 +89,7 @@ def _bilinear(img, x, y):
     y0 = np.floor(y).astype(np.int64)
     x0 = np.clip(x0, 0, w - 2)
     y0 = np.clip(y0, 0, h - 2)
-    fx = x - x0
-    fy = y - y0
-    w00 = (1 - fx) * (1 - fy)
-    w10 = fx * (1 - fy)
-    w01 = (1 - fx) * fy
-    w11 = fx * fy
+    w00, w10, w01, w11 = _bilinear_weights(x - x0, y - y0)
     v = (w00 * img[y0, x0] + w10 * img[y0, x0 + 1] + w01 * img[y0 + 1, x0] + w11 * img[y0 + 1, x0 + 1])
     return v, x0, y0, (w00, w10, w01, w11)
 
@@ -218,10 +218,7 @@ def _sample(prep, x, y, cubic, interior=False):
     by0 = np.clip(fy0, 0, h - 2)
     fx = x - bx0
     fy = y - by0
-    w00 = (1 - fx) * (1 - fy)
-    w10 = fx * (1 - fy)
-    w01 = (1 - fx) * fy
-    w11 = fx * fy
+    w00, w10, w01, w11 = _bilinear_weights(fx, fy)
     i00 = by0 * w + bx0
     out = []
     for im in (flat, prep.gx.ravel(), prep.gy.ravel()):
