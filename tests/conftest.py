@@ -1,4 +1,5 @@
-"""Shared fixtures. ``shared_data`` points at ../shared/data and skips cleanly when it is absent."""
+"""Shared fixtures. ``real_data`` is the small real subset kept in the repository (tests/data/real,
+see its README); the full development sets outside the repository are read only by benchmarks."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,11 +8,19 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT / "tests" / "data" / "real"
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    return REAL
+
+
 DATA = ROOT.parent / "shared" / "data"
 
 
 @pytest.fixture(scope="session")
-def shared_data() -> Path:
+def shared_data() -> Path:  # being replaced by real_data (issue 11)
     if not DATA.is_dir():
         pytest.skip(f"real data folder {DATA} is absent (tests that need it skip)")
     return DATA
