@@ -57,6 +57,12 @@ def _check_parallel(obs, poses, used, min_deg=2.0):
                               "tilt the board between views (±20–45°) so intrinsics are determined")
 
 
+def _min_views(obs) -> int:
+    """Views a calibration needs: one view of a 3-D target determines intrinsics and pose (spatial
+    resection with self-calibration, 001 §2.5); planar boards need three."""
+    return 1 if obs.views and all(not obs.targets[v.target].planar for v in obs.views) else 3
+
+
 def _resolve(model):
     from ..models import registry
     from ..models.base import CameraModel
@@ -110,9 +116,10 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     if V == 0:
         raise InputError("the observations hold no views; detect a target in some images first")
     used = np.array([len(X) >= MIN_VIEW_POINTS for X, _, _ in data])
-    if used.sum() < 3:
+    need = _min_views(obs)
+    if used.sum() < need:
         raise DegenerateError(f"only {int(used.sum())} views have ≥ {MIN_VIEW_POINTS} points; "
-                              "calibration needs at least 3 views of the target")
+                              f"calibration needs at least {need} views of the target")
     poses = np.full((V, 6), np.nan)
     info = {}
     if start is None:
@@ -145,8 +152,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
             pass
         if not np.all(np.isfinite(poses[i])):
             used[i] = False
-    if used.sum() < 3:
-        raise DegenerateError(f"only {int(used.sum())} views could be posed; need at least 3")
+    if used.sum() < need:
+        raise DegenerateError(f"only {int(used.sum())} views could be posed; need at least {need}")
     _check_parallel(obs, poses, used)
     prob = ReprojectionProblem(m0, data)
     free = np.array([n not in fixed for n in names])
@@ -155,8 +162,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     sol = solve(prob, m0.params, L0, free=free, bounds=(lo, hi), active=used, loss=loss,
                 loss_scale=loss_scale, outlier_p=outlier_p, reject=reject, max_iter=max_iter,
                 min_block_inliers=MIN_VIEW_POINTS)
-    if sol.active.sum() < 3:
-        raise DegenerateError("fewer than 3 views remain after outlier rejection; the model does "
+    if sol.active.sum() < need:
+        raise DegenerateError(f"fewer than {need} views remain after outlier rejection; the model does "
                               f"not fit these data ({cls.kind})")
     m = m0.with_params(sol.g, covariance=sol.cov_global)
     residuals, inliers, vr = [], [], np.full(V, np.nan)

@@ -15,7 +15,7 @@ import sys
 from ..errors import InputError
 
 COMMANDS = ("detect", "calibrate", "evaluate", "undistort", "simulate", "convert", "compare",
-            "demo", "info")
+            "demo", "info", "stand", "repeatability")
 
 
 def _load_command(name):

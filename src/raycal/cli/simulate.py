@@ -20,6 +20,13 @@ def add_arguments(p):
     p.add_argument("--images", action="store_true", help="also render the images")
     p.add_argument("--outliers", type=float, default=0.0, help="fraction of gross-error points")
     p.add_argument("--partial", type=float, default=0.0, help="probability of a cropped view")
+    p.add_argument("--stand", choices=("helix", "multiplane"), default=None,
+                   help="a single shot of a 3-D test stand instead of board views (001 §6.3): "
+                        "writes stand.json (raycal-stand/1) too")
+    p.add_argument("--mount-tolerance", default="0.5,0.2", metavar="MM,DEG",
+                   help="--stand: camera mounting tolerance per axis (default 0.5 mm, 0.2°)")
+    p.add_argument("--stand-sigma", type=float, default=0.05, metavar="MM",
+                   help="--stand: σ of the stand's measured point coordinates (default 0.05 mm)")
     p.add_argument("-o", "--output", required=True, help="output folder")
 
 
@@ -51,6 +58,8 @@ def run(args) -> dict:
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise InputError(f"-o {out}: exists and is not a folder")
+    if args.stand:
+        return _simulate_stand(args, source, out)
     res = presets.simulate(source, views=args.views, noise=args.noise, seed=args.seed,
                            images=args.images, outliers=args.outliers, partial=args.partial)
     out.mkdir(parents=True, exist_ok=True)
@@ -65,3 +74,47 @@ def run(args) -> dict:
                 noise_px=args.noise, model_file="truth.json")
     return {"preset": args.preset, "views": len(res.observations.views),
             "points": res.observations.n_points}
+
+
+def _simulate_stand(args, source, out) -> dict:
+    import math
+
+    import numpy as np
+
+    from .. import observations as obsio
+    from ..errors import InputError
+    from ..io.atomic import atomic_write_bytes, atomic_write_text
+    from ..io.modelfile import save
+    from ..sim import presets
+    from ..sim.stands import simulate_stand
+    from ..targets import standfile
+    try:
+        mm, deg = (float(x) for x in args.mount_tolerance.split(","))
+    except ValueError:
+        raise InputError("--mount-tolerance must be MM,DEG, e.g. 0.5,0.2") from None
+    if not (math.isfinite(mm) and math.isfinite(deg) and mm >= 0 and deg >= 0):
+        raise InputError("--mount-tolerance must be two non-negative numbers MM,DEG")
+    if not (math.isfinite(args.stand_sigma) and args.stand_sigma >= 0):
+        raise InputError("--stand-sigma must be a non-negative number of millimetres")
+    if args.views not in (None, 1):
+        raise InputError("--stand simulates one single shot; leave out --views")
+    cam = presets.camera(source) if isinstance(source, str) else source
+    true, meas, pose, obs, truth, image = simulate_stand(
+        cam, args.stand, seed=args.seed, mount_tolerance=(mm, deg), stand_sigma=args.stand_sigma * 1e-3,
+        noise=args.noise, images=args.images)
+    out.mkdir(parents=True, exist_ok=True)
+    if image is not None:
+        import cv2
+        ok, buf = cv2.imencode(".png", image)
+        atomic_write_bytes(out / "images" / obs.views[0].image, buf.tobytes())
+    save(cam, out / "truth.json")
+    standfile.save(meas, out / "stand.json")
+    obsio.save(obs, out / "observations.json")
+    import json
+    atomic_write_text(out / "poses.json", json.dumps({
+        "format": "raycal-sim-truth/1", "preset": args.preset, "seed": args.seed,
+        "stand": args.stand, "true_stand_points": np.asarray(true.points).tolist(),
+        "views": [{"image": obs.views[0].image, "pose": pose.tolist(),
+                   "ids": [int(i) for i in obs.views[0].ids], "exact_pixels": truth.exact_pixels[0].tolist()}]}))
+    return {"preset": args.preset, "views": len(obs.views), "points": obs.n_points,
+            "stand": args.stand}

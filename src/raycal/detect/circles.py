@@ -84,13 +84,11 @@ def correlate_centre(img, c0, radius, sigma_n, step: float = 0.1, span: float = 
         return None, None
     v = v - np.median(v)                                  # remove the white level
     offs = np.arange(-span, span + 1e-9, step)
-    best, bestc = -np.inf, None
-    grid = np.empty((len(offs), len(offs)))
-    for j, oy in enumerate(offs):
-        for i, ox in enumerate(offs):
-            cx, cy = c0[0] + ox, c0[1] + oy
-            g = np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * s * s))
-            grid[j, i] = -np.sum(g * v)
+    # the mask is separable, G(p − c) = g(x − cx) g(y − cy), so the whole grid of correlations
+    # is one matrix product: grid[j, i] = −Σ_yx g(y − cy_j) v[y, x] g(x − cx_i)
+    gx = np.exp(-(xs[0][None, :] - (c0[0] + offs)[:, None]) ** 2 / (2 * s * s))
+    gy = np.exp(-(ys[:, 0][None, :] - (c0[1] + offs)[:, None]) ** 2 / (2 * s * s))
+    grid = -(gy @ v @ gx.T)
     j, i = np.unravel_index(np.argmax(grid), grid.shape)
     if j in (0, len(offs) - 1) or i in (0, len(offs) - 1):
         return None, None
@@ -173,17 +171,14 @@ def star_edges(img, c, radius, n_rays: int = 64):
     if outer - inner < 10:
         return None
     mid = 0.5 * (inner + outer)
-    pts = []
-    for k in range(n_rays):
-        p = prof[k]
-        above = np.nonzero((p[:-1] < mid) & (p[1:] >= mid) & (ss[:-1] >= 0.3 * radius))[0]
-        if len(above) == 0:
-            continue
-        j = above[0]
-        f = (mid - p[j]) / (p[j + 1] - p[j])
-        s_ = ss[j] + f * (ss[j + 1] - ss[j])
-        pts.append([c[0] + s_ * np.cos(t[k]), c[1] + s_ * np.sin(t[k])])
-    return np.array(pts)
+    # first upward crossing of the mid-level on every ray beyond 0.3 r
+    up = (prof[:, :-1] < mid) & (prof[:, 1:] >= mid) & (ss[:-1] >= 0.3 * radius)[None]
+    has = up.any(1)
+    j = np.argmax(up, 1)[has]
+    k = np.nonzero(has)[0]
+    f = (mid - prof[k, j]) / (prof[k, j + 1] - prof[k, j])
+    s_ = ss[j] + f * (ss[j + 1] - ss[j])
+    return np.stack([c[0] + s_ * np.cos(t[k]), c[1] + s_ * np.sin(t[k])], -1)
 
 
 def star_ellipse(img, c0, radius, iterations: int = 2):

@@ -29,11 +29,13 @@ def _bary(p, a, b, c):
     return np.array([l1, l2, 1 - l1 - l2])
 
 
-def decode_groups(pixels, *, max_size: float = np.inf, tol: float = 0.04, mirrored: bool = False):
+def decode_groups(pixels, *, max_size: float = np.inf, tol: float = 0.04, mirrored: bool = False,
+                  deviations: bool = False):
     """Decode coded groups among ``pixels (N, 2)``.
 
     Returns a list of ``(code, indices)`` with ``indices`` the 4 rows of ``pixels`` in the order
-    V0, V1, V2, D of :func:`raycal.targets.coded_group_points`. Candidate groups spanning more than
+    V0, V1, V2, D of :func:`raycal.targets.coded_group_points` (with ``deviations``:
+    ``(code, indices, deviation)``, the largest barycentric weight error, best first). Candidate groups spanning more than
     ``max_size`` px, whose weights match no code within ``tol``, whose code appears twice or that
     share a point with a better-matching candidate are left out.
     """
@@ -84,7 +86,7 @@ def decode_groups(pixels, *, max_size: float = np.inf, tol: float = 0.04, mirror
             continue
         used.update(idx)
         codes.add(code)
-        res.append((code, idx))
+        res.append((code, idx, float(dev)) if deviations else (code, idx))
     return res
 
 
@@ -155,6 +157,25 @@ def _pose_from_points(obj, img, camera, rvec=None, tvec=None):
     return rv.ravel(), tv.ravel()
 
 
+def measure_dots(image, *, method: str = "combined", r_min: float = 1.5):
+    """Every dark dot of ``image``: centres ``(K, 2)`` and covariances ``(K, 2, 2)`` px²
+    (:mod:`.circles`: contours, then Gaussian correlation and/or star-operator ellipse)."""
+    from .chessboard import to_gray
+    from .circles import find_blobs, measure_marker
+    from .covariance import noise_sigma
+    gray = to_gray(image)
+    blobs, radii = find_blobs(gray, r_min=r_min)
+    img = gray.astype(np.float64)
+    sn = noise_sigma(gray)
+    cen, cov = [], []
+    for b, r in zip(blobs, radii):
+        c, C = measure_marker(img, b, r, sn, method)
+        if c is not None and np.all(np.isfinite(C)):
+            cen.append(c)
+            cov.append(C)
+    return np.array(cen, float).reshape(-1, 2), np.array(cov, float).reshape(-1, 2, 2)
+
+
 def detect_stand(image, target, camera, pose=None, *, method: str = "combined",
                  mirrored: bool = False, max_dist: float | None = None, rounds: int = 2):
     """Dark dots of a 3-D stand (kind ``points``): measure every blob (:mod:`.circles`), decode the
@@ -165,24 +186,14 @@ def detect_stand(image, target, camera, pose=None, *, method: str = "combined",
     :class:`raycal.detect.Detection` or None.
     """
     from .chessboard import Detection, to_gray
-    from .circles import find_blobs, measure_marker
+    from .circles import find_blobs
     from .covariance import noise_sigma
     gray = to_gray(image)
-    blobs, radii = find_blobs(gray, r_min=1.5)
-    if len(blobs) < 4:
-        return None
-    img = gray.astype(np.float64)
-    sn = noise_sigma(gray)
-    cen, cov, keep = [], [], []
-    for b, r in zip(blobs, radii):
-        c, C = measure_marker(img, b, r, sn, method)
-        if c is not None and np.all(np.isfinite(C)):
-            cen.append(c)
-            cov.append(C)
+    cen, cov = measure_dots(gray, method=method)
     if len(cen) < 4:
         return None
-    cen = np.array(cen)
-    cov = np.array(cov)
+    radii = find_blobs(gray, r_min=1.5)[1]
+    sn = noise_sigma(gray)
     if pose is None:
         groups = decode_groups(cen, max_size=40 * float(np.median(radii)), mirrored=mirrored)
         rv, tv = pose_from_groups(cen, groups, target, camera)

@@ -84,11 +84,7 @@ def multi_plane_stand(planes: int = 5, cols: int = 5, rows: int = 5, spacing: fl
     return _finish(name, np.array(P), np.array(N), radius, coded)
 
 
-def spherical_helix_stand(n: int = 215, theta_end_deg: float = 100.0, r_min: float = 0.37,
-                          r_max: float = 0.5, radius: float = 0.004, name: str = "stand") -> Target:
-    """The spherical-helix fisheye stand: ``n`` points on a spiral of equal area spacing
-    (Saff–Kuijlaars on the cap ``θ ≤ theta_end``), radius modulated between ``r_min`` and ``r_max``. Normals face the fixture."""
-    te = np.radians(theta_end_deg)
+def _helix(n, te, r_min, r_max):
     k = np.arange(n) + 0.5
     cos_t = 1 - (1 - np.cos(te)) * k / n                  # equal-area steps on the cap
     th = np.arccos(cos_t)
@@ -99,8 +95,63 @@ def spherical_helix_stand(n: int = 215, theta_end_deg: float = 100.0, r_min: flo
     phi -= phi[0]
     rr = 0.5 * (r_min + r_max) + 0.5 * (r_max - r_min) * np.cos(5 * phi) * np.sin(th)
     d = np.stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), np.cos(th)], -1)
-    P = rr[:, None] * d
-    return _finish(name, P, -d, radius)
+    return rr[:, None] * d
+
+
+#: polar angles (deg) of the helix stand's coded groups, two opposite azimuths per ring
+HELIX_GROUP_THETA = (8.0, 30.0, 52.0, 72.0, 88.0)
+
+
+def spherical_helix_stand(n: int = 215, theta_end_deg: float = 100.0, r_min: float = 0.37,
+                          r_max: float = 0.5, radius: float = 0.004, groups: bool = True,
+                          group_size: float = 0.065, name: str = "stand") -> Target:
+    """The spherical-helix fisheye stand: ``n`` points in all on a spiral of equal area spacing
+    (Saff–Kuijlaars on the cap ``θ ≤ theta_end``), radius modulated between ``r_min`` and
+    ``r_max``; normals face the fixture. With ``groups`` ten coded groups
+    (:mod:`raycal.targets.coded`, triangle side ``group_size``) replace the helix points around ten
+    directions spread over the cap (:data:`HELIX_GROUP_THETA`), each in the plane facing the
+    fixture, with the decoder's clear zone kept free; the helix is made denser so that the total
+    stays ``n`` (the thesis's 215, 001 L1865)."""
+    from ..targets.coded import coded_group_points
+    te = np.radians(theta_end_deg)
+    if not groups:
+        P = _helix(n, te, r_min, r_max)
+        return _finish(name, P, -P / np.linalg.norm(P, axis=1, keepdims=True), radius)
+    dirs = []
+    for j, t in enumerate(HELIX_GROUP_THETA):
+        for az in (0.0, np.pi):
+            a = az + j * np.radians(72.0)
+            th = np.radians(t)
+            dirs.append([np.sin(th) * np.cos(a), np.sin(th) * np.sin(a), np.cos(th)])
+    dirs = np.array(dirs)
+    # clear zone: the decoder wants no other dot within 1.3× the group radius; keep 2× as margin
+    clear = 2.0 * group_size
+    m = n
+    for _ in range(50):
+        H = _helix(m, te, r_min, r_max)
+        Hd = H / np.linalg.norm(H, axis=1, keepdims=True)
+        rm = 0.5 * (r_min + r_max)
+        keep = np.all(np.linalg.norm(Hd[:, None] * rm - dirs[None] * rm, axis=-1) > clear, axis=1)
+        if keep.sum() + 4 * len(dirs) >= n:
+            break
+        m += n - int(keep.sum()) - 4 * len(dirs)
+    H = H[keep][: n - 4 * len(dirs)]
+    P = [H]
+    glist = []
+    nid = len(H)
+    rm = 0.5 * (r_min + r_max)
+    for code, d in enumerate(dirs):
+        c = d * rm
+        u = np.cross([0.0, 0.0, 1.0], d) if abs(d[2]) < 0.999 else np.array([1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(d, u)
+        q = coded_group_points(code, group_size)
+        q = q - q[:3].mean(0)                 # centre the triangle on the direction
+        P.append(c + q[:, :1] * u + q[:, 1:] * v)
+        glist.append({"code": int(code), "ids": list(range(nid, nid + 4))})
+        nid += 4
+    P = np.vstack(P)
+    return _finish(name, P, -P / np.linalg.norm(P, axis=1, keepdims=True), radius, glist)
 
 
 def mounting_pose(seed: int = 0, rot_deg: float = 0.2, trans_m: float = 0.0005) -> np.ndarray:
@@ -212,3 +263,50 @@ def render_stand(camera, target, pose, *, supersample: int = 6, coded: bool = Fa
     image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     uvc = camera.project(X[vis])
     return RenderResult(image, np.asarray(target.ids)[vis], uvc, cover)
+
+
+STANDS = {"helix": spherical_helix_stand, "multiplane": multi_plane_stand}
+
+
+def measured_stand(stand: Target, sigma: float, seed: int = 0) -> Target:
+    """The stand as its measurement knows it: every coordinate with independent N(0, σ²) error
+    (the thesis's stands are measured to ≈ 50 µm, 001 L1839, L1874) and that σ as its covariance."""
+    rng = np.random.default_rng(seed)
+    P = np.asarray(stand.points) + (rng.normal(0.0, sigma, np.shape(stand.points)) if sigma > 0 else 0.0)
+    cov = (np.eye(3) * float(sigma) ** 2)[None].repeat(len(P), 0)
+    return Target(stand.name, stand.kind, np.asarray(stand.ids), P,
+                  dict(stand.extra, point_cov=cov.tolist()))
+
+
+def simulate_stand(camera, kind: str = "helix", *, seed: int = 0, mount_tolerance=(0.5, 0.2),
+                   stand_sigma: float = 5e-5, noise=None, images: bool = False, render_kw=None):
+    """One single shot of a test stand: the true stand (``kind``: ``helix`` or ``multiplane``),
+    its measured coordinates (``stand_sigma`` m), a random mounting of the camera in the fixture
+    within ``mount_tolerance = (mm, deg)`` per axis, the exact (or ``noise``-perturbed)
+    observations of the visible markers and, with ``images``, the rendered image.
+
+    Returns ``(true_stand, measured_stand, pose, observations, truth, image)``; the observations
+    refer to the measured stand (what a user's stand file holds)."""
+    from ..errors import InputError
+    from .observe import observe
+    if kind not in STANDS:
+        raise InputError(f"unknown stand {kind!r}; stands: {', '.join(STANDS)}")
+    mm, deg = mount_tolerance
+    if mm < 0 or deg < 0:
+        raise InputError("--mount-tolerance must be non-negative MM,DEG")
+    rng = np.random.default_rng(seed)
+    true = STANDS[kind]()
+    meas = measured_stand(true, stand_sigma, seed=int(rng.integers(2 ** 31)))
+    pose = mounting_pose(int(rng.integers(2 ** 31)), rot_deg=deg, trans_m=mm * 1e-3)
+    vis = visible_markers(camera, true, pose)
+    sub = Target(true.name, true.kind, np.asarray(true.ids)[vis], np.asarray(true.points)[vis], {})
+    obs, truth = observe(camera, sub, pose[None], noise=noise, seed=int(rng.integers(2 ** 31)),
+                         image_names=["stand.png"], min_points=1,
+                         source=f"raycal simulate --stand {kind} (seed {seed})")
+    obs.targets = {meas.name: meas}
+    image = None
+    if images:
+        kw = {"blur_sigma": 0.8, "noise_sigma": 2.0}
+        kw.update(render_kw or {})
+        image = render_stand(camera, true, pose, seed=int(rng.integers(2 ** 31)), **kw).image
+    return true, meas, pose, obs, truth, image
