@@ -1,7 +1,9 @@
 """Repeatability of calibrations (001 §6.5–6.7): N calibrations of one camera compared over a
 dense sphere of directions.
 
-The directions are a Fibonacci sphere; those every model projects into its image are kept. The
+The directions are a Fibonacci sphere; those every model projects into its image, and within the
+angle from the optical axis that every calibration's data covered (``metadata["coverage_deg"]``,
+or ``max_angle_deg``) are kept: beyond the data a model only extrapolates. The
 camera is re-mounted between calibrations, so each model's frame may be rotated against the
 others: unless ``align=False``, each model gets the rotation ``R_i`` that best maps its
 projections onto the first model's (least squares over all directions). The deviation of
@@ -37,7 +39,7 @@ def _align(model, d, target):
     return least_squares(f, np.zeros(3), x_scale=1e-3, xtol=1e-12, ftol=1e-12).x
 
 
-def repeatability(models, directions: int = 4000, align: bool = True) -> dict:
+def repeatability(models, directions: int = 4000, align: bool = True, max_angle_deg=None) -> dict:
     """The ``raycal repeatability --json`` object; ``_pixels``/``_dev`` (per-direction mean
     pixel and largest deviation) feed :func:`write_map`."""
     if len(models) < 2:
@@ -47,7 +49,10 @@ def repeatability(models, directions: int = 4000, align: bool = True) -> dict:
         raise InputError("repeatability: the models have different image sizes; compare "
                          "calibrations of one camera")
     d = sphere_directions(int(directions))
-    ok = np.ones(len(d), bool)
+    if max_angle_deg is None:
+        cov = [m.metadata.get("coverage_deg") for m in models]
+        max_angle_deg = min(cov) if all(isinstance(c, (int, float)) for c in cov) else 180.0
+    ok = d[:, 2] >= np.cos(np.radians(float(max_angle_deg)))
     for m in models:
         uv = m.project(d)
         ok &= np.all(np.isfinite(uv), 1) & m.in_image(uv)
@@ -65,6 +70,7 @@ def repeatability(models, directions: int = 4000, align: bool = True) -> dict:
     return {"models": len(models), "directions": int(len(d)), "mean_px": float(e.mean()),
             "max_px": float(e.max()), "std_px": float(diff.reshape(-1).std()),
             "rotations_deg": [float(np.degrees(np.linalg.norm(r))) for r in rots],
+            "max_angle_deg": float(max_angle_deg),
             "aligned": bool(align), "_pixels": mean, "_dev": e.max(0)}
 
 

@@ -224,9 +224,10 @@ def equivalent_cov(model, stand, ids, pose, cov_px):
 
 
 # ------------------------------------------------------------------ the pipeline
-def calibrate_stand(inputs, stand, model: str, *, mirrored: bool = False, method: str = "combined",
+def calibrate_stand(inputs, stand, model, *, mirrored: bool = False, method: str = "combined",
                     ff_options=None) -> StandResult:
-    """Calibrate ``model`` (a registered name, ``NAME+ff`` for the free-function refinement) from
+    """Calibrate ``model`` (a registered name, ``NAME+ff`` for the free-function refinement, or a
+    model instance — the camera type's nominal model — to start the resection from) from
     one or more single shots of ``stand`` (a :class:`~raycal.observations.Target` of kind
     ``points``). ``inputs``: images (arrays or paths) and/or :class:`Observations` of the stand
     (already identified points, e.g. from ``--save-observations``). All views share the
@@ -235,9 +236,13 @@ def calibrate_stand(inputs, stand, model: str, *, mirrored: bool = False, method
     t0 = time.perf_counter()
     if stand.kind != "points" or stand.planar:
         raise InputError("stand calibration needs a 3-D point field (a raycal-stand/1 file)")
-    name = str(model)
-    ff = name.endswith("+ff")
-    base_name = name[:-3] if ff else name
+    from ..models.base import CameraModel
+    if isinstance(model, CameraModel):          # a nominal camera: the resection starts from it
+        name, ff, base_name = model.kind, False, model
+    else:
+        name = str(model)
+        ff = name.endswith("+ff")
+        base_name = name[:-3] if ff else name
     views, detected, identified, size, infos = [], [], [], None, []
     for k, item in enumerate(inputs):
         if isinstance(item, Observations):
@@ -296,6 +301,11 @@ def calibrate_stand(inputs, stand, model: str, *, mirrored: bool = False, method
     out = StandResult(res.model, res, obs, np.asarray(res.poses), res.pose_cov, detected, identified,
                       int(res.n_outliers), time.perf_counter() - t0,
                       {"model_name": name, "identification": infos})
+    # the angular field the data cover: beyond it the model extrapolates (repeatability and
+    # reports restrict themselves to it)
+    q = np.concatenate([v.pixels for v in obs.views])
+    d = res.model.backproject(q)[:, :3]
+    cover = float(np.degrees(np.nanmax(np.arccos(np.clip(d[:, 2] / np.linalg.norm(d, axis=1), -1, 1)))))
     res.model.metadata = dict(res.model.metadata, stand=stand.name, alignment=out.alignment(0),
-                              tool="raycal stand calibrate")
+                              coverage_deg=cover, tool="raycal stand calibrate")
     return out

@@ -14,6 +14,9 @@ def add_arguments(p):
     p.add_argument("--directions", type=int, default=4000, help="directions on the sphere (default 4000)")
     p.add_argument("--no-align", action="store_true",
                    help="do not remove the best common rotation (the mount did not move)")
+    p.add_argument("--max-angle", type=float, default=None, metavar="DEG",
+                   help="largest angle from the optical axis (default: the smallest angle the "
+                        "models' calibration data covered, metadata coverage_deg; else 180)")
     p.add_argument("--map", metavar="PNG", help="write a map of the largest deviation per direction")
 
 
@@ -36,7 +39,10 @@ def run(args) -> dict:
         except ImportError:
             raise InputError("--map needs matplotlib (pip install 'raycal[plot]')") from None
     models = [load(x) for x in args.models]
-    r = repeatability(models, directions=args.directions, align=not args.no_align)
+    if args.max_angle is not None and not 0 < args.max_angle <= 180:
+        raise InputError("--max-angle must be in (0, 180] degrees")
+    r = repeatability(models, directions=args.directions, align=not args.no_align,
+                      max_angle_deg=args.max_angle)
     out = {k: v for k, v in r.items() if not k.startswith("_")}
     if args.map:
         write_map(r, args.map)

@@ -63,6 +63,8 @@ def run(args) -> dict:
     from ..calibrate.stand import calibrate_stand
     from ..io.modelfile import save
     out = Path(args.output)
+    if out.exists() and out.resolve() == Path(args.stand).resolve():
+        raise InputError(f"-o {out}: is the stand file; choose another output file")
     inputs = []
     for s in args.inputs:
         p = Path(s)

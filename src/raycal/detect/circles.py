@@ -4,8 +4,11 @@ ellipse fitting, their combination, and the perspective/distortion bias of ellip
 1. **Contours** (:func:`find_blobs`): Otsu threshold of dark blobs on white, outer contours, and
    the thesis's filters: equivalent radius ``sqrt(A/π)`` in ``[r_min, r_max]``, form factor
    ``P²/(4πA)`` (1 for a circle; the thesis prints "Circumference/(Area·4·π)", not dimensionless,
-   erratum in the brief) below ``max_form``, and concavity (area / convex-hull area) above
-   ``min_convexity``. The centroid initialises the refined methods (0.25–0.5 px, 001 L918).
+   erratum in the brief) below ``max_form`` — taken relative to the blob's moment ellipse, so
+   elliptical images of circles pass — every contour pixel within 1 px + 10 % of the minor axis of
+   that ellipse, and concavity (area / convex-hull area) above ``min_convexity``. Under 4 px
+   radius the digitised contour inflates the perimeter and misses its hull by itself, so there the
+   form factor is left out and concavity is area / moment-ellipse area. The centroid initialises the refined methods (0.25–0.5 px, 001 L918).
 2. **Gaussian cross-correlation** (:func:`correlate_centre`): the image is correlated with a 2-D
    Gaussian mask whose 3σ equals the blob radius, ``C(c) = −Σ_p G(p − c) I(p)`` (dark blob), the
    mask evaluated analytically at the pixel positions (anti-aliased sub-pixel sampling) on a
@@ -53,12 +56,35 @@ def find_blobs(gray, r_min: float = 2.0, r_max: float = 200.0, max_form: float =
         r = np.sqrt(a / np.pi)
         if not (r_min <= r <= r_max):
             continue
-        if p * p / (4 * np.pi * a) > max_form:
-            continue
-        hull = cv2.convexHull(ct)
-        if a / max(cv2.contourArea(hull), 1e-9) < min_convexity:
-            continue
         m = cv2.moments(ct)
+        # the form factor relative to the blob's moment ellipse (semi-axes 2√λ of the second
+        # moments), so that markers imaged as ellipses (oblique, or squeezed by a fisheye's
+        # rim) pass; a circle gives the printed P²/(4πA)
+        lam = np.linalg.eigvalsh(np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / m["m00"])
+        ea, eb = 2 * np.sqrt(max(lam[1], 1e-12)), 2 * np.sqrt(max(lam[0], 1e-12))
+        hh = ((ea - eb) / (ea + eb)) ** 2
+        pe = np.pi * (ea + eb) * (1 + 3 * hh / (10 + np.sqrt(4 - 3 * hh)))     # Ramanujan
+        if r >= 4 and p * p / (pe * pe) > max_form:   # a few-pixel contour's length is
+            continue                                   # inflated by its digitisation alone
+        # and the contour must follow that ellipse (a rectangle has the form factor of an
+        # ellipse but corners far outside it): every contour pixel within 1 px + 10 % of the
+        # minor semi-axis of it (a digitised ellipse's contour runs ≈ 0.5 px inside)
+        q = ct.reshape(-1, 2) - [m["m10"] / m["m00"], m["m01"] / m["m00"]]
+        Mi = np.linalg.inv(4 * np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / m["m00"])
+        rho = np.sqrt(np.maximum(np.einsum("ni,ij,nj->n", q, Mi, q), 1e-12))
+        off = np.abs(rho - 1) * np.linalg.norm(q, axis=1) / rho
+        if off.max() > 1.0 + 0.1 * eb:
+            continue
+        # concavity: area over hull area; a contour of few pixels misses its hull by its
+        # digitisation alone, so small blobs (r < 4 px) are judged by how well the moment
+        # ellipse fills them instead (two touching discs fill it to 0.89) and by the contour's
+        # distance from that ellipse above
+        if r >= 4:
+            hull = cv2.convexHull(ct)
+            if a / max(cv2.contourArea(hull), 1e-9) < min_convexity:
+                continue
+        elif m["m00"] / (np.pi * ea * eb) < min_convexity:
+            continue
         cents.append([m["m10"] / m["m00"], m["m01"] / m["m00"]])
         radii.append(r)
     return np.array(cents, float).reshape(-1, 2), np.array(radii, float)

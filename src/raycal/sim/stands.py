@@ -22,9 +22,15 @@ staggered sideways like steps, each carrying a grid of markers; the thesis gives
 (brief D18), so the default (5 plates × 5 × 5 markers + two 4-dot coded groups each: 165 points) is our choice.
 
 **Spherical-helix fisheye stand** (ME4E3, 001 L1856–1874): 215 points on a spherical spiral
-around the camera covering polar angles up to ``theta_end`` (default 100°), at radii between
-0.37 m and 0.5 m (the thesis's GSD distances; the truncated-icosahedron facets are approximated by
-a smooth radius modulation); ≥ 150 of them are visible to the NRC fisheye preset (tested).
+around the camera covering polar angles up to ``theta_end`` (default 110°, beyond the NRC's
+96° half-HFOV so that the image corners are covered, not extrapolated), their distance modulated
+along the spiral between 0.25 m and 0.70 m (the truncated-icosahedron facets are approximated by a
+smooth radius modulation), ten of them replaced by coded groups. The thesis gives the GSD at
+0.37 m and 0.5 m but not the stand's depth range (brief D18); the range is our choice, made by
+the pre-analysis (:func:`raycal.analysis.design.predict`): depth variation decouples the principal
+point from the camera's rotation, and at 50 µm stand σ the thesis's 0.37–0.5 m would leave
+≈ 0.16 px mean projection σ where 0.25–0.70 m gives ≈ 0.05 px (BENCHMARKS.md, stand design).
+≥ 150 markers are visible to the NRC fisheye preset (tested).
 """
 from __future__ import annotations
 
@@ -98,12 +104,67 @@ def _helix(n, te, r_min, r_max):
     return rr[:, None] * d
 
 
+def tiled_plane_stand(hfov_deg: float = 50.0, vfov_deg: float = 29.0, tiles=(5, 3), planes: int = 5,
+                      z1: float = 2.0, h: float = 4.0, step_deg: float = 2.0,
+                      radius_deg: float = 0.35, group_deg: float = 4.0, margin_deg: float = 1.0,
+                      name: str = "stand") -> Target:
+    """A multi-plane stand that fills a perspective camera's field of view (``hfov × vfov``, the
+    MPC's ≈ 45–50° × 25–29°, 001 Table 6.1): the field is cut into ``tiles = (cols, rows)``
+    angular tiles, each a fronto-parallel plate at one of ``planes`` depths ``z1 … z1 + h``,
+    neighbouring tiles at different depths (depth index ``(i + 2 j) mod planes``), so that every
+    part of the image sees the depth variation that separates focal length from distance (001
+    §6.2.3). Markers lie on a grid of constant angular spacing ``step_deg`` (uniform image
+    density), their radius ``radius_deg`` of arc at ``z1``; the first ten tiles carry a coded
+    group (triangle side ``group_deg`` of arc) at their centre with the decoder's clear zone.
+
+    The depth layout is the pre-analysis's choice (:func:`raycal.analysis.design.predict`, brief
+    D18: the thesis gives no layout): with 50 µm stand σ and 0.02 px marker σ the geometry of 001
+    Table 6.4 (plates at 1.0–1.24 m beside each other) predicts ≈ 0.4 px mean projection σ for the
+    Tschebycheff model, tiles at 1.5–3.5 m 0.077 px and at 2–6 m 0.060 px (BENCHMARKS.md, stand
+    design); the MPC's depth of field starts at 1.5 m (001 Table 6.1)."""
+    from ..targets.coded import coded_group_points
+    ax = np.radians(hfov_deg / 2 + margin_deg)
+    ay = np.radians(vfov_deg / 2 + margin_deg)
+    nc, nr = tiles
+    step = np.radians(step_deg)
+    P, N, coded = [], [], []
+    code = 0
+    for j in range(nr):
+        for i in range(nc):
+            z = z1 + h * ((i + 2 * j) % planes) / max(planes - 1, 1)
+            a0, a1 = -ax + 2 * ax * i / nc, -ax + 2 * ax * (i + 1) / nc      # tile (angles)
+            b0, b1 = -ay + 2 * ay * j / nr, -ay + 2 * ay * (j + 1) / nr
+            ca, cb = np.arange(a0 + step / 2, a1, step), np.arange(b0 + step / 2, b1, step)
+            cen = np.array([np.tan(0.5 * (a0 + a1)), np.tan(0.5 * (b0 + b1))]) * z
+            gs = z * np.tan(np.radians(group_deg))
+            grouped = code < 10
+            for bb in cb:
+                for aa in ca:
+                    q = np.array([np.tan(aa), np.tan(bb)]) * z
+                    if grouped and np.linalg.norm(q - cen) < 1.1 * gs:   # decoder: 1.3 × 0.6 gs
+                        continue
+                    P.append([q[0], q[1], z])
+                    N.append([0.0, 0.0, -1.0])
+            if grouped:
+                g = coded_group_points(code, gs)
+                g = g - g[:3].mean(0) + cen
+                ids = []
+                for u, v in g:
+                    ids.append(len(P))
+                    P.append([u, v, z])
+                    N.append([0.0, 0.0, -1.0])
+                coded.append({"code": int(code), "ids": ids})
+                code += 1
+    rad = float(z1 * np.tan(np.radians(radius_deg)))
+    return _finish(name, np.array(P), np.array(N), rad, coded)
+
+
 #: polar angles (deg) of the helix stand's coded groups, two opposite azimuths per ring
 HELIX_GROUP_THETA = (8.0, 30.0, 52.0, 72.0, 88.0)
 
 
-def spherical_helix_stand(n: int = 215, theta_end_deg: float = 100.0, r_min: float = 0.37,
-                          r_max: float = 0.5, radius: float = 0.004, groups: bool = True,
+def spherical_helix_stand(n: int = 215, theta_end_deg: float = 110.0, r_min: float = 0.25,
+                          r_max: float = 0.70, radius: float = 0.004, groups: bool = True,
                           group_size: float = 0.065, name: str = "stand") -> Target:
     """The spherical-helix fisheye stand: ``n`` points in all on a spiral of equal area spacing
     (Saff–Kuijlaars on the cap ``θ ≤ theta_end``), radius modulated between ``r_min`` and
@@ -173,14 +234,24 @@ def marker_normals(target, pose) -> np.ndarray:
     return -X / np.linalg.norm(X, axis=-1, keepdims=True)
 
 
-def visible_markers(camera, target, pose) -> np.ndarray:
+def visible_markers(camera, target, pose, whole: bool = False) -> np.ndarray:
     """Boolean mask: the marker projects into the camera's valid image and faces the camera
-    (its normal points towards the line of sight's origin)."""
+    (its normal points towards the line of sight's origin); with ``whole``, its entire disc is
+    inside the image (a marker cut by the image border cannot be measured)."""
     R = so3.exp(np.asarray(pose[:3])); t = np.asarray(pose[3:])
     X = np.asarray(target.points) @ R.T + t
     Nn = marker_normals(target, pose)
     uv = camera.project(X)
     ok = np.all(np.isfinite(uv), -1) & camera.in_image(uv)
+    if whole and ok.any():
+        rad = float(target.extra.get("radius", 0.004))
+        ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+        for i in np.nonzero(ok)[0]:
+            n = Nn[i]
+            a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0]); a /= np.linalg.norm(a)
+            b = np.cross(n, a)
+            rim = camera.project(X[i] + 1.5 * rad * (np.cos(ang)[:, None] * a + np.sin(ang)[:, None] * b))
+            ok[i] = bool(np.all(np.isfinite(rim)) and np.all(camera.in_image(rim)))
     if ok.any():
         L = camera.backproject(uv[ok])
         F = plucker.foot_point(L)
@@ -265,7 +336,7 @@ def render_stand(camera, target, pose, *, supersample: int = 6, coded: bool = Fa
     return RenderResult(image, np.asarray(target.ids)[vis], uvc, cover)
 
 
-STANDS = {"helix": spherical_helix_stand, "multiplane": multi_plane_stand}
+STANDS = {"helix": spherical_helix_stand, "multiplane": tiled_plane_stand}
 
 
 def measured_stand(stand: Target, sigma: float, seed: int = 0) -> Target:
@@ -298,7 +369,7 @@ def simulate_stand(camera, kind: str = "helix", *, seed: int = 0, mount_toleranc
     true = STANDS[kind]()
     meas = measured_stand(true, stand_sigma, seed=int(rng.integers(2 ** 31)))
     pose = mounting_pose(int(rng.integers(2 ** 31)), rot_deg=deg, trans_m=mm * 1e-3)
-    vis = visible_markers(camera, true, pose)
+    vis = visible_markers(camera, true, pose, whole=True)
     sub = Target(true.name, true.kind, np.asarray(true.ids)[vis], np.asarray(true.points)[vis], {})
     obs, truth = observe(camera, sub, pose[None], noise=noise, seed=int(rng.integers(2 ** 31)),
                          image_names=["stand.png"], min_points=1,
