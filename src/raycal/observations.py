@@ -20,7 +20,10 @@ from .io.atomic import atomic_write_text
 
 FORMAT = "raycal-observations/1"
 TARGET_KINDS = ("chessboard", "charuco", "circles", "points")
-LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "cm": 1e-2}
+#: the accepted ``units`` of target lengths, in metres per unit; :func:`parse` converts to metres
+METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+#: target keys that hold lengths (converted with the points)
+LENGTH_KEYS = ("spacing", "square_length", "marker_length", "radius")
 
 
 @dataclass
@@ -88,32 +91,83 @@ def _fail(path, msg):
     raise InputError(f"{path}: {msg}")
 
 
-def _num_array(path, where, value, shape_tail, dtype=np.float64):
+def _is_number(x) -> bool:
+    return type(x) in (int, float)          # JSON numbers only: not bool, not str, not null
+
+
+def _num_array(path, where, value, shape_tail):
+    """A JSON array of numbers (``(N,)`` or ``(N, *shape_tail)``) as finite float64."""
+    want = "(N" + "".join(f", {s}" for s in shape_tail) + ")"
+    if not isinstance(value, list):
+        _fail(path, f"{where} must be an array of numbers with shape {want}")
+    if shape_tail:
+        (m,) = shape_tail
+        for k, row in enumerate(value):
+            if not isinstance(row, list) or len(row) != m:
+                _fail(path, f"{where}[{k}] must be an array of {m} numbers, got {json.dumps(row)[:40]}")
+            for x in row:
+                if not _is_number(x):
+                    _fail(path, f"{where}[{k}] holds {json.dumps(x)[:40]}, not a number "
+                                "(write numbers without quotes)")
+    else:
+        for k, x in enumerate(value):
+            if not _is_number(x):
+                _fail(path, f"{where}[{k}] is {json.dumps(x)[:40]}, not a number "
+                            "(write numbers without quotes)")
     try:
-        a = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError):
-        _fail(path, f"{where} must be an array of numbers")
-    if a.ndim != 1 + len(shape_tail) or tuple(a.shape[1:]) != tuple(shape_tail):
-        want = "(N" + "".join(f", {s}" for s in shape_tail) + ")"
-        _fail(path, f"{where} must have shape {want}, got {list(a.shape)}")
-    if dtype == np.float64 and not np.all(np.isfinite(a)):
-        _fail(path, f"{where} contains NaN or infinite values")
+        a = np.array(value, dtype=np.float64).reshape((len(value),) + tuple(shape_tail))
+    except OverflowError:
+        a = np.array([np.inf])
+    if not np.all(np.isfinite(a)):
+        _fail(path, f"{where} contains NaN, infinite or out-of-range values")
     return a
 
 
+#: point ids are JSON integers in [0, MAX_ID] (int32 range: any real target numbering fits)
+MAX_ID = 2 ** 31 - 1
+
+
+def _id_array(path, where, value):
+    if not isinstance(value, list):
+        _fail(path, f"{where} must be an array of integer point ids")
+    for k, x in enumerate(value):
+        if type(x) is not int:
+            _fail(path, f"{where}[{k}] is {json.dumps(x)[:40]}, not an integer id "
+                        f"(ids are whole numbers 0..{MAX_ID} without quotes)")
+        if not 0 <= x <= MAX_ID:
+            _fail(path, f"{where}[{k}] = {str(x)[:40]} is out of range (ids are 0..{MAX_ID})")
+    a = np.array(value, dtype=np.int64)
+    uniq, count = np.unique(a, return_counts=True)
+    if np.any(count > 1):
+        _fail(path, f"{where} contains duplicates (id {int(uniq[count > 1][0])}); "
+                    "each point may appear once")
+    return a
+
+
+def _length_scale(path, units) -> float | None:
+    """Metres per unit of the file's ``units``; ``None`` for 'unspecified' (kept as is)."""
+    if not isinstance(units, str) or (units not in METRES_PER_UNIT and units != "unspecified"):
+        _fail(path, f"field 'units' is {json.dumps(units)[:40]}; use one of "
+                    f"{', '.join(METRES_PER_UNIT)} (or 'unspecified' for an unknown scale)")
+    return METRES_PER_UNIT.get(units)
+
+
 def parse(data, path="<observations>") -> Observations:
-    """Validate a decoded JSON object and build :class:`Observations` (all or nothing)."""
+    """Validate a decoded JSON object and build :class:`Observations` (all or nothing).
+
+    Target lengths (points and the length keys of :data:`LENGTH_KEYS`) are converted to metres,
+    so the result's ``units`` is ``"m"`` (or ``"unspecified"``, kept unscaled)."""
     if not isinstance(data, dict):
         _fail(path, "top level must be a JSON object")
     if data.get("format") != FORMAT:
         _fail(path, f"field 'format' must be '{FORMAT}', got {data.get('format')!r}")
     size = data.get("image_size")
     if (not isinstance(size, list) or len(size) != 2
-            or not all(isinstance(s, (int, float)) and s > 0 and float(s).is_integer() for s in size)):
+            or not all(_is_number(s) and 0 < s < 2 ** 31 and float(s).is_integer() for s in size)):
         _fail(path, "field 'image_size' must be [width, height] in pixels (positive integers)")
-    units = data.get("units", "m")
-    if not isinstance(units, str):
-        _fail(path, "field 'units' must be a string such as 'm' or 'mm'")
+    scale = _length_scale(path, data.get("units", "m"))
+    if "source" in data and not isinstance(data["source"], str):
+        _fail(path, "field 'source' must be a string")
     raw_targets = data.get("targets")
     if not isinstance(raw_targets, dict) or not raw_targets:
         _fail(path, "field 'targets' must be a non-empty object of named targets")
@@ -127,13 +181,17 @@ def parse(data, path="<observations>") -> Observations:
             _fail(path, f"{where}.kind must be one of {list(TARGET_KINDS)}, got {kind!r}")
         if "ids" not in t or "points" not in t:
             _fail(path, f"{where} needs 'ids' and 'points'")
-        ids = _num_array(path, f"{where}.ids", t["ids"], (), np.int64)
+        ids = _id_array(path, f"{where}.ids", t["ids"])
         pts = _num_array(path, f"{where}.points", t["points"], (3,))
         if len(ids) != len(pts):
             _fail(path, f"{where}: 'ids' has {len(ids)} entries but 'points' has {len(pts)}")
-        if len(np.unique(ids)) != len(ids):
-            _fail(path, f"{where}.ids contains duplicates")
         extra = {k: v for k, v in t.items() if k not in ("kind", "ids", "points")}
+        for k in LENGTH_KEYS:
+            if k in extra and not (_is_number(extra[k]) and math.isfinite(extra[k]) and extra[k] > 0):
+                _fail(path, f"{where}.{k} must be a positive number (a length in the file's units)")
+        if scale is not None and scale != 1.0:
+            pts = pts * scale
+            extra.update({k: extra[k] * scale for k in LENGTH_KEYS if k in extra})
         targets[name] = Target(name, kind, ids, pts, extra)
     raw_views = data.get("views")
     if not isinstance(raw_views, list):
@@ -144,41 +202,48 @@ def parse(data, path="<observations>") -> Observations:
         if not isinstance(v, dict):
             _fail(path, f"{where} must be an object")
         img = v.get("image", f"view{k}")
+        if not isinstance(img, str):
+            _fail(path, f"{where}.image must be a file name string")
+
+        def fail(msg, img=img):              # a view's errors also name its image
+            _fail(path, f"{msg} (view of image {img!r})")
+
         tname = v.get("target")
-        if tname not in targets:
-            _fail(path, f"{where}.target {tname!r} is not one of the targets {sorted(targets)}")
-        ids = _num_array(path, f"{where}.ids", v.get("ids"), (), np.int64)
+        if not isinstance(tname, str) or tname not in targets:
+            fail(f"{where}.target {tname!r} is not one of the targets {sorted(targets)}")
+        ids = _id_array(path, f"{where}.ids", v.get("ids"))
         px = _num_array(path, f"{where}.pixels", v.get("pixels"), (2,))
         if len(ids) != len(px):
-            _fail(path, f"{where}: 'ids' has {len(ids)} entries but 'pixels' has {len(px)}")
-        if len(np.unique(ids)) != len(ids):
-            _fail(path, f"{where}.ids contains duplicates")
+            fail(f"{where}: 'ids' has {len(ids)} entries but 'pixels' has {len(px)}")
         known = set(int(i) for i in targets[tname].ids)
         bad = [int(i) for i in ids if int(i) not in known]
         if bad:
-            _fail(path, f"{where}.ids {bad[:5]} are not points of target {tname!r}")
+            fail(f"{where}.ids {bad[:5]} are not points of target {tname!r}")
+        if "cov_px" in v and "sigma_px" in v:
+            fail(f"{where} gives both 'sigma_px' and 'cov_px'; keep one of them "
+                 "(cov_px for anisotropic uncertainty)")
         cov = None
         if "cov_px" in v:
             c = _num_array(path, f"{where}.cov_px", v["cov_px"], (3,))
             if len(c) != len(ids):
-                _fail(path, f"{where}.cov_px has {len(c)} entries for {len(ids)} points")
+                fail(f"{where}.cov_px has {len(c)} entries for {len(ids)} points")
             if np.any(c[:, 0] <= 0) or np.any(c[:, 2] <= 0) or np.any(c[:, 0] * c[:, 2] - c[:, 1] ** 2 <= 0):
-                _fail(path, f"{where}.cov_px must hold positive-definite [sxx, sxy, syy] entries")
+                fail(f"{where}.cov_px must hold positive-definite [sxx, sxy, syy] entries")
             cov = np.stack([np.stack([c[:, 0], c[:, 1]], -1), np.stack([c[:, 1], c[:, 2]], -1)], -2)
         elif "sigma_px" in v:
             s = _num_array(path, f"{where}.sigma_px", v["sigma_px"], ())
             if len(s) != len(ids):
-                _fail(path, f"{where}.sigma_px has {len(s)} entries for {len(ids)} points")
+                fail(f"{where}.sigma_px has {len(s)} entries for {len(ids)} points")
             if np.any(s <= 0):
-                _fail(path, f"{where}.sigma_px must be positive")
+                fail(f"{where}.sigma_px must be positive")
             cov = (s ** 2)[:, None, None] * np.eye(2)
         extra = {kk: vv for kk, vv in v.items()
                  if kk not in ("image", "target", "ids", "pixels", "cov_px", "sigma_px")}
-        views.append(View(str(img), tname, ids, px, cov, extra))
+        views.append(View(img, tname, ids, px, cov, extra))
     extra = {k: v for k, v in data.items()
              if k not in ("format", "image_size", "units", "source", "targets", "views")}
-    return Observations((int(size[0]), int(size[1])), targets, views, units,
-                        str(data.get("source", "")), extra)
+    return Observations((int(size[0]), int(size[1])), targets, views,
+                        "unspecified" if scale is None else "m", str(data.get("source", "")), extra)
 
 
 def load(path) -> Observations:
