@@ -24,10 +24,41 @@ def add_arguments(p):
     p.add_argument("--uncertainty-plot", metavar="PNG", help="also write a projection-uncertainty map")
 
 
+def parse_config(args) -> dict:
+    """``--config KEY=VALUE`` settings (JSON values, else strings), validated against the model
+    before any work is done (:func:`raycal.models.config.validate_config`)."""
+    import json
+
+    from ..errors import InputError
+    from ..models import registry
+    from ..models.config import validate_config
+    config = {}
+    for kv in args.config:
+        if "=" not in kv:
+            raise InputError(f"--config {kv!r}: expected KEY=VALUE, e.g. degree=6")
+        k, v = kv.split("=", 1)
+        try:
+            config[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            config[k.strip()] = v
+    if config:
+        if args.model == "auto":
+            raise InputError("--config sets one model's settings; give --model NAME with it, not auto")
+        validate_config(registry.get(args.model.removesuffix("+ff")), config)
+    return config
+
+
 def run(args) -> dict:
     from .. import observations
     from ..calibrate import calibrate
     from ..io.modelfile import save
+    from .outputs import check_distinct, check_output_file, require_module
+    check_output_file("-o", args.output, [args.observations])
+    if args.uncertainty_plot:
+        check_output_file("--uncertainty-plot", args.uncertainty_plot, [args.observations])
+        check_distinct(("-o", args.output), ("--uncertainty-plot", args.uncertainty_plot))
+        require_module("matplotlib", "--uncertainty-plot")
+    config = parse_config(args)
     obs = observations.load(args.observations)
     name = args.model
     extra = {}
@@ -37,23 +68,8 @@ def run(args) -> dict:
         name = sel["model"]
         extra["selection"] = sel["table"]
     fixed = tuple(s.strip() for s in args.fix.split(",") if s.strip())
-    config = {}
-    for kv in args.config:
-        import json
-        from ..errors import InputError
-        if "=" not in kv:
-            raise InputError(f"--config {kv!r}: expected KEY=VALUE, e.g. degree=6")
-        k, v = kv.split("=", 1)
-        try:
-            config[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            config[k.strip()] = v
-    try:
-        res = calibrate(obs, name, fixed=fixed, config=config or None, loss=args.loss,
-                        reject=not args.no_reject)
-    except (TypeError, KeyError) as e:
-        from ..errors import InputError
-        raise InputError(f"--config {config}: not valid for model {name!r} ({e})") from None
+    res = calibrate(obs, name, fixed=fixed, config=config or None, loss=args.loss,
+                    reject=not args.no_reject)
     save(res.model, args.output)
     if args.uncertainty_plot and res.model.covariance is not None:
         from ..analysis.uncertainty import plot_uncertainty

@@ -45,6 +45,8 @@ def run(args) -> dict:
     from ..calibrate.convert import convert
     from ..errors import InputError
     from ..io.modelfile import load, save
+    from .outputs import check_output_file
+    check_output_file("-o", args.output, [args.model])
     region = _parse_region(args.region) if args.region else None
     control = _parse_control(args.control) if args.control else None
     if args.spacing is not None and not (math.isfinite(args.spacing) and args.spacing > 0):

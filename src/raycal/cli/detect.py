@@ -44,6 +44,8 @@ def run(args) -> dict:
     from ..detect import detect_images, probe_chessboard_size, read_gray
     from ..errors import InputError
     from ..observations import save
+    from .outputs import check_output_file
+    check_output_file("-o", args.output, args.images)
     target = _target(args)
     for p in args.images:            # fail on an unreadable image before any work
         read_gray(p)

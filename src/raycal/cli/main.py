@@ -2,8 +2,12 @@
 
 Each command module defines ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args)``
 returning a JSON-serialisable dict. With ``--json`` that dict is printed as one object on stdout;
-otherwise the command's ``format_text(result)`` (or a key: value listing) is printed. Bad input
-(:class:`raycal.errors.InputError`) gives one line on stderr and exit status 2.
+otherwise the command's ``format_text(result)`` (or a key: value listing) is printed.
+
+Exit status (CONVENTIONS.md §5): bad input (:class:`raycal.errors.InputError`, and command-line
+usage errors) gives one line on stderr and status 2; an unexpected exception — a bug — gives one
+line ``raycal CMD: internal error: …`` and status 1, with the traceback only under the global
+``--debug`` (``raycal --debug CMD ...``).
 """
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ import argparse
 import importlib
 import json
 import sys
+import traceback
 
 from ..errors import InputError
 
@@ -27,17 +32,32 @@ def _load_command(name):
         raise
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (exit status 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="raycal", description="raycal: camera calibration for any camera "
         "(parametric models, the Plücker B-spline surface model, free-function tables)")
     parser.add_argument("--version", action="version", version=f"raycal {_version()}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.add_argument("--debug", action="store_true",
+                        help="print the traceback of an internal error (for bug reports)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
         mod = _load_command(name)
         helptext = getattr(mod, "HELP", "(not built yet)") if mod else "(not built yet)"
         p = sub.add_parser(name, help=helptext, description=helptext)
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="print the traceback of an internal error (for bug reports)")
         if mod is not None:
             mod.add_arguments(p)
         else:
@@ -48,10 +68,6 @@ def build_parser() -> argparse.ArgumentParser:
 def _version():
     from .. import __version__
     return __version__
-
-
-
-
 
 
 def _print_text(result):
@@ -74,17 +90,23 @@ def main(argv=None) -> int:
     progress.enable(True)
     try:
         result = mod.run(args)
+        if args.json:
+            json.dump(result, sys.stdout)
+            sys.stdout.write("\n")
+        else:
+            getattr(mod, "format_text", _print_text)(result)
     except InputError as e:
-        print(f"raycal {args.command}: error: {e}", file=sys.stderr)
+        print(f"raycal {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    if args.json:
-        json.dump(result, sys.stdout)
-        sys.stdout.write("\n")
-    else:
-        getattr(mod, "format_text", _print_text)(result)
+    except Exception as e:          # a bug, not bad input: say so in one line (traceback on --debug)
+        if args.debug:
+            traceback.print_exc()
+        print(f"raycal {args.command}: internal error: {type(e).__name__}: {_one_line(e)} "
+              "(rerun with raycal --debug for the traceback; please report it)", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -49,8 +49,9 @@ def run(args) -> dict:
     if not 0 <= args.outliers < 1 or not 0 <= args.partial <= 1:
         raise InputError("--outliers must be in [0, 1) and --partial in [0, 1]")
     out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"-o {out}: exists and is not a folder")
+    from .outputs import check_output_folder
+    check_output_folder("-o", out, [out / n for n in ("truth.json", "observations.json", "poses.json")],
+                        [args.preset] if not isinstance(source, str) else [])
     res = presets.simulate(source, views=args.views, noise=args.noise, seed=args.seed,
                            images=args.images, outliers=args.outliers, partial=args.partial)
     out.mkdir(parents=True, exist_ok=True)

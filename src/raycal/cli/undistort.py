@@ -56,6 +56,20 @@ def _parse_focal(s):
     return f
 
 
+def _output_ext(p: Path, sixteen_bit: bool) -> str:
+    """The output's extension: the input's where OpenCV can write it at that bit depth, else .png."""
+    ext = p.suffix if p.suffix.lower() in (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm",
+                                            ".ppm", ".webp") else ".png"
+    if sixteen_bit and ext.lower() in (".jpg", ".jpeg", ".bmp", ".webp"):
+        ext = ".png"
+    return ext
+
+
+def _output_names(p: Path) -> set[str]:
+    """Every file name the output of input ``p`` may get (8- or 16-bit)."""
+    return {p.stem + _output_ext(p, b) for b in (False, True)}
+
+
 def run(args) -> dict:
     import cv2
     import numpy as np
@@ -77,6 +91,9 @@ def run(args) -> dict:
     for p in paths:
         if not p.is_file():
             raise InputError(f"image {p}: no such file")
+    from .outputs import check_output_folder
+    check_output_folder("-o", out_dir, [out_dir / n for p in paths for n in _output_names(p)],
+                        paths + [Path(args.model)])
     rect = Rectifier(model, view=args.view, size=_parse_size(args.size), focal=_parse_focal(args.focal),
                      threshold_px=args.threshold, threads=args.threads, fill=args.fill)
     w, h = model.image_size
@@ -92,10 +109,7 @@ def run(args) -> dict:
             raise InputError(f"image {p} is {img.shape[1]}x{img.shape[0]} but the model "
                              f"{args.model} is for {w}x{h} images")
         out = rect(img)
-        ext = p.suffix if p.suffix.lower() in (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm",
-                                                ".ppm", ".webp") else ".png"
-        if out.dtype == np.uint16 and ext.lower() in (".jpg", ".jpeg", ".bmp", ".webp"):
-            ext = ".png"
+        ext = _output_ext(p, out.dtype == np.uint16)
         ok, buf = cv2.imencode(ext, out)
         if not ok:
             raise InputError(f"image {p}: cannot encode the output as {ext}")
