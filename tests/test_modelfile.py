@@ -76,7 +76,7 @@ def test_sidecar_tamper_detected(tmp_path):
         pytest.skip(f"surface model unavailable: {e}")
     p = tmp_path / "s.json"
     raycal.save(m, p)
-    side = p.with_suffix(".npz")
+    side = p.parent / json.loads(p.read_text())["arrays"]["file"]   # content-addressed name
     blob = bytearray(side.read_bytes())
     blob[len(blob) // 2] ^= 0xFF
     side.write_bytes(bytes(blob))

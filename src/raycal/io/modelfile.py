@@ -9,7 +9,7 @@
   "units": {"pixels": "px", "lengths": "m", "parameters": {"fx": "px", "k1": "1", ...}},
   "config": {...},                                   # fixed, non-estimated settings
   "covariance": [[...], ...] | null,                 # parameter covariance, model order
-  "arrays": {"file": "model.npz", "sha256": "...", "names": ["control_points", ...]} | absent,
+  "arrays": {"file": "model.<sha16>.npz", "sha256": "...", "names": [...]} | absent,
   "metadata": {...}                                  # free: rms, views, tool version, ...
 }
 ```
@@ -17,7 +17,9 @@
 Floats are written with Python's shortest round-trip representation, so save → load is
 bit-exact. :func:`load` validates everything before building the model and raises one
 :class:`~raycal.errors.InputError` naming the file and the field. :func:`save` writes the sidecar and
-the JSON atomically.
+the JSON atomically, as one unit: the sidecar is content-addressed (named after its sha256, which
+the JSON requires) and always lies beside the model file; files of earlier raycal versions
+(sidecar ``STEM.npz`` with its sha256) still load.
 """
 from __future__ import annotations
 
@@ -56,20 +58,50 @@ def to_dict(model) -> dict:
     return d
 
 
+def sidecar_name(model_path, sha256: str) -> str:
+    """The content-addressed sidecar of ``model_path``: ``STEM.<first 16 hex of sha256>.npz``."""
+    return f"{Path(model_path).stem}.{sha256[:16]}.npz"
+
+
+def _previous_sidecar(path: Path) -> Path | None:
+    """The sidecar the model file currently at ``path`` refers to (to remove once replaced)."""
+    try:
+        a = json.loads(path.read_text()).get("arrays") or {}
+        name = a.get("file")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if isinstance(name, str) and Path(name).name == name and name.startswith(path.stem + ".") \
+            and name.endswith(".npz"):
+        return path.parent / name
+    return None
+
+
 def save(model, path) -> None:
-    """Write ``model`` to ``path`` (JSON) and, if it has large arrays, ``path`` with ``.npz``."""
+    """Write ``model`` to ``path`` (JSON) and, if it has large arrays, a sidecar beside it.
+
+    The model file and its sidecar are one unit: the sidecar is named after its own sha256
+    (:func:`sidecar_name`) and written first, so the JSON, replaced atomically last, always names
+    a complete sidecar with the right checksum; a crash in between leaves the previous model
+    intact. The previous model's sidecar is removed afterwards."""
     path = Path(path)
     d = to_dict(model)
     arrays = model.arrays()
+    old_side = _previous_sidecar(path)
+    side = None
     if arrays:
         buf = io.BytesIO()
         np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
         blob = buf.getvalue()
-        side = path.with_suffix(".npz")
-        d["arrays"] = {"file": side.name, "sha256": hashlib.sha256(blob).hexdigest(),
-                       "names": sorted(arrays)}
+        sha = hashlib.sha256(blob).hexdigest()
+        side = path.parent / sidecar_name(path, sha)
+        d["arrays"] = {"file": side.name, "sha256": sha, "names": sorted(arrays)}
         atomic_write_bytes(side, blob)
     atomic_write_text(path, json.dumps(d, indent=1, allow_nan=False) + "\n")
+    if old_side is not None and old_side != side:
+        try:
+            old_side.unlink()
+        except OSError:
+            pass
 
 
 def _fail(path, msg):
@@ -115,12 +147,19 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
         a = d["arrays"]
         if not isinstance(a, dict) or not isinstance(a.get("file"), str):
             _fail(path, "field 'arrays' must name its sidecar file: {'file': ..., 'sha256': ...}")
-        side = (base_dir or Path(".")) / a["file"]
+        name = a["file"]
+        if Path(name).name != name or name in ("", ".", ".."):
+            _fail(path, f"field 'arrays.file' {name!r} must be a file name beside the model file "
+                        "(no folders)")
+        sha = a.get("sha256")
+        if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+            _fail(path, "field 'arrays.sha256' must be the sidecar's sha256 (64 hex digits)")
+        side = (base_dir or Path(".")) / name
         try:
             blob = side.read_bytes()
         except OSError as e:
             _fail(path, f"sidecar array file {side} cannot be read ({e.strerror}); keep it beside the model file")
-        if a.get("sha256") and hashlib.sha256(blob).hexdigest() != a["sha256"]:
+        if hashlib.sha256(blob).hexdigest() != sha:
             _fail(path, f"sidecar {side} does not match the checksum in field 'arrays.sha256' "
                         "(file changed or replaced); regenerate the model")
         try:
