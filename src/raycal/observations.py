@@ -92,7 +92,20 @@ def _fail(path, msg):
 
 
 def _is_number(x) -> bool:
-    return type(x) in (int, float)          # JSON numbers only: not bool, not str, not null
+    """A JSON number (or a numpy scalar in memory); not a bool, string or null."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def _show(x) -> str:
+    """A value as it reads in the file (shortened, for messages)."""
+    try:
+        return json.dumps(x)[:40]
+    except (TypeError, ValueError):
+        return repr(x)[:40]
+
+
+def _is_integer(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
 
 def _num_array(path, where, value, shape_tail):
@@ -104,15 +117,15 @@ def _num_array(path, where, value, shape_tail):
         (m,) = shape_tail
         for k, row in enumerate(value):
             if not isinstance(row, list) or len(row) != m:
-                _fail(path, f"{where}[{k}] must be an array of {m} numbers, got {json.dumps(row)[:40]}")
+                _fail(path, f"{where}[{k}] must be an array of {m} numbers, got {_show(row)}")
             for x in row:
                 if not _is_number(x):
-                    _fail(path, f"{where}[{k}] holds {json.dumps(x)[:40]}, not a number "
+                    _fail(path, f"{where}[{k}] holds {_show(x)}, not a number "
                                 "(write numbers without quotes)")
     else:
         for k, x in enumerate(value):
             if not _is_number(x):
-                _fail(path, f"{where}[{k}] is {json.dumps(x)[:40]}, not a number "
+                _fail(path, f"{where}[{k}] is {_show(x)}, not a number "
                             "(write numbers without quotes)")
     try:
         a = np.array(value, dtype=np.float64).reshape((len(value),) + tuple(shape_tail))
@@ -131,8 +144,8 @@ def _id_array(path, where, value):
     if not isinstance(value, list):
         _fail(path, f"{where} must be an array of integer point ids")
     for k, x in enumerate(value):
-        if type(x) is not int:
-            _fail(path, f"{where}[{k}] is {json.dumps(x)[:40]}, not an integer id "
+        if not _is_integer(x):
+            _fail(path, f"{where}[{k}] is {_show(x)}, not an integer id "
                         f"(ids are whole numbers 0..{MAX_ID} without quotes)")
         if not 0 <= x <= MAX_ID:
             _fail(path, f"{where}[{k}] = {str(x)[:40]} is out of range (ids are 0..{MAX_ID})")
@@ -147,7 +160,7 @@ def _id_array(path, where, value):
 def _length_scale(path, units) -> float | None:
     """Metres per unit of the file's ``units``; ``None`` for 'unspecified' (kept as is)."""
     if not isinstance(units, str) or (units not in METRES_PER_UNIT and units != "unspecified"):
-        _fail(path, f"field 'units' is {json.dumps(units)[:40]}; use one of "
+        _fail(path, f"field 'units' is {_show(units)}; use one of "
                     f"{', '.join(METRES_PER_UNIT)} (or 'unspecified' for an unknown scale)")
     return METRES_PER_UNIT.get(units)
 
