@@ -36,8 +36,9 @@ def _run(args, cwd, env=None):
 
 
 def _snapshot(folder: Path) -> dict:
-    return {p.relative_to(folder): (p.read_bytes(), p.stat().st_mode)
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    """Every file (content, mode) and folder below ``folder``."""
+    return {p.relative_to(folder): (p.read_bytes() if p.is_file() else None, p.stat().st_mode)
+            for p in sorted(folder.rglob("*"))}
 
 
 def _refused(r, needles=()):
@@ -113,6 +114,7 @@ def files(good, tmp_path):
     imgs.mkdir()
     w, h = raycal.load(model).image_size
     cv2.imwrite(str(imgs / "a.png"), np.full((h, w), 128, np.uint8))
+    (tmp_path / "broken.png").write_bytes(b"not an image")
     return tmp_path
 
 
@@ -150,6 +152,8 @@ def _cli_cases(t: Path):
          ["input"], None),
         ("undistort-into-input-folder", ["undistort", "model.json", t / "images" / "a.png",
                                          "-o", t / "images"], ["a.png", "overwrite"], None),
+        ("undistort-bad-second-image", ["undistort", "model.json", t / "images" / "a.png", t / "broken.png",
+                                        "-o", t / "out"], ["broken.png"], None),
         ("simulate-onto-input-model", ["simulate", t / "sim" / "truth.json", "--views", "3", "-o", t / "sim"],
          ["truth.json", "overwrite"], None),
     ]

@@ -158,3 +158,17 @@ def test_observation_files_are_written_with_the_umask(tmp_path, umask):
                                                              np.ones((3, 2)))])
     ob.save(obs, tmp_path / "o.json")
     assert _mode(tmp_path / "o.json") == 0o644
+
+
+def test_batch_writes_all_files_or_none(tmp_path):
+    with atomic.AtomicBatch() as b:
+        b.write_bytes(tmp_path / "out" / "a.bin", b"a")
+        b.write_bytes(tmp_path / "out" / "b.bin", b"b")
+        assert list(tmp_path.rglob("*.bin")) == []          # nothing visible before the end
+    assert (tmp_path / "out" / "a.bin").read_bytes() == b"a" and (tmp_path / "out" / "b.bin").read_bytes() == b"b"
+    with pytest.raises(InputError):
+        with atomic.AtomicBatch() as b:
+            b.write_bytes(tmp_path / "new" / "deeper" / "c.bin", b"c")
+            raise InputError("a bad second image")
+    assert not (tmp_path / "new").exists()                  # no file, no temporary, no folder left
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a.bin", "b.bin", "out"]

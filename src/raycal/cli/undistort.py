@@ -3,9 +3,9 @@
 The model's map into the target view (``--view pinhole|cylindrical|equirectangular``) is fitted
 once as separable free-function tables (:class:`raycal.runtime.rectify.Rectifier`); every image is
 then rectified by the C++ runtime, which computes the map on the fly from those tables. Outputs
-keep the input file names (in ``DIR``), are written atomically, and a run either writes every
-image or stops at the first unreadable one with one clear message (images already written stay
-complete). ``--json`` prints ``{"images": N}`` plus the table details.
+keep the input file names (in ``DIR``; an output that would replace an input is refused before
+any work) and appear together: a run writes every image, or stops at the first unreadable one with
+one clear message and writes none (:class:`raycal.io.atomic.AtomicBatch`). ``--json`` prints ``{"images": N}`` plus the table details.
 """
 from __future__ import annotations
 
@@ -74,7 +74,7 @@ def run(args) -> dict:
     import cv2
     import numpy as np
 
-    from ..io.atomic import atomic_write_bytes
+    from ..io.atomic import AtomicBatch
     from ..io.modelfile import load
     from ..runtime.rectify import Rectifier
 
@@ -99,22 +99,23 @@ def run(args) -> dict:
     w, h = model.image_size
     written = 0
     from ..progress import track
-    for p in track(paths, desc="undistort"):
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise InputError(f"image {p}: cannot be read as an image (wrong format or damaged file)")
-        if img.dtype not in (np.uint8, np.uint16):
-            raise InputError(f"image {p}: {img.dtype} pixels are not supported; use 8- or 16-bit images")
-        if (img.shape[1], img.shape[0]) != (w, h):
-            raise InputError(f"image {p} is {img.shape[1]}x{img.shape[0]} but the model "
-                             f"{args.model} is for {w}x{h} images")
-        out = rect(img)
-        ext = _output_ext(p, out.dtype == np.uint16)
-        ok, buf = cv2.imencode(ext, out)
-        if not ok:
-            raise InputError(f"image {p}: cannot encode the output as {ext}")
-        atomic_write_bytes(out_dir / (p.stem + ext), buf.tobytes())
-        written += 1
+    with AtomicBatch() as batch:         # every output, or none if an image is bad
+        for p in track(paths, desc="undistort"):
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise InputError(f"image {p}: cannot be read as an image (wrong format or damaged file)")
+            if img.dtype not in (np.uint8, np.uint16):
+                raise InputError(f"image {p}: {img.dtype} pixels are not supported; use 8- or 16-bit images")
+            if (img.shape[1], img.shape[0]) != (w, h):
+                raise InputError(f"image {p} is {img.shape[1]}x{img.shape[0]} but the model "
+                                 f"{args.model} is for {w}x{h} images")
+            out = rect(img)
+            ext = _output_ext(p, out.dtype == np.uint16)
+            ok, buf = cv2.imencode(ext, out)
+            if not ok:
+                raise InputError(f"image {p}: cannot encode the output as {ext}")
+            batch.write_bytes(out_dir / (p.stem + ext), buf.tobytes())
+            written += 1
     mem = rect.memory()
     return {"images": written, "view": rect.view, "size": list(rect.size), "focal_px": rect.focal,
             "tables": {"n": rect.tables.n, "step": rect.tables.step, "bytes": mem["total_bytes"],

@@ -5,6 +5,7 @@ the rename survives (the folder is synced too). ``mkstemp`` creates files with m
 result gets the mode an ordinary ``open(path, "w")`` would give (``0666 & ~umask``, so 0644 under
 umask 022), or keeps the mode of the file it replaces. A failure to write is an
 :class:`~raycal.errors.InputError` naming the path (the temporary file is removed).
+:class:`AtomicBatch` extends this to several files that appear together or not at all.
 """
 from __future__ import annotations
 
@@ -42,8 +43,18 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    path = Path(path)
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and its ancestors that do not exist yet, deepest first."""
+    out = []
+    p = folder.absolute()
+    while not p.exists() and p.parent != p:
+        out.append(p)
+        p = p.parent
+    return out
+
+
+def _stage(path: Path, data: bytes) -> str:
+    """Write ``data`` to a synced temporary file beside ``path`` with the final mode; its name."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.is_dir():
@@ -64,17 +75,84 @@ def atomic_write_bytes(path, data: bytes) -> None:
             else:                                   # Windows: only the read-only bit applies
                 os.chmod(tmp, mode)
             os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
     except BaseException as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        _unlink(tmp)
         if isinstance(e, OSError):
-            raise InputError(f"{path}: cannot write ({e.strerror or e}); the previous file, if any, "
-                             "is unchanged") from None
+            raise InputError(f"{path}: cannot write ({e.strerror or e}); nothing written") from None
         raise
+    return tmp
+
+
+def _unlink(tmp) -> None:
+    try:
+        os.unlink(tmp)
+    except OSError:
+        pass
+
+
+def _install(tmp: str, path: Path) -> None:
+    try:
+        os.replace(tmp, path)
+    except OSError as e:
+        _unlink(tmp)
+        raise InputError(f"{path}: cannot write ({e.strerror or e}); the previous file, if any, "
+                         "is unchanged") from None
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Replace ``path`` by ``data``: the old file or the new one, never a partial one."""
+    path = Path(path)
+    _install(_stage(path, data), path)
+    _fsync_dir(path.parent)
+
+
+class AtomicBatch:
+    """Files that appear together or not at all (e.g. every image of ``raycal undistort``).
+
+    ``write_bytes`` stages each file as a synced temporary beside its target; leaving the
+    ``with`` block normally renames them all into place, an exception discards them (and the
+    folders the batch created), so a run stopped by bad input writes nothing."""
+
+    def __init__(self):
+        self._staged: list[tuple[str, Path]] = []
+        self._made: list[Path] = []
+
+    def write_bytes(self, path, data: bytes) -> None:
+        path = Path(path)
+        self._made += [p for p in _missing_folders(path.parent) if p not in self._made]
+        self._staged.append((_stage(path, data), path))
+
+    def commit(self) -> None:
+        staged, self._staged = self._staged, []
+        for k, (tmp, path) in enumerate(staged):
+            try:
+                _install(tmp, path)
+            except BaseException:
+                for t, _ in staged[k + 1:]:
+                    _unlink(t)
+                raise
+        for folder in {p.parent for _, p in staged}:
+            _fsync_dir(folder)
+
+    def discard(self) -> None:
+        for tmp, _ in self._staged:
+            _unlink(tmp)
+        self._staged = []
+        for folder in sorted(self._made, key=lambda p: len(p.parts), reverse=True):
+            try:
+                folder.rmdir()
+            except OSError:
+                pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.commit()
+        else:
+            self.discard()
+        return False
 
 
 def atomic_write_text(path, text: str) -> None:
