@@ -100,6 +100,34 @@ def test_bad_observation_file_is_refused(good, tmp_path, case, mutate, needle):
     assert _snapshot(tmp_path) == before
 
 
+def _square(value):
+    """A mutation setting the model's covariance to an n x n array of ``value``."""
+    return lambda d: d.update(covariance=[[value] * len(d["parameters"])] * len(d["parameters"]))
+
+
+BAD_MODELS = [
+    ("parameter-overflow", lambda d: d["parameters"].update(fx=10 ** 400), "'fx'"),
+    ("parameter-string", lambda d: d["parameters"].update(fx="400"), "'fx'"),
+    ("image-size-huge", _set(["image_size", 0], 10 ** 30), "'image_size'"),
+    ("covariance-overflow", _square(10 ** 400), "'covariance'"),
+    ("covariance-string", _square("1e-6"), "'covariance'"),
+    ("covariance-bool", _square(True), "'covariance'"),
+]
+
+
+@pytest.mark.parametrize("case, mutate, needle", BAD_MODELS, ids=[c[0] for c in BAD_MODELS])
+def test_bad_model_file_is_refused(tmp_path, case, mutate, needle):
+    p = tmp_path / "model.json"
+    raycal.save(registry.get("pinhole").example_model(), p)
+    d = json.loads(p.read_text())
+    mutate(d)
+    p.write_text(json.dumps(d))
+    before = _snapshot(tmp_path)
+    r = _run(["info", p, "--json"], tmp_path)
+    _refused(r, [str(p), needle])
+    assert _snapshot(tmp_path) == before
+
+
 @pytest.fixture
 def files(good, tmp_path):
     """A folder with a valid observation file, a model file and an image."""

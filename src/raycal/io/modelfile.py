@@ -108,6 +108,16 @@ def _fail(path, msg):
     raise InputError(f"{path}: {msg}")
 
 
+def _finite_number(x) -> bool:
+    """A JSON number (not a bool or string) within the float range."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
 def from_dict(d, path="<model>", base_dir: Path | None = None):
     from ..models import registry
 
@@ -124,7 +134,7 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
         raise type(e)(f"{path}: field 'model': {e}") from None
     size = d.get("image_size")
     if (not isinstance(size, list) or len(size) != 2
-            or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in size)):
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 < s < 2 ** 31 for s in size)):
         _fail(path, "field 'image_size' must be [width, height], positive integers")
     params = d.get("parameters")
     if not isinstance(params, dict):
@@ -132,8 +142,8 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
     for k, v in params.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             _fail(path, f"parameter {k!r} must be a number, got {type(v).__name__}")
-        if not math.isfinite(v):
-            _fail(path, f"parameter {k!r} is not finite")
+        if not _finite_number(v):
+            _fail(path, f"parameter {k!r} is not finite (or beyond the float range)")
     if not isinstance(d.get("units", {}), dict):
         _fail(path, "field 'units' must be an object")
     config = d.get("config", {})
@@ -192,9 +202,12 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
     p = np.array([float(params[n]) for n in names])
     cov = d.get("covariance")
     if cov is not None:
+        if not (isinstance(cov, list) and all(isinstance(r, list) for r in cov)
+                and all(_finite_number(x) for r in cov for x in r)):
+            _fail(path, "field 'covariance' must be a square array of finite JSON numbers")
         try:
             cov = np.array(cov, dtype=np.float64)
-        except (TypeError, ValueError):
+        except ValueError:
             _fail(path, "field 'covariance' must be a square array of numbers")
         if cov.shape != (len(names), len(names)) or not np.all(np.isfinite(cov)):
             _fail(path, f"field 'covariance' must be a finite {len(names)}x{len(names)} array")
