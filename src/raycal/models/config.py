@@ -9,6 +9,7 @@ hook, which raises ``ValueError`` for values out of range). Anything else is one
 from __future__ import annotations
 
 import json
+import math
 
 from ..errors import InputError
 
@@ -40,6 +41,8 @@ def validate_config(cls, config: dict, where: str = "--config") -> None:
         raise InputError(f"{where}: model {cls.kind!r} has no setting {unknown}; its settings: "
                          f"{sorted(defaults) or 'none'}")
     for k, v in config.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            raise InputError(f"{where} {k}={v}: settings must be finite numbers")
         want = _type_ok(defaults[k], v)
         if want is not None:
             raise InputError(f"{where} {k}={json.dumps(v)}: model {cls.kind!r} needs {want} "
