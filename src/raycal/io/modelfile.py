@@ -27,6 +27,7 @@ import hashlib
 import io
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -70,8 +71,10 @@ def _previous_sidecar(path: Path) -> Path | None:
         name = a.get("file")
     except (OSError, ValueError, AttributeError):
         return None
-    if isinstance(name, str) and Path(name).name == name and name.startswith(path.stem + ".") \
-            and name.endswith(".npz"):
+    if not isinstance(name, str):
+        return None
+    tag = name[len(path.stem):]              # ".npz" (earlier versions) or ".<16 hex>.npz"
+    if name.startswith(path.stem) and (tag == ".npz" or re.fullmatch(r"\.[0-9a-f]{16}\.npz", tag)):
         return path.parent / name
     return None
 
