@@ -1,10 +1,12 @@
 """Reading, validating and writing ``raycal-observations/1`` files (CONVENTIONS.md §2).
 
 An :class:`Observations` holds the detections of one camera: named rigid targets (3-D points in
-their own frame, metres unless ``units`` says otherwise) and views (one detection of one target in
-one image: point ids, pixels and optional per-point uncertainty). :func:`load` validates the whole
-file before building anything and raises one :class:`~raycal.errors.InputError` that names the file
-and the field; :func:`save` writes atomically (temporary file, then rename).
+their own frame, in metres: a file's ``units`` — m, cm, mm, in — is applied on loading) and views
+(one detection of one target in one image: point ids, pixels and optional per-point uncertainty).
+:func:`load` validates the whole file before building anything — numbers must be JSON numbers,
+ids JSON integers, no field may contradict another — and raises one
+:class:`~raycal.errors.InputError` that names the file, the field and the view; :func:`save` writes
+atomically (temporary file, fsync, rename).
 """
 from __future__ import annotations
 
@@ -200,7 +202,7 @@ def parse(data, path="<observations>") -> Observations:
             _fail(path, f"{where}: 'ids' has {len(ids)} entries but 'points' has {len(pts)}")
         extra = {k: v for k, v in t.items() if k not in ("kind", "ids", "points")}
         for k in LENGTH_KEYS:
-            if k in extra and not (_is_number(extra[k]) and math.isfinite(extra[k]) and extra[k] > 0):
+            if k in extra and not (_is_number(extra[k]) and 0 < extra[k] < 1e300):
                 _fail(path, f"{where}.{k} must be a positive number (a length in the file's units)")
         if scale is not None and scale != 1.0:
             pts = pts * scale
