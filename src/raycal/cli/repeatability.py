@@ -21,8 +21,6 @@ def add_arguments(p):
 
 
 def run(args) -> dict:
-    from pathlib import Path
-
     from ..analysis.repeatability import repeatability, write_map
     from ..errors import InputError
     from ..io.modelfile import load
@@ -31,13 +29,9 @@ def run(args) -> dict:
     if args.directions < 10:
         raise InputError("--directions must be at least 10")
     if args.map:
-        m = Path(args.map)
-        if m.is_dir() or any(m.resolve() == Path(x).resolve() for x in args.models):
-            raise InputError(f"--map {m}: must be a new image file, not a folder or an input")
-        try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            raise InputError("--map needs matplotlib (pip install 'raycal[plot]')") from None
+        from .outputs import check_output_file, require_module
+        check_output_file("--map", args.map, args.models)
+        require_module("matplotlib", "--map")
     models = [load(x) for x in args.models]
     if args.max_angle is not None and not 0 < args.max_angle <= 180:
         raise InputError("--max-angle must be in (0, 180] degrees")

@@ -62,19 +62,19 @@ def run(args) -> dict:
     from .. import observations
     from ..calibrate.stand import calibrate_stand
     from ..io.modelfile import save
+    from .outputs import check_distinct, check_output_file
     out = Path(args.output)
-    if out.exists() and out.resolve() == Path(args.stand).resolve():
-        raise InputError(f"-o {out}: is the stand file; choose another output file")
+    sources = [args.stand, *args.inputs]
+    check_output_file("-o", out, sources)
+    if args.save_observations:
+        check_output_file("--save-observations", args.save_observations, sources)
+        check_distinct(("-o", out), ("--save-observations", args.save_observations))
     inputs = []
     for s in args.inputs:
         p = Path(s)
         if not p.is_file():
             raise InputError(f"{s}: no such file")
-        if out.exists() and out.resolve() == p.resolve():
-            raise InputError(f"-o {out}: is one of the inputs; choose another output file")
         inputs.append(observations.load(p) if p.suffix.lower() == ".json" else p)
-    if out.is_dir():
-        raise InputError(f"-o {out}: is a folder; give a model file name")
     res = calibrate_stand(inputs, stand, args.model, mirrored=args.mirrored)
     save(res.model, out)
     if args.save_observations:

@@ -3,9 +3,9 @@
 The model's map into the target view (``--view pinhole|cylindrical|equirectangular``) is fitted
 once as separable free-function tables (:class:`raycal.runtime.rectify.Rectifier`); every image is
 then rectified by the C++ runtime, which computes the map on the fly from those tables. Outputs
-keep the input file names (in ``DIR``), are written atomically, and a run either writes every
-image or stops at the first unreadable one with one clear message (images already written stay
-complete). ``--json`` prints ``{"images": N}`` plus the table details.
+keep the input file names (in ``DIR``; an output that would replace an input is refused before
+any work) and appear together: a run writes every image, or stops at the first unreadable one with
+one clear message and writes none (:class:`raycal.io.atomic.AtomicBatch`). ``--json`` prints ``{"images": N}`` plus the table details.
 """
 from __future__ import annotations
 
@@ -56,11 +56,25 @@ def _parse_focal(s):
     return f
 
 
+def _output_ext(p: Path, sixteen_bit: bool) -> str:
+    """The output's extension: the input's where OpenCV can write it at that bit depth, else .png."""
+    ext = p.suffix if p.suffix.lower() in (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm",
+                                            ".ppm", ".webp") else ".png"
+    if sixteen_bit and ext.lower() in (".jpg", ".jpeg", ".bmp", ".webp"):
+        ext = ".png"
+    return ext
+
+
+def _output_names(p: Path) -> set[str]:
+    """Every file name the output of input ``p`` may get (8- or 16-bit)."""
+    return {p.stem + _output_ext(p, b) for b in (False, True)}
+
+
 def run(args) -> dict:
     import cv2
     import numpy as np
 
-    from ..io.atomic import atomic_write_bytes
+    from ..io.atomic import AtomicBatch
     from ..io.modelfile import load
     from ..runtime.rectify import Rectifier
 
@@ -77,30 +91,31 @@ def run(args) -> dict:
     for p in paths:
         if not p.is_file():
             raise InputError(f"image {p}: no such file")
+    from .outputs import check_output_folder
+    check_output_folder("-o", out_dir, [out_dir / n for p in paths for n in _output_names(p)],
+                        paths + [Path(args.model)])
     rect = Rectifier(model, view=args.view, size=_parse_size(args.size), focal=_parse_focal(args.focal),
                      threshold_px=args.threshold, threads=args.threads, fill=args.fill)
     w, h = model.image_size
     written = 0
     from ..progress import track
-    for p in track(paths, desc="undistort"):
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise InputError(f"image {p}: cannot be read as an image (wrong format or damaged file)")
-        if img.dtype not in (np.uint8, np.uint16):
-            raise InputError(f"image {p}: {img.dtype} pixels are not supported; use 8- or 16-bit images")
-        if (img.shape[1], img.shape[0]) != (w, h):
-            raise InputError(f"image {p} is {img.shape[1]}x{img.shape[0]} but the model "
-                             f"{args.model} is for {w}x{h} images")
-        out = rect(img)
-        ext = p.suffix if p.suffix.lower() in (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg", ".pgm",
-                                                ".ppm", ".webp") else ".png"
-        if out.dtype == np.uint16 and ext.lower() in (".jpg", ".jpeg", ".bmp", ".webp"):
-            ext = ".png"
-        ok, buf = cv2.imencode(ext, out)
-        if not ok:
-            raise InputError(f"image {p}: cannot encode the output as {ext}")
-        atomic_write_bytes(out_dir / (p.stem + ext), buf.tobytes())
-        written += 1
+    with AtomicBatch() as batch:         # every output, or none if an image is bad
+        for p in track(paths, desc="undistort"):
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise InputError(f"image {p}: cannot be read as an image (wrong format or damaged file)")
+            if img.dtype not in (np.uint8, np.uint16):
+                raise InputError(f"image {p}: {img.dtype} pixels are not supported; use 8- or 16-bit images")
+            if (img.shape[1], img.shape[0]) != (w, h):
+                raise InputError(f"image {p} is {img.shape[1]}x{img.shape[0]} but the model "
+                                 f"{args.model} is for {w}x{h} images")
+            out = rect(img)
+            ext = _output_ext(p, out.dtype == np.uint16)
+            ok, buf = cv2.imencode(ext, out)
+            if not ok:
+                raise InputError(f"image {p}: cannot encode the output as {ext}")
+            batch.write_bytes(out_dir / (p.stem + ext), buf.tobytes())
+            written += 1
     mem = rect.memory()
     return {"images": written, "view": rect.view, "size": list(rect.size), "focal_px": rect.focal,
             "tables": {"n": rect.tables.n, "step": rect.tables.step, "bytes": mem["total_bytes"],
