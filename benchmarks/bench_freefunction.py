@@ -102,7 +102,7 @@ def _heldout_points(model, poses, test):
 def _vs_truth(model, truth, spacing=4.0):
     """Reprojection difference of the model against the true camera over every pixel (rays
     of the truth re-projected by the model)."""
-    from raycal.calibrate.ff_tables import check_grid
+    from raycal.tables import check_grid
     w, h = truth.image_size
     q = check_grid(w, h, spacing, offset=1.0)
     L = truth.backproject(q)
@@ -129,7 +129,7 @@ def _row(label, d, extra=""):
 
 def blob_experiment(views, noise, seed, baseline=True):
     from raycal.calibrate import calibrate
-    from raycal.calibrate.ff_tables import check_grid, closed_loop_error, fit_errors
+    from raycal.tables import check_grid, closed_loop_error, fit_errors
     from raycal.calibrate.freefunction import refine
     from raycal.sim import presets
     sim = presets.simulate("thesis-mpc-blobs", views=views, noise=noise, seed=seed)
@@ -205,7 +205,7 @@ def blob_readings(views, noise, seed):
 def table_7_1(res, obs):
     """FF degrees 4–16 fitted to the MPC camera's Tschebycheff field + the Eq 4.21 pulse field of
     the blob calibration's residuals (field-fit numbers)."""
-    from raycal.calibrate.ff_tables import check_grid, fit_errors, fit_separable, node_grid
+    from raycal.tables import check_grid, fit_errors, fit_separable, node_grid
     from raycal.calibrate.freefunction import gaussian_pulses
     from raycal.geometry import so3
     from raycal.sim import presets
@@ -256,7 +256,7 @@ def table_7_1(res, obs):
 
 
 def table_7_3():
-    from raycal.calibrate.ff_tables import check_grid, fit_errors, fit_field
+    from raycal.tables import check_grid, fit_errors, fit_field
     from raycal.sim import presets
     nrc = presets.camera("thesis-nrc")
     names = list(nrc.names())
@@ -275,7 +275,7 @@ def table_7_3():
     pts = pts[ok]
     rows = []
     thesis = {16: (0.012, 0.016, 0.061, 0.123), 32: (0.001, 0.001, 0.014, 0.022)}
-    from raycal.calibrate.ff_tables import fit_separable, node_grid
+    from raycal.tables import fit_separable, node_grid
     _, _, G = node_grid(w, h, 4)
     F = field(G.reshape(-1, 2)).reshape(G.shape)
     valid = np.all(np.isfinite(F), -1)            # outside the fisheye's image circle: not fitted
@@ -355,7 +355,7 @@ def main():
     ap.add_argument("--noise", type=float, default=0.01)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
-    from raycal.calibrate.ff_tables import eq420_percent, table7_2_bytes
+    from raycal.tables import eq420_percent, table7_2_bytes
     views = 12 if a.quick else 40
     body = ""
     if a.real_only:

@@ -43,7 +43,7 @@ def best_interleaved(fa, fb, reps=7, inner=5):
 
 
 def cameras():
-    from raycal.calibrate.ff_tables import fit_field
+    from raycal.tables import fit_field
     from raycal.models import registry
     from raycal.models.freefunction import FreeFunctionModel
     pin = registry.get("pinhole")([1000.0, 1000.0, 639.5, 479.5, -0.28, 0.08, 5e-4, -3e-4, -0.01], (1280, 960))

@@ -7,7 +7,7 @@
 Preparation: the target view gives every output pixel ``(x, y)`` a ray ``d(x, y)`` (camera frame,
 optionally rotated by ``R``); the exact source position is ``model.project(d)``. The map's
 offset field ``F(x, y) = model.project(d(x, y)) − (x, y)`` is fitted by separable free-function
-tables (``raycal.calibrate.ff_tables``: truncated SVD, the optimal rank-n separable
+tables (``raycal.tables``: truncated SVD, the optimal rank-n separable
 approximation), choosing the degree ``n`` and step ``s`` of least memory whose maximum error
 against the exact map over a dense check grid is within ``threshold_px`` (001 L1455). The steps
 tried include 12, 6 and 3 between the powers of two: a map that needs step 4 at step 8's
@@ -38,8 +38,7 @@ import math
 
 import numpy as np
 
-from ..calibrate.ff_tables import (_fill_missing, check_grid, fit_separable, n_nodes, node_coords, top_svd,
-                                   table7_2_bytes)
+from ..tables import check_grid, fill_missing, fit_separable, n_nodes, node_coords, table7_2_bytes, top_svd
 from ..errors import InputError, NotBuiltError
 
 VIEWS = ("pinhole", "cylindrical", "equirectangular")
@@ -205,7 +204,7 @@ class Rectifier:
                 if not valid.all():
                     # fill the don't-care nodes once per step by smooth row/column extrapolation
                     # of the valid ones; every rank then reuses the filled matrix's SVD
-                    F = np.stack([_fill_missing(F[..., 0], valid), _fill_missing(F[..., 1], valid)], -1)
+                    F = np.stack([fill_missing(F[..., 0], valid), fill_missing(F[..., 1], valid)], -1)
                 sv = top_svd(np.hstack([F[..., 0], F[..., 1]]))
                 cache[s] = (F, valid, sv)
             return cache[s]
