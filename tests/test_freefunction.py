@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from raycal.calibrate import ff_tables as ft
+from raycal import tables as ft
 from raycal.calibrate import freefunction as ff
+from raycal.calibrate.freefunction import joint as ffj
 from raycal.models import registry
 from raycal.models.freefunction import FreeFunctionModel
 
@@ -243,7 +244,7 @@ def test_joint_field_converges_on_blob_camera():
     o = sim.observations
     train = Observations(o.image_size, o.targets, tr, o.units, o.source, dict(o.extra))
     res = calibrate(train, "tschebycheff", loss="linear", reject=False)
-    data = ff._view_arrays(train, res)
+    data = ff.view_arrays(train, res)
     poses = np.array(res.poses)
     for i, (X, q, cov) in enumerate(data):
         poses[i] = refine_pose(res.model, X, q, poses[i, :3], poses[i, 3:], cov, robust=True).g
@@ -270,8 +271,8 @@ def test_joint_step_structured_equals_dense_normal_equations(rng):
     r = rng.normal(size=(N, 2))
     reg_f = np.r_[np.full(F - 5, 0.3), np.zeros(5)] + 1e-12
     damp = 0.05 * rng.random((V, 6)) + 1e-12
-    dp, c = ff._joint_normal_solve(A, own, V, B, r, reg_f, damp)
-    dp0, c0 = ff._joint_normal_solve_dense(A, own, V, B, r, reg_f, damp)
+    dp, c = ffj.normal_solve(A, own, V, B, r, reg_f, damp)
+    dp0, c0 = ffj.normal_solve_dense(A, own, V, B, r, reg_f, damp)
     np.testing.assert_allclose(dp, dp0, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(c, c0, rtol=1e-9, atol=1e-12)
     assert np.all(dp[V - 1] == 0.0)
@@ -283,7 +284,7 @@ def test_stacked_pose_jacobians_match_finite_differences(rng):
     poses = np.array([[0.1, -0.2, 0.05, 0.02, -0.01, 1.2], [-0.3, 0.1, 0.2, -0.05, 0.03, 0.9]])
     X = np.c_[rng.uniform(-0.15, 0.15, (40, 2)), np.zeros(40)]
     own = np.repeat([0, 1], 20)
-    u, J = ff._pose_jacobians_stacked(m, poses, X, own)
+    u, J = ffj.pose_jacobians_stacked(m, poses, X, own)
     assert np.all(np.isfinite(J)) and np.all(np.isfinite(u))
     eps = 1e-6
     for k in range(2):

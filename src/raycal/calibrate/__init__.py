@@ -15,8 +15,6 @@ A name ending in ``+ff`` calibrates the base model and then applies the free-fun
 """
 from __future__ import annotations
 
-import importlib
-
 import numpy as np
 
 from ..errors import DegenerateError, InputError, NotBuiltError
@@ -76,13 +74,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     (fewer than 3 usable views, parallel boards, model unable to represent the camera),
     :class:`NotBuiltError` (model not implemented), :class:`InputError`."""
     if isinstance(model, str) and model.endswith("+ff"):
-        try:
-            ff = importlib.import_module("raycal.calibrate.freefunction")
-        except ModuleNotFoundError as e:
-            if e.name and e.name.startswith("raycal.calibrate.freefunction"):
-                raise NotBuiltError(f"model {model!r}: the free-function refinement is not built yet "
-                                    "in this raycal version") from None
-            raise
+        from . import freefunction as ff
         base = calibrate(obs, model[:-3], fixed=fixed, config=config, loss=loss,
                          loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter)
         return ff.refine(base, **(ff_options or {}))
