@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import raycal
-from raycal.errors import InputError, NotBuiltError
+from raycal.errors import InputError
 
 
 @pytest.fixture
@@ -60,20 +60,9 @@ def test_nan_parameter(model_path):
         raycal.load(model_path)
 
 
-def test_planned_but_unbuilt_name_is_refused(monkeypatch, model_path):
-    from raycal.models import registry
-    monkeypatch.setattr(registry, "PLANNED", registry.PLANNED + ("future-model",))
-    _edit(model_path, lambda d: d.update(model="future-model"))
-    with pytest.raises(NotBuiltError, match="not implemented yet"):
-        raycal.load(model_path)
-
-
 def test_sidecar_tamper_detected(tmp_path):
     from raycal.models import registry
-    try:
-        m = registry.get("surface").example_model()
-    except Exception as e:  # pragma: no cover - only while the surface model is absent
-        pytest.skip(f"surface model unavailable: {e}")
+    m = registry.get("surface").example_model()
     p = tmp_path / "s.json"
     raycal.save(m, p)
     side = p.with_suffix(".npz")

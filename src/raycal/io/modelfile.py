@@ -30,30 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..models.description import FORMAT, to_dict
 from .atomic import atomic_write_bytes, atomic_write_text
-
-FORMAT = "raycal-model/1"
-
-
-def _finite_json(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        raise ValueError("non-finite")
-    return x
-
-
-def to_dict(model) -> dict:
-    d = {
-        "format": FORMAT,
-        "model": model.kind,
-        "image_size": list(model.image_size),
-        "parameters": model.param_dict(),
-        "units": {"pixels": "px (CONVENTIONS §1: (0, 0) is the centre of the top-left pixel)",
-                  "lengths": "m", "parameters": model.param_units()},
-        "config": model.config,
-        "covariance": None if model.covariance is None else model.covariance.tolist(),
-        "metadata": model.metadata,
-    }
-    return d
 
 
 def save(model, path) -> None:

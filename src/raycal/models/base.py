@@ -26,18 +26,24 @@ from typing import Any, ClassVar
 import numpy as np
 
 
-def _as_points(points) -> tuple[np.ndarray, tuple[int, ...]]:
+def as_points(points) -> tuple[np.ndarray, tuple[int, ...]]:
+    """``points (..., 3)`` as float64 ``(N, 3)`` and the leading shape (to reshape results);
+    ValueError for another last dimension."""
     P = np.asarray(points, dtype=np.float64)
     if P.shape[-1] != 3:
         raise ValueError(f"points must have shape (..., 3), got {P.shape}")
     return P.reshape(-1, 3), P.shape[:-1]
 
 
-def _as_pixels(pixels) -> tuple[np.ndarray, tuple[int, ...]]:
+def as_pixels(pixels) -> tuple[np.ndarray, tuple[int, ...]]:
+    """``pixels (..., 2)`` as float64 ``(N, 2)`` and the leading shape; ValueError otherwise."""
     q = np.asarray(pixels, dtype=np.float64)
     if q.shape[-1] != 2:
         raise ValueError(f"pixels must have shape (..., 2), got {q.shape}")
     return q.reshape(-1, 2), q.shape[:-1]
+
+
+_as_points, _as_pixels = as_points, as_pixels          # the names the model files use
 
 
 class CameraModel:

@@ -3,7 +3,7 @@
 Maths (001 Eq 4.1, 4.9, 4.16–4.17)::
 
     u = X.project(P)                      base model pixel ("undistorted" w.r.t. the FF layer)
-    p = u + Δ_U2D(u)                      Δ_U2D: separable tables (raycal.calibrate.ff_tables)
+    p = u + Δ_U2D(u)                      Δ_U2D: separable tables (raycal.tables)
     back projection: solve u + Δ_U2D(u) = p by Newton's method, started at u₀ = p + Δ_D2U(p)
                      (the D2U tables), then X.backproject(u)
 
@@ -18,7 +18,7 @@ The tables are piecewise-linear between their nodes, so the map is continuous wi
 node lines; Jacobians are the one-sided derivatives there.
 
 Model file: ``"model": "X+ff"``; ``parameters`` = X's; ``config`` = ``{"base": <X's model dict as
-raycal.io.modelfile.to_dict gives>, "step", "n", "basis", "d2u": {"step", "n"}}``; sidecar arrays
+raycal.models.description.to_dict gives>, "step", "n", "basis", "d2u": {"step", "n"}}``; sidecar arrays
 ``u2d_lhx``, ``u2d_lhy``, ``u2d_lv``, ``d2u_*`` (float32, as stored on a device) and X's own
 arrays prefixed ``base__``.
 """
@@ -28,8 +28,9 @@ import copy
 
 import numpy as np
 
-from ..calibrate.ff_tables import SeparableTables, fit_field, d2u_tables
+from ..tables import SeparableTables, d2u_tables, fit_field
 from .base import CameraModel, _as_pixels, _as_points
+from .description import to_dict
 from .registry import register
 
 NEWTON_ITERS = 20
@@ -81,7 +82,7 @@ class FreeFunctionModel(CameraModel):
     def _configure(self) -> None:
         b = self.config.get("base")
         if not isinstance(b, dict) or "model" not in b or "parameters" not in b:
-            raise ValueError("config 'base' must be the base model's dict (raycal.io.modelfile.to_dict)")
+            raise ValueError("config 'base' must be the base model's dict (raycal.models.description.to_dict)")
         self._names = _base_names(b)
 
     def names(self):
@@ -94,7 +95,6 @@ class FreeFunctionModel(CameraModel):
     def wrap(cls, base: CameraModel, u2d: SeparableTables, d2u: SeparableTables | None = None,
              metadata: dict | None = None) -> "FreeFunctionModel":
         """``base`` followed by the U2D tables (D2U computed from them when not given)."""
-        from ..io.modelfile import to_dict
         if tuple(base.image_size) != (u2d.width, u2d.height):
             raise ValueError(f"tables cover {u2d.width}x{u2d.height}, the base model's image is "
                              f"{base.image_size[0]}x{base.image_size[1]}")
@@ -132,7 +132,6 @@ class FreeFunctionModel(CameraModel):
         return out
 
     def _sync_config(self):
-        from ..io.modelfile import to_dict
         self.config["base"] = to_dict(self.base)
 
     def _params_changed(self):

@@ -1,32 +1,55 @@
-"""Model names → classes.
+"""Model names → classes, by an explicit table.
 
-Each model file registers its class with ``@register("name")``. Lookup imports the model
-packages on first use, so adding a model is one new file in ``raycal/models`` (or a simulated
-camera in ``raycal/sim``) and nothing else. ``"X+ff"`` names the free-function layer over model X.
+:data:`MODULES` names the module that defines each model; :func:`get` imports that module (and
+only it) on first use, where its class registers itself with ``@register("name")``. Loading a
+pinhole model therefore imports ``raycal.models.brown`` and nothing of the calibration or the
+simulator. Adding a model is its file plus one line here. ``"X+ff"`` names the free-function
+layer over model X.
 """
 from __future__ import annotations
 
 import importlib
-import pkgutil
 
-from ..errors import InputError, NotBuiltError
+from ..errors import InputError
+
+#: model name → defining module. The simulated cameras (the last three) are defined in
+#: ``raycal.sim``, a higher layer; only their own names import it, so that their model files load.
+MODULES = {
+    "pinhole": "raycal.models.brown",
+    "rational": "raycal.models.brown",
+    "rational-thinprism": "raycal.models.brown",
+    "rational-tilted": "raycal.models.brown",
+    "brown-fraser": "raycal.models.brown_fraser",
+    "brown-fryer": "raycal.models.brown_fryer",
+    "kannala-brandt": "raycal.models.kannala_brandt",
+    "equidistant": "raycal.models.angular",
+    "stereographic": "raycal.models.angular",
+    "equisolid": "raycal.models.angular",
+    "orthographic": "raycal.models.angular",
+    "modified-orthogonal": "raycal.models.angular",
+    "mei": "raycal.models.mei",
+    "double-sphere": "raycal.models.double_sphere",
+    "eucm": "raycal.models.eucm",
+    "scaramuzza": "raycal.models.scaramuzza",
+    "extended-omni": "raycal.models.extended_omni",
+    "tschebycheff": "raycal.models.tschebycheff",
+    "legendre": "raycal.models.legendre",
+    "fourier": "raycal.models.fourier",
+    "surface": "raycal.models.surface",
+    "free-function": "raycal.models.freefunction",
+    "catadioptric": "raycal.sim.mirrors",
+    "panomorph": "raycal.sim.panomorph",
+    "blobs": "raycal.sim.blobs",
+}
 
 _REGISTRY: dict[str, type] = {}
-_SCANNED = False
-_PACKAGES = ("raycal.models", "raycal.sim")
-
-#: every model name of CONVENTIONS.md §3 and the issues; a listed name whose class is missing is
-#: refused as "not built yet", never approximated by another model.
-PLANNED = (
-    "pinhole", "rational", "rational-thinprism", "rational-tilted", "kannala-brandt", "mei",
-    "double-sphere", "eucm", "scaramuzza", "extended-omni", "tschebycheff", "legendre", "fourier",
-    "brown-fraser", "brown-fryer", "equidistant", "stereographic", "equisolid", "orthographic",
-    "modified-orthogonal", "surface",
-)
 
 
 def register(name: str):
+    """Class decorator of a model file: the class is the model ``name`` (listed in :data:`MODULES`)."""
     def deco(cls):
+        if name not in MODULES:
+            raise RuntimeError(f"model name {name!r} is not listed in raycal.models.registry.MODULES")
         if name in _REGISTRY and _REGISTRY[name] is not cls:
             raise RuntimeError(f"model name {name!r} registered twice")
         cls.kind = name
@@ -35,41 +58,19 @@ def register(name: str):
     return deco
 
 
-def _scan() -> None:
-    global _SCANNED
-    if _SCANNED:
-        return
-    for pkg_name in _PACKAGES:
-        try:
-            pkg = importlib.import_module(pkg_name)
-        except ImportError:
-            continue
-        for info in pkgutil.walk_packages(pkg.__path__, pkg_name + "."):
-            if info.name.rsplit(".", 1)[-1].startswith("_"):
-                continue
-            importlib.import_module(info.name)
-    _SCANNED = True
-
-
 def get(name: str) -> type:
-    """The class registered under ``name``; :class:`NotBuiltError` for planned but missing
-    names, :class:`InputError` for unknown ones."""
+    """The class of the model ``name`` (``"X+ff"``: the free-function model over a known X);
+    :class:`InputError` for unknown names."""
     if name.endswith("+ff"):
         get(name[:-3])                      # the base model must exist
-        if "free-function" not in _REGISTRY:
-            _scan()
-        if "free-function" in _REGISTRY:
-            return _REGISTRY["free-function"]
-        raise NotBuiltError(f"model {name!r}: the free-function layer is not implemented yet")
+        return get("free-function")
+    if name not in MODULES:
+        raise InputError(f"unknown model {name!r}; known models: {', '.join(names())}")
     if name not in _REGISTRY:
-        _scan()
-    if name in _REGISTRY:
-        return _REGISTRY[name]
-    if name in PLANNED or (name.endswith("+ff") and name[:-3] in PLANNED):
-        raise NotBuiltError(f"model {name!r} is not implemented yet in this raycal version")
-    raise InputError(f"unknown model {name!r}; known models: {', '.join(names())}")
+        importlib.import_module(MODULES[name])
+    return _REGISTRY[name]
 
 
 def names() -> list[str]:
-    _scan()
-    return sorted(_REGISTRY)
+    """Every model name, sorted."""
+    return sorted(MODULES)

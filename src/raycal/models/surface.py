@@ -45,7 +45,7 @@ from ..errors import InputError
 from ..geometry import plucker
 from ..spline import fit_surface, uniform_clamped_knots
 from ..spline.basis import design_matrix
-from ..spline.fit import UncertainSurface, _data_cov
+from ..spline.fit import UncertainSurface
 from .base import CameraModel, _as_pixels, _as_points
 from .registry import register
 

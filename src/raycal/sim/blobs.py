@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..models.base import CameraModel, _as_pixels, _as_points
+from ..models.base import CameraModel, as_pixels, as_points
 from ..models.registry import register
 
 
@@ -127,7 +127,7 @@ class Blobs(CameraModel):
         return p
 
     def project(self, points, jacobians: bool = False):
-        P, shape = _as_points(points)
+        P, shape = as_points(points)
         if not jacobians:
             p = self.base.project(P)
             return self.distort(p).reshape(shape + (2,))
@@ -139,7 +139,7 @@ class Blobs(CameraModel):
                 (M @ Jt).reshape(shape + (2, n)))
 
     def backproject(self, pixels, jacobians: bool = False):
-        q, shape = _as_pixels(pixels)
+        q, shape = as_pixels(pixels)
         p = self.undistort(q)
         if not jacobians:
             L = self.base.backproject(p)

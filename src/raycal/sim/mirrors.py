@@ -61,7 +61,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import so3
-from ..models.base import CameraModel, _as_pixels, _as_points
+from ..models.base import CameraModel, as_pixels, as_points
 from ..models.registry import register
 
 
@@ -259,7 +259,7 @@ class Catadioptric(CameraModel):
         return L
 
     def backproject(self, pixels, jacobians: bool = False):
-        q, shape = _as_pixels(pixels)
+        q, shape = as_pixels(pixels)
         L = self._lines(q)
         if not jacobians:
             return L.reshape(shape + (6,))
@@ -363,7 +363,7 @@ class Catadioptric(CameraModel):
         return q, cost
 
     def project(self, points, jacobians: bool = False):
-        P, shape = _as_points(points)
+        P, shape = as_points(points)
         Pc = P + self._origin                       # model frame → inner camera frame
         uv = np.full((len(P), 2), np.nan)
         fin = np.all(np.isfinite(Pc), -1)

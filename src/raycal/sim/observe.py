@@ -112,21 +112,6 @@ def observe(camera, target, poses, *, noise=None, outliers: float = 0.0, outlier
     return obs, truth
 
 
-def merge(parts) -> tuple[Observations, Truth]:
-    """Concatenate several ``(Observations, Truth)`` of the same camera (several targets)."""
-    parts = list(parts)
-    obs0, tr0 = parts[0]
-    targets, views, poses, ex, fl = {}, [], [], [], []
-    for o, t in parts:
-        targets.update(o.targets)
-        views += o.views
-        poses.append(t.poses)
-        ex += t.exact_pixels
-        fl += t.outliers
-    obs = Observations(obs0.image_size, targets, views, obs0.units, obs0.source)
-    return obs, Truth(tr0.camera, np.concatenate(poses), ex, fl)
-
-
 def truth_dict(obs: Observations, truth: Truth, **meta) -> dict:
     """The JSON ground-truth sidecar: per view its image, target, true pose, exact pixels and
     outlier flags (the true camera itself goes to ``truth.json`` as a model file)."""

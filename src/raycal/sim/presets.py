@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError, NotBuiltError
+from ..errors import InputError
 from .mirrors import hyperbolic, mirror_camera
 
 PINHOLE_000 = {"kind": "pinhole", "fx": 1200.0, "fy": 1200.0, "cx": 512.0, "cy": 384.0}
@@ -141,8 +141,6 @@ def camera(name: str):
     """The true camera of preset ``name``."""
     if name not in ALL:
         raise InputError(f"unknown preset {name!r}; presets: {', '.join(ALL)}")
-    if name not in CAMERAS:
-        raise NotBuiltError(f"preset {name!r} is not built yet")
     m = CAMERAS[name]()
     m.metadata = dict(m.metadata, preset=name, reproduces=SCENES[name].source.split(";")[0])
     return m

@@ -39,12 +39,12 @@ not the centroid of the imaged ellipse).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ..errors import InputError
 from ..geometry import plucker, so3
+from .rendered import RenderResult
+from .stands import render_stand
 
 BLACK, WHITE, BACKGROUND = 0.12, 0.88, 0.45
 
@@ -56,15 +56,6 @@ MOSAICS = {
     "GBRG": [[1.0, 0.45], [0.55, 1.0]],
     "RCCB": [[0.55, 1.0], [1.0, 0.45]],          # clear pixels ≈ full sensitivity
 }
-
-
-@dataclass
-class RenderResult:
-    image: np.ndarray          # (H, W) uint8
-    ids: np.ndarray            # (K,) int64 visible point ids
-    pixels: np.ndarray         # (K, 2) exact image positions
-    coverage: np.ndarray       # (H, W) bool: pixel centre sees the target (incl. margin)
-    mosaic: str | None = None
 
 
 # -- reflectance of the target in its own frame ------------------------------------------------
@@ -218,7 +209,6 @@ def render_target(camera, target, rvec, tvec, *, supersample: int = 4, blur_sigm
         raise InputError(f"render: mosaic must be one of {sorted(MOSAICS)}, got {mosaic!r}")
     if target.kind == "points" and not target.planar:
         # a 3-D point field (test stand): every marker on its own small disc
-        from .stands import render_stand
         res = render_stand(camera, target, np.concatenate([np.ravel(rvec), np.ravel(tvec)]),
                            supersample=max(int(supersample), 2), blur_sigma=blur_sigma,
                            noise_sigma=noise_sigma, seed=seed)

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..geometry import plucker, so3
 from ..observations import Target
+from .rendered import RenderResult
 
 
 def _ring_code(i: int, bits: int = 12) -> int:
@@ -142,9 +143,8 @@ def render_stand(camera, target, pose, *, supersample: int = 6, coded: bool = Fa
     """Render the stand's markers through any camera: dark discs on white (the shared target
     appearance) or, with ``active``, bright discs on black (001 L829, L1867); ``coded``: with a
     12-sector ring code (``ring_codes``) between 1.6 and 2.4 radii. Each marker is ray-cast in the pixel box around its image
-    (exact rays at the pixel corners, ``supersample²`` interpolated samples per pixel). Returns a :class:`raycal.sim.render.RenderResult`
+    (exact rays at the pixel corners, ``supersample²`` interpolated samples per pixel). Returns a :class:`raycal.sim.rendered.RenderResult`
     whose ``ids``/``pixels`` are the visible markers' exact centre projections."""
-    from .render import RenderResult
     w, h = camera.image_size
     background, bright = (0.08, 0.92) if active else (0.88, 0.12)
     img = np.full((h, w), background)

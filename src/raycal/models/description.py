@@ -1,0 +1,21 @@
+"""A model's description as the model file's JSON object (:mod:`raycal.io.modelfile` writes and
+reads it): a layer of :mod:`raycal.models`, because a model that wraps another (the free-function
+model, the simulated blob camera) keeps its base model's description in its config."""
+from __future__ import annotations
+
+FORMAT = "raycal-model/1"
+
+
+def to_dict(model) -> dict:
+    """The model file's JSON object of ``model`` (without the sidecar's ``arrays`` entry)."""
+    return {
+        "format": FORMAT,
+        "model": model.kind,
+        "image_size": list(model.image_size),
+        "parameters": model.param_dict(),
+        "units": {"pixels": "px (CONVENTIONS §1: (0, 0) is the centre of the top-left pixel)",
+                  "lengths": "m", "parameters": model.param_units()},
+        "config": model.config,
+        "covariance": None if model.covariance is None else model.covariance.tolist(),
+        "metadata": model.metadata,
+    }
