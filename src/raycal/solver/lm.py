@@ -96,10 +96,6 @@ def _whiten(W, r):
     return r if W is None else np.einsum("kij,kj->ki", W, r)
 
 
-def _whitened_norm(problem, blocks, r, sizes):
-    return np.linalg.norm(_whiten(_stacked_W(problem, blocks, sizes), r), axis=1)
-
-
 class _Raw:
     """The problem's output at one parameter point for the blocks ``blocks``: stacked residuals,
     Jacobians (``None`` without ``jac``), sizes, whitening, whitened residuals and their norms.
