@@ -16,16 +16,6 @@ def real_data() -> Path:
     return REAL
 
 
-DATA = ROOT.parent / "shared" / "data"
-
-
-@pytest.fixture(scope="session")
-def shared_data() -> Path:  # being replaced by real_data (issue 11)
-    if not DATA.is_dir():
-        pytest.skip(f"real data folder {DATA} is absent (tests that need it skip)")
-    return DATA
-
-
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

@@ -160,3 +160,21 @@ def test_loading_a_model_imports_neither_calibration_nor_simulator(tmp_path):
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=cli_env())
         assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "clean"
+
+
+def test_tests_read_no_data_outside_the_repository():
+    """The tests run on any clone: no test reads the development sets beside the repository
+    (``../shared/data``, benchmarks only) or skips because raycal's own modules are missing."""
+    bad = []
+    for p in sorted(Path(__file__).parent.glob("*.py")):
+        if p.name == Path(__file__).name:
+            continue
+        tree = ast.parse(p.read_text(), str(p))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value == "shared":
+                bad.append(f"{p.name}:{node.lineno} names the 'shared' data folder")
+            if (isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "importorskip"
+                    and node.args and isinstance(node.args[0], ast.Constant)
+                    and str(node.args[0].value).startswith("raycal")):
+                bad.append(f"{p.name}:{node.lineno} importorskip of {node.args[0].value}")
+    assert not bad, "\n".join(bad)

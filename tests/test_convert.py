@@ -10,8 +10,7 @@ import raycal
 from raycal.calibrate.convert import convert
 from raycal.cli.main import main
 from raycal.errors import InputError
-
-presets = pytest.importorskip("raycal.sim.presets")
+from raycal.sim import presets
 
 
 def test_pinhole_to_rational_is_exact():

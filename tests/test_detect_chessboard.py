@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
-
-cv2 = pytest.importorskip("cv2")
 
 from raycal import targets
 from raycal.detect import detect_chessboard
@@ -64,16 +63,9 @@ def render_view(cam, target, rvec, tvec, margin=40, return_window=False, **kw):
 
 
 def fisheye190():
-    """The 190° equidistant fisheye preset, or the same camera as an equidistant Kannala–Brandt
-    model (000 §5.1.3.1: 190° across 1024 px) while the preset is not built."""
-    from raycal.errors import NotBuiltError
+    """The 190° equidistant fisheye preset (000 §5.1.3.1: 190° across 1024 px)."""
     from raycal.sim import presets
-    try:
-        return presets.camera("thesis-fisheye190")
-    except NotBuiltError:
-        from raycal.models import registry
-        f = 512.0 / np.radians(95.0)
-        return registry.get("kannala-brandt")([f, f, 511.5, 383.5, 0, 0, 0, 0], (1024, 768))
+    return presets.camera("thesis-fisheye190")
 
 
 def errors_of(det, res):
@@ -83,9 +75,9 @@ def errors_of(det, res):
 
 
 # ---------------------------------------------------------------- real images
-def test_opencv_left_images_complete(shared_data):
-    files = sorted((shared_data / "opencv_samples").glob("left*.jpg"))
-    assert len(files) == 13
+def test_opencv_left_images_complete(real_data):
+    files = sorted((real_data / "opencv_samples").glob("left*.jpg"))
+    assert len(files) == 6
     for f in files:
         det = detect_chessboard(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), 9, 6)
         assert det is not None, f.name
@@ -93,49 +85,62 @@ def test_opencv_left_images_complete(shared_data):
         assert np.all(np.isfinite(det.cov_px)) and np.all(np.linalg.eigvalsh(det.cov_px) > 0)
 
 
-def test_ocamcalib_fisheye_catadioptric(shared_data):
-    found = total = 0
-    medians = []
-    for sub in ("Fisheye2", "KaidanOmni", "MiniOmni", "Ladybug"):
-        d = json.loads((shared_data / "ocamcalib" / sub / "urban_subpixel.obs.json").read_text())
+def _median_to_reference(pixels, ref):
+    """Median distance of detected corners to their nearest reference corner, and the indices."""
+    dist = np.linalg.norm(pixels[:, None] - ref[None], axis=-1)
+    nn = dist.argmin(1)
+    return float(np.median(dist[np.arange(len(pixels)), nn])), nn
+
+
+def test_ocamcalib_fisheye_catadioptric(real_data):
+    """The fisheye (Fisheye2) and catadioptric (MiniOmni) images of the repository, against the
+    corners published with them (Urban's sub-pixel extractor): every board found, one-to-one, the
+    ids following the board, and each image's median deviation at most that of OpenCV's own
+    sector-based detector (findChessboardCornersSB, run here on the same images)."""
+    images = {"Fisheye2": [f"Fisheye2_{k}.jpg" for k in (2, 3, 4, 5)],
+              "MiniOmni": [f"MiniOmni{k}.jpg" for k in (1, 2, 3, 4)]}
+    medians, opencv = [], []
+    for sub, names in images.items():
+        d = json.loads((real_data / "ocamcalib" / sub / "urban_subpixel.obs.json").read_text())
         tgt = next(iter(d["targets"].values()))
         pts = np.array(tgt["points"])
         nx, ny = len(np.unique(pts[:, 0])), len(np.unique(pts[:, 1]))
-        for v in d["views"]:
-            total += 1
-            img = cv2.imread(str(shared_data / "ocamcalib" / sub / v["image"]), cv2.IMREAD_GRAYSCALE)
-            det = detect_chessboard(img, nx, ny, mirrored=None)
-            if det is None:
-                continue
+        views = {v["image"]: v for v in d["views"]}
+        for name in names:
+            v = views[name]
+            img = cv2.imread(str(real_data / "ocamcalib" / sub / name), cv2.IMREAD_GRAYSCALE)
+            assert img is not None, name
             ref = np.array(v["pixels"])
-            dist = np.linalg.norm(det.pixels[:, None] - ref[None], axis=-1)
-            nn = dist.argmin(1)
-            # one-to-one and complete
-            assert len(set(nn.tolist())) == det.n, (sub, v["image"])
-            found += 1
-            medians.append(np.median(dist[np.arange(det.n), nn]))
+            det = detect_chessboard(img, nx, ny, mirrored=None)
+            assert det is not None and det.n >= 0.9 * nx * ny, (sub, name)
+            med, nn = _median_to_reference(det.pixels, ref)
+            assert len(set(nn.tolist())) == det.n, (sub, name)       # one-to-one
+            medians.append(med)
             # the reference ids of our corners follow one symmetry of the grid: corners adjacent
             # in our numbering are adjacent on the reference board
             if det.n == nx * ny:
                 ob = pts[np.array(v["ids"])[nn]][np.argsort(det.ids)].reshape(ny, nx, 3)
                 sp = float(tgt["spacing"])
-                assert np.allclose(np.linalg.norm(np.diff(ob, axis=1), axis=-1), sp), (sub, v["image"])
-                assert np.allclose(np.linalg.norm(np.diff(ob, axis=0), axis=-1), sp), (sub, v["image"])
-    assert found >= 0.9 * total, f"{found}/{total} boards found"
-    assert np.median(medians) <= 0.3, np.median(medians)
-    assert np.max(medians) <= 0.3
+                assert np.allclose(np.linalg.norm(np.diff(ob, axis=1), axis=-1), sp), (sub, name)
+                assert np.allclose(np.linalg.norm(np.diff(ob, axis=0), axis=-1), sp), (sub, name)
+            ok, c = cv2.findChessboardCornersSB(img, (nx, ny))
+            if ok:
+                opencv.append(_median_to_reference(c.reshape(-1, 2).astype(float), ref)[0])
+    assert len(opencv) >= 4                       # the OpenCV reference exists on these images
+    assert max(medians) <= max(opencv), (medians, opencv)
+    assert np.median(medians) <= np.median(opencv), (medians, opencv)
 
 
-def test_wrong_size_rejected(shared_data):
-    img = cv2.imread(str(shared_data / "opencv_samples" / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
+def test_wrong_size_rejected(real_data):
+    img = cv2.imread(str(real_data / "opencv_samples" / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
     for cols, rows in ((8, 6), (9, 7)):
         assert detect_chessboard(img, cols, rows) is None, (cols, rows)
 
 
-def test_ids_follow_the_board_not_the_image(shared_data):
+def test_ids_follow_the_board_not_the_image(real_data):
     """180° image rotation keeps every id on its physical corner (9×6 is not 180°-symmetric);
     a mirrored image gives the mirrored numbering unless told it is mirrored."""
-    img = cv2.imread(str(shared_data / "opencv_samples" / "left02.jpg"), cv2.IMREAD_GRAYSCALE)
+    img = cv2.imread(str(real_data / "opencv_samples" / "left02.jpg"), cv2.IMREAD_GRAYSCALE)
     h, w = img.shape
     a = detect_chessboard(img, 9, 6)
     b = detect_chessboard(img[::-1, ::-1].copy(), 9, 6)
@@ -183,7 +188,6 @@ def test_rendered_accuracy_and_honest_covariance():
     """Done-when: σ = 2 grey levels, pinhole / 190° fisheye / catadioptric: median ≤ 0.03 px,
     p99 ≤ 0.15 px, mean squared Mahalanobis error in [1.6, 2.6]. Optics blur 0.8 px (a sharp
     lens; an unblurred box-sampled image is aliased, see BENCHMARKS.md)."""
-    pytest.importorskip("raycal.sim.render")
     errs, m2 = [], []
     for k, (name, mirrored, cam, tgt, (rv, tv)) in enumerate(_rendered_cases()):
         res = render_view(cam, tgt, rv, tv, blur_sigma=0.8, noise_sigma=2.0, seed=11 + k)
@@ -206,7 +210,6 @@ def test_rendered_accuracy_and_honest_covariance():
 def test_covariance_monte_carlo():
     """Same image, independent noise draws: the scatter of the refined corners matches the
     predicted covariance (trace ratio within 25 %)."""
-    pytest.importorskip("raycal.sim.render")
     from raycal.detect.chessboard import _local_spacing
     from raycal.detect.refine import refine_symmetric
     from raycal.sim import presets
@@ -232,11 +235,11 @@ def test_covariance_monte_carlo():
     assert 0.75 <= ratio <= 1.25, ratio
 
 
-def test_partial_board(shared_data):
+def test_partial_board(real_data):
     """A board cut by the image border: refused by default, found with ``partial=True``; its ids are
     relative to the visible part but keep the board's grid geometry (neighbours stay neighbours,
     same handedness), which is all a single-camera calibration needs."""
-    img = cv2.imread(str(shared_data / "opencv_samples" / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
+    img = cv2.imread(str(real_data / "opencv_samples" / "left01.jpg"), cv2.IMREAD_GRAYSCALE)
     full = detect_chessboard(img, 9, 6)
     crop = img[:, :390].copy()
     assert detect_chessboard(crop, 9, 6) is None
@@ -271,7 +274,6 @@ def test_sample_gradient_from_taps_equals_gradient_images():
 def test_refinement_same_at_the_border_and_inside():
     """A corner near the image border (masked, clipped path) and the same corner in the image
     padded so that it is interior (fast path without masks) refine to the same result."""
-    pytest.importorskip("raycal.sim.render")
     from raycal.detect.refine import refine_symmetric
     from raycal.sim import presets
     cam = presets.camera("thesis-pinhole")

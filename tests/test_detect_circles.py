@@ -2,10 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
-
-pytest.importorskip("cv2")
-pytest.importorskip("raycal.sim.render")
 
 from raycal import targets
 from raycal.detect.circles import (correct_centres, detect_circle_grid, fit_ellipse, find_blobs)
@@ -126,7 +122,7 @@ def test_coded_groups_identify_and_match():
 def test_stand_end_to_end_rendered():
     """A rendered 3-D stand (H3's render_stand, dark dots): blobs measured, coded groups decoded,
     pose from the groups, every dot matched — all ids right (errors to the true centre ≪ 1 px)."""
-    sim_stands = pytest.importorskip("raycal.sim.stands")
+    from raycal.sim import stands as sim_stands
     from raycal.detect.coded import detect_stand
     cam = presets.camera("thesis-pinhole")
     st = _stand()

@@ -19,9 +19,11 @@ def run(*args):
                           capture_output=True, text=True, env=env, cwd=ROOT)
 
 
-def test_detect_writes_observations(shared_data, tmp_path):
+def test_detect_writes_observations(real_data, tmp_path):
+    import cv2
+
     from raycal.observations import load
-    imgs = sorted((shared_data / "opencv_samples").glob("left0[1-3].jpg"))
+    imgs = sorted((real_data / "opencv_samples").glob("left0[1-3].jpg"))
     out = tmp_path / "obs.json"
     p = run(*imgs, "--target", "chessboard:9x6:0.025", "-o", out, "--json")
     assert p.returncode == 0, p.stderr
@@ -33,13 +35,18 @@ def test_detect_writes_observations(shared_data, tmp_path):
     assert all(np.all(np.linalg.eigvalsh(v.cov_px) > 0) for v in obs.views)
     raw = json.loads(out.read_text())
     assert "cov_px" in raw["views"][0] and raw["targets"]["board"]["cols"] == 9
-    # published-reference sanity: left01's first corner (OpenCV's sample ordering, rot180 here)
-    px = obs.views[0].pixels[obs.views[0].ids == 0][0]
-    assert np.linalg.norm(px - [244.4, 94.1]) < 0.5
+    # reference: OpenCV's corners of left01 (findChessboardCorners + cornerSubPix, run here);
+    # every written corner is one of them, within half a pixel
+    img = cv2.imread(str(imgs[0]), cv2.IMREAD_GRAYSCALE)
+    ok, c = cv2.findChessboardCorners(img, (9, 6))
+    c = cv2.cornerSubPix(img, c, (11, 11), (-1, -1),
+                         (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-3)).reshape(-1, 2)
+    d = np.linalg.norm(obs.views[0].pixels[:, None] - c[None], axis=-1)
+    assert ok and d.min(1).max() < 0.5 and len(set(d.argmin(1).tolist())) == 54
 
 
-def test_errors_exit_2_and_no_file(shared_data, tmp_path):
-    img = shared_data / "opencv_samples" / "left01.jpg"
+def test_errors_exit_2_and_no_file(real_data, tmp_path):
+    img = real_data / "opencv_samples" / "left01.jpg"
     out = tmp_path / "o.json"
     p = run(img, "--target", "chessboard:8x6:0.025", "-o", out, "--json")
     assert p.returncode == 2 and not out.exists()

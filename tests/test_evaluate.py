@@ -95,28 +95,6 @@ def test_cli_calibrate_and_evaluate_json(tmp_path, capsys):
     assert "unknown model" in capsys.readouterr().err
 
 
-def test_babelcalib_plane_held_out_beats_opencv(shared_data):
-    """ov_plane: train → test; raycal's best wide-angle model vs OpenCV's omnidir (the only
-    OpenCV calibrator that succeeds on this set; fisheye asserts in InitExtrinsics and the
-    pinhole calibrators cannot represent its 181° field), same evaluation protocol."""
-    import cv2
-    import raycal
-    from raycal import observations
-    tr = observations.load(shared_data / "babelcalib" / "ov_plane" / "train.obs.json")
-    te = observations.load(shared_data / "babelcalib" / "ov_plane" / "test.obs.json")
-    res = calibrate(tr, "kannala-brandt")
-    ours = evaluate(res.model, te)["rms_px"]
-    X = [tr.object_points(v).reshape(1, -1, 3) for v in tr.views]
-    q = [v.pixels.reshape(1, -1, 2) for v in tr.views]
-    rms, K, xi, D, *_ = cv2.omnidir.calibrate(X, q, tr.image_size, np.zeros((3, 3)), np.zeros((1, 1)),
-                                              np.zeros((1, 4)), cv2.omnidir.CALIB_FIX_SKEW,
-                                              (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-8))
-    cvm = raycal.from_opencv(K, D.ravel(), tr.image_size, kind="omnidir", xi=float(np.ravel(xi)[0]))
-    theirs = evaluate(cvm, te)["rms_px"]
-    assert ours <= theirs, (ours, theirs)
-    assert ours < 0.5
-
-
 def test_model_auto_picks_lowest_held_out_error():
     from raycal.analysis import select_model
     truth = kb()

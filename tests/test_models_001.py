@@ -4,6 +4,7 @@ Eq 3.47 sign question, the generalised angular form's special cases, the AP base
 and term structure, and the safeguarded inversion at the border."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -150,7 +151,6 @@ def test_sqrt_free_c2w_sign_verdict(rng):
 
 def test_extended_omni_equals_cv2_omnidir(rng):
     """With A3 = 0 the model is cv2.omnidir (Mei) with D = (A1, A2, B2, B1): 10,000 points."""
-    cv2 = pytest.importorskip("cv2")
     p = [510.0, 1.25, 642.5, 481.0, -0.21, 0.045, 0.0, 3e-4, -2e-4]
     m = get("extended-omni")(p, (1280, 960))
     P = _dirs(rng, 10000, np.radians(105)) * rng.uniform(0.5, 30, (10000, 1))
@@ -164,10 +164,7 @@ def test_extended_omni_equals_cv2_omnidir(rng):
                                       mei["xi"], D)
     assert np.abs(qc.reshape(-1, 2) - q[ok]).max() <= 1e-6
     # and raycal's own mei model (if built) agrees exactly
-    try:
-        Mei = get("mei")
-    except Exception:
-        return
+    Mei = get("mei")
     mm = Mei([p[1], p[0], p[0], 0.0, p[2], p[3], p[4], p[5], p[8], p[7]], (1280, 960))
     np.testing.assert_allclose(mm.project(P[ok]), q[ok], atol=1e-9)
 
@@ -244,7 +241,6 @@ def test_modified_orthogonal_special_cases(rng):
 # ------------------------------------------------------------------------------------------------
 def test_brown_fraser_equals_opencv(rng):
     """Brown–Fraser with C2 = 0 is OpenCV's 5-coefficient model (k = A, p1 = B2, p2 = B1)."""
-    cv2 = pytest.importorskip("cv2")
     Cy, Sxy, xh, yh, A1, A2, A3, B1, B2 = 980.0, 1.003, 641.0, 479.0, -0.3, 0.11, -0.02, 5e-4, -4e-4
     m = get("brown-fraser")([Cy, Sxy, xh, yh, A1, A2, A3, B1, B2, 0.0], (1280, 960))
     P = np.concatenate([rng.uniform(-0.6, 0.6, (10000, 2)), np.ones((10000, 1))], -1)
@@ -280,7 +276,6 @@ def test_border_inversion_never_silently_wrong(rng):
     """Strong barrel distortion whose radial map folds inside the image: every pixel either
     back-projects to a ray that re-projects onto it (≤ 1e-9 px) or is NaN; pixels beyond the fold
     are NaN, where cv2.undistortPoints returns a wrong ray."""
-    cv2 = pytest.importorskip("cv2")
     p = [900.0, 1.0, 640.0, 480.0, -0.55, 0.0, 0.0, 0.0, 0.0, 0.0]
     m = get("brown-fraser")(p, (1280, 960))
     s_lim = m.s_limit

@@ -82,7 +82,9 @@ def test_target_spec():
             ob.parse_target_spec(bad)
 
 
-def test_real_files_load(shared_data):
-    for p in sorted(shared_data.rglob("*.obs.json")):
+def test_real_files_load(real_data):
+    files = sorted(real_data.rglob("*.obs.json"))
+    assert len(files) == 4                       # the four OCamCalib cameras' corner sets
+    for p in files:
         o = ob.load(p)
         assert o.n_points > 0 and len(o.views) > 0

@@ -1,7 +1,8 @@
 """``scaramuzza`` against published OCamCalib / Improved-OCamCalib results.
 
-For every camera in ``../shared/data/ocamcalib/*/reference.json`` and every corner set there, the
-stored model and extrinsics (``RRfin`` columns ``r1 r2 t`` in mm, OCamCalib camera frame) with the
+For every camera in ``tests/data/real/ocamcalib/*/reference.json`` and its ``urban_subpixel`` corner
+set (the one the repository holds; all five corner sets of each camera, 20 published values, are
+checked by ``benchmarks/bench_ocamcalib_reference.py`` on the full data), the stored model and extrinsics (``RRfin`` columns ``r1 r2 t`` in mm, OCamCalib camera frame) with the
 board points of the matching ``<method>.obs.json`` reproduce the stored ``rms_per_point_px`` to
 1e-6 relative. What OCamCalib computes (``reprojectpoints``/``world2cam``): ``xx = RRfin · [X; Y; 1]``
 (board in mm), projection through the polynomial root *with* the affine ``c, d, e``, error
@@ -19,15 +20,6 @@ import pytest
 from raycal.models.scaramuzza import Scaramuzza, from_ocamcalib
 
 CAMERAS = ["Fisheye2", "KaidanOmni", "Ladybug", "MiniOmni"]
-
-
-def _cases(shared_data):
-    out = []
-    for cam in CAMERAS:
-        ref = json.loads((shared_data / "ocamcalib" / cam / "reference.json").read_text())
-        for method, r in ref["results"].items():
-            out.append((cam, method, r))
-    return out
 
 
 def _model_from_stored(r, image_size):
@@ -56,28 +48,34 @@ def _reprojection(model, r, obs):
     return np.concatenate(err)
 
 
+def check_published_rms(cam_dir, method):
+    """The stored model and extrinsics of ``method`` in ``cam_dir/reference.json`` reproduce its
+    published per-point and per-coordinate RMS on ``cam_dir/<method>.obs.json`` to 1e-6 relative;
+    returns the RMS."""
+    r = json.loads((cam_dir / "reference.json").read_text())["results"][method]
+    obs = json.loads((cam_dir / f"{method}.obs.json").read_text())
+    model = _model_from_stored(r, tuple(obs["image_size"]))
+    e2 = _reprojection(model, r, obs)
+    assert e2.size == r["n_points"] and np.all(np.isfinite(e2)), method
+    rms = float(np.sqrt(np.mean(e2)))
+    assert rms == pytest.approx(r["rms_per_point_px"], rel=1e-6), (cam_dir.name, method, rms)
+    # per-coordinate RMS is the per-point RMS / sqrt(2)
+    assert rms / np.sqrt(2) == pytest.approx(r["rms_per_coord_px"], rel=1e-6)
+    return rms
+
+
 @pytest.mark.parametrize("cam", CAMERAS)
-def test_ocamcalib_reference_rms(shared_data, cam):
-    ref = json.loads((shared_data / "ocamcalib" / cam / "reference.json").read_text())
-    assert len(ref["results"]) >= 5
-    for method, r in ref["results"].items():
-        obs = json.loads((shared_data / "ocamcalib" / cam / f"{method}.obs.json").read_text())
-        model = _model_from_stored(r, tuple(obs["image_size"]))
-        e2 = _reprojection(model, r, obs)
-        assert e2.size == r["n_points"] and np.all(np.isfinite(e2)), method
-        rms = float(np.sqrt(np.mean(e2)))
-        assert rms == pytest.approx(r["rms_per_point_px"], rel=1e-6), (cam, method, rms)
-        # per-coordinate RMS is the per-point RMS / sqrt(2)
-        assert rms / np.sqrt(2) == pytest.approx(r["rms_per_coord_px"], rel=1e-6)
+def test_ocamcalib_reference_rms(real_data, cam):
+    check_published_rms(real_data / "ocamcalib" / cam, "urban_subpixel")
 
 
-def test_without_affine_does_not_match(shared_data):
+def test_without_affine_does_not_match(real_data):
     """The stored RMS needs the affine c, d, e (OCamCalib's world2cam), not the bare
     polynomial: dropping it changes the Urban results by far more than the tolerance."""
     cam = "Fisheye2"
-    ref = json.loads((shared_data / "ocamcalib" / cam / "reference.json").read_text())
+    ref = json.loads((real_data / "ocamcalib" / cam / "reference.json").read_text())
     r = ref["results"]["urban_subpixel"]
-    obs = json.loads((shared_data / "ocamcalib" / cam / "urban_subpixel.obs.json").read_text())
+    obs = json.loads((real_data / "ocamcalib" / cam / "urban_subpixel.obs.json").read_text())
     m = _model_from_stored(r, tuple(obs["image_size"]))
     p = m.params.copy()
     p[2:5] = [1.0, 0.0, 0.0]
@@ -86,13 +84,13 @@ def test_without_affine_does_not_match(shared_data):
     assert abs(rms0 / r["rms_per_point_px"] - 1) > 0.1
 
 
-def test_stored_inverse_polynomial_vs_root(shared_data):
+def test_stored_inverse_polynomial_vs_root(real_data):
     """Urban's stored ``pol`` (world2cam_fast: ρ = polyval(pol, atan(z_oc/n))) approximates the
     root projection; our Chebyshev inverse polynomial is at least as accurate over the image."""
     cam = "Fisheye2"
-    ref = json.loads((shared_data / "ocamcalib" / cam / "reference.json").read_text())
+    ref = json.loads((real_data / "ocamcalib" / cam / "reference.json").read_text())
     r = ref["results"]["urban_subpixel"]
-    obs = json.loads((shared_data / "ocamcalib" / cam / "urban_subpixel.obs.json").read_text())
+    obs = json.loads((real_data / "ocamcalib" / cam / "urban_subpixel.obs.json").read_text())
     m = _model_from_stored(r, tuple(obs["image_size"]))
     pol = np.asarray(r["model_as_stored"]["pol_inverse"], dtype=np.float64)
     # rays of the pixels inside the image disc the corners occupy

@@ -9,8 +9,7 @@ from raycal.errors import InputError
 from raycal.geometry import plucker
 from raycal.geometry.uncertain_lines import from_reduced, reduced_to_cov
 from raycal.models.surface import SurfaceModel, fill_gaps
-
-presets = pytest.importorskip("raycal.sim.presets")
+from raycal.sim import presets
 
 
 def thesis_square(dd, w=1024, h=768):
