@@ -10,7 +10,7 @@ from raycal.calibrate import calibrate
 from raycal.calibrate.init import generic_init
 from raycal.calibrate.pose import estimate_pose
 from raycal.calibrate.synthetic import simulate_views
-from raycal.errors import DegenerateError, InputError, NotBuiltError
+from raycal.errors import DegenerateError, InputError
 from raycal.geometry import so3
 from raycal.models import registry
 from raycal.observations import Observations, Target, View
@@ -106,7 +106,7 @@ def test_outliers_and_known_sigma():
     res = calibrate(obs, "kannala-brandt")
     assert not res.inliers[1][5] and not res.inliers[4][0]
     assert res.sigma_known and 0.85 < res.sigma0 < 1.15     # σ given: σ0 ≈ 1
-    assert res.rms_px < 0.35
+    assert res.rms_px < 0.35                                # simulation truth: √2 · 0.2 px = 0.28
 
 
 def test_fixed_parameters_stay():
@@ -179,16 +179,13 @@ def test_degenerate_inputs():
         calibrate(Observations((640, 480), {"board": tgt}, views), "pinhole")
 
 
-def test_unbuilt_and_unknown_models():
+def test_unknown_models():
     truth = kb190()
     obs, _ = simulate_views(truth, n_views=4, sigma_px=0.1, seed=1)
     with pytest.raises(InputError, match="unknown model"):
         calibrate(obs, "no-such-model")
-    try:
-        import raycal.calibrate.freefunction  # noqa: F401
-    except ModuleNotFoundError:
-        with pytest.raises(NotBuiltError):
-            calibrate(obs, "kannala-brandt+ff")
+    with pytest.raises(InputError, match="unknown model"):
+        calibrate(obs, "no-such-model+ff")
 
 
 def test_reduced_monte_carlo_coverage_and_trace_ratio():

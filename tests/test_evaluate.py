@@ -85,7 +85,7 @@ def test_cli_calibrate_and_evaluate_json(tmp_path, capsys):
     d = json.loads(out)
     assert set(d) == {"model", "rms_px", "views", "points", "outliers", "converged"}
     assert d["model"] == "kannala-brandt" and d["views"] == 6 and d["converged"] is True
-    assert 0.1 < d["rms_px"] < 0.17
+    assert 0.1 < d["rms_px"] < 0.17        # simulation truth: σ = 0.1 px per coordinate → √2σ = 0.141
     code, out = _cli(["evaluate", str(tmp_path / "m.json"), str(p), "--json"])
     e = json.loads(out)
     assert code == 0 and set(e) == {"rms_px", "views", "points"} and e["points"] == obs.n_points

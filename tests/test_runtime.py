@@ -64,7 +64,7 @@ def test_output_matches_float64_remap(pin_rect, channels, dtype):
     # exact fractional weights (no coordinate quantisation): only the final rounding (½) remains,
     # plus float round-off (≤ ~1e-4 grey levels for 8-bit)
     assert diff.max() <= 0.5 + 1e-3, diff.max()
-    assert diff.mean() < 0.26
+    assert diff.mean() < 0.26                          # rounding alone: E|U(−½, ½)| = 0.25
     # against the exact (float64 model) map: the tables' ≤ threshold map error only
     yy, xx = np.mgrid[0:h, 0:w]
     E = r.exact_map(np.stack([xx.ravel(), yy.ravel()], 1).astype(float))
