@@ -55,6 +55,8 @@ def baseline_refine():
         _BASELINE["refine"] = None
         return None
     import raycal.calibrate  # noqa: F401  (the package the baseline's relative imports resolve in)
+    import raycal.tables
+    sys.modules.setdefault("raycal.calibrate.ff_tables", raycal.tables)   # where its tables were then
     name = "raycal.calibrate._freefunction_baseline"
     path = Path(tempfile.mkdtemp()) / "freefunction_baseline.py"
     path.write_text(src)
