@@ -76,6 +76,16 @@ def test_models_import_no_higher_layer():
     assert not bad, "\n".join(bad)
 
 
+def test_tables_and_runtime_sit_low():
+    """The tables import nothing of raycal (numpy only); the runtime only the tables, the
+    compiled core and the errors, so embedding a rectifier needs no calibration code."""
+    bad = [f"{m}:{ln} imports {t}" for m in MODULES if _package(m) == "tables"
+           for ln, t, _, _ in _imports(m) if _package(t) != "tables"]
+    bad += [f"{m}:{ln} imports {t}" for m in MODULES if _package(m) == "runtime"
+            for ln, t, _, _ in _imports(m) if _package(t) not in ("runtime", "tables", "core", "errors")]
+    assert not bad, "\n".join(bad)
+
+
 def test_no_private_name_crosses_a_package():
     """``from raycal.A... import _x`` inside raycal.B is a private helper used across packages.
     The compiled extension modules (``raycal.core._models`` ...) are named by the build and are
