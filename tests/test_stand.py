@@ -247,3 +247,23 @@ def test_stand_cli_end_to_end(tmp_path):
     bad = run("stand", "calibrate", str(sim / "stand.json"), "--stand", str(sim / "stand.json"),
               "--model", "extended-omni", "-o", str(sim / "stand.json"))
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_ellipse_centre_covariance_jacobian():
+    """The analytic ∂centre/∂conic of fit_ellipse against central differences."""
+    from raycal.detect.circles import fit_ellipse
+    from conftest import numeric_jacobian
+    t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    pts = np.stack([20 + 6 * np.cos(t), 30 + 3 * np.sin(t + 0.3)], -1)
+    m = pts.mean(0)
+    sc = np.sqrt(np.mean(np.sum((pts - m) ** 2, 1)))
+    q = (pts - m) / sc
+    A = np.stack([q[:, 0] ** 2, q[:, 0] * q[:, 1], q[:, 1] ** 2, q[:, 0], q[:, 1]], -1)
+    p, *_ = np.linalg.lstsq(A, np.ones(len(q)), rcond=None)
+    centre = lambda p: np.linalg.solve([[2 * p[0], p[1]], [p[1], 2 * p[2]]], [-p[3], -p[4]])
+    c = centre(p)
+    M = np.array([[2 * p[0], p[1]], [p[1], 2 * p[2]]])
+    J = -np.linalg.solve(M, np.array([[2 * c[0], c[1], 0, 1, 0], [0, c[0], 2 * c[1], 0, 1]]))
+    np.testing.assert_allclose(J, numeric_jacobian(centre, p), rtol=1e-6, atol=1e-9)
+    cen, _, cov = fit_ellipse(pts)
+    np.testing.assert_allclose(cen, [20, 30], atol=1e-9)

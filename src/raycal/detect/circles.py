@@ -170,12 +170,9 @@ def fit_ellipse(pts):
         Cp = sa2 * np.linalg.inv(A.T @ A)
     except np.linalg.LinAlgError:
         return None, None, None
-    J = np.zeros((2, 5))
-    for k in range(5):
-        dp = np.zeros(5)
-        dp[k] = 1e-7
-        a2, b2, c2, d2, e2 = p + dp
-        J[:, k] = (np.linalg.solve([[2 * a2, b2], [b2, 2 * c2]], [-d2, -e2]) - cen) / 1e-7
+    # analytic: M c = −(d, e) ⇒ ∂c/∂p = −M⁻¹ (∂M/∂p c + ∂(d, e)/∂p)
+    cx, cy = cen
+    J = -np.linalg.solve(M, np.array([[2 * cx, cy, 0.0, 1.0, 0.0], [0.0, cx, 2 * cy, 0.0, 1.0]]))
     cov = J @ Cp @ J.T * sc * sc
     return cen * sc + m, np.sqrt(s2), cov
 

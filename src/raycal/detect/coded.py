@@ -23,12 +23,6 @@ from ..errors import DegenerateError
 from ..targets.coded import TRIPLES
 
 
-def _bary(p, a, b, c):
-    T = np.array([[a[0] - c[0], b[0] - c[0]], [a[1] - c[1], b[1] - c[1]]])
-    l1, l2 = np.linalg.solve(T, p - c)
-    return np.array([l1, l2, 1 - l1 - l2])
-
-
 def decode_groups(pixels, *, max_size: float = np.inf, tol: float = 0.04, mirrored: bool = False,
                   deviations: bool = False):
     """Decode coded groups among ``pixels (N, 2)``.
@@ -48,36 +42,41 @@ def decode_groups(pixels, *, max_size: float = np.inf, tol: float = 0.04, mirror
     tree = cKDTree(P)
     k = min(len(P), 7)
     _, nn = tree.query(P, k=k)
+    # every point as the candidate interior dot D, every 3 of its 6 nearest neighbours as the
+    # triangle: barycentric weights of all candidates at once
+    combos = np.array(list(combinations(range(1, k), 3)))               # (C, 3)
+    tri = nn[:, combos]                                                 # (N, C, 3)
+    A, B, Cv = P[tri[..., 0]], P[tri[..., 1]], P[tri[..., 2]]
+    D = P[:, None, :]
+    det = (A[..., 0] - Cv[..., 0]) * (B[..., 1] - Cv[..., 1]) - (B[..., 0] - Cv[..., 0]) * (A[..., 1] - Cv[..., 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l1 = ((D[..., 0] - Cv[..., 0]) * (B[..., 1] - Cv[..., 1]) - (B[..., 0] - Cv[..., 0]) * (D[..., 1] - Cv[..., 1])) / det
+        l2 = ((A[..., 0] - Cv[..., 0]) * (D[..., 1] - Cv[..., 1]) - (D[..., 0] - Cv[..., 0]) * (A[..., 1] - Cv[..., 1])) / det
+    lam = np.stack([l1, l2, 1 - l1 - l2], -1)                          # (N, C, 3)
+    pts = np.stack([A, B, Cv, np.broadcast_to(D, A.shape)], -2)        # (N, C, 4, 2)
+    size = np.max(np.linalg.norm(pts[..., :, None, :] - pts[..., None, :, :], axis=-1), axis=(-1, -2))
+    order = np.argsort(-lam, axis=-1)
+    dev_all = np.max(np.abs(TRIPLES[None, None] - np.take_along_axis(lam, order, -1)[:, :, None]), -1)
+    t_all = np.argmin(dev_all, -1)
+    dev = np.take_along_axis(dev_all, t_all[..., None], -1)[..., 0]
+    ok = (np.abs(det) > 0) & np.all(lam > 0, -1) & (size <= max_size) & (dev <= tol)
     out = []
-    for d in range(len(P)):                  # every point as the candidate interior dot D
+    for d in np.nonzero(ok.any(1))[0]:
         best = None
-        for tri in combinations(nn[d][1:], 3):
-            pts = P[list(tri) + [d]]
-            if np.max(np.linalg.norm(pts[:, None] - pts[None], axis=-1)) > max_size:
-                continue
-            try:
-                lam = _bary(P[d], *P[list(tri)])
-            except np.linalg.LinAlgError:
-                continue
-            if not np.all(lam > 0):
-                continue
+        for c in np.nonzero(ok[d])[0][np.argsort(dev[d][ok[d]])]:
             # clear zone: no other point within 1.3× the group's radius about its centre
-            cen = pts.mean(0)
-            rr = 1.3 * np.max(np.linalg.norm(pts - cen, axis=1))
-            if len(tree.query_ball_point(cen, rr)) != 4:
-                continue
-            order = np.argsort(-lam)
-            dev = np.max(np.abs(TRIPLES - lam[order]), axis=1)
-            t = int(np.argmin(dev))
-            if dev[t] <= tol and (best is None or dev[t] < best[0]):
-                best = (dev[t], t, [tri[o] for o in order])
+            cen = pts[d, c].mean(0)
+            rr = 1.3 * np.max(np.linalg.norm(pts[d, c] - cen, axis=1))
+            if len(tree.query_ball_point(cen, rr)) == 4:
+                best = (dev[d, c], int(t_all[d, c]), [int(tri[d, c, o]) for o in order[d, c]])
+                break
         if best is None:
             continue
-        dev, t, v = best
+        dv, t, v = best
         a_, b_ = P[v[1]] - P[v[0]], P[v[2]] - P[v[0]]
         cross = a_[0] * b_[1] - a_[1] * b_[0]
         odd = (cross < 0) != bool(mirrored)
-        out.append((dev, 2 * t + int(odd), [int(v[0]), int(v[1]), int(v[2]), int(d)]))
+        out.append((dv, 2 * t + int(odd), [int(v[0]), int(v[1]), int(v[2]), int(d)]))
     # best matches first; a point belongs to one group and a code is read once
     out.sort(key=lambda x: x[0])
     used, codes, res = set(), set(), []
