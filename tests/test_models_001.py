@@ -11,6 +11,13 @@ from raycal.models import extended_omni as eo
 from raycal.models.registry import get
 
 
+
+def _formula(m):
+    """The model's formulas beyond its field disc (raycal.models.base): these tests use a
+    placeholder image size, and check maths, not the domain."""
+    m.field = lambda: (0.0, 0.0, np.inf)
+    return m
+
 def _rot(rng):
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
@@ -103,14 +110,14 @@ def test_angular_special_cases(rng):
     phi = np.linspace(0, np.radians(80), 50)
     a1 = 400.0
     np.testing.assert_allclose(eo.angular_radius(phi, a1, 0.0), a1 * np.tan(phi), rtol=1e-12)
-    ster = get("stereographic")([a1 / 2, a1 / 2, 0.0, 0.0], (100, 100))
+    ster = _formula(get("stereographic")([a1 / 2, a1 / 2, 0.0, 0.0], (100, 100)))
     d = np.stack([np.sin(phi), 0 * phi, np.cos(phi)], -1)
     np.testing.assert_allclose(eo.angular_radius(phi, a1, 1.0), ster.project(d)[:, 0], rtol=1e-12)
     f = 300.0
     for big in (1e4, 1e6):
         err = np.abs(eo.angular_radius(phi, big * f, big) - f * np.sin(phi)).max()
         assert err <= 1.01 * f / big
-    orth = get("orthographic")([f, f, 0.0, 0.0], (100, 100))
+    orth = _formula(get("orthographic")([f, f, 0.0, 0.0], (100, 100)))
     np.testing.assert_allclose(eo.angular_radius(phi, 1e9 * f, 1e9), orth.project(d)[:, 0], atol=1e-6)
 
 
@@ -208,10 +215,10 @@ def test_angular_closed_forms_and_fov(rng):
     cases = {"equidistant": f * t, "stereographic": 2 * f * np.tan(t / 2),
              "equisolid": 2 * f * np.sin(t / 2)}
     for name, r in cases.items():
-        m = get(name)([f, f, 0.0, 0.0], (100, 100))
+        m = _formula(get(name)([f, f, 0.0, 0.0], (100, 100)))
         np.testing.assert_allclose(m.project(d)[:, 0], r, rtol=1e-12)
         np.testing.assert_allclose(m.backproject(np.stack([r, 0 * r], -1))[:, :3], d, atol=1e-12)
-    orth = get("orthographic")([f, f, 0.0, 0.0], (100, 100))
+    orth = _formula(get("orthographic")([f, f, 0.0, 0.0], (100, 100)))
     q = orth.project(d)
     assert np.all(np.isfinite(q[t < np.pi / 2])) and np.all(np.isnan(q[t >= np.pi / 2]))
     assert np.isnan(orth.backproject([[1.01 * f, 0.0]])).all()
@@ -222,14 +229,14 @@ def test_modified_orthogonal_special_cases(rng):
     by the bracketed Newton exactly, and beyond its fold the pixels are NaN."""
     d = _dirs(rng, 500, np.radians(85))
     f = 400.0
-    mo = get("modified-orthogonal")([f, 1.0, 10.0, 20.0, 1.0, 0.0, 0.0], (100, 100))
-    orth = get("orthographic")([f, f, 10.0, 20.0], (100, 100))
+    mo = _formula(get("modified-orthogonal")([f, 1.0, 10.0, 20.0, 1.0, 0.0, 0.0], (100, 100)))
+    orth = _formula(get("orthographic")([f, f, 10.0, 20.0], (100, 100)))
     np.testing.assert_allclose(mo.project(d), orth.project(d), atol=1e-9)
-    mo2 = get("modified-orthogonal")([2 * f, 1.0, 10.0, 20.0, 0.5, 0.0, 0.0], (100, 100))
-    eqs = get("equisolid")([f, f, 10.0, 20.0], (100, 100))
+    mo2 = _formula(get("modified-orthogonal")([2 * f, 1.0, 10.0, 20.0, 0.5, 0.0, 0.0], (100, 100)))
+    eqs = _formula(get("equisolid")([f, f, 10.0, 20.0], (100, 100)))
     np.testing.assert_allclose(mo2.project(d), eqs.project(d), atol=1e-9)
     # folding extension: r'(θ) = 0 inside (0, π)
-    m = get("modified-orthogonal")([600.0, 1.0, 0.0, 0.0, 0.5, 3.0, -0.8], (100, 100))
+    m = _formula(get("modified-orthogonal")([600.0, 1.0, 0.0, 0.0, 0.5, 3.0, -0.8], (100, 100)))
     tmax = m.theta_max
     assert 0.5 < tmax < np.pi
     rmax = m._radial(np.array([tmax]), False)[0][0]

@@ -152,6 +152,9 @@ def test_random_strong_lenses_every_valid_point_is_recovered():
         d[8:12] = rng.normal(0, 2e-3, 4)
         d[12:] = rng.normal(0, 0.05, 2)
         m = cls(np.r_[600, 610, 640, 400, d], (1280, 800))
+        # the inverse itself, up to r_max: without the field disc (base.py), which would cut
+        # most of this disc off (tests/test_model_domains.py tests the field)
+        m.field = lambda: (0.0, 0.0, np.inf)
         r = min(0.999 * m.r_max, 3.0) * np.sqrt(rng.uniform(0, 1, 2000))
         ph = rng.uniform(-np.pi, np.pi, 2000)
         P = np.stack([r * np.cos(ph), r * np.sin(ph), np.ones_like(r)], -1)

@@ -25,6 +25,7 @@ def _cone(c, eps):
 @pytest.mark.parametrize("xi", [0.6, 0.95, 1.7])
 def test_mei_domain_boundary(xi):
     m = MEI([xi, 700, 700, 0.0, 640, 400, 0.0, 0.0, 0.0, 0.0], (1280, 800))
+    m.field = lambda: (0.0, 0.0, np.inf)    # the model's own limit, not the field (base.py)
     w = min(xi, 1 / xi)
     q = m.project(_cone(-w, 1e-6))
     assert np.all(np.isnan(q[0])) and np.all(np.isfinite(q[1]))
@@ -68,6 +69,7 @@ def test_double_sphere_domain_boundary_and_invalid_pixels():
 def test_eucm_domain_boundary():
     for a in (0.3, 0.72):
         m = EUCM([400.0, 400.0, 640.0, 400.0, a, 1.3], (1280, 800))
+        m.field = lambda: (0.0, 0.0, np.inf)    # the model's own limit, not the field (base.py)
         w = m.w()
         assert w == pytest.approx(a / (1 - a) if a <= 0.5 else (1 - a) / a)
         # boundary direction: z = -w rho with rho² = beta (1 - z²) + z²

@@ -51,9 +51,14 @@ def test_pinhole_family_matches_cv2_projectPoints(count, case, rng):
     assert m.kind == expected_kind
     P = _pinhole_points(rng, min(1.5, 0.98 * m.r_max))
     uv = m.project(P)
-    assert np.all(np.isfinite(uv)), "points sampled inside the valid domain must project"
     ref, _ = cv2.projectPoints(P, ZERO3, ZERO3, K, dist)
-    err = np.abs(uv - ref[:, 0]).max()
+    # inside r < r_max the domain ends only at the field disc (one image diagonal about the
+    # image centre, raycal.models.base): finite exactly where OpenCV's pixel lies in it
+    inside = m.in_field(ref[:, 0])
+    assert inside.mean() > 0.5
+    assert np.array_equal(np.all(np.isfinite(uv), -1), inside), \
+        "points inside the valid domain must project, the others must be NaN"
+    err = np.abs(uv[inside] - ref[inside, 0]).max()
     assert err <= TOL_PX, f"max |raycal - cv2.projectPoints| = {err:.3g} px"
 
 
@@ -95,9 +100,13 @@ def test_mei_matches_cv2_omnidir(xi, D, rng):
     assert len(v) == N
     P = v * np.exp(rng.uniform(np.log(0.2), np.log(50.0), N))[:, None]
     uv = m.project(P)
-    assert np.all(np.isfinite(uv))
     ref, _ = cv2.omnidir.projectPoints(P[None], ZERO3, ZERO3, K, xi, D[None])
-    err = np.abs(uv - ref[0]).max()
+    # the domain also ends at the field disc (raycal.models.base): finite exactly where OpenCV's
+    # pixel lies in it
+    inside = m.in_field(ref[0])
+    assert inside.mean() > 0.5
+    assert np.array_equal(np.all(np.isfinite(uv), -1), inside)
+    err = np.abs(uv[inside] - ref[0][inside]).max()
     assert err <= TOL_PX, f"max |raycal - cv2.omnidir.projectPoints| = {err:.3g} px"
 
 

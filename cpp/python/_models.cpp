@@ -120,22 +120,38 @@ static Out backproject_newton(const Cam& cam, const In& uv, int threads) {
   return out;
 }
 
-static rc::BrownCamera brown(const In& coef, bool tilted, double s_max) {
+// field: (centre x, centre y, radius) of the field disc (CameraModel.field); empty: unbounded
+static rc::Field field_of(const In& f) {
+  rc::Field out;
+  if (f.ndim() == 1 && f.shape(0) == 0) return out;
+  need(f, 3, "field (centre x, centre y, radius)");
+  out.cx = f.data()[0];
+  out.cy = f.data()[1];
+  out.r = f.data()[2];
+  return out;
+}
+
+static rc::BrownCamera brown(const In& coef, bool tilted, double s_max, const In& field) {
   need(coef, 18, "coef (fx fy cx cy + 14 OpenCV coefficients)");
   rc::BrownCamera cam = rc::BrownCamera::make(coef.data(), tilted);
   if (!std::isnan(s_max)) cam.s_max = s_max;
+  cam.field = field_of(field);
   return cam;
 }
 
-static rc::KannalaBrandtCamera kb(const In& coef, double theta_max) {
+static rc::KannalaBrandtCamera kb(const In& coef, double theta_max, const In& field) {
   need(coef, 8, "coef (fx fy cx cy k1 k2 k3 k4)");
-  return rc::KannalaBrandtCamera::make(coef.data(), std::isnan(theta_max) ? -1.0 : theta_max);
+  rc::KannalaBrandtCamera cam =
+      rc::KannalaBrandtCamera::make(coef.data(), std::isnan(theta_max) ? -1.0 : theta_max);
+  cam.field = field_of(field);
+  return cam;
 }
 
-static rc::MeiCamera mei(const In& coef, double s_max) {
+static rc::MeiCamera mei(const In& coef, double s_max, const In& field) {
   need(coef, 10, "coef (xi fx fy s cx cy k1 k2 p1 p2)");
   rc::MeiCamera cam = rc::MeiCamera::make(coef.data());
   if (!std::isnan(s_max)) cam.s_max = s_max;
+  cam.field = field_of(field);
   return cam;
 }
 
@@ -143,19 +159,20 @@ NB_MODULE(_models, m) {
   m.doc() = "Batch projection / exact back projection of the Brown, Kannala-Brandt and Mei models";
   const double nan = rc::kNaN;
 
-  m.def("brown_project", [](In coef, bool tilted, double s_max, In P, int threads) {
-    return project_batch(brown(coef, tilted, s_max), P, threads);
-  }, "coef"_a, "tilted"_a, "s_max"_a, "points"_a, "threads"_a = 0,
+  m.def("brown_project", [](In coef, bool tilted, double s_max, In P, In field, int threads) {
+    return project_batch(brown(coef, tilted, s_max, field), P, threads);
+  }, "coef"_a, "tilted"_a, "s_max"_a, "points"_a, "field"_a, "threads"_a = 0,
      "Brown family projection; coef = fx fy cx cy k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 tau_x "
-     "tau_y; s_max = NaN computes the radial limit in C++.");
-  m.def("brown_backproject", [](In coef, bool tilted, double s_max, In uv, int threads) {
-    return backproject_newton(brown(coef, tilted, s_max), uv, threads);
-  }, "coef"_a, "tilted"_a, "s_max"_a, "pixels"_a, "threads"_a = 0);
-  m.def("kb_project", [](In coef, double theta_max, In P, int threads) {
-    return project_batch(kb(coef, theta_max), P, threads);
-  }, "coef"_a, "theta_max"_a, "points"_a, "threads"_a = 0);
-  m.def("kb_backproject", [](In coef, double theta_max, In uv, int threads) {
-    const auto cam = kb(coef, theta_max);
+     "tau_y; s_max = NaN computes the radial limit in C++; field = (centre x, centre y, "
+     "radius) of the field disc, or empty for none.");
+  m.def("brown_backproject", [](In coef, bool tilted, double s_max, In uv, In field, int threads) {
+    return backproject_newton(brown(coef, tilted, s_max, field), uv, threads);
+  }, "coef"_a, "tilted"_a, "s_max"_a, "pixels"_a, "field"_a, "threads"_a = 0);
+  m.def("kb_project", [](In coef, double theta_max, In P, In field, int threads) {
+    return project_batch(kb(coef, theta_max, field), P, threads);
+  }, "coef"_a, "theta_max"_a, "points"_a, "field"_a, "threads"_a = 0);
+  m.def("kb_backproject", [](In coef, double theta_max, In uv, In field, int threads) {
+    const auto cam = kb(coef, theta_max, field);
     size_t n = rows(uv, 2, "pixels");
     Out out = owned(n, 6);
     double* o = out.data();
@@ -175,13 +192,13 @@ NB_MODULE(_models, m) {
       });
     }
     return out;
-  }, "coef"_a, "theta_max"_a, "pixels"_a, "threads"_a = 0);
-  m.def("mei_project", [](In coef, double s_max, In P, int threads) {
-    return project_batch(mei(coef, s_max), P, threads);
-  }, "coef"_a, "s_max"_a, "points"_a, "threads"_a = 0);
-  m.def("mei_backproject", [](In coef, double s_max, In uv, int threads) {
-    return backproject_newton(mei(coef, s_max), uv, threads);
-  }, "coef"_a, "s_max"_a, "pixels"_a, "threads"_a = 0);
+  }, "coef"_a, "theta_max"_a, "pixels"_a, "field"_a, "threads"_a = 0);
+  m.def("mei_project", [](In coef, double s_max, In P, In field, int threads) {
+    return project_batch(mei(coef, s_max, field), P, threads);
+  }, "coef"_a, "s_max"_a, "points"_a, "field"_a, "threads"_a = 0);
+  m.def("mei_backproject", [](In coef, double s_max, In uv, In field, int threads) {
+    return backproject_newton(mei(coef, s_max, field), uv, threads);
+  }, "coef"_a, "s_max"_a, "pixels"_a, "field"_a, "threads"_a = 0);
   m.def("radial_limit_s", [](In k) {
     need(k, 6, "k (k1 k2 k3 k4 k5 k6)");
     return rc::radial_limit_s(k.data());

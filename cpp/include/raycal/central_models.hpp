@@ -26,6 +26,10 @@
 //   u = fx x_d + s y_d + cx, v = fy y_d + cy; valid for Z + xi|P| > 0, Z > −w|P|
 //   (w = min(xi, 1/xi)), |m|² < s_max, det J > 0. Back projection: Newton as above, then the
 //   closed-form lift to the sphere.
+//
+// Every model's domain also ends at its field (src/raycal/models/base.py, CameraModel.field):
+// pixels farther than one image diagonal from the image centre are NaN, and so are points that
+// project there. Each camera holds it as `field` (default: unbounded).
 #pragma once
 
 #include <algorithm>
@@ -656,6 +660,15 @@ inline void newton_undistort_block(const BrownDistortion& dist, double s_max,
   }
 }
 
+// The field disc (centre cx, cy; radius r): outside it every model is NaN. A NaN pixel is outside.
+struct Field {
+  double cx = 0.0, cy = 0.0, r = kInf;
+  inline bool inside(double u, double v) const {
+    const double a = u - cx, b = v - cy;
+    return a * a + b * b <= r * r;
+  }
+};
+
 // ------------------------------------------------------------------------------------------
 // Brown family camera
 // ------------------------------------------------------------------------------------------
@@ -664,6 +677,7 @@ struct BrownCamera {
   BrownDistortion dist;
   double radial[6];            // k1 k2 k3 k4 k5 k6
   double s_max = kInf;         // radial monotonic limit (r_max²)
+  Field field;
   bool tilted = false;
   double T[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, Tinv[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
 
@@ -702,12 +716,19 @@ struct BrownCamera {
       xt = v0 / v2;
       yt = v1 / v2;
     }
-    uv[0] = fx * xt + cx;
-    uv[1] = fy * yt + cy;
+    const double u = fx * xt + cx, v = fy * yt + cy;
+    if (!field.inside(u, v)) return;
+    uv[0] = u;
+    uv[1] = v;
   }
 
   // distorted-normalised target of a pixel (K and tilt inverted); NaN if behind the tilt plane
+  // or outside the field
   inline void target(const double* uv, double& xt, double& yt) const {
+    if (!field.inside(uv[0], uv[1])) {
+      xt = yt = kNaN;
+      return;
+    }
     xt = (uv[0] - cx) / fx;
     yt = (uv[1] - cy) / fy;
     if (tilted) {
@@ -766,6 +787,7 @@ struct BrownCamera {
 struct KannalaBrandtCamera {
   double fx, fy, cx, cy, k[4];
   double theta_max = M_PI, td_max = kInf;
+  Field field;
 
   template <class T = double>
   RAYCAL_CENTRAL_INLINE void poly(T th, T& td, T& dtd) const {
@@ -820,8 +842,10 @@ struct KannalaBrandtCamera {
     poly(theta, td, dtd);
     const bool small = (r <= 1e-9 * std::sqrt(rho2)) && (Z > 0);
     const double g = small ? 1.0 / Z : td / r;
-    uv[0] = fx * g * X + cx;
-    uv[1] = fy * g * Y + cy;
+    const double u = fx * g * X + cx, v = fy * g * Y + cy;
+    if (!field.inside(u, v)) return;
+    uv[0] = u;
+    uv[1] = v;
   }
 
   // θ with θ_d(θ) = t in [0, θ_max); NaN where none exists
@@ -848,7 +872,8 @@ struct KannalaBrandtCamera {
   }
 
   inline bool unproject(const double* uv, double* d) const {
-    const double mx = (uv[0] - cx) / fx, my = (uv[1] - cy) / fy;
+    const bool in = field.inside(uv[0], uv[1]);
+    const double mx = in ? (uv[0] - cx) / fx : kNaN, my = in ? (uv[1] - cy) / fy : kNaN;
     const double td = hyp(mx, my);
     return ray(solve_theta(td), mx, my, td, d);
   }
@@ -911,8 +936,9 @@ RAYCAL_KB_KERNEL(kb_theta8_avx2, "avx2,no-fma", 4)
 inline void KannalaBrandtCamera::backproject_block8(const double* uv, double* L) const {
   double mx[8], my[8], td[8], th[8];
   for (int l = 0; l < 8; ++l) {
-    mx[l] = (uv[2 * l] - cx) / fx;
-    my[l] = (uv[2 * l + 1] - cy) / fy;
+    const bool in = field.inside(uv[2 * l], uv[2 * l + 1]);
+    mx[l] = in ? (uv[2 * l] - cx) / fx : kNaN;
+    my[l] = in ? (uv[2 * l + 1] - cy) / fy : kNaN;
     td[l] = hyp(mx[l], my[l]);
   }
 #ifdef RAYCAL_CENTRAL_VECTOR
@@ -937,6 +963,7 @@ struct MeiCamera {
   BrownDistortion dist;
   double radial[6];
   double s_max = kInf, w = 0.0;
+  Field field;
 
   // c: xi fx fy s cx cy k1 k2 p1 p2
   static MeiCamera make(const double* c) {
@@ -963,11 +990,17 @@ struct MeiCamera {
     double xd, yd, J[4];
     dist.apply(mx, my, xd, yd, J);
     if (!(J[0] * J[3] - J[1] * J[2] > 0)) return;
-    uv[0] = fx * xd + sk * yd + cx;
-    uv[1] = fy * yd + cy;
+    const double u = fx * xd + sk * yd + cx, v = fy * yd + cy;
+    if (!field.inside(u, v)) return;
+    uv[0] = u;
+    uv[1] = v;
   }
 
   inline void target(const double* uv, double& xd, double& yd) const {
+    if (!field.inside(uv[0], uv[1])) {
+      xd = yd = kNaN;
+      return;
+    }
     yd = (uv[1] - cy) / fy;
     xd = (uv[0] - cx - sk * yd) / fx;
   }

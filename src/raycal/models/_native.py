@@ -5,7 +5,8 @@ The Brown family, Kannala–Brandt and Mei models use them for projection and ba
 without Jacobians when the module is importable; the NumPy code in those model files stays the
 reference implementation (the tests assert both agree to round-off, NaN pattern included) and is
 used for every Jacobian, when the module is not built, when ``RAYCAL_NATIVE=0`` is set in the
-environment, or inside :func:`python_only`.
+environment, or inside :func:`python_only`. The kernels get the model's field disc
+(:meth:`~raycal.models.base.CameraModel.field`) and give NaN outside it, as the NumPy code does.
 """
 from __future__ import annotations
 
@@ -44,6 +45,11 @@ def python_only():
         yield
     finally:
         _enabled = old
+
+
+def field(model) -> np.ndarray:
+    """The model's field disc ``(centre x, centre y, radius)`` as the kernels take it."""
+    return np.array(model.field(), dtype=np.float64)
 
 
 def as_rows(a, k: int) -> tuple[np.ndarray, tuple[int, ...]]:

@@ -16,6 +16,17 @@ Two base classes:
   (``J_X d = 0``), ``∂d/∂uv = J_X⁺`` and ``∂d/∂θ = −J_X⁺ J_θ`` (``J_X⁺`` the Moore–Penrose inverse of
   the 2×3 point Jacobian, whose rows span the tangent plane of the unit sphere at ``d``).
 
+Valid domain. Each model states its own (behind the camera, where its radial map stops being
+monotonic, where its distortion folds, ...) and every model's domain ends at its *field*
+(:meth:`CameraModel.in_field`): the disc of radius one image diagonal ``√(w² + h²)`` about the
+image centre ``((w − 1)/2, (h − 1)/2)`` — the image plus half a diagonal on every side. A model is
+fitted to its image and says nothing far beyond it, while its formulas go on: the pinhole the
+OpenCV sample images give has a radial map that never stops increasing, and without the field
+``project([[10, 0, 1]])`` (84° off axis) is 1.3e9 px and ``backproject([[-5000, -5000]])`` a ray.
+Points that project outside the field and pixels outside it are NaN, in ``project`` and
+``backproject`` alike (and in the compiled kernels), so every finite pixel back-projects and every
+finite ray projects back.
+
 Parameters are a named float64 vector with bounds; ``config`` holds fixed, non-estimated settings
 (for example the polynomial degree). ``covariance`` is an optional parameter covariance.
 """
@@ -178,6 +189,18 @@ class CameraModel:
         q = self.project(points)
         return np.all(np.isfinite(q), axis=-1)
 
+    def field(self) -> tuple[float, float, float]:
+        """The field disc ``(centre x, centre y, radius)`` in pixels: radius one image diagonal
+        about the image centre (see the module docstring); no model's domain reaches beyond."""
+        w, h = self.image_size
+        return (w - 1) / 2.0, (h - 1) / 2.0, float(np.hypot(w, h))
+
+    def in_field(self, pixels) -> np.ndarray:
+        """Boolean mask of pixels inside the field disc (NaN pixels: False)."""
+        q = np.asarray(pixels, dtype=np.float64)
+        cx, cy, rad = self.field()
+        return (q[..., 0] - cx) ** 2 + (q[..., 1] - cy) ** 2 <= rad * rad
+
     def in_image(self, pixels, margin: float = 0.0) -> np.ndarray:
         q = np.asarray(pixels, dtype=np.float64)
         w, h = self.image_size
@@ -237,21 +260,32 @@ class CentralModel(CameraModel):
         P, shape = _as_points(points)
         if not jacobians:
             uv = self._project(P, False)[0]
+            uv[~self.in_field(uv)] = np.nan
             return uv.reshape(shape + (2,))
         uv, JP, Jt = self._project(P, True)
+        out = ~self.in_field(uv)
+        uv[out], JP[out], Jt[out] = np.nan, np.nan, np.nan
         n = self.n_params
         return (uv.reshape(shape + (2,)), JP.reshape(shape + (2, 3)), Jt.reshape(shape + (2, n)))
+
+    def _field_pixels(self, q: np.ndarray) -> np.ndarray:
+        """``q`` with the rows outside the field set to NaN (a copy only when needed)."""
+        out = ~self.in_field(q)
+        if out.any():
+            q = q.copy()
+            q[out] = np.nan
+        return q
 
     def unproject(self, pixels) -> np.ndarray:
         """Pixels → unit direction vectors ``(..., 3)``."""
         q, shape = _as_pixels(pixels)
-        d = self._unproject(q)
+        d = self._unproject(self._field_pixels(q))
         d = d / np.linalg.norm(d, axis=-1, keepdims=True)
         return d.reshape(shape + (3,))
 
     def backproject(self, pixels, jacobians: bool = False):
         q, shape = _as_pixels(pixels)
-        d = self._unproject(q)
+        d = self._unproject(self._field_pixels(q))
         d = d / np.linalg.norm(d, axis=-1, keepdims=True)
         # m = 0 for a central ray; the whole line is NaN where the pixel is invalid
         L = np.concatenate([d, np.where(np.isfinite(d), 0.0, np.nan)], axis=-1)

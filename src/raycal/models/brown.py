@@ -418,11 +418,13 @@ class BrownModel(_native.NativeCentral, CentralModel):
     # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
     def _native_project(self, nat, P):
         coef = np.concatenate([self.params[:4], self.dist14()])
-        return nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P, _native.threads)
+        return nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P,
+                                 _native.field(self), _native.threads)
 
     def _native_backproject(self, nat, q):
         coef = np.concatenate([self.params[:4], self.dist14()])
-        return nat.brown_backproject(coef, self.n_dist == 14, self._derived()[0], q, _native.threads)
+        return nat.brown_backproject(coef, self.n_dist == 14, self._derived()[0], q,
+                                     _native.field(self), _native.threads)
 
     # -- OpenCV interop -----------------------------------------------------------------------
     def to_opencv(self) -> dict:

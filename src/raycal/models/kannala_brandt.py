@@ -152,10 +152,12 @@ class KannalaBrandt(_native.NativeCentral, CentralModel):
 
     # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
     def _native_project(self, nat, P):
-        return nat.kb_project(self.params, self.theta_max, P, _native.threads)
+        return nat.kb_project(self.params, self.theta_max, P, _native.field(self),
+                              _native.threads)
 
     def _native_backproject(self, nat, q):
-        return nat.kb_backproject(self.params, self.theta_max, q, _native.threads)
+        return nat.kb_backproject(self.params, self.theta_max, q, _native.field(self),
+                                  _native.threads)
 
     def to_opencv(self) -> dict:
         fx, fy, cx, cy = (float(v) for v in self.params[:4])

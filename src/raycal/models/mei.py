@@ -140,10 +140,12 @@ class Mei(_native.NativeCentral, CentralModel):
 
     # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
     def _native_project(self, nat, P):
-        return nat.mei_project(self.params, self._derived()[0], P, _native.threads)
+        return nat.mei_project(self.params, self._derived()[0], P, _native.field(self),
+                               _native.threads)
 
     def _native_backproject(self, nat, q):
-        return nat.mei_backproject(self.params, self._derived()[0], q, _native.threads)
+        return nat.mei_backproject(self.params, self._derived()[0], q, _native.field(self),
+                                   _native.threads)
 
     def to_opencv(self) -> dict:
         xi, fx, fy, sk, cx, cy = (float(v) for v in self.params[:6])

@@ -264,7 +264,9 @@ def _step(problem, st, lam, nf, nl):
 def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=None, active=None,
                         masks=None, loss="linear", loss_scale=2.0, sigma=1.0, max_iter=100,
                         tol=1e-10, lam0=1e-3, raw=None):
-    """One robust LM run at fixed inlier masks and fixed noise scale ``sigma``.
+    """One robust LM run at fixed inlier masks and fixed noise scale ``sigma``. A trial step
+    that leaves a used point without a residual (NaN: outside the model's valid domain) is
+    refused like a cost increase, so the iterate keeps every used point inside the domain.
 
     ``raw``: the problem's residuals and Jacobians at ``(g, L)`` if already known (the ``raw``
     attribute of a returned state), so the start point is not evaluated again.
@@ -355,7 +357,8 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
     history = []
     total_it = 0
     converged = False
-    rounds = max_outlier_rounds if reject else 1
+    # without rejection the rounds only re-admit points (see below)
+    rounds = max_outlier_rounds
     for rnd in range(rounds):
         # noise scale for the robust loss: estimated from the residuals, also when covariances
         # are given (then σ̂ ≈ 1 if they are right; mis-scaled ones must not reject everything)
@@ -373,7 +376,20 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
         raw = st.raw
         total_it += it
         if not reject:
-            break
+            # a point outside the model's domain at the start (NaN residual: a pixel beyond the
+            # monotonic limit or the field) is not dropped for good: once the solution has
+            # brought it inside, it is used and the minimisation goes on. (Within one LM run a
+            # step that pushes a used point out of the domain is refused, see
+            # levenberg_marquardt, so points only ever come in.)
+            grown = False
+            for b in range(B):
+                if active[b]:
+                    new = masks[b] | np.isfinite(st.wn[b])
+                    grown |= not np.array_equal(new, masks[b])
+                    masks[b] = new
+            if not grown:
+                break
+            continue
         # new inlier sets: |W r| > k σ̂, σ̂ the RMS (per coordinate) of the current inliers —
         # sigma clipping, which tolerates heavier-than-Gaussian tails (model error) better than
         # a median-based σ — but at most GROSS_RMS_FACTOR robust (median) σ: in the first round
