@@ -10,7 +10,8 @@ plane region and reduces the residual; stop at residual ≤ 1e-11 px. A solution
 the residual is ≤ 1e-10 px, it lies inside the valid region and ``det ∂g/∂m > 0`` there (locally
 orientation-preserving, i.e. on the monotonic side of any fold). Anything else is NaN — never a
 silently wrong ray at the image border. Projection applies the same validity test (the valid
-region and ``det ∂g/∂m > 0``), so every pixel that back-projects also projects back.
+region and ``det ∂g/∂m > 0``), so every pixel that back-projects also projects back; the field
+disc of ``base.py`` applies on top, in ``CentralModel.project`` / ``backproject``.
 """
 from __future__ import annotations
 

@@ -26,7 +26,9 @@ equisolid up to ``θ < π`` (fields of view up to 360°), orthographic ``θ < π
 orthogonal model up to the first zero of ``r'(θ)`` (at most ``π``). ``config["theta_max_deg"]``
 may lower the limit. Back projection is closed form for the four classical projections and a
 bracketed (bisection-safeguarded) Newton iteration for the modified orthogonal one; pixels whose
-radius exceeds ``r(θ_max)`` are NaN. Bounds: focal lengths and ``c`` ≥ 1e-6,
+radius exceeds ``r(θ_max)`` are NaN, and so are pixels outside the field disc (one image diagonal
+about the image centre, ``base.py``; the stereographic radius grows without bound towards π) and
+the points that project there. Bounds: focal lengths and ``c`` ≥ 1e-6,
 ``0.2 ≤ S_xy ≤ 5``, ``0.05 ≤ α ≤ 2``.
 """
 from __future__ import annotations

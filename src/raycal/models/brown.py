@@ -18,7 +18,10 @@ Valid domain: ``Z > 0`` and ``r = √s < r_max``, the first radius where the rad
 parameter set from the roots of ``d(rR)/dr`` (a polynomial in ``s``) and cached. Strong tangential
 or thin-prism terms can fold the 2-D map just inside ``r_max``; points where the distortion's
 Jacobian determinant is ``≤ 0`` are therefore also outside the domain (each pixel then has one
-preimage, the one back projection finds). Outside: NaN.
+preimage, the one back projection finds). The tilt needs ``T₃·[x'', y'', 1] > 0``. And the domain
+ends at the field disc (one image diagonal about the image centre, ``base.py``): a radial map
+that never stops increasing (``r_max = inf``, as for the pinhole of OpenCV's sample images) would
+otherwise send a point 84° off axis to 1e9 px. Outside: NaN.
 
 Back projection inverts K and the tilt in closed form, then solves ``distort(x, y) = (x'', y'')``
 by a safeguarded 2-D Newton iteration: it starts at the exact (1-D, bracketed) inverse of the

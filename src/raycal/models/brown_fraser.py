@@ -17,7 +17,8 @@ implemented. Parameters (Table 2.1): ``Cy, Sxy, xh, yh, A1, A2, A3, B1, B2, C2``
 
 Valid domain: ``Z > 0``, ``ρ² <`` the first positive root of ``1 + 3A1 s + 5A2 s² + 7A3 s³`` (the
 radial map is monotonic) and ``det ∂pixel/∂(x_u, y_u) > 0``; back projection by the safeguarded
-Newton of ``_plane_ap`` (NaN where it cannot be inverted). Bounds: ``C_y ≥ 1e-6``,
+Newton of ``_plane_ap`` (NaN where it cannot be inverted); and the pixel inside the field disc
+(one image diagonal about the image centre, ``base.py``). Bounds: ``C_y ≥ 1e-6``,
 ``0.2 ≤ S_xy ≤ 5``, ``|C2| ≤ 0.5``.
 """
 from __future__ import annotations

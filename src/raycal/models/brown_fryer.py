@@ -14,7 +14,8 @@ which is equivalent to rescaling ``C_y`` by ``1 − K(ρ0)`` — it changes the 
 the camera. Parameters: ``Cy, Sxy, xh, yh, A1, A2, A3, B1, B2`` (9).
 
 Valid domain: ``Z > 0``, ``1 − K(ρ0) + 3A1 ρ² + 5A2 ρ⁴ + 7A3 ρ⁶ > 0`` up to ``ρ`` (monotonic
-radial map) and ``det ∂pixel/∂(x_u, y_u) > 0``; safeguarded Newton back projection (NaN where
+radial map), ``det ∂pixel/∂(x_u, y_u) > 0`` and the pixel inside the field disc (one image
+diagonal about the image centre, ``base.py``); safeguarded Newton back projection (NaN where
 not invertible).
 """
 from __future__ import annotations

@@ -15,7 +15,8 @@ Closed-form back projection, ``m = ((u − cx)/fx, (v − cy)/fy)``, ``r² = |m|
     m_z = (1 − beta alpha² r²) / (alpha √(1 − (2 alpha − 1) beta r²) + 1 − alpha)
     d = (m_x, m_y, m_z) / |(m_x, m_y, m_z)|
 
-Pixels whose ray falls outside the valid domain are NaN. Bounds: ``alpha ∈ [0, 1]``,
+Pixels whose ray falls outside the valid domain are NaN, and so are pixels outside the field disc
+(one image diagonal about the image centre, ``base.py``) and the points that project there. Bounds: ``alpha ∈ [0, 1]``,
 ``beta ≥ 1e-9``, ``fx, fy > 0``.
 """
 from __future__ import annotations

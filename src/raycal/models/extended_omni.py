@@ -50,7 +50,8 @@ Parameters (9, the thesis's "extended omni (9 parameters)", Table 7.3): ``a1`` (
 Valid domain: ``a2 + cos φ > 0`` and ``1 + a2 cos φ > 0`` (the one-to-one part of
 ``r(φ)``: for ``a2 > 1`` up to ``φ_max = arccos(−1/a2)``, i.e. fields of view beyond 180°), the
 radial AP map monotonic (``ρ² <`` first positive root of ``1 + 3A1 s + 5A2 s² + 7A3 s³``) and
-``det ∂pixel/∂m > 0``. Back projection: safeguarded Newton for the APs (``_plane_ap``), then the
+``det ∂pixel/∂m > 0``, and the pixel inside the field disc (one image diagonal about the image
+centre, ``base.py``). Back projection: safeguarded Newton for the APs (``_plane_ap``), then the
 closed-form C2W (Eq 3.42 + 3.45). Bounds: ``a1 ≥ 1e-6``, ``−0.99 ≤ a2 ≤ 20``.
 """
 from __future__ import annotations

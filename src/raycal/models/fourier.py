@@ -19,8 +19,8 @@ coefficients in pixels). Parameters: ``Cy, Sxy, xh, yh, a1 … a_{4K}``.
 
 The basis is 2π-periodic over the image: Δ takes equal values on opposite image borders, a
 property of the published model. Valid region: ``Z > 0``, ``(ξ, η)`` in
-``[−1 − margin, 1 + margin]²`` (default margin 0.25) and ``det ∂pixel/∂m > 0``; safeguarded
-Newton back projection (``_plane_ap``).
+``[−1 − margin, 1 + margin]²`` (default margin 0.25), ``det ∂pixel/∂m > 0`` and the pixel inside
+the field disc (``base.py``); safeguarded Newton back projection (``_plane_ap``).
 """
 from __future__ import annotations
 

@@ -8,6 +8,10 @@ Maths (001 Eq 4.1, 4.9, 4.16–4.17)::
                      (the D2U tables), then X.backproject(u)
 
 so the round trip is exact to Newton precision (≤ 1e-9 px), not limited by the D2U fit.
+
+Valid domain: X's, with the final pixel ``p`` inside the field disc (``base.py``); back
+projection accepts a Newton solution only if its residual is ≤ ``ACCEPT_PX`` and
+``det(I + ∂Δ/∂u) > 0`` there (the tables do not fold the image); anything else is NaN.
 Jacobians by the chain rule: ``∂p/∂P = (I + ∂Δ/∂u) ∂u/∂P``, ``∂p/∂θ = (I + ∂Δ/∂u) ∂u/∂θ``;
 back projection ``∂L/∂p = ∂L/∂u (I + ∂Δ/∂u)⁻¹`` and ``∂L/∂θ = ∂L/∂θ|_u`` (u does not depend on θ
 because the tables are fixed). The parameter vector is the base model's; the tables are fixed
@@ -33,6 +37,8 @@ from .base import CameraModel, _as_pixels, _as_points
 from .registry import register
 
 NEWTON_ITERS = 20
+#: largest residual |u + Δ(u) − p| (px) of an accepted back projection (the round-trip promise)
+ACCEPT_PX = 1e-9
 
 
 def _base_from_dict(d: dict, params=None, arrays=None):
@@ -181,31 +187,42 @@ class FreeFunctionModel(CameraModel):
         P, shape = _as_points(points)
         if not jacobians:
             u = self.base.project(P)
-            return (u + self._distort(u)).reshape(shape + (2,))
+            p = u + self._distort(u)
+            p[~self.in_field(p)] = np.nan
+            return p.reshape(shape + (2,))
         u, JP, Jt = self.base.project(P, jacobians=True)
         D, JD = self._distort(u, True)
         A = np.eye(2) + JD
         n = self.n_params
-        return ((u + D).reshape(shape + (2,)), (A @ JP).reshape(shape + (2, 3)),
-                (A @ Jt).reshape(shape + (2, n)))
+        p, JP, Jt = u + D, A @ JP, A @ Jt
+        out = ~self.in_field(p)
+        p[out], JP[out], Jt[out] = np.nan, np.nan, np.nan
+        return p.reshape(shape + (2,)), JP.reshape(shape + (2, 3)), Jt.reshape(shape + (2, n))
 
     def undistort_pixels(self, pixels) -> np.ndarray:
         """Base-model pixels ``u`` with ``u + Δ_U2D(u) = p`` (Newton, D2U start), NaN where
-        the input is not finite."""
+        the input is not finite or outside the field, or where no orientation-preserving
+        solution within ``ACCEPT_PX`` was found."""
         q, shape = _as_pixels(pixels)
         u = np.full(q.shape, np.nan)
-        ok = np.all(np.isfinite(q), -1)
+        ok = np.all(np.isfinite(q), -1) & self.in_field(q)
         if ok.any():
             p = q[ok]
             x = p + self.d2u(p)
             for _ in range(NEWTON_ITERS):
                 D, J = self.u2d(x, jacobian=True)
                 r = x + D - p
-                step = np.linalg.solve(np.eye(2) + J, r[..., None])[..., 0]
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    step = np.linalg.solve(np.eye(2) + J, r[..., None])[..., 0]
+                step[~np.isfinite(step)] = 0.0
                 x = x - step
                 if np.max(np.abs(step)) < 1e-13:
                     break
-            u[ok] = x
+            D, J = self.u2d(x, jacobian=True)
+            A = np.eye(2) + J
+            good = ((np.linalg.norm(x + D - p, axis=-1) <= ACCEPT_PX)
+                    & (A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0] > 0))
+            u[np.flatnonzero(ok)[good]] = x[good]
         return u.reshape(shape + (2,))
 
     def distort_pixels(self, pixels) -> np.ndarray:

@@ -15,7 +15,8 @@ almost every calibration; :func:`raycal.from_opencv` refuses a non-zero ``alpha`
 Valid domain: ``0 ≤ θ < θ_max``, where ``θ_max`` is the first angle at which ``θ_d(θ)`` stops
 increasing (the smallest positive root of ``1 + 3k1θ² + 5k2θ⁴ + 7k3θ⁶ + 9k4θ⁸``) or ``π``; the
 points on the negative optical axis (``r = 0, Z < 0``) are excluded. ``θ_max`` is cached per
-parameter vector.
+parameter vector. The domain ends at the field disc (one image diagonal about the image centre,
+``base.py``): pixels beyond it, and points projecting there, are NaN.
 
 Back projection: ``θ_d = |(x_d, y_d)|``; ``θ`` solves ``θ_d(θ) = θ_d`` by a bracketed
 (safeguarded) Newton iteration on ``[0, θ_max]`` — Newton steps that leave the bracket are replaced

@@ -20,7 +20,8 @@ orientation has a single focal length: parameters ``Cy, xh, yh, a1 … a34``. ``
 (``config["scale"]``, default 1: coefficients in pixels) is Tang's conditioning factor.
 
 Valid region: ``Z > 0``, ``(ξ, η)`` in ``[−1 − margin, 1 + margin]²`` (``config["margin"]``,
-default 0.25) and ``det ∂pixel/∂m > 0``; safeguarded Newton back projection (``_plane_ap``).
+default 0.25), ``det ∂pixel/∂m > 0`` and the pixel inside the field disc (``base.py``);
+safeguarded Newton back projection (``_plane_ap``).
 """
 from __future__ import annotations
 

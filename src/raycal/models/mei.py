@@ -13,7 +13,8 @@ Valid domain: ``Z + xi ρ > 0`` and, for the map to be one-to-one, ``Z > −w ρ
 ``w = min(xi, 1/xi)`` (equal to the first condition when ``xi ≤ 1``; for ``xi > 1`` a ray with
 ``−ρ/xi ≥ Z`` would meet the sphere's far side, equivalently ``|m|² ≥ 1/(xi² − 1)``), and ``|m|``
 below the radius where ``r ↦ r (1 + k1 r² + k2 r⁴)`` stops increasing (cached per parameter vector),
-where also the distortion's Jacobian determinant must be positive (tangential terms can fold it).
+where also the distortion's Jacobian determinant must be positive (tangential terms can fold it),
+and the pixel inside the field disc (one image diagonal about the image centre, ``base.py``).
 
 Back projection: invert the affine part, undistort by the safeguarded Newton iteration of
 :func:`raycal.models.brown.newton_undistort`, then lift to the sphere in closed form::

@@ -38,7 +38,8 @@ the real roots (batched companion-matrix eigenvalues, as MATLAB's ``roots``), ke
 ``[0, ρ_lim]`` and polishes it by Newton steps on ``f(s n) + Z s = 0`` (well conditioned even on
 the axis). OCamCalib instead returns NaN whenever more than one positive real root exists
 anywhere; both agree inside the image. Rays beyond 90° (``f(ρ) > 0``) — and hence fields of view
-beyond 180° — are supported wherever ``ψ`` keeps increasing.
+beyond 180° — are supported wherever ``ψ`` keeps increasing. Pixels outside the field disc (one
+image diagonal about the image centre, ``base.py``) are NaN, and so are points projecting there.
 
 Inverse polynomial (OCamCalib's ``world2cam_fast``/``pol``): with ``config["projection"] =
 "inverse-poly"`` the root is replaced by ``ρ(ψ)`` interpolated in a Chebyshev basis at

@@ -9,6 +9,11 @@ holes (4.2.6); artificial points are never constrained or normalised) and fit ``
 control points by least squares (:func:`raycal.spline.fit_surface`). A validity mask (sampled
 from the oracle, or the data grid's validity) marks where back projection is defined.
 
+Valid domain: the pixels of the rectangle ``config["region"]`` where the mask is set (no
+extrapolation beyond the data: NaN outside), and the points whose projection lands there; the
+rectangle (the image or a part of it) bounds the domain as the field disc of ``base.py`` does for
+the formula models.
+
 Back projection (F3): ``L' = S(u, v)``, then the Plücker constraint is enforced by the
 minimum-norm correction in conditioned coordinates ``[d, m/ρ]`` (:func:`plucker.nearest_valid`,
 ``ρ`` = RMS moment of the data) and the line is Euclidean-normalised. Decision (brief F4/§4.2-3):

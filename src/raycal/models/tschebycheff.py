@@ -30,7 +30,8 @@ lists 4 intrinsics + Tk6 … Tk18 (13, ``P_i = Tk_{i+6}``; ``T_sx, T_sy`` are fi
 7.1 says "18 parameter"; we follow Eq 2.24 (brief D7).
 
 Valid region: ``Z > 0``, ``(ξ, η)`` inside ``[−1 − margin, 1 + margin]²`` (``config["margin"]``,
-default 0.25) and ``det ∂pixel/∂m > 0``; back projection by safeguarded Newton (``_plane_ap``).
+default 0.25), ``det ∂pixel/∂m > 0`` and the pixel inside the field disc (``base.py``); back
+projection by safeguarded Newton (``_plane_ap``).
 """
 from __future__ import annotations
 
