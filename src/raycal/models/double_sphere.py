@@ -17,8 +17,8 @@ Closed-form back projection (paper, Eq. 47–50), ``m = ((u − cx)/fx, (v − c
     d = (k m_x, k m_y, k m_z − xi)                  (a unit vector)
 
 Pixels whose ray falls outside the valid domain are NaN, and so are pixels outside the field disc
-(one image diagonal about the image centre, ``base.py``) and the points that project there. Bounds: ``xi ∈ [−1, 1]``,
-``alpha ∈ [0, 1]``, ``fx, fy > 0``.
+(one image diagonal about the image centre, ``base.py``) and the points that project there.
+Bounds: ``xi ∈ [−1, 1]``, ``alpha ∈ [0, 1]``, ``fx, fy > 0``.
 """
 from __future__ import annotations
 

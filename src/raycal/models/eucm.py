@@ -16,8 +16,8 @@ Closed-form back projection, ``m = ((u − cx)/fx, (v − cy)/fy)``, ``r² = |m|
     d = (m_x, m_y, m_z) / |(m_x, m_y, m_z)|
 
 Pixels whose ray falls outside the valid domain are NaN, and so are pixels outside the field disc
-(one image diagonal about the image centre, ``base.py``) and the points that project there. Bounds: ``alpha ∈ [0, 1]``,
-``beta ≥ 1e-9``, ``fx, fy > 0``.
+(one image diagonal about the image centre, ``base.py``) and the points that project there.
+Bounds: ``alpha ∈ [0, 1]``, ``beta ≥ 1e-9``, ``fx, fy > 0``.
 """
 from __future__ import annotations
 
