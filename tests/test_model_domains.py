@@ -139,6 +139,49 @@ def test_inside_the_field_nothing_changes(name):
         assert np.isnan(q[~inside]).all() and np.isnan(JP[~inside]).all()
 
 
+# -- along meridians: one monotonic piece ---------------------------------------------------------
+def _meridian_cases():
+    """Every model with an example (the surface and free-function models build theirs), with
+    the field; the central formula models also without it (their own limits)."""
+    names = [n for n in registry.names()
+             if registry.get(n).example is not None or n in ("surface", "free-function")]
+    return ([(n, True) for n in names]
+            + [(n, False) for n in names if issubclass(registry.get(n), CentralModel)])
+
+
+def _line_distance(L, P):
+    """Distance of points ``P`` from Plücker lines ``L = [d, m]`` (``|d| = 1``)."""
+    return np.linalg.norm(np.cross(P, L[:, :3]) - L[:, 3:], axis=-1)
+
+
+@pytest.mark.parametrize("name,field", _meridian_cases(),
+                         ids=[f"{n}-{'field' if f else 'no-field'}" for n, f in _meridian_cases()])
+def test_domain_along_meridians_is_one_monotonic_piece(name, field):
+    """On each of 6 meridians (angle θ off axis from 0 to π) the projectable directions form one
+    interval from the axis, over which the pixel's distance from the axis pixel increases
+    strictly; its last direction back-projects to a line through the point; a pixel 1 % further
+    out than the last one reached is NaN. With and without the field (central models)."""
+    m = _example(name)
+    if not field:
+        m = m.copy()
+        m.field = lambda: NO_FIELD
+    th = np.linspace(0.0, np.pi, 4001)[1:-1]
+    c = m.project([[0.0, 0.0, 1.0]])[0]
+    for ph in np.radians([0.0, 37.0, 90.0, 161.0, 250.0, 333.0]):
+        P = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
+        q = m.project(P)
+        ok = np.all(np.isfinite(q), -1)
+        assert ok[0]
+        k = int(np.argmin(ok)) if not ok.all() else len(ok)
+        assert not ok[k:].any(), f"φ = {np.degrees(ph):.0f}°: the domain has a hole"
+        r = np.hypot(q[:k, 0] - c[0], q[:k, 1] - c[1])
+        assert np.all(np.diff(r) > 0), f"φ = {np.degrees(ph):.0f}°: not monotonic"
+        L = m.backproject(q[k - 1][None])
+        assert _line_distance(L, P[k - 1][None])[0] < 1e-6
+        if k < len(ok):
+            assert np.isnan(m.backproject((c + 1.01 * (q[k - 1] - c))[None])).all()
+
+
 # -- the models' own limits, just inside and just outside ------------------------------------
 def _lift_unified(mx, xi):
     """The unit ray of the unified-plane point (mx, 0) for mirror parameter xi."""
