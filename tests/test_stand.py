@@ -216,37 +216,34 @@ def test_repeatability_removes_a_common_rotation():
     assert repeatability([cam, rot], directions=2000, align=False)["mean_px"] > 1.0
 
 
-def test_stand_cli_end_to_end(tmp_path):
-    """simulate --stand → stand calibrate → stand design → repeatability, JSON contracts of
-    CONVENTIONS §3; bad input exits 2 with one line."""
+def test_docs_stands_commands(tmp_path):
+    """Every command of docs/stands.md runs as written (with --json), prints the JSON objects of
+    CONVENTIONS §3, and bad input exits 2 with one line."""
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "stands.md").read_text()
+    block = doc.split("```bash\n", 1)[1].split("```", 1)[0]
     env = cli_env()
-    run = lambda *a: subprocess.run([sys.executable, "-m", "raycal.cli.main", *a], capture_output=True,
-                                    text=True, env=env)
-    sim = tmp_path / "sim"
-    r = run("simulate", "thesis-nrc", "--stand", "helix", "--images", "--seed", "2", "-o", str(sim), "--json")
-    assert r.returncode == 0, r.stderr
-    assert {"stand.json", "truth.json", "observations.json"} <= {p.name for p in sim.iterdir()}
-    r = run("stand", "calibrate", str(sim / "images" / "stand.png"), "--stand", str(sim / "stand.json"),
-            "--model", "extended-omni", "-o", str(tmp_path / "cam.json"),
-            "--save-observations", str(tmp_path / "id.json"), "--json")
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
-    assert set(out) == {"model", "rms_px", "points", "identified", "rejected", "pose", "seconds"}
-    r = run("stand", "calibrate", str(tmp_path / "id.json"), "--stand", str(sim / "stand.json"),
-            "--model", "extended-omni", "-o", str(tmp_path / "cam2.json"), "--json")
-    assert r.returncode == 0, r.stderr
-    r = run("stand", "design", "--stand", str(sim / "stand.json"), "--model", str(sim / "truth.json"),
-            "--sigma-px", "0.05", "--json")
-    assert r.returncode == 0, r.stderr
-    d = json.loads(r.stdout)
-    assert set(d["param_sigma"]) == set(json.loads((sim / "truth.json").read_text())["parameters"])
-    assert d["projection_sigma_px"]["mean"] > 0
-    r = run("repeatability", str(tmp_path / "cam.json"), str(tmp_path / "cam2.json"), "--json")
-    assert r.returncode == 0, r.stderr
-    assert set(json.loads(r.stdout)) >= {"mean_px", "max_px", "std_px", "directions"}
-    bad = run("stand", "calibrate", str(sim / "stand.json"), "--stand", str(sim / "stand.json"),
-              "--model", "extended-omni", "-o", str(sim / "stand.json"))
+    run = lambda a: subprocess.run([sys.executable, "-m", "raycal.cli.main", *a], capture_output=True,
+                                   text=True, env=env, cwd=tmp_path)
+    keys = {"simulate": {"preset", "views", "points"},
+            "calibrate": {"model", "rms_px", "points", "identified", "rejected", "pose", "seconds"},
+            "design": {"param_sigma", "projection_sigma_px"},
+            "repeatability": {"mean_px", "max_px", "std_px", "directions"}}
+    for line in block.strip().splitlines():
+        words = line.split()
+        assert words[0] == "raycal"
+        r = run(words[1:] + ["--json"])
+        assert r.returncode == 0, (line, r.stderr)
+        key = words[2] if words[1] == "stand" else words[1]
+        assert keys[key] <= set(json.loads(r.stdout)), line
+    assert (tmp_path / "repeat.png").stat().st_size > 0
+    d = json.loads(run(["stand", "design", "--stand", "sim/stand.json", "--model", "sim/truth.json",
+                        "--sigma-px", "0.05", "--json"]).stdout)
+    assert set(d["param_sigma"]) == set(json.loads((tmp_path / "sim" / "truth.json").read_text())["parameters"])
+    bad = run(["stand", "calibrate", "shot.json", "--stand", "sim/stand.json", "--model", "extended-omni",
+               "-o", "shot.json"])
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert json.loads((tmp_path / "shot.json").read_text())["format"] == "raycal-observations/1"
 
 
 def test_ellipse_centre_covariance_jacobian():
