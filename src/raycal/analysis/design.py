@@ -13,7 +13,9 @@ a single-shot calibration will deliver:
 * :func:`point_distribution` — the image-point distribution statistics of §6.2.1 (L1690–1701):
   radial distances from the principal point, points closer than 1 px in radius dropped, the mean
   and σ of consecutive distances (uniform coverage: σ ≈ μ) and the occupancy of N radial bins.
-* :func:`accuracy_requirement` — Eq 6.1: the image accuracy a stereo depth requirement implies.
+* :func:`accuracy_requirement` — Eq 6.1: the image accuracy a stereo depth requirement implies;
+  :func:`predict` evaluates it for the thesis's two cases at the camera's angular resolution and
+  says whether the predicted mean projection σ meets them.
 * :func:`depth_correlation` — Eq 6.10–6.11: extrinsic/intrinsic coupling errors of a stand's
   depth configuration.
 """
@@ -23,6 +25,9 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import so3
+
+#: the thesis's stereo depth requirements (001 L359, L1717): 0.5 m at 20 m and 30 mm at 5 m
+REQUIREMENTS = ((20.0, 0.5), (5.0, 0.03))
 
 
 # ------------------------------------------------------------------ closed forms of §6.2
@@ -163,6 +168,14 @@ def predict(model, stand, pose=None, sigma_px: float = 0.1, *, stand_sigma=None,
     # §6.2.1 distribution of the visible points about the principal point
     c = model.project(np.array([[0.0, 0.0, 1.0]]))[0]
     out["distribution"] = point_distribution(np.linalg.norm(uv - c, axis=1))
+    # Eq 6.1 for the thesis's two stereo depth requirements at this camera's angular resolution
+    # (pixels per degree at the principal point)
+    d0 = model.backproject(np.array([c, c + [1.0, 0.0]]))[:, :3]
+    ppd = 1.0 / np.degrees(np.arccos(np.clip(d0[0] @ d0[1] / np.linalg.norm(d0[0]) / np.linalg.norm(d0[1]), -1, 1)))
+    req = [{"Z_m": Z, "dZ_m": dZ, "base_m": 0.12,
+            "px": accuracy_requirement(Z, dZ, base=0.12, px_per_deg=ppd)} for Z, dZ in REQUIREMENTS]
+    out["accuracy_requirement"] = {"px_per_deg": float(ppd), "cases": req,
+                                   "met": bool(out["projection_sigma_px"]["mean"] <= min(r["px"] for r in req))}
     # Eq 6.10–6.11 for this stand's depth configuration (perspective reading, as 001 §6.2.3)
     Xc = X_all[vis] @ R.T + pose[3:]
     z = Xc[:, 2]

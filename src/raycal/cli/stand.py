@@ -91,6 +91,9 @@ def format_text(r):
             print(f"  σ({n}) = {s:.4g}")
         for a, b, c in r["high_correlations"]:
             print(f"  highly correlated: {a} ~ {b} ({c:+.3f})")
+        ar = r["accuracy_requirement"]
+        print("  Eq 6.1 requirement: " + ", ".join(f"{c['px']:.4f} px ({c['dZ_m']:g} m at {c['Z_m']:g} m)"
+                                                   for c in ar["cases"]) + ("  met" if ar["met"] else "  NOT met"))
         return
     print(f"{r['model']}: RMS {r['rms_px']:.4f} px over {r['points']} points "
           f"({r['identified']} identified, {r['rejected']} rejected) in {r['seconds']:.2f} s")
