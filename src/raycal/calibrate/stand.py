@@ -123,7 +123,8 @@ def _one_view(image_size, stand, ids, dots, cov, name):
 
 
 def identify(dots, cov, stand, image_size, *, mirrored=False, max_rounds=8, name="image"):
-    """Ids of the detected ``dots (K, 2)`` (``−1`` unidentified) and the bootstrap camera.
+    """``(ids, calibration, info)``: ids of the detected ``dots (K, 2)`` (``−1`` unidentified),
+    the last bootstrap-camera calibration and the groups/rounds used.
 
     Raises :class:`DegenerateError` when too few coded groups are read to start."""
     from . import calibrate
@@ -175,8 +176,9 @@ def _verified_groups(dots, cov, stand, image_size, groups, gmap, name):
     """Bootstrap camera from the decoded groups, dropping groups the others contradict.
 
     A chance configuration of plain dots can pass the decoder; one such group spoils the
-    bootstrap fit of all. While the fit's RMS exceeds :data:`GROUP_REJECT_PX`, each group is left
-    out in turn and the group whose omission gives the best fit is dropped (≥ 3 groups remain)."""
+    bootstrap fit of all. While the fit's RMS exceeds :data:`GROUP_REJECT_PX` (or a group point is
+    unprojectable), groups are left out one at a time, the decoder's worst match first; the first
+    omission that fits is taken, else the best one, and the loop repeats (≥ 3 groups remain)."""
     def bad(r, gs):                # every group point must be explained, none unprojectable
         return r is None or r.n_points < 4 * len(gs) or not r.rms_px <= GROUP_REJECT_PX
 
