@@ -83,12 +83,16 @@ def test_cli_calibrate_and_evaluate_json(tmp_path, capsys):
     code, out = _cli(["calibrate", str(p), "--model", "kannala-brandt", "-o", str(tmp_path / "m.json"), "--json"])
     assert code == 0
     d = json.loads(out)
-    assert set(d) == {"model", "rms_px", "views", "points", "outliers", "converged"}
+    # the CONVENTIONS §3 keys, and the honesty extensions of issue 11
+    assert set(d) == {"model", "rms_px", "views", "points", "outliers", "converged",
+                      "unprojectable", "undetermined", "fit_failure"}
+    assert d["unprojectable"] == 0 and d["undetermined"] == [] and d["fit_failure"] is None
     assert d["model"] == "kannala-brandt" and d["views"] == 6 and d["converged"] is True
     assert 0.1 < d["rms_px"] < 0.17
     code, out = _cli(["evaluate", str(tmp_path / "m.json"), str(p), "--json"])
     e = json.loads(out)
-    assert code == 0 and set(e) == {"rms_px", "views", "points"} and e["points"] == obs.n_points
+    assert code == 0 and set(e) == {"rms_px", "views", "points", "unprojectable", "failed_views"}
+    assert e["points"] == obs.n_points and e["unprojectable"] == 0 and e["failed_views"] == 0
     # unknown model → exit 2, one line, no output file
     code, out = _cli(["calibrate", str(p), "--model", "no-such", "-o", str(tmp_path / "x.json"), "--json"])
     assert code == 2 and out == "" and not (tmp_path / "x.json").exists()

@@ -8,7 +8,12 @@
 3. robust pose of every view with that model (:mod:`.pose`),
 4. joint refinement of intrinsics and poses in raycal's sparse LM (:mod:`raycal.solver`): Huber
    loss, iterative outlier rejection, whitening by ``cov_px``, fixed parameters, bounds,
-5. covariance of the intrinsics (Schur complement; scaled by σ0² when σ is unknown).
+5. covariance of the intrinsics (Schur complement; scaled by σ0² when σ is unknown); parameters
+   the data cannot determine get σ = inf and are named (``result.undetermined``),
+6. honesty checks (:mod:`.quality`): degenerate view geometry is refused before solving, and a
+   clearly broken fit (too many points lost, RMS far above the corners' own scatter) raises
+   :class:`~raycal.errors.DegenerateError` unless ``force=True`` (then ``metadata["fit_failure"]``
+   records why).
 
 A name ending in ``+ff`` calibrates the base model and then applies the free-function refinement
 (:mod:`raycal.calibrate.freefunction`).
@@ -68,13 +73,17 @@ def _resolve(model):
 
 
 def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0, reject=True,
-              outlier_p=1e-4, max_iter=200, ff_options=None, search_centre=True) -> CalibrationResult:
+              outlier_p=1e-4, max_iter=200, ff_options=None, search_centre=True,
+              force=False) -> CalibrationResult:
     """Calibrate ``model`` (a registered name, a class, or an instance used as the initial guess)
     from :class:`~raycal.observations.Observations`.
 
     ``fixed``: parameter names held at their initial values. Raises :class:`DegenerateError`
     (fewer than 3 usable views, parallel boards, model unable to represent the camera),
-    :class:`NotBuiltError` (model not implemented), :class:`InputError`."""
+    :class:`NotBuiltError` (model not implemented), :class:`InputError`; a view whose target
+    points are collinear or coincident, or a fit that is clearly broken
+    (:func:`.quality.fit_failure`), raises :class:`DegenerateError` — ``force=True`` returns the
+    broken fit instead, with the reason in ``metadata["fit_failure"]``."""
     if isinstance(model, str) and model.endswith("+ff"):
         try:
             ff = importlib.import_module("raycal.calibrate.freefunction")
@@ -84,11 +93,13 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                                     "in this raycal version") from None
             raise
         base = calibrate(obs, model[:-3], fixed=fixed, config=config, loss=loss,
-                         loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter)
+                         loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter,
+                         force=force)
         return ff.refine(base, **(ff_options or {}))
     from .init import fit_model_to_rays, generic_init
     from .pose import estimate_pose
     from .problem import ReprojectionProblem
+    from .quality import check_view_geometry, detection_scatter, fit_failure
     from ..solver import solve
 
     cls, start = _resolve(model)
@@ -113,6 +124,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     if used.sum() < 3:
         raise DegenerateError(f"only {int(used.sum())} views have ≥ {MIN_VIEW_POINTS} points; "
                               "calibration needs at least 3 views of the target")
+    check_view_geometry(obs, used)
     poses = np.full((V, 6), np.nan)
     info = {}
     if start is None:
@@ -162,13 +174,16 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     residuals, inliers, vr = [], [], np.full(V, np.nan)
     n_in = 0
     n_all = 0
+    n_unproj = 0
     ssq = 0.0
     for i in range(V):
         X, q, _ = data[i]
         n_all += len(q)
         if sol.active[i]:
             r = sol.residuals[i]
-            inl = sol.inliers[i] & np.all(np.isfinite(r), axis=1)
+            fin = np.all(np.isfinite(r), axis=1)
+            n_unproj += int((~fin).sum())
+            inl = sol.inliers[i] & fin
             vr[i] = float(np.sqrt(np.mean(np.sum(r[inl] ** 2, 1)))) if inl.any() else np.nan
             ssq += float(np.sum(r[inl] ** 2))
             n_in += int(inl.sum())
@@ -177,9 +192,21 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
             inl = np.zeros(len(q), bool)
         residuals.append(r)
         inliers.append(inl)
-    rms = float(np.sqrt(ssq / max(n_in, 1)))
-    m.metadata = dict(m.metadata, rms_px=rms, views=int(sol.active.sum()), points=n_in,
-                      outliers=n_all - n_in, sigma0=sol.sigma0, tool="raycal calibrate")
+    rms = float(np.sqrt(ssq / n_in)) if n_in else float("nan")
+    undetermined = [names[j] for j in sol.undetermined]
+    failure = fit_failure(rms_px=rms, n_points=n_in, n_all=n_all, image_size=obs.image_size,
+                          sigma_ref=detection_scatter(obs, np.flatnonzero(used)),
+                          sigma0=sol.sigma0, sigma_known=sol.sigma_known)
+    if failure and not force:
+        raise DegenerateError(f"the {cls.kind} fit does not fit these data: {failure}; try "
+                              "another model (e.g. --model auto) or check the detections "
+                              "(--force / force=True keeps the broken fit)")
+    m.metadata = dict(m.metadata, rms_px=rms if n_in else None, views=int(sol.active.sum()), points=n_in,
+                      outliers=n_all - n_in, unprojectable=n_unproj, sigma0=sol.sigma0,
+                      undetermined=undetermined, tool="raycal calibrate")
+    if failure:
+        m.metadata["fit_failure"] = failure
+        info["fit_failure"] = failure
     info["history"] = sol.history
     if sol.message:
         info["note"] = sol.message
@@ -188,7 +215,9 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                              n_points=n_in, n_outliers=n_all - n_in, converged=sol.converged,
                              sigma0=sol.sigma0, view_rms=vr, views_used=int(sol.active.sum()),
                              pose_cov=sol.cov_local, sigma_known=sol.sigma_known,
-                             init_rms_px=init_rms, info=info, observations=obs)
+                             init_rms_px=init_rms, info=info, observations=obs,
+                             n_unprojectable=n_unproj, undetermined=undetermined,
+                             fit_failure=failure)
 
 
 __all__ = ["calibrate", "CalibrationResult"]

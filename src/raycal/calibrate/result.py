@@ -24,16 +24,22 @@ class CalibrationResult:
     init_rms_px: float = float("nan")      # fit of the requested model to the initial rays
     info: dict = field(default_factory=dict)
     observations: object = None            # the Observations calibrated on (views align with poses)
+    n_unprojectable: int = 0               # points of the used views the model cannot project (in n_outliers)
+    undetermined: list = field(default_factory=list)   # parameter names the data cannot determine (σ = inf)
+    fit_failure: str | None = None         # why the fit is broken (only when forced), else None
 
     @property
     def rejected_views(self) -> list[int]:
         return [i for i in range(len(self.poses)) if not np.all(np.isfinite(self.poses[i]))]
 
     def to_json(self) -> dict:
-        """The ``raycal calibrate --json`` object (CONVENTIONS §3)."""
+        """The ``raycal calibrate --json`` object (CONVENTIONS §3), extended by ``unprojectable``
+        (points counted in ``outliers`` because the model returns NaN for them), ``undetermined``
+        (parameters the data cannot determine) and ``fit_failure`` (``null`` unless forced)."""
         return {"model": self.model.kind, "rms_px": float(self.rms_px), "views": int(self.views_used),
                 "points": int(self.n_points), "outliers": int(self.n_outliers),
-                "converged": bool(self.converged)}
+                "converged": bool(self.converged), "unprojectable": int(self.n_unprojectable),
+                "undetermined": list(self.undetermined), "fit_failure": self.fit_failure}
 
     def summary(self) -> str:
         m = self.model
@@ -46,6 +52,13 @@ class CalibrationResult:
               else np.full(m.n_params, np.nan))
         for n, v, s in zip(m.names(), m.params, sd):
             lines.append(f"  {n:>10s} = {v: .8g}  ± {s:.3g}")
+        if self.n_unprojectable:
+            lines.append(f"unprojectable: {self.n_unprojectable} points (counted as outliers; "
+                         "the RMS is over the projectable inliers)")
+        if self.undetermined:
+            lines.append("undetermined by the data (σ = inf): " + ", ".join(self.undetermined))
+        if self.fit_failure:
+            lines.append("BROKEN FIT (kept by --force): " + self.fit_failure)
         if self.info.get("note"):
             lines.append("note: " + self.info["note"])
         if self.rejected_views:

@@ -18,7 +18,11 @@ def add_arguments(p):
     p.add_argument("--loss", default="huber", choices=("huber", "cauchy", "linear"),
                    help="robust loss (default huber)")
     p.add_argument("--no-reject", action="store_true", help="keep every point (no outlier rejection)")
-    p.add_argument("--folds", type=int, default=4, help="--model auto: number of cross-validation folds")
+    p.add_argument("--folds", type=int, default=4,
+                   help="--model auto: number of cross-validation folds (≥ 2)")
+    p.add_argument("--force", action="store_true",
+                   help="write the model even if the fit is clearly broken (too many points "
+                        "rejected, RMS far above the corners' scatter); its metadata records why")
     p.add_argument("--config", action="append", default=[], metavar="KEY=VALUE",
                    help="model setting, e.g. --config degree=6 for scaramuzza (repeatable; JSON values)")
     p.add_argument("--uncertainty-plot", metavar="PNG", help="also write a projection-uncertainty map")
@@ -28,6 +32,9 @@ def run(args) -> dict:
     from .. import observations
     from ..calibrate import calibrate
     from ..io.modelfile import save
+    from ..errors import InputError
+    if args.model == "auto" and args.folds < 2:
+        raise InputError(f"--folds {args.folds}: --model auto needs at least 2 cross-validation folds")
     obs = observations.load(args.observations)
     name = args.model
     extra = {}
@@ -35,7 +42,9 @@ def run(args) -> dict:
         from ..analysis.select import select_model
         sel = select_model(obs, k=args.folds, log=lambda s: print(s, file=sys.stderr))
         name = sel["model"]
-        extra["selection"] = sel["table"]
+        extra["selection"] = {"table": [{k: v for k, v in t.items() if k != "fold_mse"}
+                                        for t in sel["table"]],
+                              "as_good": sel["as_good"], "warnings": sel["warnings"]}
     fixed = tuple(s.strip() for s in args.fix.split(",") if s.strip())
     config = {}
     for kv in args.config:
@@ -50,7 +59,7 @@ def run(args) -> dict:
             config[k.strip()] = v
     try:
         res = calibrate(obs, name, fixed=fixed, config=config or None, loss=args.loss,
-                        reject=not args.no_reject)
+                        reject=not args.no_reject, force=args.force)
     except (TypeError, KeyError) as e:
         from ..errors import InputError
         raise InputError(f"--config {config}: not valid for model {name!r} ({e})") from None
@@ -60,6 +69,13 @@ def run(args) -> dict:
         plot_uncertainty(res.model, args.uncertainty_plot, observations=obs)
     out = res.to_json()
     out["model"] = res.model.kind if not name.endswith("+ff") else name
+    out.update(extra)
+    if res.fit_failure:
+        print(f"raycal calibrate: warning: broken fit written because of --force: {res.fit_failure}",
+              file=sys.stderr)
+    if res.undetermined:
+        print("raycal calibrate: warning: the data do not determine "
+              + ", ".join(res.undetermined) + " (σ = inf in the model file)", file=sys.stderr)
     if not args.json:
         out["_summary"] = res.summary()
     return out

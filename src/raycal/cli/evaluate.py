@@ -17,7 +17,9 @@ def run(args) -> dict:
     model = load(args.model)
     obs = observations.load(args.observations)
     ev = evaluate(model, obs)
-    out = {"rms_px": ev["rms_px"], "views": ev["views"], "points": ev["points"]}
+    # rms_px is over the projectable points; those the model cannot project are counted apart
+    out = {"rms_px": ev["rms_px"], "views": ev["views"], "points": ev["points"],
+           "unprojectable": ev["unprojectable"], "failed_views": len(ev["failed_views"])}
     if not args.json:
         out["_detail"] = ev
         out["_per_view"] = args.per_view
@@ -26,8 +28,11 @@ def run(args) -> dict:
 
 def format_text(r):
     d = r["_detail"]
-    print(f"held-out RMS {d['rms_px']:.4f} px per point over {d['points']} points in {d['views']} views "
-          f"(inliers of the robust poses: {d['rms_inliers_px']:.4f} px, {d['outliers']} outliers)")
+    print(f"held-out RMS {d['rms_px']:.4f} px per point over the {d['points']} projectable points "
+          f"in {d['views']} views (inliers of the robust poses: {d['rms_inliers_px']:.4f} px, "
+          f"{d['outliers']} outliers)")
+    if d["unprojectable"]:
+        print(f"unprojectable: {d['unprojectable']} points the model cannot project (not in the RMS)")
     if d["failed_views"]:
         print(f"views that could not be posed: {d['failed_views']}")
     if r["_per_view"]:

@@ -50,7 +50,9 @@ def to_dict(model) -> dict:
         "units": {"pixels": "px (CONVENTIONS §1: (0, 0) is the centre of the top-left pixel)",
                   "lengths": "m", "parameters": model.param_units()},
         "config": model.config,
-        "covariance": None if model.covariance is None else model.covariance.tolist(),
+        # rows of parameters the data cannot determine (σ = inf, correlations NaN) as null
+        "covariance": None if model.covariance is None else
+        [[float(x) if np.isfinite(x) else None for x in row] for row in model.covariance],
         "metadata": model.metadata,
     }
     return d
@@ -153,12 +155,18 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
     p = np.array([float(params[n]) for n in names])
     cov = d.get("covariance")
     if cov is not None:
+        und = [names.index(n) for n in (metadata or {}).get("undetermined", []) if n in names]
         try:
-            cov = np.array(cov, dtype=np.float64)
+            # null only in the rows/columns of metadata.undetermined (σ = inf there)
+            cov = np.array([[np.nan if x is None and (i in und or j in und) else x
+                             for j, x in enumerate(row)] for i, row in enumerate(cov)],
+                           dtype=np.float64)
         except (TypeError, ValueError):
             _fail(path, "field 'covariance' must be a square array of numbers")
-        if cov.shape != (len(names), len(names)) or not np.all(np.isfinite(cov)):
+        if cov.shape != (len(names), len(names)) or not np.all(np.isfinite(np.delete(
+                np.delete(cov, und, 0), und, 1))):
             _fail(path, f"field 'covariance' must be a finite {len(names)}x{len(names)} array")
+        cov[und, und] = np.inf
     try:
         return cls.from_parts(p, tuple(size), config, cov, arrays, metadata)
     except InputError:

@@ -426,9 +426,10 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
         cov_ok = abs(sigma0 ** 2 - 1.0) <= 4.0 * np.sqrt(2.0 / dof)
         scale = 1.0 if cov_ok else sigma0 ** 2
     cov_g = cov_l = None
+    undetermined = np.zeros(0, np.int64)
     if covariance:
         # the polish is plain least squares at unit σ: its final state holds the normal matrix
-        cov_g, cov_l = _covariance(problem, g, L, active, masks, free, scale, st)
+        cov_g, cov_l, undetermined = _covariance(problem, g, L, active, masks, free, scale, st)
     Lout = L.copy()
     Lout[~active] = np.nan
     inl = [masks[b] if active[b] else np.zeros_like(masks[b]) for b in range(B)]
@@ -436,6 +437,7 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
                     residuals=[st.r[b] for b in range(B)], whitened_norm=[st.wn[b] for b in range(B)],
                     inliers=inl, active=active, sigma0=sigma0, sigma_known=bool(sigma_known),
                     n_obs=n_obs, n_free=n_free, cov_global=cov_g, cov_local=cov_l, history=history,
+                    undetermined=[int(i) for i in undetermined],
                     message="" if cov_ok else (f"the given point covariances disagree with the "
                                                f"residuals (sigma0 = {sigma0:.3g}); covariance "
                                                f"scaled by sigma0²"))
@@ -452,10 +454,43 @@ def _covariance(problem, g, L, active, masks, free, scale, st=None):
         Dinv = _batch_inv_spd(st.Db)
         S -= np.einsum("bij,bjk,blk->il", st.Bb, Dinv, st.Bb)
     Sinv = _safe_inv_spd(S) if nf else np.zeros((0, 0))
+    und = _undetermined(S, Sinv) if nf else np.zeros(0, bool)
     cov_g = np.zeros((ng, ng))
     cov_g[np.ix_(free, free)] = scale * Sinv
+    # parameters in the numerical null space of S: the (pseudo-)inverse would give them a
+    # finite σ the data do not support — σ = inf, correlations NaN
+    gi = np.flatnonzero(free)[und]
+    cov_g[gi, :] = np.nan
+    cov_g[:, gi] = np.nan
+    cov_g[gi, gi] = np.inf
     cov_l = np.full((B, nl, nl), np.nan)
     if Dinv is not None:
         X = Dinv @ np.swapaxes(st.Bb, 1, 2)          # (P, nl, nf)
         cov_l[st.pb] = scale * (Dinv + X @ Sinv @ np.swapaxes(X, 1, 2))
-    return cov_g, cov_l
+    return cov_g, cov_l, gi
+
+
+#: an eigenvalue of the unit-diagonal normal matrix below RANK_RTOL × its size × float64 ε is not
+#: known to one digit (forming JᵀJ loses that much): its direction is not determined by the data
+RANK_RTOL = 1e3
+
+
+def _undetermined(S, Sinv):
+    """Mask of the free global parameters that the data cannot determine: those with a share
+    > 1e-4 in the eigenvectors of the scaled ``S`` whose eigenvalue is numerically zero."""
+    d = np.sqrt(np.maximum(np.diag(S), 0.0))
+    n = len(S)
+    tol = RANK_RTOL * n * np.finfo(float).eps
+    zero_col = d <= 1e-300 * max(d.max(), 1e-300)
+    ds = np.where(zero_col, 1.0, d)
+    # cheap tests first (O(n²)): a near-null direction inflates some diagonal of the scaled
+    # inverse; a pseudo-inverse (singular S) leaves diag(S S⁺) < 1 on the null directions
+    vif = np.diag(Sinv) * ds * ds
+    proj = np.einsum("ij,ji->i", S, Sinv)
+    if (not zero_col.any() and np.all(np.isfinite(vif)) and vif.max() < 1.0 / (n * tol)
+            and np.all(np.abs(proj - 1.0) < 1e-6)):
+        return np.zeros(n, bool)
+    Ss = S / ds[:, None] / ds[None, :]
+    w, V = np.linalg.eigh(Ss)
+    null = w <= tol * max(w.max(), 1e-300)
+    return zero_col | (np.sum(V[:, null] ** 2, axis=1) > 1e-4)

@@ -62,3 +62,4 @@ class Solution:
     cov_local: np.ndarray | None        # (B, n_local, n_local)
     message: str = ""
     history: list = field(default_factory=list)
+    undetermined: list = field(default_factory=list)   # global indices the data cannot determine (σ = inf)
