@@ -115,11 +115,18 @@ def test_cli_broken_fit_exit_2_no_file_and_force_writes(real_data, tmp_path, cap
 
 
 def test_too_many_points_lost_refused(real_data):
-    """A pinhole cannot see beyond 90°: on the 360° KaidanOmni catadioptric camera it loses
-    (or cannot even start on) most points; it must never be reported as a fit."""
+    """A quarter of the real corners moved by 40 px (a gross detection failure): the robust fit
+    rejects them and, before the fix, reported the rest as a success. More than 20 % of the
+    data unexplained is a broken calibration (the issue's limit)."""
     obs = _ocam(real_data, "KaidanOmni")
-    with pytest.raises(DegenerateError):
-        calibrate(obs, "pinhole")
+    rng = np.random.default_rng(0)
+    for v in obs.views:
+        bad = rng.random(len(v.pixels)) < 0.25
+        v.pixels = v.pixels + bad[:, None] * rng.choice([-40.0, 40.0], size=(len(bad), 2))
+    with pytest.raises(DegenerateError, match="rejected"):
+        calibrate(obs, "kannala-brandt")
+    res = calibrate(obs, "kannala-brandt", force=True)
+    assert res.n_outliers > 0.2 * obs.n_points and "rejected" in res.fit_failure
 
 
 # ---------------------------------------------------------------- unprojectable points
@@ -246,20 +253,45 @@ error of rational's fold MSEs is 2.6e-3 px²); a gain of 20 % in every fold must
     assert sel["model"] == "rational" and sel["as_good"] == ["rational"]
 
 
-def test_disagreement_beyond_uncertainty_is_found(real_data):
+@pytest.fixture(scope="module")
+def kaidan_shifted(real_data):
+    """A real Kannala–Brandt fit of KaidanOmni and the same model with cx moved by 10 px."""
+    a = calibrate(_ocam(real_data, "KaidanOmni"), "kannala-brandt").model
+    p = a.params.copy()
+    p[list(a.names()).index("cx")] += 10.0
+    return a, a.with_params(p, covariance=a.covariance)
+
+
+def test_disagreement_beyond_uncertainty_is_found(kaidan_shifted):
     """A real fit and the same fit with its principal point moved by 10 px: every pixel is
     projected 10 px apart (an exact shift for this central model), in units of the two models'
     combined projection σ at the worst pixel."""
     from raycal.analysis.select import disagreement
     from raycal.analysis.uncertainty import projection_covariance
-    obs = _ocam(real_data, "KaidanOmni")
-    a = calibrate(obs, "kannala-brandt").model
-    p = a.params.copy()
-    p[list(a.names()).index("cx")] += 10.0
-    b = a.with_params(p, covariance=a.covariance)
+    a, b = kaidan_shifted
     dist, q, sig, nsig = disagreement(a, b)
     assert abs(dist - 10.0) < 1e-6
     C = projection_covariance(a, q[None])[0] + projection_covariance(b, q[None] + [10.0, 0.0])[0]
     assert np.isclose(nsig, 10.0 * np.sqrt(np.linalg.inv(C)[0, 0]), rtol=1e-6)
     assert np.isclose(sig, np.sqrt(np.linalg.eigvalsh(C)[-1]), rtol=1e-6)
     assert disagreement(a, a)[0] < 1e-9
+
+
+def test_auto_warns_when_equally_good_models_disagree(monkeypatch, kaidan_shifted):
+    """Two candidates with the same held-out error whose projections differ by 10 px, ≫ their
+    σ (the fixture's models): auto keeps the simpler one and says where they disagree."""
+    import importlib
+    from types import SimpleNamespace
+    ev_mod = importlib.import_module("raycal.analysis.evaluate")
+    select = importlib.import_module("raycal.analysis.select")
+    a, b = kaidan_shifted
+    f = [0.05, 0.06, 0.04, 0.05]
+    monkeypatch.setattr(ev_mod, "cross_validate", lambda obs, name, k, seed: {
+        "rms_px": 0.22, "unprojectable": 0, "score_px": 0.22, "n_params": 8 if name == "A" else 9,
+        "folds": [{"mse_px2": x} for x in f]})
+    monkeypatch.setattr("raycal.models.registry.get", lambda name: None)
+    monkeypatch.setattr("raycal.calibrate.calibrate",
+                        lambda obs, name: SimpleNamespace(model=a if name == "A" else b))
+    sel = select.select_model(None, ["A", "B"], k=4)
+    assert sel["model"] == "A" and len(sel["warnings"]) == 1
+    assert "A and B" in sel["warnings"][0] and "10 px" in sel["warnings"][0]

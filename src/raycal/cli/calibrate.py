@@ -1,6 +1,7 @@
 """``raycal calibrate OBS.json --model NAME -o MODEL.json``: calibrate a camera model."""
 from __future__ import annotations
 
+import math
 import sys
 
 HELP = "calibrate a camera model from an observation file (robust, with uncertainty)"
@@ -42,7 +43,8 @@ def run(args) -> dict:
         from ..analysis.select import select_model
         sel = select_model(obs, k=args.folds, log=lambda s: print(s, file=sys.stderr))
         name = sel["model"]
-        extra["selection"] = {"table": [{k: v for k, v in t.items() if k != "fold_mse"}
+        extra["selection"] = {"table": [{k: (None if isinstance(v, float) and not math.isfinite(v)
+                                             else v) for k, v in t.items() if k != "fold_mse"}
                                         for t in sel["table"]],
                               "as_good": sel["as_good"], "warnings": sel["warnings"]}
     fixed = tuple(s.strip() for s in args.fix.split(",") if s.strip())

@@ -16,7 +16,9 @@ def run(args) -> dict:
     out = {"model": m.kind, "image_size": list(m.image_size), "central": bool(m.central),
            "parameters": m.param_dict()}
     if m.covariance is not None:
-        out["sigma"] = dict(zip(m.names(), np.sqrt(np.clip(np.diag(m.covariance), 0, None)).tolist()))
+        # σ of a parameter the data cannot determine (metadata.undetermined) is infinite: null
+        sd = np.sqrt(np.clip(np.diag(m.covariance), 0, None))
+        out["sigma"] = {n: float(x) if np.isfinite(x) else None for n, x in zip(m.names(), sd)}
     if m.metadata:
         out["metadata"] = m.metadata
     return out
@@ -27,5 +29,5 @@ def format_text(r):
           f"{'central' if r['central'] else 'non-central'}")
     sig = r.get("sigma", {})
     for k, v in r["parameters"].items():
-        s = f"  ± {sig[k]:.3g}" if k in sig else ""
+        s = "" if k not in sig else "  ± inf (undetermined)" if sig[k] is None else f"  ± {sig[k]:.3g}"
         print(f"  {k:>12s} = {v:.10g}{s}")
