@@ -242,7 +242,9 @@ def test_joint_field_converges_on_blob_camera():
         te.append((sim.observations.object_points(v)[m], v.pixels[m]))
     o = sim.observations
     train = Observations(o.image_size, o.targets, tr, o.units, o.source, dict(o.extra))
-    res = calibrate(train, "tschebycheff", loss="linear", reject=False)
+    # Tschebycheff alone leaves the blobs (0.8 px per coordinate, 36× the corners' scatter): a
+    # broken fit on its own (refused unless forced), the start of the refinement here
+    res = calibrate(train, "tschebycheff", loss="linear", reject=False, force=True)
     data = ff._view_arrays(train, res)
     poses = np.array(res.poses)
     for i, (X, q, cov) in enumerate(data):

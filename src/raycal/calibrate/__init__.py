@@ -92,10 +92,31 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                 raise NotBuiltError(f"model {model!r}: the free-function refinement is not built yet "
                                     "in this raycal version") from None
             raise
+        # the base model may leave a systematic misfit (that is what the refinement is for):
+        # the verdict is on the refined result
         base = calibrate(obs, model[:-3], fixed=fixed, config=config, loss=loss,
                          loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter,
-                         force=force)
-        return ff.refine(base, **(ff_options or {}))
+                         force=True)
+        res = ff.refine(base, **(ff_options or {}))
+        from .quality import detection_scatter, fit_failure
+        failure = fit_failure(rms_px=res.rms_px, n_points=res.n_points,
+                              n_all=res.n_points + res.n_outliers, image_size=obs.image_size,
+                              sigma_ref=detection_scatter(obs), sigma0=res.sigma0,
+                              sigma_known=res.sigma_known)
+        if failure and not force:
+            raise DegenerateError(f"the {model} fit does not fit these data: {failure}; try "
+                                  "another model (e.g. --model auto) or check the detections "
+                                  "(--force / force=True keeps the broken fit)")
+        res.model.metadata.pop("fit_failure", None)
+        res.info.pop("fit_failure", None)
+        if failure:
+            res.model.metadata["fit_failure"] = res.info["fit_failure"] = failure
+        res.fit_failure = failure
+        res.undetermined = res.undetermined or list(base.undetermined)
+        res.n_unprojectable = int(sum(int((~np.all(np.isfinite(r), axis=1)).sum())
+                                      for r, P in zip(res.residuals, res.poses)
+                                      if np.all(np.isfinite(P))))
+        return res
     from .init import fit_model_to_rays, generic_init
     from .pose import estimate_pose
     from .problem import ReprojectionProblem

@@ -10,6 +10,13 @@
   smooth camera maps a small patch of a board by an almost quadratic map, so this is the noise
   plus at most a small misfit of the local map — an upper bound on what a good model may leave.
 * :func:`fit_failure` — the reason a finished fit is clearly broken, or ``None``.
+
+Why a ratio and not a χ² test of σ̂0: with thousands of points a χ² test rejects any model error,
+however small (that is the "systematic" verdict, not a broken fit); "clearly broken" needs a
+tolerance on the misfit, so the bound is on RMS / noise (:data:`MAX_NOISE_RATIO`). The noise is
+the measured scatter, or the σ the given covariances state where that is larger (a pessimistic
+claim only loosens the bound); the stated σ alone is not trusted to tighten it, since detector
+covariances can be far too small (σ̂0 ≈ 100 on real images, issue 11).
 """
 from __future__ import annotations
 
