@@ -8,10 +8,12 @@
 2. OpenCV's 13 left views: ``--model auto`` between pinhole and rational (fold MSEs, one
    standard error, choice) and how far the two differ over the image, in px and in σ.
 
-Run: ``PYTHONPATH=src python benchmarks/bench_honest.py`` (reads ``../shared/data``).
+Run: ``PYTHONPATH=src python benchmarks/bench_honest.py`` (reads ``../shared/data``, or
+``$RAYCAL_DATA``).
 """
 from __future__ import annotations
 
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -24,12 +26,12 @@ warnings.simplefilter("ignore")
 from _report import ROOT, table, write_section  # noqa: E402
 
 from raycal import observations  # noqa: E402
-from raycal.analysis.select import disagreement, select_model  # noqa: E402
+from raycal.analysis.select import DISAGREE_SIGMA, disagreement, select_model  # noqa: E402
 from raycal.calibrate import calibrate  # noqa: E402
 from raycal.calibrate.quality import detection_scatter  # noqa: E402
 from raycal.errors import InputError  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
+DATA = Path(os.environ.get("RAYCAL_DATA", ROOT.parent / "shared" / "data"))
 MODELS = ("pinhole", "rational", "kannala-brandt", "mei", "scaramuzza", "extended-omni")
 
 
@@ -71,8 +73,9 @@ def main():
     text = (f"{t1}\n\nOpenCV left (13 views), `--model auto` between pinhole and rational "
             f"(4 folds): chosen **{sel['model']}**, as good as the best: {sel['as_good']}.\n\n{t2}\n\n"
             f"Largest disagreement (in σ) of the two full fits over a 25×25 pixel grid: {dist:.1f} px at "
-            f"({q[0]:.0f}, {q[1]:.0f}), combined projection σ {sig:.1f} px ({nsig:.1f} σ) — within "
-            f"the {5:.0f} σ warning limit: the rational model's own uncertainty there is large."
+            f"({q[0]:.0f}, {q[1]:.0f}), combined projection σ {sig:.1f} px ({nsig:.1f} σ): "
+            + ("beyond" if nsig > DISAGREE_SIGMA else "within")
+            + f" the {DISAGREE_SIGMA:.0f} σ warning limit."
             + ("" if not sel["warnings"] else "\n\nWarnings: " + "; ".join(sel["warnings"])))
     write_section("honest", "Honest results: broken-fit margins and model selection (bench_honest)",
                   text, "PYTHONPATH=src python benchmarks/bench_honest.py")
