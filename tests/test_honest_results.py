@@ -210,7 +210,7 @@ def test_solver_names_undetermined_parameters_with_infinite_sigma(rng):
     assert np.all(np.isinf(sd[2:])) and np.all(np.isfinite(sd[:2])) and np.all(sd[:2] > 0)
 
 
-def test_calibrate_names_the_scaramuzza_affine_gauge(real_data):
+def test_calibrate_names_the_scaramuzza_affine_gauge(real_data, tmp_path):
     """OCamCalib's affine ``[[c, d], [e, 1]]`` and a rotation of every pose about the optical
     axis trade off exactly (A R(φ), rescaled, is again of that form): d and e are not determined
     by any data, and the result must say so instead of printing a finite σ."""
@@ -222,6 +222,16 @@ def test_calibrate_names_the_scaramuzza_affine_gauge(real_data):
     for n in res.undetermined:
         assert np.isinf(res.model.covariance[names.index(n), names.index(n)])
     assert np.isfinite(res.model.covariance[names.index("cx"), names.index("cx")])
+    # the model file keeps the verdict: σ = inf after a round trip, null in `raycal info --json`
+    import raycal
+    raycal.save(res.model, tmp_path / "m.json")
+    back = raycal.load(tmp_path / "m.json")
+    assert np.array_equal(np.isinf(np.diag(back.covariance)), np.isinf(np.diag(res.model.covariance)))
+    fin = np.isfinite(res.model.covariance)
+    assert np.allclose(back.covariance[fin], res.model.covariance[fin])
+    code, txt = _cli(["info", str(tmp_path / "m.json"), "--json"])
+    sig = json.loads(txt)["sigma"]
+    assert code == 0 and all(sig[n] is None for n in res.undetermined) and sig["cx"] > 0
 
 
 # ---------------------------------------------------------------- model selection
