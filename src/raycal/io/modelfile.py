@@ -183,15 +183,21 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
     p = np.array([float(params[n]) for n in names])
     cov = d.get("covariance")
     if cov is not None:
+        und = [names.index(n) for n in (metadata or {}).get("undetermined", []) if n in names]
+        # null only in the rows/columns of metadata.undetermined (σ = inf there)
         if not (isinstance(cov, list) and all(isinstance(r, list) for r in cov)
-                and all(_finite_number(x) for r in cov for x in r)):
-            _fail(path, "field 'covariance' must be a square array of finite JSON numbers")
+                and all(_finite_number(x) or (x is None and (i in und or j in und))
+                        for i, r in enumerate(cov) for j, x in enumerate(r))):
+            _fail(path, "field 'covariance' must be a square array of finite JSON numbers "
+                        "(null only for the parameters listed in metadata.undetermined)")
         try:
-            cov = np.array(cov, dtype=np.float64)
+            cov = np.array([[np.nan if x is None else x for x in row] for row in cov], dtype=np.float64)
         except ValueError:
             _fail(path, "field 'covariance' must be a square array of numbers")
-        if cov.shape != (len(names), len(names)) or not np.all(np.isfinite(cov)):
+        if cov.shape != (len(names), len(names)) or not np.all(np.isfinite(np.delete(
+                np.delete(cov, und, 0), und, 1))):
             _fail(path, f"field 'covariance' must be a finite {len(names)}x{len(names)} array")
+        cov[und, und] = np.inf
     try:
         return cls.from_parts(p, tuple(size), config, cov, arrays, metadata)
     except InputError:

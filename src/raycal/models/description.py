@@ -3,6 +3,8 @@ reads it): a layer of :mod:`raycal.models`, because a model that wraps another (
 model, the simulated blob camera) keeps its base model's description in its config."""
 from __future__ import annotations
 
+import numpy as np
+
 FORMAT = "raycal-model/1"
 
 
@@ -16,6 +18,8 @@ def to_dict(model) -> dict:
         "units": {"pixels": "px (CONVENTIONS §1: (0, 0) is the centre of the top-left pixel)",
                   "lengths": "m", "parameters": model.param_units()},
         "config": model.config,
-        "covariance": None if model.covariance is None else model.covariance.tolist(),
+        # rows of parameters the data cannot determine (σ = inf, correlations NaN) as null
+        "covariance": None if model.covariance is None else
+        [[float(x) if np.isfinite(x) else None for x in row] for row in model.covariance],
         "metadata": model.metadata,
     }
