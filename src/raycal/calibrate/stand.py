@@ -9,11 +9,12 @@ self-calibration (001 L827), then optionally the free-function refinement.
 2. **Identification**: the coded groups are read from the image alone (affine-invariant
    barycentric codes, :func:`raycal.detect.coded.decode_groups`); their points calibrate a
    *bootstrap* camera (``kannala-brandt``: one view of a 3-D target determines it); every stand
-   point is projected with it and assigned to the detected dot that is its mutual nearest
-   neighbour within a fraction of the local dot spacing (001 L843–850: minimum distance between
-   measured and projected control points); the camera is re-calibrated with all matches and the
-   matching repeated until the set stops growing.
-3. **Resection with self-calibration** of the requested model on all identified points. The
+   point projected near the identified dots is assigned to the detected dot that is its
+   unambiguous mutual nearest neighbour within a fraction of the local dot spacing (001 L843–850:
+   minimum distance between measured and projected control points); the camera is re-calibrated
+   with all matches and the identified region grows round by round until nothing changes.
+3. **Resection with self-calibration** of the requested model on all identified points, started
+   from the identification camera converted to the requested family. The
    stand's measured point covariance ``Σ_X`` enters as an equivalent image covariance
    ``Σ_px + J_X Σ_X J_Xᵀ`` (the Gauss–Helmert weighting of a point observed with error in both
    image and object space, linearised at the solution), so parameter σ are honest.
@@ -37,6 +38,8 @@ from ..observations import Observations, View
 BOOTSTRAP_MODEL = "kannala-brandt"
 #: a projection matches a dot only within this fraction of the dot's nearest-neighbour distance
 MATCH_FRACTION = 0.3
+#: a round identifies dots only within this many dot spacings of dots already identified
+GROW_SPACINGS = 3.0
 MIN_GROUPS = 2
 #: the bootstrap fit of the coded groups alone must reach this RMS; above it a group is a chance
 #: configuration of plain dots (the groups' points are measured to ≪ 1 px)
@@ -99,19 +102,26 @@ def _nn_spacing(dots):
     return d[:, 1]
 
 
-def _match(dots, spacing, uv, ids):
-    """Mutual nearest neighbours between dots and projected stand points, each within
-    :data:`MATCH_FRACTION` of the dot's own nearest-neighbour distance: ``(K,)`` ids, −1 where
-    unmatched."""
+def _match(dots, spacing, uv, ids, known=None):
+    """Ids for the dots: a dot takes the id of the nearest projected stand point when that
+    projection is within :data:`MATCH_FRACTION` of the dot's nearest-neighbour distance, the two
+    are mutual nearest neighbours, and the second-nearest projection is at least twice as far (no
+    ambiguity). With ``known`` (dots already identified) only projections within
+    :data:`GROW_SPACINGS` dot spacings of a known dot are used: the camera is trusted where the
+    identified points constrain it, and the identified region grows round by round."""
     from scipy.spatial import cKDTree
     out = np.full(len(dots), -1, np.int64)
     good = np.all(np.isfinite(uv), 1)
-    if not good.any() or not len(dots):
+    if known is not None and known.any():
+        reach = GROW_SPACINGS * float(np.median(spacing))
+        dk, _ = cKDTree(dots[known]).query(np.where(good[:, None], uv, 0.0))
+        good &= dk <= reach
+    if good.sum() < 2 or not len(dots):
         return out
     uvg, idg = uv[good], ids[good]
-    d1, j = cKDTree(uvg).query(dots)
+    (d1, d2), (j, _) = (lambda d, k: ((d[:, 0], d[:, 1]), (k[:, 0], k[:, 1])))(*cKDTree(uvg).query(dots, k=2))
     _, back = cKDTree(dots).query(uvg[j])
-    ok = (back == np.arange(len(dots))) & (d1 <= MATCH_FRACTION * spacing)
+    ok = (back == np.arange(len(dots))) & (d1 <= MATCH_FRACTION * spacing) & (d2 >= 2 * d1)
     out[ok] = idg[j[ok]]
     return out
 
@@ -122,13 +132,14 @@ def _one_view(image_size, stand, ids, dots, cov, name):
     return Observations(tuple(image_size), {stand.name: stand}, [v], "m", "raycal stand calibrate")
 
 
-def identify(dots, cov, stand, image_size, *, mirrored=False, max_rounds=8, name="image"):
-    """``(ids, calibration, info)``: ids of the detected ``dots (K, 2)`` (``−1`` unidentified),
-    the last bootstrap-camera calibration and the groups/rounds used.
+def identify(dots, cov, stand, image_size, *, pose=None, mirrored=False, max_rounds=20, name="image"):
+    """``(ids, camera, info)``: ids of the detected ``dots (K, 2)`` (``−1`` unidentified), the
+    identification camera (``.model``, fitted with the camera at the fixture's nominal ``pose``,
+    default identity) and the groups/rounds used.
 
     Raises :class:`DegenerateError` when too few coded groups are read to start."""
-    from . import calibrate
     from ..detect.coded import decode_groups
+    pose = np.zeros(6) if pose is None else np.asarray(pose, dtype=np.float64)
     spacing = _nn_spacing(dots)
     groups = decode_groups(dots, max_size=8 * float(np.median(spacing)) if len(dots) > 4 else np.inf,
                            mirrored=mirrored, deviations=True)
@@ -138,17 +149,13 @@ def identify(dots, cov, stand, image_size, *, mirrored=False, max_rounds=8, name
         raise DegenerateError(f"{name}: {len(groups)} coded group(s) of the stand read in the image, "
                               f"need at least {MIN_GROUPS} to identify the markers (check focus, "
                               "exposure and that the stand is in view)")
-    ids, res, groups = _verified_groups(dots, cov, stand, image_size, groups, gmap, name)
+    ids, res, groups = _verified_groups(dots, stand, image_size, groups, gmap, name, pose)
     info = {"groups": len(groups)}
     for rnd in range(max_rounds):
         if rnd:
-            try:
-                res = calibrate(_one_view(image_size, stand, ids, dots, cov, name), res.model)
-            except DegenerateError as e:
-                raise DegenerateError(f"{name}: identification failed in round {rnd + 1}: {e}") from None
-        pose = res.poses[0]
+            res = _fit_nominal(dots, ids, stand, image_size, pose, start=res.model)
         uv = res.model.project(np.asarray(stand.points) @ so3.exp(pose[:3]).T + pose[3:])
-        new = _match(dots, spacing, uv, np.asarray(stand.ids))
+        new = _match(dots, spacing, uv, np.asarray(stand.ids), known=ids >= 0)
         # coded-group identities are certain; keep them where the projection disagrees
         keep = ids >= 0
         new[keep] = ids[keep]
@@ -159,20 +166,56 @@ def identify(dots, cov, stand, image_size, *, mirrored=False, max_rounds=8, name
     return ids, res, info
 
 
-def _bootstrap(dots, cov, stand, image_size, groups, gmap, name):
-    from . import calibrate
+class _RayFit:
+    """A camera fitted to identified dots with the pose held at the fixture's nominal pose:
+    ``model``, ``pose`` (the nominal one), ``rms_px``, ``n_points`` (dots the model projects)."""
+
+    def __init__(self, model, pose, rms_px, n_points):
+        self.model, self.pose, self.rms_px, self.n_points = model, pose, rms_px, n_points
+
+
+def _fit_nominal(dots, ids, stand, image_size, pose, start=None):
+    """Intrinsics of the bootstrap family from the identified dots, the camera at ``pose``
+    (``T_cam_stand``; the fixture holds it to a fraction of a degree, 001 L858–860). With the
+    pose known every marker's ray is known, so a handful of coded groups determine the camera —
+    a free pose would trade distance against focal length on so few, clustered points."""
+    from .init import fit_model_to_rays
+    from ..models import registry
+    m = ids >= 0
+    X = stand.lookup(ids[m]) @ so3.exp(pose[:3]).T + pose[3:]
+    d = X / np.linalg.norm(X, axis=1, keepdims=True)
+    q = dots[m]
+    if start is not None:
+        from ..solver import solve
+        from .init import RayFitProblem
+        prob = RayFitProblem(start, d, q)
+        lo, hi = start.bounds()
+        sol = solve(prob, start.params, None, bounds=(lo, hi), loss="linear", reject=False)
+        model = start.with_params(sol.g)
+    else:
+        c = (np.asarray(image_size, float) - 1) / 2
+        th = np.arccos(np.clip(d[:, 2], -1, 1))
+        r = np.linalg.norm(q - c, axis=1)
+        near = th < np.radians(40)
+        f = float(np.median((r / np.maximum(th, 1e-9))[near if near.sum() >= 3 else slice(None)]))
+        model, _ = fit_model_to_rays(registry.get(BOOTSTRAP_MODEL), image_size, q, d, centre=c, focal=f)
+    e = model.project(d) - q
+    ok = np.all(np.isfinite(e), 1)
+    rms = float(np.sqrt(np.mean(np.sum(e[ok] ** 2, 1)))) if ok.any() else np.inf
+    return _RayFit(model, np.asarray(pose, float), rms, int(ok.sum()))
+
+
+def _bootstrap(dots, stand, image_size, groups, gmap, pose):
     ids = np.full(len(dots), -1, np.int64)
     for code, idx in groups:
         ids[np.asarray(idx)] = gmap[code]
     try:
-        res = calibrate(_one_view(image_size, stand, ids, dots, cov, name), BOOTSTRAP_MODEL,
-                        loss="linear", reject=False)
-    except DegenerateError:
+        return ids, _fit_nominal(dots, ids, stand, image_size, pose)
+    except (DegenerateError, np.linalg.LinAlgError, ValueError):
         return ids, None
-    return ids, res
 
 
-def _verified_groups(dots, cov, stand, image_size, groups, gmap, name):
+def _verified_groups(dots, stand, image_size, groups, gmap, name, pose):
     """Bootstrap camera from the decoded groups, dropping groups the others contradict.
 
     A chance configuration of plain dots can pass the decoder; one such group spoils the
@@ -183,7 +226,7 @@ def _verified_groups(dots, cov, stand, image_size, groups, gmap, name):
         return r is None or r.n_points < 4 * len(gs) or not r.rms_px <= GROUP_REJECT_PX
 
     groups = list(groups)
-    ids, res = _bootstrap(dots, cov, stand, image_size, groups, gmap, name)
+    ids, res = _bootstrap(dots, stand, image_size, groups, gmap, pose)
     while bad(res, groups):
         if len(groups) <= 3:
             raise DegenerateError(f"{name}: the {len(groups)} coded groups read do not agree on one "
@@ -194,7 +237,7 @@ def _verified_groups(dots, cov, stand, image_size, groups, gmap, name):
         # the decoder's ranking; the first omission that explains all others wins, else the best
         best = None
         for k in range(len(groups) - 1, -1, -1):
-            trial = _bootstrap(dots, cov, stand, image_size, groups[:k] + groups[k + 1:], gmap, name)
+            trial = _bootstrap(dots, stand, image_size, groups[:k] + groups[k + 1:], gmap, pose)
             r = trial[1]
             score = np.inf if r is None or r.n_points < 4 * (len(groups) - 1) else r.rms_px
             if best is None or score < best[0]:
@@ -225,6 +268,27 @@ def equivalent_cov(model, stand, ids, pose, cov_px):
     return base + np.nan_to_num(add)
 
 
+def _resection(obs, model, boot):
+    """Resection with self-calibration of ``model`` (a name or a start instance). A named model
+    starts from the identification camera ``boot`` converted to its family over the markers'
+    image region — it already predicts every marker to a fraction of the spacing — and, without
+    one (identified points given), from the generic linear start, falling back to a bootstrap
+    camera fitted to all points when that start ends in a broken fit."""
+    from . import calibrate
+    from .convert import convert
+    if not isinstance(model, str):
+        return calibrate(obs, model)
+    if boot is None:
+        try:
+            return calibrate(obs, model)
+        except DegenerateError:
+            boot = calibrate(obs, BOOTSTRAP_MODEL, force=True).model
+    q = np.concatenate([v.pixels for v in obs.views])
+    lo, hi = q.min(0), q.max(0)
+    start = boot if boot.kind == model else convert(boot, model, region=(lo[0], lo[1], hi[0], hi[1]))[0]
+    return calibrate(obs, start)
+
+
 # ------------------------------------------------------------------ the pipeline
 def calibrate_stand(inputs, stand, model, *, mirrored: bool = False, method: str = "combined",
                     ff_options=None) -> StandResult:
@@ -245,7 +309,7 @@ def calibrate_stand(inputs, stand, model, *, mirrored: bool = False, method: str
         name = str(model)
         ff = name.endswith("+ff")
         base_name = name[:-3] if ff else name
-    views, detected, identified, size, infos = [], [], [], None, []
+    views, detected, identified, size, infos, boot = [], [], [], None, [], None
     for k, item in enumerate(inputs):
         if isinstance(item, Observations):
             for v in item.views:
@@ -275,7 +339,8 @@ def calibrate_stand(inputs, stand, model, *, mirrored: bool = False, method: str
         dots, cov = measure_dots(gray, method=method)
         if len(dots) < 8:
             raise DegenerateError(f"{label}: {len(dots)} markers found; check exposure and focus")
-        ids, _, info = identify(dots, cov, stand, size, mirrored=mirrored, name=label)
+        ids, idres, info = identify(dots, cov, stand, size, mirrored=mirrored, name=label)
+        boot = boot if boot is not None else idres.model
         m = ids >= 0
         img_name = label if isinstance(item, np.ndarray) else __import__("os").path.basename(label)
         views.append(View(img_name, stand.name, ids[m], dots[m], cov[m], {}))
@@ -285,7 +350,7 @@ def calibrate_stand(inputs, stand, model, *, mirrored: bool = False, method: str
     if not views:
         raise InputError("stand calibration: no inputs")
     obs = Observations(size, {stand.name: stand}, views, "m", "raycal stand calibrate")
-    res = calibrate(obs, base_name)
+    res = _resection(obs, base_name, boot)
     # the stand's measured coordinates are uncertain: weight by the equivalent image covariance
     if stand.extra.get("point_cov") is not None:
         vw = []
