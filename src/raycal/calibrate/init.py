@@ -24,8 +24,6 @@ re-estimated with the converted model (:mod:`raycal.calibrate.pose`).
 """
 from __future__ import annotations
 
-import re
-
 import numpy as np
 
 from ..errors import DegenerateError
@@ -444,46 +442,40 @@ def generic_init(views, image_size, *, search_centre=True):
 
 # -- conversion to a requested model ---------------------------------------------------------------
 
-_CX, _CY = ("cx", "u0", "xc"), ("cy", "v0", "yc")
-_FOCAL = ("fx", "fy", "f", "gamma1", "gamma2")
-_DIST_PREFIX = ("k", "p", "s", "tau")
+#: the roles the first stage of the ray fit estimates alone (on the central rays)
+_CORE_ROLES = ("focal", "centre_x", "centre_y")
 
 
-def model_names(cls, image_size, config=None):
-    """Parameter names of ``cls`` under ``config`` (they may depend on it, e.g. a degree)."""
-    tmp = cls.__new__(cls)
-    tmp.config = dict(cls.default_config())
-    tmp.config.update(config or {})
-    tmp.image_size = tuple(image_size)
-    tmp._configure()
-    return tuple(tmp.names())
+def start_values(cls, centre, focal, config=None) -> np.ndarray:
+    """The start of every parameter of ``cls`` (under ``config``) from its role
+    (:data:`raycal.models.base.ROLES`): focal lengths ``scale × focal``, the centre from
+    ``centre``, mirror shapes at the model's declared start, everything else at its neutral
+    value (aspect 1, skew, affine, tilt and distortion 0). Nothing comes from the class's
+    ``example``, so a start depends only on the measured centre and focal length."""
+    from ..models.base import ROLES
+    out = []
+    for s in cls.specs_for(config):
+        if s.role == "focal":
+            out.append(s.scale * float(focal))
+        elif s.role == "centre_x":
+            out.append(float(centre[0]))
+        elif s.role == "centre_y":
+            out.append(float(centre[1]))
+        elif s.role == "mirror":
+            out.append(float(s.start))
+        elif ROLES[s.role][1] is not None:
+            out.append(ROLES[s.role][1])
+        else:
+            raise ValueError(f"{cls.kind}: parameter {s.name!r} (role {s.role}) has no start "
+                             "from the initialisation")
+    return np.array(out, dtype=np.float64)
 
 
 def _start_params(cls, image_size, centre, focal, config=None):
-    """A neutral starting model of ``cls``: centre and focal set, small (distortion-like)
-    coefficients zeroed; other parameters from the class's example values (by name)."""
-    ex = getattr(cls, "example", None) or {}
-    cfg = dict(ex.get("config") or {})
-    cfg.update(config or {})
-    names = model_names(cls, image_size, cfg)
-    exvals = {}
-    if ex:
-        try:
-            exm = cls.example_model()
-            exvals = dict(zip(exm.names(), exm.params))
-        except (ValueError, TypeError, NotImplementedError):
-            exvals = {}
-    p = np.array([exvals.get(n, 0.0) for n in names], dtype=np.float64)
-    for i, n in enumerate(names):
-        if n in _CX:
-            p[i] = centre[0]
-        elif n in _CY:
-            p[i] = centre[1]
-        elif n in _FOCAL:
-            p[i] = focal
-        elif re.fullmatch(r"(k|p|s)\d+|tau_[xy]", n) and abs(p[i]) < 1.0:
-            p[i] = 0.0
-    m = cls(p, image_size, config=cfg or None)
+    """The neutral starting model of ``cls`` (:func:`start_values`) and its parameters clamped
+    to the bounds."""
+    p = start_values(cls, centre, focal, config)
+    m = cls(p, image_size, config=config or None)
     return m, m.with_params(p).params
 
 
@@ -539,7 +531,7 @@ def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=No
             continue
         free = np.array([n not in fixed for n in m.names()])
         lo, hi = m.bounds()
-        core = np.array([n in _CX + _CY + _FOCAL for n in m.names()]) & free
+        core = np.array([s.role in _CORE_ROLES for s in m.specs()]) & free
         theta = np.degrees(np.arccos(np.clip(dirs[:, 2], -1, 1)))
         g = m.params.copy()
         sol = None

@@ -131,15 +131,11 @@ def from_dict(d, path="<model>", base_dir: Path | None = None):
         missing = set(a.get("names", [])) - set(arrays)
         if missing:
             _fail(path, f"sidecar {side} lacks arrays {sorted(missing)}")
+    unknown = set(config) - set(cls.default_config())
+    if unknown:
+        _fail(path, f"field 'config' has unknown keys {sorted(unknown)} for model {kind!r}")
     try:
-        probe = cls.__new__(cls)
-        probe.config = dict(cls.default_config())
-        unknown = set(config) - set(probe.config)
-        if unknown:
-            _fail(path, f"field 'config' has unknown keys {sorted(unknown)} for model {kind!r}")
-        probe.config.update(config)
-        probe._configure()
-        names = list(probe.names())
+        names = list(cls.names_for(config))
     except InputError:
         raise
     except Exception as e:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import CentralModel
+from .base import CentralModel, Param
 
 ACCEPT_PX = 1e-10
 STOP_PX = 1e-11
@@ -247,18 +247,22 @@ class PixelPolyModel(PinholeAPModel):
     the image: ``ξ = (u_x − (W − 1)/2) / (W/2)``, ``η = (u_y − (H − 1)/2) / (H/2)``, so the image
     (pixel edges ``−0.5 … W − 0.5``) spans ``[−1, 1]²``. ``config["margin"]`` (default 0.25)
     extends the valid region to ``[−1 − margin, 1 + margin]²``, beyond which the polynomial is not
-    evaluated (NaN). Subclasses give ``intrinsic_names`` and ``_delta``."""
+    evaluated (NaN). Subclasses give ``intrinsic_names``, ``_ap_names`` and ``_delta``."""
 
     intrinsic_names = ("Cy", "Sxy", "xh", "yh")
+    _INTRINSIC = {"Cy": Param("Cy", "focal", "px"), "Sxy": Param("Sxy", "aspect", "1"),
+                  "xh": Param("xh", "centre_x", "px"), "yh": Param("yh", "centre_y", "px")}
 
-    def _ap_names(self) -> tuple[str, ...]:
+    @classmethod
+    def _ap_names(cls, config: dict) -> tuple[str, ...]:
+        """The additional parameters' names under ``config`` (ValueError if it is invalid)."""
         raise NotImplementedError
 
-    def _configure(self) -> None:
-        self._names = tuple(self.intrinsic_names) + tuple(self._ap_names())
-
-    def names(self):
-        return self._names
+    @classmethod
+    def _param_specs(cls, config):
+        # the APs are pixel displacements (times the dimensionless config["scale"])
+        return (tuple(cls._INTRINSIC[n] for n in cls.intrinsic_names)
+                + tuple(Param(n, "distortion", "px") for n in cls._ap_names(config)))
 
     def bounds(self):
         n = self.n_params

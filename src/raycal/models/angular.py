@@ -35,7 +35,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .base import CentralModel
+from .base import FOCAL_CENTRE, CentralModel, Param
 from .registry import register
 
 
@@ -136,7 +136,7 @@ class _RadialModel(CentralModel):
 
 
 class _FocalAngular(_RadialModel):
-    param_names = ("fx", "fy", "cx", "cy")
+    params_spec = FOCAL_CENTRE
 
     def bounds(self):
         return np.array([1e-6, 1e-6, -np.inf, -np.inf]), np.full(4, np.inf)
@@ -217,9 +217,15 @@ class ModifiedOrthogonal(_RadialModel):
     def default_config(cls) -> dict:
         return {"theta_max_deg": None, "extended": True}
 
-    def names(self):
-        base = ("c", "Sxy", "xh", "yh", "alpha")
-        return base + ("B", "C") if self.config["extended"] else base
+    @classmethod
+    def _param_specs(cls, config):
+        # α starts at ½, where the near-axis focal length c α is half of c
+        base = (Param("c", "focal", "px", scale=2.0), Param("Sxy", "aspect", "1"),
+                Param("xh", "centre_x", "px"), Param("yh", "centre_y", "px"),
+                Param("alpha", "mirror", "1", start=0.5))
+        if not config["extended"]:
+            return base
+        return base + (Param("B", "distortion", "px rad^-2"), Param("C", "distortion", "px rad^-4"))
 
     def bounds(self):
         n = self.n_params

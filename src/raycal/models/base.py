@@ -18,12 +18,67 @@ Two base classes:
 
 Parameters are a named float64 vector with bounds; ``config`` holds fixed, non-estimated settings
 (for example the polynomial degree). ``covariance`` is an optional parameter covariance.
+
+Each parameter is described by a :class:`Param` (name, role, unit), declared beside the model's
+maths (``params_spec`` for a fixed list, :meth:`CameraModel._param_specs` where the list depends on
+``config``). The role says what the parameter does in the camera, from a small fixed vocabulary
+(:data:`ROLES`): calibration starts every parameter from its role (focal lengths and the centre
+from the linear initialisation, everything else at the value where it does nothing), model files
+write the unit and ``raycal info`` shows both.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+
+#: the parameter roles: role → (what it is, its neutral start value; ``None`` = no fixed neutral)
+ROLES: dict[str, tuple[str, float | None]] = {
+    "focal": ("a focal length or image scale; starts at ``scale`` × the initial focal length "
+              "(the near-axis focal the linear initialisation measured)", None),
+    "centre_x": ("x of the principal point / centre of distortion (px); starts at the initial "
+                 "centre", None),
+    "centre_y": ("y of the principal point / centre of distortion (px); starts at the initial "
+                 "centre", None),
+    "aspect": ("ratio of the two image scales; neutral 1", 1.0),
+    "skew": ("non-orthogonality of the image axes; neutral 0", 0.0),
+    "affine": ("another term of an affine sensor map (OCamCalib's d, e); neutral 0", 0.0),
+    "tilt": ("sensor tilt angle (Scheimpflug); neutral 0", 0.0),
+    "distortion": ("a lens-distortion coefficient or additional parameter; neutral 0 (no "
+                   "distortion)", 0.0),
+    "mirror": ("shape of the projection surface (unified-sphere ξ, double-sphere / EUCM α, β, "
+               "modified-orthogonal α); starts at the model's declared ``start``", None),
+    "control": ("a control-point coordinate of a surface model (built from another model, "
+                "never started from roles)", None),
+}
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: ``name``, ``role`` (a key of :data:`ROLES`) and ``unit`` (``px``, ``1``
+    dimensionless, ``rad``, ``m``, ``rad^-2``, ``px rad^-2``, ...). ``start``: the start value of
+    a ``mirror`` parameter (dimensionless, independent of the image size); ``scale``: for a
+    ``focal`` parameter, its start as a multiple of the near-axis focal length (e.g. 2 for
+    Mei's ``fx`` with ``ξ`` starting at 1, whose near-axis focal is ``fx / (1 + ξ)``)."""
+
+    name: str
+    role: str
+    unit: str
+    start: float | None = None
+    scale: float = 1.0
+
+    def __post_init__(self):
+        if self.role not in ROLES:
+            raise ValueError(f"parameter {self.name!r}: unknown role {self.role!r}; roles: "
+                             f"{', '.join(ROLES)}")
+        if self.role == "mirror" and self.start is None:
+            raise ValueError(f"parameter {self.name!r}: a mirror parameter declares its start")
+
+
+#: ``fx fy cx cy``, the intrinsics most models begin with
+FOCAL_CENTRE = (Param("fx", "focal", "px"), Param("fy", "focal", "px"),
+                Param("cx", "centre_x", "px"), Param("cy", "centre_y", "px"))
 
 
 def _as_points(points) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -43,28 +98,34 @@ def _as_pixels(pixels) -> tuple[np.ndarray, tuple[int, ...]]:
 class CameraModel:
     """Abstract camera model. See the module docstring for the contract.
 
-    Subclasses set the class attributes ``kind`` (registry name), ``param_names`` (or override
-    :meth:`names`), ``central`` and implement :meth:`project` / :meth:`backproject` or, for central
-    models, derive from :class:`CentralModel`.
+    Subclasses set the class attributes ``kind`` (registry name), ``params_spec`` (a tuple of
+    :class:`Param`; ``param_names`` follows from it) or override :meth:`_param_specs` where the
+    parameters depend on ``config``, ``central`` and implement :meth:`project` /
+    :meth:`backproject` or, for central models, derive from :class:`CentralModel`.
     """
 
     kind: ClassVar[str] = "abstract"
     central: ClassVar[bool] = True
+    #: the parameters (fixed list); models whose list depends on ``config`` override _param_specs
+    params_spec: ClassVar[tuple[Param, ...]] = ()
+    #: their names, in parameter-vector order (derived from ``params_spec``)
     param_names: ClassVar[tuple[str, ...]] = ()
     #: False for simulators (ray-traced mirrors, blob wrappers) that calibration must not fit
     estimable: ClassVar[bool] = True
     #: test values beside the model: a typical parameter vector (used by the generic tests)
     example: ClassVar[dict[str, Any] | None] = None
 
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        if "params_spec" in cls.__dict__:
+            cls.param_names = tuple(p.name for p in cls.params_spec)
+
     def __init__(self, params, image_size, config: dict | None = None, covariance=None,
                  metadata: dict | None = None):
-        self.config = dict(self.default_config())
-        if config:
-            unknown = set(config) - set(self.config)
-            if unknown:
-                raise ValueError(f"{self.kind}: unknown config keys {sorted(unknown)}")
-            self.config.update(config)
+        self.config = self.full_config(config)
         self._configure()
+        self._specs = tuple(type(self)._param_specs(self.config))
+        self._pnames = tuple(p.name for p in self._specs)
         p = np.array(params, dtype=np.float64).reshape(-1)
         if p.size != len(self.names()):
             raise ValueError(f"{self.kind}: expected {len(self.names())} parameters "
@@ -81,12 +142,44 @@ class CameraModel:
         """Fixed settings of the model (not estimated); JSON-serialisable."""
         return {}
 
+    @classmethod
+    def full_config(cls, config: dict | None = None) -> dict:
+        """``config`` over the defaults; ValueError naming unknown keys."""
+        cfg = dict(cls.default_config())
+        if config:
+            unknown = set(config) - set(cfg)
+            if unknown:
+                raise ValueError(f"{cls.kind}: unknown config keys {sorted(unknown)}")
+            cfg.update(config)
+        return cfg
+
+    @classmethod
+    def _param_specs(cls, config: dict) -> tuple[Param, ...]:
+        """The parameters under a complete ``config`` (override where they depend on it; raise
+        ValueError for a config that is not valid)."""
+        return cls.params_spec
+
+    @classmethod
+    def specs_for(cls, config: dict | None = None) -> tuple[Param, ...]:
+        """The parameters (name, role, unit) of this model under ``config`` (over the defaults),
+        without building a model; ValueError for an invalid config."""
+        return cls._param_specs(cls.full_config(config))
+
+    @classmethod
+    def names_for(cls, config: dict | None = None) -> tuple[str, ...]:
+        """Parameter names under ``config``, in parameter-vector order (see :meth:`specs_for`)."""
+        return tuple(p.name for p in cls.specs_for(config))
+
     def _configure(self) -> None:
-        """Hook run after ``config`` is set (e.g. to build parameter names from a degree)."""
+        """Hook run after ``config`` is set (e.g. to build basis tables from a degree)."""
+
+    def specs(self) -> tuple[Param, ...]:
+        """This model's parameters (:class:`Param`), in parameter-vector order."""
+        return self._specs
 
     def names(self) -> tuple[str, ...]:
         """Parameter names, in parameter-vector order."""
-        return self.param_names
+        return self._pnames
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds of each parameter (``±inf`` where free)."""
@@ -94,10 +187,12 @@ class CameraModel:
         return np.full(n, -np.inf), np.full(n, np.inf)
 
     def param_units(self) -> dict[str, str]:
-        """Unit of each parameter, written to the model file: ``px`` for focal lengths and the
-        principal point (``fx fy cx cy``), ``1`` (dimensionless) otherwise. Models with other
-        units (mm, radians, ...) override this."""
-        return {n: ("px" if n in ("fx", "fy", "cx", "cy", "f") else "1") for n in self.names()}
+        """Unit of each parameter (written to the model file), from its :class:`Param`."""
+        return {p.name: p.unit for p in self._specs}
+
+    def param_roles(self) -> dict[str, str]:
+        """Role of each parameter (a key of :data:`ROLES`), from its :class:`Param`."""
+        return {p.name: p.role for p in self._specs}
 
     @property
     def n_params(self) -> int:

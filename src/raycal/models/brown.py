@@ -46,11 +46,14 @@ from numpy.polynomial import polynomial as npoly
 
 from . import _native
 from ._roots import bracketed_newton
-from .base import CentralModel
+from .base import FOCAL_CENTRE, CentralModel, Param
 from .registry import register
 
 DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
               "s1", "s2", "s3", "s4", "tau_x", "tau_y")
+#: the coefficients on the normalised plane are dimensionless; the tilt angles are radians
+DIST_PARAMS = tuple(Param(n, "tilt", "rad") if n.startswith("tau") else Param(n, "distortion", "1")
+                    for n in DIST_NAMES)
 MIN_FOCAL = 1e-6
 
 
@@ -293,7 +296,6 @@ class BrownModel(_native.NativeCentral, CentralModel):
     """Base of the OpenCV Brown–Conrady family; ``n_dist`` coefficients in OpenCV's order."""
 
     n_dist: ClassVar[int] = 14
-    units = "px (fx, fy, cx, cy); unitless (distortion); rad (tau_x, tau_y)"
 
     def bounds(self):
         n = self.n_params
@@ -438,7 +440,7 @@ class Pinhole(BrownModel):
     """OpenCV 5-coefficient pinhole: ``fx fy cx cy k1 k2 p1 p2 k3``."""
 
     n_dist = 5
-    param_names = ("fx", "fy", "cx", "cy") + DIST_NAMES[:5]
+    params_spec = FOCAL_CENTRE + DIST_PARAMS[:5]
     example = {"params": [812.4, 810.9, 641.7, 398.2, -0.291, 0.0864, 6.1e-4, -3.2e-4, -0.0107],
                "image_size": [1280, 800]}
 
@@ -448,7 +450,7 @@ class Rational(BrownModel):
     """OpenCV 8-coefficient rational model: ``... k3 k4 k5 k6`` (CALIB_RATIONAL_MODEL)."""
 
     n_dist = 8
-    param_names = ("fx", "fy", "cx", "cy") + DIST_NAMES[:8]
+    params_spec = FOCAL_CENTRE + DIST_PARAMS[:8]
     example = {"params": [1003.2, 1002.7, 648.3, 481.9, 0.6, -0.02, 2.1e-4, -4.4e-4, 0.001,
                           0.95, 0.11, -0.002],
                "image_size": [1296, 972]}
@@ -459,7 +461,7 @@ class RationalThinPrism(BrownModel):
     """OpenCV 12-coefficient model: rational + thin prism ``s1 s2 s3 s4``."""
 
     n_dist = 12
-    param_names = ("fx", "fy", "cx", "cy") + DIST_NAMES[:12]
+    params_spec = FOCAL_CENTRE + DIST_PARAMS[:12]
     example = {"params": [1003.2, 1002.7, 648.3, 481.9, 0.6, -0.02, 2.1e-4, -4.4e-4, 0.001,
                           0.95, 0.11, -0.002, 1.3e-3, -2.1e-4, -8.7e-4, 1.5e-4],
                "image_size": [1296, 972]}
@@ -471,7 +473,7 @@ class RationalTilted(BrownModel):
     (Scheimpflug, CALIB_TILTED_MODEL)."""
 
     n_dist = 14
-    param_names = ("fx", "fy", "cx", "cy") + DIST_NAMES[:14]
+    params_spec = FOCAL_CENTRE + DIST_PARAMS[:14]
     example = {"params": [1003.2, 1002.7, 648.3, 481.9, 0.6, -0.02, 2.1e-4, -4.4e-4, 0.001,
                           0.95, 0.11, -0.002, 1.3e-3, -2.1e-4, -8.7e-4, 1.5e-4,
                           0.0121, -0.0083],

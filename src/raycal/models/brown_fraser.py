@@ -27,7 +27,13 @@ from typing import ClassVar
 import numpy as np
 
 from ._plane_ap import PinholeAPModel, brown_ap, radial_s_limit
+from .base import Param
 from .registry import register
+
+#: ``Cy Sxy xh yh A1 A2 A3 B1 B2`` (the APs act on the normalised plane: dimensionless)
+BROWN_AP_PARAMS = ((Param("Cy", "focal", "px"), Param("Sxy", "aspect", "1"),
+                    Param("xh", "centre_x", "px"), Param("yh", "centre_y", "px"))
+                   + tuple(Param(n, "distortion", "1") for n in ("A1", "A2", "A3", "B1", "B2")))
 
 
 class BrownBase(PinholeAPModel):
@@ -110,7 +116,7 @@ class BrownBase(PinholeAPModel):
 class BrownFraser(BrownBase):
     """Brown–Fraser model of 001 Table 2.1; see the module docstring."""
 
-    param_names = ("Cy", "Sxy", "xh", "yh", "A1", "A2", "A3", "B1", "B2", "C2")
+    params_spec = BROWN_AP_PARAMS + (Param("C2", "skew", "1"),)
     example: ClassVar[dict] = {
         "params": [1010.0, 1.0008, 642.1, 478.3, -0.28, 0.09, -0.012, 4e-4, -3e-4, 1.5e-4],
         "image_size": [1280, 960],

@@ -23,7 +23,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .brown_fraser import BrownBase
+from .brown_fraser import BROWN_AP_PARAMS, BrownBase
 from .registry import register
 
 
@@ -32,7 +32,7 @@ class BrownFryer(BrownBase):
     """Balanced Brown–Fryer model; see the module docstring."""
 
     has_skew = False
-    param_names = ("Cy", "Sxy", "xh", "yh", "A1", "A2", "A3", "B1", "B2")
+    params_spec = BROWN_AP_PARAMS
     example: ClassVar[dict] = {
         "params": [1010.0, 1.0008, 642.1, 478.3, -0.28, 0.09, -0.012, 4e-4, -3e-4],
         "image_size": [1280, 960],

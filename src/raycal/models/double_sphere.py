@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import CentralModel
+from .base import FOCAL_CENTRE, CentralModel, Param
 from .brown import MIN_FOCAL
 from .registry import register
 
@@ -56,8 +56,9 @@ def finish_ratio_projection(P, den, dden_dP, dden_dth, f, valid, n_params, th_co
 class DoubleSphere(CentralModel):
     """Double sphere model (Usenko et al. 2018); see the module docstring."""
 
-    param_names = ("fx", "fy", "cx", "cy", "xi", "alpha")
-    units = "px (fx, fy, cx, cy); unitless (xi, alpha)"
+    # ξ = 0, α = ½ is the unit sphere (unified model with ξ = 1) of near-axis focal fx
+    params_spec = FOCAL_CENTRE + (Param("xi", "mirror", "1", start=0.0),
+                                  Param("alpha", "mirror", "1", start=0.5))
     # close to the paper's TUM-VI fisheye (195° lens, 512x512)
     example = {"params": [156.82, 156.71, 254.93, 256.90, -0.175, 0.591],
                "image_size": [512, 512]}

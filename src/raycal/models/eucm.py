@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import CentralModel
+from .base import FOCAL_CENTRE, CentralModel, Param
 from .brown import MIN_FOCAL
 from .double_sphere import finish_ratio_projection
 from .registry import register
@@ -32,8 +32,9 @@ from .registry import register
 class EUCM(CentralModel):
     """Enhanced unified camera model; see the module docstring."""
 
-    param_names = ("fx", "fy", "cx", "cy", "alpha", "beta")
-    units = "px (fx, fy, cx, cy); unitless (alpha, beta)"
+    # α = ½, β = 1 is the unit sphere (unified model with ξ = 1) of near-axis focal fx
+    params_spec = FOCAL_CENTRE + (Param("alpha", "mirror", "1", start=0.5),
+                                  Param("beta", "mirror", "1", start=1.0))
     # close to the TUM-VI fisheye values reported by Usenko et al. 2018 (512x512)
     example = {"params": [157.23, 157.16, 254.88, 256.95, 0.601, 1.082],
                "image_size": [512, 512]}

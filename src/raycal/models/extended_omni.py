@@ -60,6 +60,7 @@ from typing import ClassVar
 import numpy as np
 
 from ._plane_ap import PlaneAPModel, brown_ap, radial_s_limit  # noqa: F401 (re-exported)
+from .base import Param
 from .registry import register
 
 
@@ -190,7 +191,10 @@ def physical_limits(alpha, Rs=1.0):
 class ExtendedOmni(PlaneAPModel):
     """Extended omnidirectional model (001 ch. 3) with Brown APs; see the module docstring."""
 
-    param_names = ("a1", "a2", "xo", "yo", "A1", "A2", "A3", "B1", "B2")
+    # a2 starts at the unit sphere (rays beyond 90°), where the near-axis focal is a1 / (1 + a2)
+    params_spec = ((Param("a1", "focal", "px", scale=2.0), Param("a2", "mirror", "1", start=1.0),
+                    Param("xo", "centre_x", "px"), Param("yo", "centre_y", "px"))
+                   + tuple(Param(n, "distortion", "1") for n in ("A1", "A2", "A3", "B1", "B2")))
     example: ClassVar[dict] = {
         # a 1280×960 fisheye, ~250° along the diagonal
         "params": [500.0, 1.1, 641.3, 478.6, -0.02, 0.002, -1e-4, 2e-4, -1.5e-4],

@@ -62,8 +62,10 @@ class Fourier(LinearAPModel):
         self._n_ap = 4 * len(self._pairs)
         super()._configure()
 
-    def _ap_names(self):
-        return tuple(f"a{i + 1}" for i in range(self._n_ap))
+    @classmethod
+    def _ap_names(cls, config):
+        M, N = int(config["M"]), int(config["N"])
+        return tuple(f"a{i + 1}" for i in range(4 * len(fourier_pairs(M, N))))
 
     def _phi(self, xi, eta):
         S = float(self.config["scale"])

@@ -45,14 +45,9 @@ def _base_from_dict(d: dict, params=None, arrays=None):
     return cls.from_parts(p, size, d.get("config", {}), cov, arrays or {}, d.get("metadata", {}))
 
 
-def _base_names(d: dict):
+def _base_specs(d: dict):
     from . import registry
-    cls = registry.get(d["model"])
-    probe = cls.__new__(cls)
-    probe.config = dict(cls.default_config())
-    probe.config.update(d.get("config", {}))
-    probe._configure()
-    return tuple(probe.names())
+    return registry.get(d["model"]).specs_for(d.get("config", {}))
 
 
 @register("free-function")
@@ -78,14 +73,12 @@ class FreeFunctionModel(CameraModel):
     def default_config(cls) -> dict:
         return {"base": None, "step": 4, "n": 16, "basis": "svd", "d2u": None}
 
-    def _configure(self) -> None:
-        b = self.config.get("base")
+    @classmethod
+    def _param_specs(cls, config):
+        b = config.get("base")
         if not isinstance(b, dict) or "model" not in b or "parameters" not in b:
             raise ValueError("config 'base' must be the base model's dict (raycal.io.modelfile.to_dict)")
-        self._names = _base_names(b)
-
-    def names(self):
-        return self._names
+        return _base_specs(b)
 
     def bounds(self):
         return self.base.bounds()

@@ -34,7 +34,7 @@ import numpy as np
 
 from . import _native
 from ._roots import bracketed_newton
-from .base import CentralModel
+from .base import FOCAL_CENTRE, CentralModel, Param
 from .brown import MIN_FOCAL, smallest_positive_root
 from .registry import register
 
@@ -51,8 +51,8 @@ def _poly(theta, k):
 class KannalaBrandt(_native.NativeCentral, CentralModel):
     """OpenCV fisheye (Kannala–Brandt, 4 radial coefficients); see the module docstring."""
 
-    param_names = ("fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4")
-    units = "px (fx, fy, cx, cy); rad^-2k (k1..k4)"
+    params_spec = FOCAL_CENTRE + tuple(Param(f"k{k}", "distortion", f"rad^-{2 * k}")
+                                       for k in range(1, 5))
     # a fisheye on a 1280x1024 sensor whose corners see 100° off axis (200° diagonal field)
     example = {"params": [458.1, 457.6, 641.3, 511.8, 0.0181, -0.0052, 0.00087, -6.1e-5],
                "image_size": [1280, 1024]}

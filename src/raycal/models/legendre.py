@@ -78,8 +78,9 @@ class Legendre(LinearAPModel):
         self._terms, self._n_ap = legendre_terms(mx, ny)
         super()._configure()
 
-    def _ap_names(self):
-        return tuple(f"a{i + 1}" for i in range(self._n_ap))
+    @classmethod
+    def _ap_names(cls, config):
+        return tuple(f"a{i + 1}" for i in range(legendre_terms(int(config["mx"]), int(config["ny"]))[1]))
 
     def _phi(self, xi, eta):
         Lx, dLx = leg_basis(xi, self.config["mx"])

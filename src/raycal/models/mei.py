@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _native
-from .base import CentralModel
+from .base import CentralModel, Param
 from .brown import MIN_FOCAL, distort_brown, newton_undistort, radial_limit_s
 from .registry import register
 
@@ -43,8 +43,13 @@ from .registry import register
 class Mei(_native.NativeCentral, CentralModel):
     """OpenCV omnidir (unified model + radial-tangential distortion); see the module docstring."""
 
-    param_names = ("xi", "fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2")
-    units = "unitless (xi, distortion); px (fx, fy, s, cx, cy)"
+    # ξ starts at the unit sphere (represents rays beyond 90°), where the near-axis focal
+    # length is fx / (1 + ξ): fx starts at twice the initial focal
+    params_spec = (Param("xi", "mirror", "1", start=1.0), Param("fx", "focal", "px", scale=2.0),
+                   Param("fy", "focal", "px", scale=2.0), Param("s", "skew", "px"),
+                   Param("cx", "centre_x", "px"), Param("cy", "centre_y", "px"),
+                   Param("k1", "distortion", "1"), Param("k2", "distortion", "1"),
+                   Param("p1", "distortion", "1"), Param("p2", "distortion", "1"))
     example = {"params": [1.12, 735.4, 734.9, 0.21, 639.6, 401.3, -0.262, 0.0715, 4.1e-4, -2.7e-4],
                "image_size": [1280, 800]}
 

@@ -62,7 +62,7 @@ import numpy as np
 from numpy.polynomial import chebyshev as C
 
 from ..errors import InputError
-from .base import CentralModel
+from .base import CentralModel, Param
 from ._plane_ap import first_positive_root as _first_positive_root
 from .registry import register
 
@@ -91,11 +91,16 @@ class Scaramuzza(CentralModel):
         if self.config["projection"] not in ("roots", "inverse-poly"):
             raise ValueError("scaramuzza: config 'projection' must be 'roots' or 'inverse-poly'")
         self.config["degree"] = N
-        self._names = ("cx", "cy", "c", "d", "e", "p0") + tuple(f"p{k}" for k in range(2, N + 1))
         self._cache = None
 
-    def names(self):
-        return self._names
+    @classmethod
+    def _param_specs(cls, config):
+        # f(ρ) = p0 + … is in pixels, p0 = a0 = −(near-axis focal length) (the axis is −z_oc)
+        N = int(config["degree"])
+        return ((Param("cx", "centre_x", "px"), Param("cy", "centre_y", "px"),
+                 Param("c", "aspect", "1"), Param("d", "affine", "1"), Param("e", "affine", "1"),
+                 Param("p0", "focal", "px", scale=-1.0))
+                + tuple(Param(f"p{k}", "distortion", "px") for k in range(2, N + 1)))
 
     def bounds(self):
         w, h = self.image_size

@@ -46,7 +46,7 @@ from ..geometry import plucker
 from ..spline import fit_surface, uniform_clamped_knots
 from ..spline.basis import design_matrix
 from ..spline.fit import UncertainSurface, _data_cov
-from .base import CameraModel, _as_pixels, _as_points
+from .base import CameraModel, Param, _as_pixels, _as_points
 from .registry import register
 
 _COORD = ("d0", "d1", "d2", "m0", "m1", "m2")
@@ -147,12 +147,15 @@ class SurfaceModel(CameraModel):
         x0, y0, x1, y1 = (float(c) for c in self.config["region"])
         if not (x1 > x0 and y1 > y0):
             raise InputError(f"surface model: region {self.config['region']} must have x1 > x0, y1 > y0")
-        self._names = tuple(f"P{j}_{i}_{c}" for j in range(nv) for i in range(nu) for c in _COORD)
         self._knots_u = uniform_clamped_knots(nu, p)
         self._knots_v = uniform_clamped_knots(nv, p)
 
-    def names(self):
-        return self._names
+    @classmethod
+    def _param_specs(cls, config):
+        # control points of the Plücker surface: direction d (dimensionless), moment m = P × d (m)
+        nv, nu = (int(c) for c in config["control"])
+        return tuple(Param(f"P{j}_{i}_{c}", "control", "1" if c[0] == "d" else "m")
+                     for j in range(nv) for i in range(nu) for c in _COORD)
 
     def __init__(self, params, image_size, config=None, covariance=None, metadata=None, *,
                  mask=None, data_cov=None, smoothers=None, knots=None):

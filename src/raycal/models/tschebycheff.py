@@ -83,8 +83,9 @@ class Tschebycheff(LinearAPModel):
         self._terms, self._n_ap = tschebycheff_terms(deg)
         super()._configure()
 
-    def _ap_names(self):
-        return tuple(f"P{i}" for i in range(self._n_ap))
+    @classmethod
+    def _ap_names(cls, config):
+        return tuple(f"P{i}" for i in range(tschebycheff_terms(int(config["degree"]))[1]))
 
     def _phi(self, xi, eta):
         deg = self.config["degree"]

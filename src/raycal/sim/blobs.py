@@ -102,8 +102,13 @@ class Blobs(CameraModel):
             raise ValueError(f"blobs: the blob field is not invertible (Σ g|A|/R = {k:.2f} ≥ 0.9)")
         self.central = self.base.central
 
-    def names(self):
-        return self.base.names()
+    @classmethod
+    def _param_specs(cls, config):
+        from ..models import registry
+        base = config["base"]
+        if not isinstance(base, dict) or not isinstance(base.get("model"), str):
+            raise ValueError("blobs: config.base must be a model-file dict of the base model")
+        return registry.get(base["model"]).specs_for(base.get("config", {}))
 
     def bounds(self):
         return self.base.bounds()

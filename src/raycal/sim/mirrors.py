@@ -76,7 +76,7 @@ class Catadioptric(CameraModel):
 
     central = False
     estimable = False          # a simulator: ground truth, never fitted
-    param_names = ()
+    params_spec = ()
 
     @classmethod
     def default_config(cls) -> dict:

@@ -23,13 +23,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..models.base import CentralModel
+from ..models.base import FOCAL_CENTRE, CentralModel, Param
 from ..models.registry import register
 
 
 @register("panomorph")
 class Panomorph(CentralModel):
-    param_names = ("fx", "fy", "cx", "cy", "k1", "k2", "e1", "e2")
+    params_spec = FOCAL_CENTRE + (Param("k1", "distortion", "rad^-2"),
+                                  Param("k2", "distortion", "rad^-4"),
+                                  Param("e1", "distortion", "1"), Param("e2", "distortion", "1"))
     example = {"params": [684.0, 534.0, 1301.3, 968.2, 0.12, -0.035, 0.04, 0.03],
                "image_size": [2592, 1944], "config": {"theta_max_deg": 91.0}}
 
