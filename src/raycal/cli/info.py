@@ -1,7 +1,7 @@
 """``raycal info MODEL.json``: what a model file holds."""
 from __future__ import annotations
 
-HELP = "show a model file's kind, image size, parameters and uncertainty"
+HELP = "show a model file's kind, image size, parameters (with unit and role) and uncertainty"
 
 
 def add_arguments(p):
@@ -14,7 +14,7 @@ def run(args) -> dict:
     from ..io.modelfile import load
     m = load(args.model)
     out = {"model": m.kind, "image_size": list(m.image_size), "central": bool(m.central),
-           "parameters": m.param_dict()}
+           "parameters": m.param_dict(), "units": m.param_units(), "roles": m.param_roles()}
     if m.covariance is not None:
         out["sigma"] = dict(zip(m.names(), np.sqrt(np.clip(np.diag(m.covariance), 0, None)).tolist()))
     if m.metadata:
@@ -26,6 +26,7 @@ def format_text(r):
     print(f"{r['model']}  {r['image_size'][0]}x{r['image_size'][1]}  "
           f"{'central' if r['central'] else 'non-central'}")
     sig = r.get("sigma", {})
+    units, roles = r.get("units", {}), r.get("roles", {})
     for k, v in r["parameters"].items():
         s = f"  ± {sig[k]:.3g}" if k in sig else ""
-        print(f"  {k:>12s} = {v:.10g}{s}")
+        print(f"  {k:>12s} = {v:.10g}{s}  {units.get(k, '')}  ({roles.get(k, '')})")
