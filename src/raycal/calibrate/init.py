@@ -20,7 +20,9 @@ is resolved per view by the stage-2 residual of that view.
 
 **Conversion**: the requested model is fitted to the initial rays at the observed pixels (its own
 projection error in pixels, raycal's LM, several focal-length starts), and every pose is then
-re-estimated with the converted model (:mod:`raycal.calibrate.pose`).
+re-estimated with the converted model (:mod:`raycal.calibrate.pose`). Every parameter starts from
+its role (:data:`raycal.models.base.ROLES`): focal lengths and the centre from stage 0, all other
+parameters at their neutral values — never from a class's example values.
 """
 from __future__ import annotations
 
@@ -510,8 +512,9 @@ def _same_point(g, h, rtol=1e-8):
 def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=None, fixed=()):
     """Fit model ``cls`` to pixels and their unit rays; returns ``(model, rms_px)``.
 
-    Tries several focal-length starts (the effective focal of the requested model near the
-    axis may differ from the pinhole one by a factor, e.g. ``1 + ξ`` for the unified model)."""
+    The start is :func:`start_values` (focal parameters at their declared multiple of
+    ``focal``, e.g. ``1 + ξ`` for the unified model); several multiples of ``focal`` are tried
+    besides, as the linear initialisation's near-axis focal may be off on strong distortion."""
     if hasattr(cls, "fit_rays"):
         m = cls.fit_rays(pixels, dirs, image_size)
         r = m.project(dirs) - pixels
