@@ -156,3 +156,14 @@ def test_unknown_role_is_refused():
         Param("k9", "distorsion", "1")
     with pytest.raises(ValueError, match="declares its start"):
         Param("xi", "mirror", "1")
+
+
+def test_a_model_without_roles_is_refused_at_import():
+    from raycal.models.base import CentralModel
+    with pytest.raises(TypeError, match="params_spec"):
+        class NamesOnly(CentralModel):      # noqa: F841 — names without roles and units
+            param_names = ("f", "cx", "cy")
+    with pytest.raises(TypeError, match="_param_specs"):
+        class NamesMethod(CentralModel):    # noqa: F841
+            def names(self):
+                return ("f",)

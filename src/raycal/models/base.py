@@ -117,6 +117,12 @@ class CameraModel:
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
+        # names without roles and units would start from guesses: refuse them at import
+        for old in ("param_names", "names"):
+            if old in cls.__dict__:
+                raise TypeError(f"{cls.__name__}: declare the parameters as params_spec = "
+                                "(Param(name, role, unit), ...) or override the classmethod "
+                                f"_param_specs(config), not {old}")
         if "params_spec" in cls.__dict__:
             cls.param_names = tuple(p.name for p in cls.params_spec)
 
