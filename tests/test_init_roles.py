@@ -167,3 +167,12 @@ def test_a_model_without_roles_is_refused_at_import():
         class NamesMethod(CentralModel):    # noqa: F841
             def names(self):
                 return ("f",)
+
+
+def test_a_config_probe_without_init_still_names_its_parameters():
+    # code that checks a config on an object made by cls.__new__ (running _configure only)
+    cls = registry.get("scaramuzza")
+    probe = cls.__new__(cls)
+    probe.config = cls.full_config({"degree": 6})
+    probe._configure()
+    assert probe.names() == cls.names_for({"degree": 6}) and probe.names()[-1] == "p6"

@@ -181,11 +181,15 @@ class CameraModel:
 
     def specs(self) -> tuple[Param, ...]:
         """This model's parameters (:class:`Param`), in parameter-vector order."""
-        return self._specs
+        s = self.__dict__.get("_specs")
+        if s is None:          # an object made without __init__ (a probe of its config)
+            s = tuple(type(self)._param_specs(self.config))
+        return s
 
     def names(self) -> tuple[str, ...]:
         """Parameter names, in parameter-vector order."""
-        return self._pnames
+        n = self.__dict__.get("_pnames")
+        return n if n is not None else tuple(p.name for p in self.specs())
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds of each parameter (``±inf`` where free)."""
@@ -194,11 +198,11 @@ class CameraModel:
 
     def param_units(self) -> dict[str, str]:
         """Unit of each parameter (written to the model file), from its :class:`Param`."""
-        return {p.name: p.unit for p in self._specs}
+        return {p.name: p.unit for p in self.specs()}
 
     def param_roles(self) -> dict[str, str]:
         """Role of each parameter (a key of :data:`ROLES`), from its :class:`Param`."""
-        return {p.name: p.role for p in self._specs}
+        return {p.name: p.role for p in self.specs()}
 
     @property
     def n_params(self) -> int:
