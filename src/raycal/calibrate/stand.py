@@ -187,8 +187,8 @@ def _fit_nominal(dots, ids, stand, image_size, pose, start=None):
     q = dots[m]
     if start is not None:
         from ..solver import solve
-        from .init import RayFitProblem
-        prob = RayFitProblem(start, d, q)
+        from .init import _RayFitProblem
+        prob = _RayFitProblem(start, d, q)
         lo, hi = start.bounds()
         sol = solve(prob, start.params, None, bounds=(lo, hi), loss="linear", reject=False)
         model = start.with_params(sol.g)
