@@ -73,9 +73,8 @@ def test_false_coded_group_is_dropped():
     groups = [(c, [where[i] for i in g]) for c, g in gmap.items() if all(i in where for i in g)]
     plain = [k for k, i in enumerate(ids) if not any(int(i) in g for g in gmap.values())][:4]
     spare = next(c for c in gmap if c not in dict(groups))
-    cov = np.tile(np.eye(2) * 1e-4, (len(uv), 1, 1))
-    got_ids, res, kept = _verified_groups(uv, cov, st, cam.image_size, groups + [(spare, plain)],
-                                          gmap, "test")
+    got_ids, res, kept = _verified_groups(uv, st, cam.image_size, groups + [(spare, plain)],
+                                          gmap, "test", pose)
     assert spare not in dict(kept) and len(kept) == len(groups)
     assert np.all(got_ids[got_ids >= 0] == ids[got_ids >= 0])
 

@@ -275,7 +275,8 @@ def _resection(obs, model, boot):
     one (identified points given), from the generic linear start, falling back to a bootstrap
     camera fitted to all points when that start ends in a broken fit."""
     from . import calibrate
-    from .convert import convert
+    from .init import fit_model_to_rays
+    from ..models import registry
     if not isinstance(model, str):
         return calibrate(obs, model)
     if boot is None:
@@ -283,9 +284,17 @@ def _resection(obs, model, boot):
             return calibrate(obs, model)
         except DegenerateError:
             boot = calibrate(obs, BOOTSTRAP_MODEL, force=True).model
-    q = np.concatenate([v.pixels for v in obs.views])
-    lo, hi = q.min(0), q.max(0)
-    start = boot if boot.kind == model else convert(boot, model, region=(lo[0], lo[1], hi[0], hi[1]))[0]
+    start = boot
+    if boot.kind != model:      # the requested family fitted to the camera's rays at the markers
+        q = np.concatenate([v.pixels for v in obs.views])
+        d = boot.backproject(q)[:, :3]
+        ok = np.all(np.isfinite(d), 1)
+        c = boot.project(np.array([[0.0, 0.0, 1.0]]))[0]
+        a = np.radians(1.0)
+        f = float(np.linalg.norm(boot.project(np.array([[np.sin(a), 0.0, np.cos(a)]]))[0] - c) / a)
+        start, _ = fit_model_to_rays(registry.get(model), obs.image_size, q[ok],
+                                     d[ok] / np.linalg.norm(d[ok], axis=1, keepdims=True),
+                                     centre=c, focal=f)
     return calibrate(obs, start)
 
 
@@ -350,17 +359,23 @@ def calibrate_stand(inputs, stand, model, *, mirrored: bool = False, method: str
     if not views:
         raise InputError("stand calibration: no inputs")
     obs = Observations(size, {stand.name: stand}, views, "m", "raycal stand calibrate")
-    res = _resection(obs, base_name, boot)
-    # the stand's measured coordinates are uncertain: weight by the equivalent image covariance
-    if stand.extra.get("point_cov") is not None:
-        vw = []
-        for i, v in enumerate(obs.views):
-            if np.all(np.isfinite(res.poses[i])):
-                C = equivalent_cov(res.model, stand, v.ids, res.poses[i], v.cov_px)
-            else:
-                C = v.cov_px
-            vw.append(View(v.image, v.target, v.ids, v.pixels, C, v.extra))
-        obs = Observations(size, obs.targets, vw, "m", obs.source)
+    # the stand's measured coordinates are uncertain: every point is weighted by the equivalent
+    # image covariance, linearised with the identification camera at the nominal pose where there
+    # is one (the weights need only first-order accuracy), else at a first resection
+    def weighted(model, poses):
+        vw = [View(v.image, v.target, v.ids, v.pixels,
+                   equivalent_cov(model, stand, v.ids, poses[i], v.cov_px)
+                   if np.all(np.isfinite(poses[i])) else v.cov_px, v.extra)
+              for i, v in enumerate(obs.views)]
+        return Observations(size, obs.targets, vw, "m", obs.source)
+    if stand.extra.get("point_cov") is None:
+        res = _resection(obs, base_name, boot)
+    elif boot is not None:
+        obs = weighted(boot, np.zeros((len(obs.views), 6)))
+        res = _resection(obs, base_name, boot)
+    else:
+        res = _resection(obs, base_name, None)
+        obs = weighted(res.model, res.poses)
         res = calibrate(obs, res.model)
     if ff:
         from .freefunction import refine
