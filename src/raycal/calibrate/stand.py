@@ -7,17 +7,20 @@ self-calibration (001 L827), then optionally the free-function refinement.
 1. **Markers** (:func:`raycal.detect.coded.measure_dots`): every dark blob's centre with its
    covariance.
 2. **Identification**: the coded groups are read from the image alone (affine-invariant
-   barycentric codes, :func:`raycal.detect.coded.decode_groups`); their points calibrate a
-   *bootstrap* camera (``kannala-brandt``: one view of a 3-D target determines it); every stand
-   point projected near the identified dots is assigned to the detected dot that is its
-   unambiguous mutual nearest neighbour within a fraction of the local dot spacing (001 L843–850:
-   minimum distance between measured and projected control points); the camera is re-calibrated
-   with all matches and the identified region grows round by round until nothing changes.
-3. **Resection with self-calibration** of the requested model on all identified points, started
-   from the identification camera converted to the requested family. The
-   stand's measured point covariance ``Σ_X`` enters as an equivalent image covariance
+   barycentric codes, :func:`raycal.detect.coded.decode_groups`); their points give an
+   *identification camera* (``kannala-brandt``) fitted with the camera at the fixture's nominal
+   pose — the fixture holds it to a fraction of a degree, and with the pose known a few groups
+   determine the intrinsics; a group the others contradict is dropped. Every stand point
+   projected near the identified dots is assigned to the detected dot that is its unambiguous
+   mutual nearest neighbour within a fraction of the local dot spacing (001 L843–850: minimum
+   distance between measured and projected control points); the camera is refitted with all
+   matches and the identified region grows round by round until nothing changes.
+3. **Resection with self-calibration** of the requested model on all identified points (pose
+   free), started from the identification camera fitted to the requested family on the markers'
+   rays. The stand's measured point covariance ``Σ_X`` enters as an equivalent image covariance
    ``Σ_px + J_X Σ_X J_Xᵀ`` (the Gauss–Helmert weighting of a point observed with error in both
-   image and object space, linearised at the solution), so parameter σ are honest.
+   image and object space, linearised with the identification camera), so parameter σ are
+   honest.
 4. ``NAME+ff``: the free-function refinement of the result (001 ch. 4).
 
 The view's pose ``T_cam_stand`` is the camera's alignment in the fixture frame (001 L860, L1892);
@@ -119,17 +122,12 @@ def _match(dots, spacing, uv, ids, known=None):
     if good.sum() < 2 or not len(dots):
         return out
     uvg, idg = uv[good], ids[good]
-    (d1, d2), (j, _) = (lambda d, k: ((d[:, 0], d[:, 1]), (k[:, 0], k[:, 1])))(*cKDTree(uvg).query(dots, k=2))
+    dist, near = cKDTree(uvg).query(dots, k=2)
+    d1, d2, j = dist[:, 0], dist[:, 1], near[:, 0]
     _, back = cKDTree(dots).query(uvg[j])
     ok = (back == np.arange(len(dots))) & (d1 <= MATCH_FRACTION * spacing) & (d2 >= 2 * d1)
     out[ok] = idg[j[ok]]
     return out
-
-
-def _one_view(image_size, stand, ids, dots, cov, name):
-    m = ids >= 0
-    v = View(name, stand.name, ids[m], dots[m], None if cov is None else cov[m], {})
-    return Observations(tuple(image_size), {stand.name: stand}, [v], "m", "raycal stand calibrate")
 
 
 def identify(dots, cov, stand, image_size, *, pose=None, mirrored=False, max_rounds=20, name="image"):
