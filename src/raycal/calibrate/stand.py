@@ -130,7 +130,7 @@ def _match(dots, spacing, uv, ids, known=None):
     return out
 
 
-def identify(dots, cov, stand, image_size, *, pose=None, mirrored=False, max_rounds=20, name="image"):
+def identify(dots, stand, image_size, *, pose=None, mirrored=False, max_rounds=20, name="image"):
     """``(ids, camera, info)``: ids of the detected ``dots (K, 2)`` (``−1`` unidentified), the
     identification camera (``.model``, fitted with the camera at the fixture's nominal ``pose``,
     default identity) and the groups/rounds used.
@@ -346,7 +346,7 @@ def calibrate_stand(inputs, stand, model, *, mirrored: bool = False, method: str
         dots, cov = measure_dots(gray, method=method)
         if len(dots) < 8:
             raise DegenerateError(f"{label}: {len(dots)} markers found; check exposure and focus")
-        ids, idres, info = identify(dots, cov, stand, size, mirrored=mirrored, name=label)
+        ids, idres, info = identify(dots, stand, size, mirrored=mirrored, name=label)
         boot = boot if boot is not None else idres.model
         m = ids >= 0
         img_name = label if isinstance(item, np.ndarray) else __import__("os").path.basename(label)
