@@ -20,7 +20,7 @@ import traceback
 from ..errors import InputError
 
 COMMANDS = ("detect", "calibrate", "evaluate", "undistort", "simulate", "convert", "compare",
-            "demo", "info")
+            "demo", "info", "batch", "fleet")
 
 
 def _load_command(name):

@@ -1,0 +1,24 @@
+"""``raycal fleet DB_URL``: statistics of a fleet's results database."""
+from __future__ import annotations
+
+HELP = "summarise a batch results database: parameter mean/std, outlier cameras, every result"
+
+
+def add_arguments(p):
+    p.add_argument("db", metavar="DB_URL", help="results database (file path = SQLite, or URL)")
+
+
+def run(args) -> dict:
+    from ..batch import fleet_summary
+    return fleet_summary(args.db)
+
+
+def format_text(r):
+    print(f"{r['cameras']} cameras: {r['ok']} ok, {r['failed']} failed")
+    for n, s in r["parameters"].items():
+        sd = "n/a" if s["std"] is None else f"{s['std']:.6g}"
+        print(f"  {n:>10s}  mean {s['mean']:.8g}  std {sd}")
+    print("outliers: " + (", ".join(r["outliers"]) or "none"))
+    for x in r["results"]:
+        rms = "-" if x["rms_px"] is None else f"{x['rms_px']:.4f} px"
+        print(f"  {x['id']}: {x['status']}  {rms}  {x['model_path'] or ''}")
