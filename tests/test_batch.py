@@ -131,7 +131,10 @@ def test_sqlite_batch_killed_halfway_then_resumed(fleet24, tmp_path):
 def _postgres():
     """A throwaway PostgreSQL cluster on a unix socket in a temp dir (as user postgres when run
     as root); yields its URL. Skips, saying why, where no server can be started."""
-    initdb, pg_ctl = shutil.which("initdb"), shutil.which("pg_ctl")
+    import glob
+    bins = [os.path.dirname(p) for p in sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))]
+    path = os.pathsep.join([os.environ.get("PATH", "")] + bins[-1:])   # Debian keeps them there
+    initdb, pg_ctl = shutil.which("initdb", path=path), shutil.which("pg_ctl", path=path)
     if not (initdb and pg_ctl):
         pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not installed; "
                     "apt-get install postgresql")
