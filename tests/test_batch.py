@@ -252,6 +252,11 @@ def test_manifest_structure_errors_stop_before_any_work(tmp_path):
                         "--db", str(tmp_path / "r.db")], env=cli_env(), capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    # raycal fleet on a database that does not exist: refused, and not created
+    r = subprocess.run([sys.executable, "-m", "raycal", "fleet", str(tmp_path / "none.db")],
+                       env=cli_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no such results database" in r.stderr
+    assert not (tmp_path / "none.db").exists()
     # a stand camera is accepted by the manifest and refused, for now, as not built (issue 13)
     (tmp_path / "stand.json").write_text(json.dumps({"cameras": [{"id": "s", "stand": "st.json"}]}))
     cam = load_manifest(tmp_path / "stand.json").cameras[0]

@@ -10,7 +10,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from pathlib import Path
 
-from sqlalchemy import JSON, DateTime, Float, Integer, String, Text, create_engine, select
+from sqlalchemy import JSON, DateTime, Float, Integer, String, Text, create_engine, inspect, select
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
 
 from ..errors import InputError
@@ -66,13 +66,19 @@ class Database:
     def __init__(self, url: str, create: bool = True):
         from sqlalchemy.exc import ArgumentError, NoSuchModuleError, OperationalError
         self.url = engine_url(url)
+        if not create and self.url.startswith("sqlite:///") and \
+                not Path(self.url[len("sqlite:///"):]).is_file():
+            raise InputError(f"{url}: no such results database; run raycal batch --db {url} first")
         try:
             self.engine = create_engine(self.url)
             if create:
                 Base.metadata.create_all(self.engine)
-            else:
-                with self.engine.connect():
-                    pass
+            elif not inspect(self.engine).has_table(CameraResult.__tablename__):
+                raise InputError(f"{url}: holds no raycal batch results (no table "
+                                 f"{CameraResult.__tablename__}); run raycal batch --db {url} first")
+        except ModuleNotFoundError as e:
+            raise InputError(f"--db {url!r}: the database driver {e.name!r} is not installed "
+                             "(pip install 'raycal[batch]' brings psycopg2 for PostgreSQL)") from None
         except (ArgumentError, NoSuchModuleError) as e:
             raise InputError(f"--db {url!r}: not a database URL ({e}); give a file path "
                              "(SQLite) or e.g. postgresql://user@host/dbname") from None

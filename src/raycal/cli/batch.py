@@ -20,7 +20,13 @@ def add_arguments(p):
 
 
 def run(args) -> dict:
-    from ..batch import run as batch_run
+    from ..errors import InputError
+    try:
+        from ..batch import run as batch_run
+        import distributed, sqlalchemy, yaml  # noqa: F401
+    except ImportError as e:
+        raise InputError(f"raycal batch needs the optional dependency {e.name!r}: "
+                         "pip install 'raycal[batch]'") from None
     return batch_run(args.manifest, args.db, scheduler=args.scheduler, workers=args.workers,
                      retries=args.retries)
 

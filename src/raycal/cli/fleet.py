@@ -9,7 +9,13 @@ def add_arguments(p):
 
 
 def run(args) -> dict:
-    from ..batch import fleet_summary
+    from ..errors import InputError
+    try:
+        from ..batch import fleet_summary
+        import distributed, sqlalchemy, yaml  # noqa: F401
+    except ImportError as e:
+        raise InputError(f"raycal fleet needs the optional dependency {e.name!r}: "
+                         "pip install 'raycal[batch]'") from None
     return fleet_summary(args.db)
 
 
