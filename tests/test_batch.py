@@ -284,3 +284,36 @@ def test_fleet_statistics_and_outliers(tmp_path):
     assert s["parameters"]["fx"]["mean"] == pytest.approx(fx.mean())
     assert s["parameters"]["fx"]["std"] == pytest.approx(fx.std(ddof=1))
     assert s["outliers"] == ["c04", "c09"]
+
+
+def test_crashing_task_is_retried_and_recorded_internal(fleet24, tmp_path, threaded_client,
+                                                        monkeypatch):
+    import raycal.calibrate as rc
+    manifest24, _ = fleet24
+    shutil.copy(manifest24.parent / "cam-000.json", tmp_path / "a.json")
+    (tmp_path / "m.json").write_text(json.dumps(
+        {"cameras": [{"id": "a", "observations": "a.json", "options": {"holdout": "none"}}]}))
+    real, calls = rc.calibrate, []
+
+    def flaky(*a, **k):                  # the first call crashes (a bug, not bad input)
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("simulated crash")
+        return real(*a, **k)
+
+    monkeypatch.setattr(rc, "calibrate", flaky)   # the worker is a thread of this process
+    url = str(tmp_path / "r.db")
+    out = run(tmp_path / "m.json", url, client=threaded_client, retries=0)
+    assert out == {"cameras": 1, "ok": 0, "failed": 1, "skipped": 0}
+    row = Database(url).get("a")
+    assert row.error_kind == "internal" and "RuntimeError: simulated crash" in row.error
+    # an internal failure is not final: the rerun runs the camera again
+    assert run(tmp_path / "m.json", url, client=threaded_client) == \
+        {"cameras": 1, "ok": 1, "failed": 0, "skipped": 0}
+    calls.clear()
+    (tmp_path / "m.json").write_text(json.dumps(
+        {"cameras": [{"id": "a", "observations": "a.json", "options": {"holdout": "none",
+                                                                        "max_iter": 100}}]}))
+    # with --retries 1 the crash is absorbed by Dask's retry
+    assert run(tmp_path / "m.json", url, client=threaded_client, retries=1)["ok"] == 1
+    assert len(calls) == 2
