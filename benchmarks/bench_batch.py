@@ -11,6 +11,7 @@ called one after another in this process, without Dask or a database. Overhead p
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -70,9 +71,12 @@ def main():
             rows.append([f"raycal.batch.run, LocalCluster", workers, f"{t_start:.1f}",
                          n / wall * 60, t_serial / wall, f"{overhead * 1e3:.0f}",
                          f"{noop * 1e3:.1f}"])
+    load = os.getloadavg()[0]
     body = (f"{n} simulated cameras (`thesis-fisheye190` with 1 % focal and 3 px principal-point "
             "jitter, 8 views, 0.3 px noise, kannala-brandt, even/odd held-out), SQLite results "
-            "database; each LocalCluster worker is one single-threaded process.\n\n"
+            "database; each LocalCluster worker is one single-threaded process (Dask sets "
+            f"OMP_NUM_THREADS=1 in workers; the reference loop runs with this process's threads). "
+            f"Load average at the end: {load:.1f} on {os.cpu_count()} cores.\n\n"
             + table(["run", "workers", "cluster start (s)", "cameras/min", "speed-up vs loop",
                      "overhead per camera (ms)", "empty-task round trip (ms)"], rows)
             + "\nOverhead per camera = (wall × workers − Σ task times) / cameras: the worker time "

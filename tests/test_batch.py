@@ -163,7 +163,7 @@ def _postgres():
         shutil.rmtree(d, ignore_errors=True)
         pytest.skip(f"PostgreSQL server did not start: {log.strip()}")
     return d, as_user, [pg_ctl, "-D", str(data), "-m", "immediate", "stop"], \
-        f"postgresql+psycopg2://postgres@/postgres?host={sock}"
+        f"postgresql://postgres@/postgres?host={sock}"
 
 
 @pytest.fixture(scope="module")

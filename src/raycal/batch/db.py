@@ -53,8 +53,14 @@ COLUMNS = tuple(c.name for c in CameraResult.__table__.columns)
 
 
 def engine_url(url: str) -> str:
-    """A SQLAlchemy URL; a plain file path means SQLite (``results.db`` → ``sqlite:///…``)."""
+    """A SQLAlchemy URL; a plain file path means SQLite (``results.db`` → ``sqlite:///…``), and
+    ``postgresql://`` uses whichever of psycopg 3 / psycopg2 is installed."""
     url = str(url)
+    if url.startswith(("postgresql://", "postgres://")):
+        # no driver named: the installed one (SQLAlchemy 2.1 would assume psycopg 3)
+        import importlib.util
+        drv = "psycopg" if importlib.util.find_spec("psycopg") else "psycopg2"
+        return f"postgresql+{drv}://" + url.split("://", 1)[1]
     if "://" in url:
         return url
     return "sqlite:///" + str(Path(url).resolve())
