@@ -68,6 +68,8 @@ def _kill_halfway(manifest, url, n, workers=2):
         p.stdout.close()
         p.stderr.close()
     killed_at = _count(db)[0]
+    for r in db.results():               # every row recorded before the kill is complete
+        assert r.status == "ok" and file_sha256(r.model_path) == r.model_sha256
     db.close()
     return killed_at
 
