@@ -216,7 +216,13 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                               "(--force / force=True keeps the broken fit)")
     m.metadata = dict(m.metadata, rms_px=rms if n_in else None, views=int(sol.active.sum()), points=n_in,
                       outliers=n_all - n_in, unprojectable=n_unproj, sigma0=sol.sigma0,
-                      undetermined=undetermined, tool="raycal calibrate")
+                      undetermined=undetermined, tool="raycal calibrate",
+                      redundancy=int(2 * n_in - int(free.sum()) - 6 * int(sol.active.sum())))
+    if m.covariance is not None:
+        from ..analysis.statistics import report
+        st = report(m)
+        m.metadata["statistics"] = {k: st[k] for k in ("alpha", "t_quantile", "high_correlations",
+                                                      "insignificant")}
     if failure:
         m.metadata["fit_failure"] = failure
         info["fit_failure"] = failure

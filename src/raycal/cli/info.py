@@ -19,6 +19,8 @@ def run(args) -> dict:
         # σ of a parameter the data cannot determine (metadata.undetermined) is infinite: null
         sd = np.sqrt(np.clip(np.diag(m.covariance), 0, None))
         out["sigma"] = {n: float(x) if np.isfinite(x) else None for n, x in zip(m.names(), sd)}
+        from ..analysis.statistics import report
+        out["statistics"] = report(m)
     if m.metadata:
         out["metadata"] = m.metadata
     return out
@@ -32,3 +34,11 @@ def format_text(r):
     for k, v in r["parameters"].items():
         s = "" if k not in sig else "  ± inf (undetermined)" if sig[k] is None else f"  ± {sig[k]:.3g}"
         print(f"  {k:>12s} = {v:.10g}{s}  {units.get(k, '')}  ({roles.get(k, '')})")
+    st = r.get("statistics")
+    if st:
+        print(f"statistics: σ̂0 {st['sigma0']}, redundancy {st['redundancy']}, "
+              f"{100 * (1 - st['alpha']):.0f} % Student-t intervals (t = {st['t_quantile']:.3f})")
+        for a, b, c in st["high_correlations"]:
+            print(f"  highly correlated: {a} ~ {b} ({c:+.3f})")
+        if st["insignificant"]:
+            print("  not significant (interval includes the neutral value): " + ", ".join(st["insignificant"]))
