@@ -259,10 +259,32 @@ def test_manifest_structure_errors_stop_before_any_work(tmp_path):
                        env=cli_env(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no such results database" in r.stderr
     assert not (tmp_path / "none.db").exists()
-    # a stand camera is accepted by the manifest and refused, for now, as not built (issue 13)
+    # a stand camera needs its shot besides the stand file: that camera's problem, not a stop
     (tmp_path / "stand.json").write_text(json.dumps({"cameras": [{"id": "s", "stand": "st.json"}]}))
     cam = load_manifest(tmp_path / "stand.json").cameras[0]
-    assert cam.source == "stand" and cam.problem is None
+    assert cam.source == "stand" and "needs its shot" in cam.problem
+
+
+def test_stand_camera_task(tmp_path):
+    """A test-stand camera of the manifest runs the single-shot calibration (issue 13) and records
+    the camera's alignment in the fixture with its model."""
+    from raycal.batch.tasks import calibrate_camera
+    from raycal.observations import save as save_obs
+    from raycal.sim import presets, stands
+    from raycal.targets import standfile
+    cam = presets.camera("thesis-nrc")
+    _, meas, pose, obs, _, _ = stands.simulate_stand(cam, "helix", seed=4, noise=0.02)
+    standfile.save(meas, tmp_path / "stand.json")
+    save_obs(obs, tmp_path / "shot.json")
+    (tmp_path / "m.json").write_text(json.dumps({"cameras": [
+        {"id": "nrc-1", "stand": "stand.json", "observations": "shot.json", "model": "extended-omni"}]}))
+    spec = load_manifest(tmp_path / "m.json").cameras[0]
+    task = dict(spec.to_task(), input_sha256=spec.content_hash())
+    row = calibrate_camera(task)
+    assert row["status"] == "ok", row.get("error")
+    m = raycal.load(row["model_path"])
+    assert np.allclose(m.metadata["alignment"]["T_cam_stand"]["tvec_m"], pose[3:], atol=2e-4)
+    assert row["model_sha256"] == file_sha256(row["model_path"])
 
 
 def test_fleet_statistics_and_outliers(tmp_path):

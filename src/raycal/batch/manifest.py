@@ -9,7 +9,8 @@ YAML or JSON::
         observations: cam1.json    # a raycal-observations/1 file, or ...
         # images: ["cam2/*.png"]   # ... images (list, globs allowed) + target spec
         # target: chessboard:9x6:0.025
-        # stand: stand.json        # a test-stand camera (issue 13; wired in by tasks.py)
+        # stand: stand.json        # ... or a test-stand camera: the stand file + its shot
+        # images: [shot.png]       #     (images, or observations of identified stand points)
         model: kannala-brandt
         options: {fixed: [], config: {}, holdout: even-odd}
 
@@ -139,22 +140,25 @@ def _camera(base: Path, out: Path, k: int, entry, path: Path) -> CameraSpec:
     if unknown:
         problems.append(f"unknown options {unknown}; known: {list(OPTIONS)}")
     spec.options = dict(opts)
-    given = [key for key in ("observations", "images", "stand") if entry.get(key) is not None]
-    if len(given) != 1:
-        problems.append("give exactly one of 'observations', 'images' (+ 'target') or 'stand'"
-                        + (f" (got {given})" if given else ""))
-    elif given[0] == "observations":
+    given = [key for key in ("observations", "images") if entry.get(key) is not None]
+    if entry.get("stand") is not None:            # a test-stand camera: the stand + its shot(s)
+        s = entry["stand"]
+        spec.stand = base / s if isinstance(s, str) else s
+        if len(given) != 1:
+            problems.append("a 'stand' camera needs its shot: 'images' (the stand images) or "
+                            "'observations' (identified stand points), one of them")
+    elif len(given) != 1:
+        problems.append("give exactly one of 'observations', 'images' (+ 'target') or 'stand' "
+                        "(+ 'images' or 'observations')" + (f" (got {given})" if given else ""))
+    if len(given) == 1 and given[0] == "observations":
         spec.observations = base / str(entry["observations"])
-    elif given[0] == "images":
+    elif len(given) == 1:
         spec.images = _images(base, entry["images"])
         spec.target = entry.get("target")
         if not spec.images:
             problems.append(f"'images' {entry['images']!r} matches no file")
-        if not spec.target:
+        if not spec.target and spec.stand is None:
             problems.append("'images' given without a 'target' (e.g. target: chessboard:9x6:0.025)")
-    else:
-        s = entry["stand"]
-        spec.stand = base / s if isinstance(s, str) else s
     spec.problem = "; ".join(problems) or None
     return spec
 

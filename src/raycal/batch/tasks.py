@@ -50,15 +50,23 @@ def _observations(task: dict):
     from ..observations import load
     if task["source"] == "observations":
         return load(task["observations"])
-    if task["source"] == "stand":
-        # issue 13 wires raycal.calibrate.stand.calibrate_stand in here; until then say so
-        raise NotBuiltError("test-stand cameras need raycal.calibrate.stand (not built in this "
-                            "raycal); give 'observations' or 'images' + 'target' instead")
     obs = detect_images(task["images"], target_from_spec(task["target"]))
     if not obs.views:
         raise InputError(f"the target {task['target']} was found in none of the "
                          f"{len(task['images'])} images")
     return obs
+
+
+def _stand(task: dict):
+    """A test-stand camera: single-shot calibration from its shot(s)
+    (:func:`raycal.calibrate.stand.calibrate_stand`); the camera's alignment in the fixture is in
+    the model's metadata. One shot leaves no views to hold out."""
+    from ..calibrate.stand import calibrate_stand
+    from ..observations import load
+    from ..targets import standfile
+    stand = standfile.load(task["stand"])
+    inputs = [load(task["observations"])] if task["observations"] else list(task["images"])
+    return calibrate_stand(inputs, stand, task["model"]).calibration
 
 
 def _holdout(obs, model, protocol: str, kw: dict):
@@ -110,16 +118,22 @@ def calibrate_camera(task: dict) -> dict:
         protocol = str(opts.pop("holdout", "even-odd"))
         kw = {k: v for k, v in opts.items() if k in CALIBRATE_OPTIONS}
         t = time.perf_counter()
-        obs = _observations(task)
-        timings["inputs_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        res = calibrate(obs, task["model"], **kw)
-        timings["calibrate_s"] = time.perf_counter() - t
+        if task["source"] == "stand":
+            res = _stand(task)
+            timings["calibrate_s"] = time.perf_counter() - t
+            heldout, protocol = None, "none (single shot)"
+        else:
+            obs = _observations(task)
+            timings["inputs_s"] = time.perf_counter() - t
+            t = time.perf_counter()
+            res = calibrate(obs, task["model"], **kw)
+            timings["calibrate_s"] = time.perf_counter() - t
         if not res.converged:
             raise DegenerateError(f"the calibration did not converge (RMS {res.rms_px:.3g} px)")
-        t = time.perf_counter()
-        heldout, protocol = _holdout(obs, task["model"], protocol, kw)
-        timings["heldout_s"] = time.perf_counter() - t
+        if task["source"] != "stand":
+            t = time.perf_counter()
+            heldout, protocol = _holdout(obs, task["model"], protocol, kw)
+            timings["heldout_s"] = time.perf_counter() - t
     except (InputError, DegenerateError, NotBuiltError, np.linalg.LinAlgError) as e:
         kind = ("not-built" if isinstance(e, NotBuiltError) else
                 "degenerate" if isinstance(e, (DegenerateError, np.linalg.LinAlgError)) else "input")
