@@ -87,6 +87,11 @@ def run(args) -> dict:
         plot_uncertainty(res.model, args.uncertainty_plot, observations=obs)
     out = res.to_json()
     out["model"] = res.model.kind if not name.endswith("+ff") else name
+    from ..analysis.model_error import model_error
+    try:
+        out["model_error"] = model_error(res)
+    except InputError:             # too few points over the image to test: null, not a failure
+        out["model_error"] = None
     out.update(extra)
     if res.fit_failure:
         print(f"raycal calibrate: warning: broken fit written because of --force: {res.fit_failure}",
@@ -101,3 +106,7 @@ def run(args) -> dict:
 
 def format_text(r):
     print(r.get("_summary", ""))
+    me = r.get("model_error")
+    if me:
+        print(f"model-error test: {me['verdict']} (p = {me['p_value']:.3g}); the model leaves about "
+              f"{me['systematic_px']:.3f} px of systematic error over {me['cells']} image cells")
