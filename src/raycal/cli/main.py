@@ -15,14 +15,17 @@ import sys
 from ..errors import InputError
 
 COMMANDS = ("detect", "calibrate", "evaluate", "undistort", "simulate", "convert", "compare",
-            "demo", "info")
+            "demo", "info", "export", "import", "report")
+#: command names that are not valid module names (``import`` is a Python keyword)
+_MODULES = {"import": "import_"}
 
 
 def _load_command(name):
+    module = f"raycal.cli.{_MODULES.get(name, name)}"
     try:
-        return importlib.import_module(f"raycal.cli.{name}")
+        return importlib.import_module(module)
     except ModuleNotFoundError as e:
-        if e.name == f"raycal.cli.{name}":
+        if e.name == module:
             return None
         raise
 
