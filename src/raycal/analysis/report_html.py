@@ -166,7 +166,7 @@ def fig_rejected(data):
     fig, ax = _image_axes(data["summary"]["image_size"], "rejected points")
     q = np.concatenate([x["pixels"] for x in v])
     inl = np.concatenate([x["inliers"] for x in v])
-    ax.plot(q[inl, 0], q[inl, 1], ".", ms=1.5, color="0.6", label=f"kept ({inl.sum()})")
+    ax.plot(q[inl, 0], q[inl, 1], ".", ms=2.5, color="tab:blue", label=f"kept ({inl.sum()})")
     ax.plot(q[~inl, 0], q[~inl, 1], "x", ms=6, color="tab:red",
             label=f"rejected by the robust pose ({(~inl).sum()})")
     ax.legend(loc="lower right", fontsize=8)
