@@ -7,7 +7,8 @@
   with cv2.projectPoints / cv2.fisheye.projectPoints / cv2.omnidir.projectPoints to 1e-9 px of
   raycal (the maths is identical, so only float64 round-off may differ); ROS image_geometry's
   rectification (cv2.initUndistortRectifyMap with the CameraInfo's K, D, R, P) agrees with raycal's
-  rays; Debian's python3-mrcal reads the exported .cameramodel and projects to 1e-6 px.
+  rays; Debian's python3-mrcal reads the exported .cameramodel and projects to 1e-6 px; COLMAP
+  (pycolmap) reads the exported cameras.txt and projects to 1e-9 px (after its 0.5 px shift).
 * The CLI: refusals name the models a format holds (exit 2), --fit reports the conversion error,
   COLMAP's pixel-corner convention, malformed files give one line and exit 2.
 """
@@ -322,3 +323,46 @@ def test_cli_import_round_trip_and_bad_files(tmp_path):
         assert "Traceback" not in r.stderr and not (tmp_path / "x.json").exists()
     r = run_cli("import", "calib.json", "-o", "calib.json", cwd=tmp_path)
     assert r.returncode == 2 and "input" in r.stderr
+
+
+def _colmap_camera(tmp_path, text):
+    """The camera COLMAP itself reads from a cameras.txt (pycolmap's text reader)."""
+    pycolmap = pytest.importorskip("pycolmap", reason="pycolmap (COLMAP's Python bindings) is "
+                                   "not installed; pip install pycolmap")
+    d = tmp_path / "sparse"
+    d.mkdir(exist_ok=True)
+    (d / "cameras.txt").write_text(text)
+    (d / "images.txt").write_text("")
+    (d / "points3D.txt").write_text("")
+    rec = pycolmap.Reconstruction()
+    rec.read_text(str(d))
+    (cam,) = rec.cameras.values()
+    return cam
+
+
+@pytest.mark.parametrize("key", HELD["colmap"])
+def test_colmap_projects_the_exported_cameras_txt_like_raycal(key, tmp_path):
+    m = make(key)
+    cam = _colmap_camera(tmp_path, formats.dumps(m, "colmap"))
+    assert (cam.width, cam.height) == m.image_size
+    P = sample_points(m, n=1000, min_z=0.05)          # COLMAP projects points in front only
+    q = np.asarray(cam.img_from_cam(P))
+    # COLMAP's pixel origin is the corner of the top-left pixel: raycal's pixel + 0.5
+    err = np.abs(q - 0.5 - m.project(P)).max()
+    assert err <= 1e-9, f"{key}: max |raycal - COLMAP| = {err:.3g} px"
+
+
+@pytest.mark.parametrize("line", [
+    "3 THIN_PRISM_FISHEYE 1280 1024 458.1 457.6 641.8 512.3 0.0181 -0.0052 0 0 0.00087 -6.1e-5 0 0",
+    "3 RAD_TAN_THIN_PRISM_FISHEYE 1280 1024 458.1 457.6 641.8 512.3 0.0181 -0.0052 0.00087 "
+    "-6.1e-5 0 0 0 0 0 0 0 0",
+    "3 SIMPLE_RADIAL 640 480 500.0 320.0 240.0 -0.1",
+    "3 FULL_OPENCV 1280 800 812.4 790.3 642.2 398.7 0.6 -0.02 2.1e-4 -4.4e-4 0.001 0.95 0.11 -0.002",
+])
+def test_colmap_models_read_as_colmap_projects_them(line, tmp_path):
+    cam = _colmap_camera(tmp_path, line + "\n")
+    (tmp_path / "cameras.txt").write_text(line + "\n")
+    m, _ = formats.load(tmp_path / "cameras.txt")
+    P = sample_points(m, n=1000, min_z=0.05)
+    err = np.abs(np.asarray(cam.img_from_cam(P)) - 0.5 - m.project(P)).max()
+    assert err <= 1e-9, f"{line.split()[1]}: max |raycal - COLMAP| = {err:.3g} px"
