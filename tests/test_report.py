@@ -164,11 +164,11 @@ def test_next_view_prediction_matches_a_recalibration(tmp_path):
     axis, sgn = {"facing": (None, 0), "tilted about x +": ((1, 0, 0), 1),
                  "tilted about x −": ((1, 0, 0), -1), "tilted about y +": ((0, 1, 0), 1),
                  "tilted about y −": ((0, 1, 0), -1)}[best["tilt"]]
-    R, t = report._board_pose(model, board.points, best["centre_px"], nxt["distance_m"], axis,
+    R, t = report.board_pose(model, board.points, best["centre_px"], nxt["distance_m"], axis,
                               sgn * np.radians(report.TILT_DEG))
     obs2 = Observations((1280, 800), {"board": board}, views + [view(R, t, "new")])
     m2 = calibrate(obs2, "pinhole").model
-    xs, ys, Jq = report._grid_jacobians(m2, 40)
+    xs, ys, Jq = report.grid_jacobians(m2, 40)
     after = np.nanmean(report.sigma_map(Jq, m2.covariance, (len(ys), len(xs))))
     # first-order prediction vs the recalibration's own covariance (re-estimated sigma0 and
     # linearisation point differ): within 25 %

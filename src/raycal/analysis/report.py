@@ -67,7 +67,7 @@ def grid(model, step):
     return xs, ys, np.stack([X.ravel(), Y.ravel()], -1)
 
 
-def _grid_jacobians(model, step):
+def grid_jacobians(model, step):
     """Parameter Jacobians ``(N, 2, P)`` of re-projecting the rays of a pixel grid."""
     xs, ys, q = grid(model, step)
     L = model.backproject(q)
@@ -85,7 +85,7 @@ def sigma_map(Jt, cov, shape):
     return s.reshape(shape)
 
 
-def _board_pose(model, target_pts, centre_px, distance, tilt_axis, tilt):
+def board_pose(model, target_pts, centre_px, distance, tilt_axis, tilt):
     """Rotation, translation placing the board's centre on the ray of ``centre_px`` at
     ``distance``, facing the camera, tilted by ``tilt`` rad about camera ``tilt_axis``."""
     from ..geometry import so3
@@ -115,7 +115,7 @@ def next_views(model, obs, views, *, sigma_px, step=32):
         raise InputError("report: the model has no parameter covariance (calibrate it with raycal "
                          "to get one); no uncertainty map or next-view advice")
     cov = np.asarray(model.covariance, float)
-    xs, ys, Jq = _grid_jacobians(model, step)
+    xs, ys, Jq = grid_jacobians(model, step)
     shape = (len(ys), len(xs))
     now = sigma_map(Jq, cov, shape)
     info = np.linalg.pinv(cov, rcond=1e-12, hermitian=True)
@@ -132,7 +132,7 @@ def next_views(model, obs, views, *, sigma_px, step=32):
         for col in range(REGIONS):
             c = ((col + 0.5) * w / REGIONS - 0.5, (row + 0.5) * h / REGIONS - 0.5)
             for name, axis, sgn in tilts:
-                rt = _board_pose(model, pts, c, dist, axis, sgn * np.radians(TILT_DEG))
+                rt = board_pose(model, pts, c, dist, axis, sgn * np.radians(TILT_DEG))
                 if rt is None:
                     continue
                 R, t = rt

@@ -83,7 +83,11 @@ def loads(text, source, *, camera=None, **_):
     v = field(d, "value0", source) if isinstance(d, dict) and "value0" in d else d
     intr = field(v, "intrinsics", source)
     res = field(v, "resolution", source)
-    i = 0 if camera is None else int(camera)
+    try:
+        i = 0 if camera is None else int(camera)
+    except ValueError:
+        raise InputError(f"{source}: basalt cameras are numbered 0, 1, ...; got {camera!r}") \
+            from None
     if not isinstance(intr, list) or not isinstance(res, list) or not (0 <= i < min(len(intr), len(res))):
         raise InputError(f"{source}: no camera {i} in intrinsics/resolution")
     c = intr[i]

@@ -10,6 +10,8 @@ The rectified view: ``R`` is the identity (a monocular camera) and ``P = [K' | 0
 camera of the rectified image, the same size as the raw image. By default ``K'`` is the model's
 own ``fx fy cx cy``; ``rect_fov`` (degrees) chooses instead a pinhole view of that horizontal
 field of view centred on the image (``f = (w/2) / tan(fov/2)``, ``c = ((w−1)/2, (h−1)/2)``).
+Import reads the raw camera (``K``, ``D``); ``R`` and ``P`` describe a rectified view, not the
+lens, and are not part of the raycal model.
 """
 from __future__ import annotations
 
