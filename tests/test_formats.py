@@ -366,3 +366,57 @@ def test_colmap_models_read_as_colmap_projects_them(line, tmp_path):
     P = sample_points(m, n=1000, min_z=0.05)
     err = np.abs(np.asarray(cam.img_from_cam(P)) - 0.5 - m.project(P)).max()
     assert err <= 1e-9, f"{line.split()[1]}: max |raycal - COLMAP| = {err:.3g} px"
+
+
+SPLINED = "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=10_Ny=8_fov_x_deg=170"
+
+
+def test_mrcal_splined_stereographic_imports_by_conversion_to_the_surface_model(tmp_path):
+    """mrcal writes a splined-stereographic .cameramodel; raycal's reading of it projects as
+    mrcal does (1e-9 px), and ``raycal import`` converts it to the surface model with the
+    conversion error reported — and that report is true (checked against mrcal.project)."""
+    py = _system_mrcal()
+    if py is None:
+        pytest.skip("/usr/bin/python3 has no mrcal module (Debian: apt-get install python3-mrcal,"
+                    " which .ci/run does where apt is available)")
+    rng = np.random.default_rng(5)
+    intr = np.concatenate([[200.0, 205.0, 319.5, 199.5], rng.normal(0, 0.02, 2 * 10 * 8)])
+    np.save(tmp_path / "I.npy", intr)
+    write = ("import sys, numpy, mrcal\n"
+             "m = mrcal.cameramodel(intrinsics=(sys.argv[1], numpy.load(sys.argv[2])),"
+             " imagersize=numpy.array([640, 400]))\n"
+             "m.write(sys.argv[3])\n")
+    r = subprocess.run([py, "-c", write, SPLINED, tmp_path / "I.npy", tmp_path / "sp.cameramodel"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    oracle, fmt = formats.load(tmp_path / "sp.cameramodel")
+    assert fmt == "mrcal" and oracle.convert_to == "surface"
+    rng2 = np.random.default_rng(6)
+    q = rng2.uniform([0, 0], [639, 399], (1500, 2))
+    d = oracle.backproject(q)[:, :3]
+    ok = np.all(np.isfinite(d), -1)
+    assert ok.mean() > 0.95
+    P = d[ok] * rng2.uniform(0.5, 20, (ok.sum(), 1))
+    np.save(tmp_path / "P.npy", P)
+    proj = ("import sys, numpy, mrcal\n"
+            "m = mrcal.cameramodel(sys.argv[1])\n"
+            "numpy.save(sys.argv[3], mrcal.project(numpy.load(sys.argv[2]), *m.intrinsics()))\n")
+    r = subprocess.run([py, "-c", proj, tmp_path / "sp.cameramodel", tmp_path / "P.npy",
+                        tmp_path / "q.npy"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    ref = np.load(tmp_path / "q.npy")
+    assert np.abs(oracle.project(P) - ref).max() <= 1e-9           # the same lens model
+    assert np.abs(ref - q[ok]).max() <= 1e-9                       # and its back projection
+    r = run_cli("import", "sp.cameramodel", "-o", "sp.json", "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["model"] == "surface" and out["converted_from"] == SPLINED
+    surf = raycal.load(tmp_path / "sp.json")
+    e = np.linalg.norm(surf.project(P) - ref, axis=-1)
+    e = e[np.isfinite(e)]
+    assert len(e) > 0.9 * len(P)
+    # the reported conversion error describes the converted model: its check-grid RMS is the
+    # RMS over these independent points to within a factor 2 (both sample the whole image)
+    rms = float(np.sqrt(np.mean(e ** 2)))
+    assert 0.5 * out["conversion_rms_px"] < rms < 2 * out["conversion_rms_px"]
+    assert out["conversion_max_px"] < 0.5                          # a smooth lens: sub-pixel

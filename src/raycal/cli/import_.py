@@ -42,9 +42,23 @@ def run(args) -> dict:
             raise InputError(f"--camera {args.camera!r}: basalt cameras are numbered 0, 1, ...") \
                 from None
     model, fmt = formats.load(src, args.format, **opts)
+    r = {"format": fmt}
+    target = getattr(model, "convert_to", None)
+    if target is not None:                 # a lens model raycal reads only by conversion
+        from ..calibrate.convert import convert
+        source_kind = getattr(model, "lensmodel", model.kind)
+        meta = dict(model.metadata)
+        model, stats = convert(model, target)
+        model.metadata = dict(model.metadata, **meta)
+        r["converted_from"] = source_kind
+        r["conversion_rms_px"] = stats["rms_px"]
+        r["conversion_max_px"] = stats["max_px"]
     save(model, out)
-    return {"format": fmt, "model": model.kind, "path": str(out)}
+    return r | {"model": model.kind, "path": str(out)}
 
 
 def format_text(r):
+    if "converted_from" in r:
+        print(f"converted {r['converted_from']} to raycal's {r['model']} model: conversion error "
+              f"RMS {r['conversion_rms_px']:.3g} px, max {r['conversion_max_px']:.3g} px")
     print(f"read {r['format']} as {r['model']}; wrote {r['path']}")

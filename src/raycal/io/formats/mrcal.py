@@ -6,7 +6,9 @@
   ``+ k4 k5 k6``, ``OPENCV12`` ``+ s1 s2 s3 s4`` — exactly OpenCV's coefficients.
 
 raycal ``pinhole`` → OPENCV5, ``rational`` → OPENCV8, ``rational-thinprism`` → OPENCV12;
-import maps PINHOLE, OPENCV4 and OPENCV5 to ``pinhole``. The extrinsics written are the identity
+import maps PINHOLE, OPENCV4 and OPENCV5 to ``pinhole``, and reads
+``LENSMODEL_SPLINED_STEREOGRAPHIC_...`` as a ray oracle (:mod:`.mrcal_splined`) that
+``raycal import`` converts to raycal's surface model, reporting the conversion error. The extrinsics written are the identity
 (``rt_cam_ref = 0``). mrcal's pixel origin is the centre of the top-left pixel, as raycal's.
 """
 from __future__ import annotations
@@ -60,9 +62,16 @@ def loads(text, source, **_):
     if not isinstance(d, dict):
         raise InputError(f"{source}: not a .cameramodel (a Python-literal dict)")
     lm = field(d, "lensmodel", source)
+    if isinstance(lm, str) and lm.startswith("LENSMODEL_SPLINED_STEREOGRAPHIC"):
+        from .mrcal_splined import SplinedStereographic, parse
+        if parse(lm, source) is None:
+            raise InputError(f"{source}: cannot parse the lens model {lm!r}")
+        wh = size(field(d, "imagersize", source), source, "imagersize")
+        return SplinedStereographic(lm, floats(field(d, "intrinsics", source), source,
+                                               "intrinsics"), wh, source)
     if lm not in _LENS:
         raise InputError(f"{source}: lensmodel {lm!r} is not one raycal reads; known: "
-                         f"{', '.join(_LENS)}")
+                         f"{', '.join(_LENS)}, LENSMODEL_SPLINED_STEREOGRAPHIC_*")
     kind, names = _LENS[lm]
     v = floats(field(d, "intrinsics", source), source, "intrinsics", len(names))
     wh = size(field(d, "imagersize", source), source, "imagersize")
