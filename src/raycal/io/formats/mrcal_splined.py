@@ -71,9 +71,17 @@ class SplinedStereographic(CentralModel):
         p = np.asarray(intrinsics, float)
         if p.size != n:
             raise InputError(f"{source}: {lensmodel} needs {n} intrinsics, got {p.size}")
-        self.param_names = tuple(["fx", "fy", "cx", "cy"] +
-                                 [f"c{k}" for k in range(n - 4)])
-        super().__init__(p, image_size)
+        # set up without CameraModel.__init__: the parameter list depends on the lens-model
+        # string, and this oracle is never calibrated, saved or registered
+        names = tuple(["fx", "fy", "cx", "cy"] + [f"c{k}" for k in range(n - 4)])
+        self.param_names = names            # the names() of CameraModel read one of these two
+        self._pnames = names
+        self._specs = ()
+        self.config = {}
+        self.params = p
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.covariance = None
+        self.metadata = {}
         self.step = 4 * np.tan(np.radians(self.fov) / 4) / (self.nx - self.order)
         self.ctrl = p[4:].reshape(self.ny, self.nx, 2)
         self.kx = (np.arange(self.nx) - (self.nx - 1) / 2) * self.step
