@@ -98,7 +98,8 @@ def _check_fleet(url, truths, n):
 @pytest.fixture(scope="module")
 def fleet24(tmp_path_factory):
     d = tmp_path_factory.mktemp("fleet24")
-    return simulate_fleet(d, N_CAMERAS, views=8, seed=3)
+    # 12 views: the even/odd halves of a 190° fisheye need six views each to calibrate reliably
+    return simulate_fleet(d, N_CAMERAS, views=12, seed=3)
 
 
 def test_sqlite_batch_killed_halfway_then_resumed(fleet24, tmp_path):

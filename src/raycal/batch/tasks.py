@@ -78,7 +78,10 @@ def _holdout(obs, model, protocol: str, kw: dict):
     if protocol == "even-odd":
         if V < MIN_HOLDOUT_VIEWS:
             return None, f"none ({V} views < {MIN_HOLDOUT_VIEWS} for even-odd)"
-        res = calibrate(obs.subset(range(0, V, 2)), model, **kw)
+        try:
+            res = calibrate(obs.subset(range(0, V, 2)), model, **kw)
+        except DegenerateError as e:    # the half-data fit is refused: no held-out figure, say why
+            return None, f"even-odd: the fit to the even views failed ({_one_line(e)})"
         return evaluate(res.model, obs.subset(range(1, V, 2)))["rms_px"], "even-odd"
     if protocol.startswith("kfold:"):
         try:
