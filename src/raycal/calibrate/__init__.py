@@ -57,6 +57,71 @@ def _check_parallel(obs, poses, used, min_deg=2.0):
                               "tilt the board between views (±20–45°) so intrinsics are determined")
 
 
+def _expand(P, idx, V):
+    """Poses of the views ``idx`` as a ``(V, 6)`` array (NaN for the others)."""
+    out = np.full((V, 6), np.nan)
+    out[idx] = P
+    return out
+
+
+def _refine(obs, data, used, m0, poses, free, *, loss, loss_scale, outlier_p, reject, max_iter):
+    """From one start ``(m0, poses)``: every used view's pose with ``m0`` (the start's own
+    pose as a candidate), then the joint refinement. Returns the solver's solution."""
+    from .pose import estimate_pose
+    from .problem import ReprojectionProblem
+    from ..solver import solve
+    poses = poses.copy()
+    for i in np.flatnonzero(used):
+        X, q, cov = data[i]
+        try:
+            pose, inl, _ = estimate_pose(m0, X, q, cov, candidates=[poses[i]],
+                                         ransac_skip_px=RANSAC_SKIP_PX)
+            if np.all(np.isfinite(pose)):
+                poses[i] = pose
+        except (DegenerateError, np.linalg.LinAlgError):
+            pass
+        if not np.all(np.isfinite(poses[i])):
+            used[i] = False
+    if used.sum() < 3:
+        raise DegenerateError(f"only {int(used.sum())} views could be posed; need at least 3")
+    _check_parallel(obs, poses, used)
+    prob = ReprojectionProblem(m0, data)
+    lo, hi = m0.bounds()
+    L0 = np.where(np.isfinite(poses), poses, 0.0)
+    sol = solve(prob, m0.params, L0, free=free, bounds=(lo, hi), active=used, loss=loss,
+                loss_scale=loss_scale, outlier_p=outlier_p, reject=reject, max_iter=max_iter,
+                min_block_inliers=MIN_VIEW_POINTS)
+    return sol
+
+
+def _fit_rms(sol):
+    """RMS of a solution's whitened residuals over its inliers (px when no ``cov_px``)."""
+    n = sol.n_obs // 2
+    ssq = sum(float(np.sum(w[m] ** 2)) for w, m, a in zip(sol.whitened_norm, sol.inliers, sol.active)
+              if a)
+    return float(np.sqrt(ssq / max(n, 1)))
+
+
+def _best_fit(sols, k):
+    """Index of the best of several fits of the same data. Plain least squares (``k`` None):
+    fewest points left out (unprojectable or in a dropped view), then the smallest cost.
+    With outlier rejection: the smallest truncated cost ``Σ min(|W r|², T²)`` over every point
+    (a point left out costs ``T²``), ``T = k σ̂`` at the tightest fit's σ̂ (its inlier RMS per
+    coordinate): the fits are compared on the same points and the same threshold."""
+    per = []
+    for s in sols:
+        e2 = np.concatenate([np.where(a, w, np.nan) ** 2 if w is not None else np.full(len(m), np.nan)
+                             for w, m, a in zip(s.whitened_norm, s.inliers, s.active)])
+        per.append(e2)
+    if k is None:
+        keys = [(int(np.sum(~np.isfinite(e2))), float(np.nansum(e2))) for e2 in per]
+        return min(range(len(sols)), key=lambda i: keys[i])
+    sig = min(_fit_rms(s) for s in sols) / np.sqrt(2.0)
+    T2 = (k * max(sig, 1e-12)) ** 2
+    scores = [float(np.sum(np.minimum(np.where(np.isfinite(e2), e2, T2), T2))) for e2 in per]
+    return int(np.argmin(scores))
+
+
 def _resolve(model):
     from ..models import registry
     from ..models.base import CameraModel
@@ -87,9 +152,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                          loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter)
         return ff.refine(base, **(ff_options or {}))
     from .init import fit_model_to_rays, generic_init
-    from .pose import estimate_pose
-    from .problem import ReprojectionProblem
-    from ..solver import solve
+    from .zhang import perspective_start
+    from ..solver.loss import chi2_quantile
 
     cls, start = _resolve(model)
     if cls.kind == "surface" and start is None:
@@ -113,48 +177,53 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     if used.sum() < 3:
         raise DegenerateError(f"only {int(used.sum())} views have ≥ {MIN_VIEW_POINTS} points; "
                               "calibration needs at least 3 views of the target")
-    poses = np.full((V, 6), np.nan)
     info = {}
     if start is None:
         idx = np.flatnonzero(used)
-        poly, P = generic_init([(data[i][0], data[i][1]) for i in idx], obs.image_size,
-                               search_centre=search_centre)
-        poses[idx] = P
-        q_all = np.concatenate([data[i][1] for i in idx])
-        d_all = poly.rays(q_all)
-        m0, init_rms = fit_model_to_rays(cls, obs.image_size, q_all, d_all, centre=poly.c,
-                                         focal=poly.focal_px, config=config, fixed=fixed)
-        info["init_centre"] = poly.c.tolist()
-        info["init_focal_px"] = float(poly.focal_px)
+        views = [(data[i][0], data[i][1]) for i in idx]
+        starts, err = [], None
+        try:
+            poly, P = generic_init(views, obs.image_size, search_centre=search_centre)
+            q_all = np.concatenate([data[i][1] for i in idx])
+            m0, init_rms = fit_model_to_rays(cls, obs.image_size, q_all, poly.rays(q_all),
+                                             centre=poly.c, focal=poly.focal_px, config=config,
+                                             fixed=fixed)
+            starts.append((m0, _expand(P, idx, V), init_rms, "generic"))
+            info["init_centre"] = poly.c.tolist()
+            info["init_focal_px"] = float(poly.focal_px)
+        except DegenerateError as e:
+            err = e
+        # the perspective (Zhang) start OpenCV descends from: a model started only from the
+        # generic rays can end in another basin (or not be able to take them at all)
+        ps = perspective_start(cls, views, obs.image_size, config=config, fixed=fixed)
+        if ps is not None:
+            starts.append((ps[0], _expand(ps[1], idx, V), ps[2], "perspective"))
+        if not starts:
+            raise err
     else:
-        m0 = start.copy()
-        init_rms = float("nan")
-    names = m0.names()
+        starts = [(start.copy(), np.full((V, 6), np.nan), float("nan"), "given")]
+    names = starts[0][0].names()
     bad = [f for f in fixed if f not in names]
     if bad:
         raise InputError(f"--fix {bad}: not parameters of {cls.kind} (parameters: {', '.join(names)})")
-    # poses with the converted model (fall back to the linear ones)
-    for i in np.flatnonzero(used):
-        X, q, cov = data[i]
-        try:
-            pose, inl, _ = estimate_pose(m0, X, q, cov, candidates=[poses[i]],
-                                         ransac_skip_px=RANSAC_SKIP_PX)
-            if np.all(np.isfinite(pose)):
-                poses[i] = pose
-        except (DegenerateError, np.linalg.LinAlgError):
-            pass
-        if not np.all(np.isfinite(poses[i])):
-            used[i] = False
-    if used.sum() < 3:
-        raise DegenerateError(f"only {int(used.sum())} views could be posed; need at least 3")
-    _check_parallel(obs, poses, used)
-    prob = ReprojectionProblem(m0, data)
     free = np.array([n not in fixed for n in names])
-    lo, hi = m0.bounds()
-    L0 = np.where(np.isfinite(poses), poses, 0.0)
-    sol = solve(prob, m0.params, L0, free=free, bounds=(lo, hi), active=used, loss=loss,
-                loss_scale=loss_scale, outlier_p=outlier_p, reject=reject, max_iter=max_iter,
-                min_block_inliers=MIN_VIEW_POINTS)
+    k_out = float(np.sqrt(chi2_quantile(1.0 - outlier_p, 2)))
+    fits, err = [], None
+    for m_s, P_s, rms_s, label in starts:
+        try:
+            sol_s = _refine(obs, data, used.copy(), m_s, P_s, free, loss=loss,
+                            loss_scale=loss_scale, outlier_p=outlier_p, reject=reject,
+                            max_iter=max_iter)
+        except DegenerateError as e:       # the first start's reason is the one reported
+            err = err or e
+            continue
+        fits.append((sol_s, m_s, rms_s, label))
+    if not fits:
+        raise err
+    pick = _best_fit([f[0] for f in fits], k_out if reject else None)
+    sol, m0, init_rms, label = fits[pick]
+    info["start"] = label
+    info["starts"] = {f[3]: _fit_rms(f[0]) for f in fits}
     if sol.active.sum() < 3:
         raise DegenerateError("fewer than 3 views remain after outlier rejection; the model does "
                               f"not fit these data ({cls.kind})")
