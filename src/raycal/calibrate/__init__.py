@@ -10,6 +10,12 @@
    loss, iterative outlier rejection, whitening by ``cov_px``, fixed parameters, bounds,
 5. covariance of the intrinsics (Schur complement; scaled by σ0² when σ is unknown).
 
+Models that contain the distortion-free pinhole (OpenCV's family and others) also run steps 2–4
+from the perspective start OpenCV uses (:mod:`.zhang`: homographies, principal point at the
+image centre, no distortion); the better final fit of the two is kept (:func:`_best_fit`), so a
+fit reaches at least the minimum OpenCV's procedure reaches and the generic start's basin does
+not decide alone.
+
 A name ending in ``+ff`` calibrates the base model and then applies the free-function refinement
 (:mod:`raycal.calibrate.freefunction`).
 """
