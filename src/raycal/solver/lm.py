@@ -261,31 +261,6 @@ def _step(problem, st, lam, nf, nl):
     return dg, dl, 0.5 * (pred + dlam)
 
 
-#: halvings of an LM step that leaves the model's valid domain before λ is raised instead
-DOMAIN_HALVINGS = 3
-
-
-def _trial(problem, g, L, dg, dl, st, free, lo, hi, active, masks, loss, loss_scale, sigma, t,
-           jac=True):
-    """The state at ``(g, L) + t (δg, δl)`` (bounds by projection): ``(state, g, L)``, or
-    ``(None, g, L)`` where the trial point is not finite or outside the model's domain."""
-    g_new = g.copy()
-    g_new[free] += t * dg
-    g_new = problem.normalize_global(np.clip(g_new, lo, hi))
-    L_new = L.copy()
-    if len(st.pb) and problem.n_local:
-        L_new[st.pb] += t * dl
-    L_new = problem.normalize_local(L_new)
-    if not (np.all(np.isfinite(g_new)) and np.all(np.isfinite(L_new[active]))):
-        return None, g_new, L_new
-    try:
-        st_new = _evaluate(problem, g_new, L_new, active, masks, jac, loss, loss_scale, sigma,
-                           free)
-    except (np.linalg.LinAlgError, ValueError, FloatingPointError, ZeroDivisionError):
-        return None, g_new, L_new            # the trial point is outside the model's domain
-    return st_new, g_new, L_new
-
-
 def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=None, active=None,
                         masks=None, loss="linear", loss_scale=2.0, sigma=1.0, max_iter=100,
                         tol=1e-10, lam0=1e-3, raw=None):
@@ -307,30 +282,25 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
     it = 0
     for it in range(1, max_iter + 1):
         dg, dl, pred = _step(problem, st, lam, nf, nl)
-        st_new, g_new, L_new = _trial(problem, g, L, dg, dl, st, free, lo, hi, active, masks,
-                                      loss, loss_scale, sigma, 1.0)
-        cut = st_new is not None and st_new.n < st.n
-        if cut:
-            # the step leaves the model's valid domain at some points: the cost there is
-            # undefined, so shorten the step along its own direction (a larger λ would turn
-            # it towards the gradient, which at a domain border points out just the same);
-            # Jacobians only at the step length taken
-            for k in range(1, 1 + DOMAIN_HALVINGS):
-                st_b, g_b, L_b = _trial(problem, g, L, dg, dl, st, free, lo, hi, active, masks,
-                                        loss, loss_scale, sigma, 0.5 ** k, jac=False)
-                if st_b is not None and st_b.n == st.n:
-                    if st_b.cost <= st.cost:
-                        st_new, g_new, L_new = _trial(problem, g, L, dg, dl, st, free, lo, hi,
-                                                      active, masks, loss, loss_scale, sigma,
-                                                      0.5 ** k)
-                    break
-        ok = (st_new is not None and np.isfinite(st_new.cost) and st_new.cost <= st.cost
-              and st_new.n == st.n)
+        g_new = g.copy()
+        g_new[free] += dg
+        g_new = problem.normalize_global(np.clip(g_new, lo, hi))
+        L_new = L.copy()
+        if len(st.pb) and nl:
+            L_new[st.pb] += dl
+        L_new = problem.normalize_local(L_new)
+        ok = bool(np.all(np.isfinite(g_new)) and np.all(np.isfinite(L_new[active])))
+        if ok:
+            try:
+                st_new = _evaluate(problem, g_new, L_new, active, masks, True, loss, loss_scale,
+                                   sigma, free)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError, ZeroDivisionError):
+                ok = False            # the trial point is outside the model's domain
+        ok = ok and np.isfinite(st_new.cost) and st_new.cost <= st.cost and st_new.n == st.n
         if ok:
             rel = (st.cost - st_new.cost) / max(st.cost, 1e-300)
             g, L, st = g_new, L_new, st_new
-            if not cut:                    # a shortened step says nothing about λ
-                lam = max(lam / 3.0, 1e-12)
+            lam = max(lam / 3.0, 1e-12)
             if rel < tol or (pred <= tol * max(st.cost, 1e-300)):
                 converged = True
                 break
