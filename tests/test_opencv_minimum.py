@@ -10,9 +10,10 @@ the model's valid domain) on the float64 corners.
 *OpenCV converges* here means: its RMS is finite and its solution is a camera of that model at
 every corner — each corner lies inside the model's valid domain (in front of the camera, inside
 the monotonic part of the radial distortion, no fold of the tangential/prism terms), so raycal's
-RMS at OpenCV's solution is OpenCV's own. On the wide-angle sets (Fisheye2 up to 185°,
-KaidanOmni and MiniOmni catadioptric) OpenCV's perspective fits instead send some corners
-through the turning point of the distortion (a pixel with two rays); that is not a minimum of
+RMS at OpenCV's solution is OpenCV's own. On the wide-angle sets (Fisheye2 a fisheye,
+KaidanOmni and MiniOmni omnidirectional) OpenCV's perspective fits instead put 3–43 corners
+beyond the turning point of the radial distortion or onto a fold of the tangential terms (a
+pixel with two rays; Fisheye2 rational is the exception); that is not a minimum of
 the model raycal fits, so there only the weaker claim is checked: raycal fits every corner
 (none unprojectable, no failure).
 """
