@@ -229,7 +229,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     pick = _best_fit([f[0] for f in fits], k_out if reject else None)
     sol, m0, init_rms, label = fits[pick]
     info["start"] = label
-    info["starts"] = {f[3]: _fit_rms(f[0]) for f in fits}
+    info["starts_whitened_rms"] = {f[3]: _fit_rms(f[0]) for f in fits}
     if sol.active.sum() < 3:
         raise DegenerateError("fewer than 3 views remain after outlier rejection; the model does "
                               f"not fit these data ({cls.kind})")
