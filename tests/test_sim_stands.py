@@ -11,11 +11,16 @@ from raycal.sim import observe, presets, stands
 
 def test_spherical_helix_215_points_150_visible():
     st = stands.spherical_helix_stand()
-    assert len(st.ids) == 215 and st.kind == "points" and not st.planar
+    assert len(st.ids) == 215 and st.kind == "points" and not st.planar    # 001 L1865
     r = np.linalg.norm(st.points, axis=-1)
-    assert r.min() >= 0.37 - 1e-12 and r.max() <= 0.5 + 1e-12
-    # evenly spread: nearest-neighbour distances within a factor 2 of each other
-    d = np.linalg.norm(st.points[:, None] - st.points[None], axis=-1)
+    assert r.min() >= 0.25 - 1e-12 and r.max() <= 0.70 + 1e-12               # the adopted design
+    # ten coded groups; the plain helix points evenly spread in direction (nearest-neighbour
+    # angles within a factor 2 of each other)
+    grouped = {i for g in st.extra["groups"] for i in g["ids"]}
+    assert len(st.extra["groups"]) == 10 and len(grouped) == 40
+    plain = np.array([i not in grouped for i in st.ids])
+    u = st.points[plain] / r[plain, None]
+    d = np.arccos(np.clip(u @ u.T, -1, 1))
     np.fill_diagonal(d, np.inf)
     nn = d.min(1)
     assert nn.max() / nn.min() < 2.0
