@@ -160,11 +160,12 @@ def test_point_distribution_statistics():
 
 
 @pytest.mark.slow
-def test_pre_analysis_matches_monte_carlo():
+@pytest.mark.parametrize("preset,kind", [("thesis-nrc", "helix"), ("thesis-mpc", "multiplane")])
+def test_pre_analysis_matches_monte_carlo(preset, kind):
     """Done when: predicted σ of every intrinsic within 0.8–1.25 of 200 Monte Carlo single-shot
     calibrations (image noise and stand measurement noise drawn anew each run)."""
-    cam = presets.camera("thesis-nrc")
-    st = stands.spherical_helix_stand()
+    cam = presets.camera(preset)
+    st = stands.STANDS[kind]()
     sp = 0.02
     pred = predict(cam, st, sigma_px=sp, stand_sigma=STAND_SIGMA)["param_sigma"]
     vis = stands.visible_markers(cam, st, np.zeros(6), whole=True)

@@ -117,11 +117,9 @@ def predict(model, stand, pose=None, sigma_px: float = 0.1, *, stand_sigma=None,
         raise InputError("stand design: --sigma-px must be positive")
     X_all = np.asarray(stand.points, dtype=np.float64)
     R = so3.exp(pose[:3])
-    uv_all = model.project(X_all @ R.T + pose[3:])
-    vis = np.all(np.isfinite(uv_all), 1) & model.in_image(uv_all)
-    if "normals" in stand.extra:                 # markers facing away from the camera are not seen
-        N = np.asarray(stand.extra["normals"], dtype=np.float64) @ R.T
-        vis &= np.sum(N * (X_all @ R.T + pose[3:]), 1) < 0
+    # the markers the camera can measure: facing it, the whole disc inside the image
+    from ..targets.visibility import visible_markers
+    vis = visible_markers(model, stand, pose, whole=True)
     n_vis = int(vis.sum())
     names = list(model.names())
     free = np.array([n not in fixed for n in names])
