@@ -50,7 +50,7 @@ def accuracy(seeds):
                      float(np.max(errs)), int(np.sum(errs <= 0.1)), float(np.median(secs))])
     return table(["camera", "stand", "model", "seeds", "misidentified", "min identified fraction",
                   "mean px (mean over seeds)", "max px (worst seed)", "seeds ≤ 0.1 px",
-                  "median s (loaded machine)"], rows)
+                  "median s"], rows)
 
 
 def remount(n=10):

@@ -122,7 +122,7 @@ def tiled_plane_stand(hfov_deg: float = 50.0, vfov_deg: float = 29.0, tiles=(5, 
     The depth layout is the pre-analysis's choice (:func:`raycal.analysis.design.predict`, brief
     D18: the thesis gives no layout): with 50 µm stand σ and 0.02 px marker σ the geometry of 001
     Table 6.4 (plates at 1.0–1.24 m beside each other) predicts ≈ 0.4 px mean projection σ for the
-    Tschebycheff model, tiles at 1.5–3.5 m 0.077 px and at 2–6 m 0.060 px (BENCHMARKS.md, stand
+    Tschebycheff model, tiles at 1.5–3.5 m 0.09 px and at 2–6 m 0.07 px (BENCHMARKS.md, stand
     design); the MPC's depth of field starts at 1.5 m (001 Table 6.1)."""
     from ..targets.coded import coded_group_points
     ax = np.radians(hfov_deg / 2 + margin_deg)
