@@ -93,10 +93,9 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
 
     cls, start = _resolve(model)
     if cls.kind == "surface" and start is None:
-        raise NotBuiltError("calibrating the surface model directly from board observations "
-                            "(000 chapter 5) is not built yet; calibrate a parametric model "
-                            "(e.g. --model auto) and build the surface model from it with "
-                            "`raycal convert MODEL.json --to surface`")
+        from .surface import calibrate_surface
+        return calibrate_surface(obs, config=config, loss=loss, loss_scale=loss_scale,
+                                 reject=reject, outlier_p=outlier_p)
     if not cls.estimable:
         raise InputError(f"model {cls.kind!r} is a simulated ground-truth camera, not a model to "
                          "estimate; choose a camera model such as kannala-brandt, mei or scaramuzza")

@@ -1,0 +1,304 @@
+"""Generic calibration: the surface model (000 ch. 4) calibrated directly from board views
+(issue 12, the default path beyond the thesis's pipeline).
+
+1. a robust parametric start: each of ``init`` (default kannala-brandt, scaramuzza, mei) is
+   calibrated with :func:`raycal.calibrate.calibrate`; the lowest RMS wins (failures are skipped,
+   all failing is an error);
+2. the control grid is chosen from the data (:mod:`.grid`: region = the corners' bounding box,
+   spacing from the corner density) unless ``control=NVxNU`` / ``spacing=PX`` is given, and the
+   start model is converted to a surface on it (:meth:`SurfaceModel.from_model`);
+3. the joint adjustment of control points and every board pose (:mod:`.ba`), central first (all
+   rays through the origin); with ``central=auto`` (default) the non-central surface is adjusted
+   from it and kept when an F-test (p = 0.01) says the extra freedom explains the data
+   significantly better, ``central=true|false`` forces either;
+4. the reprojection RMS is measured by forward projection of every board point through the final
+   surface (the adjustment's residual is its first-order equivalent).
+
+The camera frame is the start model's (its rotation is held through a reference view); a
+non-central surface's frame is that view's pose in the start model.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ...errors import DegenerateError, InputError
+from ...geometry import so3
+from ..result import CalibrationResult
+from . import ba as _ba
+from .grid import choose_grid
+
+DEFAULT_INIT = ("kannala-brandt", "scaramuzza", "mei")
+SETTINGS = ("control", "spacing", "central", "init", "method", "min_support", "prior_sigma")
+#: F-test level for keeping the non-central surface under ``central=auto``
+CENTRAL_TEST_P = 0.01
+
+
+def parse_config(config) -> dict:
+    """``--config`` settings of ``--model surface``: ``control=30x24`` (n_u × n_v) or
+    ``[nv, nu]``, ``spacing=28`` (px between control points), ``central=auto|true|false``,
+    ``init=kannala-brandt,mei`` (start models), ``min_support``, ``prior_sigma``."""
+    cfg = {"control": None, "spacing": None, "central": "auto", "init": DEFAULT_INIT,
+           "method": "joint", "min_support": 3, "prior_sigma": 0.01}
+    for k, v in (config or {}).items():
+        if k not in SETTINGS:
+            raise InputError(f"model 'surface' has no setting {k!r}; its settings: {list(SETTINGS)}")
+        if k == "control":
+            if isinstance(v, str):
+                try:
+                    nu, nv = (int(x) for x in v.lower().split("x"))
+                except ValueError:
+                    raise InputError(f"--config control={v!r}: expected NUxNV, e.g. control=30x24") from None
+            else:
+                nv, nu = (int(x) for x in v)
+            if min(nu, nv) < 4:
+                raise InputError(f"--config control={v}: at least 4x4 control points (cubic spline)")
+            cfg["control"] = (nv, nu)
+        elif k == "spacing":
+            try:
+                cfg["spacing"] = float(v)
+            except (TypeError, ValueError):
+                raise InputError(f"--config spacing={v!r}: expected a number of pixels") from None
+            if not cfg["spacing"] > 0:
+                raise InputError("--config spacing must be a positive number of pixels")
+        elif k == "central":
+            s = str(v).lower()
+            if s not in ("auto", "true", "false"):
+                raise InputError(f"--config central={v!r}: expected auto, true or false")
+            cfg["central"] = s
+        elif k == "init":
+            cfg["init"] = tuple(x.strip() for x in (v.split(",") if isinstance(v, str) else v) if x.strip())
+        elif k == "method":
+            if v not in ("joint", "thesis"):
+                raise InputError(f"--config method={v!r}: expected joint or thesis")
+            cfg["method"] = v
+        else:
+            cfg[k] = type(cfg[k])(v)
+    if cfg["method"] == "thesis":
+        from ...errors import NotBuiltError
+        raise NotBuiltError("--config method=thesis (000 ch. 5, G1–G10) is not built yet; the "
+                            "default joint adjustment (method=joint) is")
+    return cfg
+
+
+def _plane_frames(obs):
+    from ..init import plane_frame
+    frames = {}
+    for name, tg in obs.targets.items():
+        pf = plane_frame(tg.points)
+        if pf is None:
+            raise InputError(f"target {name!r} is not planar; the surface calibration intersects "
+                             "rays with board planes and needs planar targets")
+        frames[name] = pf[:2]
+    return frames
+
+
+def _start(obs, names, loss, loss_scale, reject, outlier_p, log):
+    from .. import calibrate
+    best, table = None, []
+    for name in names:
+        try:
+            res = calibrate(obs, name, loss=loss, loss_scale=loss_scale, reject=reject,
+                            outlier_p=outlier_p)
+        except (DegenerateError, InputError) as e:
+            table.append({"model": name, "error": str(e).split(";")[0]})
+            continue
+        table.append({"model": name, "rms_px": res.rms_px, "views": res.views_used,
+                      "converged": res.converged})
+        if log:
+            log(f"surface start: {name} RMS {res.rms_px:.4f} px, {res.views_used} views")
+        if best is None or res.rms_px < best.rms_px:
+            best = res
+    if best is None:
+        raise DegenerateError("surface calibration: no start model converged ("
+                              + "; ".join(f"{t['model']}: {t.get('error')}" for t in table)
+                              + "); give one with --config init=NAME")
+    return best, table
+
+
+def _run_ba(surf, views, R0, t0, ref, central, cfg, loss, loss_scale, reject, outlier_p,
+            max_iter, progress):
+    prob = _ba.SurfaceBA(surf, views, R0, t0, central=central, ref_view=ref,
+                         min_support=cfg["min_support"], prior_sigma=cfg["prior_sigma"])
+    out = _ba.adjust(prob, loss=loss, loss_scale=loss_scale, reject=reject,
+                     outlier_p=outlier_p, max_iter=max_iter, progress=progress)
+    return prob, out
+
+
+def _chi2(prob, out):
+    r = np.concatenate([rr[i] for rr, i in zip(out.residuals, out.inliers)])
+    if prob.Wpx is not None:
+        # whitened χ² on the inliers
+        W = prob.Wpx[np.concatenate(out.inliers)]
+        r = np.einsum("nij,nj->ni", W, r)
+    return float(np.sum(r ** 2)), 2 * len(r)
+
+
+def _align_frame(out, surf0, pm, views, central):
+    """Fix the camera frame (a gauge of generic calibration) to the start model's: the rotation
+    that best maps the surface's ray directions at the observed pixels onto the start model's
+    (Kabsch), and for a non-central surface the translation that puts the point closest to its
+    rays where the start model's is (the origin for a central start)."""
+    from ...geometry import plucker
+    q = np.concatenate([v[1] for v in views])
+    s = surf0.with_params(out.ctrl.reshape(-1))
+    Ls = s.backproject(q)
+    Lp = pm.backproject(q)
+    ok = np.all(np.isfinite(Ls), 1) & np.all(np.isfinite(Lp), 1)
+    ds = Ls[ok, :3] / np.linalg.norm(Ls[ok, :3], axis=1, keepdims=True)
+    dp = Lp[ok, :3] / np.linalg.norm(Lp[ok, :3], axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(ds.T @ dp)
+    Dg = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    Rg = (U @ Dg @ Vt).T
+    t = np.zeros(3)
+    if not central:
+        Lr = _ba.transform_lines(Ls[ok], Rg, np.zeros(3))
+        cs = plucker.closest_point(Lr)
+        cp = np.zeros(3) if pm.central else plucker.closest_point(Lp[ok])
+        if np.all(np.isfinite(cs)) and np.all(np.isfinite(cp)):
+            t = cp - cs
+    return _ba.move_frame(out, Rg, t)
+
+
+def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=True,
+                      outlier_p=1e-4, max_iter=50, log=None, progress=None) -> CalibrationResult:
+    """Calibrate a :class:`~raycal.models.surface.SurfaceModel` from ``obs`` (see the module
+    docstring). Raises :class:`DegenerateError` when no start model converges or too few views
+    remain, :class:`InputError` for bad settings or non-planar targets."""
+    from ...models.surface import SurfaceModel
+    cfg = parse_config(config)
+    frames = _plane_frames(obs)
+    start, table = _start(obs, cfg["init"], loss, loss_scale, reject, outlier_p, log)
+    pm = start.model
+    V = len(obs.views)
+    use = np.array([np.all(np.isfinite(start.poses[i])) for i in range(V)])
+    if use.sum() < 3:
+        raise DegenerateError("surface calibration: fewer than 3 views posed by the start model")
+    idx = np.flatnonzero(use)
+    q_all = np.concatenate([np.asarray(obs.views[i].pixels, float) for i in idx])
+    region, (nv, nu), stats = choose_grid(q_all, obs.image_size, control=cfg["control"],
+                                          spacing=cfg["spacing"])
+    x0, y0, x1, y1 = region
+    dd = min((x1 - x0) / (2 * (nu - 1)), (y1 - y0) / (2 * (nv - 1)))
+    surf0 = SurfaceModel.from_model(pm, region=region, spacing=max(dd, 2.0), control=(nv, nu),
+                                    mask_step=0.0)
+    views, R0, t0, frames_of = [], [], [], []
+    for i in idx:
+        v = obs.views[i]
+        o, Q = frames[v.target]
+        X = obs.object_points(v)
+        xy = (X - o) @ Q[:, :2]
+        R = so3.exp(start.poses[i, :3])
+        views.append((xy, np.asarray(v.pixels, float), v.cov_px))
+        R0.append(R @ Q)
+        t0.append(R @ o + start.poses[i, 3:])
+        frames_of.append((o, Q))
+    ref = int(np.argmax([len(v[1]) for v in views]))
+    R0, t0 = np.array(R0), np.array(t0)
+    runs = {}
+    kinds = {"true": [True], "false": [True, False], "auto": [True, False]}[cfg["central"]]
+    prob_c, out_c = _run_ba(surf0, views, R0, t0, ref, True, cfg, loss, loss_scale, reject,
+                            outlier_p, max_iter, progress)
+    runs[True] = (prob_c, out_c)
+    chosen = True
+    test = None
+    if False in kinds:
+        surf_c = surf0.with_params(out_c.ctrl.reshape(-1))
+        Rs = np.where(out_c.active[:, None, None], out_c.R, R0)
+        ts = np.where(out_c.active[:, None], out_c.t, t0)
+        prob_n, out_n = _run_ba(surf_c, views, Rs, ts, ref, False, cfg, loss, loss_scale,
+                                reject, outlier_p, max_iter, progress)
+        runs[False] = (prob_n, out_n)
+        if cfg["central"] == "false":
+            chosen = False
+        else:
+            from scipy.stats import f as fdist
+            c2c, nc = _chi2(prob_c, out_c)
+            c2n, nn = _chi2(prob_n, out_n)
+            dp = (prob_n.n - prob_c.n)
+            dof_n = max(nn - prob_n.n, 1)
+            F = ((c2c - c2n) / max(dp, 1)) / max(c2n / dof_n, 1e-300)
+            pval = float(fdist.sf(F, max(dp, 1), dof_n)) if np.isfinite(F) else 1.0
+            chosen = not (pval < CENTRAL_TEST_P)
+            test = {"chi2_central": c2c, "chi2_noncentral": c2n, "extra_params": int(dp),
+                    "F": float(F), "p": pval}
+    prob, out = runs[chosen]
+    out = _align_frame(out, surf0, pm, views, chosen)
+    model = SurfaceModel(out.ctrl.reshape(-1), obs.image_size, config=dict(surf0.config),
+                         covariance=out.ctrl_cov, mask=surf0.mask)
+    model._seeds = None
+    # poses back to the targets' frames, true reprojection residuals
+    poses = np.full((V, 6), np.nan)
+    pose_cov = np.full((V, 6, 6), np.nan)
+    residuals, inliers = [], []
+    vr = np.full(V, np.nan)
+    ssq, n_in, n_all = 0.0, 0, 0
+    pe_ssq = 0.0
+    k = 0
+    for i in range(V):
+        v = obs.views[i]
+        q = np.asarray(v.pixels, float)
+        n_all += len(q)
+        kk = k
+        k += int(use[i])
+        if not use[i] or not out.active[kk]:
+            residuals.append(np.full((len(q), 2), np.nan))
+            inliers.append(np.zeros(len(q), bool))
+            continue
+        o, Q = frames_of[kk]
+        Rp, tp = out.R[kk], out.t[kk]
+        R = Rp @ Q.T
+        t = tp - R @ o
+        rv = so3.log(R)
+        poses[i] = np.concatenate([rv, t])
+        # covariance of [δrot | t_p] → [r | t]: r' ≈ r + J_l(r)⁻¹ δ, t = t_p − R_p Qᵀ o
+        C = out.pose_cov[kk]
+        if np.all(np.isfinite(C)):
+            A = np.zeros((6, 6))
+            A[:3, :3] = np.linalg.inv(so3.left_jacobian(rv))
+            A[3:, :3] = so3.skew(R @ o)
+            A[3:, 3:] = np.eye(3)
+            pose_cov[i] = A @ C @ A.T
+        X = obs.object_points(v)
+        pred = model.project(X @ R.T + t)
+        r = q - pred
+        inl = out.inliers[kk] & np.all(np.isfinite(r), 1)
+        pe_ssq += float(np.sum(out.residuals[kk][out.inliers[kk]] ** 2))
+        residuals.append(r)
+        inliers.append(inl)
+        if inl.any():
+            vr[i] = float(np.sqrt(np.mean(np.sum(r[inl] ** 2, 1))))
+            ssq += float(np.sum(r[inl] ** 2))
+            n_in += int(inl.sum())
+    if n_in == 0:
+        raise DegenerateError("surface calibration: the final surface projects none of the "
+                              "board points; the adjustment failed")
+    rms = float(np.sqrt(ssq / n_in))
+    used = int(np.isfinite(poses[:, 0]).sum())
+    if used < 3:
+        raise DegenerateError("surface calibration: fewer than 3 views remain after outlier "
+                              "rejection")
+    n_reg = int(out.regularised.sum())
+    model.metadata = dict(model.metadata, rms_px=rms, views=used, points=n_in,
+                          outliers=n_all - n_in, sigma0=out.sigma0, tool="raycal calibrate",
+                          central=bool(chosen), start_model=pm.kind, start_rms_px=start.rms_px,
+                          control=f"{nu}x{nv}", control_spacing_px=stats["spacing"],
+                          grid_rule=stats["rule"], regularised_control_points=n_reg,
+                          regulariser=(f"prior P = P_start (σ {cfg['prior_sigma']}) on {n_reg} "
+                                       f"of {nu * nv} control points with < {cfg['min_support']} "
+                                       "corners in their support") if n_reg else "none")
+    info = {"start": table, "grid": stats, "central_test": test, "iterations": out.iterations,
+            "history": out.history, "ba_rms_px": float(np.sqrt(pe_ssq / n_in)),
+            "regularised": out.regularised, "reference_view": int(idx[ref])}
+    if n_reg:
+        info["note"] = (f"{n_reg} of {nu * nv} control points have (almost) no corners in "
+                        "their support and are held near the start model by a prior")
+    return CalibrationResult(model=model, poses=poses, residuals=residuals, inliers=inliers,
+                             rms_px=rms, n_points=n_in, n_outliers=n_all - n_in,
+                             converged=bool(out.converged), sigma0=out.sigma0, view_rms=vr,
+                             views_used=used, pose_cov=pose_cov, sigma_known=out.sigma_known,
+                             init_rms_px=start.rms_px, info=info, observations=obs)
+
+
+__all__ = ["calibrate_surface", "parse_config"]

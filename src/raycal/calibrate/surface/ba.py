@@ -1,0 +1,497 @@
+"""Joint adjustment of a surface model's control points and every board pose (issue 12).
+
+Residual (the thesis's ray–plane residual, 000 (5.1.34)-(5.1.40), but weighted like a
+reprojection error): the ray ``L = N(S(u, v))`` of an observed corner's pixel (fixed ``(u, v)``, so
+the spline basis weights are computed once) is moved into the board frame by the pose
+(``X_cam = R X_b + t``) and intersected with the board plane ``z = 0``; the 2-D miss ``e = X̂ − X``
+is mapped back to pixels by the local derivative ``J_q = ∂X̂/∂q`` (held fixed within a
+linearisation), ``r = J_q⁻¹ e`` — to first order the reprojection residual ``q_obs − q_pred``,
+without forward projection. ``r`` is whitened by ``cov_px`` when given.
+
+Unknowns: the free control-point coordinates (central: the directions only, moments held at 0,
+so every ray passes through the origin; non-central: all six) and the poses (left rotation
+increment ``R ← exp(δ) R``, additive ``t``). Gauge: the rotation (central) or the full pose
+(non-central) of a reference view and one control coordinate (the overall scale of the 6-vectors,
+which normalisation removes) are held fixed.
+
+Normal equations are sparse (``scipy.sparse``; a corner touches 16 control points and one pose)
+and are solved by a Schur complement over the pose blocks: ``S = H_cc − H_cp H_pp⁻¹ H_pc`` (sparse,
+the banded spline coupling plus each view's footprint), factorised by SuperLU. Robust loss and
+outlier rejection follow :mod:`raycal.solver.lm` (Huber in units of the robust σ, rejection beyond
+``√χ²₂(1−p)`` σ until the inlier set is stable, views below ``min_view`` inliers dropped, a final
+plain least-squares polish). Control points whose support holds fewer than ``min_support``
+corners get a prior ``P = P_init`` with σ ``prior_sigma`` (reported, never silent). Covariances:
+``σ0² S⁻¹`` for the control points (dense over the free coordinates) and the pose blocks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ...errors import DegenerateError
+from ...geometry import plucker, so3
+from ...solver import loss as _loss
+
+
+@dataclass
+class BAResult:
+    ctrl: np.ndarray                 # (nv, nu, 6)
+    R: np.ndarray                    # (V, 3, 3) plane-frame poses
+    t: np.ndarray                    # (V, 3)
+    active: np.ndarray               # (V,) bool
+    residuals: list                  # per view (K, 2) pixel-equivalent residuals (NaN if invalid)
+    inliers: list                    # per view (K,) bool
+    sigma0: float
+    sigma_known: bool
+    converged: bool
+    iterations: int
+    ctrl_cov: np.ndarray | None      # (n_params, n_params) over all control coordinates
+    pose_cov: np.ndarray | None      # (V, 6, 6) [δrot | t]
+    regularised: np.ndarray = None   # (nv, nu) bool: control points held by the prior
+    history: list = field(default_factory=list)
+    message: str = ""
+
+
+def _skew(v):
+    return so3.skew(v)
+
+
+class SurfaceBA:
+    """The problem data and its residual/Jacobian evaluation (see the module docstring).
+
+    ``surf``: a :class:`~raycal.models.surface.SurfaceModel` giving grid, knots, region and start
+    control points; ``views``: list of ``(X_plane (K, 2), pixels (K, 2), cov (K, 2, 2) | None)``
+    in plane coordinates; ``R0, t0``: start poses of the plane frames."""
+
+    def __init__(self, surf, views, R0, t0, central: bool, ref_view: int, min_support: int = 3,
+                 prior_sigma: float = 0.01):
+        self.surf = surf
+        nv, nu = (int(c) for c in surf.config["control"])
+        self.nv, self.nu = nv, nu
+        self.rho = float(surf.config["rho"])
+        self.central = bool(central)
+        self.V = len(views)
+        sizes = np.array([len(v[1]) for v in views])
+        self.sizes = sizes
+        self.view_of = np.repeat(np.arange(self.V), sizes)
+        self.Xb = np.concatenate([v[0] for v in views]).astype(float)
+        self.q = np.concatenate([v[1] for v in views]).astype(float)
+        covs = [v[2] for v in views]
+        self.sigma_known = all(c is not None for c in covs)
+        if self.sigma_known:
+            C = np.concatenate(covs)
+            self.Wpx = np.linalg.inv(np.linalg.cholesky(C))
+        else:
+            self.Wpx = None
+        uv = surf.to_uv(self.q)
+        S = surf.surface()
+        self.idx, self.w = S.weights(uv[:, 0], uv[:, 1])
+        _, self.wu = S.weights(uv[:, 0], uv[:, 1], 1, 0)
+        _, self.wv = S.weights(uv[:, 0], uv[:, 1], 0, 1)
+        x0, y0, x1, y1 = surf.region
+        self.scale_uv = np.array([1.0 / (x1 - x0), 1.0 / (y1 - y0)])
+        # free control coordinates
+        ncoord = 3 if self.central else 6
+        flat = np.arange(nv * nu * 6).reshape(nv * nu, 6)
+        self.free_flat = flat[:, :ncoord].ravel().copy()
+        ctrl0 = np.array(surf.ctrl, float).reshape(-1, 6)
+        if self.central:
+            ctrl0[:, 3:] = 0.0
+        self.ctrl0 = ctrl0.reshape(nv, nu, 6)
+        # scale gauge: the largest direction coordinate of the best-supported control point
+        support = np.bincount(self.idx[self.w > 0.05], minlength=nv * nu)
+        self.support = support
+        best = int(np.argmax(support))
+        k = int(np.argmax(np.abs(ctrl0[best, :3])))
+        self.fixed_flat = np.array([best * 6 + k])
+        keep = ~np.isin(self.free_flat, self.fixed_flat)
+        self.free_flat = self.free_flat[keep]
+        self.ncf = len(self.free_flat)
+        self.col_of_flat = np.full(nv * nu * 6, -1)
+        self.col_of_flat[self.free_flat] = np.arange(self.ncf)
+        self.ref = int(ref_view)
+        self.ncoord = ncoord
+        # prior on unsupported control points
+        self.regularised = (support < min_support).reshape(nv, nu)
+        pr = np.flatnonzero(self.regularised.ravel())
+        pf = (pr[:, None] * 6 + np.arange(ncoord)).ravel()
+        pf = pf[self.col_of_flat[pf] >= 0]
+        self.prior_cols = self.col_of_flat[pf]
+        self.prior_flat = pf
+        self.prior_w = 1.0 / prior_sigma ** 2
+        self.R0 = np.array(R0, float)
+        self.t0 = np.array(t0, float)
+        # pose columns: 6 per view, minus the gauge
+        pose_free = np.ones((self.V, 6), bool)
+        pose_free[self.ref, :3] = False
+        if not self.central:
+            pose_free[self.ref, 3:] = False
+        self.pose_free = pose_free
+        self.pose_col = np.full((self.V, 6), -1)
+        self.pose_col[pose_free] = self.ncf + np.arange(int(pose_free.sum()))
+        self.n = self.ncf + int(pose_free.sum())
+
+    # -- evaluation ------------------------------------------------------------------------
+    def evaluate(self, ctrl, R, t, jac=False, whiten=True, Jqi=None):
+        """Pixel-equivalent residuals ``r (N, 2)`` (whitened if ``cov_px``), validity, and with
+        ``jac`` the per-point Jacobians ``(Jl (N, 2, 6) wrt the line S, Jp (N, 2, 6) wrt
+        [δrot | t])`` of the whitened residual. ``Jqi``: the pixel map ``J_q⁻¹`` to use (that of
+        the linearisation point, so that a trial step is measured by the same cost whose
+        gradient it follows); the one computed here is returned last."""
+        P = ctrl.reshape(-1, 6)
+        Sv = np.einsum("nk,nkc->nc", self.w, P[self.idx])
+        L, Jc = plucker.nearest_valid(Sv, self.rho, jacobian=True)
+        d, m = L[:, :3], L[:, 3:]
+        p = np.cross(d, m)
+        Rv = R[self.view_of]
+        tv = t[self.view_of]
+        RT = np.swapaxes(Rv, 1, 2)
+        db = np.einsum("nij,nj->ni", RT, d)
+        pb = np.einsum("nij,nj->ni", RT, p - tv)
+        dz = db[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = pb[:, 2] / dz
+            X2 = pb[:, :2] - s[:, None] * db[:, :2]
+            ok = np.isfinite(s) & (-s > 0) & (np.abs(dz) > 1e-9)
+            Pi2 = np.zeros((len(d), 2, 3))
+            Pi2[:, 0, 0] = 1.0
+            Pi2[:, 1, 1] = 1.0
+            Pi2[:, :, 2] = -db[:, :2] / dz[:, None]
+        PR = Pi2 @ RT                                                   # (N, 2, 3)
+        sI = s[:, None, None] * np.eye(3)
+        dXdL = np.concatenate([PR @ (-sI - _skew(m)), PR @ _skew(d)], -1)   # (N, 2, 6)
+        dXdS = dXdL @ Jc
+        Su = np.einsum("nk,nkc->nc", self.wu, P[self.idx]) * self.scale_uv[0]
+        Svv = np.einsum("nk,nkc->nc", self.wv, P[self.idx]) * self.scale_uv[1]
+        Jq = dXdS @ np.stack([Su, Svv], -1)                             # (N, 2, 2)
+        if Jqi is None:
+            det = Jq[:, 0, 0] * Jq[:, 1, 1] - Jq[:, 0, 1] * Jq[:, 1, 0]
+            ok &= np.isfinite(det) & (np.abs(det) > 1e-300)
+            Jqi = np.zeros_like(Jq)
+            Jqi[ok] = np.linalg.inv(Jq[ok])
+        else:
+            ok &= np.all(np.isfinite(Jqi), axis=(1, 2)) & np.any(Jqi != 0, axis=(1, 2))
+        Jq_raw = Jqi
+        e = X2 - self.Xb
+        r = np.einsum("nij,nj->ni", Jqi, e)
+        if self.Wpx is not None and whiten:
+            Jqi = self.Wpx @ Jqi
+            r = np.einsum("nij,nj->ni", self.Wpx, r)
+        r[~ok] = np.nan
+        if not jac:
+            return r, ok, Jq_raw
+        Jl = Jqi @ dXdS
+        Jrot = PR @ _skew(p - tv - s[:, None] * d)
+        Jt = -PR
+        Jp = Jqi @ np.concatenate([Jrot, Jt], -1)
+        return r, ok, Jl, Jp, Jq_raw
+
+    def jacobian(self, Jl, Jp, rows_ok):
+        """Sparse ``J (2N, n)`` from the per-point blocks (rows of invalid points are zero)."""
+        N = len(Jl)
+        nc = self.ncoord
+        # control part: (N, 2, 16, nc)
+        blk = self.w[:, None, :, None] * Jl[:, :, None, :nc]
+        flat = (self.idx[:, :, None] * 6 + np.arange(nc)).reshape(N, -1)      # (N, 16*nc)
+        cols = self.col_of_flat[flat]
+        vals = blk.reshape(N, 2, -1)
+        rows = (2 * np.arange(N))[:, None, None] + np.arange(2)[None, :, None]
+        rows = np.broadcast_to(rows, vals.shape)
+        colsb = np.broadcast_to(cols[:, None, :], vals.shape)
+        m1 = (colsb >= 0) & rows_ok[:, None, None]
+        pc = self.pose_col[self.view_of]                                     # (N, 6)
+        prow = np.broadcast_to((2 * np.arange(N))[:, None, None] + np.arange(2)[None, :, None],
+                               Jp.shape)
+        pcb = np.broadcast_to(pc[:, None, :], Jp.shape)
+        m2 = (pcb >= 0) & rows_ok[:, None, None]
+        r_all = np.concatenate([rows[m1], prow[m2]])
+        c_all = np.concatenate([colsb[m1], pcb[m2]])
+        v_all = np.concatenate([vals[m1], Jp[m2]])
+        return sp.csr_matrix((v_all, (r_all, c_all)), shape=(2 * N, self.n))
+
+    def apply(self, ctrl, R, t, delta):
+        c = ctrl.reshape(-1).copy()
+        c[self.free_flat] += delta[:self.ncf]
+        R2 = R.copy()
+        t2 = t.copy()
+        dp = np.zeros((self.V, 6))
+        dp[self.pose_free] = delta[self.ncf:]
+        R2 = so3.exp(dp[:, :3]) @ R
+        t2 = t + dp[:, 3:]
+        return c.reshape(ctrl.shape), R2, t2
+
+    def prior_residual(self, ctrl):
+        c = ctrl.reshape(-1)
+        return c[self.prior_flat] - self.ctrl0.reshape(-1)[self.prior_flat]
+
+
+def _robust(norm2, kind, c, sigma):
+    s = norm2 / sigma ** 2
+    return sigma ** 2 * _loss.rho(s, kind, c), _loss.weight(s, kind, c)
+
+
+def _schur_solve(prob, H, b, want_cov=False):
+    """Solve ``H x = b`` by eliminating the pose blocks (block-diagonal 6×6 after the gauge).
+    With ``want_cov`` also returns ``S⁻¹`` (control block of ``H⁻¹``, dense) and the pose blocks
+    of ``H⁻¹``."""
+    ncf = prob.ncf
+    H = H.tocsr()
+    Hcc = H[:ncf, :ncf]
+    Hcp = H[:ncf, ncf:]
+    Hpp = H[ncf:, ncf:].tocsr()
+    npf = Hpp.shape[0]
+    # block-diagonal inverse of Hpp: views are independent; blocks by pose_col
+    Dinv = sp.lil_matrix((npf, npf))
+    blocks = []
+    for v in range(prob.V):
+        cols = prob.pose_col[v][prob.pose_col[v] >= 0] - ncf
+        if len(cols) == 0:
+            continue
+        blk = Hpp[cols][:, cols].toarray()
+        try:
+            inv = np.linalg.inv(blk)
+        except np.linalg.LinAlgError:
+            inv = np.linalg.pinv(blk)
+        blocks.append((cols, inv))
+    rows_, cols_, vals_ = [], [], []
+    for cols, inv in blocks:
+        rr, cc = np.meshgrid(cols, cols, indexing="ij")
+        rows_.append(rr.ravel())
+        cols_.append(cc.ravel())
+        vals_.append(inv.ravel())
+    Dinv = sp.csr_matrix((np.concatenate(vals_), (np.concatenate(rows_), np.concatenate(cols_))),
+                         shape=(npf, npf))
+    HcpD = Hcp @ Dinv
+    S = (Hcc - HcpD @ Hcp.T).tocsc()
+    bc = b[:ncf] - HcpD @ b[ncf:]
+    lu = spla.splu(S, permc_spec="MMD_AT_PLUS_A")
+    xc = lu.solve(bc)
+    xp = Dinv @ (b[ncf:] - Hcp.T @ xc)
+    x = np.concatenate([xc, xp])
+    if not want_cov:
+        return x
+    Sinv = lu.solve(np.eye(ncf))
+    Sinv = 0.5 * (Sinv + Sinv.T)
+    # pose blocks of H⁻¹: D⁻¹ + D⁻¹ Bᵀ S⁻¹ B D⁻¹
+    M = (HcpD.T @ Sinv) if ncf else np.zeros((npf, 0))                  # (npf, ncf), dense
+    pose_blocks = []
+    HcpD_d = HcpD.toarray() if sp.issparse(HcpD) else HcpD
+    for cols, inv in blocks:
+        pose_blocks.append((cols, inv + M[cols] @ HcpD_d[:, cols]))
+    return x, Sinv, pose_blocks
+
+
+GROSS_RMS_FACTOR = 3.0     # as raycal.solver.lm: sigma clipping at most 3 robust σ
+
+
+def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0):
+    """Levenberg–Marquardt on the points ``use`` with a fixed loss scale ``sigma``."""
+    N = len(prob.q)
+
+    def cost(c, r, ok):
+        n2 = np.sum(r ** 2, 1)
+        m = use & ok
+        rh, _ = _robust(n2[m], kind, loss_scale, sigma)
+        pr = prob.prior_residual(c)
+        return float(np.sum(rh)) + prob.prior_w * float(np.sum(pr ** 2))
+
+    lam = 1e-3
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        r, ok, Jl, Jp, Jqi = prob.evaluate(ctrl, R, t, jac=True)
+        F = cost(ctrl, r, ok)
+        m = use & ok
+        n2 = np.sum(r ** 2, 1)
+        wt = np.zeros(N)
+        wt[m] = _robust(n2[m], kind, loss_scale, sigma)[1]
+        J = prob.jacobian(Jl, Jp, m)
+        JW = (sp.diags(np.repeat(wt, 2)) @ J).tocsr()
+        H = (J.T @ JW).tocsr()
+        g = JW.T @ np.nan_to_num(r).ravel()
+        if len(prob.prior_cols):
+            H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
+                                   (prob.prior_cols, prob.prior_cols)), shape=H.shape)
+            gp = np.zeros(prob.n)
+            gp[prob.prior_cols] = prob.prior_w * prob.prior_residual(ctrl)
+            g = g + gp
+        dg = H.diagonal()
+        improved, rel, step = False, 0.0, np.inf
+        for _ in range(12):
+            Hd = H + sp.diags(lam * dg + 1e-12 * max(dg.max(), 1.0))
+            try:
+                delta = -_schur_solve(prob, Hd, g)
+            except RuntimeError:
+                lam *= 10
+                continue
+            c2, R2, t2 = prob.apply(ctrl, R, t, delta)
+            r2, ok2, _ = prob.evaluate(c2, R2, t2, Jqi=Jqi)
+            F2 = cost(c2, r2, ok2)
+            if np.isfinite(F2) and F2 <= F and not np.any(m & ~ok2):
+                improved = True
+                rel = (F - F2) / max(F, 1e-300)
+                step = float(np.max(np.abs(delta)))
+                ctrl, R, t, F = c2, R2, t2, F2
+                lam = max(lam / 3, 1e-9)
+                break
+            lam *= 4
+        if progress:
+            progress(it0 + it, f"{kind} iteration {it}, cost {F:.6g}")
+        if not improved:
+            converged = True        # no descent left at any damping: a (local) minimum
+            break
+        if rel < 1e-10 or step < 1e-12:
+            converged = True
+            break
+    return ctrl, R, t, it, converged
+
+
+def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlier_p=1e-4,
+           max_iter=50, min_view=6, max_rounds=6, progress=None) -> BAResult:
+    """Robust Levenberg–Marquardt with outlier rejection, then the covariance (see the module
+    docstring). ``progress(k, text)`` is called once per iteration when given."""
+    ctrl, R, t = prob.ctrl0.copy(), prob.R0.copy(), prob.t0.copy()
+    N = len(prob.q)
+    r, ok, _ = prob.evaluate(ctrl, R, t)
+    inl = ok.copy()
+    active = np.bincount(prob.view_of[inl], minlength=prob.V) >= min_view
+    if not active[prob.ref]:
+        raise DegenerateError("surface calibration: the start model cannot intersect the "
+                              "reference view's rays with its board")
+    history = []
+    it_total = 0
+    kthr = float(np.sqrt(_loss.chi2_quantile(1 - outlier_p, 2)))
+    for rnd in range(max_rounds if reject else 1):
+        use = inl & active[prob.view_of]
+        r, ok, _ = prob.evaluate(ctrl, R, t)
+        nrm = np.linalg.norm(r, axis=1)
+        sig = max(_loss.robust_sigma(nrm[use & ok]), 1e-12)
+        if prob.sigma_known:
+            sig = max(sig, 1.0)
+        ctrl, R, t, it, conv = _lm(prob, ctrl, R, t, use, loss, loss_scale, sig, max_iter,
+                                   progress, it_total)
+        it_total += it
+        if not reject:
+            break
+        r, ok, _ = prob.evaluate(ctrl, R, t)
+        nrm = np.linalg.norm(r, axis=1)
+        cur = use & ok
+        allw = nrm[cur]
+        sig = float(np.sqrt(np.mean(allw ** 2) / 2)) if allw.size else 1.0
+        if allw.size:
+            sig = min(sig, GROSS_RMS_FACTOR * _loss.robust_sigma(allw))
+        sig = max(sig, 1e-12)
+        if prob.sigma_known:
+            sig = max(sig, 1.0)
+        new_inl = ok & (nrm <= kthr * sig)
+        cnt = np.bincount(prob.view_of[new_inl], minlength=prob.V)
+        new_active = active & (cnt >= min_view)
+        if not new_active[prob.ref]:
+            raise DegenerateError("surface calibration: the reference view lost its points in "
+                                  "outlier rejection; the start model does not fit these data")
+        history.append({"round": rnd, "sigma": sig, "iterations": it,
+                        "inliers": int((new_inl & new_active[prob.view_of]).sum())})
+        changed = not np.array_equal(new_inl & new_active[prob.view_of], cur)
+        inl, active = new_inl, new_active
+        if not changed:
+            break
+    use = inl & active[prob.view_of]
+    ctrl, R, t, it, converged = _lm(prob, ctrl, R, t, use, "linear", loss_scale, 1.0, max_iter,
+                                    progress, it_total)
+    it_total += it
+    inl = use
+    # final: residuals, σ0, covariance on the inliers, plain LS weights
+    r, ok, Jl, Jp, _ = prob.evaluate(ctrl, R, t, jac=True)
+    use = inl & active[prob.view_of] & ok
+    J = prob.jacobian(Jl, Jp, use)
+    H = (J.T @ J).tocsr()
+    if len(prob.prior_cols):
+        H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
+                               (prob.prior_cols, prob.prior_cols)), shape=H.shape)
+    # inactive views: their pose columns are empty; pin them so the system stays regular
+    dg = H.diagonal()
+    pin = np.zeros(prob.n)
+    for v in np.flatnonzero(~active):
+        c = prob.pose_col[v][prob.pose_col[v] >= 0]
+        pin[c] = 1.0
+    H = H + sp.diags(pin)
+    n_obs = 2 * int(use.sum())
+    n_free = prob.n - int(pin.sum()) - len(prob.prior_cols)
+    ssq = float(np.sum(r[use] ** 2))
+    sigma0 = float(np.sqrt(ssq / max(n_obs - n_free, 1)))
+    s2 = 1.0 if prob.sigma_known else sigma0 ** 2
+    _, Sinv, pblocks = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True)
+    ncp = prob.nv * prob.nu * 6
+    cc = np.zeros((ncp, ncp))
+    ff = prob.free_flat
+    cc[np.ix_(ff, ff)] = s2 * Sinv
+    pose_cov = np.full((prob.V, 6, 6), np.nan)
+    for v in range(prob.V):
+        if not active[v]:
+            continue
+        cols = prob.pose_col[v]
+        fr = cols >= 0
+        C6 = np.zeros((6, 6))
+        for cols_b, blk in pblocks:
+            if len(cols_b) and np.array_equal(cols_b, cols[fr] - prob.ncf):
+                C6[np.ix_(fr, fr)] = s2 * blk
+                break
+        pose_cov[v] = C6
+    residuals, inliers = [], []
+    o = 0
+    rw = prob.evaluate(ctrl, R, t, whiten=False)[0]
+    for v in range(prob.V):
+        sl = slice(o, o + prob.sizes[v])
+        o += prob.sizes[v]
+        if active[v]:
+            residuals.append(rw[sl])
+            inliers.append(use[sl])
+        else:
+            residuals.append(np.full((prob.sizes[v], 2), np.nan))
+            inliers.append(np.zeros(prob.sizes[v], bool))
+    return BAResult(ctrl=ctrl, R=R, t=t, active=active, residuals=residuals, inliers=inliers,
+                    sigma0=sigma0, sigma_known=prob.sigma_known, converged=converged,
+                    iterations=it_total, ctrl_cov=cc, pose_cov=pose_cov,
+                    regularised=prob.regularised, history=history)
+
+
+def transform_lines(ctrl, R, t):
+    """Control points (or lines) ``(…, 6)`` moved by ``X' = R X + t``: ``d' = R d``,
+    ``m' = R m + t × R d`` (linear, so a spline surface transforms exactly)."""
+    c = np.asarray(ctrl, float)
+    d = c[..., :3] @ np.asarray(R).T
+    m = c[..., 3:] @ np.asarray(R).T + np.cross(np.asarray(t, float), d)
+    return np.concatenate([d, m], -1)
+
+
+def line_map(R, t):
+    """The 6×6 matrix of :func:`transform_lines` (``[d; m] → [R d; R m + t × R d]``)."""
+    T = np.zeros((6, 6))
+    T[:3, :3] = R
+    T[3:, 3:] = R
+    T[3:, :3] = so3.skew(np.asarray(t, float)) @ R
+    return T
+
+
+def move_frame(out: BAResult, R, t) -> BAResult:
+    """Re-express an adjustment in the camera frame ``X' = R X + t`` (control points, poses and
+    their covariances; a gauge change, the residuals are unchanged)."""
+    T = line_map(R, t)
+    n = out.ctrl.size // 6
+    ctrl = transform_lines(out.ctrl, R, t)
+    cov = None
+    if out.ctrl_cov is not None:
+        C = out.ctrl_cov.reshape(n, 6, n, 6)
+        C = np.einsum("ab,ibjc,dc->iajd", T, C, T, optimize=True)
+        cov = C.reshape(6 * n, 6 * n)
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    pc = None if out.pose_cov is None else A @ out.pose_cov @ A.T
+    out.ctrl, out.ctrl_cov, out.pose_cov = ctrl, cov, pc
+    out.R = R @ out.R
+    out.t = out.t @ R.T + t
+    return out
