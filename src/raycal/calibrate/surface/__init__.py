@@ -182,7 +182,7 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
     x0, y0, x1, y1 = region
     dd = min((x1 - x0) / (2 * (nu - 1)), (y1 - y0) / (2 * (nv - 1)))
     surf0 = SurfaceModel.from_model(pm, region=region, spacing=max(dd, 2.0), control=(nv, nu),
-                                    mask_step=0.0)
+                                    mask_step=2.0)
     views, R0, t0, frames_of = [], [], [], []
     for i in idx:
         v = obs.views[i]

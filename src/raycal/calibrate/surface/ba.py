@@ -55,6 +55,11 @@ class BAResult:
     message: str = ""
 
 
+#: weight of the parameterisation constraints (:meth:`SurfaceBA.norm_rows`), in units of
+#: the whitened residual squared: stiff against the data (≈ 10⁴ per corner)
+NORM_WEIGHT = 1e6
+
+
 def _skew(v):
     return so3.skew(v)
 
@@ -101,12 +106,12 @@ class SurfaceBA:
         if self.central:
             ctrl0[:, 3:] = 0.0
         self.ctrl0 = ctrl0.reshape(nv, nu, 6)
+        self.norm0 = np.sum(ctrl0[:, :3] ** 2, 1)
         # scale gauge: the largest direction coordinate of the best-supported control point
         support = np.bincount(self.idx[self.w > 0.05], minlength=nv * nu)
         self.support = support
-        best = int(np.argmax(support))
-        k = int(np.argmax(np.abs(ctrl0[best, :3])))
-        self.fixed_flat = np.array([best * 6 + k])
+        # no coordinate is fixed: the scale of every control 6-vector is held by norm_rows()
+        self.fixed_flat = np.zeros(0, int)
         keep = ~np.isin(self.free_flat, self.fixed_flat)
         self.free_flat = self.free_flat[keep]
         self.ncf = len(self.free_flat)
@@ -223,6 +228,33 @@ class SurfaceBA:
         t2 = t + dp[:, 3:]
         return c.reshape(ctrl.shape), R2, t2
 
+    def norm_rows(self, ctrl):
+        """Soft constraints on the parameterisation (not on the rays): every control point's
+        direction part keeps its start norm (a spline fit of unit vectors has control points
+        slightly outside the sphere) and (non-central) satisfies the Plücker constraint,
+        ``c = [(|d|² − |d₀|²)/2, d·m/ρ] · √NORM_WEIGHT``. Normalisation makes both (nearly) free
+        directions — the overall scale is an exact gauge — which slow Gauss–Newton down and make
+        the normal matrix singular. Returns ``(c (M,), J (M, n) sparse)``."""
+        P = ctrl.reshape(-1, 6)
+        nc = len(P)
+        sw = np.sqrt(NORM_WEIGHT)
+        d, m = P[:, :3], P[:, 3:]
+        res = [0.5 * (np.sum(d * d, 1) - self.norm0) * sw]
+        rows = [np.repeat(np.arange(nc), 3)]
+        flat = [(np.arange(nc)[:, None] * 6 + np.arange(3)).ravel()]
+        vals = [(d * sw).ravel()]
+        if not self.central:
+            res.append(np.sum(d * m, 1) / self.rho * sw)
+            rows.append(np.repeat(nc + np.arange(nc), 6))
+            flat.append((np.arange(nc)[:, None] * 6 + np.arange(6)).ravel())
+            vals.append((np.concatenate([m, d], 1) / self.rho * sw).ravel())
+        rows, flat, vals = np.concatenate(rows), np.concatenate(flat), np.concatenate(vals)
+        cols = self.col_of_flat[flat]
+        k = cols >= 0
+        r = np.concatenate(res)
+        J = sp.csr_matrix((vals[k], (rows[k], cols[k])), shape=(len(r), self.n))
+        return r, J
+
     def prior_residual(self, ctrl):
         c = ctrl.reshape(-1)
         return c[self.prior_flat] - self.ctrl0.reshape(-1)[self.prior_flat]
@@ -296,7 +328,8 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
         m = use & ok
         rh, _ = _robust(n2[m], kind, loss_scale, sigma)
         pr = prob.prior_residual(c)
-        return float(np.sum(rh)) + prob.prior_w * float(np.sum(pr ** 2))
+        cn, _ = prob.norm_rows(c)
+        return float(np.sum(rh)) + prob.prior_w * float(np.sum(pr ** 2)) + float(np.sum(cn ** 2))
 
     lam = 1e-3
     converged = False
@@ -318,6 +351,9 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
             gp = np.zeros(prob.n)
             gp[prob.prior_cols] = prob.prior_w * prob.prior_residual(ctrl)
             g = g + gp
+        cn, Jn = prob.norm_rows(ctrl)
+        H = H + (Jn.T @ Jn).tocsr()
+        g = g + Jn.T @ cn
         dg = H.diagonal()
         improved, rel, step = False, 0.0, np.inf
         for _ in range(12):
@@ -340,10 +376,13 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
             lam *= 4
         if progress:
             progress(it0 + it, f"{kind} iteration {it}, cost {F:.6g}")
+        import os
+        if os.environ.get("RAYCAL_DEBUG_BA"):
+            print(kind, it, F, rel, step, lam, flush=True)
         if not improved:
             converged = True        # no descent left at any damping: a (local) minimum
             break
-        if rel < 1e-10 or step < 1e-12:
+        if rel < 1e-8 or step < 1e-10:
             converged = True
             break
     return ctrl, R, t, it, converged
@@ -411,6 +450,8 @@ def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlie
     if len(prob.prior_cols):
         H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
                                (prob.prior_cols, prob.prior_cols)), shape=H.shape)
+    _, Jn = prob.norm_rows(ctrl)
+    H = H + (Jn.T @ Jn).tocsr()
     # inactive views: their pose columns are empty; pin them so the system stays regular
     dg = H.diagonal()
     pin = np.zeros(prob.n)

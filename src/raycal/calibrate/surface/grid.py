@@ -5,8 +5,9 @@ Region: the bounding box of every observed corner, widened by half a control spa
 to the image. Spacing: the corners are binned on a 16 px grid; ``A`` is the area of the occupied
 bins and ``N`` the number of corners, and the spacing is ``√(k A / N)`` with ``k =
 CORNERS_PER_CONTROL`` corners per control-point cell on average — each corner gives two equations
-and a control point has two (central) to four (non-central) effective unknowns, so ``k = 4``
-keeps every supported control point over-determined. The count is capped at ``MAX_CONTROL`` along
+and a control point has two (central) to four (non-central) effective unknowns, so ``k = 10``
+keeps every supported control point five-fold over-determined (fewer corners per cell over-fit:
+the held-out error of a few-view real set grows). The count is capped at ``MAX_CONTROL`` along
 the longer side (the thesis's ≈ 30 control points for 1024 px, L3124) and floored at 4 (cubic).
 ``control=(n_v, n_u)`` or ``spacing`` override the rule.
 """
@@ -16,7 +17,7 @@ import math
 
 import numpy as np
 
-CORNERS_PER_CONTROL = 4
+CORNERS_PER_CONTROL = 10
 MAX_CONTROL = 30
 BIN_PX = 16.0
 

@@ -1,0 +1,255 @@
+"""Generic calibration of the surface model from board views (issue 12) against truth and against
+parametric models.
+
+Sections (each selectable with ``--only``):
+
+* ``fisheye``: thesis-fisheye190 (000 §5.1.3.1), 114 views, σ = 0.1 px, per seed: the central
+  surface's rays vs the truth (``raycal compare``: mean angle, in the start model's frame, and
+  after the best rotation), beside kannala-brandt on the same data. Target ≤ 0.05° (thesis
+  0.162°, §5.3, d_d = 28).
+* ``conic``: thesis-conic-catadioptric (000 §5.1.3.2), 86 views, σ = 0.1 px: central=auto must
+  choose the non-central surface; rays vs truth after aligning the camera frame by the board
+  poses (the generic model's frame is a gauge; the thesis fixes it with plane 1), beside the best
+  parametric start. Target: below 0.61° / 8.34 mm (thesis §5.3).
+* ``mahalanobis``: the fisheye's true rays against the calibrated ones in the reduced 4-D line
+  space (directions only for a central surface: 2-D), mean squared Mahalanobis distance against
+  its expectation (the dimension).
+* ``real``: OCamCalib MiniOmni and KaidanOmni (``../shared/data`` corners if present, else the
+  repository subset): all-points RMS (plain least squares on every corner) of the surface vs the
+  parametric models, and the held-out RMS (even views → odd views, ``raycal evaluate``).
+* ``timing``: wall time and peak memory against the number of views (50/100/200/400,
+  thesis-fisheye190 scene), surface vs kannala-brandt in the same run (each in a fresh process
+  for the memory figure).
+
+``python benchmarks/bench_calibrate_surface.py [--seeds N] [--only SECTION ...]``
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from raycal.analysis.compare import compare, compare_fields  # noqa: E402
+from raycal.calibrate import calibrate  # noqa: E402
+from raycal.calibrate.surface import ba  # noqa: E402
+from raycal.geometry import so3  # noqa: E402
+from raycal.sim import presets  # noqa: E402
+
+
+def _rot_align(truth, model, grid=128):
+    """Mean angle after the best rotation of the model's frame onto the truth's."""
+    f = compare_fields(truth, model, grid=grid)
+    dA = truth.backproject(f["pixels"])[:, :3]
+    dB = model.backproject(f["pixels"])[:, :3]
+    dA /= np.linalg.norm(dA, axis=1, keepdims=True)
+    dB /= np.linalg.norm(dB, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(dB.T @ dA)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = (U @ D @ Vt).T
+    return float(np.degrees(np.arccos(np.clip(np.sum((dB @ R.T) * dA, 1), -1, 1))).mean()), R
+
+
+def _pose_align(sim, res, rotation_only=False):
+    """Rigid motion mapping the calibrated camera frame onto the true one, from all board corners
+    in camera coordinates (estimated poses vs true poses)."""
+    A, B = [], []
+    for i, v in enumerate(sim.observations.views):
+        if not np.all(np.isfinite(res.poses[i])):
+            continue
+        X = sim.observations.object_points(v)
+        A.append(so3.transform(res.poses[i, :3], res.poses[i, 3:], X))
+        B.append(so3.transform(sim.poses[i, :3], sim.poses[i, 3:], X))
+    A, B = np.concatenate(A), np.concatenate(B)
+    ca, cb = (np.zeros(3), np.zeros(3)) if rotation_only else (A.mean(0), B.mean(0))
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = (U @ D @ Vt).T
+    return R, cb - R @ ca
+
+
+def _moved(model, R, t):
+    return model.with_params(ba.transform_lines(model.ctrl, R, t).reshape(-1))
+
+
+def fisheye(seeds, views=114):
+    rows = []
+    for s in range(seeds):
+        sim = presets.simulate("thesis-fisheye190", views=views, noise=0.1, seed=s)
+        t0 = time.time()
+        kb = calibrate(sim.observations, "kannala-brandt")
+        tk = time.time() - t0
+        t0 = time.time()
+        su = calibrate(sim.observations, "surface", config={"central": "true"})
+        ts = time.time() - t0
+        ck, cs = compare(sim.camera, kb.model), compare(sim.camera, su.model)
+        rot, _ = _rot_align(sim.camera, su.model)
+        rows.append(dict(seed=s, kb_deg=ck["mean_deg"], kb_mm=ck["mean_mm"], surf_deg=cs["mean_deg"],
+                         surf_mm=cs["mean_mm"], surf_rot_deg=rot, kb_rms=kb.rms_px,
+                         surf_rms=su.rms_px, control=su.model.metadata["control"], t_kb=tk,
+                         t_surf=ts))
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def conic(seeds, views=86):
+    rows = []
+    for s in range(seeds):
+        sim = presets.simulate("thesis-conic-catadioptric", views=views, noise=0.1, seed=s)
+        t0 = time.time()
+        su = calibrate(sim.observations, "surface")
+        ts = time.time() - t0
+        R, t = _pose_align(sim, su)
+        cs = compare(sim.camera, _moved(su.model, R, t))
+        start = su.info["start"]
+        best = min((x for x in start if "rms_px" in x), key=lambda x: x["rms_px"])
+        pm = calibrate(sim.observations, best["model"])
+        Rp, tp = _pose_align(sim, pm)
+        # a central parametric model moved rigidly: compare its rays in the truth frame
+        from raycal.models.surface import SurfaceModel
+        pm_s = SurfaceModel.from_model(pm.model, region=su.model.region, spacing=16.0,
+                                       control=tuple(su.model.config["control"]), mask_step=0.0)
+        cp = compare(sim.camera, _moved(pm_s, Rp, tp))
+        rows.append(dict(seed=s, central=su.model.metadata["central"],
+                         test_p=(su.info["central_test"] or {}).get("p"),
+                         surf_deg=cs["mean_deg"], surf_mm=cs["mean_mm"], surf_rms=su.rms_px,
+                         param=best["model"], param_deg=cp["mean_deg"], param_mm=cp["mean_mm"],
+                         param_rms=pm.rms_px, control=su.model.metadata["control"], t_surf=ts))
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def mahalanobis(seeds, views=114, n_pix=400):
+    """Central surface: the direction at a pixel has a rank-2 covariance (tangent to the sphere);
+    the squared Mahalanobis distance of the true direction (after the pose alignment of the
+    frame) has expectation 2."""
+    rows = []
+    for s in range(seeds):
+        sim = presets.simulate("thesis-fisheye190", views=views, noise=0.1, seed=100 + s)
+        su = calibrate(sim.observations, "surface", config={"central": "true"})
+        R, _ = _pose_align(sim, su, rotation_only=True)
+        m = _moved(su.model, R, np.zeros(3))
+        C6 = m.covariance
+        T = ba.line_map(R, np.zeros(3))
+        n = C6.shape[0] // 6
+        Cm = np.einsum("ab,ibjc,dc->iajd", T, C6.reshape(n, 6, n, 6), T, optimize=True)
+        m.covariance = Cm.reshape(6 * n, 6 * n)
+        q = np.concatenate([v.pixels for v in sim.observations.views])
+        rng = np.random.default_rng(s)
+        q = q[rng.choice(len(q), n_pix, replace=False)]
+        L, C = m.backproject_cov(q)
+        Lt = sim.camera.backproject(q)
+        d2 = []
+        for k in range(len(q)):
+            d = L[k, :3]
+            B = np.linalg.svd(d[None, :])[2][1:]           # tangent basis (2, 3)
+            e = B @ (Lt[k, :3] / np.linalg.norm(Lt[k, :3]) - d)
+            Ct = B @ C[k, :3, :3] @ B.T
+            d2.append(float(e @ np.linalg.solve(Ct, e)))
+        rows.append(dict(seed=100 + s, mean_d2=float(np.mean(d2)), expected=2.0,
+                         ratio=float(np.mean(d2) / 2.0)))
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def _real_obs(name):
+    from raycal import observations
+    full = ROOT.parent / "shared" / "data" / "ocamcalib" / name / "urban_subpixel.obs.json"
+    sub = ROOT / "tests" / "data" / "real" / "ocamcalib" / name / "urban_subpixel.obs.json"
+    return observations.load(full if full.exists() else sub), (full if full.exists() else sub)
+
+
+def real():
+    from raycal.analysis.evaluate import evaluate
+    rows = []
+    for name in ("MiniOmni", "KaidanOmni"):
+        obs, path = _real_obs(name)
+        ev = [i for i in range(len(obs.views)) if i % 2 == 0]
+        od = [i for i in range(len(obs.views)) if i % 2 == 1]
+        tr, te = obs.subset(ev), obs.subset(od)
+        for model in ("surface", "kannala-brandt", "mei", "scaramuzza"):
+            t0 = time.time()
+            try:
+                a = calibrate(obs, model, loss="linear", reject=False)
+                h = calibrate(tr, model)
+                ho = evaluate(h.model, te)["rms_px"]
+                row = dict(camera=name, model=model, all_points_rms=a.rms_px, heldout_rms=ho,
+                           seconds=time.time() - t0, file=str(path.relative_to(ROOT.parent)))
+                if model == "surface":
+                    row.update(central=a.model.metadata["central"],
+                               control=a.model.metadata["control"],
+                               heldout_central=h.model.metadata["central"],
+                               heldout_control=h.model.metadata["control"])
+            except Exception as e:          # noqa: BLE001 - recorded in the table
+                row = dict(camera=name, model=model, error=f"{type(e).__name__}: {e}"[:120])
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+def _timing_child(model, views):
+    sim = presets.simulate("thesis-fisheye190", views=views, noise=0.1, seed=7)
+    t0 = time.time()
+    cfg = {"central": "true"} if model == "surface" else None
+    calibrate(sim.observations, model, config=cfg)
+    dt = time.time() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(json.dumps({"model": model, "views": views, "seconds": dt, "peak_mb": peak}))
+
+
+def timing(view_counts=(50, 100, 200, 400)):
+    rows = []
+    for v in view_counts:
+        row = {"views": v}
+        for model in ("kannala-brandt", "surface"):
+            p = subprocess.run([sys.executable, __file__, "--child", model, str(v)],
+                               capture_output=True, text=True, env=dict(os.environ))
+            out = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+            if p.returncode or not out:
+                row[model] = {"error": p.stderr.strip().splitlines()[-1:]}
+            else:
+                row[model] = json.loads(out[-1])
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--only", nargs="*", default=["fisheye", "conic", "mahalanobis", "real", "timing"])
+    ap.add_argument("--views", type=int, nargs="*", default=[50, 100, 200, 400])
+    ap.add_argument("--child", nargs=2)
+    a = ap.parse_args()
+    if a.child:
+        _timing_child(a.child[0], int(a.child[1]))
+        return
+    print(f"# {time.strftime('%Y-%m-%d', time.gmtime())} · {platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} cores, Python {platform.python_version()} · "
+          f"command: python benchmarks/bench_calibrate_surface.py {' '.join(sys.argv[1:])}")
+    out = {}
+    if "fisheye" in a.only:
+        out["fisheye"] = fisheye(a.seeds)
+    if "conic" in a.only:
+        out["conic"] = conic(a.seeds)
+    if "mahalanobis" in a.only:
+        out["mahalanobis"] = mahalanobis(max(1, min(a.seeds, 3)))
+    if "real" in a.only:
+        out["real"] = real()
+    if "timing" in a.only:
+        out["timing"] = timing(a.views)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

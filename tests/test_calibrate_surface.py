@@ -1,0 +1,129 @@
+"""Generic calibration: the surface model adjusted directly on board views (issue 12)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import numeric_jacobian
+
+from raycal.calibrate import calibrate
+from raycal.calibrate.surface import ba, parse_config
+from raycal.calibrate.surface.grid import choose_grid
+from raycal.errors import InputError, NotBuiltError
+from raycal.geometry import so3
+from raycal.models.surface import SurfaceModel
+from raycal.sim import presets
+
+
+def _small_problem(central, seed=0):
+    """A few views of the thesis pinhole, a 6×6 surface from it, perturbed poses/controls."""
+    sim = presets.simulate("thesis-pinhole", views=6, noise=0.0, seed=seed)
+    cam = sim.camera
+    surf = SurfaceModel.from_model(cam, region=(0.0, 0.0, 1023.0, 767.0), spacing=60.0,
+                                   control=(6, 6), mask_step=0.0)
+    rng = np.random.default_rng(seed)
+    views, R0, t0 = [], [], []
+    tg = next(iter(sim.observations.targets.values()))
+    from raycal.calibrate.init import plane_frame
+    o, Q, _ = plane_frame(tg.points)
+    for v, p in zip(sim.observations.views, sim.poses):
+        X = sim.observations.object_points(v)
+        R = so3.exp(p[:3])
+        views.append(((X - o) @ Q[:, :2], np.asarray(v.pixels, float), None))
+        R0.append(so3.exp(rng.normal(0, 0.01, 3)) @ R @ Q)
+        t0.append(R @ o + p[3:] + rng.normal(0, 0.002, 3))
+    if not central:   # a non-central start: small moments
+        c = surf.params.reshape(-1, 6).copy()
+        c[:, 3:] += rng.normal(0, 1e-3, c[:, 3:].shape)
+        surf = surf.with_params(c.ravel())
+    return ba.SurfaceBA(surf, views, np.array(R0), np.array(t0), central=central, ref_view=0)
+
+
+@pytest.mark.parametrize("central", [True, False])
+def test_adjustment_jacobian_matches_finite_differences(central):
+    prob = _small_problem(central)
+    ctrl, R, t = prob.ctrl0, prob.R0, prob.t0
+    r, ok, Jl, Jp, Jqi = prob.evaluate(ctrl, R, t, jac=True)
+    assert ok.all()
+    J = prob.jacobian(Jl, Jp, ok).toarray()
+    rng = np.random.default_rng(1)
+    cols = np.concatenate([rng.choice(prob.ncf, 25, replace=False),
+                           prob.ncf + rng.choice(prob.n - prob.ncf, 15, replace=False)])
+
+    def f(x):
+        delta = np.zeros(prob.n)
+        delta[cols] = x
+        c2, R2, t2 = prob.apply(ctrl, R, t, delta)
+        return prob.evaluate(c2, R2, t2, Jqi=Jqi)[0].ravel()
+
+    Jn = numeric_jacobian(f, np.zeros(len(cols)), eps=1e-7)
+    scale = np.abs(J[:, cols]).max()
+    assert np.max(np.abs(Jn - J[:, cols])) < 1e-5 * scale
+
+
+def test_residual_is_first_order_reprojection_error():
+    """The pixel-equivalent residual equals the forward-projection error for small errors."""
+    prob = _small_problem(True)
+    surf = prob.surf.with_params(prob.ctrl0.reshape(-1))
+    r, ok, _ = prob.evaluate(prob.ctrl0, prob.R0, prob.t0)
+    k = 0
+    for v in range(prob.V):
+        n = prob.sizes[v]
+        X = np.concatenate([prob.Xb[k:k + n], np.zeros((n, 1))], 1)
+        pred = surf.project(X @ prob.R0[v].T + prob.t0[v])
+        e = prob.q[k:k + n] - pred
+        fin = np.all(np.isfinite(e), 1)
+        assert fin.mean() > 0.9
+        # the perturbed start is a few px off; agreement to second order (≪ 1 %)
+        assert np.allclose(r[k:k + n][fin], e[fin], atol=0.02 * np.abs(e[fin]).max() + 1e-6)
+        k += n
+
+
+def test_frame_move_keeps_lines():
+    rng = np.random.default_rng(3)
+    L = rng.normal(size=(5, 6))
+    R, t = so3.exp(rng.normal(size=3)), rng.normal(size=3)
+    L2 = ba.transform_lines(L, R, t)
+    assert np.allclose(L2, L @ ba.line_map(R, t).T)
+    # a point on a (valid) line moves with the frame
+    d = rng.normal(size=3)
+    P = rng.normal(size=3)
+    line = np.concatenate([d, np.cross(P, d)])
+    m2 = ba.transform_lines(line, R, t)
+    assert np.allclose(np.cross(R @ P + t, m2[:3]), m2[3:])
+
+
+def test_config_parsing_and_refusals():
+    assert parse_config({"control": "30x24"})["control"] == (24, 30)
+    assert parse_config({"spacing": 28})["spacing"] == 28.0
+    with pytest.raises(InputError, match="NUxNV"):
+        parse_config({"control": "thirty"})
+    with pytest.raises(InputError, match="no setting"):
+        parse_config({"degree": 5})
+    with pytest.raises(NotBuiltError, match="method=thesis"):
+        parse_config({"method": "thesis"})
+
+
+def test_grid_from_corner_density():
+    rng = np.random.default_rng(0)
+    q = rng.uniform([100, 50], [900, 700], (4000, 2))
+    region, (nv, nu), st = choose_grid(q, (1024, 768))
+    # 000 §5.3: at least one data point per control point; the rule keeps 4 corners per cell
+    assert 4000 / (nu * nv) >= 4
+    assert region[0] < 100 and region[2] > 900
+    _, (nv2, nu2), _ = choose_grid(q, (1024, 768), control=(9, 12))
+    assert (nv2, nu2) == (9, 12)
+
+
+def test_fisheye_surface_matches_truth():
+    """thesis-fisheye190 (000 §5.1.3.1), 40 views, σ = 0.1 px: the central surface's rays are
+    within 0.08° of the truth on average (the issue's target is 0.05° with 114 views; the
+    thesis reaches 0.162°, §5.3), and its RMS is that of the noise (√2·0.1 px per point)."""
+    sim = presets.simulate("thesis-fisheye190", views=40, noise=0.1, seed=3)
+    res = calibrate(sim.observations, "surface", config={"central": "true", "control": "14x11"})
+    from raycal.analysis.compare import compare
+    c = compare(sim.camera, res.model)
+    assert res.model.metadata["central"] is True
+    assert np.allclose(res.model.ctrl[..., 3:], 0.0)
+    assert c["mean_deg"] < 0.08, c
+    assert 0.12 < res.rms_px < 0.15
+    assert res.model.covariance is not None
