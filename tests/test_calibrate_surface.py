@@ -127,3 +127,21 @@ def test_fisheye_surface_matches_truth():
     assert c["mean_deg"] < 0.08, c
     assert 0.12 < res.rms_px < 0.15
     assert res.model.covariance is not None
+
+
+def test_large_covariance_round_trips_through_the_sidecar(tmp_path):
+    from raycal.io.modelfile import load, save
+    m = SurfaceModel.from_model(presets.camera("thesis-pinhole"), region=(0.0, 0.0, 1023.0, 767.0),
+                                spacing=40.0, control=(11, 11), mask_step=0.0)
+    assert m.n_params > SurfaceModel.COV_JSON_MAX
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(m.n_params, 50)) * 1e-4
+    C = A @ A.T
+    C[3::6] = 0.0
+    C[:, 3::6] = 0.0
+    m.covariance = C
+    save(m, tmp_path / "s.json")
+    import json
+    assert json.loads((tmp_path / "s.json").read_text())["covariance"] is None
+    m2 = load(tmp_path / "s.json")
+    assert np.array_equal(m2.covariance, C)

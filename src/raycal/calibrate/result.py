@@ -44,8 +44,13 @@ class CalibrationResult:
                  f"sigma0 {self.sigma0:.4g}" + ("" if self.sigma_known else " px (estimated)")]
         sd = (np.sqrt(np.clip(np.diag(m.covariance), 0, None)) if m.covariance is not None
               else np.full(m.n_params, np.nan))
-        for n, v, s in zip(m.names(), m.params, sd):
-            lines.append(f"  {n:>10s} = {v: .8g}  ± {s:.3g}")
+        if m.n_params <= 60:
+            for n, v, s in zip(m.names(), m.params, sd):
+                lines.append(f"  {n:>10s} = {v: .8g}  ± {s:.3g}")
+        else:       # e.g. a surface model's control points: a summary, not thousands of lines
+            ok = sd > 0
+            lines.append(f"  {m.n_params} parameters ({int(ok.sum())} free)" +
+                         (f", σ median {np.median(sd[ok]):.3g}, max {sd[ok].max():.3g}" if ok.any() else ""))
         if self.info.get("note"):
             lines.append("note: " + self.info["note"])
         if self.rejected_views:

@@ -50,7 +50,9 @@ def to_dict(model) -> dict:
         "units": {"pixels": "px (CONVENTIONS §1: (0, 0) is the centre of the top-left pixel)",
                   "lengths": "m", "parameters": model.param_units()},
         "config": model.config,
-        "covariance": None if model.covariance is None else model.covariance.tolist(),
+        # a model may keep a large covariance in its binary sidecar (json_covariance() → None)
+        "covariance": (lambda c: None if c is None else c.tolist())(
+            model.json_covariance() if hasattr(model, "json_covariance") else model.covariance),
         "metadata": model.metadata,
     }
     return d

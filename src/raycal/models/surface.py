@@ -577,8 +577,23 @@ class SurfaceModel(CameraModel):
         return q.reshape(shape + (2,)), C.reshape(shape + (2, 2))
 
     # -- serialisation -------------------------------------------------------------------------
+    #: a control-point covariance with more parameters than this goes to the binary sidecar
+    #: (its non-zero rows/columns only) instead of the JSON file
+    COV_JSON_MAX = 600
+
+    def _cov_in_sidecar(self):
+        return self.covariance is not None and self.n_params > self.COV_JSON_MAX
+
+    def json_covariance(self):
+        """The covariance for the JSON model file, ``None`` when it is kept in the sidecar."""
+        return None if self._cov_in_sidecar() else self.covariance
+
     def arrays(self):
         out = {"knots_u": self._knots_u, "knots_v": self._knots_v}
+        if self._cov_in_sidecar():
+            idx = np.flatnonzero(np.any(self.covariance != 0, axis=1))
+            out["cov_index"] = idx
+            out["cov_block"] = self.covariance[np.ix_(idx, idx)]
         if self.mask is not None:
             out["mask"] = self.mask
         if self.data_cov is not None:
@@ -589,9 +604,20 @@ class SurfaceModel(CameraModel):
     @classmethod
     def from_parts(cls, params, image_size, config, covariance, arrays, metadata):
         a = dict(arrays or {})
-        unknown = set(a) - {"knots_u", "knots_v", "mask", "data_cov", "smoother_u", "smoother_v"}
+        unknown = set(a) - {"knots_u", "knots_v", "mask", "data_cov", "smoother_u", "smoother_v",
+                            "cov_index", "cov_block"}
         if unknown:
             raise InputError(f"surface model: unexpected sidecar arrays {sorted(unknown)}")
+        if "cov_block" in a:
+            if covariance is not None:
+                raise InputError("surface model: covariance given both in the file and the sidecar")
+            idx = np.asarray(a["cov_index"], int)
+            n = len(params)
+            blk = np.asarray(a["cov_block"], float)
+            if blk.shape != (len(idx), len(idx)) or (len(idx) and (idx.min() < 0 or idx.max() >= n)):
+                raise InputError("surface model: sidecar covariance does not match the parameters")
+            covariance = np.zeros((n, n))
+            covariance[np.ix_(idx, idx)] = blk
         knots = (a["knots_u"], a["knots_v"]) if "knots_u" in a else None
         sm = (a["smoother_u"], a["smoother_v"]) if "data_cov" in a else None
         return cls(params, image_size, config=config, covariance=covariance, metadata=metadata,
