@@ -126,13 +126,12 @@ def _run_ba(surf, views, R0, t0, ref, central, cfg, loss, loss_scale, reject, ou
     return prob, out
 
 
-def _chi2(prob, out):
-    r = np.concatenate([rr[i] for rr, i in zip(out.residuals, out.inliers)])
+def _chi2(prob, out, mask):
+    """Whitened χ² of an adjustment over the points ``mask`` (a common set for the F-test)."""
+    r = np.concatenate(out.residuals)[mask]
     if prob.Wpx is not None:
-        # whitened χ² on the inliers
-        W = prob.Wpx[np.concatenate(out.inliers)]
-        r = np.einsum("nij,nj->ni", W, r)
-    return float(np.sum(r ** 2)), 2 * len(r)
+        r = np.einsum("nij,nj->ni", prob.Wpx[mask], r)
+    return float(np.sum(r ** 2)), 2 * int(mask.sum())
 
 
 def _align_frame(out, surf0, pm, views, central):
@@ -214,10 +213,14 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
             chosen = False
         else:
             from scipy.stats import f as fdist
-            c2c, nc = _chi2(prob_c, out_c)
-            c2n, nn = _chi2(prob_n, out_n)
-            dp = (prob_n.n - prob_c.n)
-            dof_n = max(nn - prob_n.n, 1)
+            both = np.concatenate(out_c.inliers) & np.concatenate(out_n.inliers)
+            c2c, nc = _chi2(prob_c, out_c, both)
+            c2n, nn = _chi2(prob_n, out_n, both)
+            # effective parameters: free columns minus the parameterisation constraints
+            pn = prob_n.n - len(prob_n.norm_rows(out_n.ctrl)[0])
+            pc = prob_c.n - len(prob_c.norm_rows(out_c.ctrl)[0])
+            dp = pn - pc
+            dof_n = max(nn - pn, 1)
             F = ((c2c - c2n) / max(dp, 1)) / max(c2n / dof_n, 1e-300)
             pval = float(fdist.sf(F, max(dp, 1), dof_n)) if np.isfinite(F) else 1.0
             chosen = not (pval < CENTRAL_TEST_P)

@@ -334,7 +334,8 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
     lam = 1e-3
     converged = False
     it = 0
-    for it in range(1, max_iter + 1):
+    from ...progress import track
+    for it in track(range(1, max_iter + 1), desc=f"surface adjustment ({kind})"):
         r, ok, Jl, Jp, Jqi = prob.evaluate(ctrl, R, t, jac=True)
         F = cost(ctrl, r, ok)
         m = use & ok
@@ -376,9 +377,6 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
             lam *= 4
         if progress:
             progress(it0 + it, f"{kind} iteration {it}, cost {F:.6g}")
-        import os
-        if os.environ.get("RAYCAL_DEBUG_BA"):
-            print(kind, it, F, rel, step, lam, flush=True)
         if not improved:
             converged = True        # no descent left at any damping: a (local) minimum
             break
