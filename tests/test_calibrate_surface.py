@@ -119,7 +119,8 @@ def test_fisheye_surface_matches_truth():
     within 0.08° of the truth on average (the issue's target is 0.05° with 114 views; the
     thesis reaches 0.162°, §5.3), and its RMS is that of the noise (√2·0.1 px per point)."""
     sim = presets.simulate("thesis-fisheye190", views=40, noise=0.1, seed=3)
-    res = calibrate(sim.observations, "surface", config={"central": "true", "control": "14x11"})
+    res = calibrate(sim.observations, "surface", config={"central": "true", "control": "14x11",
+                                                         "init": "kannala-brandt"})
     from raycal.analysis.compare import compare
     c = compare(sim.camera, res.model)
     assert res.model.metadata["central"] is True

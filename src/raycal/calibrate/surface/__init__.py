@@ -161,11 +161,15 @@ def _align_frame(out, surf0, pm, views, central):
 
 
 def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=True,
-                      outlier_p=1e-4, max_iter=50, log=None, progress=None) -> CalibrationResult:
+                      outlier_p=1e-4, max_iter=50, log=None, progress=None,
+                      fixed=()) -> CalibrationResult:
     """Calibrate a :class:`~raycal.models.surface.SurfaceModel` from ``obs`` (see the module
     docstring). Raises :class:`DegenerateError` when no start model converges or too few views
     remain, :class:`InputError` for bad settings or non-planar targets."""
     from ...models.surface import SurfaceModel
+    if fixed:
+        raise InputError(f"--fix {list(fixed)}: the surface model's control points cannot be held "
+                         "fixed individually; use --config central=true to fix the moments")
     cfg = parse_config(config)
     frames = _plane_frames(obs)
     start, table = _start(obs, cfg["init"], loss, loss_scale, reject, outlier_p, log)
