@@ -146,3 +146,18 @@ def test_large_covariance_round_trips_through_the_sidecar(tmp_path):
     assert json.loads((tmp_path / "s.json").read_text())["covariance"] is None
     m2 = load(tmp_path / "s.json")
     assert np.array_equal(m2.covariance, C)
+
+
+@pytest.mark.parametrize("central", [True, False])
+def test_span_assembled_normal_equations_equal_the_sparse_product(central):
+    import scipy.sparse as sp
+    prob = _small_problem(central)
+    r, ok, Jl, Jp, _ = prob.evaluate(prob.ctrl0, prob.R0, prob.t0, jac=True)
+    wt = np.where(ok, np.random.default_rng(2).uniform(0.2, 1.0, len(ok)), 0.0)
+    J = prob.jacobian(Jl, Jp, ok)
+    W = sp.diags(np.repeat(wt, 2))
+    H0 = (J.T @ W @ J).toarray()
+    g0 = J.T @ (W @ np.nan_to_num(r).ravel())
+    H, g = prob.normal_equations(Jl, Jp, r, wt)
+    assert np.allclose(H.toarray(), H0, rtol=1e-10, atol=1e-10 * np.abs(H0).max())
+    assert np.allclose(g, g0, rtol=1e-10, atol=1e-10 * np.abs(g0).max())

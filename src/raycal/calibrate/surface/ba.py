@@ -217,6 +217,78 @@ class SurfaceBA:
         v_all = np.concatenate([vals[m1], Jp[m2]])
         return sp.csr_matrix((v_all, (r_all, c_all)), shape=(2 * N, self.n))
 
+    def normal_equations(self, Jl, Jp, r, wt):
+        """``(H, g) = (Jᵀ Ω J, Jᵀ Ω r)`` (``Ω`` = robust weights ``wt`` per point) assembled per
+        knot span: the points of one span share their 16 control points, so the control block is
+        one dense product per span, the control–pose blocks one per (span, view) and the pose
+        blocks one per view — the same matrix as ``J.T @ Ω J`` (tested) at a fraction of the
+        cost of a general sparse product."""
+        nc = self.ncoord
+        N = len(Jl)
+        use = wt > 0
+        sel = np.flatnonzero(use)
+        w = self.w[sel]
+        Jc = Jl[sel, :, :nc] * np.sqrt(wt[sel])[:, None, None]            # (n, 2, nc)
+        Jpw = Jp[sel] * np.sqrt(wt[sel])[:, None, None]                  # (n, 2, 6)
+        rw = np.nan_to_num(r[sel]) * np.sqrt(wt[sel])[:, None]           # (n, 2)
+        A = (w[:, None, :, None] * Jc[:, :, None, :]).reshape(len(sel), 2, -1)   # (n, 2, 16nc)
+        flat = (self.idx[sel, :, None] * 6 + np.arange(nc)).reshape(len(sel), -1)  # (n, 16nc)
+        cell = self.idx[sel, 0]
+        view = self.view_of[sel]
+        D = A.shape[2]
+        rows, cols, vals = [], [], []
+        # control–control, per span
+        order = np.argsort(cell, kind="stable")
+        cs = cell[order]
+        starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+        ends = np.r_[starts[1:], len(cs)]
+        for a, b in zip(starts, ends):
+            k = order[a:b]
+            Ak = A[k].reshape(-1, D)
+            M = Ak.T @ Ak
+            fc = self.col_of_flat[flat[k[0]]]
+            rr, cc = np.meshgrid(fc, fc, indexing="ij")
+            rows.append(rr.ravel())
+            cols.append(cc.ravel())
+            vals.append(M.ravel())
+        # control–pose, per (span, view)
+        Mcp = np.einsum("nkd,nke->nde", A, Jpw)                          # (n, 16nc, 6)
+        key = cell * (self.V + 1) + view
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        S = np.add.reduceat(Mcp[order], starts, axis=0)                  # (G, 16nc, 6)
+        first = order[starts]
+        fc = self.col_of_flat[flat[first]]                               # (G, 16nc)
+        pc = self.pose_col[view[first]]                                  # (G, 6)
+        rr = np.broadcast_to(fc[:, :, None], S.shape)
+        cc = np.broadcast_to(pc[:, None, :], S.shape)
+        rows += [rr.ravel(), cc.ravel()]
+        cols += [cc.ravel(), rr.ravel()]
+        vals += [S.ravel(), S.ravel()]
+        # pose–pose, per view
+        Mpp = np.einsum("nkd,nke->nde", Jpw, Jpw)
+        P = np.zeros((self.V, 6, 6))
+        np.add.at(P, view, Mpp)
+        pc = self.pose_col
+        rr, cc = np.broadcast_to(pc[:, :, None], P.shape), np.broadcast_to(pc[:, None, :], P.shape)
+        rows.append(rr.ravel())
+        cols.append(cc.ravel())
+        vals.append(P.ravel())
+        rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+        ok = (rows >= 0) & (cols >= 0)
+        H = sp.csr_matrix((vals[ok], (rows[ok], cols[ok])), shape=(self.n, self.n))
+        # gradient
+        gc = np.einsum("nkd,nk->nd", A, rw)
+        gp = np.einsum("nkd,nk->nd", Jpw, rw)
+        fcol = self.col_of_flat[flat]
+        m = fcol >= 0
+        g = np.bincount(fcol[m], weights=gc[m], minlength=self.n)
+        pcol = self.pose_col[view]
+        m = pcol >= 0
+        g += np.bincount(pcol[m], weights=gp[m], minlength=self.n)
+        return H, g
+
     def apply(self, ctrl, R, t, delta):
         c = ctrl.reshape(-1).copy()
         c[self.free_flat] += delta[:self.ncf]
@@ -342,10 +414,7 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
         n2 = np.sum(r ** 2, 1)
         wt = np.zeros(N)
         wt[m] = _robust(n2[m], kind, loss_scale, sigma)[1]
-        J = prob.jacobian(Jl, Jp, m)
-        JW = (sp.diags(np.repeat(wt, 2)) @ J).tocsr()
-        H = (J.T @ JW).tocsr()
-        g = JW.T @ np.nan_to_num(r).ravel()
+        H, g = prob.normal_equations(Jl, Jp, r, wt)
         if len(prob.prior_cols):
             H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
                                    (prob.prior_cols, prob.prior_cols)), shape=H.shape)
@@ -443,8 +512,7 @@ def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlie
     # final: residuals, σ0, covariance on the inliers, plain LS weights
     r, ok, Jl, Jp, _ = prob.evaluate(ctrl, R, t, jac=True)
     use = inl & active[prob.view_of] & ok
-    J = prob.jacobian(Jl, Jp, use)
-    H = (J.T @ J).tocsr()
+    H, _ = prob.normal_equations(Jl, Jp, r, use.astype(float))
     if len(prob.prior_cols):
         H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
                                (prob.prior_cols, prob.prior_cols)), shape=H.shape)
