@@ -161,3 +161,16 @@ def test_span_assembled_normal_equations_equal_the_sparse_product(central):
     H, g = prob.normal_equations(Jl, Jp, r, wt)
     assert np.allclose(H.toarray(), H0, rtol=1e-10, atol=1e-10 * np.abs(H0).max())
     assert np.allclose(g, g0, rtol=1e-10, atol=1e-10 * np.abs(g0).max())
+
+
+def test_real_catadioptric_all_points_rms_below_parametric(real_data):
+    """OCamCalib MiniOmni (Urban's sub-pixel corners, 15 views): the central surface fits every
+    corner better than the best parametric model on the same corners (mei, 0.521 px per point in
+    BENCHMARKS.md; recomputed here with the same plain least squares)."""
+    from raycal import observations
+    obs = observations.load(real_data / "ocamcalib" / "MiniOmni" / "urban_subpixel.obs.json")
+    mei = calibrate(obs, "mei", loss="linear", reject=False)
+    su = calibrate(obs, "surface", loss="linear", reject=False,
+                   config={"init": "mei", "central": "true"})
+    assert su.n_outliers == 0 and su.views_used == len(obs.views)
+    assert su.rms_px < mei.rms_px, (su.rms_px, mei.rms_px)

@@ -399,6 +399,12 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
         n2 = np.sum(r ** 2, 1)
         m = use & ok
         rh, _ = _robust(n2[m], kind, loss_scale, sigma)
+        # a point whose ray stops meeting its board (grazing rays) costs as a 5σ outlier, so a
+        # step that loses a few such points can still be taken
+        lost = int(np.sum(use & ~ok))
+        if lost:
+            rh = np.append(rh, lost * _robust(np.array([25.0 * sigma ** 2]), kind, loss_scale,
+                                              sigma)[0])
         pr = prob.prior_residual(c)
         cn, _ = prob.norm_rows(c)
         return float(np.sum(rh)) + prob.prior_w * float(np.sum(pr ** 2)) + float(np.sum(cn ** 2))
@@ -436,7 +442,7 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
             c2, R2, t2 = prob.apply(ctrl, R, t, delta)
             r2, ok2, _ = prob.evaluate(c2, R2, t2, Jqi=Jqi)
             F2 = cost(c2, r2, ok2)
-            if np.isfinite(F2) and F2 <= F and not np.any(m & ~ok2):
+            if np.isfinite(F2) and F2 <= F:
                 improved = True
                 rel = (F - F2) / max(F, 1e-300)
                 step = float(np.max(np.abs(delta)))
