@@ -180,8 +180,9 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
         raise DegenerateError("surface calibration: fewer than 3 views posed by the start model")
     idx = np.flatnonzero(use)
     q_all = np.concatenate([np.asarray(obs.views[i].pixels, float) for i in idx])
+    v_all = np.concatenate([np.full(obs.views[i].n, i) for i in idx])
     region, (nv, nu), stats = choose_grid(q_all, obs.image_size, control=cfg["control"],
-                                          spacing=cfg["spacing"])
+                                          spacing=cfg["spacing"], view=v_all)
     x0, y0, x1, y1 = region
     dd = min((x1 - x0) / (2 * (nu - 1)), (y1 - y0) / (2 * (nv - 1)))
     surf0 = SurfaceModel.from_model(pm, region=region, spacing=max(dd, 2.0), control=(nv, nu),
@@ -294,7 +295,7 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
                           grid_rule=stats["rule"], regularised_control_points=n_reg,
                           regulariser=(f"prior P = P_start (σ {cfg['prior_sigma']}) on {n_reg} "
                                        f"of {nu * nv} control points with < {cfg['min_support']} "
-                                       "corners in their support") if n_reg else "none")
+                                       "corners or one view only in their support") if n_reg else "none")
     info = {"start": table, "grid": stats, "central_test": test, "iterations": out.iterations,
             "history": out.history, "ba_rms_px": float(np.sqrt(pe_ssq / n_in)),
             "regularised": out.regularised, "reference_view": int(idx[ref])}

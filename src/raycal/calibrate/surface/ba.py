@@ -20,7 +20,8 @@ the banded spline coupling plus each view's footprint), factorised by SuperLU. R
 outlier rejection follow :mod:`raycal.solver.lm` (Huber in units of the robust σ, rejection beyond
 ``√χ²₂(1−p)`` σ until the inlier set is stable, views below ``min_view`` inliers dropped, a final
 plain least-squares polish). Control points whose support holds fewer than ``min_support``
-corners get a prior ``P = P_init`` with σ ``prior_sigma`` (reported, never silent). Covariances:
+corners, or corners of one view only, get a prior ``P = P_init`` with σ ``prior_sigma``
+(reported, never silent). Covariances:
 ``σ0² S⁻¹`` for the control points (dense over the free coordinates) and the pose blocks.
 """
 from __future__ import annotations
@@ -108,8 +109,12 @@ class SurfaceBA:
         self.ctrl0 = ctrl0.reshape(nv, nu, 6)
         self.norm0 = np.sum(ctrl0[:, :3] ** 2, 1)
         # scale gauge: the largest direction coordinate of the best-supported control point
-        support = np.bincount(self.idx[self.w > 0.05], minlength=nv * nu)
+        strong = self.w > 0.05
+        support = np.bincount(self.idx[strong], minlength=nv * nu)
         self.support = support
+        cv = np.unique(np.stack([self.idx[strong], np.broadcast_to(self.view_of[:, None],
+                                                                   self.idx.shape)[strong]], 1), axis=0)
+        self.support_views = np.bincount(cv[:, 0], minlength=nv * nu)
         # no coordinate is fixed: the scale of every control 6-vector is held by norm_rows()
         self.fixed_flat = np.zeros(0, int)
         keep = ~np.isin(self.free_flat, self.fixed_flat)
@@ -120,7 +125,8 @@ class SurfaceBA:
         self.ref = int(ref_view)
         self.ncoord = ncoord
         # prior on unsupported control points
-        self.regularised = (support < min_support).reshape(nv, nu)
+        # a control point seen by one board only can trade itself against that board's pose
+        self.regularised = ((support < min_support) | (self.support_views < 2)).reshape(nv, nu)
         pr = np.flatnonzero(self.regularised.ravel())
         pf = (pr[:, None] * 6 + np.arange(ncoord)).ravel()
         pf = pf[self.col_of_flat[pf] >= 0]

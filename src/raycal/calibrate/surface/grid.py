@@ -22,8 +22,40 @@ MAX_CONTROL = 30
 BIN_PX = 16.0
 
 
-def choose_grid(q, image_size, control=None, spacing=None):
-    """``(region (x0, y0, x1, y1), (n_v, n_u), stats)`` for corner pixels ``q (N, 2)``."""
+#: coverage: the median number of distinct views seeing a control-point cell must reach this
+#: (000 L3090: every pixel covered at least twice, three times recommended); a region seen by
+#: one board only trades the surface against that board's pose freely
+MIN_VIEWS_PER_CELL = 3
+
+
+def _median_views(q, view, region, n):
+    x0, y0, x1, y1 = region
+    nu, nv = int(n[0]), int(n[1])
+    iu = np.clip(((q[:, 0] - x0) / max(x1 - x0, 1e-9) * (nu - 3)).astype(int), 0, nu - 4)
+    iv = np.clip(((q[:, 1] - y0) / max(y1 - y0, 1e-9) * (nv - 3)).astype(int), 0, nv - 4)
+    cell = iv * nu + iu
+    pairs = np.unique(np.stack([cell, view], 1), axis=0)
+    _, counts = np.unique(pairs[:, 0], return_counts=True)
+    return float(np.median(counts))
+
+
+def choose_grid(q, image_size, control=None, spacing=None, view=None):
+    """``(region (x0, y0, x1, y1), (n_v, n_u), stats)`` for corner pixels ``q (N, 2)`` (of views
+    ``view (N,)``: the spacing grows until the median cell is seen by ``MIN_VIEWS_PER_CELL``
+    views)."""
+    if view is not None and control is None and spacing is None:
+        s0 = None
+        for _ in range(40):
+            region, n, st = choose_grid(q, image_size, spacing=s0)
+            nuv = np.array([n[1], n[0]])
+            mv = _median_views(np.asarray(q, float), np.asarray(view), region, nuv)
+            if mv >= MIN_VIEWS_PER_CELL or nuv.max() <= 4:
+                break
+            s0 = st["spacing"] * 1.2
+        st["rule"] = ("sqrt(%d A/N)" % CORNERS_PER_CONTROL if s0 is None else
+                      f"widened to {s0:.1f} px for ≥ {MIN_VIEWS_PER_CELL} views per cell")
+        st["median_views_per_cell"] = mv
+        return region, n, st
     w, h = image_size
     q = np.asarray(q, float)
     q = q[np.all(np.isfinite(q), 1)]
