@@ -9,8 +9,8 @@
    start model is converted to a surface on it (:meth:`SurfaceModel.from_model`);
 3. the joint adjustment of control points and every board pose (:mod:`.ba`), central first (all
    rays through the origin); with ``central=auto`` (default) the non-central surface is adjusted
-   from it and kept when an F-test (p = 0.01) says the extra freedom explains the data
-   significantly better, ``central=true|false`` forces either;
+   from it and kept when Schwarz's criterion (BIC) prefers it — the χ² it gains, in units of
+   its noise variance, exceeds ``Δp · ln n`` — ``central=true|false`` forces either;
 4. the reprojection RMS is measured by forward projection of every board point through the final
    surface (the adjustment's residual is its first-order equivalent).
 
@@ -31,8 +31,6 @@ from .grid import choose_grid
 
 DEFAULT_INIT = ("kannala-brandt", "scaramuzza", "mei")
 SETTINGS = ("control", "spacing", "central", "init", "method", "min_support", "prior_sigma")
-#: F-test level for keeping the non-central surface under ``central=auto``
-CENTRAL_TEST_P = 0.01
 
 
 def parse_config(config) -> dict:
@@ -217,7 +215,6 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
         if cfg["central"] == "false":
             chosen = False
         else:
-            from scipy.stats import f as fdist
             both = np.concatenate(out_c.inliers) & np.concatenate(out_n.inliers)
             c2c, nc = _chi2(prob_c, out_c, both)
             c2n, nn = _chi2(prob_n, out_n, both)
@@ -225,12 +222,14 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
             pn = prob_n.n - len(prob_n.norm_rows(out_n.ctrl)[0])
             pc = prob_c.n - len(prob_c.norm_rows(out_c.ctrl)[0])
             dp = pn - pc
-            dof_n = max(nn - pn, 1)
-            F = ((c2c - c2n) / max(dp, 1)) / max(c2n / dof_n, 1e-300)
-            pval = float(fdist.sf(F, max(dp, 1), dof_n)) if np.isfinite(F) else 1.0
-            chosen = not (pval < CENTRAL_TEST_P)
+            s2 = max(c2n / max(nn - pn, 1), 1e-300)      # noise variance of the larger model
+            gain = (c2c - c2n) / s2
+            # Schwarz's criterion (BIC): the non-central surface must explain Δp·ln(n) more;
+            # an F-test accepted it on 3 views of KaidanOmni (held-out RMS 1.44 px)
+            penalty = dp * math.log(max(nn, 2))
+            chosen = not (gain > penalty)
             test = {"chi2_central": c2c, "chi2_noncentral": c2n, "extra_params": int(dp),
-                    "F": float(F), "p": pval}
+                    "gain": float(gain), "bic_penalty": float(penalty)}
     prob, out = runs[chosen]
     out = _align_frame(out, surf0, pm, views, chosen)
     model = SurfaceModel(out.ctrl.reshape(-1), obs.image_size, config=dict(surf0.config),
