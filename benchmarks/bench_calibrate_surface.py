@@ -78,6 +78,24 @@ def _pose_align(sim, res, rotation_only=False):
     return R, cb - R @ ca
 
 
+def compare_moved(truth, model, R, t, distance=10.0, grid=128):
+    """``raycal compare``'s mean angle / distance with the model's rays moved by ``X' = R X + t``
+    (exact for any model: lines are moved, nothing is refitted)."""
+    from raycal.analysis.compare import grid_pixels
+    q = grid_pixels(truth.image_size, grid)
+    LA = truth.backproject(q)
+    LB = ba.transform_lines(model.backproject(q), R, t)
+    ok = np.all(np.isfinite(LA), -1) & np.all(np.isfinite(LB), -1)
+    LA, LB = LA[ok], LB[ok]
+    nA = np.linalg.norm(LA[:, :3], axis=-1, keepdims=True)
+    nB = np.linalg.norm(LB[:, :3], axis=-1, keepdims=True)
+    dA, dB, mA, mB = LA[:, :3] / nA, LB[:, :3] / nB, LA[:, 3:] / nA, LB[:, 3:] / nB
+    ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(dA, dB), axis=-1), np.sum(dA * dB, -1)))
+    P = np.cross(dA, mA) + distance * dA
+    dist = np.linalg.norm(np.cross(P, dB) - mB, axis=-1) * 1000.0
+    return {"mean_deg": float(ang.mean()), "mean_mm": float(dist.mean()), "pixels": int(ok.sum())}
+
+
 def _moved(model, R, t):
     return model.with_params(ba.transform_lines(model.ctrl, R, t).reshape(-1))
 
@@ -110,16 +128,12 @@ def conic(seeds, views=86):
         su = calibrate(sim.observations, "surface")
         ts = time.time() - t0
         R, t = _pose_align(sim, su)
-        cs = compare(sim.camera, _moved(su.model, R, t))
+        cs = compare_moved(sim.camera, su.model, R, t)
         start = su.info["start"]
         best = min((x for x in start if "rms_px" in x), key=lambda x: x["rms_px"])
         pm = calibrate(sim.observations, best["model"])
         Rp, tp = _pose_align(sim, pm)
-        # a central parametric model moved rigidly: compare its rays in the truth frame
-        from raycal.models.surface import SurfaceModel
-        pm_s = SurfaceModel.from_model(pm.model, region=su.model.region, spacing=16.0,
-                                       control=tuple(su.model.config["control"]), mask_step=0.0)
-        cp = compare(sim.camera, _moved(pm_s, Rp, tp))
+        cp = compare_moved(sim.camera, pm.model, Rp, tp)
         rows.append(dict(seed=s, central=su.model.metadata["central"],
                          test_p=(su.info["central_test"] or {}).get("p"),
                          surf_deg=cs["mean_deg"], surf_mm=cs["mean_mm"], surf_rms=su.rms_px,
@@ -130,34 +144,38 @@ def conic(seeds, views=86):
 
 
 def mahalanobis(seeds, views=114, n_pix=400):
-    """Central surface: the direction at a pixel has a rank-2 covariance (tangent to the sphere);
-    the squared Mahalanobis distance of the true direction (after the pose alignment of the
-    frame) has expectation 2."""
+    """Central surface: the direction at a pixel has a rank-2 covariance (tangent to the sphere;
+    the moments are fixed at 0, so the reduced line space is 2-D); the squared Mahalanobis
+    distance of the true direction has expectation 2. The true rays are expressed in the gauge the
+    covariance refers to: the reference view's rotation is held in the adjustment, so the truth
+    is rotated by ``R_est,ref R_true,refᵀ``."""
     rows = []
     for s in range(seeds):
         sim = presets.simulate("thesis-fisheye190", views=views, noise=0.1, seed=100 + s)
         su = calibrate(sim.observations, "surface", config={"central": "true"})
-        R, _ = _pose_align(sim, su, rotation_only=True)
-        m = _moved(su.model, R, np.zeros(3))
-        C6 = m.covariance
-        T = ba.line_map(R, np.zeros(3))
-        n = C6.shape[0] // 6
-        Cm = np.einsum("ab,ibjc,dc->iajd", T, C6.reshape(n, 6, n, 6), T, optimize=True)
-        m.covariance = Cm.reshape(6 * n, 6 * n)
+        ref = su.info["reference_view"]
+        Ra = so3.exp(su.poses[ref, :3]) @ so3.exp(sim.poses[ref, :3]).T
         q = np.concatenate([v.pixels for v in sim.observations.views])
         rng = np.random.default_rng(s)
         q = q[rng.choice(len(q), n_pix, replace=False)]
-        L, C = m.backproject_cov(q)
-        Lt = sim.camera.backproject(q)
+        L, C = su.model.backproject_cov(q)
+        dt = sim.camera.backproject(q)[:, :3] @ Ra.T
         d2 = []
         for k in range(len(q)):
             d = L[k, :3]
             B = np.linalg.svd(d[None, :])[2][1:]           # tangent basis (2, 3)
-            e = B @ (Lt[k, :3] / np.linalg.norm(Lt[k, :3]) - d)
-            Ct = B @ C[k, :3, :3] @ B.T
-            d2.append(float(e @ np.linalg.solve(Ct, e)))
+            e = B @ (dt[k] / np.linalg.norm(dt[k]) - d)
+            d2.append(float(e @ np.linalg.solve(B @ C[k, :3, :3] @ B.T, e)))
+        # without the gauge: the truth aligned by all poses (smaller errors than predicted)
+        R, _ = _pose_align(sim, su, rotation_only=True)
+        dt2 = sim.camera.backproject(q)[:, :3] @ R
+        ang = np.degrees(np.arccos(np.clip(np.sum(L[:, :3] * dt2 / np.linalg.norm(dt2, axis=1,
+                                                                                  keepdims=True), 1), -1, 1)))
         rows.append(dict(seed=100 + s, mean_d2=float(np.mean(d2)), expected=2.0,
-                         ratio=float(np.mean(d2) / 2.0)))
+                         ratio=float(np.mean(d2) / 2.0), median_d2=float(np.median(d2)),
+                         sd_pred_deg=float(np.degrees(np.sqrt(np.mean(
+                             [np.trace(C[k, :3, :3]) for k in range(len(q))])))),
+                         err_pose_aligned_deg=float(ang.mean())))
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
