@@ -162,6 +162,8 @@ def mahalanobis(seeds, views=114, n_pix=400):
         dt = sim.camera.backproject(q)[:, :3] @ Ra.T
         d2 = []
         for k in range(len(q)):
+            if not (np.all(np.isfinite(L[k])) and np.all(np.isfinite(C[k]))):
+                continue
             d = L[k, :3]
             B = np.linalg.svd(d[None, :])[2][1:]           # tangent basis (2, 3)
             e = B @ (dt[k] / np.linalg.norm(dt[k]) - d)
@@ -173,7 +175,7 @@ def mahalanobis(seeds, views=114, n_pix=400):
                                                                                   keepdims=True), 1), -1, 1)))
         rows.append(dict(seed=100 + s, mean_d2=float(np.mean(d2)), expected=2.0,
                          ratio=float(np.mean(d2) / 2.0), median_d2=float(np.median(d2)),
-                         sd_pred_deg=float(np.degrees(np.sqrt(np.mean(
+                         sd_pred_deg=float(np.degrees(np.sqrt(np.nanmedian(
                              [np.trace(C[k, :3, :3]) for k in range(len(q))])))),
                          err_pose_aligned_deg=float(ang.mean())))
         print(json.dumps(rows[-1]), flush=True)
