@@ -78,11 +78,16 @@ def _pose_align(sim, res, rotation_only=False):
     return R, cb - R @ ca
 
 
-def compare_moved(truth, model, R, t, distance=10.0, grid=128):
+def compare_moved(truth, model, R, t, distance=10.0, grid=128, near=None, radius=16.0):
     """``raycal compare``'s mean angle / distance with the model's rays moved by ``X' = R X + t``
-    (exact for any model: lines are moved, nothing is refitted)."""
+    (exact for any model: lines are moved, nothing is refitted); with ``near`` (pixels) only the
+    grid pixels within ``radius`` px of one of them (the image area the boards covered, as the
+    thesis evaluates)."""
     from raycal.analysis.compare import grid_pixels
     q = grid_pixels(truth.image_size, grid)
+    if near is not None:
+        from scipy.spatial import cKDTree
+        q = q[cKDTree(np.asarray(near, float)).query(q)[0] <= radius]
     LA = truth.backproject(q)
     LB = ba.transform_lines(model.backproject(q), R, t)
     ok = np.all(np.isfinite(LA), -1) & np.all(np.isfinite(LB), -1)
@@ -128,12 +133,13 @@ def conic(seeds, views=86):
         su = calibrate(sim.observations, "surface")
         ts = time.time() - t0
         R, t = _pose_align(sim, su)
-        cs = compare_moved(sim.camera, su.model, R, t)
+        qd = np.concatenate([v.pixels for v in sim.observations.views])
+        cs = compare_moved(sim.camera, su.model, R, t, near=qd)
         start = su.info["start"]
         best = min((x for x in start if "rms_px" in x), key=lambda x: x["rms_px"])
         pm = calibrate(sim.observations, best["model"])
         Rp, tp = _pose_align(sim, pm)
-        cp = compare_moved(sim.camera, pm.model, Rp, tp)
+        cp = compare_moved(sim.camera, pm.model, Rp, tp, near=qd)
         rows.append(dict(seed=s, central=su.model.metadata["central"],
                          test_p=(su.info["central_test"] or {}).get("p"),
                          surf_deg=cs["mean_deg"], surf_mm=cs["mean_mm"], surf_rms=su.rms_px,
