@@ -174,3 +174,22 @@ def test_real_catadioptric_all_points_rms_below_parametric(real_data):
                    config={"init": "mei", "central": "true"})
     assert su.n_outliers == 0 and su.views_used == len(obs.views)
     assert su.rms_px < mei.rms_px, (su.rms_px, mei.rms_px)
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--config", "method=thesis"], "not built yet"),
+    (["--config", "control=thirty"], "NUxNV"),
+    (["--fix", "P0_0_d0"], "cannot be held"),
+])
+def test_cli_surface_refusals(tmp_path, capsys, extra, needle):
+    """Bad surface settings: exit 2, one line, no output file (and before any calibration)."""
+    from raycal import observations as ob
+    from raycal.cli.main import main
+    sim = presets.simulate("thesis-pinhole", views=4, noise=0.1, seed=0)
+    obs = tmp_path / "obs.json"
+    ob.save(sim.observations, obs)
+    out = tmp_path / "m.json"
+    assert main(["calibrate", str(obs), "--model", "surface", "-o", str(out), "--json"] + extra) == 2
+    err = capsys.readouterr()
+    assert err.out == "" and needle in err.err and len(err.err.strip().splitlines()) == 1
+    assert not out.exists()

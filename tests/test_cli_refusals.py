@@ -20,7 +20,6 @@ def obs_file(tmp_path_factory):
 
 
 @pytest.mark.parametrize("name, needle", [
-    ("surface", "not built yet"),
     ("catadioptric", "simulated ground-truth camera"),
     ("blobs", "simulated ground-truth camera"),
     ("no-such-model", "unknown model"),
