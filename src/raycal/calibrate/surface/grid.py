@@ -6,8 +6,8 @@ to the image. Spacing: the corners are binned on a 16 px grid; ``A`` is the area
 bins and ``N`` the number of corners, and the spacing is ``√(k A / N)`` with ``k =
 CORNERS_PER_CONTROL`` corners per control-point cell on average — each corner gives two equations
 and a control point has two (central) to four (non-central) effective unknowns, so ``k = 10``
-keeps every supported control point five-fold over-determined (fewer corners per cell over-fit:
-the held-out error of a few-view real set grows). The count is capped at ``MAX_CONTROL`` along
+keeps every supported control point five-fold over-determined. The spacing then grows until the
+median cell is seen by ``MIN_VIEWS_PER_CELL`` views. The count is capped at ``MAX_CONTROL`` along
 the longer side (the thesis's ≈ 30 control points for 1024 px, L3124) and floored at 4 (cubic).
 ``control=(n_v, n_u)`` or ``spacing`` override the rule.
 """
