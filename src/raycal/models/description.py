@@ -19,7 +19,9 @@ def to_dict(model) -> dict:
                   "lengths": "m", "parameters": model.param_units()},
         "config": model.config,
         # rows of parameters the data cannot determine (σ = inf, correlations NaN) as null
-        "covariance": None if model.covariance is None else
-        [[float(x) if np.isfinite(x) else None for x in row] for row in model.covariance],
+        # a model may keep a large covariance in its binary sidecar (json_covariance() → None)
+        "covariance": (lambda c: None if c is None else
+                       [[float(x) if np.isfinite(x) else None for x in row] for row in c])(
+            model.json_covariance() if hasattr(model, "json_covariance") else model.covariance),
         "metadata": model.metadata,
     }

@@ -1,0 +1,195 @@
+"""Generic calibration: the surface model adjusted directly on board views (issue 12)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import numeric_jacobian
+
+from raycal.calibrate import calibrate
+from raycal.calibrate.surface import ba, parse_config
+from raycal.calibrate.surface.grid import choose_grid
+from raycal.errors import InputError, NotBuiltError
+from raycal.geometry import so3
+from raycal.models.surface import SurfaceModel
+from raycal.sim import presets
+
+
+def _small_problem(central, seed=0):
+    """A few views of the thesis pinhole, a 6×6 surface from it, perturbed poses/controls."""
+    sim = presets.simulate("thesis-pinhole", views=6, noise=0.0, seed=seed)
+    cam = sim.camera
+    surf = SurfaceModel.from_model(cam, region=(0.0, 0.0, 1023.0, 767.0), spacing=60.0,
+                                   control=(6, 6), mask_step=0.0)
+    rng = np.random.default_rng(seed)
+    views, R0, t0 = [], [], []
+    tg = next(iter(sim.observations.targets.values()))
+    from raycal.calibrate.init import plane_frame
+    o, Q, _ = plane_frame(tg.points)
+    for v, p in zip(sim.observations.views, sim.poses):
+        X = sim.observations.object_points(v)
+        R = so3.exp(p[:3])
+        views.append(((X - o) @ Q[:, :2], np.asarray(v.pixels, float), None))
+        R0.append(so3.exp(rng.normal(0, 0.01, 3)) @ R @ Q)
+        t0.append(R @ o + p[3:] + rng.normal(0, 0.002, 3))
+    if not central:   # a non-central start: small moments
+        c = surf.params.reshape(-1, 6).copy()
+        c[:, 3:] += rng.normal(0, 1e-3, c[:, 3:].shape)
+        surf = surf.with_params(c.ravel())
+    return ba.SurfaceBA(surf, views, np.array(R0), np.array(t0), central=central, ref_view=0)
+
+
+@pytest.mark.parametrize("central", [True, False])
+def test_adjustment_jacobian_matches_finite_differences(central):
+    prob = _small_problem(central)
+    ctrl, R, t = prob.ctrl0, prob.R0, prob.t0
+    r, ok, Jl, Jp, Jqi = prob.evaluate(ctrl, R, t, jac=True)
+    assert ok.all()
+    J = prob.jacobian(Jl, Jp, ok).toarray()
+    rng = np.random.default_rng(1)
+    cols = np.concatenate([rng.choice(prob.ncf, 25, replace=False),
+                           prob.ncf + rng.choice(prob.n - prob.ncf, 15, replace=False)])
+
+    def f(x):
+        delta = np.zeros(prob.n)
+        delta[cols] = x
+        c2, R2, t2 = prob.apply(ctrl, R, t, delta)
+        return prob.evaluate(c2, R2, t2, Jqi=Jqi)[0].ravel()
+
+    Jn = numeric_jacobian(f, np.zeros(len(cols)), eps=1e-7)
+    scale = np.abs(J[:, cols]).max()
+    assert np.max(np.abs(Jn - J[:, cols])) < 1e-5 * scale
+
+
+def test_residual_is_first_order_reprojection_error():
+    """The pixel-equivalent residual equals the forward-projection error for small errors."""
+    prob = _small_problem(True)
+    surf = prob.surf.with_params(prob.ctrl0.reshape(-1))
+    r, ok, _ = prob.evaluate(prob.ctrl0, prob.R0, prob.t0)
+    k = 0
+    for v in range(prob.V):
+        n = prob.sizes[v]
+        X = np.concatenate([prob.Xb[k:k + n], np.zeros((n, 1))], 1)
+        pred = surf.project(X @ prob.R0[v].T + prob.t0[v])
+        e = prob.q[k:k + n] - pred
+        fin = np.all(np.isfinite(e), 1)
+        assert fin.mean() > 0.9
+        # the perturbed start is a few px off; agreement to second order (≪ 1 %)
+        assert np.allclose(r[k:k + n][fin], e[fin], atol=0.02 * np.abs(e[fin]).max() + 1e-6)
+        k += n
+
+
+def test_frame_move_keeps_lines():
+    rng = np.random.default_rng(3)
+    L = rng.normal(size=(5, 6))
+    R, t = so3.exp(rng.normal(size=3)), rng.normal(size=3)
+    L2 = ba.transform_lines(L, R, t)
+    assert np.allclose(L2, L @ ba.line_map(R, t).T)
+    # a point on a (valid) line moves with the frame
+    d = rng.normal(size=3)
+    P = rng.normal(size=3)
+    line = np.concatenate([d, np.cross(P, d)])
+    m2 = ba.transform_lines(line, R, t)
+    assert np.allclose(np.cross(R @ P + t, m2[:3]), m2[3:])
+
+
+def test_config_parsing_and_refusals():
+    assert parse_config({"control": "30x24"})["control"] == (24, 30)
+    assert parse_config({"spacing": 28})["spacing"] == 28.0
+    with pytest.raises(InputError, match="NUxNV"):
+        parse_config({"control": "thirty"})
+    with pytest.raises(InputError, match="no setting"):
+        parse_config({"degree": 5})
+    with pytest.raises(NotBuiltError, match="method=thesis"):
+        parse_config({"method": "thesis"})
+
+
+def test_grid_from_corner_density():
+    rng = np.random.default_rng(0)
+    q = rng.uniform([100, 50], [900, 700], (4000, 2))
+    region, (nv, nu), st = choose_grid(q, (1024, 768))
+    # 000 §5.3: at least one data point per control point; the rule keeps 4 corners per cell
+    assert 4000 / (nu * nv) >= 4
+    assert region[0] < 100 and region[2] > 900
+    _, (nv2, nu2), _ = choose_grid(q, (1024, 768), control=(9, 12))
+    assert (nv2, nu2) == (9, 12)
+
+
+def test_fisheye_surface_matches_truth():
+    """thesis-fisheye190 (000 §5.1.3.1), 40 views, σ = 0.1 px: the central surface's rays are
+    within 0.08° of the truth on average (the issue's target is 0.05° with 114 views; the
+    thesis reaches 0.162°, §5.3), and its RMS is that of the noise (√2·0.1 px per point)."""
+    sim = presets.simulate("thesis-fisheye190", views=40, noise=0.1, seed=3)
+    res = calibrate(sim.observations, "surface", config={"central": "true", "control": "14x11",
+                                                         "init": "kannala-brandt"})
+    from raycal.analysis.compare import compare
+    c = compare(sim.camera, res.model)
+    assert res.model.metadata["central"] is True
+    assert np.allclose(res.model.ctrl[..., 3:], 0.0)
+    assert c["mean_deg"] < 0.08, c
+    assert 0.12 < res.rms_px < 0.15
+    assert res.model.covariance is not None
+
+
+def test_large_covariance_round_trips_through_the_sidecar(tmp_path):
+    from raycal.io.modelfile import load, save
+    m = SurfaceModel.from_model(presets.camera("thesis-pinhole"), region=(0.0, 0.0, 1023.0, 767.0),
+                                spacing=40.0, control=(11, 11), mask_step=0.0)
+    assert m.n_params > SurfaceModel.COV_JSON_MAX
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(m.n_params, 50)) * 1e-4
+    C = A @ A.T
+    C[3::6] = 0.0
+    C[:, 3::6] = 0.0
+    m.covariance = C
+    save(m, tmp_path / "s.json")
+    import json
+    assert json.loads((tmp_path / "s.json").read_text())["covariance"] is None
+    m2 = load(tmp_path / "s.json")
+    assert np.array_equal(m2.covariance, C)
+
+
+@pytest.mark.parametrize("central", [True, False])
+def test_span_assembled_normal_equations_equal_the_sparse_product(central):
+    import scipy.sparse as sp
+    prob = _small_problem(central)
+    r, ok, Jl, Jp, _ = prob.evaluate(prob.ctrl0, prob.R0, prob.t0, jac=True)
+    wt = np.where(ok, np.random.default_rng(2).uniform(0.2, 1.0, len(ok)), 0.0)
+    J = prob.jacobian(Jl, Jp, ok)
+    W = sp.diags(np.repeat(wt, 2))
+    H0 = (J.T @ W @ J).toarray()
+    g0 = J.T @ (W @ np.nan_to_num(r).ravel())
+    H, g = prob.normal_equations(Jl, Jp, r, wt)
+    assert np.allclose(H.toarray(), H0, rtol=1e-10, atol=1e-10 * np.abs(H0).max())
+    assert np.allclose(g, g0, rtol=1e-10, atol=1e-10 * np.abs(g0).max())
+
+
+def test_real_catadioptric_all_points_rms_below_parametric(real_data):
+    """OCamCalib MiniOmni (Urban's sub-pixel corners, 15 views): the central surface fits every
+    corner better than the best parametric model on the same corners (mei, 0.521 px per point in
+    BENCHMARKS.md; recomputed here with the same plain least squares)."""
+    from raycal import observations
+    obs = observations.load(real_data / "ocamcalib" / "MiniOmni" / "urban_subpixel.obs.json")
+    mei = calibrate(obs, "mei", loss="linear", reject=False)
+    su = calibrate(obs, "surface", loss="linear", reject=False,
+                   config={"init": "mei", "central": "true"})
+    assert su.n_outliers == 0 and su.views_used == len(obs.views)
+    assert su.rms_px < mei.rms_px, (su.rms_px, mei.rms_px)
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--config", "method=thesis"], "not built yet"),
+    (["--config", "control=thirty"], "NUxNV"),
+    (["--fix", "P0_0_d0"], "cannot be held"),
+])
+def test_cli_surface_refusals(tmp_path, capsys, extra, needle):
+    """Bad surface settings: exit 2, one line, no output file (and before any calibration)."""
+    from raycal import observations as ob
+    from raycal.cli.main import main
+    sim = presets.simulate("thesis-pinhole", views=4, noise=0.1, seed=0)
+    obs = tmp_path / "obs.json"
+    ob.save(sim.observations, obs)
+    out = tmp_path / "m.json"
+    assert main(["calibrate", str(obs), "--model", "surface", "-o", str(out), "--json"] + extra) == 2
+    err = capsys.readouterr()
+    assert err.out == "" and needle in err.err and len(err.err.strip().splitlines()) == 1
+    assert not out.exists()
