@@ -196,7 +196,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     if cls.kind == "surface" and start is None:
         from .surface import calibrate_surface
         return calibrate_surface(obs, config=config, loss=loss, loss_scale=loss_scale,
-                                 reject=reject, outlier_p=outlier_p, fixed=fixed)
+                                 reject=reject, outlier_p=outlier_p, fixed=fixed,
+                                 parametric=calibrate)
     if not cls.estimable:
         raise InputError(f"model {cls.kind!r} is a simulated ground-truth camera, not a model to "
                          "estimate; choose a camera model such as kannala-brandt, mei or scaramuzza")

@@ -51,7 +51,12 @@ def parse_config(args) -> dict:
     if config:
         if args.model == "auto":
             raise InputError("--config sets one model's settings; give --model NAME with it, not auto")
-        validate_config(registry.get(args.model.removesuffix("+ff")), config)
+        base = args.model.removesuffix("+ff")
+        if base == "surface":      # the surface pipeline's own settings (control, spacing, …)
+            from ..calibrate.surface import parse_config as surface_settings
+            surface_settings(config)
+        else:
+            validate_config(registry.get(base), config)
     return config
 
 

@@ -92,8 +92,7 @@ def _plane_frames(obs):
     return frames
 
 
-def _start(obs, names, loss, loss_scale, reject, outlier_p, log):
-    from .. import calibrate
+def _start(obs, names, loss, loss_scale, reject, outlier_p, log, calibrate):
     best, table = None, []
     for name in names:
         try:
@@ -160,9 +159,11 @@ def _align_frame(out, surf0, pm, views, central):
 
 def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=True,
                       outlier_p=1e-4, max_iter=50, log=None, progress=None,
-                      fixed=()) -> CalibrationResult:
+                      fixed=(), parametric) -> CalibrationResult:
     """Calibrate a :class:`~raycal.models.surface.SurfaceModel` from ``obs`` (see the module
-    docstring). Raises :class:`DegenerateError` when no start model converges or too few views
+    docstring). ``parametric``: the parametric calibration that gives the start
+    (:func:`raycal.calibrate.calibrate` passes itself; the surface pipeline does not import it,
+    so that the two modules stay free of an import cycle). Raises :class:`DegenerateError` when no start model converges or too few views
     remain, :class:`InputError` for bad settings or non-planar targets."""
     from ...models.surface import SurfaceModel
     if fixed:
@@ -170,7 +171,7 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
                          "fixed individually; use --config central=true to fix the moments")
     cfg = parse_config(config)
     frames = _plane_frames(obs)
-    start, table = _start(obs, cfg["init"], loss, loss_scale, reject, outlier_p, log)
+    start, table = _start(obs, cfg["init"], loss, loss_scale, reject, outlier_p, log, parametric)
     pm = start.model
     V = len(obs.views)
     use = np.array([np.all(np.isfinite(start.poses[i])) for i in range(V)])
