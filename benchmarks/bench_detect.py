@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -29,7 +30,8 @@ from raycal.detect.covariance import mahalanobis2  # noqa: E402
 from raycal.sim import presets  # noqa: E402
 from test_detect_chessboard import facing_pose, fisheye190, render_view  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
+# the full real sets (outside the repository); RAYCAL_DATA overrides, e.g. from a worktree
+DATA = Path(os.environ.get("RAYCAL_DATA", ROOT.parent / "shared" / "data"))
 
 
 def nn_err(px, truth):
@@ -135,12 +137,24 @@ def circle_study():
     return rows
 
 
+def _sigma0(paths, tgt, model, mirrored):
+    """σ̂0 of a calibration weighted by the detector's covariances (1 when they are honest)."""
+    from raycal.calibrate import calibrate
+    from raycal.detect import detect_images
+    res = calibrate(detect_images(paths, tgt, mirrored=mirrored, progress_desc="σ̂0"), model)
+    return f"{res.sigma0:.2f} ({model}, RMS {res.rms_px:.3f} px)"
+
+
+SIGMA0_MODELS = {"Fisheye2": "kannala-brandt", "MiniOmni": "scaramuzza"}
+
+
 def real_study():
     rows = []
     files = sorted((DATA / "opencv_samples").glob("left*.jpg"))
     complete = sum(1 for f in files if (lambda d: d is not None and d.n == 54)(
         detect_chessboard(cv2.imread(str(f), 0), 9, 6)))
-    rows.append(["OpenCV samples left (9×6)", f"{complete}/{len(files)} complete", "—"])
+    rows.append(["OpenCV samples left (9×6)", f"{complete}/{len(files)} complete", "—",
+                 _sigma0(files, targets.chessboard(9, 6, 0.025), "pinhole", False)])
     for sub in ("Fisheye2", "KaidanOmni", "MiniOmni", "Ladybug"):
         d = json.loads((DATA / "ocamcalib" / sub / "urban_subpixel.obs.json").read_text())
         pts = np.array(next(iter(d["targets"].values()))["points"])
@@ -151,8 +165,36 @@ def real_study():
             if det is not None:
                 found += 1
                 meds.append(np.median(nn_err(det.pixels, np.array(v["pixels"]))))
+        s0 = "—"
+        if sub in SIGMA0_MODELS:
+            s0 = _sigma0([DATA / "ocamcalib" / sub / v["image"] for v in d["views"]],
+                         targets.chessboard(nx, ny, float(next(iter(d["targets"].values()))["spacing"])),
+                         SIGMA0_MODELS[sub], None)
         rows.append([f"OCamCalib {sub} ({nx}×{ny})", f"{found}/{len(d['views'])} boards",
-                     f"{np.median(meds):.3f}" if meds else "—"])
+                     f"{np.median(meds):.3f}" if meds else "—", s0])
+    return rows
+
+
+def covariance_grid(n):
+    """Mean squared Mahalanobis error of raycal's corners (ideal 2) over blur × noise, pinhole and
+    190° fisheye boards of :func:`cases` (supersample 4)."""
+    rows = []
+    for blur in (0.5, 1.0, 1.5):
+        row = [f"{blur}"]
+        for noise in (0.5, 2.0, 4.0):
+            m2 = []
+            for k, (name, mir, cam, tgt, (rv, tv)) in enumerate(cases(n)):
+                if name == "catadioptric":
+                    continue
+                res = render_view(cam, tgt, rv, tv, blur_sigma=blur, noise_sigma=noise, seed=200 + k)
+                det = detect_chessboard(res.image, 9, 6, mirrored=mir)
+                if det is None:
+                    continue
+                truth = dict(zip(res.ids.tolist(), res.pixels))
+                e = np.array([det.pixels[i] - truth[int(d)] for i, d in enumerate(det.ids)])
+                m2.append(mahalanobis2(e, det.cov_px))
+            row.append(float(np.concatenate(m2).mean()) if m2 else "—")
+        rows.append(row)
     return rows
 
 
@@ -173,8 +215,13 @@ def main():
                 "error stays small but its noise-only covariance then understates it (Mahalanobis above 2).\n")
     body.append("\n**Circular markers** (6×5 grid, r = 9 mm, σ = 2, blur 0.8 px)\n")
     body.append(table(["scene", "method", "bias correction", "median px", "max px"], circle_study()))
-    body.append("\n**Real images**: boards found and median distance to the published urban_subpixel corners\n")
-    body.append(table(["data", "found", "median px vs urban_subpixel"], real_study()))
+    body.append("\n**Covariance honesty** (issue 11): mean squared Mahalanobis error of raycal's corners "
+                "against the exact projections (ideal 2), pinhole and 190° fisheye boards\n")
+    body.append(table(["blur σ px", "noise 0.5", "noise 2", "noise 4"], covariance_grid(a.views)))
+    body.append("\n**Real images**: boards found, median distance to the published urban_subpixel corners, "
+                "and σ̂0 of a calibration weighted by raycal's covariances (1 when they describe the "
+                "errors; all views, a model that fits)\n")
+    body.append(table(["data", "found", "median px vs urban_subpixel", "σ̂0"], real_study()))
     write_section("detect", "Target detection (issue 5)", "\n".join(body))
     print("\n".join(body))
 

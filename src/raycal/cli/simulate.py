@@ -18,6 +18,12 @@ def add_arguments(p):
     p.add_argument("--noise", type=float, default=None, help="pixel noise sigma (px, isotropic)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--images", action="store_true", help="also render the images")
+    p.add_argument("--blur", type=float, default=None, metavar="PX",
+                   help="rendering: Gaussian optics blur sigma in px (default 0.7; with --images)")
+    p.add_argument("--image-noise", type=float, default=None, metavar="GREY",
+                   help="rendering: sensor noise sigma in grey levels (default 1; with --images)")
+    p.add_argument("--supersample", type=int, default=None, metavar="K",
+                   help="rendering: K x K samples per pixel (default 2; with --images)")
     p.add_argument("--outliers", type=float, default=0.0, help="fraction of gross-error points")
     p.add_argument("--partial", type=float, default=0.0, help="probability of a cropped view")
     p.add_argument("-o", "--output", required=True, help="output folder")
@@ -48,11 +54,24 @@ def run(args) -> dict:
         raise InputError("--noise must be a non-negative number of pixels")
     if not 0 <= args.outliers < 1 or not 0 <= args.partial <= 1:
         raise InputError("--outliers must be in [0, 1) and --partial in [0, 1]")
+    render_kw = {}
+    for flag, key, val in (("--blur", "blur_sigma", args.blur), ("--image-noise", "noise_sigma", args.image_noise)):
+        if val is not None:
+            if not (math.isfinite(val) and val >= 0):
+                raise InputError(f"{flag} must be a non-negative number")
+            render_kw[key] = float(val)
+    if args.supersample is not None:
+        if not 1 <= args.supersample <= 16:
+            raise InputError("--supersample must be an integer from 1 to 16")
+        render_kw["supersample"] = int(args.supersample)
+    if render_kw and not args.images:
+        raise InputError("--blur, --image-noise and --supersample set the rendering: add --images")
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise InputError(f"-o {out}: exists and is not a folder")
     res = presets.simulate(source, views=args.views, noise=args.noise, seed=args.seed,
-                           images=args.images, outliers=args.outliers, partial=args.partial)
+                           images=args.images, outliers=args.outliers, partial=args.partial,
+                           render_kw=render_kw or None)
     out.mkdir(parents=True, exist_ok=True)
     if res.images is not None:
         import cv2

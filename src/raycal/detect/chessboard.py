@@ -19,8 +19,10 @@ Pipeline (:func:`detect_chessboard`)
        When ``cols + rows`` is even the board is 180°-symmetric and colour cannot tell the two
        rotations apart; the rotation whose first row points most along +x in the image is chosen
        (deterministic, documented ambiguity).
-    4. Sub-pixel refinement by point symmetry with a window of half the local square size, and the
-       propagated covariance (:mod:`.refine`, :mod:`.covariance`).
+    4. Sub-pixel refinement by point symmetry with a window of half the local square size, and a
+       covariance from the image (:mod:`.refine`, :mod:`.covariance`): the noise autocovariance
+       measured on the board's squares propagated through the refinement, plus the corner-model
+       misfit that the refinement's residuals show beyond chance.
 
 Partial boards (``partial=True``)
     When the full board is not found, ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` gives the
@@ -37,7 +39,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .covariance import noise_sigma
+from .covariance import corner_covariance, noise_autocov, noise_sigma, white_autocov
 from .refine import prepare, refine_symmetric, xjunction_ok
 
 
@@ -244,21 +246,44 @@ def _predict_from_neighbours(px, good):
     return pred
 
 
-def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.0, prep=None):
+def board_noise(gray_f, g, sigma_n):
+    """Noise autocovariance on the board's squares (:func:`.covariance.noise_autocov` inside the
+    grid's outline); white ``σ_n²`` when the board has too few flat pixels."""
+    h, w = gray_f.shape
+    outline = np.concatenate([g[0], g[1:, -1], g[-1, ::-1], g[-2:0:-1, 0]]) if min(g.shape[:2]) > 1 \
+        else g.reshape(-1, 2)
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(mask, [np.round(outline).astype(np.int32).reshape(-1, 1, 2)], 1)
+    acov = noise_autocov(gray_f, mask.astype(bool))
+    return acov if acov is not None else white_autocov(sigma_n)
+
+
+def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.0, prep=None,
+                acov=None):
     """Refine all corners of a grid; returns (pixels (rows, cols, 2), cov (rows, cols, 2, 2), ok).
 
     Corners whose refinement fails or does not end on an X-junction are re-initialised from their
-    refined neighbours and refined once more; those still failing are marked not ok."""
+    refined neighbours and refined once more; those still failing are marked not ok. The
+    covariance is :func:`.covariance.corner_covariance` with the noise autocovariance ``acov``
+    (default: :func:`board_noise`)."""
     rows, cols = g.shape[:2]
     sp = _local_spacing(g)
     rad = np.clip(window * sp, 2.0, max_radius).ravel()
     maxs = np.maximum(0.25 * sp.ravel(), 1.0)
     prep = prep if prep is not None else prepare(gray_f)
-    res = refine_symmetric(prep, g.reshape(-1, 2), rad, sigma_n=sigma_n, max_shift=float(maxs.max()))
+    acov = acov if acov is not None else board_noise(gray_f, g, sigma_n)
+
+    def _refine(start, r):
+        res = refine_symmetric(prep, start, r, sigma_n=sigma_n, max_shift=float(maxs.max()),
+                               want_influence=True)
+        cov = corner_covariance(res.influence, res.sigma_res, acov, prep.presmooth, res.dof)
+        return res, np.where(res.ok[:, None, None], cov, np.nan)
+
+    res, cov = _refine(g.reshape(-1, 2), rad)
     shift = np.linalg.norm(res.pixels - g.reshape(-1, 2), axis=-1)
     ok = res.ok & (shift <= maxs) & xjunction_ok(gray_f, res.pixels, rad, sigma_n=sigma_n)
     px = res.pixels.reshape(rows, cols, 2).copy()
-    cov = res.cov.reshape(rows, cols, 2, 2).copy()
+    cov = cov.reshape(rows, cols, 2, 2).copy()
     ok = ok.reshape(rows, cols)
     sres = res.sigma_res.reshape(rows, cols).copy()
     if ok.sum() >= 3:
@@ -269,24 +294,22 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
         redo = np.all(np.isfinite(pred), -1) & (~ok | (dev > 0.2 * sp))
         if redo.any():
             r2 = rad.reshape(rows, cols)[redo]
-            res2 = refine_symmetric(prep, pred[redo], r2, sigma_n=sigma_n, max_shift=float(maxs.max()))
+            res2, cov2 = _refine(pred[redo], r2)
             ok2 = res2.ok & (np.linalg.norm(res2.pixels - pred[redo], axis=-1) <= maxs.reshape(rows, cols)[redo])
             ok2 &= xjunction_ok(gray_f, res2.pixels, r2, sigma_n=sigma_n)
             better = ok2 & (~ok[redo] | (res2.sigma_res < sres[redo]))
             idx = np.argwhere(redo)[better]
             px[tuple(idx.T)] = res2.pixels[better]
-            cov[tuple(idx.T)] = res2.cov[better]
+            cov[tuple(idx.T)] = cov2[better]
             sres[tuple(idx.T)] = res2.sigma_res[better]
             ok[tuple(idx.T)] = True
-    # corners whose symmetry residual is anomalous within the board: more than 5× the board’s
-    # median is not a clean X-junction (an L/T-junction against a dark background, an occlusion):
-    # dropped; between 2× and 5× the covariance is inflated by the excess
+    # corners whose symmetry residual is more than 5× the board's median are not clean
+    # X-junctions (an L/T-junction against a dark background, an occlusion): dropped. Milder
+    # misfit is in the covariance already (its misfit term).
     if ok.sum() >= 4:
         ref = np.median(sres[ok])
         ratio = np.where(ok, sres / max(ref, 1e-12), 1.0)
         ok = ok & (ratio <= 5.0)
-        f = np.where(ratio > 2.0, ratio ** 2, 1.0)
-        cov = cov * f[..., None, None]
     return px, cov, ok
 
 

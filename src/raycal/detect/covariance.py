@@ -13,6 +13,31 @@ Noise level
     are away from edges and the noise is roughly independent between pixels (JPEG block noise and
     demosaicing correlate it; the estimate is then only approximate).
 
+Correlated noise
+    JPEG, demosaicing and in-camera denoising correlate the noise between neighbouring pixels; the
+    Laplacian estimate above sees only its highest frequencies, and a corner (which averages pixels
+    along its edges) is moved far more by correlated noise than by white noise of that level.
+    :func:`noise_autocov` measures the autocovariance ``C(d)`` for lags ``|d|∞ ≤ L`` directly, on
+    the flat parts of a region (the board's squares): the image minus its local mean, at pixels
+    whose neighbourhood holds no edge; lags within two standard errors of zero are set to zero.
+
+Corner covariance (what the image shows)
+    :func:`corner_covariance` combines two terms, both estimated from the image:
+
+    * noise: ``Σ_ij u_i u_jᵀ C(i − j)``, the exact first-order propagation of noise with the
+      autocovariance ``C`` through the refinement (``u_i = ∂ĉ/∂I_i``, the influence of raw pixel i,
+      from :func:`raycal.detect.refine.refine_symmetric`); for white noise ``σ_n² Σ u uᵀ``;
+    * misfit: what the point-symmetric corner model does not explain (aliasing, JPEG blocks,
+      defocus asymmetry, wrong features). The refinement's residual level ``σ̂`` (its misfit, in
+      the units of white pixel noise) exceeds the level that the noise alone leaves,
+      ``σ̂_n² = Σ_d C(d) K(d) / K(0)`` (``K`` the autocorrelation of the pre-smoothing kernel,
+      through which the residuals are formed). The excess beyond two standard errors of chance,
+      ``e = max(0, σ̂² − σ̂_n² − 2 σ̂_n² √(2/ν))`` (ν the residuals' effective degrees of freedom),
+      is propagated as white noise, ``e Σ u uᵀ``. Per corner: a corner in a JPEG-damaged or
+      partly occluded patch gets the larger covariance. Known limits (BENCHMARKS.md, detect):
+      aliasing misfit moves a corner less than white noise of its energy (slight overstatement on
+      unblurred renders), smooth misfit more (understatement at very low noise).
+
 Förstner covariance
     For a point located by least-squares matching of the intensities in a window W, the first-order
     covariance is ``σ_n² · N⁻¹`` with the structure tensor ``N = Σ_W w ∇I ∇Iᵀ`` (Förstner & Gülch
@@ -74,6 +99,107 @@ def noise_sigma(image, mask=None) -> float:
     if np.issubdtype(np.asarray(image).dtype, np.integer):
         s = max(s, 1.0 / np.sqrt(12.0))
     return s
+
+
+def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
+    """Noise autocovariance ``C (2L+1, 2L+1)`` (grey levels², ``C[L + dy, L + dx]``) from the flat
+    parts of ``region`` (bool mask, default the whole image); None when fewer than 500 flat pixels.
+
+    Flat: no gradient above a tenth of the region's edge gradient (its 99th percentile, after a
+    1.5 px smoothing) within ``L + 2`` px. The noise there is the image minus the mean of the flat
+    pixels in a ``(4L+1)²`` box around it (removes shading); the share of the noise that this mean
+    takes, ``(2 − t(d)) Σ C / N`` at lag d (``t`` the boxes' overlap fraction, N flat pixels per
+    box), is added back to first order."""
+    import cv2
+    f = np.asarray(image, dtype=np.float64)
+    h, w = f.shape
+    if region is None:
+        region = np.ones((h, w), bool)
+    ys, xs = np.nonzero(region)
+    if ys.size < 500:
+        return None
+    box = 4 * lag + 1
+    pad = box + 2 * lag + 4
+    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
+    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
+    f = f[y0:y1, x0:x1]
+    reg = np.asarray(region, bool)[y0:y1, x0:x1]
+    gy, gx = np.gradient(cv2.GaussianBlur(f, (0, 0), 1.5))
+    g = np.hypot(gx, gy).astype(np.float32)
+    thr = 0.1 * float(np.percentile(g[reg], 99))
+    near = lag + 2
+    gmax = cv2.dilate(g, np.ones((2 * near + 1, 2 * near + 1), np.uint8))
+    flat = reg & (gmax < thr)
+    flat[:lag] = flat[-lag:] = False
+    flat[:, :lag] = flat[:, -lag:] = False
+    fm = flat.astype(np.float64)
+    cnt = cv2.boxFilter(fm, -1, (box, box), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    mean = cv2.boxFilter(f * fm, -1, (box, box), normalize=False,
+                         borderType=cv2.BORDER_CONSTANT) / np.maximum(cnt, 1.0)
+    flat &= cnt >= 0.25 * box * box
+    iy, ix = np.nonzero(flat)
+    if iy.size < 500:
+        return None
+    e = np.where(flat, f - mean, 0.0)
+    c = np.zeros((2 * lag + 1, 2 * lag + 1))
+    e0 = e[iy, ix]
+    for dy in range(-lag, lag + 1):
+        for dx in range(-lag, lag + 1):
+            both = flat[iy + dy, ix + dx]
+            c[dy + lag, dx + lag] = np.mean(e0[both] * e[iy + dy, ix + dx][both])
+    d = np.arange(-lag, lag + 1)
+    tri = np.outer(1 - np.abs(d) / box, 1 - np.abs(d) / box)
+    nbar = float(np.mean(cnt[iy, ix]))
+    share = (2.0 - tri) / nbar
+    total = c.sum() / max(1.0 - share.sum(), 0.2)
+    c = c + total * share
+    se = c[lag, lag] / np.sqrt(iy.size)
+    keep = np.abs(c) > 2.0 * se
+    keep[lag, lag] = True
+    return np.where(keep, c, 0.0)
+
+
+def white_autocov(sigma_n: float, lag: int = 3) -> np.ndarray:
+    """The autocovariance of white noise of σ_n in the layout of :func:`noise_autocov`."""
+    c = np.zeros((2 * lag + 1, 2 * lag + 1))
+    c[lag, lag] = float(sigma_n) ** 2
+    return c
+
+
+def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=None) -> np.ndarray:
+    """Corner covariances ``(N, 2, 2)`` px² from the influence maps ``(N, 2, S, S)`` of the
+    refinement, its residual levels ``σ̂ (N,)``, their degrees of freedom ``dof (N,)`` and the noise
+    autocovariance ``acov`` (see module)."""
+    from .refine import gaussian_kernel
+    u = np.asarray(influence, dtype=np.float64)
+    n, _, s, _ = u.shape
+    lag = (acov.shape[0] - 1) // 2
+    up = np.pad(u, ((0, 0), (0, 0), (lag, lag), (lag, lag)))
+    q = np.einsum("nixy,njxy->nij", u, u)
+    noise = acov[lag, lag] * q
+    for dy in range(0, lag + 1):
+        for dx in range(-lag, lag + 1):
+            if dy == 0 and dx <= 0:
+                continue
+            # lags d and −d together (C(d) = C(−d)): Σ u_i u_{i+d}ᵀ plus its transpose
+            a = 0.5 * (acov[lag + dy, lag + dx] + acov[lag - dy, lag - dx])
+            if a != 0.0:
+                m = np.einsum("nixy,njxy->nij", u, up[:, :, lag + dy:lag + dy + s, lag + dx:lag + dx + s])
+                noise += a * (m + m.transpose(0, 2, 1))
+    # a truncated autocovariance need not be positive definite: fall back to its lag-0 term
+    ev = np.linalg.eigvalsh(np.where(np.isfinite(noise), noise, 0.0))
+    bad = ~(ev[:, 0] > 0)
+    noise[bad] = acov[lag, lag] * q[bad]
+    k = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
+    k2 = np.convolve(k, k)
+    r2 = (len(k2) - 1) // 2
+    kk = np.array([k2[r2 + d] if abs(d) <= r2 else 0.0 for d in range(-lag, lag + 1)])
+    s2n = float(np.sum(acov * np.outer(kk, kk)) / (k2[r2] ** 2))
+    # misfit: the excess of σ̂² over the noise's level beyond two standard errors of chance
+    # (σ̂² ~ σ̂_n² χ²_ν / ν has the standard deviation σ̂_n² √(2/ν))
+    chance = 0.0 if dof is None else 2.0 * s2n * np.sqrt(2.0 / np.maximum(np.asarray(dof, float), 1.0))
+    excess = np.maximum(np.asarray(sigma_res, dtype=np.float64) ** 2 - s2n - chance, 0.0)
+    return noise + excess[:, None, None] * q
 
 
 def structure_tensor(gx: np.ndarray, gy: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -41,15 +41,15 @@ Covariance
     :func:`raycal.detect.covariance.noise_sigma`. Checked by Monte Carlo (tests): empirical /
     predicted variance ≈ 0.8–0.9, mean squared Mahalanobis error ≈ 2 on rendered boards.
 
-    The residuals also give an a-posteriori noise level ``σ̂² = Σ w_k r_k² / E₁`` (``E₁`` the
-    expected weighted residual energy for unit white pixel noise, through the interpolation and the
-    pre-smoothing). On adequately sampled images σ̂ ≈ σ_n. On aliased images (edges sharper than
-    the pixel grid, or JPEG) σ̂ exceeds σ_n, but that asymmetry moves the estimate far less than
-    noise of the same energy would, so inflating every covariance by ``σ̂²/σ_n²`` would overstate
-    the error; the default keeps ``σ_n²`` (``inflate=False``), and
-    :func:`raycal.detect.chessboard.refine_grid` inflates only corners whose σ̂ is anomalous within
-    their board (occlusion, specularity, a wrong feature). Known limit: on unblurred box-sampled
-    renders the aliasing bias (≈0.01 px) exceeds the noise-only covariance (Mahalanobis ≈ 3–5).
+    The residuals also give an a-posteriori noise level ``σ̂² = Σ w_k r_k² / (E₁ − tr(M⁻¹ Σ_i B_i
+    B_iᵀ))`` (``E₁`` the expected weighted residual energy for unit white pixel noise, through the
+    interpolation and the pre-smoothing, less the share the fitted parameters absorb), unbiased
+    for white noise (σ̂ ≈ σ_n on adequately sampled renders), with ``dof`` effective degrees of
+    freedom. Where the image is not a point-symmetric X-junction (aliasing, JPEG, defocus
+    asymmetry, occlusion) σ̂ exceeds the noise level. ``cov`` here is the white-noise propagation
+    at ``σ_n`` (``inflate``: at ``max(σ_n, σ̂)``); the detector's covariance
+    (:func:`raycal.detect.covariance.corner_covariance`) uses ``influence`` (the map of
+    ``M⁻¹ B_i`` on a patch) to propagate correlated noise and adds the misfit beyond chance.
 
 Implementation
     All corners are solved together (NumPy over corners × window pixels). What keeps it fast, none
@@ -75,6 +75,9 @@ class RefineResult:
     ok: np.ndarray         # (N,) bool: converged, inside the image, moved less than max_shift
     sigma_res: np.ndarray  # (N,) a-posteriori noise level from the symmetry residuals (grey levels)
     radius: np.ndarray     # (N,) window radius used (px)
+    influence: np.ndarray | None = None    # (N, 2, S, S) ∂ĉ/∂I on the raw pixels of a patch
+    patch_origin: np.ndarray | None = None  # (N, 2) int: raw (x, y) of the patch's first pixel
+    dof: np.ndarray | None = None          # (N,) effective degrees of freedom of σ̂² (chi-square)
 
 
 def _bilinear_weights(fx, fy):
@@ -257,7 +260,8 @@ def _smooth_patches(bc, kern):
 def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 30,
                      max_shift=2.0, tol: float = 1e-3, presmooth: float = 0.7,
                      interp: str = "cubic", quadratic: bool = True, settle: float = 0.02,
-                     inflate: bool = False, want_cov: bool = True) -> RefineResult:
+                     inflate: bool = False, want_cov: bool = True,
+                     want_influence: bool = False) -> RefineResult:
     """Refine X-junctions at ``pixels (N, 2)`` with per-corner window ``radius (N,)`` (px).
 
     ``image``: 2-D array (grey levels) or a :class:`Prepared` one. The estimator works on the image
@@ -267,7 +271,9 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     ``quadratic``: also estimate the second-order warp of the symmetry (see module); ``inflate``:
     scale the covariance by ``max(1, σ̂²/σ_n²)``; ``max_shift``: scalar or ``(N,)``;
     ``want_cov=False`` skips the noise propagation (``cov`` and ``sigma_res`` are then NaN; the
-    positions and ``ok`` are unchanged).
+    positions and ``ok`` are unchanged); ``want_influence=True`` also returns the influence of
+    every raw pixel on ``ĉ`` (``influence``, ``patch_origin``), for correlated noise
+    (:func:`raycal.detect.covariance.corner_covariance`).
 
     All corners are solved together (vectorised over corners and window pixels; a corner leaves the
     iteration when it has converged). The window of offsets ``k`` around the rounded estimate
@@ -471,12 +477,22 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     sx, sy = _wkw(wx), _wkw(wy)
     cx_, cy_ = _wk(wx, pxi, qx0), _wk(wy, pyi, qy0)
     norm2 = k2[k2r] ** 2 + sx * sy - 2.0 * cx_ * cy_
-    denom = np.sum(wt * norm2, 1)
+    # minus the energy the fit absorbs: E[Σ w r̂²] = σ² (E₁ − tr(M⁻¹ Σ_i B_i B_iᵀ)), the leverage
+    # of the npar parameters (without it σ̂ ≈ 0.9 σ_n on pure noise)
+    denom = np.sum(wt * norm2, 1) - np.einsum("nij,nji->n", minv, bbt)
     sres = np.sqrt(np.sum(wt * r * r, 1) / np.maximum(denom, 1e-300))
     scale = np.maximum(sigma_n ** 2, sres ** 2) if inflate else np.full(n, sigma_n ** 2)
     cov = cov * scale[:, None, None]
     cov = np.where(ok[:, None, None], cov, np.nan)
-    return RefineResult(c, cov, ok, sres, rad)
+    # effective number of independent residuals: (Σw)²/Σw², divided by the correlation area of the
+    # smoothed noise Σ_d ρ(d)² (separable) and by 2 (r(−δ) ≈ −r(δ): mirror pairs are one sample)
+    rho = k2 / k2[k2r]
+    dof = np.sum(wt, 1) ** 2 / np.maximum(np.sum(wt * wt, 1), 1e-300) / (2.0 * np.sum(rho * rho) ** 2)
+    out = RefineResult(c, cov, ok, sres, rad, dof=dof)
+    if want_influence:
+        out.influence = np.matmul(minv[:, :2], bcoef.transpose(0, 2, 1)).reshape(n, 2, side, side)
+        out.patch_origin = np.concatenate([bx, by], 1) - off
+    return out
 
 
 def xjunction_ok(image, pixels, radius, *, sigma_n: float, n_angles: int = 48) -> np.ndarray:
