@@ -1,5 +1,5 @@
 """ChArUco boards: OpenCV's ``cv2.aruco.CharucoDetector`` for ids, then the point-symmetry
-refinement and covariance of :mod:`.refine`.
+refinement of :mod:`.refine` and the image-based covariance of :mod:`.covariance`.
 
 The markers sit inside the white squares, ``(L − m)/2`` from their edges (``L`` square, ``m``
 marker length), so an X-junction is clean only within ``(L − m)/√2`` of the corner; the
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .chessboard import Detection, to_gray
-from .covariance import noise_sigma
+from .covariance import corner_covariance, noise_autocov, noise_sigma, white_autocov
 from .refine import prepare, refine_symmetric, xjunction_ok
 
 
@@ -50,10 +50,18 @@ def detect_charuco(image, target, min_corners: int = 4) -> Detection | None:
     rad = np.clip(0.6 * (1.0 - m / L) / np.sqrt(2.0) * sp, 2.0, 12.0)
     gray_f = gray.astype(np.float64)
     sigma_n = noise_sigma(gray)
-    res = refine_symmetric(prepare(gray_f), px0, rad, sigma_n=sigma_n,
-                           max_shift=float(max(1.0, 0.2 * np.median(sp))))
+    prep = prepare(gray_f)
+    res = refine_symmetric(prep, px0, rad, sigma_n=sigma_n,
+                           max_shift=float(max(1.0, 0.2 * np.median(sp))), want_influence=True)
     ok = res.ok & xjunction_ok(gray_f, res.pixels, np.maximum(rad, 2.5), sigma_n=sigma_n)
     if ok.sum() < min_corners:
         return None
-    return Detection(ids[ok], res.pixels[ok], res.cov[ok],
+    # covariance from the image as for chessboards: noise measured inside the corners' hull
+    hull = cv2.convexHull(np.round(px0).astype(np.int32).reshape(-1, 1, 2))
+    mask = np.zeros(gray.shape, np.uint8)
+    cv2.fillConvexPoly(mask, hull, 1)
+    acov = noise_autocov(gray_f, mask.astype(bool))
+    acov = acov if acov is not None else white_autocov(sigma_n)
+    cov = corner_covariance(res.influence, res.sigma_res, acov, prep.presmooth, res.dof)
+    return Detection(ids[ok], res.pixels[ok], cov[ok],
                      {"method": "aruco-charuco", "sigma_n": sigma_n, "dropped": int((~ok).sum())})
