@@ -73,15 +73,12 @@ def _cases():
                  (fe, facing_pose(fe, (300, 250), 0.35, tgt, rng.normal(0, 0.3, 2), rng.uniform(-1, 1)))]
 
 
-# measured mean squared Mahalanobis errors of the cells that are still outside [1.6, 2.6]
-# (BENCHMARKS.md, detect): low noise leaves a ≈0.005 px estimator bias that the residuals show
-# only as white-equivalent misfit; aliasing misfit at blur 0.5 is counted more than it moves.
-_LOW = ("measured {:.2f}: at 0.5 grey levels the estimator's own ≈0.005 px bias (present on a "
-        "fronto-parallel board, a smooth misfit) exceeds the noise; its residuals show it only as "
-        "white-equivalent misfit, which moves a corner less than this bias does")
-_OPEN = {(0.5, 0.5): _LOW.format(3.35), (1.0, 0.5): _LOW.format(3.66), (1.5, 0.5): _LOW.format(3.70),
-         (1.0, 4.0): "measured 1.52: correlated-noise propagation and white-equivalent misfit "
-                     "overstate the error of a blurred, noisy board by ~25 %"}
+# measured mean squared Mahalanobis errors of the cells still outside [1.6, 2.6] (BENCHMARKS.md,
+# detect): at 0.5 grey levels on a blurred board the estimator's own ≈0.005 px bias (present on a
+# fronto-parallel float render, doubled by the quadratic warp terms) exceeds the noise, and its
+# residual misfit (≈0.45 grey levels) is within the chance level of the misfit gate
+_LOW = "measured {:.2f}: the estimator's ≈0.005 px bias at blur ≥ 1 px exceeds 0.5 grey-level noise"
+_OPEN = {(1.0, 0.5): _LOW.format(3.76), (1.5, 0.5): _LOW.format(3.81)}
 
 
 @pytest.mark.parametrize("blur", [0.5, 1.0, 1.5])
@@ -115,21 +112,21 @@ def _ocam(real_data, sub):
     return sorted((real_data / "ocamcalib" / sub).glob("*.jpg")), targets.chessboard(nx, ny, float(t["spacing"]))
 
 
-# σ̂0 measured on the repository subset. The calibration residuals of all three sets are spatially
+# σ̂0 measured on the repository subset (Fisheye2: 1.91, in the band). The calibration residuals of all three sets are spatially
 # smooth (correlation 0.43–0.73 between neighbouring corners), i.e. mostly target or model error
 # that no per-corner image evidence shows; the detector's own self-consistency (window size,
 # pre-smoothing, OCamCalib's urban_subpixel corners: 0.044 px median on Fisheye2) is at the
 # level of these covariances (BENCHMARKS.md, detect).
-_REAL_OPEN = {"opencv-left": "measured σ̂0 3.47 (was 102)", "Fisheye2": "measured σ̂0 2.09 (was 11.8)",
-              "MiniOmni": "measured σ̂0 5.63 (was 13.2)"}
+_REAL_OPEN = {"opencv-left": "measured σ̂0 3.42 (was 102)",
+              "MiniOmni": "measured σ̂0 6.70 (was 13.2; mei 6.13)"}
 
 
 @pytest.mark.parametrize("camera,model", [("opencv-left", "pinhole"), ("Fisheye2", "kannala-brandt"),
                                           ("MiniOmni", "scaramuzza")])
 def test_real_sigma0(real_data, camera, model, request):
     """Done-when: a calibration weighted by the detector's covariances, with a model that fits
-    (pinhole: OpenCV's sample calibration; kannala-brandt on Fisheye2 and scaramuzza on MiniOmni:
-    RMS 0.08 and 0.23 px here, mei does not fit MiniOmni: 1.26 px), has σ̂0 in [0.5, 2]
+    (pinhole: OpenCV's sample calibration, RMS 0.15 px; kannala-brandt on Fisheye2, 0.07 px;
+    scaramuzza on MiniOmni, 0.25 px, as mei: 0.23 px), has σ̂0 in [0.5, 2]
     (σ̂0 = 1 when the covariances describe the errors; it was 102 / 11.8 / 13.2 with the
     noise-only covariance)."""
     if camera in _REAL_OPEN:

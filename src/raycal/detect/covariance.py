@@ -33,8 +33,9 @@ Corner covariance (what the image shows)
       ``σ̂_n² = Σ_d C(d) K(d) / K(0)`` (``K`` the autocorrelation of the pre-smoothing kernel,
       through which the residuals are formed). The excess beyond two standard errors of chance,
       ``e = max(0, σ̂² − σ̂_n² − 2 σ̂_n² √(2/ν))`` (ν the residuals' effective degrees of freedom),
-      is propagated as white noise, ``e Σ u uᵀ``. Per corner: a corner in a JPEG-damaged or
-      partly occluded patch gets the larger covariance. Known limits (BENCHMARKS.md, detect):
+      is propagated as white noise, ``e Σ u uᵀ``, with the median ``e`` of the board's corners
+      (a per-image misfit level: one corner's σ̂² scatters by ±√(2/ν); grossly misfitting
+      corners are dropped by the detector instead). Known limits (BENCHMARKS.md, detect):
       aliasing misfit moves a corner less than white noise of its energy (slight overstatement on
       unblurred renders), smooth misfit more (understatement at very low noise).
 
@@ -166,10 +167,12 @@ def white_autocov(sigma_n: float, lag: int = 3) -> np.ndarray:
     return c
 
 
-def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=None) -> np.ndarray:
+def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=None,
+                      pool: bool = True) -> np.ndarray:
     """Corner covariances ``(N, 2, 2)`` px² from the influence maps ``(N, 2, S, S)`` of the
     refinement, its residual levels ``σ̂ (N,)``, their degrees of freedom ``dof (N,)`` and the noise
-    autocovariance ``acov`` (see module)."""
+    autocovariance ``acov`` (see module); ``pool``: one misfit level for all N corners (their
+    median: robust to a few misfitting corners), else per corner."""
     from .refine import gaussian_kernel
     u = np.asarray(influence, dtype=np.float64)
     n, _, s, _ = u.shape
@@ -199,6 +202,10 @@ def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=No
     # (σ̂² ~ σ̂_n² χ²_ν / ν has the standard deviation σ̂_n² √(2/ν))
     chance = 0.0 if dof is None else 2.0 * s2n * np.sqrt(2.0 / np.maximum(np.asarray(dof, float), 1.0))
     excess = np.maximum(np.asarray(sigma_res, dtype=np.float64) ** 2 - s2n - chance, 0.0)
+    if pool and np.isfinite(excess).any():
+        # one misfit level for the image: a corner's own σ̂² scatters by ±√(2/ν) (≈ 20 %), and the
+        # misfit that moves a corner (aliasing, JPEG, defocus) is a property of the imaging
+        excess = np.full_like(excess, np.nanmedian(excess))
     return noise + excess[:, None, None] * q
 
 
