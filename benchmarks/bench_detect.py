@@ -212,8 +212,9 @@ def main():
         body.append(f"\n**Optics blur σ = {blur} px**\n")
         body.append(table(hdr, chessboard_study(a.views, blur)))
     body.append("\nWith blur 0 the box-sampled image is aliased (edge sharper than the pixel grid); raycal's "
-                "error stays small and its covariance adds the misfit the refinement's residuals show "
-                "(still somewhat below the error there: Mahalanobis above 2).\n")
+                "error stays small; its covariance adds the misfit the refinement's residuals show, "
+                "which overstates the error there (Mahalanobis below 2: aliasing misfit moves a corner "
+                "less than white noise of its energy).\n")
     body.append("\n**Circular markers** (6×5 grid, r = 9 mm, σ = 2, blur 0.8 px)\n")
     body.append(table(["scene", "method", "bias correction", "median px", "max px"], circle_study()))
     body.append("\n**Covariance honesty** (issue 11): mean squared Mahalanobis error of raycal's corners "
