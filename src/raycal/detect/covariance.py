@@ -19,7 +19,7 @@ Correlated noise
     along its edges) is moved far more by correlated noise than by white noise of that level.
     :func:`noise_autocov` measures the autocovariance ``C(d)`` for lags ``|d|∞ ≤ L`` directly, on
     the flat parts of a region (the board's squares): the image minus its local mean, at pixels
-    whose neighbourhood holds no edge; lags within two standard errors of zero are set to zero.
+    whose neighbourhood holds no edge; lags below two standard errors (or negative) are set to zero.
 
 Corner covariance (what the image shows)
     :func:`corner_covariance` combines two terms, both estimated from the image:
@@ -155,7 +155,9 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
     total = c.sum() / max(1.0 - share.sum(), 0.2)
     c = c + total * share
     se = c[lag, lag] / np.sqrt(iy.size)
-    keep = np.abs(c) > 2.0 * se
+    # camera noise (demosaicing, JPEG, denoising) is positively correlated; negative lags here come
+    # from the local-mean removal on small flat patches and would shrink the covariance: zeroed
+    keep = c > 2.0 * se
     keep[lag, lag] = True
     return np.where(keep, c, 0.0)
 
