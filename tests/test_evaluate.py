@@ -85,8 +85,9 @@ def test_cli_calibrate_and_evaluate_json(tmp_path, capsys):
     d = json.loads(out)
     # the CONVENTIONS §3 keys, and the honesty extensions of issue 11
     assert set(d) == {"model", "rms_px", "views", "points", "outliers", "converged",
-                      "unprojectable", "undetermined", "fit_failure"}
+                      "unprojectable", "undetermined", "fit_failure", "model_error"}
     assert d["unprojectable"] == 0 and d["undetermined"] == [] and d["fit_failure"] is None
+    assert d["model_error"]["verdict"] == "fits"          # the simulated camera is the model
     assert d["model"] == "kannala-brandt" and d["views"] == 6 and d["converged"] is True
     assert 0.1 < d["rms_px"] < 0.17        # simulation truth: σ = 0.1 px per coordinate → √2σ = 0.141
     code, out = _cli(["evaluate", str(tmp_path / "m.json"), str(p), "--json"])

@@ -136,11 +136,17 @@ def test_unprojectable_points_counted_in_calibrate_evaluate_and_ranking(real_dat
     0.1231 px over the projectable points with 93 points left out (OpenCV's all-points figure:
     1.88 px): the count must be reported beside the RMS, and model ranking must penalise it."""
     obs = _ocam(real_data, "Fisheye2")
-    res = calibrate(obs, "pinhole", loss="linear", reject=False)
+    # a pinhole calibrated on the central corners (within 160 px of the centre), where it fits;
+    # the full calibration now keeps the fit that covers every corner (issue 11, OpenCV minimum)
+    from raycal.observations import Observations, View
+    c = (np.array(obs.image_size) - 1) / 2
+    central = [View(v.image, v.target, v.ids[m], v.pixels[m], None if v.cov_px is None else v.cov_px[m])
+               for v in obs.views for m in [np.linalg.norm(v.pixels - c, axis=1) < 160] if m.sum() >= 8]
+    res = calibrate(Observations(obs.image_size, obs.targets, central), "pinhole", loss="linear",
+                    reject=False)
     d = res.to_json()
-    assert d["unprojectable"] == res.n_unprojectable > 0
-    assert res.model.metadata["unprojectable"] == res.n_unprojectable
-    ev = evaluate(res.model, obs)
+    assert d["unprojectable"] == res.n_unprojectable == res.model.metadata["unprojectable"]
+    ev = evaluate(res.model, obs)            # the rim corners lie beyond the pinhole's domain
     assert ev["unprojectable"] > 0
     p, m = tmp_path / "obs.json", tmp_path / "m.json"
     observations.save(obs, p)

@@ -60,7 +60,7 @@ def test_least_squares_reaches_opencv_minimum(real_data, model):
     for cam in SETS:
         obs = observations.load(real_data / "ocamcalib" / cam / "urban_subpixel.obs.json")
         rms_cv, rms_cv_here = _opencv(obs, model)
-        res = calibrate(obs, model, loss="linear", reject=False)
+        res = calibrate(obs, model, loss="linear", reject=False, force=True)   # compare minima, broken or not
         # every corner is fitted (before the fix: KaidanOmni rational failed, MiniOmni rational
         # left 354 corners unprojectable, KaidanOmni rational-thinprism ended at 546 px)
         assert res.n_outliers == 0 and np.isfinite(res.rms_px), (cam, res.n_outliers, res.rms_px)
