@@ -28,7 +28,7 @@ def test_detect_writes_observations(real_data, tmp_path):
     p = run(*imgs, "--target", "chessboard:9x6:0.025", "-o", out, "--json")
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
-    assert r == {"views": 3, "images": 3, "points": 162}
+    assert r == {"views": 3, "images": 3, "points": 162, "undetected": []}
     obs = load(out)
     assert obs.image_size == (640, 480) and len(obs.views) == 3
     assert obs.has_uncertainty
@@ -64,3 +64,16 @@ def test_errors_exit_2_and_no_file(real_data, tmp_path):
     cv2.imwrite(str(blank), np.full((100, 120), 200, np.uint8))
     p = run(blank, "--target", "chessboard:9x6:0.025", "-o", out)
     assert p.returncode == 2 and "no chessboard" in p.stderr and not out.exists()
+
+
+def test_detect_names_the_images_without_the_target(real_data, tmp_path):
+    """An image where the board is not found is named in the JSON and the text output."""
+    import cv2
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((480, 640), 200, np.uint8))
+    img = real_data / "opencv_samples" / "left01.jpg"
+    p = run(img, blank, "--target", "chessboard:9x6:0.025", "-o", tmp_path / "o.json", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["undetected"] == [str(blank)]
+    p = run(img, blank, "--target", "chessboard:9x6:0.025", "-o", tmp_path / "o2.json")
+    assert "target not found in 1 images: " + str(blank) in p.stdout

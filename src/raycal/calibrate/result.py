@@ -35,11 +35,19 @@ class CalibrationResult:
     def to_json(self) -> dict:
         """The ``raycal calibrate --json`` object (CONVENTIONS §3), extended by ``unprojectable``
         (points counted in ``outliers`` because the model returns NaN for them), ``undetermined``
-        (parameters the data cannot determine) and ``fit_failure`` (``null`` unless forced)."""
-        return {"model": self.model.kind, "rms_px": float(self.rms_px), "views": int(self.views_used),
+        (parameters the data cannot determine), ``fit_failure`` (``null`` unless forced) and the
+        ``parameters`` with their ``sigma`` (``null`` where undetermined)."""
+        m = self.model
+        sd = (np.sqrt(np.clip(np.diag(m.covariance), 0, None)) if m.covariance is not None
+              else np.full(m.n_params, np.nan))
+        return {"model": m.kind, "rms_px": float(self.rms_px), "views": int(self.views_used),
                 "points": int(self.n_points), "outliers": int(self.n_outliers),
                 "converged": bool(self.converged), "unprojectable": int(self.n_unprojectable),
-                "undetermined": list(self.undetermined), "fit_failure": self.fit_failure}
+                "undetermined": list(self.undetermined), "fit_failure": self.fit_failure,
+                # a generic model's thousands of control points stay in the model file
+                "parameters": m.param_dict() if m.n_params <= 200 else None,
+                "sigma": ({n: float(s) if np.isfinite(s) else None for n, s in zip(m.names(), sd)}
+                          if m.n_params <= 200 else None)}
 
     def summary(self) -> str:
         m = self.model

@@ -62,8 +62,11 @@ def run(args) -> dict:
         raise InputError(f"no {target.kind} target of the given size found in any of the "
                          f"{len(args.images)} images{hint}; nothing written")
     save(obs, args.output)
-    return {"views": len(obs.views), "images": len(args.images), "points": obs.n_points}
+    return {"views": len(obs.views), "images": len(args.images), "points": obs.n_points,
+            "undetected": [str(x) for x in obs.extra.get("undetected", [])]}
 
 
 def format_text(r):
     print(f"{r['views']} views in {r['images']} images, {r['points']} points")
+    if r["undetected"]:
+        print(f"target not found in {len(r['undetected'])} images: " + ", ".join(r["undetected"]))
