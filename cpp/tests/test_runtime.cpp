@@ -144,6 +144,71 @@ static void test_threads_identical() {
   }
 }
 
+// A strongly curved map (barrel-like: output rows cross source rows every few pixels, a scale
+// from ~0.6 to ~1.3, parts of the output mapping outside the source): every output sample is
+// the float64 bilinear value at the dense map's position within the rounding (0.5 + 1e-3), or
+// the fill where that position is outside [0, W-1] x [0, H-1]. Checks the SIMD fast paths
+// (window per block across two source rows) against the plain formula, mono and RGB, widths
+// that are not multiples of 8, one and three threads.
+static void test_curved_map_vs_reference() {
+  for (int W : {203, 96}) {
+    const int H = 77;
+    Tab tab(W, H, 3, 3);
+    const double cx = 0.5 * (W - 1), cy = 0.5 * (H - 1), r2max = cx * cx + cy * cy;
+    for (int k = 0; k < tab.t.ncol; ++k) {
+      const double x = node(k, 3) - cx;
+      // dx = a x + b x^3 + c x y^2 ; dy = a' y + b' y x^2 + c' y^3 as 3 separable terms
+      tab.lhx[k * 3 + 0] = float(-0.25 * x * x * x / r2max);  tab.lhy[k * 3 + 0] = float(0.1 * x);
+      tab.lhx[k * 3 + 1] = float(-0.25 * x / r2max);          tab.lhy[k * 3 + 1] = float(-0.25 * x * x / r2max);
+      tab.lhx[k * 3 + 2] = float(0.05 * x);                    tab.lhy[k * 3 + 2] = float(1.0);
+    }
+    for (int l = 0; l < tab.t.nrow; ++l) {
+      const double y = node(l, 3) - cy;
+      tab.lv[l * 3 + 0] = 1.f;
+      tab.lv[l * 3 + 1] = float(y * y);
+      tab.lv[l * 3 + 2] = float(-0.2 * y * y * y / r2max + 0.3);
+    }
+    // the term products: dx = -0.25 (x^3 + x y^2)/r2 + 0.05 x (-0.2 y^3/r2 + 0.3) and
+    // dy = 0.1 x - 0.25 x^2 y^2 / r2 + (-0.2 y^3 / r2 + 0.3): curved rows, shifted source
+    std::vector<float> mx(static_cast<size_t>(W) * H), my(mx.size());
+    dense_maps(tab.t, mx.data(), my.data());
+    for (int C : {1, 3}) {
+      auto src = pattern<uint8_t>(W, H, C, 1);
+      for (auto& v : src) v = static_cast<uint8_t>((v * 37 + 11) % 256);   // large neighbour differences
+      for (int th : {1, 3}) {
+        std::vector<uint8_t> dst(src.size(), 1);
+        ImageView<const uint8_t> s; s.data = src.data(); s.width = W; s.height = H; s.channels = C; s.stride = W * C;
+        ImageView<uint8_t> d; d.data = dst.data(); d.width = W; d.height = H; d.channels = C; d.stride = W * C;
+        rectify<uint8_t>(tab.t, s, d, nullptr, uint8_t(5), th);
+        double worst = 0; int wrong_fill = 0, crossings = 0, inside = 0;
+        for (int y = 0; y < H; ++y)
+          for (int x = 0; x < W; ++x) {
+            const double sx = mx[y * W + x], sy = my[y * W + x];
+            if (x > 0 && std::floor(sy) != std::floor(my[y * W + x - 1])) ++crossings;
+            const bool in = sx >= 0 && sy >= 0 && sx <= W - 1 && sy <= H - 1;
+            for (int c = 0; c < C; ++c) {
+              const uint8_t got = dst[(static_cast<size_t>(y) * W + x) * C + c];
+              if (!in) { wrong_fill += got != 5; continue; }
+              const int ix = std::min(int(sx), W - 2), iy = std::min(int(sy), H - 2);
+              const double fx = sx - ix, fy = sy - iy;
+              auto at = [&](int xx, int yy) { return double(src[(static_cast<size_t>(yy) * W + xx) * C + c]); };
+              const double ref = (at(ix, iy) * (1 - fx) + at(ix + 1, iy) * fx) * (1 - fy) +
+                                 (at(ix, iy + 1) * (1 - fx) + at(ix + 1, iy + 1) * fx) * fy;
+              worst = std::fmax(worst, std::fabs(got - ref));
+              inside += c == 0;
+            }
+          }
+        CHECK(worst <= 0.5 + 1e-3 && wrong_fill == 0,
+              "curved map (W=%d, C=%d, threads=%d): max error %g grey levels, %d wrong fill samples",
+              W, C, th, worst, wrong_fill);
+        // the map does what it is meant to: many source-row crossings, and both inside and outside
+        CHECK(crossings > 3 * H && inside > W * H / 2 && inside < W * H,
+              "curved map test is degenerate: %d crossings, %d of %d inside", crossings, inside, W * H);
+      }
+    }
+  }
+}
+
 static void test_spans() {
   const int W = 20, H = 10;
   Tab tab(W, H, 4, 1);
@@ -195,6 +260,7 @@ int main() {
   test_half<uint8_t>(3, 1);
   test_half<uint16_t>(1, 257);
   test_threads_identical();
+  test_curved_map_vs_reference();
   test_spans();
   test_directions();
   if (failures) { std::printf("%d failure(s)\n", failures); return 1; }

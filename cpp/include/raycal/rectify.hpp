@@ -261,10 +261,10 @@ __attribute__((target("avx2,fma"))) inline __m256i rgb_blend(__m256 fx, __m256 f
 
 // the scalar kernel on pixels xa .. xb - 1 (at most 8) of a row given by two table rows
 template <int C>
-inline void remap_block_scalar(const ImageView<const uint8_t>& src, uint8_t* out, const float* u0x, const float* u1x,
-                               const float* u0y, const float* u1y, float ft, int xa, int xb, uint8_t fill) {
+inline void remap_block_scalar(const ImageView<const uint8_t>& src, uint8_t* out, const float* u0x, const float* dux,
+                               const float* u0y, const float* duy, float ft, int xa, int xb, uint8_t fill) {
   float bx[8], by[8];   // fused like the vector kernel, so the positions are bit-identical
-  for (int j = xa; j < xb; ++j) { bx[j - xa] = std::fma(ft, u1x[j] - u0x[j], u0x[j]); by[j - xa] = std::fma(ft, u1y[j] - u0y[j], u0y[j]); }
+  for (int j = xa; j < xb; ++j) { bx[j - xa] = std::fma(ft, dux[j], u0x[j]); by[j - xa] = std::fma(ft, duy[j], u0y[j]); }
   remap_row_fixed<uint8_t, C>(src, out, bx - xa, by - xa, xa, xb, fill);
 }
 // 8 bytes at byte offsets off[0..3] of row r as two registers l = [p0 p1], h = [p2 p3]
@@ -290,13 +290,16 @@ __attribute__((target("avx2,fma"))) inline __m256i rgb_from_windows(__m256 fx, _
   return out;
 }
 
+// General kernel for the block of eight pixels x .. x + 7 (any map: pixels outside the image, NaN,
+// large scale changes, image borders), used by remap_row_u8_avx2 where its window fast path does
+// not apply; bit-identical to it and to the scalar kernel.
 template <int C>
-__attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
+__attribute__((target("avx2,fma"), noinline)) void remap_block_u8_avx2(
     const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
-    const float* RAYCAL_RESTRICT u1x, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT u1y,
-    float ft, int x0, int x1, uint8_t fill) {
-  // source positions of this row: sx = u0x + ft (u1x - u0x) (the two bracketing table rows,
-  // absolute positions), same for sy
+    const float* RAYCAL_RESTRICT dux, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT duy,
+    float ft, int x, uint8_t fill) {
+  // source positions of this row: sx = u0x + ft dux (the bracketing table rows as absolute
+  // positions and their difference), same for sy
   const __m256 vt = _mm256_set1_ps(ft);
 
   const uint8_t* bytes = src.data;
@@ -313,21 +316,17 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
   // an 8-byte load at off (bottom row) must stay inside the image; else that block is scalar
   const __m256i vlimit = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 8 - st, 0x7fffffff)));
   const __m256i vlimit16 = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 16 - st, 0x7fffffff)));
-  int x = x0;
-  for (; x + 8 <= x1; x += 8) {
-    const __m256 a0 = _mm256_loadu_ps(u0x + x), a1 = _mm256_loadu_ps(u1x + x);
-    const __m256 b0 = _mm256_loadu_ps(u0y + x), b1 = _mm256_loadu_ps(u1y + x);
-    // same float operations as RowState::row / dense_maps, so maps() and the output agree
+  {
     // fused multiply-add written out (not left to contraction): RowState::row computes the
     // same, so maps() and the output use bit-identical positions
-    __m256 sx = _mm256_fmadd_ps(vt, _mm256_sub_ps(a1, a0), a0);
-    __m256 sy = _mm256_fmadd_ps(vt, _mm256_sub_ps(b1, b0), b0);
+    __m256 sx = _mm256_fmadd_ps(vt, _mm256_loadu_ps(dux + x), _mm256_loadu_ps(u0x + x));
+    __m256 sy = _mm256_fmadd_ps(vt, _mm256_loadu_ps(duy + x), _mm256_loadu_ps(u0y + x));
     // clamp into the image (NaN -> 0: max returns its 2nd operand); a pixel is valid iff the
     // clamp left it unchanged (0 <= s <= max, not NaN)
     const __m256 cx = _mm256_min_ps(_mm256_max_ps(sx, zero), vw), cy = _mm256_min_ps(_mm256_max_ps(sy, zero), vh);
     const __m256 ok = _mm256_and_ps(_mm256_cmp_ps(cx, sx, _CMP_EQ_OQ), _mm256_cmp_ps(cy, sy, _CMP_EQ_OQ));
     const int okbits = _mm256_movemask_ps(ok);
-    if (okbits == 0) { std::memset(out + static_cast<std::ptrdiff_t>(x) * C, fill, 8 * static_cast<size_t>(C)); continue; }
+    if (okbits == 0) { std::memset(out + static_cast<std::ptrdiff_t>(x) * C, fill, 8 * static_cast<size_t>(C)); return; }
     sx = cx; sy = cy;
     const __m256i ix = _mm256_min_epi32(_mm256_cvttps_epi32(sx), vW2);
     const __m256i iy = _mm256_min_epi32(_mm256_cvttps_epi32(sy), vH2);
@@ -378,7 +377,7 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       F = _mm256_permutevar8x32_ps(fx, perm); G = _mm256_permutevar8x32_ps(fy, perm);
       K = _mm256_permutevar8x32_epi32(K, perm);
       permuted = true;
-      if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { remap_block_scalar<C>(src, out, u0x, u1x, u0y, u1y, ft, x, x + 8, fill); continue; }
+      if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { remap_block_scalar<C>(src, out, u0x, dux, u0y, duy, ft, x, x + 8, fill); return; }
       alignas(32) int32_t OFF[8];
       _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
       __m128i t0l, t0h, t4l, t4h, r0l, r0h, r4l, r4h;
@@ -420,7 +419,113 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       _mm_storeu_si32(o + 20, _mm_srli_si128(l1, 8));
     }
   }
-  if (x < x1) remap_block_scalar<C>(src, out, u0x, u1x, u0y, u1y, ft, x, x1, fill);
+}
+
+// 16 bytes at p (low lane) and at q (high lane)
+__attribute__((target("avx2,fma"))) inline __m256i window2(const uint8_t* p, const uint8_t* q) {
+  return _mm256_set_m128i(_mm_loadu_si128(reinterpret_cast<const __m128i*>(q)), _mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
+}
+
+// Corner values a (top left), b (top right), d (bottom left), e (bottom right) of eight pixels
+// whose top corners lie in window row R0 (m = 0) or R1 (m = ~0) and bottom corners in the next
+// row (R1 or R2): byte shuffles of the three windows at the pixels' indices ia (left), ib
+// (right) and a byte blend by the row.
+__attribute__((target("avx2,fma"))) inline __m256i blend3(__m256i R0, __m256i R1, __m256i R2, __m256i ia, __m256i ib,
+                                                          __m256i m, __m256 fx, __m256 fy) {
+  const __m256i a1 = _mm256_shuffle_epi8(R1, ia), b1 = _mm256_shuffle_epi8(R1, ib);
+  const __m256i a = _mm256_blendv_epi8(_mm256_shuffle_epi8(R0, ia), a1, m);
+  const __m256i b = _mm256_blendv_epi8(_mm256_shuffle_epi8(R0, ib), b1, m);
+  const __m256i d = _mm256_blendv_epi8(a1, _mm256_shuffle_epi8(R2, ia), m);
+  const __m256i e = _mm256_blendv_epi8(b1, _mm256_shuffle_epi8(R2, ib), m);
+  return bilinear8(fx, fy, a, b, d, e);
+}
+
+// Row kernel, eight output pixels per step. Fast path (nearly every block of a smooth map): the
+// block's 2x2 neighbourhoods lie in one 16-byte window (mono: one for the block; RGB: one per
+// four pixels = 128-bit lane) of the three source rows r0, r0 + 1, r0 + 2, r0 the smaller row of
+// the block's first and last pixels. A pixel's top corners are in row r0 or r0 + 1 (a byte blend
+// of two shuffles picks them), its bottom corners in the row below, so a block that crosses a
+// source row -- a quarter of all blocks under strong distortion -- stays on the fast path. The
+// windows are checked to lie inside the image, so every pixel of such a block is valid (no clamp,
+// no fill); NaN positions convert to INT_MIN and fail the window test. Other blocks go to
+// remap_block_u8_avx2. The weights and the blend are those of the other kernels, so the output is
+// bit-identical to them.
+template <int C>
+__attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
+    const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
+    const float* RAYCAL_RESTRICT dux, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT duy,
+    float ft, int x0, int x1, uint8_t fill) {
+  static_assert(C == 1 || C == 3, "mono or RGB");
+  const __m256 vt = _mm256_set1_ps(ft);
+  const uint8_t* bytes = src.data;
+  const std::ptrdiff_t st = src.stride;
+  // window column cb (pixels): a pixel reads bytes C (ix - cb) + c and C (ix - cb + 1) + c < 16;
+  // cb <= cbmax keeps every ix <= W - 2 and the 16-byte loads inside the row; r0 <= rmax keeps
+  // rows r0 .. r0 + 2 inside the image (iy <= H - 2)
+  constexpr int span = C == 1 ? 14 : 3;
+  const int cbmax = C == 1 ? src.width - 16 : src.width - 6;
+  const int rmax = src.height - 3;
+  const bool windows = cbmax >= 0 && rmax >= 0;
+  // (ix - cb, iy - r0) packed to int16 (in-lane: four dc then four dr); unsigned excess over the
+  // limits (span, 1) is zero iff the block fits the windows
+  const __m256i lim = _mm256_setr_epi16(span, span, span, span, 1, 1, 1, 1, span, span, span, span, 1, 1, 1, 1);
+  const __m256i bidx = C == 1 ? _mm256_setzero_si256() : _mm256_setr_epi32(0, 0, 0, 0, 4, 4, 4, 4);
+  const __m256i last = _mm256_set1_epi32(7), zero = _mm256_setzero_si256();
+  const __m256i k80 = _mm256_set1_epi32(static_cast<int>(0x80808000u));   // bytes 1-3 of each dword: zero
+  int x = x0;
+  for (; x + 8 <= x1; x += 8) {
+    const __m256 sx = _mm256_fmadd_ps(vt, _mm256_loadu_ps(dux + x), _mm256_loadu_ps(u0x + x));
+    const __m256 sy = _mm256_fmadd_ps(vt, _mm256_loadu_ps(duy + x), _mm256_loadu_ps(u0y + x));
+    const __m256 flx = _mm256_floor_ps(sx), fly = _mm256_floor_ps(sy);
+    const __m256i ix = _mm256_cvttps_epi32(flx), iy = _mm256_cvttps_epi32(fly);
+    const __m256i cbv = _mm256_permutevar8x32_epi32(ix, bidx);
+    const __m256i r0v = _mm256_min_epi32(_mm256_permutevar8x32_epi32(iy, zero), _mm256_permutevar8x32_epi32(iy, last));
+    const __m256i dc = _mm256_sub_epi32(ix, cbv), dr = _mm256_sub_epi32(iy, r0v);
+    const __m256i excess = _mm256_subs_epu16(_mm256_packs_epi32(dc, dr), lim);
+    const int cb0 = _mm256_cvtsi256_si32(cbv), r0 = _mm256_cvtsi256_si32(r0v);
+    const int cb4 = C == 1 ? cb0 : _mm256_extract_epi32(cbv, 4);
+    if (!(windows && _mm256_testz_si256(excess, excess) && cb0 >= 0 && cb0 <= cbmax && r0 >= 0 && r0 <= rmax &&
+          (C == 1 || (cb4 >= 0 && cb4 <= cbmax)))) {
+      remap_block_u8_avx2<C>(src, out, u0x, dux, u0y, duy, ft, x, fill);
+      continue;
+    }
+    const __m256 fx = _mm256_sub_ps(sx, flx), fy = _mm256_sub_ps(sy, fly);
+    const __m256i m = _mm256_sub_epi32(zero, dr);   // ~0 where the top corners are in row r0 + 1
+    const uint8_t* p0 = bytes + static_cast<std::ptrdiff_t>(r0) * st + static_cast<std::ptrdiff_t>(cb0) * C;
+    // the row after the three windows is the next output row's new one: fetched now, while this
+    // row is computed (the hardware prefetchers lose the stream where a curve crosses rows)
+    _mm_prefetch(reinterpret_cast<const char*>(p0 + 3 * st), _MM_HINT_T0);
+    if constexpr (C == 1) {
+      const __m256i R0 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0)));
+      const __m256i R1 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0 + st)));
+      const __m256i R2 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0 + 2 * st)));
+      const __m256i ia = _mm256_add_epi32(dc, k80);
+      const __m256i w = blend3(R0, R1, R2, ia, _mm256_add_epi32(ia, _mm256_set1_epi32(1)), m, fx, fy);
+      const __m128i p16 = _mm_packs_epi32(_mm256_castsi256_si128(w), _mm256_extracti128_si256(w, 1));
+      _mm_storel_epi64(reinterpret_cast<__m128i*>(out + x), _mm_packus_epi16(p16, p16));
+    } else {
+      const uint8_t* p4 = p0 + static_cast<std::ptrdiff_t>(cb4 - cb0) * 3;
+      const __m256i R0 = window2(p0, p4), R1 = window2(p0 + st, p4 + st), R2 = window2(p0 + 2 * st, p4 + 2 * st);
+      __m256i ia = _mm256_add_epi32(_mm256_add_epi32(dc, _mm256_add_epi32(dc, dc)), k80);
+      const __m256i one = _mm256_set1_epi32(1), three = _mm256_set1_epi32(3);
+      const __m256i v0 = blend3(R0, R1, R2, ia, _mm256_add_epi32(ia, three), m, fx, fy);
+      ia = _mm256_add_epi32(ia, one);
+      const __m256i v1 = blend3(R0, R1, R2, ia, _mm256_add_epi32(ia, three), m, fx, fy);
+      ia = _mm256_add_epi32(ia, one);
+      const __m256i v2 = blend3(R0, R1, R2, ia, _mm256_add_epi32(ia, three), m, fx, fy);
+      // int16 [v0 v1 | v0 v1] and [v2 v2 | v2 v2] per lane, bytes [v0 x4 v1 x4 v2 x4 v2 x4] per lane,
+      // then RGB-interleaved: 12 bytes per lane
+      const __m256i b8 = _mm256_packus_epi16(_mm256_packs_epi32(v0, v1), _mm256_packs_epi32(v2, v2));
+      const __m256i pk = _mm256_shuffle_epi8(b8, _mm256_setr_epi8(0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1,
+                                                                  0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1));
+      uint8_t* o = out + static_cast<std::ptrdiff_t>(x) * 3;
+      const __m128i l0 = _mm256_castsi256_si128(pk), l1 = _mm256_extracti128_si256(pk, 1);
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(o), l0);          // bytes 12..15 rewritten next
+      _mm_storel_epi64(reinterpret_cast<__m128i*>(o + 12), l1);
+      _mm_storeu_si32(o + 20, _mm_srli_si128(l1, 8));
+    }
+  }
+  if (x < x1) remap_block_scalar<C>(src, out, u0x, dux, u0y, duy, ft, x, x1, fill);
 }
 
 inline bool cpu_has_avx2() {
@@ -504,13 +609,13 @@ inline void remap_row(const ImageView<const T>& src, T* out, const float* mx, co
 // LV is linearly interpolated and the field is linear in LV).
 struct RowState {
   std::vector<int32_t> kx, lo;
-  std::vector<float> tx, n0x, n0y, n1x, n1y, mx, my, tlx, tly, u0x, u0y, u1x, u1y;
+  std::vector<float> tx, n0x, n0y, n1x, n1y, mx, my, tlx, tly, u0x, u0y, u1x, u1y, dux, duy;
   int cached = -1;
   explicit RowState(const ff::Tables& map, int W)
       : kx(W), tx(W), n0x(map.ncol + 9), n0y(map.ncol + 9), n1x(map.ncol + 9), n1y(map.ncol + 9),
         mx(W), my(W),
         tlx(static_cast<size_t>(map.n) * map.ncol), tly(static_cast<size_t>(map.n) * map.ncol),
-        u0x(W), u0y(W), u1x(W), u1y(W) {
+        u0x(W), u0y(W), u1x(W), u1y(W), dux(W), duy(W) {
     // transposed copies (term-major) so a table row's node values are n vectorisable axpys
     for (int k = 0; k < map.ncol; ++k)
       for (int i = 0; i < map.n; ++i) {
@@ -591,6 +696,7 @@ struct RowState {
     node_row_t(map, l1, n1x.data(), n1y.data());
     upsample(map, n1x.data(), u1x.data(), W, 0.f, true);
     upsample(map, n1y.data(), u1y.data(), W, static_cast<float>(yl + map.step), false);
+    for (int x = 0; x < W; ++x) { dux[x] = u1x[x] - u0x[x]; duy[x] = u1y[x] - u0y[x]; }
     cached = l;
   }
   void row(const ff::Tables& map, int y, int W) {
@@ -626,9 +732,9 @@ inline void rectify_rows(const ff::Tables& map, const ImageView<const T>& src, I
       if ((C == 1 || C == 3) && avx2) {
         st.prepare(map, y, W);
         if (C == 1)
-          remap_row_u8_avx2<1>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, fill);
+          remap_row_u8_avx2<1>(src, out, st.u0x.data(), st.dux.data(), st.u0y.data(), st.duy.data(), st.ft, a, b, fill);
         else
-          remap_row_u8_avx2<3>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, fill);
+          remap_row_u8_avx2<3>(src, out, st.u0x.data(), st.dux.data(), st.u0y.data(), st.duy.data(), st.ft, a, b, fill);
         continue;
       }
     }
