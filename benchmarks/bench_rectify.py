@@ -4,11 +4,14 @@ For a 1280×960 camera (OpenCV 5-coefficient pinhole, strong barrel; and the sam
 free-function layer of 001 §7.3 blobs), ``rect = Rectifier(model)`` prepares separable tables
 once; we time ``rect(image)`` against ``cv2.remap`` with the CV_16SC2 fixed-point maps made from
 ``rect.maps()`` (``cv2.convertMaps``), mono8 and RGB8, single-threaded (``cv2.setNumThreads(1)``,
-``threads=1``) and with all cores; best of many interleaved runs (the machine is shared).
+``threads=1``) and with all cores, each into a new array and into a given one (``out=`` /
+``dst=``: no allocation, no page faults); best of many interleaved runs (the machine is shared:
+one thread is timed by the calling thread's CPU time, which a descheduled run does not inflate;
+all threads by wall time).
 Memory: the runtime's tables vs the CV_16SC2 + CV_16UC1 maps. Accuracy: max / mean absolute
 difference to a float64 bilinear remap of the same map, and to the exact float64 model map.
 
-    PYTHONPATH=src python benchmarks/bench_rectify.py
+    PYTHONPATH=src python benchmarks/bench_rectify.py [--reps 40]
 """
 from __future__ import annotations
 
@@ -31,14 +34,14 @@ def _image(w, h, channels, seed=0):
     return np.round(img * 255).astype(np.uint8)
 
 
-def best_interleaved(fa, fb, reps=7, inner=5):
+def best_interleaved(fa, fb, reps=40, clock=time.perf_counter):
+    """Best time of ``reps`` alternating single calls of ``fa`` and ``fb`` on ``clock``."""
     ta, tb = [], []
     for _ in range(reps):
         for f, acc in ((fa, ta), (fb, tb)):
-            t0 = time.perf_counter()
-            for _ in range(inner):
-                f()
-            acc.append((time.perf_counter() - t0) / inner)
+            t0 = clock()
+            f()
+            acc.append(clock() - t0)
     return min(ta), min(tb)
 
 
@@ -61,8 +64,12 @@ def cameras():
     return [("pinhole (k1 = −0.28)", pin), ("pinhole+ff (8 px blobs)", ffm)]
 
 
-def main():
+def main(argv=None):
+    import argparse
     from raycal.runtime.rectify import Rectifier, reference_remap
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=40, help="interleaved runs per timing (best of)")
+    reps = ap.parse_args(argv).reps
     threads_all = os.cpu_count() or 1
     rows, acc_rows = [], []
     for label, model in cameras():
@@ -79,12 +86,22 @@ def main():
         Ex, Ey = E[:, 0].reshape(h, w), E[:, 1].reshape(h, w)
         for ch in (1, 3):
             img = _image(1280, 960, ch)
+            buf, cbuf = np.empty_like(img), np.empty_like(img)
             for th in (1, threads_all):
                 cv2.setNumThreads(th)
-                ta, tb = best_interleaved(lambda: rect(img, threads=th),
-                                          lambda: cv2.remap(img, m1, m2, cv2.INTER_LINEAR))
-                rows.append([label, "mono8" if ch == 1 else "RGB8", th, f"{ta * 1e3:.2f}", f"{tb * 1e3:.2f}",
-                             f"{ta / tb:.2f}", f"{mem}", f"{cv_bytes}", f"{100 * mem / cv_bytes:.2f} %"])
+                # one thread runs in the calling thread (raycal threads=1, cv2 setNumThreads(1))
+                clock = time.thread_time if th == 1 else time.perf_counter
+                for given in (False, True):
+                    if given:
+                        fa = lambda: rect(img, threads=th, out=buf)                       # noqa: E731
+                        fb = lambda: cv2.remap(img, m1, m2, cv2.INTER_LINEAR, dst=cbuf)   # noqa: E731
+                    else:
+                        fa = lambda: rect(img, threads=th)                                 # noqa: E731
+                        fb = lambda: cv2.remap(img, m1, m2, cv2.INTER_LINEAR)             # noqa: E731
+                    ta, tb = best_interleaved(fa, fb, reps, clock)
+                    rows.append([label, "mono8" if ch == 1 else "RGB8", th, "given" if given else "new",
+                                 f"{ta * 1e3:.2f}", f"{tb * 1e3:.2f}", f"{ta / tb:.2f}", f"{mem}", f"{cv_bytes}",
+                                 f"{100 * mem / cv_bytes:.2f} %"])
             out = rect(img).astype(float)
             ref = reference_remap(img, mx, my)
             ref64 = reference_remap(img, Ex, Ey)
@@ -100,9 +117,12 @@ def main():
         acc_rows[-2].append("")
     cv2.setNumThreads(-1)
     body = ("Time of `rect(image)` (tables → map on the fly → bilinear) vs `cv2.remap` with CV_16SC2 "
-            "maps from `rect.maps()`, 1280×960, best of 7×5 interleaved runs; ratio < 1 means raycal "
-            "is faster. Memory: the runtime's tables (+ row spans) vs the CV_16SC2 + CV_16UC1 maps.\n\n")
-    body += table(["camera", "image", "threads", "raycal ms", "cv2.remap ms", "ratio", "raycal bytes",
+            f"maps from `rect.maps()`, 1280×960, best of {reps} interleaved runs (1 thread: CPU time of "
+            "the calling thread; all threads: wall time); output into a new array (`new`) or a given "
+            "one (`given`: `out=` / `dst=`); ratio < 1 means raycal is faster. Memory: the runtime's "
+            "tables (+ row spans) vs the CV_16SC2 + CV_16UC1 maps. "
+            f"Load average at the end of the timings: {os.getloadavg()[0]:.1f}.\n\n")
+    body += table(["camera", "image", "threads", "output", "raycal ms", "cv2.remap ms", "ratio", "raycal bytes",
                    "cv2 map bytes", "memory"], rows)
     body += ("\nAccuracy in grey levels over the interior where the source is inside the image: "
              "raycal vs a float64 bilinear remap of the same (table) map; raycal vs a float64 remap "

@@ -84,6 +84,21 @@ def test_threads_and_cv2_agree(pin_rect):
     assert np.abs(cv[inner].astype(int) - a[inner]).max() <= 2     # cv2: 1/32 px weights
 
 
+def test_output_into_a_given_buffer(pin_rect):
+    """``out=``: the same pixels written in place (a video loop allocates nothing per frame); a
+    buffer of the wrong shape, type or one overlapping the input is refused with InputError."""
+    m, r = pin_rect
+    img = _image(*m.image_size, 3)
+    fresh = r(img)
+    buf = np.full_like(fresh, 99)
+    assert r(img, out=buf) is buf
+    assert np.array_equal(buf, fresh)
+    for bad in (np.empty(fresh.shape[:2], np.uint8), np.empty(fresh.shape, np.uint16),
+                np.empty((fresh.shape[0], fresh.shape[1] * 2, 3), np.uint8)[:, ::2], img):
+        with pytest.raises(raycal.errors.InputError):
+            r(img, out=bad)
+
+
 def test_memory_is_tiny_vs_cv2_fixed_point_maps(pin_rect):
     m, r = pin_rect
     w, h = r.size

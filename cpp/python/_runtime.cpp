@@ -29,7 +29,7 @@ static ff::Tables tables(const FTab& lhx, const FTab& lhy, const FTab& lv, int w
 template <class T>
 static nb::object rectify_t(nb::ndarray<const T, nb::c_contig, nb::device::cpu> src, const FTab& lhx,
                             const FTab& lhy, const FTab& lv, int width, int height, int step,
-                            nb::object spans_obj, int fill, int threads) {
+                            nb::object spans_obj, int fill, int threads, nb::object out_obj) {
   ff::Tables t = tables(lhx, lhy, lv, width, height, step);
   if (src.ndim() != 2 && src.ndim() != 3) throw std::invalid_argument("image must be (H, W) or (H, W, C)");
   const int C = src.ndim() == 3 ? static_cast<int>(src.shape(2)) : 1;
@@ -44,8 +44,22 @@ static nb::object rectify_t(nb::ndarray<const T, nb::c_contig, nb::device::cpu> 
     spans = sp.data();
   }
   size_t total = static_cast<size_t>(width) * height * C;
-  T* out = new T[total];
-  nb::capsule owner(out, [](void* p) noexcept { delete[] static_cast<T*>(p); });
+  // out: a caller's C-contiguous (height, width[, C]) array of the same type, written in place
+  // (a video loop reuses one buffer: no allocation and no page faults per frame)
+  using Out = nb::ndarray<T, nb::c_contig, nb::device::cpu>;
+  Out given;
+  T* out;
+  nb::capsule owner;
+  if (!out_obj.is_none()) {
+    given = nb::cast<Out>(out_obj);
+    const bool shape_ok = given.ndim() == src.ndim() && static_cast<int>(given.shape(0)) == height &&
+                          static_cast<int>(given.shape(1)) == width && (src.ndim() == 2 || static_cast<int>(given.shape(2)) == C);
+    if (!shape_ok) throw std::invalid_argument("out must be a C-contiguous array of the output's shape and type");
+    out = given.data();
+  } else {
+    out = new T[total];
+    owner = nb::capsule(out, [](void* p) noexcept { delete[] static_cast<T*>(p); });
+  }
   ImageView<T> d;
   d.data = out; d.width = width; d.height = height; d.channels = C; d.stride = static_cast<std::ptrdiff_t>(width) * C;
   bool ok;
@@ -54,6 +68,7 @@ static nb::object rectify_t(nb::ndarray<const T, nb::c_contig, nb::device::cpu> 
     ok = rectify<T>(t, s, d, spans, static_cast<T>(fill), threads);
   }
   if (!ok) throw std::invalid_argument("rectify: image too small or mismatched arguments");
+  if (!out_obj.is_none()) return out_obj;
   if (src.ndim() == 2) {
     size_t shape[2] = {static_cast<size_t>(height), static_cast<size_t>(width)};
     return nb::cast(nb::ndarray<nb::numpy, T>(out, 2, shape, owner));
@@ -66,10 +81,10 @@ NB_MODULE(_runtime, m) {
   m.doc() = "raycal embeddable runtime: free-function tables, rectification, C2W directions";
   m.def("rectify_u8", &rectify_t<uint8_t>, nb::arg("image"), nb::arg("lhx"), nb::arg("lhy"), nb::arg("lv"),
         nb::arg("width"), nb::arg("height"), nb::arg("step"), nb::arg("spans") = nb::none(),
-        nb::arg("fill") = 0, nb::arg("threads") = 1);
+        nb::arg("fill") = 0, nb::arg("threads") = 1, nb::arg("out") = nb::none());
   m.def("rectify_u16", &rectify_t<uint16_t>, nb::arg("image"), nb::arg("lhx"), nb::arg("lhy"), nb::arg("lv"),
         nb::arg("width"), nb::arg("height"), nb::arg("step"), nb::arg("spans") = nb::none(),
-        nb::arg("fill") = 0, nb::arg("threads") = 1);
+        nb::arg("fill") = 0, nb::arg("threads") = 1, nb::arg("out") = nb::none());
   m.def("dense_maps", [](const FTab& lhx, const FTab& lhy, const FTab& lv, int width, int height, int step) {
     ff::Tables t = tables(lhx, lhy, lv, width, height, step);
     size_t N = static_cast<size_t>(width) * height;

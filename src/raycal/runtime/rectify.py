@@ -265,7 +265,9 @@ class Rectifier:
         m["total_bytes"] = m["runtime_bytes"] + m["spans_bytes"]
         return m
 
-    def __call__(self, image, threads=None, fill=None):
+    def __call__(self, image, threads=None, fill=None, out=None):
+        """The rectified image (a new array, or ``out``: a C-contiguous array of the output's shape
+        and type, written in place and returned — a video loop then allocates nothing per frame)."""
         img = np.ascontiguousarray(image)
         if img.ndim not in (2, 3):
             raise InputError(f"image must be (H, W) or (H, W, C), got shape {img.shape}")
@@ -277,12 +279,17 @@ class Rectifier:
         t = self.tables
         th = self.threads if threads is None else int(threads)
         fl = self.fill if fill is None else int(fill)
-        args = (t.lhx, t.lhy, t.lv, self.size[0], self.size[1], t.step, self.spans, fl, th)
-        if img.dtype == np.uint8:
-            return rt.rectify_u8(img, *args)
-        if img.dtype == np.uint16:
-            return rt.rectify_u16(img, *args)
-        raise InputError(f"image type {img.dtype} is not supported; use 8- or 16-bit images")
+        if img.dtype not in (np.uint8, np.uint16):
+            raise InputError(f"image type {img.dtype} is not supported; use 8- or 16-bit images")
+        if out is not None:
+            shape = (self.size[1], self.size[0]) + img.shape[2:]
+            if (not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != img.dtype
+                    or not out.flags.c_contiguous or not out.flags.writeable):
+                raise InputError(f"out must be a writeable C-contiguous {img.dtype} array of shape {shape}")
+            if np.may_share_memory(out, img):
+                raise InputError("out must not overlap the input image")
+        args = (t.lhx, t.lhy, t.lv, self.size[0], self.size[1], t.step, self.spans, fl, th, out)
+        return (rt.rectify_u8 if img.dtype == np.uint8 else rt.rectify_u16)(img, *args)
 
     def maps(self):
         """``(mapx, mapy)`` float32 ``(H_out, W_out)``: the source position of every output pixel
