@@ -235,9 +235,11 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
 // row), d, e (bottom row) with float weights, rounded to nearest (convex: stays in 0..255)
 __attribute__((target("avx2,fma"))) inline __m256i bilinear8(__m256 fx, __m256 fy, __m256i ta, __m256i tb,
                                                              __m256i ba, __m256i bb) {
-  const __m256 a = _mm256_cvtepi32_ps(ta), b = _mm256_cvtepi32_ps(tb);
-  const __m256 d = _mm256_cvtepi32_ps(ba), e = _mm256_cvtepi32_ps(bb);
-  const __m256 top = _mm256_fmadd_ps(fx, _mm256_sub_ps(b, a), a), bot = _mm256_fmadd_ps(fx, _mm256_sub_ps(e, d), d);
+  // the horizontal differences in integers (exact, the same floats as b - a in float; the
+  // integer units are less loaded than the float adders)
+  const __m256 a = _mm256_cvtepi32_ps(ta), ab = _mm256_cvtepi32_ps(_mm256_sub_epi32(tb, ta));
+  const __m256 d = _mm256_cvtepi32_ps(ba), de = _mm256_cvtepi32_ps(_mm256_sub_epi32(bb, ba));
+  const __m256 top = _mm256_fmadd_ps(fx, ab, a), bot = _mm256_fmadd_ps(fx, de, d);
   return _mm256_cvtps_epi32(_mm256_fmadd_ps(fy, _mm256_sub_ps(bot, top), top));
 }
 __attribute__((target("avx2,fma"))) inline __m256i shuf_pair(__m128i lo, __m128i hi, __m256i sh) {
@@ -482,8 +484,9 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
   const __m256i bidx = C == 1 ? _mm256_setzero_si256() : _mm256_setr_epi32(0, 0, 0, 0, 4, 4, 4, 4);
   const __m256i last = _mm256_set1_epi32(7), zero = _mm256_setzero_si256();
   const __m256i k80 = _mm256_set1_epi32(static_cast<int>(0x80808000u));
-  const __m256i vcbmax = _mm256_set1_epi32(cbmax), vrmax = _mm256_set1_epi32(rmax);
-  const __m256i ones = _mm256_set1_epi32(-1);
+  // no window fits (image narrower than 16 bytes or lower than 3 rows): bounds no block meets
+  const unsigned ucbmax = windows ? static_cast<unsigned>(cbmax) : 0u, urmax = windows ? static_cast<unsigned>(rmax) : 0u;
+  const int wflag = windows;
   int x = x0;
   while (x + 8 <= x1) {
     const int nb = std::min(NB, (x1 - x) / 8);
@@ -500,10 +503,11 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       const __m256i excess = _mm256_subs_epu16(_mm256_packs_epi32(dc, dr), lim);
       const int cb0 = _mm256_cvtsi256_si32(cbv), r0 = _mm256_cvtsi256_si32(r0v);
       const int cb4 = C == 1 ? cb0 : _mm256_extract_epi32(cbv, 4);
-      // window bounds, unsigned (a negative cb or r0 is huge): all lanes cb <= cbmax, r0 <= rmax
-      const __m256i inb = _mm256_and_si256(_mm256_cmpeq_epi32(_mm256_min_epu32(cbv, vcbmax), cbv),
-                                           _mm256_cmpeq_epi32(_mm256_min_epu32(r0v, vrmax), r0v));
-      const int ok = static_cast<int>(windows) & _mm256_testz_si256(excess, excess) & _mm256_testc_si256(inb, ones);
+      // window bounds on the integer units (the vector units are the bottleneck), unsigned: a
+      // negative cb or r0 is huge; no branch
+      const int inb = (static_cast<unsigned>(cb0) <= ucbmax) & (static_cast<unsigned>(cb4) <= ucbmax) &
+                      (static_cast<unsigned>(r0) <= urmax);
+      const int ok = wflag & inb & _mm256_testz_si256(excess, excess);
       kind[j] = static_cast<int8_t>(ok * (C == 3 && _mm256_testz_si256(dr, dr) ? 2 : 3));
       _mm256_store_ps(FX[j], _mm256_sub_ps(sx, flx));
       _mm256_store_ps(FY[j], _mm256_sub_ps(sy, fly));
@@ -580,6 +584,13 @@ __attribute__((target("avx2,fma"))) inline void upsample_avx2(const float* X, co
     _mm256_storeu_ps(ox + x, _mm256_add_ps(_mm256_add_ps(a, _mm256_mul_ps(_mm256_loadu_ps(tx + x), d)), base));
   }
   for (; x < W; ++x) ox[x] = (X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]])) + (c + (plus_x ? static_cast<float>(x) : 0.f));
+}
+
+// diff[x] = a[x] - b[x] (the row difference the remap kernels interpolate with)
+__attribute__((target("avx2,fma"))) inline void sub_rows_avx2(const float* a, const float* b, float* diff, int W) {
+  int x = 0;
+  for (; x + 8 <= W; x += 8) _mm256_storeu_ps(diff + x, _mm256_sub_ps(_mm256_loadu_ps(a + x), _mm256_loadu_ps(b + x)));
+  for (; x < W; ++x) diff[x] = a[x] - b[x];
 }
 
 // out[x] = a[x] + t (b[x] - a[x]) fused, as in the remap kernel
@@ -725,6 +736,10 @@ struct RowState {
     node_row_t(map, l1, n1x.data(), n1y.data());
     upsample(map, n1x.data(), u1x.data(), W, 0.f, true);
     upsample(map, n1y.data(), u1y.data(), W, static_cast<float>(yl + map.step), false);
+#if RAYCAL_AVX2_DISPATCH
+    if (cpu_has_avx2()) { sub_rows_avx2(u1x.data(), u0x.data(), dux.data(), W); sub_rows_avx2(u1y.data(), u0y.data(), duy.data(), W); }
+    else
+#endif
     for (int x = 0; x < W; ++x) { dux[x] = u1x[x] - u0x[x]; duy[x] = u1y[x] - u0y[x]; }
     cached = l;
   }
