@@ -35,14 +35,15 @@ def _image(w, h, channels, seed=0):
 
 
 def best_interleaved(fa, fb, reps=40, clock=time.perf_counter):
-    """Best time of ``reps`` alternating single calls of ``fa`` and ``fb`` on ``clock``."""
+    """Best times of ``reps`` alternating single calls of ``fa`` and ``fb`` on ``clock``, and the
+    median ratio of adjacent pairs (robust where the best run of either is a rare quiet slot)."""
     ta, tb = [], []
     for _ in range(reps):
         for f, acc in ((fa, ta), (fb, tb)):
             t0 = clock()
             f()
             acc.append(clock() - t0)
-    return min(ta), min(tb)
+    return min(ta), min(tb), float(np.median(np.array(ta) / np.array(tb)))
 
 
 def cameras():
@@ -98,9 +99,10 @@ def main(argv=None):
                     else:
                         fa = lambda: rect(img, threads=th)                                 # noqa: E731
                         fb = lambda: cv2.remap(img, m1, m2, cv2.INTER_LINEAR)             # noqa: E731
-                    ta, tb = best_interleaved(fa, fb, reps, clock)
+                    ta, tb, med = best_interleaved(fa, fb, reps, clock)
                     rows.append([label, "mono8" if ch == 1 else "RGB8", th, "given" if given else "new",
-                                 f"{ta * 1e3:.2f}", f"{tb * 1e3:.2f}", f"{ta / tb:.2f}", f"{mem}", f"{cv_bytes}",
+                                 f"{ta * 1e3:.2f}", f"{tb * 1e3:.2f}", f"{ta / tb:.2f}", f"{med:.2f}",
+                                 f"{mem}", f"{cv_bytes}",
                                  f"{100 * mem / cv_bytes:.2f} %"])
             out = rect(img).astype(float)
             ref = reference_remap(img, mx, my)
@@ -119,11 +121,12 @@ def main(argv=None):
     body = ("Time of `rect(image)` (tables → map on the fly → bilinear) vs `cv2.remap` with CV_16SC2 "
             f"maps from `rect.maps()`, 1280×960, best of {reps} interleaved runs (1 thread: CPU time of "
             "the calling thread; all threads: wall time); output into a new array (`new`) or a given "
-            "one (`given`: `out=` / `dst=`); ratio < 1 means raycal is faster. Memory: the runtime's "
-            "tables (+ row spans) vs the CV_16SC2 + CV_16UC1 maps. "
+            "one (`given`: `out=` / `dst=`); ratio = best / best (< 1: raycal is faster), and the "
+            "median ratio of adjacent interleaved pairs. Memory: the runtime's tables (+ row spans) "
+            "vs the CV_16SC2 + CV_16UC1 maps. "
             f"Load average at the end of the timings: {os.getloadavg()[0]:.1f}.\n\n")
-    body += table(["camera", "image", "threads", "output", "raycal ms", "cv2.remap ms", "ratio", "raycal bytes",
-                   "cv2 map bytes", "memory"], rows)
+    body += table(["camera", "image", "threads", "output", "raycal ms", "cv2.remap ms", "ratio", "median pair ratio",
+                   "raycal bytes", "cv2 map bytes", "memory"], rows)
     body += ("\nAccuracy in grey levels over the interior where the source is inside the image: "
              "raycal vs a float64 bilinear remap of the same (table) map; raycal vs a float64 remap "
              "of the exact model map; and cv2.remap (1/32 px fixed point) vs that exact remap.\n\n")
