@@ -2,6 +2,7 @@
 
     rect = raycal.Rectifier(model)                 # pinhole target view, prepared once
     out = rect(image)                              # uint8 / uint16, (H, W) or (H, W, C)
+    rect(image, out=buf)                           # into a reused buffer (video loops)
     mapx, mapy = rect.maps()                       # float32 maps for cv2.remap
 
 Preparation: the target view gives every output pixel ``(x, y)`` a ray ``d(x, y)`` (camera frame,
