@@ -586,6 +586,39 @@ __attribute__((target("avx2,fma"))) inline void upsample_avx2(const float* X, co
   for (; x < W; ++x) ox[x] = (X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]])) + (c + (plus_x ? static_cast<float>(x) : 0.f));
 }
 
+// upsample_avx2 of the x and y node values of one table row at once (positions ox = X(x) + x,
+// oy = Y(x) + cy, the same floats), with the differences to the previous table row's positions
+// (dx = ox - px, dy = oy - py) in the same pass: one index computation and one sweep instead of four
+__attribute__((target("avx2,fma"))) inline void upsample_xy_avx2(const float* X, const float* Y, const int32_t* kx,
+                                                                 const float* tx, float cy, const float* px,
+                                                                 const float* py, float* ox, float* oy, float* dx,
+                                                                 float* dy, int W) {
+  __m256 base = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);   // x (exact integers in float)
+  const __m256 eight = _mm256_set1_ps(8.f), vcy = _mm256_set1_ps(cy);
+  int x = 0;
+  for (; x + 8 <= W; x += 8, base = _mm256_add_ps(base, eight)) {
+    const int k0 = kx[x];
+    const __m256i K = _mm256_sub_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(kx + x)), _mm256_set1_epi32(k0));
+    const __m256 t = _mm256_loadu_ps(tx + x);
+    const __m256 ax = _mm256_permutevar8x32_ps(_mm256_loadu_ps(X + k0), K);
+    const __m256 bx = _mm256_sub_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(X + k0 + 1), K), ax);
+    const __m256 ay = _mm256_permutevar8x32_ps(_mm256_loadu_ps(Y + k0), K);
+    const __m256 by = _mm256_sub_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(Y + k0 + 1), K), ay);
+    const __m256 ux = _mm256_add_ps(_mm256_add_ps(ax, _mm256_mul_ps(t, bx)), base);
+    const __m256 uy = _mm256_add_ps(_mm256_add_ps(ay, _mm256_mul_ps(t, by)), vcy);
+    _mm256_storeu_ps(ox + x, ux);
+    _mm256_storeu_ps(oy + x, uy);
+    _mm256_storeu_ps(dx + x, _mm256_sub_ps(ux, _mm256_loadu_ps(px + x)));
+    _mm256_storeu_ps(dy + x, _mm256_sub_ps(uy, _mm256_loadu_ps(py + x)));
+  }
+  for (; x < W; ++x) {
+    ox[x] = (X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]])) + static_cast<float>(x);
+    oy[x] = (Y[kx[x]] + tx[x] * (Y[kx[x] + 1] - Y[kx[x]])) + cy;
+    dx[x] = ox[x] - px[x];
+    dy[x] = oy[x] - py[x];
+  }
+}
+
 // diff[x] = a[x] - b[x] (the row difference the remap kernels interpolate with)
 __attribute__((target("avx2,fma"))) inline void sub_rows_avx2(const float* a, const float* b, float* diff, int W) {
   int x = 0;
@@ -734,6 +767,14 @@ struct RowState {
       upsample(map, n0y.data(), u0y.data(), W, static_cast<float>(yl), false);
     }
     node_row_t(map, l1, n1x.data(), n1y.data());
+#if RAYCAL_AVX2_DISPATCH
+    if (map.ncol >= 2 && cpu_has_avx2()) {
+      upsample_xy_avx2(n1x.data(), n1y.data(), kx.data(), tx.data(), static_cast<float>(yl + map.step), u0x.data(),
+                       u0y.data(), u1x.data(), u1y.data(), dux.data(), duy.data(), W);
+      cached = l;
+      return;
+    }
+#endif
     upsample(map, n1x.data(), u1x.data(), W, 0.f, true);
     upsample(map, n1y.data(), u1y.data(), W, static_cast<float>(yl + map.step), false);
 #if RAYCAL_AVX2_DISPATCH
