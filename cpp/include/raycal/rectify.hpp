@@ -235,9 +235,11 @@ inline void remap_row_u8c3_sse2(const ImageView<const uint8_t>& src, uint8_t* RA
 // row), d, e (bottom row) with float weights, rounded to nearest (convex: stays in 0..255)
 __attribute__((target("avx2,fma"))) inline __m256i bilinear8(__m256 fx, __m256 fy, __m256i ta, __m256i tb,
                                                              __m256i ba, __m256i bb) {
-  const __m256 a = _mm256_cvtepi32_ps(ta), b = _mm256_cvtepi32_ps(tb);
-  const __m256 d = _mm256_cvtepi32_ps(ba), e = _mm256_cvtepi32_ps(bb);
-  const __m256 top = _mm256_fmadd_ps(fx, _mm256_sub_ps(b, a), a), bot = _mm256_fmadd_ps(fx, _mm256_sub_ps(e, d), d);
+  // the horizontal differences in integers (exact, the same floats as b - a in float; the
+  // integer units are less loaded than the float adders)
+  const __m256 a = _mm256_cvtepi32_ps(ta), ab = _mm256_cvtepi32_ps(_mm256_sub_epi32(tb, ta));
+  const __m256 d = _mm256_cvtepi32_ps(ba), de = _mm256_cvtepi32_ps(_mm256_sub_epi32(bb, ba));
+  const __m256 top = _mm256_fmadd_ps(fx, ab, a), bot = _mm256_fmadd_ps(fx, de, d);
   return _mm256_cvtps_epi32(_mm256_fmadd_ps(fy, _mm256_sub_ps(bot, top), top));
 }
 __attribute__((target("avx2,fma"))) inline __m256i shuf_pair(__m128i lo, __m128i hi, __m256i sh) {
@@ -261,10 +263,10 @@ __attribute__((target("avx2,fma"))) inline __m256i rgb_blend(__m256 fx, __m256 f
 
 // the scalar kernel on pixels xa .. xb - 1 (at most 8) of a row given by two table rows
 template <int C>
-inline void remap_block_scalar(const ImageView<const uint8_t>& src, uint8_t* out, const float* u0x, const float* u1x,
-                               const float* u0y, const float* u1y, float ft, int xa, int xb, uint8_t fill) {
+inline void remap_block_scalar(const ImageView<const uint8_t>& src, uint8_t* out, const float* u0x, const float* dux,
+                               const float* u0y, const float* duy, float ft, int xa, int xb, uint8_t fill) {
   float bx[8], by[8];   // fused like the vector kernel, so the positions are bit-identical
-  for (int j = xa; j < xb; ++j) { bx[j - xa] = std::fma(ft, u1x[j] - u0x[j], u0x[j]); by[j - xa] = std::fma(ft, u1y[j] - u0y[j], u0y[j]); }
+  for (int j = xa; j < xb; ++j) { bx[j - xa] = std::fma(ft, dux[j], u0x[j]); by[j - xa] = std::fma(ft, duy[j], u0y[j]); }
   remap_row_fixed<uint8_t, C>(src, out, bx - xa, by - xa, xa, xb, fill);
 }
 // 8 bytes at byte offsets off[0..3] of row r as two registers l = [p0 p1], h = [p2 p3]
@@ -290,13 +292,16 @@ __attribute__((target("avx2,fma"))) inline __m256i rgb_from_windows(__m256 fx, _
   return out;
 }
 
+// General kernel for the block of eight pixels x .. x + 7 (any map: pixels outside the image, NaN,
+// large scale changes, image borders), used by remap_row_u8_avx2 where its window fast path does
+// not apply; bit-identical to it and to the scalar kernel.
 template <int C>
-__attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
+__attribute__((target("avx2,fma"), noinline)) void remap_block_u8_avx2(
     const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
-    const float* RAYCAL_RESTRICT u1x, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT u1y,
-    float ft, int x0, int x1, uint8_t fill) {
-  // source positions of this row: sx = u0x + ft (u1x - u0x) (the two bracketing table rows,
-  // absolute positions), same for sy
+    const float* RAYCAL_RESTRICT dux, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT duy,
+    float ft, int x, uint8_t fill) {
+  // source positions of this row: sx = u0x + ft dux (the bracketing table rows as absolute
+  // positions and their difference), same for sy
   const __m256 vt = _mm256_set1_ps(ft);
 
   const uint8_t* bytes = src.data;
@@ -313,21 +318,17 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
   // an 8-byte load at off (bottom row) must stay inside the image; else that block is scalar
   const __m256i vlimit = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 8 - st, 0x7fffffff)));
   const __m256i vlimit16 = _mm256_set1_epi32(static_cast<int>(std::min<long long>(size - 16 - st, 0x7fffffff)));
-  int x = x0;
-  for (; x + 8 <= x1; x += 8) {
-    const __m256 a0 = _mm256_loadu_ps(u0x + x), a1 = _mm256_loadu_ps(u1x + x);
-    const __m256 b0 = _mm256_loadu_ps(u0y + x), b1 = _mm256_loadu_ps(u1y + x);
-    // same float operations as RowState::row / dense_maps, so maps() and the output agree
+  {
     // fused multiply-add written out (not left to contraction): RowState::row computes the
     // same, so maps() and the output use bit-identical positions
-    __m256 sx = _mm256_fmadd_ps(vt, _mm256_sub_ps(a1, a0), a0);
-    __m256 sy = _mm256_fmadd_ps(vt, _mm256_sub_ps(b1, b0), b0);
+    __m256 sx = _mm256_fmadd_ps(vt, _mm256_loadu_ps(dux + x), _mm256_loadu_ps(u0x + x));
+    __m256 sy = _mm256_fmadd_ps(vt, _mm256_loadu_ps(duy + x), _mm256_loadu_ps(u0y + x));
     // clamp into the image (NaN -> 0: max returns its 2nd operand); a pixel is valid iff the
     // clamp left it unchanged (0 <= s <= max, not NaN)
     const __m256 cx = _mm256_min_ps(_mm256_max_ps(sx, zero), vw), cy = _mm256_min_ps(_mm256_max_ps(sy, zero), vh);
     const __m256 ok = _mm256_and_ps(_mm256_cmp_ps(cx, sx, _CMP_EQ_OQ), _mm256_cmp_ps(cy, sy, _CMP_EQ_OQ));
     const int okbits = _mm256_movemask_ps(ok);
-    if (okbits == 0) { std::memset(out + static_cast<std::ptrdiff_t>(x) * C, fill, 8 * static_cast<size_t>(C)); continue; }
+    if (okbits == 0) { std::memset(out + static_cast<std::ptrdiff_t>(x) * C, fill, 8 * static_cast<size_t>(C)); return; }
     sx = cx; sy = cy;
     const __m256i ix = _mm256_min_epi32(_mm256_cvttps_epi32(sx), vW2);
     const __m256i iy = _mm256_min_epi32(_mm256_cvttps_epi32(sy), vH2);
@@ -378,7 +379,7 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       F = _mm256_permutevar8x32_ps(fx, perm); G = _mm256_permutevar8x32_ps(fy, perm);
       K = _mm256_permutevar8x32_epi32(K, perm);
       permuted = true;
-      if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { remap_block_scalar<C>(src, out, u0x, u1x, u0y, u1y, ft, x, x + 8, fill); continue; }
+      if (_mm256_movemask_epi8(_mm256_cmpgt_epi32(off, vlimit))) { remap_block_scalar<C>(src, out, u0x, dux, u0y, duy, ft, x, x + 8, fill); return; }
       alignas(32) int32_t OFF[8];
       _mm256_store_si256(reinterpret_cast<__m256i*>(OFF), off);
       __m128i t0l, t0h, t4l, t4h, r0l, r0h, r4l, r4h;
@@ -420,7 +421,144 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       _mm_storeu_si32(o + 20, _mm_srli_si128(l1, 8));
     }
   }
-  if (x < x1) remap_block_scalar<C>(src, out, u0x, u1x, u0y, u1y, ft, x, x1, fill);
+}
+
+// 16 bytes at p (low lane) and at q (high lane)
+__attribute__((target("avx2,fma"))) inline __m256i window2(const uint8_t* p, const uint8_t* q) {
+  return _mm256_set_m128i(_mm_loadu_si128(reinterpret_cast<const __m128i*>(q)), _mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
+}
+
+// Corner values a (top left), b (top right), d (bottom left), e (bottom right) of eight pixels
+// whose top corners lie in window row R0 (m = 0) or R1 (m = ~0) and bottom corners in the next
+// row (R1 or R2): byte shuffles of the three windows at the pixels' indices ia (left), ib
+// (right) and a byte blend by the row.
+__attribute__((target("avx2,fma"))) inline __m256i blend3(__m256i R0, __m256i R1, __m256i R2, __m256i ia, __m256i ib,
+                                                          __m256i m, __m256 fx, __m256 fy) {
+  const __m256i a1 = _mm256_shuffle_epi8(R1, ia), b1 = _mm256_shuffle_epi8(R1, ib);
+  const __m256i a = _mm256_blendv_epi8(_mm256_shuffle_epi8(R0, ia), a1, m);
+  const __m256i b = _mm256_blendv_epi8(_mm256_shuffle_epi8(R0, ib), b1, m);
+  const __m256i d = _mm256_blendv_epi8(a1, _mm256_shuffle_epi8(R2, ia), m);
+  const __m256i e = _mm256_blendv_epi8(b1, _mm256_shuffle_epi8(R2, ib), m);
+  return bilinear8(fx, fy, a, b, d, e);
+}
+
+// the same when every top corner is in row R0 (no blend)
+__attribute__((target("avx2,fma"))) inline __m256i blend2(__m256i R0, __m256i R1, __m256i ia, __m256i ib, __m256 fx, __m256 fy) {
+  return bilinear8(fx, fy, _mm256_shuffle_epi8(R0, ia), _mm256_shuffle_epi8(R0, ib), _mm256_shuffle_epi8(R1, ia),
+                   _mm256_shuffle_epi8(R1, ib));
+}
+
+// Row kernel, blocks of eight output pixels. Fast path (nearly every block of a smooth map): the
+// block's 2x2 neighbourhoods lie in one 16-byte window (mono: one for the block; RGB: one per
+// four pixels = 128-bit lane) of the three source rows r0, r0 + 1, r0 + 2, r0 the smaller row of
+// the block's first and last pixels. A pixel's top corners are in row r0 or r0 + 1 (a byte blend
+// of two shuffles picks them), its bottom corners in the row below, so a block that crosses a
+// source row -- a quarter of all blocks under strong distortion -- stays on the fast path. The
+// windows are checked to lie inside the image, so every pixel of such a block is valid (no clamp,
+// no fill); NaN positions convert to INT_MIN and fail the window test. Other blocks go to
+// remap_block_u8_avx2. The weights and the blend are those of the other kernels, so the output is
+// bit-identical to them.
+// Two passes over chunks of 32 blocks: pass A computes the weights, window offsets, shuffle
+// indices and the path of every block (no image loads, no branches); pass B fetches and blends.
+// Splitting the long per-block dependency chain (position -> window address -> load -> shuffle ->
+// blend -> store) lets the out-of-order core overlap more blocks (~10-15 % faster than one pass).
+template <int C>
+__attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
+    const ImageView<const uint8_t>& src, uint8_t* RAYCAL_RESTRICT out, const float* RAYCAL_RESTRICT u0x,
+    const float* RAYCAL_RESTRICT dux, const float* RAYCAL_RESTRICT u0y, const float* RAYCAL_RESTRICT duy,
+    float ft, int x0, int x1, uint8_t fill) {
+  static_assert(C == 1 || C == 3, "mono or RGB");
+  constexpr int NB = 32;   // blocks per chunk
+  alignas(32) float FX[NB][8], FY[NB][8];
+  alignas(32) int32_t IA[NB][8], M[NB][8];
+  std::ptrdiff_t O0[NB], O4[NB];
+  int8_t kind[NB];         // 0 general, 2 two rows, 3 three rows
+  const __m256 vt = _mm256_set1_ps(ft);
+  const uint8_t* bytes = src.data;
+  const std::ptrdiff_t st = src.stride;
+  constexpr int span = C == 1 ? 14 : 3;
+  const int cbmax = C == 1 ? src.width - 16 : src.width - 6;
+  const int rmax = src.height - 3;
+  const bool windows = cbmax >= 0 && rmax >= 0;
+  const __m256i lim = _mm256_setr_epi16(span, span, span, span, 1, 1, 1, 1, span, span, span, span, 1, 1, 1, 1);
+  const __m256i bidx = C == 1 ? _mm256_setzero_si256() : _mm256_setr_epi32(0, 0, 0, 0, 4, 4, 4, 4);
+  const __m256i last = _mm256_set1_epi32(7), zero = _mm256_setzero_si256();
+  const __m256i k80 = _mm256_set1_epi32(static_cast<int>(0x80808000u));
+  // no window fits (image narrower than 16 bytes or lower than 3 rows): bounds no block meets
+  const unsigned ucbmax = windows ? static_cast<unsigned>(cbmax) : 0u, urmax = windows ? static_cast<unsigned>(rmax) : 0u;
+  const int wflag = windows;
+  int x = x0;
+  while (x + 8 <= x1) {
+    const int nb = std::min(NB, (x1 - x) / 8);
+    // pass A
+    for (int j = 0; j < nb; ++j) {
+      const int xx = x + 8 * j;
+      const __m256 sx = _mm256_fmadd_ps(vt, _mm256_loadu_ps(dux + xx), _mm256_loadu_ps(u0x + xx));
+      const __m256 sy = _mm256_fmadd_ps(vt, _mm256_loadu_ps(duy + xx), _mm256_loadu_ps(u0y + xx));
+      const __m256 flx = _mm256_floor_ps(sx), fly = _mm256_floor_ps(sy);
+      const __m256i ix = _mm256_cvttps_epi32(flx), iy = _mm256_cvttps_epi32(fly);
+      const __m256i cbv = _mm256_permutevar8x32_epi32(ix, bidx);
+      const __m256i r0v = _mm256_min_epi32(_mm256_permutevar8x32_epi32(iy, zero), _mm256_permutevar8x32_epi32(iy, last));
+      const __m256i dc = _mm256_sub_epi32(ix, cbv), dr = _mm256_sub_epi32(iy, r0v);
+      const __m256i excess = _mm256_subs_epu16(_mm256_packs_epi32(dc, dr), lim);
+      const int cb0 = _mm256_cvtsi256_si32(cbv), r0 = _mm256_cvtsi256_si32(r0v);
+      const int cb4 = C == 1 ? cb0 : _mm256_extract_epi32(cbv, 4);
+      // window bounds on the integer units (the vector units are the bottleneck), unsigned: a
+      // negative cb or r0 is huge; no branch
+      const int inb = (static_cast<unsigned>(cb0) <= ucbmax) & (static_cast<unsigned>(cb4) <= ucbmax) &
+                      (static_cast<unsigned>(r0) <= urmax);
+      const int ok = wflag & inb & _mm256_testz_si256(excess, excess);
+      kind[j] = static_cast<int8_t>(ok * (C == 3 && _mm256_testz_si256(dr, dr) ? 2 : 3));
+      _mm256_store_ps(FX[j], _mm256_sub_ps(sx, flx));
+      _mm256_store_ps(FY[j], _mm256_sub_ps(sy, fly));
+      _mm256_store_si256(reinterpret_cast<__m256i*>(M[j]), _mm256_sub_epi32(zero, dr));
+      _mm256_store_si256(reinterpret_cast<__m256i*>(IA[j]),
+                         _mm256_add_epi32(C == 1 ? dc : _mm256_add_epi32(dc, _mm256_add_epi32(dc, dc)), k80));
+      O0[j] = static_cast<std::ptrdiff_t>(r0) * st + static_cast<std::ptrdiff_t>(cb0) * C;
+      O4[j] = static_cast<std::ptrdiff_t>(r0) * st + static_cast<std::ptrdiff_t>(cb4) * C;
+    }
+    // pass B
+    for (int j = 0; j < nb; ++j, x += 8) {
+      if (!kind[j]) { remap_block_u8_avx2<C>(src, out, u0x, dux, u0y, duy, ft, x, fill); continue; }
+      const __m256 fx = _mm256_load_ps(FX[j]), fy = _mm256_load_ps(FY[j]);
+      const __m256i m = _mm256_load_si256(reinterpret_cast<const __m256i*>(M[j]));
+      const __m256i ia = _mm256_load_si256(reinterpret_cast<const __m256i*>(IA[j]));
+      const uint8_t* p0 = bytes + O0[j];
+      _mm_prefetch(reinterpret_cast<const char*>(p0 + 3 * st), _MM_HINT_T0);
+      if constexpr (C == 1) {
+        const __m256i R0 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0)));
+        const __m256i R1 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0 + st)));
+        const __m256i R2 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0 + 2 * st)));
+        const __m256i w = blend3(R0, R1, R2, ia, _mm256_add_epi32(ia, _mm256_set1_epi32(1)), m, fx, fy);
+        const __m128i p16 = _mm_packs_epi32(_mm256_castsi256_si128(w), _mm256_extracti128_si256(w, 1));
+        _mm_storel_epi64(reinterpret_cast<__m128i*>(out + x), _mm_packus_epi16(p16, p16));
+      } else {
+        const uint8_t* p4 = bytes + O4[j];
+        const __m256i R0 = window2(p0, p4), R1 = window2(p0 + st, p4 + st);
+        const __m256i one = _mm256_set1_epi32(1), three = _mm256_set1_epi32(3);
+        __m256i v0, v1, v2, i1 = _mm256_add_epi32(ia, one), i2 = _mm256_add_epi32(ia, _mm256_set1_epi32(2));
+        if (kind[j] == 2) {
+          v0 = blend2(R0, R1, ia, _mm256_add_epi32(ia, three), fx, fy);
+          v1 = blend2(R0, R1, i1, _mm256_add_epi32(i1, three), fx, fy);
+          v2 = blend2(R0, R1, i2, _mm256_add_epi32(i2, three), fx, fy);
+        } else {
+          const __m256i R2 = window2(p0 + 2 * st, p4 + 2 * st);
+          v0 = blend3(R0, R1, R2, ia, _mm256_add_epi32(ia, three), m, fx, fy);
+          v1 = blend3(R0, R1, R2, i1, _mm256_add_epi32(i1, three), m, fx, fy);
+          v2 = blend3(R0, R1, R2, i2, _mm256_add_epi32(i2, three), m, fx, fy);
+        }
+        const __m256i b8 = _mm256_packus_epi16(_mm256_packs_epi32(v0, v1), _mm256_packs_epi32(v2, v2));
+        const __m256i pk = _mm256_shuffle_epi8(b8, _mm256_setr_epi8(0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1,
+                                                                    0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1));
+        uint8_t* o = out + static_cast<std::ptrdiff_t>(x) * 3;
+        const __m128i l0 = _mm256_castsi256_si128(pk), l1 = _mm256_extracti128_si256(pk, 1);
+        _mm_storeu_si128(reinterpret_cast<__m128i*>(o), l0);
+        _mm_storel_epi64(reinterpret_cast<__m128i*>(o + 12), l1);
+        _mm_storeu_si32(o + 20, _mm_srli_si128(l1, 8));
+      }
+    }
+  }
+  if (x < x1) remap_block_scalar<C>(src, out, u0x, dux, u0y, duy, ft, x, x1, fill);
 }
 
 inline bool cpu_has_avx2() {
@@ -446,6 +584,46 @@ __attribute__((target("avx2,fma"))) inline void upsample_avx2(const float* X, co
     _mm256_storeu_ps(ox + x, _mm256_add_ps(_mm256_add_ps(a, _mm256_mul_ps(_mm256_loadu_ps(tx + x), d)), base));
   }
   for (; x < W; ++x) ox[x] = (X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]])) + (c + (plus_x ? static_cast<float>(x) : 0.f));
+}
+
+// upsample_avx2 of the x and y node values of one table row at once (positions ox = X(x) + x,
+// oy = Y(x) + cy, the same floats), with the differences to the previous table row's positions
+// (dx = ox - px, dy = oy - py) in the same pass: one index computation and one sweep instead of four
+__attribute__((target("avx2,fma"))) inline void upsample_xy_avx2(const float* X, const float* Y, const int32_t* kx,
+                                                                 const float* tx, float cy, const float* px,
+                                                                 const float* py, float* ox, float* oy, float* dx,
+                                                                 float* dy, int W) {
+  __m256 base = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);   // x (exact integers in float)
+  const __m256 eight = _mm256_set1_ps(8.f), vcy = _mm256_set1_ps(cy);
+  int x = 0;
+  for (; x + 8 <= W; x += 8, base = _mm256_add_ps(base, eight)) {
+    const int k0 = kx[x];
+    const __m256i K = _mm256_sub_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(kx + x)), _mm256_set1_epi32(k0));
+    const __m256 t = _mm256_loadu_ps(tx + x);
+    const __m256 ax = _mm256_permutevar8x32_ps(_mm256_loadu_ps(X + k0), K);
+    const __m256 bx = _mm256_sub_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(X + k0 + 1), K), ax);
+    const __m256 ay = _mm256_permutevar8x32_ps(_mm256_loadu_ps(Y + k0), K);
+    const __m256 by = _mm256_sub_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(Y + k0 + 1), K), ay);
+    const __m256 ux = _mm256_add_ps(_mm256_add_ps(ax, _mm256_mul_ps(t, bx)), base);
+    const __m256 uy = _mm256_add_ps(_mm256_add_ps(ay, _mm256_mul_ps(t, by)), vcy);
+    _mm256_storeu_ps(ox + x, ux);
+    _mm256_storeu_ps(oy + x, uy);
+    _mm256_storeu_ps(dx + x, _mm256_sub_ps(ux, _mm256_loadu_ps(px + x)));
+    _mm256_storeu_ps(dy + x, _mm256_sub_ps(uy, _mm256_loadu_ps(py + x)));
+  }
+  for (; x < W; ++x) {
+    ox[x] = (X[kx[x]] + tx[x] * (X[kx[x] + 1] - X[kx[x]])) + static_cast<float>(x);
+    oy[x] = (Y[kx[x]] + tx[x] * (Y[kx[x] + 1] - Y[kx[x]])) + cy;
+    dx[x] = ox[x] - px[x];
+    dy[x] = oy[x] - py[x];
+  }
+}
+
+// diff[x] = a[x] - b[x] (the row difference the remap kernels interpolate with)
+__attribute__((target("avx2,fma"))) inline void sub_rows_avx2(const float* a, const float* b, float* diff, int W) {
+  int x = 0;
+  for (; x + 8 <= W; x += 8) _mm256_storeu_ps(diff + x, _mm256_sub_ps(_mm256_loadu_ps(a + x), _mm256_loadu_ps(b + x)));
+  for (; x < W; ++x) diff[x] = a[x] - b[x];
 }
 
 // out[x] = a[x] + t (b[x] - a[x]) fused, as in the remap kernel
@@ -504,13 +682,13 @@ inline void remap_row(const ImageView<const T>& src, T* out, const float* mx, co
 // LV is linearly interpolated and the field is linear in LV).
 struct RowState {
   std::vector<int32_t> kx, lo;
-  std::vector<float> tx, n0x, n0y, n1x, n1y, mx, my, tlx, tly, u0x, u0y, u1x, u1y;
+  std::vector<float> tx, n0x, n0y, n1x, n1y, mx, my, tlx, tly, u0x, u0y, u1x, u1y, dux, duy;
   int cached = -1;
   explicit RowState(const ff::Tables& map, int W)
       : kx(W), tx(W), n0x(map.ncol + 9), n0y(map.ncol + 9), n1x(map.ncol + 9), n1y(map.ncol + 9),
         mx(W), my(W),
         tlx(static_cast<size_t>(map.n) * map.ncol), tly(static_cast<size_t>(map.n) * map.ncol),
-        u0x(W), u0y(W), u1x(W), u1y(W) {
+        u0x(W), u0y(W), u1x(W), u1y(W), dux(W), duy(W) {
     // transposed copies (term-major) so a table row's node values are n vectorisable axpys
     for (int k = 0; k < map.ncol; ++k)
       for (int i = 0; i < map.n; ++i) {
@@ -589,8 +767,21 @@ struct RowState {
       upsample(map, n0y.data(), u0y.data(), W, static_cast<float>(yl), false);
     }
     node_row_t(map, l1, n1x.data(), n1y.data());
+#if RAYCAL_AVX2_DISPATCH
+    if (map.ncol >= 2 && cpu_has_avx2()) {
+      upsample_xy_avx2(n1x.data(), n1y.data(), kx.data(), tx.data(), static_cast<float>(yl + map.step), u0x.data(),
+                       u0y.data(), u1x.data(), u1y.data(), dux.data(), duy.data(), W);
+      cached = l;
+      return;
+    }
+#endif
     upsample(map, n1x.data(), u1x.data(), W, 0.f, true);
     upsample(map, n1y.data(), u1y.data(), W, static_cast<float>(yl + map.step), false);
+#if RAYCAL_AVX2_DISPATCH
+    if (cpu_has_avx2()) { sub_rows_avx2(u1x.data(), u0x.data(), dux.data(), W); sub_rows_avx2(u1y.data(), u0y.data(), duy.data(), W); }
+    else
+#endif
+    for (int x = 0; x < W; ++x) { dux[x] = u1x[x] - u0x[x]; duy[x] = u1y[x] - u0y[x]; }
     cached = l;
   }
   void row(const ff::Tables& map, int y, int W) {
@@ -626,9 +817,9 @@ inline void rectify_rows(const ff::Tables& map, const ImageView<const T>& src, I
       if ((C == 1 || C == 3) && avx2) {
         st.prepare(map, y, W);
         if (C == 1)
-          remap_row_u8_avx2<1>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, fill);
+          remap_row_u8_avx2<1>(src, out, st.u0x.data(), st.dux.data(), st.u0y.data(), st.duy.data(), st.ft, a, b, fill);
         else
-          remap_row_u8_avx2<3>(src, out, st.u0x.data(), st.u1x.data(), st.u0y.data(), st.u1y.data(), st.ft, a, b, fill);
+          remap_row_u8_avx2<3>(src, out, st.u0x.data(), st.dux.data(), st.u0y.data(), st.duy.data(), st.ft, a, b, fill);
         continue;
       }
     }
