@@ -1,11 +1,15 @@
 """Chessboard corner detection with consistent ids, rejection of wrong grids and per-corner covariance.
 
 Pipeline (:func:`detect_chessboard`)
-    1. Candidates, in order, until one passes the checks of step 2: OpenCV's
-       ``findChessboardCornersSB`` (``CALIB_CB_EXHAUSTIVE | CALIB_CB_ACCURACY``) on the image, the
-       classic ``findChessboardCorners`` (adaptive threshold, normalisation), and both again on the
-       image upsampled ×2 (small squares in fisheye and catadioptric images). Upsampled coordinates
-       map back with ``x = (x' − 0.5)/2`` (pixel centres at integers, CONVENTIONS §1).
+    1. Candidates, in order, until one passes the checks of step 2: the classic
+       ``findChessboardCorners`` (adaptive threshold, normalisation; the fast path for sharp,
+       well-lit boards), OpenCV's ``findChessboardCornersSB`` (``CALIB_CB_EXHAUSTIVE |
+       CALIB_CB_ACCURACY``), and SB and classic again on the image upsampled ×2 (small squares in
+       fisheye and catadioptric images). Upsampled coordinates map back with ``x = (x' − 0.5)/2``
+       (pixel centres at integers, CONVENTIONS §1). Images larger than ``_FIND_MAX`` are searched
+       on a reduced copy first (``x = (x' + 0.5) s − 0.5``), then at full size.
+       Steps 2–4 read only the board's window of the image (:func:`board_window`): the noise level
+       σ_n is that of the window, and a large image costs what its board's area costs.
     2. Checks on the grid of ``rows × cols`` corners: every cell has the same orientation (no fold or
        crossing), the grid is smooth (second differences along rows and columns small against the
        spacing), the squares alternate in brightness with clear contrast, and the symmetric
@@ -81,15 +85,48 @@ def to_gray(image) -> np.ndarray:
     return img
 
 
+# the board is searched on a copy whose longer side is at most this (a power-of-two area reduction):
+# OpenCV's detectors cost grows with the image, the refinement runs on the full image in windows
+_FIND_MAX = 2048
+
+
+def _find_scale(shape) -> int:
+    """The reduction ``f`` (a power of two) for the search copy of an image of ``shape``."""
+    f = 1
+    while max(shape[:2]) / f > _FIND_MAX:
+        f *= 2
+    return f
+
+
+def _reduced(gray, f):
+    """``gray`` reduced by ``f`` (area average) and the map of its pixel centres back to ``gray``."""
+    if f == 1:
+        return gray, lambda c: c
+    h, w = gray.shape
+    small = cv2.resize(gray, (w // f, h // f), interpolation=cv2.INTER_AREA)
+    s = np.array([w / small.shape[1], h / small.shape[0]])
+    return small, lambda c: (c + 0.5) * s - 0.5
+
+
 def _candidates(gray, cols, rows):
-    """Yield ``(method, (rows, cols, 2) grid)`` candidates from OpenCV's detectors."""
+    """Yield ``(method, (rows, cols, 2) grid)`` candidates from OpenCV's detectors, cheapest first:
+    the classic detector (the sharp, well-lit case: a few ms), then the sector-based one, on the
+    image (large images: on a reduced copy first, the grid mapped back), then both on the image
+    upsampled ×2 (small squares in fisheye and catadioptric images; images up to ``_FIND_MAX``)."""
     size = (cols, rows)
-    ok, c = cv2.findChessboardCornersSB(gray, size, _E | _A)
-    if ok:
-        yield "sb", c.reshape(rows, cols, 2).astype(np.float64)
-    ok, c = cv2.findChessboardCorners(gray, size, _CLASSIC)
-    if ok:
-        yield "classic", c.reshape(rows, cols, 2).astype(np.float64)
+    f = _find_scale(gray.shape)
+    levels = [f] + ([1] if f > 1 else [])
+    for lev in levels:
+        img, back = _reduced(gray, lev)
+        tag = "" if lev == 1 else f"-/{lev}"
+        ok, c = cv2.findChessboardCorners(img, size, _CLASSIC)
+        if ok:
+            yield "classic" + tag, back(c.reshape(rows, cols, 2).astype(np.float64))
+        ok, c = cv2.findChessboardCornersSB(img, size, _E | _A)
+        if ok:
+            yield "sb" + tag, back(c.reshape(rows, cols, 2).astype(np.float64))
+    if f > 1:
+        return
     up = cv2.resize(gray, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
     ok, c = cv2.findChessboardCornersSB(up, size, _E | _A)
     if ok:
@@ -100,8 +137,10 @@ def _candidates(gray, cols, rows):
 
 
 def _partial_candidates(gray, cols, rows):
-    for scale in (1, 2):
-        img = gray if scale == 1 else cv2.resize(gray, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
+    f = _find_scale(gray.shape)
+    small, back = _reduced(gray, f)
+    for scale in ((1,) if f > 1 else (1, 2)):
+        img = small if scale == 1 else cv2.resize(gray, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
         try:
             ok, c, meta = cv2.findChessboardCornersSBWithMeta(img, (3, 3), _E | _A | cv2.CALIB_CB_LARGER)
         except cv2.error:
@@ -112,9 +151,8 @@ def _partial_candidates(gray, cols, rows):
         if rr * cc != len(c):
             continue
         g = c.reshape(rr, cc, 2).astype(np.float64)
-        if scale == 2:
-            g = (g - 0.5) / 2.0
-        yield f"sb-larger{'-x2' if scale == 2 else ''}", g
+        g = (g - 0.5) / 2.0 if scale == 2 else back(g)
+        yield f"sb-larger{'-x2' if scale == 2 else (f'-/{f}' if f > 1 else '')}", g
 
 
 def _cell_cross(g):
@@ -397,6 +435,20 @@ def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float
     return bool(np.any(np.bincount(side_of, weights=xj, minlength=len(need)) > np.array(need)))
 
 
+def board_window(shape, g, max_radius: float = 12.0):
+    """``(x0, y0, x1, y1)``: the part of an image of ``shape`` that the refinement and the checks
+    of grid ``g`` read — the grid's bounding box grown by one and a quarter of its largest step
+    (the probes of :func:`grid_extends` lie one step outside), their windows and the smoothing's
+    reach — so that their cost grows with the board's area, not the image's."""
+    h, w = shape[:2]
+    steps = [np.linalg.norm(np.diff(g, axis=a), axis=-1) for a in (0, 1) if g.shape[a] > 1]
+    step = max(float(np.nanmax(s_)) for s_ in steps) if steps else 0.0
+    m = int(np.ceil(1.25 * step + 2 * max_radius + 30))
+    lo = np.floor(np.nanmin(g.reshape(-1, 2), 0)).astype(int) - m
+    hi = np.ceil(np.nanmax(g.reshape(-1, 2), 0)).astype(int) + m + 1
+    return max(0, lo[0]), max(0, lo[1]), min(w, hi[0]), min(h, hi[1])
+
+
 def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = False,
                       partial: bool = False, refine: bool = True,
                       min_fraction: float = 0.8) -> Detection | None:
@@ -409,9 +461,6 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
     counts them); a board with fewer than ``min_fraction`` good corners is rejected.
     """
     gray = to_gray(image)
-    gray_f = gray.astype(np.float64)
-    sigma_n = noise_sigma(gray)
-    prep = None                     # smoothed image, made when the first candidate gets refined
     gens = [(_candidates(gray, cols, rows), False)]
     if partial:
         gens.append((_partial_candidates(gray, cols, rows), True))
@@ -432,7 +481,15 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
             orient, g = co
             if g.shape[:2] != (rr, cc):     # transposed square grid keeps its shape
                 continue
-            prep = prep if prep is not None else prepare(gray_f)
+            # everything below reads only the board's window of the image (noise level, smoothing,
+            # refinement, checks); coordinates there are shifted by its origin
+            x0, y0, x1, y1 = board_window(gray.shape, g)
+            o = np.array([x0, y0], np.float64)
+            gray_w = gray[y0:y1, x0:x1]
+            gray_f = gray_w.astype(np.float64)
+            sigma_n = noise_sigma(gray_w)
+            prep = prepare(gray_f)
+            g = g - o
             px, cov, ok = refine_grid(gray_f, g, sigma_n, prep=prep)
             if ok.mean() < min_fraction or ok.sum() < 4:
                 continue
@@ -451,7 +508,7 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
                 px = g
             r, c = np.mgrid[0:rr, 0:cc]
             ids = (r * cols + c)[ok].astype(np.int64)
-            px = px[ok]
+            px = px[ok] + o
             cov = cov[ok]
             return Detection(ids, px, cov,
                              {"method": method, "orientation": orient, "sigma_n": sigma_n,

@@ -77,6 +77,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse as _sparse
 
+try:                                        # the compiled estimator (cpp/python/_detect.cpp)
+    from ..core import _detect as _native
+except ImportError:                         # not built: the NumPy implementation below
+    _native = None
+
 
 @dataclass
 class RefineResult:
@@ -314,7 +319,7 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
                      max_shift=2.0, tol: float = 1e-3, presmooth: float = 0.7,
                      interp: str = "bspline", quadratic: bool = True, settle: float = 0.02,
                      inflate: bool = False, want_cov: bool = True,
-                     want_influence: bool = False) -> RefineResult:
+                     want_influence: bool = False, native: bool | None = None) -> RefineResult:
     """Refine X-junctions at ``pixels (N, 2)`` with per-corner window ``radius (N,)`` (px).
 
     ``image``: 2-D array (grey levels) or a :class:`Prepared` one. The estimator works on the image
@@ -327,7 +332,9 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     ``want_cov=False`` skips the noise propagation (``cov`` and ``sigma_res`` are then NaN; the
     positions and ``ok`` are unchanged); ``want_influence=True`` also returns the influence of
     every raw pixel on ``ĉ`` (``influence``, ``patch_origin``), for correlated noise
-    (:func:`raycal.detect.covariance.corner_covariance`).
+    (:func:`raycal.detect.covariance.corner_covariance`). ``native``: use the compiled estimator
+    (``raycal.core._detect``, same results to round-off; ``interp="bspline"`` only); default: when
+    it is built.
 
     All corners are solved together (vectorised over corners and window pixels; a corner leaves the
     iteration when it has converged). The window of offsets ``k`` around the rounded estimate
@@ -353,6 +360,16 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     if n == 0:
         return RefineResult(c, np.zeros((0, 2, 2)), np.zeros(0, bool), np.zeros(0), rad)
     rmax = int(np.ceil(rad.max())) if n else 2
+    if native is None:
+        native = _native is not None and bspline
+    if native:
+        if _native is None or not bspline:
+            raise ValueError("refine_symmetric: the compiled estimator needs raycal.core._detect "
+                             "(tools/dev-build) and interp='bspline'")
+        return _refine_native(prep, at_px, c, rad, max_shift, rmax, sigma_n=sigma_n,
+                              max_iter=max_iter, tol=tol, presmooth=presmooth, quadratic=quadratic,
+                              settle=settle, inflate=inflate, want_cov=want_cov,
+                              want_influence=want_influence)
     ky, kx = np.mgrid[-rmax:rmax + 1, -rmax:rmax + 1]
     disc = (kx * kx + ky * ky <= (rmax + 0.7072) ** 2).ravel()
     kx = kx.ravel()[disc].astype(np.float64)
@@ -565,6 +582,30 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     if want_influence:
         out.influence = np.matmul(minv[:, :2], bcoef.transpose(0, 2, 1)).reshape(n, 2, side, side)
         out.patch_origin = np.concatenate([bx, by], 1) - off
+    return out
+
+
+def _refine_native(prep, at_px, c, rad, max_shift, rmax, *, sigma_n, max_iter, tol, presmooth,
+                   quadratic, settle, inflate, want_cov, want_influence):
+    """:func:`refine_symmetric` (B-spline) by the compiled estimator, one call for all corners."""
+    kern = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
+    ke = residual_kernel(presmooth, "bspline")
+    ka = np.convolve(ke, ke)
+    rho = ka / ka[(len(ka) - 1) // 2]
+    px, ok, sres, dof, cov, infl, org = _native.refine_symmetric(
+        np.ascontiguousarray(prep.img, dtype=np.float64), np.ascontiguousarray(at_px, dtype=np.float64),
+        np.ascontiguousarray(c), np.ascontiguousarray(rad), np.ascontiguousarray(max_shift, dtype=np.float64),
+        np.ascontiguousarray(kern), float(sigma_n), int(max_iter), float(tol), float(settle),
+        bool(quadratic), bool(inflate), bool(want_cov), bool(want_influence), int(rmax),
+        float(2.0 * np.sum(rho * rho) ** 2))
+    ok = np.asarray(ok, bool)
+    if not want_cov:
+        nan = np.full(len(c), np.nan)
+        return RefineResult(px, np.full((len(c), 2, 2), np.nan), ok, nan, rad)
+    out = RefineResult(px, cov, ok, sres, rad, dof=dof, kernel=ke)
+    if want_influence:
+        out.influence = infl
+        out.patch_origin = org
     return out
 
 

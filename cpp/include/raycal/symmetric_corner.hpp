@@ -1,0 +1,529 @@
+// Point-symmetry refinement of chessboard corners (X-junctions) with the first-order propagation
+// of pixel noise: the compiled form of raycal.detect.refine.refine_symmetric for the cubic
+// B-spline sampling (interp="bspline"), with or without the quadratic warp of the symmetry.
+// Dependency-free; the Python reference and the model's derivation are in
+// src/raycal/detect/refine.py (tests/test_detect_native.py checks both agree).
+//
+// Per corner c with window radius R, for the integer pixels p_k of the disc |k| <= ceil(R) + 0.7072
+// around base = round(c):  r_k = S(p_k) - I(2c - p_k + q(delta_k)),  w_k = (1 - |delta_k|^2/R^2)^2,
+// S the spline at the pixel (stencil 1/6, 2/3, 1/6), I the spline with coefficients img; damped
+// Gauss-Newton on (c, q); then the map B_i of every raw pixel on the parameters (scatter, and the
+// pre-smoothing as its adjoint), Cov = M^-1 (sum B B^T) M^-1 and the a-posteriori residual level.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+namespace raycal {
+namespace symcorner {
+
+struct Image {
+  const double* img;   // smoothed image: the spline's coefficients (h*w, row-major)
+  const double* at;    // the spline at the integer pixels (h*w)
+  int64_t h, w;
+};
+
+struct Options {
+  double sigma_n = 1.0;
+  int max_iter = 30;
+  double tol = 1e-3;
+  double settle = 0.02;
+  bool quadratic = true;
+  bool inflate = false;
+  bool want_cov = true;
+  bool want_influence = false;
+  int64_t rmax = 2;              // ceil(max radius) over the batch: sets the common patch size
+  std::vector<double> kern;      // pre-smoothing kernel (odd length, normalised)
+  double dof_div = 1.0;          // 2 (sum rho^2)^2 of the residual kernel's correlation
+};
+
+struct Result {
+  double c[2];
+  bool ok;
+  double sres, dof;
+  double cov[4];
+  int iters;
+  int64_t origin[2];
+};
+
+inline void bspline_w(double f, double* w, double* d) {
+  const double g = 1.0 - f, f2 = f * f, f3 = f2 * f;
+  const double s6 = 1.0 / 6.0;       // products, not divisions (1-ulp different from refine.py)
+  w[0] = g * g * g * s6;
+  w[1] = 0.5 * f3 - f2 + 2.0 / 3.0;
+  w[2] = -0.5 * f3 + 0.5 * f2 + 0.5 * f + 1.0 / 6.0;
+  w[3] = f3 * s6;
+  d[0] = -0.5 * g * g;
+  d[1] = 1.5 * f2 - 2.0 * f;
+  d[2] = -1.5 * f2 + f + 0.5;
+  d[3] = 0.5 * f2;
+}
+
+// cond2(a) < limit for a symmetric matrix (cyclic Jacobi eigenvalues); false when not finite
+inline bool sym_cond_ok(const double* a, int n, double limit = 1e10) {
+  double m[64];
+  for (int i = 0; i < n * n; ++i) {
+    if (!std::isfinite(a[i])) return false;
+    m[i] = a[i];
+  }
+  for (int sweep = 0; sweep < 60; ++sweep) {
+    double off = 0, dia = 0;
+    for (int i = 0; i < n; ++i) {
+      dia += m[i * n + i] * m[i * n + i];
+      for (int j = i + 1; j < n; ++j) off += m[i * n + j] * m[i * n + j];
+    }
+    if (off <= 1e-30 * dia || off == 0.0) break;
+    for (int p = 0; p < n; ++p)
+      for (int q = p + 1; q < n; ++q) {
+        const double apq = m[p * n + q];
+        if (apq == 0.0) continue;
+        const double app = m[p * n + p], aqq = m[q * n + q];
+        const double theta = (aqq - app) / (2.0 * apq);
+        const double t = (theta >= 0 ? 1.0 : -1.0) / (std::fabs(theta) + std::sqrt(theta * theta + 1.0));
+        const double cs = 1.0 / std::sqrt(t * t + 1.0), sn = t * cs;
+        for (int k = 0; k < n; ++k) {
+          const double akp = m[k * n + p], akq = m[k * n + q];
+          m[k * n + p] = cs * akp - sn * akq;
+          m[k * n + q] = sn * akp + cs * akq;
+        }
+        for (int k = 0; k < n; ++k) {
+          const double apk = m[p * n + k], aqk = m[q * n + k];
+          m[p * n + k] = cs * apk - sn * aqk;
+          m[q * n + k] = sn * apk + cs * aqk;
+        }
+      }
+  }
+  double lo = m[0], hi = m[0];
+  for (int i = 1; i < n; ++i) {
+    lo = std::min(lo, m[i * n + i]);
+    hi = std::max(hi, m[i * n + i]);
+  }
+  return hi < limit * lo;
+}
+
+// inverse by Gauss-Jordan with partial pivoting; false when singular
+inline bool invert(const double* a, double* out, int n) {
+  double m[64], r[64];
+  for (int i = 0; i < n * n; ++i) { m[i] = a[i]; r[i] = 0.0; }
+  for (int i = 0; i < n; ++i) r[i * n + i] = 1.0;
+  for (int col = 0; col < n; ++col) {
+    int piv = col;
+    for (int i = col + 1; i < n; ++i)
+      if (std::fabs(m[i * n + col]) > std::fabs(m[piv * n + col])) piv = i;
+    if (m[piv * n + col] == 0.0) return false;
+    if (piv != col)
+      for (int k = 0; k < n; ++k) { std::swap(m[col * n + k], m[piv * n + k]); std::swap(r[col * n + k], r[piv * n + k]); }
+    const double d = 1.0 / m[col * n + col];
+    for (int k = 0; k < n; ++k) { m[col * n + k] *= d; r[col * n + k] *= d; }
+    for (int i = 0; i < n; ++i) {
+      if (i == col) continue;
+      const double f = m[i * n + col];
+      if (f == 0.0) continue;
+      for (int k = 0; k < n; ++k) { m[i * n + k] -= f * m[col * n + k]; r[i * n + k] -= f * r[col * n + k]; }
+    }
+  }
+  for (int i = 0; i < n * n; ++i) out[i] = r[i];
+  return true;
+}
+
+// per-window-pixel quantities of one evaluation
+struct Eval {
+  std::vector<double> wt, r, jac;            // jac: npar * K (parameter-major)
+  std::vector<int64_t> pxi, pyi, qx0, qy0;
+  std::vector<double> wx, wy;                // 4 * K
+  int K = 0;
+};
+
+class Refiner {
+ public:
+  Refiner(const Image& im, const Options& o) : im_(im), o_(o) {}
+
+  void window(double rad) {
+    const int64_t R = (int64_t)std::ceil(rad);
+    kx_.clear();
+    ky_.clear();
+    const double lim = (R + 0.7072) * (R + 0.7072);
+    for (int64_t y = -R; y <= R; ++y)
+      for (int64_t x = -R; x <= R; ++x)
+        if ((double)(x * x + y * y) <= lim) { kx_.push_back((double)x); ky_.push_back((double)y); }
+  }
+
+  struct Pix {
+    double wt, r, jac[8], wx[4], wy[4];
+    int64_t pxi, pyi, qx0, qy0;
+  };
+
+  static inline int64_t ifloor(double x) {
+    const int64_t i = (int64_t)x;
+    return i - (int64_t)((double)i > x);
+  }
+
+  // residual, weight and Jacobian of window pixel k; false (and only wt = 0 set) where the weight
+  // is zero, when ``skip``
+  inline bool pixel(int k, const double* c, const double* base, const double* quad, double rad,
+                    const double* a, double irad, Pix& o, bool skip) const {
+    const int64_t w = im_.w, h = im_.h;
+    const double lo = 2.0, sm = 1.0;
+    const double* img = im_.img;
+    const double px = base[0] + kx_[k], py = base[1] + ky_[k];
+    const double dx = px - c[0], dy = py - c[1];
+    const double u = dx * irad, v = dy * irad;
+    const double d2 = u * u + v * v;
+    if (skip && d2 >= 1.0) { o.wt = 0.0; return false; }
+    double qx = c[0] - dx, qy = c[1] - dy;
+    const double m0 = u * u, m1 = u * v, m2 = v * v;
+    if (o_.quadratic) {
+      qx = qx + (quad[0] * m0 + quad[1] * m1 + quad[2] * m2);
+      qy = qy + (quad[3] * m0 + quad[4] * m1 + quad[5] * m2);
+    }
+    const double t1 = std::max(1.0 - d2, 0.0);
+    double wt = t1 * t1;
+    const bool inside = px >= sm && px <= w - 1 - sm && py >= sm && py <= h - 1 - sm &&
+                        qx >= lo && qx < w - 1 - lo && qy >= lo && qy < h - 1 - lo;
+    if (!inside) wt = 0.0;
+    if (skip && wt == 0.0) { o.wt = 0.0; return false; }
+    const int64_t pxi = (int64_t)std::min(std::max(px, 0.0), (double)(w - 1));
+    const int64_t pyi = (int64_t)std::min(std::max(py, 0.0), (double)(h - 1));
+    const double qxc = std::min(std::max(qx, lo), w - 1.000001 - lo);
+    const double qyc = std::min(std::max(qy, lo), h - 1.000001 - lo);
+    const int64_t x0 = std::min<int64_t>(std::max<int64_t>(ifloor(qxc), 1), w - 3);
+    const int64_t y0 = std::min<int64_t>(std::max<int64_t>(ifloor(qyc), 1), h - 3);
+    double dxw[4], dyw[4];
+    double* wx = o.wx;
+    double* wy = o.wy;
+    bspline_w(qxc - x0, wx, dxw);
+    bspline_w(qyc - y0, wy, dyw);
+    double val = 0, gx = 0, gy = 0;
+    for (int j = 0; j < 4; ++j) {
+      const double* row = img + (y0 + j - 1) * w + (x0 - 1);
+      const double rw = wx[0] * row[0] + wx[1] * row[1] + wx[2] * row[2] + wx[3] * row[3];
+      const double dr = dxw[0] * row[0] + dxw[1] * row[1] + dxw[2] * row[2] + dxw[3] * row[3];
+      val += wy[j] * rw;
+      gx += wy[j] * dr;
+      gy += dyw[j] * rw;
+    }
+    o.wt = wt;
+    o.r = im_.at[pyi * w + pxi] - val;
+    if (o_.quadratic) {
+      const double a0 = a[0], a1 = a[1], a2 = a[2], a3 = a[3], a4 = a[4], a5 = a[5];
+      const double dqx_dx = 2 * a0 * u + a1 * v, dqx_dy = a1 * u + 2 * a2 * v;
+      const double dqy_dx = 2 * a3 * u + a4 * v, dqy_dy = a4 * u + 2 * a5 * v;
+      o.jac[0] = -(gx * (2 - dqx_dx) - gy * dqy_dx);
+      o.jac[1] = -(-gx * dqx_dy + gy * (2 - dqy_dy));
+      o.jac[2] = -gx * m0;
+      o.jac[3] = -gx * m1;
+      o.jac[4] = -gx * m2;
+      o.jac[5] = -gy * m0;
+      o.jac[6] = -gy * m1;
+      o.jac[7] = -gy * m2;
+    } else {
+      o.jac[0] = -2.0 * gx;
+      o.jac[1] = -2.0 * gy;
+    }
+    o.pxi = pxi; o.pyi = pyi; o.qx0 = x0; o.qy0 = y0;
+    return true;
+  }
+
+  void evaluate(const double* c, const double* base, const double* quad, double rad, Eval& e) const {
+    const int K = (int)kx_.size(), np = o_.quadratic ? 8 : 2;
+    e.K = K;
+    e.wt.resize(K);
+    e.r.resize(K);
+    e.jac.resize((size_t)np * K);
+    e.pxi.resize(K); e.pyi.resize(K); e.qx0.resize(K); e.qy0.resize(K);
+    e.wx.resize(4 * (size_t)K); e.wy.resize(4 * (size_t)K);
+    Pix o;
+    double a[6];
+    for (int i = 0; i < 6; ++i) a[i] = quad[i] / rad;
+    for (int k = 0; k < K; ++k) {
+      pixel(k, c, base, quad, rad, a, 1.0 / rad, o, false);
+      e.wt[k] = o.wt;
+      e.r[k] = o.r;
+      for (int a = 0; a < np; ++a) e.jac[(size_t)a * K + k] = o.jac[a];
+      e.pxi[k] = o.pxi; e.pyi[k] = o.pyi; e.qx0[k] = o.qx0; e.qy0[k] = o.qy0;
+      for (int t = 0; t < 4; ++t) { e.wx[4 * k + t] = o.wx[t]; e.wy[4 * k + t] = o.wy[t]; }
+    }
+  }
+
+  // normal matrix (upper triangle accumulated, then mirrored) and gradient in one pass
+  template <int NP>
+  void accumulate(const double* c, const double* base, const double* quad, double rad, double* mm,
+                  double* g) const {
+    const int K = (int)kx_.size();
+    double acc[NP * (NP + 1) / 2] = {0}, gg[NP] = {0};
+    Pix o;
+    double a[6];
+    for (int i = 0; i < 6; ++i) a[i] = quad[i] / rad;
+    const double irad = 1.0 / rad;
+    for (int k = 0; k < K; ++k) {
+      if (!pixel(k, c, base, quad, rad, a, irad, o, true)) continue;
+      double wj[NP];
+      for (int a = 0; a < NP; ++a) wj[a] = o.jac[a] * o.wt;
+      int t = 0;
+      for (int a = 0; a < NP; ++a) {
+        gg[a] += wj[a] * o.r;
+        for (int b = a; b < NP; ++b) acc[t++] += wj[a] * o.jac[b];
+      }
+    }
+    int t = 0;
+    for (int a = 0; a < NP; ++a) {
+      g[a] = gg[a];
+      for (int b = a; b < NP; ++b) mm[a * NP + b] = mm[b * NP + a] = acc[t++];
+    }
+  }
+
+  // normal matrix and gradient of one evaluation
+  static void normal(const Eval& e, int np, double* mm, double* g) {
+    for (int i = 0; i < np * np; ++i) mm[i] = 0.0;
+    for (int i = 0; i < np; ++i) g[i] = 0.0;
+    const int K = e.K;
+    for (int a = 0; a < np; ++a) {
+      const double* ja = e.jac.data() + (size_t)a * K;
+      double s = 0;
+      for (int k = 0; k < K; ++k) s += ja[k] * e.wt[k] * e.r[k];
+      g[a] = s;
+      for (int b = a; b < np; ++b) {
+        const double* jb = e.jac.data() + (size_t)b * K;
+        double t = 0;
+        for (int k = 0; k < K; ++k) t += ja[k] * e.wt[k] * jb[k];
+        mm[a * np + b] = mm[b * np + a] = t;
+      }
+    }
+  }
+
+  // refine one corner; influence (2 * side * side) written when requested
+  void run(const double* c0, double radius, double max_shift, Result& res, double* influence) {
+    const int np = o_.quadratic ? 8 : 2;
+    const double rad = std::max(radius, 1.5);
+    window(rad);
+    double c[2] = {c0[0], c0[1]};
+    double base[2] = {std::nearbyint(c[0]), std::nearbyint(c[1])};
+    double quad[6] = {0, 0, 0, 0, 0, 0};
+    bool converged = false;
+    double last = std::numeric_limits<double>::infinity();
+    double mm[64], g[8], sc[8], mn[64], minv[64], eye[64];
+    for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
+    int it = 0;
+    for (; it < o_.max_iter && !converged; ++it) {
+      if (o_.quadratic) accumulate<8>(c, base, quad, rad, mm, g);
+      else accumulate<2>(c, base, quad, rad, mm, g);
+      for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
+      for (int i = 0; i < np; ++i)
+        for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j] + (i == j ? 1e-3 : 0.0);
+      // with the damping and unit diagonal cond(mn) <= np / 1e-3: the conditioning test of the
+      // Python reference reduces to finiteness here
+      bool good = true;
+      for (int i = 0; i < np * np; ++i) good = good && std::isfinite(mn[i]);
+      if (!invert(good ? mn : eye, minv, np)) { good = false; invert(eye, minv, np); }
+      double step[8];
+      for (int i = 0; i < np; ++i) {
+        double s = 0;
+        for (int j = 0; j < np; ++j) s += minv[i * np + j] * (g[j] / sc[j]);
+        step[i] = good ? -s / sc[i] : 0.0;
+      }
+      step[0] = std::min(std::max(step[0], -1.0), 1.0);
+      step[1] = std::min(std::max(step[1], -1.0), 1.0);
+      c[0] += step[0];
+      c[1] += step[1];
+      if (o_.quadratic)
+        for (int i = 0; i < 6; ++i) quad[i] += std::min(std::max(step[2 + i], -0.5), 0.5);
+      const double tr = minv[0] / sc[0] / sc[0] + minv[np + 1] / sc[1] / sc[1];
+      const double sd = o_.sigma_n * std::sqrt(std::max(tr, 0.0));
+      const double lim = std::max(o_.tol, 0.02 * sd);
+      const double stepn = std::sqrt(step[0] * step[0] + step[1] * step[1]);
+      converged = good && stepn < lim;
+      last = good ? stepn : std::numeric_limits<double>::infinity();
+      if (std::max(std::fabs(c[0] - base[0]), std::fabs(c[1] - base[1])) > 0.5) {
+        base[0] = std::nearbyint(c[0]);
+        base[1] = std::nearbyint(c[1]);
+      }
+    }
+    evaluate(c, base, quad, rad, ev_);
+    normal(ev_, np, mm, g);
+    for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
+    for (int i = 0; i < np; ++i)
+      for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j];
+    const bool cond = sym_cond_ok(mn, np);
+    bool ok = (converged || last < o_.settle) && cond &&
+              std::max(std::fabs(c[0] - c0[0]), std::fabs(c[1] - c0[1])) <= max_shift;
+    ok = ok && c[0] >= 0 && c[0] <= im_.w - 1 && c[1] >= 0 && c[1] <= im_.h - 1;
+    res.c[0] = c[0];
+    res.c[1] = c[1];
+    res.ok = ok;
+    res.iters = it;
+    const double nan = std::numeric_limits<double>::quiet_NaN();
+    res.sres = res.dof = nan;
+    for (double& v : res.cov) v = nan;
+    if (!o_.want_cov) return;
+    covariance(c, base, rad, np, ok, mn, sc, res, influence);
+  }
+
+ private:
+  void covariance(const double* c, const double* base, double rad, int np, bool ok, const double* mn,
+                  const double* sc, Result& res, double* influence) {
+    const Eval& e = ev_;
+    const int K = e.K;
+    const std::vector<double>& kern = o_.kern;
+    const int kr = ((int)kern.size() - 1) / 2;
+    const int64_t off = o_.rmax + 4 + 1 + kr, side = 2 * off + 1, npatch = side * side;
+    const int64_t bx = (int64_t)base[0], by = (int64_t)base[1];
+    static const double selfw[3] = {1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0};
+    static const int offs[4] = {-1, 0, 1, 2};
+    A_.assign((size_t)npatch * np, 0.0);
+    for (int k = 0; k < K; ++k) {
+      const double wt = e.wt[k];
+      if (wt == 0.0) continue;
+      double jk[8];
+      for (int a = 0; a < np; ++a) jk[a] = e.jac[(size_t)a * K + k];
+      const int64_t p0 = (e.pyi[k] - by + off) * side + (e.pxi[k] - bx + off);
+      for (int j = 0; j < 3; ++j)
+        for (int i = 0; i < 3; ++i) {
+          int64_t idx = std::min(std::max<int64_t>(p0 + (j - 1) * side + (i - 1), 0), npatch - 1);
+          const double cf = (selfw[j] * selfw[i]) * wt;
+          double* dst = A_.data() + idx * np;
+          for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+        }
+      const int64_t t0 = (e.qy0[k] - by + off) * side + (e.qx0[k] - bx + off);
+      for (int j = 0; j < 4; ++j) {
+        const double aj = e.wy[4 * k + j] * (-wt);
+        for (int i = 0; i < 4; ++i) {
+          int64_t idx = std::min(std::max<int64_t>(t0 + offs[j] * side + offs[i], 0), npatch - 1);
+          const double cf = aj * e.wx[4 * k + i];
+          double* dst = A_.data() + idx * np;
+          for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+        }
+      }
+    }
+    // the pre-smoothing's adjoint (symmetric kernel, zero outside the patch): rows, then columns
+    if (kr > 0) {
+      T_.assign((size_t)npatch * np, 0.0);
+      for (int64_t y = 0; y < side; ++y)
+        for (int64_t x = 0; x < side; ++x) {
+          double* dst = T_.data() + (y * side + x) * np;
+          for (int t = -kr; t <= kr; ++t) {
+            const int64_t xx = x + t;
+            if (xx < 0 || xx >= side) continue;
+            const double kt = kern[t + kr];
+            const double* src = A_.data() + (y * side + xx) * np;
+            for (int a = 0; a < np; ++a) dst[a] += kt * src[a];
+          }
+        }
+      std::fill(A_.begin(), A_.end(), 0.0);
+      for (int64_t y = 0; y < side; ++y)
+        for (int t = -kr; t <= kr; ++t) {
+          const int64_t yy = y + t;
+          if (yy < 0 || yy >= side) continue;
+          const double kt = kern[t + kr];
+          const double* src = T_.data() + yy * side * np;
+          double* dst = A_.data() + y * side * np;
+          for (int64_t q = 0; q < side * np; ++q) dst[q] += kt * src[q];
+        }
+    }
+    double bbt[64] = {0};
+    for (int64_t p = 0; p < npatch; ++p) {
+      const double* b = A_.data() + p * np;
+      for (int a = 0; a < np; ++a) {
+        if (b[a] == 0.0) continue;
+        for (int d = a; d < np; ++d) bbt[a * np + d] += b[a] * b[d];
+      }
+    }
+    for (int a = 0; a < np; ++a)
+      for (int d = 0; d < a; ++d) bbt[a * np + d] = bbt[d * np + a];
+    double eye[64], mi[64], minv[64];
+    for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
+    if (!invert(ok ? mn : eye, mi, np)) invert(eye, mi, np);
+    for (int i = 0; i < np; ++i)
+      for (int j = 0; j < np; ++j) minv[i * np + j] = mi[i * np + j] / sc[i] / sc[j];
+    // cov = (M^-1 BBt M^-1)[:2, :2]; tr(M^-1 BBt)
+    double mb[64];
+    for (int i = 0; i < np; ++i)
+      for (int j = 0; j < np; ++j) {
+        double s = 0;
+        for (int k = 0; k < np; ++k) s += minv[i * np + k] * bbt[k * np + j];
+        mb[i * np + j] = s;
+      }
+    double cov[4];
+    for (int i = 0; i < 2; ++i)
+      for (int j = 0; j < 2; ++j) {
+        double s = 0;
+        for (int k = 0; k < np; ++k) s += mb[i * np + k] * minv[k * np + j];
+        cov[i * 2 + j] = s;
+      }
+    double trmb = 0;
+    for (int i = 0; i < np; ++i) trmb += mb[i * np + i];
+    // expected weighted residual energy for unit white pixel noise (see refine.py)
+    const int nk = (int)kern.size();
+    std::vector<double> k2(2 * nk - 1, 0.0);
+    for (int i = 0; i < nk; ++i)
+      for (int j = 0; j < nk; ++j) k2[i + j] += kern[i] * kern[j];
+    const int k2r = nk - 1;
+    auto kf = [&](int64_t d) { d = d < 0 ? -d : d; return d <= k2r ? k2[k2r + d] : 0.0; };
+    double kmat[4][4];
+    for (int i = 0; i < 4; ++i)
+      for (int j = 0; j < 4; ++j) kmat[i][j] = kf(offs[i] - offs[j]);
+    double sks = 0;
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) sks += selfw[a] * kf(a - b) * selfw[b];
+    double ewt = 0, ewr = 0, sw = 0, sw2 = 0;
+    for (int k = 0; k < K; ++k) {
+      const double wt = e.wt[k];
+      sw += wt;
+      sw2 += wt * wt;
+      if (wt == 0.0) continue;
+      const double* wx = e.wx.data() + 4 * k;
+      const double* wy = e.wy.data() + 4 * k;
+      double sx = 0, sy = 0;
+      for (int i = 0; i < 4; ++i) {
+        sx += kmat[i][i] * wx[i] * wx[i];
+        sy += kmat[i][i] * wy[i] * wy[i];
+        for (int j = i + 1; j < 4; ++j) {
+          sx += 2.0 * kmat[i][j] * wx[i] * wx[j];
+          sy += 2.0 * kmat[i][j] * wy[i] * wy[j];
+        }
+      }
+      double cx = 0, cy = 0;
+      for (int a = 0; a < 3; ++a) {
+        double sxa = 0, sya = 0;
+        for (int i = 0; i < 4; ++i) {
+          sxa += wx[i] * kf(e.pxi[k] + (a - 1) - e.qx0[k] - offs[i]);
+          sya += wy[i] * kf(e.pyi[k] + (a - 1) - e.qy0[k] - offs[i]);
+        }
+        cx += selfw[a] * sxa;
+        cy += selfw[a] * sya;
+      }
+      const double norm2 = sks * sks + sx * sy - 2.0 * cx * cy;
+      ewt += wt * norm2;
+      ewr += wt * e.r[k] * e.r[k];
+    }
+    const double denom = ewt - trmb;
+    const double sres = std::sqrt(ewr / std::max(denom, 1e-300));
+    const double s2 = o_.sigma_n * o_.sigma_n;
+    const double scale = o_.inflate ? std::max(s2, sres * sres) : s2;
+    const double nan = std::numeric_limits<double>::quiet_NaN();
+    for (int i = 0; i < 4; ++i) res.cov[i] = ok ? cov[i] * scale : nan;
+    res.sres = sres;
+    res.dof = sw * sw / std::max(sw2, 1e-300) / o_.dof_div;
+    res.origin[0] = bx - off;
+    res.origin[1] = by - off;
+    if (influence) {
+      for (int a = 0; a < 2; ++a)
+        for (int64_t p = 0; p < npatch; ++p) {
+          const double* b = A_.data() + p * np;
+          double s = 0;
+          for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
+          influence[a * npatch + p] = s;
+        }
+    }
+  }
+
+  const Image& im_;
+  const Options& o_;
+  std::vector<double> kx_, ky_, A_, T_;
+  Eval ev_;
+};
+
+}  // namespace symcorner
+}  // namespace raycal
