@@ -198,10 +198,89 @@ def covariance_grid(n):
     return rows
 
 
+def _classic_11(img, cols, rows):
+    """The issue's reference: classic detector + cornerSubPix 11×11 (30 iterations, 0.01 px)."""
+    ok, c = cv2.findChessboardCorners(img, (cols, rows), cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if ok:
+        c = cv2.cornerSubPix(img, c, (11, 11), (-1, -1),
+                             (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01))
+    return c.reshape(-1, 2) if ok else None
+
+
+def _large(img, size=(6016, 4016), zoom=6.0):
+    """A 6016×4016 image (the mrcal tour's size) holding ``img`` zoomed ``zoom``× (cubic) at its
+    centre on a mid-grey background, with 2 grey levels of noise."""
+    big = cv2.resize(img, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_CUBIC)
+    out = np.full((size[1], size[0]), 128.0)
+    y0, x0 = (size[1] - big.shape[0]) // 2, (size[0] - big.shape[1]) // 2
+    out[y0:y0 + big.shape[0], x0:x0 + big.shape[1]] = big
+    out += np.random.default_rng(5).normal(0, 2.0, out.shape)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def speed_rows(reps=REPS):
+    """Detection time on the OpenCV sample left*.jpg (9×6, 640×480): raycal, SB and classic +
+    cornerSubPix interleaved, best of ``reps`` per image, mean over the images, one thread; then one
+    6016×4016 image holding left01 zoomed 6× (raycal and SB once each: SB takes minutes there)."""
+    from threadpoolctl import threadpool_limits
+    files = sorted((DATA / "opencv_samples").glob("left*.jpg"))
+    imgs = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    fns = {"raycal": lambda im: detect_chessboard(im, 9, 6),
+           "SB": lambda im: _sb(im, 9, 6),
+           "classic": lambda im: _classic_11(im, 9, 6)}
+    nthreads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(1):
+            tot = dict.fromkeys(fns, 0.0)
+            found = 0
+            for im in imgs:
+                best = dict.fromkeys(fns, np.inf)
+                for _ in range(reps):
+                    for k, f in fns.items():
+                        t = time.perf_counter()
+                        r = f(im)
+                        best[k] = min(best[k], time.perf_counter() - t)
+                        if k == "raycal" and _ == 0:
+                            found += r is not None and r.n == 54
+                for k in fns:
+                    tot[k] += best[k] / len(imgs)
+            rows = [[f"OpenCV left 640×480 ({found}/{len(imgs)} complete)", f"{tot['raycal'] * 1e3:.1f}",
+                     f"{tot['SB'] * 1e3:.1f}", f"{tot['classic'] * 1e3:.1f}",
+                     f"{tot['raycal'] / tot['SB']:.2f}", f"{tot['raycal'] / tot['classic']:.2f}"]]
+            big = _large(imgs[0])
+            t = time.perf_counter()
+            det = detect_chessboard(big, 9, 6)
+            tr = time.perf_counter() - t
+            t = time.perf_counter()
+            cl = _classic_11(big, 9, 6)
+            tc = time.perf_counter() - t
+            rows.append([f"6016×4016, left01 zoomed 6× ({'complete' if det is not None and det.n == 54 else 'NOT found'})",
+                         f"{tr * 1e3:.1f}", "—", f"{tc * 1e3:.1f}" + ("" if cl is not None else " (not found)"),
+                         "—", f"{tr / tc:.2f}"])
+    finally:
+        cv2.setNumThreads(nthreads)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, default=4, help="views per camera")
+    ap.add_argument("--speed", action="store_true", help="only the speed rows (printed, not written)")
+    ap.add_argument("--rendered", action="store_true",
+                    help="only the rendered accuracy tables and the covariance grid (printed, not written)")
     a = ap.parse_args()
+    if a.speed:
+        print(table(["images", "raycal ms", "SB ms", "classic + cornerSubPix ms", "raycal / SB",
+                     "raycal / classic"], speed_rows()))
+        return
+    if a.rendered:
+        hdr = ["camera", "method", "found", "median px", "p99 px", "mean Mahalanobis²", "time / SB"]
+        for blur in (0.8, 0.0):
+            print(f"\n**Optics blur σ = {blur} px**\n")
+            print(table(hdr, chessboard_study(a.views, blur)), flush=True)
+        print(table(["blur σ px", "noise 0.5", "noise 2", "noise 4"], covariance_grid(a.views)))
+        return
     body = ["Rendered 9×6 chessboards (H3's renderer, supersample 4, σ = 2 grey levels), errors against "
             "the exact projections of the corners; OpenCV errors are to the nearest true corner. "
             "Mahalanobis: mean of eᵀC⁻¹e with raycal's per-corner covariance (ideal 2). "

@@ -8,6 +8,7 @@
 #include <nanobind/stl/vector.h>
 
 #include <cstdint>
+#include <limits>
 #include <stdexcept>
 #include <vector>
 
@@ -89,4 +90,89 @@ NB_MODULE(_detect, m) {
       "img"_a, "at"_a, "pixels"_a, "radius"_a, "max_shift"_a, "kern"_a, "sigma_n"_a, "max_iter"_a,
       "tol"_a, "settle"_a, "quadratic"_a, "inflate"_a, "want_cov"_a, "want_influence"_a, "rmax"_a,
       "dof_div"_a);
+  // mean of e(x) e(x + d) over the flat pixels x whose partner x + d is flat too, for every lag
+  // |d|inf <= lag: the inner loop of raycal.detect.covariance.noise_autocov (flat pixels lie at
+  // least ``lag`` pixels inside the array)
+  m.def(
+      "lag_products",
+      [](In2 e, nb::ndarray<const uint8_t, nb::ndim<2>, nb::c_contig, nb::device::cpu> flat, int64_t lag) {
+        const int64_t h = (int64_t)e.shape(0), w = (int64_t)e.shape(1);
+        if ((int64_t)flat.shape(0) != h || (int64_t)flat.shape(1) != w || lag < 0)
+          throw std::invalid_argument("lag_products: inconsistent shapes");
+        const size_t L = (size_t)(2 * lag + 1);
+        auto out = make<double>({L, L});
+        double* o = out.data();
+        const double* ed = e.data();
+        const uint8_t* fd = flat.data();
+        {
+          nb::gil_scoped_release rel;
+          std::vector<double> sum(L * L, 0.0), cnt(L * L, 0.0);
+          for (int64_t y = lag; y < h - lag; ++y)
+            for (int64_t x = lag; x < w - lag; ++x) {
+              if (!fd[y * w + x]) continue;
+              const double e0 = ed[y * w + x];
+              for (int64_t dy = -lag; dy <= lag; ++dy) {
+                const int64_t row = (y + dy) * w + x;
+                double* sr = sum.data() + (dy + lag) * L + lag;
+                double* cr = cnt.data() + (dy + lag) * L + lag;
+                for (int64_t dx = -lag; dx <= lag; ++dx)
+                  if (fd[row + dx]) { sr[dx] += e0 * ed[row + dx]; cr[dx] += 1.0; }
+              }
+            }
+          for (size_t i = 0; i < L * L; ++i)
+            o[i] = cnt[i] > 0 ? sum[i] / cnt[i] : std::numeric_limits<double>::quiet_NaN();
+        }
+        return out;
+      },
+      "e"_a, "flat"_a, "lag"_a);
+  // sum_d a(d) sum_x u_i(x) u_j(x + d) for influence maps u (N, 2, S, S) (zero outside) and the
+  // lags d of ``acov`` (2L+1, 2L+1) with nonzero entries: the correlated-noise propagation of
+  // raycal.detect.covariance.corner_covariance (its symmetrised form), (N, 2, 2)
+  m.def(
+      "acov_quadform",
+      [](nb::ndarray<const double, nb::ndim<4>, nb::c_contig, nb::device::cpu> u, In2 acov) {
+        const size_t n = u.shape(0), S = u.shape(2);
+        const int64_t L = ((int64_t)acov.shape(0) - 1) / 2;
+        if (u.shape(1) != 2 || u.shape(3) != S || acov.shape(1) != acov.shape(0))
+          throw std::invalid_argument("acov_quadform: u (N, 2, S, S), acov (2L+1, 2L+1) expected");
+        auto out = make<double>({n, 2, 2});
+        double* o = out.data();
+        const double* ud = u.data();
+        const double* ad = acov.data();
+        {
+          nb::gil_scoped_release rel;
+          const int64_t s = (int64_t)S;
+          for (size_t k = 0; k < n; ++k) {
+            const double* u0 = ud + k * 2 * S * S;
+            const double* u1 = u0 + S * S;
+            // rows/columns holding nonzeros: the influence has compact support in its patch
+            int64_t y0 = s, y1 = -1, x0 = s, x1 = -1;
+            for (int64_t y = 0; y < s; ++y)
+              for (int64_t x = 0; x < s; ++x)
+                if (u0[y * s + x] != 0.0 || u1[y * s + x] != 0.0) {
+                  y0 = std::min(y0, y); y1 = std::max(y1, y); x0 = std::min(x0, x); x1 = std::max(x1, x);
+                }
+            double q00 = 0, q01 = 0, q10 = 0, q11 = 0;
+            for (int64_t dy = -L; dy <= L; ++dy)
+              for (int64_t dx = -L; dx <= L; ++dx) {
+                const double a = ad[(dy + L) * (2 * L + 1) + (dx + L)];
+                if (a == 0.0) continue;
+                double s00 = 0, s01 = 0, s10 = 0, s11 = 0;
+                for (int64_t y = std::max(y0, y0 - dy); y <= std::min(y1, y1 - dy); ++y) {
+                  const int64_t yy = y + dy;
+                  if (yy < 0 || yy >= s) continue;
+                  const int64_t xa = std::max({x0, x0 - dx, -dx}), xb = std::min({x1, x1 - dx, s - 1 - dx});
+                  const double *a0 = u0 + y * s, *a1 = u1 + y * s, *b0 = u0 + yy * s + dx, *b1 = u1 + yy * s + dx;
+                  for (int64_t x = xa; x <= xb; ++x) {
+                    s00 += a0[x] * b0[x]; s01 += a0[x] * b1[x]; s10 += a1[x] * b0[x]; s11 += a1[x] * b1[x];
+                  }
+                }
+                q00 += a * s00; q01 += a * s01; q10 += a * s10; q11 += a * s11;
+              }
+            o[4 * k] = q00; o[4 * k + 1] = 0.5 * (q01 + q10); o[4 * k + 2] = 0.5 * (q01 + q10); o[4 * k + 3] = q11;
+          }
+        }
+        return out;
+      },
+      "u"_a, "acov"_a);
 }

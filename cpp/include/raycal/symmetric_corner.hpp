@@ -397,11 +397,23 @@ class Refiner {
         }
       }
     }
-    // the pre-smoothing's adjoint (symmetric kernel, zero outside the patch): rows, then columns
+    // the pre-smoothing's adjoint (symmetric kernel, zero outside the patch): rows, then columns,
+    // on the box that holds the nonzero coefficients grown by the kernel's reach
+    int64_t ylo = side, yhi = -1, xlo = side, xhi = -1;
+    for (int64_t y = 0; y < side; ++y)
+      for (int64_t x = 0; x < side; ++x) {
+        const double* src = A_.data() + (y * side + x) * np;
+        bool nz = false;
+        for (int a = 0; a < np; ++a) nz = nz || src[a] != 0.0;
+        if (nz) { ylo = std::min(ylo, y); yhi = std::max(yhi, y); xlo = std::min(xlo, x); xhi = std::max(xhi, x); }
+      }
+    if (yhi < 0) { ylo = yhi = xlo = xhi = off; }
+    ylo = std::max<int64_t>(ylo - kr, 0); yhi = std::min<int64_t>(yhi + kr, side - 1);
+    xlo = std::max<int64_t>(xlo - kr, 0); xhi = std::min<int64_t>(xhi + kr, side - 1);
     if (kr > 0) {
       T_.assign((size_t)npatch * np, 0.0);
-      for (int64_t y = 0; y < side; ++y)
-        for (int64_t x = 0; x < side; ++x) {
+      for (int64_t y = ylo; y <= yhi; ++y)
+        for (int64_t x = xlo; x <= xhi; ++x) {
           double* dst = T_.data() + (y * side + x) * np;
           for (int t = -kr; t <= kr; ++t) {
             const int64_t xx = x + t;
@@ -411,25 +423,25 @@ class Refiner {
             for (int a = 0; a < np; ++a) dst[a] += kt * src[a];
           }
         }
-      std::fill(A_.begin(), A_.end(), 0.0);
-      for (int64_t y = 0; y < side; ++y)
+      for (int64_t y = ylo; y <= yhi; ++y) {
+        double* dst = A_.data() + (y * side + xlo) * np;
+        std::fill(dst, dst + (xhi - xlo + 1) * np, 0.0);
         for (int t = -kr; t <= kr; ++t) {
           const int64_t yy = y + t;
           if (yy < 0 || yy >= side) continue;
           const double kt = kern[t + kr];
-          const double* src = T_.data() + yy * side * np;
-          double* dst = A_.data() + y * side * np;
-          for (int64_t q = 0; q < side * np; ++q) dst[q] += kt * src[q];
+          const double* src = T_.data() + (yy * side + xlo) * np;
+          for (int64_t q = 0; q < (xhi - xlo + 1) * np; ++q) dst[q] += kt * src[q];
         }
-    }
-    double bbt[64] = {0};
-    for (int64_t p = 0; p < npatch; ++p) {
-      const double* b = A_.data() + p * np;
-      for (int a = 0; a < np; ++a) {
-        if (b[a] == 0.0) continue;
-        for (int d = a; d < np; ++d) bbt[a * np + d] += b[a] * b[d];
       }
     }
+    double bbt[64] = {0};
+    for (int64_t y = ylo; y <= yhi; ++y)
+      for (int64_t x = xlo; x <= xhi; ++x) {
+        const double* b = A_.data() + (y * side + x) * np;
+        for (int a = 0; a < np; ++a)
+          for (int d = a; d < np; ++d) bbt[a * np + d] += b[a] * b[d];
+      }
     for (int a = 0; a < np; ++a)
       for (int d = 0; d < a; ++d) bbt[a * np + d] = bbt[d * np + a];
     double eye[64], mi[64], minv[64];
@@ -508,14 +520,15 @@ class Refiner {
     res.dof = sw * sw / std::max(sw2, 1e-300) / o_.dof_div;
     res.origin[0] = bx - off;
     res.origin[1] = by - off;
-    if (influence) {
+    if (influence) {            // zero outside the box (the caller's array is zeroed)
       for (int a = 0; a < 2; ++a)
-        for (int64_t p = 0; p < npatch; ++p) {
-          const double* b = A_.data() + p * np;
-          double s = 0;
-          for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
-          influence[a * npatch + p] = s;
-        }
+        for (int64_t y = ylo; y <= yhi; ++y)
+          for (int64_t x = xlo; x <= xhi; ++x) {
+            const double* b = A_.data() + (y * side + x) * np;
+            double s = 0;
+            for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
+            influence[a * npatch + y * side + x] = s;
+          }
     }
   }
 

@@ -53,6 +53,11 @@ from __future__ import annotations
 
 import numpy as np
 
+try:                                        # compiled inner loops (cpp/python/_detect.cpp)
+    from ..core import _detect as _native
+except ImportError:
+    _native = None
+
 _LAP = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
 
 
@@ -119,13 +124,14 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
     h, w = f.shape
     if region is None:
         region = np.ones((h, w), bool)
-    ys, xs = np.nonzero(region)
-    if ys.size < 500:
+    region = np.asarray(region, bool)
+    if np.count_nonzero(region) < 500:
         return None
+    bx, by, bw, bh = cv2.boundingRect(region.view(np.uint8))
     box = 4 * lag + 1
     pad = box + 2 * lag + 4
-    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
-    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
+    y0, y1 = max(0, by - pad), min(h, by + bh - 1 + pad + 1)
+    x0, x1 = max(0, bx - pad), min(w, bx + bw - 1 + pad + 1)
     f = f[y0:y1, x0:x1]
     reg = np.asarray(region, bool)[y0:y1, x0:x1]
     gy, gx = np.gradient(cv2.GaussianBlur(f, (0, 0), 1.5))
@@ -141,23 +147,27 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
     mean = cv2.boxFilter(f * fm, -1, (box, box), normalize=False,
                          borderType=cv2.BORDER_CONSTANT) / np.maximum(cnt, 1.0)
     flat &= cnt >= 0.25 * box * box
-    iy, ix = np.nonzero(flat)
-    if iy.size < 500:
+    nflat = int(np.count_nonzero(flat))
+    if nflat < 500:
         return None
     e = np.where(flat, f - mean, 0.0)
-    c = np.zeros((2 * lag + 1, 2 * lag + 1))
-    e0 = e[iy, ix]
-    for dy in range(-lag, lag + 1):
-        for dx in range(-lag, lag + 1):
-            both = flat[iy + dy, ix + dx]
-            c[dy + lag, dx + lag] = np.mean(e0[both] * e[iy + dy, ix + dx][both])
+    if _native is not None:           # the same means in compiled code (cpp/python/_detect.cpp)
+        c = _native.lag_products(e, flat.view(np.uint8), lag)
+    else:
+        c = np.zeros((2 * lag + 1, 2 * lag + 1))
+        iy, ix = np.nonzero(flat)
+        e0 = e[iy, ix]
+        for dy in range(-lag, lag + 1):
+            for dx in range(-lag, lag + 1):
+                both = flat[iy + dy, ix + dx]
+                c[dy + lag, dx + lag] = np.mean(e0[both] * e[iy + dy, ix + dx][both])
     d = np.arange(-lag, lag + 1)
     tri = np.outer(1 - np.abs(d) / box, 1 - np.abs(d) / box)
-    nbar = float(np.mean(cnt[iy, ix]))
+    nbar = float(np.mean(cnt[flat]))
     share = (2.0 - tri) / nbar
     total = c.sum() / max(1.0 - share.sum(), 0.2)
     c = c + total * share
-    se = c[lag, lag] / np.sqrt(iy.size)
+    se = c[lag, lag] / np.sqrt(nflat)
     # camera noise (demosaicing, JPEG, denoising) is positively correlated; negative lags here come
     # from the local-mean removal on small flat patches and would shrink the covariance: zeroed
     keep = c > 2.0 * se
@@ -184,18 +194,21 @@ def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=No
     u = np.asarray(influence, dtype=np.float64)
     n, _, s, _ = u.shape
     lag = (acov.shape[0] - 1) // 2
-    up = np.pad(u, ((0, 0), (0, 0), (lag, lag), (lag, lag)))
     q = np.einsum("nixy,njxy->nij", u, u)
-    noise = acov[lag, lag] * q
-    for dy in range(0, lag + 1):
-        for dx in range(-lag, lag + 1):
-            if dy == 0 and dx <= 0:
-                continue
-            # lags d and −d together (C(d) = C(−d)): Σ u_i u_{i+d}ᵀ plus its transpose
-            a = 0.5 * (acov[lag + dy, lag + dx] + acov[lag - dy, lag - dx])
-            if a != 0.0:
-                m = np.einsum("nixy,njxy->nij", u, up[:, :, lag + dy:lag + dy + s, lag + dx:lag + dx + s])
-                noise += a * (m + m.transpose(0, 2, 1))
+    if _native is not None:           # the same sums in compiled code (cpp/python/_detect.cpp)
+        noise = _native.acov_quadform(np.ascontiguousarray(u), np.ascontiguousarray(acov, dtype=np.float64))
+    else:
+        up = np.pad(u, ((0, 0), (0, 0), (lag, lag), (lag, lag)))
+        noise = acov[lag, lag] * q
+        for dy in range(0, lag + 1):
+            for dx in range(-lag, lag + 1):
+                if dy == 0 and dx <= 0:
+                    continue
+                # lags d and −d together (C(d) = C(−d)): Σ u_i u_{i+d}ᵀ plus its transpose
+                a = 0.5 * (acov[lag + dy, lag + dx] + acov[lag - dy, lag - dx])
+                if a != 0.0:
+                    m = np.einsum("nixy,njxy->nij", u, up[:, :, lag + dy:lag + dy + s, lag + dx:lag + dx + s])
+                    noise += a * (m + m.transpose(0, 2, 1))
     # a truncated autocovariance need not be positive definite: fall back to its lag-0 term
     ev = np.linalg.eigvalsh(np.where(np.isfinite(noise), noise, 0.0))
     bad = ~(ev[:, 0] > 0)
