@@ -62,7 +62,11 @@ Covariance
     ``M⁻¹ B_i`` on a patch) to propagate correlated noise and adds the misfit beyond chance.
 
 Implementation
-    All corners are solved together (NumPy over corners × window pixels). What keeps it fast, none
+    With the compiled core built, the B-spline estimator runs in ``raycal.core._detect``
+    (``cpp/include/raycal/symmetric_corner.hpp``: the same iteration, tests and propagation, corner
+    by corner; equal to the NumPy code below to round-off, ``tests/test_detect_native.py``); the
+    NumPy code is the reference and the fallback.
+    In NumPy all corners are solved together (over corners × window pixels). What keeps it fast, none
     of which changes a result beyond round-off (identity tests in ``tests/test_detect_chessboard.py``):
     the window is the disc ``|k| ≤ R_max + 1/√2`` around the rounded estimate (the exact extent of
     nonzero weights); corners whose window and partners provably lie inside the image skip the
