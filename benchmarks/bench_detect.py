@@ -248,16 +248,22 @@ def speed_rows(reps=REPS):
             rows = [[f"OpenCV left 640×480 ({found}/{len(imgs)} complete)", f"{tot['raycal'] * 1e3:.1f}",
                      f"{tot['SB'] * 1e3:.1f}", f"{tot['classic'] * 1e3:.1f}",
                      f"{tot['raycal'] / tot['SB']:.2f}", f"{tot['raycal'] / tot['classic']:.2f}"]]
+            # cost vs size: the same board zoomed 6× in a 6016×4016 image (board area ×36, image
+            # area ×79) against left01 itself (OpenCV's detectors on the full 24 Mpx take minutes
+            # under load and are not run)
             big = _large(imgs[0])
-            t = time.perf_counter()
-            det = detect_chessboard(big, 9, 6)
-            tr = time.perf_counter() - t
-            t = time.perf_counter()
-            cl = _classic_11(big, 9, 6)
-            tc = time.perf_counter() - t
-            rows.append([f"6016×4016, left01 zoomed 6× ({'complete' if det is not None and det.n == 54 else 'NOT found'})",
-                         f"{tr * 1e3:.1f}", "—", f"{tc * 1e3:.1f}" + ("" if cl is not None else " (not found)"),
-                         "—", f"{tr / tc:.2f}"])
+            tb, t1 = np.inf, np.inf
+            for _ in range(2):
+                t = time.perf_counter()
+                det = detect_chessboard(big, 9, 6)
+                tb = min(tb, time.perf_counter() - t)
+                t = time.perf_counter()
+                detect_chessboard(imgs[0], 9, 6)
+                t1 = min(t1, time.perf_counter() - t)
+            rows.append([f"6016×4016, left01 zoomed 6× ({det.n if det is not None else 0}/54 corners, "
+                         f"method {det.extra['method'] if det is not None else '—'})",
+                         f"{tb * 1e3:.1f}", "—", "—", "—",
+                         f"{tb / t1:.1f}× raycal on left01"])
     finally:
         cv2.setNumThreads(nthreads)
     return rows

@@ -17,6 +17,11 @@
 #include <limits>
 #include <vector>
 
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#include <immintrin.h>
+#define RAYCAL_SYMCORNER_AVX2 1
+#endif
+
 namespace raycal {
 namespace symcorner {
 
@@ -139,7 +144,15 @@ struct Eval {
 
 class Refiner {
  public:
-  Refiner(const Image& im, const Options& o) : im_(im), o_(o) {}
+  Refiner(const Image& im, const Options& o, bool simd = true) : im_(im), o_(o) {
+#ifdef RAYCAL_SYMCORNER_AVX2
+    // four pixels at a time where the CPU has AVX2 and FMA and 32-bit pixel indices suffice
+    avx2_ = simd && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+            im.h * im.w < ((int64_t)1 << 31) - 4 * im.w;
+#else
+    (void)simd;
+#endif
+  }
 
   void window(double rad) {
     const int64_t R = (int64_t)std::ceil(rad);
@@ -149,6 +162,10 @@ class Refiner {
     for (int64_t y = -R; y <= R; ++y)
       for (int64_t x = -R; x <= R; ++x)
         if ((double)(x * x + y * y) <= lim) { kx_.push_back((double)x); ky_.push_back((double)y); }
+    // the same offsets padded to a multiple of 4 with pixels far outside the window (weight 0)
+    kxp_ = kx_;
+    kyp_ = ky_;
+    while (kxp_.size() % 4) { kxp_.push_back((double)(4 * R + 16)); kyp_.push_back(0.0); }
   }
 
   struct Pix {
@@ -248,6 +265,143 @@ class Refiner {
     }
   }
 
+#ifdef RAYCAL_SYMCORNER_AVX2
+  // accumulate<NP> four window pixels at a time (AVX2 + FMA; chosen at run time when the CPU has
+  // them): the same sums, in another order (round-off); padding pixels lie outside (weight 0)
+  template <int NP>
+  __attribute__((target("avx2,fma"))) void accumulate_avx2(const double* c, const double* base,
+                                                            const double* quad, double rad, double* mm,
+                                                            double* g) const {
+    const int K = (int)kx_.size();
+    const int KP = (int)kxp_.size();
+    (void)K;
+    const int64_t w = im_.w, h = im_.h;
+    const __m256d bx = _mm256_set1_pd(base[0]), by = _mm256_set1_pd(base[1]);
+    const __m256d cx = _mm256_set1_pd(c[0]), cy = _mm256_set1_pd(c[1]);
+    const __m256d ir = _mm256_set1_pd(1.0 / rad), one = _mm256_set1_pd(1.0), zero = _mm256_setzero_pd();
+    const __m256d q0 = _mm256_set1_pd(quad[0]), q1 = _mm256_set1_pd(quad[1]), q2 = _mm256_set1_pd(quad[2]);
+    const __m256d q3 = _mm256_set1_pd(quad[3]), q4 = _mm256_set1_pd(quad[4]), q5 = _mm256_set1_pd(quad[5]);
+    const __m256d a0 = _mm256_set1_pd(quad[0] / rad), a1 = _mm256_set1_pd(quad[1] / rad), a2 = _mm256_set1_pd(quad[2] / rad);
+    const __m256d a3 = _mm256_set1_pd(quad[3] / rad), a4 = _mm256_set1_pd(quad[4] / rad), a5 = _mm256_set1_pd(quad[5] / rad);
+    const __m256d two = _mm256_set1_pd(2.0), half = _mm256_set1_pd(0.5), s6 = _mm256_set1_pd(1.0 / 6.0);
+    const __m256d c23 = _mm256_set1_pd(2.0 / 3.0), c16 = _mm256_set1_pd(1.0 / 6.0), c15 = _mm256_set1_pd(1.5);
+    const __m256d smlo = one, pxhi = _mm256_set1_pd((double)(w - 1 - 1)), pyhi = _mm256_set1_pd((double)(h - 1 - 1));
+    const __m256d lo = _mm256_set1_pd(2.0), qxhi = _mm256_set1_pd((double)(w - 1) - 2.0), qyhi = _mm256_set1_pd((double)(h - 1) - 2.0);
+    const __m256d qxcl = _mm256_set1_pd(w - 1.000001 - 2.0), qycl = _mm256_set1_pd(h - 1.000001 - 2.0);
+    const __m256d wm1 = _mm256_set1_pd((double)(w - 1)), hm1 = _mm256_set1_pd((double)(h - 1));
+    const __m256d x0lo = one, x0hi = _mm256_set1_pd((double)(w - 3)), y0hi = _mm256_set1_pd((double)(h - 3));
+    const __m128i wv = _mm_set1_epi32((int)w);
+    const __m256d ones = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+    constexpr int NA = NP * (NP + 1) / 2;
+    __m256d acc[NA], gg[NP];
+    for (int t = 0; t < NA; ++t) acc[t] = zero;
+    for (int a = 0; a < NP; ++a) gg[a] = zero;
+    for (int k = 0; k < KP; k += 4) {
+      const __m256d px = _mm256_add_pd(bx, _mm256_loadu_pd(kxp_.data() + k));
+      const __m256d py = _mm256_add_pd(by, _mm256_loadu_pd(kyp_.data() + k));
+      const __m256d dx = _mm256_sub_pd(px, cx), dy = _mm256_sub_pd(py, cy);
+      const __m256d u = _mm256_mul_pd(dx, ir), v = _mm256_mul_pd(dy, ir);
+      const __m256d m0 = _mm256_mul_pd(u, u), m1 = _mm256_mul_pd(u, v), m2 = _mm256_mul_pd(v, v);
+      const __m256d d2 = _mm256_add_pd(m0, m2);
+      __m256d qx = _mm256_sub_pd(cx, dx), qy = _mm256_sub_pd(cy, dy);
+      if (NP == 8) {
+        qx = _mm256_add_pd(qx, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(q0, m0), _mm256_mul_pd(q1, m1)), _mm256_mul_pd(q2, m2)));
+        qy = _mm256_add_pd(qy, _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(q3, m0), _mm256_mul_pd(q4, m1)), _mm256_mul_pd(q5, m2)));
+      }
+      const __m256d t1 = _mm256_max_pd(_mm256_sub_pd(one, d2), zero);
+      __m256d inside = _mm256_and_pd(_mm256_cmp_pd(px, smlo, _CMP_GE_OQ), _mm256_cmp_pd(px, pxhi, _CMP_LE_OQ));
+      inside = _mm256_and_pd(inside, _mm256_and_pd(_mm256_cmp_pd(py, smlo, _CMP_GE_OQ), _mm256_cmp_pd(py, pyhi, _CMP_LE_OQ)));
+      inside = _mm256_and_pd(inside, _mm256_and_pd(_mm256_cmp_pd(qx, lo, _CMP_GE_OQ), _mm256_cmp_pd(qx, qxhi, _CMP_LT_OQ)));
+      inside = _mm256_and_pd(inside, _mm256_and_pd(_mm256_cmp_pd(qy, lo, _CMP_GE_OQ), _mm256_cmp_pd(qy, qyhi, _CMP_LT_OQ)));
+      const __m256d wt = _mm256_and_pd(_mm256_mul_pd(t1, t1), inside);
+      if (_mm256_movemask_pd(_mm256_cmp_pd(wt, zero, _CMP_NEQ_OQ)) == 0) continue;
+      const __m256d pxc = _mm256_min_pd(_mm256_max_pd(px, zero), wm1);
+      const __m256d pyc = _mm256_min_pd(_mm256_max_pd(py, zero), hm1);
+      const __m256d qxc = _mm256_min_pd(_mm256_max_pd(qx, lo), qxcl);
+      const __m256d qyc = _mm256_min_pd(_mm256_max_pd(qy, lo), qycl);
+      const __m256d x0 = _mm256_min_pd(_mm256_max_pd(_mm256_floor_pd(qxc), x0lo), x0hi);
+      const __m256d y0 = _mm256_min_pd(_mm256_max_pd(_mm256_floor_pd(qyc), x0lo), y0hi);
+      const __m256d fx = _mm256_sub_pd(qxc, x0), fy = _mm256_sub_pd(qyc, y0);
+      __m256d wx[4], dwx[4], wy[4], dwy[4];
+      {
+        const __m256d gx_ = _mm256_sub_pd(one, fx), f2 = _mm256_mul_pd(fx, fx), f3 = _mm256_mul_pd(f2, fx);
+        wx[0] = _mm256_mul_pd(_mm256_mul_pd(_mm256_mul_pd(gx_, gx_), gx_), s6);
+        wx[1] = _mm256_add_pd(_mm256_sub_pd(_mm256_mul_pd(half, f3), f2), c23);
+        wx[2] = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-0.5), f3), _mm256_mul_pd(half, f2)), _mm256_mul_pd(half, fx)), c16);
+        wx[3] = _mm256_mul_pd(f3, s6);
+        dwx[0] = _mm256_mul_pd(_mm256_set1_pd(-0.5), _mm256_mul_pd(gx_, gx_));
+        dwx[1] = _mm256_sub_pd(_mm256_mul_pd(c15, f2), _mm256_mul_pd(two, fx));
+        dwx[2] = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-1.5), f2), fx), half);
+        dwx[3] = _mm256_mul_pd(half, f2);
+      }
+      {
+        const __m256d gy_ = _mm256_sub_pd(one, fy), f2 = _mm256_mul_pd(fy, fy), f3 = _mm256_mul_pd(f2, fy);
+        wy[0] = _mm256_mul_pd(_mm256_mul_pd(_mm256_mul_pd(gy_, gy_), gy_), s6);
+        wy[1] = _mm256_add_pd(_mm256_sub_pd(_mm256_mul_pd(half, f3), f2), c23);
+        wy[2] = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-0.5), f3), _mm256_mul_pd(half, f2)), _mm256_mul_pd(half, fy)), c16);
+        wy[3] = _mm256_mul_pd(f3, s6);
+        dwy[0] = _mm256_mul_pd(_mm256_set1_pd(-0.5), _mm256_mul_pd(gy_, gy_));
+        dwy[1] = _mm256_sub_pd(_mm256_mul_pd(c15, f2), _mm256_mul_pd(two, fy));
+        dwy[2] = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-1.5), f2), fy), half);
+        dwy[3] = _mm256_mul_pd(half, f2);
+      }
+      const __m128i xi = _mm256_cvttpd_epi32(x0), yi = _mm256_cvttpd_epi32(y0);
+      const __m128i idx0 = _mm_add_epi32(_mm_mullo_epi32(_mm_sub_epi32(yi, _mm_set1_epi32(1)), wv),
+                                         _mm_sub_epi32(xi, _mm_set1_epi32(1)));
+      __m256d val = zero, gxv = zero, gyv = zero;
+      for (int j = 0; j < 4; ++j) {
+        const __m128i rj = _mm_add_epi32(idx0, _mm_set1_epi32((int)(j * w)));
+        const __m256d t0 = _mm256_mask_i32gather_pd(zero, im_.img, rj, ones, 8);
+        const __m256d t1_ = _mm256_mask_i32gather_pd(zero, im_.img, _mm_add_epi32(rj, _mm_set1_epi32(1)), ones, 8);
+        const __m256d t2 = _mm256_mask_i32gather_pd(zero, im_.img, _mm_add_epi32(rj, _mm_set1_epi32(2)), ones, 8);
+        const __m256d t3 = _mm256_mask_i32gather_pd(zero, im_.img, _mm_add_epi32(rj, _mm_set1_epi32(3)), ones, 8);
+        const __m256d rw = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(wx[0], t0), _mm256_mul_pd(wx[1], t1_)), _mm256_mul_pd(wx[2], t2)), _mm256_mul_pd(wx[3], t3));
+        const __m256d dr = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dwx[0], t0), _mm256_mul_pd(dwx[1], t1_)), _mm256_mul_pd(dwx[2], t2)), _mm256_mul_pd(dwx[3], t3));
+        val = _mm256_add_pd(val, _mm256_mul_pd(wy[j], rw));
+        gxv = _mm256_add_pd(gxv, _mm256_mul_pd(wy[j], dr));
+        gyv = _mm256_add_pd(gyv, _mm256_mul_pd(dwy[j], rw));
+      }
+      const __m128i pi = _mm_add_epi32(_mm_mullo_epi32(_mm256_cvttpd_epi32(pyc), wv), _mm256_cvttpd_epi32(pxc));
+      const __m256d r = _mm256_sub_pd(_mm256_mask_i32gather_pd(zero, im_.at, pi, ones, 8), val);
+      __m256d jac[NP];
+      if (NP == 8) {
+        const __m256d dqx_dx = _mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(two, a0), u), _mm256_mul_pd(a1, v));
+        const __m256d dqx_dy = _mm256_add_pd(_mm256_mul_pd(a1, u), _mm256_mul_pd(_mm256_mul_pd(two, a2), v));
+        const __m256d dqy_dx = _mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(two, a3), u), _mm256_mul_pd(a4, v));
+        const __m256d dqy_dy = _mm256_add_pd(_mm256_mul_pd(a4, u), _mm256_mul_pd(_mm256_mul_pd(two, a5), v));
+        const __m256d ngx = _mm256_sub_pd(zero, gxv), ngy = _mm256_sub_pd(zero, gyv);
+        jac[0] = _mm256_sub_pd(_mm256_mul_pd(gyv, dqy_dx), _mm256_mul_pd(gxv, _mm256_sub_pd(two, dqx_dx)));
+        jac[1] = _mm256_sub_pd(_mm256_mul_pd(gxv, dqx_dy), _mm256_mul_pd(gyv, _mm256_sub_pd(two, dqy_dy)));
+        jac[2] = _mm256_mul_pd(ngx, m0);
+        jac[3] = _mm256_mul_pd(ngx, m1);
+        jac[4] = _mm256_mul_pd(ngx, m2);
+        jac[5] = _mm256_mul_pd(ngy, m0);
+        jac[6] = _mm256_mul_pd(ngy, m1);
+        jac[7] = _mm256_mul_pd(ngy, m2);
+      } else {
+        jac[0] = _mm256_mul_pd(_mm256_set1_pd(-2.0), gxv);
+        jac[1] = _mm256_mul_pd(_mm256_set1_pd(-2.0), gyv);
+      }
+      int t = 0;
+      for (int a = 0; a < NP; ++a) {
+        const __m256d wj = _mm256_mul_pd(jac[a], wt);
+        gg[a] = _mm256_fmadd_pd(wj, r, gg[a]);
+        for (int b = a; b < NP; ++b) { acc[t] = _mm256_fmadd_pd(wj, jac[b], acc[t]); ++t; }
+      }
+    }
+    alignas(32) double l[4];
+    int t = 0;
+    for (int a = 0; a < NP; ++a) {
+      _mm256_store_pd(l, gg[a]);
+      g[a] = (l[0] + l[1]) + (l[2] + l[3]);
+      for (int b = a; b < NP; ++b) {
+        _mm256_store_pd(l, acc[t++]);
+        mm[a * NP + b] = mm[b * NP + a] = (l[0] + l[1]) + (l[2] + l[3]);
+      }
+    }
+  }
+#endif
+
   // normal matrix (upper triangle accumulated, then mirrored) and gradient in one pass
   template <int NP>
   void accumulate(const double* c, const double* base, const double* quad, double rad, double* mm,
@@ -276,22 +430,31 @@ class Refiner {
   }
 
   // normal matrix and gradient of one evaluation
-  static void normal(const Eval& e, int np, double* mm, double* g) {
-    for (int i = 0; i < np * np; ++i) mm[i] = 0.0;
-    for (int i = 0; i < np; ++i) g[i] = 0.0;
+  template <int NP>
+  static void normal_t(const Eval& e, double* mm, double* g) {
     const int K = e.K;
-    for (int a = 0; a < np; ++a) {
-      const double* ja = e.jac.data() + (size_t)a * K;
-      double s = 0;
-      for (int k = 0; k < K; ++k) s += ja[k] * e.wt[k] * e.r[k];
-      g[a] = s;
-      for (int b = a; b < np; ++b) {
-        const double* jb = e.jac.data() + (size_t)b * K;
-        double t = 0;
-        for (int k = 0; k < K; ++k) t += ja[k] * e.wt[k] * jb[k];
-        mm[a * np + b] = mm[b * np + a] = t;
+    double acc[NP * (NP + 1) / 2] = {0}, gg[NP] = {0};
+    for (int k = 0; k < K; ++k) {
+      const double wt = e.wt[k];
+      if (wt == 0.0) continue;
+      double j[NP];
+      for (int a = 0; a < NP; ++a) j[a] = e.jac[(size_t)a * K + k];
+      int t = 0;
+      for (int a = 0; a < NP; ++a) {
+        const double wj = j[a] * wt;
+        gg[a] += wj * e.r[k];
+        for (int b = a; b < NP; ++b) acc[t++] += wj * j[b];
       }
     }
+    int t = 0;
+    for (int a = 0; a < NP; ++a) {
+      g[a] = gg[a];
+      for (int b = a; b < NP; ++b) mm[a * NP + b] = mm[b * NP + a] = acc[t++];
+    }
+  }
+  static void normal(const Eval& e, int np, double* mm, double* g) {
+    if (np == 8) normal_t<8>(e, mm, g);
+    else normal_t<2>(e, mm, g);
   }
 
   // refine one corner; influence (2 * side * side) written when requested
@@ -308,6 +471,12 @@ class Refiner {
     for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
     int it = 0;
     for (; it < o_.max_iter && !converged; ++it) {
+#ifdef RAYCAL_SYMCORNER_AVX2
+      if (avx2_) {
+        if (o_.quadratic) accumulate_avx2<8>(c, base, quad, rad, mm, g);
+        else accumulate_avx2<2>(c, base, quad, rad, mm, g);
+      } else
+#endif
       if (o_.quadratic) accumulate<8>(c, base, quad, rad, mm, g);
       else accumulate<2>(c, base, quad, rad, mm, g);
       for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
@@ -362,8 +531,29 @@ class Refiner {
   }
 
  private:
+#ifdef RAYCAL_SYMCORNER_AVX2
+  __attribute__((target("avx2,fma"))) void covariance_avx2(const double* c, const double* base, double rad,
+                                                            int np, bool ok, const double* mn,
+                                                            const double* sc, Result& res, double* influence) {
+    if (np == 8) covariance_body<8>(c, base, rad, ok, mn, sc, res, influence);
+    else covariance_body<2>(c, base, rad, ok, mn, sc, res, influence);
+  }
+#endif
   void covariance(const double* c, const double* base, double rad, int np, bool ok, const double* mn,
                   const double* sc, Result& res, double* influence) {
+#ifdef RAYCAL_SYMCORNER_AVX2
+    if (avx2_) { covariance_avx2(c, base, rad, np, ok, mn, sc, res, influence); return; }
+#endif
+    if (np == 8) covariance_body<8>(c, base, rad, ok, mn, sc, res, influence);
+    else covariance_body<2>(c, base, rad, ok, mn, sc, res, influence);
+  }
+
+  // the patch work of run(): compiled once per instruction set (inlined into both callers)
+  template <int np>
+  inline __attribute__((always_inline)) void covariance_body(const double* c, const double* base,
+                                                             double rad, bool ok,
+                                                             const double* mn, const double* sc,
+                                                             Result& res, double* influence) {
     const Eval& e = ev_;
     const int K = e.K;
     const std::vector<double>& kern = o_.kern;
@@ -372,7 +562,16 @@ class Refiner {
     const int64_t bx = (int64_t)base[0], by = (int64_t)base[1];
     static const double selfw[3] = {1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0};
     static const int offs[4] = {-1, 0, 1, 2};
-    A_.assign((size_t)npatch * np, 0.0);
+    // A_ and T_ hold zeros outside the box written by the previous corner: clear that box only
+    if (A_.size() != (size_t)npatch * np) {
+      A_.assign((size_t)npatch * np, 0.0);
+      T_.assign((size_t)npatch * np, 0.0);
+    } else if (box_[1] >= 0) {
+      for (int64_t y = box_[0]; y <= box_[1]; ++y) {
+        std::fill(A_.begin() + (y * side + box_[2]) * np, A_.begin() + (y * side + box_[3] + 1) * np, 0.0);
+        std::fill(T_.begin() + (y * side + box_[2]) * np, T_.begin() + (y * side + box_[3] + 1) * np, 0.0);
+      }
+    }
     for (int k = 0; k < K; ++k) {
       const double wt = e.wt[k];
       if (wt == 0.0) continue;
@@ -410,8 +609,8 @@ class Refiner {
     if (yhi < 0) { ylo = yhi = xlo = xhi = off; }
     ylo = std::max<int64_t>(ylo - kr, 0); yhi = std::min<int64_t>(yhi + kr, side - 1);
     xlo = std::max<int64_t>(xlo - kr, 0); xhi = std::min<int64_t>(xhi + kr, side - 1);
+    box_[0] = ylo; box_[1] = yhi; box_[2] = xlo; box_[3] = xhi;
     if (kr > 0) {
-      T_.assign((size_t)npatch * np, 0.0);
       for (int64_t y = ylo; y <= yhi; ++y)
         for (int64_t x = xlo; x <= xhi; ++x) {
           double* dst = T_.data() + (y * side + x) * np;
@@ -534,7 +733,9 @@ class Refiner {
 
   const Image& im_;
   const Options& o_;
-  std::vector<double> kx_, ky_, A_, T_;
+  bool avx2_ = false;
+  int64_t box_[4] = {0, -1, 0, -1};
+  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_;
   Eval ev_;
 };
 

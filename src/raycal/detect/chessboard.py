@@ -269,25 +269,31 @@ def _local_spacing(g):
 
 def _predict_from_neighbours(px, good):
     """Predict every corner from good neighbours along rows/columns (linear extrapolation or the
-    mid-point between two neighbours); NaN where nothing can be predicted."""
+    mid-point between two neighbours); NaN where nothing can be predicted. The row and the column
+    prediction, where both exist, are averaged."""
     rows, cols = good.shape
-    pred = np.full((rows, cols, 2), np.nan)
-    for r in range(rows):
-        for c in range(cols):
-            cand = []
-            for dr, dc in ((0, 1), (1, 0)):
-                a, b = (r - dr, c - dc), (r + dr, c + dc)
-                a2, b2 = (r - 2 * dr, c - 2 * dc), (r + 2 * dr, c + 2 * dc)
-                inb = lambda q: 0 <= q[0] < rows and 0 <= q[1] < cols and good[q]
-                if inb(a) and inb(b):
-                    cand.append(0.5 * (px[a] + px[b]))
-                elif inb(a) and inb(a2):
-                    cand.append(2 * px[a] - px[a2])
-                elif inb(b) and inb(b2):
-                    cand.append(2 * px[b] - px[b2])
-            if cand:
-                pred[r, c] = np.mean(cand, 0)
-    return pred
+    gp = np.zeros((rows + 4, cols + 4), bool)
+    gp[2:-2, 2:-2] = good
+    pp = np.zeros((rows + 4, cols + 4, 2))
+    pp[2:-2, 2:-2] = px
+
+    def at(dr, dc):                               # (good, pixel) at offset (dr, dc) of every corner
+        sl = (slice(2 + dr, 2 + dr + rows), slice(2 + dc, 2 + dc + cols))
+        return gp[sl], pp[sl]
+
+    total = np.zeros((rows, cols, 2))
+    count = np.zeros((rows, cols))
+    for dr, dc in ((0, 1), (1, 0)):
+        (ga, a), (gb, b) = at(-dr, -dc), at(dr, dc)
+        (ga2, a2), (gb2, b2) = at(-2 * dr, -2 * dc), at(2 * dr, 2 * dc)
+        mid, lo, hi = ga & gb, ga & ga2, gb & gb2
+        cand = np.where(mid[..., None], 0.5 * (a + b),
+                        np.where(lo[..., None], 2 * a - a2, 2 * b - b2))
+        has = mid | lo | hi
+        total += np.where(has[..., None], cand, 0.0)
+        count += has
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count[..., None] > 0, total / count[..., None], np.nan)
 
 
 def board_noise(gray_f, g, sigma_n):
