@@ -115,8 +115,11 @@ NB_MODULE(_detect, m) {
                 const int64_t row = (y + dy) * w + x;
                 double* sr = sum.data() + (dy + lag) * L + lag;
                 double* cr = cnt.data() + (dy + lag) * L + lag;
-                for (int64_t dx = -lag; dx <= lag; ++dx)
-                  if (fd[row + dx]) { sr[dx] += e0 * ed[row + dx]; cr[dx] += 1.0; }
+                // e is zero off the flat pixels: the product needs no mask, the count does
+                for (int64_t dx = -lag; dx <= lag; ++dx) {
+                  sr[dx] += e0 * ed[row + dx];
+                  cr[dx] += (double)fd[row + dx];
+                }
               }
             }
           for (size_t i = 0; i < L * L; ++i)
@@ -153,10 +156,15 @@ NB_MODULE(_detect, m) {
                   y0 = std::min(y0, y); y1 = std::max(y1, y); x0 = std::min(x0, x); x1 = std::max(x1, x);
                 }
             double q00 = 0, q01 = 0, q10 = 0, q11 = 0;
-            for (int64_t dy = -L; dy <= L; ++dy)
+            // lags d and -d together: m(-d) = m(d)^T, so only the half-plane dy > 0 or
+            // (dy = 0, dx >= 0) is summed, d = 0 once
+            for (int64_t dy = 0; dy <= L; ++dy)
               for (int64_t dx = -L; dx <= L; ++dx) {
-                const double a = ad[(dy + L) * (2 * L + 1) + (dx + L)];
-                if (a == 0.0) continue;
+                if (dy == 0 && dx < 0) continue;
+                const double ap = ad[(dy + L) * (2 * L + 1) + (dx + L)];
+                const double am = ad[(-dy + L) * (2 * L + 1) + (-dx + L)];
+                if (ap == 0.0 && am == 0.0) continue;
+                const bool zero_lag = dy == 0 && dx == 0;
                 double s00 = 0, s01 = 0, s10 = 0, s11 = 0;
                 for (int64_t y = std::max(y0, y0 - dy); y <= std::min(y1, y1 - dy); ++y) {
                   const int64_t yy = y + dy;
@@ -167,7 +175,12 @@ NB_MODULE(_detect, m) {
                     s00 += a0[x] * b0[x]; s01 += a0[x] * b1[x]; s10 += a1[x] * b0[x]; s11 += a1[x] * b1[x];
                   }
                 }
-                q00 += a * s00; q01 += a * s01; q10 += a * s10; q11 += a * s11;
+                if (zero_lag) {
+                  q00 += ap * s00; q01 += ap * s01; q10 += ap * s10; q11 += ap * s11;
+                } else {      // a(d) m(d) + a(-d) m(d)^T
+                  q00 += (ap + am) * s00; q11 += (ap + am) * s11;
+                  q01 += ap * s01 + am * s10; q10 += ap * s10 + am * s01;
+                }
               }
             o[4 * k] = q00; o[4 * k + 1] = 0.5 * (q01 + q10); o[4 * k + 2] = 0.5 * (q01 + q10); o[4 * k + 3] = q11;
           }
