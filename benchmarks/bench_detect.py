@@ -5,6 +5,8 @@ covariances, circular markers, and the real-image checks (OpenCV samples, OCamCa
 published urban_subpixel corners).
 
     PYTHONPATH=src python benchmarks/bench_detect.py [--views N]
+    PYTHONPATH=src python benchmarks/bench_detect.py --speed        # issue 17: time vs OpenCV, stages
+    PYTHONPATH=src python benchmarks/bench_detect.py --rendered     # the rendered tables only
 """
 from __future__ import annotations
 
@@ -269,6 +271,75 @@ def speed_rows(reps=REPS):
     return rows
 
 
+def stage_profile(passes=2):
+    """Where a detection's CPU time goes (process time, exclusive per stage) over the OpenCV left
+    images: the detector's steps wrapped by timers for ``passes`` passes."""
+    import functools
+    import raycal.detect.chessboard as cb
+    files = sorted((DATA / "opencv_samples").glob("left*.jpg"))
+    imgs = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    T, stack, undo = {}, [], []
+
+    def wrap(name, label):
+        f = getattr(cb, name)
+
+        @functools.wraps(f)
+        def g(*a, **k):
+            t = time.process_time()
+            stack.append(0.0)
+            try:
+                return f(*a, **k)
+            finally:
+                dt = time.process_time() - t
+                T[label] = T.get(label, 0.0) + dt - stack.pop()
+                if stack:
+                    stack[-1] += dt
+        undo.append((name, f))
+        setattr(cb, name, g)
+
+    for name, label in (("refine_symmetric", "refinement and grid-extends probes (compiled)"),
+                        ("board_noise", "noise autocovariance on the squares"),
+                        ("corner_covariance", "corner covariances (compiled lag sums)"),
+                        ("noise_sigma", "noise σ (board window)"), ("prepare", "smoothing (board window)"),
+                        ("xjunction_ok", "X-junction checks"),
+                        ("blur_curvature_shift", "blur × curvature correction"),
+                        ("canonical_order", "orientation"), ("_predict_from_neighbours", "second-chance prediction")):
+        wrap(name, label)
+    gen = cb._candidates
+
+    def cand(*a, **k):
+        it = gen(*a, **k)
+        while True:
+            t = time.process_time()
+            try:
+                v = next(it)
+            except StopIteration:
+                v = None
+            T["OpenCV search (classic first)"] = T.get("OpenCV search (classic first)", 0.0) + time.process_time() - t
+            if v is None:
+                return
+            yield v
+    cb._candidates = cand
+    from threadpoolctl import threadpool_limits
+    nthreads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(1):
+            t0 = time.process_time()
+            for _ in range(passes):
+                for im in imgs:
+                    cb.detect_chessboard(im, 9, 6)
+            total = time.process_time() - t0
+    finally:
+        cv2.setNumThreads(nthreads)
+        cb._candidates = gen
+        for name, f in undo:
+            setattr(cb, name, f)
+    n = passes * len(imgs)
+    T["other (Python glue)"] = total - sum(T.values())
+    return [[k, f"{v / n * 1e3:.1f}", f"{100 * v / total:.0f} %"] for k, v in sorted(T.items(), key=lambda kv: -kv[1])]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, default=4, help="views per camera")
@@ -278,7 +349,8 @@ def main():
     a = ap.parse_args()
     if a.speed:
         print(table(["images", "raycal ms", "SB ms", "classic + cornerSubPix ms", "raycal / SB",
-                     "raycal / classic"], speed_rows()))
+                     "raycal / classic"], speed_rows()), flush=True)
+        print(table(["stage", "CPU ms per image", "share"], stage_profile()))
         return
     if a.rendered:
         hdr = ["camera", "method", "found", "median px", "p99 px", "mean Mahalanobis²", "time / SB"]

@@ -118,3 +118,13 @@ def test_large_image_reduced_search(real_data):
     # here; OpenCV's own corners differ from raycal's by that much, tests/test_detect_chessboard.py);
     # the wrong pyramid mapping x' = 4x would put every corner 1.5 px off (half a reduced pixel)
     assert np.median(np.linalg.norm(det.pixels - mapped, axis=1)) < 1.0
+
+
+def test_native_noise_sigma_equals_numpy(real_data, monkeypatch):
+    """The compiled integer median of the Laplacian responses equals the NumPy one exactly."""
+    imgs = [_left(real_data, k) for k in (1, 4)]
+    imgs.append(np.random.default_rng(3).integers(0, 256, (37, 53)).astype(np.uint8))
+    imgs.append(np.ascontiguousarray(imgs[0][100:300:2, 50:400]))
+    fast = [noise_sigma(im) for im in imgs]
+    monkeypatch.setattr(cv_mod, "_native", None)
+    assert fast == [noise_sigma(im) for im in imgs]

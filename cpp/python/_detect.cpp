@@ -188,4 +188,36 @@ NB_MODULE(_detect, m) {
         return out;
       },
       "u"_a, "acov"_a);
+  // median of |I * L| over the interior pixels of an 8-bit image, L = [[1,-2,1],[-2,4,-2],[1,-2,1]]
+  // (the integer fast path of raycal.detect.covariance.noise_sigma without a mask; exact)
+  m.def(
+      "laplacian_median",
+      [](nb::ndarray<const uint8_t, nb::ndim<2>, nb::c_contig, nb::device::cpu> img) {
+        const int64_t h = (int64_t)img.shape(0), w = (int64_t)img.shape(1);
+        if (h < 3 || w < 3) throw std::invalid_argument("laplacian_median: image of at least 3x3 expected");
+        const uint8_t* p = img.data();
+        std::vector<int64_t> hist(16 * 255 + 1, 0);
+        {
+          nb::gil_scoped_release rel;
+          for (int64_t y = 1; y < h - 1; ++y) {
+            const uint8_t *a = p + (y - 1) * w, *b = p + y * w, *c = p + (y + 1) * w;
+            for (int64_t x = 1; x < w - 1; ++x) {
+              const int v = (a[x - 1] + a[x + 1] + c[x - 1] + c[x + 1]) - 2 * (a[x] + c[x] + b[x - 1] + b[x + 1]) + 4 * b[x];
+              ++hist[v < 0 ? -v : v];
+            }
+          }
+        }
+        const int64_t n = (h - 2) * (w - 2);
+        // np.searchsorted(cumsum, t) (left): the first value whose cumulative count reaches t
+        auto quant = [&](int64_t t) {
+          int64_t cum = 0;
+          for (size_t v = 0; v < hist.size(); ++v) {
+            cum += hist[v];
+            if (cum >= t) return (double)v;
+          }
+          return (double)(hist.size() - 1);
+        };
+        return 0.5 * (quant((n - 1) / 2 + 1) + quant(n / 2 + 1));
+      },
+      "img"_a);
 }

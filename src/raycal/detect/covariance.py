@@ -93,6 +93,10 @@ def noise_sigma(image, mask=None) -> float:
     raw = np.asarray(image)
     if raw.ndim != 2 or min(raw.shape) < 5:
         raise ValueError("noise_sigma needs a 2-D image of at least 5×5 pixels")
+    if raw.dtype == np.uint8 and mask is None and _native is not None:
+        # the same integer median in one compiled pass (cpp/python/_detect.cpp)
+        s = 1.482602218505602 * _native.laplacian_median(np.ascontiguousarray(raw)) / 6.0
+        return max(s, 1.0 / np.sqrt(12.0))
     if raw.dtype == np.uint8:
         # integer responses |I * L| ≤ 16·255: exact in float32, median from their histogram
         import cv2
