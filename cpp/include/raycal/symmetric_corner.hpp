@@ -614,12 +614,12 @@ class Refiner {
       for (int64_t y = ylo; y <= yhi; ++y)
         for (int64_t x = xlo; x <= xhi; ++x) {
           double* dst = T_.data() + (y * side + x) * np;
-          for (int t = -kr; t <= kr; ++t) {
-            const int64_t xx = x + t;
-            if (xx < 0 || xx >= side) continue;
+          const int tlo = (int)std::max<int64_t>(-kr, -x), thi = (int)std::min<int64_t>(kr, side - 1 - x);
+          const double* src = A_.data() + (y * side + x) * np;
+          for (int t = tlo; t <= thi; ++t) {
             const double kt = kern[t + kr];
-            const double* src = A_.data() + (y * side + xx) * np;
-            for (int a = 0; a < np; ++a) dst[a] += kt * src[a];
+            const double* st = src + t * np;
+            for (int a = 0; a < np; ++a) dst[a] += kt * st[a];
           }
         }
       for (int64_t y = ylo; y <= yhi; ++y) {
@@ -638,11 +638,9 @@ class Refiner {
     for (int64_t y = ylo; y <= yhi; ++y)
       for (int64_t x = xlo; x <= xhi; ++x) {
         const double* b = A_.data() + (y * side + x) * np;
-        for (int a = 0; a < np; ++a)
-          for (int d = a; d < np; ++d) bbt[a * np + d] += b[a] * b[d];
+        for (int a = 0; a < np; ++a)      // the full outer product: vectorises
+          for (int d = 0; d < np; ++d) bbt[a * np + d] += b[a] * b[d];
       }
-    for (int a = 0; a < np; ++a)
-      for (int d = 0; d < a; ++d) bbt[a * np + d] = bbt[d * np + a];
     double eye[64], mi[64], minv[64];
     for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
     if (!invert(ok ? mn : eye, mi, np)) invert(eye, mi, np);
