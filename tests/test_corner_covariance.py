@@ -148,9 +148,8 @@ _MODELS = {"opencv-left": "pinhole", "Fisheye2": "kannala-brandt", "MiniOmni": "
 
 
 @functools.lru_cache(maxsize=None)
-def _real_fit(camera, real):
-    """Detection of the repository subset and its calibration weighted by the detector's
-    covariances (shared by the tests below)."""
+def _real_obs(camera, real):
+    """Detection of the repository subset (shared by the tests below)."""
     if camera == "opencv-left":
         paths = sorted((real / "opencv_samples").glob("left0*.jpg"))
         obs = detect_images(paths, targets.chessboard(9, 6, 0.025))
@@ -158,7 +157,16 @@ def _real_fit(camera, real):
         paths, tgt = _ocam(real, camera)
         obs = detect_images(paths, tgt, mirrored=None)
     assert len(obs.views) == len(paths)
-    return obs, calibrate(obs, _MODELS[camera])
+    return obs
+
+
+@functools.lru_cache(maxsize=None)
+def _real_fit(camera, real, target_sigma=None):
+    """The subset's calibration weighted by the detector's covariances: by default with the
+    target points' σ estimated where the residuals repeat at the same board point
+    (calibrate/target_variance.py); ``target_sigma=0``: the nominal (flat) board."""
+    obs = _real_obs(camera, real)
+    return obs, calibrate(obs, _MODELS[camera], target_sigma=target_sigma)
 
 
 def _board_frame_residuals(obs, res):
@@ -180,14 +188,24 @@ def _board_frame_residuals(obs, res):
 
 
 # measured on the repository subset (pinhole / kannala-brandt / scaramuzza) with the default
-# board-warp estimation (--warp auto): σ̂0 3.82 / 1.69 / 7.23 (4.13 / 2.24 / 7.41 without). Without the warp Fisheye2 gives
-# 2.24: its board sags by 0.36 / 0.92 mm (x / y), which the smooth residual field was. Every
-# candidate model (pinhole, rational, kannala-brandt, mei, scaramuzza) still leaves a systematic
-# field on the left and MiniOmni images by the model-error test, so none is "a model that fits";
-# the excess there is target-point error common to every view (test_real_excess_is_target_error)
-_REAL_OPEN = {"opencv-left": "measured σ̂0 {}: target-point error common to every view (F by point id {})",
-              "MiniOmni": "measured σ̂0 {}: target-point error common to every view (F by point id {})"}
-_REAL_VALUES = {"opencv-left": ("3.82", "7.7"), "MiniOmni": ("7.23", "4.9")}
+# board-warp estimation (--warp auto) and the target points' σ estimated where the residuals
+# repeat at the same board point: σ̂0 1.95 / 1.69 / 3.65; the pixel group alone 2.17 / 1.69 /
+# 4.55; estimated target σ 0.077 ± 0.004 mm / not estimated (F = 1.58, p = 0.00102 ≥ 0.001) /
+# 0.97 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.69 / 7.23 (4.13 / 2.24 /
+# 7.41 also without the warp: Fisheye2's board sags by 0.36 / 0.92 mm, x / y).
+# OpenCV left: the pixel group's excess is corner-to-corner (second differences of the residuals
+# along the rows and columns, which cancel any smooth model or pose error, are 2.6× and 2.0× the
+# detector's prediction in left01 / left04, the two images with the smallest predicted σ, and
+# 1.1–1.4× in the others; rational leaves the same 2.17): the detector's covariance is too small
+# on those JPEG images, not a model error. MiniOmni: a board error of ~1 mm is not printing;
+# scaramuzza leaves a systematic field by the model-error test (scaramuzza+ff passes it, p 0.09,
+# but the free-function refinement reports its base's σ̂0, not its own), so the VCE takes a
+# model error common to the four similar views for the board's.
+_REAL_OPEN = {"MiniOmni": "measured σ̂0 3.65 (pixel group 4.55): scaramuzza does not fit "
+                          "MiniOmni (model-error test), its misfit read as a 0.97 mm board error"}
+_PIXEL_OPEN = {"opencv-left": "pixel group σ̂0 2.17: the detector's covariance is too small on "
+                              "left01 / left04 (corner-to-corner residuals 2.6× / 2.0× predicted)",
+               "MiniOmni": "pixel group σ̂0 4.55: scaramuzza does not fit MiniOmni"}
 
 
 @pytest.mark.parametrize("camera", ["opencv-left", "Fisheye2", "MiniOmni"])
@@ -195,12 +213,30 @@ def test_real_sigma0(real_data, camera, request):
     """Done-when: a calibration weighted by the detector's covariances, with a model that fits
     (pinhole: OpenCV's sample calibration; kannala-brandt on Fisheye2; scaramuzza on MiniOmni,
     OCamCalib's own model), has σ̂0 in [0.5, 2] (σ̂0 = 1 when the covariances describe the
-    errors; it was 102 / 11.8 / 13.2 with the noise-only covariance)."""
+    errors; it was 102 / 11.8 / 13.2 with the noise-only covariance). The board's point error
+    is estimated from the data where they show it (variance components), with its σ and the
+    pixel group's own σ̂0 reported beside the overall one."""
     if camera in _REAL_OPEN:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=_REAL_OPEN[camera].format(*_REAL_VALUES[camera])))
+        request.applymarker(pytest.mark.xfail(strict=True, reason=_REAL_OPEN[camera]))
     obs, res = _real_fit(camera, real_data)
     assert res.sigma_known
+    ts = res.model.metadata["target_sigma_mm"]
+    if ts["estimated"]:
+        assert ts["sigma0"] == res.sigma0 and ts["sigma0_px_group"] >= res.sigma0 - 1e-9, ts
     assert 0.5 <= res.sigma0 <= 2.0, res.sigma0
+
+
+@pytest.mark.parametrize("camera", ["opencv-left", "Fisheye2", "MiniOmni"])
+def test_real_pixel_group_sigma0(real_data, camera, request):
+    """The pixel observations' own σ̂0 (their weighted square sum over their redundancy, the
+    board's estimated error taken out) in [0.5, 2]: the detector's covariances describe the
+    image errors, not only the overall fit (the same band as the overall σ̂0)."""
+    if camera in _PIXEL_OPEN:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=_PIXEL_OPEN[camera]))
+    obs, res = _real_fit(camera, real_data)
+    ts = res.model.metadata["target_sigma_mm"]
+    s0 = ts["sigma0_px_group"] if ts["estimated"] else res.sigma0
+    assert 0.5 <= s0 <= 2.0, s0
 
 
 def test_real_excess_is_target_error(real_data):
@@ -214,7 +250,7 @@ def test_real_excess_is_target_error(real_data):
     measured 0.99): its excess is a smooth field (target shape or lens model)."""
     from scipy.stats import f as fdist
     for camera in ("opencv-left", "MiniOmni"):
-        obs, res = _real_fit(camera, real_data)
+        obs, res = _real_fit(camera, real_data, 0.0)         # the nominal board's residuals
         d = _board_frame_residuals(obs, res)
         n = np.sum(np.all(np.isfinite(d), 2), 0)
         use = n >= 2

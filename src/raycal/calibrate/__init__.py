@@ -338,6 +338,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                       warp=targets_report["warp"])
     if targets_report["target_points"] is not None:
         m.metadata["target_points"] = targets_report["target_points"]
+    if targets_report.get("target_sigma") is not None:
+        m.metadata["target_sigma_mm"] = targets_report["target_sigma"]
     info["warp"] = targets_report["warp"]
     if "snooping" in info:
         m.metadata["snooping"] = {k: info["snooping"][k] for k in (

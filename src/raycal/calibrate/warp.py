@@ -35,7 +35,8 @@ from its own residuals and redundancy until it is stable.
 
 Target point covariances come from the target (``extra["point_cov"]``, ``(M, 3, 3)`` m², as a
 ``raycal-stand/1`` file provides, or ``extra["point_sigma"]``, a per-coordinate σ in metres)
-or from ``target_sigma`` (metres, every target); ``extra["scale_sigma"]`` (relative) adds the
+or from ``target_sigma`` (metres, every target), or else are estimated from the data where
+they determine them (:mod:`.target_variance`); ``extra["scale_sigma"]`` (relative) adds the
 scale unknown. Targets without any stay fixed (their corrections get a prior of
 :data:`FIXED_SIGMA_M`).
 """
@@ -552,8 +553,9 @@ def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, 
     ``(solution, report)``: the solution in the form of the flat one (model parameters,
     per-view poses, residuals, inliers, covariances) and ``report`` with ``"warp"`` (per target
     ``{"sag_mm", "sigma_mm", "estimated", "determined", "p_value"}``; empty when no target's warp
-    was estimated), ``"target_points"`` (``None`` unless modelled) and ``"extra_params"`` (the
-    kept warp parameters, for the redundancy)."""
+    was estimated), ``"target_points"`` (``None`` unless modelled), ``"target_sigma"`` (when no
+    point accuracy is stated or given: the test and estimate of :mod:`.target_variance`) and
+    ``"extra_params"`` (the kept warp parameters, for the redundancy)."""
     if warp not in WARP_MODES:
         raise InputError(f"warp={warp!r}: choose one of {', '.join(WARP_MODES)}")
     import scipy.linalg  # noqa: F401  (loads scipy's BLAS, so that its thread pool is limited too)
@@ -631,9 +633,17 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
             cur.g_full = sw.g
         report["warp_alpha"] = AUTO_ALPHA
         report["extra_params"] = N_PARAMS * len(kept)
+    if offsets and not kept:
+        cur.g_full = np.concatenate([cur.g, np.zeros(N_PARAMS * len(offsets))])
+    if not model_points and target_sigma is None:
+        # no stated point accuracy: estimated from the data where they determine it
+        from .target_variance import estimate_target_sigma
+        s_est, report["target_sigma"] = estimate_target_sigma(m0, data, obs, cur, free, per_view,
+                                                              offsets, kept, max_iter)
+        if s_est is not None:
+            covs = target_point_covariances(obs, s_est)
+            model_points = True
     if model_points:
-        if offsets and not kept:
-            cur.g_full = np.concatenate([cur.g, np.zeros(N_PARAMS * len(offsets))])
         g, C, cur2, tp = _adjust_targets(m0, data, obs, cur, free, per_view, offsets, kept, covs,
                                          max_iter)
         for t in kept:
@@ -643,5 +653,8 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
                                      sigma_mm=[1e3 * float(np.sqrt(max(C[i, i], 0.0)))
                                                for i in range(sl.start, sl.stop)])
         report["target_points"] = tp
+        if report.get("target_sigma", {}).get("estimated"):
+            report["target_sigma"].update(sigma0=tp["sigma0"], sigma0_px_group=tp[
+                "variance_components"]["sigma0_px_group"])
         cur = cur2
     return cur, report

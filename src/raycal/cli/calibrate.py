@@ -39,7 +39,8 @@ def add_arguments(p):
                         "keeps it where the data determine it and flatness is rejected at p < 0.001")
     p.add_argument("--target-sigma", type=float, default=None, metavar="MM",
                    help="σ of every target point coordinate to model (mm; default: what the "
-                        "observation file's targets state as point_sigma/point_cov; 0: none)")
+                        "observation file's targets state as point_sigma/point_cov, else estimated "
+                        "from the data where the residuals repeat at the same board point; 0: none)")
     p.add_argument("--uncertainty-plot", metavar="PNG", help="also write a projection-uncertainty map")
     p.add_argument("--no-snooping", action="store_true",
                    help="skip the data snooping (Baarda/Pope tests of the standardised residuals) "
@@ -132,6 +133,8 @@ def run(args) -> dict:
     out["warp"] = res.model.metadata.get("warp", {})
     if res.model.metadata.get("target_points") is not None:
         out["target_points"] = res.model.metadata["target_points"]
+    if res.model.metadata.get("target_sigma_mm") is not None:
+        out["target_sigma_mm"] = res.model.metadata["target_sigma_mm"]
     from ..analysis.model_error import model_error
     try:
         out["model_error"] = model_error(res)
