@@ -197,10 +197,13 @@ def _board_frame_residuals(obs, res):
 # along the rows and columns, which cancel any smooth model or pose error, are 2.6× and 2.0× the
 # detector's prediction in left01 / left04, the two images with the smallest predicted σ, and
 # 1.1–1.4× in the others; rational leaves the same 2.17): the detector's covariance is too small
-# on those JPEG images, not a model error. MiniOmni: a board error of ~1 mm is not printing;
-# scaramuzza leaves a systematic field by the model-error test (scaramuzza+ff passes it, p 0.09,
-# but the free-function refinement reports its base's σ̂0, not its own), so the VCE takes a
-# model error common to the four similar views for the board's.
+# on those images, not a model error; nor JPEG's doing (rendered boards JPEG-compressed at
+# quality 50–90 keep a mean Mahalanobis² of 1.1–1.95, bench_target_variance --jpeg). MiniOmni:
+# a board error of ~1 mm is not printing; scaramuzza leaves a systematic field by the
+# model-error test (scaramuzza+ff passes it, p 0.09, but the free-function refinement reports
+# its base's σ̂0, not its own), so the VCE takes a model error common to the four similar views
+# for the board's; and its corner-to-corner residuals are 2.3–2.5× the detector's prediction
+# even with the board's error estimated, so no model brings its pixel group under 2.
 _REAL_OPEN = {"MiniOmni": "measured σ̂0 3.65 (pixel group 4.55): scaramuzza does not fit "
                           "MiniOmni (model-error test), its misfit read as a 0.97 mm board error"}
 _PIXEL_OPEN = {"opencv-left": "pixel group σ̂0 2.17: the detector's covariance is too small on "
@@ -222,7 +225,10 @@ def test_real_sigma0(real_data, camera, request):
     assert res.sigma_known
     ts = res.model.metadata["target_sigma_mm"]
     if ts["estimated"]:
-        assert ts["sigma0"] == res.sigma0 and ts["sigma0_px_group"] >= res.sigma0 - 1e-9, ts
+        # the estimate is the variance components' fixed point: the board's own group has
+        # σ̂0 = 1 (to the iteration's tolerance, 0.2 % in σ̂0²)
+        vc = res.model.metadata["target_points"]["variance_components"]
+        assert ts["sigma0"] == res.sigma0 and abs(vc["sigma0_target_group"] - 1) < 0.01, vc
     assert 0.5 <= res.sigma0 <= 2.0, res.sigma0
 
 

@@ -37,7 +37,7 @@ def test_vce_recovers_the_injected_target_sigma(sigma):
     # lies within 3 of its own predicted standard deviations of it (measured 51.0 ± 3.1 and
     # 102.9 ± 5.9 µm), and that prediction is informative (≤ 10 % of σ)
     sim, obs = _unstated(sigma)
-    res = calibrate(obs, "pinhole", warp="none")
+    res = calibrate(obs, "pinhole")
     ts = res.model.metadata["target_sigma_mm"]
     assert ts["estimated"] and ts["determined"] and ts["p_value"] < 1e-3, ts
     assert abs(ts["value"] - 1e3 * sigma) <= 3 * ts["sigma"], ts
@@ -48,19 +48,21 @@ def test_vce_recovers_the_injected_target_sigma(sigma):
     assert abs(res.sigma0 - 1.0) < 0.1, res.sigma0
     assert res.model.metadata["target_points"]["modelled"]
     # the flat fit of the same data is not honest (σ̂0 inflated by the board's error)
-    assert calibrate(obs, "pinhole", warp="none", target_sigma=0.0).sigma0 > 1.2
+    assert calibrate(obs, "pinhole", target_sigma=0.0).sigma0 > 1.2
+    # --warp none takes the nominal board as exact: not estimated
+    assert "target_sigma_mm" not in calibrate(obs, "pinhole", warp="none").model.metadata
 
 
 def test_flat_board_stays_flat():
     # truth: a board without point error. The test does not find repeated residuals, no σ is
     # estimated, and the calibration is exactly the flat one (target_sigma=0)
     _, obs = _unstated(0.0)
-    res = calibrate(obs, "pinhole", warp="none")
+    res = calibrate(obs, "pinhole")
     ts = res.model.metadata["target_sigma_mm"]
     assert not ts["estimated"] and not ts["determined"] and ts["value"] is None, ts
     assert ts["p_value"] >= 1e-3 and "do not repeat" in ts["reason"], ts
     assert "target_points" not in res.model.metadata
-    flat = calibrate(obs, "pinhole", warp="none", target_sigma=0.0)
+    flat = calibrate(obs, "pinhole", target_sigma=0.0)
     assert np.array_equal(res.model.params, flat.model.params)
     assert res.sigma0 == flat.sigma0
 
@@ -76,7 +78,7 @@ def test_too_few_views_per_point_are_not_estimated():
         keep = col < 5 if k % 2 == 0 else col >= 4
         views.append(View(v.image, v.target, v.ids[keep], v.pixels[keep], v.cov_px[keep]))
     obs = Observations(obs.image_size, obs.targets, views)
-    res = calibrate(obs, "pinhole", warp="none", force=True)
+    res = calibrate(obs, "pinhole", force=True)
     ts = res.model.metadata["target_sigma_mm"]
     assert not ts["estimated"] and ts["views_per_point"] == 2 and "at least 3" in ts["reason"], ts
     assert "target_points" not in res.model.metadata
@@ -95,8 +97,7 @@ def test_cli_reports_the_estimated_target_sigma(tmp_path):
     for t in d["targets"].values():
         assert t.pop("point_sigma", None) is not None
     f.write_text(json.dumps(d))
-    r = run("calibrate", f, "--model", "pinhole", "--warp", "none", "-o", tmp_path / "m.json",
-            "--json")
+    r = run("calibrate", f, "--model", "pinhole", "-o", tmp_path / "m.json", "--json")
     assert r.returncode == 0, r.stderr
     ts = json.loads(r.stdout)["target_sigma_mm"]
     assert ts["estimated"] and abs(ts["value"] - 0.1) <= 3 * ts["sigma"], ts

@@ -51,8 +51,9 @@ def point_repeat_test(model, data, obs, sol, per_view=None, w=None):
     """One-way analysis of variance of the whitened residuals of ``sol`` by target point (see
     module). ``data``: per view ``(X, q, cov_px or None)`` of ``obs``; ``per_view``/``w``: a kept board
     warp (the points' Jacobians are taken at the warped points). Returns a dict with ``F``,
-    ``dof``, ``p_value``, ``views_per_point`` (median), and per point the moment estimate of the
-    correction's in-plane variance (``moment_sigma_m``, m, NaN when not positive)."""
+    ``dof``, ``p_value``, ``views_per_point`` (median) (``F`` ``None``, ``p_value`` 1 when no
+    point is seen twice), and the moment estimate of the corrections' in-plane σ
+    (``moment_sigma_m``, m, NaN when not positive: a start value)."""
     from scipy.special import fdtrc        # F survival function (scipy.stats: seconds to import)
     s_px = 1.0 if sol.sigma_known else max(float(sol.sigma0), 1e-12)
     A, b, n, ssq = {}, {}, {}, 0.0
@@ -98,7 +99,7 @@ def point_repeat_test(model, data, obs, sol, per_view=None, w=None):
     f_w = f_obs - f_b
     vpp = float(np.median(list(n.values()))) if n else 0.0
     if f_b == 0 or f_w <= 0 or ssq - ssb <= 0:
-        return {"F": float("nan"), "dof": [f_b, f_w], "p_value": 1.0, "views_per_point": vpp,
+        return {"F": None, "dof": [int(f_b), int(f_w)], "p_value": 1.0, "views_per_point": vpp,
                 "moment_sigma_m": float("nan")}
     F = (ssb / f_b) / ((ssq - ssb) / f_w)
     m2 = float(np.mean(mom)) if mom else float("nan")
@@ -140,8 +141,9 @@ def estimate_target_sigma(model, data, obs, sol, free, per_view, offsets, kept, 
                          f"(median); estimating its error needs at least {MIN_VIEWS}")
         return None, rep
     if not test["p_value"] < ALPHA:
-        rep["reason"] = (f"the residuals do not repeat at the same target point "
-                         f"(F = {test['F']:.3g}, p = {test['p_value']:.2g} ≥ {ALPHA:g})")
+        rep["reason"] = ("the residuals do not repeat at the same target point "
+                         + ("" if test["F"] is None else
+                            f"(F = {test['F']:.3g}, p = {test['p_value']:.2g} ≥ {ALPHA:g})"))
         return None, rep
     views = [int(v) for v in np.flatnonzero(sol.active)]
     masks = [sol.inliers[v] & np.all(np.isfinite(sol.residuals[v]), axis=1)

@@ -35,8 +35,8 @@ from its own residuals and redundancy until it is stable.
 
 Target point covariances come from the target (``extra["point_cov"]``, ``(M, 3, 3)`` m², as a
 ``raycal-stand/1`` file provides, or ``extra["point_sigma"]``, a per-coordinate σ in metres)
-or from ``target_sigma`` (metres, every target), or else are estimated from the data where
-they determine them (:mod:`.target_variance`); ``extra["scale_sigma"]`` (relative) adds the
+or from ``target_sigma`` (metres, every target), or else (unless ``warp="none"``) are estimated
+from the data where they determine them (:mod:`.target_variance`); ``extra["scale_sigma"]`` (relative) adds the
 scale unknown. Targets without any stay fixed (their corrections get a prior of
 :data:`FIXED_SIGMA_M`).
 """
@@ -554,7 +554,8 @@ def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, 
     per-view poses, residuals, inliers, covariances) and ``report`` with ``"warp"`` (per target
     ``{"sag_mm", "sigma_mm", "estimated", "determined", "p_value"}``; empty when no target's warp
     was estimated), ``"target_points"`` (``None`` unless modelled), ``"target_sigma"`` (when no
-    point accuracy is stated or given: the test and estimate of :mod:`.target_variance`) and
+    point accuracy is stated or given and ``warp`` is not ``"none"``: the test and estimate of
+    :mod:`.target_variance`) and
     ``"extra_params"`` (the kept warp parameters, for the redundancy)."""
     if warp not in WARP_MODES:
         raise InputError(f"warp={warp!r}: choose one of {', '.join(WARP_MODES)}")
@@ -635,8 +636,10 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
         report["extra_params"] = N_PARAMS * len(kept)
     if offsets and not kept:
         cur.g_full = np.concatenate([cur.g, np.zeros(N_PARAMS * len(offsets))])
-    if not model_points and target_sigma is None:
-        # no stated point accuracy: estimated from the data where they determine it
+    if not model_points and target_sigma is None and warp != "none":
+        # no stated point accuracy: estimated from the data where they determine it (after the
+        # warp, whose smooth shape the per-point test would otherwise take for point errors;
+        # "none" takes the nominal board as exact)
         from .target_variance import estimate_target_sigma
         s_est, report["target_sigma"] = estimate_target_sigma(m0, data, obs, cur, free, per_view,
                                                               offsets, kept, max_iter)
