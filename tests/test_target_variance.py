@@ -102,3 +102,31 @@ def test_cli_reports_the_estimated_target_sigma(tmp_path):
     ts = json.loads(r.stdout)["target_sigma_mm"]
     assert ts["estimated"] and abs(ts["value"] - 0.1) <= 3 * ts["sigma"], ts
     assert json.loads((tmp_path / "m.json").read_text())["metadata"]["target_sigma_mm"] == ts
+
+
+def test_point_repeat_test_is_calibrated_and_has_power():
+    # truth: 40 simulations of a flat board without point error (pixel noise = the stated
+    # cov_px): the test's p-values are uniform — mean 0.5 within ±3.3 of its standard errors
+    # (0.29/√40) and at most 8 of 40 below 0.05 (binomial, P = 7e-4 for a calibrated test;
+    # measured 0.54 and 4). With a 50 µm board error (the same poses) every p is < 1e-3
+    from raycal.calibrate.problem import ReprojectionProblem
+    from raycal.calibrate.target_variance import point_repeat_test
+    from raycal.sim.observe import observe
+    from raycal.solver import solve
+    base = presets.simulate("thesis-pinhole", views=6, noise=None, seed=3)
+    cam = base.camera
+
+    def p_value(s, true_points=None):
+        obs, _ = observe(cam, base.target, base.truth.poses, noise=0.05, seed=100 + s,
+                         true_points=true_points)
+        data = [(obs.object_points(v), v.pixels, v.cov_px) for v in obs.views]
+        sol = solve(ReprojectionProblem(cam, data), cam.params, base.truth.poses, loss="linear",
+                    reject=False)
+        return point_repeat_test(cam.with_params(sol.g), data, obs, sol)["p_value"]
+    ps = np.array([p_value(s) for s in range(40)])
+    assert abs(ps.mean() - 0.5) <= 3.3 * 0.2887 / np.sqrt(40), ps.mean()
+    assert (ps < 0.05).sum() <= 8, ps
+    rng = np.random.default_rng(4)
+    for s in range(3):
+        P = base.target.points + 5e-5 * rng.standard_normal(base.target.points.shape)
+        assert p_value(s, P) < 1e-3
