@@ -288,11 +288,13 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
         info["snooping"] = describe(sn, obs)
     info["starts_whitened_rms"] = {f[3]: _fit_rms(f[0]) for f in fits}
     # imperfect targets: board warp and uncertain target points (.warp)
+    from .target_variance import estimate_target_sigma
     from .warp import refine_targets
     sol, targets_report = refine_targets(obs, data, sol, m0.unrestricted(), free, warp=warp,
                                          target_sigma=target_sigma, loss=loss,
                                          loss_scale=loss_scale, outlier_p=outlier_p,
-                                         reject=reject, max_iter=max_iter)
+                                         reject=reject, max_iter=max_iter,
+                                         estimate_sigma=estimate_target_sigma)
     if sol.active.sum() < need:
         raise DegenerateError(f"fewer than {need} views remain after outlier rejection; the model does "
                               f"not fit these data ({cls.kind})")

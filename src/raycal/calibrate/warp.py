@@ -36,7 +36,7 @@ from its own residuals and redundancy until it is stable.
 Target point covariances come from the target (``extra["point_cov"]``, ``(M, 3, 3)`` m², as a
 ``raycal-stand/1`` file provides, or ``extra["point_sigma"]``, a per-coordinate σ in metres)
 or from ``target_sigma`` (metres, every target), or else (unless ``warp="none"``) are estimated
-from the data where they determine them (:mod:`.target_variance`); ``extra["scale_sigma"]`` (relative) adds the
+from the data where they determine them (``estimate_sigma``, :mod:`.target_variance`); ``extra["scale_sigma"]`` (relative) adds the
 scale unknown. Targets without any stay fixed (their corrections get a prior of
 :data:`FIXED_SIGMA_M`).
 """
@@ -548,14 +548,15 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
 
 # -- the stage calibrate() runs ---------------------------------------------------------------
 def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, loss="huber",
-                   loss_scale=2.0, outlier_p=1e-4, reject=True, max_iter=200):
+                   loss_scale=2.0, outlier_p=1e-4, reject=True, max_iter=200,
+                   estimate_sigma=None):
     """The imperfect-target stage after the flat refinement ``sol`` (see module). Returns
     ``(solution, report)``: the solution in the form of the flat one (model parameters,
     per-view poses, residuals, inliers, covariances) and ``report`` with ``"warp"`` (per target
     ``{"sag_mm", "sigma_mm", "estimated", "determined", "p_value"}``; empty when no target's warp
-    was estimated), ``"target_points"`` (``None`` unless modelled), ``"target_sigma"`` (when no
-    point accuracy is stated or given and ``warp`` is not ``"none"``: the test and estimate of
-    :mod:`.target_variance`) and
+    was estimated), ``"target_points"`` (``None`` unless modelled), ``"target_sigma"`` (with
+    ``estimate_sigma``, :func:`.target_variance.estimate_target_sigma`, when no point accuracy
+    is stated or given and ``warp`` is not ``"none"``: its test and estimate) and
     ``"extra_params"`` (the kept warp parameters, for the redundancy)."""
     if warp not in WARP_MODES:
         raise InputError(f"warp={warp!r}: choose one of {', '.join(WARP_MODES)}")
@@ -563,11 +564,11 @@ def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, 
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=STAGE_BLAS_THREADS, user_api="blas"):
         return _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale,
-                               outlier_p, reject, max_iter)
+                               outlier_p, reject, max_iter, estimate_sigma)
 
 
 def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale, outlier_p,
-                    reject, max_iter):
+                    reject, max_iter, estimate_sigma=None):
     nm = m0.n_params
     covs = target_point_covariances(obs, target_sigma)
     used_t = {obs.views[v].target for v in np.flatnonzero(sol.active)}
@@ -636,13 +637,12 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
         report["extra_params"] = N_PARAMS * len(kept)
     if offsets and not kept:
         cur.g_full = np.concatenate([cur.g, np.zeros(N_PARAMS * len(offsets))])
-    if not model_points and target_sigma is None and warp != "none":
+    if not model_points and target_sigma is None and warp != "none" and estimate_sigma:
         # no stated point accuracy: estimated from the data where they determine it (after the
         # warp, whose smooth shape the per-point test would otherwise take for point errors;
         # "none" takes the nominal board as exact)
-        from .target_variance import estimate_target_sigma
-        s_est, report["target_sigma"] = estimate_target_sigma(m0, data, obs, cur, free, per_view,
-                                                              offsets, kept, max_iter)
+        s_est, report["target_sigma"] = estimate_sigma(m0, data, obs, cur, free, per_view,
+                                                       offsets, kept, max_iter)
         if s_est is not None:
             covs = target_point_covariances(obs, s_est)
             model_points = True
