@@ -56,9 +56,10 @@ def test_every_tutorial_command_runs(tmp_path, real_data):
         assert r.returncode == 0, f"{cmd}\n{r.stderr}"
         out = json.loads(r.stdout)
         if cmd.startswith("raycal evaluate left.model.json left_test.json"):
-            # the tutorial quotes 0.173 px held-out on left06 (OpenCV's calibration.cpp gets
-            # 0.39 px over its 13 left images, left_intrinsics.yml)
-            assert out["rms_px"] == pytest.approx(0.173, abs=0.01)
+            # the tutorial quotes 0.155 px held-out on left06 (OpenCV's calibration.cpp gets
+            # 0.39 px over its 13 left images, left_intrinsics.yml; 0.173 px before the board's
+            # point σ was estimated, calibrate/target_variance.py)
+            assert out["rms_px"] == pytest.approx(0.155, abs=0.01)
         if "--format kalibr --fit" in cmd:
             assert out["model"] == "kannala-brandt" and out["fit_max_px"] > 0
     for f in ("left_camera_info.yaml", "camchain.yaml", "camchain_fit.yaml", "report.html",

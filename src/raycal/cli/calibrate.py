@@ -198,6 +198,11 @@ def format_text(r):
                   f"(x), {w['sag_mm'][1]:.3f} ± {sy if sy is not None else float('inf'):.3f} mm (y)")
         else:
             print(f"board warp {t}: flat (not significant, p = {w['p_value']:.3g})")
+    ts = r.get("target_sigma_mm")
+    if ts and ts.get("estimated"):
+        print(f"target points: σ {ts['value']:.3f} ± {ts['sigma']:.3f} mm estimated (their "
+              f"residuals repeat in every view, F = {ts['F']:.3g}); σ̂0 {ts['sigma0']:.3g}, "
+              f"pixels alone {ts['sigma0_px_group']:.3g}")
     me = r.get("model_error")
     if me:
         print(f"model-error test: {me['verdict']} (p = {me['p_value']:.3g}); the model leaves about "
