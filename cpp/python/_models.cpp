@@ -223,16 +223,39 @@ NB_MODULE(_models, m) {
   m.def("mei_backproject", [](In coef, double s_max, In uv, In field, int threads) {
     return backproject_newton(mei(coef, s_max, field), uv, threads);
   }, "coef"_a, "s_max"_a, "pixels"_a, "field"_a, "threads"_a = 0);
-  m.def("brown_project_jac", [](In coef, int n_params, double s_max, In P, In field, int threads) {
+  m.def("brown_project_jac", [](In coef, int n_params, double s_max, In P, In field, int threads,
+                                 bool unrestricted) {
     if (n_params != 9 && n_params != 12 && n_params != 16)
       throw std::invalid_argument("n_params must be 9, 12 or 16 (untilted Brown family)");
     const auto cam = brown(coef, false, s_max, field);
     return project_jac_batch(P, n_params, threads, [&](const double* p, double* uv, double* jp,
                                                        double* jt) {
-      rc::brown_project_jac(cam, n_params, p, uv, jp, jt);
+      rc::brown_project_jac(cam, n_params, p, uv, jp, jt, unrestricted);
     });
   }, "coef"_a, "n_params"_a, "s_max"_a, "points"_a, "field"_a, "threads"_a = 0,
-     "Brown projection with Jacobians (uv, d uv/d P, d uv/d params); not tilted.");
+     "unrestricted"_a = false,
+     "Brown projection with Jacobians (uv, d uv/d P, d uv/d params); not tilted. unrestricted: "
+     "OpenCV's formula wherever defined (no monotonic limit, fold, field or Z > 0 test).");
+  m.def("brown_project_unrestricted", [](In coef, int n_params, In P, int threads) {
+    if (n_params != 9 && n_params != 12 && n_params != 16)
+      throw std::invalid_argument("n_params must be 9, 12 or 16 (untilted Brown family)");
+    need(coef, 18, "coef (fx fy cx cy and 14 coefficients)");
+    const auto cam = rc::BrownCamera::make(coef.data(), false);
+    size_t n = rows(P, 3, "points");
+    Out uv = owned(n, 2);
+    double* o = uv.data();
+    const double* p = P.data();
+    {
+      nb::gil_scoped_release rel;
+      parallel_for(n, threads, [&](size_t a, size_t b) {
+        for (size_t i = a; i < b; ++i)
+          rc::brown_project_jac(cam, n_params, p + 3 * i, o + 2 * i, nullptr, nullptr, true);
+      });
+    }
+    return uv;
+  }, "coef"_a, "n_params"_a, "points"_a, "threads"_a = 0,
+     "Brown projection by OpenCV's formula wherever defined (the unrestricted estimation model); "
+     "not tilted.");
   m.def("kb_project_jac", [](In coef, double theta_max, In P, In field, int threads) {
     const auto cam = kb(coef, theta_max, field);
     return project_jac_batch(P, 8, threads, [&](const double* p, double* uv, double* jp,

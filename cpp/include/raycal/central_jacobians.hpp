@@ -17,28 +17,36 @@ inline void nan_fill(double* a, int n) {
   for (int i = 0; i < n; ++i) a[i] = kNaN;
 }
 
-// n_params = 4 + number of distortion coefficients (5, 8 or 12; tilted models are not covered)
+// n_params = 4 + number of distortion coefficients (5, 8 or 12; tilted models are not covered).
+// unrestricted: OpenCV's formula wherever it is defined (BrownModel.unrestricted, the
+// estimation objective): no monotonic limit, no fold test, no field, no Z > 0 test; NaN only at
+// Z = 0 and at a zero rational denominator. JP = nullptr: the pixel only (no Jacobians).
 inline void brown_project_jac(const BrownCamera& cam, int n_params, const double* P, double* uv,
-                              double* JP, double* Jt) {
+                              double* JP, double* Jt, bool unrestricted = false) {
   const double X = P[0], Y = P[1], Z = P[2];
   const double iz = 1.0 / Z;
   const double x = X * iz, y = Y * iz;
   const double s = x * x + y * y;
-  bool ok = Z > 0 && s < cam.s_max;
+  const BrownDistortion& dd = cam.dist;
+  bool ok = unrestricted ? (Z != 0 && 1.0 + s * (dd.k4 + s * (dd.k5 + s * dd.k6)) != 0)
+                         : (Z > 0 && s < cam.s_max);
   double xd = kNaN, yd = kNaN, J[4];
   if (ok) {
     cam.dist.apply(x, y, xd, yd, J);
-    ok = J[0] * J[3] - J[1] * J[2] > 0;
+    if (!unrestricted) ok = J[0] * J[3] - J[1] * J[2] > 0;
   }
   const double u = cam.fx * xd + cam.cx, v = cam.fy * yd + cam.cy;
-  if (!ok || !cam.field.inside(u, v)) {
+  if (!ok || (!unrestricted && !cam.field.inside(u, v))) {
     uv[0] = uv[1] = kNaN;
-    nan_fill(JP, 6);
-    nan_fill(Jt, 2 * n_params);
+    if (JP) {
+      nan_fill(JP, 6);
+      nan_fill(Jt, 2 * n_params);
+    }
     return;
   }
   uv[0] = u;
   uv[1] = v;
+  if (!JP) return;
   const double fx = cam.fx, fy = cam.fy;
   // d(x, y)/dP = [[iz, 0, -x iz], [0, iz, -y iz]]
   JP[0] = fx * J[0] * iz;

@@ -73,9 +73,10 @@ class NativeCentral:
 
     def project(self, points, jacobians: bool = False):
         nat = get()
-        # the compiled kernels apply the valid domain: an unrestricted copy (estimation,
-        # CameraModel.unrestricted) takes the NumPy formula
-        dom = self.domain_enforced
+        # the compiled kernels apply the valid domain; an unrestricted copy (estimation,
+        # CameraModel.unrestricted) takes the kernels' unrestricted mode where the class has one
+        # (``_native_unrestricted``), else the NumPy formula
+        dom = self.domain_enforced or self._native_unrestricted()
         if jacobians and dom and nat is not None and hasattr(self, "_native_project_jac"):
             P, shape = as_rows(points, 3)
             out = self._native_project_jac(nat, P)
@@ -87,6 +88,10 @@ class NativeCentral:
             return super().project(points, jacobians)
         P, shape = as_rows(points, 3)
         return self._native_project(nat, P).reshape(shape + (2,))
+
+    def _native_unrestricted(self) -> bool:
+        """Whether the compiled kernels evaluate this (unrestricted) copy's formula too."""
+        return False
 
     def backproject(self, pixels, jacobians: bool = False):
         nat = get()

@@ -440,8 +440,14 @@ class BrownModel(_native.NativeCentral, CentralModel):
     # -- compiled fast path (cpp/include/raycal/central_models.hpp), no Jacobians ---------------
     def _native_project(self, nat, P):
         coef = np.concatenate([self.params[:4], self.dist14()])
+        if not self.domain_enforced:          # untilted (see _native_unrestricted)
+            return nat.brown_project_unrestricted(coef, self.n_params, P, _native.threads)
         return nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P,
                                  _native.field(self), _native.threads)
+
+    def _native_unrestricted(self) -> bool:
+        # the kernels' unrestricted mode covers the untilted family (the tilted one: NumPy)
+        return self.n_dist != 14 and hasattr(_native.get(), "brown_project_unrestricted")
 
     def _native_project_jac(self, nat, P):
         if self.n_dist == 14 or not hasattr(nat, "brown_project_jac"):
@@ -451,7 +457,7 @@ class BrownModel(_native.NativeCentral, CentralModel):
         # at every LM step; the companion-matrix eigenvalues of the reference cost more than
         # the projection)
         return nat.brown_project_jac(coef, self.n_params, np.nan, P, _native.field(self),
-                                     _native.threads)
+                                     _native.threads, not self.domain_enforced)
 
     def _native_backproject(self, nat, q):
         coef = np.concatenate([self.params[:4], self.dist14()])
