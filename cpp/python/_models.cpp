@@ -14,6 +14,7 @@
 
 #include "raycal/central_jacobians.hpp"
 #include "raycal/central_models.hpp"
+#include "raycal/reprojection.hpp"
 #include "raycal/version.hpp"
 
 namespace nb = nanobind;
@@ -22,6 +23,7 @@ namespace rc = raycal::central;
 
 using In = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;
 using Out = nb::ndarray<nb::numpy, double>;
+using InI = nb::ndarray<const int64_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
 
 // automatic threading from 2 x 32768 points (a few milliseconds of work per thread)
 static constexpr size_t kChunk = 32768;
@@ -263,6 +265,87 @@ NB_MODULE(_models, m) {
       rc::kb_project_jac(cam, p, uv, jp, jt);
     });
   }, "coef"_a, "theta_max"_a, "points"_a, "field"_a, "threads"_a = 0);
+  m.def("reproject", [](int kind, In coef, int n_params, In field, bool unrestricted, In L, In X,
+                        InI rep, In q, In Bw, InI wcol, In w, int n_global, bool jac) {
+    // kind 0: untilted Brown family (coef: fx fy cx cy + 14), 1: Kannala–Brandt (coef: 8)
+    if (kind == 0 && n_params != 9 && n_params != 12 && n_params != 16)
+      throw std::invalid_argument("n_params must be 9, 12 or 16 (untilted Brown family)");
+    if (kind == 1 && n_params != 8) throw std::invalid_argument("Kannala-Brandt has 8 parameters");
+    if (kind != 0 && kind != 1) throw std::invalid_argument("kind must be 0 (Brown) or 1 (KB)");
+    if (L.ndim() != 2 || L.shape(1) != 6) throw std::invalid_argument("L must have shape (B, 6)");
+    const size_t n = rows(X, 3, "points"), nb_ = L.shape(0);
+    if (rows(q, 2, "pixels") != n || rep.shape(0) != n)
+      throw std::invalid_argument("X, q and rep must have the same length");
+    const bool warped = Bw.ndim() == 3;
+    const size_t nwp = warped ? Bw.shape(2) : 0;
+    if (warped && (Bw.shape(0) != n || Bw.shape(1) != 3 || wcol.shape(0) != n))
+      throw std::invalid_argument("Bw must have shape (N, 3, k) and wcol (N,)");
+    const int ng = n_global;
+    if (ng < n_params) throw std::invalid_argument("n_global < n_params");
+    const int64_t* rp = rep.data();
+    for (size_t k = 0; k < n; ++k)
+      if (rp[k] < 0 || static_cast<size_t>(rp[k]) >= nb_)
+        throw std::invalid_argument("rep holds a block index outside L");
+    if (warped)
+      for (size_t k = 0; k < n; ++k)
+        if (wcol.data()[k] >= 0 && (static_cast<size_t>(wcol.data()[k]) + nwp > w.shape(0) ||
+                                    n_params + wcol.data()[k] + static_cast<int64_t>(nwp) > ng))
+          throw std::invalid_argument("wcol outside the warp parameters");
+    rc::BrownCamera bc;
+    rc::KannalaBrandtCamera kc;
+    if (kind == 0) bc = brown(coef, false, rc::kNaN, field);
+    else kc = kb(coef, rc::kNaN, field);
+    Out r = owned(n, 2);
+    Out Jg = jac ? owned3(n, 2, ng) : owned3(0, 2, ng);
+    Out Jl = jac ? owned3(n, 2, 6) : owned3(0, 2, 6);
+    double *ro = r.data(), *jg = jac ? Jg.data() : nullptr, *jl = jac ? Jl.data() : nullptr;
+    const double *Lp = L.data(), *Xp = X.data(), *qp = q.data();
+    const double *Bp = warped ? Bw.data() : nullptr, *wp = w.data();
+    const int64_t* wc = warped ? wcol.data() : nullptr;
+    {
+      nb::gil_scoped_release rel;
+      std::vector<rc::PoseRotation> rot(nb_);
+      std::vector<char> done(nb_, 0);
+      auto proj = [&](const double* P, double* uv, double* JP, double* Jt) {
+        if (kind == 0) rc::brown_project_jac(bc, n_params, P, uv, JP, Jt, unrestricted);
+        else rc::kb_project_jac(kc, P, uv, JP, Jt);
+      };
+      for (size_t k = 0; k < n; ++k) {
+        const size_t b = static_cast<size_t>(rp[k]);
+        if (!done[b]) {
+          rot[b] = rc::pose_rotation(Lp + 6 * b);
+          done[b] = 1;
+        }
+        double Xo[3] = {Xp[3 * k], Xp[3 * k + 1], Xp[3 * k + 2]};
+        const double* Bk = nullptr;
+        int64_t c = -1;
+        if (warped && wc[k] >= 0) {
+          c = wc[k];
+          Bk = Bp + 3 * nwp * k;
+          for (int i = 0; i < 3; ++i)
+            for (size_t j = 0; j < nwp; ++j) Xo[i] += Bk[nwp * i + j] * wp[c + j];
+        }
+        double JPR[6];
+        rc::reproject_point(proj, n_params, ng, rot[b], Lp + 6 * b + 3, Xo, qp + 2 * k,
+                            ro + 2 * k, jac ? jg + 2 * ng * k : nullptr,
+                            jac ? jl + 12 * k : nullptr, JPR);
+        if (jac && c >= 0) {
+          for (int i = 0; i < 2; ++i)
+            for (size_t j = 0; j < nwp; ++j) {
+              double s = 0;
+              for (int l = 0; l < 3; ++l) s += JPR[3 * i + l] * Bk[nwp * l + j];
+              jg[2 * ng * k + i * ng + n_params + c + j] = -s;
+            }
+        }
+      }
+    }
+    if (!jac) return nb::make_tuple(r);
+    return nb::make_tuple(r, Jg, Jl);
+  }, "kind"_a, "coef"_a, "n_params"_a, "field"_a, "unrestricted"_a, "L"_a, "X"_a, "rep"_a,
+     "q"_a, "Bw"_a, "wcol"_a, "w"_a, "n_global"_a, "jac"_a,
+     "Reprojection residuals q - pi(R(r_b) (X + B w) + t_b) of object points X in the poses L "
+     "(rep: each point's row of L) with d/d params (N, 2, n_global; warp columns after the "
+     "model's), d/d pose (N, 2, 6); jac = False: the residuals only.");
   m.def("radial_limit_s", [](In k) {
     need(k, 6, "k (k1 k2 k3 k4 k5 k6)");
     return rc::radial_limit_s(k.data());

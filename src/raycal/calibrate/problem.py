@@ -97,6 +97,11 @@ class ReprojectionProblem(ResidualProblem):
         m = self._with(g)
         X, obs, sizes, rep = self._stack(blocks)
         Lb = np.asarray(L, dtype=np.float64)[blocks]
+        # the compiled pass (pose chain + projection + Jacobians) where the model has one
+        fused = getattr(m, "reproject_posed", None)
+        out = fused(Lb, X, rep, obs, jacobians=jac) if fused is not None else None
+        if out is not None:
+            return (out + (sizes,)) if jac else (out, None, None, sizes)
         if jac:
             Rb, Jb = _exp_and_left_jacobian(Lb[:, :3])
         else:

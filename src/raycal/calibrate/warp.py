@@ -123,6 +123,11 @@ class WarpProblem(ReprojectionProblem):
         X, obs, sizes, rep = self._stack(blocks)
         B, col = self._stack_warp(blocks)
         w = g[nm:]
+        fused = getattr(m, "reproject_posed", None)    # the compiled pass (problem.py)
+        out = fused(np.asarray(L, dtype=np.float64)[blocks], X, rep, obs, jacobians=jac,
+                    warp=(B, col, w, ng)) if fused is not None else None
+        if out is not None:
+            return (out + (sizes,)) if jac else (out, None, None, sizes)
         has = col >= 0
         if has.any():
             ws = np.zeros((len(X), N_PARAMS))

@@ -93,6 +93,39 @@ class NativeCentral:
         """Whether the compiled kernels evaluate this (unrestricted) copy's formula too."""
         return False
 
+    def _native_reproject_kind(self):
+        """``(kind, coef)`` of the fused reprojection kernel (``_models.reproject``), or
+        ``None`` where the class has none."""
+        return None
+
+    def reproject_posed(self, L, X, rep, q, jacobians=False, warp=None):
+        """Residuals ``q − π(R(r_b) X' + t_b)`` of object points ``X (N, 3)`` in the poses
+        ``L (B, 6)`` (``rep (N,)``: each point's pose row), ``X' = X + B w`` with
+        ``warp = (B (N, 3, k), col (N,) (−1: none), w, n_global)``; with ``jacobians``
+        ``(r, J_global (N, 2, n_global), J_pose (N, 2, 6))`` — derivatives of the residual,
+        global = model parameters then warp parameters. One compiled pass (the calibration
+        problem's evaluation, ``cpp/include/raycal/reprojection.hpp``); ``None`` where the
+        kernels do not cover this model (the caller evaluates it in NumPy)."""
+        nat = get()
+        spec = self._native_reproject_kind() if nat is not None else None
+        if spec is None or not hasattr(nat, "reproject"):
+            return None
+        kind, coef = spec
+        if warp is None:
+            Bw, col, w, ng = np.zeros((0, 0)), np.zeros(0, np.int64), np.zeros(0), self.n_params
+        else:
+            Bw, col, w, ng = warp
+            Bw = np.ascontiguousarray(Bw, dtype=np.float64)
+            col = np.ascontiguousarray(col, dtype=np.int64)
+            w = np.ascontiguousarray(w, dtype=np.float64)
+        out = nat.reproject(kind, coef, self.n_params, field(self), not self.domain_enforced,
+                            np.ascontiguousarray(L, dtype=np.float64),
+                            np.ascontiguousarray(X, dtype=np.float64),
+                            np.ascontiguousarray(rep, dtype=np.int64),
+                            np.ascontiguousarray(q, dtype=np.float64), Bw, col, w, int(ng),
+                            bool(jacobians))
+        return out if jacobians else out[0]
+
     def backproject(self, pixels, jacobians: bool = False):
         nat = get()
         if jacobians or nat is None:

@@ -449,6 +449,11 @@ class BrownModel(_native.NativeCentral, CentralModel):
         # the kernels' unrestricted mode covers the untilted family (the tilted one: NumPy)
         return self.n_dist != 14 and hasattr(_native.get(), "brown_project_unrestricted")
 
+    def _native_reproject_kind(self):
+        if self.n_dist == 14:
+            return None               # tilted: the NumPy reference
+        return 0, np.concatenate([self.params[:4], self.dist14()])
+
     def _native_project_jac(self, nat, P):
         if self.n_dist == 14 or not hasattr(nat, "brown_project_jac"):
             return None               # tilted: the NumPy reference

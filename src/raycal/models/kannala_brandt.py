@@ -156,6 +156,11 @@ class KannalaBrandt(_native.NativeCentral, CentralModel):
         return nat.kb_project(self.params, self.theta_max, P, _native.field(self),
                               _native.threads)
 
+    def _native_reproject_kind(self):
+        if not self.domain_enforced:  # (no unrestricted mode in the KB kernel)
+            return None
+        return 1, np.ascontiguousarray(self.params, dtype=np.float64)
+
     def _native_project_jac(self, nat, P):
         if not hasattr(nat, "kb_project_jac"):
             return None
