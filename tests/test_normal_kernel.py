@@ -59,3 +59,33 @@ def test_native_assembly_matches_numpy(white, loss, monkeypatch):
         a, b = getattr(st, k), getattr(ref, k)
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("lam", [1e-3, 10.0])
+@pytest.mark.parametrize("n_local", [6, 0])
+def test_native_schur_step_matches_numpy(lam, n_local, monkeypatch):
+    """The compiled damped Schur step (``schur_step``) against the NumPy step of lm.py: the same
+    δg, δl and predicted decrease to round-off; a non-SPD block gives ``None`` (the NumPy
+    fallbacks then run)."""
+    rng = np.random.default_rng(7)
+    prob = _Random(rng, True)
+    prob.n_local = n_local
+    if n_local == 0:
+        prob.Jl = [j[:, :, :0] for j in prob.Jl]
+    g, L = rng.normal(size=5) * 0.1, rng.normal(size=(4, 6))[:, :n_local] * 0.1
+    masks = [np.ones(k, bool) for k in prob.K]
+    free = np.array([True, True, False, True, True])
+    st = lm._evaluate(prob, g, L, np.ones(4, bool), masks, True, "huber", 1.5, 0.8, free)
+    dg, dl, pred = lm._step(prob, st, lam, 4, n_local)
+    monkeypatch.setattr(lm, "_native_normal", None)
+    dg0, dl0, pred0 = lm._step(prob, st, lam, 4, n_local)
+    assert dl.shape == dl0.shape
+    np.testing.assert_allclose(dg, dg0, rtol=1e-9, atol=1e-12 * np.abs(dg0).max())
+    if n_local:
+        np.testing.assert_allclose(dl, dl0, rtol=1e-9, atol=1e-12 * np.abs(dl0).max())
+    assert abs(pred - pred0) <= 1e-9 * abs(pred0)
+    monkeypatch.undo()
+    bad = st.Db.copy()
+    if n_local:
+        bad[0] = -np.eye(n_local)                      # not positive definite
+        assert lm._native_normal.schur_step(st.A, st.bg, st.Bb, bad, st.lb, lam) is None

@@ -254,6 +254,19 @@ def _batch_inv_spd(M):
 def _step(problem, st, lam, nf, nl):
     """Damped Schur solve; returns δg (free), δl (P, nl) for the blocks ``st.pb``, predicted
     cost decrease."""
+    if _native_normal is not None and hasattr(_native_normal, "schur_step"):
+        # compiled (cpp/python/_normal.cpp); None where a factorisation fails: the fallbacks below
+        P = len(st.pb) if nl else 0
+        out = _native_normal.schur_step(
+            np.ascontiguousarray(st.A, dtype=np.float64), np.ascontiguousarray(st.bg, dtype=np.float64),
+            np.ascontiguousarray(st.Bb, dtype=np.float64).reshape(P, nf, nl),
+            np.ascontiguousarray(st.Db, dtype=np.float64).reshape(P, nl, nl),
+            np.ascontiguousarray(st.lb, dtype=np.float64).reshape(P, nl), float(lam))
+        if out is not None:
+            dg, dl, pred = out
+            if P == len(st.pb):
+                return dg, dl, pred
+            return dg, np.zeros((len(st.pb), nl)), pred
     A = st.A
     bg = st.bg
     dA = np.diag(A).copy()
