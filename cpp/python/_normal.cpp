@@ -30,6 +30,71 @@ static Out zeros(std::initializer_list<size_t> shape) {
   return Out(data, sh.size(), sh.data(), owner);
 }
 
+// The accumulation of assemble (whitening switched at compile time: the un-whitened case is
+// the common one and runs without the per-entry branch).
+template <bool WHITE>
+static void accumulate(const double* jg, const double* jl, const double* r, const double* Wd,
+                       const double* wd, const int64_t* fr, const int64_t* st, size_t N, size_t d,
+                       size_t ng, size_t nl, size_t nf, size_t P, double* a, double* g, double* B,
+                       double* D, double* l) {
+  (void)N;
+  std::vector<double> tg(d * nf), tl(d * nl), tr(d);
+  for (size_t b = 0; b < P; ++b) {
+    double *Bk = B + b * nf * nl, *Dk = D + b * nl * nl, *lk = l + b * nl;
+    for (int64_t k = st[b]; k < st[b + 1]; ++k) {
+      const double wk = wd[k];
+      if (!(wk > 0)) continue;
+      const double sw = std::sqrt(wk);
+      const double* G = jg + k * d * ng;
+      const double* L = jl + k * d * nl;
+      for (size_t i = 0; i < d; ++i) {
+        tr[i] = sw * r[k * d + i];
+        for (size_t j = 0; j < nf; ++j) {
+          double s = 0;
+          if (WHITE) {
+            for (size_t c = 0; c < d; ++c) s += Wd[k * d * d + i * d + c] * G[c * ng + fr[j]];
+          } else {
+            s = G[i * ng + fr[j]];
+          }
+          tg[i * nf + j] = sw * s;
+        }
+        for (size_t j = 0; j < nl; ++j) {
+          double s = 0;
+          if (WHITE) {
+            for (size_t c = 0; c < d; ++c) s += Wd[k * d * d + i * d + c] * L[c * nl + j];
+          } else {
+            s = L[i * nl + j];
+          }
+          tl[i * nl + j] = sw * s;
+        }
+      }
+      for (size_t i = 0; i < d; ++i) {
+        const double* gi = &tg[i * nf];
+        const double* li = &tl[i * nl];
+        const double ri = tr[i];
+        for (size_t p = 0; p < nf; ++p) {
+          const double gp = gi[p];
+          double* ap = a + p * nf;
+          for (size_t q = p; q < nf; ++q) ap[q] += gp * gi[q];
+          g[p] -= gp * ri;
+          double* bp = Bk + p * nl;
+          for (size_t q = 0; q < nl; ++q) bp[q] += gp * li[q];
+        }
+        for (size_t p = 0; p < nl; ++p) {
+          const double lp = li[p];
+          double* dp = Dk + p * nl;
+          for (size_t q = p; q < nl; ++q) dp[q] += lp * li[q];
+          lk[p] -= lp * ri;
+        }
+      }
+    }
+    for (size_t p = 0; p < nl; ++p)
+      for (size_t q = 0; q < p; ++q) Dk[p * nl + q] = Dk[q * nl + p];
+  }
+  for (size_t p = 0; p < nf; ++p)
+    for (size_t q = 0; q < p; ++q) a[p * nf + q] = a[q * nf + p];
+}
+
 // In-place Cholesky L Lᵀ of an n×n SPD matrix (lower triangle of a; false if not SPD).
 static bool cholesky(double* a, size_t n) {
   for (size_t j = 0; j < n; ++j) {
@@ -177,61 +242,8 @@ NB_MODULE(_normal, m) {
     double *a = A.data(), *g = bg.data(), *B = Bb.data(), *D = Db.data(), *l = lb.data();
     {
       nb::gil_scoped_release rel;
-      std::vector<double> tg(d * nf), tl(d * nl), tr(d);
-      for (size_t b = 0; b < P; ++b) {
-        double *Bk = B + b * nf * nl, *Dk = D + b * nl * nl, *lk = l + b * nl;
-        for (int64_t k = st[b]; k < st[b + 1]; ++k) {
-          const double wk = wd[k];
-          if (!(wk > 0)) continue;
-          const double sw = std::sqrt(wk);
-          const double* G = jg + k * d * ng;
-          const double* L = jl + k * d * nl;
-          for (size_t i = 0; i < d; ++i) {
-            tr[i] = sw * r[k * d + i];
-            for (size_t j = 0; j < nf; ++j) {
-              double s = 0;
-              if (white) {
-                for (size_t c = 0; c < d; ++c) s += Wd[k * d * d + i * d + c] * G[c * ng + fr[j]];
-              } else {
-                s = G[i * ng + fr[j]];
-              }
-              tg[i * nf + j] = sw * s;
-            }
-            for (size_t j = 0; j < nl; ++j) {
-              double s = 0;
-              if (white) {
-                for (size_t c = 0; c < d; ++c) s += Wd[k * d * d + i * d + c] * L[c * nl + j];
-              } else {
-                s = L[i * nl + j];
-              }
-              tl[i * nl + j] = sw * s;
-            }
-          }
-          for (size_t i = 0; i < d; ++i) {
-            const double* gi = &tg[i * nf];
-            const double* li = &tl[i * nl];
-            const double ri = tr[i];
-            for (size_t p = 0; p < nf; ++p) {
-              const double gp = gi[p];
-              double* ap = a + p * nf;
-              for (size_t q = p; q < nf; ++q) ap[q] += gp * gi[q];
-              g[p] -= gp * ri;
-              double* bp = Bk + p * nl;
-              for (size_t q = 0; q < nl; ++q) bp[q] += gp * li[q];
-            }
-            for (size_t p = 0; p < nl; ++p) {
-              const double lp = li[p];
-              double* dp = Dk + p * nl;
-              for (size_t q = p; q < nl; ++q) dp[q] += lp * li[q];
-              lk[p] -= lp * ri;
-            }
-          }
-        }
-        for (size_t p = 0; p < nl; ++p)
-          for (size_t q = 0; q < p; ++q) Dk[p * nl + q] = Dk[q * nl + p];
-      }
-      for (size_t p = 0; p < nf; ++p)
-        for (size_t q = 0; q < p; ++q) a[p * nf + q] = a[q * nf + p];
+      if (white) accumulate<true>(jg, jl, r, Wd, wd, fr, st, N, d, ng, nl, nf, P, a, g, B, D, l);
+      else accumulate<false>(jg, jl, r, Wd, wd, fr, st, N, d, ng, nl, nf, P, a, g, B, D, l);
     }
     return nb::make_tuple(A, bg, Bb, Db, lb);
   }, "Jg"_a, "Jl"_a, "rw"_a, "W"_a, "w"_a, "free"_a, "starts"_a,
