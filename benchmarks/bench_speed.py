@@ -76,12 +76,12 @@ CASES = [
 ]
 
 
-def _best(f, repeats):
+def _best(f, repeats, clock=time.perf_counter):
     best, out = np.inf, None
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = clock()
         out = f()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, clock() - t)
     return best, out
 
 
@@ -90,14 +90,19 @@ def ratios(repeats, log):
     for cam, model, cname, cvf in CASES:
         obs = observations.load(DATA / cam / "urban_subpixel.obs.json")
         calibrate(obs, model)                     # warm-up (imports, caches)
-        t_r = t_c = np.inf
+        t_r = t_c = u_r = u_c = np.inf
         for _ in range(repeats):                  # interleaved: the same machine load for both
             a, res = _best(lambda: calibrate(obs, model), 1)
             b, rms_cv = _best(lambda: cvf(obs), 1)
             t_r, t_c = min(t_r, a), min(t_c, b)
+            # CPU time of the process (one thread): less sensitive to a loaded machine
+            a, _ = _best(lambda: calibrate(obs, model), 1, time.process_time)
+            b, _ = _best(lambda: cvf(obs), 1, time.process_time)
+            u_r, u_c = min(u_r, a), min(u_c, b)
         rows.append([cam, model, f"{res.rms_px:.4f} / {res.n_outliers}",
                      f"{int(res.info['iterations'])}", cname, f"{rms_cv:.4f}",
-                     f"{t_r * 1e3:.0f}", f"{t_c * 1e3:.1f}", f"{t_r / t_c:.1f}"])
+                     f"{t_r * 1e3:.0f}", f"{t_c * 1e3:.1f}", f"{t_r / t_c:.1f}",
+                     f"{u_r * 1e3:.0f}", f"{u_c * 1e3:.1f}", f"{u_r / u_c:.1f}"])
         log(" | ".join(rows[-1]))
     return rows
 
@@ -261,11 +266,12 @@ def main():
         rows = ratios(repeats, log)
         body.append("One process, one thread (threadpoolctl), OCamCalib `urban_subpixel` corners; "
                     f"raycal `calibrate` with its robust defaults and OpenCV interleaved in the same "
-                    f"run, best of {repeats} each. The machine is shared by 8 engineers: the "
-                    "absolute times move with its load, the ratios much less.\n")
+                    f"run, best of {repeats} each, wall time and the process's CPU time "
+                    "(`time.process_time`). The machine is shared by 8 engineers: the absolute "
+                    "times move with its load, the ratios less, the CPU ratio least.\n")
         body.append(table(["camera", "raycal model", "raycal RMS / outliers", "LM iterations",
                            "OpenCV", "OpenCV RMS (all points)", "raycal ms", "OpenCV ms",
-                           "ratio"], rows))
+                           "ratio", "raycal CPU ms", "OpenCV CPU ms", "CPU ratio"], rows))
         if "--profile" in sys.argv:
             bd = breakdown(log)
             stages = sorted({s for _, tt, _ in bd.values() for s in tt},

@@ -291,6 +291,33 @@ def test_batched_planar_initialisation_equals_per_view():
         assert abs(b[2] - a[2]) <= 1e-9 * a[2]
 
 
+def test_centre_grid_in_one_pass_equals_one_centre_at_a_time():
+    """The centre search's grid level in one vectorised pass (``_fit_at_centres_planar``) gives
+    every centre's polynomial, poses and cost of the one-centre fit (to round-off: the same
+    element-wise operations), including a centre where the fit has no solution."""
+    from raycal.calibrate import init as I
+    truth = kb190()
+    obs, _ = simulate_views(truth, n_views=6, sigma_px=0.1, seed=3)
+    views = [(obs.object_points(v), np.asarray(v.pixels, float)) for v in obs.views]
+    w, h = obs.image_size
+    N = 0.5 * np.hypot(w, h)
+    pk = I._PlanarPack(views, [I.plane_frame(X) for X, _ in views])
+    cs = [np.array(c) for c in ([511.5, 383.5], [470.0, 410.0], [560.0, 350.0], [-5e4, -5e4])]
+    batch = I._fit_at_centres_planar(pk, cs, N)
+    assert len(batch) == len(cs) and sum(b is not None for b in batch) >= 3
+    for c, b in zip(cs, batch):
+        a = I._fit_at_centres_planar(pk, [c], N)[0]
+        assert (a is None) == (b is None)
+        if a is None:
+            continue
+        np.testing.assert_allclose(b[0].a, a[0].a, rtol=1e-12)
+        np.testing.assert_array_equal(b[0].c, c)
+        for (Ra, ta), (Rb, tb) in zip(a[1], b[1]):
+            np.testing.assert_allclose(Rb, Ra, atol=1e-13)
+            np.testing.assert_allclose(tb, ta, atol=1e-13 * np.linalg.norm(ta))
+        assert abs(b[2] - a[2]) <= 1e-12 * a[2]
+
+
 def test_duplicate_focal_starts_skipped_same_fit(monkeypatch):
     """A focal start whose centre/focal stage lands on an earlier start's point is skipped: the
     fit is that of running every start."""

@@ -293,11 +293,42 @@ def _sym_from_tril(vals, n):
     return out
 
 
+class _CentresPack:
+    """A :class:`_PlanarPack` repeated for ``C`` candidate centres: ``C × V`` views (centre
+    ``k``'s copy of view ``i`` is view ``k V + i``), the centre of every point in ``c``."""
+
+    def __init__(self, pk, cs):
+        C, V, K = len(cs), pk.V, len(pk.q)
+        self.C, self.V0, self.V = C, V, C * V
+        self.rep = (pk.rep[None, :] + V * np.arange(C)[:, None]).ravel()
+        self.starts = (pk.starts[None, :] + K * np.arange(C)[:, None]).ravel()
+        for k in ("q", "X", "xy", "Xl"):
+            setattr(self, k, np.tile(getattr(pk, k), (C, 1)))
+        for k in ("o", "Q", "own"):
+            a = getattr(pk, k)
+            setattr(self, k, np.tile(a, (C,) + (1,) * (a.ndim - 1)))
+        self.c = np.repeat(np.asarray(cs, dtype=np.float64), K, axis=0)
+        self.cs = np.asarray(cs, dtype=np.float64)
+
+    def sum(self, a):
+        return np.add.reduceat(a, self.starts, axis=0)
+
+
 def _fit_at_centre_planar(pk, c, N):
     """:func:`_fit_at_centre` for planar targets, every view at once (the same equations,
     vectorised over the views; sums in another order, so equal to round-off)."""
+    return _fit_at_centres_planar(pk, [c], N)[0]
+
+
+def _fit_at_centres_planar(pk, cs, N):
+    """:func:`_fit_at_centre_planar` at each of the centres ``cs`` (``(C, 2)``), all views of
+    all centres in one vectorised pass (the per-view stages are the same element-wise
+    operations; the joint stage is solved per centre): the centre search's grid level costs a
+    few fits' NumPy overhead, not one per grid point. Returns one result (or ``None``) per
+    centre."""
+    pk = _CentresPack(pk, cs)
     rep, V = pk.rep, pk.V
-    p = (pk.q - c) / N
+    p = (pk.q - pk.c) / N
     u, v = p[:, 0], p[:, 1]
     x, y = pk.xy[:, 0], pk.xy[:, 1]
     # stage 1: null vector of M per view (column-scaled Gram matrix, smallest eigenvector)
@@ -377,9 +408,22 @@ def _fit_at_centre_planar(pk, c, N):
         a2, rc = solve_views(cd, 2)
         rcs.append(np.where(a2[:, 0] > 0, rc, rc * 1e6))
     pick1 = (rcs[1] < rcs[0]) | (~(rcs[0] < np.inf) & (rcs[1] < np.inf))
-    sel = {k: np.where(pick1.reshape((-1,) + (1,) * (cands[0][k].ndim - 1)), cands[1][k], cands[0][k])
-           for k in ("R", "t12", "MtM", "Mm", "Mb", "mb")}
-    # joint stage 2: polynomial and every t₃ (t₃ eliminated)
+    sel_all = {k: np.where(pick1.reshape((-1,) + (1,) * (cands[0][k].ndim - 1)), cands[1][k],
+                           cands[0][k])
+               for k in ("R", "t12", "MtM", "Mm", "Mb", "mb")}
+    V0, K = pk.V0, len(pk.q) // pk.C
+    out = []
+    for ci in range(pk.C):
+        vs, ks = slice(ci * V0, (ci + 1) * V0), slice(ci * K, (ci + 1) * K)
+        sel = {k: v[vs] for k, v in sel_all.items()}
+        out.append(_joint_stage2(sel, mm[vs], pk.Q[vs], pk.o[vs], pk.own[vs], pk.cs[ci], N,
+                                 pk.q[ks], pk.X[ks], rep[ks] - ci * V0))
+    return out
+
+
+def _joint_stage2(sel, mm, Q, o, own, c, N, q, X, rep):
+    """The joint stage 2 of :func:`_fit_at_centres_planar` at one centre: the polynomial and
+    every t₃ (t₃ eliminated), the poses in the object frames and the angular cost."""
     Nn = np.sum(sel["MtM"] - sel["Mm"][:, :, None] * sel["Mm"][:, None, :] / mm[:, None, None], 0)
     rh = np.sum(sel["Mb"] - sel["Mm"] * (sel["mb"] / mm)[:, None], 0)
     s4 = np.sqrt(np.maximum(np.diag(Nn), 1e-300))
@@ -392,13 +436,13 @@ def _fit_at_centre_planar(pk, c, N):
     t3 = (sel["mb"] - sel["Mm"] @ a) / mm
     R, t12 = sel["R"], sel["t12"]
     tv = np.concatenate([t12, t3[:, None]], 1)
-    Rw = R @ np.swapaxes(pk.Q, 1, 2)
-    tw = tv - np.einsum("vij,vj->vi", Rw, pk.o)
-    Rw = np.where(pk.own[:, None, None], R, Rw)
-    tw = np.where(pk.own[:, None], tv, tw)
+    Rw = R @ np.swapaxes(Q, 1, 2)
+    tw = tv - np.einsum("vij,vj->vi", Rw, o)
+    Rw = np.where(own[:, None, None], R, Rw)
+    tw = np.where(own[:, None], tv, tw)
     poly = PolyBackprojection(c, N, a)
-    d = poly.rays(pk.q)
-    Yc = np.einsum("kij,kj->ki", Rw[rep], pk.X) + tw[rep]
+    d = poly.rays(q)
+    Yc = np.einsum("kij,kj->ki", Rw[rep], X) + tw[rep]
     Yc = Yc / np.linalg.norm(Yc, axis=1, keepdims=True)
     cost = float(np.mean(np.sum(_cross(d, Yc) ** 2, axis=1)))
     return poly, list(zip(Rw, tw)), cost
@@ -415,12 +459,12 @@ def generic_init(views, image_size, *, search_centre=True):
     if all(pf is not None for pf in pfs):           # planar targets: all views at once
         pk = _PlanarPack(views, pfs)
 
-        def fit(c):
-            return _fit_at_centre_planar(pk, c, N)
+        def fits(cs):                                # a grid level in one pass
+            return _fit_at_centres_planar(pk, cs, N)
     else:
-        def fit(c):
-            return _fit_at_centre(views, c, N, pfs)
-    best = fit(c0)
+        def fits(cs):
+            return [_fit_at_centre(views, c, N, pfs) for c in cs]
+    best = fits([c0])[0]
     if search_centre:
         span = 0.15 * np.array([w, h])
         c_best = c0
@@ -428,8 +472,7 @@ def generic_init(views, image_size, *, search_centre=True):
         for level in range(6):
             grid = [c_best + np.array([i, j]) * span / 2 for i in steps for j in steps
                     if level == 0 or (i, j) != (0, 0)]
-            for c in grid:
-                r = fit(c)
+            for c, r in zip(grid, fits(grid)):
                 if r is not None and (best is None or r[2] < best[2]):
                     best, c_best = r, c
             steps = (-1, 0, 1)
