@@ -99,3 +99,24 @@ def test_fused_reprojection_jacobians_match_finite_differences(m):
         fd = (prob.evaluate_stacked(g, Lp, False)[0] - prob.evaluate_stacked(g, Lm, False)[0]) / (2 * h)
         assert np.all(np.abs(fd - Jl[:, :, j]) <= 1e-5 * (1 + np.abs(Jl[:, :, j]))), j
         assert rep.shape[0] == len(fd)
+
+
+@pytest.mark.parametrize("m", MODELS, ids=IDS)
+def test_fused_pose_problem_matches_numpy_reference(m):
+    """FixedModelPoseProblem (resection with fixed intrinsics) through the fused pass: the
+    residuals and pose Jacobian of the NumPy reference."""
+    from raycal.calibrate.problem import FixedModelPoseProblem
+    rng = np.random.default_rng(6)
+    views, L = _views(m, rng, V=2)
+    X, q, _ = views[0]
+    prob = FixedModelPoseProblem(m, X, q)
+    (r, J, Jl), = prob.evaluate(L[0], None, True)
+    (rn, _, _), = prob.evaluate(L[0], None, False)
+    with _native.python_only():
+        (r0, J0, Jl0), = prob.evaluate(L[0], None, True)
+    assert J.shape == J0.shape == (54, 2, 6) and Jl.shape == Jl0.shape == (54, 2, 0)
+    for a, b in ((r, r0), (J, J0), (rn, r0)):
+        assert np.array_equal(np.isnan(a), np.isnan(b))
+        f = np.isfinite(b)
+        assert f.sum() > 50
+        assert np.all(np.abs(a[f] - b[f]) <= 1e-9 * (1 + np.abs(b[f])))

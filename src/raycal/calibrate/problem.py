@@ -154,8 +154,14 @@ class FixedModelPoseProblem(ResidualProblem):
     def evaluate(self, g, L, jac, blocks=None):
         # the rotation (and its left Jacobian) once, repeated per point: the same values as
         # so3.transform on the broadcast rotation vector, without K evaluations of exp
-        r_, t_ = g[None, :3], g[3:]
         K = len(self.X)
+        # the compiled pass where the model has one (the pose Jacobian is this problem's global)
+        fused = getattr(self.model, "reproject_posed", None)
+        out = fused(np.asarray(g, dtype=np.float64)[None], self.X, np.zeros(K, np.int64), self.q,
+                    jacobians=jac) if fused is not None else None
+        if out is not None:
+            return [(out[0], out[2], np.zeros((K, 2, 0)))] if jac else [(out, None, None)]
+        r_, t_ = g[None, :3], g[3:]
         if jac:
             R1, J1 = _exp_and_left_jacobian(r_)
         else:

@@ -442,8 +442,9 @@ class BrownModel(_native.NativeCentral, CentralModel):
         coef = np.concatenate([self.params[:4], self.dist14()])
         if not self.domain_enforced:          # untilted (see _native_unrestricted)
             return nat.brown_project_unrestricted(coef, self.n_params, P, _native.threads)
-        return nat.brown_project(coef, self.n_dist == 14, self._derived()[0], P,
-                                 _native.field(self), _native.threads)
+        # s_max = NaN: the kernel's own root search, as in _native_project_jac
+        return nat.brown_project(coef, self.n_dist == 14, np.nan, P, _native.field(self),
+                                 _native.threads)
 
     def _native_unrestricted(self) -> bool:
         # the kernels' unrestricted mode covers the untilted family (the tilted one: NumPy)
