@@ -243,7 +243,11 @@ class CameraModel:
 
     def copy(self) -> "CameraModel":
         import copy
-        return copy.deepcopy(self)
+        # the parameter specs and names are tuples of immutable values: shared, not traversed
+        # (most of a deep copy's time; the calibration copies models dozens of times)
+        memo = {id(v): v for v in (self.__dict__.get("_specs"), self.__dict__.get("_pnames"))
+                if isinstance(v, tuple)}
+        return copy.deepcopy(self, memo)
 
     #: False only on a copy made by :meth:`unrestricted`
     domain_enforced: ClassVar[bool] = True
