@@ -182,8 +182,9 @@ def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free, raw=None)
     ue = np.cumsum(nuse)
     us = ue - nuse
     st.cost = 0.0
-    for a0, a1 in zip(us, ue):
-        st.cost += sigma ** 2 * float(np.sum(rh[a0:a1]))
+    s2 = sigma ** 2
+    for a0, a1 in zip(us.tolist(), ue.tolist()):     # (the ndarray method: no wrapper per block)
+        st.cost += s2 * float(rh[a0:a1].sum())
     st.n = int(use.sum())
     if not jac:
         return st
@@ -199,10 +200,14 @@ def _evaluate(problem, g, L, active, masks, jac, loss, c, sigma, free, raw=None)
             np.ascontiguousarray(Jg, dtype=np.float64), np.ascontiguousarray(Jlc, dtype=np.float64),
             np.ascontiguousarray(rw, dtype=np.float64),
             np.zeros(0) if W is None else np.ascontiguousarray(W, dtype=np.float64), wfull,
-            np.flatnonzero(free).astype(np.int64), np.r_[0, ends].astype(np.int64))
+            np.flatnonzero(free).astype(np.int64),
+            np.concatenate(([0], ends)).astype(np.int64))
         nz = nuse > 0
         st.A, st.bg = A, bgv
-        st.Bb, st.Db, st.lb = Bb[nz], Db[nz], lb[nz]
+        if nz.all():                       # (no copies when every block has used points)
+            st.Bb, st.Db, st.lb = Bb, Db, lb
+        else:
+            st.Bb, st.Db, st.lb = Bb[nz], Db[nz], lb[nz]
         return st
     sw = np.sqrt(w)[:, None]
     alluse = st.n == len(r)            # skip the copies of fancy indexing when nothing is masked
