@@ -180,8 +180,18 @@ def visible_points(camera, target, rvec, tvec):
 def _object_coords(camera, q, R, t, plane):
     """Exact object-plane coordinates ``(N, 2)`` of the rays of pixels ``q`` (NaN: no hit)."""
     L = camera.backproject(q)
-    P = plucker.intersect_plane(L, plane)
-    fwd = np.sum((P - plucker.foot_point(L)) * L[:, :3], -1) > 0
+    if getattr(camera, "central", False):
+        # rays through the origin (m = 0): the same intersection and forward test without the
+        # moment terms (v × 0 and the foot point 0 add exact zeros: the same values)
+        d, v, vh = L[:, :3], plane[:3], plane[3:4]
+        den = np.sum(v * d, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            P = -(d * vh) / den
+        P = np.where(np.abs(den) > 1e-15, P, np.nan)
+        fwd = np.sum(P * d, -1) > 0
+    else:
+        P = plucker.intersect_plane(L, plane)
+        fwd = np.sum((P - plucker.foot_point(L)) * L[:, :3], -1) > 0
     Po = (P - t) @ R                                  # Rᵀ (P − t)
     Po[~fwd] = np.nan
     return Po[:, :2], ~np.all(np.isfinite(L), -1)
