@@ -73,9 +73,10 @@ class NativeCentral:
 
     def project(self, points, jacobians: bool = False):
         nat = get()
-        # the compiled kernels apply the valid domain: an unrestricted copy (estimation,
-        # CameraModel.unrestricted) takes the NumPy formula
-        dom = self.domain_enforced
+        # the compiled kernels apply the valid domain; an unrestricted copy (estimation,
+        # CameraModel.unrestricted) takes the kernels' unrestricted mode where the class has one
+        # (``_native_unrestricted``), else the NumPy formula
+        dom = self.domain_enforced or self._native_unrestricted()
         if jacobians and dom and nat is not None and hasattr(self, "_native_project_jac"):
             P, shape = as_rows(points, 3)
             out = self._native_project_jac(nat, P)
@@ -87,6 +88,43 @@ class NativeCentral:
             return super().project(points, jacobians)
         P, shape = as_rows(points, 3)
         return self._native_project(nat, P).reshape(shape + (2,))
+
+    def _native_unrestricted(self) -> bool:
+        """Whether the compiled kernels evaluate this (unrestricted) copy's formula too."""
+        return False
+
+    def _native_reproject_kind(self):
+        """``(kind, coef)`` of the fused reprojection kernel (``_models.reproject``), or
+        ``None`` where the class has none."""
+        return None
+
+    def reproject_posed(self, L, X, rep, q, jacobians=False, warp=None):
+        """Residuals ``q − π(R(r_b) X' + t_b)`` of object points ``X (N, 3)`` in the poses
+        ``L (B, 6)`` (``rep (N,)``: each point's pose row), ``X' = X + B w`` with
+        ``warp = (B (N, 3, k), col (N,) (−1: none), w, n_global)``; with ``jacobians``
+        ``(r, J_global (N, 2, n_global), J_pose (N, 2, 6))`` — derivatives of the residual,
+        global = model parameters then warp parameters. One compiled pass (the calibration
+        problem's evaluation, ``cpp/include/raycal/reprojection.hpp``); ``None`` where the
+        kernels do not cover this model (the caller evaluates it in NumPy)."""
+        nat = get()
+        spec = self._native_reproject_kind() if nat is not None else None
+        if spec is None or not hasattr(nat, "reproject"):
+            return None
+        kind, coef = spec
+        if warp is None:
+            Bw, col, w, ng = np.zeros((0, 0)), np.zeros(0, np.int64), np.zeros(0), self.n_params
+        else:
+            Bw, col, w, ng = warp
+            Bw = np.ascontiguousarray(Bw, dtype=np.float64)
+            col = np.ascontiguousarray(col, dtype=np.int64)
+            w = np.ascontiguousarray(w, dtype=np.float64)
+        out = nat.reproject(kind, coef, self.n_params, field(self), not self.domain_enforced,
+                            np.ascontiguousarray(L, dtype=np.float64),
+                            np.ascontiguousarray(X, dtype=np.float64),
+                            np.ascontiguousarray(rep, dtype=np.int64),
+                            np.ascontiguousarray(q, dtype=np.float64), Bw, col, w, int(ng),
+                            bool(jacobians))
+        return out if jacobians else out[0]
 
     def backproject(self, pixels, jacobians: bool = False):
         nat = get()
