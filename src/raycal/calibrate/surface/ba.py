@@ -223,74 +223,90 @@ class SurfaceBA:
         v_all = np.concatenate([vals[m1], Jp[m2]])
         return sp.csr_matrix((v_all, (r_all, c_all)), shape=(2 * N, self.n))
 
+    def _ne_structure(self):
+        """The sparsity pattern of the normal matrix, computed once (it depends only on the
+        corners' knot spans and views): the points sorted by span and by (span, view), the
+        column of every entry of the per-span / per-(span, view) / per-view blocks, and the
+        map from those entries to the CSR data (duplicates summed by one ``bincount``)."""
+        if getattr(self, "_ne", None) is not None:
+            return self._ne
+        nc = self.ncoord
+        N = len(self.q)
+        n = self.n
+        fcol = self.col_of_flat[(self.idx[:, :, None] * 6 + np.arange(nc)).reshape(N, -1)]
+        D = fcol.shape[1]
+        cell = self.idx[:, 0]
+        oc = np.argsort(cell, kind="stable")
+        cs = cell[oc]
+        sc = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+        ec = np.r_[sc[1:], N]
+        fc = fcol[oc[sc]]                                                 # (spans, D)
+        rows = [np.repeat(fc, D, axis=1).ravel()]
+        cols = [np.tile(fc, (1, D)).ravel()]
+        key = cell * (self.V + 1) + self.view_of
+        ok_ = np.argsort(key, kind="stable")
+        ks = key[ok_]
+        sk = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        first = ok_[sk]
+        rr = np.broadcast_to(fcol[first][:, :, None], (len(sk), D, 6)).ravel()
+        cc = np.broadcast_to(self.pose_col[self.view_of[first]][:, None, :], (len(sk), D, 6)).ravel()
+        rows += [rr, cc]
+        cols += [cc, rr]
+        pc = self.pose_col
+        rows.append(np.broadcast_to(pc[:, :, None], (self.V, 6, 6)).ravel())
+        cols.append(np.broadcast_to(pc[:, None, :], (self.V, 6, 6)).ravel())
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        keep = (rows >= 0) & (cols >= 0)
+        lin = rows[keep].astype(np.int64) * n + cols[keep]
+        uniq, inv = np.unique(lin, return_inverse=True)
+        indptr = np.r_[0, np.cumsum(np.bincount(uniq // n, minlength=n))]
+        vstart = np.r_[0, np.cumsum(self.sizes)[:-1]]
+        has = self.sizes > 0
+        self._ne = dict(fcol=fcol, D=D, oc=oc, sc=sc, ec=ec, ok=ok_, sk=sk, keep=keep, inv=inv,
+                        nnz=len(uniq), indices=(uniq % n).astype(np.int32),
+                        indptr=indptr.astype(np.int32), vstart=vstart[has], vhas=has)
+        return self._ne
+
     def normal_equations(self, Jl, Jp, r, wt):
         """``(H, g) = (Jᵀ Ω J, Jᵀ Ω r)`` (``Ω`` = robust weights ``wt`` per point) assembled per
         knot span: the points of one span share their 16 control points, so the control block is
         one dense product per span, the control–pose blocks one per (span, view) and the pose
         blocks one per view — the same matrix as ``J.T @ Ω J`` (tested) at a fraction of the
-        cost of a general sparse product."""
+        cost of a general sparse product. The pattern is computed once (:meth:`_ne_structure`);
+        points of weight 0 contribute zeros."""
+        st = self._ne_structure()
         nc = self.ncoord
         N = len(Jl)
         use = wt > 0
-        sel = np.flatnonzero(use)
-        w = self.w[sel]
-        Jc = Jl[sel, :, :nc] * np.sqrt(wt[sel])[:, None, None]            # (n, 2, nc)
-        Jpw = Jp[sel] * np.sqrt(wt[sel])[:, None, None]                  # (n, 2, 6)
-        rw = np.nan_to_num(r[sel]) * np.sqrt(wt[sel])[:, None]           # (n, 2)
-        A = (w[:, None, :, None] * Jc[:, :, None, :]).reshape(len(sel), 2, -1)   # (n, 2, 16nc)
-        flat = (self.idx[sel, :, None] * 6 + np.arange(nc)).reshape(len(sel), -1)  # (n, 16nc)
-        cell = self.idx[sel, 0]
-        view = self.view_of[sel]
-        D = A.shape[2]
-        rows, cols, vals = [], [], []
-        # control–control, per span
-        order = np.argsort(cell, kind="stable")
-        cs = cell[order]
-        starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
-        ends = np.r_[starts[1:], len(cs)]
-        for a, b in zip(starts, ends):
-            k = order[a:b]
-            Ak = A[k].reshape(-1, D)
-            M = Ak.T @ Ak
-            fc = self.col_of_flat[flat[k[0]]]
-            rr, cc = np.meshgrid(fc, fc, indexing="ij")
-            rows.append(rr.ravel())
-            cols.append(cc.ravel())
-            vals.append(M.ravel())
+        sw = np.where(use, np.sqrt(np.where(use, wt, 0.0)), 0.0)
+        Jc = np.where(use[:, None, None], Jl[:, :, :nc], 0.0) * sw[:, None, None]   # (N, 2, nc)
+        Jpw = np.where(use[:, None, None], Jp, 0.0) * sw[:, None, None]            # (N, 2, 6)
+        rw = np.where(use[:, None], np.nan_to_num(r), 0.0) * sw[:, None]            # (N, 2)
+        D = st["D"]
+        A = (self.w[:, None, :, None] * Jc[:, :, None, :]).reshape(N, 2, D)        # (N, 2, D)
+        # control–control, per span (points sorted by span: contiguous slices)
+        As = A[st["oc"]]
+        vals = [np.stack([As[a:b].reshape(-1, D).T @ As[a:b].reshape(-1, D)
+                          for a, b in zip(st["sc"], st["ec"])]).ravel()]
         # control–pose, per (span, view)
-        Mcp = np.einsum("nkd,nke->nde", A, Jpw)                          # (n, 16nc, 6)
-        key = cell * (self.V + 1) + view
-        order = np.argsort(key, kind="stable")
-        ks = key[order]
-        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        S = np.add.reduceat(Mcp[order], starts, axis=0)                  # (G, 16nc, 6)
-        first = order[starts]
-        fc = self.col_of_flat[flat[first]]                               # (G, 16nc)
-        pc = self.pose_col[view[first]]                                  # (G, 6)
-        rr = np.broadcast_to(fc[:, :, None], S.shape)
-        cc = np.broadcast_to(pc[:, None, :], S.shape)
-        rows += [rr.ravel(), cc.ravel()]
-        cols += [cc.ravel(), rr.ravel()]
-        vals += [S.ravel(), S.ravel()]
-        # pose–pose, per view
-        Mpp = np.einsum("nkd,nke->nde", Jpw, Jpw)
+        At = np.swapaxes(A, 1, 2)
+        Scp = np.add.reduceat((At @ Jpw)[st["ok"]], st["sk"], axis=0)             # (G, D, 6)
+        vals += [Scp.ravel(), Scp.ravel()]
+        # pose–pose, per view (points are stored view by view)
         P = np.zeros((self.V, 6, 6))
-        np.add.at(P, view, Mpp)
-        pc = self.pose_col
-        rr, cc = np.broadcast_to(pc[:, :, None], P.shape), np.broadcast_to(pc[:, None, :], P.shape)
-        rows.append(rr.ravel())
-        cols.append(cc.ravel())
+        P[st["vhas"]] = np.add.reduceat(np.swapaxes(Jpw, 1, 2) @ Jpw, st["vstart"], axis=0)
         vals.append(P.ravel())
-        rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-        ok = (rows >= 0) & (cols >= 0)
-        H = sp.csr_matrix((vals[ok], (rows[ok], cols[ok])), shape=(self.n, self.n))
+        vals = np.concatenate(vals)[st["keep"]]
+        data = np.bincount(st["inv"], weights=vals, minlength=st["nnz"])
+        H = sp.csr_matrix((data, st["indices"], st["indptr"]), shape=(self.n, self.n))
+        H.has_sorted_indices = True
         # gradient
-        gc = np.einsum("nkd,nk->nd", A, rw)
-        gp = np.einsum("nkd,nk->nd", Jpw, rw)
-        fcol = self.col_of_flat[flat]
+        gc = (At @ rw[:, :, None])[..., 0]                                        # (N, D)
+        gp = (np.swapaxes(Jpw, 1, 2) @ rw[:, :, None])[..., 0]                    # (N, 6)
+        fcol = st["fcol"]
         m = fcol >= 0
         g = np.bincount(fcol[m], weights=gc[m], minlength=self.n)
-        pcol = self.pose_col[view]
+        pcol = self.pose_col[self.view_of]
         m = pcol >= 0
         g += np.bincount(pcol[m], weights=gp[m], minlength=self.n)
         return H, g
@@ -343,62 +359,123 @@ def _robust(norm2, kind, c, sigma):
     return sigma ** 2 * _loss.rho(s, kind, c), _loss.weight(s, kind, c)
 
 
+#: above this many free control coordinates the reduced system is factorised sparse (SuperLU);
+#: below, densely (Cholesky): every view's footprint couples its control points, so the Schur
+#: complement of a fisheye's boards is far from sparse and a dense factorisation is faster
+DENSE_SCHUR_MAX = 12000
+
+
+def _pose_block_inverse(prob, Hpp):
+    """The per-view 6×6 blocks of the block-diagonal ``Hpp`` inverted (a pose's fixed gauge
+    coordinates are left out): ``(local (V, 6) column in Hpp or −1, inverse blocks (V, 6, 6))``."""
+    ncf = prob.ncf
+    loc = np.where(prob.pose_col >= 0, prob.pose_col - ncf, -1)
+    owner = np.full(Hpp.shape[0], -1)
+    slot = np.full(Hpp.shape[0], -1)
+    vv, kk = np.nonzero(loc >= 0)
+    owner[loc[vv, kk]] = vv
+    slot[loc[vv, kk]] = kk
+    C = Hpp.tocoo()
+    same = owner[C.row] == owner[C.col]
+    B = np.zeros((prob.V, 6, 6))
+    np.add.at(B, (owner[C.row[same]], slot[C.row[same]], slot[C.col[same]]), C.data[same])
+    fixed = loc < 0
+    B[fixed[:, :, None] & np.eye(6, dtype=bool)] = 1.0
+    try:
+        inv = np.linalg.inv(B)
+    except np.linalg.LinAlgError:
+        inv = np.stack([np.linalg.pinv(b) for b in B])
+    inv[fixed[:, :, None] | fixed[:, None, :]] = 0.0
+    return loc, inv
+
+
+class _Factor:
+    """A factorisation of the (symmetric) reduced system: dense Cholesky when it is small enough
+    and positive definite, else SuperLU (raises ``RuntimeError`` when singular, as ``splu``)."""
+
+    def __init__(self, S):
+        import scipy.linalg as sla
+        self.chol = None
+        if S.shape[0] <= DENSE_SCHUR_MAX:
+            Sd = S.toarray() if sp.issparse(S) else np.asarray(S)
+            try:
+                self.chol = sla.cho_factor(Sd, lower=True, check_finite=False)
+                if not np.all(np.isfinite(self.chol[0].diagonal())):
+                    self.chol = None
+            except np.linalg.LinAlgError:
+                self.chol = None
+        if self.chol is None:
+            self.lu = spla.splu(sp.csc_matrix(S), permc_spec="MMD_AT_PLUS_A")
+
+    def solve(self, b):
+        import scipy.linalg as sla
+        if self.chol is not None:
+            return sla.cho_solve(self.chol, b, check_finite=False)
+        return self.lu.solve(b)
+
+    def inverse(self):
+        import scipy.linalg as sla
+        n = self.chol[0].shape[0] if self.chol is not None else self.lu.shape[0]
+        if self.chol is not None:
+            Linv, info = sla.lapack.dpotri(self.chol[0], lower=1)
+            if info == 0:
+                X = np.tril(Linv) + np.tril(Linv, -1).T
+                return X
+        X = self.solve(np.eye(n))
+        return 0.5 * (X + X.T)
+
+
 def _schur_solve(prob, H, b, want_cov=False):
     """Solve ``H x = b`` by eliminating the pose blocks (block-diagonal 6×6 after the gauge).
     With ``want_cov`` also returns ``S⁻¹`` (control block of ``H⁻¹``, dense) and the pose blocks
-    of ``H⁻¹``."""
+    of ``H⁻¹`` as a list of ``(columns in Hpp, block)`` per view (``None`` for a view without
+    free pose coordinates)."""
     ncf = prob.ncf
     H = H.tocsr()
     Hcc = H[:ncf, :ncf]
     Hcp = H[:ncf, ncf:]
-    Hpp = H[ncf:, ncf:].tocsr()
+    Hpp = H[ncf:, ncf:]
     npf = Hpp.shape[0]
-    # block-diagonal inverse of Hpp: views are independent; blocks by pose_col
-    Dinv = sp.lil_matrix((npf, npf))
-    blocks = []
-    for v in range(prob.V):
-        cols = prob.pose_col[v][prob.pose_col[v] >= 0] - ncf
-        if len(cols) == 0:
-            continue
-        blk = Hpp[cols][:, cols].toarray()
-        try:
-            inv = np.linalg.inv(blk)
-        except np.linalg.LinAlgError:
-            inv = np.linalg.pinv(blk)
-        blocks.append((cols, inv))
-    rows_, cols_, vals_ = [], [], []
-    for cols, inv in blocks:
-        rr, cc = np.meshgrid(cols, cols, indexing="ij")
-        rows_.append(rr.ravel())
-        cols_.append(cc.ravel())
-        vals_.append(inv.ravel())
-    Dinv = sp.csr_matrix((np.concatenate(vals_), (np.concatenate(rows_), np.concatenate(cols_))),
-                         shape=(npf, npf))
+    loc, inv = _pose_block_inverse(prob, Hpp)
+    vv, ii, jj = np.nonzero((loc[:, :, None] >= 0) & (loc[:, None, :] >= 0))
+    Dinv = sp.csr_matrix((inv[vv, ii, jj], (loc[vv, ii], loc[vv, jj])), shape=(npf, npf))
     HcpD = Hcp @ Dinv
-    S = (Hcc - HcpD @ Hcp.T).tocsc()
+    S = Hcc - HcpD @ Hcp.T
     bc = b[:ncf] - HcpD @ b[ncf:]
-    lu = spla.splu(S, permc_spec="MMD_AT_PLUS_A")
-    xc = lu.solve(bc)
+    fac = _Factor(S)
+    xc = fac.solve(bc)
     xp = Dinv @ (b[ncf:] - Hcp.T @ xc)
     x = np.concatenate([xc, xp])
     if not want_cov:
         return x
-    Sinv = lu.solve(np.eye(ncf))
-    Sinv = 0.5 * (Sinv + Sinv.T)
+    Sinv = fac.inverse()
     # pose blocks of H⁻¹: D⁻¹ + D⁻¹ Bᵀ S⁻¹ B D⁻¹
     M = (HcpD.T @ Sinv) if ncf else np.zeros((npf, 0))                  # (npf, ncf), dense
-    pose_blocks = []
     HcpD_d = HcpD.toarray() if sp.issparse(HcpD) else HcpD
-    for cols, inv in blocks:
-        pose_blocks.append((cols, inv + M[cols] @ HcpD_d[:, cols]))
+    pose_blocks = []
+    for v in range(prob.V):
+        cols = loc[v][loc[v] >= 0]
+        if len(cols) == 0:
+            pose_blocks.append(None)
+            continue
+        fr = loc[v] >= 0
+        pose_blocks.append((cols, inv[v][np.ix_(fr, fr)] + M[cols] @ HcpD_d[:, cols]))
     return x, Sinv, pose_blocks
 
 
 GROSS_RMS_FACTOR = 3.0     # as raycal.solver.lm: sigma clipping at most 3 robust σ
 
 
-def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0):
-    """Levenberg–Marquardt on the points ``use`` with a fixed loss scale ``sigma``."""
+#: relative cost decrease at which the final least-squares polish stops
+TOL = 1e-8
+#: the same for the robust rounds, which only need to settle the inlier set (as
+#: :data:`raycal.solver.lm.ROUND_TOL`): the polish that follows converges to :data:`TOL`
+ROUND_TOL = 1e-6
+
+
+def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0, tol=TOL):
+    """Levenberg–Marquardt on the points ``use`` with a fixed loss scale ``sigma``, stopped
+    when the relative cost decrease falls below ``tol``."""
     N = len(prob.q)
 
     def cost(c, r, ok):
@@ -461,14 +538,31 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
         if not improved:
             converged = True        # no descent left at any damping: a (local) minimum
             break
-        if rel < 1e-8 or step < 1e-10:
+        if rel < tol or step < 1e-10:
             converged = True
             break
     return ctrl, R, t, it, converged
 
 
-def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlier_p=1e-4,
-           max_iter=50, min_view=6, max_rounds=6, progress=None) -> BAResult:
+#: BLAS threads while :func:`adjust` runs (``None``: leave the BLAS library as it is): its
+#: linear algebra is one dense Cholesky of the reduced system (≈ 2000–4000 columns) per
+#: iteration; on a shared machine a multi-threaded OpenBLAS waits for its descheduled threads
+#: (1701 columns on 2 busy cores: 5.6 s threaded against 1.5 s on one thread), while one thread
+#: loses at most the core count on an idle machine (as raycal.calibrate.freefunction.joint)
+ADJUST_BLAS_THREADS = 1
+
+
+def adjust(prob: SurfaceBA, **kw) -> BAResult:
+    """Robust Levenberg–Marquardt with outlier rejection, then the covariance (see the module
+    docstring and :func:`_adjust` for the settings), BLAS limited to
+    :data:`ADJUST_BLAS_THREADS` threads."""
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(limits=ADJUST_BLAS_THREADS, user_api="blas"):
+        return _adjust(prob, **kw)
+
+
+def _adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlier_p=1e-4,
+            max_iter=50, min_view=6, max_rounds=6, progress=None) -> BAResult:
     """Robust Levenberg–Marquardt with outlier rejection, then the covariance (see the module
     docstring). ``progress(k, text)`` is called once per iteration when given."""
     ctrl, R, t = prob.ctrl0.copy(), prob.R0.copy(), prob.t0.copy()
@@ -490,7 +584,7 @@ def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlie
         if prob.sigma_known:
             sig = max(sig, 1.0)
         ctrl, R, t, it, conv = _lm(prob, ctrl, R, t, use, loss, loss_scale, sig, max_iter,
-                                   progress, it_total)
+                                   progress, it_total, tol=ROUND_TOL)
         it_total += it
         if not reject:
             break
@@ -554,10 +648,8 @@ def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlie
         cols = prob.pose_col[v]
         fr = cols >= 0
         C6 = np.zeros((6, 6))
-        for cols_b, blk in pblocks:
-            if len(cols_b) and np.array_equal(cols_b, cols[fr] - prob.ncf):
-                C6[np.ix_(fr, fr)] = s2 * blk
-                break
+        if pblocks[v] is not None:
+            C6[np.ix_(fr, fr)] = s2 * pblocks[v][1]
         pose_cov[v] = C6
     residuals, inliers = [], []
     o = 0
@@ -595,17 +687,23 @@ def line_map(R, t):
     return T
 
 
+def _congruence(C, T):
+    """``K C Kᵀ`` with ``K = diag(T, T, …)`` (one 6×6 ``T`` per control point) as two batched
+    matrix products (``C`` is dense over every control coordinate)."""
+    m = C.shape[0]
+    n = m // 6
+    X = (T @ C.reshape(n, 6, m)).reshape(m, m)
+    return (X.reshape(m, n, 6) @ T.T).reshape(m, m)
+
+
 def move_frame(out: BAResult, R, t) -> BAResult:
     """Re-express an adjustment in the camera frame ``X' = R X + t`` (control points, poses and
     their covariances; a gauge change, the residuals are unchanged)."""
     T = line_map(R, t)
-    n = out.ctrl.size // 6
     ctrl = transform_lines(out.ctrl, R, t)
     cov = None
     if out.ctrl_cov is not None:
-        C = out.ctrl_cov.reshape(n, 6, n, 6)
-        C = np.einsum("ab,ibjc,dc->iajd", T, C, T, optimize=True)
-        cov = C.reshape(6 * n, 6 * n)
+        cov = _congruence(out.ctrl_cov, T)
     A = np.zeros((6, 6))
     A[:3, :3] = R
     A[3:, 3:] = R
@@ -631,12 +729,10 @@ def mirror_frame(out: BAResult) -> BAResult:
     T = np.zeros((6, 6))
     T[:3, :3] = M
     T[3:, 3:] = -M
-    n = out.ctrl.size // 6
     ctrl = out.ctrl @ T.T
     cov = None
     if out.ctrl_cov is not None:
-        C = out.ctrl_cov.reshape(n, 6, n, 6)
-        cov = np.einsum("ab,ibjc,dc->iajd", T, C, T, optimize=True).reshape(6 * n, 6 * n)
+        cov = _congruence(out.ctrl_cov, T)
     A = np.zeros((6, 6))
     A[:3, :3] = -M
     A[3:, 3:] = M
