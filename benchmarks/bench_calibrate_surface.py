@@ -17,6 +17,10 @@ Sections (each selectable with ``--only``):
 * ``real``: OCamCalib MiniOmni and KaidanOmni (``../shared/data`` corners if present, else the
   repository subset): all-points RMS (plain least squares on every corner) of the surface vs the
   parametric models, and the held-out RMS (even views → odd views, ``raycal evaluate``).
+* ``mc``: Monte Carlo of the ray covariance over noise draws of one small scene (the test's,
+  ``tests/test_surface_covariance_mc.py``), the covariance before (``ba.SANDWICH = False``) and
+  after the fix: predicted vs empirical trace (the clean test; the per-seed truth comparison
+  above has one draw of errors shared by all pixels).
 * ``timing``: wall time and peak memory against the number of views (50/100/200/400,
   thesis-fisheye190 scene), surface vs kannala-brandt in the same run (each in a fresh process
   for the memory figure).
@@ -161,6 +165,56 @@ def _mahalanobis_d2(sim, su, n_pix=400, seed=0):
     return d2_ref[np.isfinite(d2_ref)], d2_free[np.isfinite(d2_free)]
 
 
+def covariance_mc(draws=24, views=8, control=8, sandwich=True, seed=3):
+    """Monte Carlo over noise draws of one scene (the test's, larger at will): the truth is a
+    surface (corners projected through it), each draw adds σ = 0.1 px and adjusts from the truth;
+    predicted vs empirical trace of the direction covariance at 100 observed pixels, split into
+    pixels whose support holds a regularised control point and the others, and the poses'
+    translations. ``sandwich``: :data:`ba.SANDWICH` (False: the covariance before the fix)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_surface_covariance_mc import _truth_problem
+    from threadpoolctl import threadpool_limits
+    ba.SANDWICH = bool(sandwich)
+    surf, base, R0, t0 = _truth_problem(views=views, control=(control, control), seed=seed)
+    ref = int(np.argmax([len(b[1]) for b in base]))
+    rng = np.random.default_rng(0)
+    qe = np.concatenate([b[1] for b in base])
+    qe = qe[rng.choice(len(qe), 100, replace=False)]
+    dt = surf.backproject(qe)[:, :3]
+    dt /= np.linalg.norm(dt, axis=1, keepdims=True)
+    B = np.stack([np.linalg.svd(x[None, :])[2][1:] for x in dt])
+    err, pred, te, tp = [], [], [], []
+    for _ in range(draws):
+        views_ = [(X, q + rng.normal(0.0, 0.1, q.shape), None) for X, q in base]
+        prob = ba.SurfaceBA(surf, views_, R0, t0, central=True, ref_view=ref)
+        out = ba.adjust(prob, loss="linear", reject=False)
+        m = surf.with_params(out.ctrl.reshape(-1))
+        m.covariance = out.ctrl_cov
+        with threadpool_limits(1, user_api="blas"):
+            L, C = m.backproject_cov(qe)
+        d = L[:, :3] / np.linalg.norm(L[:, :3], axis=1, keepdims=True)
+        err.append(np.einsum("nij,nj->ni", B, d - dt))
+        pred.append(np.trace(B @ C[:, :3, :3] @ np.swapaxes(B, 1, 2), axis1=1, axis2=2))
+        te.append(out.t - t0)
+        tp.append(np.trace(out.pose_cov[:, 3:, 3:], axis1=1, axis2=2))
+    err, pred = np.array(err), np.mean(pred, 0)
+    emp = np.sum(err ** 2, 2).mean(0)
+    uv = surf.to_uv(qe)
+    idx, w = surf.surface().weights(uv[:, 0], uv[:, 1])
+    touch = (prob.regularised.ravel()[idx] & (w > 1e-3)).any(1)
+    te = np.array(te)
+    row = dict(sandwich=bool(sandwich), draws=draws, views=views, control=f"{control}x{control}",
+               regularised=int(prob.regularised.sum()), ratio=float(pred.sum() / emp.sum()),
+               ratio_data_only=float(pred[~touch].sum() / emp[~touch].sum()),
+               ratio_prior_touched=float(pred[touch].sum() / emp[touch].sum()),
+               pixels_prior_touched=int(touch.sum()),
+               pose_t_ratio=float(np.mean(tp, 0)[np.arange(len(t0)) != ref].sum()
+                                  / np.sum(te ** 2, 2).mean(0)[np.arange(len(t0)) != ref].sum()))
+    ba.SANDWICH = True
+    print(json.dumps(row), flush=True)
+    return row
+
+
 def fisheye(seeds, views=114, seed0=0):
     """Per seed: kannala-brandt and the default surface (central=true) on the same data, rays
     vs truth (``raycal compare``, and after the best frame rotation), and the surface's
@@ -298,6 +352,7 @@ def main():
     ap.add_argument("--only", nargs="*", default=["fisheye", "conic", "real", "timing"])
     ap.add_argument("--views", type=int, nargs="*", default=[50, 100, 200, 400])
     ap.add_argument("--child", nargs=2)
+    ap.add_argument("--draws", type=int, default=24, help="Monte Carlo draws of the mc section")
     ap.add_argument("--seed0", type=int, default=0, help="first seed (to split a study)")
     ap.add_argument("--conic-views", type=int, default=86)
     ap.add_argument("--init", default=None, help="surface start models (default: the pipeline's)")
@@ -315,6 +370,8 @@ def main():
         out["conic"] = conic(a.seeds, seed0=a.seed0, views=a.conic_views, init=a.init)
     if "real" in a.only:
         out["real"] = real()
+    if "mc" in a.only:
+        out["mc"] = [covariance_mc(draws=a.draws, sandwich=sw) for sw in (False, True)]
     if "timing" in a.only:
         out["timing"] = timing(a.views)
     print(json.dumps(out))

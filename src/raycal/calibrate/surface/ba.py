@@ -21,8 +21,9 @@ outlier rejection follow :mod:`raycal.solver.lm` (Huber in units of the robust �
 ``√χ²₂(1−p)`` σ until the inlier set is stable, views below ``min_view`` inliers dropped, a final
 plain least-squares polish). Control points whose support holds fewer than ``min_support``
 corners, or corners of one view only, get a prior ``P = P_init`` with σ ``prior_sigma``
-(reported, never silent). Covariances:
-``σ0² S⁻¹`` for the control points (dense over the free coordinates) and the pose blocks.
+(reported, never silent). Covariances: the control points' (dense over the free coordinates)
+and the pose blocks of ``σ0² H⁻¹ (H − Λ) H⁻¹`` (``Λ`` the prior: the scatter over noise draws
+with the prior's centre given; :data:`SANDWICH`), by the Schur complement ``S``.
 """
 from __future__ import annotations
 
@@ -425,11 +426,13 @@ class _Factor:
         return 0.5 * (X + X.T)
 
 
-def _schur_solve(prob, H, b, want_cov=False):
+def _schur_solve(prob, H, b, want_cov=False, prior=None):
     """Solve ``H x = b`` by eliminating the pose blocks (block-diagonal 6×6 after the gauge).
     With ``want_cov`` also returns ``S⁻¹`` (control block of ``H⁻¹``, dense) and the pose blocks
     of ``H⁻¹`` as a list of ``(columns in Hpp, block)`` per view (``None`` for a view without
-    free pose coordinates)."""
+    free pose coordinates). ``prior = (columns, weight)``: a diagonal prior included in ``H``;
+    the blocks returned are then those of the sandwich ``H⁻¹ (H − Λ) H⁻¹`` (the prior's centre
+    is given, not a random observation: see :func:`_adjust`)."""
     ncf = prob.ncf
     H = H.tocsr()
     Hcc = H[:ncf, :ncf]
@@ -451,6 +454,11 @@ def _schur_solve(prob, H, b, want_cov=False):
     Sinv = fac.inverse()
     # pose blocks of H⁻¹: D⁻¹ + D⁻¹ Bᵀ S⁻¹ B D⁻¹
     M = (HcpD.T @ Sinv) if ncf else np.zeros((npf, 0))                  # (npf, ncf), dense
+    pc_, pw = (np.zeros(0, int), 0.0) if prior is None else prior
+    if len(pc_):
+        # H⁻¹ Λ H⁻¹ (Λ lives in the control block): control part S⁻¹ Λ S⁻¹, pose part M Λ Mᵀ
+        Sinv = Sinv - pw * (Sinv[:, pc_] @ Sinv[pc_, :])
+        Sinv = 0.5 * (Sinv + Sinv.T)
     HcpD_d = HcpD.toarray() if sp.issparse(HcpD) else HcpD
     pose_blocks = []
     for v in range(prob.V):
@@ -459,9 +467,21 @@ def _schur_solve(prob, H, b, want_cov=False):
             pose_blocks.append(None)
             continue
         fr = loc[v] >= 0
-        pose_blocks.append((cols, inv[v][np.ix_(fr, fr)] + M[cols] @ HcpD_d[:, cols]))
+        blk = inv[v][np.ix_(fr, fr)] + M[cols] @ HcpD_d[:, cols]
+        if len(pc_):
+            Mp = M[cols][:, pc_]
+            blk = blk - pw * (Mp @ Mp.T)
+        pose_blocks.append((cols, blk))
     return x, Sinv, pose_blocks
 
+
+#: report the covariance of the estimate over noise draws with the prior's centre given,
+#: ``σ0² H⁻¹ (H − Λ) H⁻¹`` (``Λ``: the prior on the regularised control points), instead of
+#: ``σ0² H⁻¹``, which counts the prior as an observation of error ``σ0 / √w`` — an error the
+#: prior's centre (the start model) does not have: ``H⁻¹`` overstated the ray covariance
+#: wherever a regularised control point is in a ray's support (Monte Carlo test
+#: ``test_predicted_ray_covariance_matches_monte_carlo``)
+SANDWICH = True
 
 GROSS_RMS_FACTOR = 3.0     # as raycal.solver.lm: sigma clipping at most 3 robust σ
 
@@ -632,11 +652,15 @@ def _adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outli
         pin[c] = 1.0
     H = H + sp.diags(pin)
     n_obs = 2 * int(use.sum())
-    n_free = prob.n - int(pin.sum()) - len(prob.prior_cols)
+    # free parameters: minus the pinned views, the prior's columns and the parameterisation
+    # constraints (norm_rows: 1 per control point, 2 non-central) of the other control points
+    n_con = (1 if prob.central else 2) * int((~prob.regularised).sum())
+    n_free = prob.n - int(pin.sum()) - len(prob.prior_cols) - n_con
     ssq = float(np.sum(r[use] ** 2))
     sigma0 = float(np.sqrt(ssq / max(n_obs - n_free, 1)))
     s2 = 1.0 if prob.sigma_known else sigma0 ** 2
-    _, Sinv, pblocks = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True)
+    _, Sinv, pblocks = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True,
+                                    prior=(prob.prior_cols, prob.prior_w) if SANDWICH else None)
     ncp = prob.nv * prob.nu * 6
     cc = np.zeros((ncp, ncp))
     ff = prob.free_flat
