@@ -10,7 +10,9 @@ Sections (each selectable with ``--only``):
 * ``conic``: thesis-conic-catadioptric (000 §5.1.3.2), 86 views, σ = 0.1 px: central=auto must
   choose the non-central surface; rays vs truth after aligning the camera frame by the board
   poses (the generic model's frame is a gauge; the thesis fixes it with plane 1), beside the best
-  parametric start. Target: below 0.61° / 8.34 mm (thesis §5.3).
+  parametric start. Target: below 0.61° / 8.34 mm (thesis §5.3). Calibrated with
+  ``mirror=true`` (the camera sees the world through one mirror; planar boards cannot tell a
+  camera from its mirror image) and compared after a proper rigid alignment.
   On the same calibrations: the true rays against the calibrated ones in the reduced line
   space (directions only for a central surface: 2-D), mean squared Mahalanobis distance against
   its expectation (the dimension), and its mean over the seeds.
@@ -105,7 +107,16 @@ def compare_moved(truth, model, R, t, distance=10.0, grid=128, near=None, radius
     ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(dA, dB), axis=-1), np.sum(dA * dB, -1)))
     P = np.cross(dA, mA) + distance * dA
     dist = np.linalg.norm(np.cross(P, dB) - mB, axis=-1) * 1000.0
-    return {"mean_deg": float(ang.mean()), "mean_mm": float(dist.mean()), "pixels": int(ok.sum())}
+    # the thesis's positional error d_e (000 Fig. 4.2.1, L1756): the caustic centre P_c (the
+    # point closest to all true rays) projected onto the true and the calibrated ray
+    fA, fB = np.cross(dA, mA), np.cross(dB, mB)
+    Pm = np.eye(3)[None] - dA[:, :, None] * dA[:, None, :]
+    Pc = np.linalg.lstsq(Pm.sum(0), np.einsum("nij,nj->i", Pm, fA), rcond=None)[0]
+    pA = fA + np.sum((Pc - fA) * dA, -1)[:, None] * dA
+    pB = fB + np.sum((Pc - fB) * dB, -1)[:, None] * dB
+    de = np.linalg.norm(pA - pB, axis=-1) * 1000.0
+    return {"mean_deg": float(ang.mean()), "mean_mm": float(dist.mean()),
+            "de_mm": float(de.mean()), "pixels": int(ok.sum())}
 
 
 def _moved(model, R, t):
@@ -205,12 +216,25 @@ def fisheye(seeds, views=114, seed0=0):
     return rows
 
 
-def conic(seeds, views=86, seed0=0, init=None):
+#: the thesis's figures for this camera (000 §5.3, L3126: d_d = 28, 29×20 control points)
+THESIS_CONIC_DEG, THESIS_CONIC_MM = 0.61, 8.34
+
+
+def conic(seeds, views=86, seed0=0, init=None, mirror=True):
+    """Per seed: the default surface pipeline (``central=auto``) with ``mirror=true`` — planar
+    boards fix a camera only up to a reflection and this camera sees the world through one
+    mirror, which its user knows — rays vs truth after the rigid (proper) motion that maps the
+    calibrated camera frame onto the true one (from the board poses). The mirror-allowed
+    alignment (best orthogonal map) is recorded beside it as a check: with ``mirror=true`` it
+    must be the proper one (det +1)."""
     rows = []
     for s in range(seed0, seed0 + seeds):
         sim = presets.simulate("thesis-conic-catadioptric", views=views, noise=0.1, seed=s)
+        cfg = {"mirror": "true" if mirror else "false"}
+        if init is not None:
+            cfg["init"] = init
         t0 = time.time()
-        su = calibrate(sim.observations, "surface", config=None if init is None else {"init": init})
+        su = calibrate(sim.observations, "surface", config=cfg)
         ts = time.time() - t0
         R, t = _pose_align(sim, su)
         qd = np.concatenate([v.pixels for v in sim.observations.views])
@@ -219,14 +243,27 @@ def conic(seeds, views=86, seed0=0, init=None):
         cm = compare_moved(sim.camera, su.model, Rm, tm, near=qd)
         start = su.info["start"]
         best = min((x for x in start if "rms_px" in x), key=lambda x: x["rms_px"])
-        rows.append(dict(seed=s, central=su.model.metadata["central"],
+        ncs = su.info.get("noncentral_start") or {}
+        rows.append(dict(seed=s, views=views, central=su.model.metadata["central"],
                          start=su.model.metadata["start_model"],
-                         surf_deg=cs["mean_deg"], surf_mm=cs["mean_mm"], surf_rms=su.rms_px,
+                         noncentral_from=(ncs.get("candidates") or [None])[ncs.get("chosen", 0)]
+                         if ncs else None,
+                         surf_deg=cs["mean_deg"], surf_de_mm=cs["de_mm"],
+                         surf_mm_at_10m=cs["mean_mm"], surf_rms=su.rms_px,
+                         pixels=cs["pixels"], tip_mask=su.model.metadata.get("tip_mask"),
                          mirror_det=float(np.linalg.det(Rm)), surf_mirror_deg=cm["mean_deg"],
-                         surf_mirror_mm=cm["mean_mm"],
+                         surf_mirror_de_mm=cm["de_mm"],
+                         beats_thesis=bool(not su.model.metadata["central"]
+                                           and cs["mean_deg"] < THESIS_CONIC_DEG
+                                           and cs["de_mm"] < THESIS_CONIC_MM),
                          param=best["model"], param_rms=best["rms_px"],
                          control=su.model.metadata["control"], t_surf=ts))
         print(json.dumps(rows[-1]), flush=True)
+    if rows:
+        print(json.dumps({"summary": "conic", "seeds": len(rows),
+                          "beats_thesis": int(sum(r["beats_thesis"] for r in rows)),
+                          "deg_max": max(r["surf_deg"] for r in rows),
+                          "de_mm_max": max(r["surf_de_mm"] for r in rows)}), flush=True)
     return rows
 
 
@@ -301,6 +338,8 @@ def main():
     ap.add_argument("--seed0", type=int, default=0, help="first seed (to split a study)")
     ap.add_argument("--conic-views", type=int, default=86)
     ap.add_argument("--init", default=None, help="surface start models (default: the pipeline's)")
+    ap.add_argument("--no-mirror", action="store_true",
+                    help="conic: calibrate without mirror=true (the reflected image results)")
     a = ap.parse_args()
     if a.child:
         _timing_child(a.child[0], int(a.child[1]))
@@ -312,7 +351,8 @@ def main():
     if "fisheye" in a.only:
         out["fisheye"] = fisheye(a.seeds, seed0=a.seed0)
     if "conic" in a.only:
-        out["conic"] = conic(a.seeds, seed0=a.seed0, views=a.conic_views, init=a.init)
+        out["conic"] = conic(a.seeds, seed0=a.seed0, views=a.conic_views, init=a.init,
+                            mirror=not a.no_mirror)
     if "real" in a.only:
         out["real"] = real()
     if "timing" in a.only:

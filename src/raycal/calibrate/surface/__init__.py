@@ -17,8 +17,10 @@
 Planar boards determine the camera only up to a reflection (:func:`.ba.mirror_frame`: the
 mirrored rays and boards predict the same corners). The starts are right-handed lenses; a camera
 that sees the world through one mirror (a catadioptric camera) is left-handed, and
-``mirror=true`` reports that image. ``axial=true`` also starts the non-central adjustment from an
-axial fit (:mod:`.axial`) and keeps the lower cost.
+``mirror=true`` reports that image. The non-central adjustment is also started from an axial
+fit (:mod:`.axial`) when the data are non-central (``axial=auto``: the non-central surface
+adjusted from the central one already passes Schwarz's criterion; ``axial=true|false`` forces
+it); the candidate with the lower truncated cost is kept.
 
 The camera frame is the start model's (its rotation is held through a reference view); a
 non-central surface's frame is that view's pose in the start model.
@@ -38,16 +40,19 @@ from .grid import choose_grid
 DEFAULT_INIT = ("kannala-brandt", "scaramuzza", "mei")
 SETTINGS = ("control", "spacing", "central", "init", "method", "min_support", "prior_sigma",
             "axial", "mirror")
-#: whether the non-central adjustment is also started from the axial fit (:mod:`.axial`) by
-#: default (``--config axial=true|false``)
-AXIAL_DEFAULT = False
+#: whether the non-central adjustment is also started from the axial fit (:mod:`.axial`):
+#: ``auto`` (default) when the non-central surface adjusted from the central one already beats
+#: the central surface by Schwarz's criterion (or ``central=false``), so that central cameras
+#: pay nothing; ``--config axial=true|false`` forces it
+AXIAL_DEFAULT = "auto"
 
 
 def parse_config(config) -> dict:
     """``--config`` settings of ``--model surface``: ``control=30x24`` (n_u × n_v) or
     ``[nv, nu]``, ``spacing=28`` (px between control points), ``central=auto|true|false``,
     ``init=kannala-brandt,mei`` (start models), ``min_support``, ``prior_sigma``,
-    ``axial=true|false`` (also start the non-central adjustment from an axial fit),
+    ``axial=auto|true|false`` (also start the non-central adjustment from an axial fit; auto:
+    when the data are non-central),
     ``mirror=true|false`` (report the mirror image: see :func:`.ba.mirror_frame`)."""
     cfg = {"control": None, "spacing": None, "central": "auto", "init": DEFAULT_INIT,
            "method": "joint", "min_support": 3, "prior_sigma": 0.01, "axial": AXIAL_DEFAULT,
@@ -86,7 +91,12 @@ def parse_config(config) -> dict:
             cfg["central"] = s
         elif k == "init":
             cfg["init"] = tuple(x.strip() for x in (v.split(",") if isinstance(v, str) else v) if x.strip())
-        elif k in ("axial", "mirror"):
+        elif k == "axial":
+            sv = str(v).lower()
+            if sv not in ("auto", "true", "false"):
+                raise InputError(f"--config axial={v!r}: expected auto, true or false")
+            cfg[k] = sv
+        elif k == "mirror":
             sv = str(v).lower()
             if sv not in ("true", "false"):
                 raise InputError(f"--config {k}={v!r}: expected true or false")
@@ -151,20 +161,41 @@ def _axial_candidate(views, pm, R0, t0, image_size, surf0, ref, cfg, loss, loss_
     """The non-central adjustment started from the axial fit (:mod:`.axial`), or ``None`` when
     that fit or its adjustment fails (the central-adjustment start remains)."""
     from ...models.surface import SurfaceModel
-    from .axial import fit_axial
+    from .axial import fit_axial, tip_discontinuity
     try:
         fit = fit_axial(views, pm, R0, t0, image_size)
         if fit is None:
             return None
         rays, Ra, ta, info = fit
         if log:
-            log(f"surface: axial start, angular RMS {info['rms_rad_start']:.3g} -> "
-                f"{info['rms_rad']:.3g} rad")
-        sa = SurfaceModel.from_model(rays, region=surf0.region,
+            log(f"surface: axial start, RMS {info['rms_px_start']:.3g} -> "
+                f"{info['rms_px']:.3g} px")
+        # a ray field discontinuous at the axis's image (a cone's tip) is masked within one
+        # control spacing of it, as the thesis masks the tip (L1837): no spline represents it,
+        # and its ripples would spread over the neighbouring cells
+        jump = tip_discontinuity(rays)
+        x0, y0, x1, y1 = surf0.region
+        nv, nu = (int(k) for k in surf0.config["control"])
+        radius = max((x1 - x0) / (nu - 1), (y1 - y0) / (nv - 1)) if jump else 0.0
+        info["tip"] = {"jump_deg": jump, "mask_radius_px": radius,
+                       "centre_px": [float(k) for k in rays.c]}
+        mstep = float(surf0.config["mask_step"] or 2.0)
+        sa = SurfaceModel.from_model(rays.masked(radius), region=surf0.region,
                                      spacing=float(surf0.config["spacing"]),
-                                     control=tuple(surf0.config["control"]), mask_step=0.0)
-        sa = SurfaceModel(sa.params, image_size, config=dict(sa.config, mask_step=surf0.config[
-            "mask_step"]), mask=surf0.mask)
+                                     control=tuple(surf0.config["control"]), mask_step=mstep)
+        mask = surf0.mask
+        if radius:
+            mx = np.arange(x0, x1 + 1e-9, mstep)
+            my = np.arange(y0, y1 + 1e-9, mstep)
+            MX, MY = np.meshgrid(mx, my)
+            tip = np.hypot(MX - rays.c[0], MY - rays.c[1]) >= radius
+            mask = tip if mask is None else (mask & tip)
+            if log:
+                log(f"surface: the ray field jumps by {jump:.1f} deg across the axis's image "
+                    f"({rays.c[0]:.1f}, {rays.c[1]:.1f}); masked within {radius:.0f} px")
+        sa = SurfaceModel(sa.params, image_size, config=dict(sa.config, mask_step=mstep
+                                                             if mask is not None else 0.0),
+                          mask=mask)
         prob, out = _run_ba(sa, views, Ra, ta, ref, False, cfg, loss, loss_scale, reject,
                             outlier_p, max_iter, progress)
     except (DegenerateError, np.linalg.LinAlgError, RuntimeError, ValueError) as e:
@@ -198,6 +229,25 @@ def _chi2(prob, out, mask):
     if prob.Wpx is not None:
         r = np.einsum("nij,nj->ni", prob.Wpx[mask], r)
     return float(np.sum(r ** 2)), 2 * int(mask.sum())
+
+
+def _central_test(prob_c, out_c, prob_n, out_n):
+    """Schwarz's criterion (BIC) between the central and the non-central adjustment on their
+    common inliers: ``(table, non-central preferred)``."""
+    both = np.concatenate(out_c.inliers) & np.concatenate(out_n.inliers)
+    c2c, nc = _chi2(prob_c, out_c, both)
+    c2n, nn = _chi2(prob_n, out_n, both)
+    # effective parameters: free columns minus the parameterisation constraints
+    pn = prob_n.n - len(prob_n.norm_rows(out_n.ctrl)[0])
+    pc = prob_c.n - len(prob_c.norm_rows(out_c.ctrl)[0])
+    dp = pn - pc
+    s2 = max(c2n / max(nn - pn, 1), 1e-300)      # noise variance of the larger model
+    gain = (c2c - c2n) / s2
+    # the non-central surface must explain Δp·ln(n) more; an F-test accepted it on 3 views of
+    # KaidanOmni (held-out RMS 1.44 px)
+    penalty = dp * math.log(max(nn, 2))
+    return ({"chi2_central": c2c, "chi2_noncentral": c2n, "extra_params": int(dp),
+             "gain": float(gain), "bic_penalty": float(penalty)}, bool(gain > penalty))
 
 
 def _align_frame(out, surf0, pm, views, central):
@@ -289,7 +339,8 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
                                 reject, outlier_p, max_iter, progress)
         cands = [("central adjustment", prob_n, out_n, surf0)]
         ax = None
-        if cfg["axial"]:
+        if cfg["axial"] == "true" or (cfg["axial"] == "auto" and (
+                cfg["central"] == "false" or _central_test(prob_c, out_c, prob_n, out_n)[1])):
             ax = _axial_candidate(views, pm, R0, t0, obs.image_size, surf0, ref, cfg, loss,
                                   loss_scale, reject, outlier_p, max_iter, progress, log)
         if ax is not None:
@@ -305,21 +356,8 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
         if cfg["central"] == "false":
             chosen = False
         else:
-            both = np.concatenate(out_c.inliers) & np.concatenate(out_n.inliers)
-            c2c, nc = _chi2(prob_c, out_c, both)
-            c2n, nn = _chi2(prob_n, out_n, both)
-            # effective parameters: free columns minus the parameterisation constraints
-            pn = prob_n.n - len(prob_n.norm_rows(out_n.ctrl)[0])
-            pc = prob_c.n - len(prob_c.norm_rows(out_c.ctrl)[0])
-            dp = pn - pc
-            s2 = max(c2n / max(nn - pn, 1), 1e-300)      # noise variance of the larger model
-            gain = (c2c - c2n) / s2
-            # Schwarz's criterion (BIC): the non-central surface must explain Δp·ln(n) more;
-            # an F-test accepted it on 3 views of KaidanOmni (held-out RMS 1.44 px)
-            penalty = dp * math.log(max(nn, 2))
-            chosen = not (gain > penalty)
-            test = {"chi2_central": c2c, "chi2_noncentral": c2n, "extra_params": int(dp),
-                    "gain": float(gain), "bic_penalty": float(penalty)}
+            test, noncentral = _central_test(prob_c, out_c, prob_n, out_n)
+            chosen = not noncentral
     prob, out = runs[chosen]
     out = _align_frame(out, surf0, pm, views, chosen)
     if cfg["mirror"]:
@@ -385,6 +423,8 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
                           outliers=n_all - n_in, sigma0=out.sigma0, tool="raycal calibrate",
                           central=bool(chosen), start_model=pm.kind,
                           mirrored=bool(cfg["mirror"]), start_rms_px=start.rms_px,
+                          tip_mask=(axial_info or {}).get("tip") if bases[chosen] is not surf0
+                          and (axial_info or {}).get("tip", {}).get("mask_radius_px") else None,
                           control=f"{nu}x{nv}", control_spacing_px=stats["spacing"],
                           grid_rule=stats["rule"], regularised_control_points=n_reg,
                           regulariser=(f"prior P = P_start (σ {cfg['prior_sigma']}) on {n_reg} "

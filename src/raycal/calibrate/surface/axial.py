@@ -38,22 +38,46 @@ MISS_PX = 50.0
 
 class AxialRays(CameraModel):
     """The axial ray field (back projection only; an oracle for
-    :meth:`SurfaceModel.from_model`)."""
+    :meth:`SurfaceModel.from_model`). ``mask_radius``: no rays within that many pixels of the
+    axis's image (see :func:`tip_discontinuity`)."""
 
     central = False
 
-    def __init__(self, c, a, b, rn, phi0, image_size):
+    def __init__(self, c, a, b, rn, phi0, image_size, mask_radius=0.0):
         super().__init__([], image_size)
         self.c = np.asarray(c, float)
         self.a = np.asarray(a, float)
         self.b = np.asarray(b, float)
         self.rn = float(rn)
         self.phi0 = float(phi0)
+        self.mask_radius = float(mask_radius)
 
     def backproject(self, pixels, jacobians=False):
         q = np.asarray(pixels, float)
-        return _rays(q.reshape(-1, 2), self.c, self.a, self.b, self.rn, self.phi0).reshape(
-            q.shape[:-1] + (6,))
+        L = _rays(q.reshape(-1, 2), self.c, self.a, self.b, self.rn, self.phi0)
+        if self.mask_radius > 0:
+            L[np.hypot(*(q.reshape(-1, 2) - self.c).T) < self.mask_radius] = np.nan
+        return L.reshape(q.shape[:-1] + (6,))
+
+    def masked(self, radius):
+        """The same rays without those within ``radius`` px of the axis's image."""
+        return AxialRays(self.c, self.a, self.b, self.rn, self.phi0, self.image_size, radius)
+
+
+#: smallest jump of the ray direction across the axis's image (2 θ(0)) treated as a
+#: discontinuity of the ray field (:func:`tip_discontinuity`)
+TIP_JUMP_DEG = 1.0
+
+
+def tip_discontinuity(rays: AxialRays) -> float:
+    """The jump (degrees) of the ray direction across the axis's image when it is a
+    discontinuity, else 0. An axial camera whose axis pixel looks sideways (θ(0) away from 0 and
+    180°, e.g. a cone mirror's tip: 000 §4.2.1.3, L1837) has rays on a cone about that pixel:
+    every azimuth within a pixel of it, a field no spline over the pixels represents (the
+    thesis's ripples, 2.9° mean error with 4 control points)."""
+    th0 = float(np.polynomial.polynomial.polyval(0.0, rays.a))
+    jump = np.degrees(2 * min(abs(np.arcsin(np.sin(th0))), np.pi))
+    return float(jump) if jump >= TIP_JUMP_DEG else 0.0
 
 
 def _rays(q, c, a, b, rn, phi0):
