@@ -19,7 +19,7 @@ def add_arguments(p):
                         "the model with the lowest k-fold held-out error; 'surface' calibrates the "
                         "generic surface model: --config control=30x24, spacing=28, "
                         "central=auto|true|false, init=mei,kannala-brandt, mirror=true for a "
-                        "camera behind a mirror, axial=true; method=thesis runs the thesis's "
+                        "camera behind a mirror, axial=auto|true|false; method=thesis runs the thesis's "
                         "pipeline: d_d=28, ray_step=6, frame=start|plane)")
     p.add_argument("-o", "--output", required=True, metavar="MODEL.json", help="model file to write")
     p.add_argument("--fix", default="", metavar="P1,P2",
