@@ -34,6 +34,8 @@ from ...geometry import so3
 from ..result import CalibrationResult
 from . import ba as _ba
 from .grid import choose_grid
+from .shrinkage import prior_weights
+from .start import predictive_rms
 
 DEFAULT_INIT = ("kannala-brandt", "scaramuzza", "mei")
 SETTINGS = ("control", "spacing", "central", "init", "method", "min_support", "prior_sigma",
@@ -113,7 +115,10 @@ def _plane_frames(obs):
 
 
 def _start(obs, names, loss, loss_scale, reject, outlier_p, log, calibrate):
-    best, table = None, []
+    """The start: the candidate with the lowest cross-validated prediction error over views
+    (:mod:`.start`; the surface stays at its start where the data cannot determine more, so
+    the start must predict new views best), the lowest RMS where that cannot be computed."""
+    fits, table = [], []
     for name in names:
         try:
             # a start need not fit well (a central model of a non-central camera does not):
@@ -126,10 +131,27 @@ def _start(obs, names, loss, loss_scale, reject, outlier_p, log, calibrate):
         table.append({"model": name, "rms_px": res.rms_px, "views": res.views_used,
                       "converged": res.converged,
                       "fit_failure": getattr(res, "fit_failure", None) or None})
+        fits.append((res, table[-1]))
+    if len(fits) > 1:
+        for res, row in fits:
+            cv = predictive_rms(obs, res, loss=loss, loss_scale=loss_scale, reject=reject,
+                                outlier_p=outlier_p)
+            row["cv_score_px"] = cv.get("score_px")
+            row["cv"] = {k: v for k, v in cv.items() if k != "folds"}
+    for res, row in fits:
         if log:
-            log(f"surface start: {name} RMS {res.rms_px:.4f} px, {res.views_used} views")
-        if best is None or res.rms_px < best.rms_px:
-            best = res
+            log(f"surface start: {row['model']} RMS {res.rms_px:.4f} px, {res.views_used} views"
+                + (f", cross-validated {row['cv_score_px']:.4f} px" if row.get("cv_score_px")
+                   else ""))
+    cvs = [row.get("cv_score_px") for _, row in fits]
+    if fits and all(c is not None and np.isfinite(c) for c in cvs):
+        best = fits[int(np.argmin(cvs))][0]
+        rule = "cross-validated prediction error over views"
+    else:
+        best = min(fits, key=lambda f: f[0].rms_px)[0] if fits else None
+        rule = "training RMS" + (" (cross-validation impossible)" if len(fits) > 1 else "")
+    for _, row in fits:
+        row["chosen_by"] = rule
     if best is None:
         raise DegenerateError("surface calibration: no start model converged ("
                               + "; ".join(f"{t['model']}: {t.get('error')}" for t in table)
@@ -138,12 +160,65 @@ def _start(obs, names, loss, loss_scale, reject, outlier_p, log, calibrate):
 
 
 def _run_ba(surf, views, R0, t0, ref, central, cfg, loss, loss_scale, reject, outlier_p,
-            max_iter, progress):
+            max_iter, progress, prior=None):
     prob = _ba.SurfaceBA(surf, views, R0, t0, central=central, ref_view=ref,
                          min_support=cfg["min_support"], prior_sigma=cfg["prior_sigma"])
+    if prior is not None:
+        prob.set_prior(*prior)
     out = _ba.adjust(prob, loss=loss, loss_scale=loss_scale, reject=reject,
                      outlier_p=outlier_p, max_iter=max_iter, progress=progress)
     return prob, out
+
+
+#: the start's representation error on the grid (RMS over the corners) may add at most this
+#: fraction of the start's own RMS (1 % of its variance): the surface corrects its start, so it
+#: must first represent it
+REPRESENTATION_FRACTION = 0.1
+
+
+def _start_surface(pm, q, view, image_size, cfg, start_rms):
+    """The control grid (:mod:`.grid`) and the start model converted to a surface on it. A grid
+    chosen by the density rule is refined (spacing × 0.8, up to the grid's cap) until the
+    conversion reproduces the start at the corners to ``REPRESENTATION_FRACTION`` of its RMS: a
+    strongly curved start (KaidanOmni's kannala-brandt: 0.11 px mean, 1.2 px at worst on the
+    density grid) would otherwise be lost before the adjustment starts."""
+    from ...models.surface import SurfaceModel
+    given = cfg["control"] is not None or cfg["spacing"] is not None
+    spacing = cfg["spacing"]
+    tol = REPRESENTATION_FRACTION * float(start_rms) if np.isfinite(start_rms) else 0.0
+    Lp = pm.backproject(q)
+    P = Lp[:, :3] / np.linalg.norm(Lp[:, :3], axis=1, keepdims=True)
+    P = P + np.cross(P, Lp[:, 3:] / np.linalg.norm(Lp[:, :3], axis=1, keepdims=True))
+    prev = None
+    for _ in range(12):
+        region, (nv, nu), stats = choose_grid(q, image_size, control=cfg["control"],
+                                              spacing=spacing, view=view)
+        x0, y0, x1, y1 = region
+        dd = min((x1 - x0) / (2 * (nu - 1)), (y1 - y0) / (2 * (nv - 1)))
+        surf0 = SurfaceModel.from_model(pm, region=region, spacing=max(dd, 2.0),
+                                        control=(nv, nu), mask_step=2.0)
+        e = np.linalg.norm(surf0.project(P) - q, axis=1)
+        e = e[np.isfinite(e)]
+        err = float(np.sqrt(np.mean(e ** 2))) if e.size else float("inf")
+        stats["start_representation_rms_px"] = err
+        if given or err <= tol or (nv, nu) == prev:
+            break
+        prev = (nv, nu)
+        spacing = 0.8 * stats["spacing"]
+    if prev is not None:
+        stats["rule"] += f"; refined to represent the start (≤ {tol:.3g} px RMS)"
+    return region, (nv, nu), stats, surf0
+
+
+def _s2(out):
+    """Noise variance in the adjustment's cost units (whitened: 1)."""
+    return 1.0 if out.sigma_known else out.sigma0 ** 2
+
+
+def _poses(out, R0, t0):
+    """An adjustment's poses, the start's where a view was dropped."""
+    return (np.where(out.active[:, None, None], out.R, R0),
+            np.where(out.active[:, None], out.t, t0))
 
 
 def _axial_candidate(views, pm, R0, t0, image_size, surf0, ref, cfg, loss, loss_scale, reject,
@@ -253,12 +328,8 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
     idx = np.flatnonzero(use)
     q_all = np.concatenate([np.asarray(obs.views[i].pixels, float) for i in idx])
     v_all = np.concatenate([np.full(obs.views[i].n, i) for i in idx])
-    region, (nv, nu), stats = choose_grid(q_all, obs.image_size, control=cfg["control"],
-                                          spacing=cfg["spacing"], view=v_all)
-    x0, y0, x1, y1 = region
-    dd = min((x1 - x0) / (2 * (nu - 1)), (y1 - y0) / (2 * (nv - 1)))
-    surf0 = SurfaceModel.from_model(pm, region=region, spacing=max(dd, 2.0), control=(nv, nu),
-                                    mask_step=2.0)
+    region, (nv, nu), stats, surf0 = _start_surface(pm, q_all, v_all, obs.image_size, cfg,
+                                                    start.rms_px)
     views, R0, t0, frames_of = [], [], [], []
     for i in idx:
         v = obs.views[i]
@@ -278,15 +349,37 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
     kinds = {"true": [True], "false": [True, False], "auto": [True, False]}[cfg["central"]]
     prob_c, out_c = _run_ba(surf0, views, R0, t0, ref, True, cfg, loss, loss_scale, reject,
                             outlier_p, max_iter, progress)
+    # the surface as a correction of the start (.shrinkage): the prior's strength from the
+    # unregularised adjustment, then the adjustment with it (warm-started)
+    target = prob_c.ctrl0.copy()
+    w_dir, shrink = prior_weights(prob_c, out_c, target, _s2(out_c), ("directions",))
+    if np.any(w_dir > 0):
+        prob_c, out_c = _run_ba(surf0.with_params(out_c.ctrl.reshape(-1)), views,
+                                *_poses(out_c, R0, t0), ref, True, cfg, loss, loss_scale,
+                                reject, outlier_p, max_iter, progress, prior=(target, w_dir))
+    if log:
+        log("surface: prior toward the start, " + ", ".join(
+            f"{g} τ {v['tau']:.3g} ({v['data_dims']:.0f} of {v['dims']} dims data-determined)"
+            for g, v in shrink.items() if isinstance(v, dict)))
     runs[True] = (prob_c, out_c)
     chosen = True
     test = None
     if False in kinds:
         surf_c = surf0.with_params(out_c.ctrl.reshape(-1))
-        Rs = np.where(out_c.active[:, None, None], out_c.R, R0)
-        ts = np.where(out_c.active[:, None], out_c.t, t0)
+        Rs, ts = _poses(out_c, R0, t0)
         prob_n, out_n = _run_ba(surf_c, views, Rs, ts, ref, False, cfg, loss, loss_scale,
-                                reject, outlier_p, max_iter, progress)
+                                reject, outlier_p, max_iter, progress, prior=(target, w_dir))
+        # the moments' prior strength likewise (a central start: toward zero moments)
+        w_mom, sh_m = prior_weights(prob_n, out_n, target, _s2(out_n), ("moments",))
+        shrink.update(sh_m)
+        if sh_m.get("moments", {}).get("tau", 1.0) == 0.0:
+            # the data ask for no moment at all: the non-central surface is the central one
+            kinds = [True]
+        elif np.any(w_mom > 0):
+            prob_n, out_n = _run_ba(surf0.with_params(out_n.ctrl.reshape(-1)), views,
+                                    *_poses(out_n, Rs, ts), ref, False, cfg, loss, loss_scale,
+                                    reject, outlier_p, max_iter, progress,
+                                    prior=(target, np.maximum(w_dir, w_mom)))
         cands = [("central adjustment", prob_n, out_n, surf0)]
         ax = None
         if cfg["axial"]:
@@ -304,13 +397,17 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
         bases[False] = base_n
         if cfg["central"] == "false":
             chosen = False
+        elif False not in kinds:
+            chosen = True
+            test = {"note": "the moments' prior strength is zero (evidence): central"}
         else:
             both = np.concatenate(out_c.inliers) & np.concatenate(out_n.inliers)
             c2c, nc = _chi2(prob_c, out_c, both)
             c2n, nn = _chi2(prob_n, out_n, both)
             # effective parameters: free columns minus the parameterisation constraints
-            pn = prob_n.n - len(prob_n.norm_rows(out_n.ctrl)[0])
-            pc = prob_c.n - len(prob_c.norm_rows(out_c.ctrl)[0])
+            # (a prior's share removed: tr(W H⁻¹), .ba)
+            pn = out_n.n_eff - len(prob_n.norm_rows(out_n.ctrl)[0])
+            pc = out_c.n_eff - len(prob_c.norm_rows(out_c.ctrl)[0])
             dp = pn - pc
             s2 = max(c2n / max(nn - pn, 1), 1e-300)      # noise variance of the larger model
             gain = (c2c - c2n) / s2
@@ -318,7 +415,7 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
             # an F-test accepted it on 3 views of KaidanOmni (held-out RMS 1.44 px)
             penalty = dp * math.log(max(nn, 2))
             chosen = not (gain > penalty)
-            test = {"chi2_central": c2c, "chi2_noncentral": c2n, "extra_params": int(dp),
+            test = {"chi2_central": c2c, "chi2_noncentral": c2n, "extra_params": float(dp),
                     "gain": float(gain), "bic_penalty": float(penalty)}
     prob, out = runs[chosen]
     out = _align_frame(out, surf0, pm, views, chosen)
@@ -390,7 +487,7 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
                           regulariser=(f"prior P = P_start (σ {cfg['prior_sigma']}) on {n_reg} "
                                        f"of {nu * nv} control points with < {cfg['min_support']} "
                                        "corners or one view only in their support") if n_reg else "none")
-    info = {"start": table, "grid": stats, "central_test": test, "noncentral_start": ncs,
+    info = {"start": table, "grid": stats, "prior_toward_start": shrink, "central_test": test, "noncentral_start": ncs,
             "axial_start": axial_info, "iterations": out.iterations,
             "history": out.history, "ba_rms_px": float(np.sqrt(pe_ssq / n_in)),
             "regularised": out.regularised, "reference_view": int(idx[ref])}

@@ -53,6 +53,7 @@ class BAResult:
     pose_cov: np.ndarray | None      # (V, 6, 6) [δrot | t]
     regularised: np.ndarray = None   # (nv, nu) bool: control points held by the prior
     history: list = field(default_factory=list)
+    n_eff: float = float("nan")      # free parameters, a prior-held share removed (tr W H⁻¹)
     message: str = ""
 
 
@@ -133,6 +134,7 @@ class SurfaceBA:
         self.prior_cols = self.col_of_flat[pf]
         self.prior_flat = pf
         self.prior_w = 1.0 / prior_sigma ** 2
+        self.prior_target = self.ctrl0
         self.R0 = np.array(R0, float)
         self.t0 = np.array(t0, float)
         # pose columns: 6 per view, minus the gauge
@@ -335,7 +337,19 @@ class SurfaceBA:
 
     def prior_residual(self, ctrl):
         c = ctrl.reshape(-1)
-        return c[self.prior_flat] - self.ctrl0.reshape(-1)[self.prior_flat]
+        return c[self.prior_flat] - self.prior_target.reshape(-1)[self.prior_flat]
+
+    def set_prior(self, target, weight_flat):
+        """Hook: a Gaussian prior ``Σ w (c − c_target)²`` (cost units) on the control
+        coordinates, ``weight_flat (nv·nu·6,)`` per coordinate (0: none), added to the prior
+        of the unsupported control points (:mod:`.shrinkage` sets it)."""
+        w = np.zeros(self.nv * self.nu * 6)
+        w[self.prior_flat] = self.prior_w
+        w = np.maximum(w, np.asarray(weight_flat, float))
+        pf = np.flatnonzero((w > 0) & (self.col_of_flat >= 0))
+        self.prior_flat, self.prior_cols = pf, self.col_of_flat[pf]
+        self.prior_w = w[pf]
+        self.prior_target = np.asarray(target, float).reshape(self.ctrl0.shape)
 
 
 def _robust(norm2, kind, c, sigma):
@@ -413,7 +427,7 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
                                               sigma)[0])
         pr = prob.prior_residual(c)
         cn, _ = prob.norm_rows(c)
-        return float(np.sum(rh)) + prob.prior_w * float(np.sum(pr ** 2)) + float(np.sum(cn ** 2))
+        return float(np.sum(rh)) + float(np.sum(prob.prior_w * pr ** 2)) + float(np.sum(cn ** 2))
 
     lam = 1e-3
     converged = False
@@ -428,7 +442,7 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0)
         wt[m] = _robust(n2[m], kind, loss_scale, sigma)[1]
         H, g = prob.normal_equations(Jl, Jp, r, wt)
         if len(prob.prior_cols):
-            H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
+            H = H + sp.csr_matrix((np.broadcast_to(prob.prior_w, (len(prob.prior_cols),)),
                                    (prob.prior_cols, prob.prior_cols)), shape=H.shape)
             gp = np.zeros(prob.n)
             gp[prob.prior_cols] = prob.prior_w * prob.prior_residual(ctrl)
@@ -526,7 +540,7 @@ def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlie
     use = inl & active[prob.view_of] & ok
     H, _ = prob.normal_equations(Jl, Jp, r, use.astype(float))
     if len(prob.prior_cols):
-        H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
+        H = H + sp.csr_matrix((np.broadcast_to(prob.prior_w, (len(prob.prior_cols),)),
                                (prob.prior_cols, prob.prior_cols)), shape=H.shape)
     _, Jn = prob.norm_rows(ctrl)
     H = H + (Jn.T @ Jn).tocsr()
@@ -538,11 +552,15 @@ def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlie
         pin[c] = 1.0
     H = H + sp.diags(pin)
     n_obs = 2 * int(use.sum())
-    n_free = prob.n - int(pin.sum()) - len(prob.prior_cols)
+    _, Sinv, pblocks = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True)
+    # the prior's share of the free parameters: tr(W H⁻¹) over the control block (1 per
+    # coordinate a stiff prior holds, 0 where the data dominate)
+    held = float(np.sum(np.broadcast_to(prob.prior_w, (len(prob.prior_cols),))
+                        * Sinv[prob.prior_cols, prob.prior_cols])) if len(prob.prior_cols) else 0.0
+    n_free = prob.n - int(pin.sum()) - held
     ssq = float(np.sum(r[use] ** 2))
     sigma0 = float(np.sqrt(ssq / max(n_obs - n_free, 1)))
     s2 = 1.0 if prob.sigma_known else sigma0 ** 2
-    _, Sinv, pblocks = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True)
     ncp = prob.nv * prob.nu * 6
     cc = np.zeros((ncp, ncp))
     ff = prob.free_flat
@@ -574,7 +592,7 @@ def adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outlie
     return BAResult(ctrl=ctrl, R=R, t=t, active=active, residuals=residuals, inliers=inliers,
                     sigma0=sigma0, sigma_known=prob.sigma_known, converged=converged,
                     iterations=it_total, ctrl_cov=cc, pose_cov=pose_cov,
-                    regularised=prob.regularised, history=history)
+                    regularised=prob.regularised, history=history, n_eff=float(n_free))
 
 
 def transform_lines(ctrl, R, t):

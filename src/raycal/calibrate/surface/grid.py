@@ -6,10 +6,12 @@ to the image. Spacing: the corners are binned on a 16 px grid; ``A`` is the area
 bins and ``N`` the number of corners, and the spacing is ``√(k A / N)`` with ``k =
 CORNERS_PER_CONTROL`` corners per control-point cell on average — each corner gives two equations
 and a control point has two (central) to four (non-central) effective unknowns, so ``k = 10``
-keeps every supported control point five-fold over-determined. The spacing then grows until the
-median cell is seen by ``MIN_VIEWS_PER_CELL`` views. The count is capped at ``MAX_CONTROL`` along
-the longer side (the thesis's ≈ 30 control points for 1024 px, L3124) and floored at 4 (cubic).
-``control=(n_v, n_u)`` or ``spacing`` override the rule.
+keeps every supported control point five-fold over-determined. The spacing is not widened for
+coverage: where few views see a cell the adjustment stays near its parametric start
+(:mod:`.shrinkage`; a grid widened until every cell is seen by three views could not represent
+even the start on three views of KaidanOmni, BENCHMARKS). The count is capped at ``MAX_CONTROL``
+along the longer side (the thesis's ≈ 30 control points for 1024 px, L3124) and floored at 4
+(cubic). ``control=(n_v, n_u)`` or ``spacing`` override the rule.
 """
 from __future__ import annotations
 
@@ -22,13 +24,8 @@ MAX_CONTROL = 30
 BIN_PX = 16.0
 
 
-#: coverage: the median number of distinct views seeing a control-point cell must reach this
-#: (000 L3090: every pixel covered at least twice, three times recommended); a region seen by
-#: one board only trades the surface against that board's pose freely
-MIN_VIEWS_PER_CELL = 3
-
-
 def _median_views(q, view, region, n):
+    """Median number of distinct views with a corner in a control-point cell (reported)."""
     x0, y0, x1, y1 = region
     nu, nv = int(n[0]), int(n[1])
     iu = np.clip(((q[:, 0] - x0) / max(x1 - x0, 1e-9) * (nu - 3)).astype(int), 0, nu - 4)
@@ -41,20 +38,12 @@ def _median_views(q, view, region, n):
 
 def choose_grid(q, image_size, control=None, spacing=None, view=None):
     """``(region (x0, y0, x1, y1), (n_v, n_u), stats)`` for corner pixels ``q (N, 2)`` (of views
-    ``view (N,)``: the spacing grows until the median cell is seen by ``MIN_VIEWS_PER_CELL``
-    views)."""
-    if view is not None and control is None and spacing is None:
-        s0 = None
-        for _ in range(40):
-            region, n, st = choose_grid(q, image_size, spacing=s0)
-            nuv = np.array([n[1], n[0]])
-            mv = _median_views(np.asarray(q, float), np.asarray(view), region, nuv)
-            if mv >= MIN_VIEWS_PER_CELL or nuv.max() <= 4:
-                break
-            s0 = st["spacing"] * 1.2
-        st["rule"] = ("sqrt(%d A/N)" % CORNERS_PER_CONTROL if s0 is None else
-                      f"widened to {s0:.1f} px for ≥ {MIN_VIEWS_PER_CELL} views per cell")
-        st["median_views_per_cell"] = mv
+    ``view (N,)``: the median number of views per cell is reported)."""
+    if view is not None:
+        region, n, st = choose_grid(q, image_size, control=control, spacing=spacing)
+        nuv = np.array([n[1], n[0]])
+        st["median_views_per_cell"] = _median_views(np.asarray(q, float), np.asarray(view),
+                                                    region, nuv)
         return region, n, st
     w, h = image_size
     q = np.asarray(q, float)

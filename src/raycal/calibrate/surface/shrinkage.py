@@ -1,0 +1,106 @@
+"""The surface as a correction of its parametric start: a prior toward the start whose strength
+is estimated from the data (empirical Bayes, issue 12).
+
+Prior: every control point's deviation from the start, ``δ = P − P_start``, is Gaussian,
+``δ ~ N(0, τ² I)`` per coordinate group (the directions; for a non-central surface also the
+moments). ``τ`` — the size of the start model's error — is what the data can tell: the adjusted
+surface without the prior gives ``δ̂`` with covariance ``C`` (the adjustment's control-point
+covariance, poses eliminated), and under the prior ``δ̂ ~ N(0, C + τ² I)``; ``τ²`` maximises this
+marginal likelihood (type-II maximum likelihood, the evidence). The adjustment is then repeated
+with the prior, weight ``s²/τ²`` in the adjustment's cost units (``s²`` its noise variance).
+
+Effect: in the eigen-directions of ``C`` that the data determine (variance ≪ τ²) the data
+dominate; in those they cannot (few views, a region seen by one or two boards, a direction the
+poses absorb) the surface stays at the start. So with few views the surface degenerates to its
+start and with many the data decide — a weight from the coverage and redundancy of the data,
+with no tuned constant. The directions the parameterisation fixes (each control point's norm)
+and the control points the hard prior of :mod:`.ba` holds (no data in their support) are left
+out of the estimate: there ``δ̂`` is 0 by construction, not by agreement with the start.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+
+def _tangent_basis(d):
+    """(m, 3, 2) orthonormal bases of the planes orthogonal to the directions ``d (m, 3)``."""
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    a = np.where(np.abs(d[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    e1 = np.cross(d, a)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(d, e1)
+    return np.stack([e1, e2], 2)
+
+
+def evidence_tau2(delta, C):
+    """``τ²`` maximising ``log N(δ; 0, C + τ² I)`` (``δ (n,)``, ``C (n, n)``). Returns
+    ``(tau2, info)``; ``tau2 = inf`` when no finite τ is preferred (the data determine every
+    direction), ``0`` when the data ask for no deviation from the start at all."""
+    c, U = np.linalg.eigh(0.5 * (C + C.T))
+    c = np.maximum(c, 0.0)
+    z2 = (U.T @ delta) ** 2
+
+    def nll(log_t2):
+        v = c + np.exp(log_t2)
+        return 0.5 * float(np.sum(z2 / v + np.log(v)))
+
+    scale = float(np.mean(z2)) if np.any(z2 > 0) else 1e-30
+    lo, hi = np.log(max(scale, 1e-300)) - 40.0, np.log(max(scale, 1e-300)) + 10.0
+    r = minimize_scalar(nll, bounds=(lo, hi), method="bounded",
+                        options={"xatol": 1e-4})
+    t2 = float(np.exp(r.x))
+    if r.x <= lo + 1e-3:
+        t2 = 0.0
+    elif r.x >= hi - 1e-3:
+        t2 = float("inf")
+    info = {"tau": float(np.sqrt(t2)), "dims": int(len(delta)),
+            # the share of each eigen-direction the data decide: τ² / (c + τ²)
+            "data_dims": float(np.sum(t2 / (c + t2))) if 0 < t2 < np.inf else
+            float(len(delta) if t2 else 0.0),
+            "min_var": float(c[c > 0].min()) if np.any(c > 0) else 0.0}
+    return t2, info
+
+
+def prior_weights(prob, out, target, s2, groups=("directions",)):
+    """Per-coordinate prior weights ``(nv·nu·6,)`` (cost units) of the correction toward
+    ``target (nv, nu, 6)`` from the unregularised adjustment ``out`` of ``prob`` (see the module
+    docstring), and a report per group. ``groups``: "directions" and/or "moments"."""
+    nc = prob.nv * prob.nu
+    w = np.zeros(nc * 6)
+    rep = {}
+    if out.ctrl_cov is None:
+        return w, {"note": "no covariance: no prior"}
+    P = out.ctrl.reshape(nc, 6)
+    T0 = np.asarray(target, float).reshape(nc, 6)
+    held = prob.regularised.ravel()
+    pts = np.flatnonzero(~held)
+    if len(pts) == 0:
+        return w, {"note": "every control point held by the prior of unsupported points"}
+    for g in groups:
+        off = 0 if g == "directions" else 3
+        flat = (pts[:, None] * 6 + off + np.arange(3)).ravel()
+        if np.any(prob.col_of_flat[flat] < 0):
+            continue
+        # the plane orthogonal to each direction: the norm constraint fixes the directions'
+        # component along themselves, the Plücker constraint d·m = 0 the moments'
+        B = _tangent_basis(P[pts, :3])                       # (m, 3, 2)
+        dl = np.einsum("mij,mi->mj", B, P[pts, off:off + 3] - T0[pts, off:off + 3]).ravel()
+        Bd = np.zeros((3 * len(pts), 2 * len(pts)))
+        for k in range(len(pts)):
+            Bd[3 * k:3 * k + 3, 2 * k:2 * k + 2] = B[k]
+        C = Bd.T @ out.ctrl_cov[np.ix_(flat, flat)] @ Bd
+        t2, info = evidence_tau2(dl, C)
+        rep[g] = info
+        if np.isfinite(t2):
+            # τ = 0 (no deviation asked for): held ten times (in σ) tighter than the data
+            # determine their best direction, i.e. at the start
+            t2h = t2 if t2 > 0 else 1e-2 * info["min_var"]
+            w[flat] = s2 / max(t2h, 1e-300)
+            info["weight"] = float(s2 / max(t2h, 1e-300))
+        else:
+            info["weight"] = 0.0
+    return w, rep
+
+
+__all__ = ["evidence_tau2", "prior_weights"]

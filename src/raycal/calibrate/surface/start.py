@@ -1,0 +1,95 @@
+"""The surface's parametric start, chosen by predictive error (issue 12).
+
+The surface is adjusted as a correction of its start (:mod:`.shrinkage`): where the data cannot
+determine more it stays at the start, so the start must be the parametric model that predicts
+*new views* best, not the one that fits the training views best. On few views the two differ:
+three views of KaidanOmni fit mei best (0.22 px) and predict it worst (0.86 px on the other
+views, BENCHMARKS).
+
+Criterion: cross-validation over views. The views are split into ``k = min(V, MAX_FOLDS)``
+folds; for each fold every candidate is re-fitted on the other views (warm-started from its fit
+on all views, the same robust solver; a planar 2-view fit is allowed here, as a warm-started
+refinement, since three views leave only two), and each held-out view is posed from its own
+points with the re-fitted intrinsics (the held-out protocol of ``raycal evaluate``). The score
+is the pooled per-point RMS, a point the model cannot project or pose counting as a miss by the
+image diagonal (as :func:`raycal.analysis.evaluate.cross_validate`). The warm start carries
+information from the held-out view into undetermined parameter directions, which makes the
+estimate optimistic by the same mechanism for every candidate.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ...errors import DegenerateError
+from ..pose import estimate_pose
+from ..problem import ReprojectionProblem
+
+#: folds of the cross-validation (leave-one-view-out when there are fewer views)
+MAX_FOLDS = 5
+#: fewest points of a view in a refit (as the parametric calibration)
+MIN_VIEW_POINTS = 6
+
+
+def view_folds(n_views: int, k: int) -> list[np.ndarray]:
+    """Interleaved folds ``[j, j + k, ...]``: each fold spans the sequence of views."""
+    return [np.arange(j, n_views, k) for j in range(k)]
+
+
+def predictive_rms(obs, res, *, loss="huber", loss_scale=2.0, reject=True, outlier_p=1e-4,
+                   max_iter=50) -> dict:
+    """Cross-validated prediction error of the parametric calibration ``res`` on ``obs`` (see
+    the module docstring): ``{"score_px", "rms_px", "points", "misses", "folds"}``, or
+    ``{"error": ...}`` when it cannot be computed (fewer than 3 posed views)."""
+    from ...solver import solve
+    m = res.model
+    V = len(obs.views)
+    posed = np.flatnonzero(np.all(np.isfinite(res.poses), 1))
+    if len(posed) < 3:
+        return {"error": f"{len(posed)} posed views: no held-out view can be spared"}
+    data = []
+    for v in obs.views:
+        data.append((obs.object_points(v), np.asarray(v.pixels, float), v.cov_px))
+    k = min(len(posed), MAX_FOLDS)
+    miss2 = float(np.hypot(*obs.image_size)) ** 2
+    ssq = pen = 0.0
+    n = n_all = 0
+    folds = []
+    lo, hi = m.bounds()
+    prob = ReprojectionProblem(m.unrestricted(), data)
+    for test in view_folds(len(posed), k):
+        test_v = posed[test]
+        train = np.zeros(V, bool)
+        train[np.setdiff1d(posed, test_v)] = True
+        L0 = np.where(np.isfinite(res.poses), res.poses, 0.0)
+        try:
+            sol = solve(prob, m.params, L0, bounds=(lo, hi), active=train, loss=loss,
+                        loss_scale=loss_scale, outlier_p=outlier_p, reject=reject,
+                        max_iter=max_iter, min_block_inliers=MIN_VIEW_POINTS, covariance=False)
+            mf = m.with_params(sol.g)
+        except (DegenerateError, np.linalg.LinAlgError, ValueError) as e:
+            return {"error": f"refit without views {test_v.tolist()} failed: {e}"}
+        f_ssq, f_n, f_bad = 0.0, 0, 0
+        for i in test_v:
+            X, q, _ = data[i]
+            try:
+                _, _, r = estimate_pose(mf, X, q)
+            except (DegenerateError, np.linalg.LinAlgError):
+                f_bad += len(q)
+                continue
+            fin = np.all(np.isfinite(r), 1)
+            f_ssq += float(np.sum(r[fin] ** 2))
+            f_n += int(fin.sum())
+            f_bad += int((~fin).sum())
+        ssq += f_ssq
+        n += f_n
+        pen += f_ssq + f_bad * miss2
+        n_all += f_n + f_bad
+        folds.append({"test_views": test_v.tolist(),
+                      "rms_px": float(np.sqrt(f_ssq / f_n)) if f_n else float("nan"),
+                      "misses": f_bad})
+    return {"score_px": float(np.sqrt(pen / max(n_all, 1))),
+            "rms_px": float(np.sqrt(ssq / n)) if n else float("nan"), "points": n,
+            "misses": n_all - n, "k": k, "folds": folds}
+
+
+__all__ = ["predictive_rms", "view_folds", "MAX_FOLDS"]
