@@ -250,14 +250,23 @@ def real():
             try:
                 a = calibrate(obs, model, loss="linear", reject=False)
                 h = calibrate(tr, model)
-                ho = evaluate(h.model, te)["rms_px"]
+                ev = evaluate(h.model, te)
+                ho = ev["rms_px"]
                 row = dict(camera=name, model=model, all_points_rms=a.rms_px, heldout_rms=ho,
+                           heldout_points=ev["points"], heldout_unprojectable=ev["unprojectable"],
                            seconds=time.time() - t0, file=str(path.relative_to(ROOT.parent)))
                 if model == "surface":
                     row.update(central=a.model.metadata["central"],
                                control=a.model.metadata["control"],
+                               start=a.model.metadata["start_model"],
                                heldout_central=h.model.metadata["central"],
-                               heldout_control=h.model.metadata["control"])
+                               heldout_control=h.model.metadata["control"],
+                               heldout_start=h.model.metadata["start_model"],
+                               heldout_chosen_by=h.info["start"][0].get("chosen_by"),
+                               heldout_start_cv={r["model"]: [r.get("cv_score_px"),
+                                                              r.get("surface_cv_score_px")]
+                                                 for r in h.info["start"]},
+                               heldout_prior=h.info["prior_toward_start"])
             except Exception as e:          # noqa: BLE001 - recorded in the table
                 row = dict(camera=name, model=model, error=f"{type(e).__name__}: {e}"[:120])
             rows.append(row)

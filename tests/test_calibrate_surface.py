@@ -177,6 +177,34 @@ def test_real_catadioptric_all_points_rms_below_parametric(real_data):
     assert su.rms_px < mei.rms_px, (su.rms_px, mei.rms_px)
 
 
+@pytest.mark.slow
+def test_real_catadioptric_few_views_heldout_not_worse_than_parametric(real_data):
+    """OCamCalib KaidanOmni (6 views): calibrated on the three even views, evaluated on the odd
+    ones (``raycal evaluate``), the surface predicts no worse than the best parametric model
+    calibrated and evaluated the same way in this test (scaramuzza, 0.417 px in BENCHMARKS;
+    before the start was chosen by prediction and the surface adjusted as a correction of it,
+    the surface reached 1.44 px); on all six views its all-points RMS is below every
+    parametric start of the same run (plain least squares on the same corners)."""
+    from raycal import observations
+    from raycal.analysis.evaluate import evaluate
+    from raycal.calibrate.surface import DEFAULT_INIT
+    obs = observations.load(real_data / "ocamcalib" / "KaidanOmni" / "urban_subpixel.obs.json")
+    V = len(obs.views)
+    tr = obs.subset([i for i in range(V) if i % 2 == 0])
+    te = obs.subset([i for i in range(V) if i % 2 == 1])
+    par = {m: evaluate(calibrate(tr, m), te)["rms_px"] for m in DEFAULT_INIT}
+    su = calibrate(tr, "surface")
+    ev = evaluate(su.model, te)
+    # the surface cannot project corners outside its region (the training corners' bounding
+    # box): they are counted apart and must stay few
+    assert ev["unprojectable"] <= 0.05 * (ev["points"] + ev["unprojectable"]), ev
+    assert ev["rms_px"] <= min(par.values()), (ev["rms_px"], par)
+    a = calibrate(obs, "surface", loss="linear", reject=False)
+    starts = [r["rms_px"] for r in a.info["start"] if "rms_px" in r]
+    assert len(starts) == len(DEFAULT_INIT) and a.n_outliers == 0
+    assert a.rms_px < min(starts), (a.rms_px, starts)
+
+
 @pytest.mark.parametrize("extra, needle", [
     (["--config", "method=bogus"], "expected joint or thesis"),
     (["--config", "control=thirty"], "NUxNV"),
@@ -280,3 +308,32 @@ def test_mirror_image_predicts_the_same_corners():
     # covariance of a linear function of the control points maps with the same matrix
     T = np.diag([1.0, 1, -1, -1, -1, 1])
     assert np.allclose(m.ctrl_cov[:6, :6], T @ (A @ A.T)[:6, :6] @ T.T)
+
+
+def test_prior_strength_by_evidence_recovers_the_deviation_scale():
+    """Empirical Bayes (.shrinkage): deviations drawn as δ ~ N(0, C + τ² I) (C: a spread of
+    data variances, some directions far better determined than τ, some far worse) give back τ
+    (the maximum-likelihood estimate's relative s.d. is about √(2/n_eff)/2 ≈ 4 % here:
+    5 σ allowed); no deviation at all gives τ = 0; a τ far above every data variance is found."""
+    from raycal.calibrate.surface.shrinkage import evidence_tau2
+    rng = np.random.default_rng(3)
+    n = 600
+    U = np.linalg.qr(rng.normal(size=(n, n)))[0]
+    c = 10.0 ** rng.uniform(-4, 2, n)
+    C = (U * c) @ U.T
+    for tau in (0.3, 3.0):
+        d = U @ (rng.normal(size=n) * np.sqrt(c + tau ** 2))
+        t2, info = evidence_tau2(d, C)
+        assert abs(np.sqrt(t2) / tau - 1) < 0.2, (tau, np.sqrt(t2))
+        assert 0 < info["data_dims"] < n
+    assert evidence_tau2(np.zeros(n), C)[0] == 0.0
+
+
+def test_one_standard_error_rule_ties():
+    """Candidates within one standard error of the best (paired per-fold differences) are tied,
+    a clearly worse one is not."""
+    from raycal.calibrate.surface.start import tied_with_best
+    f = lambda *m: {"folds": [{"mse_px2": x} for x in m]}   # noqa: E731
+    cvs = [f(0.11, 0.07, 0.12), f(0.14, 0.08, 0.10), f(0.51, 0.43, 0.26)]
+    assert tied_with_best(cvs) == [0, 1]
+    assert tied_with_best([f(0.1, 0.1, 0.1), f(0.2, 0.21, 0.19)]) == [0]

@@ -2,15 +2,24 @@
 (issue 12, the default path beyond the thesis's pipeline).
 
 1. a robust parametric start: each of ``init`` (default kannala-brandt, scaramuzza, mei) is
-   calibrated with :func:`raycal.calibrate.calibrate`; the lowest RMS wins (failures are skipped,
-   all failing is an error);
+   calibrated with :func:`raycal.calibrate.calibrate` (failures are skipped, all failing is an
+   error) and ranked by its cross-validated prediction error over views (:mod:`.start`), not
+   its training RMS: the surface stays at its start where the data cannot determine more, so
+   the start must predict new views best. Starts the data cannot rank (within one standard
+   error of the best) each get a surface, and the surface with the lowest cross-validated
+   error is kept;
 2. the control grid is chosen from the data (:mod:`.grid`: region = the corners' bounding box,
-   spacing from the corner density) unless ``control=NVxNU`` / ``spacing=PX`` is given, and the
-   start model is converted to a surface on it (:meth:`SurfaceModel.from_model`);
+   spacing from the corner density, refined until the start is represented to a tenth of its
+   RMS) unless ``control=NVxNU`` / ``spacing=PX`` is given, and the start model is converted
+   to a surface on it (:meth:`SurfaceModel.from_model`);
 3. the joint adjustment of control points and every board pose (:mod:`.ba`), central first (all
-   rays through the origin); with ``central=auto`` (default) the non-central surface is adjusted
-   from it and kept when Schwarz's criterion (BIC) prefers it — the χ² it gains, in units of
-   its noise variance, exceeds ``Δp · ln n`` — ``central=true|false`` forces either;
+   rays through the origin), as a correction of the start: a prior toward the start whose
+   strength the data estimate (:mod:`.shrinkage`, empirical Bayes), so that directions the
+   data cannot determine (few views, thin coverage) stay at the start; with ``central=auto``
+   (default) the non-central surface is adjusted from it (its moments under the same kind of
+   prior) and kept when Schwarz's criterion (BIC, effective parameters) prefers it — the χ²
+   it gains, in units of its noise variance, exceeds ``Δp · ln n`` — ``central=true|false``
+   forces either;
 4. the reprojection RMS is measured by forward projection of every board point through the final
    surface (the adjustment's residual is its first-order equivalent).
 
@@ -35,7 +44,7 @@ from ..result import CalibrationResult
 from . import ba as _ba
 from .grid import choose_grid
 from .shrinkage import prior_weights
-from .start import predictive_rms
+from .start import predictive_rms, surface_predictive_rms, tied_with_best
 
 DEFAULT_INIT = ("kannala-brandt", "scaramuzza", "mei")
 SETTINGS = ("control", "spacing", "central", "init", "method", "min_support", "prior_sigma",
@@ -115,9 +124,10 @@ def _plane_frames(obs):
 
 
 def _start(obs, names, loss, loss_scale, reject, outlier_p, log, calibrate):
-    """The start: the candidate with the lowest cross-validated prediction error over views
-    (:mod:`.start`; the surface stays at its start where the data cannot determine more, so
-    the start must predict new views best), the lowest RMS where that cannot be computed."""
+    """The start candidates: each of ``names`` calibrated; with several, their cross-validated
+    prediction error over views (:mod:`.start`). Returns ``(fits, table, tied)``: ``tied``
+    the indices of ``fits`` the data cannot rank by prediction (the one-standard-error rule;
+    the lowest training RMS alone where cross-validation is impossible)."""
     fits, table = [], []
     for name in names:
         try:
@@ -132,31 +142,74 @@ def _start(obs, names, loss, loss_scale, reject, outlier_p, log, calibrate):
                       "converged": res.converged,
                       "fit_failure": getattr(res, "fit_failure", None) or None})
         fits.append((res, table[-1]))
+    if not fits:
+        raise DegenerateError("surface calibration: no start model converged ("
+                              + "; ".join(f"{t['model']}: {t.get('error')}" for t in table)
+                              + "); give one with --config init=NAME")
+    cvs = []
     if len(fits) > 1:
         for res, row in fits:
             cv = predictive_rms(obs, res, loss=loss, loss_scale=loss_scale, reject=reject,
                                 outlier_p=outlier_p)
             row["cv_score_px"] = cv.get("score_px")
-            row["cv"] = {k: v for k, v in cv.items() if k != "folds"}
+            row["cv"] = {k: v for k, v in cv.items() if k not in ("folds", "fold_models")}
+            cvs.append(cv)
     for res, row in fits:
         if log:
             log(f"surface start: {row['model']} RMS {res.rms_px:.4f} px, {res.views_used} views"
                 + (f", cross-validated {row['cv_score_px']:.4f} px" if row.get("cv_score_px")
                    else ""))
-    cvs = [row.get("cv_score_px") for _, row in fits]
-    if fits and all(c is not None and np.isfinite(c) for c in cvs):
-        best = fits[int(np.argmin(cvs))][0]
-        rule = "cross-validated prediction error over views"
+    if cvs and all("folds" in cv for cv in cvs):
+        tied = tied_with_best(cvs)
     else:
-        best = min(fits, key=lambda f: f[0].rms_px)[0] if fits else None
-        rule = "training RMS" + (" (cross-validation impossible)" if len(fits) > 1 else "")
-    for _, row in fits:
-        row["chosen_by"] = rule
-    if best is None:
-        raise DegenerateError("surface calibration: no start model converged ("
-                              + "; ".join(f"{t['model']}: {t.get('error')}" for t in table)
-                              + "); give one with --config init=NAME")
-    return best, table
+        tied = [min(range(len(fits)), key=lambda i: fits[i][0].rms_px)]
+    return fits, table, tied, cvs
+
+
+def _central(obs, start, frames, cfg, loss, loss_scale, reject, outlier_p, max_iter, progress,
+             log):
+    """From one parametric start: the grid, the start surface, the unregularised central
+    adjustment, the prior's strength (:mod:`.shrinkage`) and the central adjustment with it."""
+    pm = start.model
+    V = len(obs.views)
+    use = np.array([np.all(np.isfinite(start.poses[i])) for i in range(V)])
+    if use.sum() < 3:
+        raise DegenerateError("surface calibration: fewer than 3 views posed by the start model")
+    idx = np.flatnonzero(use)
+    q_all = np.concatenate([np.asarray(obs.views[i].pixels, float) for i in idx])
+    v_all = np.concatenate([np.full(obs.views[i].n, i) for i in idx])
+    region, (nv, nu), stats, surf0 = _start_surface(pm, q_all, v_all, obs.image_size, cfg,
+                                                    start.rms_px)
+    views, R0, t0, frames_of = [], [], [], []
+    for i in idx:
+        v = obs.views[i]
+        o, Q = frames[v.target]
+        X = obs.object_points(v)
+        xy = (X - o) @ Q[:, :2]
+        R = so3.exp(start.poses[i, :3])
+        views.append((xy, np.asarray(v.pixels, float), v.cov_px))
+        R0.append(R @ Q)
+        t0.append(R @ o + start.poses[i, 3:])
+        frames_of.append((o, Q))
+    ref = int(np.argmax([len(v[1]) for v in views]))
+    R0, t0 = np.array(R0), np.array(t0)
+    prob_c, out_c = _run_ba(surf0, views, R0, t0, ref, True, cfg, loss, loss_scale, reject,
+                            outlier_p, max_iter, progress)
+    # the surface as a correction of the start (.shrinkage): the prior's strength from the
+    # unregularised adjustment, then the adjustment with it (warm-started)
+    target = prob_c.ctrl0.copy()
+    w_dir, shrink = prior_weights(prob_c, out_c, target, _s2(out_c), ("directions",))
+    if np.any(w_dir > 0):
+        prob_c, out_c = _run_ba(surf0.with_params(out_c.ctrl.reshape(-1)), views,
+                                *_poses(out_c, R0, t0), ref, True, cfg, loss, loss_scale,
+                                reject, outlier_p, max_iter, progress, prior=(target, w_dir))
+    if log:
+        log(f"surface ({pm.kind} start): prior toward the start, " + ", ".join(
+            f"{g} τ {v['tau']:.3g} ({v['data_dims']:.0f} of {v['dims']} dims data-determined)"
+            for g, v in shrink.items() if isinstance(v, dict)))
+    return dict(start=start, pm=pm, use=use, idx=idx, stats=stats, surf0=surf0, views=views,
+                R0=R0, t0=t0, frames_of=frames_of, ref=ref, prob_c=prob_c, out_c=out_c,
+                target=target, w_dir=w_dir, shrink=shrink, grid=(nv, nu))
 
 
 def _run_ba(surf, views, R0, t0, ref, central, cfg, loss, loss_scale, reject, outlier_p,
@@ -174,6 +227,8 @@ def _run_ba(surf, views, R0, t0, ref, central, cfg, loss, loss_scale, reject, ou
 #: fraction of the start's own RMS (1 % of its variance): the surface corrects its start, so it
 #: must first represent it
 REPRESENTATION_FRACTION = 0.1
+#: at most this many refinements (spacing × 0.8 each: about half the density rule's spacing)
+MAX_REFINE = 3
 
 
 def _start_surface(pm, q, view, image_size, cfg, start_rms):
@@ -190,7 +245,7 @@ def _start_surface(pm, q, view, image_size, cfg, start_rms):
     P = Lp[:, :3] / np.linalg.norm(Lp[:, :3], axis=1, keepdims=True)
     P = P + np.cross(P, Lp[:, 3:] / np.linalg.norm(Lp[:, :3], axis=1, keepdims=True))
     prev = None
-    for _ in range(12):
+    for _ in range(1 + MAX_REFINE):
         region, (nv, nu), stats = choose_grid(q, image_size, control=cfg["control"],
                                               spacing=spacing, view=view)
         x0, y0, x1, y1 = region
@@ -319,48 +374,62 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
         return calibrate_surface_thesis(obs, config=config, log=log, progress=progress,
                                         parametric=parametric)
     frames = _plane_frames(obs)
-    start, table = _start(obs, cfg["init"], loss, loss_scale, reject, outlier_p, log, parametric)
-    pm = start.model
+    fits, table, tied, cvs = _start(obs, cfg["init"], loss, loss_scale, reject, outlier_p, log,
+                                    parametric)
+    built = []
+    for i in tied:
+        try:
+            built.append(_central(obs, fits[i][0], frames, cfg, loss, loss_scale, reject,
+                                  outlier_p, max_iter, progress, log))
+            built[-1]["fold_models"] = cvs[i].get("fold_models", []) if cvs else []
+        except DegenerateError as e:
+            fits[i][1]["surface_error"] = str(e)
+    if not built:
+        raise DegenerateError("surface calibration: the adjustment failed from every start ("
+                              + "; ".join(fits[i][1].get("surface_error", "") for i in tied) + ")")
+    pick = 0
+    if len(built) > 1:
+        # the data cannot rank these starts by prediction: the surfaces built on them are
+        # ranked by their own cross-validated prediction error over views
+        scores = []
+        for b in built:
+            s0 = b["surf0"]
+
+            def convert(m, s0=s0):
+                return SurfaceModel.from_model(m, region=s0.region,
+                                               spacing=float(s0.config["spacing"]),
+                                               control=tuple(s0.config["control"]),
+                                               mask_step=float(s0.config["mask_step"]))
+            cv = surface_predictive_rms(
+                convert, b["views"], *_poses(b["out_c"], b["R0"], b["t0"]), b["w_dir"],
+                b["fold_models"], central=True,
+                min_support=cfg["min_support"], prior_sigma=cfg["prior_sigma"], loss=loss,
+                loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter)
+            row = next(r for r in table if r.get("model") == b["pm"].kind)
+            row["surface_cv_score_px"] = cv.get("score_px")
+            scores.append(cv.get("score_px", np.inf))
+            if log:
+                log(f"surface from {b['pm'].kind}: cross-validated {cv.get('score_px', np.nan):.4f} px")
+        pick = int(np.argmin(scores))
+    rule = ("the only start" if len(fits) == 1 else
+            "lowest training RMS (cross-validation impossible)" if "cv_score_px" not in fits[0][1]
+            else "cross-validated prediction error over views" if len(built) == 1 else
+            "starts tied on prediction (one-standard-error rule): the surface's own "
+            "cross-validated prediction error")
+    for _, row in fits:
+        row["chosen_by"] = rule
+    B = built[pick]
+    start, pm, use, idx, stats, surf0 = (B[k] for k in ("start", "pm", "use", "idx", "stats",
+                                                        "surf0"))
+    views, R0, t0, frames_of, ref = (B[k] for k in ("views", "R0", "t0", "frames_of", "ref"))
+    prob_c, out_c, target, w_dir, shrink = (B[k] for k in ("prob_c", "out_c", "target", "w_dir",
+                                                           "shrink"))
+    nv, nu = B["grid"]
     V = len(obs.views)
-    use = np.array([np.all(np.isfinite(start.poses[i])) for i in range(V)])
-    if use.sum() < 3:
-        raise DegenerateError("surface calibration: fewer than 3 views posed by the start model")
-    idx = np.flatnonzero(use)
-    q_all = np.concatenate([np.asarray(obs.views[i].pixels, float) for i in idx])
-    v_all = np.concatenate([np.full(obs.views[i].n, i) for i in idx])
-    region, (nv, nu), stats, surf0 = _start_surface(pm, q_all, v_all, obs.image_size, cfg,
-                                                    start.rms_px)
-    views, R0, t0, frames_of = [], [], [], []
-    for i in idx:
-        v = obs.views[i]
-        o, Q = frames[v.target]
-        X = obs.object_points(v)
-        xy = (X - o) @ Q[:, :2]
-        R = so3.exp(start.poses[i, :3])
-        views.append((xy, np.asarray(v.pixels, float), v.cov_px))
-        R0.append(R @ Q)
-        t0.append(R @ o + start.poses[i, 3:])
-        frames_of.append((o, Q))
-    ref = int(np.argmax([len(v[1]) for v in views]))
-    R0, t0 = np.array(R0), np.array(t0)
     runs = {}
     bases = {True: surf0}
     ncs, axial_info = None, None
     kinds = {"true": [True], "false": [True, False], "auto": [True, False]}[cfg["central"]]
-    prob_c, out_c = _run_ba(surf0, views, R0, t0, ref, True, cfg, loss, loss_scale, reject,
-                            outlier_p, max_iter, progress)
-    # the surface as a correction of the start (.shrinkage): the prior's strength from the
-    # unregularised adjustment, then the adjustment with it (warm-started)
-    target = prob_c.ctrl0.copy()
-    w_dir, shrink = prior_weights(prob_c, out_c, target, _s2(out_c), ("directions",))
-    if np.any(w_dir > 0):
-        prob_c, out_c = _run_ba(surf0.with_params(out_c.ctrl.reshape(-1)), views,
-                                *_poses(out_c, R0, t0), ref, True, cfg, loss, loss_scale,
-                                reject, outlier_p, max_iter, progress, prior=(target, w_dir))
-    if log:
-        log("surface: prior toward the start, " + ", ".join(
-            f"{g} τ {v['tau']:.3g} ({v['data_dims']:.0f} of {v['dims']} dims data-determined)"
-            for g, v in shrink.items() if isinstance(v, dict)))
     runs[True] = (prob_c, out_c)
     chosen = True
     test = None

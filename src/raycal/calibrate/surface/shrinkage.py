@@ -45,12 +45,16 @@ def evidence_tau2(delta, C):
         v = c + np.exp(log_t2)
         return 0.5 * float(np.sum(z2 / v + np.log(v)))
 
-    scale = float(np.mean(z2)) if np.any(z2 > 0) else 1e-30
-    lo, hi = np.log(max(scale, 1e-300)) - 40.0, np.log(max(scale, 1e-300)) + 10.0
+    # the search range spans the data variances and the squared deviations (and beyond)
+    pos = np.concatenate([c[c > 0], z2[z2 > 0]])
+    if pos.size == 0:
+        return 0.0, {"tau": 0.0, "dims": int(len(delta)), "data_dims": 0.0, "min_var": 0.0}
+    lo, hi = np.log(pos.min()) - 10.0, np.log(pos.max()) + 10.0
     r = minimize_scalar(nll, bounds=(lo, hi), method="bounded",
                         options={"xatol": 1e-4})
     t2 = float(np.exp(r.x))
-    if r.x <= lo + 1e-3:
+    if r.x <= lo + 1e-3 or t2 < 1e-2 * c[c > 0].min(initial=np.inf):
+        # a deviation scale ten times below the best-determined direction's σ: none
         t2 = 0.0
     elif r.x >= hi - 1e-3:
         t2 = float("inf")

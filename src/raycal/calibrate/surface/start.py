@@ -53,7 +53,7 @@ def predictive_rms(obs, res, *, loss="huber", loss_scale=2.0, reject=True, outli
     miss2 = float(np.hypot(*obs.image_size)) ** 2
     ssq = pen = 0.0
     n = n_all = 0
-    folds = []
+    folds, models = [], []
     lo, hi = m.bounds()
     prob = ReprojectionProblem(m.unrestricted(), data)
     for test in view_folds(len(posed), k):
@@ -66,6 +66,7 @@ def predictive_rms(obs, res, *, loss="huber", loss_scale=2.0, reject=True, outli
                         loss_scale=loss_scale, outlier_p=outlier_p, reject=reject,
                         max_iter=max_iter, min_block_inliers=MIN_VIEW_POINTS, covariance=False)
             mf = m.with_params(sol.g)
+            models.append(mf)
         except (DegenerateError, np.linalg.LinAlgError, ValueError) as e:
             return {"error": f"refit without views {test_v.tolist()} failed: {e}"}
         f_ssq, f_n, f_bad = 0.0, 0, 0
@@ -86,10 +87,87 @@ def predictive_rms(obs, res, *, loss="huber", loss_scale=2.0, reject=True, outli
         n_all += f_n + f_bad
         folds.append({"test_views": test_v.tolist(),
                       "rms_px": float(np.sqrt(f_ssq / f_n)) if f_n else float("nan"),
-                      "misses": f_bad})
+                      "misses": f_bad,
+                      "mse_px2": (f_ssq + f_bad * miss2) / max(f_n + f_bad, 1)})
+    return {"score_px": float(np.sqrt(pen / max(n_all, 1))),
+            "rms_px": float(np.sqrt(ssq / n)) if n else float("nan"), "points": n,
+            "misses": n_all - n, "k": k, "folds": folds, "fold_models": models}
+
+
+def tied_with_best(cvs):
+    """Indices of the candidates whose cross-validated error is within one standard error of
+    the best's (the one-standard-error rule, Hastie, Tibshirani & Friedman, *The Elements of
+    Statistical Learning*, §7.10): the paired per-fold differences of the mean squared error,
+    their mean at most their standard error. The data cannot rank these by prediction."""
+    mse = np.array([[f["mse_px2"] for f in cv["folds"]] for cv in cvs])
+    b = int(np.argmin(mse.mean(1)))
+    out = []
+    for i in range(len(cvs)):
+        d = mse[i] - mse[b]
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
+        if i == b or d.mean() <= se:
+            out.append(i)
+    return out
+
+
+def surface_predictive_rms(convert, views, R, t, weights, fold_models, *, central, min_support,
+                           prior_sigma, loss="huber", loss_scale=2.0, reject=True,
+                           outlier_p=1e-4, max_iter=50) -> dict:
+    """Cross-validated prediction error over views of the whole surface pipeline from one start
+    (same folds and protocol as :func:`predictive_rms`): per fold the start's refit on the other
+    views (``fold_models``, from :func:`predictive_rms`) is converted to the surface grid
+    (``convert(model)``) and the adjustment (:mod:`.ba`) with the prior toward it (strength
+    ``weights``, :mod:`.shrinkage`) is repeated on those views from the poses ``R, t`` (plane
+    frames); each held-out view is posed from its own points. Refitting the start per fold
+    matters: a surface held at a start fitted on every view would predict a held-out view with
+    what it saw. ``views``: ``(X_plane, pixels, cov)`` as the adjustment takes them."""
+    from . import ba as _ba
+    V = len(views)
+    k = min(V, MAX_FOLDS)
+    ssq = pen = 0.0
+    n = n_all = 0
+    folds = []
+    if len(fold_models) != k:
+        return {"error": "the start's fold refits are missing"}
+    for test, mf in zip(view_folds(V, k), fold_models):
+        train = np.setdiff1d(np.arange(V), test)
+        vt = [views[i] for i in train]
+        ref = int(np.argmax([len(v[1]) for v in vt]))
+        try:
+            surf = convert(mf)
+            miss2 = float(np.hypot(*surf.image_size)) ** 2
+            prob = _ba.SurfaceBA(surf, vt, R[train], t[train], central=central, ref_view=ref,
+                                 min_support=min_support, prior_sigma=prior_sigma)
+            prob.set_prior(prob.ctrl0.copy(), weights)
+            out = _ba.adjust(prob, loss=loss, loss_scale=loss_scale, reject=reject,
+                             outlier_p=outlier_p, max_iter=max_iter)
+        except (DegenerateError, np.linalg.LinAlgError, RuntimeError, ValueError) as e:
+            return {"error": f"surface refit without views {test.tolist()} failed: {e}"}
+        m = surf.with_params(out.ctrl.reshape(-1))
+        f_ssq, f_n, f_bad = 0.0, 0, 0
+        for i in test:
+            xy, q, _ = views[i]
+            X = np.concatenate([xy, np.zeros((len(xy), 1))], 1)
+            try:
+                _, _, r = estimate_pose(m, X, q)
+            except (DegenerateError, np.linalg.LinAlgError):
+                f_bad += len(q)
+                continue
+            fin = np.all(np.isfinite(r), 1)
+            f_ssq += float(np.sum(r[fin] ** 2))
+            f_n += int(fin.sum())
+            f_bad += int((~fin).sum())
+        ssq += f_ssq
+        n += f_n
+        pen += f_ssq + f_bad * miss2
+        n_all += f_n + f_bad
+        folds.append({"test_views": test.tolist(),
+                      "rms_px": float(np.sqrt(f_ssq / f_n)) if f_n else float("nan"),
+                      "misses": f_bad, "mse_px2": (f_ssq + f_bad * miss2) / max(f_n + f_bad, 1)})
     return {"score_px": float(np.sqrt(pen / max(n_all, 1))),
             "rms_px": float(np.sqrt(ssq / n)) if n else float("nan"), "points": n,
             "misses": n_all - n, "k": k, "folds": folds}
 
 
-__all__ = ["predictive_rms", "view_folds", "MAX_FOLDS"]
+__all__ = ["predictive_rms", "surface_predictive_rms", "tied_with_best", "view_folds",
+           "MAX_FOLDS"]
