@@ -199,6 +199,7 @@ def _central(obs, start, frames, cfg, loss, loss_scale, reject, outlier_p, max_i
     # unregularised adjustment, then the adjustment with it (warm-started)
     target = prob_c.ctrl0.copy()
     w_dir, shrink = prior_weights(prob_c, out_c, target, _s2(out_c), ("directions",))
+    cov_data = out_c.ctrl_cov
     if np.any(w_dir > 0):
         prob_c, out_c = _run_ba(surf0.with_params(out_c.ctrl.reshape(-1)), views,
                                 *_poses(out_c, R0, t0), ref, True, cfg, loss, loss_scale,
@@ -209,7 +210,7 @@ def _central(obs, start, frames, cfg, loss, loss_scale, reject, outlier_p, max_i
             for g, v in shrink.items() if isinstance(v, dict)))
     return dict(start=start, pm=pm, use=use, idx=idx, stats=stats, surf0=surf0, views=views,
                 R0=R0, t0=t0, frames_of=frames_of, ref=ref, prob_c=prob_c, out_c=out_c,
-                target=target, w_dir=w_dir, shrink=shrink, grid=(nv, nu))
+                target=target, w_dir=w_dir, shrink=shrink, grid=(nv, nu), cov_data=cov_data)
 
 
 def _run_ba(surf, views, R0, t0, ref, central, cfg, loss, loss_scale, reject, outlier_p,
@@ -487,6 +488,12 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
             test = {"chi2_central": c2c, "chi2_noncentral": c2n, "extra_params": float(dp),
                     "gain": float(gain), "bic_penalty": float(penalty)}
     prob, out = runs[chosen]
+    if chosen and B["cov_data"] is not None:
+        # the covariance reported is the data's alone (the unregularised adjustment's): the
+        # posterior given the start omits the start's own uncertainty, and where the prior
+        # holds the surface at the start it would claim a certainty nothing measured
+        import dataclasses
+        out = dataclasses.replace(out, ctrl_cov=B["cov_data"])
     out = _align_frame(out, surf0, pm, views, chosen)
     if cfg["mirror"]:
         # planar boards fix the camera only up to a reflection; a camera seeing the world

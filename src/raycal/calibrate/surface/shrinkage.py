@@ -16,6 +16,10 @@ start and with many the data decide — a weight from the coverage and redundanc
 with no tuned constant. The directions the parameterisation fixes (each control point's norm)
 and the control points the hard prior of :mod:`.ba` holds (no data in their support) are left
 out of the estimate: there ``δ̂`` is 0 by construction, not by agreement with the start.
+
+The central surface reports the data's covariance (the unregularised adjustment's), not the
+posterior's: the posterior given the start omits the start's own uncertainty and, where the
+prior holds the surface at the start (τ = 0), would claim a certainty nothing measured.
 """
 from __future__ import annotations
 
