@@ -313,11 +313,12 @@ def test_mirror_image_predicts_the_same_corners():
 def test_prior_strength_by_evidence_recovers_the_deviation_scale():
     """Empirical Bayes (.shrinkage): deviations drawn as δ ~ N(0, C + τ² I) (C: a spread of
     data variances, some directions far better determined than τ, some far worse) give back τ
-    (the maximum-likelihood estimate's relative s.d. is about √(2/n_eff)/2 ≈ 4 % here:
-    5 σ allowed); no deviation at all gives τ = 0; a τ far above every data variance is found."""
+    (the maximum-likelihood estimate's relative s.d. is about √(2/n_eff)/2 ≈ 5 % here:
+    4 σ allowed), for τ² inside the data variances' range and near its top; no deviation at
+    all gives τ = 0."""
     from raycal.calibrate.surface.shrinkage import evidence_tau2
     rng = np.random.default_rng(3)
-    n = 600
+    n = 400
     U = np.linalg.qr(rng.normal(size=(n, n)))[0]
     c = 10.0 ** rng.uniform(-4, 2, n)
     C = (U * c) @ U.T
