@@ -184,7 +184,9 @@ def test_real_catadioptric_few_views_heldout_not_worse_than_parametric(real_data
     calibrated and evaluated the same way in this test (scaramuzza, 0.417 px in BENCHMARKS;
     before the start was chosen by prediction and the surface adjusted as a correction of it,
     the surface reached 1.44 px); on all six views its all-points RMS is below every
-    parametric start of the same run (plain least squares on the same corners)."""
+    parametric start of the same run (plain least squares on the same corners). Central
+    surfaces (what ``central=auto`` keeps here, BENCHMARKS; forced to save the non-central
+    adjustments' time)."""
     from raycal import observations
     from raycal.analysis.evaluate import evaluate
     from raycal.calibrate.surface import DEFAULT_INIT
@@ -193,13 +195,13 @@ def test_real_catadioptric_few_views_heldout_not_worse_than_parametric(real_data
     tr = obs.subset([i for i in range(V) if i % 2 == 0])
     te = obs.subset([i for i in range(V) if i % 2 == 1])
     par = {m: evaluate(calibrate(tr, m), te)["rms_px"] for m in DEFAULT_INIT}
-    su = calibrate(tr, "surface")
+    su = calibrate(tr, "surface", config={"central": "true"})
     ev = evaluate(su.model, te)
     # the surface cannot project corners outside its region (the training corners' bounding
     # box): they are counted apart and must stay few
     assert ev["unprojectable"] <= 0.05 * (ev["points"] + ev["unprojectable"]), ev
     assert ev["rms_px"] <= min(par.values()), (ev["rms_px"], par)
-    a = calibrate(obs, "surface", loss="linear", reject=False)
+    a = calibrate(obs, "surface", loss="linear", reject=False, config={"central": "true"})
     starts = [r["rms_px"] for r in a.info["start"] if "rms_px" in r]
     assert len(starts) == len(DEFAULT_INIT) and a.n_outliers == 0
     assert a.rms_px < min(starts), (a.rms_px, starts)
