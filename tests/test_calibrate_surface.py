@@ -194,7 +194,7 @@ def test_real_catadioptric_few_views_heldout_not_worse_than_parametric(real_data
     V = len(obs.views)
     tr = obs.subset([i for i in range(V) if i % 2 == 0])
     te = obs.subset([i for i in range(V) if i % 2 == 1])
-    par = {m: evaluate(calibrate(tr, m), te)["rms_px"] for m in DEFAULT_INIT}
+    par = {m: evaluate(calibrate(tr, m).model, te)["rms_px"] for m in DEFAULT_INIT}
     su = calibrate(tr, "surface", config={"central": "true"})
     ev = evaluate(su.model, te)
     # the surface cannot project corners outside its region (the training corners' bounding
