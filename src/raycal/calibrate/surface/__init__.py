@@ -245,7 +245,7 @@ def _start_surface(pm, q, view, image_size, cfg, start_rms):
     Lp = pm.backproject(q)
     P = Lp[:, :3] / np.linalg.norm(Lp[:, :3], axis=1, keepdims=True)
     P = P + np.cross(P, Lp[:, 3:] / np.linalg.norm(Lp[:, :3], axis=1, keepdims=True))
-    prev = None
+    prev, rule0 = None, None
     for _ in range(1 + MAX_REFINE):
         region, (nv, nu), stats = choose_grid(q, image_size, control=cfg["control"],
                                               spacing=spacing, view=view)
@@ -257,12 +257,14 @@ def _start_surface(pm, q, view, image_size, cfg, start_rms):
         e = e[np.isfinite(e)]
         err = float(np.sqrt(np.mean(e ** 2))) if e.size else float("inf")
         stats["start_representation_rms_px"] = err
+        rule0 = rule0 or stats["rule"]
         if given or err <= tol or (nv, nu) == prev:
             break
         prev = (nv, nu)
         spacing = 0.8 * stats["spacing"]
     if prev is not None:
-        stats["rule"] += f"; refined to represent the start (≤ {tol:.3g} px RMS)"
+        stats["rule"] = (f"{rule0}; refined to {stats['spacing']:.1f} px to represent the "
+                         f"start (≤ {tol:.3g} px RMS)")
     return region, (nv, nu), stats, surf0
 
 
