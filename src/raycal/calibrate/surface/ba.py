@@ -54,6 +54,7 @@ class BAResult:
     pose_cov: np.ndarray | None      # (V, 6, 6) [δrot | t]
     regularised: np.ndarray = None   # (nv, nu) bool: control points held by the prior
     history: list = field(default_factory=list)
+    n_eff: float = float("nan")      # free parameters, a prior-held share removed (tr W H⁻¹)
     message: str = ""
 
 
@@ -134,6 +135,7 @@ class SurfaceBA:
         self.prior_cols = self.col_of_flat[pf]
         self.prior_flat = pf
         self.prior_w = 1.0 / prior_sigma ** 2
+        self.prior_target = self.ctrl0
         self.R0 = np.array(R0, float)
         self.t0 = np.array(t0, float)
         # pose columns: 6 per view, minus the gauge
@@ -352,7 +354,19 @@ class SurfaceBA:
 
     def prior_residual(self, ctrl):
         c = ctrl.reshape(-1)
-        return c[self.prior_flat] - self.ctrl0.reshape(-1)[self.prior_flat]
+        return c[self.prior_flat] - self.prior_target.reshape(-1)[self.prior_flat]
+
+    def set_prior(self, target, weight_flat):
+        """Hook: a Gaussian prior ``Σ w (c − c_target)²`` (cost units) on the control
+        coordinates, ``weight_flat (nv·nu·6,)`` per coordinate (0: none), added to the prior
+        of the unsupported control points (:mod:`.shrinkage` sets it)."""
+        w = np.zeros(self.nv * self.nu * 6)
+        w[self.prior_flat] = self.prior_w
+        w = np.maximum(w, np.asarray(weight_flat, float))
+        pf = np.flatnonzero((w > 0) & (self.col_of_flat >= 0))
+        self.prior_flat, self.prior_cols = pf, self.col_of_flat[pf]
+        self.prior_w = w[pf]
+        self.prior_target = np.asarray(target, float).reshape(self.ctrl0.shape)
 
 
 def _robust(norm2, kind, c, sigma):
@@ -426,13 +440,14 @@ class _Factor:
         return 0.5 * (X + X.T)
 
 
-def _schur_solve(prob, H, b, want_cov=False, prior=None):
+def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True):
     """Solve ``H x = b`` by eliminating the pose blocks (block-diagonal 6×6 after the gauge).
     With ``want_cov`` also returns ``S⁻¹`` (control block of ``H⁻¹``, dense) and the pose blocks
     of ``H⁻¹`` as a list of ``(columns in Hpp, block)`` per view (``None`` for a view without
     free pose coordinates). ``prior = (columns, weight)``: a diagonal prior included in ``H``;
     the blocks returned are then those of the sandwich ``H⁻¹ (H − Λ) H⁻¹`` (the prior's centre
-    is given, not a random observation: see :func:`_adjust`)."""
+    is given, not a random observation: see :func:`_adjust`; ``sandwich=False``: of ``H⁻¹``),
+    and the prior's share of the free parameters ``tr(Λ H⁻¹)``."""
     ncf = prob.ncf
     H = H.tocsr()
     Hcc = H[:ncf, :ncf]
@@ -455,9 +470,13 @@ def _schur_solve(prob, H, b, want_cov=False, prior=None):
     # pose blocks of H⁻¹: D⁻¹ + D⁻¹ Bᵀ S⁻¹ B D⁻¹
     M = (HcpD.T @ Sinv) if ncf else np.zeros((npf, 0))                  # (npf, ncf), dense
     pc_, pw = (np.zeros(0, int), 0.0) if prior is None else prior
+    pw = np.broadcast_to(np.asarray(pw, dtype=np.float64), (len(pc_),))
+    held = float(np.sum(pw * np.diag(Sinv)[pc_])) if len(pc_) else 0.0
+    if not sandwich:
+        pc_ = np.zeros(0, int)
     if len(pc_):
         # H⁻¹ Λ H⁻¹ (Λ lives in the control block): control part S⁻¹ Λ S⁻¹, pose part M Λ Mᵀ
-        Sinv = Sinv - pw * (Sinv[:, pc_] @ Sinv[pc_, :])
+        Sinv = Sinv - (Sinv[:, pc_] * pw) @ Sinv[pc_, :]
         Sinv = 0.5 * (Sinv + Sinv.T)
     HcpD_d = HcpD.toarray() if sp.issparse(HcpD) else HcpD
     pose_blocks = []
@@ -470,9 +489,9 @@ def _schur_solve(prob, H, b, want_cov=False, prior=None):
         blk = inv[v][np.ix_(fr, fr)] + M[cols] @ HcpD_d[:, cols]
         if len(pc_):
             Mp = M[cols][:, pc_]
-            blk = blk - pw * (Mp @ Mp.T)
+            blk = blk - (Mp * pw) @ Mp.T
         pose_blocks.append((cols, blk))
-    return x, Sinv, pose_blocks
+    return x, Sinv, pose_blocks, held
 
 
 #: report the covariance of the estimate over noise draws with the prior's centre given,
@@ -510,7 +529,7 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0,
                                               sigma)[0])
         pr = prob.prior_residual(c)
         cn, _ = prob.norm_rows(c)
-        return float(np.sum(rh)) + prob.prior_w * float(np.sum(pr ** 2)) + float(np.sum(cn ** 2))
+        return float(np.sum(rh)) + float(np.sum(prob.prior_w * pr ** 2)) + float(np.sum(cn ** 2))
 
     lam = 1e-3
     converged = False
@@ -525,7 +544,7 @@ def _lm(prob, ctrl, R, t, use, kind, loss_scale, sigma, max_iter, progress, it0,
         wt[m] = _robust(n2[m], kind, loss_scale, sigma)[1]
         H, g = prob.normal_equations(Jl, Jp, r, wt)
         if len(prob.prior_cols):
-            H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
+            H = H + sp.csr_matrix((np.broadcast_to(prob.prior_w, (len(prob.prior_cols),)),
                                    (prob.prior_cols, prob.prior_cols)), shape=H.shape)
             gp = np.zeros(prob.n)
             gp[prob.prior_cols] = prob.prior_w * prob.prior_residual(ctrl)
@@ -640,7 +659,7 @@ def _adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outli
     use = inl & active[prob.view_of] & ok
     H, _ = prob.normal_equations(Jl, Jp, r, use.astype(float))
     if len(prob.prior_cols):
-        H = H + sp.csr_matrix((np.full(len(prob.prior_cols), prob.prior_w),
+        H = H + sp.csr_matrix((np.broadcast_to(prob.prior_w, (len(prob.prior_cols),)),
                                (prob.prior_cols, prob.prior_cols)), shape=H.shape)
     _, Jn = prob.norm_rows(ctrl)
     H = H + (Jn.T @ Jn).tocsr()
@@ -652,15 +671,18 @@ def _adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outli
         pin[c] = 1.0
     H = H + sp.diags(pin)
     n_obs = 2 * int(use.sum())
-    # free parameters: minus the pinned views, the prior's columns and the parameterisation
-    # constraints (norm_rows: 1 per control point, 2 non-central) of the other control points
+    # the prior's share of the free parameters: tr(W H⁻¹) over the control block (1 per
+    # coordinate a stiff prior holds, 0 where the data dominate); minus the pinned views and the
+    # parameterisation constraints (norm_rows: 1 per control point, 2 non-central) of the
+    # control points no prior holds
+    _, Sinv, pblocks, held = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True,
+                                          prior=(prob.prior_cols, prob.prior_w), sandwich=SANDWICH)
+    n_eff = prob.n - int(pin.sum()) - held
     n_con = (1 if prob.central else 2) * int((~prob.regularised).sum())
-    n_free = prob.n - int(pin.sum()) - len(prob.prior_cols) - n_con
+    n_free = n_eff - n_con
     ssq = float(np.sum(r[use] ** 2))
     sigma0 = float(np.sqrt(ssq / max(n_obs - n_free, 1)))
     s2 = 1.0 if prob.sigma_known else sigma0 ** 2
-    _, Sinv, pblocks = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True,
-                                    prior=(prob.prior_cols, prob.prior_w) if SANDWICH else None)
     ncp = prob.nv * prob.nu * 6
     cc = np.zeros((ncp, ncp))
     ff = prob.free_flat
@@ -690,7 +712,7 @@ def _adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outli
     return BAResult(ctrl=ctrl, R=R, t=t, active=active, residuals=residuals, inliers=inliers,
                     sigma0=sigma0, sigma_known=prob.sigma_known, converged=converged,
                     iterations=it_total, ctrl_cov=cc, pose_cov=pose_cov,
-                    regularised=prob.regularised, history=history)
+                    regularised=prob.regularised, history=history, n_eff=float(n_eff))
 
 
 def transform_lines(ctrl, R, t):
