@@ -88,6 +88,11 @@ def to_gray(image) -> np.ndarray:
 # the board is searched on a copy whose longer side is at most this (a power-of-two area reduction):
 # OpenCV's detectors cost grows with the image, the refinement runs on the full image in windows
 _FIND_MAX = 2048
+#: from this size (shorter side, px) on, the classic detector runs on an image only where it has
+#: found the board on a reduced copy (the half-size copy, or the ×2 search's original): a search
+#: that fails costs it seconds at 1024×768 (quads linked at every dilation), a quarter of that
+#: on the half-size copy, whereas a search that succeeds costs milliseconds at either size
+_CLASSIC_CHECK = 720
 
 
 def _find_scale(shape) -> int:
@@ -110,18 +115,24 @@ def _reduced(gray, f):
 
 def _candidates(gray, cols, rows):
     """Yield ``(method, (rows, cols, 2) grid)`` candidates from OpenCV's detectors, cheapest first:
-    the classic detector (the sharp, well-lit case: a few ms), then the sector-based one, on the
+    the classic detector (the sharp, well-lit case: a few ms; on large images only where it
+    found the board on a reduced copy, ``_CLASSIC_CHECK``), then the sector-based one, on the
     image (large images: on a reduced copy first, the grid mapped back), then both on the image
     upsampled ×2 (small squares in fisheye and catadioptric images; images up to ``_FIND_MAX``)."""
     size = (cols, rows)
     f = _find_scale(gray.shape)
     levels = [f] + ([1] if f > 1 else [])
+    classic_ok = None            # the classic detector's verdict on the last, smaller copy
     for lev in levels:
         img, back = _reduced(gray, lev)
         tag = "" if lev == 1 else f"-/{lev}"
-        ok, c = cv2.findChessboardCorners(img, size, _CLASSIC)
-        if ok:
-            yield "classic" + tag, back(c.reshape(rows, cols, 2).astype(np.float64))
+        if classic_ok is None and min(img.shape) >= _CLASSIC_CHECK:
+            classic_ok = bool(cv2.findChessboardCorners(_reduced(img, 2)[0], size, _CLASSIC)[0])
+        if classic_ok is not False:
+            ok, c = cv2.findChessboardCorners(img, size, _CLASSIC)
+            classic_ok = bool(ok)
+            if ok:
+                yield "classic" + tag, back(c.reshape(rows, cols, 2).astype(np.float64))
         ok, c = cv2.findChessboardCornersSB(img, size, _E | _A)
         if ok:
             yield "sb" + tag, back(c.reshape(rows, cols, 2).astype(np.float64))
@@ -131,9 +142,10 @@ def _candidates(gray, cols, rows):
     ok, c = cv2.findChessboardCornersSB(up, size, _E | _A)
     if ok:
         yield "sb-x2", (c.reshape(rows, cols, 2).astype(np.float64) - 0.5) / 2.0
-    ok, c = cv2.findChessboardCorners(up, size, _CLASSIC)
-    if ok:
-        yield "classic-x2", (c.reshape(rows, cols, 2).astype(np.float64) - 0.5) / 2.0
+    if classic_ok is not False or min(up.shape) < _CLASSIC_CHECK:
+        ok, c = cv2.findChessboardCorners(up, size, _CLASSIC)
+        if ok:
+            yield "classic-x2", (c.reshape(rows, cols, 2).astype(np.float64) - 0.5) / 2.0
 
 
 def _partial_candidates(gray, cols, rows):
