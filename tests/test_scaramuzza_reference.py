@@ -111,3 +111,35 @@ def test_stored_inverse_polynomial_vs_root(real_data):
     assert err_stored < 0.01                                    # stored pol: ~2e-3 px at the corners
     assert err_ours <= max(err_stored, mp.inverse_poly_report["max_err_px"] * 1.01)
     assert mp.inverse_poly_report["max_err_px"] <= 1e-6
+
+
+@pytest.mark.parametrize("cam", CAMERAS)
+def test_bracketed_root_is_the_companion_matrix_root(real_data, cam):
+    """The projection's root finder (safeguarded Newton on the monotone interval) returns the
+    root OCamCalib's ``world2cam`` takes: the smallest real root in ``[0, ρ_lim]`` of
+    ``f(ρ) + m ρ`` from the polynomial's companion matrix (``numpy.roots``), on each published
+    model, for rays over the whole field, to 1e-9 relative; and NaN exactly where that
+    reference has no admissible root."""
+    from raycal.models.scaramuzza import _bracketed_root
+    r = json.loads((real_data / "ocamcalib" / cam / "reference.json").read_text())
+    r = r["results"]["urban_subpixel"]
+    obs = json.loads((real_data / "ocamcalib" / cam / "urban_subpixel.obs.json").read_text())
+    model = _model_from_stored(r, tuple(obs["image_size"]))
+    ss, lim = model.ss, model.rho_lim
+    a = np.trim_zeros(ss, "b")
+    psi = np.linspace(1e-3, np.pi - 1e-3, 400)
+    m = np.cos(psi) / np.sin(psi)                    # slope Z / n of the ray
+    got = _bracketed_root(ss, m, lim)
+    ref = np.full_like(m, np.nan)
+    for i, mi in enumerate(m):
+        c = a.copy()
+        c[1] += mi
+        z = np.roots(c[::-1])
+        z = z[np.abs(z.imag) <= 1e-9 * np.maximum(1, np.abs(z))].real
+        z = z[(z >= 0) & (z <= lim)]
+        if len(z):
+            ref[i] = z.min()
+    assert np.array_equal(np.isnan(got), np.isnan(ref))
+    ok = np.isfinite(ref)
+    assert ok.sum() > 100
+    np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-9, atol=1e-9 * lim)

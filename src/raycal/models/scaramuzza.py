@@ -68,6 +68,42 @@ from ._plane_ap import first_positive_root as _first_positive_root
 from .registry import register
 
 
+def _bracketed_root(ss, m, rho_lim, iters: int = 100):
+    """The root in ``(0, ρ_lim]`` of ``G(ρ) = f(ρ) + m ρ`` per slope ``m`` (NaN where none).
+
+    On ``(0, ρ_lim)`` the ray's cotangent ``−f(ρ)/ρ`` is strictly monotone (``ρ_lim`` is the first
+    root of its derivative's numerator ``ρ f′ − f``), so ``G = ρ (m + f/ρ)`` changes sign there
+    at most once: the root exists iff ``G(ρ_lim)`` differs in sign from ``G(0) = a0``, and is the
+    only real root of the polynomial in the interval (the one the companion matrix's smallest
+    admissible eigenvalue gives). Newton steps safeguarded by bisection on the bracket, for all
+    slopes at once; each step costs two polynomial evaluations instead of an eigen-decomposition.
+    """
+    pv = np.polynomial.polynomial.polyval
+    dss = np.arange(1, len(ss)) * np.asarray(ss[1:], dtype=np.float64)
+    m = np.asarray(m, dtype=np.float64)
+    sgn = np.sign(ss[0]) if ss[0] != 0 else -1.0
+    g_hi = sgn * (pv(rho_lim, ss) + m * rho_lim)
+    has = g_hi <= 0.0                       # sign change on (0, ρ_lim] (sgn·G(0) > 0)
+    lo = np.zeros_like(m)
+    hi = np.full_like(m, rho_lim)
+    x = 0.5 * hi
+    tol = 4.0 * np.finfo(float).eps * rho_lim
+    for _ in range(iters):
+        g = sgn * (pv(x, ss) + m * x)
+        gp = sgn * (pv(x, dss) + m)
+        lo = np.where(g > 0.0, x, lo)
+        hi = np.where(g > 0.0, hi, x)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = x - g / gp
+        inside = np.isfinite(xn) & (xn > lo) & (xn < hi)
+        x_new = np.where(inside, xn, 0.5 * (lo + hi))
+        done = np.abs(x_new - x) <= tol
+        x = x_new
+        if np.all(done | ~has):
+            break
+    return np.where(has, x, np.nan)
+
+
 @register("scaramuzza")
 class Scaramuzza(CentralModel):
     """OCamCalib polynomial model with affine (c, d, e) and centre; see the module docstring."""
@@ -192,23 +228,7 @@ class Scaramuzza(CentralModel):
                 rho = -ss[0] / m
                 rho = np.where((rho >= 0) & (rho <= rho_lim), rho, np.nan)
             else:
-                k = off.sum()
-                coef = np.zeros((k, N + 1))          # descending: aN … a2, m, a0
-                coef[:, : N - 1] = a[N:1:-1]
-                coef[:, N - 1] = a[1] + m if len(a) > 1 else m
-                coef[:, N] = a[0]
-                comp = np.zeros((k, N, N))
-                comp[:, 0, :] = -coef[:, 1:] / coef[:, :1]
-                if N > 1:
-                    idx = np.arange(N - 1)
-                    comp[:, idx + 1, idx] = 1.0
-                roots = np.linalg.eigvals(comp)
-                tol = 1e-6 * np.maximum(1.0, np.abs(roots))
-                real = np.where(np.abs(roots.imag) <= tol, roots.real, np.nan)
-                real = np.where((real >= -1e-9 * rho_lim) & (real <= rho_lim * (1 + 1e-9)), real, np.nan)
-                with np.errstate(invalid="ignore"):
-                    rho = np.nanmin(np.where(np.isfinite(real), real, np.inf), axis=1)
-                rho = np.where(np.isfinite(rho), np.maximum(rho, 0.0), np.nan)
+                rho = _bracketed_root(ss, m, rho_lim)
             s[off] = rho / n[off]
         # Newton polish on G(s) = f(s n) + Z s
         dss = np.array([k * ss[k] for k in range(1, len(ss))])
