@@ -235,3 +235,25 @@ def test_a_readjusted_solution_reports_the_final_convergence(tmp_path):
     res = calibrate(observations.load(tmp_path / "cam-006.json"), "kannala-brandt")
     assert res.info["snooping"]["readmitted"] + res.info["snooping"]["rejected_points"] >= 1
     assert res.converged
+
+
+def test_snooping_tests_the_final_model_with_the_warp():
+    """A 1.5 mm warped board (thesis-pinhole, σ = 0.1 px) with 2 % gross errors of 3–30 px:
+    the snooping runs on the final model, board warp included, so its redundancy is the final
+    model's (two fewer than the flat fit's: the two sag parameters), its rejected points are
+    exactly the points the final fit leaves out, and the flagging criterion of issue 14 holds
+    (≥ 95 % of the injected errors, < 1 % of the inliers; truth: the injection flags)."""
+    sim = presets.simulate("thesis-pinhole", views=16, noise=0.1, seed=2, board_warp=(1.5e-3, 1.5e-3))
+    obs, flags = _inject(sim.observations, 0.03, 3.0, 30.0, 7)
+    res = calibrate(obs, "pinhole")
+    assert res.model.metadata["warp"]["board"]["estimated"]
+    sn = res.info["snooping"]
+    assert sn["redundancy"] == res.model.metadata["redundancy"]
+    rj = ~np.concatenate(res.inliers)
+    listed = {(p["view"], p["id"]) for p in sn["points"]}
+    left_out = {(b, int(obs.views[b].ids[k])) for b in range(len(obs.views))
+                for k in np.flatnonzero(~res.inliers[b])}
+    assert listed == left_out
+    fl = np.concatenate(flags)
+    assert fl.sum() >= 10
+    assert rj[fl].mean() >= 0.95 and rj[~fl].mean() < 0.01

@@ -279,20 +279,23 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     pick = _best_fit([f[0] for f in fits], k_out if reject else None)
     sol, m0, init_rms, label = fits[pick]
     info["start"] = label
-    if reject and snooping:
-        # gross errors by tests on standardised residuals, after the robust stage
-        from .problem import ReprojectionProblem
-        from .snooping import describe, snoop
-        sol, sn = snoop(ReprojectionProblem(m0.unrestricted(), data), sol, free=free, bounds=m0.bounds(),
-                        min_view_points=MIN_VIEW_POINTS)
-        info["snooping"] = describe(sn, obs)
     info["starts_whitened_rms"] = {f[3]: _fit_rms(f[0]) for f in fits}
+    after_warp = None
+    if reject and snooping:
+        # gross errors by tests on standardised residuals, after the robust stage, of the final
+        # model (warp included: its redundancy); before the target-point adjustment
+        from .snooping import describe, snoop
+
+        def after_warp(problem, s, fr, bounds):
+            s, sn = snoop(problem, s, free=fr, bounds=bounds, min_view_points=MIN_VIEW_POINTS)
+            info["snooping"] = describe(sn, obs)
+            return s
     # imperfect targets: board warp and uncertain target points (.warp)
     from .warp import refine_targets
     sol, targets_report = refine_targets(obs, data, sol, m0.unrestricted(), free, warp=warp,
                                          target_sigma=target_sigma, loss=loss,
                                          loss_scale=loss_scale, outlier_p=outlier_p,
-                                         reject=reject, max_iter=max_iter)
+                                         reject=reject, max_iter=max_iter, after_warp=after_warp)
     if sol.active.sum() < need:
         raise DegenerateError(f"fewer than {need} views remain after outlier rejection; the model does "
                               f"not fit these data ({cls.kind})")

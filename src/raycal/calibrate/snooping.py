@@ -127,6 +127,18 @@ def _view_test(model, X, q, W, known, s0, f):
     return F, float(fdist.sf(F, dv, f))
 
 
+def _view_points(problem, g, b):
+    """Object points and pixels of block ``b`` of ``problem`` at ``g``: a warp problem's
+    points with its estimated warp (``per_view`` bases, :class:`raycal.calibrate.warp.WarpProblem`)."""
+    X, q = problem.views[b]
+    pv = getattr(problem, "per_view", None)
+    if pv is not None and pv[b] is not None:
+        B, off = pv[b]
+        nm = problem.n_model
+        X = X + B @ np.asarray(g, float)[nm + off:nm + off + B.shape[2]]
+    return X, q
+
+
 def snoop(problem, sol, *, free, bounds=None, min_view_points=6, alpha=ALPHA, **kw):
     """:func:`snoop_solution`; when the linear algebra of the tests fails (a numerically singular
     normal matrix), the robust solution unchanged and a report that says the snooping was not
@@ -145,6 +157,8 @@ def snoop_solution(problem, sol, *, free, bounds=None, min_view_points=6, alpha=
                    max_rounds=MAX_ROUNDS, round_iter=ROUND_ITER, final_iter=50):
     """Data snooping on the robust solution ``sol`` of ``problem`` (a
     :class:`~raycal.calibrate.problem.ReprojectionProblem`). Returns ``(solution, report)``:
+    (or its warp extension, :class:`~raycal.calibrate.warp.WarpProblem`: the final model's
+    problem, so that the tests use its redundancy). Returns ``(solution, report)``:
     the solution after the snooping (``sol`` itself when nothing changed) and
     ``{"test": "baarda-w" | "pope-tau", "alpha", "alpha_point", "critical", "sigma0",
     "redundancy", "rounds", "readmitted", "points": [{"view", "index", "residual_px", "test",
@@ -218,11 +232,12 @@ def snoop_solution(problem, sol, *, free, bounds=None, min_view_points=6, alpha=
                            "p_value": float(p[k]) if np.isfinite(T[k]) else None,
                            "stage": stage[b][k] or "robust"})
     views = []
-    m_final = problem.model.with_params(cur.g)
+    nm = getattr(problem, "n_model", problem.n_global)
+    m_final = problem.model.with_params(np.asarray(cur.g)[:nm])
     for b in range(B):
         if active[b] or len(masks[b]) < min_view_points:
             continue
-        X, q = problem.views[b]
+        X, q = _view_points(problem, cur.g, b)
         if b not in view_stage and not active0[b]:
             view_stage[b] = "robust"
         F, pv = _view_test(m_final, X, q, problem.sqrt_info(b), known, s0, f)

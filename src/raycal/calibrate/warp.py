@@ -547,24 +547,30 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
 
 # -- the stage calibrate() runs ---------------------------------------------------------------
 def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, loss="huber",
-                   loss_scale=2.0, outlier_p=1e-4, reject=True, max_iter=200):
+                   loss_scale=2.0, outlier_p=1e-4, reject=True, max_iter=200, after_warp=None):
     """The imperfect-target stage after the flat refinement ``sol`` (see module). Returns
     ``(solution, report)``: the solution in the form of the flat one (model parameters,
     per-view poses, residuals, inliers, covariances) and ``report`` with ``"warp"`` (per target
     ``{"sag_mm", "sigma_mm", "estimated", "determined", "p_value"}``; empty when no target's warp
     was estimated), ``"target_points"`` (``None`` unless modelled) and ``"extra_params"`` (the
-    kept warp parameters, for the redundancy)."""
+    kept warp parameters, for the redundancy).
+
+    ``after_warp(problem, solution, free, bounds) → solution``: run on the final model's
+    reprojection problem (:class:`WarpProblem` with the kept warps free, or the flat
+    :class:`ReprojectionProblem`) and its solution before the warp is reported and before the
+    target-point adjustment — the data snooping, so that its tests use the final model's
+    redundancy."""
     if warp not in WARP_MODES:
         raise InputError(f"warp={warp!r}: choose one of {', '.join(WARP_MODES)}")
     import scipy.linalg  # noqa: F401  (loads scipy's BLAS, so that its thread pool is limited too)
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=STAGE_BLAS_THREADS, user_api="blas"):
         return _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale,
-                               outlier_p, reject, max_iter)
+                               outlier_p, reject, max_iter, after_warp)
 
 
 def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale, outlier_p,
-                    reject, max_iter):
+                    reject, max_iter, after_warp=None):
     nm = m0.n_params
     covs = target_point_covariances(obs, target_sigma)
     used_t = {obs.views[v].target for v in np.flatnonzero(sol.active)}
@@ -613,12 +619,15 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
         kept = set(offsets) if warp == "paraboloid" else {t for t in offsets if tested[t][2] < AUTO_ALPHA}
         if warp == "auto" and kept == set(offsets):
             sw = run(fr)
+        fr_kept = fr
         if kept and kept != set(offsets):
-            fr2 = fr.copy()
+            fr_kept = fr.copy()
             for t, off in offsets.items():
                 if t not in kept:
-                    fr2[nm + off:nm + off + N_PARAMS] = False
-            sw = run(fr2)
+                    fr_kept[nm + off:nm + off + N_PARAMS] = False
+            sw = run(fr_kept)
+        if kept and after_warp is not None:
+            sw = after_warp(prob, sw, fr_kept, (lo, hi))
         for t, off in offsets.items():
             sl = slice(nm + off, nm + off + N_PARAMS)
             if t in kept:
@@ -631,6 +640,9 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
             cur.g_full = sw.g
         report["warp_alpha"] = AUTO_ALPHA
         report["extra_params"] = N_PARAMS * len(kept)
+    if not kept and after_warp is not None:
+        cur = after_warp(ReprojectionProblem(m0, data), cur, free, m0.bounds())
+        cur.g_full = np.asarray(cur.g, float)
     if model_points:
         if offsets and not kept:
             cur.g_full = np.concatenate([cur.g, np.zeros(N_PARAMS * len(offsets))])
