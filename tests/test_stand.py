@@ -56,6 +56,14 @@ def test_single_shot_identifies_and_calibrates(preset, kind, model):
     assert res.to_json()["identified"] == len(v.ids)
     al = res.model.metadata["alignment"]
     assert set(al) >= {"camera_position_mm", "camera_rotation_deg"}
+    if model.endswith("+ff"):
+        # the free-function layer is gated by the model-error test as on the board path: a
+        # field only where the base model leaves systematic error, else the base camera itself
+        gate = res.calibration.info["free_function_gate"]
+        assert gate["applied"] == (gate["before"] is None or gate["before"]["verdict"] == "systematic")
+        if not gate["applied"]:
+            P = res.model.base.backproject(v.pixels)[:, :3]
+            assert np.allclose(res.model.project(P), res.model.base.project(P), atol=1e-9)
 
 
 def test_false_coded_group_is_dropped():

@@ -113,6 +113,30 @@ def test_auto_keeps_a_flat_board_flat(warped_fits):
     assert warped_fits["flat none"].model.metadata["warp"] == {}
 
 
+def test_model_error_test_sees_the_estimated_board(warped_fits):
+    """The model-error test of a calibration with an estimated warp tests the residuals of the
+    warped board (its sags among the estimated parameters): the true camera family (pinhole, the
+    simulation's) passes — at α = 5 % a seed fails in 5 % of cases, so the limit is p > 1e-3 —
+    while the fit that ignores the 1 mm warp is flagged (the warp's residual field)."""
+    from raycal.analysis.model_error import model_error
+    assert model_error(warped_fits["auto"])["p_value"] > 1e-3
+    assert model_error(warped_fits["none"])["verdict"] == "systematic"
+    assert model_error(warped_fits["none"])["p_value"] < 1e-3
+
+
+def test_free_function_stage_uses_the_estimated_board(warped_fits):
+    """``pinhole+ff`` on the warped board: the free-function stage works with the board points
+    as the calibration estimated them (warped). The true camera family leaves no systematic
+    error, so the gate applies no field and the result is the base calibration's (same RMS; a
+    stage on flat points would see the warp as lens error and end near the unwarped fit's RMS)."""
+    auto = warped_fits["auto"]
+    ff = calibrate(auto.observations, "pinhole+ff")
+    gate = ff.info["free_function_gate"]
+    assert not gate["applied"] and gate["before"]["verdict"] == "fits"
+    assert ff.rms_px == pytest.approx(auto.rms_px, rel=1e-6)
+    assert ff.model.metadata["warp"]["board"]["estimated"]
+
+
 def _run(args, cwd):
     return subprocess.run([sys.executable, "-m", "raycal"] + [str(a) for a in args],
                           capture_output=True, text=True, env=cli_env(), cwd=cwd, timeout=300)

@@ -119,11 +119,33 @@ def _cells(q, image_size, grid):
     return cy * gx + cx
 
 
+def _problem(model, obs, data, act, free):
+    """The calibration's reprojection problem at its solution: ``(problem, g, free)``; with the
+    board warp it estimated (``metadata["warp"]``) the warp problem, its sags among the estimated
+    parameters (the residuals are of the warped board, the warp's freedom is not counted)."""
+    from ..calibrate.problem import ReprojectionProblem
+    from ..calibrate.warp import WarpProblem, warp_layout
+    from ..targets.warp import N_PARAMS
+    g = np.asarray(model.params, float)
+    warp = (getattr(model, "metadata", None) or {}).get("warp") or {}
+    est = {t for t, w in warp.items() if w.get("estimated")}
+    if not est:
+        return ReprojectionProblem(model, data), g, free
+    offsets, per_view = warp_layout(obs, act)
+    w = np.zeros(N_PARAMS * len(offsets))
+    fw = np.zeros(len(w), bool)
+    for t, off in offsets.items():
+        if t in est:
+            w[off:off + N_PARAMS] = 1e-3 * np.asarray(warp[t]["sag_mm"], float)
+            fw[off:off + N_PARAMS] = True
+    return (WarpProblem(model, data, per_view, len(w)), np.concatenate([g, w]),
+            np.concatenate([free, fw]))
+
+
 def _nested(result, grid, min_count, alpha):
     """The test of per-cell offsets as additional parameters of the calibration (module
     docstring); ``None`` when the result has no model and poses to linearise at."""
     from scipy.stats import chi2, f as fdist
-    from ..calibrate.problem import ReprojectionProblem
     from ..solver.redundancy import offset_test
     model = getattr(result, "model", None)
     poses = getattr(result, "poses", None)
@@ -149,9 +171,8 @@ def _nested(result, grid, min_count, alpha):
     free = (np.ones(model.n_params, bool) if cov is None
             else ~(np.diag(np.asarray(cov, float)) == 0.0))
     try:
-        prob = ReprojectionProblem(model, data)
-        t = offset_test(prob, np.asarray(model.params, float), poses, act, masks, free, groups,
-                        len(used))
+        prob, g, free = _problem(model, obs, data, act, free)
+        t = offset_test(prob, g, poses, act, masks, free, groups, len(used))
     except (NotImplementedError, TypeError, ValueError, np.linalg.LinAlgError):
         return None
     T, qd, f = t["T"], t["q"], t["n_obs"] - t["n_unknowns"]

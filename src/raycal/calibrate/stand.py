@@ -21,7 +21,8 @@ self-calibration (001 L827), then optionally the free-function refinement.
    ``Σ_px + J_X Σ_X J_Xᵀ`` (the Gauss–Helmert weighting of a point observed with error in both
    image and object space, linearised with the identification camera), so parameter σ are
    honest.
-4. ``NAME+ff``: the free-function refinement of the result (001 ch. 4).
+4. ``NAME+ff``: the free-function refinement of the result (001 ch. 4) where the model-error
+   test finds systematic error (:mod:`.freefunction.gate`, as for boards).
 
 The view's pose ``T_cam_stand`` is the camera's alignment in the fixture frame (001 L860, L1892);
 it is returned with its covariance and written into the model's metadata.
@@ -376,8 +377,11 @@ def calibrate_stand(inputs, stand, model, *, mirrored: bool = False, method: str
         obs = weighted(res.model, res.poses)
         res = calibrate(obs, res.model)
     if ff:
-        from .freefunction import refine
-        res = refine(res, obs, **(ff_options or {}))
+        # where the model-error test finds systematic error, as on the board path
+        # (freefunction.gate; its verdicts in info["free_function_gate"])
+        from .freefunction import refine_if_systematic
+        res.observations = obs
+        res = refine_if_systematic(res, **(ff_options or {}))
     out = StandResult(res.model, res, obs, np.asarray(res.poses), res.pose_cov, detected, identified,
                       int(res.n_outliers), time.perf_counter() - t0,
                       {"model_name": name, "identification": infos})
