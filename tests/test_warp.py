@@ -15,7 +15,7 @@ import pytest
 from raycal.calibrate import calibrate
 from raycal.calibrate.warp import WarpProblem, warp_layout
 from raycal.models import registry
-from raycal.observations import chessboard_target
+from raycal.observations import Observations, View, chessboard_target
 from raycal.sim import presets
 from raycal.targets.warp import basis, warp_points
 from conftest import cli_env, numeric_jacobian
@@ -111,6 +111,36 @@ def test_auto_keeps_a_flat_board_flat(warped_fits):
     # the flat fit is the fit without the warp stage, bit for bit
     assert np.array_equal(warped_fits["flat auto"].model.params, warped_fits["flat none"].model.params)
     assert warped_fits["flat none"].model.metadata["warp"] == {}
+
+
+def _paired_noise(obs, sigma, seed):
+    """Exact pixels plus noise drawn per (seed, view, point id): the flat and the warped board
+    get the same noise at every point."""
+    M = len(next(iter(obs.targets.values())).ids)
+    views = []
+    for v, vw in enumerate(obs.views):
+        e = sigma * np.random.default_rng([seed, v]).standard_normal((M, 2))
+        views.append(View(vw.image, vw.target, vw.ids, vw.pixels + e[vw.ids], None, vw.extra))
+    return Observations(obs.image_size, obs.targets, views, obs.units, obs.source)
+
+
+def test_warp_costs_only_its_two_unknowns():
+    """Issue 14: with the warp estimated the intrinsics are within 10 % of the flat-board
+    accuracy. The same noise on the flat and the warped board (paired): (a) the Cramér–Rao
+    price of the two sags, σ̂ of fx, fy, cx, cy with the warp estimated over the flat fit's,
+    is ≤ 1.10; (b) the warped board's estimate equals the flat board's with the warp estimated
+    to a fraction of σ̂ (truth: the noise is the same, so only the warp's non-linearity may
+    differ): the estimator reaches that bound, the board's shape costs nothing more."""
+    kw = dict(views=12, noise=None, seed=1)
+    flat = _paired_noise(presets.simulate("thesis-pinhole", **kw).observations, 0.1, 1)
+    warped = _paired_noise(presets.simulate("thesis-pinhole", board_warp=SAG, **kw).observations, 0.1, 1)
+    f = calibrate(flat, "pinhole", warp="none").model
+    fw = calibrate(flat, "pinhole", warp="paraboloid").model
+    w = calibrate(warped, "pinhole", warp="auto").model
+    assert w.metadata["warp"]["board"]["estimated"]
+    sd = lambda m: np.sqrt(np.diag(m.covariance))[:4]          # noqa: E731
+    assert np.all(sd(w) / sd(f) <= 1.10)
+    assert np.all(np.abs(w.params[:4] - fw.params[:4]) <= 0.25 * sd(w))
 
 
 def test_model_error_test_sees_the_estimated_board(warped_fits):
