@@ -9,7 +9,10 @@ and 1 mm along y (:mod:`raycal.targets.warp`). Calibrations: (a) with ``warp="au
 3σ?), the RMS over seeds of each intrinsic's error and of the projection error against the
 true camera (grid of rays), warped-and-estimated relative to flat (target ≤ 1.10), and the
 held-out RMS (``raycal.evaluate`` on 30 fresh flat-board views of another seed) with and
-without the warp estimated. Also: how often ``auto`` switches the warp on for the flat board.
+without the warp estimated. Also: how often ``auto`` switches the warp on for the flat board,
+and the flat board calibrated with the warp estimated (``paraboloid``: what the two unknowns
+cost). The pixel noise is drawn per (seed, view, point id) and is the same on the flat and the
+warped board (paired): the error ratios compare estimates of the same noise.
 
 **Target-σ study** (``--study target-sigma``): the thesis-pinhole camera, 20 fixed views of its
 9×6 board (40 mm), σ = 0.05 px (given to the solver as ``sigma_px``), the board's points made
@@ -45,7 +48,6 @@ from raycal.models import registry  # noqa: E402
 from raycal.observations import Observations, Target, View  # noqa: E402
 from raycal.sim import presets  # noqa: E402
 from raycal.sim.observe import observe  # noqa: E402
-from raycal.targets.warp import warp_points  # noqa: E402
 
 BOARD = (17, 11, 0.05)
 SAG = (1e-3, 1e-3)
@@ -65,37 +67,69 @@ def ray_grid(truth, n=(5, 4), margin=0.1):
     return truth.backproject(q)[:, :3]
 
 
-def warp_study(seeds, views, noise, log):
+def paired_noise(obs, noise, seed):
+    """``obs`` (exact pixels) with Gaussian noise of σ ``noise`` px drawn per (seed, view, point
+    id): the flat and the warped board of a seed get the same noise at every common point even
+    where the warp moves a point across the image border (the simulator's own stream would
+    shift), so their estimates differ by the warp's effect, not by other noise."""
+    M = len(next(iter(obs.targets.values())).ids)
+    views = []
+    for v, vw in enumerate(obs.views):
+        e = noise * np.random.default_rng([seed, v, 0x5714]).standard_normal((M, 2))
+        views.append(View(vw.image, vw.target, vw.ids, vw.pixels + e[vw.ids], vw.cov_px, vw.extra))
+    return Observations(obs.image_size, obs.targets, views)
+
+
+def warp_study(seeds, views, noise, log, first=0, save=None, merge=()):
+    """The warp study over seeds ``first … first + seeds − 1``; ``save``: the per-seed records
+    to that file (pickle) instead of only summarising them; ``merge``: summarise the records of
+    such files instead of computing (a study split over processes)."""
+    import pickle
+    if merge:
+        parts = [pickle.load(open(f, "rb")) for f in merge]
+        rec = {k: [r for p in parts for r in p[k]] for k in ("z", "times")}
+        rows = {k: [r for p in parts for r in p["rows"][k]] for k in parts[0]["rows"]}
+        return _warp_summary(rows, rec["z"], sum(p["auto_flat_on"] for p in parts), rec["times"],
+                             sum(p["seeds"] for p in parts), views, noise)
+    out = _warp_seeds(range(first, first + seeds), views, noise, log)
+    if save:
+        with open(save, "wb") as fh:
+            pickle.dump(dict(out, seeds=seeds), fh)
+    return _warp_summary(out["rows"], out["z"], out["auto_flat_on"], out["times"], seeds, views,
+                         noise)
+
+
+def _warp_seeds(seed_list, views, noise, log):
     truth = warp_truth()
     P = ray_grid(truth, (9, 7), margin=0.15)
     q_true = truth.project(P)
     names = truth.names()
-    rows = {k: [] for k in ("flat", "warped auto", "warped none")}
+    rows = {k: [] for k in ("flat", "flat, warp estimated", "warped auto", "warped none")}
     z, auto_flat_on, times = [], 0, []
-    for s in range(seeds):
-        kw = dict(views=views, noise=noise, seed=s, scene=SCENE, board=BOARD)
-        flat = presets.simulate(truth, **kw).observations
-        warped = presets.simulate(truth, board_warp=SAG, **kw).observations
+    for s in seed_list:
+        kw = dict(views=views, noise=None, seed=s, scene=SCENE, board=BOARD)
+        flat = paired_noise(presets.simulate(truth, **kw).observations, noise, s)
+        warped = paired_noise(presets.simulate(truth, board_warp=SAG, **kw).observations, noise, s)
         test = presets.simulate(truth, views=views, noise=noise, seed=10_000 + s,
                                 scene=SCENE, board=BOARD).observations
         test_w = presets.simulate(truth, views=views, noise=noise, seed=10_000 + s,
                                   scene=SCENE, board=BOARD, board_warp=SAG).observations
-        for key, obs, mode in (("flat", flat, "auto"), ("warped auto", warped, "auto"),
-                               ("warped none", warped, "none")):
+        for key, obs, mode in (("flat", flat, "auto"), ("flat, warp estimated", flat, "paraboloid"),
+                               ("warped auto", warped, "auto"), ("warped none", warped, "none")):
             t = time.perf_counter()
             res = calibrate(obs, "pinhole", warp=mode)
             times.append(time.perf_counter() - t)
             m = res.model
-            held = evaluate(m, test)["rms_px"]
+            # a flat test board: the model without its board shape (evaluate applies a model's
+            # estimated warp to views of the same target name)
+            m_flat = m.copy()
+            m_flat.metadata = dict(m.metadata, warp={})
+            held = evaluate(m_flat, test)["rms_px"]
             proj = float(np.sqrt(np.mean(np.sum((m.project(P) - q_true) ** 2, 1))))
             w = m.metadata["warp"].get("board", {})
-            # held-out views of the same warped board, its shape as this calibration estimated it
-            t0 = test_w.targets["board"]
-            shape = warp_points(t0.points, 1e-3 * np.asarray(w["sag_mm"])) if w.get("estimated") \
-                else t0.points
-            tw = Observations(test_w.image_size, {"board": Target("board", t0.kind, t0.ids, shape,
-                                                                  t0.extra)}, test_w.views)
-            held_w = evaluate(m, tw)["rms_px"] if key != "flat" else float("nan")
+            # held-out views of the same warped board, its shape as this calibration estimated
+            # it (evaluate applies the model's warp; flat for warp none)
+            held_w = evaluate(m, test_w)["rms_px"] if key.startswith("warped") else float("nan")
             rows[key].append({"err": m.params - truth.params, "proj": proj, "held": held,
                               "held_w": held_w,
                               "rms": res.rms_px, "sd": np.sqrt(np.diag(m.covariance)),
@@ -108,8 +142,15 @@ def warp_study(seeds, views, noise, log):
                               zip(w["sag_mm"], SAG, w["sigma_mm"])])
                 else:
                     z.append([np.inf, np.inf])
-        log(f"seed {s}: " + ", ".join(f"{k} proj {v[-1]['proj']:.4f} held {v[-1]['held']:.4f}"
+        log(f"seed {s}: " + ", ".join(f"{k} proj {v[-1]['proj']:.4f} held {v[-1]['held']:.4f} "
+                                      f"dfx {v[-1]['err'][0]:+.3f}"
                                       for k, v in rows.items()) + f"; z {np.round(z[-1], 2)}")
+    return {"rows": rows, "z": z, "auto_flat_on": auto_flat_on, "times": times}
+
+
+def _warp_summary(rows, z, auto_flat_on, times, seeds, views, noise):
+    truth = warp_truth()
+    names = truth.names()
     z = np.array(z)
     summ = {}
     for k, v in rows.items():
@@ -121,6 +162,7 @@ def warp_study(seeds, views, noise, log):
                    "fit_rms_mean": float(np.mean([r["rms"] for r in v])),
                    "sd_mean": np.mean([r["sd"] for r in v], 0)}
     return {"truth": truth, "names": names, "summary": summ, "z": z, "auto_flat_on": auto_flat_on,
+            "rows": rows,
             "seeds": seeds, "views": views, "noise": noise, "median_s": float(np.median(times))}
 
 
@@ -180,6 +222,10 @@ def main():
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--views", type=int, default=20, help="target-σ study: fixed board views")
+    ap.add_argument("--first-seed", type=int, default=0, help="warp study: first seed")
+    ap.add_argument("--save", help="warp study: write the per-seed records to this file")
+    ap.add_argument("--merge", nargs="+", default=(),
+                    help="warp study: summarise these --save files (a study split over processes)")
     ap.add_argument("--unknown-sigma", action="store_true",
                     help="target-σ study without sigma_px instead (pixel σ by variance "
                          "components; its own section)")
@@ -187,16 +233,33 @@ def main():
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     parts = []
     if a.study in ("warp", "both"):
-        r = warp_study(a.seeds, 30, 0.2, log)
+        r = warp_study(a.seeds, 30, 0.2, log, first=a.first_seed, save=a.save, merge=a.merge)
+        if a.save:
+            return
         S = r["summary"]
         flat = S["flat"]
         show = ["fx", "fy", "cx", "cy", "k1", "k2"]
         idx = [r["names"].index(n) for n in show]
         rows = []
+        i4 = [r["names"].index(n) for n in ("fx", "fy", "cx", "cy")]
         for k in S:
+            rel = S[k]["rms_err"][i4] / flat["rms_err"][i4]
             rows.append([k] + [float(S[k]["rms_err"][i]) for i in idx]
-                        + [S[k]["proj_rms"], S[k]["proj_rms"] / flat["proj_rms"], S[k]["held_mean"],
+                        + [float(rel.max()), float(S[k]["sd_mean"][idx[0]]),
+                           float(S[k]["sd_mean"][idx[0]] / flat["sd_mean"][idx[0]]),
+                           S[k]["proj_rms"], S[k]["proj_rms"] / flat["proj_rms"], S[k]["held_mean"],
                            S[k]["held_w_mean"], S[k]["fit_rms_mean"]])
+        # paired: the warped estimate minus the flat one (same noise) — in the linear model
+        # uncorrelated with the flat estimate's error, of variance σ_w² − σ_flat² (the price of
+        # the two sag unknowns); observed against that prediction
+        d = np.array([a["err"] - b["err"] for a, b in zip(r["rows"]["warped auto"], r["rows"]["flat"])])
+        sd_w = np.array([a["sd"] for a in r["rows"]["warped auto"]])
+        sd_f = np.array([a["sd"] for a in r["rows"]["flat"]])
+        d_obs = np.sqrt(np.mean(d[:, i4] ** 2, 0))
+        d_pred = np.sqrt(np.clip(np.mean(sd_w[:, i4] ** 2 - sd_f[:, i4] ** 2, 0), 0, None))
+        W = S["warped auto"]
+        worst = float((W["rms_err"][i4] / flat["rms_err"][i4]).max())
+        proj_rel = W["proj_rms"] / flat["proj_rms"]
         zf = r["z"][np.all(np.isfinite(r["z"]), 1)]
         body = (f"{r['seeds']} seeds, {r['views']} views of a 17×11 board (50 mm, 0.8 m × 0.5 m) "
                 f"at 0.75–1.25 m (the panomorph scene), σ = {r['noise']} px, camera pinhole 1280×960 f = 1000 px k1 = −0.2; "
@@ -207,15 +270,23 @@ def main():
                 f"warped board with the board shape each calibration estimated (flat for "
                 f"`warp none`). Median {r['median_s']:.1f} s per "
                 f"calibration.\n\n"
-                + table(["data, warp", "fx", "fy", "cx", "cy", "k1", "k2", "proj px",
-                         "proj / flat", "held-out RMS (flat board)",
+                + table(["data, warp", "fx", "fy", "cx", "cy", "k1", "k2",
+                         "max of fx…cy / flat", "σ̂ fx (predicted, mean)", "σ̂ fx / flat",
+                         "proj px", "proj / flat", "held-out RMS (flat board)",
                          "held-out RMS (warped board, as estimated)", "fit RMS"], rows)
                 + f"\nWarp recovered: {len(zf)}/{r['seeds']} seeds estimated it (auto); "
                 f"|z| = |ŝ − s|/σ̂ max {np.abs(zf).max():.2f} (x {np.abs(zf[:, 0]).max():.2f}, "
                 f"y {np.abs(zf[:, 1]).max():.2f}), mean z ({zf[:, 0].mean():+.2f}, "
                 f"{zf[:, 1].mean():+.2f}), within 3σ: {float(np.mean(np.abs(zf) <= 3)):.3f}. "
                 f"`auto` switched the warp on for the flat board in {r['auto_flat_on']}/{r['seeds']} "
-                f"seeds (rule: p < 0.001).\n")
+                f"seeds (rule: p < 0.001). Criterion (issue 14: intrinsics within 10 % of the "
+                f"flat-board accuracy): worst of fx, fy, cx, cy error RMS / flat {worst:.3f}, "
+                f"projection {proj_rel:.3f} — "
+                f"**{'holds' if worst <= 1.10 and proj_rel <= 1.10 else 'fails'}**. Paired "
+                f"difference warped auto − flat (fx, fy, cx, cy): RMS "
+                f"{', '.join(f'{x:.3f}' for x in d_obs)} px, predicted √(σ̂_w² − σ̂_flat²) "
+                f"{', '.join(f'{x:.3f}' for x in d_pred)} px; predicted σ ratio (warp "
+                f"estimated / flat) {', '.join(f'{x:.3f}' for x in np.sqrt(np.mean(sd_w[:, i4] ** 2, 0) / np.mean(sd_f[:, i4] ** 2, 0)))}.\n")
         parts.append(("### Board warp\n\n", body))
         log(body)
     if a.study in ("target-sigma", "both"):
