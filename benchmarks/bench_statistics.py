@@ -100,6 +100,8 @@ def snooping_section(seeds=SNOOP_SEEDS, cases=SNOOP_CASES, name="statistics_snoo
             for seed in range(seeds):
                 r = cached(["snooping", preset, model, warp, cov, seed],
                            lambda: _snoop_seed(preset, model, warp, cov, seed))
+                if r is None:
+                    continue
                 n_out += r["n_out"]
                 if r["flagged"] is not None:
                     fl_all.append(r["flagged"])
@@ -111,7 +113,7 @@ def snooping_section(seeds=SNOOP_SEEDS, cases=SNOOP_CASES, name="statistics_snoo
             test = r["test"]
             flagged = float(np.mean(fl_all))
             rows.append([preset + ("" if warp is None else " (board warped 1 mm)"), model, test,
-                         seeds, n_out, f"{100 * flagged:.1f}",
+                         len(ratios), n_out, f"{100 * flagged:.1f}",
                          f"{100 * min(fl_all):.1f}", f"{100 * np.mean(fp_all):.3f}",
                          f"{100 * max(fp_all):.3f}", f"{np.mean(ratios):.4f}", f"{max(ratios):.4f}",
                          n_sn, f"{np.median(t_sn):.1f}"])
@@ -145,6 +147,8 @@ def snooping_section(seeds=SNOOP_SEEDS, cases=SNOOP_CASES, name="statistics_snoo
 CACHE = None
 #: ``--only``: the parts this process computes (into the cache; no section written)
 ONLY = ()
+#: ``--cache-only``: summarise what the cache holds, compute nothing (parts not there are left out)
+CACHE_ONLY = False
 
 
 def cached(key, compute):
@@ -161,6 +165,8 @@ def cached(key, compute):
                 continue
             if e["key"] == k:
                 return e["value"]
+    if CACHE_ONLY:
+        return None
     v = compute()
     with open(CACHE, "a") as fh:
         fh.write(json.dumps({"key": k, "value": v}) + "\n")
@@ -201,6 +207,8 @@ def model_error_section(seeds=200):
             if ONLY and f"{preset} {model} {seed // 50}" not in ONLY:
                 continue
             me = cached(["model-error", preset, model, seed], lambda: one(seed))
+            if me is None:
+                continue
             if "error" in me:
                 verdicts.append(f"error: {me['error']}")
                 continue
@@ -233,7 +241,8 @@ def model_error_section(seeds=200):
             ok = all(v == "systematic" for v in verdicts)
             if errs:        # a calibration that failed is no verdict: said so in the row
                 size = f"{len(errs)} of {len(verdicts)} calibrations failed: {errs[0][7:60]}"
-        rows.append([preset, model, "true model" if truth else "cannot represent the lens", n,
+        rows.append([preset, model, "true model" if truth else "cannot represent the lens",
+                     len(verdicts),
                      method, f"{100 * rate:.1f}", size, binom, ks, f"{np.mean(ps):.3f}" if ps else "",
                      f"{np.median(sysx):.4f}" if sysx else "", want, "holds" if ok else "fails"])
         log(str(rows[-1]))
@@ -335,7 +344,7 @@ def _real_row(name, obs, model):
 def real_section(models=REAL_MODELS):
     rows = []
     for name, load in real_sets():
-        if ONLY and name not in ONLY:
+        if ONLY and name not in ONLY and not any(o.startswith(name + "|") for o in ONLY):
             continue
         got = {}
 
@@ -345,7 +354,11 @@ def real_section(models=REAL_MODELS):
             return got["obs"]
         try:
             for model in models:
+                if ONLY and name not in ONLY and f"{name}|{model}" not in ONLY:
+                    continue
                 row = cached(["real", name, model], lambda: _real_row(name, data(), model))
+                if row is None:
+                    row = [name, model, "not run (the study's time ran out)"] + [""] * 9
                 rows.append(row)
                 log(str(row))
         except (InputError, OSError) as e:
@@ -377,12 +390,15 @@ def main():
     ap.add_argument("--section", choices=("snooping", "snooping-warp", "model-error", "real"),
                     help="refresh one section only")
     ap.add_argument("--cache", help="JSON-lines file of computed results: reused, appended to")
+    ap.add_argument("--cache-only", action="store_true",
+                    help="with --cache: summarise what it holds, compute nothing")
     ap.add_argument("--only", nargs="+", default=(),
                     help="compute only these parts into --cache, write no section: real set "
-                         "names, or 'PRESET MODEL K' for model-error seeds 50K…50K+49")
+                         "names (or 'SET|MODEL'), 'PRESET MODEL K' for model-error seeds "
+                         "50K…50K+49, 'snooping PRESET COV' for a snooping-warp case")
     a = ap.parse_args()
-    global CACHE, ONLY
-    CACHE, ONLY = a.cache, tuple(a.only)
+    global CACHE, ONLY, CACHE_ONLY
+    CACHE, ONLY, CACHE_ONLY = a.cache, tuple(a.only), a.cache_only
     run = {"snooping": not a.real_only, "snooping-warp": not a.real_only,
            "model-error": not a.real_only, "real": not a.sim_only}
     if a.section:
