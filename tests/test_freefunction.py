@@ -244,8 +244,10 @@ def test_joint_field_converges_on_blob_camera():
     o = sim.observations
     train = Observations(o.image_size, o.targets, tr, o.units, o.source, dict(o.extra))
     # Tschebycheff alone leaves the blobs (0.8 px per coordinate, 36× the corners' scatter): a
-    # broken fit on its own (refused unless forced), the start of the refinement here
-    res = calibrate(train, "tschebycheff", loss="linear", reject=False, force=True)
+    # broken fit on its own (refused unless forced), the start of the refinement here. The
+    # simulated board is flat and the held-out points below are of the flat board: no warp
+    # (with auto, the sag would absorb part of the blobs and the field would see warped points)
+    res = calibrate(train, "tschebycheff", loss="linear", reject=False, force=True, warp="none")
     data = ff.view_arrays(train, res)
     poses = np.array(res.poses)
     for i, (X, q, cov) in enumerate(data):
