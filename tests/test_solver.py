@@ -211,3 +211,24 @@ def test_evaluations_reused_without_changing_the_solution(rng, monkeypatch):
     np.testing.assert_allclose(a.cov_global, b.cov_global, rtol=1e-10)
     assert [x.sum() for x in a.inliers] == [x.sum() for x in b.inliers]
     assert calls[0] < calls[1], calls
+
+
+def test_undetermined_survives_a_column_without_information():
+    """A normal matrix with a column of zero diagonal (no information) beside entries of
+    1e170 (the unrestricted pinhole on a 190° fisheye: Jacobians near the camera plane) made the
+    scaled matrix overflow (S / √1e-300) and LAPACK's eigh fail ("Eigenvalues did not
+    converge", a traceback in calibrate); that column is now reported as undetermined, the
+    others are not, and the pseudo-inverse of the rest is the inverse."""
+    from raycal.solver.lm import _undetermined
+    from raycal.solver.redundancy import _pinv_scaled
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(40, 5))
+    S = A.T @ A
+    S[4, :] = S[:, 4] = 0.0
+    S[4, 0] = S[0, 4] = 1e170
+    S[4, 4] = -1e-310
+    und = _undetermined(S, np.linalg.pinv(S))
+    assert und.tolist() == [False, False, False, False, True]
+    P = _pinv_scaled(S)
+    assert np.all(np.isfinite(P))
+    np.testing.assert_allclose(P[1:4, 1:4], np.linalg.inv(S[:4, :4])[1:, 1:], rtol=1e-6)

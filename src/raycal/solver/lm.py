@@ -561,6 +561,18 @@ def _covariance(problem, g, L, active, masks, free, scale, st=None):
 RANK_RTOL = 1e3
 
 
+def symmetric_eig(A):
+    """``eigh`` of a symmetric matrix, with the SVD as the fallback where LAPACK's divide and
+    conquer does not converge (badly scaled normal matrices): for a positive semi-definite
+    matrix the singular values and vectors are its eigenvalues and eigenvectors."""
+    try:
+        return np.linalg.eigh(A)
+    except np.linalg.LinAlgError:
+        import scipy.linalg
+        U, sv, _ = scipy.linalg.svd(A, lapack_driver="gesvd")
+        return sv[::-1], U[:, ::-1]
+
+
 def _undetermined(S, Sinv):
     """Mask of the free global parameters that the data cannot determine: those with a share
     > 1e-4 in the eigenvectors of the scaled ``S`` whose eigenvalue is numerically zero."""
@@ -577,6 +589,8 @@ def _undetermined(S, Sinv):
             and np.all(np.abs(proj - 1.0) < 1e-6)):
         return np.zeros(n, bool)
     Ss = S / ds[:, None] / ds[None, :]
-    w, V = np.linalg.eigh(Ss)
+    Ss[zero_col, :] = 0.0
+    Ss[:, zero_col] = 0.0
+    w, V = symmetric_eig(Ss)
     null = w <= tol * max(w.max(), 1e-300)
     return zero_col | (np.sum(V[:, null] ** 2, axis=1) > 1e-4)

@@ -25,9 +25,15 @@ from .problem import Solution
 def _pinv_scaled(S):
     if not np.all(np.isfinite(S)):
         raise np.linalg.LinAlgError("the normal matrix is not finite")
-    d = np.sqrt(np.maximum(np.diag(S), 1e-300))
+    dd = np.diag(S)
+    # a column without information (diagonal zero, or negative by round-off in a Schur
+    # complement) is a null direction: scaled by 1 and zeroed (dividing by its √1e-300 overflowed)
+    zero = dd <= 1e-300 * max(dd.max(), 1e-300)
+    d = np.where(zero, 1.0, np.sqrt(np.where(zero, 1.0, dd)))
     Ss = S / d[:, None] / d[None, :]
-    w, V = np.linalg.eigh(Ss)
+    Ss[zero, :] = 0.0
+    Ss[:, zero] = 0.0
+    w, V = _lm.symmetric_eig(Ss)
     keep = w > _lm.RANK_RTOL * len(S) * np.finfo(float).eps * max(w.max(), 1e-300)
     inv = (V[:, keep] / w[keep]) @ V[:, keep].T
     return inv / d[:, None] / d[None, :]
