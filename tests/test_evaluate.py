@@ -87,7 +87,8 @@ def test_cli_calibrate_and_evaluate_json(tmp_path, capsys):
     # of issue 11 and the snooping of issue 14
     assert set(d) == {"model", "rms_px", "views", "points", "outliers", "converged",
                       "unprojectable", "outside_domain", "undetermined", "fit_failure",
-                      "model_error", "parameters", "sigma", "per_view", "warp", "snooping"}
+                      "model_error", "parameters", "sigma", "per_view", "warp", "snooping",
+                      "target_sigma_mm"}
     assert [v["view"] for v in d["per_view"]] == [v.image for v in obs.views]    # named by image
     assert set(d["warp"]) == {"board"} and not d["warp"]["board"]["estimated"]   # a flat board
     assert set(d["parameters"]) == set(d["sigma"]) and all(s > 0 for s in d["sigma"].values())
