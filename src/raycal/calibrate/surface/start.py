@@ -35,6 +35,31 @@ def view_folds(n_views: int, k: int) -> list[np.ndarray]:
     return [np.arange(j, n_views, k) for j in range(k)]
 
 
+def held_out_residuals(model, views) -> tuple[float, int, int]:
+    """The held-out protocol of ``raycal evaluate`` on ``views`` (``(X, pixels)`` each): every
+    view posed from its own points with ``model`` fixed. Returns ``(sum of squared residuals,
+    points with a finite residual, points missed)`` — a view that cannot be posed misses all
+    its points."""
+    ssq, n, bad = 0.0, 0, 0
+    for X, q in views:
+        try:
+            _, _, r = estimate_pose(model, X, q)
+        except (DegenerateError, np.linalg.LinAlgError):
+            bad += len(q)
+            continue
+        fin = np.all(np.isfinite(r), 1)
+        ssq += float(np.sum(r[fin] ** 2))
+        n += int(fin.sum())
+        bad += int((~fin).sum())
+    return ssq, n, bad
+
+
+def _fold(test, ssq, n, bad, miss2) -> dict:
+    return {"test_views": np.asarray(test).tolist(),
+            "rms_px": float(np.sqrt(ssq / n)) if n else float("nan"), "misses": bad,
+            "mse_px2": (ssq + bad * miss2) / max(n + bad, 1)}
+
+
 def predictive_rms(obs, res, *, loss="huber", loss_scale=2.0, reject=True, outlier_p=1e-4,
                    max_iter=50) -> dict:
     """Cross-validated prediction error of the parametric calibration ``res`` on ``obs`` (see
@@ -69,26 +94,12 @@ def predictive_rms(obs, res, *, loss="huber", loss_scale=2.0, reject=True, outli
             models.append(mf)
         except (DegenerateError, np.linalg.LinAlgError, ValueError) as e:
             return {"error": f"refit without views {test_v.tolist()} failed: {e}"}
-        f_ssq, f_n, f_bad = 0.0, 0, 0
-        for i in test_v:
-            X, q, _ = data[i]
-            try:
-                _, _, r = estimate_pose(mf, X, q)
-            except (DegenerateError, np.linalg.LinAlgError):
-                f_bad += len(q)
-                continue
-            fin = np.all(np.isfinite(r), 1)
-            f_ssq += float(np.sum(r[fin] ** 2))
-            f_n += int(fin.sum())
-            f_bad += int((~fin).sum())
+        f_ssq, f_n, f_bad = held_out_residuals(mf, [data[i][:2] for i in test_v])
         ssq += f_ssq
         n += f_n
         pen += f_ssq + f_bad * miss2
         n_all += f_n + f_bad
-        folds.append({"test_views": test_v.tolist(),
-                      "rms_px": float(np.sqrt(f_ssq / f_n)) if f_n else float("nan"),
-                      "misses": f_bad,
-                      "mse_px2": (f_ssq + f_bad * miss2) / max(f_n + f_bad, 1)})
+        folds.append(_fold(test_v, f_ssq, f_n, f_bad, miss2))
     return {"score_px": float(np.sqrt(pen / max(n_all, 1))),
             "rms_px": float(np.sqrt(ssq / n)) if n else float("nan"), "points": n,
             "misses": n_all - n, "k": k, "folds": folds, "fold_models": models}
@@ -144,26 +155,14 @@ def surface_predictive_rms(convert, views, R, t, weights, fold_models, *, centra
         except (DegenerateError, np.linalg.LinAlgError, RuntimeError, ValueError) as e:
             return {"error": f"surface refit without views {test.tolist()} failed: {e}"}
         m = surf.with_params(out.ctrl.reshape(-1))
-        f_ssq, f_n, f_bad = 0.0, 0, 0
-        for i in test:
-            xy, q, _ = views[i]
-            X = np.concatenate([xy, np.zeros((len(xy), 1))], 1)
-            try:
-                _, _, r = estimate_pose(m, X, q)
-            except (DegenerateError, np.linalg.LinAlgError):
-                f_bad += len(q)
-                continue
-            fin = np.all(np.isfinite(r), 1)
-            f_ssq += float(np.sum(r[fin] ** 2))
-            f_n += int(fin.sum())
-            f_bad += int((~fin).sum())
+        f_ssq, f_n, f_bad = held_out_residuals(
+            m, [(np.concatenate([views[i][0], np.zeros((len(views[i][0]), 1))], 1), views[i][1])
+                for i in test])
         ssq += f_ssq
         n += f_n
         pen += f_ssq + f_bad * miss2
         n_all += f_n + f_bad
-        folds.append({"test_views": test.tolist(),
-                      "rms_px": float(np.sqrt(f_ssq / f_n)) if f_n else float("nan"),
-                      "misses": f_bad, "mse_px2": (f_ssq + f_bad * miss2) / max(f_n + f_bad, 1)})
+        folds.append(_fold(test, f_ssq, f_n, f_bad, miss2))
     return {"score_px": float(np.sqrt(pen / max(n_all, 1))),
             "rms_px": float(np.sqrt(ssq / n)) if n else float("nan"), "points": n,
             "misses": n_all - n, "k": k, "folds": folds}
