@@ -35,7 +35,7 @@ import numpy as np
 from ..geometry import so3
 from ..solver import solve
 from .problem import sqrt_info_from_cov
-from .warp import AUTO_ALPHA, N_PARAMS, TargetPointProblem
+from .warp import AUTO_ALPHA, N_PARAMS, target_point_setup
 
 #: significance level of the point-repeat test (the same strict level as ``warp="auto"``)
 ALPHA = AUTO_ALPHA
@@ -146,8 +146,6 @@ def estimate_target_sigma(model, data, obs, sol, free, per_view, offsets, kept, 
                             f"(F = {test['F']:.3g}, p = {test['p_value']:.2g} ≥ {ALPHA:g})"))
         return None, rep
     views = [int(v) for v in np.flatnonzero(sol.active)]
-    masks = [sol.inliers[v] & np.all(np.isfinite(sol.residuals[v]), axis=1)
-             if sol.active[v] else None for v in range(len(data))]
     if not all(data[v][2] is not None for v in views):
         rep["reason"] = ("the views state no pixel covariances (cov_px): the target points' σ "
                          "is estimated only beside known pixel covariances; state it "
@@ -158,21 +156,8 @@ def estimate_target_sigma(model, data, obs, sol, free, per_view, offsets, kept, 
         s_x = 1e-4 * float(np.median([np.ptp(t.points, axis=0).max() for t in obs.targets.values()]))
     covs = {n: (np.broadcast_to(np.eye(3), (len(t.points), 3, 3)).copy(), None)
             for n, t in obs.targets.items()}
-    prob = TargetPointProblem(model, data, obs, views, masks, per_view if n_warp else None,
-                              n_warp, covs, sigma_px=1.0)
-    g0 = np.zeros(prob.n_global)
-    g0[:nm + n_warp] = g_full[:nm + n_warp]
-    for v in views:
-        g0[prob.pose_col[v]:prob.pose_col[v] + 6] = sol.L[v]
-    fr = np.ones(prob.n_global, bool)
-    fr[:nm] = free
-    for t, off in offsets.items():
-        if t not in kept:
-            fr[nm + off:nm + off + N_PARAMS] = False
-            g0[nm + off:nm + off + N_PARAMS] = 0.0
-    lo, hi = np.full(prob.n_global, -np.inf), np.full(prob.n_global, np.inf)
-    lo[:nm], hi[:nm] = model.bounds()
-    L0 = np.zeros((prob.n_blocks, 3))
+    prob, g0, L0, fr, (lo, hi) = target_point_setup(model, data, obs, sol, g_full, free,
+                                                   per_view, offsets, kept, covs, 1.0)
     eye = np.eye(3)
     prev = None
     x = math.log(s_x ** 2)

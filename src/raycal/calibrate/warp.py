@@ -424,20 +424,20 @@ def _wrap(r):
     return wrap_rotvec(r)
 
 
-def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, max_iter):
-    """The target-point adjustment from the solution ``sol`` (its inliers, poses, warp in
-    ``sol.g[nm:]``); returns ``(full g, L, solution in per-view form, report)``."""
+def target_point_setup(model, data, obs, sol, g_full, free, per_view, offsets, kept, covs,
+                       sigma_px):
+    """The :class:`TargetPointProblem` on the inliers of the solution ``sol`` (``g_full``: its
+    intrinsics and warp) and its start: ``(problem, g0, L0, free, (lo, hi))`` — the warps not
+    kept fixed at zero, the point corrections at zero."""
     nm = model.n_params
     n_warp = N_PARAMS * len(offsets)
     views = [int(v) for v in np.flatnonzero(sol.active)]
     masks = [sol.inliers[v] & np.all(np.isfinite(sol.residuals[v]), axis=1)
              if sol.active[v] else None for v in range(len(data))]
-    sigma_known = all(data[v][2] is not None for v in views)
-    s_px = None if sigma_known else max(float(sol.sigma0), 1e-6)
     prob = TargetPointProblem(model, data, obs, views, masks, per_view if n_warp else None,
-                              n_warp, covs, sigma_px=s_px if s_px else 1.0)
+                              n_warp, covs, sigma_px=sigma_px)
     g0 = np.zeros(prob.n_global)
-    g0[:nm + n_warp] = sol.g_full[:nm + n_warp]
+    g0[:nm + n_warp] = g_full[:nm + n_warp]
     for v in views:
         g0[prob.pose_col[v]:prob.pose_col[v] + 6] = sol.L[v]
     fr = np.ones(prob.n_global, bool)
@@ -449,7 +449,22 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
     lo = np.full(prob.n_global, -np.inf)
     hi = np.full(prob.n_global, np.inf)
     lo[:nm], hi[:nm] = model.bounds()
-    L0 = np.zeros((prob.n_blocks, 3))
+    return prob, g0, np.zeros((prob.n_blocks, 3)), fr, (lo, hi)
+
+
+def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, max_iter):
+    """The target-point adjustment from the solution ``sol`` (its inliers, poses, warp in
+    ``sol.g[nm:]``); returns ``(full g, L, solution in per-view form, report)``."""
+    nm = model.n_params
+    n_warp = N_PARAMS * len(offsets)
+    views = [int(v) for v in np.flatnonzero(sol.active)]
+    masks = [sol.inliers[v] & np.all(np.isfinite(sol.residuals[v]), axis=1)
+             if sol.active[v] else None for v in range(len(data))]
+    sigma_known = all(data[v][2] is not None for v in views)
+    s_px = None if sigma_known else max(float(sol.sigma0), 1e-6)
+    prob, g0, L0, fr, (lo, hi) = target_point_setup(model, data, obs, sol, sol.g_full, free,
+                                                   per_view, offsets, kept, covs,
+                                                   s_px if s_px else 1.0)
     n_px = 2 * len(prob.o_k)
     n_prior = 3 * prob.n_blocks + len(prob.scale_col)
     vce = []
