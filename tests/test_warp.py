@@ -196,3 +196,23 @@ def test_simulate_refuses_bad_warp_flags(tmp_path, args):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and args[0] in r.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_auto_declines_a_warp_that_does_not_refine_the_flat_fit(real_data):
+    """`pinhole` on Fisheye2 (a 185° fisheye no pinhole fits): the warp test is significant
+    (the sag takes up model error), but the robust re-solve with the warp went to another
+    compromise — 0.767 px over 39 outliers, 0.70 px on the flat fit's own inliers, where the
+    flat fit has 0.115 px. `auto` now keeps the flat fit and says why; on the same corners
+    `kannala-brandt`, which fits, keeps its warp (measured sag −0.49 / −1.18 mm) and lowers
+    the RMS (0.0953 → 0.0731 px)."""
+    from raycal.observations import load
+    obs = load(real_data / "ocamcalib" / "Fisheye2" / "urban_subpixel.obs.json")
+    flat = calibrate(obs, "pinhole", warp="none", force=True)
+    auto = calibrate(obs, "pinhole", warp="auto", force=True)
+    wb = auto.info["warp"]["board"]
+    assert not wb["estimated"] and "not a refinement" in wb["declined"]
+    assert auto.rms_px == pytest.approx(flat.rms_px, rel=1e-9)
+    kb_flat = calibrate(obs, "kannala-brandt", warp="none")
+    kb = calibrate(obs, "kannala-brandt", warp="auto")
+    assert kb.info["warp"]["board"]["estimated"] and "declined" not in kb.info["warp"]["board"]
+    assert kb.rms_px < kb_flat.rms_px

@@ -593,6 +593,30 @@ def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, 
                                outlier_p, reject, max_iter, estimate_sigma, after_warp)
 
 
+def _declined(sw, flat, n_added):
+    """Why the robust fit with the warp is not a refinement of the flat fit ``flat`` (``None``
+    when it is): the flat model is the warp's special case, so on the flat fit's inliers the
+    warped fit can only lower the whitened sum of squares, up to the fluctuation of the
+    ``n_added`` parameters (one unit of σ̂0² each). More means the robust re-solve went to
+    another compromise (a model that does not fit, whose error the sag absorbs while it takes
+    in points the flat fit rejected): the flat fit is kept, and the reason reported."""
+    ssq_w = ssq_f = 0.0
+    n = 0
+    for v in np.flatnonzero(flat.active & sw.active):
+        m = flat.inliers[v] & np.isfinite(flat.whitened_norm[v]) & np.isfinite(sw.whitened_norm[v])
+        ssq_f += float(np.sum(flat.whitened_norm[v][m] ** 2))
+        ssq_w += float(np.sum(sw.whitened_norm[v][m] ** 2))
+        n += int(m.sum())
+    if n == 0:
+        return None
+    s2 = 1.0 if flat.sigma_known else max(ssq_f / max(flat.n_obs - flat.n_free, 1), 1e-300)
+    if ssq_w - ssq_f <= n_added * s2:
+        return None
+    return (f"the fit with the warp is worse on the flat fit's inliers (RMS "
+            f"{np.sqrt(ssq_w / n):.3g} against {np.sqrt(ssq_f / n):.3g} whitened): not a "
+            f"refinement of it (a model that does not fit?); the board is taken as flat")
+
+
 def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale, outlier_p,
                     reject, max_iter, estimate_sigma=None, after_warp=None):
     nm = m0.n_params
@@ -650,6 +674,11 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
                 if t not in kept:
                     fr_kept[nm + off:nm + off + N_PARAMS] = False
             sw = run(fr_kept)
+        declined = None
+        if kept and warp == "auto":
+            declined = _declined(sw, sol, N_PARAMS * len(kept))
+            if declined:
+                kept = set()
         if kept and after_warp is not None:
             sw = after_warp(prob, sw, fr_kept, (lo, hi))
         for t, off in offsets.items():
@@ -659,6 +688,8 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
                 report["warp"][t] = _warp_entry(sw.g[sl], C, True, tested[t][2])
             else:
                 report["warp"][t] = _warp_entry(tested[t][0], tested[t][1], False, tested[t][2])
+                if declined:
+                    report["warp"][t]["declined"] = declined
         if kept:
             cur = _strip(sw, nm)
             cur.g_full = sw.g
