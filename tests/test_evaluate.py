@@ -96,6 +96,9 @@ def test_cli_calibrate_and_evaluate_json(tmp_path, capsys):
     # the simulated camera is the model: the exact test rejects it in α = 5 % of seeds (this
     # seed is one: p = 0.026); at 0.1 % it must not
     assert d["model_error"]["p_value"] > 1e-3
+    # and the verdict is the test's at its α = 5 % (here "systematic", the 5 % of seeds)
+    assert d["model_error"]["verdict"] == ("fits" if d["model_error"]["p_value"] >= 0.05
+                                           else "systematic")
     assert d["model"] == "kannala-brandt" and d["views"] == 6 and d["converged"] is True
     assert 0.1 < d["rms_px"] < 0.17        # simulation truth: σ = 0.1 px per coordinate → √2σ = 0.141
     code, out = _cli(["evaluate", str(tmp_path / "m.json"), str(p), "--json"])
