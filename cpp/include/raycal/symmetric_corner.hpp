@@ -266,6 +266,23 @@ class Refiner {
   }
 
 #ifdef RAYCAL_SYMCORNER_AVX2
+  // cubic B-spline weights and their derivatives at the fractions f, four lanes
+  static inline __attribute__((target("avx2,fma"), always_inline)) void bspline4_avx2(
+      __m256d f, __m256d* w, __m256d* dw) {
+    const __m256d one = _mm256_set1_pd(1.0), two = _mm256_set1_pd(2.0), half = _mm256_set1_pd(0.5);
+    const __m256d s6 = _mm256_set1_pd(1.0 / 6.0), c23 = _mm256_set1_pd(2.0 / 3.0);
+    const __m256d c16 = _mm256_set1_pd(1.0 / 6.0), c15 = _mm256_set1_pd(1.5);
+    const __m256d g = _mm256_sub_pd(one, f), f2 = _mm256_mul_pd(f, f), f3 = _mm256_mul_pd(f2, f);
+    w[0] = _mm256_mul_pd(_mm256_mul_pd(_mm256_mul_pd(g, g), g), s6);
+    w[1] = _mm256_add_pd(_mm256_sub_pd(_mm256_mul_pd(half, f3), f2), c23);
+    w[2] = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-0.5), f3), _mm256_mul_pd(half, f2)), _mm256_mul_pd(half, f)), c16);
+    w[3] = _mm256_mul_pd(f3, s6);
+    dw[0] = _mm256_mul_pd(_mm256_set1_pd(-0.5), _mm256_mul_pd(g, g));
+    dw[1] = _mm256_sub_pd(_mm256_mul_pd(c15, f2), _mm256_mul_pd(two, f));
+    dw[2] = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-1.5), f2), f), half);
+    dw[3] = _mm256_mul_pd(half, f2);
+  }
+
   // accumulate<NP> four window pixels at a time (AVX2 + FMA; chosen at run time when the CPU has
   // them): the same sums, in another order (round-off); padding pixels lie outside (weight 0)
   template <int NP>
@@ -283,8 +300,7 @@ class Refiner {
     const __m256d q3 = _mm256_set1_pd(quad[3]), q4 = _mm256_set1_pd(quad[4]), q5 = _mm256_set1_pd(quad[5]);
     const __m256d a0 = _mm256_set1_pd(quad[0] / rad), a1 = _mm256_set1_pd(quad[1] / rad), a2 = _mm256_set1_pd(quad[2] / rad);
     const __m256d a3 = _mm256_set1_pd(quad[3] / rad), a4 = _mm256_set1_pd(quad[4] / rad), a5 = _mm256_set1_pd(quad[5] / rad);
-    const __m256d two = _mm256_set1_pd(2.0), half = _mm256_set1_pd(0.5), s6 = _mm256_set1_pd(1.0 / 6.0);
-    const __m256d c23 = _mm256_set1_pd(2.0 / 3.0), c16 = _mm256_set1_pd(1.0 / 6.0), c15 = _mm256_set1_pd(1.5);
+    const __m256d two = _mm256_set1_pd(2.0);
     const __m256d smlo = one, pxhi = _mm256_set1_pd((double)(w - 1 - 1)), pyhi = _mm256_set1_pd((double)(h - 1 - 1));
     const __m256d lo = _mm256_set1_pd(2.0), qxhi = _mm256_set1_pd((double)(w - 1) - 2.0), qyhi = _mm256_set1_pd((double)(h - 1) - 2.0);
     const __m256d qxcl = _mm256_set1_pd(w - 1.000001 - 2.0), qycl = _mm256_set1_pd(h - 1.000001 - 2.0);
@@ -323,28 +339,8 @@ class Refiner {
       const __m256d y0 = _mm256_min_pd(_mm256_max_pd(_mm256_floor_pd(qyc), x0lo), y0hi);
       const __m256d fx = _mm256_sub_pd(qxc, x0), fy = _mm256_sub_pd(qyc, y0);
       __m256d wx[4], dwx[4], wy[4], dwy[4];
-      {
-        const __m256d gx_ = _mm256_sub_pd(one, fx), f2 = _mm256_mul_pd(fx, fx), f3 = _mm256_mul_pd(f2, fx);
-        wx[0] = _mm256_mul_pd(_mm256_mul_pd(_mm256_mul_pd(gx_, gx_), gx_), s6);
-        wx[1] = _mm256_add_pd(_mm256_sub_pd(_mm256_mul_pd(half, f3), f2), c23);
-        wx[2] = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-0.5), f3), _mm256_mul_pd(half, f2)), _mm256_mul_pd(half, fx)), c16);
-        wx[3] = _mm256_mul_pd(f3, s6);
-        dwx[0] = _mm256_mul_pd(_mm256_set1_pd(-0.5), _mm256_mul_pd(gx_, gx_));
-        dwx[1] = _mm256_sub_pd(_mm256_mul_pd(c15, f2), _mm256_mul_pd(two, fx));
-        dwx[2] = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-1.5), f2), fx), half);
-        dwx[3] = _mm256_mul_pd(half, f2);
-      }
-      {
-        const __m256d gy_ = _mm256_sub_pd(one, fy), f2 = _mm256_mul_pd(fy, fy), f3 = _mm256_mul_pd(f2, fy);
-        wy[0] = _mm256_mul_pd(_mm256_mul_pd(_mm256_mul_pd(gy_, gy_), gy_), s6);
-        wy[1] = _mm256_add_pd(_mm256_sub_pd(_mm256_mul_pd(half, f3), f2), c23);
-        wy[2] = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-0.5), f3), _mm256_mul_pd(half, f2)), _mm256_mul_pd(half, fy)), c16);
-        wy[3] = _mm256_mul_pd(f3, s6);
-        dwy[0] = _mm256_mul_pd(_mm256_set1_pd(-0.5), _mm256_mul_pd(gy_, gy_));
-        dwy[1] = _mm256_sub_pd(_mm256_mul_pd(c15, f2), _mm256_mul_pd(two, fy));
-        dwy[2] = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_set1_pd(-1.5), f2), fy), half);
-        dwy[3] = _mm256_mul_pd(half, f2);
-      }
+      bspline4_avx2(fx, wx, dwx);
+      bspline4_avx2(fy, wy, dwy);
       const __m128i xi = _mm256_cvttpd_epi32(x0), yi = _mm256_cvttpd_epi32(y0);
       const __m128i idx0 = _mm_add_epi32(_mm_mullo_epi32(_mm_sub_epi32(yi, _mm_set1_epi32(1)), wv),
                                          _mm_sub_epi32(xi, _mm_set1_epi32(1)));
