@@ -116,6 +116,31 @@ class ReprojectionProblem(ResidualProblem):
         Y = Y + Lb[rep, 3:]
         return obs - m.project(Y), None, None, sizes
 
+    def native_spec(self, blocks):
+        """What the compiled LM run (:mod:`raycal.solver.lm_native`) needs to evaluate this
+        problem on ``blocks``: the model's compiled kernel and the stacked points; ``None``
+        where it cannot (a subclass with other residuals, point covariances, a model without
+        a compiled reprojection kernel)."""
+        if type(self).evaluate_stacked is not ReprojectionProblem.evaluate_stacked and \
+                not hasattr(self, "native_warp"):
+            return None
+        if type(self).normalize_global is not ResidualProblem.normalize_global or \
+                type(self).normalize_local is not ReprojectionProblem.normalize_local:
+            return None
+        if any(self.W[b] is not None for b in blocks) or not blocks:
+            return None
+        kern = getattr(self._m, "reprojection_kernel", None)
+        kk = kern() if kern is not None else None
+        if kk is None:
+            return None
+        X, q, sizes, _ = self._stack(list(blocks))
+        out = {"kind": kk[0], "unrestricted": kk[1], "n_params": self._m.n_params,
+               "field": np.array(self._m.field(), dtype=np.float64), "X": X, "q": q,
+               "sizes": sizes}
+        if hasattr(self, "native_warp"):
+            out["Bw"], out["wcol"] = self.native_warp(list(blocks))
+        return out
+
     def evaluate(self, g, L, jac, blocks=None):
         blocks = list(range(self.n_blocks)) if blocks is None else list(blocks)
         r, Jg, Jl, sizes = self.evaluate_stacked(g, L, jac, blocks)

@@ -113,6 +113,11 @@ class WarpProblem(ReprojectionProblem):
             self._wval = (np.concatenate(Bs), np.concatenate(cols))
         return self._wval
 
+    def native_warp(self, blocks):
+        """The warp basis and columns of ``blocks`` for the compiled LM run
+        (:meth:`ReprojectionProblem.native_spec`)."""
+        return self._stack_warp(blocks)
+
     def evaluate_stacked(self, g, L, jac, blocks=None):
         blocks = list(range(self.n_blocks)) if blocks is None else list(blocks)
         ng = self.n_global

@@ -98,6 +98,16 @@ class NativeCentral:
         ``None`` where the class has none."""
         return None
 
+    def reprojection_kernel(self):
+        """``(kind, unrestricted)`` of the compiled reprojection kernel that evaluates this
+        model (the same one :meth:`reproject_posed` calls; the compiled LM run of
+        :mod:`raycal.solver.lm_native` takes it), or ``None``."""
+        nat = get()
+        spec = self._native_reproject_kind() if nat is not None else None
+        if spec is None or not hasattr(nat, "reproject"):
+            return None
+        return int(spec[0]), not self.domain_enforced
+
     def reproject_posed(self, L, X, rep, q, jacobians=False, warp=None):
         """Residuals ``q − π(R(r_b) X' + t_b)`` of object points ``X (N, 3)`` in the poses
         ``L (B, 6)`` (``rep (N,)``: each point's pose row), ``X' = X + B w`` with

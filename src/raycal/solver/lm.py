@@ -26,6 +26,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import loss as _loss
+from . import lm_native as _lm_native
 from .problem import ResidualProblem, Solution
 
 try:  # pragma: no cover - depends on the build
@@ -320,11 +321,26 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
     nf = int(free.sum())
     lo, hi = (np.full(ng, -np.inf), np.full(ng, np.inf)) if bounds is None else bounds
     active = np.ones(problem.n_blocks, bool) if active is None else active
-    st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free, raw=raw)
     lam = lam0
+    it0 = 1
+    # the compiled loop where the problem and the loss allow it (lm_native: the same iterate)
+    nat = _lm_native.run(problem, g, L, free=free, lo=lo, hi=hi, active=active, masks=masks,
+                         loss=loss, loss_scale=loss_scale, sigma=sigma, max_iter=max_iter,
+                         tol=tol, lam=lam0) if masks is not None else None
+    if nat is not None:
+        g2, L2, it_n, conv_n, lam_n, fallback = nat
+        moved = not (np.array_equal(g2, g) and np.array_equal(L2, L, equal_nan=True))
+        g, L = g2, L2
+        st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free,
+                       raw=None if moved else raw)
+        if not fallback:
+            return g, L, st, it_n, conv_n
+        lam, it0 = lam_n, it_n         # a failed factorisation: the Python fallbacks go on
+    else:
+        st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free, raw=raw)
     converged = False
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(it0, max_iter + 1):
         try:
             dg, dl, pred = _step(problem, st, lam, nf, nl)
         except np.linalg.LinAlgError:      # damped system not solvable in float64: more damping

@@ -1,0 +1,428 @@
+// One robust Levenberg–Marquardt run of the calibration problem (reprojection residuals of
+// object points in per-view poses, src/raycal/calibrate/problem.py ReprojectionProblem) without
+// a return to Python per iteration: the loop of src/raycal/solver/lm.py levenberg_marquardt
+// with its evaluation (_evaluate: residual norms, used points, robust cost and IRLS weights,
+// normal-equation assembly) and damped Schur step (_step) in the same arithmetic, operation by
+// operation, so that it reaches the same iterate as the Python loop (tests/test_native_lm.py).
+//
+// Not covered (the caller runs the Python loop instead): whitening (point covariances), losses
+// other than linear and Huber. Where a Cholesky factorisation of the damped system fails, the
+// run stops with status kFallback and the caller continues in Python (its pseudo-inverse and
+// least-squares fallbacks) from the returned iterate, damping and iteration.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+#include "raycal/reprojection.hpp"
+
+namespace raycal {
+namespace lm {
+
+// numpy's pairwise summation of a contiguous float64 array (np.add.reduce: initial 0, blocks of
+// 8 partial sums up to 128 elements, halves above), so that a cost sums to numpy's bits.
+inline double pairwise_sum(const double* a, size_t n) {
+  if (n < 8) {
+    double res = 0.;
+    for (size_t i = 0; i < n; ++i) res += a[i];
+    return res;
+  }
+  if (n <= 128) {
+    double r[8];
+    for (int j = 0; j < 8; ++j) r[j] = a[j];
+    size_t i = 8;
+    for (; i < n - (n % 8); i += 8)
+      for (int j = 0; j < 8; ++j) r[j] += a[i + j];
+    double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+    for (; i < n; ++i) res += a[i];
+    return res;
+  }
+  size_t n2 = n / 2;
+  n2 -= n2 % 8;
+  return pairwise_sum(a, n2) + pairwise_sum(a + n2, n - n2);
+}
+
+// In-place Cholesky L Lᵀ of an n×n SPD matrix (lower triangle; false if not SPD) and the solve:
+// the factorisation of cpp/python/_normal.cpp schur_step.
+inline bool cholesky(double* a, size_t n) {
+  for (size_t j = 0; j < n; ++j) {
+    double d = a[j * n + j];
+    for (size_t k = 0; k < j; ++k) d -= a[j * n + k] * a[j * n + k];
+    if (!(d > 0) || !std::isfinite(d)) return false;
+    d = std::sqrt(d);
+    a[j * n + j] = d;
+    for (size_t i = j + 1; i < n; ++i) {
+      double s = a[i * n + j];
+      for (size_t k = 0; k < j; ++k) s -= a[i * n + k] * a[j * n + k];
+      a[i * n + j] = s / d;
+    }
+  }
+  return true;
+}
+
+inline void chol_solve(const double* a, size_t n, double* x) {
+  for (size_t i = 0; i < n; ++i) {
+    double s = x[i];
+    for (size_t k = 0; k < i; ++k) s -= a[i * n + k] * x[k];
+    x[i] = s / a[i * n + i];
+  }
+  for (size_t i = n; i-- > 0;) {
+    double s = x[i];
+    for (size_t k = i + 1; k < n; ++k) s -= a[k * n + i] * x[k];
+    x[i] = s / a[i * n + i];
+  }
+}
+
+constexpr int kNl = 6;          // pose parameters per view
+constexpr int kMaxParams = 24;  // model parameters (reproject_point's Jt buffer)
+
+// The problem: the points of the evaluated (active) views stacked view after view.
+struct Problem {
+  int kind = 0;                 // 0: untilted Brown family, 1: Kannala–Brandt
+  int n_params = 0;             // model parameters: g[0, n_params)
+  int n_global = 0;             // model then board-warp parameters (warp.py WarpProblem)
+  size_t nwp = 0;               // warp parameters per target (0: no warp)
+  const double* Bw = nullptr;   // (n, 3, nwp) per-point warp basis
+  const int64_t* wcol = nullptr;  // (n,) offset of the point's target in the warp vector, -1 none
+  bool unrestricted = false;
+  central::Field field;
+  size_t n = 0;                 // points
+  const double* X = nullptr;    // (n, 3)
+  const double* q = nullptr;    // (n, 2)
+  const uint8_t* mask = nullptr;  // (n,) the inlier masks
+  std::vector<int64_t> blocks;  // the evaluated views (rows of L), in order
+  std::vector<int64_t> starts;  // (blocks + 1) row offsets
+  std::vector<int64_t> free;    // free global columns
+  std::vector<double> lo, hi;   // bounds (ng)
+  int loss = 0;                 // 0 linear, 1 Huber
+  double c = 2.0, sigma = 1.0;
+};
+
+// Residuals, used points, cost and the normal-equation pieces at one point (lm.py _State).
+struct State {
+  std::vector<double> r, Jg, Jl, wn, w;
+  double cost = 0;
+  int64_t n = 0;
+  std::vector<double> A, bg, Bb, Db, lb;  // Bb/Db/lb: the views with used points (pb)
+  std::vector<int64_t> pb;                // indices into Problem::blocks
+};
+
+inline void evaluate(const Problem& pr, const double* g, const double* L, State& st) {
+  const int np = pr.n_params, ng = pr.n_global;
+  const size_t nwp = pr.nwp;
+  const double* wv = g + np;
+  const size_t n = pr.n, nf = pr.free.size(), P = pr.blocks.size();
+  st.r.assign(2 * n, 0.0);
+  st.Jg.assign(2 * ng * n, 0.0);
+  st.Jl.assign(12 * n, 0.0);
+  st.wn.assign(n, 0.0);
+  st.w.assign(n, 0.0);
+  central::BrownCamera bc;
+  central::KannalaBrandtCamera kc;
+  if (pr.kind == 0) {
+    double coef[18] = {0};
+    for (int i = 0; i < np; ++i) coef[i] = g[i];
+    bc = central::BrownCamera::make(coef, false);
+    bc.field = pr.field;
+  } else {
+    kc = central::KannalaBrandtCamera::make(g, -1.0);
+    kc.field = pr.field;
+  }
+  const bool unr = pr.unrestricted;
+  auto proj = [&](const double* Pc, double* uv, double* JP, double* Jt) {
+    if (pr.kind == 0) central::brown_project_jac(bc, np, Pc, uv, JP, Jt, unr);
+    else central::kb_project_jac(kc, Pc, uv, JP, Jt);
+  };
+  std::vector<double> rh;      // ρ of the used points, in order
+  rh.reserve(n);
+  std::vector<int64_t> nuse(P, 0);
+  st.cost = 0.0;
+  st.n = 0;
+  const double s2 = pr.sigma * pr.sigma;
+  for (size_t b = 0; b < P; ++b) {
+    const double* Lb = L + 6 * pr.blocks[b];
+    const central::PoseRotation rot = central::pose_rotation(Lb);
+    const size_t r0 = rh.size();
+    for (int64_t k = pr.starts[b]; k < pr.starts[b + 1]; ++k) {
+      double JPR[6];
+      double Xo[3] = {pr.X[3 * k], pr.X[3 * k + 1], pr.X[3 * k + 2]};
+      const double* Bk = nullptr;
+      int64_t wc = -1;
+      if (nwp && pr.wcol[k] >= 0) {     // the warped object point (as _models.reproject)
+        wc = pr.wcol[k];
+        Bk = pr.Bw + 3 * nwp * k;
+        for (int i = 0; i < 3; ++i)
+          for (size_t j = 0; j < nwp; ++j) Xo[i] += Bk[nwp * i + j] * wv[wc + j];
+      }
+      double* rk = &st.r[2 * k];
+      double* jg = &st.Jg[2 * ng * k];
+      double* jl = &st.Jl[12 * k];
+      central::reproject_point(proj, np, ng, rot, Lb + 3, Xo, pr.q + 2 * k, rk, jg, jl, JPR);
+      if (wc >= 0)
+        for (int i = 0; i < 2; ++i)
+          for (size_t j = 0; j < nwp; ++j) {
+            double s = 0;
+            for (int l = 0; l < 3; ++l) s += JPR[3 * i + l] * Bk[nwp * l + j];
+            jg[i * ng + np + wc + j] = -s;
+          }
+      // |r| as np.linalg.norm(axis=1): sqrt(0 + r0² + r1²)
+      const double wn = std::sqrt(rk[0] * rk[0] + rk[1] * rk[1]);
+      st.wn[k] = wn;
+      bool use = pr.mask[k] && std::isfinite(wn);
+      for (int i = 0; use && i < 2 * ng; ++i) use = std::isfinite(jg[i]);
+      for (int i = 0; use && i < 12; ++i) use = std::isfinite(jl[i]);
+      if (!use) continue;
+      const double t = wn / pr.sigma;
+      const double s = t * t;
+      double rho = s, wt = 1.0;
+      if (pr.loss == 1) {
+        const double rs = std::sqrt(s);
+        rho = rs <= pr.c ? s : 2.0 * pr.c * rs - pr.c * pr.c;
+        wt = rs <= pr.c ? 1.0 : pr.c / std::max(rs, 1e-300);
+      }
+      rh.push_back(rho);
+      st.w[k] = wt;
+      ++nuse[b];
+    }
+    st.cost += s2 * pairwise_sum(rh.data() + r0, rh.size() - r0);
+    st.n += nuse[b];
+  }
+  // the assembly of cpp/python/_normal.cpp (accumulate<false>), over the views with used points
+  st.pb.clear();
+  for (size_t b = 0; b < P; ++b)
+    if (nuse[b] > 0) st.pb.push_back(static_cast<int64_t>(b));
+  const size_t Q = st.pb.size(), nl = kNl;
+  st.A.assign(nf * nf, 0.0);
+  st.bg.assign(nf, 0.0);
+  st.Bb.assign(Q * nf * nl, 0.0);
+  st.Db.assign(Q * nl * nl, 0.0);
+  st.lb.assign(Q * nl, 0.0);
+  double *a = st.A.data(), *gv = st.bg.data();
+  std::vector<double> tg(2 * nf), tl(2 * nl), tr(2);
+  for (size_t qb = 0; qb < Q; ++qb) {
+    const size_t b = static_cast<size_t>(st.pb[qb]);
+    double *Bk = st.Bb.data() + qb * nf * nl, *Dk = st.Db.data() + qb * nl * nl,
+           *lk = st.lb.data() + qb * nl;
+    for (int64_t k = pr.starts[b]; k < pr.starts[b + 1]; ++k) {
+      const double wk = st.w[k];
+      if (!(wk > 0)) continue;
+      const double sw = std::sqrt(wk);
+      const double* G = &st.Jg[2 * ng * k];
+      const double* Lk = &st.Jl[12 * k];
+      for (size_t i = 0; i < 2; ++i) {
+        tr[i] = sw * st.r[2 * k + i];
+        for (size_t j = 0; j < nf; ++j) tg[i * nf + j] = sw * G[i * ng + pr.free[j]];
+        for (size_t j = 0; j < nl; ++j) tl[i * nl + j] = sw * Lk[i * nl + j];
+      }
+      for (size_t i = 0; i < 2; ++i) {
+        const double* gi = &tg[i * nf];
+        const double* li = &tl[i * nl];
+        const double ri = tr[i];
+        for (size_t p = 0; p < nf; ++p) {
+          const double gp = gi[p];
+          double* ap = a + p * nf;
+          for (size_t qq = p; qq < nf; ++qq) ap[qq] += gp * gi[qq];
+          gv[p] -= gp * ri;
+          double* bp = Bk + p * nl;
+          for (size_t qq = 0; qq < nl; ++qq) bp[qq] += gp * li[qq];
+        }
+        for (size_t p = 0; p < nl; ++p) {
+          const double lp = li[p];
+          double* dp = Dk + p * nl;
+          for (size_t qq = p; qq < nl; ++qq) dp[qq] += lp * li[qq];
+          lk[p] -= lp * ri;
+        }
+      }
+    }
+    for (size_t p = 0; p < nl; ++p)
+      for (size_t qq = 0; qq < p; ++qq) Dk[p * nl + qq] = Dk[qq * nl + p];
+  }
+  for (size_t p = 0; p < nf; ++p)
+    for (size_t qq = 0; qq < p; ++qq) a[p * nf + qq] = a[qq * nf + p];
+}
+
+// The damped Schur step of _normal.cpp schur_step; false where a factorisation fails.
+inline bool schur_step(const State& st, size_t nf, double lam, std::vector<double>& dg,
+                       std::vector<double>& dl, double& pred_out) {
+  const size_t P = st.pb.size(), nl = kNl;
+  const double *a = st.A.data(), *g = st.bg.data(), *B = st.Bb.data(), *D = st.Db.data(),
+               *l = st.lb.data();
+  dg.assign(nf, 0.0);
+  dl.assign(P * nl, 0.0);
+  double *x = dg.data(), *y = dl.data();
+  double pred = 0.0, dlam = 0.0;
+  std::vector<double> S(nf * nf), rhs(g, g + nf), dA(nf), Dinv(P * nl * nl), Dc(nl * nl),
+      BD(nf * nl);
+  for (size_t i = 0; i < nf; ++i) dA[i] = a[i * nf + i];
+  for (size_t i = 0; i < nf * nf; ++i) S[i] = a[i];
+  for (size_t i = 0; i < nf; ++i) S[i * nf + i] += lam * dA[i] + 1e-12 * std::max(dA[i], 1e-300);
+  for (size_t b = 0; b < P; ++b) {
+    const double* Dk = D + b * nl * nl;
+    double mx = -INFINITY;
+    for (size_t i = 0; i < nl; ++i) mx = std::max(mx, Dk[i * nl + i]);
+    const double fl = 1e-12 * std::max(mx, 1e-300);
+    for (size_t i = 0; i < nl * nl; ++i) Dc[i] = Dk[i];
+    for (size_t i = 0; i < nl; ++i) Dc[i * nl + i] += lam * Dk[i * nl + i] + fl;
+    if (!cholesky(Dc.data(), nl)) return false;
+    double* Di = Dinv.data() + b * nl * nl;
+    for (size_t j = 0; j < nl; ++j) {
+      double e[kNl];
+      for (size_t i = 0; i < nl; ++i) e[i] = i == j ? 1.0 : 0.0;
+      chol_solve(Dc.data(), nl, e);
+      for (size_t i = 0; i < nl; ++i) Di[i * nl + j] = e[i];
+    }
+    const double* Bk = B + b * nf * nl;
+    for (size_t i = 0; i < nf; ++i)
+      for (size_t j = 0; j < nl; ++j) {
+        double s = 0;
+        for (size_t k = 0; k < nl; ++k) s += Bk[i * nl + k] * Di[k * nl + j];
+        BD[i * nl + j] = s;
+      }
+    const double* lk = l + b * nl;
+    for (size_t i = 0; i < nf; ++i) {
+      double r = 0;
+      for (size_t k = 0; k < nl; ++k) r += BD[i * nl + k] * lk[k];
+      rhs[i] -= r;
+      for (size_t j = 0; j < nf; ++j) {
+        double s = 0;
+        for (size_t k = 0; k < nl; ++k) s += BD[i * nl + k] * Bk[j * nl + k];
+        S[i * nf + j] -= s;
+      }
+    }
+  }
+  if (nf) {
+    std::vector<double> dd(nf);
+    for (size_t i = 0; i < nf; ++i) dd[i] = std::sqrt(std::max(S[i * nf + i], 1e-300));
+    for (size_t i = 0; i < nf; ++i)
+      for (size_t j = 0; j < nf; ++j) {
+        S[i * nf + j] = S[i * nf + j] / dd[i] / dd[j];
+        if (!std::isfinite(S[i * nf + j])) return false;
+      }
+    if (!cholesky(S.data(), nf)) return false;
+    for (size_t i = 0; i < nf; ++i) x[i] = rhs[i] / dd[i];
+    chol_solve(S.data(), nf, x);
+    for (size_t i = 0; i < nf; ++i) x[i] /= dd[i];
+  }
+  for (size_t i = 0; i < nf; ++i) {
+    pred += x[i] * g[i];
+    dlam += x[i] * (lam * dA[i] * x[i]);
+  }
+  for (size_t b = 0; b < P; ++b) {
+    const double *Bk = B + b * nf * nl, *lk = l + b * nl, *Di = Dinv.data() + b * nl * nl;
+    double v[kNl];
+    for (size_t j = 0; j < nl; ++j) {
+      double s = lk[j];
+      for (size_t i = 0; i < nf; ++i) s -= Bk[i * nl + j] * x[i];
+      v[j] = s;
+    }
+    for (size_t i = 0; i < nl; ++i) {
+      double s = 0;
+      for (size_t j = 0; j < nl; ++j) s += Di[i * nl + j] * v[j];
+      y[b * nl + i] = s;
+      pred += s * lk[i];
+    }
+  }
+  pred_out = 0.5 * (pred + dlam);
+  return true;
+}
+
+// problem.py wrap_rotvec on every row of L (B, 6): rotation angle into [0, π]
+inline void wrap_rotvecs(double* L, size_t B) {
+  const double pi = 3.141592653589793;
+  for (size_t b = 0; b < B; ++b) {
+    double* r = L + 6 * b;
+    const double th = std::sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+    if (th > pi) {
+      const double tw = std::fmod(th + pi, 2 * pi) - pi;
+      const double f = tw / th;
+      for (int i = 0; i < 3; ++i) r[i] = r[i] * f;
+    }
+  }
+}
+
+enum Status { kDone = 0, kFallback = 1 };
+
+struct Run {
+  int it = 0;
+  bool converged = false;
+  double lam = 0;
+  Status status = kDone;
+};
+
+// levenberg_marquardt of lm.py from iteration `it0` (1 at the start) with damping lam.
+inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L, size_t B,
+               const std::vector<uint8_t>& active, int max_iter, double tol, double lam,
+               int it0 = 1) {
+  const size_t nf = pr.free.size(), nl = kNl;
+  State st, sn;
+  evaluate(pr, g.data(), L.data(), st);
+  Run out;
+  out.lam = lam;
+  std::vector<double> dg, dl, gn(g.size()), Ln(L.size());
+  double pred = 0;
+  int it = it0 - 1;
+  for (it = it0; it <= max_iter; ++it) {
+    if (!schur_step(st, nf, lam, dg, dl, pred)) {
+      out.status = kFallback;
+      out.it = it;
+      out.lam = lam;
+      return out;
+    }
+    bool fin = true;
+    for (double v : dg) fin = fin && std::isfinite(v);
+    for (double v : dl) fin = fin && std::isfinite(v);
+    if (!fin) {
+      lam *= 5.0;
+      if (lam > 1e12) break;
+      continue;
+    }
+    gn = g;
+    for (size_t j = 0; j < nf; ++j) gn[pr.free[j]] += dg[j];
+    for (size_t j = 0; j < gn.size(); ++j) {  // np.clip(g, lo, hi)
+      double v = gn[j];
+      v = v < pr.lo[j] ? pr.lo[j] : v;
+      v = v > pr.hi[j] ? pr.hi[j] : v;
+      gn[j] = v;
+    }
+    Ln = L;
+    for (size_t qb = 0; qb < st.pb.size(); ++qb) {
+      double* row = &Ln[6 * pr.blocks[st.pb[qb]]];
+      for (size_t i = 0; i < nl; ++i) row[i] += dl[qb * nl + i];
+    }
+    wrap_rotvecs(Ln.data(), B);
+    bool ok = true;
+    for (double v : gn) ok = ok && std::isfinite(v);
+    for (size_t b = 0; ok && b < B; ++b)
+      if (active[b])
+        for (size_t i = 0; i < nl; ++i) ok = ok && std::isfinite(Ln[6 * b + i]);
+    if (ok) {
+      evaluate(pr, gn.data(), Ln.data(), sn);
+      ok = std::isfinite(sn.cost) && sn.cost <= st.cost && sn.n == st.n;
+    }
+    if (ok) {
+      const double rel = (st.cost - sn.cost) / std::max(st.cost, 1e-300);
+      g.swap(gn);
+      L.swap(Ln);
+      std::swap(st, sn);
+      lam = std::max(lam / 3.0, 1e-12);
+      if (rel < tol || (pred <= tol * std::max(st.cost, 1e-300))) {
+        out.converged = true;
+        break;
+      }
+    } else {
+      lam *= 5.0;
+      if (lam > 1e12) {
+        out.converged = pred <= 1e-10 * std::max(st.cost, 1e-300);
+        break;
+      }
+    }
+  }
+  out.it = std::min(it, max_iter);
+  out.lam = lam;
+  return out;
+}
+
+}  // namespace lm
+}  // namespace raycal

@@ -1,0 +1,55 @@
+"""The compiled Levenberg–Marquardt run (``raycal.core._lm``, ``cpp/include/raycal/
+lm_reprojection.hpp``): :func:`~raycal.solver.lm.levenberg_marquardt`'s loop without a return to
+Python per iteration, for problems that describe themselves to the kernel (``native_spec``:
+the calibration problem with a compiled model, no point covariances) and the linear and Huber
+losses. The same arithmetic as the Python loop, so the same iterate (``tests/test_native_lm.py``);
+``RAYCAL_NATIVE=0`` or an unbuilt module leaves the Python loop (the reference) in charge.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+try:  # pragma: no cover - depends on the build
+    from ..core import _lm
+except ImportError:  # pragma: no cover
+    _lm = None
+if os.environ.get("RAYCAL_NATIVE", "1") == "0":
+    _lm = None
+
+_LOSSES = {"linear": 0, "huber": 1}
+
+
+def run(problem, g, L, *, free, lo, hi, active, masks, loss, loss_scale, sigma, max_iter, tol,
+        lam):
+    """``(g, L, iterations, converged, lam, fallback)`` of the compiled run, or ``None`` where
+    it does not apply (the caller runs the Python loop). ``fallback``: a damped system failed
+    to factorise at iteration ``iterations``; the caller continues from there in Python."""
+    if _lm is None or loss not in _LOSSES or problem.n_local != 6:
+        return None
+    spec_f = getattr(problem, "native_spec", None)
+    if spec_f is None:
+        return None
+    blocks = [b for b in range(problem.n_blocks) if active[b]]
+    spec = spec_f(blocks)
+    if spec is None:
+        return None
+    X, q, sizes = spec["X"], spec["q"], spec["sizes"]
+    mask = (np.concatenate([np.asarray(masks[b], bool) for b in blocks]) if blocks
+            else np.zeros(0, bool))
+    if len(mask) != len(X):
+        return None
+    starts = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+    g2, L2, it, conv, lam, status = _lm.run(
+        int(spec["kind"]), int(spec["n_params"]), np.ascontiguousarray(spec["field"], np.float64),
+        bool(spec["unrestricted"]), np.ascontiguousarray(g, np.float64),
+        np.ascontiguousarray(lo, np.float64), np.ascontiguousarray(hi, np.float64),
+        np.flatnonzero(free).astype(np.int64), np.ascontiguousarray(L, np.float64),
+        np.ascontiguousarray(X, np.float64), np.ascontiguousarray(q, np.float64),
+        mask.astype(np.uint8), np.asarray(blocks, np.int64), starts,
+        np.asarray(active, bool).astype(np.uint8), _LOSSES[loss], float(loss_scale),
+        float(sigma), int(max_iter), float(tol), float(lam), 1, int(problem.n_global),
+        np.ascontiguousarray(spec.get("Bw", np.zeros((0, 0))), np.float64),
+        np.ascontiguousarray(spec.get("wcol", np.zeros(0, np.int64)), np.int64))
+    return g2, L2, int(it), bool(conv), float(lam), status == 1

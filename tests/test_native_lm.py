@@ -1,0 +1,98 @@
+"""The compiled Levenberg–Marquardt run (``raycal.core._lm``, cpp/include/raycal/lm_reprojection.hpp,
+src/raycal/solver/lm_native.py) against the Python loop of ``levenberg_marquardt`` (the reference):
+the same iterate bit for bit — parameters, poses, cost, iteration count, convergence — on real
+corners (the OCamCalib subset of tests/data/real), Huber and plain least squares, with masked
+points, an inactive view, the board-warp problem, and a NaN-producing start (points behind the
+camera) where the compiled kernel must refuse steps exactly as the Python loop does."""
+import numpy as np
+import pytest
+
+from raycal import observations
+from raycal.calibrate import _view_data
+from raycal.calibrate.problem import ReprojectionProblem
+from raycal.calibrate.warp import WarpProblem, warp_layout
+from raycal.models import registry
+from raycal.solver import lm, lm_native
+
+pytestmark = pytest.mark.skipif(lm_native._lm is None, reason="raycal.core._lm not built")
+
+
+def _start(real_data, cam, model, rng):
+    obs = observations.load(real_data / "ocamcalib" / cam / "urban_subpixel.obs.json")
+    data = _view_data(obs)
+    m = registry.get(model).example_model()
+    # a start near a plausible camera: focal from the image size, poses in front of it
+    w, h = obs.image_size
+    m.params[:4] = [w / 3, w / 3, w / 2, h / 2]
+    L = np.zeros((len(data), 6))
+    L[:, :3] = rng.normal(0, 0.05, (len(data), 3))
+    L[:, 5] = 0.5
+    return obs, data, m.unrestricted() if model != "kannala-brandt" else m, L
+
+
+def _both(prob, g0, L0, **kw):
+    out = []
+    keep = lm_native._lm
+    for nat in (True, False):
+        lm_native._lm = keep if nat else None
+        try:
+            g, L, st, it, conv = lm.levenberg_marquardt(prob, g0, L0, **kw)
+        finally:
+            lm_native._lm = keep
+        out.append((g, L, st.cost, st.n, it, conv))
+    return out
+
+
+def _same(a, b):
+    assert a[4] == b[4] and a[5] == b[5]          # iterations, converged
+    assert a[2] == b[2] and a[3] == b[3]          # cost, used points: the same bits
+    assert np.array_equal(a[0], b[0])
+    assert np.array_equal(a[1], b[1], equal_nan=True)
+
+
+@pytest.mark.parametrize("cam,model", [("Ladybug", "pinhole"), ("Ladybug", "rational"),
+                                       ("Fisheye2", "kannala-brandt")])
+@pytest.mark.parametrize("loss", ["huber", "linear"])
+def test_compiled_run_is_the_python_loop(real_data, rng, cam, model, loss):
+    obs, data, m, L0 = _start(real_data, cam, model, rng)
+    prob = ReprojectionProblem(m, data)
+    assert prob.native_spec(list(range(len(data)))) is not None    # the compiled path runs
+    active = np.ones(len(data), bool)
+    active[1] = False
+    masks = [np.ones(len(d[0]), bool) for d in data]
+    masks[0][:5] = False
+    a, b = _both(prob, m.params, L0, active=active, masks=masks, loss=loss, sigma=0.5,
+                 max_iter=60, bounds=m.bounds())
+    _same(a, b)
+    assert a[4] > 3                                  # a real descent, not a no-op
+
+
+def test_compiled_run_with_board_warp(real_data, rng):
+    obs, data, m, L0 = _start(real_data, "Ladybug", "pinhole", rng)
+    offs, pv = warp_layout(obs, np.ones(len(data), bool))
+    prob = WarpProblem(m, data, pv, 2 * len(offs))
+    assert prob.native_spec(list(range(len(data)))) is not None
+    g0 = np.concatenate([m.params, np.full(2 * len(offs), 1e-3)])
+    masks = [np.ones(len(d[0]), bool) for d in data]
+    a, b = _both(prob, g0, L0, active=np.ones(len(data), bool), masks=masks, loss="huber",
+                 sigma=0.5, max_iter=60)
+    _same(a, b)
+
+
+def test_compiled_run_refuses_steps_like_python(real_data, rng):
+    # one view starts behind the camera: its points have no residual (NaN), steps that would
+    # change the used set are refused by both loops
+    obs, data, m, L0 = _start(real_data, "Fisheye2", "kannala-brandt", rng)
+    L0[2, 5] = -0.05                   # the board through the camera's plane
+    prob = ReprojectionProblem(m, data)
+    masks = [np.ones(len(d[0]), bool) for d in data]
+    a, b = _both(prob, m.params, L0, active=np.ones(len(data), bool), masks=masks, loss="huber",
+                 sigma=0.5, max_iter=40)
+    _same(a, b)
+    assert 0 < a[3] < sum(len(d[0]) for d in data)      # some points had no residual
+
+
+def test_covariances_keep_the_python_loop(real_data, rng):
+    obs, data, m, L0 = _start(real_data, "Ladybug", "pinhole", rng)
+    data = [(X, q, np.broadcast_to(np.eye(2) * 0.04, (len(q), 2, 2))) for X, q, _ in data]
+    assert ReprojectionProblem(m, data).native_spec([0, 1]) is None
