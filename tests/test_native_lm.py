@@ -96,3 +96,24 @@ def test_covariances_keep_the_python_loop(real_data, rng):
     obs, data, m, L0 = _start(real_data, "Ladybug", "pinhole", rng)
     data = [(X, q, np.broadcast_to(np.eye(2) * 0.04, (len(q), 2, 2))) for X, q, _ in data]
     assert ReprojectionProblem(m, data).native_spec([0, 1]) is None
+
+
+@pytest.mark.parametrize("cam,model", [("Ladybug", "rational"), ("Fisheye2", "kannala-brandt")])
+def test_compiled_ray_fit_is_the_python_loop(real_data, cam, model):
+    # the model fit to the initial rays (init.fit_model_to_rays: one block, no poses)
+    from raycal.calibrate.init import fit_model_to_rays, generic_init
+    obs = observations.load(real_data / "ocamcalib" / cam / "urban_subpixel.obs.json")
+    views = [(obs.object_points(v), np.asarray(v.pixels, float)) for v in obs.views]
+    poly, _ = generic_init(views, obs.image_size)
+    q = np.concatenate([p for _, p in views])
+    out = []
+    keep = lm_native._lm
+    for nat in (True, False):
+        lm_native._lm = keep if nat else None
+        try:
+            m, rms = fit_model_to_rays(registry.get(model), obs.image_size, q, poly.rays(q),
+                                       centre=poly.c, focal=poly.focal_px)
+        finally:
+            lm_native._lm = keep
+        out.append((m.params, rms))
+    assert np.array_equal(out[0][0], out[1][0]) and out[0][1] == out[1][1]

@@ -18,12 +18,12 @@ using InI = nb::ndarray<const int64_t, nb::ndim<1>, nb::c_contig, nb::device::cp
 using InB = nb::ndarray<const uint8_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
 using Out = nb::ndarray<nb::numpy, double>;
 
-static Out owned(const std::vector<double>& v, size_t rows, size_t cols) {
+static Out owned(const std::vector<double>& v, std::initializer_list<size_t> shape) {
   double* data = new double[std::max<size_t>(v.size(), 1)];
   std::copy(v.begin(), v.end(), data);
   nb::capsule owner(data, [](void* p) noexcept { delete[] static_cast<double*>(p); });
-  size_t shape[2] = {rows, cols};
-  return cols ? Out(data, 2, shape, owner) : Out(data, 1, shape, owner);
+  std::vector<size_t> sh(shape);
+  return Out(data, sh.size(), sh.data(), owner);
 }
 
 NB_MODULE(_lm, m) {
@@ -41,7 +41,9 @@ NB_MODULE(_lm, m) {
     const size_t ng = static_cast<size_t>(n_global);
     if (g0.ndim() != 1 || g0.shape(0) != ng || lo.shape(0) != ng || hi.shape(0) != ng)
       throw std::invalid_argument("g, lo, hi must have n_global entries");
-    if (L0.ndim() != 2 || L0.shape(1) != 6) throw std::invalid_argument("L must have shape (B, 6)");
+    if (L0.ndim() != 2 || (L0.shape(1) != 6 && L0.shape(1) != 0))
+      throw std::invalid_argument("L must have shape (B, 6) or (B, 0)");
+    const size_t nl = L0.shape(1);
     const size_t B = L0.shape(0), n = X.shape(0);
     if (X.ndim() != 2 || X.shape(1) != 3 || q.ndim() != 2 || q.shape(0) != n || q.shape(1) != 2 ||
         mask.shape(0) != n || active.shape(0) != B || starts.shape(0) != blocks.shape(0) + 1)
@@ -68,6 +70,7 @@ NB_MODULE(_lm, m) {
     pr.field.cy = field.data()[1];
     pr.field.r = field.data()[2];
     pr.n = n;
+    pr.nl = nl;
     pr.X = X.data();
     pr.q = q.data();
     pr.mask = mask.data();
@@ -87,14 +90,14 @@ NB_MODULE(_lm, m) {
     pr.loss = loss;
     pr.c = c;
     pr.sigma = sigma;
-    std::vector<double> g(g0.data(), g0.data() + ng), L(L0.data(), L0.data() + 6 * B);
+    std::vector<double> g(g0.data(), g0.data() + ng), L(L0.data(), L0.data() + nl * B);
     std::vector<uint8_t> act(active.data(), active.data() + B);
     rl::Run out;
     {
       nb::gil_scoped_release rel;
       out = rl::run(pr, g, L, B, act, max_iter, tol, lam, it0);
     }
-    return nb::make_tuple(owned(g, ng, 0), owned(L, B, 6), out.it, out.converged, out.lam,
+    return nb::make_tuple(owned(g, {ng}), owned(L, {B, nl}), out.it, out.converged, out.lam,
                           static_cast<int>(out.status));
   }, "kind"_a, "n_params"_a, "field"_a, "unrestricted"_a, "g"_a, "lo"_a, "hi"_a, "free"_a,
      "L"_a, "X"_a, "q"_a, "mask"_a, "blocks"_a, "starts"_a, "active"_a, "loss"_a, "c"_a,

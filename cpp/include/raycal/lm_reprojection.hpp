@@ -96,6 +96,8 @@ struct Problem {
   std::vector<int64_t> starts;  // (blocks + 1) row offsets
   std::vector<int64_t> free;    // free global columns
   std::vector<double> lo, hi;   // bounds (ng)
+  size_t nl = kNl;              // local parameters per block: 6 (a pose per view) or 0 (one
+                                // block of points in the camera frame: init.py _RayFitProblem)
   int loss = 0;                 // 0 linear, 1 Huber
   double c = 2.0, sigma = 1.0;
 };
@@ -142,7 +144,8 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
   st.n = 0;
   const double s2 = pr.sigma * pr.sigma;
   for (size_t b = 0; b < P; ++b) {
-    const double* Lb = L + 6 * pr.blocks[b];
+    static const double zero[6] = {0, 0, 0, 0, 0, 0};
+    const double* Lb = pr.nl ? L + 6 * pr.blocks[b] : zero;   // nl = 0: R = I, t = 0 exactly
     const central::PoseRotation rot = central::pose_rotation(Lb);
     const size_t r0 = rh.size();
     for (int64_t k = pr.starts[b]; k < pr.starts[b + 1]; ++k) {
@@ -172,7 +175,7 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
       st.wn[k] = wn;
       bool use = pr.mask[k] && std::isfinite(wn);
       for (int i = 0; use && i < 2 * ng; ++i) use = std::isfinite(jg[i]);
-      for (int i = 0; use && i < 12; ++i) use = std::isfinite(jl[i]);
+      for (int i = 0; use && pr.nl && i < 12; ++i) use = std::isfinite(jl[i]);
       if (!use) continue;
       const double t = wn / pr.sigma;
       const double s = t * t;
@@ -193,7 +196,7 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
   st.pb.clear();
   for (size_t b = 0; b < P; ++b)
     if (nuse[b] > 0) st.pb.push_back(static_cast<int64_t>(b));
-  const size_t Q = st.pb.size(), nl = kNl;
+  const size_t Q = pr.nl ? st.pb.size() : 0, nl = pr.nl;
   st.A.assign(nf * nf, 0.0);
   st.bg.assign(nf, 0.0);
   st.Bb.assign(Q * nf * nl, 0.0);
@@ -201,10 +204,10 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
   st.lb.assign(Q * nl, 0.0);
   double *a = st.A.data(), *gv = st.bg.data();
   std::vector<double> tg(2 * nf), tl(2 * nl), tr(2);
-  for (size_t qb = 0; qb < Q; ++qb) {
+  for (size_t qb = 0; qb < st.pb.size(); ++qb) {
     const size_t b = static_cast<size_t>(st.pb[qb]);
-    double *Bk = st.Bb.data() + qb * nf * nl, *Dk = st.Db.data() + qb * nl * nl,
-           *lk = st.lb.data() + qb * nl;
+    double *Bk = st.Bb.data() + (nl ? qb : 0) * nf * nl, *Dk = st.Db.data() + (nl ? qb : 0) * nl * nl,
+           *lk = st.lb.data() + (nl ? qb : 0) * nl;
     for (int64_t k = pr.starts[b]; k < pr.starts[b + 1]; ++k) {
       const double wk = st.w[k];
       if (!(wk > 0)) continue;
@@ -244,9 +247,9 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
 }
 
 // The damped Schur step of _normal.cpp schur_step; false where a factorisation fails.
-inline bool schur_step(const State& st, size_t nf, double lam, std::vector<double>& dg,
-                       std::vector<double>& dl, double& pred_out) {
-  const size_t P = st.pb.size(), nl = kNl;
+inline bool schur_step(const State& st, size_t nf, size_t nl, double lam,
+                       std::vector<double>& dg, std::vector<double>& dl, double& pred_out) {
+  const size_t P = nl ? st.pb.size() : 0;
   const double *a = st.A.data(), *g = st.bg.data(), *B = st.Bb.data(), *D = st.Db.data(),
                *l = st.lb.data();
   dg.assign(nf, 0.0);
@@ -355,7 +358,7 @@ struct Run {
 inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L, size_t B,
                const std::vector<uint8_t>& active, int max_iter, double tol, double lam,
                int it0 = 1) {
-  const size_t nf = pr.free.size(), nl = kNl;
+  const size_t nf = pr.free.size(), nl = pr.nl;
   State st, sn;
   evaluate(pr, g.data(), L.data(), st);
   Run out;
@@ -364,7 +367,7 @@ inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L
   double pred = 0;
   int it = it0 - 1;
   for (it = it0; it <= max_iter; ++it) {
-    if (!schur_step(st, nf, lam, dg, dl, pred)) {
+    if (!schur_step(st, nf, nl, lam, dg, dl, pred)) {
       out.status = kFallback;
       out.it = it;
       out.lam = lam;
@@ -387,11 +390,13 @@ inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L
       gn[j] = v;
     }
     Ln = L;
-    for (size_t qb = 0; qb < st.pb.size(); ++qb) {
-      double* row = &Ln[6 * pr.blocks[st.pb[qb]]];
-      for (size_t i = 0; i < nl; ++i) row[i] += dl[qb * nl + i];
+    if (nl) {
+      for (size_t qb = 0; qb < st.pb.size(); ++qb) {
+        double* row = &Ln[6 * pr.blocks[st.pb[qb]]];
+        for (size_t i = 0; i < nl; ++i) row[i] += dl[qb * nl + i];
+      }
+      wrap_rotvecs(Ln.data(), B);
     }
-    wrap_rotvecs(Ln.data(), B);
     bool ok = true;
     for (double v : gn) ok = ok && std::isfinite(v);
     for (size_t b = 0; ok && b < B; ++b)

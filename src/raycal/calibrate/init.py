@@ -545,6 +545,17 @@ class _RayFitProblem(ResidualProblem):
             return [(self.q - uv, -Jt, np.zeros((len(uv), 2, 0)))]
         return [(self.q - m.project(self.d), None, None)]
 
+    def native_spec(self, blocks):
+        """The rays as points in the camera frame (no pose) for the compiled LM run
+        (:mod:`raycal.solver.lm_native`), where the model has a compiled kernel."""
+        kern = getattr(self.model, "reprojection_kernel", None)
+        kk = kern() if kern is not None else None
+        if kk is None or list(blocks) != [0]:
+            return None
+        return {"kind": kk[0], "unrestricted": kk[1], "n_params": self.n_global,
+                "field": np.array(self.model.field(), dtype=np.float64),
+                "X": np.asarray(self.d, dtype=np.float64), "q": np.asarray(self.q, dtype=np.float64),
+                "sizes": np.array([len(self.d)], np.int64)}
 
 
 def _same_point(g, h, rtol=1e-8):

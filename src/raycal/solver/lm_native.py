@@ -26,7 +26,7 @@ def run(problem, g, L, *, free, lo, hi, active, masks, loss, loss_scale, sigma, 
     """``(g, L, iterations, converged, lam, fallback)`` of the compiled run, or ``None`` where
     it does not apply (the caller runs the Python loop). ``fallback``: a damped system failed
     to factorise at iteration ``iterations``; the caller continues from there in Python."""
-    if _lm is None or loss not in _LOSSES or problem.n_local != 6:
+    if _lm is None or loss not in _LOSSES or problem.n_local not in (0, 6):
         return None
     spec_f = getattr(problem, "native_spec", None)
     if spec_f is None:
