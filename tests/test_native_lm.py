@@ -39,7 +39,7 @@ def _both(prob, g0, L0, **kw):
             g, L, st, it, conv = lm.levenberg_marquardt(prob, g0, L0, **kw)
         finally:
             lm_native._lm = keep
-        out.append((g, L, st.cost, st.n, it, conv))
+        out.append((g, L, st.cost, st.n, it, conv, st))
     return out
 
 
@@ -48,6 +48,18 @@ def _same(a, b):
     assert a[2] == b[2] and a[3] == b[3]          # cost, used points: the same bits
     assert np.array_equal(a[0], b[0])
     assert np.array_equal(a[1], b[1], equal_nan=True)
+    sa, sb = a[6], b[6]                           # the final state the solver goes on from
+    for k in ("A", "bg", "Bb", "Db", "lb", "pb"):
+        assert np.array_equal(getattr(sa, k), getattr(sb, k)), k
+        assert np.shape(getattr(sa, k)) == np.shape(getattr(sb, k)), k
+    for k in ("r", "Jg", "Jl", "wn", "rw", "sizes"):
+        assert np.array_equal(getattr(sa.raw, k), getattr(sb.raw, k), equal_nan=True), k
+        assert np.shape(getattr(sa.raw, k)) == np.shape(getattr(sb.raw, k)), k
+    assert sa.raw.blocks == sb.raw.blocks
+    for ra, rb, wa, wb in zip(sa.r, sb.r, sa.wn, sb.wn):
+        assert (ra is None) == (rb is None)
+        if ra is not None:
+            assert np.array_equal(ra, rb, equal_nan=True) and np.array_equal(wa, wb, equal_nan=True)
 
 
 @pytest.mark.parametrize("cam,model", [("Ladybug", "pinhole"), ("Ladybug", "rational"),

@@ -93,12 +93,29 @@ NB_MODULE(_lm, m) {
     std::vector<double> g(g0.data(), g0.data() + ng), L(L0.data(), L0.data() + nl * B);
     std::vector<uint8_t> act(active.data(), active.data() + B);
     rl::Run out;
+    rl::State st;
     {
       nb::gil_scoped_release rel;
-      out = rl::run(pr, g, L, B, act, max_iter, tol, lam, it0);
+      out = rl::run(pr, g, L, B, act, max_iter, tol, lam, st, it0);
     }
+    // the state at (g, L): lm.py's _Raw and _State pieces
+    const size_t Q = st.pb.size(), nf = pr.free.size();
+    nb::dict state;
+    state["r"] = owned(st.r, {n, 2});
+    state["Jg"] = owned(st.Jg, {n, 2, ng});
+    state["Jl"] = nl ? owned(st.Jl, {n, 2, 6}) : owned({}, {n, 2, 0});
+    state["wn"] = owned(st.wn, {n});
+    state["cost"] = st.cost;
+    state["n"] = st.n;
+    state["A"] = owned(st.A, {nf, nf});
+    state["bg"] = owned(st.bg, {nf});
+    state["Bb"] = owned(st.Bb, {Q, nf, nl});
+    state["Db"] = owned(st.Db, {Q, nl, nl});
+    state["lb"] = owned(st.lb, {Q, nl});
+    std::vector<double> pb(st.pb.begin(), st.pb.end());
+    state["pb"] = owned(pb, {pb.size()});
     return nb::make_tuple(owned(g, {ng}), owned(L, {B, nl}), out.it, out.converged, out.lam,
-                          static_cast<int>(out.status));
+                          static_cast<int>(out.status), state);
   }, "kind"_a, "n_params"_a, "field"_a, "unrestricted"_a, "g"_a, "lo"_a, "hi"_a, "free"_a,
      "L"_a, "X"_a, "q"_a, "mask"_a, "blocks"_a, "starts"_a, "active"_a, "loss"_a, "c"_a,
      "sigma"_a, "max_iter"_a, "tol"_a, "lam"_a, "it0"_a, "n_global"_a, "Bw"_a, "wcol"_a,

@@ -354,12 +354,13 @@ struct Run {
   Status status = kDone;
 };
 
-// levenberg_marquardt of lm.py from iteration `it0` (1 at the start) with damping lam.
+// levenberg_marquardt of lm.py from iteration `it0` (1 at the start) with damping lam; st: the
+// state at the returned (g, L).
 inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L, size_t B,
                const std::vector<uint8_t>& active, int max_iter, double tol, double lam,
-               int it0 = 1) {
+               State& st, int it0 = 1) {
   const size_t nf = pr.free.size(), nl = pr.nl;
-  State st, sn;
+  State sn;
   evaluate(pr, g.data(), L.data(), st);
   Run out;
   out.lam = lam;

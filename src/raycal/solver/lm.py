@@ -328,14 +328,12 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
                          loss=loss, loss_scale=loss_scale, sigma=sigma, max_iter=max_iter,
                          tol=tol, lam=lam0) if masks is not None else None
     if nat is not None:
-        g2, L2, it_n, conv_n, lam_n, fallback = nat
-        moved = not (np.array_equal(g2, g) and np.array_equal(L2, L, equal_nan=True))
-        g, L = g2, L2
-        st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free,
-                       raw=None if moved else raw)
+        g, L, it_n, conv_n, lam_n, fallback, pieces = nat
         if not fallback:
-            return g, L, st, it_n, conv_n
-        lam, it0 = lam_n, it_n         # a failed factorisation: the Python fallbacks go on
+            return g, L, _lm_native.as_state(problem, pieces, _Raw, _State), it_n, conv_n
+        # a failed factorisation: the Python fallbacks go on from there
+        st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free)
+        lam, it0 = lam_n, it_n
     else:
         st = _evaluate(problem, g, L, active, masks, True, loss, loss_scale, sigma, free, raw=raw)
     converged = False

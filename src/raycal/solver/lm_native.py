@@ -23,9 +23,10 @@ _LOSSES = {"linear": 0, "huber": 1}
 
 def run(problem, g, L, *, free, lo, hi, active, masks, loss, loss_scale, sigma, max_iter, tol,
         lam):
-    """``(g, L, iterations, converged, lam, fallback)`` of the compiled run, or ``None`` where
-    it does not apply (the caller runs the Python loop). ``fallback``: a damped system failed
-    to factorise at iteration ``iterations``; the caller continues from there in Python."""
+    """``(g, L, iterations, converged, lam, fallback, pieces)`` of the compiled run, or
+    ``None`` where it does not apply (the caller runs the Python loop). ``fallback``: a damped
+    system failed to factorise at iteration ``iterations``; the caller continues from there in
+    Python. ``pieces``: the state at the final point, for :func:`as_state`."""
     if _lm is None or loss not in _LOSSES or problem.n_local not in (0, 6):
         return None
     spec_f = getattr(problem, "native_spec", None)
@@ -41,7 +42,7 @@ def run(problem, g, L, *, free, lo, hi, active, masks, loss, loss_scale, sigma, 
     if len(mask) != len(X):
         return None
     starts = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
-    g2, L2, it, conv, lam, status = _lm.run(
+    g2, L2, it, conv, lam, status, state = _lm.run(
         int(spec["kind"]), int(spec["n_params"]), np.ascontiguousarray(spec["field"], np.float64),
         bool(spec["unrestricted"]), np.ascontiguousarray(g, np.float64),
         np.ascontiguousarray(lo, np.float64), np.ascontiguousarray(hi, np.float64),
@@ -52,4 +53,30 @@ def run(problem, g, L, *, free, lo, hi, active, masks, loss, loss_scale, sigma, 
         float(sigma), int(max_iter), float(tol), float(lam), 1, int(problem.n_global),
         np.ascontiguousarray(spec.get("Bw", np.zeros((0, 0))), np.float64),
         np.ascontiguousarray(spec.get("wcol", np.zeros(0, np.int64)), np.int64))
-    return g2, L2, int(it), bool(conv), float(lam), status == 1
+    return g2, L2, int(it), bool(conv), float(lam), status == 1, (blocks, sizes, state)
+
+
+def as_state(problem, pieces, raw_cls, state_cls):
+    """The solver's state objects (``lm._Raw``, ``lm._State``) at the compiled run's final
+    point, from the arrays the run returns (what ``lm._evaluate`` would compute there)."""
+    blocks, sizes, s = pieces
+    raw = raw_cls.__new__(raw_cls)
+    raw.blocks = list(blocks)
+    raw.r, raw.Jg, raw.Jl, raw.sizes = s["r"], s["Jg"], s["Jl"], np.asarray(sizes, np.int64)
+    raw.W = None
+    raw.rw = raw.r
+    raw.wn = s["wn"]
+    st = state_cls()
+    st.raw = raw
+    B = problem.n_blocks
+    st.r = [None] * B
+    st.wn = [None] * B
+    ends = np.cumsum(raw.sizes)
+    for b, s0, s1 in zip(raw.blocks, (ends - raw.sizes).tolist(), ends.tolist()):
+        st.r[b] = raw.r[s0:s1]
+        st.wn[b] = raw.wn[s0:s1]
+    st.cost = float(s["cost"])
+    st.n = int(s["n"])
+    st.A, st.bg, st.Bb, st.Db, st.lb = s["A"], s["bg"], s["Bb"], s["Db"], s["lb"]
+    st.pb = np.asarray(blocks, np.int64)[s["pb"].astype(np.int64)]
+    return st
