@@ -129,3 +129,18 @@ def test_compiled_ray_fit_is_the_python_loop(real_data, cam, model):
             lm_native._lm = keep
         out.append((m.params, rms))
     assert np.array_equal(out[0][0], out[1][0]) and out[0][1] == out[1][1]
+
+
+@pytest.mark.parametrize("cam,model", [("Ladybug", "rational"), ("Fisheye2", "kannala-brandt")])
+def test_compiled_pose_fit_is_the_python_loop(real_data, rng, cam, model):
+    # one view's pose with the intrinsics fixed (resection: the pose is the global vector)
+    from raycal.calibrate.problem import FixedModelPoseProblem
+    obs, data, m, L0 = _start(real_data, cam, model, rng)
+    X, q, _ = data[3]
+    prob = FixedModelPoseProblem(m, X, q)
+    assert prob.native_spec([0]) is not None
+    g0 = np.array([0.1, -0.2, 3.2, 0.01, -0.02, 0.4])      # a rotation beyond π: wrapped
+    a, b = _both(prob, g0, np.zeros((1, 0)), masks=[np.ones(len(X), bool)], loss="linear",
+                 max_iter=50)
+    _same(a, b)
+    assert a[4] > 3

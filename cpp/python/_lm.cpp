@@ -31,13 +31,16 @@ NB_MODULE(_lm, m) {
   m.def("run", [](int kind, int n_params, In field, bool unrestricted, In g0, In lo, In hi,
                   InI free, In L0, In X, In q, InB mask, InI blocks, InI starts, InB active,
                   int loss, double c, double sigma, int max_iter, double tol, double lam,
-                  int it0, int n_global, In Bw, InI wcol) {
+                  int it0, int n_global, In Bw, InI wcol, In model) {
     if (kind == 0 && n_params != 9 && n_params != 12 && n_params != 16)
       throw std::invalid_argument("n_params must be 9, 12 or 16 (untilted Brown family)");
     if (kind == 1 && n_params != 8) throw std::invalid_argument("Kannala-Brandt has 8 parameters");
     if (kind != 0 && kind != 1) throw std::invalid_argument("kind must be 0 (Brown) or 1 (KB)");
     if (loss != 0 && loss != 1) throw std::invalid_argument("loss must be 0 (linear) or 1 (Huber)");
-    if (n_global < n_params) throw std::invalid_argument("n_global < n_params");
+    const bool posed = model.ndim() == 1 && model.shape(0) > 0;
+    if (posed && (static_cast<int>(model.shape(0)) != n_params || n_global != 6 || Bw.ndim() == 3))
+      throw std::invalid_argument("a fixed model: n_params entries, the 6 pose parameters, no warp");
+    if (!posed && n_global < n_params) throw std::invalid_argument("n_global < n_params");
     const size_t ng = static_cast<size_t>(n_global);
     if (g0.ndim() != 1 || g0.shape(0) != ng || lo.shape(0) != ng || hi.shape(0) != ng)
       throw std::invalid_argument("g, lo, hi must have n_global entries");
@@ -62,8 +65,12 @@ NB_MODULE(_lm, m) {
       for (size_t k = 0; k < n; ++k)
         if (pr.wcol[k] >= 0 && n_params + pr.wcol[k] + static_cast<int64_t>(pr.nwp) > n_global)
           throw std::invalid_argument("wcol outside the warp parameters");
-    } else if (n_global != n_params) {
+    } else if (!posed && n_global != n_params) {
       throw std::invalid_argument("extra global parameters need a warp basis Bw");
+    }
+    if (posed) {
+      if (L0.shape(1) != 0) throw std::invalid_argument("a fixed model has no local parameters");
+      pr.model = model.data();
     }
     pr.unrestricted = unrestricted;
     pr.field.cx = field.data()[0];
@@ -118,7 +125,7 @@ NB_MODULE(_lm, m) {
                           static_cast<int>(out.status), state);
   }, "kind"_a, "n_params"_a, "field"_a, "unrestricted"_a, "g"_a, "lo"_a, "hi"_a, "free"_a,
      "L"_a, "X"_a, "q"_a, "mask"_a, "blocks"_a, "starts"_a, "active"_a, "loss"_a, "c"_a,
-     "sigma"_a, "max_iter"_a, "tol"_a, "lam"_a, "it0"_a, "n_global"_a, "Bw"_a, "wcol"_a,
+     "sigma"_a, "max_iter"_a, "tol"_a, "lam"_a, "it0"_a, "n_global"_a, "Bw"_a, "wcol"_a, "model"_a,
      "(g, L, iterations, converged, lam, status) of levenberg_marquardt (lm.py) from iteration "
      "it0 with damping lam; status 1: a Cholesky factorisation failed at iteration `iterations` "
      "(the caller continues there in Python).");

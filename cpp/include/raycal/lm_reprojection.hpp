@@ -84,6 +84,8 @@ struct Problem {
   int n_params = 0;             // model parameters: g[0, n_params)
   int n_global = 0;             // model then board-warp parameters (warp.py WarpProblem)
   size_t nwp = 0;               // warp parameters per target (0: no warp)
+  const double* model = nullptr;  // fixed model parameters: the global parameters are then one
+                                  // pose (problem.py FixedModelPoseProblem: n_global 6, nl 0)
   const double* Bw = nullptr;   // (n, 3, nwp) per-point warp basis
   const int64_t* wcol = nullptr;  // (n,) offset of the point's target in the warp vector, -1 none
   bool unrestricted = false;
@@ -115,6 +117,9 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
   const int np = pr.n_params, ng = pr.n_global;
   const size_t nwp = pr.nwp;
   const double* wv = g + np;
+  const bool posed = pr.model != nullptr;
+  const double* mp = posed ? pr.model : g;
+  double jg_model[2 * kMaxParams];
   const size_t n = pr.n, nf = pr.free.size(), P = pr.blocks.size();
   st.r.assign(2 * n, 0.0);
   st.Jg.assign(2 * ng * n, 0.0);
@@ -125,11 +130,11 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
   central::KannalaBrandtCamera kc;
   if (pr.kind == 0) {
     double coef[18] = {0};
-    for (int i = 0; i < np; ++i) coef[i] = g[i];
+    for (int i = 0; i < np; ++i) coef[i] = mp[i];
     bc = central::BrownCamera::make(coef, false);
     bc.field = pr.field;
   } else {
-    kc = central::KannalaBrandtCamera::make(g, -1.0);
+    kc = central::KannalaBrandtCamera::make(mp, -1.0);
     kc.field = pr.field;
   }
   const bool unr = pr.unrestricted;
@@ -145,7 +150,8 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
   const double s2 = pr.sigma * pr.sigma;
   for (size_t b = 0; b < P; ++b) {
     static const double zero[6] = {0, 0, 0, 0, 0, 0};
-    const double* Lb = pr.nl ? L + 6 * pr.blocks[b] : zero;   // nl = 0: R = I, t = 0 exactly
+    // nl = 0: R = I, t = 0 exactly (points in the camera frame), or the pose is g
+    const double* Lb = posed ? g : pr.nl ? L + 6 * pr.blocks[b] : zero;
     const central::PoseRotation rot = central::pose_rotation(Lb);
     const size_t r0 = rh.size();
     for (int64_t k = pr.starts[b]; k < pr.starts[b + 1]; ++k) {
@@ -160,9 +166,11 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
           for (size_t j = 0; j < nwp; ++j) Xo[i] += Bk[nwp * i + j] * wv[wc + j];
       }
       double* rk = &st.r[2 * k];
+      // posed: the pose Jacobian is the global one (the model's is not used)
       double* jg = &st.Jg[2 * ng * k];
-      double* jl = &st.Jl[12 * k];
-      central::reproject_point(proj, np, ng, rot, Lb + 3, Xo, pr.q + 2 * k, rk, jg, jl, JPR);
+      double* jl = posed ? jg : &st.Jl[12 * k];
+      central::reproject_point(proj, np, posed ? np : ng, rot, Lb + 3, Xo, pr.q + 2 * k, rk,
+                               posed ? jg_model : jg, jl, JPR);
       if (wc >= 0)
         for (int i = 0; i < 2; ++i)
           for (size_t j = 0; j < nwp; ++j) {
@@ -391,6 +399,7 @@ inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L
       gn[j] = v;
     }
     Ln = L;
+    if (pr.model) wrap_rotvecs(gn.data(), 1);     // FixedModelPoseProblem.normalize_global
     if (nl) {
       for (size_t qb = 0; qb < st.pb.size(); ++qb) {
         double* row = &Ln[6 * pr.blocks[st.pb[qb]]];

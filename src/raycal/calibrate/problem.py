@@ -176,6 +176,20 @@ class FixedModelPoseProblem(ResidualProblem):
         g[:3] = wrap_rotvec(g[:3])
         return g
 
+    def native_spec(self, blocks):
+        """The fixed model and the points for the compiled LM run (:mod:`raycal.solver.lm_native`:
+        the pose as its global parameters), where the model has a compiled kernel and the
+        points no covariances."""
+        kern = getattr(self.model, "reprojection_kernel", None)
+        kk = kern() if kern is not None and self.W is None else None
+        if kk is None or list(blocks) != [0] or \
+                type(self).evaluate is not FixedModelPoseProblem.evaluate:
+            return None
+        return {"kind": kk[0], "unrestricted": kk[1], "n_params": self.model.n_params,
+                "model_params": np.asarray(self.model.params, dtype=np.float64),
+                "field": np.array(self.model.field(), dtype=np.float64), "X": self.X, "q": self.q,
+                "sizes": np.array([len(self.X)], np.int64)}
+
     def evaluate(self, g, L, jac, blocks=None):
         # the rotation (and its left Jacobian) once, repeated per point: the same values as
         # so3.transform on the broadcast rotation vector, without K evaluations of exp

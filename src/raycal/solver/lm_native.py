@@ -52,7 +52,8 @@ def run(problem, g, L, *, free, lo, hi, active, masks, loss, loss_scale, sigma, 
         np.asarray(active, bool).astype(np.uint8), _LOSSES[loss], float(loss_scale),
         float(sigma), int(max_iter), float(tol), float(lam), 1, int(problem.n_global),
         np.ascontiguousarray(spec.get("Bw", np.zeros((0, 0))), np.float64),
-        np.ascontiguousarray(spec.get("wcol", np.zeros(0, np.int64)), np.int64))
+        np.ascontiguousarray(spec.get("wcol", np.zeros(0, np.int64)), np.int64),
+        np.ascontiguousarray(spec.get("model_params", np.zeros(0)), np.float64))
     return g2, L2, int(it), bool(conv), float(lam), status == 1, (blocks, sizes, state)
 
 
