@@ -370,3 +370,38 @@ def test_pose_start_without_ransac_when_plain_pnp_fits():
     ang = np.degrees(np.linalg.norm(so3.log(so3.exp(pose[:3]) @ so3.exp(P[0][:3]).T)))
     assert ang < 0.5
     assert not inl[bad].any()
+
+
+def test_joint_stage_of_all_centres_is_that_of_each_centre():
+    """The joint stage 2 of a grid level solved for every centre at once
+    (``_joint_stage2_all``) gives each centre's polynomial, poses and cost of the centre-by-centre
+    reference (``_joint_stage2``) bit for bit, None where that gives None."""
+    from raycal.calibrate import init as I
+    truth = kb190()
+    obs, _ = simulate_views(truth, n_views=6, sigma_px=0.1, seed=3)
+    views = [(obs.object_points(v), np.asarray(v.pixels, float)) for v in obs.views]
+    w, h = obs.image_size
+    N = 0.5 * np.hypot(w, h)
+    pk = I._PlanarPack(views, [I.plane_frame(X) for X, _ in views])
+    cs = [np.array(c) for c in ([511.5, 383.5], [470.0, 410.0], [560.0, 350.0], [-5e4, -5e4])]
+    calls = []
+    orig = I._joint_stage2_all
+
+    def spy(*a):
+        calls.append(1)
+        return orig(*a)
+    I._joint_stage2_all = spy
+    try:
+        batch = I._fit_at_centres_planar(pk, cs, N)
+        I._joint_stage2_all = lambda *a: (_ for _ in ()).throw(np.linalg.LinAlgError())
+        ref = I._fit_at_centres_planar(pk, cs, N)        # the centre-by-centre path
+    finally:
+        I._joint_stage2_all = orig
+    assert calls and sum(b is not None for b in batch) >= 3
+    for a, b in zip(ref, batch):
+        assert (a is None) == (b is None)
+        if a is None:
+            continue
+        assert np.array_equal(a[0].a, b[0].a) and np.array_equal(a[0].c, b[0].c) and a[2] == b[2]
+        for (Ra, ta), (Rb, tb) in zip(a[1], b[1]):
+            assert np.array_equal(Ra, Rb) and np.array_equal(ta, tb)

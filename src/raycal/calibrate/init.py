@@ -412,12 +412,62 @@ def _fit_at_centres_planar(pk, cs, N):
                            cands[0][k])
                for k in ("R", "t12", "MtM", "Mm", "Mb", "mb")}
     V0, K = pk.V0, len(pk.q) // pk.C
+    try:
+        return _joint_stage2_all(sel_all, mm, pk, N)
+    except np.linalg.LinAlgError:           # a singular centre: one at a time (None for it)
+        pass
     out = []
     for ci in range(pk.C):
         vs, ks = slice(ci * V0, (ci + 1) * V0), slice(ci * K, (ci + 1) * K)
         sel = {k: v[vs] for k, v in sel_all.items()}
         out.append(_joint_stage2(sel, mm[vs], pk.Q[vs], pk.o[vs], pk.own[vs], pk.cs[ci], N,
                                  pk.q[ks], pk.X[ks], rep[ks] - ci * V0))
+    return out
+
+
+def _joint_stage2_all(sel, mm, pk, N):
+    """:func:`_joint_stage2` at every centre of ``pk`` at once: the same element-wise operations
+    and, per centre, the same sums (over its views in order, over its points pairwise) and the
+    same LAPACK solve, so the same bits; the per-centre Python overhead was most of a grid
+    level. Raises ``LinAlgError`` where a centre's system is singular (the caller then goes
+    centre by centre)."""
+    C, V0 = pk.C, pk.V0
+    K = len(pk.q) // C
+    Nn = (sel["MtM"] - sel["Mm"][:, :, None] * sel["Mm"][:, None, :] / mm[:, None, None]
+          ).reshape(C, V0, 4, 4).sum(1)
+    rh = (sel["Mb"] - sel["Mm"] * (sel["mb"] / mm)[:, None]).reshape(C, V0, 4).sum(1)
+    s4 = np.sqrt(np.maximum(np.diagonal(Nn, axis1=1, axis2=2), 1e-300))
+    a = np.linalg.solve(Nn / s4[:, :, None] / s4[:, None, :], (rh / s4)[:, :, None])[:, :, 0] / s4
+    good = np.all(np.isfinite(a), axis=1) & (a[:, 0] > 0)
+    Mm = sel["Mm"].reshape(C, V0, 4)
+    t3 = (sel["mb"] - np.concatenate([Mm[ci] @ a[ci] for ci in range(C)])) / mm
+    R, t12 = sel["R"], sel["t12"]
+    tv = np.concatenate([t12, t3[:, None]], 1)
+    Rw = R @ np.swapaxes(pk.Q, 1, 2)
+    tw = tv - np.einsum("vij,vj->vi", Rw, pk.o)
+    Rw = np.where(pk.own[:, None, None], R, Rw)
+    tw = np.where(pk.own[:, None], tv, tw)
+    # PolyBackprojection.rays at every point with its centre's polynomial
+    ap = np.repeat(a, K, axis=0)
+    p = (pk.q - pk.c) / float(N)
+    rho = np.linalg.norm(p, axis=-1)
+    f = 0
+    for k in range(2, DEGREE + 1):
+        f = f + ap[:, k - 1] * rho ** k
+    f = ap[:, 0] + f
+    d = np.concatenate([p, f[..., None]], axis=-1)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    Yc = np.einsum("kij,kj->ki", Rw[pk.rep], pk.X) + tw[pk.rep]
+    Yc = Yc / np.linalg.norm(Yc, axis=1, keepdims=True)
+    cost = np.mean(np.sum(_cross(d, Yc) ** 2, axis=1).reshape(C, K), axis=1)
+    out = []
+    for ci in range(C):
+        if not good[ci]:
+            out.append(None)
+            continue
+        vs = slice(ci * V0, (ci + 1) * V0)
+        out.append((PolyBackprojection(pk.cs[ci], N, a[ci]), list(zip(Rw[vs], tw[vs])),
+                    float(cost[ci])))
     return out
 
 
