@@ -144,3 +144,16 @@ def test_compiled_pose_fit_is_the_python_loop(real_data, rng, cam, model):
                  max_iter=50)
     _same(a, b)
     assert a[4] > 3
+
+
+def test_compiled_evaluation_is_the_python_one(real_data, rng):
+    # the solver's start evaluation (lm._Raw) from the compiled run of no iteration
+    obs, data, m, L0 = _start(real_data, "Ladybug", "rational", rng)
+    prob = ReprojectionProblem(m, data)
+    blocks = [0, 2, 3, 5]
+    a = lm_native.raw_at(prob, m.params, L0, blocks, lm._Raw)
+    b = lm._Raw(prob, m.params, L0, blocks, True)
+    assert a is not None and a.blocks == b.blocks and a.W is None and b.W is None
+    for k in ("r", "Jg", "Jl", "wn", "rw", "sizes"):
+        assert np.array_equal(getattr(a, k), getattr(b, k), equal_nan=True), k
+        assert np.shape(getattr(a, k)) == np.shape(getattr(b, k)), k

@@ -411,7 +411,7 @@ def solve(problem: ResidualProblem, g0, L0=None, *, free=None, bounds=None, acti
     blocks0 = [b for b in range(B) if active[b]]
     # the start point with Jacobians: its residuals give the first masks and noise scale, and
     # the first LM run starts from the same evaluation
-    raw = _Raw(problem, g, L, blocks0, True)
+    raw = _lm_native.raw_at(problem, g, L, blocks0, _Raw) or _Raw(problem, g, L, blocks0, True)
     r0, sizes0 = raw.r, raw.sizes
     masks = [None] * B
     wn0 = {}

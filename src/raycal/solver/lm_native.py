@@ -61,12 +61,7 @@ def as_state(problem, pieces, raw_cls, state_cls):
     """The solver's state objects (``lm._Raw``, ``lm._State``) at the compiled run's final
     point, from the arrays the run returns (what ``lm._evaluate`` would compute there)."""
     blocks, sizes, s = pieces
-    raw = raw_cls.__new__(raw_cls)
-    raw.blocks = list(blocks)
-    raw.r, raw.Jg, raw.Jl, raw.sizes = s["r"], s["Jg"], s["Jl"], np.asarray(sizes, np.int64)
-    raw.W = None
-    raw.rw = raw.r
-    raw.wn = s["wn"]
+    raw = _raw(pieces, raw_cls)
     st = state_cls()
     st.raw = raw
     B = problem.n_blocks
@@ -81,3 +76,39 @@ def as_state(problem, pieces, raw_cls, state_cls):
     st.A, st.bg, st.Bb, st.Db, st.lb = s["A"], s["bg"], s["Bb"], s["Db"], s["lb"]
     st.pb = np.asarray(blocks, np.int64)[s["pb"].astype(np.int64)]
     return st
+
+
+def raw_at(problem, g, L, blocks, raw_cls):
+    """``lm._Raw`` of ``blocks`` at ``(g, L)`` from the compiled evaluation (a run of no
+    iteration), or ``None`` where the compiled run does not apply."""
+    if _lm is None or not blocks:
+        return None
+    active = np.zeros(problem.n_blocks, bool)
+    active[list(blocks)] = True
+    if sorted(blocks) != list(blocks) or len(set(blocks)) != len(blocks):
+        return None
+    masks = [np.ones(0, bool)] * problem.n_blocks
+    spec_f = getattr(problem, "native_spec", None)
+    spec = spec_f(list(blocks)) if spec_f is not None else None
+    if spec is None:
+        return None
+    for b, k in zip(blocks, spec["sizes"]):
+        masks[b] = np.ones(int(k), bool)
+    lo = np.full(problem.n_global, -np.inf)
+    out = run(problem, g, np.asarray(L, np.float64).reshape(problem.n_blocks, problem.n_local),
+              free=np.ones(problem.n_global, bool), lo=lo, hi=-lo, active=active, masks=masks,
+              loss="linear", loss_scale=1.0, sigma=1.0, max_iter=0, tol=0.0, lam=1e-3)
+    if out is None:
+        return None
+    return _raw(out[6], raw_cls)
+
+
+def _raw(pieces, raw_cls):
+    blocks, sizes, s = pieces
+    raw = raw_cls.__new__(raw_cls)
+    raw.blocks = list(blocks)
+    raw.r, raw.Jg, raw.Jl, raw.sizes = s["r"], s["Jg"], s["Jl"], np.asarray(sizes, np.int64)
+    raw.W = None
+    raw.rw = raw.r
+    raw.wn = s["wn"]
+    return raw

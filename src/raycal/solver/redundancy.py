@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import lm as _lm
+from . import lm_native
 from .problem import Solution
 
 
@@ -48,7 +49,7 @@ def _whitened(problem, g, L, active, free, masks):
     d, nl = problem.dim, problem.n_local
     blocks = [b for b in range(problem.n_blocks) if active[b]]
     L = np.where(np.isfinite(L), L, 0.0)
-    raw = _lm._Raw(problem, g, L, blocks, True)
+    raw = lm_native.raw_at(problem, g, L, blocks, _lm._Raw) or _lm._Raw(problem, g, L, blocks, True)
     n = len(raw.r)
     W = np.broadcast_to(np.eye(d), (n, d, d)) if raw.W is None else raw.W
     G = W @ raw.Jg[:, :, np.asarray(free, bool)]
