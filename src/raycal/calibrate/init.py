@@ -600,7 +600,7 @@ class _RayFitProblem(ResidualProblem):
         (:mod:`raycal.solver.lm_native`), where the model has a compiled kernel."""
         kern = getattr(self.model, "reprojection_kernel", None)
         kk = kern() if kern is not None else None
-        if kk is None or list(blocks) != [0]:
+        if kk is None or list(blocks) != [0] or type(self).evaluate is not _RayFitProblem.evaluate:
             return None
         return {"kind": kk[0], "unrestricted": kk[1], "n_params": self.n_global,
                 "field": np.array(self.model.field(), dtype=np.float64),

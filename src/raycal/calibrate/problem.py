@@ -125,7 +125,8 @@ class ReprojectionProblem(ResidualProblem):
                 not hasattr(self, "native_warp"):
             return None
         if type(self).normalize_global is not ResidualProblem.normalize_global or \
-                type(self).normalize_local is not ReprojectionProblem.normalize_local:
+                type(self).normalize_local is not ReprojectionProblem.normalize_local or \
+                type(self).sqrt_info is not ReprojectionProblem.sqrt_info:
             return None
         if any(self.W[b] is not None for b in blocks) or not blocks:
             return None
@@ -183,7 +184,9 @@ class FixedModelPoseProblem(ResidualProblem):
         kern = getattr(self.model, "reprojection_kernel", None)
         kk = kern() if kern is not None and self.W is None else None
         if kk is None or list(blocks) != [0] or \
-                type(self).evaluate is not FixedModelPoseProblem.evaluate:
+                type(self).evaluate is not FixedModelPoseProblem.evaluate or \
+                type(self).sqrt_info is not FixedModelPoseProblem.sqrt_info or \
+                type(self).normalize_global is not FixedModelPoseProblem.normalize_global:
             return None
         return {"kind": kk[0], "unrestricted": kk[1], "n_params": self.model.n_params,
                 "model_params": np.asarray(self.model.params, dtype=np.float64),
