@@ -115,7 +115,7 @@ class Timers:
 
     #: stages timed inside the joint solve; any other stage absorbs everything it calls
     INNER = {"LM steps (Schur solve)", "residuals + Jacobians", "normal equations + robust weights",
-             "solver bookkeeping", "covariance"}
+             "solver bookkeeping", "covariance", "compiled LM runs (raycal.core._lm)"}
 
     def __init__(self):
         self.t = defaultdict(float)
@@ -156,6 +156,10 @@ def breakdown(log):
     import raycal.calibrate.zhang as zhang
     import raycal.solver as solver
     import raycal.solver.lm as lm
+    try:                              # (not in a tree before the compiled LM run)
+        import raycal.solver.lm_native as lm_native
+    except ImportError:
+        lm_native = None
     out = {}
     for cam, model, _, _ in CASES:
         obs = observations.load(DATA / cam / "urban_subpixel.obs.json")
@@ -173,8 +177,9 @@ def breakdown(log):
                 T.wrap(stats, "report", "statistics report"),
                 T.wrap(lm, "_covariance", "covariance"),
                 T.wrap(lm, "_step", "LM steps (Schur solve)"),
-                T.wrap(lm, "_Raw", "residuals + Jacobians"),
+                T.wrap(lm._Raw, "__init__", "residuals + Jacobians"),   # (a class: its constructor)
                 T.wrap(lm, "_evaluate", "normal equations + robust weights"),
+                T.wrap(lm_native, "run", "compiled LM runs (raycal.core._lm)"),
                 T.wrap(solver, "solve", "solver bookkeeping")]
         t0 = time.perf_counter()
         res = calibrate(obs, model)
