@@ -1,6 +1,8 @@
 // One robust Levenberg–Marquardt run of the calibration problem (reprojection residuals of
-// object points in per-view poses, src/raycal/calibrate/problem.py ReprojectionProblem) without
-// a return to Python per iteration: the loop of src/raycal/solver/lm.py levenberg_marquardt
+// object points in per-view poses, src/raycal/calibrate/problem.py ReprojectionProblem; with the
+// board-warp columns of warp.py WarpProblem; points already in the camera frame, one block and
+// no poses: init.py _RayFitProblem; one pose as the global parameters with the model fixed:
+// FixedModelPoseProblem) without a return to Python per iteration: the loop of src/raycal/solver/lm.py levenberg_marquardt
 // with its evaluation (_evaluate: residual norms, used points, robust cost and IRLS weights,
 // normal-equation assembly) and damped Schur step (_step) in the same arithmetic, operation by
 // operation, so that it reaches the same iterate as the Python loop (tests/test_native_lm.py).

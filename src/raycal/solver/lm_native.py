@@ -1,7 +1,8 @@
 """The compiled Levenberg–Marquardt run (``raycal.core._lm``, ``cpp/include/raycal/
 lm_reprojection.hpp``): :func:`~raycal.solver.lm.levenberg_marquardt`'s loop without a return to
 Python per iteration, for problems that describe themselves to the kernel (``native_spec``:
-the calibration problem with a compiled model, no point covariances) and the linear and Huber
+the calibration, board-warp, initial ray-fit and fixed-intrinsics pose problems with a model
+that has a compiled reprojection kernel and no point covariances) and the linear and Huber
 losses. The same arithmetic as the Python loop, so the same iterate (``tests/test_native_lm.py``);
 ``RAYCAL_NATIVE=0`` or an unbuilt module leaves the Python loop (the reference) in charge.
 """
