@@ -23,9 +23,9 @@ Sections (each selectable with ``--only``):
   ``tests/test_surface_covariance_mc.py``), the covariance before (``ba.SANDWICH = False``) and
   after the fix: predicted vs empirical trace (the clean test; the per-seed truth comparison
   above has one draw of errors shared by all pixels).
-* ``timing``: wall time and peak memory against the number of views (50/100/200/400,
+* ``timing``: wall and CPU time and peak memory against the number of views (50/100/200/400,
   thesis-fisheye190 scene), surface vs kannala-brandt in the same run (each in a fresh process
-  for the memory figure).
+  for the memory figure; CPU time is the less load-dependent ratio on a shared machine).
 
 ``python benchmarks/bench_calibrate_surface.py [--seeds N] [--only SECTION ...]``
 """
@@ -367,12 +367,19 @@ def real():
 
 def _timing_child(model, views):
     sim = presets.simulate("thesis-fisheye190", views=views, noise=0.1, seed=7)
-    t0 = time.time()
+    t0, c0 = time.time(), time.process_time()
     cfg = {"central": "true"} if model == "surface" else None
-    calibrate(sim.observations, model, config=cfg)
-    dt = time.time() - t0
+    res = calibrate(sim.observations, model, config=cfg)
+    dt, dc = time.time() - t0, time.process_time() - c0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    print(json.dumps({"model": model, "views": views, "seconds": dt, "peak_mb": peak}))
+    row = {"model": model, "views": views, "seconds": dt, "cpu_seconds": dc, "peak_mb": peak,
+           "rms_px": res.rms_px}
+    if model == "surface":
+        row.update(start=res.model.metadata["start_model"],
+                   control=res.model.metadata["control"],
+                   cv_skipped=[r["model"] for r in res.info["start"]
+                               if "skipped" in (r.get("cv") or {})])
+    print(json.dumps(row))
 
 
 def timing(view_counts=(50, 100, 200, 400)):
@@ -387,6 +394,9 @@ def timing(view_counts=(50, 100, 200, 400)):
                 row[model] = {"error": p.stderr.strip().splitlines()[-1:]}
             else:
                 row[model] = json.loads(out[-1])
+        if all("cpu_seconds" in row.get(m, {}) for m in ("kannala-brandt", "surface")):
+            row["ratio_wall"] = row["surface"]["seconds"] / row["kannala-brandt"]["seconds"]
+            row["ratio_cpu"] = row["surface"]["cpu_seconds"] / row["kannala-brandt"]["cpu_seconds"]
         rows.append(row)
         print(json.dumps(row), flush=True)
     return rows

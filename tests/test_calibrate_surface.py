@@ -340,3 +340,24 @@ def test_one_standard_error_rule_ties():
     cvs = [f(0.11, 0.07, 0.12), f(0.14, 0.08, 0.10), f(0.51, 0.43, 0.26)]
     assert tied_with_best(cvs) == [0, 1]
     assert tied_with_best([f(0.1, 0.1, 0.1), f(0.2, 0.21, 0.19)]) == [0]
+
+
+def test_start_skip_bound_never_drops_a_tie():
+    """A start skipped by :func:`cannot_tie` (per-fold lower bounds of its cross-validated
+    error) is never one the one-standard-error rule would tie, whatever its actual excess over
+    the bound (any ``o ≥ 0`` per fold: the derivation in ``start.cannot_tie``); and a bound
+    that overlaps the best is not skipped."""
+    from raycal.calibrate.surface.start import cannot_tie, tied_with_best
+    f = lambda m: {"folds": [{"mse_px2": x} for x in m]}   # noqa: E731
+    rng = np.random.default_rng(0)
+    skipped = 0
+    for _ in range(4000):
+        k = int(rng.integers(2, 6))
+        best = rng.uniform(0.01, 0.03, k)
+        lower = best + rng.normal(0.002, 0.004, k)
+        o = rng.exponential(0.003, k) * (rng.uniform(size=k) < 0.5)
+        if cannot_tie(lower, best):
+            skipped += 1
+            assert tied_with_best([f(best), f(lower + o)]) == [0]
+    assert skipped > 1000          # the bound does skip (not a test that cannot fail)
+    assert not cannot_tie([0.0199, 0.0195, 0.0205], [0.0198, 0.0196, 0.0204])

@@ -95,7 +95,9 @@ def _bracketed_root(ss, m, rho_lim, iters: int = 100):
         hi = np.where(g > 0.0, hi, x)
         with np.errstate(divide="ignore", invalid="ignore"):
             xn = x - g / gp
-        inside = np.isfinite(xn) & (xn > lo) & (xn < hi)
+        # closed bracket: at an exact root (g = 0, so x is the new ``hi`` and ``xn = x``) the
+        # Newton point is kept; an open bracket threw it away for ~50 bisection steps
+        inside = np.isfinite(xn) & (xn >= lo) & (xn <= hi)
         x_new = np.where(inside, xn, 0.5 * (lo + hi))
         done = np.abs(x_new - x) <= tol
         x = x_new

@@ -46,7 +46,7 @@ from ..result import CalibrationResult
 from . import ba as _ba
 from .grid import choose_grid
 from .shrinkage import prior_weights
-from .start import predictive_rms, surface_predictive_rms, tied_with_best
+from .start import cross_validate_starts, surface_predictive_rms, tied_with_best
 
 DEFAULT_INIT = ("kannala-brandt", "scaramuzza", "mei")
 SETTINGS = ("control", "spacing", "central", "init", "method", "min_support", "prior_sigma",
@@ -158,18 +158,18 @@ def _start(obs, names, loss, loss_scale, reject, outlier_p, log, calibrate):
                               + "); give one with --config init=NAME")
     cvs = []
     if len(fits) > 1:
-        for res, row in fits:
-            cv = predictive_rms(obs, res, loss=loss, loss_scale=loss_scale, reject=reject,
-                                outlier_p=outlier_p)
+        # a start whose in-sample error already rules out a tie is not cross-validated (.start)
+        cvs = cross_validate_starts(obs, [f[0] for f in fits], loss=loss, loss_scale=loss_scale,
+                                    reject=reject, outlier_p=outlier_p)
+        for (res, row), cv in zip(fits, cvs):
             row["cv_score_px"] = cv.get("score_px")
             row["cv"] = {k: v for k, v in cv.items() if k not in ("folds", "fold_models")}
-            cvs.append(cv)
     for res, row in fits:
         if log:
             log(f"surface start: {row['model']} RMS {res.rms_px:.4f} px, {res.views_used} views"
                 + (f", cross-validated {row['cv_score_px']:.4f} px" if row.get("cv_score_px")
                    else ""))
-    if cvs and all("folds" in cv for cv in cvs):
+    if cvs and all("folds" in cv or "skipped" in cv for cv in cvs):
         tied = tied_with_best(cvs)
     else:
         tied = [min(range(len(fits)), key=lambda i: fits[i][0].rms_px)]

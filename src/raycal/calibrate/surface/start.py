@@ -105,15 +105,87 @@ def predictive_rms(obs, res, *, loss="huber", loss_scale=2.0, reject=True, outli
             "misses": n_all - n, "k": k, "folds": folds, "fold_models": models}
 
 
+def in_sample_fold_mse(obs, res) -> list[float] | None:
+    """Per fold of :func:`predictive_rms` (the same folds), the mean squared residual of the
+    full fit ``res`` on the fold's views (points it cannot project count 0): a lower bound of
+    that fold's cross-validated error. For least squares at the minima it is exact: with
+    ``E`` the other views' cost and ``r_f(θ)`` the fold's cost with its poses re-fitted, the
+    full fit ``θ̂`` minimises ``E + r_f`` and the fold's refit ``θ₋f`` minimises ``E``, so
+    ``E(θ̂) + r_f(θ̂) ≤ E(θ₋f) + r_f(θ₋f) ≤ E(θ̂) + r_f(θ₋f)``, i.e. ``r_f(θ̂) ≤ r_f(θ₋f)``;
+    under the robust loss it holds approximately. ``None`` when cross-validation is impossible."""
+    posed = np.flatnonzero(np.all(np.isfinite(res.poses), 1))
+    if len(posed) < 3:
+        return None
+    out = []
+    for test in view_folds(len(posed), min(len(posed), MAX_FOLDS)):
+        ssq, n = 0.0, 0
+        for i in posed[test]:
+            r = np.asarray(res.residuals[i], float)
+            ssq += float(np.sum(r[np.all(np.isfinite(r), 1)] ** 2))
+            n += len(r)
+        out.append(ssq / max(n, 1))
+    return out
+
+
+def cannot_tie(lower, best) -> bool:
+    """Whether a candidate whose per-fold cross-validated errors are at least ``lower``
+    (:func:`in_sample_fold_mse`) cannot be tied with a candidate of per-fold errors ``best``
+    by :func:`tied_with_best`, so that its cross-validation cannot change the choice. With
+    ``d = lower − best`` and the unknown excess ``o ≥ 0`` (``mse = lower + o``): the rule ties
+    when ``mean(d + o) ≤ se(d + o)``; ``se`` is a seminorm and ``se(o) ≤ mean(o)`` for any
+    ``o ≥ 0`` (``Σ o² ≤ (Σ o)²``), so a tie needs ``mean(d) ≤ se(d)``: its negation is
+    returned."""
+    d = np.asarray(lower, float) - np.asarray(best, float)
+    if len(d) < 2 or not np.all(np.isfinite(d)):
+        return False
+    return bool(d.mean() > d.std(ddof=1) / np.sqrt(len(d)))
+
+
+def cross_validate_starts(obs, fits, **kw) -> list[dict]:
+    """:func:`predictive_rms` of each start ``fits`` (calibration results), skipping those that
+    provably (:func:`cannot_tie`) cannot be tied with the best: candidates are evaluated in
+    order of their in-sample error, each remaining one is skipped while its lower bound cannot
+    tie the best evaluated so far, and the skipped ones are re-checked against the final best.
+    A skipped candidate's entry is ``{"skipped": reason, "lower_bound_px": ...}``. ``kw``: the
+    settings of :func:`predictive_rms`."""
+    lbs = [in_sample_fold_mse(obs, r) for r in fits]
+    cvs: list = [None] * len(fits)
+    order = sorted(range(len(fits)), key=lambda i: (np.inf if lbs[i] is None
+                                                    else float(np.mean(lbs[i]))))
+
+    def best():
+        ok = [c for c in cvs if c is not None and "folds" in c]
+        return None if not ok else min(ok, key=lambda c: np.mean([f["mse_px2"] for f in c["folds"]]))
+
+    while True:
+        todo = [i for i in order if cvs[i] is None]
+        b = best()
+        run = [i for i in todo if b is None or lbs[i] is None
+               or len(lbs[i]) != len(b["folds"])
+               or not cannot_tie(lbs[i], [f["mse_px2"] for f in b["folds"]])]
+        if not run:
+            break
+        cvs[run[0]] = predictive_rms(obs, fits[run[0]], **kw)
+    for i in range(len(fits)):
+        if cvs[i] is None:
+            cvs[i] = {"skipped": "its in-sample error per fold cannot tie the best's "
+                                 "cross-validated error (one-standard-error rule)",
+                      "lower_bound_px": float(np.sqrt(np.mean(lbs[i])))}
+    return cvs
+
+
 def tied_with_best(cvs):
     """Indices of the candidates whose cross-validated error is within one standard error of
     the best's (the one-standard-error rule, Hastie, Tibshirani & Friedman, *The Elements of
     Statistical Learning*, §7.10): the paired per-fold differences of the mean squared error,
     their mean at most their standard error. The data cannot rank these by prediction."""
-    mse = np.array([[f["mse_px2"] for f in cv["folds"]] for cv in cvs])
+    have = [i for i, cv in enumerate(cvs) if "folds" in cv]       # skipped: not tied
+    mse = np.full((len(cvs), len(cvs[have[0]]["folds"])), np.inf)
+    for i in have:
+        mse[i] = [f["mse_px2"] for f in cvs[i]["folds"]]
     b = int(np.argmin(mse.mean(1)))
     out = []
-    for i in range(len(cvs)):
+    for i in have:
         d = mse[i] - mse[b]
         se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
         if i == b or d.mean() <= se:
@@ -169,4 +241,4 @@ def surface_predictive_rms(convert, views, R, t, weights, fold_models, *, centra
 
 
 __all__ = ["predictive_rms", "surface_predictive_rms", "tied_with_best", "view_folds",
-           "MAX_FOLDS"]
+           "MAX_FOLDS", "cross_validate_starts", "in_sample_fold_mse", "cannot_tie"]
