@@ -361,3 +361,18 @@ def test_start_skip_bound_never_drops_a_tie():
             assert tied_with_best([f(best), f(lower + o)]) == [0]
     assert skipped > 1000          # the bound does skip (not a test that cannot fail)
     assert not cannot_tie([0.0199, 0.0195, 0.0205], [0.0198, 0.0196, 0.0204])
+
+
+def test_tangent_covariance_equals_the_block_diagonal_product():
+    """The shrinkage's tangent-plane covariance (blockwise) is ``Bdᵀ C Bd`` with the dense
+    block-diagonal ``Bd`` it replaces."""
+    from raycal.calibrate.surface.shrinkage import _tangent_basis, tangent_covariance
+    rng = np.random.default_rng(2)
+    m = 7
+    A = rng.normal(size=(3 * m, 3 * m))
+    C = A @ A.T
+    B = _tangent_basis(rng.normal(size=(m, 3)))
+    Bd = np.zeros((3 * m, 2 * m))
+    for k in range(m):
+        Bd[3 * k:3 * k + 3, 2 * k:2 * k + 2] = B[k]
+    assert np.allclose(tangent_covariance(C, B), Bd.T @ C @ Bd, rtol=1e-12, atol=1e-12)

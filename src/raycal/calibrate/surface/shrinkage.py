@@ -37,6 +37,15 @@ def _tangent_basis(d):
     return np.stack([e1, e2], 2)
 
 
+def tangent_covariance(C3, B):
+    """``Bdᵀ C3 Bd`` for the block-diagonal ``Bd = diag(B_1 … B_m)`` (``C3 (3m, 3m)``,
+    ``B (m, 3, 2)``) without forming ``Bd``: block ``(k, l)`` is ``B_kᵀ C_kl B_l`` (a dense
+    product with ``Bd`` costs ``(3m)²·2m`` operations, this ``(3m)²·2``)."""
+    m = len(B)
+    T = np.einsum("kia,kilj->kalj", B, C3.reshape(m, 3, m, 3), optimize=True)
+    return np.einsum("kalj,ljb->kalb", T, B, optimize=True).reshape(2 * m, 2 * m)
+
+
 def evidence_tau2(delta, C):
     """``τ²`` maximising ``log N(δ; 0, C + τ² I)`` (``δ (n,)``, ``C (n, n)``). Returns
     ``(tau2, info)``; ``tau2 = inf`` when no finite τ is preferred (the data determine every
@@ -73,7 +82,16 @@ def evidence_tau2(delta, C):
 def prior_weights(prob, out, target, s2, groups=("directions",)):
     """Per-coordinate prior weights ``(nv·nu·6,)`` (cost units) of the correction toward
     ``target (nv, nu, 6)`` from the unregularised adjustment ``out`` of ``prob`` (see the module
-    docstring), and a report per group. ``groups``: "directions" and/or "moments"."""
+    docstring), and a report per group. ``groups``: "directions" and/or "moments". BLAS on
+    :data:`.ba.ADJUST_BLAS_THREADS` threads, as the adjustment (its one eigen-decomposition of
+    ≈ 1400 columns: 0.7 s CPU on one thread, 7 s CPU and 58 s wall on two busy cores)."""
+    from threadpoolctl import threadpool_limits
+    from .ba import ADJUST_BLAS_THREADS
+    with threadpool_limits(limits=ADJUST_BLAS_THREADS, user_api="blas"):
+        return _prior_weights(prob, out, target, s2, groups)
+
+
+def _prior_weights(prob, out, target, s2, groups):
     nc = prob.nv * prob.nu
     w = np.zeros(nc * 6)
     rep = {}
@@ -94,10 +112,7 @@ def prior_weights(prob, out, target, s2, groups=("directions",)):
         # component along themselves, the Plücker constraint d·m = 0 the moments'
         B = _tangent_basis(P[pts, :3])                       # (m, 3, 2)
         dl = np.einsum("mij,mi->mj", B, P[pts, off:off + 3] - T0[pts, off:off + 3]).ravel()
-        Bd = np.zeros((3 * len(pts), 2 * len(pts)))
-        for k in range(len(pts)):
-            Bd[3 * k:3 * k + 3, 2 * k:2 * k + 2] = B[k]
-        C = Bd.T @ out.ctrl_cov[np.ix_(flat, flat)] @ Bd
+        C = tangent_covariance(out.ctrl_cov[np.ix_(flat, flat)], B)
         t2, info = evidence_tau2(dl, C)
         rep[g] = info
         if np.isfinite(t2):
@@ -111,4 +126,4 @@ def prior_weights(prob, out, target, s2, groups=("directions",)):
     return w, rep
 
 
-__all__ = ["evidence_tau2", "prior_weights"]
+__all__ = ["evidence_tau2", "prior_weights", "tangent_covariance"]
