@@ -5,7 +5,8 @@
    calibrated with :func:`raycal.calibrate.calibrate` (failures are skipped, all failing is an
    error) and ranked by its cross-validated prediction error over views (:mod:`.start`), not
    its training RMS: the surface stays at its start where the data cannot determine more, so
-   the start must predict new views best. Starts the data cannot rank (within one standard
+   the start must predict new views best (a start whose in-sample error already rules out a
+   tie with the best is not cross-validated). Starts the data cannot rank (within one standard
    error of the best) each get a surface, and the surface with the lowest cross-validated
    error is kept;
 2. the control grid is chosen from the data (:mod:`.grid`: region = the corners' bounding box,

@@ -15,6 +15,12 @@ is the pooled per-point RMS, a point the model cannot project or pose counting a
 image diagonal (as :func:`raycal.analysis.evaluate.cross_validate`). The warm start carries
 information from the held-out view into undetermined parameter directions, which makes the
 estimate optimistic by the same mechanism for every candidate.
+
+Cost: the cross-validation refits every candidate k times. A candidate whose in-sample error
+per fold (its full fit's residuals on the fold's views, a lower bound of its cross-validated
+error) already cannot be tied with the best cross-validated candidate is not cross-validated
+(:func:`cross_validate_starts`, :func:`cannot_tie`): with many views the in-sample errors
+separate the candidates and only the close ones are refitted.
 """
 from __future__ import annotations
 
