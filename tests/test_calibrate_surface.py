@@ -340,3 +340,39 @@ def test_one_standard_error_rule_ties():
     cvs = [f(0.11, 0.07, 0.12), f(0.14, 0.08, 0.10), f(0.51, 0.43, 0.26)]
     assert tied_with_best(cvs) == [0, 1]
     assert tied_with_best([f(0.1, 0.1, 0.1), f(0.2, 0.21, 0.19)]) == [0]
+
+
+def test_start_skip_bound_never_drops_a_tie():
+    """A start skipped by :func:`cannot_tie` (per-fold lower bounds of its cross-validated
+    error) is never one the one-standard-error rule would tie, whatever its actual excess over
+    the bound (any ``o ≥ 0`` per fold: the derivation in ``start.cannot_tie``); and a bound
+    that overlaps the best is not skipped."""
+    from raycal.calibrate.surface.start import cannot_tie, tied_with_best
+    f = lambda m: {"folds": [{"mse_px2": x} for x in m]}   # noqa: E731
+    rng = np.random.default_rng(0)
+    skipped = 0
+    for _ in range(4000):
+        k = int(rng.integers(2, 6))
+        best = rng.uniform(0.01, 0.03, k)
+        lower = best + rng.normal(0.002, 0.004, k)
+        o = rng.exponential(0.003, k) * (rng.uniform(size=k) < 0.5)
+        if cannot_tie(lower, best):
+            skipped += 1
+            assert tied_with_best([f(best), f(lower + o)]) == [0]
+    assert skipped > 1000          # the bound does skip (not a test that cannot fail)
+    assert not cannot_tie([0.0199, 0.0195, 0.0205], [0.0198, 0.0196, 0.0204])
+
+
+def test_tangent_covariance_equals_the_block_diagonal_product():
+    """The shrinkage's tangent-plane covariance (blockwise) is ``Bdᵀ C Bd`` with the dense
+    block-diagonal ``Bd`` it replaces."""
+    from raycal.calibrate.surface.shrinkage import _tangent_basis, tangent_covariance
+    rng = np.random.default_rng(2)
+    m = 7
+    A = rng.normal(size=(3 * m, 3 * m))
+    C = A @ A.T
+    B = _tangent_basis(rng.normal(size=(m, 3)))
+    Bd = np.zeros((3 * m, 2 * m))
+    for k in range(m):
+        Bd[3 * k:3 * k + 3, 2 * k:2 * k + 2] = B[k]
+    assert np.allclose(tangent_covariance(C, B), Bd.T @ C @ Bd, rtol=1e-12, atol=1e-12)
