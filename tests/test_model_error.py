@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from raycal.analysis.model_error import model_error
+from raycal.analysis.model_error import image_cells, model_error
 from raycal.calibrate import calibrate
 from raycal.sim import presets
 
@@ -150,3 +150,61 @@ def test_ff_applies_the_field_only_where_the_base_model_is_systematic():
     g = res.info["free_function_gate"]
     assert g["applied"] is True and g["before"]["verdict"] == "systematic"
     assert g["after"]["systematic_px"] < 0.5 * g["before"]["systematic_px"]
+
+
+def _small_problem(seed, sigma=0.3, views=4):
+    """A small pinhole problem with its truth and its plain least-squares solution."""
+    from raycal.calibrate.problem import ReprojectionProblem
+    from raycal.models import registry
+    from raycal.observations import chessboard_target
+    from raycal.sim import observe, poses
+    from raycal.solver import solve
+    truth = registry.get("pinhole")([600.0, 602.0, 322.0, 238.0, -0.25, 0.1, 0.0, 0.0, 0.0], (640, 480))
+    board = chessboard_target(8, 6, 0.04)
+    P = poses.balanced(truth, board, views, (0.4, 0.5, 0.6), seed=seed)
+    obs, tr = observe.observe(truth, board, P, noise=sigma, seed=seed)
+    data = [(obs.object_points(v), np.asarray(v.pixels), v.cov_px) for v in obs.views]
+    prob = ReprojectionProblem(truth, data)
+    free = np.array([True] * 6 + [False] * 3)
+    sol = solve(prob, truth.params, tr.poses, free=free, loss="linear", reject=False)
+    groups = [image_cells(np.asarray(v.pixels), obs.image_size, (4, 3)) for v in obs.views]
+    return prob, truth, tr, sol, free, groups
+
+
+def test_offset_statistic_is_the_linearised_models_wherever_it_is_linearised():
+    """``offset_test`` at the truth, where the whitened residual is the noise ε itself, must give
+    the linear model's statistic εᵀ QC (CᵀQC)⁺ CᵀQ ε (Q = I − J (JᵀJ)⁺ Jᵀ: computed densely
+    here from the problem's Jacobian) — exactly χ²(q) — and at the least-squares solution the
+    same up to the model's nonlinearity. (Without the Gauss–Newton projection of the residual it
+    used Cᵀε at the truth: a statistic with the parameters' part of the noise in it.)"""
+    from raycal.solver.redundancy import offset_test
+    prob, truth, tr, sol, free, groups = _small_problem(3)
+    B = prob.n_blocks
+    act, masks = np.ones(B, bool), [np.ones(len(g), bool) for g in groups]
+    at_truth = offset_test(prob, truth.params, tr.poses, act, masks, free, groups, 12)
+    at_sol = offset_test(prob, sol.g, sol.L, act, masks, free, groups, 12)
+    # dense: whitened residual, Jacobian (free globals | 6 pose columns per view) and offsets' design
+    ev = prob.evaluate(truth.params, tr.poses, True)
+    n = sum(len(r) for r, _, _ in ev)
+    J = np.zeros((2 * n, int(free.sum()) + 6 * B))
+    C = np.zeros((2 * n, 2 * 12))
+    eps = np.zeros(2 * n)
+    k = 0
+    for b, (r, Jg, Jl) in enumerate(ev):
+        W = prob.sqrt_info(b)
+        for i in range(len(r)):
+            rows = slice(2 * k, 2 * k + 2)
+            J[rows, :free.sum()] = W[i] @ Jg[i][:, free]
+            J[rows, free.sum() + 6 * b:free.sum() + 6 * b + 6] = W[i] @ Jl[i]
+            C[rows, 2 * groups[b][i]:2 * groups[b][i] + 2] = W[i]
+            eps[rows] = W[i] @ r[i]
+            k += 1
+    U = np.linalg.svd(J, full_matrices=False)[0]
+    QC = C - U @ (U.T @ C)
+    w = QC.T @ eps
+    T_dense = float(w @ np.linalg.pinv(C.T @ QC, rcond=1e-9) @ w)
+    assert at_truth["q"] == np.linalg.matrix_rank(C.T @ QC) == at_sol["q"]
+    np.testing.assert_allclose(at_truth["T"], T_dense, rtol=1e-8)
+    # the model's nonlinearity over σ = 0.3 px (k1 = −0.25, boards at 0.4 m) moves T by less
+    # than a tenth of its null spread √(2q) (measured 0.19 of 6.3): p by a few per mille
+    assert abs(at_sol["T"] - at_truth["T"]) < 0.1 * np.sqrt(2 * at_sol["q"])

@@ -72,9 +72,7 @@ def model_error(result, alpha: float = ALPHA, grid=(8, 6), min_count: int = 5) -
         raise InputError("model-error test: no residuals to test")
     q, r, rw, tr = np.concatenate(q), np.concatenate(r), np.concatenate(rw), np.concatenate(tr)
     gx, gy = grid
-    cx = np.clip((q[:, 0] + 0.5) / w * gx, 0, gx - 1e-9).astype(int)
-    cy = np.clip((q[:, 1] + 0.5) / h * gy, 0, gy - 1e-9).astype(int)
-    cell = cy * gx + cx
+    cell = image_cells(q, (w, h), grid)
     counts = np.bincount(cell, minlength=gx * gy)
     keep = counts[cell] >= min_count
     cell, r, rw, tr = cell[keep], r[keep], rw[keep], tr[keep]
@@ -111,7 +109,9 @@ def model_error(result, alpha: float = ALPHA, grid=(8, 6), min_count: int = 5) -
             "cells": C, "points": N, "alpha": alpha, "method": "anova"}
 
 
-def _cells(q, image_size, grid):
+def image_cells(q, image_size, grid):
+    """The cell index (row-major over ``grid = (gx, gy)`` equal cells of the image) of each
+    pixel ``q (N, 2)``; pixels beyond the border go to the border cells."""
     w, h = image_size
     gx, gy = grid
     cx = np.clip((q[:, 0] + 0.5) / w * gx, 0, gx - 1e-9).astype(int)
@@ -159,7 +159,7 @@ def _nested(result, grid, min_count, alpha):
     act &= np.array([m.sum() > 0 for m in masks])
     if not act.any():
         return None
-    cells = [_cells(np.asarray(v.pixels, float), obs.image_size, grid) for v in obs.views]
+    cells = [image_cells(np.asarray(v.pixels, float), obs.image_size, grid) for v in obs.views]
     allc = np.concatenate([c[m] for c, m in zip(cells, masks)])
     counts = np.bincount(allc, minlength=grid[0] * grid[1])
     used = np.flatnonzero(counts >= min_count)

@@ -138,8 +138,14 @@ def offset_test(problem, g, L, active, masks, free, groups, n_groups):
     is the drop of the residual sum of squares when the offsets are added to the adjustment,
     ``σ² χ²(q)`` under the null hypothesis with ``q = rank M`` (what the model's own parameters
     absorb — a common offset is a principal point shift — is not counted). ``N⁻¹`` by the Schur
-    structure; no ``n_obs × n_obs`` matrix. Returns ``{"T", "q", "omega" (Σ|e|² of the points in
-    the fit), "n_obs", "n_unknowns"}``."""
+    structure; no ``n_obs × n_obs`` matrix.
+
+    ``e`` is the residual of the adjustment linearised at ``(g, L)``: the whitened residual
+    minus its least-squares part ``J N⁻¹ Jᵀ e`` (one Gauss–Newton step; nothing at a converged
+    minimum, where ``Jᵀe = 0``), so that ``T`` is the linearised model's statistic wherever it
+    is linearised — short of convergence, or at the truth (there ``e = Q ε``: exactly
+    ``σ² χ²(q)``). Returns ``{"T", "q", "omega" (Σ|e|² of the points in the fit), "n_obs",
+    "n_unknowns"}``."""
     d, nl = problem.dim, problem.n_local
     blocks, raw, W, G, H, e, fin, inm, bid = _whitened(problem, g, L, active, free, masks)
     grp = np.concatenate([np.asarray(groups[b]) for b in blocks])
@@ -155,6 +161,17 @@ def offset_test(problem, g, L, active, masks, free, groups, n_groups):
     Dinv = np.stack([np.linalg.pinv(D, hermitian=True) for D in Db]) if nl else Db
     S = A - (np.einsum("bij,bjk,blk->il", Bb, Dinv, Bb) if nl else 0.0)
     Sinv = _pinv_scaled(S) if nf else S
+    # the linearised residual e − J N⁻¹ Jᵀ e (N⁻¹ by the Schur structure)
+    bg = np.einsum("kdi,kd->i", G, e)
+    if nl:
+        bl = np.zeros((nb, nl))
+        np.add.at(bl, bid, np.einsum("kdi,kd->ki", H, e))
+        xg = Sinv @ (bg - np.einsum("bij,bj->i", Bb, np.einsum("bij,bj->bi", Dinv, bl)))
+        xl = np.einsum("bij,bj->bi", Dinv, bl - np.einsum("bij,i->bj", Bb, xg))
+        e = e - np.einsum("kdi,i->kd", G, xg) - np.einsum("kdi,ki->kd", H, xl[bid])
+    else:
+        e = e - np.einsum("kdi,i->kd", G, Sinv @ bg)
+    e = np.where(inm[:, None], e, 0.0)
     sel = inm & (grp >= 0)
     # Cᵀ-sums per group: w (q,), CᵀC (q, q), CᵀG (q, nf), CᵀH per block (nb, q, nl)
     gs = grp[sel]
