@@ -25,10 +25,47 @@ def test_flags_a_model_that_cannot_represent_the_lens(preset, model):
     assert me["verdict"] == "systematic" and me["p_value"] < 0.05 and me["systematic_px"] > 0.02
 
 
-def test_true_model_passes_in_95_percent_of_seeds():
-    passed = sum(_test("thesis-fisheye190", "kannala-brandt", seed)["verdict"] == "fits"
-                 for seed in range(20))
-    assert passed >= 19
+def _exact_reference_p(sim, true, grid=(8, 6), min_count=5):
+    """The p-value of an exact test on the noise of ``sim``: the offset test linearised at the
+    truth (residual Qε, T exactly χ²(q)) with the cells of the exact pixels and every point —
+    nothing in it depends on the noise (benchmarks/bench_statistics.py, the same reference)."""
+    from scipy.stats import chi2
+    from raycal.calibrate.problem import ReprojectionProblem
+    from raycal.solver.redundancy import offset_test
+    obs = sim.observations
+    cells = [image_cells(np.asarray(q), obs.image_size, grid) for q in sim.truth.exact_pixels]
+    used = np.flatnonzero(np.bincount(np.concatenate(cells), minlength=grid[0] * grid[1]) >= min_count)
+    lut = np.full(grid[0] * grid[1], -1)
+    lut[used] = np.arange(len(used))
+    data = [(obs.object_points(v), np.asarray(v.pixels), v.cov_px) for v in obs.views]
+    P = np.asarray(sim.truth.poses, float)
+    t = offset_test(ReprojectionProblem(true, data), true.params, P, np.ones(len(P), bool),
+                    [np.ones(len(v.ids), bool) for v in obs.views], np.ones(true.n_params, bool),
+                    [lut[c] for c in cells], len(used))
+    return chi2.sf(t["T"], t["q"])
+
+
+def test_true_model_is_rejected_in_alpha_of_seeds_like_an_exact_test():
+    """Kannala–Brandt, the true model of the 190° equidistant fisheye (k = 0), on 20 seeds: the
+    rejections at α = 5 % are within Binomial(20, 5 %) (≤ 4: P(X ≥ 5) = 0.3 %), and its p-values
+    are an exact test's on the same noise (the reference above): median difference ≤ 0.05
+    (1000 seeds in BENCHMARKS.md: 0.01; a statistic that miscounts what the fit absorbs is off by
+    far more — the unprojected T at the truth was 18 too large in the test below). Issue 14's
+    "passes in ≥ 95 % of seeds" is this size: an exact test passes 95 % of seeds on average, a
+    finite set of seeds on either side. Calibrated from the true camera (the least-squares
+    minimum the pipeline also reaches; the benchmark runs the pipeline)."""
+    from raycal.models import registry
+    rej, dp = 0, []
+    for seed in range(20):
+        sim = presets.simulate("thesis-fisheye190", views=12, noise=0.1, seed=seed)
+        c = sim.camera
+        true = registry.get("kannala-brandt")(np.r_[c.params, np.zeros(4)], c.image_size)
+        me = model_error(calibrate(sim.observations, true.copy(), force=True))
+        assert me["method"] == "chi2"
+        rej += me["verdict"] == "systematic"
+        dp.append(abs(me["p_value"] - _exact_reference_p(sim, true)))
+    assert rej <= 4
+    assert np.median(dp) <= 0.05
 
 
 @pytest.mark.parametrize("with_cov", [False, True])
