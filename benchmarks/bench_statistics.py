@@ -31,7 +31,7 @@ warnings.simplefilter("ignore")
 from _report import ROOT, table, write_section  # noqa: E402
 
 from raycal import observations  # noqa: E402
-from raycal.analysis.model_error import model_error  # noqa: E402
+from raycal.analysis.model_error import image_cells, model_error  # noqa: E402
 from raycal.calibrate import calibrate  # noqa: E402
 from raycal.errors import InputError  # noqa: E402
 from raycal.observations import Observations, View  # noqa: E402
@@ -149,6 +149,7 @@ CACHE = None
 ONLY = ()
 #: ``--cache-only``: summarise what the cache holds, compute nothing (parts not there are left out)
 CACHE_ONLY = False
+_STORED = {}
 
 
 def cached(key, compute):
@@ -157,29 +158,66 @@ def cached(key, compute):
     if CACHE is None:
         return compute()
     k = json.dumps(key)
-    if Path(CACHE).exists():
-        for line in Path(CACHE).read_text().splitlines():
-            try:
-                e = json.loads(line)
-            except ValueError:
-                continue
-            if e["key"] == k:
-                return e["value"]
+    if CACHE not in _STORED:            # read once (thousands of seeds: not once per look-up)
+        _STORED[CACHE] = {}
+        if Path(CACHE).exists():
+            for line in Path(CACHE).read_text().splitlines():
+                try:
+                    e = json.loads(line)
+                except ValueError:
+                    continue
+                _STORED[CACHE][e["key"]] = e["value"]
+    if k in _STORED[CACHE]:
+        return _STORED[CACHE][k]
     if CACHE_ONLY:
         return None
     v = compute()
     with open(CACHE, "a") as fh:
         fh.write(json.dumps({"key": k, "value": v}) + "\n")
+    _STORED[CACHE][k] = v
     return v
 
 
 def _null_seed(preset, model, seed):
-    """One seed of the null study: the true model's calibration from the true camera (the least
-    squares minimum the full pipeline also reaches, at a fraction of its cost: the test is of
-    that minimum's residuals) and its model-error test."""
+    """One seed of the null study: the true model's calibration and its model-error test — from
+    the true camera where it is an instance of the model (the least squares minimum the full
+    pipeline also reaches, at a fraction of its cost: the test is of that minimum's residuals),
+    else by the full pipeline (Kannala–Brandt for the equidistant fisheye)."""
     sim = presets.simulate(preset, views=12, noise=0.1, seed=seed)
     start = sim.camera.copy() if sim.camera.kind == model else model
     return model_error(calibrate(sim.observations, start, force=True))
+
+
+def _linear_null(preset, model, seed, grid=(8, 6), min_count=5):
+    """The exact reference of a null seed: the offset test of the adjustment linearised at the
+    truth, where the residual is ``Q ε`` and ``T`` exactly ``χ²(q)`` (Gaussian noise of the given
+    covariances), with the cells of the exact pixels and every point (nothing that depends on
+    the noise). The test as run — at the calibration's solution, cells of the noisy pixels —
+    differs from it by the nonlinearity of the model and the cell changes of a few points:
+    ``|p − p_linear|`` measures that, and the rejections of ``p_linear`` are those of an exact
+    test on the same seeds. ``None`` where the true camera is not an instance of ``model``."""
+    from scipy.stats import chi2
+    from raycal.calibrate.problem import ReprojectionProblem
+    from raycal.models import registry
+    from raycal.solver.redundancy import offset_test
+    sim = presets.simulate(preset, views=12, noise=0.1, seed=seed)
+    cam, obs = sim.camera, sim.observations
+    if cam.kind == model:
+        true = cam
+    elif (cam.kind, model) == ("equidistant", "kannala-brandt"):      # r = f θ: k1…k4 = 0
+        true = registry.get(model)(np.r_[cam.params, np.zeros(4)], cam.image_size)
+    else:
+        return None
+    cells = [image_cells(np.asarray(q, float), obs.image_size, grid) for q in sim.truth.exact_pixels]
+    used = np.flatnonzero(np.bincount(np.concatenate(cells), minlength=grid[0] * grid[1]) >= min_count)
+    lut = np.full(grid[0] * grid[1], -1)
+    lut[used] = np.arange(len(used))
+    data = [(obs.object_points(v), np.asarray(v.pixels, float), v.cov_px) for v in obs.views]
+    poses = np.asarray(sim.truth.poses, float)
+    t = offset_test(ReprojectionProblem(true, data), np.asarray(true.params, float), poses,
+                    np.ones(len(poses), bool), [np.ones(len(v.ids), bool) for v in obs.views],
+                    np.ones(true.n_params, bool), [lut[c] for c in cells], len(used))
+    return {"p_value": float(chi2.sf(t["T"], t["q"])), "q": int(t["q"])}
 
 
 def model_error_section(seeds=200):
@@ -190,19 +228,21 @@ def model_error_section(seeds=200):
                                  ("thesis-fisheye190", "pinhole", False),
                                  ("thesis-mpc-blobs", "kannala-brandt", False)):
         n = seeds if truth else 5
-        verdicts, ps, sysx, method = [], [], [], None
+        verdicts, ps, sysx, method, pairs, broken = [], [], [], None, [], []
         def one(seed):
             try:
                 if truth:
                     me = _null_seed(preset, model, seed)
                 else:
                     sim = presets.simulate(preset, views=12, noise=0.1, seed=seed)
-                    me = model_error(calibrate(sim.observations, model, force=True))
+                    res = calibrate(sim.observations, model, force=True)
+                    me = dict(model_error(res), fit_failure=res.info.get("fit_failure"))
             except InputError as e:
                 return {"error": str(e)}
             except np.linalg.LinAlgError as e:      # a solver failure is reported, not hidden
                 return {"error": f"calibration fails: LinAlgError: {e}"}
-            return {k: me[k] for k in ("verdict", "p_value", "systematic_px", "method")}
+            return {k: me.get(k) for k in ("verdict", "p_value", "systematic_px", "method",
+                                           "fit_failure")}
         for seed in range(n):
             if ONLY and f"{preset} {model} {seed // 50}" not in ONLY:
                 continue
@@ -214,6 +254,13 @@ def model_error_section(seeds=200):
                 continue
             verdicts.append(me["verdict"])
             ps.append(me["p_value"])
+            if me.get("fit_failure"):
+                broken.append(me["fit_failure"])
+            if truth:       # the exact reference on the same seed (see _linear_null)
+                lin = cached(["model-error-linear", preset, model, seed],
+                             lambda: _linear_null(preset, model, seed))
+                if lin is not None:
+                    pairs.append((me["p_value"], lin["p_value"]))
             sysx.append(me["systematic_px"])
             method = me["method"]
             if seed % 20 == 0:
@@ -232,35 +279,64 @@ def model_error_section(seeds=200):
             ci = bt.proportion_ci(0.95)
             size = f"{100 * (1 - rate):.1f} ({100 * ci.low:.1f}–{100 * ci.high:.1f})"
             binom, ks = f"{bt.pvalue:.2f}", f"{kstest(ps, 'uniform').pvalue:.2f}"
+            # the lower tail: the share below 1 % (an exact test: 1 %), its interval
+            b1 = binomtest(int(np.sum(np.asarray(ps) < 0.01)), len(ps), 0.01)
+            c1 = b1.proportion_ci(0.95)
+            tail = f"{100 * b1.k / b1.n:.1f} ({100 * c1.low:.1f}–{100 * c1.high:.1f})"
+            if pairs:
+                pp = np.asarray(pairs)
+                ref = (f"{100 * np.mean(pp[:, 1] < 0.05):.1f} / {100 * np.mean(pp[:, 1] < 0.01):.1f}"
+                       f" ({len(pp)})")
+                dp = np.abs(pp[:, 0] - pp[:, 1])
+                diff = f"{np.median(dp):.4f} / {dp.max():.3f}"
+                both = f"{int(np.sum((pp[:, 0] < 0.05) != (pp[:, 1] < 0.05)))}"
+            else:
+                ref = diff = both = ""
             # the test's size is right when α lies in the interval (a finite set of seeds puts
             # the pass rate on either side of 95 %)
             ok = ci.low <= 0.05 <= ci.high or 1 - rate <= 0.05
         else:
             errs = [v for v in verdicts if v.startswith("error")]
-            size, binom, ks = "", "", ""
+            size = binom = ks = tail = ref = diff = both = ""
             ok = all(v == "systematic" for v in verdicts)
             if errs:        # a calibration that failed is no verdict: said so in the row
                 size = f"{len(errs)} of {len(verdicts)} calibrations failed: {errs[0][7:60]}"
+            if broken:      # fits calibrate refuses without force=True (a clear refusal)
+                size = (f"{len(broken)} of {len(verdicts)} fits refused without force: "
+                        f"{broken[0][:50]}")
         rows.append([preset, model, "true model" if truth else "cannot represent the lens",
                      len(verdicts),
-                     method, f"{100 * rate:.1f}", size, binom, ks, f"{np.mean(ps):.3f}" if ps else "",
+                     method, f"{100 * rate:.1f}", size, binom, tail, ks, ref, diff, both,
+                     f"{np.mean(ps):.3f}" if ps else "",
                      f"{np.median(sysx):.4f}" if sysx else "", want, "holds" if ok else "fails"])
         log(str(rows[-1]))
     if ONLY:
         return
     body = ("Simulated detections, 12 views, σ = 0.1 px (covariances given: the χ² form of the "
-            "test), α = 5 %. True model: calibrated from the true camera (the same least-squares "
-            "minimum as the full pipeline, cheaper), "
-            f"{seeds} seeds; the wrong models by the full pipeline, 5 seeds. *passed*: share of "
+            "test), α = 5 %. True model: up to "
+            f"{seeds} seeds (the *seeds* column: those computed), calibrated from the true camera "
+            "where it is the model (pinhole; cheaper, the same least-squares minimum) and by the "
+            "full pipeline where it is not (Kannala–Brandt for the equidistant fisheye, k = 0); "
+            "the wrong models by the full pipeline, 5 seeds. *passed*: share of "
             "seeds with verdict \"fits\"; *size*: share of seeds the true model is rejected in, "
             "with its exact (Clopper–Pearson) 95 % interval — an exact test has size α = 5 %; "
-            "*binomial p*: the number of rejections against Binomial(seeds, α); *KS p*: the "
-            "p-values against U(0, 1); *mean p*: ≈ 0.5 for a right null distribution. Issue 14 "
+            "*binomial p*: the number of rejections against Binomial(seeds, α); *p < 1 %*: the "
+            "lower tail, share of seeds with p < 0.01 and its interval (exact test: 1 %); *KS p*: "
+            "the p-values against U(0, 1); *exact reference*: on the same seeds, the share "
+            "below 5 % / 1 % of the p-value of the offset test linearised at the truth with the "
+            "cells of the exact pixels — there the residual is Qε and T exactly χ²(q), so this "
+            "is an exact test's rejection rate on these noise draws (the seeds it was computed "
+            "on in brackets); *Δp to the reference*: median / largest difference of the two p-values "
+            "per seed (nonlinearity of the model and the cell changes of points that the noise "
+            "moves across a cell border); *verdicts differ*: seeds whose verdict at α = 5 % "
+            "the two disagree on; *mean p*: ≈ 0.5 for a right null distribution. Issue 14 "
             "asks the true model to pass in ≥ 95 % of seeds: an exact test at α = 5 % passes it "
             "in 95 % on average, so *holds* means the size is 5 % within the interval (or "
             "below).\n\n"
             + table(["preset", "model", "case", "seeds", "method", "passed %", "size % (95 % CI)",
-                     "binomial p", "KS p", "mean p", "median systematic px", "required", "holds"],
+                     "binomial p", "p < 1 % (95 % CI)", "KS p", "exact reference < 5 % / < 1 %",
+                     "Δp to the reference, median / max", "verdicts differ", "mean p",
+                     "median systematic px", "required", "holds"],
                     rows))
     write_section("statistics_model_error", "Model-error test on simulations (bench_statistics)", body)
 
