@@ -302,8 +302,8 @@ def model_error_section(seeds=200):
             if errs:        # a calibration that failed is no verdict: said so in the row
                 size = f"{len(errs)} of {len(verdicts)} calibrations failed: {errs[0][7:60]}"
             if broken:      # fits calibrate refuses without force=True (a clear refusal)
-                size = (f"{len(broken)} of {len(verdicts)} fits refused without force: "
-                        f"{broken[0][:50]}")
+                size = (f"{len(broken)} of {len(verdicts)} fits refused without force "
+                        "(calibrate's fit-failure check)")
         rows.append([preset, model, "true model" if truth else "cannot represent the lens",
                      len(verdicts),
                      method, f"{100 * rate:.1f}", size, binom, tail, ks, ref, diff, both,
