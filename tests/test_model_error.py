@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from raycal.analysis.model_error import model_error
+from raycal.analysis.model_error import image_cells, model_error
 from raycal.calibrate import calibrate
 from raycal.sim import presets
 
@@ -25,10 +25,47 @@ def test_flags_a_model_that_cannot_represent_the_lens(preset, model):
     assert me["verdict"] == "systematic" and me["p_value"] < 0.05 and me["systematic_px"] > 0.02
 
 
-def test_true_model_passes_in_95_percent_of_seeds():
-    passed = sum(_test("thesis-fisheye190", "kannala-brandt", seed)["verdict"] == "fits"
-                 for seed in range(20))
-    assert passed >= 19
+def _exact_reference_p(sim, true, grid=(8, 6), min_count=5):
+    """The p-value of an exact test on the noise of ``sim``: the offset test linearised at the
+    truth (residual Qε, T exactly χ²(q)) with the cells of the exact pixels and every point —
+    nothing in it depends on the noise (benchmarks/bench_statistics.py, the same reference)."""
+    from scipy.stats import chi2
+    from raycal.calibrate.problem import ReprojectionProblem
+    from raycal.solver.redundancy import offset_test
+    obs = sim.observations
+    cells = [image_cells(np.asarray(q), obs.image_size, grid) for q in sim.truth.exact_pixels]
+    used = np.flatnonzero(np.bincount(np.concatenate(cells), minlength=grid[0] * grid[1]) >= min_count)
+    lut = np.full(grid[0] * grid[1], -1)
+    lut[used] = np.arange(len(used))
+    data = [(obs.object_points(v), np.asarray(v.pixels), v.cov_px) for v in obs.views]
+    P = np.asarray(sim.truth.poses, float)
+    t = offset_test(ReprojectionProblem(true, data), true.params, P, np.ones(len(P), bool),
+                    [np.ones(len(v.ids), bool) for v in obs.views], np.ones(true.n_params, bool),
+                    [lut[c] for c in cells], len(used))
+    return chi2.sf(t["T"], t["q"])
+
+
+def test_true_model_is_rejected_in_alpha_of_seeds_like_an_exact_test():
+    """Kannala–Brandt, the true model of the 190° equidistant fisheye (k = 0), on 20 seeds: the
+    rejections at α = 5 % are within Binomial(20, 5 %) (≤ 4: P(X ≥ 5) = 0.3 %), and its p-values
+    are an exact test's on the same noise (the reference above): median difference ≤ 0.05
+    (1000 seeds in BENCHMARKS.md: 0.01; a statistic that miscounts what the fit absorbs is off by
+    far more — the unprojected T at the truth was 18 too large in the test below). Issue 14's
+    "passes in ≥ 95 % of seeds" is this size: an exact test passes 95 % of seeds on average, a
+    finite set of seeds on either side. Calibrated from the true camera (the least-squares
+    minimum the pipeline also reaches; the benchmark runs the pipeline)."""
+    from raycal.models import registry
+    rej, dp = 0, []
+    for seed in range(20):
+        sim = presets.simulate("thesis-fisheye190", views=12, noise=0.1, seed=seed)
+        c = sim.camera
+        true = registry.get("kannala-brandt")(np.r_[c.params, np.zeros(4)], c.image_size)
+        me = model_error(calibrate(sim.observations, true.copy(), force=True))
+        assert me["method"] == "chi2"
+        rej += me["verdict"] == "systematic"
+        dp.append(abs(me["p_value"] - _exact_reference_p(sim, true)))
+    assert rej <= 4
+    assert np.median(dp) <= 0.05
 
 
 @pytest.mark.parametrize("with_cov", [False, True])
@@ -150,3 +187,61 @@ def test_ff_applies_the_field_only_where_the_base_model_is_systematic():
     g = res.info["free_function_gate"]
     assert g["applied"] is True and g["before"]["verdict"] == "systematic"
     assert g["after"]["systematic_px"] < 0.5 * g["before"]["systematic_px"]
+
+
+def _small_problem(seed, sigma=0.3, views=4):
+    """A small pinhole problem with its truth and its plain least-squares solution."""
+    from raycal.calibrate.problem import ReprojectionProblem
+    from raycal.models import registry
+    from raycal.observations import chessboard_target
+    from raycal.sim import observe, poses
+    from raycal.solver import solve
+    truth = registry.get("pinhole")([600.0, 602.0, 322.0, 238.0, -0.25, 0.1, 0.0, 0.0, 0.0], (640, 480))
+    board = chessboard_target(8, 6, 0.04)
+    P = poses.balanced(truth, board, views, (0.4, 0.5, 0.6), seed=seed)
+    obs, tr = observe.observe(truth, board, P, noise=sigma, seed=seed)
+    data = [(obs.object_points(v), np.asarray(v.pixels), v.cov_px) for v in obs.views]
+    prob = ReprojectionProblem(truth, data)
+    free = np.array([True] * 6 + [False] * 3)
+    sol = solve(prob, truth.params, tr.poses, free=free, loss="linear", reject=False)
+    groups = [image_cells(np.asarray(v.pixels), obs.image_size, (4, 3)) for v in obs.views]
+    return prob, truth, tr, sol, free, groups
+
+
+def test_offset_statistic_is_the_linearised_models_wherever_it_is_linearised():
+    """``offset_test`` at the truth, where the whitened residual is the noise ε itself, must give
+    the linear model's statistic εᵀ QC (CᵀQC)⁺ CᵀQ ε (Q = I − J (JᵀJ)⁺ Jᵀ: computed densely
+    here from the problem's Jacobian) — exactly χ²(q) — and at the least-squares solution the
+    same up to the model's nonlinearity. (Without the Gauss–Newton projection of the residual it
+    used Cᵀε at the truth: a statistic with the parameters' part of the noise in it.)"""
+    from raycal.solver.redundancy import offset_test
+    prob, truth, tr, sol, free, groups = _small_problem(3)
+    B = prob.n_blocks
+    act, masks = np.ones(B, bool), [np.ones(len(g), bool) for g in groups]
+    at_truth = offset_test(prob, truth.params, tr.poses, act, masks, free, groups, 12)
+    at_sol = offset_test(prob, sol.g, sol.L, act, masks, free, groups, 12)
+    # dense: whitened residual, Jacobian (free globals | 6 pose columns per view) and offsets' design
+    ev = prob.evaluate(truth.params, tr.poses, True)
+    n = sum(len(r) for r, _, _ in ev)
+    J = np.zeros((2 * n, int(free.sum()) + 6 * B))
+    C = np.zeros((2 * n, 2 * 12))
+    eps = np.zeros(2 * n)
+    k = 0
+    for b, (r, Jg, Jl) in enumerate(ev):
+        W = prob.sqrt_info(b)
+        for i in range(len(r)):
+            rows = slice(2 * k, 2 * k + 2)
+            J[rows, :free.sum()] = W[i] @ Jg[i][:, free]
+            J[rows, free.sum() + 6 * b:free.sum() + 6 * b + 6] = W[i] @ Jl[i]
+            C[rows, 2 * groups[b][i]:2 * groups[b][i] + 2] = W[i]
+            eps[rows] = W[i] @ r[i]
+            k += 1
+    U = np.linalg.svd(J, full_matrices=False)[0]
+    QC = C - U @ (U.T @ C)
+    w = QC.T @ eps
+    T_dense = float(w @ np.linalg.pinv(C.T @ QC, rcond=1e-9) @ w)
+    assert at_truth["q"] == np.linalg.matrix_rank(C.T @ QC) == at_sol["q"]
+    np.testing.assert_allclose(at_truth["T"], T_dense, rtol=1e-8)
+    # the model's nonlinearity over σ = 0.3 px (k1 = −0.25, boards at 0.4 m) moves T by less
+    # than a tenth of its null spread √(2q) (measured 0.19 of 6.3): p by a few per mille
+    assert abs(at_sol["T"] - at_truth["T"]) < 0.1 * np.sqrt(2 * at_sol["q"])
