@@ -29,7 +29,10 @@ that sees the world through one mirror (a catadioptric camera) is left-handed, a
 ``mirror=true`` reports that image. The non-central adjustment is also started from an axial
 fit (:mod:`.axial`) when the data are non-central (``axial=auto``: the non-central surface
 adjusted from the central one already passes Schwarz's criterion; ``axial=true|false`` forces
-it); the candidate with the lower truncated cost is kept.
+it); the candidate with the lower truncated cost is kept. A cone's tip (the axial ray field
+jumps across the axis's image) is masked where the grid cannot represent the axial start
+(:mod:`.tip`), and the corners inside the mask are left out of that adjustment (they count as
+rejected in the truncated cost: the model has no rays there).
 
 The camera frame is the start model's (its rotation is held through a reference view); a
 non-central surface's frame is that view's pose in the start model.
@@ -293,8 +296,7 @@ def _axial_candidate(views, pm, R0, t0, image_size, surf0, ref, cfg, loss, loss_
                      outlier_p, max_iter, progress, log):
     """The non-central adjustment started from the axial fit (:mod:`.axial`), or ``None`` when
     that fit or its adjustment fails (the central-adjustment start remains)."""
-    from ...models.surface import SurfaceModel
-    from .axial import fit_axial, tip_discontinuity
+    from .axial import fit_axial
     try:
         fit = fit_axial(views, pm, R0, t0, image_size)
         if fit is None:
@@ -303,38 +305,76 @@ def _axial_candidate(views, pm, R0, t0, image_size, surf0, ref, cfg, loss, loss_
         if log:
             log(f"surface: axial start, RMS {info['rms_px_start']:.3g} -> "
                 f"{info['rms_px']:.3g} px")
-        # a ray field discontinuous at the axis's image (a cone's tip) is masked within one
-        # control spacing of it, as the thesis masks the tip (L1837): no spline represents it,
-        # and its ripples would spread over the neighbouring cells
-        jump = tip_discontinuity(rays)
-        x0, y0, x1, y1 = surf0.region
-        nv, nu = (int(k) for k in surf0.config["control"])
-        radius = max((x1 - x0) / (nu - 1), (y1 - y0) / (nv - 1)) if jump else 0.0
-        info["tip"] = {"jump_deg": jump, "mask_radius_px": radius,
-                       "centre_px": [float(k) for k in rays.c]}
-        mstep = float(surf0.config["mask_step"] or 2.0)
-        sa = SurfaceModel.from_model(rays.masked(radius), region=surf0.region,
-                                     spacing=float(surf0.config["spacing"]),
-                                     control=tuple(surf0.config["control"]), mask_step=mstep)
-        mask = surf0.mask
-        if radius:
-            mx = np.arange(x0, x1 + 1e-9, mstep)
-            my = np.arange(y0, y1 + 1e-9, mstep)
-            MX, MY = np.meshgrid(mx, my)
-            tip = np.hypot(MX - rays.c[0], MY - rays.c[1]) >= radius
-            mask = tip if mask is None else (mask & tip)
-            if log:
-                log(f"surface: the ray field jumps by {jump:.1f} deg across the axis's image "
-                    f"({rays.c[0]:.1f}, {rays.c[1]:.1f}); masked within {radius:.0f} px")
-        sa = SurfaceModel(sa.params, image_size, config=dict(sa.config, mask_step=mstep
-                                                             if mask is not None else 0.0),
-                          mask=mask)
-        prob, out = _run_ba(sa, views, Ra, ta, ref, False, cfg, loss, loss_scale, reject,
-                            outlier_p, max_iter, progress)
+        return adjust_from_axial(rays, Ra, ta, info, views, surf0, image_size, ref, cfg,
+                                 loss=loss, loss_scale=loss_scale, reject=reject,
+                                 outlier_p=outlier_p, max_iter=max_iter, progress=progress,
+                                 log=log)
     except (DegenerateError, np.linalg.LinAlgError, RuntimeError, ValueError) as e:
         if log:
             log(f"surface: axial start failed ({e})")
         return None
+
+
+def adjust_from_axial(rays, Ra, ta, info, views, surf0, image_size, ref, cfg, *, loss="huber",
+                      loss_scale=2.0, reject=True, outlier_p=1e-4, max_iter=50, progress=None,
+                      log=None):
+    """The non-central surface adjusted from an axial fit ``(rays, Ra, ta, info)`` of
+    :func:`.axial.fit_axial` on ``surf0``'s grid: ``("axial fit", prob, out, start surface,
+    info)``. A ray field discontinuous at the axis's image (a cone's tip) is masked where the
+    grid cannot represent it (:mod:`.tip`; reported in ``info["tip"]``) and the corners inside
+    the mask are left out of the adjustment (``out``'s residuals NaN there, inliers False).
+    ``cfg``: :func:`parse_config`'s settings (``min_support``, ``prior_sigma``)."""
+    from ...models.surface import SurfaceModel
+    from .axial import tip_discontinuity
+    from .tip import expand, keep_outside, mask_radius, representation_error
+    # a ray field discontinuous at the axis's image (a cone's tip): the axial rays are fitted
+    # on the grid without those within one control spacing of it, as the thesis masks the tip
+    # (L1837): no spline represents it, and its ripples would spread over the neighbouring
+    # cells; the mask then grows to where the fit represents the axial rays (.tip)
+    jump = tip_discontinuity(rays)
+    x0, y0, x1, y1 = surf0.region
+    nv, nu = (int(k) for k in surf0.config["control"])
+    radius = max((x1 - x0) / (nu - 1), (y1 - y0) / (nv - 1)) if jump else 0.0
+    info["tip"] = {"jump_deg": jump, "mask_radius_px": radius,
+                   "centre_px": [float(k) for k in rays.c]}
+    mstep = float(surf0.config["mask_step"] or 2.0)
+    sa = SurfaceModel.from_model(rays.masked(radius), region=surf0.region,
+                                 spacing=float(surf0.config["spacing"]),
+                                 control=tuple(surf0.config["control"]), mask_step=mstep)
+    mask = surf0.mask
+    keeps = None
+    if radius:
+        # the mask grows to where the start surface represents its axial start (.tip): the
+        # corners inside are left out of the adjustment, not left to the robust stage
+        err = representation_error(rays, sa, views, Ra, ta)
+        q_all = np.concatenate([v[1] for v in views])
+        spacing = radius
+        radius, rep = mask_radius(err, np.hypot(*(q_all - rays.c).T), spacing,
+                                  info["rms_px"])
+        info["tip"].update(mask_radius_px=radius, representation=rep)
+        views_all = views
+        views, keeps = keep_outside(views, rays.c, radius)
+        ref = int(np.argmax([len(v[1]) for v in views]))
+        if log and not rep["met"]:
+            log(f"surface: the grid does not represent the axial start outside the tip "
+                f"(RMS {rep['representation_rms_px']:.3g} px beyond {radius:.0f} px, "
+                f"tolerance {rep['tolerance_px']:.3g} px); a finer grid (--config spacing) "
+                "is needed")
+        mx = np.arange(x0, x1 + 1e-9, mstep)
+        my = np.arange(y0, y1 + 1e-9, mstep)
+        MX, MY = np.meshgrid(mx, my)
+        tip = np.hypot(MX - rays.c[0], MY - rays.c[1]) >= radius
+        mask = tip if mask is None else (mask & tip)
+        if log:
+            log(f"surface: the ray field jumps by {jump:.1f} deg across the axis's image "
+                f"({rays.c[0]:.1f}, {rays.c[1]:.1f}); masked within {radius:.0f} px")
+    sa = SurfaceModel(sa.params, image_size, config=dict(sa.config, mask_step=mstep
+                                                         if mask is not None else 0.0),
+                      mask=mask)
+    prob, out = _run_ba(sa, views, Ra, ta, ref, False, cfg, loss, loss_scale, reject,
+                        outlier_p, max_iter, progress)
+    if keeps is not None:
+        out = expand(out, keeps, prob, views_all)
     return ("axial fit", prob, out, sa, info)
 
 
