@@ -16,6 +16,9 @@ Sections (each selectable with ``--only``):
   On the same calibrations: the true rays against the calibrated ones in the reduced line
   space (directions only for a central surface: 2-D), mean squared Mahalanobis distance against
   its expectation (the dimension), and its mean over the seeds.
+* ``conic-axial``: the same data, the non-central surface by the pipeline's axial path stage by
+  stage (start, axial fit, surface from it with the tip rule), every stage cached per seed
+  (``--cache DIR``: a run resumes), so that 86-view seeds can run in the background.
 * ``real``: OCamCalib MiniOmni and KaidanOmni (``../shared/data`` corners if present, else the
   repository subset): all-points RMS (plain least squares on every corner) of the surface vs the
   parametric models, and the held-out RMS (even views → odd views, ``raycal evaluate``).
@@ -321,6 +324,130 @@ def conic(seeds, views=86, seed0=0, init=None, mirror=True):
     return rows
 
 
+def _conic_views(obs, start):
+    """The views the start posed, in board-plane frames (the surface pipeline's layout)."""
+    from raycal.calibrate.init import plane_frame
+    vs, R0, t0, use = [], [], [], []
+    for i, v in enumerate(obs.views):
+        if not np.all(np.isfinite(start.poses[i])):
+            continue
+        o, Q, *_ = plane_frame(obs.targets[v.target].points)
+        X = obs.object_points(v)
+        R = so3.exp(start.poses[i, :3])
+        vs.append(((X - o) @ Q[:, :2], np.asarray(v.pixels, float), v.cov_px))
+        R0.append(R @ Q)
+        t0.append(R @ o + start.poses[i, 3:])
+        use.append(i)
+    return vs, np.array(R0), np.array(t0), use
+
+
+def _cached(path, make):
+    """``make()``'s result pickled at ``path`` (written atomically: a killed run resumes)."""
+    import pickle
+    if path.exists():
+        return pickle.loads(path.read_bytes())
+    obj = make()
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps(obj))
+    os.replace(tmp, path)
+    return obj
+
+
+def conic_axial(seeds, views=86, seed0=0, cache=None):
+    """The conic's non-central surface by the pipeline's axial path, stage by stage, each stage
+    cached per seed in ``cache`` (a run resumes where it stopped): (1) the scaramuzza start
+    (``force``: a central model of this camera is a broken fit), (2) the axial fit from it
+    (:func:`raycal.calibrate.surface.axial.fit_axial`), (3) the non-central surface adjusted
+    from it on the density-rule grid (:func:`raycal.calibrate.surface.adjust_from_axial`, tip
+    rule of :mod:`raycal.calibrate.surface.tip`), reported as its mirror image (the camera sees
+    the world through one mirror: ``mirror=true``). Rays vs truth after the proper rigid motion
+    from the board poses, over the grid pixels within 16 px of a corner outside the tip mask
+    (the thesis masks the tip): mean angle, the thesis's d_e (caustic centre projected onto both
+    rays, 000 L1756; its 8.34 mm) and the distance at 10 m (``raycal compare``'s mm)."""
+    from types import SimpleNamespace
+
+    from raycal.calibrate.init import plane_frame
+    from raycal.calibrate.surface import adjust_from_axial, parse_config
+    from raycal.calibrate.surface.axial import fit_axial
+    from raycal.calibrate.surface.grid import choose_grid
+    from raycal.io import modelfile
+    from raycal.models.surface import SurfaceModel
+    cache = Path(cache or ROOT / "build" / "bench_conic")
+    cache.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for s in range(seed0, seed0 + seeds):
+        done = cache / f"surface_{views}_{s}.json"
+        if done.exists():
+            rows.append(json.loads(done.read_text()))
+            print(json.dumps(rows[-1]), flush=True)
+            continue
+        sim = presets.simulate("thesis-conic-catadioptric", views=views, noise=0.1, seed=s)
+        obs = sim.observations
+
+        def start_():
+            t0_ = time.time()
+            r = calibrate(obs, "scaramuzza", force=True)
+            r.observations = None
+            return {"result": r, "seconds": time.time() - t0_}
+        st = _cached(cache / f"start_scaramuzza_{views}_{s}.pkl", start_)
+        start = st["result"]
+        vs, R0, t0, use = _conic_views(obs, start)
+
+        def axial_():
+            t0_ = time.time()
+            fit = fit_axial(vs, start.model, R0, t0, obs.image_size)
+            return {"fit": fit, "use": use, "seconds": time.time() - t0_}
+        ax = _cached(cache / f"axial_{views}_{s}.pkl", axial_)
+        rays, Ra, ta, info = ax["fit"]
+        q = np.concatenate([v[1] for v in vs])
+        vi = np.repeat(np.arange(len(vs)), [len(v[1]) for v in vs])
+        region, (nv, nu), gst = choose_grid(q, obs.image_size, view=vi)
+        x0, y0, x1, y1 = region
+        dd = min((x1 - x0) / (2 * (nu - 1)), (y1 - y0) / (2 * (nv - 1)))
+        surf0 = SurfaceModel.from_model(start.model, region=region, spacing=max(dd, 2.0),
+                                        control=(nv, nu), mask_step=2.0)
+        ref = int(np.argmax([len(v[1]) for v in vs]))
+        t1 = time.time()
+        _, prob, out, sa, info = adjust_from_axial(rays, Ra, ta, dict(info), vs, surf0,
+                                                   obs.image_size, ref, parse_config({}))
+        t_ba = time.time() - t1
+        out = ba.mirror_frame(out)
+        model = SurfaceModel(out.ctrl.reshape(-1), obs.image_size, config=dict(sa.config),
+                             mask=sa.mask)
+        modelfile.save(model, cache / f"surface_{views}_{s}.model.json")
+        poses = np.full((len(obs.views), 6), np.nan)
+        for k, i in enumerate(use):
+            o, Q, *_ = plane_frame(obs.targets[obs.views[i].target].points)
+            R = out.R[k] @ Q.T
+            poses[i] = np.concatenate([so3.log(R), out.t[k] - R @ o])
+        R, t = _pose_align(sim, SimpleNamespace(poses=poses))
+        tipm = info["tip"]
+        qd = q[np.hypot(*(q - rays.c).T) >= tipm["mask_radius_px"]]
+        cs = compare_moved(sim.camera, model, R, t, near=qd)
+        inl = np.concatenate(out.inliers)
+        rr = np.concatenate(out.residuals)[inl]
+        rows.append(dict(seed=s, views=views, central=False, axial_rms_px=info["rms_px"],
+                         surf_rms_px=float(np.sqrt(np.mean(np.sum(rr ** 2, 1)))),
+                         inliers=int(inl.sum()), corners=len(q),
+                         corners_masked=tipm.get("representation", {}).get("corners_masked"),
+                         mask_radius_px=tipm["mask_radius_px"],
+                         rule_met=tipm.get("representation", {}).get("met"),
+                         surf_deg=cs["mean_deg"], surf_de_mm=cs["de_mm"],
+                         surf_mm_at_10m=cs["mean_mm"], pixels=cs["pixels"],
+                         det=float(np.linalg.det(R)), control=f"{nu}x{nv}",
+                         beats_thesis=bool(cs["mean_deg"] < THESIS_CONIC_DEG
+                                           and cs["de_mm"] < THESIS_CONIC_MM),
+                         t_start=st["seconds"], t_axial=ax["seconds"], t_surface=t_ba))
+        done.write_text(json.dumps(rows[-1]))
+        print(json.dumps(rows[-1]), flush=True)
+    if rows:
+        print(json.dumps({"summary": "conic-axial", "seeds": len(rows),
+                          "beats_thesis": int(sum(r["beats_thesis"] for r in rows)),
+                          "deg_max": max(r["surf_deg"] for r in rows),
+                          "de_mm_max": max(r["surf_de_mm"] for r in rows)}), flush=True)
+    return rows
+
+
 def _real_obs(name):
     from raycal import observations
     full = ROOT.parent / "shared" / "data" / "ocamcalib" / name / "urban_subpixel.obs.json"
@@ -401,6 +528,8 @@ def main():
     ap.add_argument("--draws", type=int, default=24, help="Monte Carlo draws of the mc section")
     ap.add_argument("--seed0", type=int, default=0, help="first seed (to split a study)")
     ap.add_argument("--conic-views", type=int, default=86)
+    ap.add_argument("--cache", default=None,
+                    help="conic-axial: per-seed stage cache (default build/bench_conic)")
     ap.add_argument("--init", default=None, help="surface start models (default: the pipeline's)")
     ap.add_argument("--no-mirror", action="store_true",
                     help="conic: calibrate without mirror=true (the reflected image results)")
@@ -417,6 +546,9 @@ def main():
     if "conic" in a.only:
         out["conic"] = conic(a.seeds, seed0=a.seed0, views=a.conic_views, init=a.init,
                             mirror=not a.no_mirror)
+    if "conic-axial" in a.only:
+        out["conic-axial"] = conic_axial(a.seeds, seed0=a.seed0, views=a.conic_views,
+                                         cache=a.cache)
     if "real" in a.only:
         out["real"] = real()
     if "mc" in a.only:

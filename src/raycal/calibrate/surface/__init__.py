@@ -373,9 +373,31 @@ def adjust_from_axial(rays, Ra, ta, info, views, surf0, image_size, ref, cfg, *,
                       mask=mask)
     prob, out = _run_ba(sa, views, Ra, ta, ref, False, cfg, loss, loss_scale, reject,
                         outlier_p, max_iter, progress)
+    # the surface as a correction of its axial start (.shrinkage), as of a parametric start:
+    # where boards at one depth leave a ray's direction free (a non-central ray needs boards at
+    # different depths) the data cannot move it, and without the prior the adjustment turned
+    # the truth's own rays by 0.66° on 15 views (tests/test_surface_conic_tip.py)
+    target = prob.ctrl0.copy()
+    w, shrink = prior_weights(prob, out, target, _s2(out), ("directions", "moments"))
+    info["prior_toward_start"] = shrink
+    info["unregularised_rms_px"] = _rms(out)
+    if np.any(w > 0):
+        prob, out = _run_ba(sa.with_params(out.ctrl.reshape(-1)), views, *_poses(out, Ra, ta),
+                            ref, False, cfg, loss, loss_scale, reject, outlier_p, max_iter,
+                            progress, prior=(target, w))
+    if log:
+        log("surface (axial start): prior toward the start, " + ", ".join(
+            f"{g} τ {v['tau']:.3g} ({v['data_dims']:.0f} of {v['dims']} dims data-determined)"
+            for g, v in shrink.items() if isinstance(v, dict)))
     if keeps is not None:
         out = expand(out, keeps, prob, views_all)
     return ("axial fit", prob, out, sa, info)
+
+
+def _rms(out):
+    """RMS (px) of an adjustment's inlier residuals."""
+    r = np.concatenate(out.residuals)[np.concatenate(out.inliers)]
+    return float(np.sqrt(np.mean(np.sum(r ** 2, 1)))) if len(r) else float("nan")
 
 
 def _pick_noncentral(cands, outlier_p):
