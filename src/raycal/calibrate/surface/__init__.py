@@ -681,4 +681,4 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
                              init_rms_px=start.rms_px, info=info, observations=obs)
 
 
-__all__ = ["calibrate_surface", "parse_config"]
+__all__ = ["adjust_from_axial", "calibrate_surface", "parse_config"]
