@@ -111,3 +111,24 @@ def test_noncentral_surface_from_axial_start_keeps_its_accuracy():
     # the extra freedom of 6 coordinates per control point on 14 boards) and stays far below
     # the thesis's 0.61°, which the one-spacing mask with the tip's corners kept did not
     assert a_surf.mean() < 0.1 * THESIS_DEG, (a_surf.mean(), a_start.mean())
+
+
+def test_candidates_are_compared_on_the_corners_both_model():
+    """A candidate that leaves corners out by design (the tip mask: NaN residuals) is compared
+    with the others on the corners all of them model. Reference: constructed residuals — the
+    masked candidate fits every common corner at 0.5 σ, the other at 1 σ; counting each
+    masked corner at the rejection cap (18.4 for p = 1e-4) made the worse one win."""
+    from types import SimpleNamespace as NS
+
+    from raycal.calibrate.surface import _pick_noncentral
+    n, masked = 400, 100
+    good = np.full((n, 2), 0.5 / np.sqrt(2))
+    good[:masked] = np.nan
+    worse = np.full((n, 2), 1.0 / np.sqrt(2))
+    out = lambda r: NS(residuals=[r], sigma_known=True, sigma0=1.0)
+    prob = NS(Wpx=None)
+    pick = _pick_noncentral([("central adjustment", prob, out(worse), None),
+                             ("axial fit", prob, out(good), None)], 1e-4)
+    assert pick["chosen"] == 1
+    assert pick["corners_compared"] == n - masked
+    assert pick["corners_left_out"] == [0, masked]

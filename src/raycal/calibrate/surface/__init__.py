@@ -402,21 +402,27 @@ def _rms(out):
 
 
 def _pick_noncentral(cands, outlier_p):
-    """Index of the non-central adjustment with the lowest truncated cost over every point
-    (each residual's whitened square, capped at the rejection threshold: a candidate cannot win
-    by rejecting points)."""
+    """Index of the non-central adjustment with the lowest truncated cost (each residual's
+    whitened square, capped at the rejection threshold: a candidate cannot win by rejecting
+    points) over the corners every candidate models. A corner one candidate leaves out by
+    design (inside the axial candidate's tip mask, NaN) is left out of every candidate's cost:
+    counting it at the cap charged that candidate the whole cap for each masked corner, so
+    the central-adjustment candidate won for any sizeable tip mask; the number each candidate
+    leaves out is reported beside its cost."""
     from ...solver import loss as _loss
     k2 = float(_loss.chi2_quantile(1 - outlier_p, 2))
     s2 = min((1.0 if o.sigma_known else o.sigma0 ** 2) for _, _, o, _ in cands)
-    costs = []
+    e2s = []
     for _, prob, out, _ in cands:
         r = np.concatenate(out.residuals)
         if prob.Wpx is not None:
             r = np.einsum("nij,nj->ni", prob.Wpx, r)
-        e2 = np.sum(r ** 2, 1) / s2
-        e2 = np.where(np.isfinite(e2), np.minimum(e2, k2), k2)
-        costs.append(float(e2.sum()))
-    return {"chosen": int(np.argmin(costs)), "truncated_cost": costs}
+        e2s.append(np.sum(r ** 2, 1) / s2)
+    common = np.logical_and.reduce([np.isfinite(e) for e in e2s])
+    costs = [float(np.minimum(e[common], k2).sum()) for e in e2s]
+    left_out = [int((~np.isfinite(e)).sum()) for e in e2s]
+    return {"chosen": int(np.argmin(costs)), "truncated_cost": costs,
+            "corners_compared": int(common.sum()), "corners_left_out": left_out}
 
 
 def _chi2(prob, out, mask):
