@@ -124,3 +124,73 @@ def test_mosaic_vignetting_noise_determinism(small):
     np.testing.assert_allclose(g, render.MOSAICS["RGGB"], atol=0.02)
     with pytest.raises(Exception):
         render.render_target(pinhole, tg, *pose, mosaic="XYZW")
+
+
+def _small_fisheye():
+    """A 240×180 equidistant fisheye, 190° across the width (the image corners have no ray, the
+    board plane's horizon crosses every view): every cell class of the restricted renderer."""
+    from raycal.models import registry
+    f = 120.0 / np.radians(95.0)
+    return registry.get("equidistant")([f, f, 119.5, 89.5], (240, 180), config={"theta_max_deg": 95.0})
+
+
+@pytest.mark.parametrize("kind", ["chessboard", "charuco", "circles"])
+def test_restricted_render_equals_full_lattice(kind, small):
+    """Shading only the cells that can see the board, with and without the camera's stored
+    back-projections (RayLattice), gives the same image and coverage, bit for bit, as shading
+    the whole lattice (restrict=False): fronto-parallel, oblique, near edge-on, partly outside
+    the field of view, behind the camera."""
+    from raycal.sim.lattice import RayLattice
+    if kind == "chessboard":
+        tg = chessboard_target(7, 5, 0.04)
+    elif kind == "charuco":
+        tg = render.charuco_target(6, 4, 0.05, 0.035)
+    else:
+        tg = render.circles_target(6, 4, 0.05, 0.012)
+    poses = [((0.0, 0.0, 0.0), (-0.12, -0.08, 0.5)), ((0.5, -0.6, 0.2), (-0.1, -0.05, 0.35)),
+             ((0.0, 1.45, 0.0), (-0.05, -0.1, 0.3)), ((0.2, 0.3, 0.1), (0.35, -0.05, 0.1)),
+             ((0.0, 0.0, 0.0), (-0.1, -0.1, -0.4))]
+    cams = (_small_fisheye(), small) if kind == "chessboard" else (_small_fisheye(),)
+    for cam in cams:
+        rays = RayLattice(cam, 2)
+        for rv, tv in (poses if cam is cams[0] else poses[1:4]):
+            kw = dict(supersample=2, blur_sigma=0.8, noise_sigma=1.5, seed=1)
+            ref = render.render_target(cam, tg, rv, tv, restrict=False, **kw)
+            for r in (None, rays):
+                res = render.render_target(cam, tg, rv, tv, rays=r, **kw)
+                assert np.array_equal(res.image, ref.image)
+                assert np.array_equal(res.coverage, ref.coverage)
+
+
+def test_restricted_render_through_noncentral_mirror_equals_full_lattice():
+    """Non-central cameras: no skipping of cells by ray spread, and the masked conic mirror's
+    cells without rays from the stored sub-sample rays; the same images as the full lattice."""
+    from raycal.sim.lattice import RayLattice
+    tg = chessboard_target(6, 5, 0.04)
+    for name, (rv, tv) in (("thesis-conic-realistic", ((0.0, np.pi / 2, 0.0), (0.3, -0.1, 0.05))),):
+        cam = presets.camera(name)
+        ref = render.render_target(cam, tg, rv, tv, supersample=1, restrict=False)
+        res = render.render_target(cam, tg, rv, tv, supersample=1, rays=RayLattice(cam, 1))
+        assert ref.coverage.sum() > 100
+        assert np.array_equal(res.image, ref.image) and np.array_equal(res.coverage, ref.coverage)
+
+
+def test_ray_lattice_removes_per_view_backprojection():
+    """With a RayLattice the renderer back-projects (almost) nothing per view: the lattice and
+    the sub-samples next to pixels without a ray are stored; only cells whose ray spread cannot
+    exclude the board are traced (none for this smooth fisheye); what is left is the validity
+    check of the projected corners (``visible_points``), one point each."""
+    from raycal.sim.lattice import RayLattice
+    cam = _small_fisheye()
+    rays = RayLattice(cam, 2)
+    calls = []
+    orig = cam.backproject
+    cam.backproject = lambda q, **k: (calls.append(len(q)), orig(q, **k))[1]
+    tg = chessboard_target(7, 5, 0.04)
+    render.render_target(cam, tg, (0.5, -0.6, 0.2), (-0.1, -0.05, 0.35), supersample=2, rays=rays)
+    assert 0 < sum(calls) <= len(tg.points)
+    calls.clear()
+    render.render_target(cam, tg, (0.5, -0.6, 0.2), (-0.1, -0.05, 0.35), supersample=2)
+    assert sum(calls) > 241 * 321            # without it: the whole lattice, every view
+    with pytest.raises(Exception):
+        render.render_target(cam, tg, (0, 0, 0), (0, 0, 0.5), supersample=4, rays=rays)

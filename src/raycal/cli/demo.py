@@ -39,14 +39,16 @@ def _observations(cam, args):
         return obs, "projected corners + Gaussian noise"
     try:
         from ..detect import detect_image
+        from ..sim.lattice import RayLattice
         from ..sim.render import render_target
     except ImportError:
         return obs, "projected corners + Gaussian noise (rendering/detection not available)"
     tgt = obs.targets["board"]
     views = []
+    rays = RayLattice(cam, 2)          # the camera's back-projections, once for all views
     for k, p in enumerate(poses):
         rr = render_target(cam, tgt, p[:3], p[3:], supersample=2, blur_sigma=0.8, noise_sigma=1.5,
-                           seed=args.seed + k)
+                           seed=args.seed + k, rays=rays)
         det = detect_image(rr.image, tgt)
         if det is None or det.n < 12:
             _log(f"view {k}: board not detected")

@@ -43,6 +43,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import plucker, so3
+from .lattice import corners4, sample_offsets
 from .rendered import RenderResult
 from .stands import render_stand
 
@@ -90,6 +91,21 @@ class _Pattern:
         self.ppsq = int(ex.get("texture_px_per_square", 120))
         img = board.generateImage((self.sx * self.ppsq, self.sy * self.ppsq), marginSize=0, borderBits=1)
         self.tex = img.astype(np.float64) / 255.0
+
+    def object_box(self):
+        """``(x_lo, x_hi, y_lo, y_hi)``: object coordinates outside this box have NaN reflectance
+        (background), with a relative slack of 1e-9 for the rounding of the tests below."""
+        if self.kind in ("chessboard", "charuco"):
+            if self.kind == "chessboard":
+                s, lo_u, hi_u, lo_v, hi_v = self.s, -1, self.cols, -1, self.rows
+            else:
+                s, lo_u, hi_u, lo_v, hi_v = self.L, 0, self.sx, 0, self.sy
+            b = np.array([(lo_u - 1) * s, (hi_u + 1) * s, (lo_v - 1) * s, (hi_v + 1) * s])
+        else:
+            lo, hi = self.box
+            b = np.array([lo[0], hi[0], lo[1], hi[1]], dtype=np.float64)
+        slack = 1e-9 * max(b[1] - b[0], b[3] - b[2]) + 1e-300
+        return b + np.array([-slack, slack, -slack, slack])
 
     def reflectance(self, x, y, wx=None, wy=None, wr=None):
         """Reflectance at object coordinates; NaN outside the target (→ background).
@@ -177,30 +193,176 @@ def visible_points(camera, target, rvec, tvec):
     return np.asarray(target.ids)[ok].astype(np.int64), uv[ok]
 
 
-def _object_coords(camera, q, R, t, plane):
-    """Exact object-plane coordinates ``(N, 2)`` of the rays of pixels ``q`` (NaN: no hit)."""
-    L = camera.backproject(q)
-    if getattr(camera, "central", False):
+def _hit(L, central, R, t, plane):
+    """Object-plane coordinates ``(N, 2)`` of lines ``L`` (central: ``(N, >= 3)``, the
+    directions first; NaN: no forward hit)."""
+    if central:
         # rays through the origin (m = 0): the same intersection and forward test without the
         # moment terms (v × 0 and the foot point 0 add exact zeros: the same values)
+        # (dot products written out: the same sums, in the same order, as np.sum over 3)
         d, v, vh = L[:, :3], plane[:3], plane[3:4]
-        den = np.sum(v * d, axis=-1, keepdims=True)
+        den = ((v[0] * d[:, 0] + v[1] * d[:, 1]) + v[2] * d[:, 2])[:, None]
         with np.errstate(invalid="ignore", divide="ignore"):
             P = -(d * vh) / den
         P = np.where(np.abs(den) > 1e-15, P, np.nan)
-        fwd = np.sum(P * d, -1) > 0
+        fwd = ((P[:, 0] * d[:, 0] + P[:, 1] * d[:, 1]) + P[:, 2] * d[:, 2]) > 0
     else:
         P = plucker.intersect_plane(L, plane)
         fwd = np.sum((P - plucker.foot_point(L)) * L[:, :3], -1) > 0
+    if len(P) == 1:
+        # a single row takes another matrix-product path (last-bit differences): pad to two
+        return _hit(np.concatenate([L, L]), central, R, t, plane)[:1]
     Po = (P - t) @ R                                  # Rᵀ (P − t)
     Po[~fwd] = np.nan
-    return Po[:, :2], ~np.all(np.isfinite(L), -1)
+    return Po[:, :2]
+
+
+def _object_coords(camera, q, R, t, plane):
+    """Exact object-plane coordinates ``(N, 2)`` of the rays of pixels ``q`` (NaN: no hit)."""
+    L = camera.backproject(q)
+    return _hit(L, getattr(camera, "central", False), R, t, plane), ~np.all(np.isfinite(L), -1)
+
+
+def _interpolate(Ol, ss):
+    """Sub-sample object coordinates ``(nr·ss, m·ss, 2)`` and their derivatives along image x and
+    y (per pixel) by bilinear interpolation in the lattice cells of ``Ol`` ``(nr+1, m+1, 2)``."""
+    # the sub-samples sit at the same fractions f_k = (k + ½)/s of every lattice cell, so the
+    # bilinear interpolation is separable: first along x, then along y
+    f = ((np.arange(ss) + 0.5) / ss)[:, None]
+    A0, A1 = Ol[:, :-1, None], Ol[:, 1:, None]               # (nr+1, m, 1, 2)
+    Ox = A0 * (1 - f) + A1 * f                                # (nr+1, m, ss, 2)
+    Dx = np.broadcast_to(A1 - A0, Ox.shape)                   # ∂/∂q_x along the cell
+    fy = f[:, :, None, None]
+    O = Ox[:-1, None] * (1 - fy) + Ox[1:, None] * fy          # (nr, ss, m, ss, 2)
+    Gx = Dx[:-1, None] * (1 - fy) + Dx[1:, None] * fy
+    Gy = np.repeat((Ox[1:] - Ox[:-1])[:, None], ss, axis=1)
+    shp = ((Ol.shape[0] - 1) * ss, (Ol.shape[1] - 1) * ss, 2)
+    return O.reshape(shp), Gx.reshape(shp), Gy.reshape(shp)
+
+
+def _shade(pat, O, Gx, Gy, ss, background):
+    """Sample values (background outside the target) and the reflectance (NaN outside)."""
+    # footprint of one sub-sample (a 1/ss px square) across x- and y-edges, in object units
+    wx = (np.abs(Gx[..., 0]) + np.abs(Gy[..., 0])) / ss
+    wy = (np.abs(Gx[..., 1]) + np.abs(Gy[..., 1])) / ss
+    wr = np.sqrt(np.maximum(wx * wy, 0.0))
+    wx, wy, wr = (np.nan_to_num(a, nan=0.0) for a in (wx, wy, wr))
+    refl = pat.reflectance(O[..., 0], O[..., 1], wx, wy, wr)
+    return np.where(np.isnan(refl), background, refl), refl
+
+
+def _chunk_full(camera, pat, R, t, plane, y0, y1, w, ss, off, background, exact_rays):
+    """Sample values and target flags of pixel rows ``y0 .. y1 − 1``, every lattice cell traced
+    (the reference of :func:`_chunk_restricted`, and ``exact_rays``)."""
+    lx = np.arange(w + 1) - 0.5
+    ly = np.arange(y0, y1 + 1) - 0.5
+    LX, LY = np.meshgrid(lx, ly)
+    # sub-sample positions of rows y0..y1-1
+    sx = (np.arange(w)[:, None] + off[None]).ravel()          # (w*ss,)
+    sy = (np.arange(y0, y1)[:, None] + off[None]).ravel()     # (nr*ss,)
+    SX, SY = np.meshgrid(sx, sy)
+    if exact_rays:
+        O, noray = _object_coords(camera, np.stack([SX.ravel(), SY.ravel()], -1), R, t, plane)
+        O = O.reshape(SX.shape + (2,))
+        noray = noray.reshape(SX.shape)
+        # local Jacobian from neighbouring samples (one sub-sample apart)
+        Gx = np.gradient(O, axis=1) * ss
+        Gy = np.gradient(O, axis=0) * ss
+    else:
+        Ol, _ = _object_coords(camera, np.stack([LX.ravel(), LY.ravel()], -1), R, t, plane)
+        O, Gx, Gy = _interpolate(Ol.reshape(LX.shape + (2,)), ss)
+        bad = ~np.all(np.isfinite(O), -1)
+        noray = np.zeros(SX.shape, bool)
+        if bad.any():
+            Oe, nre = _object_coords(camera, np.stack([SX[bad], SY[bad]], -1), R, t, plane)
+            O[bad] = Oe
+            noray[bad] = nre
+            Gx[bad] = 0.0
+            Gy[bad] = 0.0
+    val, refl = _shade(pat, O, Gx, Gy, ss, background)
+    return np.where(noray, 0.0, val), np.isfinite(refl)
+
+
+def _chunk_restricted(camera, pat, rays, R, t, plane, y0, y1, w, ss, off, background, box, tau):
+    """:func:`_chunk_full` with the work restricted to where the target can be seen, the same
+    sample values: lattice cells whose four corners hit the plane outside ``box`` (one side of
+    it: the convex hull of the corners, so every interpolated sample, is outside) are background
+    without interpolation; the other cells with four hits are interpolated in one column range;
+    cells with a missing corner are traced exactly sample by sample, except (central camera and
+    a :class:`~raycal.sim.lattice.RayLattice`) cells whose ray spread ``kappa`` is below ``tau``,
+    which cannot see the target (see the lattice module)."""
+    central = bool(getattr(camera, "central", False))
+    nr = y1 - y0
+    if rays is not None:
+        L = rays.lattice_rows(y0, y1)
+        nrc = rays.nr_cell[y0:y1]
+    else:
+        LX, LY = np.meshgrid(np.arange(w + 1) - 0.5, np.arange(y0, y1 + 1) - 0.5)
+        L = camera.backproject(np.stack([LX.ravel(), LY.ravel()], -1))
+        nrc = None
+    Ol = _hit(L, central, R, t, plane).reshape(nr + 1, w + 1, 2)
+    fin = np.all(np.isfinite(Ol), -1)
+    good = np.logical_and.reduce(corners4(fin))
+    with np.errstate(invalid="ignore"):
+        X, Y = Ol[..., 0], Ol[..., 1]
+        out = (np.logical_and.reduce(corners4(X < box[0])) | np.logical_and.reduce(corners4(X > box[1]))
+               | np.logical_and.reduce(corners4(Y < box[2])) | np.logical_and.reduce(corners4(Y > box[3])))
+    val = np.full((nr * ss, w * ss), background)
+    rfin = np.zeros((nr * ss, w * ss), bool)
+    cols = np.flatnonzero((good & ~out).any(0))
+    if cols.size:
+        c0, c1 = int(cols[0]), int(cols[-1]) + 1
+        O, Gx, Gy = _interpolate(Ol[:, c0:c1 + 1], ss)
+        v, refl = _shade(pat, O, Gx, Gy, ss, background)
+        val[:, c0 * ss:c1 * ss] = v                 # samples of missing-corner cells: set below
+        rfin[:, c0 * ss:c1 * ss] = np.isfinite(refl)
+    bad = ~good
+    if not bad.any():
+        return val, rfin
+    sx = (np.arange(w)[:, None] + off[None]).ravel()
+    sy = (np.arange(y0, y1)[:, None] + off[None]).ravel()
+    Os, nos, rs, cs = [], [], [], []
+    trace = bad
+    if rays is not None:
+        # cells next to pixels without a ray: the stored sub-sample rays
+        # cells next to pixels without a ray: no ray (0) but for the stored sub-sample rays
+        m = np.repeat(np.repeat(bad & nrc, ss, 0), ss, 1)
+        val[m] = 0.0
+        rfin[m] = False
+        sl = rays.nr_samples(y0, y1)
+        fl = rays.nr_index[sl] - y0 * ss * w * ss
+        r, c = fl // (w * ss), fl % (w * ss)
+        use = bad[r // ss, c // ss]
+        if use.any():
+            Os.append(_hit(rays.nr_rays[sl][use], central, R, t, plane))
+            nos.append(np.zeros(int(use.sum()), bool))
+            rs.append(r[use])
+            cs.append(c[use])
+        trace = bad & ~nrc
+        if central and rays.kappa is not None:
+            trace = trace & ~(rays.kappa[y0:y1] + 1e-9 < tau)
+    if trace.any():
+        m = np.repeat(np.repeat(trace, ss, 0), ss, 1)
+        r, c = np.nonzero(m)
+        Oe, nre = _object_coords(camera, np.stack([sx[c], sy[r]], -1), R, t, plane)
+        Os.append(Oe)
+        nos.append(nre)
+        rs.append(r)
+        cs.append(c)
+    if Os:
+        O = np.concatenate(Os)
+        z = np.zeros(len(O))
+        v, refl = _shade(pat, O, z[:, None] * [1, 1], z[:, None] * [1, 1], ss, background)
+        r, c = np.concatenate(rs), np.concatenate(cs)
+        val[r, c] = np.where(np.concatenate(nos), 0.0, v)
+        rfin[r, c] = np.isfinite(refl)
+    return val, rfin
 
 
 def render_target(camera, target, rvec, tvec, *, supersample: int = 4, blur_sigma: float = 0.0,
                   noise_sigma: float = 0.0, vignetting: float = 0.0, mosaic: str | None = None,
                   seed: int = 0, background: float = BACKGROUND, exact_rays: bool = False,
-                  chunk_rows: int = 32) -> RenderResult:
+                  chunk_rows: int = 32, rays=None, restrict: bool = True) -> RenderResult:
     """Render ``target`` at pose ``(rvec, tvec)`` through ``camera``; see the module docstring.
 
     Rays are traced exactly on the lattice of pixel corners and pixel centres' neighbours (one
@@ -209,6 +371,11 @@ def render_target(camera, target, rvec, tvec, *, supersample: int = 4, blur_sigm
     four corners all hit the target plane (error ≈ h²/8 · |∂²x/∂q²|, about 1e-4 px for a board
     seen by a 1200 px pinhole), and traced exactly elsewhere (mask borders, mirror tips,
     horizons). ``exact_rays=True`` traces every sample.
+
+    Only the part of the lattice that can see the target is interpolated and shaded
+    (``restrict``; the same image as ``restrict=False``, which shades every cell).
+    ``rays``: a :class:`~raycal.sim.lattice.RayLattice` of this camera and ``supersample``,
+    built once for a series of views (the pose-independent back-projections).
 
     The optical blur is applied on the supersampled image before the box average, so the
     result approximates the area integral of the blurred irradiance; without blur a box filter
@@ -226,67 +393,29 @@ def render_target(camera, target, rvec, tvec, *, supersample: int = 4, blur_sigm
     ss = int(supersample)
     if ss < 1:
         raise InputError("render: supersample must be >= 1")
+    if rays is not None and not rays.matches(camera, ss):
+        raise InputError("render: rays= was built for another camera or supersample; build a "
+                         "RayLattice(camera, supersample) for this one")
     w, h = camera.image_size
     R, t, plane = _plane(rvec, tvec)
     pat = _Pattern(target)
-    off = (np.arange(ss) + 0.5) / ss - 0.5               # sub-sample offsets in a pixel
+    off = sample_offsets(ss)                             # sub-sample offsets in a pixel
     big = np.empty((h * ss, w * ss), np.float32)
-    noray_px = np.zeros((h, w), bool)
     cover = np.zeros((h, w), bool)
-    # lattice at pixel corners: x = -0.5 .. w-0.5 (w+1 values)
-    lx = np.arange(w + 1) - 0.5
+    box = pat.object_box()
+    # a sample that hits the target within distance D of the camera centre has |v · d| >= |v_h| / D
+    corners = np.array([[box[i], box[j], 0.0] for i in (0, 1) for j in (2, 3)])
+    tau = abs(float(plane[3])) / float(np.max(np.linalg.norm(corners @ R.T + t, axis=1)))
     for y0 in range(0, h, chunk_rows):
         y1 = min(h, y0 + chunk_rows)
-        ly = np.arange(y0, y1 + 1) - 0.5
-        LX, LY = np.meshgrid(lx, ly)
-        # sub-sample positions of rows y0..y1-1
-        sx = (np.arange(w)[:, None] + off[None]).ravel()          # (w*ss,)
-        sy = (np.arange(y0, y1)[:, None] + off[None]).ravel()     # (nr*ss,)
-        SX, SY = np.meshgrid(sx, sy)
-        if exact_rays:
-            O, noray = _object_coords(camera, np.stack([SX.ravel(), SY.ravel()], -1), R, t, plane)
-            O = O.reshape(SX.shape + (2,))
-            noray = noray.reshape(SX.shape)
+        if exact_rays or not restrict:
+            val, rfin = _chunk_full(camera, pat, R, t, plane, y0, y1, w, ss, off, background, exact_rays)
         else:
-            Ol, nrl = _object_coords(camera, np.stack([LX.ravel(), LY.ravel()], -1), R, t, plane)
-            Ol = Ol.reshape(LX.shape + (2,))
-            # the sub-samples sit at the same fractions f_k = (k + ½)/s of every lattice cell, so
-            # the bilinear interpolation is separable: first along x, then along y
-            f = ((np.arange(ss) + 0.5) / ss)[:, None]
-            A0, A1 = Ol[:, :-1, None], Ol[:, 1:, None]               # (nr+1, w, 1, 2)
-            Ox = A0 * (1 - f) + A1 * f                                # (nr+1, w, ss, 2)
-            Dx = np.broadcast_to(A1 - A0, Ox.shape)                   # ∂/∂q_x along the cell
-            fy = f[:, :, None, None]
-            O = Ox[:-1, None] * (1 - fy) + Ox[1:, None] * fy          # (nr, ss, w, ss, 2)
-            Gx = Dx[:-1, None] * (1 - fy) + Dx[1:, None] * fy
-            Gy = np.repeat((Ox[1:] - Ox[:-1])[:, None], ss, axis=1)
-            shp = (len(sy), len(sx), 2)
-            O = O.reshape(shp)
-            Gx = Gx.reshape(shp)
-            Gy = Gy.reshape(shp)
-            bad = ~np.all(np.isfinite(O), -1)
-            noray = np.zeros(SX.shape, bool)
-            if bad.any():
-                Oe, nre = _object_coords(camera, np.stack([SX[bad], SY[bad]], -1), R, t, plane)
-                O[bad] = Oe
-                noray[bad] = nre
-                Gx[bad] = 0.0
-                Gy[bad] = 0.0
-        if exact_rays:
-            # local Jacobian from neighbouring samples (one sub-sample apart)
-            Gx = np.gradient(O, axis=1) * ss
-            Gy = np.gradient(O, axis=0) * ss
-        # footprint of one sub-sample (a 1/ss px square) across x- and y-edges, in object units
-        wx = (np.abs(Gx[..., 0]) + np.abs(Gy[..., 0])) / ss
-        wy = (np.abs(Gx[..., 1]) + np.abs(Gy[..., 1])) / ss
-        wr = np.sqrt(np.maximum(wx * wy, 0.0))
-        wx, wy, wr = (np.nan_to_num(a, nan=0.0) for a in (wx, wy, wr))
-        refl = pat.reflectance(O[..., 0], O[..., 1], wx, wy, wr)
-        val = np.where(np.isnan(refl), background, refl)
-        val = np.where(noray, 0.0, val)
+            val, rfin = _chunk_restricted(camera, pat, rays, R, t, plane, y0, y1, w, ss, off, background,
+                                          box, tau)
         big[y0 * ss:y1 * ss] = val
         c = ss // 2
-        cover[y0:y1] = np.isfinite(refl[c::ss, c::ss])
+        cover[y0:y1] = rfin[c::ss, c::ss]
     if blur_sigma > 0:
         import cv2
         sg = float(blur_sigma) * ss
