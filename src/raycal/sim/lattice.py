@@ -31,6 +31,15 @@ def corners4(m):
     return m[:-1, :-1], m[:-1, 1:], m[1:, :-1], m[1:, 1:]
 
 
+def _unit(d):
+    return d / np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2 + d[..., 2] ** 2)[..., None]
+
+
+def _dist(a, b):
+    e = a - b
+    return np.sqrt(e[..., 0] ** 2 + e[..., 1] ** 2 + e[..., 2] ** 2)
+
+
 class RayLattice:
     """Back-projections of the render lattice of ``camera`` at ``supersample`` (see the module)."""
 
@@ -72,17 +81,20 @@ class RayLattice:
             nos = ~np.all(np.isfinite(Ls), -1)
             flat = (np.nonzero(cellm)[0] + (y0 + r0) * ss) * (w * ss) + np.nonzero(cellm)[1]
             if self.central:
-                ds = Ls[:, :3] / np.linalg.norm(Ls[:, :3], axis=-1, keepdims=True)
+                ds = _unit(Ls[:, :3])
                 D = np.full((r1 - r0, ss, w, ss, 3), np.nan)
                 D.reshape(-1, 3)[cellm.ravel()] = ds
-                dl = self.lattice[y0 + r0:y0 + r1 + 1]
-                dl = dl / np.linalg.norm(dl, axis=-1, keepdims=True)
+                dl = _unit(self.lattice[y0 + r0:y0 + r1 + 1])
                 # an upper bound of max over samples s and corners c of |d_s − d_c|:
                 # max_s |d_s − d_00| + max_c |d_00 − d_c| (NaN, no ray, propagates)
-                c00 = corners4(dl)[0]
+                c00, c01, c10, c11 = corners4(dl)
                 e = D - c00[:, None, :, None, :]
-                kap = np.sqrt(e[..., 0] ** 2 + e[..., 1] ** 2 + e[..., 2] ** 2).max(axis=(1, 3))
-                kap = kap + np.max([np.linalg.norm(c00 - c, axis=-1) for c in corners4(dl)[1:]], axis=0)
+                e2 = e[..., 0] ** 2 + e[..., 1] ** 2 + e[..., 2] ** 2          # (r, ss, w, ss)
+                m2 = e2[:, 0, :, 0]
+                for i in range(ss):
+                    for j in range(ss):
+                        m2 = np.maximum(m2, e2[:, i, :, j])
+                kap = np.sqrt(m2) + np.maximum(np.maximum(_dist(c00, c01), _dist(c00, c10)), _dist(c00, c11))
                 kap[~np.isfinite(kap)] = np.inf
                 self.kappa[y0 + r0:y0 + r1] = kap
                 keep = np.repeat(np.repeat(nrc[r0:r1], ss, 0), ss, 1)[cellm]

@@ -289,6 +289,9 @@ def simulate(name: str, views: int | None = None, noise=None, seed: int = 0, ima
         from .render import render_target
         kw = {"supersample": 2, "blur_sigma": 0.7, "noise_sigma": 1.0}
         kw.update(render_kw or {})
+        if len(truth.poses) > 1 and target.planar and "rays" not in kw and not kw.get("exact_rays"):
+            from .lattice import RayLattice
+            kw["rays"] = RayLattice(cam, kw["supersample"])     # back-projections once, all views
         imgs = []
         from ..progress import track
         for k, p in track(list(enumerate(truth.poses)), desc="render"):
