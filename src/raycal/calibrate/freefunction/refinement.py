@@ -12,6 +12,7 @@ from ..result import CalibrationResult
 from .field import LocalField, fit_local_field, local_outliers
 from .holdout import joint_cv_points, joint_cv_views
 from .joint import joint_field
+from .redundancy import effective_sigma0
 from .views import predict, view_arrays
 
 def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=None, basis="svd",
@@ -35,6 +36,7 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
     w, h = base.image_size
     fields = []
     model = base
+    lin_field = None            # the field σ̂0's redundancy is linearised for (.redundancy)
     info = {"passes": []}
     # poses of a plain least-squares calibration are pulled by the very local distortion the
     # refinement looks for (each view's pose absorbs part of it, so residuals disagree between
@@ -72,6 +74,7 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
         if cv_tab and not best[0] < best[2]:
             f = LocalField("zero", np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
             info["passes"][-1]["method"] = "zero (held-out views not improved)"
+        lin_field = f
         u2d, d2u, tinfo = build_tables(f, (w, h), threshold_px=threshold_px, basis=basis, n=n, step=step)
         model = FreeFunctionModel.wrap(base, u2d, d2u)
         for i, (X, q, cov) in enumerate(data):
@@ -134,6 +137,8 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
             if np.all(np.isfinite(sol.g)):
                 poses[i] = sol.g
                 inliers[i] = np.asarray(sol.inliers[0], bool)
+    if method != "joint" and all(fl.method == "zero" for fl in fields):
+        lin_field = LocalField("zero", np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
     # final residuals and statistics
     residuals, vr = [], np.full(len(data), np.nan)
     ssq, n_in, n_all = 0.0, 0, 0
@@ -159,9 +164,26 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
                           free_function={k: v for k, v in info.items() if k != "passes"}
                           | {"field": info["passes"][-1]["method"]},
                           tool="raycal calibrate")
+    # the refined fit's own σ̂0: its weighted residuals over its effective redundancy (the
+    # field's effective parameters subtracted); not the base model's
+    from ...targets.warp import N_PARAMS
+    warp = base.metadata.get("warp") or {}
+    n_warp = N_PARAMS * sum(1 for v in warp.values() if isinstance(v, dict) and v.get("estimated"))
+    own = effective_sigma0(base, lin_field, data, poses, inliers, residuals, warp_params=n_warp)
+    sigma0 = own["sigma0"] if own else float("nan")
+    info["sigma0"] = own or {"sigma0": sigma0, "note": "σ̂0 not computed: the redundancy is "
+                             "linearised for the joint field only (method='joint')"}
+    model.metadata["sigma0"] = sigma0
+    model.metadata["base_sigma0"] = float(getattr(result, "sigma0", float("nan")))
+    model.metadata["redundancy"] = own["redundancy"] if own else None
+    # the refined fit's residuals are of the nominal (or warped) board: the base's target-point
+    # adjustment is the base's
+    for k in ("target_sigma_mm", "target_points"):
+        if k in model.metadata:
+            model.metadata["base_" + k] = model.metadata.pop(k)
     kw = dict(model=model, poses=poses, residuals=residuals, inliers=inliers, rms_px=rms,
               n_points=n_in, n_outliers=n_all - n_in, converged=bool(result.converged),
-              sigma0=float(getattr(result, "sigma0", float("nan"))), view_rms=vr,
+              sigma0=sigma0, view_rms=vr,
               views_used=int(np.sum(np.all(np.isfinite(poses), 1))),
               pose_cov=None, sigma_known=bool(getattr(result, "sigma_known", False)),
               init_rms_px=float(result.rms_px), info=dict(getattr(result, "info", {}), free_function=info))

@@ -1,0 +1,81 @@
+"""σ̂0 of a covariance-weighted calibration with a model that passes the model-error test (issue
+11): per camera and model, the model-error verdict (:func:`raycal.analysis.model_error.model_error`,
+α = 5 %), the fit's own σ̂0 (``X+ff``: its weighted residuals over its effective redundancy,
+:mod:`raycal.calibrate.freefunction.redundancy`; the base's σ̂0 beside it), the field's effective
+parameters and the wall time. On the repository subset (tests/data/real) and the full sets.
+
+    RAYCAL_DATA=/path/to/shared/data PYTHONPATH=src python benchmarks/bench_ff_sigma0.py [--subset-only] [--surface]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _report import table, write_section  # noqa: E402
+from bench_target_variance import DATA, SUBSET, _obs  # noqa: E402
+from raycal.analysis.model_error import model_error  # noqa: E402
+from raycal.calibrate import calibrate  # noqa: E402
+
+CASES = {"MiniOmni": ["scaramuzza", "scaramuzza+ff"], "opencv-left": ["pinhole", "pinhole+ff"],
+         "Fisheye2": ["kannala-brandt", "kannala-brandt+ff"]}
+
+
+def row(label, root, camera, model):
+    obs = _obs(root, camera)
+    t0 = time.perf_counter()
+    res = calibrate(obs, model, force=True)
+    dt = time.perf_counter() - t0
+    me = model_error(res)
+    own = res.info.get("free_function", {}).get("sigma0") or {}
+    md = res.model.metadata
+    ts = md.get("target_sigma_mm") or md.get("base_target_sigma_mm") or {}
+    gate = res.info.get("free_function_gate")
+    print(label, camera, model, res.sigma0, me["p_value"], flush=True)
+    return [label, camera, model, str(len(obs.views)), f"{res.rms_px:.4f}",
+            f"{me['verdict']} (p = {me['p_value']:.2g})", f"{res.sigma0:.2f}",
+            f"{md['base_sigma0']:.2f}" if "base_sigma0" in md else "–",
+            f"{own['field_effective_params']:.1f}" if "field_effective_params" in own else "–",
+            f"{own['redundancy']:.0f}" if "redundancy" in own else str(md.get("redundancy", "–")),
+            (f"{ts['value']:.3f}" if ts.get("estimated") else "not estimated")
+            + (" (base)" if "base_target_sigma_mm" in md else ""),
+            "–" if gate is None else ("applied" if gate["applied"] else "zero field"), f"{dt:.1f}"]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--subset-only", action="store_true")
+    ap.add_argument("--surface", action="store_true", help="also --model surface (minutes)")
+    ap.add_argument("--cameras", default=",".join(CASES))
+    a = ap.parse_args()
+    rows = []
+    for label, root in (("subset", SUBSET),) + (() if a.subset_only else (("full", DATA),)):
+        for cam in a.cameras.split(","):
+            for m in CASES[cam] + (["surface"] if a.surface and cam == "MiniOmni" else []):
+                rows.append(row(label, root, cam, m))
+    head = ["data", "camera", "model", "views", "RMS px", "model-error test", "σ̂0", "base σ̂0",
+            "field eff. params", "redundancy", "target σ mm", "field", "s"]
+    text = table(head, rows) + NOTE
+    print(text)
+    write_section("ff_sigma0", "σ̂0 with a model that fits: the free-function layer's own σ̂0 "
+                  "(bench_ff_sigma0, issue 11)", text)
+
+
+NOTE = """
+Calibrations weighted by the detector's covariances (`cov_px`), defaults otherwise (`--warp auto`,
+target σ estimated where the residuals repeat by point id). *model-error test*: the verdict at
+α = 5 % (`calibrate --json` `model_error`); *σ̂0*: the fit's own — for `X+ff` its weighted
+residuals (nominal or warped board: the refinement does not adjust target points) over its
+effective redundancy `tr((I − H)²)`, the field's RBFs counted between 0 and 1 under their ridge
+prior (`calibrate/freefunction/redundancy.py`); *base σ̂0*: the base model's (what `X+ff`
+reported before); *target σ*: of the base calibration for `X+ff`; *field*: the model-error
+gate's decision (a zero field where the base fits).
+"""
+
+
+if __name__ == "__main__":
+    main()
