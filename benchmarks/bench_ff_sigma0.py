@@ -49,13 +49,14 @@ def row(label, root, camera, model):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--subset-only", action="store_true")
-    ap.add_argument("--surface", action="store_true", help="also --model surface (minutes)")
+    ap.add_argument("--surface", action="store_true", help="also --model surface on the MiniOmni subset (minutes)")
     ap.add_argument("--cameras", default=",".join(CASES))
     a = ap.parse_args()
     rows = []
     for label, root in (("subset", SUBSET),) + (() if a.subset_only else (("full", DATA),)):
         for cam in a.cameras.split(","):
-            for m in CASES[cam] + (["surface"] if a.surface and cam == "MiniOmni" else []):
+            extra = ["surface"] if a.surface and cam == "MiniOmni" and label == "subset" else []
+            for m in CASES[cam] + extra:
                 rows.append(row(label, root, cam, m))
     head = ["data", "camera", "model", "views", "RMS px", "model-error test", "σ̂0", "base σ̂0",
             "field eff. params", "redundancy", "target σ mm", "field", "s"]

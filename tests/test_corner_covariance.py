@@ -189,26 +189,32 @@ def _board_frame_residuals(obs, res):
 
 # measured on the repository subset (pinhole / kannala-brandt / scaramuzza) with the default
 # board-warp estimation (--warp auto) and the target points' σ estimated where the residuals
-# repeat at the same board point: σ̂0 1.95 / 1.69 / 3.65; the pixel group alone 2.17 / 1.69 /
-# 4.55; estimated target σ 0.077 ± 0.004 mm / not estimated (F = 1.58, p = 0.00102 ≥ 0.001) /
-# 0.97 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.69 / 7.23 (4.13 / 2.24 /
+# repeat at the same board point: σ̂0 1.95 / 1.69 / 3.55; the pixel group alone 2.17 / 1.69 /
+# 4.43; estimated target σ 0.077 ± 0.004 mm / not estimated (F = 1.58, p = 0.00102 ≥ 0.001) /
+# 0.99 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.69 / 7.11 (4.13 / 2.24 /
 # 7.41 also without the warp: Fisheye2's board sags by 0.36 / 0.92 mm, x / y).
 # OpenCV left: the pixel group's excess is corner-to-corner (second differences of the residuals
 # along the rows and columns, which cancel any smooth model or pose error, are 2.6× and 2.0× the
 # detector's prediction in left01 / left04, the two images with the smallest predicted σ, and
 # 1.1–1.4× in the others; rational leaves the same 2.17): the detector's covariance is too small
 # on those images, not a model error; nor JPEG's doing (rendered boards JPEG-compressed at
-# quality 50–90 keep a mean Mahalanobis² of 1.1–1.95, bench_target_variance --jpeg). MiniOmni:
-# a board error of ~1 mm is not printing; scaramuzza leaves a systematic field by the
-# model-error test (scaramuzza+ff passes it, p 0.09, but the free-function refinement reports
-# its base's σ̂0, not its own), so the VCE takes a model error common to the four similar views
-# for the board's; and its corner-to-corner residuals are 2.3–2.5× the detector's prediction
-# even with the board's error estimated, so no model brings its pixel group under 2.
-_REAL_OPEN = {"MiniOmni": "measured σ̂0 3.65 (pixel group 4.55): scaramuzza does not fit "
-                          "MiniOmni (model-error test), its misfit read as a 0.97 mm board error"}
+# quality 50–90 keep a mean Mahalanobis² of 1.1–1.95, bench_target_variance --jpeg).
+# MiniOmni: a board error of ~1 mm is not printing; scaramuzza leaves a systematic field by the
+# model-error test (p ≈ 0), so the VCE takes a model error common to the four similar views for
+# the board's. No model both fits and brings σ̂0 under 2 (bench_ff_sigma0, subset / full 15
+# views): scaramuzza+ff, with its own σ̂0 (its weighted residuals over its effective redundancy,
+# the field's 51 / 221 effective parameters subtracted, tests/test_ff_sigma0.py), has σ̂0 5.76 /
+# 6.38 and is still systematic (p = 0.0008 / 4e-22, with the field counted as known: an
+# optimistic test); the surface model passes the test on the subset (p = 0.9999, RMS 0.065 px)
+# with σ̂0 8.06 over its effective redundancy. The corner-to-corner residuals are 2.3–2.5× the
+# detector's prediction even with the board's error estimated: the detector's covariance is too
+# small on MiniOmni, which no lens model (a smooth field) can take up.
+_REAL_OPEN = {"MiniOmni": "measured σ̂0 3.55 (pixel group 4.43): scaramuzza does not fit "
+                          "MiniOmni (model-error test), its misfit read as a 0.99 mm board error; "
+                          "scaramuzza+ff's own σ̂0 5.76 (still systematic), surface 8.06"}
 _PIXEL_OPEN = {"opencv-left": "pixel group σ̂0 2.17: the detector's covariance is too small on "
                               "left01 / left04 (corner-to-corner residuals 2.6× / 2.0× predicted)",
-               "MiniOmni": "pixel group σ̂0 4.55: scaramuzza does not fit MiniOmni"}
+               "MiniOmni": "pixel group σ̂0 4.43: scaramuzza does not fit MiniOmni"}
 
 
 @pytest.mark.parametrize("camera", ["opencv-left", "Fisheye2", "MiniOmni"])
