@@ -2,8 +2,8 @@
 initial calibration, separable U2D/D2U tables, and ``refine(result)`` for ``raycal calibrate
 --model X+ff``. One concern per file: :mod:`.field` (local field estimators), :mod:`.joint` (field
 and poses together), :mod:`.holdout` (its held-out checks), :mod:`.views` (per-view arrays),
-:mod:`.refinement` (``refine``), :mod:`.gate` (``refine`` only where the model-error
-test finds systematic error); the tables themselves are :mod:`raycal.tables`.
+:mod:`.refinement` (``refine``), :mod:`.redundancy` (the refined fit's own σ̂0), :mod:`.gate`
+(``refine`` only where the model-error test finds systematic error); the tables themselves are :mod:`raycal.tables`.
 
 Process (001 §4.4, Fig 4.5): 1 initial calibration with model X (done by the caller);
 102/103 local distortion field from X's residuals; 4/5 free-function tables; 6/7 store and use.

@@ -22,7 +22,9 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
     memory within ``threshold_px`` of the field), the ``X+ff`` model, every view's pose
     re-estimated with it. ``passes`` > 1 repeats field estimation on the refined model's
     residuals (with the re-estimated poses) and accumulates the field. Returns a new
-    :class:`~raycal.calibrate.result.CalibrationResult`."""
+    :class:`~raycal.calibrate.result.CalibrationResult` whose σ̂0 is the refined fit's own
+    (:mod:`.redundancy`, ``info["free_function"]["sigma0"]``; the base's in
+    ``metadata["base_sigma0"]``; NaN for ``pulses``/``gp`` fields, not linearised there)."""
     if obs is None:
         obs = getattr(result, "observations", None) or getattr(result, "obs", None)
     if obs is None:
@@ -173,7 +175,7 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
     sigma0 = own["sigma0"] if own else float("nan")
     info["sigma0"] = own or {"sigma0": sigma0, "note": "σ̂0 not computed: the redundancy is "
                              "linearised for the joint field only (method='joint')"}
-    model.metadata["sigma0"] = sigma0
+    model.metadata["sigma0"] = sigma0 if np.isfinite(sigma0) else None
     model.metadata["base_sigma0"] = float(getattr(result, "sigma0", float("nan")))
     model.metadata["redundancy"] = own["redundancy"] if own else None
     # the refined fit's residuals are of the nominal (or warped) board: the base's target-point
