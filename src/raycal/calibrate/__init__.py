@@ -170,10 +170,16 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     if isinstance(model, str) and model.endswith("+ff"):
         from . import freefunction as ff
         # the base model may leave a systematic misfit (that is what the refinement is for):
-        # the verdict is on the refined result
+        # the verdict is on the refined result. The refinement fits the nominal (or warped)
+        # board's residuals: a base fit on adjusted target points (another datum and scale)
+        # would not be the start its field and poses are estimated from
+        if target_sigma:
+            raise InputError(f"{model}: the free-function refinement works on the nominal (or "
+                             "warped) board; a target-point σ cannot be combined with it "
+                             "(drop --target-sigma or the +ff)")
         base = calibrate(obs, model[:-3], fixed=fixed, config=config, loss=loss,
                          loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter,
-                         force=True, warp=warp, target_sigma=target_sigma, snooping=snooping)
+                         force=True, warp=warp, target_sigma=0.0, snooping=snooping)
         res = ff.refine_if_systematic(base, **(ff_options or {}))
         if res.observations is None:        # views named by image in summaries
             res.observations = obs
