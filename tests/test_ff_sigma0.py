@@ -64,3 +64,22 @@ def test_ff_redundancy_counts_the_field_monte_carlo():
     zo = z.info["free_function"]["sigma0"]
     nfree = base.model.n_params
     assert abs(zo["redundancy"] - (zo["observations"] - nfree - 6 * base.views_used)) < 1e-6, zo
+
+
+# measured on the repository subset (bench_ff_sigma0): kannala-brandt on Fisheye2 is systematic
+# by the model-error test (p = 3e-5, σ̂0 1.76), kannala-brandt+ff fits (p = 0.51) with its own
+# σ̂0 1.46. (scaramuzza+ff on MiniOmni stays systematic, p = 4e-5, own σ̂0 5.70: MiniOmni's open
+# case is test_corner_covariance.py::test_real_sigma0[MiniOmni].)
+def test_real_fisheye2_ff_fits_with_sigma0_in_band(real_data):
+    """Done-when on Fisheye2, with a model that fits: kannala-brandt leaves a systematic field
+    (model-error test at α = 5 %), kannala-brandt+ff passes the test, and the refined fit's own
+    σ̂0 (weighted by the detector's covariances, over its effective redundancy) lies in
+    [0.5, 2] (σ̂0 = 1 when the covariances describe the errors)."""
+    from raycal.analysis.model_error import model_error
+    from test_corner_covariance import _real_obs
+    res = calibrate(_real_obs("Fisheye2", real_data), "kannala-brandt+ff")
+    gate = res.info["free_function_gate"]
+    assert gate["applied"] and gate["before"]["verdict"] == "systematic", gate
+    assert model_error(res)["verdict"] == "fits"
+    assert res.sigma_known and 0.5 <= res.sigma0 <= 2.0, res.sigma0
+    assert res.model.metadata["base_sigma0"] != res.sigma0          # its own, not the base's
