@@ -43,7 +43,18 @@ def row(label, root, camera, model):
             f"{own['redundancy']:.0f}" if "redundancy" in own else str(md.get("redundancy", "–")),
             (f"{ts['value']:.3f}" if ts.get("estimated") else "not estimated")
             + (" (base)" if "base_target_sigma_mm" in md else ""),
-            "–" if gate is None else ("applied" if gate["applied"] else "zero field"), f"{dt:.1f}"]
+            _field(res, gate), f"{dt:.1f}"]
+
+
+def _field(res, gate):
+    """What the refinement did: no field where the base fits (the gate), a zero field where the
+    held-out views were not improved, else the field applied."""
+    if gate is None:
+        return "–"
+    if not gate["applied"]:
+        return "none (base fits)"
+    method = res.model.metadata.get("free_function", {}).get("field", "")
+    return "zero (held-out views not improved)" if method.startswith("zero") else "applied"
 
 
 def main():
@@ -51,6 +62,7 @@ def main():
     ap.add_argument("--subset-only", action="store_true")
     ap.add_argument("--surface", action="store_true", help="also --model surface on the MiniOmni subset (minutes)")
     ap.add_argument("--cameras", default=",".join(CASES))
+    ap.add_argument("--section", default="ff_sigma0", help="BENCHMARKS.md section to write")
     a = ap.parse_args()
     rows = []
     for label, root in (("subset", SUBSET),) + (() if a.subset_only else (("full", DATA),)):
@@ -62,8 +74,9 @@ def main():
             "field eff. params", "redundancy", "target σ mm", "field", "s"]
     text = table(head, rows) + NOTE
     print(text)
-    write_section("ff_sigma0", "σ̂0 with a model that fits: the free-function layer's own σ̂0 "
-                  "(bench_ff_sigma0, issue 11)", text)
+    title = ("σ̂0 with a model that fits: the free-function layer's own σ̂0 (bench_ff_sigma0, "
+             "issue 11)")
+    write_section(a.section, title + ("" if a.section == "ff_sigma0" else f" — {a.section}"), text)
 
 
 NOTE = """
@@ -73,8 +86,10 @@ target σ estimated where the residuals repeat by point id). *model-error test*:
 residuals (nominal or warped board: the refinement does not adjust target points) over its
 effective redundancy `tr((I − H)²)`, the field's RBFs counted between 0 and 1 under their ridge
 prior (`calibrate/freefunction/redundancy.py`); *base σ̂0*: the base model's (what `X+ff`
-reported before); *target σ*: of the base calibration for `X+ff`; *field*: the model-error
-gate's decision (a zero field where the base fits).
+reported before); *target σ*: estimated by variance components (the `X+ff` base keeps the
+nominal or warped board, the board the refinement fits); *field*: the model-error gate's and
+the held-out check's decision. The model-error p of a fit with estimated target points (the
+plain models' default) tests the nominal board's residuals at that fit's solution.
 """
 
 

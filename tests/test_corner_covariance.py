@@ -203,15 +203,15 @@ def _board_frame_residuals(obs, res):
 # model-error test (p ≈ 0), so the VCE takes a model error common to the four similar views for
 # the board's. No model both fits and brings σ̂0 under 2 (bench_ff_sigma0, subset / full 15
 # views): scaramuzza+ff, with its own σ̂0 (its weighted residuals over its effective redundancy,
-# the field's 51 / 221 effective parameters subtracted, tests/test_ff_sigma0.py), has σ̂0 5.76 /
-# 6.38 and is still systematic (p = 0.0008 / 4e-22, with the field counted as known: an
+# the field's 40 / 227 effective parameters subtracted, tests/test_ff_sigma0.py), has σ̂0 5.70 /
+# 6.02 and is still systematic (p = 4e-5 / 4e-8, with the field counted as known: an
 # optimistic test); the surface model passes the test on the subset (p = 0.9999, RMS 0.065 px)
 # with σ̂0 8.06 over its effective redundancy. The corner-to-corner residuals are 2.3–2.5× the
 # detector's prediction even with the board's error estimated: the detector's covariance is too
 # small on MiniOmni, which no lens model (a smooth field) can take up.
 _REAL_OPEN = {"MiniOmni": "measured σ̂0 3.55 (pixel group 4.43): scaramuzza does not fit "
                           "MiniOmni (model-error test), its misfit read as a 0.99 mm board error; "
-                          "scaramuzza+ff's own σ̂0 5.76 (still systematic), surface 8.06"}
+                          "scaramuzza+ff's own σ̂0 5.70 (still systematic), surface 8.06"}
 _PIXEL_OPEN = {"opencv-left": "pixel group σ̂0 2.17: the detector's covariance is too small on "
                               "left01 / left04 (corner-to-corner residuals 2.6× / 2.0× predicted)",
                "MiniOmni": "pixel group σ̂0 4.43: scaramuzza does not fit MiniOmni"}
