@@ -4,9 +4,13 @@ parametric models.
 Sections (each selectable with ``--only``):
 
 * ``fisheye``: thesis-fisheye190 (000 §5.1.3.1), 114 views, σ = 0.1 px, per seed: the central
-  surface's rays vs the truth (``raycal compare``: mean angle, in the start model's frame, and
-  after the best rotation), beside kannala-brandt on the same data. Target ≤ 0.05° (thesis
-  0.162°, §5.3, d_d = 28).
+  surface (the pipeline's start selection unless ``--init``) rays vs the truth (``raycal
+  compare``: mean angle, in the start model's frame, and after the best rotation), beside
+  kannala-brandt on the same data. Target ≤ 0.05° (thesis 0.162°, §5.3, d_d = 28). On the
+  same calibrations: the true rays against the calibrated ones in the reduced 4-D line space
+  (rank 2 for a central surface), mean squared Mahalanobis distance against its expectation
+  (the rank). Each seed's calibrations are cached (``--cache``, default
+  ``build/bench_cache/fisheye``): an interrupted study resumes, the checks re-run on them.
 * ``conic``: thesis-conic-catadioptric (000 §5.1.3.2), 86 views, σ = 0.1 px: central=auto must
   choose the non-central surface; rays vs truth after aligning the camera frame by the board
   poses (the generic model's frame is a gauge; the thesis fixes it with plane 1), beside the best
@@ -127,53 +131,33 @@ def _moved(model, R, t):
     return model.with_params(ba.transform_lines(model.ctrl, R, t).reshape(-1))
 
 
-def _mahalanobis_d2(sim, su, n_pix=400, seed=0):
-    """Squared Mahalanobis distances of the true ray directions from the calibrated ones at
-    ``n_pix`` observed corner pixels (central surface: the moments are fixed at 0, so the reduced
-    line space is the direction's 2-D tangent space; expectation 2 per pixel). Two gauges:
+def _mahalanobis_d2(sim, model, poses, ref, n_pix=400, seed=0):
+    """Squared Mahalanobis distances of the true rays from the calibrated ones at ``n_pix``
+    observed corner pixels (a fixed random sample per seed), reduced 4-D line space
+    (:func:`raycal.analysis.ray_mahalanobis.ray_mahalanobis`): a central surface's blocks have
+    rank 2 (its rays pass through the origin), so the expectation is 2 per ray, not 4. Two
+    gauges:
 
     * ``ref``: the one the adjustment fixes (the reference view's rotation), the truth rotated
       by ``R_est,ref R_true,refᵀ``: every pixel shares the reference rotation's error, so one
       calibration's mean is nearly one χ²₃ draw (it scatters by a factor of ~2 between seeds);
-    * ``free``: the frame rotation removed (an S-transformation): the rotation fitting the errors
-      of all ``n_pix`` pixels best is projected out of the errors and, with the same projector
-      ``I − P`` over the joint covariance of the pixels' directions, out of the covariance; each
-      pixel's 2×2 block of ``(I − P) C (I − P)ᵀ`` is still full rank and ``E[d²] = 2``.
-
-    Returns ``(d2_ref, d2_free)``."""
-    import scipy.sparse as sp
-    ref = su.info["reference_view"]
-    Ra = so3.exp(su.poses[ref, :3]) @ so3.exp(sim.poses[ref, :3]).T
+    * ``free``: the frame rotation removed (an S-transformation of the errors and of the joint
+      covariance of the ``n_pix`` rays), expectation still the rank.
+    """
+    from raycal.analysis.ray_mahalanobis import ray_mahalanobis
+    Ra = so3.exp(poses[ref, :3]) @ so3.exp(sim.poses[ref, :3]).T
     q = np.concatenate([v.pixels for v in sim.observations.views])
     rng = np.random.default_rng(seed)
     q = q[rng.choice(len(q), n_pix, replace=False)]
-    L, C = su.model.backproject_cov(q)
-    ok = np.all(np.isfinite(L), 1) & np.all(np.isfinite(C), axis=(1, 2))
-    q, L, C = q[ok], L[ok], C[ok]
-    dt = sim.camera.backproject(q)[:, :3] @ Ra.T
-    dt /= np.linalg.norm(dt, axis=1, keepdims=True)
-    d = L[:, :3]
-    B = np.stack([np.linalg.svd(x[None, :])[2][1:] for x in d])        # (n, 2, 3) tangent bases
-    e = np.einsum("nij,nj->ni", B, dt - d)
-    Ck = B @ C[:, :3, :3] @ np.swapaxes(B, 1, 2)
-    d2_ref = np.einsum("ni,ni->n", e, np.linalg.solve(Ck, e[..., None])[..., 0])
-    # joint covariance of the tangent errors: A Σ Aᵀ, A = B ∂d/∂θ (sparse: 16 control points)
-    _, _, Jt = su.model.backproject(q, jacobians=True)
-    A = sp.csr_matrix(np.einsum("nij,njp->nip", B, Jt[:, :3, :]).reshape(-1, Jt.shape[-1]))
-    Sig = su.model.covariance
-    Cj = A @ (A @ Sig).T
-    Cj = 0.5 * (Cj + Cj.T)
-    # the rotation gauge: δd = ω × d, tangent part B (−[d]×) ω
-    G = np.einsum("nij,njk->nik", B, -so3.skew(d)).reshape(-1, 3)
-    P = G @ np.linalg.solve(G.T @ G, G.T)
-    IP = np.eye(len(P)) - P
-    ef = (IP @ e.ravel()).reshape(-1, 2)
-    Cf = IP @ Cj @ IP.T
-    n = len(q)
-    blocks = Cf.reshape(n, 2, n, 2)[np.arange(n), :, np.arange(n), :]
-    d2_free = np.einsum("ni,ni->n", ef, np.linalg.solve(blocks, ef[..., None])[..., 0])
-    # a pixel whose covariance block is singular (or not finite) has no distance: left out
-    return d2_ref[np.isfinite(d2_ref)], d2_free[np.isfinite(d2_free)]
+    out = {}
+    for g in ("ref", "free"):
+        r = ray_mahalanobis(sim.camera, model, q, R=Ra, gauge="reference" if g == "ref" else g)
+        out.update({f"maha_{g}_mean_d2": r["mean_d2"], f"maha_{g}_expected": r["expected"],
+                    f"maha_{g}_ratio": r["ratio"], f"maha_{g}_median_d2": float(np.median(r["d2"])),
+                    f"maha_{g}_rank_min": int(r["rank"].min()),
+                    f"maha_{g}_outside_max": float(r["outside"].max()),
+                    f"maha_{g}_dropped": r["dropped"]})
+    return out
 
 
 def covariance_mc(draws=24, views=8, control=8, sandwich=True, seed=3):
@@ -226,47 +210,84 @@ def covariance_mc(draws=24, views=8, control=8, sandwich=True, seed=3):
     return row
 
 
-def fisheye(seeds, views=114, seed0=0):
-    """Per seed: kannala-brandt and the default surface (central=true) on the same data, rays
+#: version of the per-seed evaluation cached beside the calibrations (bump when it changes)
+EVAL_VERSION = 1
+
+
+def _fisheye_seed(s, views, init, cache):
+    """One seed's calibrations (kannala-brandt and the surface, ``central=true``), cached in
+    ``cache`` (``seed{s}.json`` with the figures, the two model files beside it): a study
+    interrupted by the machine's load resumes where it stopped, and the covariance checks can be
+    re-run on the same calibrations. Returns ``(row, sim, surface model, poses, ref_view)``."""
+    from raycal.io import modelfile
+    sim = presets.simulate("thesis-fisheye190", views=views, noise=0.1, seed=s)
+    tag = f"seed{s}_v{views}_{(init or 'default').replace(',', '+')}"
+    fj, fk, fs = (Path(cache) / f"{tag}{x}" for x in (".json", "_kb.json", "_surface.json"))
+    if fj.exists() and fk.exists() and fs.exists():
+        d = json.loads(fj.read_text())
+        return d["row"], sim, modelfile.load(fk), modelfile.load(fs), np.array(d["poses"]), \
+            int(d["reference_view"])
+    t0 = time.time()
+    kb = calibrate(sim.observations, "kannala-brandt")
+    tk = time.time() - t0
+    cfg = {"central": "true"}
+    if init is not None:
+        cfg["init"] = init
+    t0 = time.time()
+    su = calibrate(sim.observations, "surface", config=cfg)
+    ts = time.time() - t0
+    start = su.info["start"]
+    row = dict(seed=s, kb_rms=kb.rms_px, surf_rms=su.rms_px,
+               control=su.model.metadata["control"],
+               regularised=su.model.metadata["regularised_control_points"],
+               start=su.model.metadata["start_model"],
+               chosen_by=start[0].get("chosen_by"),
+               start_cv={r["model"]: [r.get("cv_score_px"), r.get("surface_cv_score_px")]
+                         for r in start},
+               t_kb=tk, t_surf=ts)
+    Path(cache).mkdir(parents=True, exist_ok=True)
+    modelfile.save(kb.model, fk)
+    modelfile.save(su.model, fs)
+    fj.write_text(json.dumps({"row": row, "poses": su.poses.tolist(),
+                              "reference_view": int(su.info["reference_view"])}))
+    return row, sim, kb.model, su.model, su.poses, int(su.info["reference_view"])
+
+
+def fisheye(seeds, views=114, seed0=0, init=None, cache=None):
+    """Per seed: kannala-brandt and the default surface pipeline (``central=true``; the start
+    chosen by the pipeline's cross-validation unless ``init`` is given) on the same data, rays
     vs truth (``raycal compare``, and after the best frame rotation), and the surface's
-    Mahalanobis check on the same calibration."""
+    Mahalanobis check on the same calibration (:func:`_mahalanobis_d2`)."""
     rows = []
+    cache = cache or ROOT / "build" / "bench_cache" / "fisheye"
     for s in range(seed0, seed0 + seeds):
-        sim = presets.simulate("thesis-fisheye190", views=views, noise=0.1, seed=s)
-        t0 = time.time()
-        kb = calibrate(sim.observations, "kannala-brandt")
-        tk = time.time() - t0
-        t0 = time.time()
-        # the default start set picks kannala-brandt on this camera (lowest RMS, BENCHMARKS);
-        # the other two starts are skipped to keep the 20-seed study affordable
-        su = calibrate(sim.observations, "surface",
-                       config={"central": "true", "init": "kannala-brandt"})
-        ts = time.time() - t0
-        ck, cs = compare(sim.camera, kb.model), compare(sim.camera, su.model)
-        rot, _ = _rot_align(sim.camera, su.model)
-        rot_kb, _ = _rot_align(sim.camera, kb.model)
-        d2, d2f = _mahalanobis_d2(sim, su, seed=s)
-        rows.append(dict(seed=s, kb_deg=ck["mean_deg"], kb_mm=ck["mean_mm"], kb_rot_deg=rot_kb,
-                         surf_deg=cs["mean_deg"], surf_mm=cs["mean_mm"], surf_rot_deg=rot,
-                         kb_rms=kb.rms_px, surf_rms=su.rms_px,
-                         control=su.model.metadata["control"],
-                         regularised=su.model.metadata["regularised_control_points"],
-                         maha_mean_d2=float(d2.mean()), maha_ratio=float(d2.mean() / 2.0),
-                         maha_median_d2=float(np.median(d2)),
-                         maha_free_mean_d2=float(d2f.mean()), maha_free_ratio=float(d2f.mean() / 2),
-                         t_kb=tk, t_surf=ts))
-        print(json.dumps(rows[-1]), flush=True)
+        row, sim, kbm, sm, poses, ref = _fisheye_seed(s, views, init, cache)
+        fe = Path(cache) / f"seed{s}_v{views}_{(init or 'default').replace(',', '+')}_eval.json"
+        ev = json.loads(fe.read_text()) if fe.exists() else {}
+        if ev.get("version") != EVAL_VERSION:
+            ck, cs = compare(sim.camera, kbm), compare(sim.camera, sm)
+            rot, _ = _rot_align(sim.camera, sm)
+            rot_kb, _ = _rot_align(sim.camera, kbm)
+            mh = _mahalanobis_d2(sim, sm, poses, ref, seed=s)
+            ev = dict(version=EVAL_VERSION, kb_deg=ck["mean_deg"], kb_mm=ck["mean_mm"],
+                      kb_rot_deg=rot_kb, surf_deg=cs["mean_deg"], surf_mm=cs["mean_mm"],
+                      surf_rot_deg=rot, **mh)
+            fe.write_text(json.dumps(ev))
+        row = dict(row, **{k: v for k, v in ev.items() if k != "version"})
+        rows.append(row)
+        print(json.dumps(row), flush=True)
     if rows:
-        r = np.array([x["maha_ratio"] for x in rows])
-        rf = np.array([x["maha_free_ratio"] for x in rows])
         a = np.array([x["surf_deg"] for x in rows])
-        print(json.dumps({"summary": "fisheye", "seeds": len(rows),
-                          "surf_deg_max": float(a.max()), "surf_deg_mean": float(a.mean()),
-                          "seeds_within_0.05": int((a <= 0.05).sum()),
-                          "maha_ratio_mean": float(r.mean()),
-                          "maha_ratio_sd_of_mean": float(r.std(ddof=1) / np.sqrt(len(r)))
-                          if len(r) > 1 else None,
-                          "maha_free_ratio_mean": float(rf.mean())}), flush=True)
+        summ = {"summary": "fisheye", "seeds": len(rows),
+                "surf_deg_max": float(a.max()), "surf_deg_mean": float(a.mean()),
+                "kb_deg_mean": float(np.mean([x["kb_deg"] for x in rows])),
+                "seeds_within_0.05": int((a <= 0.05).sum())}
+        for g in ("ref", "free"):
+            r = np.array([x[f"maha_{g}_ratio"] for x in rows])
+            summ[f"maha_{g}_ratio_mean"] = float(r.mean())
+            summ[f"maha_{g}_ratio_se"] = float(r.std(ddof=1) / np.sqrt(len(r))) if len(r) > 1 \
+                else None
+        print(json.dumps(summ), flush=True)
     return rows
 
 
@@ -401,6 +422,8 @@ def main():
     ap.add_argument("--draws", type=int, default=24, help="Monte Carlo draws of the mc section")
     ap.add_argument("--seed0", type=int, default=0, help="first seed (to split a study)")
     ap.add_argument("--conic-views", type=int, default=86)
+    ap.add_argument("--cache", default=None,
+                    help="fisheye: per-seed cache directory (default build/bench_cache/fisheye)")
     ap.add_argument("--init", default=None, help="surface start models (default: the pipeline's)")
     ap.add_argument("--no-mirror", action="store_true",
                     help="conic: calibrate without mirror=true (the reflected image results)")
@@ -413,7 +436,7 @@ def main():
           f"command: python benchmarks/bench_calibrate_surface.py {' '.join(sys.argv[1:])}")
     out = {}
     if "fisheye" in a.only:
-        out["fisheye"] = fisheye(a.seeds, seed0=a.seed0)
+        out["fisheye"] = fisheye(a.seeds, seed0=a.seed0, init=a.init, cache=a.cache)
     if "conic" in a.only:
         out["conic"] = conic(a.seeds, seed0=a.seed0, views=a.conic_views, init=a.init,
                             mirror=not a.no_mirror)
