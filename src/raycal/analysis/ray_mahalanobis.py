@@ -20,6 +20,7 @@ expectation (its rank). This needs the model's parameter Jacobian (a surface mod
 from __future__ import annotations
 
 import numpy as np
+from scipy import sparse
 
 from ..geometry import plucker, uncertain_lines
 from ..geometry.so3 import skew
@@ -68,37 +69,59 @@ def ray_mahalanobis(truth, model, pixels, R=None, t=None, gauge: str = "referenc
     ``metadata["central"]``, else its ``is_central``), which removes the translation from the
     gauge. Returns ``{"d2", "rank", "outside", "pixels", "mean_d2", "expected", "ratio"}``
     (``expected`` = mean rank; pixels without a finite ray or covariance are left out and
-    counted in ``"dropped"``)."""
+    counted in ``"dropped"``). A model with the parameter Jacobian of its lines (a surface)
+    is propagated sparsely (a ray depends on 16 control points); others by
+    ``backproject_cov``."""
     q = np.asarray(pixels, float).reshape(-1, 2)
     R = np.eye(3) if R is None else np.asarray(R, float)
     t = np.zeros(3) if t is None else np.asarray(t, float)
-    L, C = model.backproject_cov(q)
+    jac = None
+    if model.covariance is not None and getattr(model, "data_cov", None) is None:
+        try:
+            jac = model.backproject(q, jacobians=True)
+        except (TypeError, NotImplementedError):
+            jac = None
+        if not (isinstance(jac, tuple) and len(jac) == 3
+                and np.shape(jac[2])[-1] == len(model.covariance)):
+            jac = None
+    if gauge == "free" and jac is None:
+        raise ValueError("gauge='free' needs the model's parameter Jacobian of its lines and "
+                         "its parameter covariance")
+    if jac is not None:
+        L, _, Jt = jac
+        C = np.zeros((len(q), 6, 6))
+        C[~np.all(np.isfinite(Jt), (1, 2))] = np.nan
+    else:
+        jac = None
+        L, C = model.backproject_cov(q)
     Lt = move_lines(truth.backproject(q), R, t)
     ok = (np.all(np.isfinite(L), 1) & np.all(np.isfinite(C), (1, 2))
           & np.all(np.isfinite(Lt), 1))
-    q, L, C, Lt = q[ok], L[ok], C[ok], Lt[ok]
+    q, L, Lt = q[ok], L[ok], Lt[ok]
     e = uncertain_lines.reduced(Lt, L)
-    Cr = uncertain_lines.reduced_cov(L, C)
+    n = len(q)
+    if jac is None:
+        Cr = uncertain_lines.reduced_cov(L, C[ok])
+    else:
+        # the joint covariance of the reduced lines, A Σ Aᵀ with the sparse A (a ray depends
+        # on its 4×4 control points only)
+        G = _reduction(L)
+        A = sparse.csr_matrix(np.einsum("nij,njp->nip", G, Jt[ok]).reshape(n * 4, -1))
+        Cj = A @ (A @ model.covariance).T
+        Cj = 0.5 * (Cj + Cj.T)
+        Cr = Cj.reshape(n, 4, n, 4)[np.arange(n), :, np.arange(n), :]
     if gauge == "free":
         if central is None:
             central = bool(getattr(model, "metadata", {}).get(
                 "central", getattr(model, "is_central", False)))
-        _, _, Jt = model.backproject(q, jacobians=True)
-        G = _reduction(L)
-        A = (G @ Jt).reshape(-1, Jt.shape[-1])                      # (4n, P)
-        AS = A @ model.covariance
-        Cj = AS @ A.T
-        Cj = 0.5 * (Cj + Cj.T)
         d, m = L[:, :3], L[:, 3:]
         gen = [np.concatenate([-skew(d), -skew(m)], 1)]             # rotation: δL = ω × L
         if not central:
             gen.append(np.concatenate([np.zeros_like(skew(d)), -skew(d)], 1))  # δm = τ × d
-        Gg = (G @ np.concatenate(gen, 2)).reshape(len(q) * 4, -1)
-        Pg = Gg @ np.linalg.pinv(Gg)
-        IP = np.eye(len(Pg)) - Pg
+        Gg = (G @ np.concatenate(gen, 2)).reshape(n * 4, -1)
+        IP = np.eye(n * 4) - Gg @ np.linalg.pinv(Gg)
         e = (IP @ e.ravel()).reshape(-1, 4)
         Cf = IP @ Cj @ IP.T
-        n = len(q)
         Cr = Cf.reshape(n, 4, n, 4)[np.arange(n), :, np.arange(n), :]
     elif gauge != "reference":
         raise ValueError(f"gauge must be 'reference' or 'free', got {gauge!r}")
