@@ -68,11 +68,31 @@ def test_native_noise_kernels_equal_numpy(real_data, monkeypatch):
     acov_n = board_noise(gf, g, sig)
     cov_n = corner_covariance(res.influence, res.sigma_res, acov_n, dof=res.dof, kernel=res.kernel)
     monkeypatch.setattr(cv_mod, "_native", None)
+    monkeypatch.setattr(cv_mod, "_native_noise", None)    # the flat-region pass (_boardnoise)
     acov_p = board_noise(gf, g, sig)
     cov_p = corner_covariance(res.influence, res.sigma_res, acov_p, dof=res.dof, kernel=res.kernel)
     assert np.count_nonzero(acov_p) > 1            # correlated JPEG noise: lags beyond 0 kept
     assert np.abs(acov_n - acov_p).max() < 1e-9 * np.abs(acov_p).max()
     assert np.abs(cov_n - cov_p).max() < 1e-9 * np.abs(cov_p).max()
+
+
+@pytest.mark.parametrize("k", [1, 2, 5])
+def test_native_flat_noise_equals_numpy(real_data, monkeypatch, k):
+    """The compiled flat-region pass of noise_autocov (raycal.core._boardnoise: blurred gradient,
+    percentile, dilation, box means, lag products) gives the NumPy/OpenCV autocovariance, on the
+    board's squares and on the whole image (more edges, other percentile)."""
+    from raycal.core import _boardnoise  # noqa: F401
+    gray = _left(real_data, k)
+    g = _classic_grid(gray)
+    gf = gray.astype(np.float64)
+    sig = noise_sigma(gray)
+    a_board, a_full = board_noise(gf, g, sig), cv_mod.noise_autocov(gf)
+    monkeypatch.setattr(cv_mod, "_native_noise", None)
+    p_board, p_full = board_noise(gf, g, sig), cv_mod.noise_autocov(gf)
+    for a, p in ((a_board, p_board), (a_full, p_full)):
+        assert np.count_nonzero(p) > 1
+        assert np.array_equal(a != 0, p != 0)
+        assert np.abs(a - p).max() < 1e-9 * np.abs(p).max()
 
 
 def _canvas(img, shape, at, seed):

@@ -568,11 +568,20 @@ class Refiner {
         std::fill(T_.begin() + (y * side + box_[2]) * np, T_.begin() + (y * side + box_[3] + 1) * np, 0.0);
       }
     }
+    int64_t bylo = side, byhi = -1, bxlo = side, bxhi = -1;
     for (int k = 0; k < K; ++k) {
       const double wt = e.wt[k];
       if (wt == 0.0) continue;
       double jk[8];
       for (int a = 0; a < np; ++a) jk[a] = e.jac[(size_t)a * K + k];
+      {   // the taps' box: the stencil's 3x3 and the partner's 4x4 (clipped to the patch as idx is)
+        const int64_t py = e.pyi[k] - by + off, pxx = e.pxi[k] - bx + off;
+        const int64_t qy = e.qy0[k] - by + off, qx = e.qx0[k] - bx + off;
+        const int64_t lo_y = std::min(py - 1, qy - 1), hi_y = std::max(py + 1, qy + 2);
+        const int64_t lo_x = std::min(pxx - 1, qx - 1), hi_x = std::max(pxx + 1, qx + 2);
+        bylo = std::min(bylo, lo_y); byhi = std::max(byhi, hi_y);
+        bxlo = std::min(bxlo, lo_x); bxhi = std::max(bxhi, hi_x);
+      }
       const int64_t p0 = (e.pyi[k] - by + off) * side + (e.pxi[k] - bx + off);
       for (int j = 0; j < 3; ++j)
         for (int i = 0; i < 3; ++i) {
@@ -592,16 +601,24 @@ class Refiner {
         }
       }
     }
+    sc_box_[0] = bylo; sc_box_[1] = byhi; sc_box_[2] = bxlo; sc_box_[3] = bxhi;
     // the pre-smoothing's adjoint (symmetric kernel, zero outside the patch): rows, then columns,
     // on the box that holds the nonzero coefficients grown by the kernel's reach
-    int64_t ylo = side, yhi = -1, xlo = side, xhi = -1;
-    for (int64_t y = 0; y < side; ++y)
-      for (int64_t x = 0; x < side; ++x) {
-        const double* src = A_.data() + (y * side + x) * np;
-        bool nz = false;
-        for (int a = 0; a < np; ++a) nz = nz || src[a] != 0.0;
-        if (nz) { ylo = std::min(ylo, y); yhi = std::max(yhi, y); xlo = std::min(xlo, x); xhi = std::max(xhi, x); }
-      }
+    // the box of the scattered taps (sc_box_, from the scatter above); coefficients outside it are
+    // zero, and zeros inside it change no sum below
+    int64_t ylo = sc_box_[0], yhi = sc_box_[1], xlo = sc_box_[2], xhi = sc_box_[3];
+    if (yhi >= 0 && (ylo < 0 || xlo < 0 || yhi >= side || xhi >= side)) {
+      // a tap outside the patch (a far partner point): its clipped flat index may wrap to another
+      // row, so the box is that of the nonzero coefficients
+      ylo = side; yhi = -1; xlo = side; xhi = -1;
+      for (int64_t y = 0; y < side; ++y)
+        for (int64_t x = 0; x < side; ++x) {
+          const double* src = A_.data() + (y * side + x) * np;
+          bool nz = false;
+          for (int a = 0; a < np; ++a) nz = nz || src[a] != 0.0;
+          if (nz) { ylo = std::min(ylo, y); yhi = std::max(yhi, y); xlo = std::min(xlo, x); xhi = std::max(xhi, x); }
+        }
+    }
     if (yhi < 0) { ylo = yhi = xlo = xhi = off; }
     ylo = std::max<int64_t>(ylo - kr, 0); yhi = std::min<int64_t>(yhi + kr, side - 1);
     xlo = std::max<int64_t>(xlo - kr, 0); xhi = std::min<int64_t>(xhi + kr, side - 1);
@@ -612,31 +629,39 @@ class Refiner {
           double* dst = T_.data() + (y * side + x) * np;
           const int tlo = (int)std::max<int64_t>(-kr, -x), thi = (int)std::min<int64_t>(kr, side - 1 - x);
           const double* src = A_.data() + (y * side + x) * np;
+          double s[np] = {0};         // in registers (T_ and A_ do not alias), same order of sums
           for (int t = tlo; t <= thi; ++t) {
             const double kt = kern[t + kr];
             const double* st = src + t * np;
-            for (int a = 0; a < np; ++a) dst[a] += kt * st[a];
+            for (int a = 0; a < np; ++a) s[a] += kt * st[a];
           }
+          for (int a = 0; a < np; ++a) dst[a] = s[a];
         }
       for (int64_t y = ylo; y <= yhi; ++y) {
         double* dst = A_.data() + (y * side + xlo) * np;
-        std::fill(dst, dst + (xhi - xlo + 1) * np, 0.0);
-        for (int t = -kr; t <= kr; ++t) {
-          const int64_t yy = y + t;
-          if (yy < 0 || yy >= side) continue;
-          const double kt = kern[t + kr];
-          const double* src = T_.data() + (yy * side + xlo) * np;
-          for (int64_t q = 0; q < (xhi - xlo + 1) * np; ++q) dst[q] += kt * src[q];
+        const int tlo = (int)std::max<int64_t>(-kr, -y), thi = (int)std::min<int64_t>(kr, side - 1 - y);
+        for (int64_t x = 0; x <= xhi - xlo; ++x) {
+          double s[np] = {0};
+          for (int t = tlo; t <= thi; ++t) {
+            const double kt = kern[t + kr];
+            const double* src = T_.data() + ((y + t) * side + xlo + x) * np;
+            for (int a = 0; a < np; ++a) s[a] += kt * src[a];
+          }
+          for (int a = 0; a < np; ++a) dst[x * np + a] = s[a];
         }
       }
     }
     double bbt[64] = {0};
-    for (int64_t y = ylo; y <= yhi; ++y)
-      for (int64_t x = xlo; x <= xhi; ++x) {
-        const double* b = A_.data() + (y * side + x) * np;
-        for (int a = 0; a < np; ++a)      // the full outer product: vectorises
-          for (int d = 0; d < np; ++d) bbt[a * np + d] += b[a] * b[d];
-      }
+    {
+      double acc[np * np] = {0};      // in registers: the full outer product vectorises
+      for (int64_t y = ylo; y <= yhi; ++y)
+        for (int64_t x = xlo; x <= xhi; ++x) {
+          const double* b = A_.data() + (y * side + x) * np;
+          for (int a = 0; a < np; ++a)
+            for (int d = 0; d < np; ++d) acc[a * np + d] += b[a] * b[d];
+        }
+      for (int i = 0; i < np * np; ++i) bbt[i] = acc[i];
+    }
     double eye[64], mi[64], minv[64];
     for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
     if (!invert(ok ? mn : eye, mi, np)) invert(eye, mi, np);
@@ -729,6 +754,7 @@ class Refiner {
   const Options& o_;
   bool avx2_ = false;
   int64_t box_[4] = {0, -1, 0, -1};
+  int64_t sc_box_[4] = {0, -1, 0, -1};
   std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_;
   Eval ev_;
 };

@@ -57,6 +57,10 @@ try:                                        # compiled inner loops (cpp/python/_
     from ..core import _detect as _native
 except ImportError:
     _native = None
+try:                                        # the flat-region pass of noise_autocov (_boardnoise.cpp)
+    from ..core import _boardnoise as _native_noise
+except ImportError:
+    _native_noise = None
 
 _LAP = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
 
@@ -138,6 +142,13 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
     x0, x1 = max(0, bx - pad), min(w, bx + bw - 1 + pad + 1)
     f = f[y0:y1, x0:x1]
     reg = np.asarray(region, bool)[y0:y1, x0:x1]
+    if _native_noise is not None and min(f.shape) > 2 * lag:
+        # the same steps in one compiled pass (cpp/include/raycal/board_noise.hpp)
+        c, nflat, nbar = _native_noise.flat_noise(np.ascontiguousarray(f),
+                                                  np.ascontiguousarray(reg).view(np.uint8), lag)
+        if nflat < 500:
+            return None
+        return _finish_autocov(c, lag, box, nflat, nbar)
     gy, gx = np.gradient(cv2.GaussianBlur(f, (0, 0), 1.5))
     g = np.hypot(gx, gy).astype(np.float32)
     thr = 0.1 * float(np.percentile(g[reg], 99))
@@ -165,9 +176,14 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
             for dx in range(-lag, lag + 1):
                 both = flat[iy + dy, ix + dx]
                 c[dy + lag, dx + lag] = np.mean(e0[both] * e[iy + dy, ix + dx][both])
+    return _finish_autocov(c, lag, box, nflat, float(np.mean(cnt[flat])))
+
+
+def _finish_autocov(c, lag, box, nflat, nbar):
+    """:func:`noise_autocov` from the mean lag products ``c`` of ``nflat`` flat pixels (``nbar``
+    flat pixels per box on average): the local mean's share added back, weak lags zeroed."""
     d = np.arange(-lag, lag + 1)
     tri = np.outer(1 - np.abs(d) / box, 1 - np.abs(d) / box)
-    nbar = float(np.mean(cnt[flat]))
     share = (2.0 - tri) / nbar
     total = c.sum() / max(1.0 - share.sum(), 0.2)
     c = c + total * share

@@ -1,0 +1,275 @@
+// The flat-region noise residuals of raycal.detect.covariance.noise_autocov in one compiled pass:
+// the same steps as its NumPy/OpenCV code (Gaussian-blurred gradient magnitude, its 99th
+// percentile on the region, the dilation, the box means of the flat pixels, the residuals and
+// their lag products), equal to round-off. Dependency-free; the Python reference is
+// noise_autocov's NumPy path (tests/test_detect_native.py checks both agree).
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+namespace raycal {
+namespace boardnoise {
+
+struct FlatNoise {
+  std::vector<double> c;   // (2L+1)^2 mean lag products (NaN where no pair)
+  int64_t nflat = 0;       // flat pixels (after the box-count test)
+  double nbar = 0.0;       // mean number of flat pixels in a flat pixel's box
+};
+
+// OpenCV's getGaussianKernel(n, sigma, CV_64F) for n > 7
+inline std::vector<double> gaussian_taps(int n, double sigma) {
+  std::vector<double> k(n);
+  const double s2 = -0.5 / (sigma * sigma);
+  double sum = 0;
+  for (int i = 0; i < n; ++i) {
+    const double x = i - (n - 1) * 0.5;
+    k[i] = std::exp(s2 * x * x);
+    sum += k[i];
+  }
+  for (double& v : k) v *= 1.0 / sum;
+  return k;
+}
+
+// index under OpenCV's BORDER_REFLECT_101 (gfedcb|abcdefgh|gfedcba)
+inline int64_t reflect101(int64_t i, int64_t n) {
+  if (n == 1) return 0;
+  while (i < 0 || i >= n) i = i < 0 ? -i : 2 * (n - 1) - i;
+  return i;
+}
+
+// numpy.percentile(v, q) (method "linear") of float32 values; v is reordered
+inline double percentile_linear(std::vector<float>& v, double q) {
+  const size_t n = v.size();
+  const double idx = q / 100.0 * (double)(n - 1);
+  const size_t lo = (size_t)std::floor(idx);
+  const size_t hi = std::min(lo + 1, n - 1);
+  std::nth_element(v.begin(), v.begin() + lo, v.end());
+  const double a = v[lo];
+  const double b = hi == lo ? a : (double)*std::min_element(v.begin() + lo + 1, v.end());
+  const double t = idx - (double)lo;
+  const double d = b - a;
+  return t >= 0.5 ? b - d * (1.0 - t) : a + d * t;     // numpy's _lerp
+}
+
+// work buffers kept between calls (a fresh allocation of this size is page-faulted in every call);
+// released after a call on a region larger than kKeep pixels
+struct Buffers {
+  std::vector<double> a, b, c, d;
+  std::vector<float> g, gt, gr;
+  std::vector<uint8_t> flat;
+};
+constexpr size_t kKeep = (size_t)4 << 20;
+
+// f: the cropped image (h*w), reg: the region mask; lag L, box 4L+1 (see noise_autocov); the
+// body of flat_noise, compiled once per instruction set
+inline __attribute__((always_inline)) void flat_noise_body(const double* f, const uint8_t* reg,
+                                                           int64_t h, int64_t w, int64_t lag,
+                                                           FlatNoise& out) {
+  const int64_t L = 2 * lag + 1, box = 4 * lag + 1, near = lag + 2, bh = box / 2;
+  out.c.assign((size_t)(L * L), std::numeric_limits<double>::quiet_NaN());
+  const size_t N = (size_t)(h * w);
+  static thread_local Buffers buf;
+  struct Release {          // large regions: give the memory back when done
+    Buffers& b; size_t n;
+    ~Release() { if (n > kKeep) b = Buffers(); }
+  } release{buf, N};
+  std::vector<double>&tmp = buf.a, &bl = buf.b;
+  tmp.resize(N);
+  bl.resize(N);
+  // 1. Gaussian blur sigma 1.5 (13 taps, reflect-101 border), rows then columns
+  const int nk = 13, kr = 6;
+  const std::vector<double> k = gaussian_taps(nk, 1.5);
+  for (int64_t y = 0; y < h; ++y) {
+    const double* row = f + y * w;
+    double* o = tmp.data() + y * w;
+    // the interior tap by tap across the row (vectorises; each pixel's sum in tap order)
+    const int64_t xa = std::min<int64_t>(kr, w), xb = std::max<int64_t>(w - kr, xa);
+    std::fill(o + xa, o + xb, 0.0);
+    for (int t = 0; t < nk; ++t) {
+      const double kt = k[t];
+      const double* src = row + (t - kr);
+      for (int64_t x = xa; x < xb; ++x) o[x] += kt * src[x];
+    }
+    for (int64_t x = 0; x < w; ++x) {
+      if (x >= xa && x < xb) continue;
+      double s = 0;
+      for (int t = 0; t < nk; ++t) s += k[t] * row[reflect101(x + t - kr, w)];
+      o[x] = s;
+    }
+  }
+  for (int64_t y = 0; y < h; ++y) {
+    double* acc = bl.data() + y * w;
+    std::fill(acc, acc + w, 0.0);
+    for (int t = 0; t < nk; ++t) {
+      const double kt = k[t];
+      const double* src = tmp.data() + reflect101(y + t - kr, h) * w;
+      for (int64_t x = 0; x < w; ++x) acc[x] += kt * src[x];
+    }
+  }
+  // 2. gradient magnitude (numpy.gradient: central differences, one-sided at the border), float32
+  std::vector<float>& g = buf.g;
+  g.resize(N);
+  const double* b = bl.data();
+  for (int64_t y = 0; y < h; ++y) {
+    const double* up = b + (y == 0 ? 0 : y - 1) * w;
+    const double* dn = b + (y == h - 1 ? h - 1 : y + 1) * w;
+    const double dyd = (y == 0 || y == h - 1) ? 1.0 : 2.0;
+    const double* r = b + y * w;
+    for (int64_t x = 0; x < w; ++x) {
+      double gx;
+      if (x == 0) gx = r[1] - r[0];
+      else if (x == w - 1) gx = r[x] - r[x - 1];
+      else gx = (r[x + 1] - r[x - 1]) / 2.0;
+      const double gy = (dn[x] - up[x]) / dyd;
+      // sqrt of the sum of squares, not hypot (no overflow here; equal after the float cast
+      // but for ties at the last bit)
+      g[y * w + x] = (float)std::sqrt(gx * gx + gy * gy);
+    }
+  }
+  // 3. threshold: a tenth of the region's 99th percentile
+  std::vector<float>& gr = buf.gr;
+  gr.clear();
+  for (size_t i = 0; i < N; ++i)
+    if (reg[i]) gr.push_back(g[i]);
+  if (gr.empty()) return;
+  const double thr = 0.1 * (double)(float)percentile_linear(gr, 99.0);
+  // 4. dilation by a (2 near + 1)^2 square (max over the pixels inside the image), rows then
+  //    columns; only its comparison with thr is needed
+  std::vector<float>& gt = buf.gt;
+  gt.resize(N);
+  for (int64_t y = 0; y < h; ++y) {
+    const float* r = g.data() + y * w;
+    float* o = gt.data() + y * w;
+    std::copy(r, r + w, o);
+    for (int64_t t = 1; t <= near; ++t) {      // offset by offset across the row (vectorises)
+      for (int64_t x = 0; x + t < w; ++x) o[x] = std::max(o[x], r[x + t]);
+      for (int64_t x = t; x < w; ++x) o[x] = std::max(o[x], r[x - t]);
+    }
+  }
+  // 5. flat pixels: in the region, no strong gradient near, at least ``lag`` inside the array
+  std::vector<uint8_t>& flat = buf.flat;
+  flat.assign(N, 0);
+  std::vector<float>& col = g;                 // g is no longer needed: the column maxima
+  for (int64_t y = lag; y < h - lag; ++y) {
+    float* m = col.data();
+    std::fill(m, m + w, -std::numeric_limits<float>::infinity());
+    const int64_t y1 = std::min(h - 1, y + near);
+    for (int64_t yy = std::max<int64_t>(0, y - near); yy <= y1; ++yy) {
+      const float* r = gt.data() + yy * w;
+      for (int64_t x = 0; x < w; ++x) m[x] = std::max(m[x], r[x]);
+    }
+    for (int64_t x = lag; x < w - lag; ++x) {
+      const size_t i = (size_t)(y * w + x);
+      flat[i] = reg[i] && (double)m[x] < thr;
+    }
+  }
+  // 6. box counts and sums of the flat pixels (zero outside the array), rows then columns, as
+  //    running sums (exact for counts and for integer-valued images)
+  std::vector<double>&rc = buf.a, &rs = buf.b, &cnt = buf.c, &sum = buf.d;   // tmp, bl are done
+  cnt.resize(N);
+  sum.resize(N);
+  for (int64_t y = 0; y < h; ++y) {
+    const uint8_t* fl = flat.data() + y * w;
+    const double* fr = f + y * w;
+    double a = 0, s = 0;
+    for (int64_t xx = 0; xx <= std::min(w - 1, bh); ++xx)
+      if (fl[xx]) { a += 1.0; s += fr[xx]; }
+    for (int64_t x = 0; x < w; ++x) {
+      rc[y * w + x] = a;
+      rs[y * w + x] = s;
+      const int64_t in = x + bh + 1, outx = x - bh;
+      if (in < w && fl[in]) { a += 1.0; s += fr[in]; }
+      if (outx >= 0 && fl[outx]) { a -= 1.0; s -= fr[outx]; }
+    }
+  }
+  {
+    double* a = cnt.data();
+    double* s = sum.data();
+    std::fill(a, a + w, 0.0);
+    std::fill(s, s + w, 0.0);
+    for (int64_t yy = 0; yy <= std::min(h - 1, bh); ++yy)
+      for (int64_t x = 0; x < w; ++x) { a[x] += rc[yy * w + x]; s[x] += rs[yy * w + x]; }
+    for (int64_t y = 1; y < h; ++y) {
+      const double* pa = cnt.data() + (y - 1) * w;
+      const double* ps = sum.data() + (y - 1) * w;
+      double* na = cnt.data() + y * w;
+      double* ns = sum.data() + y * w;
+      const int64_t in = y + bh, outy = y - bh - 1;
+      for (int64_t x = 0; x < w; ++x) { na[x] = pa[x]; ns[x] = ps[x]; }
+      if (in < h)
+        for (int64_t x = 0; x < w; ++x) { na[x] += rc[in * w + x]; ns[x] += rs[in * w + x]; }
+      if (outy >= 0)
+        for (int64_t x = 0; x < w; ++x) { na[x] -= rc[outy * w + x]; ns[x] -= rs[outy * w + x]; }
+    }
+  }
+  // 7. flat pixels with a quarter of their box flat; residuals from the box mean (in rc)
+  std::vector<double>& e = buf.a;
+  double csum = 0;
+  for (size_t i = 0; i < N; ++i) {
+    e[i] = 0.0;
+    if (!flat[i]) continue;
+    if (!(cnt[i] >= 0.25 * (double)(box * box))) { flat[i] = 0; continue; }
+    e[i] = f[i] - sum[i] / std::max(cnt[i], 1.0);
+    ++out.nflat;
+    csum += cnt[i];
+  }
+  if (out.nflat == 0) return;
+  out.nbar = csum / (double)out.nflat;
+  // 8. mean lag products over the flat pairs, lag by lag over the rows (e is zero off the flat
+  //    pixels, so only the count needs the mask); lag -d pairs the same pixels as d
+  std::vector<double> ps((size_t)(L * L), 0.0), pc((size_t)(L * L), 0.0);
+  for (int64_t dy = 0; dy <= lag; ++dy)
+    for (int64_t dx = -lag; dx <= lag; ++dx) {
+      if (dy == 0 && dx < 0) continue;
+      double sp = 0, cp = 0;
+      for (int64_t y = lag; y < h - lag; ++y) {
+        const double* e0 = e.data() + y * w;
+        const double* e1 = e.data() + (y + dy) * w + dx;
+        const uint8_t* f0 = flat.data() + y * w;
+        const uint8_t* f1 = flat.data() + (y + dy) * w + dx;
+        double s4[4] = {0, 0, 0, 0};
+        int64_t c = 0;
+        int64_t x = lag;
+        for (; x + 4 <= w - lag; x += 4)
+          for (int q = 0; q < 4; ++q) {
+            s4[q] += e0[x + q] * e1[x + q];
+            c += f0[x + q] & f1[x + q];
+          }
+        for (; x < w - lag; ++x) { s4[0] += e0[x] * e1[x]; c += f0[x] & f1[x]; }
+        sp += (s4[0] + s4[1]) + (s4[2] + s4[3]);
+        cp += (double)c;
+      }
+      ps[(dy + lag) * L + (dx + lag)] = ps[(-dy + lag) * L + (-dx + lag)] = sp;
+      pc[(dy + lag) * L + (dx + lag)] = pc[(-dy + lag) * L + (-dx + lag)] = cp;
+    }
+  for (size_t i = 0; i < (size_t)(L * L); ++i)
+    out.c[i] = pc[i] > 0 ? ps[i] / pc[i] : std::numeric_limits<double>::quiet_NaN();
+}
+
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+__attribute__((target("avx2,fma"))) inline void flat_noise_avx2(const double* f, const uint8_t* reg,
+                                                                 int64_t h, int64_t w, int64_t lag,
+                                                                 FlatNoise& out) {
+  flat_noise_body(f, reg, h, w, lag, out);
+}
+#endif
+
+// the passes four (AVX2) or two pixels at a time, chosen at run time (no -march in the build)
+inline FlatNoise flat_noise(const double* f, const uint8_t* reg, int64_t h, int64_t w, int64_t lag) {
+  FlatNoise out;
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+    flat_noise_avx2(f, reg, h, w, lag, out);
+    return out;
+  }
+#endif
+  flat_noise_body(f, reg, h, w, lag, out);
+  return out;
+}
+
+}  // namespace boardnoise
+}  // namespace raycal
