@@ -76,6 +76,27 @@ def test_native_noise_kernels_equal_numpy(real_data, monkeypatch):
     assert np.abs(cov_n - cov_p).max() < 1e-9 * np.abs(cov_p).max()
 
 
+def test_fused_noise_terms_equal_influence_maps(real_data):
+    """The compiled refinement's noise sums (``acov`` given: corner_noise.hpp, no influence maps
+    returned) give the covariance that corner_covariance forms from the maps, correlated JPEG
+    noise included; positions and residual levels are those of the run with maps."""
+    gray = _left(real_data, 4)
+    g = _classic_grid(gray)
+    gf = gray.astype(np.float64)
+    prep = refine.prepare(gf)
+    sig = noise_sigma(gray)
+    rad = np.clip(0.5 * _local_spacing(g), 2.0, 12.0).ravel()
+    acov = board_noise(gf, g, sig)
+    assert np.count_nonzero(acov) > 1
+    a = refine.refine_symmetric(prep, g.reshape(-1, 2), rad, sigma_n=sig, want_influence=True)
+    b = refine.refine_symmetric(prep, g.reshape(-1, 2), rad, sigma_n=sig, want_influence=True, acov=acov)
+    assert b.influence is None and b.noise_terms is not None
+    assert np.array_equal(a.pixels, b.pixels) and np.array_equal(a.sigma_res, b.sigma_res)
+    ca = corner_covariance(a.influence, a.sigma_res, acov, dof=a.dof, kernel=a.kernel)
+    cb = corner_covariance(None, b.sigma_res, acov, dof=b.dof, kernel=b.kernel, terms=b.noise_terms)
+    assert np.abs(ca - cb).max() < 1e-9 * np.abs(ca).max()
+
+
 @pytest.mark.parametrize("k", [1, 2, 5])
 def test_native_flat_noise_equals_numpy(real_data, monkeypatch, k):
     """The compiled flat-region pass of noise_autocov (raycal.core._boardnoise: blurred gradient,

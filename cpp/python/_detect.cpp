@@ -37,7 +37,7 @@ NB_MODULE(_detect, m) {
       "refine_symmetric",
       [](In2 img, In2 at, In2 pixels, In1 radius, In1 max_shift, In1 kern, double sigma_n,
          int max_iter, double tol, double settle, bool quadratic, bool inflate, bool want_cov,
-         bool want_influence, int64_t rmax, double dof_div) {
+         bool want_influence, int64_t rmax, double dof_div, In2 acov) {
         const size_t h = img.shape(0), w = img.shape(1), n = pixels.shape(0);
         if (at.shape(0) != h || at.shape(1) != w || pixels.shape(1) != 2 || radius.shape(0) != n ||
             max_shift.shape(0) != n || kern.shape(0) % 2 != 1 || h < 6 || w < 6)
@@ -55,6 +55,14 @@ NB_MODULE(_detect, m) {
         o.rmax = rmax;
         o.kern.assign(kern.data(), kern.data() + kern.shape(0));
         o.dof_div = dof_div;
+        // acov (2L+1, 2L+1): the noise terms of corner_noise.hpp per corner; (0, 0): none
+        const bool with_acov = acov.shape(0) > 0 && want_cov;
+        if (with_acov && (acov.shape(0) != acov.shape(1) || acov.shape(0) % 2 != 1))
+          throw std::invalid_argument("refine_symmetric: acov (2L+1, 2L+1) expected");
+        if (with_acov) {
+          o.acov = acov.data();
+          o.acov_lag = ((int64_t)acov.shape(0) - 1) / 2;
+        }
         const int64_t kr = ((int64_t)kern.shape(0) - 1) / 2;
         const size_t side = (size_t)(2 * (rmax + 4 + 1 + kr) + 1);
         auto px = make<double>({n, 2});
@@ -63,6 +71,9 @@ NB_MODULE(_detect, m) {
         auto dof = make<double>({n});
         auto cov = make<double>({n, 2, 2});
         auto org = make<int64_t>({n, 2});
+        auto noise = make<double>({with_acov ? n : 0, 2, 2});
+        auto qq = make<double>({with_acov ? n : 0, 2, 2});
+        double *no = noise.data(), *qo = qq.data();
         auto inf = make<double>(o.want_influence ? std::vector<size_t>{n, 2, side, side}
                                                  : std::vector<size_t>{0, 2, side, side});
         const double *pp = pixels.data(), *rr = radius.data(), *ms = max_shift.data();
@@ -83,13 +94,15 @@ NB_MODULE(_detect, m) {
             for (int k = 0; k < 4; ++k) co[4 * i + k] = r.cov[k];
             og[2 * i] = r.origin[0];
             og[2 * i + 1] = r.origin[1];
+            if (with_acov)
+              for (int k = 0; k < 4; ++k) { no[4 * i + k] = r.noise[k]; qo[4 * i + k] = r.q[k]; }
           }
         }
-        return nb::make_tuple(px, ok, sres, dof, cov, inf, org);
+        return nb::make_tuple(px, ok, sres, dof, cov, inf, org, noise, qq);
       },
       "img"_a, "at"_a, "pixels"_a, "radius"_a, "max_shift"_a, "kern"_a, "sigma_n"_a, "max_iter"_a,
       "tol"_a, "settle"_a, "quadratic"_a, "inflate"_a, "want_cov"_a, "want_influence"_a, "rmax"_a,
-      "dof_div"_a);
+      "dof_div"_a, "acov"_a);
   // mean of e(x) e(x + d) over the flat pixels x whose partner x + d is flat too, for every lag
   // |d|inf <= lag: the inner loop of raycal.detect.covariance.noise_autocov (flat pixels lie at
   // least ``lag`` pixels inside the array)

@@ -17,6 +17,8 @@
 #include <limits>
 #include <vector>
 
+#include "raycal/corner_noise.hpp"
+
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #include <immintrin.h>
 #define RAYCAL_SYMCORNER_AVX2 1
@@ -43,6 +45,8 @@ struct Options {
   int64_t rmax = 2;              // ceil(max radius) over the batch: sets the common patch size
   std::vector<double> kern;      // pre-smoothing kernel (odd length, normalised)
   double dof_div = 1.0;          // 2 (sum rho^2)^2 of the residual kernel's correlation
+  const double* acov = nullptr;  // noise autocovariance (2 acov_lag + 1)^2: the noise terms
+  int64_t acov_lag = 0;          //   of corner_noise.hpp in the Result (no influence maps needed)
 };
 
 struct Result {
@@ -52,6 +56,7 @@ struct Result {
   double cov[4];
   int iters;
   int64_t origin[2];
+  double noise[4], q[4];         // with Options::acov: sum u u^T C and sum u u^T
 };
 
 inline void bspline_w(double f, double* w, double* d) {
@@ -521,6 +526,7 @@ class Refiner {
     res.iters = it;
     const double nan = std::numeric_limits<double>::quiet_NaN();
     res.sres = res.dof = nan;
+    for (int i = 0; i < 4; ++i) res.noise[i] = res.q[i] = nan;
     for (double& v : res.cov) v = nan;
     if (!o_.want_cov) return;
     covariance(c, base, rad, np, ok, mn, sc, res, influence);
@@ -543,6 +549,45 @@ class Refiner {
     if (np == 8) covariance_body<8>(c, base, rad, ok, mn, sc, res, influence);
     else covariance_body<2>(c, base, rad, ok, mn, sc, res, influence);
   }
+
+#ifdef RAYCAL_SYMCORNER_AVX2
+  // sum of b b^T over the box of an 8-channel patch (pixel-major), four lanes at a time: the upper
+  // blocks [0:4, 0:8] then [4:8, 4:8] (12 accumulators in registers), mirrored
+  static __attribute__((target("avx2,fma"))) void outer8_avx2(const double* A, int64_t side, int64_t ylo,
+                                                             int64_t yhi, int64_t xlo, int64_t xhi,
+                                                             double* out) {
+    __m256d lo0 = _mm256_setzero_pd(), lo1 = lo0, lo2 = lo0, lo3 = lo0;
+    __m256d hi0 = lo0, hi1 = lo0, hi2 = lo0, hi3 = lo0;
+    __m256d hh0 = lo0, hh1 = lo0, hh2 = lo0, hh3 = lo0;
+    for (int64_t y = ylo; y <= yhi; ++y)
+      for (int64_t x = xlo; x <= xhi; ++x) {
+        const double* b = A + (y * side + x) * 8;
+        const __m256d bl = _mm256_loadu_pd(b), bh = _mm256_loadu_pd(b + 4);
+        __m256d t = _mm256_broadcast_sd(b + 0);
+        lo0 = _mm256_fmadd_pd(t, bl, lo0); hi0 = _mm256_fmadd_pd(t, bh, hi0);
+        t = _mm256_broadcast_sd(b + 1);
+        lo1 = _mm256_fmadd_pd(t, bl, lo1); hi1 = _mm256_fmadd_pd(t, bh, hi1);
+        t = _mm256_broadcast_sd(b + 2);
+        lo2 = _mm256_fmadd_pd(t, bl, lo2); hi2 = _mm256_fmadd_pd(t, bh, hi2);
+        t = _mm256_broadcast_sd(b + 3);
+        lo3 = _mm256_fmadd_pd(t, bl, lo3); hi3 = _mm256_fmadd_pd(t, bh, hi3);
+        hh0 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 4), bh, hh0);
+        hh1 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 5), bh, hh1);
+        hh2 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 6), bh, hh2);
+        hh3 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 7), bh, hh3);
+      }
+    const __m256d* acc[12] = {&lo0, &lo1, &lo2, &lo3, &hi0, &hi1, &hi2, &hi3, &hh0, &hh1, &hh2, &hh3};
+    double tmp[12][4];
+    for (int i = 0; i < 12; ++i) _mm256_storeu_pd(tmp[i], *acc[i]);
+    for (int a = 0; a < 4; ++a)
+      for (int d = 0; d < 4; ++d) {
+        out[a * 8 + d] = tmp[a][d];                 // [0:4, 0:4]
+        out[a * 8 + 4 + d] = tmp[4 + a][d];         // [0:4, 4:8]
+        out[(4 + d) * 8 + a] = tmp[4 + a][d];       // its mirror
+        out[(4 + a) * 8 + 4 + d] = tmp[8 + a][d];   // [4:8, 4:8]
+      }
+  }
+#endif
 
   // the patch work of run(): compiled once per instruction set (inlined into both callers)
   template <int np>
@@ -652,6 +697,11 @@ class Refiner {
       }
     }
     double bbt[64] = {0};
+#ifdef RAYCAL_SYMCORNER_AVX2
+    if (np == 8 && avx2_) {
+      outer8_avx2(A_.data(), side, ylo, yhi, xlo, xhi, bbt);
+    } else
+#endif
     {
       double acc[np * np] = {0};      // in registers: the full outer product vectorises
       for (int64_t y = ylo; y <= yhi; ++y)
@@ -738,16 +788,24 @@ class Refiner {
     res.dof = sw * sw / std::max(sw2, 1e-300) / o_.dof_div;
     res.origin[0] = bx - off;
     res.origin[1] = by - off;
-    if (influence) {            // zero outside the box (the caller's array is zeroed)
+    double* u = influence;
+    if (!u && o_.acov) {        // the maps in a work buffer (only its box is read)
+      if (U_.size() != (size_t)(2 * npatch)) U_.assign((size_t)(2 * npatch), 0.0);
+      u = U_.data();
+    }
+    if (u) {                    // zero outside the box (the caller's array is zeroed)
       for (int a = 0; a < 2; ++a)
         for (int64_t y = ylo; y <= yhi; ++y)
           for (int64_t x = xlo; x <= xhi; ++x) {
             const double* b = A_.data() + (y * side + x) * np;
             double s = 0;
             for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
-            influence[a * npatch + y * side + x] = s;
+            u[a * npatch + y * side + x] = s;
           }
     }
+    if (o_.acov)
+      cornernoise::quadform(u, u + npatch, side, ylo, yhi, xlo, xhi, o_.acov, o_.acov_lag,
+                            res.noise, res.q, avx2_);
   }
 
   const Image& im_;
@@ -755,7 +813,7 @@ class Refiner {
   bool avx2_ = false;
   int64_t box_[4] = {0, -1, 0, -1};
   int64_t sc_box_[4] = {0, -1, 0, -1};
-  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_;
+  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_, U_;
   Eval ev_;
 };
 

@@ -336,10 +336,12 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
     acov = acov if acov is not None else board_noise(gray_f, g, sigma_n)
 
     def _refine(start, r):
+        # the compiled refinement forms the influence maps' noise sums itself (acov); the NumPy
+        # one returns the maps
         res = refine_symmetric(prep, start, r, sigma_n=sigma_n, max_shift=float(maxs.max()),
-                               want_influence=True)
+                               want_influence=True, acov=acov)
         cov = corner_covariance(res.influence, res.sigma_res, acov, prep.presmooth, res.dof,
-                                kernel=res.kernel)
+                                kernel=res.kernel, terms=res.noise_terms)
         return res, np.where(res.ok[:, None, None], cov, np.nan)
 
     res, cov = _refine(g.reshape(-1, 2), rad)

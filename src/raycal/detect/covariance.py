@@ -203,17 +203,21 @@ def white_autocov(sigma_n: float, lag: int = 3) -> np.ndarray:
 
 
 def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=None,
-                      pool: bool = True, kernel=None) -> np.ndarray:
+                      pool: bool = True, kernel=None, terms=None) -> np.ndarray:
     """Corner covariances ``(N, 2, 2)`` px² from the influence maps ``(N, 2, S, S)`` of the
     refinement, its residual levels ``σ̂ (N,)``, their degrees of freedom ``dof (N,)`` and the noise
     autocovariance ``acov`` (see module); ``pool``: one misfit level for all N corners (their
     median: robust to a few misfitting corners), else per corner. ``kernel``: the refinement's
     1-D kernel from raw pixels to a residual's sample (``RefineResult.kernel``; default the
-    pre-smoothing Gaussian of ``presmooth`` with the B-spline stencil)."""
-    from .refine import residual_kernel
+    pre-smoothing Gaussian of ``presmooth`` with the B-spline stencil). ``terms``: the two sums
+    over the influence maps, ``(Σ_ij u_i u_jᵀ C(i − j), Σ_i u_i u_iᵀ)``, as the compiled
+    refinement returns them (``RefineResult.noise_terms``); ``influence`` is then not read."""
+    lag = (acov.shape[0] - 1) // 2
+    if terms is not None:
+        noise, q = (np.array(t, dtype=np.float64) for t in terms)
+        return _combine(noise, q, sigma_res, acov, lag, presmooth, dof, pool, kernel)
     u = np.asarray(influence, dtype=np.float64)
     n, _, s, _ = u.shape
-    lag = (acov.shape[0] - 1) // 2
     q = np.einsum("nixy,njxy->nij", u, u)
     if _native is not None:           # the same sums in compiled code (cpp/python/_detect.cpp)
         noise = _native.acov_quadform(np.ascontiguousarray(u), np.ascontiguousarray(acov, dtype=np.float64))
@@ -229,6 +233,12 @@ def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=No
                 if a != 0.0:
                     m = np.einsum("nixy,njxy->nij", u, up[:, :, lag + dy:lag + dy + s, lag + dx:lag + dx + s])
                     noise += a * (m + m.transpose(0, 2, 1))
+    return _combine(noise, q, sigma_res, acov, lag, presmooth, dof, pool, kernel)
+
+
+def _combine(noise, q, sigma_res, acov, lag, presmooth, dof, pool, kernel):
+    """:func:`corner_covariance` from its noise and white terms ``(N, 2, 2)``."""
+    from .refine import residual_kernel
     # a truncated autocovariance need not be positive definite: fall back to its lag-0 term
     ev = np.linalg.eigvalsh(np.where(np.isfinite(noise), noise, 0.0))
     bad = ~(ev[:, 0] > 0)

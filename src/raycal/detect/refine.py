@@ -98,6 +98,9 @@ class RefineResult:
     patch_origin: np.ndarray | None = None  # (N, 2) int: raw (x, y) of the patch's first pixel
     dof: np.ndarray | None = None          # (N,) effective degrees of freedom of σ̂² (chi-square)
     kernel: np.ndarray | None = None       # 1-D kernel from raw pixels to a window pixel's value
+    #: with ``acov`` (compiled estimator): ``(Σ_ij u_i u_jᵀ C(i − j), Σ_i u_i u_iᵀ)`` (N, 2, 2) each,
+    #: the terms :func:`raycal.detect.covariance.corner_covariance` forms from ``influence``
+    noise_terms: tuple | None = None
 
 
 def _bilinear_weights(fx, fy):
@@ -323,7 +326,8 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
                      max_shift=2.0, tol: float = 1e-3, presmooth: float = 0.7,
                      interp: str = "bspline", quadratic: bool = True, settle: float = 0.02,
                      inflate: bool = False, want_cov: bool = True,
-                     want_influence: bool = False, native: bool | None = None) -> RefineResult:
+                     want_influence: bool = False, native: bool | None = None,
+                     acov: np.ndarray | None = None) -> RefineResult:
     """Refine X-junctions at ``pixels (N, 2)`` with per-corner window ``radius (N,)`` (px).
 
     ``image``: 2-D array (grey levels) or a :class:`Prepared` one. The estimator works on the image
@@ -338,7 +342,10 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     every raw pixel on ``ĉ`` (``influence``, ``patch_origin``), for correlated noise
     (:func:`raycal.detect.covariance.corner_covariance`). ``native``: use the compiled estimator
     (``raycal.core._detect``, same results to round-off; ``interp="bspline"`` only); default: when
-    it is built.
+    it is built. ``acov`` (noise autocovariance, :func:`raycal.detect.covariance.noise_autocov`):
+    the compiled estimator also returns the two sums that :func:`~raycal.detect.covariance.
+    corner_covariance` forms from the influence maps (``noise_terms``) instead of the maps
+    (``influence`` is then None); ignored by the NumPy implementation.
 
     All corners are solved together (vectorised over corners and window pixels; a corner leaves the
     iteration when it has converged). The window of offsets ``k`` around the rounded estimate
@@ -373,7 +380,7 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         return _refine_native(prep, at_px, c, rad, max_shift, rmax, sigma_n=sigma_n,
                               max_iter=max_iter, tol=tol, presmooth=presmooth, quadratic=quadratic,
                               settle=settle, inflate=inflate, want_cov=want_cov,
-                              want_influence=want_influence)
+                              want_influence=want_influence and acov is None, acov=acov)
     ky, kx = np.mgrid[-rmax:rmax + 1, -rmax:rmax + 1]
     disc = (kx * kx + ky * ky <= (rmax + 0.7072) ** 2).ravel()
     kx = kx.ravel()[disc].astype(np.float64)
@@ -590,18 +597,19 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
 
 
 def _refine_native(prep, at_px, c, rad, max_shift, rmax, *, sigma_n, max_iter, tol, presmooth,
-                   quadratic, settle, inflate, want_cov, want_influence):
+                   quadratic, settle, inflate, want_cov, want_influence, acov=None):
     """:func:`refine_symmetric` (B-spline) by the compiled estimator, one call for all corners."""
     kern = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
     ke = residual_kernel(presmooth, "bspline")
     ka = np.convolve(ke, ke)
     rho = ka / ka[(len(ka) - 1) // 2]
-    px, ok, sres, dof, cov, infl, org = _native.refine_symmetric(
+    ac = np.zeros((0, 0)) if acov is None else np.ascontiguousarray(acov, dtype=np.float64)
+    px, ok, sres, dof, cov, infl, org, noise, q = _native.refine_symmetric(
         np.ascontiguousarray(prep.img, dtype=np.float64), np.ascontiguousarray(at_px, dtype=np.float64),
         np.ascontiguousarray(c), np.ascontiguousarray(rad), np.ascontiguousarray(max_shift, dtype=np.float64),
         np.ascontiguousarray(kern), float(sigma_n), int(max_iter), float(tol), float(settle),
         bool(quadratic), bool(inflate), bool(want_cov), bool(want_influence), int(rmax),
-        float(2.0 * np.sum(rho * rho) ** 2))
+        float(2.0 * np.sum(rho * rho) ** 2), ac)
     ok = np.asarray(ok, bool)
     if not want_cov:
         nan = np.full(len(c), np.nan)
@@ -610,6 +618,8 @@ def _refine_native(prep, at_px, c, rad, max_shift, rmax, *, sigma_n, max_iter, t
     if want_influence:
         out.influence = infl
         out.patch_origin = org
+    if acov is not None:
+        out.noise_terms = (noise, q)
     return out
 
 
