@@ -222,6 +222,16 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   // 8. mean lag products over the flat pairs, lag by lag over the rows (e is zero off the flat
   //    pixels, so only the count needs the mask); lag -d pairs the same pixels as d
   std::vector<double> ps((size_t)(L * L), 0.0), pc((size_t)(L * L), 0.0);
+  // each row's span of flat pixels (e and flat are zero outside it: the sums need no more)
+  std::vector<int64_t> xs0((size_t)h, 0), xs1((size_t)h, -1);
+  for (int64_t y = lag; y < h - lag; ++y) {
+    const uint8_t* fr = flat.data() + y * w;
+    int64_t a = w, b = -1;
+    for (int64_t x = 0; x < w; ++x)
+      if (fr[x]) { a = std::min(a, x); b = x; }
+    xs0[y] = a;
+    xs1[y] = b;
+  }
   for (int64_t dy = 0; dy <= lag; ++dy)
     for (int64_t dx = -lag; dx <= lag; ++dx) {
       if (dy == 0 && dx < 0) continue;
@@ -231,15 +241,15 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
         const double* e1 = e.data() + (y + dy) * w + dx;
         const uint8_t* f0 = flat.data() + y * w;
         const uint8_t* f1 = flat.data() + (y + dy) * w + dx;
+        const int64_t xa = xs0[y], xb = xs1[y] + 1;
+        if (xb <= xa) continue;
         double s4[4] = {0, 0, 0, 0};
+        int64_t x = xa;
+        for (; x + 4 <= xb; x += 4)
+          for (int q = 0; q < 4; ++q) s4[q] += e0[x + q] * e1[x + q];
+        for (; x < xb; ++x) s4[0] += e0[x] * e1[x];
         int64_t c = 0;
-        int64_t x = lag;
-        for (; x + 4 <= w - lag; x += 4)
-          for (int q = 0; q < 4; ++q) {
-            s4[q] += e0[x + q] * e1[x + q];
-            c += f0[x + q] & f1[x + q];
-          }
-        for (; x < w - lag; ++x) { s4[0] += e0[x] * e1[x]; c += f0[x] & f1[x]; }
+        for (x = xa; x < xb; ++x) c += f0[x] & f1[x];
         sp += (s4[0] + s4[1]) + (s4[2] + s4[3]);
         cp += (double)c;
       }

@@ -27,6 +27,10 @@
 namespace raycal {
 namespace symcorner {
 
+// four doubles as one GCC vector (AVX2 register in the avx2 clones, two SSE registers otherwise),
+// unaligned; the 8 parameters' coefficients of a pixel are two of them
+typedef double v4d __attribute__((vector_size(32), aligned(8)));
+
 struct Image {
   const double* img;   // smoothed image: the spline's coefficients (h*w, row-major)
   const double* at;    // the spline at the integer pixels (h*w)
@@ -633,7 +637,12 @@ class Refiner {
           int64_t idx = std::min(std::max<int64_t>(p0 + (j - 1) * side + (i - 1), 0), npatch - 1);
           const double cf = (selfw[j] * selfw[i]) * wt;
           double* dst = A_.data() + idx * np;
-          for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+          if constexpr (np == 8) {
+            *(v4d*)dst += cf * *(const v4d*)jk;
+            *(v4d*)(dst + 4) += cf * *(const v4d*)(jk + 4);
+          } else {
+            for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+          }
         }
       const int64_t t0 = (e.qy0[k] - by + off) * side + (e.qx0[k] - bx + off);
       for (int j = 0; j < 4; ++j) {
@@ -642,7 +651,12 @@ class Refiner {
           int64_t idx = std::min(std::max<int64_t>(t0 + offs[j] * side + offs[i], 0), npatch - 1);
           const double cf = aj * e.wx[4 * k + i];
           double* dst = A_.data() + idx * np;
-          for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+          if constexpr (np == 8) {
+            *(v4d*)dst += cf * *(const v4d*)jk;
+            *(v4d*)(dst + 4) += cf * *(const v4d*)(jk + 4);
+          } else {
+            for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+          }
         }
       }
     }
@@ -674,25 +688,49 @@ class Refiner {
           double* dst = T_.data() + (y * side + x) * np;
           const int tlo = (int)std::max<int64_t>(-kr, -x), thi = (int)std::min<int64_t>(kr, side - 1 - x);
           const double* src = A_.data() + (y * side + x) * np;
-          double s[np] = {0};         // in registers (T_ and A_ do not alias), same order of sums
-          for (int t = tlo; t <= thi; ++t) {
-            const double kt = kern[t + kr];
-            const double* st = src + t * np;
-            for (int a = 0; a < np; ++a) s[a] += kt * st[a];
+          if constexpr (np == 8) {    // in registers (T_ and A_ do not alias), same order of sums
+            v4d s0 = {0, 0, 0, 0}, s1 = {0, 0, 0, 0};
+            for (int t = tlo; t <= thi; ++t) {
+              const double kt = kern[t + kr];
+              const double* st = src + t * np;
+              s0 += kt * *(const v4d*)st;
+              s1 += kt * *(const v4d*)(st + 4);
+            }
+            *(v4d*)dst = s0;
+            *(v4d*)(dst + 4) = s1;
+          } else {
+            double s[np] = {0};
+            for (int t = tlo; t <= thi; ++t) {
+              const double kt = kern[t + kr];
+              const double* st = src + t * np;
+              for (int a = 0; a < np; ++a) s[a] += kt * st[a];
+            }
+            for (int a = 0; a < np; ++a) dst[a] = s[a];
           }
-          for (int a = 0; a < np; ++a) dst[a] = s[a];
         }
       for (int64_t y = ylo; y <= yhi; ++y) {
         double* dst = A_.data() + (y * side + xlo) * np;
         const int tlo = (int)std::max<int64_t>(-kr, -y), thi = (int)std::min<int64_t>(kr, side - 1 - y);
         for (int64_t x = 0; x <= xhi - xlo; ++x) {
-          double s[np] = {0};
-          for (int t = tlo; t <= thi; ++t) {
-            const double kt = kern[t + kr];
-            const double* src = T_.data() + ((y + t) * side + xlo + x) * np;
-            for (int a = 0; a < np; ++a) s[a] += kt * src[a];
+          if constexpr (np == 8) {
+            v4d s0 = {0, 0, 0, 0}, s1 = {0, 0, 0, 0};
+            for (int t = tlo; t <= thi; ++t) {
+              const double kt = kern[t + kr];
+              const double* src = T_.data() + ((y + t) * side + xlo + x) * np;
+              s0 += kt * *(const v4d*)src;
+              s1 += kt * *(const v4d*)(src + 4);
+            }
+            *(v4d*)(dst + x * np) = s0;
+            *(v4d*)(dst + x * np + 4) = s1;
+          } else {
+            double s[np] = {0};
+            for (int t = tlo; t <= thi; ++t) {
+              const double kt = kern[t + kr];
+              const double* src = T_.data() + ((y + t) * side + xlo + x) * np;
+              for (int a = 0; a < np; ++a) s[a] += kt * src[a];
+            }
+            for (int a = 0; a < np; ++a) dst[x * np + a] = s[a];
           }
-          for (int a = 0; a < np; ++a) dst[x * np + a] = s[a];
         }
       }
     }
