@@ -515,8 +515,19 @@ class Refiner {
         base[1] = std::nearbyint(c[1]);
       }
     }
-    evaluate(c, base, quad, rad, ev_);
-    normal(ev_, np, mm, g);
+    if (o_.want_cov) {            // the per-pixel quantities are kept for the covariance
+      evaluate(c, base, quad, rad, ev_);
+      normal(ev_, np, mm, g);
+    } else {                      // only the normal matrix: the same sums, four pixels at a time
+#ifdef RAYCAL_SYMCORNER_AVX2
+      if (avx2_) {
+        if (o_.quadratic) accumulate_avx2<8>(c, base, quad, rad, mm, g);
+        else accumulate_avx2<2>(c, base, quad, rad, mm, g);
+      } else
+#endif
+      if (o_.quadratic) accumulate<8>(c, base, quad, rad, mm, g);
+      else accumulate<2>(c, base, quad, rad, mm, g);
+    }
     for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
     for (int i = 0; i < np; ++i)
       for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j];
@@ -778,13 +789,18 @@ class Refiner {
     for (int i = 0; i < nk; ++i)
       for (int j = 0; j < nk; ++j) k2[i + j] += kern[i] * kern[j];
     const int k2r = nk - 1;
-    auto kf = [&](int64_t d) { d = d < 0 ? -d : d; return d <= k2r ? k2[k2r + d] : 0.0; };
+    // K(d) as a table over [-(k2r + 1), k2r + 1], zero at both ends: a clamped d beyond the
+    // kernel's reach reads zero (a lambda here would not inline into the AVX2 clone)
+    const int64_t km = k2r + 1;
+    std::vector<double> ktab((size_t)(2 * km + 1));
+    for (int64_t d = -km; d <= km; ++d) ktab[d + km] = (d < 0 ? -d : d) <= k2r ? k2[k2r + (d < 0 ? -d : d)] : 0.0;
+#define RAYCAL_KF(dd) ktab[std::min<int64_t>(std::max<int64_t>((dd), -km), km) + km]
     double kmat[4][4];
     for (int i = 0; i < 4; ++i)
-      for (int j = 0; j < 4; ++j) kmat[i][j] = kf(offs[i] - offs[j]);
+      for (int j = 0; j < 4; ++j) kmat[i][j] = RAYCAL_KF(offs[i] - offs[j]);
     double sks = 0;
     for (int a = 0; a < 3; ++a)
-      for (int b = 0; b < 3; ++b) sks += selfw[a] * kf(a - b) * selfw[b];
+      for (int b = 0; b < 3; ++b) sks += selfw[a] * RAYCAL_KF(a - b) * selfw[b];
     double ewt = 0, ewr = 0, sw = 0, sw2 = 0;
     for (int k = 0; k < K; ++k) {
       const double wt = e.wt[k];
@@ -806,8 +822,8 @@ class Refiner {
       for (int a = 0; a < 3; ++a) {
         double sxa = 0, sya = 0;
         for (int i = 0; i < 4; ++i) {
-          sxa += wx[i] * kf(e.pxi[k] + (a - 1) - e.qx0[k] - offs[i]);
-          sya += wy[i] * kf(e.pyi[k] + (a - 1) - e.qy0[k] - offs[i]);
+          sxa += wx[i] * RAYCAL_KF(e.pxi[k] + (a - 1) - e.qx0[k] - offs[i]);
+          sya += wy[i] * RAYCAL_KF(e.pyi[k] + (a - 1) - e.qy0[k] - offs[i]);
         }
         cx += selfw[a] * sxa;
         cy += selfw[a] * sya;
@@ -823,6 +839,7 @@ class Refiner {
     const double nan = std::numeric_limits<double>::quiet_NaN();
     for (int i = 0; i < 4; ++i) res.cov[i] = ok ? cov[i] * scale : nan;
     res.sres = sres;
+#undef RAYCAL_KF
     res.dof = sw * sw / std::max(sw2, 1e-300) / o_.dof_div;
     res.origin[0] = bx - off;
     res.origin[1] = by - off;

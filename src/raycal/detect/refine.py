@@ -679,10 +679,10 @@ def blur_curvature_shift(prep, pixels, tangents, curvatures, radius):
     t1, t2 = t[:, 0], t[:, 1]
     sin = np.abs(t1[:, 0] * t2[:, 1] - t1[:, 1] * t2[:, 0])
     half = 0.5 * np.arccos(np.clip(np.abs(np.sum(t1 * t2, 1)), 0.0, 1.0))
-    vals = []
-    for b in (t1 + t2, t1 - t2, -t1 - t2, t2 - t1):
-        q = c + rho[:, None] * b / np.linalg.norm(b, axis=1, keepdims=True)
-        vals.append(_sample(prep, q[:, 0], q[:, 1], True, False, bspline=True)[0])
+    # the four bisector points of every corner in one (elementwise) sampling call
+    q = np.concatenate([c + rho[:, None] * b / np.linalg.norm(b, axis=1, keepdims=True)
+                        for b in (t1 + t2, t1 - t2, -t1 - t2, t2 - t1)])
+    vals = _sample(prep, q[:, 0], q[:, 1], True, False, bspline=True)[0].reshape(4, -1)
     amp = 0.5 * np.abs(vals[0] + vals[2] - vals[1] - vals[3])          # (A/2)(E₁² + E₂²)
     hxx, hxy, hyy = _spline_hessian(prep, c[:, 0], c[:, 1])
     root = np.sqrt(np.maximum(-(hxx * hyy - hxy * hxy), 1e-300))
