@@ -235,21 +235,28 @@ def speed_rows(reps=REPS):
     try:
         with threadpool_limits(1):
             tot = dict.fromkeys(fns, 0.0)
+            cpu = dict.fromkeys(fns, 0.0)      # process time: what a loaded machine does not inflate
             found = 0
             for im in imgs:
                 best = dict.fromkeys(fns, np.inf)
+                bcpu = dict.fromkeys(fns, np.inf)
                 for _ in range(reps):
                     for k, f in fns.items():
-                        t = time.perf_counter()
+                        t, c = time.perf_counter(), time.process_time()
                         r = f(im)
                         best[k] = min(best[k], time.perf_counter() - t)
+                        bcpu[k] = min(bcpu[k], time.process_time() - c)
                         if k == "raycal" and _ == 0:
                             found += r is not None and r.n == 54
                 for k in fns:
                     tot[k] += best[k] / len(imgs)
-            rows = [[f"OpenCV left 640×480 ({found}/{len(imgs)} complete)", f"{tot['raycal'] * 1e3:.1f}",
+                    cpu[k] += bcpu[k] / len(imgs)
+            rows = [[f"OpenCV left 640×480 ({found}/{len(imgs)} complete), wall", f"{tot['raycal'] * 1e3:.1f}",
                      f"{tot['SB'] * 1e3:.1f}", f"{tot['classic'] * 1e3:.1f}",
-                     f"{tot['raycal'] / tot['SB']:.2f}", f"{tot['raycal'] / tot['classic']:.2f}"]]
+                     f"{tot['raycal'] / tot['SB']:.2f}", f"{tot['raycal'] / tot['classic']:.2f}"],
+                    ["same, CPU (process time)", f"{cpu['raycal'] * 1e3:.1f}",
+                     f"{cpu['SB'] * 1e3:.1f}", f"{cpu['classic'] * 1e3:.1f}",
+                     f"{cpu['raycal'] / cpu['SB']:.2f}", f"{cpu['raycal'] / cpu['classic']:.2f}"]]
             # cost vs size: the same board zoomed 6× in a 6016×4016 image (board area ×36, image
             # area ×79) against left01 itself (OpenCV's detectors on the full 24 Mpx take minutes
             # under load and are not run)
@@ -297,9 +304,9 @@ def stage_profile(passes=2):
         undo.append((name, f))
         setattr(cb, name, g)
 
-    for name, label in (("refine_symmetric", "refinement and grid-extends probes (compiled)"),
-                        ("board_noise", "noise autocovariance on the squares"),
-                        ("corner_covariance", "corner covariances (compiled lag sums)"),
+    for name, label in (("refine_symmetric", "refinement, its covariance and the grid-extends probes (compiled)"),
+                        ("board_noise", "noise autocovariance on the squares (compiled flat-region pass)"),
+                        ("corner_covariance", "corner covariances (misfit pooling; lag sums in the refinement)"),
                         ("noise_sigma", "noise σ (board window)"), ("prepare", "smoothing (board window)"),
                         ("xjunction_ok", "X-junction checks"),
                         ("blur_curvature_shift", "blur × curvature correction"),
@@ -340,6 +347,42 @@ def stage_profile(passes=2):
     return [[k, f"{v / n * 1e3:.1f}", f"{100 * v / total:.0f} %"] for k, v in sorted(T.items(), key=lambda kv: -kv[1])]
 
 
+def covariance_split(passes=2):
+    """CPU ms per image of the board refinement calls that produce covariances, and of the same
+    calls repeated without the covariance (iteration and checks only), over the OpenCV left images:
+    the difference is what the covariance costs."""
+    import raycal.detect.chessboard as cb
+    files = sorted((DATA / "opencv_samples").glob("left*.jpg"))
+    imgs = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    orig, acc = cb.refine_symmetric, {"with": 0.0, "without": 0.0}
+
+    def rs(prep, pix, rad, **kw):
+        t = time.process_time()
+        out = orig(prep, pix, rad, **kw)
+        if kw.get("want_cov", True):
+            acc["with"] += time.process_time() - t
+            t = time.process_time()
+            orig(prep, pix, rad, **{**kw, "want_cov": False, "want_influence": False, "acov": None})
+            acc["without"] += time.process_time() - t
+        return out
+    from threadpoolctl import threadpool_limits
+    cb.refine_symmetric = rs
+    nthreads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(1):
+            for _ in range(passes):
+                for im in imgs:
+                    cb.detect_chessboard(im, 9, 6)
+    finally:
+        cv2.setNumThreads(nthreads)
+        cb.refine_symmetric = orig
+    n = passes * len(imgs)
+    w, wo = acc["with"] / n * 1e3, acc["without"] / n * 1e3
+    return [["board refinement with covariance", f"{w:.1f}"], ["the same without covariance", f"{wo:.1f}"],
+            ["the covariance (patch map, propagation, noise sums)", f"{w - wo:.1f}"]]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, default=4, help="views per camera")
@@ -350,7 +393,8 @@ def main():
     if a.speed:
         print(table(["images", "raycal ms", "SB ms", "classic + cornerSubPix ms", "raycal / SB",
                      "raycal / classic"], speed_rows()), flush=True)
-        print(table(["stage", "CPU ms per image", "share"], stage_profile()))
+        print(table(["stage", "CPU ms per image", "share"], stage_profile()), flush=True)
+        print(table(["refinement calls", "CPU ms per image"], covariance_split()))
         return
     if a.rendered:
         hdr = ["camera", "method", "found", "median px", "p99 px", "mean Mahalanobis²", "time / SB"]
