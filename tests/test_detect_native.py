@@ -68,11 +68,52 @@ def test_native_noise_kernels_equal_numpy(real_data, monkeypatch):
     acov_n = board_noise(gf, g, sig)
     cov_n = corner_covariance(res.influence, res.sigma_res, acov_n, dof=res.dof, kernel=res.kernel)
     monkeypatch.setattr(cv_mod, "_native", None)
+    monkeypatch.setattr(cv_mod, "_native_noise", None)    # the flat-region pass (_boardnoise)
     acov_p = board_noise(gf, g, sig)
     cov_p = corner_covariance(res.influence, res.sigma_res, acov_p, dof=res.dof, kernel=res.kernel)
     assert np.count_nonzero(acov_p) > 1            # correlated JPEG noise: lags beyond 0 kept
     assert np.abs(acov_n - acov_p).max() < 1e-9 * np.abs(acov_p).max()
     assert np.abs(cov_n - cov_p).max() < 1e-9 * np.abs(cov_p).max()
+
+
+def test_fused_noise_terms_equal_influence_maps(real_data):
+    """The compiled refinement's noise sums (``acov`` given: corner_noise.hpp, no influence maps
+    returned) give the covariance that corner_covariance forms from the maps, correlated JPEG
+    noise included; positions and residual levels are those of the run with maps."""
+    gray = _left(real_data, 4)
+    g = _classic_grid(gray)
+    gf = gray.astype(np.float64)
+    prep = refine.prepare(gf)
+    sig = noise_sigma(gray)
+    rad = np.clip(0.5 * _local_spacing(g), 2.0, 12.0).ravel()
+    acov = board_noise(gf, g, sig)
+    assert np.count_nonzero(acov) > 1
+    a = refine.refine_symmetric(prep, g.reshape(-1, 2), rad, sigma_n=sig, want_influence=True)
+    b = refine.refine_symmetric(prep, g.reshape(-1, 2), rad, sigma_n=sig, want_influence=True, acov=acov)
+    assert b.influence is None and b.noise_terms is not None
+    assert np.array_equal(a.pixels, b.pixels) and np.array_equal(a.sigma_res, b.sigma_res)
+    ca = corner_covariance(a.influence, a.sigma_res, acov, dof=a.dof, kernel=a.kernel)
+    cb = corner_covariance(None, b.sigma_res, acov, dof=b.dof, kernel=b.kernel, terms=b.noise_terms)
+    assert np.abs(ca - cb).max() < 1e-9 * np.abs(ca).max()
+
+
+@pytest.mark.parametrize("k", [1, 2, 5])
+def test_native_flat_noise_equals_numpy(real_data, monkeypatch, k):
+    """The compiled flat-region pass of noise_autocov (raycal.core._boardnoise: blurred gradient,
+    percentile, dilation, box means, lag products) gives the NumPy/OpenCV autocovariance, on the
+    board's squares and on the whole image (more edges, other percentile)."""
+    from raycal.core import _boardnoise  # noqa: F401
+    gray = _left(real_data, k)
+    g = _classic_grid(gray)
+    gf = gray.astype(np.float64)
+    sig = noise_sigma(gray)
+    a_board, a_full = board_noise(gf, g, sig), cv_mod.noise_autocov(gf)
+    monkeypatch.setattr(cv_mod, "_native_noise", None)
+    p_board, p_full = board_noise(gf, g, sig), cv_mod.noise_autocov(gf)
+    for a, p in ((a_board, p_board), (a_full, p_full)):
+        assert np.count_nonzero(p) > 1
+        assert np.array_equal(a != 0, p != 0)
+        assert np.abs(a - p).max() < 1e-9 * np.abs(p).max()
 
 
 def _canvas(img, shape, at, seed):

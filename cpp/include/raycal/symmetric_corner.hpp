@@ -17,6 +17,8 @@
 #include <limits>
 #include <vector>
 
+#include "raycal/corner_noise.hpp"
+
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #include <immintrin.h>
 #define RAYCAL_SYMCORNER_AVX2 1
@@ -24,6 +26,10 @@
 
 namespace raycal {
 namespace symcorner {
+
+// four doubles as one GCC vector (AVX2 register in the avx2 clones, two SSE registers otherwise),
+// unaligned; the 8 parameters' coefficients of a pixel are two of them
+typedef double v4d __attribute__((vector_size(32), aligned(8)));
 
 struct Image {
   const double* img;   // smoothed image: the spline's coefficients (h*w, row-major)
@@ -43,6 +49,8 @@ struct Options {
   int64_t rmax = 2;              // ceil(max radius) over the batch: sets the common patch size
   std::vector<double> kern;      // pre-smoothing kernel (odd length, normalised)
   double dof_div = 1.0;          // 2 (sum rho^2)^2 of the residual kernel's correlation
+  const double* acov = nullptr;  // noise autocovariance (2 acov_lag + 1)^2: the noise terms
+  int64_t acov_lag = 0;          //   of corner_noise.hpp in the Result (no influence maps needed)
 };
 
 struct Result {
@@ -52,6 +60,7 @@ struct Result {
   double cov[4];
   int iters;
   int64_t origin[2];
+  double noise[4], q[4];         // with Options::acov: sum u u^T C and sum u u^T
 };
 
 inline void bspline_w(double f, double* w, double* d) {
@@ -506,8 +515,19 @@ class Refiner {
         base[1] = std::nearbyint(c[1]);
       }
     }
-    evaluate(c, base, quad, rad, ev_);
-    normal(ev_, np, mm, g);
+    if (o_.want_cov) {            // the per-pixel quantities are kept for the covariance
+      evaluate(c, base, quad, rad, ev_);
+      normal(ev_, np, mm, g);
+    } else {                      // only the normal matrix: the same sums, four pixels at a time
+#ifdef RAYCAL_SYMCORNER_AVX2
+      if (avx2_) {
+        if (o_.quadratic) accumulate_avx2<8>(c, base, quad, rad, mm, g);
+        else accumulate_avx2<2>(c, base, quad, rad, mm, g);
+      } else
+#endif
+      if (o_.quadratic) accumulate<8>(c, base, quad, rad, mm, g);
+      else accumulate<2>(c, base, quad, rad, mm, g);
+    }
     for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
     for (int i = 0; i < np; ++i)
       for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j];
@@ -521,6 +541,7 @@ class Refiner {
     res.iters = it;
     const double nan = std::numeric_limits<double>::quiet_NaN();
     res.sres = res.dof = nan;
+    for (int i = 0; i < 4; ++i) res.noise[i] = res.q[i] = nan;
     for (double& v : res.cov) v = nan;
     if (!o_.want_cov) return;
     covariance(c, base, rad, np, ok, mn, sc, res, influence);
@@ -543,6 +564,45 @@ class Refiner {
     if (np == 8) covariance_body<8>(c, base, rad, ok, mn, sc, res, influence);
     else covariance_body<2>(c, base, rad, ok, mn, sc, res, influence);
   }
+
+#ifdef RAYCAL_SYMCORNER_AVX2
+  // sum of b b^T over the box of an 8-channel patch (pixel-major), four lanes at a time: the upper
+  // blocks [0:4, 0:8] then [4:8, 4:8] (12 accumulators in registers), mirrored
+  static __attribute__((target("avx2,fma"))) void outer8_avx2(const double* A, int64_t side, int64_t ylo,
+                                                             int64_t yhi, int64_t xlo, int64_t xhi,
+                                                             double* out) {
+    __m256d lo0 = _mm256_setzero_pd(), lo1 = lo0, lo2 = lo0, lo3 = lo0;
+    __m256d hi0 = lo0, hi1 = lo0, hi2 = lo0, hi3 = lo0;
+    __m256d hh0 = lo0, hh1 = lo0, hh2 = lo0, hh3 = lo0;
+    for (int64_t y = ylo; y <= yhi; ++y)
+      for (int64_t x = xlo; x <= xhi; ++x) {
+        const double* b = A + (y * side + x) * 8;
+        const __m256d bl = _mm256_loadu_pd(b), bh = _mm256_loadu_pd(b + 4);
+        __m256d t = _mm256_broadcast_sd(b + 0);
+        lo0 = _mm256_fmadd_pd(t, bl, lo0); hi0 = _mm256_fmadd_pd(t, bh, hi0);
+        t = _mm256_broadcast_sd(b + 1);
+        lo1 = _mm256_fmadd_pd(t, bl, lo1); hi1 = _mm256_fmadd_pd(t, bh, hi1);
+        t = _mm256_broadcast_sd(b + 2);
+        lo2 = _mm256_fmadd_pd(t, bl, lo2); hi2 = _mm256_fmadd_pd(t, bh, hi2);
+        t = _mm256_broadcast_sd(b + 3);
+        lo3 = _mm256_fmadd_pd(t, bl, lo3); hi3 = _mm256_fmadd_pd(t, bh, hi3);
+        hh0 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 4), bh, hh0);
+        hh1 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 5), bh, hh1);
+        hh2 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 6), bh, hh2);
+        hh3 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 7), bh, hh3);
+      }
+    const __m256d* acc[12] = {&lo0, &lo1, &lo2, &lo3, &hi0, &hi1, &hi2, &hi3, &hh0, &hh1, &hh2, &hh3};
+    double tmp[12][4];
+    for (int i = 0; i < 12; ++i) _mm256_storeu_pd(tmp[i], *acc[i]);
+    for (int a = 0; a < 4; ++a)
+      for (int d = 0; d < 4; ++d) {
+        out[a * 8 + d] = tmp[a][d];                 // [0:4, 0:4]
+        out[a * 8 + 4 + d] = tmp[4 + a][d];         // [0:4, 4:8]
+        out[(4 + d) * 8 + a] = tmp[4 + a][d];       // its mirror
+        out[(4 + a) * 8 + 4 + d] = tmp[8 + a][d];   // [4:8, 4:8]
+      }
+  }
+#endif
 
   // the patch work of run(): compiled once per instruction set (inlined into both callers)
   template <int np>
@@ -568,18 +628,32 @@ class Refiner {
         std::fill(T_.begin() + (y * side + box_[2]) * np, T_.begin() + (y * side + box_[3] + 1) * np, 0.0);
       }
     }
+    int64_t bylo = side, byhi = -1, bxlo = side, bxhi = -1;
     for (int k = 0; k < K; ++k) {
       const double wt = e.wt[k];
       if (wt == 0.0) continue;
       double jk[8];
       for (int a = 0; a < np; ++a) jk[a] = e.jac[(size_t)a * K + k];
+      {   // the taps' box: the stencil's 3x3 and the partner's 4x4 (clipped to the patch as idx is)
+        const int64_t py = e.pyi[k] - by + off, pxx = e.pxi[k] - bx + off;
+        const int64_t qy = e.qy0[k] - by + off, qx = e.qx0[k] - bx + off;
+        const int64_t lo_y = std::min(py - 1, qy - 1), hi_y = std::max(py + 1, qy + 2);
+        const int64_t lo_x = std::min(pxx - 1, qx - 1), hi_x = std::max(pxx + 1, qx + 2);
+        bylo = std::min(bylo, lo_y); byhi = std::max(byhi, hi_y);
+        bxlo = std::min(bxlo, lo_x); bxhi = std::max(bxhi, hi_x);
+      }
       const int64_t p0 = (e.pyi[k] - by + off) * side + (e.pxi[k] - bx + off);
       for (int j = 0; j < 3; ++j)
         for (int i = 0; i < 3; ++i) {
           int64_t idx = std::min(std::max<int64_t>(p0 + (j - 1) * side + (i - 1), 0), npatch - 1);
           const double cf = (selfw[j] * selfw[i]) * wt;
           double* dst = A_.data() + idx * np;
-          for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+          if constexpr (np == 8) {
+            *(v4d*)dst += cf * *(const v4d*)jk;
+            *(v4d*)(dst + 4) += cf * *(const v4d*)(jk + 4);
+          } else {
+            for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+          }
         }
       const int64_t t0 = (e.qy0[k] - by + off) * side + (e.qx0[k] - bx + off);
       for (int j = 0; j < 4; ++j) {
@@ -588,20 +662,33 @@ class Refiner {
           int64_t idx = std::min(std::max<int64_t>(t0 + offs[j] * side + offs[i], 0), npatch - 1);
           const double cf = aj * e.wx[4 * k + i];
           double* dst = A_.data() + idx * np;
-          for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+          if constexpr (np == 8) {
+            *(v4d*)dst += cf * *(const v4d*)jk;
+            *(v4d*)(dst + 4) += cf * *(const v4d*)(jk + 4);
+          } else {
+            for (int a = 0; a < np; ++a) dst[a] += cf * jk[a];
+          }
         }
       }
     }
+    sc_box_[0] = bylo; sc_box_[1] = byhi; sc_box_[2] = bxlo; sc_box_[3] = bxhi;
     // the pre-smoothing's adjoint (symmetric kernel, zero outside the patch): rows, then columns,
     // on the box that holds the nonzero coefficients grown by the kernel's reach
-    int64_t ylo = side, yhi = -1, xlo = side, xhi = -1;
-    for (int64_t y = 0; y < side; ++y)
-      for (int64_t x = 0; x < side; ++x) {
-        const double* src = A_.data() + (y * side + x) * np;
-        bool nz = false;
-        for (int a = 0; a < np; ++a) nz = nz || src[a] != 0.0;
-        if (nz) { ylo = std::min(ylo, y); yhi = std::max(yhi, y); xlo = std::min(xlo, x); xhi = std::max(xhi, x); }
-      }
+    // the box of the scattered taps (sc_box_, from the scatter above); coefficients outside it are
+    // zero, and zeros inside it change no sum below
+    int64_t ylo = sc_box_[0], yhi = sc_box_[1], xlo = sc_box_[2], xhi = sc_box_[3];
+    if (yhi >= 0 && (ylo < 0 || xlo < 0 || yhi >= side || xhi >= side)) {
+      // a tap outside the patch (a far partner point): its clipped flat index may wrap to another
+      // row, so the box is that of the nonzero coefficients
+      ylo = side; yhi = -1; xlo = side; xhi = -1;
+      for (int64_t y = 0; y < side; ++y)
+        for (int64_t x = 0; x < side; ++x) {
+          const double* src = A_.data() + (y * side + x) * np;
+          bool nz = false;
+          for (int a = 0; a < np; ++a) nz = nz || src[a] != 0.0;
+          if (nz) { ylo = std::min(ylo, y); yhi = std::max(yhi, y); xlo = std::min(xlo, x); xhi = std::max(xhi, x); }
+        }
+    }
     if (yhi < 0) { ylo = yhi = xlo = xhi = off; }
     ylo = std::max<int64_t>(ylo - kr, 0); yhi = std::min<int64_t>(yhi + kr, side - 1);
     xlo = std::max<int64_t>(xlo - kr, 0); xhi = std::min<int64_t>(xhi + kr, side - 1);
@@ -612,31 +699,68 @@ class Refiner {
           double* dst = T_.data() + (y * side + x) * np;
           const int tlo = (int)std::max<int64_t>(-kr, -x), thi = (int)std::min<int64_t>(kr, side - 1 - x);
           const double* src = A_.data() + (y * side + x) * np;
-          for (int t = tlo; t <= thi; ++t) {
-            const double kt = kern[t + kr];
-            const double* st = src + t * np;
-            for (int a = 0; a < np; ++a) dst[a] += kt * st[a];
+          if constexpr (np == 8) {    // in registers (T_ and A_ do not alias), same order of sums
+            v4d s0 = {0, 0, 0, 0}, s1 = {0, 0, 0, 0};
+            for (int t = tlo; t <= thi; ++t) {
+              const double kt = kern[t + kr];
+              const double* st = src + t * np;
+              s0 += kt * *(const v4d*)st;
+              s1 += kt * *(const v4d*)(st + 4);
+            }
+            *(v4d*)dst = s0;
+            *(v4d*)(dst + 4) = s1;
+          } else {
+            double s[np] = {0};
+            for (int t = tlo; t <= thi; ++t) {
+              const double kt = kern[t + kr];
+              const double* st = src + t * np;
+              for (int a = 0; a < np; ++a) s[a] += kt * st[a];
+            }
+            for (int a = 0; a < np; ++a) dst[a] = s[a];
           }
         }
       for (int64_t y = ylo; y <= yhi; ++y) {
         double* dst = A_.data() + (y * side + xlo) * np;
-        std::fill(dst, dst + (xhi - xlo + 1) * np, 0.0);
-        for (int t = -kr; t <= kr; ++t) {
-          const int64_t yy = y + t;
-          if (yy < 0 || yy >= side) continue;
-          const double kt = kern[t + kr];
-          const double* src = T_.data() + (yy * side + xlo) * np;
-          for (int64_t q = 0; q < (xhi - xlo + 1) * np; ++q) dst[q] += kt * src[q];
+        const int tlo = (int)std::max<int64_t>(-kr, -y), thi = (int)std::min<int64_t>(kr, side - 1 - y);
+        for (int64_t x = 0; x <= xhi - xlo; ++x) {
+          if constexpr (np == 8) {
+            v4d s0 = {0, 0, 0, 0}, s1 = {0, 0, 0, 0};
+            for (int t = tlo; t <= thi; ++t) {
+              const double kt = kern[t + kr];
+              const double* src = T_.data() + ((y + t) * side + xlo + x) * np;
+              s0 += kt * *(const v4d*)src;
+              s1 += kt * *(const v4d*)(src + 4);
+            }
+            *(v4d*)(dst + x * np) = s0;
+            *(v4d*)(dst + x * np + 4) = s1;
+          } else {
+            double s[np] = {0};
+            for (int t = tlo; t <= thi; ++t) {
+              const double kt = kern[t + kr];
+              const double* src = T_.data() + ((y + t) * side + xlo + x) * np;
+              for (int a = 0; a < np; ++a) s[a] += kt * src[a];
+            }
+            for (int a = 0; a < np; ++a) dst[x * np + a] = s[a];
+          }
         }
       }
     }
     double bbt[64] = {0};
-    for (int64_t y = ylo; y <= yhi; ++y)
-      for (int64_t x = xlo; x <= xhi; ++x) {
-        const double* b = A_.data() + (y * side + x) * np;
-        for (int a = 0; a < np; ++a)      // the full outer product: vectorises
-          for (int d = 0; d < np; ++d) bbt[a * np + d] += b[a] * b[d];
-      }
+#ifdef RAYCAL_SYMCORNER_AVX2
+    if (np == 8 && avx2_) {
+      outer8_avx2(A_.data(), side, ylo, yhi, xlo, xhi, bbt);
+    } else
+#endif
+    {
+      double acc[np * np] = {0};      // in registers: the full outer product vectorises
+      for (int64_t y = ylo; y <= yhi; ++y)
+        for (int64_t x = xlo; x <= xhi; ++x) {
+          const double* b = A_.data() + (y * side + x) * np;
+          for (int a = 0; a < np; ++a)
+            for (int d = 0; d < np; ++d) acc[a * np + d] += b[a] * b[d];
+        }
+      for (int i = 0; i < np * np; ++i) bbt[i] = acc[i];
+    }
     double eye[64], mi[64], minv[64];
     for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
     if (!invert(ok ? mn : eye, mi, np)) invert(eye, mi, np);
@@ -665,13 +789,18 @@ class Refiner {
     for (int i = 0; i < nk; ++i)
       for (int j = 0; j < nk; ++j) k2[i + j] += kern[i] * kern[j];
     const int k2r = nk - 1;
-    auto kf = [&](int64_t d) { d = d < 0 ? -d : d; return d <= k2r ? k2[k2r + d] : 0.0; };
+    // K(d) as a table over [-(k2r + 1), k2r + 1], zero at both ends: a clamped d beyond the
+    // kernel's reach reads zero (a lambda here would not inline into the AVX2 clone)
+    const int64_t km = k2r + 1;
+    std::vector<double> ktab((size_t)(2 * km + 1));
+    for (int64_t d = -km; d <= km; ++d) ktab[d + km] = (d < 0 ? -d : d) <= k2r ? k2[k2r + (d < 0 ? -d : d)] : 0.0;
+#define RAYCAL_KF(dd) ktab[std::min<int64_t>(std::max<int64_t>((dd), -km), km) + km]
     double kmat[4][4];
     for (int i = 0; i < 4; ++i)
-      for (int j = 0; j < 4; ++j) kmat[i][j] = kf(offs[i] - offs[j]);
+      for (int j = 0; j < 4; ++j) kmat[i][j] = RAYCAL_KF(offs[i] - offs[j]);
     double sks = 0;
     for (int a = 0; a < 3; ++a)
-      for (int b = 0; b < 3; ++b) sks += selfw[a] * kf(a - b) * selfw[b];
+      for (int b = 0; b < 3; ++b) sks += selfw[a] * RAYCAL_KF(a - b) * selfw[b];
     double ewt = 0, ewr = 0, sw = 0, sw2 = 0;
     for (int k = 0; k < K; ++k) {
       const double wt = e.wt[k];
@@ -693,8 +822,8 @@ class Refiner {
       for (int a = 0; a < 3; ++a) {
         double sxa = 0, sya = 0;
         for (int i = 0; i < 4; ++i) {
-          sxa += wx[i] * kf(e.pxi[k] + (a - 1) - e.qx0[k] - offs[i]);
-          sya += wy[i] * kf(e.pyi[k] + (a - 1) - e.qy0[k] - offs[i]);
+          sxa += wx[i] * RAYCAL_KF(e.pxi[k] + (a - 1) - e.qx0[k] - offs[i]);
+          sya += wy[i] * RAYCAL_KF(e.pyi[k] + (a - 1) - e.qy0[k] - offs[i]);
         }
         cx += selfw[a] * sxa;
         cy += selfw[a] * sya;
@@ -710,26 +839,36 @@ class Refiner {
     const double nan = std::numeric_limits<double>::quiet_NaN();
     for (int i = 0; i < 4; ++i) res.cov[i] = ok ? cov[i] * scale : nan;
     res.sres = sres;
+#undef RAYCAL_KF
     res.dof = sw * sw / std::max(sw2, 1e-300) / o_.dof_div;
     res.origin[0] = bx - off;
     res.origin[1] = by - off;
-    if (influence) {            // zero outside the box (the caller's array is zeroed)
+    double* u = influence;
+    if (!u && o_.acov) {        // the maps in a work buffer (only its box is read)
+      if (U_.size() != (size_t)(2 * npatch)) U_.assign((size_t)(2 * npatch), 0.0);
+      u = U_.data();
+    }
+    if (u) {                    // zero outside the box (the caller's array is zeroed)
       for (int a = 0; a < 2; ++a)
         for (int64_t y = ylo; y <= yhi; ++y)
           for (int64_t x = xlo; x <= xhi; ++x) {
             const double* b = A_.data() + (y * side + x) * np;
             double s = 0;
             for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
-            influence[a * npatch + y * side + x] = s;
+            u[a * npatch + y * side + x] = s;
           }
     }
+    if (o_.acov)
+      cornernoise::quadform(u, u + npatch, side, ylo, yhi, xlo, xhi, o_.acov, o_.acov_lag,
+                            res.noise, res.q, avx2_);
   }
 
   const Image& im_;
   const Options& o_;
   bool avx2_ = false;
   int64_t box_[4] = {0, -1, 0, -1};
-  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_;
+  int64_t sc_box_[4] = {0, -1, 0, -1};
+  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_, U_;
   Eval ev_;
 };
 

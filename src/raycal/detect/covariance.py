@@ -57,6 +57,10 @@ try:                                        # compiled inner loops (cpp/python/_
     from ..core import _detect as _native
 except ImportError:
     _native = None
+try:                                        # the flat-region pass of noise_autocov (_boardnoise.cpp)
+    from ..core import _boardnoise as _native_noise
+except ImportError:
+    _native_noise = None
 
 _LAP = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
 
@@ -138,6 +142,13 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
     x0, x1 = max(0, bx - pad), min(w, bx + bw - 1 + pad + 1)
     f = f[y0:y1, x0:x1]
     reg = np.asarray(region, bool)[y0:y1, x0:x1]
+    if _native_noise is not None and min(f.shape) > 2 * lag:
+        # the same steps in one compiled pass (cpp/include/raycal/board_noise.hpp)
+        c, nflat, nbar = _native_noise.flat_noise(np.ascontiguousarray(f),
+                                                  np.ascontiguousarray(reg).view(np.uint8), lag)
+        if nflat < 500:
+            return None
+        return _finish_autocov(c, lag, box, nflat, nbar)
     gy, gx = np.gradient(cv2.GaussianBlur(f, (0, 0), 1.5))
     g = np.hypot(gx, gy).astype(np.float32)
     thr = 0.1 * float(np.percentile(g[reg], 99))
@@ -165,9 +176,14 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
             for dx in range(-lag, lag + 1):
                 both = flat[iy + dy, ix + dx]
                 c[dy + lag, dx + lag] = np.mean(e0[both] * e[iy + dy, ix + dx][both])
+    return _finish_autocov(c, lag, box, nflat, float(np.mean(cnt[flat])))
+
+
+def _finish_autocov(c, lag, box, nflat, nbar):
+    """:func:`noise_autocov` from the mean lag products ``c`` of ``nflat`` flat pixels (``nbar``
+    flat pixels per box on average): the local mean's share added back, weak lags zeroed."""
     d = np.arange(-lag, lag + 1)
     tri = np.outer(1 - np.abs(d) / box, 1 - np.abs(d) / box)
-    nbar = float(np.mean(cnt[flat]))
     share = (2.0 - tri) / nbar
     total = c.sum() / max(1.0 - share.sum(), 0.2)
     c = c + total * share
@@ -187,17 +203,21 @@ def white_autocov(sigma_n: float, lag: int = 3) -> np.ndarray:
 
 
 def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=None,
-                      pool: bool = True, kernel=None) -> np.ndarray:
+                      pool: bool = True, kernel=None, terms=None) -> np.ndarray:
     """Corner covariances ``(N, 2, 2)`` px² from the influence maps ``(N, 2, S, S)`` of the
     refinement, its residual levels ``σ̂ (N,)``, their degrees of freedom ``dof (N,)`` and the noise
     autocovariance ``acov`` (see module); ``pool``: one misfit level for all N corners (their
     median: robust to a few misfitting corners), else per corner. ``kernel``: the refinement's
     1-D kernel from raw pixels to a residual's sample (``RefineResult.kernel``; default the
-    pre-smoothing Gaussian of ``presmooth`` with the B-spline stencil)."""
-    from .refine import residual_kernel
+    pre-smoothing Gaussian of ``presmooth`` with the B-spline stencil). ``terms``: the two sums
+    over the influence maps, ``(Σ_ij u_i u_jᵀ C(i − j), Σ_i u_i u_iᵀ)``, as the compiled
+    refinement returns them (``RefineResult.noise_terms``); ``influence`` is then not read."""
+    lag = (acov.shape[0] - 1) // 2
+    if terms is not None:
+        noise, q = (np.array(t, dtype=np.float64) for t in terms)
+        return _combine(noise, q, sigma_res, acov, lag, presmooth, dof, pool, kernel)
     u = np.asarray(influence, dtype=np.float64)
     n, _, s, _ = u.shape
-    lag = (acov.shape[0] - 1) // 2
     q = np.einsum("nixy,njxy->nij", u, u)
     if _native is not None:           # the same sums in compiled code (cpp/python/_detect.cpp)
         noise = _native.acov_quadform(np.ascontiguousarray(u), np.ascontiguousarray(acov, dtype=np.float64))
@@ -213,6 +233,12 @@ def corner_covariance(influence, sigma_res, acov, presmooth: float = 0.7, dof=No
                 if a != 0.0:
                     m = np.einsum("nixy,njxy->nij", u, up[:, :, lag + dy:lag + dy + s, lag + dx:lag + dx + s])
                     noise += a * (m + m.transpose(0, 2, 1))
+    return _combine(noise, q, sigma_res, acov, lag, presmooth, dof, pool, kernel)
+
+
+def _combine(noise, q, sigma_res, acov, lag, presmooth, dof, pool, kernel):
+    """:func:`corner_covariance` from its noise and white terms ``(N, 2, 2)``."""
+    from .refine import residual_kernel
     # a truncated autocovariance need not be positive definite: fall back to its lag-0 term
     ev = np.linalg.eigvalsh(np.where(np.isfinite(noise), noise, 0.0))
     bad = ~(ev[:, 0] > 0)
