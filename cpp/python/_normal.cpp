@@ -14,6 +14,8 @@
 #include <stdexcept>
 #include <vector>
 
+#include "raycal/schur.hpp"
+
 namespace nb = nanobind;
 using namespace nb::literals;
 
@@ -95,37 +97,6 @@ static void accumulate(const double* jg, const double* jl, const double* r, cons
     for (size_t q = 0; q < p; ++q) a[p * nf + q] = a[q * nf + p];
 }
 
-// In-place Cholesky L Lᵀ of an n×n SPD matrix (lower triangle of a; false if not SPD).
-static bool cholesky(double* a, size_t n) {
-  for (size_t j = 0; j < n; ++j) {
-    double d = a[j * n + j];
-    for (size_t k = 0; k < j; ++k) d -= a[j * n + k] * a[j * n + k];
-    if (!(d > 0) || !std::isfinite(d)) return false;
-    d = std::sqrt(d);
-    a[j * n + j] = d;
-    for (size_t i = j + 1; i < n; ++i) {
-      double s = a[i * n + j];
-      for (size_t k = 0; k < j; ++k) s -= a[i * n + k] * a[j * n + k];
-      a[i * n + j] = s / d;
-    }
-  }
-  return true;
-}
-
-// x := (L Lᵀ)⁻¹ x
-static void chol_solve(const double* a, size_t n, double* x) {
-  for (size_t i = 0; i < n; ++i) {
-    double s = x[i];
-    for (size_t k = 0; k < i; ++k) s -= a[i * n + k] * x[k];
-    x[i] = s / a[i * n + i];
-  }
-  for (size_t i = n; i-- > 0;) {
-    double s = x[i];
-    for (size_t k = i + 1; k < n; ++k) s -= a[k * n + i] * x[k];
-    x[i] = s / a[i * n + i];
-  }
-}
-
 NB_MODULE(_normal, m) {
   m.def("schur_step", [](In A, In bg, In Bb, In Db, In lb, double lam) -> nb::object {
     // the damped Schur step of lm.py _step; None where a Cholesky factorisation fails (the
@@ -135,93 +106,17 @@ NB_MODULE(_normal, m) {
         Bb.shape(0) != P || (P && (Bb.shape(1) != nf || Bb.shape(2) != nl || Db.shape(2) != nl ||
                                    lb.shape(0) != P || lb.shape(1) != nl)))
       throw std::invalid_argument("schur_step: inconsistent shapes");
-    if (nl > 64) return nb::none();
+    if (nl > raycal::schur::kMaxLocal) return nb::none();
     Out dg = zeros({nf}), dl = zeros({P, nl});
-    const double *a = A.data(), *g = bg.data(), *B = Bb.data(), *D = Db.data(), *l = lb.data();
-    double *x = dg.data(), *y = dl.data();
-    double pred = 0.0, dlam = 0.0;
-    bool ok = true;
+    double pred = 0.0;
+    bool ok;
     {
       nb::gil_scoped_release rel;
-      std::vector<double> S(nf * nf), rhs(g, g + nf), dA(nf), Dinv(P * nl * nl), Dc(nl * nl),
-          BD(nf * nl);
-      for (size_t i = 0; i < nf; ++i) dA[i] = a[i * nf + i];
-      for (size_t i = 0; i < nf * nf; ++i) S[i] = a[i];
-      for (size_t i = 0; i < nf; ++i) S[i * nf + i] += lam * dA[i] + 1e-12 * std::max(dA[i], 1e-300);
-      for (size_t b = 0; ok && b < P; ++b) {
-        const double* Dk = D + b * nl * nl;
-        double mx = -INFINITY;
-        for (size_t i = 0; i < nl; ++i) mx = std::max(mx, Dk[i * nl + i]);
-        const double fl = 1e-12 * std::max(mx, 1e-300);
-        for (size_t i = 0; i < nl * nl; ++i) Dc[i] = Dk[i];
-        for (size_t i = 0; i < nl; ++i) Dc[i * nl + i] += lam * Dk[i * nl + i] + fl;
-        if (!cholesky(Dc.data(), nl)) { ok = false; break; }
-        double* Di = Dinv.data() + b * nl * nl;          // the inverse, column by column
-        for (size_t j = 0; j < nl; ++j) {
-          double e[64];
-          for (size_t i = 0; i < nl; ++i) e[i] = i == j ? 1.0 : 0.0;
-          chol_solve(Dc.data(), nl, e);
-          for (size_t i = 0; i < nl; ++i) Di[i * nl + j] = e[i];
-        }
-        const double* Bk = B + b * nf * nl;
-        for (size_t i = 0; i < nf; ++i)
-          for (size_t j = 0; j < nl; ++j) {
-            double s = 0;
-            for (size_t k = 0; k < nl; ++k) s += Bk[i * nl + k] * Di[k * nl + j];
-            BD[i * nl + j] = s;
-          }
-        const double* lk = l + b * nl;
-        for (size_t i = 0; i < nf; ++i) {
-          double r = 0;
-          for (size_t k = 0; k < nl; ++k) r += BD[i * nl + k] * lk[k];
-          rhs[i] -= r;
-          for (size_t j = 0; j < nf; ++j) {
-            double s = 0;
-            for (size_t k = 0; k < nl; ++k) s += BD[i * nl + k] * Bk[j * nl + k];
-            S[i * nf + j] -= s;
-          }
-        }
-      }
-      if (ok && nf) {
-        // the scaled system of _solve_spd: unit diagonal, then Cholesky
-        std::vector<double> dd(nf);
-        for (size_t i = 0; i < nf; ++i) dd[i] = std::sqrt(std::max(S[i * nf + i], 1e-300));
-        for (size_t i = 0; i < nf && ok; ++i)
-          for (size_t j = 0; j < nf; ++j) {
-            S[i * nf + j] = S[i * nf + j] / dd[i] / dd[j];
-            if (!std::isfinite(S[i * nf + j])) ok = false;
-          }
-        if (ok) ok = cholesky(S.data(), nf);
-        if (ok) {
-          for (size_t i = 0; i < nf; ++i) x[i] = rhs[i] / dd[i];
-          chol_solve(S.data(), nf, x);
-          for (size_t i = 0; i < nf; ++i) x[i] /= dd[i];
-        }
-      }
-      if (ok) {
-        for (size_t i = 0; i < nf; ++i) {
-          pred += x[i] * g[i];
-          dlam += x[i] * (lam * dA[i] * x[i]);
-        }
-        for (size_t b = 0; b < P; ++b) {
-          const double *Bk = B + b * nf * nl, *lk = l + b * nl, *Di = Dinv.data() + b * nl * nl;
-          double v[64];
-          for (size_t j = 0; j < nl; ++j) {
-            double s = lk[j];
-            for (size_t i = 0; i < nf; ++i) s -= Bk[i * nl + j] * x[i];
-            v[j] = s;
-          }
-          for (size_t i = 0; i < nl; ++i) {
-            double s = 0;
-            for (size_t j = 0; j < nl; ++j) s += Di[i * nl + j] * v[j];
-            y[b * nl + i] = s;
-            pred += s * lk[i];
-          }
-        }
-      }
+      ok = raycal::schur::step(A.data(), bg.data(), Bb.data(), Db.data(), lb.data(), nf, P, nl,
+                               lam, dg.data(), dl.data(), pred);
     }
     if (!ok) return nb::none();
-    return nb::make_tuple(dg, dl, 0.5 * (pred + dlam));
+    return nb::make_tuple(dg, dl, pred);
   }, "A"_a, "bg"_a, "Bb"_a, "Db"_a, "lb"_a, "lam"_a,
      "(dg, dl, predicted decrease) of the damped Schur step (lm.py _step), or None where a "
      "Cholesky factorisation fails.");
