@@ -12,6 +12,7 @@
 #include <stdexcept>
 #include <vector>
 
+#include "raycal/corner_noise.hpp"
 #include "raycal/symmetric_corner.hpp"
 
 namespace nb = nanobind;
@@ -168,34 +169,8 @@ NB_MODULE(_detect, m) {
                 if (u0[y * s + x] != 0.0 || u1[y * s + x] != 0.0) {
                   y0 = std::min(y0, y); y1 = std::max(y1, y); x0 = std::min(x0, x); x1 = std::max(x1, x);
                 }
-            double q00 = 0, q01 = 0, q10 = 0, q11 = 0;
-            // lags d and -d together: m(-d) = m(d)^T, so only the half-plane dy > 0 or
-            // (dy = 0, dx >= 0) is summed, d = 0 once
-            for (int64_t dy = 0; dy <= L; ++dy)
-              for (int64_t dx = -L; dx <= L; ++dx) {
-                if (dy == 0 && dx < 0) continue;
-                const double ap = ad[(dy + L) * (2 * L + 1) + (dx + L)];
-                const double am = ad[(-dy + L) * (2 * L + 1) + (-dx + L)];
-                if (ap == 0.0 && am == 0.0) continue;
-                const bool zero_lag = dy == 0 && dx == 0;
-                double s00 = 0, s01 = 0, s10 = 0, s11 = 0;
-                for (int64_t y = std::max(y0, y0 - dy); y <= std::min(y1, y1 - dy); ++y) {
-                  const int64_t yy = y + dy;
-                  if (yy < 0 || yy >= s) continue;
-                  const int64_t xa = std::max({x0, x0 - dx, -dx}), xb = std::min({x1, x1 - dx, s - 1 - dx});
-                  const double *a0 = u0 + y * s, *a1 = u1 + y * s, *b0 = u0 + yy * s + dx, *b1 = u1 + yy * s + dx;
-                  for (int64_t x = xa; x <= xb; ++x) {
-                    s00 += a0[x] * b0[x]; s01 += a0[x] * b1[x]; s10 += a1[x] * b0[x]; s11 += a1[x] * b1[x];
-                  }
-                }
-                if (zero_lag) {
-                  q00 += ap * s00; q01 += ap * s01; q10 += ap * s10; q11 += ap * s11;
-                } else {      // a(d) m(d) + a(-d) m(d)^T
-                  q00 += (ap + am) * s00; q11 += (ap + am) * s11;
-                  q01 += ap * s01 + am * s10; q10 += ap * s10 + am * s01;
-                }
-              }
-            o[4 * k] = q00; o[4 * k + 1] = 0.5 * (q01 + q10); o[4 * k + 2] = 0.5 * (q01 + q10); o[4 * k + 3] = q11;
+            double white[4];
+            raycal::cornernoise::quadform(u0, u1, s, y0, y1, x0, x1, ad, L, o + 4 * k, white);
           }
         }
         return out;
