@@ -166,7 +166,7 @@ class _Pattern:
             dist, _ = self.tree.query(xy.reshape(-1, 2))
             dist = dist.reshape(x.shape) - self.radius          # signed distance to the rim
             if wr is not None:
-                with np.errstate(invalid="ignore", divide="ignore"):
+                with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
                     f = np.clip(0.5 - dist / np.where(wr > 0, wr, 1e-300), 0.0, 1.0)   # dark fraction
                 f = np.where(wr > 0, f, (dist <= 0).astype(float))
             else:
