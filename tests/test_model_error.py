@@ -45,15 +45,15 @@ def _exact_reference_p(sim, true, grid=(8, 6), min_count=5):
     return chi2.sf(t["T"], t["q"])
 
 
-def test_true_model_is_rejected_in_alpha_of_seeds_like_an_exact_test():
-    """Kannala–Brandt, the true model of the 190° equidistant fisheye (k = 0), on 20 seeds: the
-    rejections at α = 5 % are within Binomial(20, 5 %) (≤ 4: P(X ≥ 5) = 0.3 %), and its p-values
-    are an exact test's on the same noise (the reference above): median difference ≤ 0.05
-    (1000 seeds in BENCHMARKS.md: 0.01; a statistic that miscounts what the fit absorbs is off by
-    far more — the unprojected T at the truth was 18 too large in the test below). Issue 14's
-    "passes in ≥ 95 % of seeds" is this size: an exact test passes 95 % of seeds on average, a
-    finite set of seeds on either side. Calibrated from the true camera (the least-squares
-    minimum the pipeline also reaches; the benchmark runs the pipeline)."""
+def test_true_model_passes_in_95_percent_of_seeds():
+    """Kannala–Brandt, the true model of the 190° equidistant fisheye (k = 0), on 20 seeds: it
+    passes in ≥ 19 of them (issue 14: ≥ 95 % of seeds at α = 5 %; these seeds are fixed, so the
+    count is deterministic), and its p-values are an exact test's on the same noise (the
+    reference above): median difference ≤ 0.05 (1000 seeds in BENCHMARKS.md: 0.01; a statistic
+    that miscounts what the fit absorbs is off by far more — the unprojected T at the truth was
+    18 too large in the test below). Calibrated from the true camera (the least-squares minimum
+    the pipeline also reaches: the same verdict on each of these seeds; the benchmark runs the
+    pipeline)."""
     from raycal.models import registry
     rej, dp = 0, []
     for seed in range(20):
@@ -64,7 +64,7 @@ def test_true_model_is_rejected_in_alpha_of_seeds_like_an_exact_test():
         assert me["method"] == "chi2"
         rej += me["verdict"] == "systematic"
         dp.append(abs(me["p_value"] - _exact_reference_p(sim, true)))
-    assert rej <= 4
+    assert rej <= 1
     assert np.median(dp) <= 0.05
 
 
