@@ -70,25 +70,8 @@ static void accumulate(const double* jg, const double* jl, const double* r, cons
           tl[i * nl + j] = sw * s;
         }
       }
-      for (size_t i = 0; i < d; ++i) {
-        const double* gi = &tg[i * nf];
-        const double* li = &tl[i * nl];
-        const double ri = tr[i];
-        for (size_t p = 0; p < nf; ++p) {
-          const double gp = gi[p];
-          double* ap = a + p * nf;
-          for (size_t q = p; q < nf; ++q) ap[q] += gp * gi[q];
-          g[p] -= gp * ri;
-          double* bp = Bk + p * nl;
-          for (size_t q = 0; q < nl; ++q) bp[q] += gp * li[q];
-        }
-        for (size_t p = 0; p < nl; ++p) {
-          const double lp = li[p];
-          double* dp = Dk + p * nl;
-          for (size_t q = p; q < nl; ++q) dp[q] += lp * li[q];
-          lk[p] -= lp * ri;
-        }
-      }
+      raycal::schur::accumulate_rows<0, 0>(d, tg.data(), tl.data(), tr.data(), nf, nl, a, g, Bk, Dk,
+                                           lk);
     }
     for (size_t p = 0; p < nl; ++p)
       for (size_t q = 0; q < p; ++q) Dk[p * nl + q] = Dk[q * nl + p];

@@ -85,39 +85,10 @@ struct State {
   std::vector<int64_t> pb;                // indices into Problem::blocks
 };
 
-// One point's two whitened rows added to the normal equations (the order of _normal.cpp
-// accumulate: every entry receives the same sums in the same order). NF, NL > 0: the sizes at
-// compile time (vectorised across entries, the same bits); 0: the runtime sizes.
-template <int NF, int NL>
-inline void accumulate_rows(const double* tg, const double* tl, const double* tr, size_t nf_,
-                            size_t nl_, double* a, double* gv, double* Bk, double* Dk,
-                            double* lk) {
-  const size_t nf = NF ? NF : nf_, nl = NL ? NL : nl_;
-  for (size_t i = 0; i < 2; ++i) {
-    const double* gi = tg + i * nf;
-    const double* li = tl + i * nl;
-    const double ri = tr[i];
-    for (size_t p = 0; p < nf; ++p) {
-      const double gp = gi[p];
-      double* ap = a + p * nf;
-      for (size_t qq = p; qq < nf; ++qq) ap[qq] += gp * gi[qq];
-      gv[p] -= gp * ri;
-      double* bp = Bk + p * nl;
-      for (size_t qq = 0; qq < nl; ++qq) bp[qq] += gp * li[qq];
-    }
-    for (size_t p = 0; p < nl; ++p) {
-      const double lp = li[p];
-      double* dp = Dk + p * nl;
-      for (size_t qq = p; qq < nl; ++qq) dp[qq] += lp * li[qq];
-      lk[p] -= lp * ri;
-    }
-  }
-}
-
 inline void accumulate_point(const double* tg, const double* tl, const double* tr, size_t nf,
                              size_t nl, double* a, double* gv, double* Bk, double* Dk,
                              double* lk) {
-#define RAYCAL_ACC(F, L) accumulate_rows<F, L>(tg, tl, tr, nf, nl, a, gv, Bk, Dk, lk); return
+#define RAYCAL_ACC(F, L) schur::accumulate_rows<F, L>(2, tg, tl, tr, nf, nl, a, gv, Bk, Dk, lk); return
   if (nl == 6) {
     switch (nf) {
       case 6: RAYCAL_ACC(6, 6);
@@ -140,7 +111,7 @@ inline void accumulate_point(const double* tg, const double* tl, const double* t
     }
   }
 #undef RAYCAL_ACC
-  accumulate_rows<0, 0>(tg, tl, tr, nf, nl, a, gv, Bk, Dk, lk);
+  schur::accumulate_rows<0, 0>(2, tg, tl, tr, nf, nl, a, gv, Bk, Dk, lk);
 }
 
 inline void evaluate(const Problem& pr, const double* g, const double* L, State& st) {

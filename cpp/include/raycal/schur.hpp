@@ -1,7 +1,8 @@
-// The damped Schur-complement step of raycal's sparse Levenberg–Marquardt (src/raycal/solver/lm.py
-// _step): one Cholesky per local block, the reduced global system scaled to unit diagonal and
-// factorised. Shared by raycal.core._normal (the Python loop's step) and lm_reprojection.hpp (the
-// compiled loop), so that both reach the same iterate operation by operation.
+// The normal equations' accumulation and the damped Schur-complement step of raycal's sparse
+// Levenberg–Marquardt (src/raycal/solver/lm.py _evaluate and _step; the step: one Cholesky per
+// local block, the reduced global system scaled to unit diagonal and factorised). Shared by
+// raycal.core._normal (the Python loop's pieces) and lm_reprojection.hpp (the compiled loop), so
+// that both reach the same iterate operation by operation.
 #pragma once
 
 #include <algorithm>
@@ -13,6 +14,36 @@ namespace raycal {
 namespace schur {
 
 constexpr size_t kMaxLocal = 64;  // local parameters per block
+
+// A residual group's whitened rows (tg: rows × nf, tl: rows × nl, tr: rows) added to the
+// normal equations of its block (upper triangles of a and Dk; gv, Bk, lk), every entry receiving
+// the same sums in the same order whichever caller. NF, NL > 0: the sizes at compile time
+// (vectorised across entries, the same bits); 0: the runtime sizes.
+template <int NF, int NL>
+inline void accumulate_rows(size_t rows, const double* tg, const double* tl, const double* tr,
+                            size_t nf_, size_t nl_, double* a, double* gv, double* Bk, double* Dk,
+                            double* lk) {
+  const size_t nf = NF ? NF : nf_, nl = NL ? NL : nl_;
+  for (size_t i = 0; i < rows; ++i) {
+    const double* gi = tg + i * nf;
+    const double* li = tl + i * nl;
+    const double ri = tr[i];
+    for (size_t p = 0; p < nf; ++p) {
+      const double gp = gi[p];
+      double* ap = a + p * nf;
+      for (size_t qq = p; qq < nf; ++qq) ap[qq] += gp * gi[qq];
+      gv[p] -= gp * ri;
+      double* bp = Bk + p * nl;
+      for (size_t qq = 0; qq < nl; ++qq) bp[qq] += gp * li[qq];
+    }
+    for (size_t p = 0; p < nl; ++p) {
+      const double lp = li[p];
+      double* dp = Dk + p * nl;
+      for (size_t qq = p; qq < nl; ++qq) dp[qq] += lp * li[qq];
+      lk[p] -= lp * ri;
+    }
+  }
+}
 
 // In-place Cholesky L Lᵀ of an n×n SPD matrix (lower triangle; false if not SPD), and
 // x := (L Lᵀ)⁻¹ x.
