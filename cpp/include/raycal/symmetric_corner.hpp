@@ -462,6 +462,20 @@ class Refiner {
     else normal_t<2>(e, mm, g);
   }
 
+  // the normal matrix and gradient at (c, quad) for the model in use, AVX2 where available
+  void accumulate_any(const double* c, const double* base, const double* quad, double rad,
+                      double* mm, double* g) {
+#ifdef RAYCAL_SYMCORNER_AVX2
+    if (avx2_) {
+      if (o_.quadratic) accumulate_avx2<8>(c, base, quad, rad, mm, g);
+      else accumulate_avx2<2>(c, base, quad, rad, mm, g);
+      return;
+    }
+#endif
+    if (o_.quadratic) accumulate<8>(c, base, quad, rad, mm, g);
+    else accumulate<2>(c, base, quad, rad, mm, g);
+  }
+
   // refine one corner; influence (2 * side * side) written when requested
   void run(const double* c0, double radius, double max_shift, Result& res, double* influence) {
     const int np = o_.quadratic ? 8 : 2;
@@ -476,14 +490,7 @@ class Refiner {
     for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
     int it = 0;
     for (; it < o_.max_iter && !converged; ++it) {
-#ifdef RAYCAL_SYMCORNER_AVX2
-      if (avx2_) {
-        if (o_.quadratic) accumulate_avx2<8>(c, base, quad, rad, mm, g);
-        else accumulate_avx2<2>(c, base, quad, rad, mm, g);
-      } else
-#endif
-      if (o_.quadratic) accumulate<8>(c, base, quad, rad, mm, g);
-      else accumulate<2>(c, base, quad, rad, mm, g);
+      accumulate_any(c, base, quad, rad, mm, g);
       for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
       for (int i = 0; i < np; ++i)
         for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j] + (i == j ? 1e-3 : 0.0);
@@ -519,14 +526,7 @@ class Refiner {
       evaluate(c, base, quad, rad, ev_);
       normal(ev_, np, mm, g);
     } else {                      // only the normal matrix: the same sums, four pixels at a time
-#ifdef RAYCAL_SYMCORNER_AVX2
-      if (avx2_) {
-        if (o_.quadratic) accumulate_avx2<8>(c, base, quad, rad, mm, g);
-        else accumulate_avx2<2>(c, base, quad, rad, mm, g);
-      } else
-#endif
-      if (o_.quadratic) accumulate<8>(c, base, quad, rad, mm, g);
-      else accumulate<2>(c, base, quad, rad, mm, g);
+      accumulate_any(c, base, quad, rad, mm, g);
     }
     for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
     for (int i = 0; i < np; ++i)
