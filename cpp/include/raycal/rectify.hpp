@@ -448,6 +448,31 @@ __attribute__((target("avx2,fma"))) inline __m256i blend2(__m256i R0, __m256i R1
                    _mm256_shuffle_epi8(R1, ib));
 }
 
+// Pair form of the corner fetch: one byte shuffle per source row gives each pixel's dword
+// [a 0 b 0] (left and right corner as 16-bit halves, index [ia 0x80 ib 0x80]); the left value is
+// the low half (and), the horizontal difference b - a one multiply-add of the halves by (-1, 1).
+// The integers, and so the floats and the result, are those of bilinear8 on separate a, b, d, e,
+// with half the shuffles (and half the byte blends where a pixel's rows differ).
+__attribute__((target("avx2,fma"))) inline __m256i bilinear8_pairs(__m256 fx, __m256 fy, __m256i top, __m256i bot) {
+  const __m256i lo = _mm256_set1_epi32(0xffff), dif = _mm256_set1_epi32(0x0001ffff);
+  const __m256 a = _mm256_cvtepi32_ps(_mm256_and_si256(top, lo)), ab = _mm256_cvtepi32_ps(_mm256_madd_epi16(top, dif));
+  const __m256 d = _mm256_cvtepi32_ps(_mm256_and_si256(bot, lo)), de = _mm256_cvtepi32_ps(_mm256_madd_epi16(bot, dif));
+  const __m256 t = _mm256_fmadd_ps(fx, ab, a), b = _mm256_fmadd_ps(fx, de, d);
+  return _mm256_cvtps_epi32(_mm256_fmadd_ps(fy, _mm256_sub_ps(b, t), t));
+}
+// pairs of eight pixels whose top corners lie in window row R0 (m = 0) or R1 (m = ~0) and bottom
+// corners in the next row; ip = pair shuffle index
+__attribute__((target("avx2,fma"))) inline __m256i pairs3(__m256i R0, __m256i R1, __m256i R2, __m256i ip, __m256i m,
+                                                          __m256 fx, __m256 fy) {
+  const __m256i p1 = _mm256_shuffle_epi8(R1, ip);
+  return bilinear8_pairs(fx, fy, _mm256_blendv_epi8(_mm256_shuffle_epi8(R0, ip), p1, m),
+                         _mm256_blendv_epi8(p1, _mm256_shuffle_epi8(R2, ip), m));
+}
+// the same when every top corner is in row R0 (no blend)
+__attribute__((target("avx2,fma"))) inline __m256i pairs2(__m256i R0, __m256i R1, __m256i ip, __m256 fx, __m256 fy) {
+  return bilinear8_pairs(fx, fy, _mm256_shuffle_epi8(R0, ip), _mm256_shuffle_epi8(R1, ip));
+}
+
 // Row kernel, blocks of eight output pixels. Fast path (nearly every block of a smooth map): the
 // block's 2x2 neighbourhoods lie in one 16-byte window (mono: one for the block; RGB: one per
 // four pixels = 128-bit lane) of the three source rows r0, r0 + 1, r0 + 2, r0 the smaller row of
@@ -469,9 +494,10 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
     float ft, int x0, int x1, uint8_t fill) {
   static_assert(C == 1 || C == 3, "mono or RGB");
   constexpr int NB = 32;   // blocks per chunk
-  alignas(32) float FX[NB][8], FY[NB][8];
-  alignas(32) int32_t IA[NB][8], M[NB][8];
-  std::ptrdiff_t O0[NB], O4[NB];
+  // per block (one base register for all of a block's fields): weights, row mask, pair shuffle
+  // index, window offsets of the low and high lane
+  struct alignas(32) Blk { float fx[8], fy[8]; int32_t m[8], ia[8], off[8]; };
+  Blk blk[NB];
   int8_t kind[NB];         // 0 general, 2 two rows, 3 three rows
   const __m256 vt = _mm256_set1_ps(ft);
   const uint8_t* bytes = src.data;
@@ -479,13 +505,19 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
   constexpr int span = C == 1 ? 14 : 3;
   const int cbmax = C == 1 ? src.width - 16 : src.width - 6;
   const int rmax = src.height - 3;
-  const bool windows = cbmax >= 0 && rmax >= 0;
+  // window offsets in int32 lanes, window bounds in int16 lanes (larger images: general path)
+  const bool windows = cbmax >= 0 && rmax >= 0 && cbmax < 32767 && rmax < 32767 && st > 0 &&
+                       static_cast<long long>(st) * src.height < 0x7fffffffLL;
   const __m256i lim = _mm256_setr_epi16(span, span, span, span, 1, 1, 1, 1, span, span, span, span, 1, 1, 1, 1);
   const __m256i bidx = C == 1 ? _mm256_setzero_si256() : _mm256_setr_epi32(0, 0, 0, 0, 4, 4, 4, 4);
   const __m256i last = _mm256_set1_epi32(7), zero = _mm256_setzero_si256();
-  const __m256i k80 = _mm256_set1_epi32(static_cast<int>(0x80808000u));
-  // no window fits (image narrower than 16 bytes or lower than 3 rows): bounds no block meets
-  const unsigned ucbmax = windows ? static_cast<unsigned>(cbmax) : 0u, urmax = windows ? static_cast<unsigned>(rmax) : 0u;
+  // pair shuffle index [dc 0x80 dc + 1 0x80] (mono; RGB: [3 dc 0x80 3 dc + 3 0x80])
+  const __m256i k80 = _mm256_set1_epi32(static_cast<int>(C == 1 ? 0x80018000u : 0x80038000u));
+  // window bounds 0 <= cb <= cbmax, 0 <= r0 <= rmax as int16 (packs: a negative or NaN value
+  // saturates to 0x8000, above every bound as unsigned)
+  const short bc = static_cast<short>(windows ? cbmax : 0), br = static_cast<short>(windows ? rmax : 0);
+  const __m256i blim = _mm256_setr_epi16(bc, bc, bc, bc, br, br, br, br, bc, bc, bc, bc, br, br, br, br);
+  const __m256i vst = _mm256_set1_epi32(static_cast<int>(windows ? st : 0));
   const int wflag = windows;
   int x = x0;
   while (x + 8 <= x1) {
@@ -500,52 +532,52 @@ __attribute__((target("avx2,fma"))) inline void remap_row_u8_avx2(
       const __m256i cbv = _mm256_permutevar8x32_epi32(ix, bidx);
       const __m256i r0v = _mm256_min_epi32(_mm256_permutevar8x32_epi32(iy, zero), _mm256_permutevar8x32_epi32(iy, last));
       const __m256i dc = _mm256_sub_epi32(ix, cbv), dr = _mm256_sub_epi32(iy, r0v);
-      const __m256i excess = _mm256_subs_epu16(_mm256_packs_epi32(dc, dr), lim);
-      const int cb0 = _mm256_cvtsi256_si32(cbv), r0 = _mm256_cvtsi256_si32(r0v);
-      const int cb4 = C == 1 ? cb0 : _mm256_extract_epi32(cbv, 4);
-      // window bounds on the integer units (the vector units are the bottleneck), unsigned: a
-      // negative cb or r0 is huge; no branch
-      const int inb = (static_cast<unsigned>(cb0) <= ucbmax) & (static_cast<unsigned>(cb4) <= ucbmax) &
-                      (static_cast<unsigned>(r0) <= urmax);
-      const int ok = wflag & inb & _mm256_testz_si256(excess, excess);
+      const __m256i excess = _mm256_or_si256(_mm256_subs_epu16(_mm256_packs_epi32(dc, dr), lim),
+                                             _mm256_subs_epu16(_mm256_packs_epi32(cbv, r0v), blim));
+      const int ok = wflag & _mm256_testz_si256(excess, excess);
       kind[j] = static_cast<int8_t>(ok * (C == 3 && _mm256_testz_si256(dr, dr) ? 2 : 3));
-      _mm256_store_ps(FX[j], _mm256_sub_ps(sx, flx));
-      _mm256_store_ps(FY[j], _mm256_sub_ps(sy, fly));
-      _mm256_store_si256(reinterpret_cast<__m256i*>(M[j]), _mm256_sub_epi32(zero, dr));
-      _mm256_store_si256(reinterpret_cast<__m256i*>(IA[j]),
-                         _mm256_add_epi32(C == 1 ? dc : _mm256_add_epi32(dc, _mm256_add_epi32(dc, dc)), k80));
-      O0[j] = static_cast<std::ptrdiff_t>(r0) * st + static_cast<std::ptrdiff_t>(cb0) * C;
-      O4[j] = static_cast<std::ptrdiff_t>(r0) * st + static_cast<std::ptrdiff_t>(cb4) * C;
+      Blk& b = blk[j];
+      _mm256_store_ps(b.fx, _mm256_sub_ps(sx, flx));
+      _mm256_store_ps(b.fy, _mm256_sub_ps(sy, fly));
+      _mm256_store_si256(reinterpret_cast<__m256i*>(b.m), _mm256_sub_epi32(zero, dr));
+      const __m256i bo = C == 1 ? dc : _mm256_add_epi32(dc, _mm256_add_epi32(dc, dc));   // byte offset in the window
+      _mm256_store_si256(reinterpret_cast<__m256i*>(b.ia),
+                         _mm256_add_epi32(_mm256_add_epi32(bo, _mm256_slli_epi32(bo, 16)), k80));
+      _mm256_store_si256(reinterpret_cast<__m256i*>(b.off),   // lanes 0 and 4: the windows' offsets
+                         _mm256_add_epi32(_mm256_mullo_epi32(r0v, vst),
+                                          C == 1 ? cbv : _mm256_add_epi32(cbv, _mm256_add_epi32(cbv, cbv))));
     }
     // pass B
     for (int j = 0; j < nb; ++j, x += 8) {
       if (!kind[j]) { remap_block_u8_avx2<C>(src, out, u0x, dux, u0y, duy, ft, x, fill); continue; }
-      const __m256 fx = _mm256_load_ps(FX[j]), fy = _mm256_load_ps(FY[j]);
-      const __m256i m = _mm256_load_si256(reinterpret_cast<const __m256i*>(M[j]));
-      const __m256i ia = _mm256_load_si256(reinterpret_cast<const __m256i*>(IA[j]));
-      const uint8_t* p0 = bytes + O0[j];
+      const Blk& b = blk[j];
+      const __m256 fx = _mm256_load_ps(b.fx), fy = _mm256_load_ps(b.fy);
+      const __m256i m = _mm256_load_si256(reinterpret_cast<const __m256i*>(b.m));
+      const __m256i ia = _mm256_load_si256(reinterpret_cast<const __m256i*>(b.ia));
+      const uint8_t* p0 = bytes + b.off[0];
       _mm_prefetch(reinterpret_cast<const char*>(p0 + 3 * st), _MM_HINT_T0);
       if constexpr (C == 1) {
         const __m256i R0 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0)));
         const __m256i R1 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0 + st)));
         const __m256i R2 = _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p0 + 2 * st)));
-        const __m256i w = blend3(R0, R1, R2, ia, _mm256_add_epi32(ia, _mm256_set1_epi32(1)), m, fx, fy);
+        const __m256i w = pairs3(R0, R1, R2, ia, m, fx, fy);
         const __m128i p16 = _mm_packs_epi32(_mm256_castsi256_si128(w), _mm256_extracti128_si256(w, 1));
         _mm_storel_epi64(reinterpret_cast<__m128i*>(out + x), _mm_packus_epi16(p16, p16));
       } else {
-        const uint8_t* p4 = bytes + O4[j];
+        const uint8_t* p4 = bytes + b.off[4];
         const __m256i R0 = window2(p0, p4), R1 = window2(p0 + st, p4 + st);
-        const __m256i one = _mm256_set1_epi32(1), three = _mm256_set1_epi32(3);
-        __m256i v0, v1, v2, i1 = _mm256_add_epi32(ia, one), i2 = _mm256_add_epi32(ia, _mm256_set1_epi32(2));
+        const __m256i i1 = _mm256_add_epi32(ia, _mm256_set1_epi32(0x00010001));   // next channel
+        const __m256i i2 = _mm256_add_epi32(ia, _mm256_set1_epi32(0x00020002));
+        __m256i v0, v1, v2;
         if (kind[j] == 2) {
-          v0 = blend2(R0, R1, ia, _mm256_add_epi32(ia, three), fx, fy);
-          v1 = blend2(R0, R1, i1, _mm256_add_epi32(i1, three), fx, fy);
-          v2 = blend2(R0, R1, i2, _mm256_add_epi32(i2, three), fx, fy);
+          v0 = pairs2(R0, R1, ia, fx, fy);
+          v1 = pairs2(R0, R1, i1, fx, fy);
+          v2 = pairs2(R0, R1, i2, fx, fy);
         } else {
           const __m256i R2 = window2(p0 + 2 * st, p4 + 2 * st);
-          v0 = blend3(R0, R1, R2, ia, _mm256_add_epi32(ia, three), m, fx, fy);
-          v1 = blend3(R0, R1, R2, i1, _mm256_add_epi32(i1, three), m, fx, fy);
-          v2 = blend3(R0, R1, R2, i2, _mm256_add_epi32(i2, three), m, fx, fy);
+          v0 = pairs3(R0, R1, R2, ia, m, fx, fy);
+          v1 = pairs3(R0, R1, R2, i1, m, fx, fy);
+          v2 = pairs3(R0, R1, R2, i2, m, fx, fy);
         }
         const __m256i b8 = _mm256_packus_epi16(_mm256_packs_epi32(v0, v1), _mm256_packs_epi32(v2, v2));
         const __m256i pk = _mm256_shuffle_epi8(b8, _mm256_setr_epi8(0, 4, 8, 1, 5, 9, 2, 6, 10, 3, 7, 11, -1, -1, -1, -1,
