@@ -428,26 +428,6 @@ __attribute__((target("avx2,fma"))) inline __m256i window2(const uint8_t* p, con
   return _mm256_set_m128i(_mm_loadu_si128(reinterpret_cast<const __m128i*>(q)), _mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
 }
 
-// Corner values a (top left), b (top right), d (bottom left), e (bottom right) of eight pixels
-// whose top corners lie in window row R0 (m = 0) or R1 (m = ~0) and bottom corners in the next
-// row (R1 or R2): byte shuffles of the three windows at the pixels' indices ia (left), ib
-// (right) and a byte blend by the row.
-__attribute__((target("avx2,fma"))) inline __m256i blend3(__m256i R0, __m256i R1, __m256i R2, __m256i ia, __m256i ib,
-                                                          __m256i m, __m256 fx, __m256 fy) {
-  const __m256i a1 = _mm256_shuffle_epi8(R1, ia), b1 = _mm256_shuffle_epi8(R1, ib);
-  const __m256i a = _mm256_blendv_epi8(_mm256_shuffle_epi8(R0, ia), a1, m);
-  const __m256i b = _mm256_blendv_epi8(_mm256_shuffle_epi8(R0, ib), b1, m);
-  const __m256i d = _mm256_blendv_epi8(a1, _mm256_shuffle_epi8(R2, ia), m);
-  const __m256i e = _mm256_blendv_epi8(b1, _mm256_shuffle_epi8(R2, ib), m);
-  return bilinear8(fx, fy, a, b, d, e);
-}
-
-// the same when every top corner is in row R0 (no blend)
-__attribute__((target("avx2,fma"))) inline __m256i blend2(__m256i R0, __m256i R1, __m256i ia, __m256i ib, __m256 fx, __m256 fy) {
-  return bilinear8(fx, fy, _mm256_shuffle_epi8(R0, ia), _mm256_shuffle_epi8(R0, ib), _mm256_shuffle_epi8(R1, ia),
-                   _mm256_shuffle_epi8(R1, ib));
-}
-
 // Pair form of the corner fetch: one byte shuffle per source row gives each pixel's dword
 // [a 0 b 0] (left and right corner as 16-bit halves, index [ia 0x80 ib 0x80]); the left value is
 // the low half (and), the horizontal difference b - a one multiply-add of the halves by (-1, 1).
@@ -477,14 +457,15 @@ __attribute__((target("avx2,fma"))) inline __m256i pairs2(__m256i R0, __m256i R1
 // block's 2x2 neighbourhoods lie in one 16-byte window (mono: one for the block; RGB: one per
 // four pixels = 128-bit lane) of the three source rows r0, r0 + 1, r0 + 2, r0 the smaller row of
 // the block's first and last pixels. A pixel's top corners are in row r0 or r0 + 1 (a byte blend
-// of two shuffles picks them), its bottom corners in the row below, so a block that crosses a
+// of two pair shuffles picks them, see bilinear8_pairs), its bottom corners in the row below, so a block that crosses a
 // source row -- a quarter of all blocks under strong distortion -- stays on the fast path. The
 // windows are checked to lie inside the image, so every pixel of such a block is valid (no clamp,
 // no fill); NaN positions convert to INT_MIN and fail the window test. Other blocks go to
 // remap_block_u8_avx2. The weights and the blend are those of the other kernels, so the output is
 // bit-identical to them.
 // Two passes over chunks of 32 blocks: pass A computes the weights, window offsets, shuffle
-// indices and the path of every block (no image loads, no branches); pass B fetches and blends.
+// indices and the path of every block (no image loads, no branches, all in vector lanes: the
+// scalar bounds and offsets it had cost more issue slots than the lanes do); pass B fetches and blends.
 // Splitting the long per-block dependency chain (position -> window address -> load -> shuffle ->
 // blend -> store) lets the out-of-order core overlap more blocks (~10-15 % faster than one pass).
 template <int C>
