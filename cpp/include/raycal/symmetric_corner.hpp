@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "raycal/corner_noise.hpp"
+#include "raycal/tap_rows.hpp"
 
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #include <immintrin.h>
@@ -292,12 +293,38 @@ class Refiner {
     dw[3] = _mm256_mul_pd(half, f2);
   }
 
+  // window pixels k .. k+3 (those below K) of the four-pixel evaluation into ev, in evaluate()'s
+  // layout (pixel indices from the clipped coordinates, tap origins from the clipped floors)
+  template <int NP>
+  static inline __attribute__((target("avx2,fma"), always_inline)) void store_lanes(
+      int k, int K, __m256d wt, __m256d r, const __m256d* jac, __m256d pxc, __m256d pyc,
+      __m256d x0, __m256d y0, const __m256d* wx, const __m256d* wy, Eval& e) {
+    alignas(32) double l[20 + 2 * NP];
+    _mm256_store_pd(l, wt); _mm256_store_pd(l + 4, r);
+    _mm256_store_pd(l + 8, pxc); _mm256_store_pd(l + 12, pyc);
+    _mm256_store_pd(l + 16, x0); _mm256_store_pd(l + 20, y0);
+    alignas(32) double jl[4 * NP], wl[32];
+    for (int a = 0; a < NP; ++a) _mm256_store_pd(jl + 4 * a, jac[a]);
+    for (int t = 0; t < 4; ++t) { _mm256_store_pd(wl + 4 * t, wx[t]); _mm256_store_pd(wl + 16 + 4 * t, wy[t]); }
+    for (int p = 0; p < 4 && k + p < K; ++p) {
+      const int kk = k + p;
+      e.wt[kk] = l[p];
+      e.r[kk] = l[4 + p];
+      e.pxi[kk] = (int64_t)l[8 + p]; e.pyi[kk] = (int64_t)l[12 + p];
+      e.qx0[kk] = (int64_t)l[16 + p]; e.qy0[kk] = (int64_t)l[20 + p];
+      for (int a = 0; a < NP; ++a) e.jac[(size_t)a * K + kk] = jl[4 * a + p];
+      for (int t = 0; t < 4; ++t) { e.wx[4 * kk + t] = wl[4 * t + p]; e.wy[4 * kk + t] = wl[16 + 4 * t + p]; }
+    }
+  }
+
   // accumulate<NP> four window pixels at a time (AVX2 + FMA; chosen at run time when the CPU has
   // them): the same sums, in another order (round-off); padding pixels lie outside (weight 0)
-  template <int NP>
+  // STORE: instead of the sums, the per-pixel quantities of every window pixel into ``ev`` (what
+  // evaluate() writes; the final evaluation before the covariance)
+  template <int NP, bool STORE = false>
   __attribute__((target("avx2,fma"))) void accumulate_avx2(const double* c, const double* base,
                                                             const double* quad, double rad, double* mm,
-                                                            double* g) const {
+                                                            double* g, Eval* ev = nullptr) const {
     const int K = (int)kx_.size();
     const int KP = (int)kxp_.size();
     (void)K;
@@ -339,7 +366,7 @@ class Refiner {
       inside = _mm256_and_pd(inside, _mm256_and_pd(_mm256_cmp_pd(qx, lo, _CMP_GE_OQ), _mm256_cmp_pd(qx, qxhi, _CMP_LT_OQ)));
       inside = _mm256_and_pd(inside, _mm256_and_pd(_mm256_cmp_pd(qy, lo, _CMP_GE_OQ), _mm256_cmp_pd(qy, qyhi, _CMP_LT_OQ)));
       const __m256d wt = _mm256_and_pd(_mm256_mul_pd(t1, t1), inside);
-      if (_mm256_movemask_pd(_mm256_cmp_pd(wt, zero, _CMP_NEQ_OQ)) == 0) continue;
+      if (!STORE && _mm256_movemask_pd(_mm256_cmp_pd(wt, zero, _CMP_NEQ_OQ)) == 0) continue;
       const __m256d pxc = _mm256_min_pd(_mm256_max_pd(px, zero), wm1);
       const __m256d pyc = _mm256_min_pd(_mm256_max_pd(py, zero), hm1);
       const __m256d qxc = _mm256_min_pd(_mm256_max_pd(qx, lo), qxcl);
@@ -354,12 +381,13 @@ class Refiner {
       const __m128i idx0 = _mm_add_epi32(_mm_mullo_epi32(_mm_sub_epi32(yi, _mm_set1_epi32(1)), wv),
                                          _mm_sub_epi32(xi, _mm_set1_epi32(1)));
       __m256d val = zero, gxv = zero, gyv = zero;
+      alignas(16) int32_t ix[4];
+      _mm_store_si128((__m128i*)ix, idx0);
       for (int j = 0; j < 4; ++j) {
-        const __m128i rj = _mm_add_epi32(idx0, _mm_set1_epi32((int)(j * w)));
-        const __m256d t0 = _mm256_mask_i32gather_pd(zero, im_.img, rj, ones, 8);
-        const __m256d t1_ = _mm256_mask_i32gather_pd(zero, im_.img, _mm_add_epi32(rj, _mm_set1_epi32(1)), ones, 8);
-        const __m256d t2 = _mm256_mask_i32gather_pd(zero, im_.img, _mm_add_epi32(rj, _mm_set1_epi32(2)), ones, 8);
-        const __m256d t3 = _mm256_mask_i32gather_pd(zero, im_.img, _mm_add_epi32(rj, _mm_set1_epi32(3)), ones, 8);
+        // the tap row j of the four points: row loads and a transpose (the gathers' values)
+        __m256d tr[4];
+        taprows::load4x4(im_.img + j * w, ix, tr);
+        const __m256d t0 = tr[0], t1_ = tr[1], t2 = tr[2], t3 = tr[3];
         const __m256d rw = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(wx[0], t0), _mm256_mul_pd(wx[1], t1_)), _mm256_mul_pd(wx[2], t2)), _mm256_mul_pd(wx[3], t3));
         const __m256d dr = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(dwx[0], t0), _mm256_mul_pd(dwx[1], t1_)), _mm256_mul_pd(dwx[2], t2)), _mm256_mul_pd(dwx[3], t3));
         val = _mm256_add_pd(val, _mm256_mul_pd(wy[j], rw));
@@ -387,6 +415,10 @@ class Refiner {
         jac[0] = _mm256_mul_pd(_mm256_set1_pd(-2.0), gxv);
         jac[1] = _mm256_mul_pd(_mm256_set1_pd(-2.0), gyv);
       }
+      if (STORE) {
+        store_lanes<NP>(k, K, wt, r, jac, pxc, pyc, x0, y0, wx, wy, *ev);
+        continue;
+      }
       int t = 0;
       for (int a = 0; a < NP; ++a) {
         const __m256d wj = _mm256_mul_pd(jac[a], wt);
@@ -394,6 +426,7 @@ class Refiner {
         for (int b = a; b < NP; ++b) { acc[t] = _mm256_fmadd_pd(wj, jac[b], acc[t]); ++t; }
       }
     }
+    if (STORE) return;
     alignas(32) double l[4];
     int t = 0;
     for (int a = 0; a < NP; ++a) {
@@ -462,6 +495,24 @@ class Refiner {
     else normal_t<2>(e, mm, g);
   }
 
+  // evaluate(), four pixels at a time where AVX2 is available (the same quantities; FMA
+  // contraction may round them differently in the last bit)
+  void evaluate_any(const double* c, const double* base, const double* quad, double rad, Eval& e) {
+#ifdef RAYCAL_SYMCORNER_AVX2
+    if (avx2_) {
+      const int K = (int)kx_.size(), np = o_.quadratic ? 8 : 2;
+      e.K = K;
+      e.wt.resize(K); e.r.resize(K); e.jac.resize((size_t)np * K);
+      e.pxi.resize(K); e.pyi.resize(K); e.qx0.resize(K); e.qy0.resize(K);
+      e.wx.resize(4 * (size_t)K); e.wy.resize(4 * (size_t)K);
+      if (o_.quadratic) accumulate_avx2<8, true>(c, base, quad, rad, nullptr, nullptr, &e);
+      else accumulate_avx2<2, true>(c, base, quad, rad, nullptr, nullptr, &e);
+      return;
+    }
+#endif
+    evaluate(c, base, quad, rad, e);
+  }
+
   // the normal matrix and gradient at (c, quad) for the model in use, AVX2 where available
   void accumulate_any(const double* c, const double* base, const double* quad, double rad,
                       double* mm, double* g) {
@@ -523,7 +574,7 @@ class Refiner {
       }
     }
     if (o_.want_cov) {            // the per-pixel quantities are kept for the covariance
-      evaluate(c, base, quad, rad, ev_);
+      evaluate_any(c, base, quad, rad, ev_);
       normal(ev_, np, mm, g);
     } else {                      // only the normal matrix: the same sums, four pixels at a time
       accumulate_any(c, base, quad, rad, mm, g);

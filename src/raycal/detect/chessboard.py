@@ -449,9 +449,19 @@ def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float
     if not preds:
         return False
     pred, rad, side_of = np.concatenate(preds), np.concatenate(rads), np.concatenate(sides)
-    res = refine_symmetric(prep, pred, rad, sigma_n=sigma_n, quadratic=False, max_iter=10,
-                           max_shift=np.concatenate(shifts), want_cov=False)
-    xj = res.ok & xjunction_ok(gray_f, res.pixels, rad, sigma_n=sigma_n)
+    shift = np.concatenate(shifts)
+    # pre-check (a check, not the estimator): a probe is refined only where the ring test sees an
+    # X-junction around the prediction, on the test's own ring (0.6 R) or on one wider by the
+    # largest move the refinement may make (√2 max_shift), so a junction within reach is seen
+    # either way; the probes off the board (most of them: margins, T-junctions) cost one ring
+    # test instead of a non-converging refinement
+    pre = xjunction_ok(gray_f, pred, rad, sigma_n=sigma_n) | xjunction_ok(
+        gray_f, pred, rad + np.sqrt(2.0) * shift / 0.6, sigma_n=sigma_n)
+    xj = np.zeros(len(pred), bool)
+    if pre.any():
+        res = refine_symmetric(prep, pred[pre], rad[pre], sigma_n=sigma_n, quadratic=False,
+                               max_iter=10, max_shift=shift[pre], want_cov=False)
+        xj[pre] = res.ok & xjunction_ok(gray_f, res.pixels, rad[pre], sigma_n=sigma_n)
     return bool(np.any(np.bincount(side_of, weights=xj, minlength=len(need)) > np.array(need)))
 
 
