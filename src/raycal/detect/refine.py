@@ -85,6 +85,10 @@ try:                                        # the compiled estimator (cpp/python
     from ..core import _detect as _native
 except ImportError:                         # not built: the NumPy implementation below
     _native = None
+try:                                        # the compiled ring test (cpp/python/_detectfast.cpp)
+    from ..core import _detectfast as _native_fast
+except ImportError:
+    _native_fast = None
 
 
 @dataclass
@@ -701,25 +705,33 @@ def blur_curvature_shift(prep, pixels, tangents, curvatures, radius):
     return out, s2
 
 
-def xjunction_ok(image, pixels, radius, *, sigma_n: float, n_angles: int = 48) -> np.ndarray:
+def xjunction_ok(image, pixels, radius, *, sigma_n: float, n_angles: int = 48,
+                 native: bool | None = None) -> np.ndarray:
     """Is each point an X-junction? ``(N,) bool``.
 
     The intensity on a ring of radius ``0.6 R`` around the point, classified dark/bright at the
     midpoint of its range, must change class exactly four times (two dark and two bright sectors)
     and the range must exceed ``10 σ_n``. A square's centre, an edge point or a blob (all of which the
-    point-symmetry estimator can also converge to) fail.
+    point-symmetry estimator can also converge to) fail. ``native``: the compiled test
+    (``raycal.core._detectfast``, the same arithmetic and verdicts), default when it is built.
     """
-    img = np.asarray(image, dtype=np.float64)
-    h, w = img.shape
     c = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(c),))
     t = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
-    rho = np.maximum(0.6 * rad, 1.5)[:, None]
-    x = c[:, 0:1] + rho * np.cos(t)
-    y = c[:, 1:2] + rho * np.sin(t)
+    rho = np.maximum(0.6 * rad, 1.5)
+    if native is None:
+        native = _native_fast is not None
+    if native and len(c):
+        return np.asarray(_native_fast.ring_test(
+            np.ascontiguousarray(image, dtype=np.float64), np.ascontiguousarray(c),
+            np.ascontiguousarray(rho), np.cos(t), np.sin(t), 10.0 * float(sigma_n)), bool)
+    img = np.asarray(image, dtype=np.float64)
+    h, w = img.shape
+    x = c[:, 0:1] + rho[:, None] * np.cos(t)
+    y = c[:, 1:2] + rho[:, None] * np.sin(t)
     inside = np.all((x >= 0) & (x < w - 1) & (y >= 0) & (y < h - 1), 1)
     v, _, _, _ = _bilinear(img, np.clip(x, 0, w - 1.000001), np.clip(y, 0, h - 1.000001))
-    lo, hi = v.min(1), v.max(1)
+    lo, hi = v.min(1, initial=np.inf), v.max(1, initial=-np.inf)
     cls = v > 0.5 * (lo + hi)[:, None]
     changes = np.sum(cls != np.roll(cls, 1, axis=1), 1)
     return inside & (changes == 4) & (hi - lo > 10.0 * sigma_n)

@@ -1,0 +1,72 @@
+"""The compiled X-junction ring test (raycal.core._detectfast) against the NumPy reference, and the
+grid-extends pre-check: the probes skipped by it change no verdict."""
+import cv2
+import numpy as np
+import pytest
+
+import raycal.detect.chessboard as cb
+from raycal.detect import detect_chessboard
+from raycal.detect.refine import prepare, refine_symmetric, xjunction_ok
+
+pytest.importorskip("cv2")
+
+
+def _left(real_data, k=1):
+    return cv2.imread(str(real_data / "opencv_samples" / f"left0{k}.jpg"), cv2.IMREAD_GRAYSCALE)
+
+
+def test_native_ring_test_equals_numpy(real_data):
+    # reference: the NumPy ring test of the same function; points everywhere in the image (board
+    # corners, squares, edges, margins) and at the border (partly outside rings), radii 1–12 px
+    img = _left(real_data).astype(np.float64)
+    h, w = img.shape
+    rng = np.random.default_rng(3)
+    det = detect_chessboard(img.astype(np.uint8), 9, 6)
+    pts = np.r_[det.pixels, det.pixels + rng.normal(0, 3, det.pixels.shape),
+                rng.uniform([-5, -5], [w + 5, h + 5], (3000, 2)), [[0.0, 0.0], [w - 1.0, h - 1.0]]]
+    rad = rng.uniform(1.0, 12.0, len(pts))
+    for sigma in (0.5, 2.0, 8.0):
+        a = xjunction_ok(img, pts, rad, sigma_n=sigma, native=True)
+        b = xjunction_ok(img, pts, rad, sigma_n=sigma, native=False)
+        assert np.array_equal(a, b)
+    # it is a real test: the refined corners pass, most random points do not
+    assert xjunction_ok(img, det.pixels, 10.0, sigma_n=2.0, native=True).all()
+    assert xjunction_ok(img, pts[2 * det.n:], rad[2 * det.n:], sigma_n=2.0, native=True).mean() < 0.2
+
+
+def test_probe_precheck_keeps_the_verdicts(real_data, monkeypatch):
+    # the pre-check only skips refinements: with every probe refined (the check before it) the
+    # verdict of grid_extends is the same, on the right size (False) and on sub-grids of the
+    # board (True: one side continues), on the real subset
+    args = []
+    orig = cb.grid_extends
+
+    def record(*a, **k):
+        args.append((a, k))
+        return orig(*a, **k)
+
+    monkeypatch.setattr(cb, "grid_extends", record)
+    for k in (1, 6):
+        img = _left(real_data, k)
+        assert detect_chessboard(img, 9, 6) is not None
+        # sub-grids of the board, found by OpenCV, refused by the probes (the board continues)
+        for c, r in ((8, 6), (7, 6)):
+            assert detect_chessboard(img, c, r) is None
+    img = cv2.imread(str(real_data / "ocamcalib" / "Fisheye2" / "Fisheye2_2.jpg"), cv2.IMREAD_GRAYSCALE)
+    assert detect_chessboard(img, 6, 8, mirrored=None) is not None
+    monkeypatch.setattr(cb, "grid_extends", orig)
+    new = [orig(*a, **k) for a, k in args]
+    n = {"calls": 0}
+
+    def precheck_passes_all(image, pixels, radius, **k):
+        # grid_extends's first two ring tests are the pre-check, the third the real test
+        n["calls"] += 1
+        if n["calls"] % 3 != 0:
+            return np.ones(len(pixels), bool)
+        return xjunction_ok(image, pixels, radius, **k)
+
+    monkeypatch.setattr(cb, "xjunction_ok", precheck_passes_all)
+    ref = [orig(*a, **k) for a, k in args]
+    assert n["calls"] == 3 * len(args)
+    assert len(args) >= 6 and any(ref) and not all(ref)
+    assert new == ref
