@@ -70,3 +70,23 @@ def test_probe_precheck_keeps_the_verdicts(real_data, monkeypatch):
     assert n["calls"] == 3 * len(args)
     assert len(args) >= 6 and any(ref) and not all(ref)
     assert new == ref
+
+
+def test_native_conditioning_verdicts_equal_numpy(real_data):
+    # the compiled refinement decides cond(M) < 1e10 by a cheap bound tr(M) tr(M⁻¹) first and
+    # the Jacobi eigenvalues only where it does not pass; reference: the NumPy refinement's
+    # eigvalsh test. Starts on edges and in flat squares and margins (ill-conditioned, most of
+    # them refused) as well as on corners
+    gray = _left(real_data, 2)
+    img = gray.astype(np.float64)
+    prep = prepare(img)
+    det = detect_chessboard(gray, 9, 6)
+    rng = np.random.default_rng(7)
+    pts = np.r_[det.pixels[:10], rng.uniform([20, 20], [620, 460], (150, 2))]
+    rad = np.full(len(pts), 8.0)
+    for quadratic in (True, False):
+        kw = dict(sigma_n=2.0, max_shift=3.0, quadratic=quadratic, want_cov=False, max_iter=10)
+        a = refine_symmetric(prep, pts, rad, native=False, **kw)
+        b = refine_symmetric(prep, pts, rad, native=True, **kw)
+        assert np.array_equal(a.ok, b.ok)
+        assert a.ok[:10].all() and 0.05 < a.ok[10:].mean() < 0.95

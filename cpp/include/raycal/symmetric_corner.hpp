@@ -19,6 +19,7 @@
 
 #include "raycal/corner_noise.hpp"
 #include "raycal/tap_rows.hpp"
+#include "raycal/cond_bound.hpp"
 
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #include <immintrin.h>
@@ -582,7 +583,8 @@ class Refiner {
     for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
     for (int i = 0; i < np; ++i)
       for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j];
-    const bool cond = sym_cond_ok(mn, np);
+    // the Jacobi test only where the cheap bound (tenfold margin) does not already pass
+    const bool cond = condbound::surely_below(mn, np, 1e9) || sym_cond_ok(mn, np);
     bool ok = (converged || last < o_.settle) && cond &&
               std::max(std::fabs(c[0] - c0[0]), std::fabs(c[1] - c0[1])) <= max_shift;
     ok = ok && c[0] >= 0 && c[0] <= im_.w - 1 && c[1] >= 0 && c[1] <= im_.h - 1;

@@ -705,6 +705,9 @@ def blur_curvature_shift(prep, pixels, tangents, curvatures, radius):
     return out, s2
 
 
+_RING: dict = {}          # n_angles -> (cos, sin) of the ring's angles, for the compiled test
+
+
 def xjunction_ok(image, pixels, radius, *, sigma_n: float, n_angles: int = 48,
                  native: bool | None = None) -> np.ndarray:
     """Is each point an X-junction? ``(N,) bool``.
@@ -717,16 +720,19 @@ def xjunction_ok(image, pixels, radius, *, sigma_n: float, n_angles: int = 48,
     """
     c = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
     rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(c),))
-    t = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
     rho = np.maximum(0.6 * rad, 1.5)
     if native is None:
         native = _native_fast is not None
     if native and len(c):
+        if n_angles not in _RING:
+            t = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
+            _RING[n_angles] = (np.cos(t), np.sin(t))
         return np.asarray(_native_fast.ring_test(
             np.ascontiguousarray(image, dtype=np.float64), np.ascontiguousarray(c),
-            np.ascontiguousarray(rho), np.cos(t), np.sin(t), 10.0 * float(sigma_n)), bool)
+            np.ascontiguousarray(rho), *_RING[n_angles], 10.0 * float(sigma_n)), bool)
     img = np.asarray(image, dtype=np.float64)
     h, w = img.shape
+    t = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
     x = c[:, 0:1] + rho[:, None] * np.cos(t)
     y = c[:, 1:2] + rho[:, None] * np.sin(t)
     inside = np.all((x >= 0) & (x < w - 1) & (y >= 0) & (y < h - 1), 1)
