@@ -754,11 +754,20 @@ class Refiner {
           const double* src = A_.data() + (y * side + x) * np;
           if constexpr (np == 8) {    // in registers (T_ and A_ do not alias), same order of sums
             v4d s0 = {0, 0, 0, 0}, s1 = {0, 0, 0, 0};
-            for (int t = tlo; t <= thi; ++t) {
-              const double kt = kern[t + kr];
-              const double* st = src + t * np;
-              s0 += kt * *(const v4d*)st;
-              s1 += kt * *(const v4d*)(st + 4);
+            if (kr == 3 && tlo == -3 && thi == 3) {   // the default 7 taps, unrolled (same sums)
+              const double* kk = kern.data();
+#define RAYCAL_TAP(t)                                              \
+  s0 += kk[t + 3] * *(const v4d*)(src + (t) * np);                 \
+  s1 += kk[t + 3] * *(const v4d*)(src + (t) * np + 4);
+              RAYCAL_TAP(-3) RAYCAL_TAP(-2) RAYCAL_TAP(-1) RAYCAL_TAP(0) RAYCAL_TAP(1) RAYCAL_TAP(2) RAYCAL_TAP(3)
+#undef RAYCAL_TAP
+            } else {
+              for (int t = tlo; t <= thi; ++t) {
+                const double kt = kern[t + kr];
+                const double* st = src + t * np;
+                s0 += kt * *(const v4d*)st;
+                s1 += kt * *(const v4d*)(st + 4);
+              }
             }
             *(v4d*)dst = s0;
             *(v4d*)(dst + 4) = s1;
@@ -778,11 +787,22 @@ class Refiner {
         for (int64_t x = 0; x <= xhi - xlo; ++x) {
           if constexpr (np == 8) {
             v4d s0 = {0, 0, 0, 0}, s1 = {0, 0, 0, 0};
-            for (int t = tlo; t <= thi; ++t) {
-              const double kt = kern[t + kr];
-              const double* src = T_.data() + ((y + t) * side + xlo + x) * np;
-              s0 += kt * *(const v4d*)src;
-              s1 += kt * *(const v4d*)(src + 4);
+            if (kr == 3 && tlo == -3 && thi == 3) {   // the default 7 taps, unrolled (same sums)
+              const double* kk = kern.data();
+              const double* c0 = T_.data() + (y * side + xlo + x) * np;
+              const int64_t rs = side * np;
+#define RAYCAL_TAP(t)                                              \
+  s0 += kk[t + 3] * *(const v4d*)(c0 + (t) * rs);                  \
+  s1 += kk[t + 3] * *(const v4d*)(c0 + (t) * rs + 4);
+              RAYCAL_TAP(-3) RAYCAL_TAP(-2) RAYCAL_TAP(-1) RAYCAL_TAP(0) RAYCAL_TAP(1) RAYCAL_TAP(2) RAYCAL_TAP(3)
+#undef RAYCAL_TAP
+            } else {
+              for (int t = tlo; t <= thi; ++t) {
+                const double kt = kern[t + kr];
+                const double* src = T_.data() + ((y + t) * side + xlo + x) * np;
+                s0 += kt * *(const v4d*)src;
+                s1 += kt * *(const v4d*)(src + 4);
+              }
             }
             *(v4d*)(dst + x * np) = s0;
             *(v4d*)(dst + x * np + 4) = s1;
