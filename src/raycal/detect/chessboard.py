@@ -457,12 +457,15 @@ def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float
     # test instead of a non-converging refinement
     pre = xjunction_ok(gray_f, pred, rad, sigma_n=sigma_n) | xjunction_ok(
         gray_f, pred, rad + np.sqrt(2.0) * shift / 0.6, sigma_n=sigma_n)
+    # a side whose probes pass the pre-check at most ``need`` times cannot pass: not refined
+    need = np.array(need)
+    pre &= (np.bincount(side_of, weights=pre, minlength=len(need)) > need)[side_of]
     xj = np.zeros(len(pred), bool)
     if pre.any():
         res = refine_symmetric(prep, pred[pre], rad[pre], sigma_n=sigma_n, quadratic=False,
                                max_iter=10, max_shift=shift[pre], want_cov=False)
         xj[pre] = res.ok & xjunction_ok(gray_f, res.pixels, rad[pre], sigma_n=sigma_n)
-    return bool(np.any(np.bincount(side_of, weights=xj, minlength=len(need)) > np.array(need)))
+    return bool(np.any(np.bincount(side_of, weights=xj, minlength=len(need)) > need))
 
 
 def board_window(shape, g, max_radius: float = 12.0):
