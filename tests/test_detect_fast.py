@@ -1,14 +1,12 @@
 """The compiled X-junction ring test (raycal.core._detectfast) against the NumPy reference, and the
-grid-extends pre-check: the probes skipped by it change no verdict."""
+grid-extends pre-check: the probes skipped by it change no verdict, and the compiled
+refinement's conditioning verdicts against the NumPy refinement's."""
 import cv2
 import numpy as np
-import pytest
 
 import raycal.detect.chessboard as cb
 from raycal.detect import detect_chessboard
 from raycal.detect.refine import prepare, refine_symmetric, xjunction_ok
-
-pytest.importorskip("cv2")
 
 
 def _left(real_data, k=1):
