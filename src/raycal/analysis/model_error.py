@@ -26,6 +26,14 @@ that fits, and less power; tests/test_model_error.py measures both). The detecti
 assumed independent between points (the observation format has no cross-point covariance):
 corner errors correlated between neighbours would read as systematic error.
 
+**With adjusted target points** (the calibration estimated corrections ``δ_j`` of the board's
+points with their prior ``N(0, Σ_X)``: :mod:`raycal.calibrate.warp`,
+``result.target_adjustment``) the test is of that same adjustment: the residuals of the
+corrected points, the corrections among the unknowns and their priors among the observations,
+so the degrees of freedom the corrections take are counted (the nominal board at the adjusted
+solution would read the corrections as a residual field; the adjusted points swapped in
+without their unknowns would not count what they absorb).
+
 **Of bare residuals** (no model or poses: e.g. noise alone) it is that one-way ANOVA,
 ``F = [Σ_c n_c |m̄_c|² / (2C)] / [Σ_i |r_i − m̄_c(i)|² / (2(N − C))] ~ F(2C, 2(N − C))``
 (``Σ_c n_c |m̄_c|² ~ χ²(2C)`` with covariances given).
@@ -142,6 +150,26 @@ def _problem(model, obs, data, act, free):
             np.concatenate([free, fw]))
 
 
+def _adjusted_offset_test(adj, groups, n_groups):
+    """:func:`~raycal.solver.redundancy.offset_test` on the target-point adjustment the
+    calibration solved (:class:`raycal.calibrate.warp.TargetAdjustment`): the point corrections
+    are unknowns (the problem's blocks) and their priors pseudo-observations, so the test is of
+    the same estimation problem — residuals of the corrected points, the corrections' degrees
+    of freedom counted. A cell's offset acts on the pixel rows of its points (``groups`` per
+    view and point), not on the priors; the priors' zero pad rows are not observations."""
+    from ..solver.redundancy import offset_test
+    prob = adj.problem
+    rg = np.full(prob.n_rows, -1)
+    rg[prob.obs_row] = [groups[v][k] for v, k in zip(prob.o_view, prob.o_k)]
+    ends = prob.start + prob.sizes
+    bg = [rg[a:b] for a, b in zip(prob.start, ends)]
+    masks = [np.ones(int(k), bool) for k in prob.sizes]
+    t = offset_test(prob, adj.g, adj.delta, np.ones(prob.n_blocks, bool), masks, adj.free, bg,
+                    n_groups)
+    t["n_obs"] -= prob.n_pad
+    return t
+
+
 def _nested(result, grid, min_count, alpha):
     """The test of per-cell offsets as additional parameters of the calibration (module
     docstring); ``None`` when the result has no model and poses to linearise at."""
@@ -166,13 +194,17 @@ def _nested(result, grid, min_count, alpha):
     lut = np.full(grid[0] * grid[1], -1)
     lut[used] = np.arange(len(used))
     groups = [lut[c] for c in cells]
-    data = [(obs.object_points(v), np.asarray(v.pixels, float), v.cov_px) for v in obs.views]
-    cov = model.covariance
-    free = (np.ones(model.n_params, bool) if cov is None
-            else ~(np.diag(np.asarray(cov, float)) == 0.0))
+    adj = getattr(result, "target_adjustment", None)
     try:
-        prob, g, free = _problem(model, obs, data, act, free)
-        t = offset_test(prob, g, poses, act, masks, free, groups, len(used))
+        if adj is not None:
+            t = _adjusted_offset_test(adj, groups, len(used))
+        else:
+            data = [(obs.object_points(v), np.asarray(v.pixels, float), v.cov_px) for v in obs.views]
+            cov = model.covariance
+            free = (np.ones(model.n_params, bool) if cov is None
+                    else ~(np.diag(np.asarray(cov, float)) == 0.0))
+            prob, g, free = _problem(model, obs, data, act, free)
+            t = offset_test(prob, g, poses, act, masks, free, groups, len(used))
     except (NotImplementedError, TypeError, ValueError, np.linalg.LinAlgError):
         return None
     T, qd, f = t["T"], t["q"], t["n_obs"] - t["n_unknowns"]

@@ -377,7 +377,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                              pose_cov=sol.cov_local, sigma_known=sol.sigma_known,
                              init_rms_px=init_rms, info=info, observations=obs,
                              n_unprojectable=n_unproj, undetermined=undetermined,
-                             fit_failure=failure, n_outside_domain=n_outside)
+                             fit_failure=failure, n_outside_domain=n_outside,
+                             target_adjustment=getattr(sol, "target_adjustment", None))
 
 
 __all__ = ["calibrate", "CalibrationResult"]

@@ -28,6 +28,7 @@ class CalibrationResult:
     undetermined: list = field(default_factory=list)   # parameter names the data cannot determine (σ = inf)
     fit_failure: str | None = None         # why the fit is broken (only when forced), else None
     n_outside_domain: int = 0              # fitted points (in n_points) outside the model's valid domain
+    target_adjustment: object = None       # the target-point adjustment solved (warp.TargetAdjustment), else None
 
     def view_name(self, i: int) -> str:
         """View ``i`` as the user knows it: its image (the observation file's view name), else

@@ -43,6 +43,7 @@ scale unknown. Targets without any stay fixed (their corrections get a prior of
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -457,6 +458,28 @@ def target_point_setup(model, data, obs, sol, g_full, free, per_view, offsets, k
     return prob, g0, np.zeros((prob.n_blocks, 3)), fr, (lo, hi)
 
 
+@dataclass
+class TargetAdjustment:
+    """The target-point adjustment a calibration solved, at its solution: the problem (its
+    observations, point priors ``Λ`` and pixel whitening exactly as solved), the globals
+    ``g = [θ | w | s | poses]``, the point corrections ``delta`` (``(n_blocks, 3)`` m, object
+    frame, row ``b`` of ``problem.blocks[b] = (target, point index)``) and the free globals.
+    What a test of the same estimation problem linearises at (the model-error test): the
+    corrections are unknowns with their priors as pseudo-observations, so their degrees of
+    freedom are counted."""
+    problem: TargetPointProblem
+    g: np.ndarray
+    delta: np.ndarray
+    free: np.ndarray
+
+    def corrections(self) -> dict:
+        """``{target name: {point index: δ (3,) m}}`` of every adjusted point."""
+        out = {}
+        for (name, p), d in zip(self.problem.blocks, self.delta):
+            out.setdefault(name, {})[int(p)] = np.asarray(d, float).copy()
+        return out
+
+
 def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, max_iter):
     """The target-point adjustment from the solution ``sol`` (its inliers, poses, warp in
     ``sol.g[nm:]``); returns ``(full g, L, solution in per-view form, report)``."""
@@ -474,6 +497,7 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
     n_prior = 3 * prob.n_blocks + len(prob.scale_col)
     vce = []
     for it in range(8):
+        s_solved = s_px
         s2 = solve(prob, g0, L0, free=fr, bounds=(lo, hi), loss="linear", reject=False,
                    max_iter=max_iter, sigma_known=True)
         scale = 1.0 if not s2.message else s2.sigma0 ** 2
@@ -521,6 +545,10 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
         poses[v] = g[c:c + 6]
         pcov[v] = C[c:c + 6, c:c + 6]
     delta = {b: s2.L[k] for k, b in enumerate(prob.blocks)}
+    if not sigma_known and s_solved != s_px:
+        prob.set_sigma_px(s_solved)          # the weights of the solution kept
+    adjustment = TargetAdjustment(prob, np.asarray(s2.g, float).copy(),
+                                  np.asarray(s2.L, float).copy(), fr.copy())
     residuals, wn = [None] * V, [None] * V
     m = model.with_params(g[:nm])
     for v in views:
@@ -557,6 +585,7 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
                    history=list(sol.history) + [{"round": "target-points", "iterations": s2.iterations,
                                                  "variance_components": vce}],
                    undetermined=und)
+    out.target_adjustment = adjustment
     corr = np.array([np.linalg.norm(d) for d in delta.values()])
     report = {"modelled": True, "points": int(prob.n_blocks),
               "sigma0": sigma0, "redundancy": dof, "variance_components": vce[-1],
