@@ -21,20 +21,29 @@ from raycal.sim import presets
 TARGET_SIGMA_M = 1e-3
 
 
-def _board_with_errors(preset, seed, views=8):
+def _board_with_errors(preset, seed, views=8, understated=1.0):
     """``raycal simulate --target-sigma`` data with the stated σ removed: the calibration must
-    find and estimate it from the data."""
-    sim = presets.simulate(preset, views=views, noise=0.1, seed=seed, target_sigma=TARGET_SIGMA_M)
+    find and estimate it from the data. ``understated``: the pixel noise is this many times the
+    σ its ``cov_px`` states (as the detector's covariances on real images)."""
+    from raycal.observations import Observations, View
+    sim = presets.simulate(preset, views=views, noise=0.1 * understated, seed=seed,
+                           target_sigma=TARGET_SIGMA_M)
     for t in sim.observations.targets.values():
         t.extra.pop("point_sigma")
+    if understated != 1.0:
+        o = sim.observations
+        sim.observations = Observations(o.image_size, o.targets, [
+            View(v.image, v.target, v.ids, v.pixels, np.asarray(v.cov_px) / understated ** 2,
+                 v.extra) for v in o.views], o.units, o.source)
     return sim
 
 
-def _exact_reference_p(sim, adj, grid=(8, 6), min_count=5):
+def _exact_reference_p(sim, adj, grid=(8, 6), min_count=5, pixel_factor=1.0):
     """The p-value of the exact test on this noise: the offset test of the calibration's own
     target-point adjustment linearised at the truth (true camera, true poses, corrections = the
     true point errors; the cells of the exact pixels), where the whitened residual is Qε and T
-    is χ²(q) — nothing in it depends on the fit."""
+    is χ²(q) — nothing in it depends on the fit. ``pixel_factor``: the pixel rows' true variance
+    factor (T / factor ~ χ²(q) up to the priors' share of the offsets' cofactor)."""
     from scipy.stats import chi2
     from raycal.solver.redundancy import offset_test
     obs = sim.observations
@@ -55,7 +64,7 @@ def _exact_reference_p(sim, adj, grid=(8, 6), min_count=5):
     t = offset_test(prob, g, delta, np.ones(prob.n_blocks, bool),
                     [np.ones(int(s), bool) for s in prob.sizes], adj.free,
                     [rows[a:a + s] for a, s in zip(prob.start, prob.sizes)], len(used))
-    return chi2.sf(t["T"], t["q"])
+    return chi2.sf(t["T"] / pixel_factor, t["q"])
 
 
 def test_true_model_passes_with_estimated_target_sigma():
@@ -96,3 +105,29 @@ def test_flags_pinhole_on_the_fisheye_with_adjusted_target_points():
     me = model_error(res)
     assert me["method"] in ("chi2", "nested-F")
     assert me["verdict"] == "systematic" and me["p_value"] < 1e-6 and me["systematic_px"] > 0.1
+
+
+def test_pixel_noise_level_is_the_pixel_groups_own():
+    """The same boards with the pixel covariances stating half the pixel noise's σ (0.1 px for
+    0.2 px: the detector's covariances on real images are too small, issue 11). The target σ's
+    estimate sets the priors' variance factor to 1 and keeps the pixel covariances, so the two
+    groups' factors differ (≈ 4 and 1): the test must take the pixel group's own (the offsets
+    compete with the pixel noise). Reference: the exact test at the truth with the true pixel
+    factor 4. The F test estimates the factor the reference knows, so each seed's p scatters
+    about the reference's (by ≈ 0.1 here, ~850 degrees of freedom) but without bias: the mean
+    of p − p_ref over the 6 seeds lies within ±0.1 (measured −0.02; 12 seeds: +0.02). A factor
+    pooled with the priors' was too small and biased p low (measured −0.27; over 12 seeds
+    −0.20, the true model rejected in 3 of them)."""
+    from raycal.models import registry
+    dp = []
+    for seed in range(6):
+        sim = _board_with_errors("thesis-fisheye190", seed, understated=2.0)
+        c = sim.camera
+        true = registry.get("kannala-brandt")(np.r_[c.params, np.zeros(4)], c.image_size)
+        res = calibrate(sim.observations, true.copy(), force=True)
+        assert res.model.metadata["target_sigma_mm"]["estimated"]
+        me = model_error(res)
+        assert me["method"] == "nested-F"       # the covariances disagree with the residuals
+        dp.append(me["p_value"] - _exact_reference_p(sim, res.target_adjustment,
+                                                     pixel_factor=4.0))
+    assert abs(np.mean(dp)) <= 0.1

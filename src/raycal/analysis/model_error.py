@@ -32,7 +32,11 @@ points with their prior ``N(0, Σ_X)``: :mod:`raycal.calibrate.warp`,
 corrected points, the corrections among the unknowns and their priors among the observations,
 so the degrees of freedom the corrections take are counted (the nominal board at the adjusted
 solution would read the corrections as a residual field; the adjusted points swapped in
-without their unknowns would not count what they absorb).
+without their unknowns would not count what they absorb). The pixels and the priors are two
+groups of observations with variance factors of their own (the target σ's estimate makes the
+priors' 1 and keeps the pixel covariances as given): ``Ω``, ``f`` and the χ² check above are the
+pixel group's — its square sum and its redundancy, the priors' redundancy numbers taken out —
+since the offsets compete with the pixel noise.
 
 **Of bare residuals** (no model or poses: e.g. noise alone) it is that one-way ANOVA,
 ``F = [Σ_c n_c |m̄_c|² / (2C)] / [Σ_i |r_i − m̄_c(i)|² / (2(N − C))] ~ F(2C, 2(N − C))``
@@ -156,17 +160,30 @@ def _adjusted_offset_test(adj, groups, n_groups):
     are unknowns (the problem's blocks) and their priors pseudo-observations, so the test is of
     the same estimation problem — residuals of the corrected points, the corrections' degrees
     of freedom counted. A cell's offset acts on the pixel rows of its points (``groups`` per
-    view and point), not on the priors; the priors' zero pad rows are not observations."""
-    from ..solver.redundancy import offset_test
+    view and point), not on the priors; the priors' zero pad rows are not observations. Also
+    returns the prior group's square sum ``omega_prior`` and redundancy ``r_prior`` (the sum
+    of its rows' redundancy numbers, :func:`~raycal.solver.redundancy.hat_blocks`): the two
+    groups have variance factors of their own (the target σ's variance-component estimate sets
+    the priors' to 1 and keeps the pixel covariances as given)."""
+    from ..solver.redundancy import hat_blocks, offset_test
     prob = adj.problem
     rg = np.full(prob.n_rows, -1)
     rg[prob.obs_row] = [groups[v][k] for v, k in zip(prob.o_view, prob.o_k)]
     ends = prob.start + prob.sizes
     bg = [rg[a:b] for a, b in zip(prob.start, ends)]
     masks = [np.ones(int(k), bool) for k in prob.sizes]
-    t = offset_test(prob, adj.g, adj.delta, np.ones(prob.n_blocks, bool), masks, adj.free, bg,
-                    n_groups)
+    act = np.ones(prob.n_blocks, bool)
+    t = offset_test(prob, adj.g, adj.delta, act, masks, adj.free, bg, n_groups)
     t["n_obs"] -= prob.n_pad
+    prior = np.ones(prob.n_rows, bool)
+    prior[prob.obs_row] = False
+    hb = hat_blocks(prob, adj.g, adj.delta, act, masks, adj.free)
+    h = np.concatenate([hb[b][0] for b in range(prob.n_blocks)])
+    e = np.concatenate([hb[b][1] for b in range(prob.n_blocks)])
+    if not (np.all(np.isfinite(h[prior])) and np.all(np.isfinite(e[prior]))):
+        raise ValueError("the target-point priors' redundancy is not finite")
+    t["r_prior"] = float(np.sum(2.0 - np.trace(h[prior], axis1=1, axis2=2))) - prob.n_pad
+    t["omega_prior"] = float(np.sum(e[prior] ** 2))
     return t
 
 
@@ -212,15 +229,26 @@ def _nested(result, grid, min_count, alpha):
     if qd < 1 or f - qd < 2:
         return None
     known = all(v.cov_px is not None for v in obs.views)
-    omega = t["omega"]
+    omega, priors_ok = t["omega"], True
+    if "r_prior" in t:
+        # adjusted target points: the offsets compete with the pixels' noise, whose variance
+        # factor is the pixel group's own (square sum and redundancy without the priors'); a
+        # factor pooled with the priors' (1 by the target σ's estimate) would take pixel
+        # covariances that are too small for a systematic error
+        omega -= t["omega_prior"]
+        f = f - t["r_prior"]
+        rp = max(t["r_prior"], 1.0)
+        priors_ok = abs(t["omega_prior"] / rp - 1.0) <= 4.0 * np.sqrt(2.0 / rp)
+        if f - qd < 2:
+            return None
     s2_alt = max(omega - T, 0.0) / (f - qd)                 # σ̂² with the offsets in the model
-    if known and abs(omega / f - 1.0) <= 4.0 * np.sqrt(2.0 / f):
+    if known and priors_ok and abs(omega / f - 1.0) <= 4.0 * np.sqrt(2.0 / f):
         stat, p, dof, s2 = T / qd, float(chi2.sf(T, qd)), [qd], 1.0
         method = "chi2"
     else:
         stat = (T / qd) / s2_alt if s2_alt > 0 else np.inf
         p = float(fdist.sf(stat, qd, f - qd)) if np.isfinite(stat) else 0.0
-        dof, s2, method = [qd, f - qd], s2_alt, "nested-F"
+        dof, s2, method = [qd, int(round(f - qd))], s2_alt, "nested-F"
     # in pixels: whitened units × the points' mean σ per coordinate (px when no covariances)
     px2 = 1.0
     if known:
