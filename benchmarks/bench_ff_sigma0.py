@@ -63,13 +63,17 @@ def main():
     ap.add_argument("--surface", action="store_true", help="also --model surface on the MiniOmni subset (minutes)")
     ap.add_argument("--cameras", default=",".join(CASES))
     ap.add_argument("--section", default="ff_sigma0", help="BENCHMARKS.md section to write")
+    ap.add_argument("--models", default="", help="only these models (comma list; default: every "
+                    "model of each camera) — e.g. the plain ones, the +ff rows unchanged")
     a = ap.parse_args()
+    only = set(filter(None, a.models.split(",")))
     rows = []
     for label, root in (("subset", SUBSET),) + (() if a.subset_only else (("full", DATA),)):
         for cam in a.cameras.split(","):
             extra = ["surface"] if a.surface and cam == "MiniOmni" and label == "subset" else []
             for m in CASES[cam] + extra:
-                rows.append(row(label, root, cam, m))
+                if not only or m in only:
+                    rows.append(row(label, root, cam, m))
     head = ["data", "camera", "model", "views", "RMS px", "model-error test", "σ̂0", "base σ̂0",
             "field eff. params", "redundancy", "target σ mm", "field", "s"]
     text = table(head, rows) + NOTE
@@ -88,8 +92,9 @@ effective redundancy `tr((I − H)²)`, the field's RBFs counted between 0 and 1
 prior (`calibrate/freefunction/redundancy.py`); *base σ̂0*: the base model's (what `X+ff`
 reported before); *target σ*: estimated by variance components (the `X+ff` base keeps the
 nominal or warped board, the board the refinement fits); *field*: the model-error gate's and
-the held-out check's decision. The model-error p of a fit with estimated target points (the
-plain models' default) tests the nominal board's residuals at that fit's solution.
+the held-out check's decision. The model-error test of a fit with estimated target points (the
+plain models' default) is of that fit's own target-point adjustment: residuals of the corrected
+points, the corrections as unknowns with their priors (`analysis/model_error.py`).
 """
 
 
