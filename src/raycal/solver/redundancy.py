@@ -40,6 +40,29 @@ def _pinv_scaled(S):
     return inv / d[:, None] / d[None, :]
 
 
+def _block_sums(X, sizes):
+    """Sums of the per-point terms ``X (K, ...)`` over each block's consecutive points
+    (``sizes``): the sums of ``np.add.at(zeros, bid, X)`` in the same order (a reduction over
+    the leading axis adds row after row; 0 + s normalises a −0 as ``add.at`` from zeros does),
+    without ``add.at``'s slow indexed loop."""
+    out = np.zeros((len(sizes),) + X.shape[1:])
+    if X.size and X[0].size < 2:            # a 1-element row would be summed pairwise
+        np.add.at(out, np.repeat(np.arange(len(sizes)), sizes), X)
+        return out
+    s = 0
+    for i, n in enumerate(sizes):
+        if n:
+            out[i] += X[s:s + n].sum(axis=0)
+        s += int(n)
+    return out
+
+
+def _pinv_blocks(Db):
+    """Pseudo-inverses of a stack of symmetric blocks (numpy's batched ``pinv``: per matrix the
+    same LAPACK call and cut-off as one at a time)."""
+    return np.linalg.pinv(Db, hermitian=True) if len(Db) else Db.copy()
+
+
 def _whitened(problem, g, L, active, free, masks):
     """The active blocks and their stacked whitened design:
     ``(blocks, raw, W, G, H, e, fin, inm, bid)`` with ``W`` the whitening,
@@ -70,13 +93,10 @@ def hat_blocks(problem, g, L, active, masks, free):
     blocks, raw, W, G, H, e, fin, inm, bid = _whitened(problem, g, L, active, free, masks)
     G0, H0 = np.where(fin[:, None, None], G, 0.0), np.where(fin[:, None, None], H, 0.0)
     Gm, Hm = G0 * inm[:, None, None], H0 * inm[:, None, None]
-    nb = len(blocks)
     A = np.einsum("kdi,kdj->ij", Gm, Gm)
-    Bb = np.zeros((nb, G.shape[2], nl))
-    Db = np.zeros((nb, nl, nl))
-    np.add.at(Bb, bid, np.einsum("kdi,kdj->kij", Gm, Hm))
-    np.add.at(Db, bid, np.einsum("kdi,kdj->kij", Hm, Hm))
-    Dinv = np.stack([np.linalg.pinv(D, hermitian=True) for D in Db]) if nl else Db
+    Bb = _block_sums(np.einsum("kdi,kdj->kij", Gm, Hm), raw.sizes)
+    Db = _block_sums(np.einsum("kdi,kdj->kij", Hm, Hm), raw.sizes)
+    Dinv = _pinv_blocks(Db) if nl else Db
     S = A - (np.einsum("bij,bjk,blk->il", Bb, Dinv, Bb) if nl else 0.0)
     Sinv = _pinv_scaled(S) if len(S) else S
     HD = H0 @ Dinv[bid] if nl else H0
@@ -155,18 +175,15 @@ def offset_test(problem, g, L, active, masks, free, groups, n_groups):
     e = np.where(inm[:, None], e, 0.0)
     nb, nf, q = len(blocks), G.shape[2], n_groups * d
     A = np.einsum("kdi,kdj->ij", G, G)
-    Bb = np.zeros((nb, nf, nl))
-    Db = np.zeros((nb, nl, nl))
-    np.add.at(Bb, bid, np.einsum("kdi,kdj->kij", G, H))
-    np.add.at(Db, bid, np.einsum("kdi,kdj->kij", H, H))
-    Dinv = np.stack([np.linalg.pinv(D, hermitian=True) for D in Db]) if nl else Db
+    Bb = _block_sums(np.einsum("kdi,kdj->kij", G, H), raw.sizes)
+    Db = _block_sums(np.einsum("kdi,kdj->kij", H, H), raw.sizes)
+    Dinv = _pinv_blocks(Db) if nl else Db
     S = A - (np.einsum("bij,bjk,blk->il", Bb, Dinv, Bb) if nl else 0.0)
     Sinv = _pinv_scaled(S) if nf else S
     # the linearised residual e − J N⁻¹ Jᵀ e (N⁻¹ by the Schur structure)
     bg = np.einsum("kdi,kd->i", G, e)
     if nl:
-        bl = np.zeros((nb, nl))
-        np.add.at(bl, bid, np.einsum("kdi,kd->ki", H, e))
+        bl = _block_sums(np.einsum("kdi,kd->ki", H, e), raw.sizes)
         xg = Sinv @ (bg - np.einsum("bij,bj->i", Bb, np.einsum("bij,bj->bi", Dinv, bl)))
         xl = np.einsum("bij,bj->bi", Dinv, bl - np.einsum("bij,i->bj", Bb, xg))
         e = e - np.einsum("kdi,i->kd", G, xg) - np.einsum("kdi,ki->kd", H, xl[bid])
