@@ -79,11 +79,30 @@ def _quadratic_terms(d):
     return np.stack(cols, -1)
 
 
+def _local_fits(P, K):
+    """``(nb (n, K), pinv (n, t, K))`` of the local quadratic maps at target points ``P``: each
+    point's ``K`` nearest (itself first) and the pseudo-inverse of its quadratic design
+    (``None`` where the SVD fails)."""
+    D = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    nb = np.argsort(D, axis=1, kind="stable")[:, :K]
+    nb[:, 0] = np.arange(len(P))            # the point itself first (ties at distance 0)
+    d = P[nb] - P[:, None]
+    s = np.maximum(np.abs(d).max(axis=(1, 2)), 1e-300)
+    A = _quadratic_terms(d / s[:, None, None])           # (n, K, t)
+    try:
+        return nb, np.linalg.pinv(A)                     # (n, t, K)
+    except np.linalg.LinAlgError:
+        return nb, None
+
+
 def detection_scatter(obs, views=None) -> float:
     """Robust per-coordinate noise σ (px) of the detections from local quadratic maps, or NaN if
     no view has enough points (:data:`LOCAL_NEIGHBOURS`, 20 for a 3-D target)."""
     from .init import plane_frame
     z = []
+    # the neighbourhoods and the local fits' pseudo-inverses depend on the target points only:
+    # views of the same point set (every full board) share them — computed once, the same bits
+    local = {}
     for i in (range(len(obs.views)) if views is None else views):
         v = obs.views[i]
         X = obs.object_points(v)
@@ -93,15 +112,11 @@ def detection_scatter(obs, views=None) -> float:
         K = LOCAL_NEIGHBOURS if P.shape[1] == 2 else 20
         if len(q) < K:
             continue
-        D = np.linalg.norm(P[:, None] - P[None], axis=-1)
-        nb = np.argsort(D, axis=1, kind="stable")[:, :K]
-        nb[:, 0] = np.arange(len(q))            # the point itself first (ties at distance 0)
-        d = P[nb] - P[:, None]
-        s = np.maximum(np.abs(d).max(axis=(1, 2)), 1e-300)
-        A = _quadratic_terms(d / s[:, None, None])           # (n, K, t)
-        try:
-            Ainv = np.linalg.pinv(A)                         # (n, t, K)
-        except np.linalg.LinAlgError:
+        key = (P.shape, P.tobytes())
+        if key not in local:
+            local[key] = _local_fits(P, K)
+        nb, Ainv = local[key]
+        if Ainv is None:
             continue
         c = Ainv @ q[nb]                                     # (n, t, 2): value at d = 0 is c[:, 0]
         h = Ainv[:, 0, 0]                                    # hat diagonal of the point itself
