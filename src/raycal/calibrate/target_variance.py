@@ -47,6 +47,24 @@ VCE_ITERATIONS = 15
 VCE_TOL = 2e-3
 
 
+def _sums_by_point(keys, JJ, Jr, n_keys):
+    """``(A (P, 3, 3), b (P, 3), n (P,))``: the per-point terms summed by point key in their
+    order (0 + first + second …, as accumulating them one at a time)."""
+    A, b, n = np.zeros((n_keys, 3, 3)), np.zeros((n_keys, 3)), np.zeros(n_keys, np.int64)
+    if not keys:
+        return A, b, n
+    k = np.concatenate([np.asarray(x, np.int64) for x in keys])
+    JJ, Jr = np.concatenate(JJ), np.concatenate(Jr)
+    order = np.argsort(k, kind="stable")
+    n = np.bincount(k, minlength=n_keys)
+    ends = np.cumsum(n)
+    for p, (s0, s1) in enumerate(zip(ends - n, ends)):
+        sel = order[s0:s1]
+        A[p] += JJ[sel].sum(axis=0)       # a leading-axis reduction adds row after row
+        b[p] += Jr[sel].sum(axis=0)
+    return A, b, n
+
+
 def point_repeat_test(model, data, obs, sol, per_view=None, w=None):
     """One-way analysis of variance of the whitened residuals of ``sol`` by target point (see
     module). ``data``: per view ``(X, q, cov_px or None)`` of ``obs``; ``per_view``/``w``: a kept board
@@ -56,7 +74,7 @@ def point_repeat_test(model, data, obs, sol, per_view=None, w=None):
     (``moment_sigma_m``, m, NaN when not positive: a start value)."""
     from scipy.special import fdtrc        # F survival function (scipy.stats: seconds to import)
     s_px = 1.0 if sol.sigma_known else max(float(sol.sigma0), 1e-12)
-    A, b, n, ssq = {}, {}, {}, 0.0
+    index, keys, JJ, Jr, ssq = {}, [], [], [], 0.0
     for v in np.flatnonzero(sol.active):
         X, q, cov = data[v]
         r = np.asarray(sol.residuals[v], float)
@@ -75,29 +93,36 @@ def point_repeat_test(model, data, obs, sol, per_view=None, w=None):
         Jw, rw = W @ J, np.einsum("kij,kj->ki", W, r[ok])
         ssq += float(np.sum(rw ** 2))
         tname = obs.views[v].target
-        for i, Jk, rk in zip(np.asarray(obs.views[v].ids)[ok], Jw, rw):
-            key = (tname, int(i))
-            A[key] = A.get(key, 0.0) + Jk.T @ Jk
-            b[key] = b.get(key, 0.0) + Jk.T @ rk
-            n[key] = n.get(key, 0) + 1
-    ssb, f_b, f_obs, mom = 0.0, 0, 0, []
-    for key in A:
-        f_obs += 2 * n[key]
-        if n[key] < 2:
-            continue
-        Ak = A[key]
-        lam = np.linalg.eigvalsh(Ak)
+        # per target point (numbered in order of first appearance): Σ JᵀJ and Σ Jᵀr over its
+        # views, in view order (the batched products and sequential sums below give the bits
+        # of adding Jk.T @ Jk point after point)
+        keys.append([index.setdefault((tname, int(i)), len(index))
+                     for i in np.asarray(obs.views[v].ids)[ok]])
+        JJ.append(np.swapaxes(Jw, 1, 2) @ Jw)
+        Jr.append((np.swapaxes(Jw, 1, 2) @ rw[..., None])[..., 0])
+    A, b, n = _sums_by_point(keys, JJ, Jr, len(index))
+    ssb, f_b, mom = 0.0, 0, []
+    f_obs = 2 * int(n.sum())
+    rep = np.flatnonzero(n >= 2)                    # points seen at least twice, in key order
+    if len(rep):
+        lam_all = np.linalg.eigvalsh(A[rep])        # per matrix the LAPACK call of one at a time
+        try:
+            Ci_all = np.linalg.inv(A[rep])
+        except np.linalg.LinAlgError:               # a singular one: each on its own, as before
+            Ci_all = None
+    for j, kk in enumerate(rep):
+        Ak, bk, lam = A[kk], b[kk], lam_all[j]
         rank = int(np.sum(lam > 1e-9 * lam[-1]))
-        d = np.linalg.lstsq(Ak, b[key], rcond=1e-9)[0]
-        ssb += float(d @ b[key])
+        d = np.linalg.lstsq(Ak, bk, rcond=1e-9)[0]
+        ssb += float(d @ bk)
         f_b += rank
         try:
-            Ci = np.linalg.inv(Ak)
+            Ci = Ci_all[j] if Ci_all is not None else np.linalg.inv(Ak)
             mom.append(float(d[0] ** 2 + d[1] ** 2 - Ci[0, 0] - Ci[1, 1]) / 2.0)
         except np.linalg.LinAlgError:
             pass
     f_w = f_obs - f_b
-    vpp = float(np.median(list(n.values()))) if n else 0.0
+    vpp = float(np.median(n)) if len(n) else 0.0
     if f_b == 0 or f_w <= 0 or ssq - ssb <= 0:
         return {"F": None, "dof": [int(f_b), int(f_w)], "p_value": 1.0, "views_per_point": vpp,
                 "moment_sigma_m": float("nan")}

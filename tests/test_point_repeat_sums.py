@@ -1,0 +1,30 @@
+"""The point-repeat test's per-point sums (``target_variance._sums_by_point``) against adding
+``Jk.T @ Jk`` and ``Jk.T @ rk`` one point at a time into a dict (the loop they replace): the same
+bits, the same key order, so the test's F, p-value and moment σ are unchanged."""
+import numpy as np
+
+from raycal.calibrate import target_variance as tv
+
+
+def test_sums_by_point_are_the_one_at_a_time_sums(rng):
+    for trial in range(20):
+        n_keys = int(rng.integers(1, 60))
+        index, keys, JJ, Jr = {}, [], [], []
+        A, b, n = {}, {}, {}
+        for v in range(int(rng.integers(1, 12))):               # views
+            ids = rng.choice(n_keys, int(rng.integers(0, n_keys + 1)), replace=False)
+            Jw = rng.normal(size=(len(ids), 2, 3)) * 10.0 ** rng.uniform(-4, 4, (len(ids), 1, 1))
+            rw = rng.normal(size=(len(ids), 2))
+            keys.append([index.setdefault(("t", int(i)), len(index)) for i in ids])
+            JJ.append(np.swapaxes(Jw, 1, 2) @ Jw)
+            Jr.append((np.swapaxes(Jw, 1, 2) @ rw[..., None])[..., 0])
+            for i, Jk, rk in zip(ids, Jw, rw):                   # the reference
+                key = ("t", int(i))
+                A[key] = A.get(key, 0.0) + Jk.T @ Jk
+                b[key] = b.get(key, 0.0) + Jk.T @ rk
+                n[key] = n.get(key, 0) + 1
+        A2, b2, n2 = tv._sums_by_point(keys, JJ, Jr, len(index))
+        assert list(A) == list(index)                            # first-appearance order
+        for key, p in index.items():
+            assert np.array_equal(A2[p], A[key]) and np.array_equal(b2[p], b[key])
+            assert n2[p] == n[key]
