@@ -36,6 +36,7 @@ import numpy as np
 
 from ..errors import DegenerateError, InputError, NotBuiltError
 from ..geometry import so3
+from . import reuse
 from .result import CalibrationResult
 
 MIN_VIEW_POINTS = 6
@@ -139,6 +140,17 @@ def _best_fit(sols, k):
     return int(np.argmin(scores))
 
 
+def _scatter(obs, used):
+    """The detections' scatter of the used views (:func:`.quality.detection_scatter`; shared
+    with a nested model's calibration: :mod:`.reuse`)."""
+    from .quality import detection_scatter
+    idx = np.flatnonzero(used)
+    arrays = [a for i in idx for a in (np.asarray(obs.views[i].pixels, float),
+                                        obs.object_points(obs.views[i]))]
+    return reuse.once("detection_scatter", arrays, tuple(int(i) for i in idx),
+                      lambda: detection_scatter(obs, idx))
+
+
 def _resolve(model):
     from ..models import registry
     from ..models.base import CameraModel
@@ -149,6 +161,7 @@ def _resolve(model):
     return registry.get(str(model)), None
 
 
+@reuse.scoped
 def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0, reject=True,
               outlier_p=1e-4, max_iter=200, ff_options=None, search_centre=True,
               force=False, warp="auto", target_sigma=None, snooping=True) -> CalibrationResult:
@@ -203,7 +216,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                                       if np.all(np.isfinite(P))))
         return res
     from .init import fit_model_to_rays, generic_init
-    from .quality import check_view_geometry, detection_scatter, fit_failure
+    from .quality import check_view_geometry, fit_failure
     from .zhang import perspective_start
     from ..solver.loss import chi2_quantile
 
@@ -237,7 +250,11 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
         views = [(data[i][0], data[i][1]) for i in idx]
         starts, err = [], None
         try:
-            poly, P = generic_init(views, obs.image_size, search_centre=search_centre)
+            # (shared with a nested model's calibration of the same views: .reuse)
+            poly, P = reuse.once("generic_init", [a for v in views for a in v],
+                                 (tuple(obs.image_size), bool(search_centre)),
+                                 lambda: generic_init(views, obs.image_size,
+                                                      search_centre=search_centre))
             q_all = np.concatenate([data[i][1] for i in idx])
             m0, init_rms = fit_model_to_rays(cls, obs.image_size, q_all, poly.rays(q_all),
                                              centre=poly.c, focal=poly.focal_px, config=config,
@@ -335,8 +352,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     n_outside = int(outside_domain(m, data, sol.L, sol.active, residuals).sum())
     undetermined = [names[j] for j in sol.undetermined]
     failure = fit_failure(rms_px=rms, n_points=n_in, n_all=n_all, image_size=obs.image_size,
-                          sigma_ref=detection_scatter(obs, np.flatnonzero(used)),
-                          sigma0=sol.sigma0, sigma_known=sol.sigma_known)
+                          sigma_ref=_scatter(obs, used), sigma0=sol.sigma0,
+                          sigma_known=sol.sigma_known)
     if failure and not force:
         raise DegenerateError(f"the {cls.kind} fit does not fit these data: {failure}; try "
                               "another model (e.g. --model auto) or check the detections "
