@@ -140,7 +140,8 @@ def main():
     with threadpool_limits(1):
         for cam, model in CASES:
             obs = observations.load(DATA / cam / "urban_subpixel.obs.json")
-            calibrate(obs, model)
+            from raycal.analysis.model_error import model_error
+            model_error(calibrate(obs, model))        # warm-up (imports, caches)
             best = None
             for _ in range(repeats):
                 r = profile_once(obs, model)
