@@ -64,6 +64,71 @@ def test_correlated_noise_monte_carlo():
     assert tr(emp) / tr(white) > 3.0, tr(emp) / tr(white)
 
 
+# ---------------------------------------------------------------- small squares, correlated noise
+def _small_square_views(blur, noise, spacing, n, seed=0):
+    """Rendered 7×11 boards through the conic catadioptric preset (12–14 px squares, sheared and
+    curved as on the OCamCalib MiniOmni images) with JPEG-like correlated noise (white noise
+    through a 1 px Gaussian, σ = ``noise`` grey levels): (image, exact corner pixels)."""
+    from raycal.sim import presets
+    cam = presets.camera("thesis-conic-catadioptric")
+    tgt = targets.chessboard(7, 11, spacing)
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        ang = rng.uniform(0, 2 * np.pi)
+        px = (512 + 190 * np.cos(ang), 384 + 190 * np.sin(ang))
+        rv, tv = facing_pose(cam, px, 0.9, tgt, rng.normal(0, 0.2, 2), rng.uniform(-0.5, 0.5))
+        res = render_view(cam, tgt, rv, tv, blur_sigma=blur, noise_sigma=0.0)
+        nz = cv2.GaussianBlur(rng.normal(0, 1, res.image.shape), (0, 0), 1.0) / 0.2821
+        img = np.clip(np.round(res.image + noise * nz), 0, 255).astype(np.uint8)
+        out.append((img, res.pixels))
+    return out
+
+
+def test_small_square_noise_autocov():
+    """On squares too small for the flat margin of noise_autocov (none left 5 px from every
+    edge) the blob estimate recovers the truth of the rendered correlated noise: lag-0 within
+    15 % and the summed autocovariance (the low-frequency power that moves a corner) within 20 %
+    (truth: σ² exp(−|d|²/4), a 1 px Gaussian twice; the white fallback had 1/50 of that sum)."""
+    from raycal.detect.covariance import small_square_autocov
+    img, _ = _small_square_views(1.0, 2.0, 0.06, 1)[0]
+    det = detect_chessboard(img, 7, 11, mirrored=True)
+    assert det is not None
+    g = np.full((77, 2), np.nan)
+    g[det.ids] = det.pixels
+    g = g.reshape(11, 7, 2)
+    outline = np.concatenate([g[0], g[1:, -1], g[-1, ::-1], g[-2:0:-1, 0]])
+    mask = np.zeros(img.shape, np.uint8)
+    cv2.fillPoly(mask, [np.round(outline).astype(np.int32).reshape(-1, 1, 2)], 1)
+    from raycal.detect.covariance import noise_autocov
+    assert noise_autocov(img.astype(float), mask.astype(bool)) is None      # the old path: white
+    c = small_square_autocov(img.astype(float), mask.astype(bool))
+    d = np.arange(-3, 4)
+    truth = 4.0 * np.exp(-(d[:, None] ** 2 + d[None] ** 2) / 4.0)
+    assert abs(c[3, 3] / truth[3, 3] - 1) < 0.15, c[3, 3]
+    assert abs(c.sum() / truth.sum() - 1) < 0.2, (c.sum(), truth.sum())
+
+
+@pytest.mark.parametrize("blur, noise, spacing", [(1.0, 2.0, 0.06), (1.0, 3.0, 0.05)])
+def test_small_square_mahalanobis(blur, noise, spacing):
+    """Small, sheared, curved squares (the catadioptric render above, 12–14 px) with correlated
+    noise: the mean squared Mahalanobis error of the detected corners against the exact
+    projections is in the issue's [1.6, 2.6] band (ideal 2, χ² with 2 degrees of freedom).
+    Measured before the blob estimate, with the white fallback at the Laplacian noise level:
+    4.84 and 6.04 (optimistic)."""
+    from scipy.spatial import cKDTree
+    m2 = []
+    for img, truth in _small_square_views(blur, noise, spacing, 5):
+        det = detect_chessboard(img, 7, 11, mirrored=True)
+        if det is None:
+            continue
+        _, j = cKDTree(truth).query(det.pixels)       # 7 + 11 even: the 180° ids are ambiguous
+        m2.append(mahalanobis2(det.pixels - truth[j], det.cov_px))
+    assert len(m2) >= 4
+    m2 = np.concatenate(m2)
+    assert 1.6 <= m2.mean() <= 2.6, m2.mean()
+
+
 # ---------------------------------------------------------------- rendered boards: truth
 def _cases():
     from raycal.sim import presets

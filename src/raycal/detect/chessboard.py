@@ -49,7 +49,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .covariance import corner_covariance, noise_autocov, noise_sigma, white_autocov
+from .covariance import (corner_covariance, noise_autocov, noise_sigma, small_square_autocov,
+                         white_autocov)
 from .refine import blur_curvature_shift, prepare, refine_symmetric, xjunction_ok
 
 
@@ -310,13 +311,18 @@ def _predict_from_neighbours(px, good):
 
 def board_noise(gray_f, g, sigma_n):
     """Noise autocovariance on the board's squares (:func:`.covariance.noise_autocov` inside the
-    grid's outline); white ``σ_n²`` when the board has too few flat pixels."""
+    grid's outline). Squares too small for its flat margin (catadioptric and fisheye boards):
+    :func:`.covariance.small_square_autocov` from the squares' interiors, rather than white
+    ``σ_n²`` — the Laplacian estimate sees only the highest frequencies of JPEG / demosaicing
+    noise, which understates what moves a corner; white only when that fails too."""
     h, w = gray_f.shape
     outline = np.concatenate([g[0], g[1:, -1], g[-1, ::-1], g[-2:0:-1, 0]]) if min(g.shape[:2]) > 1 \
         else g.reshape(-1, 2)
     mask = np.zeros((h, w), np.uint8)
     cv2.fillPoly(mask, [np.round(outline).astype(np.int32).reshape(-1, 1, 2)], 1)
     acov = noise_autocov(gray_f, mask.astype(bool))
+    if acov is None:
+        acov = small_square_autocov(gray_f, mask.astype(bool))
     return acov if acov is not None else white_autocov(sigma_n)
 
 

@@ -20,6 +20,12 @@ Correlated noise
     :func:`noise_autocov` measures the autocovariance ``C(d)`` for lags ``|d|∞ ≤ L`` directly, on
     the flat parts of a region (the board's squares): the image minus its local mean, at pixels
     whose neighbourhood holds no edge; lags below two standard errors (or negative) are set to zero.
+    Squares too small for that margin (catadioptric and fisheye boards, ~10–20 px) are read by
+    :func:`small_square_autocov`: each flat blob loses its own mean and the lag products are
+    matched to their exact expectation (:func:`blob_autocov`). Falling back to white noise at
+    the Laplacian level there made the covariance optimistic (mean squared Mahalanobis error
+    4.8–7.5 on rendered 12–14 px squares with JPEG-like correlated noise, ``tests/
+    test_corner_covariance.py``).
 
 Corner covariance (what the image shows)
     :func:`corner_covariance` combines two terms, both estimated from the image:
@@ -276,3 +282,90 @@ def forstner_cov(gx, gy, w, sigma_n) -> np.ndarray:
 def mahalanobis2(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Squared Mahalanobis lengths ``eᵀ C⁻¹ e`` for ``(N, 2)`` errors and ``(N, 2, 2)`` covariances."""
     return np.einsum("ni,nij,nj->n", err, np.linalg.inv(cov), err)
+
+
+
+def blob_autocov(image, flat, lag: int = 3, min_pixels: int = 9) -> np.ndarray | None:
+    """Noise autocovariance ``C (2L+1, 2L+1)`` from small flat blobs (the interiors of small
+    squares), unbiased by moment matching; None when fewer than 500 flat pixels in blobs of at
+    least ``min_pixels`` or the lag-0 term is not positive.
+
+    Each connected blob of ``flat`` (bool mask, 4-connected) loses its own mean,
+    ``e = P v`` with ``P = I − 11ᵀ/N``, so ``E[e eᵀ] = P C P`` — linear in the lag values
+    ``c_d`` (``C(d) = C(−d)``). The products ``Σ e_i e_j`` over each blob's pixel pairs at lag d
+    are matched to their expectations by least squares over the lags: with ``M_d`` the pair
+    indicator of lag ±d and ``R_d = M_d 1`` its per-pixel counts, ``Σ_ij (M_d)_ij (P M_k P)_ij =
+    δ_dk ΣR_d − (2/N) R_dᵀR_k + ΣR_d ΣR_k / N²``. Exact for stationary noise on a constant
+    plateau; the box mean of :func:`noise_autocov` (first-order add-back) is not, for blobs of a
+    few dozen pixels."""
+    import cv2
+    f = np.asarray(image, dtype=np.float64)
+    nlab, lab = cv2.connectedComponents(np.asarray(flat, np.uint8), connectivity=4)
+    size = np.bincount(lab.ravel(), minlength=nlab).astype(np.float64)
+    keep = size >= min_pixels
+    keep[0] = False
+    lab = np.where(keep[lab], lab, 0)
+    h, w = lab.shape
+    on = lab > 0
+    if int(np.count_nonzero(on)) < 500:
+        return None
+    mean = np.bincount(lab.ravel(), weights=f.ravel(), minlength=nlab) / np.maximum(size, 1.0)
+    e = np.where(on, f - mean[lab], 0.0)
+    lags = [(dy, dx) for dy in range(0, lag + 1) for dx in range(-lag, lag + 1) if dy > 0 or dx >= 0]
+    pad = lag
+    lp = np.pad(lab, pad)
+    ep = np.pad(e, pad)
+    cnt = np.zeros((h, w, len(lags)))
+    emp = np.zeros(len(lags))
+    for k, (dy, dx) in enumerate(lags):
+        if dy == 0 and dx == 0:
+            cnt[..., k] = on
+            emp[k] = float(np.sum(e * e))
+            continue
+        for sgn in (1, -1):
+            sl = (slice(pad + sgn * dy, pad + sgn * dy + h), slice(pad + sgn * dx, pad + sgn * dx + w))
+            same = on & (lp[sl] == lab)
+            cnt[..., k] += same
+            emp[k] += float(np.sum(np.where(same, e * ep[sl], 0.0)))
+    iy, ix = np.nonzero(on)
+    r = cnt[iy, ix]                                   # (pixels, lags)
+    b = lab[iy, ix]
+    n = size[b]
+    tot = np.zeros((nlab, len(lags)))
+    np.add.at(tot, b, r)
+    design = np.diag(tot.sum(0)) - np.einsum("p,pi,pj->ij", 2.0 / n, r, r)
+    nb = size[keep]
+    tb = tot[keep]
+    design += np.einsum("b,bi,bj->ij", 1.0 / nb ** 2, tb, tb)
+    coef, *_ = np.linalg.lstsq(design, emp, rcond=None)
+    c = np.zeros((2 * lag + 1, 2 * lag + 1))
+    for (dy, dx), v in zip(lags, coef):
+        c[lag + dy, lag + dx] = c[lag - dy, lag - dx] = v
+    return c if c[lag, lag] > 0 else None
+
+
+def small_square_autocov(image, region, lag: int = 3, near: int = 2) -> np.ndarray | None:
+    """:func:`noise_autocov` for boards whose squares leave too few pixels ``L + 2`` px from
+    every edge (catadioptric and fisheye images): flat pixels by the same gradient test within
+    ``near`` px (shrinking to 0 until the blobs hold 500 pixels: the moment matching needs no
+    margin for the lags, only a plateau), the autocovariance from their blobs by
+    :func:`blob_autocov`; negative lags (chance, on few pixels) set to zero as there. None when
+    even the unmargined blobs hold fewer than 500 pixels."""
+    import cv2
+    f = np.asarray(image, dtype=np.float64)
+    reg = np.asarray(region, bool)
+    if np.count_nonzero(reg) < 500:
+        return None
+    gy, gx = np.gradient(cv2.GaussianBlur(f, (0, 0), 1.5))
+    g = np.hypot(gx, gy).astype(np.float32)
+    thr = 0.1 * float(np.percentile(g[reg], 99))
+    for m in range(near, -1, -1):          # the margin shrinks until the blobs hold enough pixels
+        gmax = cv2.dilate(g, np.ones((2 * m + 1, 2 * m + 1), np.uint8)) if m > 0 else g
+        c = blob_autocov(f, reg & (gmax < thr), lag)
+        if c is not None:
+            break
+    if c is None:
+        return None
+    keep = c > 0
+    keep[lag, lag] = True
+    return np.where(keep, c, 0.0)
