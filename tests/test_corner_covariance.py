@@ -254,10 +254,11 @@ def _board_frame_residuals(obs, res):
 
 # measured on the repository subset (pinhole / kannala-brandt / scaramuzza) with the default
 # board-warp estimation (--warp auto) and the target points' σ estimated where the residuals
-# repeat at the same board point: σ̂0 1.95 / 1.69 / 3.55; the pixel group alone 2.17 / 1.69 /
-# 4.43; estimated target σ 0.077 ± 0.004 mm / not estimated (F = 1.58, p = 0.00102 ≥ 0.001) /
-# 0.99 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.69 / 7.11 (4.13 / 2.24 /
-# 7.41 also without the warp: Fisheye2's board sags by 0.36 / 0.92 mm, x / y).
+# repeat at the same board point: σ̂0 1.95 / 1.76 / 4.06; the pixel group alone 2.17 / 1.76 /
+# 5.08; estimated target σ 0.077 ± 0.004 mm / not estimated (F = 1.47, p = 0.0046 ≥ 0.001) /
+# 1.01 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.76 / 8.06 (MiniOmni since
+# its squares' noise is measured, small_square_autocov: 3.55 / 4.43 / 7.11 with the white
+# fallback; 4.13 / 2.24 / 7.41 also without the warp: Fisheye2's board sags by 0.36 / 0.92 mm).
 # OpenCV left: the pixel group's excess is corner-to-corner (second differences of the residuals
 # along the rows and columns, which cancel any smooth model or pose error, are 2.6× and 2.0× the
 # detector's prediction in left01 / left04, the two images with the smallest predicted σ, and
@@ -268,18 +269,23 @@ def _board_frame_residuals(obs, res):
 # model-error test (p ≈ 0), so the VCE takes a model error common to the four similar views for
 # the board's. No model both fits and brings σ̂0 under 2 (bench_ff_sigma0, subset / full 15
 # views): scaramuzza+ff, with its own σ̂0 (its weighted residuals over its effective redundancy,
-# the field's 40 / 227 effective parameters subtracted, tests/test_ff_sigma0.py), has σ̂0 5.70 /
-# 6.02 and is still systematic (p = 4e-5 / 4e-8, with the field counted as known: an
+# the field's 40 / 228 effective parameters subtracted, tests/test_ff_sigma0.py), has σ̂0 6.28 /
+# 6.32 and is still systematic (p = 2e-6 / 0.02, with the field counted as known: an
 # optimistic test); the surface model passes the test on the subset (p = 0.9999, RMS 0.065 px)
-# with σ̂0 8.06 over its effective redundancy. The corner-to-corner residuals are 2.3–2.5× the
-# detector's prediction even with the board's error estimated: the detector's covariance is too
-# small on MiniOmni, which no lens model (a smooth field) can take up.
-_REAL_OPEN = {"MiniOmni": "measured σ̂0 3.55 (pixel group 4.43): scaramuzza does not fit "
-                          "MiniOmni (model-error test), its misfit read as a 0.99 mm board error; "
-                          "scaramuzza+ff's own σ̂0 5.70 (still systematic), surface 8.06"}
+# with σ̂0 8.06 over its effective redundancy (with the white fallback). The corner-to-corner
+# residuals are 2.3× the detector's prediction with the board's error estimated (4.2× on the 15
+# views), but the corner images do not show why (bench_detcov_diagnostics): their misfit is
+# mostly shading (< 0.7 σ of shift), propagating it with its own correlation would add only
+# 1.3–2× in variance (and 2–8× on Fisheye2, where the covariances are honest), and what remains
+# correlates between views at the same image point (the mirror's surface) and repeats at the
+# same board point: errors of the geometry, not of the detection.
+_REAL_OPEN = {"MiniOmni": "measured σ̂0 4.06 (pixel group 5.08): scaramuzza does not fit "
+                          "MiniOmni (model-error test), its misfit read as a 1.0 mm board error; "
+                          "scaramuzza+ff's own σ̂0 6.28 (still systematic); the corner-to-corner "
+                          "excess is fixed in the image and on the board (geometry)"}
 _PIXEL_OPEN = {"opencv-left": "pixel group σ̂0 2.17: the detector's covariance is too small on "
                               "left01 / left04 (corner-to-corner residuals 2.6× / 2.0× predicted)",
-               "MiniOmni": "pixel group σ̂0 4.43: scaramuzza does not fit MiniOmni"}
+               "MiniOmni": "pixel group σ̂0 5.08: scaramuzza does not fit MiniOmni"}
 
 
 @pytest.mark.parametrize("camera", ["opencv-left", "Fisheye2", "MiniOmni"])

@@ -1,0 +1,303 @@
+"""Why the detector's corner covariance understates the corner-to-corner error on MiniOmni (issue
+11): diagnostics that read the images, not a lens model.
+
+Per image of the repository subsets (OpenCV left, Fisheye2, MiniOmni), from the NumPy reference
+refinement's final symmetry residuals at the detected corners:
+
+* *misfit share*: the misfit term's share of the covariance (trace, median over corners);
+* *shading*: the share of the residual energy that a linear illumination gradient across the
+  window explains (multiplicative and additive ramps, fitted with the 8 corner parameters), and
+  the corner shift that gradient causes through the estimator, over the predicted σ;
+* *corr. misfit ×*: the covariance's variance factor if the misfit were propagated with the
+  spatial correlation its residuals show (white + Gaussian raw autocovariance fitted to the
+  pooled residual lag products, with the mirror term ``C(δ₁−δ₂) − C(δ₁+δ₂)`` of point-symmetric
+  residuals), instead of as white noise;
+* *blur×κ d2*: the corner-to-corner size (second differences / √6) of the blur × curvature
+  correction, over the predicted σ.
+
+Per camera, from the residuals of the covariance-weighted calibration (defaults, the model of
+bench_target_variance): the second-difference ratio ``√(Σ|d2|² / Σ tr Cov(d2))`` along the board
+rows and columns (1 when the covariances describe the errors; ``Var(d2) = 6σ²`` for independent
+errors) and ``Var(d2)/Var(d1)`` (3 for independent errors, > 3 for neighbours anticorrelated).
+``--full``: MiniOmni's 15 views (RAYCAL_DATA): the same ratio and the correlation, between
+different views, of the nominal-board residuals high-passed in the image (minus their Gaussian-
+weighted mean over the other views, 25 px) at corners that fall within 4 px / 8–16 px of each
+other in the image (an error fixed in the image: the mirror's surface).
+
+    RAYCAL_DATA=/path/to/shared/data PYTHONPATH=src python benchmarks/bench_detcov_diagnostics.py [--full]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import nnls
+from scipy.spatial import cKDTree
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _report import table, write_section  # noqa: E402
+from bench_target_variance import DATA, MODELS, SUBSET, _obs  # noqa: E402
+import raycal.detect.chessboard as cb  # noqa: E402
+import raycal.detect.refine as refine  # noqa: E402
+from raycal.calibrate import calibrate  # noqa: E402
+from raycal.detect import detect_chessboard  # noqa: E402
+from raycal.detect.covariance import corner_covariance, noise_sigma  # noqa: E402
+
+
+def _reference_with_residuals():
+    """The NumPy reference refinement, keeping its final evaluation (residuals, weights,
+    Jacobian, window values) in ``refine_symmetric.last`` (a copy of the module's source with one
+    line added; the detector itself is not changed)."""
+    src = Path(refine.__file__).read_text()
+    key = "    wt, r, jac, (pxi, pyi, qx0, qy0, wx, wy, offs) = evaluate(c, base, quad, rad)\n"
+    assert key in src, "refine.py changed: update the diagnostic hook"
+    src = src.replace(key, key + "    refine_symmetric.last = dict(r=r, wt=wt, jac=jac, kx=kx, ky=ky, c=c.copy(), "
+                      "base=base.copy(), ip=at_px.ravel().take(pyi * w + pxi))\n")
+    mod = types.ModuleType("raycal.detect._refine_diagnostic")
+    mod.__package__ = "raycal.detect"
+    mod.__file__ = refine.__file__
+    sys.modules[mod.__name__] = mod
+    exec(compile(src, refine.__file__, "exec"), mod.__dict__)
+    return mod.refine_symmetric
+
+
+REF = _reference_with_residuals()
+KE = refine.residual_kernel(0.7)
+K2 = np.convolve(KE, KE)
+R2 = (len(K2) - 1) // 2
+VARK = float(np.sum(np.arange(-R2, R2 + 1) ** 2 * K2) / K2.sum())
+LAG = 6
+
+
+def _k(d):
+    d = np.abs(np.asarray(d))
+    return np.where(d <= R2, K2[np.clip(d + R2, 0, 2 * R2)], 0.0)
+
+
+def _grid(det, cols, rows):
+    g = np.full((rows * cols, 2), np.nan)
+    g[det.ids] = det.pixels
+    return g.reshape(rows, cols, 2)
+
+
+def image_row(path, cols, rows):
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    shift = {}
+    orig = cb.blur_curvature_shift
+
+    def spy(prep, px, t, kn, rad):
+        d, s2 = orig(prep, px, t, kn, rad)
+        shift["d"] = d
+        return d, s2
+    cb.blur_curvature_shift = spy
+    try:
+        det = detect_chessboard(img, cols, rows, mirrored=None)
+    finally:
+        cb.blur_curvature_shift = orig
+    g = _grid(det, cols, rows)
+    gf = np.where(np.isfinite(g), g, np.nanmean(g.reshape(-1, 2), 0))
+    x0, y0, x1, y1 = cb.board_window(img.shape, gf)
+    f = img[y0:y1, x0:x1].astype(float)
+    gl = gf - [x0, y0]
+    rad = np.clip(0.5 * cb._local_spacing(gl), 2, 12).ravel()
+    ok = np.all(np.isfinite(g.reshape(-1, 2)), 1)
+    sn = noise_sigma(img[y0:y1, x0:x1])
+    acov = cb.board_noise(f, gl, sn)
+    res = REF(f, gl.reshape(-1, 2)[ok], rad[ok], sigma_n=sn, native=False, want_influence=True)
+    L = REF.last
+    r, wt, jac, kx, ky, c, base, ip = (L[k] for k in ("r", "wt", "jac", "kx", "ky", "c", "base", "ip"))
+    cov = corner_covariance(res.influence, res.sigma_res, acov, dof=res.dof)
+    tr = lambda x: np.trace(x, axis1=1, axis2=2)                       # noqa: E731
+    u = res.influence
+    q = np.einsum("nixy,njxy->nij", u, u)
+    noise = corner_covariance(res.influence, np.zeros(len(u)), acov, dof=res.dof)
+    sig = np.sqrt(tr(cov) / 2)
+    # shading: multiplicative and additive linear ramps across the window, fitted with the corner
+    dx, dy = base[:, 0:1] + kx - c[:, 0:1], base[:, 1:2] + ky - c[:, 1:2]
+    s = ip - r / 2
+    rr = rad[ok][:, None]
+    sm = np.sum(wt * s, 1, keepdims=True) / np.sum(wt, 1, keepdims=True)
+    basis = np.stack([2 * dx / rr * s / sm, 2 * dy / rr * s / sm, 2 * dx / rr, 2 * dy / rr], 1)
+    frac, sh = [], []
+    for i in range(len(r)):
+        a = np.concatenate([jac[i], basis[i]], 0)
+        x = -np.linalg.lstsq((a * wt[i]) @ a.T, (a * wt[i]) @ r[i], rcond=None)[0]
+        sh.append(x[:2])
+        frac.append(1 - np.sum(wt[i] * (r[i] + a.T @ x) ** 2) / np.sum(wt[i] * r[i] ** 2))
+    sh = np.array(sh)
+    # correlated misfit: pooled residual lag products minus the noise's, fitted by white +
+    # Gaussian raw autocovariance through the kernel, with the mirror term
+    idx = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(kx, ky))}
+    off = c - base
+    lagp, pairs = {}, {}
+    for ddy in range(-LAG, LAG + 1):
+        for ddx in range(-LAG, LAG + 1):
+            pr = [(i, idx[(int(a + ddx), int(b + ddy))]) for i, (a, b) in enumerate(zip(kx, ky))
+                  if (int(a + ddx), int(b + ddy)) in idx]
+            i0, i1 = np.array(pr).T
+            ww = np.sqrt(wt[:, i0] * wt[:, i1])
+            pairs[(ddy, ddx)] = (i0, i1, ww)
+            la = (acov.shape[0] - 1) // 2
+            nres = 2 * sum(acov[ey + la, ex + la] * _k(ddy - ey) * _k(ddx - ex)
+                           for ey in range(-la, la + 1) for ex in range(-la, la + 1))
+            lagp[(ddy, ddx)] = np.sum(ww * r[:, i0] * r[:, i1]) / np.sum(ww) - nres
+    e = np.array([lagp[k] for k in pairs])
+    best = None
+    for tau in np.linspace(0.5, 8, 16):
+        vg = tau * tau + VARK
+        mw, mg = [], []
+        for (ddy, ddx), (i0, i1, ww) in pairs.items():
+            sx = kx[i0] + kx[i1] - 2 * off[:, 0:1]
+            sy = ky[i0] + ky[i1] - 2 * off[:, 1:2]
+            ss, wsum = sx * sx + sy * sy, np.sum(ww)
+            mw.append(2 * (_k(ddx) * _k(ddy) - np.sum(ww * K2[R2] ** 2 * np.exp(-ss / (2 * VARK))) / wsum))
+            mg.append(2 * K2[R2] ** 2 * tau * tau / vg * (np.exp(-(ddx * ddx + ddy * ddy) / (2 * vg))
+                                                         - np.sum(ww * np.exp(-ss / (2 * vg))) / wsum))
+        coef, rn = nnls(np.stack([mw, mg], 1), e)
+        if best is None or rn < best[0]:
+            best = (rn, tau, coef)
+    _, tau, (aw, ag) = best
+    lg = int(np.ceil(3 * tau))
+    d_ = np.arange(-lg, lg + 1)
+    gauss = np.exp(-(d_[:, None] ** 2 + d_[None] ** 2) / (2 * tau * tau))
+    gm = corner_covariance(res.influence, np.zeros(len(u)), gauss, dof=res.dof)
+    corr = noise + aw * q + ag * gm
+    # blur × curvature correction: its corner-to-corner size
+    dd = shift["d"].reshape(rows, cols, 2)
+    d2 = np.concatenate([(x[:, :-2] - 2 * x[:, 1:-1] + x[:, 2:]).reshape(-1, 2)
+                         for x in (dd, dd.transpose(1, 0, 2))])
+    return [path.name, f"{np.median(sig):.4f}", f"{np.median(1 - tr(noise) / tr(cov)):.2f}",
+            f"{np.median(frac):.2f}", f"{np.sqrt(np.mean(sh ** 2)) / np.median(sig):.2f}",
+            f"{np.median(tr(corr) / tr(cov)):.2f}",
+            f"{np.sqrt(np.mean(d2 ** 2) / 6) / np.median(sig):.3f}"]
+
+
+def _d2(obs, res):
+    """Second-difference ratio and Var(d2)/Var(d1) of a calibration's residuals."""
+    t = next(iter(obs.targets.values()))
+    cols, rows = int(t.extra["cols"]), int(t.extra["rows"])
+    num = den = a1 = a2 = 0.0
+    n1 = n2 = 0
+    for v, r, inl in zip(obs.views, res.residuals, res.inliers):
+        rr = np.full((rows * cols, 2), np.nan)
+        cc = np.full((rows * cols, 2, 2), np.nan)
+        rr[v.ids] = np.where(np.asarray(inl, bool)[:, None], r, np.nan)
+        cc[v.ids] = v.cov_px
+        rr, cc = rr.reshape(rows, cols, 2), cc.reshape(rows, cols, 2, 2)
+        for g, c in ((rr, cc), (rr.transpose(1, 0, 2), cc.transpose(1, 0, 2, 3))):
+            x2 = g[:, :-2] - 2 * g[:, 1:-1] + g[:, 2:]
+            c2 = c[:, :-2] + 4 * c[:, 1:-1] + c[:, 2:]
+            x1 = g[:, 1:] - g[:, :-1]
+            ok2, ok1 = np.all(np.isfinite(x2), -1), np.all(np.isfinite(x1), -1)
+            num += np.sum(x2[ok2] ** 2)
+            den += np.sum(np.trace(c2[ok2], axis1=1, axis2=2))
+            a2, n2 = a2 + np.sum(x2[ok2] ** 2), n2 + ok2.sum()
+            a1, n1 = a1 + np.sum(x1[ok1] ** 2), n1 + ok1.sum()
+    return np.sqrt(num / den), (a2 / n2) / (a1 / n1)
+
+
+def cross_view(obs, res, h=25.0):
+    """Correlation between views of image-high-passed residuals at nearby image points."""
+    P, R, V = [], [], []
+    for k, (v, r, inl) in enumerate(zip(obs.views, res.residuals, res.inliers)):
+        m = np.asarray(inl, bool)
+        P.append(v.pixels[m])
+        R.append(r[m])
+        V.append(np.full(m.sum(), k))
+    P, R, V = map(np.concatenate, (P, R, V))
+    tree = cKDTree(P)
+    hp = np.zeros_like(R)
+    for i in range(len(P)):
+        nb = [j for j in tree.query_ball_point(P[i], 3 * h) if V[j] != V[i]]
+        w = np.exp(-np.sum((P[nb] - P[i]) ** 2, 1) / (2 * h * h))
+        hp[i] = R[i] - (w[:, None] * R[nb]).sum(0) / w.sum()
+    out = []
+    for lo, hi in ((0, 4), (8, 16)):
+        pr = tree.query_pairs(hi, output_type="ndarray")
+        dist = np.linalg.norm(P[pr[:, 0]] - P[pr[:, 1]], axis=1)
+        sel = (dist >= lo) & (V[pr[:, 0]] != V[pr[:, 1]])
+        a, b = hp[pr[sel, 0]], hp[pr[sel, 1]]
+        out.append(np.sum(a * b) / np.sqrt(np.sum(a * a) * np.sum(b * b)))
+    return out
+
+
+SIZES = {"opencv-left": (9, 6), "Fisheye2": (6, 8), "MiniOmni": (7, 11)}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--full", action="store_true", help="also MiniOmni's 15 views (RAYCAL_DATA)")
+    a = ap.parse_args()
+    img_rows, cal_rows = [], []
+    for cam, (cols, rows) in SIZES.items():
+        paths = (sorted((SUBSET / "opencv_samples").glob("left*.jpg")) if cam == "opencv-left"
+                 else sorted((SUBSET / "ocamcalib" / cam).glob("*.jpg")))
+        for p in paths:
+            img_rows.append([cam] + image_row(p, cols, rows))
+            print(img_rows[-1], flush=True)
+        obs = _obs(SUBSET, cam)
+        res = calibrate(obs, MODELS[cam])
+        ratio, v21 = _d2(obs, res)
+        cal_rows.append(["subset", cam, MODELS[cam], str(len(obs.views)), f"{ratio:.2f}", f"{v21:.2f}", "–", "–"])
+        print(cal_rows[-1], flush=True)
+    if a.full:
+        obs = _obs(DATA, "MiniOmni")
+        res = calibrate(obs, "scaramuzza")
+        flat = calibrate(obs, "scaramuzza", target_sigma=0.0)
+        ratio, v21 = _d2(obs, res)
+        c4, c16 = cross_view(obs, flat)
+        cal_rows.append(["full", "MiniOmni", "scaramuzza", str(len(obs.views)), f"{ratio:.2f}", f"{v21:.2f}",
+                         f"{c4:.3f}", f"{c16:.3f}"])
+        print(cal_rows[-1], flush=True)
+    text = (table(["camera", "image", "pred σ px", "misfit share", "shading energy",
+                   "shading shift / σ", "corr. misfit ×", "blur×κ d2 / σ"], img_rows)
+            + "\n\n" + table(["data", "camera", "model", "views", "d2 ratio", "Var d2/d1",
+                              "cross-view corr. < 4 px", "8–16 px"], cal_rows) + NOTE)
+    print(text)
+    write_section("detcov_diagnostics", "Detector covariance on real images: what the corner "
+                  "images show (bench_detcov_diagnostics, issue 11)", text)
+
+
+NOTE = """
+
+*misfit share*: the misfit term's share of the covariance; *shading energy*: the share of the
+symmetry residuals' energy that a linear illumination gradient explains, *shading shift / σ*:
+the shift that gradient causes (RMS per coordinate) over the predicted σ; *corr. misfit ×*: the
+variance factor if the misfit were propagated with its residuals' spatial correlation instead of
+as white noise; *blur×κ d2 / σ*: the corner-to-corner size of the blur × curvature correction.
+*d2 ratio*: second differences of the weighted calibration's residuals along the board's rows
+and columns against the covariances' prediction (1: honest; Var(d2) = 6σ² for independent
+errors); *Var d2/d1*: 3 for independent errors (< 3: a smooth remainder, no anticorrelated
+neighbours); *cross-view corr.*: correlation of image-high-passed nominal-board residuals of
+different views at corners within 4 px / 8–16 px of each other in the image (0 for errors of
+the detection or of the board; > 0 for an error fixed in the image).
+
+Reading (MiniOmni): the misfit the residuals show is mostly an illumination gradient (shading)
+that moves a corner by < 0.7 σ; propagating the misfit with its own spatial correlation would
+raise MiniOmni's variance by 1.2–2.4× only, but Fisheye2's — where the covariances are honest
+(d2 ratio ≈ 1) — by 2–8×, and leave OpenCV left01 / left04 unchanged: the excess is not a
+misfit the corner images show. Nor is it the blur × curvature correction (< 0.03 σ corner to
+corner), anticorrelated neighbours (Var d2/d1 < 3), JPEG (bench_target_variance --jpeg) or
+small sheared squares as such (rendered catadioptric boards with 12–14 px squares and
+correlated noise are in the [1.6, 2.6] band, tests/test_corner_covariance.py::
+test_small_square_mahalanobis). What was wrong on MiniOmni's images — their squares leave no
+pixel 5 px from an edge, so the noise fell back to white at the Laplacian level — is fixed
+(small_square_autocov: the lags sum to 4.7–18 grey levels² where white had 2.2), but the
+covariance does not grow: the residual energy the misfit term propagated as white is now
+correlated noise, which moves these corners a little less (predicted σ 10–15 % smaller; σ̂0 of
+the subset's scaramuzza fit 3.55 → 4.06, bench_target_variance). On the 15 views the residuals that
+remain corner to corner correlate between different views at the same image point (an error
+fixed in the image: the mirror's surface) and repeat at the same board point
+(bench_target_variance: F by point id): errors of the geometry, which no corner image can show,
+and which belong in the model or in a variance component of their own, not in the detector's
+covariance.
+"""
+
+if __name__ == "__main__":
+    main()
