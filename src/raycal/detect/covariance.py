@@ -305,31 +305,29 @@ def blob_autocov(image, flat, lag: int = 3, min_pixels: int = 9) -> np.ndarray |
     keep = size >= min_pixels
     keep[0] = False
     lab = np.where(keep[lab], lab, 0)
-    h, w = lab.shape
     on = lab > 0
     if int(np.count_nonzero(on)) < 500:
         return None
     mean = np.bincount(lab.ravel(), weights=f.ravel(), minlength=nlab) / np.maximum(size, 1.0)
     e = np.where(on, f - mean[lab], 0.0)
     lags = [(dy, dx) for dy in range(0, lag + 1) for dx in range(-lag, lag + 1) if dy > 0 or dx >= 0]
-    pad = lag
-    lp = np.pad(lab, pad)
-    ep = np.pad(e, pad)
-    cnt = np.zeros((h, w, len(lags)))
+    lp = np.pad(lab, lag)
+    ep = np.pad(e, lag)
+    iy, ix = np.nonzero(on)
+    b = lab[iy, ix]
+    e0 = e[iy, ix]
+    r = np.zeros((len(iy), len(lags)))               # per flat pixel: partners at lag ±d
     emp = np.zeros(len(lags))
     for k, (dy, dx) in enumerate(lags):
         if dy == 0 and dx == 0:
-            cnt[..., k] = on
-            emp[k] = float(np.sum(e * e))
+            r[:, k] = 1.0
+            emp[k] = float(np.sum(e0 * e0))
             continue
         for sgn in (1, -1):
-            sl = (slice(pad + sgn * dy, pad + sgn * dy + h), slice(pad + sgn * dx, pad + sgn * dx + w))
-            same = on & (lp[sl] == lab)
-            cnt[..., k] += same
-            emp[k] += float(np.sum(np.where(same, e * ep[sl], 0.0)))
-    iy, ix = np.nonzero(on)
-    r = cnt[iy, ix]                                   # (pixels, lags)
-    b = lab[iy, ix]
+            yy, xx = iy + lag + sgn * dy, ix + lag + sgn * dx
+            same = lp[yy, xx] == b
+            r[:, k] += same
+            emp[k] += float(np.sum(e0[same] * ep[yy[same], xx[same]]))
     n = size[b]
     tot = np.zeros((nlab, len(lags)))
     np.add.at(tot, b, r)
