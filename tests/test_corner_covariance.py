@@ -271,8 +271,8 @@ def _board_frame_residuals(obs, res):
 # views): scaramuzza+ff, with its own σ̂0 (its weighted residuals over its effective redundancy,
 # the field's 40 / 228 effective parameters subtracted, tests/test_ff_sigma0.py), has σ̂0 6.28 /
 # 6.32 and is still systematic (p = 2e-6 / 0.02, with the field counted as known: an
-# optimistic test); the surface model passes the test on the subset (p = 0.9999, RMS 0.065 px)
-# with σ̂0 8.06 over its effective redundancy (with the white fallback). The corner-to-corner
+# optimistic test); the surface model passes the test on the subset (p = 1, RMS 0.062 px)
+# with σ̂0 9.56 over its effective redundancy (8.06 with the white fallback). The corner-to-corner
 # residuals are 2.3× the detector's prediction with the board's error estimated (4.2× on the 15
 # views), but the corner images do not show why (bench_detcov_diagnostics): their misfit is
 # mostly shading (< 0.7 σ of shift), propagating it with its own correlation would add only

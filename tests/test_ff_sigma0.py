@@ -67,8 +67,8 @@ def test_ff_redundancy_counts_the_field_monte_carlo():
 
 
 # measured on the repository subset (bench_ff_sigma0): kannala-brandt on Fisheye2 is systematic
-# by the model-error test (p = 3e-5, σ̂0 1.76), kannala-brandt+ff fits (p = 0.51) with its own
-# σ̂0 1.46. (scaramuzza+ff on MiniOmni stays systematic, p = 4e-5, own σ̂0 5.70: MiniOmni's open
+# by the model-error test (p = 3e-5, σ̂0 1.76), kannala-brandt+ff fits (p = 0.85) with its own
+# σ̂0 1.46. (scaramuzza+ff on MiniOmni stays systematic, p = 2e-6, own σ̂0 6.28: MiniOmni's open
 # case is test_corner_covariance.py::test_real_sigma0[MiniOmni].)
 def test_real_fisheye2_ff_fits_with_sigma0_in_band(real_data):
     """Done-when on Fisheye2, with a model that fits: kannala-brandt leaves a systematic field
