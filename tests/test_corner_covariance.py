@@ -64,6 +64,71 @@ def test_correlated_noise_monte_carlo():
     assert tr(emp) / tr(white) > 3.0, tr(emp) / tr(white)
 
 
+# ---------------------------------------------------------------- small squares, correlated noise
+def _small_square_views(blur, noise, spacing, n, seed=0):
+    """Rendered 7×11 boards through the conic catadioptric preset (12–14 px squares, sheared and
+    curved as on the OCamCalib MiniOmni images) with JPEG-like correlated noise (white noise
+    through a 1 px Gaussian, σ = ``noise`` grey levels): (image, exact corner pixels)."""
+    from raycal.sim import presets
+    cam = presets.camera("thesis-conic-catadioptric")
+    tgt = targets.chessboard(7, 11, spacing)
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        ang = rng.uniform(0, 2 * np.pi)
+        px = (512 + 190 * np.cos(ang), 384 + 190 * np.sin(ang))
+        rv, tv = facing_pose(cam, px, 0.9, tgt, rng.normal(0, 0.2, 2), rng.uniform(-0.5, 0.5))
+        res = render_view(cam, tgt, rv, tv, blur_sigma=blur, noise_sigma=0.0)
+        nz = cv2.GaussianBlur(rng.normal(0, 1, res.image.shape), (0, 0), 1.0) / 0.2821
+        img = np.clip(np.round(res.image + noise * nz), 0, 255).astype(np.uint8)
+        out.append((img, res.pixels))
+    return out
+
+
+def test_small_square_noise_autocov():
+    """On squares too small for the flat margin of noise_autocov (none left 5 px from every
+    edge) the blob estimate recovers the truth of the rendered correlated noise: lag-0 within
+    15 % and the summed autocovariance (the low-frequency power that moves a corner) within 20 %
+    (truth: σ² exp(−|d|²/4), a 1 px Gaussian twice; the white fallback had 1/50 of that sum)."""
+    from raycal.detect.covariance import small_square_autocov
+    img, _ = _small_square_views(1.0, 2.0, 0.06, 1)[0]
+    det = detect_chessboard(img, 7, 11, mirrored=True)
+    assert det is not None
+    g = np.full((77, 2), np.nan)
+    g[det.ids] = det.pixels
+    g = g.reshape(11, 7, 2)
+    outline = np.concatenate([g[0], g[1:, -1], g[-1, ::-1], g[-2:0:-1, 0]])
+    mask = np.zeros(img.shape, np.uint8)
+    cv2.fillPoly(mask, [np.round(outline).astype(np.int32).reshape(-1, 1, 2)], 1)
+    from raycal.detect.covariance import noise_autocov
+    assert noise_autocov(img.astype(float), mask.astype(bool)) is None      # the old path: white
+    c = small_square_autocov(img.astype(float), mask.astype(bool))
+    d = np.arange(-3, 4)
+    truth = 4.0 * np.exp(-(d[:, None] ** 2 + d[None] ** 2) / 4.0)
+    assert abs(c[3, 3] / truth[3, 3] - 1) < 0.15, c[3, 3]
+    assert abs(c.sum() / truth.sum() - 1) < 0.2, (c.sum(), truth.sum())
+
+
+@pytest.mark.parametrize("blur, noise, spacing", [(1.0, 2.0, 0.06), (1.0, 3.0, 0.05)])
+def test_small_square_mahalanobis(blur, noise, spacing):
+    """Small, sheared, curved squares (the catadioptric render above, 12–14 px) with correlated
+    noise: the mean squared Mahalanobis error of the detected corners against the exact
+    projections is in the issue's [1.6, 2.6] band (ideal 2, χ² with 2 degrees of freedom).
+    Measured before the blob estimate, with the white fallback at the Laplacian noise level:
+    4.84 and 6.04 (optimistic)."""
+    from scipy.spatial import cKDTree
+    m2 = []
+    for img, truth in _small_square_views(blur, noise, spacing, 5):
+        det = detect_chessboard(img, 7, 11, mirrored=True)
+        if det is None:
+            continue
+        _, j = cKDTree(truth).query(det.pixels)       # 7 + 11 even: the 180° ids are ambiguous
+        m2.append(mahalanobis2(det.pixels - truth[j], det.cov_px))
+    assert len(m2) >= 4
+    m2 = np.concatenate(m2)
+    assert 1.6 <= m2.mean() <= 2.6, m2.mean()
+
+
 # ---------------------------------------------------------------- rendered boards: truth
 def _cases():
     from raycal.sim import presets
@@ -189,10 +254,11 @@ def _board_frame_residuals(obs, res):
 
 # measured on the repository subset (pinhole / kannala-brandt / scaramuzza) with the default
 # board-warp estimation (--warp auto) and the target points' σ estimated where the residuals
-# repeat at the same board point: σ̂0 1.95 / 1.69 / 3.55; the pixel group alone 2.17 / 1.69 /
-# 4.43; estimated target σ 0.077 ± 0.004 mm / not estimated (F = 1.58, p = 0.00102 ≥ 0.001) /
-# 0.99 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.69 / 7.11 (4.13 / 2.24 /
-# 7.41 also without the warp: Fisheye2's board sags by 0.36 / 0.92 mm, x / y).
+# repeat at the same board point: σ̂0 1.95 / 1.76 / 4.06; the pixel group alone 2.17 / 1.76 /
+# 5.08; estimated target σ 0.077 ± 0.004 mm / not estimated (F = 1.47, p = 0.0046 ≥ 0.001) /
+# 1.01 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.76 / 8.06 (MiniOmni since
+# its squares' noise is measured, small_square_autocov: 3.55 / 4.43 / 7.11 with the white
+# fallback; 4.13 / 2.24 / 7.41 also without the warp: Fisheye2's board sags by 0.36 / 0.92 mm).
 # OpenCV left: the pixel group's excess is corner-to-corner (second differences of the residuals
 # along the rows and columns, which cancel any smooth model or pose error, are 2.6× and 2.0× the
 # detector's prediction in left01 / left04, the two images with the smallest predicted σ, and
@@ -203,18 +269,23 @@ def _board_frame_residuals(obs, res):
 # model-error test (p ≈ 0), so the VCE takes a model error common to the four similar views for
 # the board's. No model both fits and brings σ̂0 under 2 (bench_ff_sigma0, subset / full 15
 # views): scaramuzza+ff, with its own σ̂0 (its weighted residuals over its effective redundancy,
-# the field's 40 / 227 effective parameters subtracted, tests/test_ff_sigma0.py), has σ̂0 5.70 /
-# 6.02 and is still systematic (p = 4e-5 / 4e-8, with the field counted as known: an
-# optimistic test); the surface model passes the test on the subset (p = 0.9999, RMS 0.065 px)
-# with σ̂0 8.06 over its effective redundancy. The corner-to-corner residuals are 2.3–2.5× the
-# detector's prediction even with the board's error estimated: the detector's covariance is too
-# small on MiniOmni, which no lens model (a smooth field) can take up.
-_REAL_OPEN = {"MiniOmni": "measured σ̂0 3.55 (pixel group 4.43): scaramuzza does not fit "
-                          "MiniOmni (model-error test), its misfit read as a 0.99 mm board error; "
-                          "scaramuzza+ff's own σ̂0 5.70 (still systematic), surface 8.06"}
+# the field's 40 / 228 effective parameters subtracted, tests/test_ff_sigma0.py), has σ̂0 6.28 /
+# 6.32 and is still systematic (p = 2e-6 / 0.02, with the field counted as known: an
+# optimistic test); the surface model passes the test on the subset (p = 1, RMS 0.062 px)
+# with σ̂0 9.56 over its effective redundancy (8.06 with the white fallback). The corner-to-corner
+# residuals are 2.3× the detector's prediction with the board's error estimated (4.2× on the 15
+# views), but the corner images do not show why (bench_detcov_diagnostics): their misfit is
+# mostly shading (< 0.7 σ of shift), propagating it with its own correlation would add only
+# 1.3–2× in variance (and 2–8× on Fisheye2, where the covariances are honest), and what remains
+# correlates between views at the same image point (the mirror's surface) and repeats at the
+# same board point: errors of the geometry, not of the detection.
+_REAL_OPEN = {"MiniOmni": "measured σ̂0 4.06 (pixel group 5.08): scaramuzza does not fit "
+                          "MiniOmni (model-error test), its misfit read as a 1.0 mm board error; "
+                          "scaramuzza+ff's own σ̂0 6.28 (still systematic); the corner-to-corner "
+                          "excess is fixed in the image and on the board (geometry)"}
 _PIXEL_OPEN = {"opencv-left": "pixel group σ̂0 2.17: the detector's covariance is too small on "
                               "left01 / left04 (corner-to-corner residuals 2.6× / 2.0× predicted)",
-               "MiniOmni": "pixel group σ̂0 4.43: scaramuzza does not fit MiniOmni"}
+               "MiniOmni": "pixel group σ̂0 5.08: scaramuzza does not fit MiniOmni"}
 
 
 @pytest.mark.parametrize("camera", ["opencv-left", "Fisheye2", "MiniOmni"])
