@@ -214,25 +214,62 @@ def _central(obs, start, frames, cfg, loss, loss_scale, reject, outlier_p, max_i
     target = prob_c.ctrl0.copy()
     w_dir, shrink = prior_weights(prob_c, out_c, target, _s2(out_c), ("directions",))
     cov_data = out_c.ctrl_cov
+    # the covariance of the estimate shrunk toward the start, the start's own scatter included
+    # (ba.start_aware_covariance); without the start's span: the data's (see cov_note)
+    span, cov_note = _start_span(pm, surf0)
     if np.any(w_dir > 0):
         prob_c, out_c = _run_ba(surf0.with_params(out_c.ctrl.reshape(-1)), views,
                                 *_poses(out_c, R0, t0), ref, True, cfg, loss, loss_scale,
-                                reject, outlier_p, max_iter, progress, prior=(target, w_dir))
+                                reject, outlier_p, max_iter, progress, prior=(target, w_dir),
+                                span=span)
+    elif span is not None and len(prob_c.prior_cols):
+        # no shrinkage, but the unsupported control points' prior is centred on the start too:
+        # the same adjustment (warm-started at its minimum) for the covariance only
+        import dataclasses
+        _, o2 = _run_ba(surf0.with_params(out_c.ctrl.reshape(-1)), views,
+                        *_poses(out_c, R0, t0), ref, True, cfg, loss, loss_scale, reject,
+                        outlier_p, max_iter, progress, prior=(target, w_dir), span=span)
+        out_c = dataclasses.replace(out_c, ctrl_cov=o2.ctrl_cov)
+    if span is None:
+        out_c = _data_covariance(out_c, cov_data)
     if log:
         log(f"surface ({pm.kind} start): prior toward the start, " + ", ".join(
             f"{g} τ {v['tau']:.3g} ({v['data_dims']:.0f} of {v['dims']} dims data-determined)"
             for g, v in shrink.items() if isinstance(v, dict)))
     return dict(start=start, pm=pm, use=use, idx=idx, stats=stats, surf0=surf0, views=views,
                 R0=R0, t0=t0, frames_of=frames_of, ref=ref, prob_c=prob_c, out_c=out_c,
-                target=target, w_dir=w_dir, shrink=shrink, grid=(nv, nu), cov_data=cov_data)
+                target=target, w_dir=w_dir, shrink=shrink, grid=(nv, nu), cov_note=cov_note)
+
+
+def _start_span(pm, surf0):
+    """The start's span on the control points (:mod:`.start_span`) and a note on the covariance
+    reported, or ``(None, note)`` when the start model cannot be differentiated."""
+    from .start_span import start_span
+    try:
+        F, names = start_span(pm, surf0, central=True)
+    except ValueError as e:
+        return None, (f"the data's (the unregularised adjustment's; pessimistic where the prior "
+                      f"holds the surface at its start): {e}")
+    return F, (f"the estimate's shrunk toward the start, the start's scatter included "
+               f"({pm.kind}: {', '.join(names)})")
+
+
+def _data_covariance(out, cov_data):
+    """``out`` with the data's control covariance (the unregularised adjustment's): where the
+    start's scatter cannot be propagated, the posterior given the start would claim a
+    certainty nothing measured; the data's covariance errs on the safe side."""
+    import dataclasses
+    return out if cov_data is None else dataclasses.replace(out, ctrl_cov=cov_data)
 
 
 def _run_ba(surf, views, R0, t0, ref, central, cfg, loss, loss_scale, reject, outlier_p,
-            max_iter, progress, prior=None):
+            max_iter, progress, prior=None, span=None):
     prob = _ba.SurfaceBA(surf, views, R0, t0, central=central, ref_view=ref,
                          min_support=cfg["min_support"], prior_sigma=cfg["prior_sigma"])
     if prior is not None:
         prob.set_prior(*prior)
+    if span is not None:
+        prob.set_start_span(span)
     out = _ba.adjust(prob, loss=loss, loss_scale=loss_scale, reject=reject,
                      outlier_p=outlier_p, max_iter=max_iter, progress=progress)
     return prob, out
@@ -597,12 +634,12 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
             test, noncentral = _central_test(prob_c, out_c, prob_n, out_n)
             chosen = not noncentral
     prob, out = runs[chosen]
-    if chosen and B["cov_data"] is not None:
-        # the covariance reported is the data's alone (the unregularised adjustment's): the
-        # posterior given the start omits the start's own uncertainty, and where the prior
-        # holds the surface at the start it would claim a certainty nothing measured
-        import dataclasses
-        out = dataclasses.replace(out, ctrl_cov=B["cov_data"])
+    # the control covariance: central, that of the estimate shrunk toward the start with the
+    # start's own scatter (_central); non-central, the sandwich with the prior's centre given
+    # (the start's scatter is not propagated through the moments' prior and the axial start)
+    cov_note = B["cov_note"] if chosen else (
+        "the non-central adjustment's with the prior's centre (the start) taken as given: the "
+        "start's own scatter is not included (optimistic where the prior holds the surface)")
     out = _align_frame(out, surf0, pm, views, chosen)
     if cfg["mirror"]:
         # planar boards fix the camera only up to a reflection; a camera seeing the world
@@ -677,7 +714,8 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
     info = {"start": table, "grid": stats, "prior_toward_start": shrink, "central_test": test, "noncentral_start": ncs,
             "axial_start": axial_info, "iterations": out.iterations,
             "history": out.history, "ba_rms_px": float(np.sqrt(pe_ssq / n_in)),
-            "regularised": out.regularised, "reference_view": int(idx[ref])}
+            "regularised": out.regularised, "reference_view": int(idx[ref]),
+            "covariance": cov_note}
     if n_reg:
         info["note"] = (f"{n_reg} of {nu * nv} control points have (almost) no corners in "
                         "their support and are held near the start model by a prior")

@@ -23,7 +23,10 @@ plain least-squares polish). Control points whose support holds fewer than ``min
 corners, or corners of one view only, get a prior ``P = P_init`` with σ ``prior_sigma``
 (reported, never silent). Covariances: the control points' (dense over the free coordinates)
 and the pose blocks of ``σ0² H⁻¹ (H − Λ) H⁻¹`` (``Λ`` the prior: the scatter over noise draws
-with the prior's centre given; :data:`SANDWICH`), by the Schur complement ``S``.
+with the prior's centre given; :data:`SANDWICH`), by the Schur complement ``S``; when the
+prior's centre is a start fitted to the same data (``set_start_span``), the control block is
+that of the shrunk estimate with the start's scatter (:func:`start_aware_covariance`; the pose
+blocks stay the sandwich's).
 """
 from __future__ import annotations
 
@@ -147,6 +150,7 @@ class SurfaceBA:
         self.pose_col = np.full((self.V, 6), -1)
         self.pose_col[pose_free] = self.ncf + np.arange(int(pose_free.sum()))
         self.n = self.ncf + int(pose_free.sum())
+        self.start_span = None
 
     # -- evaluation ------------------------------------------------------------------------
     def evaluate(self, ctrl, R, t, jac=False, whiten=True, Jqi=None):
@@ -368,6 +372,13 @@ class SurfaceBA:
         self.prior_w = w[pf]
         self.prior_target = np.asarray(target, float).reshape(self.ctrl0.shape)
 
+    def set_start_span(self, F):
+        """Hook: the prior's centre is the start model's surface, itself fitted to these data;
+        ``F (nv·nu·6, k)`` spans its scatter (:func:`.start_span.start_span`). The control
+        covariance is then :func:`start_aware_covariance` (``None``: the sandwich, the prior's
+        centre taken as given)."""
+        self.start_span = None if F is None else np.asarray(F, float)
+
 
 def _robust(norm2, kind, c, sigma):
     s = norm2 / sigma ** 2
@@ -440,7 +451,39 @@ class _Factor:
         return 0.5 * (X + X.T)
 
 
-def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True):
+def start_aware_covariance(S, Sinv, prior_cols, prior_w, F):
+    """Control block of the covariance (cost units; × σ0²) of the estimate shrunk toward a
+    start that was fitted to the same data. ``S``: the reduced normal matrix with the prior
+    (poses eliminated), ``Sinv`` its inverse, the prior ``W`` diagonal on ``prior_cols``
+    (weights ``prior_w``), ``F (ncf, k)`` the span of the start's scatter (its parameters and the
+    frame rotation, free columns, tangent to the parameterisation constraints).
+
+    Linearised, ``θ̂ = H⁻¹ (Jᵀε + W δ_s)`` (``H = A + W``, ``A`` the data's normal matrix);
+    the start is the least-squares fit of the same data within the span, ``δ_s = F (FᵀAF)⁻¹ FᵀJᵀε``,
+    so ``Cov(δ_s) = Σ_s = F (FᵀAF)⁻¹ Fᵀ`` and ``Cov(Jᵀε, δ_s) = A Σ_s`` (the start model nested
+    in the surface: Hausman's ``Cov(θ_d − θ_s, θ_s) = 0``), and
+    ``Cov(θ̂) = Σ_s + H⁻¹ (A − A Σ_s A) H⁻¹ = Σ_s + K (Σ_d − Σ_s) Kᵀ`` (``K = H⁻¹A``). Every
+    pose column lies in the span (a start moves the boards as freely), so in the control block
+    ``FᵀAF → Fᵀ S_A F`` with ``S_A = S − W`` (the poses' Schur complement of ``A``) and
+    ``H⁻¹ A F → S⁻¹ S_A F = F − S⁻¹ W F``: no pose block is formed. Undeterminable
+    combinations of ``F`` (eigenvalues of ``Fᵀ S_A F`` below 1e-12 of the largest) are left
+    out of ``Σ_s``."""
+    pc = np.asarray(prior_cols, int)
+    pw = np.broadcast_to(np.asarray(prior_w, dtype=np.float64), (len(pc),))
+    WF = np.zeros_like(F)
+    WF[pc] = pw[:, None] * F[pc]
+    SAF = np.asarray(S @ F) - WF
+    M = F.T @ SAF
+    w, U = np.linalg.eigh(0.5 * (M + M.T))
+    keep = w > 1e-12 * max(w.max(), 0.0)
+    Uk = U[:, keep] / np.sqrt(w[keep])                      # Minv = Uk Ukᵀ
+    FU = F @ Uk
+    YU = (F - Sinv @ WF) @ Uk
+    C = Sinv - (Sinv[:, pc] * pw) @ Sinv[pc, :] + FU @ FU.T - YU @ YU.T
+    return 0.5 * (C + C.T)
+
+
+def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True, span=None):
     """Solve ``H x = b`` by eliminating the pose blocks (block-diagonal 6×6 after the gauge).
     With ``want_cov`` also returns ``S⁻¹`` (control block of ``H⁻¹``, dense) and the pose blocks
     of ``H⁻¹`` as a list of ``(columns in Hpp, block)`` per view (``None`` for a view without
@@ -474,6 +517,9 @@ def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True):
     held = float(np.sum(pw * np.diag(Sinv)[pc_])) if len(pc_) else 0.0
     if not sandwich:
         pc_ = np.zeros(0, int)
+    Sstart = None
+    if span is not None and sandwich:
+        Sstart = start_aware_covariance(S, Sinv, pc_, pw, span)
     if len(pc_):
         # H⁻¹ Λ H⁻¹ (Λ lives in the control block): control part S⁻¹ Λ S⁻¹, pose part M Λ Mᵀ
         Sinv = Sinv - (Sinv[:, pc_] * pw) @ Sinv[pc_, :]
@@ -491,7 +537,7 @@ def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True):
             Mp = M[cols][:, pc_]
             blk = blk - (Mp * pw) @ Mp.T
         pose_blocks.append((cols, blk))
-    return x, Sinv, pose_blocks, held
+    return x, (Sinv if Sstart is None else Sstart), pose_blocks, held
 
 
 #: report the covariance of the estimate over noise draws with the prior's centre given,
@@ -671,12 +717,21 @@ def _adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outli
         pin[c] = 1.0
     H = H + sp.diags(pin)
     n_obs = 2 * int(use.sum())
+    span = None
+    if prob.start_span is not None:
+        # the start's span in the free columns, tangent to the parameterisation constraints
+        # (norm_rows), so that it carries no weight of theirs (start_aware_covariance)
+        span = prob.start_span[prob.free_flat]
+        Jc = Jn[:, :prob.ncf]
+        span = span - Jc.T @ np.asarray(spla.spsolve((Jc @ Jc.T).tocsc(), Jc @ span)).reshape(
+            -1, span.shape[1])
     # the prior's share of the free parameters: tr(W H⁻¹) over the control block (1 per
     # coordinate a stiff prior holds, 0 where the data dominate); minus the pinned views and the
     # parameterisation constraints (norm_rows: 1 per control point, 2 non-central) of the
     # control points no prior holds
     _, Sinv, pblocks, held = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True,
-                                          prior=(prob.prior_cols, prob.prior_w), sandwich=SANDWICH)
+                                          prior=(prob.prior_cols, prob.prior_w), sandwich=SANDWICH,
+                                          span=span)
     n_eff = prob.n - int(pin.sum()) - held
     n_con = (1 if prob.central else 2) * int((~prob.regularised).sum())
     n_free = n_eff - n_con

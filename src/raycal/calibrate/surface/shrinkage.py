@@ -17,9 +17,12 @@ with no tuned constant. The directions the parameterisation fixes (each control 
 and the control points the hard prior of :mod:`.ba` holds (no data in their support) are left
 out of the estimate: there ``δ̂`` is 0 by construction, not by agreement with the start.
 
-The central surface reports the data's covariance (the unregularised adjustment's), not the
-posterior's: the posterior given the start omits the start's own uncertainty and, where the
-prior holds the surface at the start (τ = 0), would claim a certainty nothing measured.
+The covariance reported is neither the posterior's (given the start, it would omit the start's
+own scatter and, where the prior holds the surface at the start, claim a certainty nothing
+measured) nor the data's alone (the unregularised adjustment's: far too large where the
+estimate sits at a start that ~10 parameters determine): for the central surface it is the
+frequentist covariance of the shrunk estimate, the start's scatter included
+(:func:`.ba.start_aware_covariance`, the span from :mod:`.start_span`).
 """
 from __future__ import annotations
 
