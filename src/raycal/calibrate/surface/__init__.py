@@ -247,7 +247,7 @@ def _start_span(pm, surf0):
     from .start_span import start_span
     try:
         F, names = start_span(pm, surf0, central=True)
-    except ValueError as e:
+    except (ValueError, InputError, np.linalg.LinAlgError) as e:
         return None, (f"the data's (the unregularised adjustment's; pessimistic where the prior "
                       f"holds the surface at its start): {e}")
     return F, (f"the estimate's shrunk toward the start, the start's scatter included "

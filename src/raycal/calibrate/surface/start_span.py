@@ -27,7 +27,9 @@ def start_span(pm, surf0, central=True):
     ``pm.covariance``; every parameter when it has none) and the three frame rotations;
     ``surf0``: ``pm`` converted to the grid (:meth:`SurfaceModel.from_model`), whose region,
     spacing and control grid are reused. ``central``: the moments' rows are zero (a central
-    surface holds them at 0). Raises ``ValueError`` when ``pm`` has no parameter vector."""
+    surface holds them at 0). Raises ``ValueError`` when ``pm`` has no parameter vector or its
+    conversion cannot be differentiated (``InputError`` when a perturbed start cannot be
+    converted to the grid)."""
     from ...models.surface import SurfaceModel
     p0 = np.asarray(getattr(pm, "params", None), float)
     if p0.ndim != 1 or p0.size == 0 or not hasattr(pm, "with_params"):
@@ -41,8 +43,10 @@ def start_span(pm, surf0, central=True):
         est = np.arange(p0.size)
         step = 1e-6 * np.maximum(np.abs(p0), 1.0)
     cfg = surf0.config
+    # the mask as the pipeline's start surface (a data grid with invalid rays needs one)
     kw = dict(region=surf0.region, spacing=float(cfg["spacing"]),
-              control=tuple(int(c) for c in cfg["control"]), mask_step=0.0)
+              control=tuple(int(c) for c in cfg["control"]),
+              mask_step=float(cfg.get("mask_step") or 2.0))
     cols, names = [], []
     for j in est:
         h = float(step[j])
