@@ -18,7 +18,8 @@ mapped to pixels by the local derivative of the hit point, as in :mod:`.ba`), st
 and poses, by Levenberg–Marquardt on the dense normal equations (2 + (K+1) + Kz shared
 coefficients and 6 per view; a few hundred unknowns) with a forward-difference Jacobian that
 perturbs each shared coefficient alone and one pose coordinate of every view at once (each
-view's residuals depend on its own pose only).
+view's residuals depend on its own pose only). The fit runs in two stages: first without the
+corners nearest the axis's image (where the central start is furthest off), then with all.
 """
 from __future__ import annotations
 
@@ -34,6 +35,9 @@ Z_DEGREE = 4
 RADIAL_OFFSETS = (0.0, -0.3, -0.15, 0.15, 0.3)
 #: residual (px) of a corner whose ray does not meet its board in front of the camera
 MISS_PX = 50.0
+#: fewest corners beyond the inner radius for a view to take part in fit_axial's first stage
+#: (its pose has 6 unknowns; fewer leave it to the second stage, its start pose held)
+MIN_STAGE1_CORNERS = 6
 
 
 class AxialRays(CameraModel):
@@ -140,6 +144,7 @@ def fit_axial(views, start_model, R0, t0, image_size, max_nfev=400, centre=None,
     # beyond the innermost tenth of the corners' radii only
     r_lo = float(np.percentile(r, 10))
     sel = r >= r_lo
+    r_all = np.hypot(*(q_all - c).T) / rn
     a0 = np.polynomial.polynomial.polyfit(r[sel], th[sel], THETA_DEGREE)
     b0 = np.zeros(Z_DEGREE)
     ng = 2 + len(a0) + len(b0)
@@ -152,13 +157,13 @@ def fit_axial(views, start_model, R0, t0, image_size, max_nfev=400, centre=None,
         P = x[ng:].reshape(V, 6)
         return cc, a, b, P
 
-    def hits(x, q):
+    def hits(x, q, vo):
         cc, a, b, P = unpack(x)
         L = _rays(q, cc, a, b, rn, phi0)
         d, m = L[:, :3], L[:, 3:]
         F = np.cross(d, m)                       # foot point (|d| = 1)
-        R = so3.exp(P[:, :3])[view_of]
-        t = P[view_of, 3:]
+        R = so3.exp(P[:, :3])[vo]
+        t = P[vo, 3:]
         RT = np.swapaxes(R, 1, 2)
         db = np.einsum("nij,nj->ni", RT, d)
         Fb = np.einsum("nij,nj->ni", RT, F - t)
@@ -167,25 +172,30 @@ def fit_axial(views, start_model, R0, t0, image_size, max_nfev=400, centre=None,
             Xh = Fb[:, :2] + s[:, None] * db[:, :2]
         return Xh, np.all(np.isfinite(Xh), 1) & (s > 0)
 
-    def make_resid(x):
-        """The residual in pixels: the board miss mapped back by the local ``∂X̂/∂q`` of the
-        linearisation point ``x`` (as :mod:`.ba`), so that corners near the axis's image (whose
-        azimuth a tenth of a pixel changes by degrees) weigh what their pixels are worth."""
-        X0, ok0 = hits(x, q_all)
-        h = 0.25
-        Jq = np.stack([(hits(x, q_all + [h, 0.0])[0] - X0) / h,
-                       (hits(x, q_all + [0.0, h])[0] - X0) / h], -1)
-        det = Jq[:, 0, 0] * Jq[:, 1, 1] - Jq[:, 0, 1] * Jq[:, 1, 0]
-        good = ok0 & np.isfinite(det) & (np.abs(det) > 1e-300)
-        Jqi = np.zeros_like(Jq)
-        Jqi[good] = np.linalg.inv(Jq[good])
+    def resid_on(idx):
+        """``make_resid`` over the corners ``idx``: the residual in pixels, the board miss
+        mapped back by the local ``∂X̂/∂q`` of the linearisation point ``x`` (as :mod:`.ba`),
+        so that corners near the axis's image (whose azimuth a tenth of a pixel changes by
+        degrees) weigh what their pixels are worth."""
+        q, X, vo = q_all[idx], X_all[idx], view_of[idx]
 
-        def resid(y):
-            Xh, ok = hits(y, q_all)
-            e = np.einsum("nij,nj->ni", Jqi, np.nan_to_num(Xh - X_all))
-            e[~(ok & good)] = MISS_PX            # a ray that misses its board: a gross residual
-            return e.ravel()
-        return resid
+        def make_resid(x):
+            X0, ok0 = hits(x, q, vo)
+            h = 0.25
+            Jq = np.stack([(hits(x, q + [h, 0.0], vo)[0] - X0) / h,
+                           (hits(x, q + [0.0, h], vo)[0] - X0) / h], -1)
+            det = Jq[:, 0, 0] * Jq[:, 1, 1] - Jq[:, 0, 1] * Jq[:, 1, 0]
+            good = ok0 & np.isfinite(det) & (np.abs(det) > 1e-300)
+            Jqi = np.zeros_like(Jq)
+            Jqi[good] = np.linalg.inv(Jq[good])
+
+            def resid(y):
+                Xh, ok = hits(y, q, vo)
+                e = np.einsum("nij,nj->ni", Jqi, np.nan_to_num(Xh - X))
+                e[~(ok & good)] = MISS_PX        # a ray that misses its board: a gross residual
+                return e.ravel()
+            return resid
+        return make_resid, vo
 
     # starts along the near-gauge: viewpoints on a circle of radius ρ about the axis, boards
     # moved out along their azimuth by ρ (ρ in units of the median board distance)
@@ -210,11 +220,22 @@ def fit_axial(views, start_model, R0, t0, image_size, max_nfev=400, centre=None,
             Ps = xs[ng:].reshape(V, 6)
             Ps[:, 3:] += rho * er - coef[0] * np.array([0.0, 0.0, 1.0])
         runs.append((f, xs))
+    # stage 1 on the corners beyond the innermost tenth of the radii (those the start's θ(r)
+    # was taken from): near the axis's image the central start is wrong by tens of degrees
+    # and a tenth of a pixel turns the azimuth, and from there those corners drag the fit into
+    # a wrong minimum (BENCHMARKS, conic 86 views seed 0: 1.48 px with every corner from the
+    # start, the noise's 0.15 px staged). A view left with too few corners there keeps its
+    # start pose (no residual) until stage 2, which fits every corner from stage 1's minimum.
+    outer = r_all >= r_lo
+    n_out = np.bincount(view_of[outer], minlength=V)
+    stage1 = np.flatnonzero(outer & (n_out[view_of] >= MIN_STAGE1_CORNERS))
+    make_resid1, vo1 = resid_on(stage1)
+    make_resid, _ = resid_on(np.arange(len(q_all)))
     best, screened = None, []
     for f, xs in runs:
-        x, _, nfev = _levenberg_marquardt(make_resid, xs, ng, V, view_of,
+        x, _, nfev = _levenberg_marquardt(make_resid1, xs, ng, V, vo1,
                                           screen_nfev if len(runs) > 1 else max_nfev)
-        e_ = make_resid(x)(x)
+        e_ = make_resid1(x)(x)
         F = float(e_ @ e_)
         screened.append({"offset": f, "rms_px": float(np.sqrt(F / max(len(e_) // 2, 1)))})
         if best is None or F < best[0]:
@@ -222,6 +243,11 @@ def fit_axial(views, start_model, R0, t0, image_size, max_nfev=400, centre=None,
     _, f_best, x, nfev = best
     e0 = make_resid(x0)(x0)
     if len(runs) > 1:
+        x, _, n2 = _levenberg_marquardt(make_resid1, x, ng, V, vo1, max_nfev)
+        nfev += n2
+    e1 = make_resid1(x)(x)
+    rms1 = float(np.sqrt(e1 @ e1 / max(len(e1) // 2, 1)))
+    if len(stage1) < len(q_all):
         x, _, n2 = _levenberg_marquardt(make_resid, x, ng, V, view_of, max_nfev)
         nfev += n2
     cc, a, b, P = unpack(x)
@@ -229,7 +255,9 @@ def fit_axial(views, start_model, R0, t0, image_size, max_nfev=400, centre=None,
     info = {"rms_px_start": float(np.sqrt(np.mean(np.sum(e0.reshape(-1, 2) ** 2, 1)))),
             "rms_px": float(np.sqrt(np.mean(np.sum(e ** 2, 1)))), "nfev": int(nfev),
             "centre_px": cc.tolist(), "theta": a.tolist(), "z": b.tolist(), "rn": rn,
-            "phi0": phi0, "radial_offset": f_best, "screened": screened}
+            "phi0": phi0, "radial_offset": f_best, "screened": screened,
+            "stage1": {"inner_radius_px": r_lo * rn, "corners": int(len(stage1)),
+                       "rms_px": rms1}}
     return AxialRays(cc, a, b, rn, phi0, image_size), so3.exp(P[:, :3]), P[:, 3:], info
 
 
