@@ -45,6 +45,7 @@ from _report import table, write_section  # noqa: E402
 from bench_target_variance import DATA, MODELS, SUBSET, _obs  # noqa: E402
 import raycal.detect.chessboard as cb  # noqa: E402
 import raycal.detect.refine as refine  # noqa: E402
+from raycal.analysis.corner_differences import second_differences  # noqa: E402
 from raycal.calibrate import calibrate  # noqa: E402
 from raycal.detect import detect_chessboard  # noqa: E402
 from raycal.detect.covariance import corner_covariance, noise_sigma  # noqa: E402
@@ -178,30 +179,6 @@ def image_row(path, cols, rows):
             f"{np.sqrt(np.mean(d2 ** 2) / 6) / np.median(sig):.3f}"]
 
 
-def _d2(obs, res):
-    """Second-difference ratio and Var(d2)/Var(d1) of a calibration's residuals."""
-    t = next(iter(obs.targets.values()))
-    cols, rows = int(t.extra["cols"]), int(t.extra["rows"])
-    num = den = a1 = a2 = 0.0
-    n1 = n2 = 0
-    for v, r, inl in zip(obs.views, res.residuals, res.inliers):
-        rr = np.full((rows * cols, 2), np.nan)
-        cc = np.full((rows * cols, 2, 2), np.nan)
-        rr[v.ids] = np.where(np.asarray(inl, bool)[:, None], r, np.nan)
-        cc[v.ids] = v.cov_px
-        rr, cc = rr.reshape(rows, cols, 2), cc.reshape(rows, cols, 2, 2)
-        for g, c in ((rr, cc), (rr.transpose(1, 0, 2), cc.transpose(1, 0, 2, 3))):
-            x2 = g[:, :-2] - 2 * g[:, 1:-1] + g[:, 2:]
-            c2 = c[:, :-2] + 4 * c[:, 1:-1] + c[:, 2:]
-            x1 = g[:, 1:] - g[:, :-1]
-            ok2, ok1 = np.all(np.isfinite(x2), -1), np.all(np.isfinite(x1), -1)
-            num += np.sum(x2[ok2] ** 2)
-            den += np.sum(np.trace(c2[ok2], axis1=1, axis2=2))
-            a2, n2 = a2 + np.sum(x2[ok2] ** 2), n2 + ok2.sum()
-            a1, n1 = a1 + np.sum(x1[ok1] ** 2), n1 + ok1.sum()
-    return np.sqrt(num / den), (a2 / n2) / (a1 / n1)
-
-
 def cross_view(obs, res, h=25.0):
     """Correlation between views of image-high-passed residuals at nearby image points."""
     P, R, V = [], [], []
@@ -243,14 +220,14 @@ def main():
             print(img_rows[-1], flush=True)
         obs = _obs(SUBSET, cam)
         res = calibrate(obs, MODELS[cam])
-        ratio, v21 = _d2(obs, res)
+        ratio, v21 = second_differences(obs, res)
         cal_rows.append(["subset", cam, MODELS[cam], str(len(obs.views)), f"{ratio:.2f}", f"{v21:.2f}", "–", "–"])
         print(cal_rows[-1], flush=True)
     if a.full:
         obs = _obs(DATA, "MiniOmni")
         res = calibrate(obs, "scaramuzza")
         flat = calibrate(obs, "scaramuzza", target_sigma=0.0)
-        ratio, v21 = _d2(obs, res)
+        ratio, v21 = second_differences(obs, res)
         c4, c16 = cross_view(obs, flat)
         cal_rows.append(["full", "MiniOmni", "scaramuzza", str(len(obs.views)), f"{ratio:.2f}", f"{v21:.2f}",
                          f"{c4:.3f}", f"{c16:.3f}"])

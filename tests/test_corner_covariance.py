@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from raycal import targets
+from raycal.analysis.corner_differences import second_differences
 from raycal.calibrate import calibrate
 from raycal.cli.main import main
 from raycal.detect import detect_chessboard, detect_images
@@ -344,22 +345,8 @@ def test_real_excess_is_target_error(real_data):
         F = (ssb / dof1) / (ssw / dof2)
         assert fdist.sf(F, dof1, dof2) < 1e-4, (camera, F)
     obs, res = _real_fit("Fisheye2", real_data)
-    t = next(iter(obs.targets.values()))
-    cols, rows = int(t.extra["cols"]), int(t.extra["rows"])
-    num = den = 0.0
-    for v, r, inl in zip(obs.views, res.residuals, res.inliers):
-        rr = np.full((rows * cols, 2), np.nan)
-        cc = np.full((rows * cols, 2, 2), np.nan)
-        rr[v.ids] = np.where(np.asarray(inl, bool)[:, None], r, np.nan)
-        cc[v.ids] = v.cov_px
-        rr, cc = rr.reshape(rows, cols, 2), cc.reshape(rows, cols, 2, 2)
-        for g, c in ((rr, cc), (rr.transpose(1, 0, 2), cc.transpose(1, 0, 2, 3))):
-            d2 = g[:, :-2] - 2 * g[:, 1:-1] + g[:, 2:]
-            c2 = c[:, :-2] + 4 * c[:, 1:-1] + c[:, 2:]
-            ok = np.all(np.isfinite(d2), -1)
-            num += np.sum(d2[ok] ** 2)
-            den += np.sum(np.trace(c2[ok], axis1=1, axis2=2))
-    assert 0.7 <= np.sqrt(num / den) <= 1.4, np.sqrt(num / den)
+    ratio, _ = second_differences(obs, res)
+    assert 0.7 <= ratio <= 1.4, ratio
 
 
 # ---------------------------------------------------------------- raycal simulate rendering flags
