@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import types
 from pathlib import Path
 
 import cv2
@@ -51,24 +50,6 @@ from raycal.detect import detect_chessboard  # noqa: E402
 from raycal.detect.covariance import corner_covariance, noise_sigma  # noqa: E402
 
 
-def _reference_with_residuals():
-    """The NumPy reference refinement, keeping its final evaluation (residuals, weights,
-    Jacobian, window values) in ``refine_symmetric.last`` (a copy of the module's source with one
-    line added; the detector itself is not changed)."""
-    src = Path(refine.__file__).read_text()
-    key = "    wt, r, jac, (pxi, pyi, qx0, qy0, wx, wy, offs) = evaluate(c, base, quad, rad)\n"
-    assert key in src, "refine.py changed: update the diagnostic hook"
-    src = src.replace(key, key + "    refine_symmetric.last = dict(r=r, wt=wt, jac=jac, kx=kx, ky=ky, c=c.copy(), "
-                      "base=base.copy(), ip=at_px.ravel().take(pyi * w + pxi))\n")
-    mod = types.ModuleType("raycal.detect._refine_diagnostic")
-    mod.__package__ = "raycal.detect"
-    mod.__file__ = refine.__file__
-    sys.modules[mod.__name__] = mod
-    exec(compile(src, refine.__file__, "exec"), mod.__dict__)
-    return mod.refine_symmetric
-
-
-REF = _reference_with_residuals()
 KE = refine.residual_kernel(0.7)
 K2 = np.convolve(KE, KE)
 R2 = (len(K2) - 1) // 2
@@ -110,8 +91,9 @@ def image_row(path, cols, rows):
     ok = np.all(np.isfinite(g.reshape(-1, 2)), 1)
     sn = noise_sigma(img[y0:y1, x0:x1])
     acov = cb.board_noise(f, gl, sn)
-    res = REF(f, gl.reshape(-1, 2)[ok], rad[ok], sigma_n=sn, native=False, want_influence=True)
-    L = REF.last
+    L = {}
+    res = refine.refine_symmetric(f, gl.reshape(-1, 2)[ok], rad[ok], sigma_n=sn, native=False,
+                                  want_influence=True, final=L)
     r, wt, jac, kx, ky, c, base, ip = (L[k] for k in ("r", "wt", "jac", "kx", "ky", "c", "base", "ip"))
     cov = corner_covariance(res.influence, res.sigma_res, acov, dof=res.dof)
     tr = lambda x: np.trace(x, axis1=1, axis2=2)                       # noqa: E731

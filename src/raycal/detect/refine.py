@@ -331,7 +331,8 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
                      interp: str = "bspline", quadratic: bool = True, settle: float = 0.02,
                      inflate: bool = False, want_cov: bool = True,
                      want_influence: bool = False, native: bool | None = None,
-                     acov: np.ndarray | None = None) -> RefineResult:
+                     acov: np.ndarray | None = None,
+                     final: dict | None = None) -> RefineResult:
     """Refine X-junctions at ``pixels (N, 2)`` with per-corner window ``radius (N,)`` (px).
 
     ``image``: 2-D array (grey levels) or a :class:`Prepared` one. The estimator works on the image
@@ -350,6 +351,9 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     the compiled estimator also returns the two sums that :func:`~raycal.detect.covariance.
     corner_covariance` forms from the influence maps (``noise_terms``) instead of the maps
     (``influence`` is then None); ignored by the NumPy implementation.
+    ``final``: a dict filled with the final evaluation (residuals ``r``, weights ``wt``, Jacobian
+    ``jac``, window offsets ``kx, ky``, ``c``, ``base``, the window's image values ``ip``), for
+    diagnostics of the fit; the NumPy estimator only (its default then).
 
     All corners are solved together (vectorised over corners and window pixels; a corner leaves the
     iteration when it has converged). The window of offsets ``k`` around the rounded estimate
@@ -376,7 +380,9 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         return RefineResult(c, np.zeros((0, 2, 2)), np.zeros(0, bool), np.zeros(0), rad)
     rmax = int(np.ceil(rad.max())) if n else 2
     if native is None:
-        native = _native is not None and bspline
+        native = _native is not None and bspline and final is None
+    if native and final is not None:
+        raise ValueError("refine_symmetric: final= needs the NumPy estimator (native=False)")
     if native:
         if _native is None or not bspline:
             raise ValueError("refine_symmetric: the compiled estimator needs raycal.core._detect "
@@ -480,6 +486,9 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
         base[moved] = np.round(c[moved])
     # final evaluation at the solution: residuals, Jacobian, propagation matrix
     wt, r, jac, (pxi, pyi, qx0, qy0, wx, wy, offs) = evaluate(c, base, quad, rad)
+    if final is not None:
+        final.update(r=r, wt=wt, jac=jac, kx=kx, ky=ky, c=c.copy(), base=base.copy(),
+                     ip=at_px.ravel().take(pyi * w + pxi))
     m = np.matmul(jac * wt[:, None, :], jac.transpose(0, 2, 1))
     sc = np.sqrt(np.maximum(np.einsum("nii->ni", m), 1e-300))
     mn = m / sc[:, :, None] / sc[:, None, :]
