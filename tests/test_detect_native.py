@@ -169,3 +169,19 @@ def test_native_noise_sigma_equals_numpy(real_data, monkeypatch):
     fast = [noise_sigma(im) for im in imgs]
     monkeypatch.setattr(cv_mod, "_native", None)
     assert fast == [noise_sigma(im) for im in imgs]
+
+
+def test_final_evaluation_for_diagnostics(real_data):
+    """``final=`` hands out the NumPy estimator's last evaluation, at the returned positions (one
+    residual and weight per window pixel and corner); the compiled estimator refuses it."""
+    gray = _left(real_data, 2)
+    g = _classic_grid(gray)
+    prep = refine.prepare(gray.astype(np.float64))
+    rad = np.clip(0.5 * _local_spacing(g), 2.0, 12.0).ravel()
+    fin = {}
+    a = refine.refine_symmetric(prep, g.reshape(-1, 2), rad, sigma_n=noise_sigma(gray), final=fin)
+    assert np.array_equal(fin["c"], a.pixels)
+    assert fin["r"].shape == fin["wt"].shape == (len(rad), fin["kx"].size)
+    assert np.all(np.isfinite(fin["r"][fin["wt"] > 0]))
+    with pytest.raises(ValueError, match="NumPy"):
+        refine.refine_symmetric(prep, g.reshape(-1, 2), rad, sigma_n=1.0, native=True, final={})
