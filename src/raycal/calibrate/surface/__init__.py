@@ -50,7 +50,8 @@ from ..result import CalibrationResult
 from . import ba as _ba
 from .grid import choose_grid
 from .shrinkage import prior_weights
-from .start import cross_validate_starts, surface_predictive_rms, tied_with_best
+from .start import (cross_validate_starts, rank_surface_cvs, surface_predictive_rms,
+                    tied_with_best)
 
 DEFAULT_INIT = ("kannala-brandt", "scaramuzza", "mei")
 SETTINGS = ("control", "spacing", "central", "init", "method", "min_support", "prior_sigma",
@@ -547,11 +548,11 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
     if not built:
         raise DegenerateError("surface calibration: the adjustment failed from every start ("
                               + "; ".join(fits[i][1].get("surface_error", "") for i in tied) + ")")
-    pick = 0
+    pick, rk = 0, None
     if len(built) > 1:
         # the data cannot rank these starts by prediction: the surfaces built on them are
         # ranked by their own cross-validated prediction error over views
-        scores = []
+        cvs_s = []
         for b in built:
             s0 = b["surf0"]
 
@@ -560,22 +561,34 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
                                                spacing=float(s0.config["spacing"]),
                                                control=tuple(s0.config["control"]),
                                                mask_step=float(s0.config["mask_step"]))
-            cv = surface_predictive_rms(
+            cvs_s.append(surface_predictive_rms(
                 convert, b["views"], *_poses(b["out_c"], b["R0"], b["t0"]), b["w_dir"],
                 b["fold_models"], central=True,
                 min_support=cfg["min_support"], prior_sigma=cfg["prior_sigma"], loss=loss,
-                loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter)
+                loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter))
+        # a held-out point no surface projects is reported, not scored (.start)
+        rk = rank_surface_cvs(cvs_s)
+        for b, cv, sc, ms in zip(built, cvs_s, rk["scores_px"], rk["misses"]):
             row = next(r for r in table if r.get("model") == b["pm"].kind)
-            row["surface_cv_score_px"] = cv.get("score_px")
-            scores.append(cv.get("score_px", np.inf))
+            row["surface_cv_score_px"] = sc if np.isfinite(sc) else None
+            row["surface_cv_misses"] = ms
+            if "error" in cv:
+                row["surface_cv_error"] = cv["error"]
             if log:
-                log(f"surface from {b['pm'].kind}: cross-validated {cv.get('score_px', np.nan):.4f} px")
-        pick = int(np.argmin(scores))
+                log(f"surface from {b['pm'].kind}: cross-validated {sc:.4f} px"
+                    + (f" ({ms} held-out points it cannot project)" if ms else ""))
+        for _, row in fits:
+            row["surface_cv_note"] = rk["note"]
+        if log:
+            log("surface cross-validation: " + rk["note"])
+        pick = rk["pick"]
     rule = ("the only start" if len(fits) == 1 else
             "lowest training RMS (cross-validation impossible)" if "cv_score_px" not in fits[0][1]
             else "cross-validated prediction error over views" if len(built) == 1 else
             "starts tied on prediction (one-standard-error rule): the surface's own "
             "cross-validated prediction error")
+    if len(built) > 1 and not rk["ranked"]:
+        rule += f" — which cannot rank them either; kept {built[pick]['pm'].kind}"
     for _, row in fits:
         row["chosen_by"] = rule
     B = built[pick]

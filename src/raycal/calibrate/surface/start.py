@@ -41,23 +41,28 @@ def view_folds(n_views: int, k: int) -> list[np.ndarray]:
     return [np.arange(j, n_views, k) for j in range(k)]
 
 
-def held_out_residuals(model, views) -> tuple[float, int, int]:
+def held_out_points(model, views) -> list[np.ndarray]:
     """The held-out protocol of ``raycal evaluate`` on ``views`` (``(X, pixels)`` each): every
-    view posed from its own points with ``model`` fixed. Returns ``(sum of squared residuals,
-    points with a finite residual, points missed)`` — a view that cannot be posed misses all
-    its points."""
-    ssq, n, bad = 0.0, 0, 0
+    view posed from its own points with ``model`` fixed. Per view the squared residual of each
+    point, NaN where the model cannot project the point or pose the view."""
+    out = []
     for X, q in views:
         try:
             _, _, r = estimate_pose(model, X, q)
         except (DegenerateError, np.linalg.LinAlgError):
-            bad += len(q)
+            out.append(np.full(len(q), np.nan))
             continue
-        fin = np.all(np.isfinite(r), 1)
-        ssq += float(np.sum(r[fin] ** 2))
-        n += int(fin.sum())
-        bad += int((~fin).sum())
-    return ssq, n, bad
+        r = np.asarray(r, float)
+        out.append(np.where(np.all(np.isfinite(r), 1), np.sum(r ** 2, 1), np.nan))
+    return out
+
+
+def held_out_residuals(model, views) -> tuple[float, int, int]:
+    """:func:`held_out_points` pooled: ``(sum of squared residuals, points with a finite
+    residual, points missed)`` — a view that cannot be posed misses all its points."""
+    sq = np.concatenate([np.zeros(0)] + held_out_points(model, views))
+    fin = np.isfinite(sq)
+    return float(sq[fin].sum()), int(fin.sum()), int((~fin).sum())
 
 
 def _fold(test, ssq, n, bad, miss2) -> dict:
@@ -207,15 +212,15 @@ def surface_predictive_rms(convert, views, R, t, weights, fold_models, *, centra
     views (``fold_models``, from :func:`predictive_rms`) is converted to the surface grid
     (``convert(model)``) and the adjustment (:mod:`.ba`) with the prior toward it (strength
     ``weights``, :mod:`.shrinkage`) is repeated on those views from the poses ``R, t`` (plane
-    frames); each held-out view is posed from its own points. Refitting the start per fold
+    frames); each held-out view is posed from its own points. A point the surface cannot project (or
+    a view it cannot pose) is counted in ``misses`` / ``missed_views``, not in ``score_px`` (the
+    RMS of the projected points); :func:`rank_surface_cvs` compares surfaces with the misses. Refitting the start per fold
     matters: a surface held at a start fitted on every view would predict a held-out view with
     what it saw. ``views``: ``(X_plane, pixels, cov)`` as the adjustment takes them."""
     from . import ba as _ba
     V = len(views)
     k = min(V, MAX_FOLDS)
-    ssq = pen = 0.0
-    n = n_all = 0
-    folds = []
+    ssq, n, folds, missed, miss2 = 0.0, 0, [], {}, 0.0
     if len(fold_models) != k:
         return {"error": "the start's fold refits are missing"}
     for test, mf in zip(view_folds(V, k), fold_models):
@@ -233,18 +238,89 @@ def surface_predictive_rms(convert, views, R, t, weights, fold_models, *, centra
         except (DegenerateError, np.linalg.LinAlgError, RuntimeError, ValueError) as e:
             return {"error": f"surface refit without views {test.tolist()} failed: {e}"}
         m = surf.with_params(out.ctrl.reshape(-1))
-        f_ssq, f_n, f_bad = held_out_residuals(
+        sq = held_out_points(
             m, [(np.concatenate([views[i][0], np.zeros((len(views[i][0]), 1))], 1), views[i][1])
                 for i in test])
-        ssq += f_ssq
-        n += f_n
-        pen += f_ssq + f_bad * miss2
-        n_all += f_n + f_bad
-        folds.append(_fold(test, f_ssq, f_n, f_bad, miss2))
-    return {"score_px": float(np.sqrt(pen / max(n_all, 1))),
+        for i, s_ in zip(test, sq):
+            if np.isnan(s_).any():
+                missed[int(i)] = int(np.isnan(s_).sum())
+        f = np.concatenate(sq)
+        fin = np.isfinite(f)
+        ssq += float(f[fin].sum())
+        n += int(fin.sum())
+        folds.append({"test_views": np.asarray(test).tolist(), "point_sq": sq,
+                      "rms_px": float(np.sqrt(f[fin].mean())) if fin.any() else float("nan"),
+                      "misses": int((~fin).sum()),
+                      "mse_px2": float(f[fin].mean()) if fin.any() else float("nan")})
+    return {"score_px": float(np.sqrt(ssq / n)) if n else float("nan"),
             "rms_px": float(np.sqrt(ssq / n)) if n else float("nan"), "points": n,
-            "misses": n_all - n, "k": k, "folds": folds}
+            "misses": sum(missed.values()), "missed_views": missed, "k": k, "folds": folds,
+            "miss_px2": miss2}
+
+
+def rank_surface_cvs(cvs) -> dict:
+    """Rank surfaces by their cross-validation (:func:`surface_predictive_rms` each, or
+    ``{"error": ...}``) on the held-out points that at least one surface projects and poses.
+    A point that *no* surface can project (outside every grid or mask, a view none can pose)
+    carries no ranking information: it is reported (``excluded``), not scored — counted as a
+    miss by the image diagonal, four border corners of 8 086 scored every surface ≈ 28 px at
+    0.1 px noise and decided nothing. A point only some surfaces miss is evidence against
+    them and costs each a miss by the image diagonal (as :func:`predictive_rms`). Returns ``{"scores_px", "misses", "points", "excluded", "tied",
+    "ranked", "pick", "note"}``: ``tied`` by the one-standard-error rule over folds
+    (:func:`tied_with_best`); ``ranked`` False when no surface could be scored or the data
+    cannot separate the best from another (then ``note`` says so). ``pick``: the lowest score
+    (a tie is reported, not broken by a rule the data do not support)."""
+    C = len(cvs)
+    have = [i for i, cv in enumerate(cvs) if "folds" in cv]
+    scores = [float("inf")] * C
+    misses = [cv.get("misses") for cv in cvs]
+    if not have:
+        return {"scores_px": scores, "misses": misses, "points": 0, "excluded": 0,
+                "tied": list(range(C)), "ranked": False, "pick": 0,
+                "note": "no surface could be cross-validated (" + "; ".join(
+                    cv.get("error", "") for cv in cvs) + "): cannot rank"}
+    k = len(cvs[have[0]]["folds"])
+    sizes = {tuple(tuple(len(x) for x in f["point_sq"]) for f in cvs[i]["folds"]) for i in have}
+    if len(sizes) > 1:
+        for i in have:
+            scores[i] = cvs[i]["score_px"]
+        return {"scores_px": scores, "misses": misses, "points": 0, "excluded": 0,
+                "tied": have, "ranked": False, "pick": have[0],
+                "note": "the surfaces were fitted on different views, their held-out points "
+                        "differ: cannot rank"}
+    fold_mse = np.full((C, k), np.inf)
+    points = excluded = 0
+    pooled = {i: [] for i in have}
+    miss2 = max(cvs[i].get("miss_px2", 0.0) for i in have)
+    for j in range(k):
+        per = [np.concatenate([np.zeros(0)] + list(cvs[i]["folds"][j]["point_sq"]))
+               for i in have]
+        scored = np.any([np.isfinite(p) for p in per], 0)
+        points += int(scored.sum())
+        excluded += int((~scored).sum())
+        for i, p in zip(have, per):
+            e = np.where(np.isfinite(p), p, miss2)[scored]
+            fold_mse[i, j] = float(e.mean()) if len(e) else np.nan
+            pooled[i].append(e)
+    for i in have:
+        a = np.concatenate(pooled[i])
+        scores[i] = float(np.sqrt(a.mean())) if len(a) else float("nan")
+    if not points or not np.all(np.isfinite(fold_mse[have])):
+        return {"scores_px": scores, "misses": misses, "points": points, "excluded": excluded,
+                "tied": have, "ranked": False, "pick": have[0],
+                "note": "no held-out point is projected by any surface: cannot rank"}
+    tied = tied_with_best([{"folds": [{"mse_px2": m} for m in fold_mse[i]]} if i in have
+                           else {} for i in range(C)])
+    pick = min(have, key=lambda i: scores[i])
+    note = (f"scored on {points} held-out points"
+            + (f" ({excluded} that no surface can project: reported, not scored)"
+               if excluded else ""))
+    if len(tied) > 1:
+        note += ("; the surfaces are within one standard error of each other: the data cannot "
+                 "rank them by prediction, the lowest score is kept")
+    return {"scores_px": scores, "misses": misses, "points": points, "excluded": excluded,
+            "tied": tied, "ranked": len(tied) == 1, "pick": pick, "note": note}
 
 
 __all__ = ["predictive_rms", "surface_predictive_rms", "tied_with_best", "view_folds",
-           "MAX_FOLDS", "cross_validate_starts", "in_sample_fold_mse", "cannot_tie"]
+           "MAX_FOLDS", "cross_validate_starts", "rank_surface_cvs", "held_out_points", "in_sample_fold_mse", "cannot_tie"]
