@@ -265,8 +265,8 @@ def rank_surface_cvs(cvs) -> dict:
     carries no ranking information: it is reported (``excluded``), not scored — counted as a
     miss by the image diagonal, four border corners of 8 086 scored every surface ≈ 28 px at
     0.1 px noise and decided nothing. A point only some surfaces miss is evidence against
-    them and costs each a miss by the image diagonal (as :func:`predictive_rms`). Returns ``{"scores_px", "misses", "points", "excluded", "tied",
-    "ranked", "pick", "note"}``: ``tied`` by the one-standard-error rule over folds
+    them and costs each a miss by the image diagonal (as :func:`predictive_rms`). Returns
+    ``{"scores_px", "misses", "points", "excluded", "tied", "ranked", "pick", "note"}``: ``tied`` by the one-standard-error rule over folds
     (:func:`tied_with_best`); ``ranked`` False when no surface could be scored or the data
     cannot separate the best from another (then ``note`` says so). ``pick``: the lowest score
     (a tie is reported, not broken by a rule the data do not support)."""
@@ -285,7 +285,7 @@ def rank_surface_cvs(cvs) -> dict:
         for i in have:
             scores[i] = cvs[i]["score_px"]
         return {"scores_px": scores, "misses": misses, "points": 0, "excluded": 0,
-                "tied": have, "ranked": False, "pick": have[0],
+                "tied": have, "ranked": False, "pick": min(have, key=lambda i: scores[i]),
                 "note": "the surfaces were fitted on different views, their held-out points "
                         "differ: cannot rank"}
     fold_mse = np.full((C, k), np.inf)
