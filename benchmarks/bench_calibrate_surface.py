@@ -298,6 +298,15 @@ def fisheye(seeds, views=114, seed0=0, init=None, cache=None):
 THESIS_CONIC_DEG, THESIS_CONIC_MM = 0.61, 8.34
 
 
+def _print_summary(kind, rows):
+    """One JSON line: seeds run, how many beat the thesis, the worst angle and d_e."""
+    if rows:
+        print(json.dumps({"summary": kind, "seeds": len(rows),
+                          "beats_thesis": int(sum(r["beats_thesis"] for r in rows)),
+                          "deg_max": max(r["surf_deg"] for r in rows),
+                          "de_mm_max": max(r["surf_de_mm"] for r in rows)}), flush=True)
+
+
 def conic(seeds, views=86, seed0=0, init=None, mirror=True):
     """Per seed: the default surface pipeline (``central=auto``) with ``mirror=true`` — planar
     boards fix a camera only up to a reflection and this camera sees the world through one
@@ -337,11 +346,7 @@ def conic(seeds, views=86, seed0=0, init=None, mirror=True):
                          param=best["model"], param_rms=best["rms_px"],
                          control=su.model.metadata["control"], t_surf=ts))
         print(json.dumps(rows[-1]), flush=True)
-    if rows:
-        print(json.dumps({"summary": "conic", "seeds": len(rows),
-                          "beats_thesis": int(sum(r["beats_thesis"] for r in rows)),
-                          "deg_max": max(r["surf_deg"] for r in rows),
-                          "de_mm_max": max(r["surf_de_mm"] for r in rows)}), flush=True)
+    _print_summary("conic", rows)
     return rows
 
 
@@ -461,11 +466,7 @@ def conic_axial(seeds, views=86, seed0=0, cache=None):
                          t_start=st["seconds"], t_axial=ax["seconds"], t_surface=t_ba))
         done.write_text(json.dumps(rows[-1]))
         print(json.dumps(rows[-1]), flush=True)
-    if rows:
-        print(json.dumps({"summary": "conic-axial", "seeds": len(rows),
-                          "beats_thesis": int(sum(r["beats_thesis"] for r in rows)),
-                          "deg_max": max(r["surf_deg"] for r in rows),
-                          "de_mm_max": max(r["surf_de_mm"] for r in rows)}), flush=True)
+    _print_summary("conic-axial", rows)
     return rows
 
 

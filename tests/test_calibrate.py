@@ -291,18 +291,23 @@ def test_batched_planar_initialisation_equals_per_view():
         assert abs(b[2] - a[2]) <= 1e-9 * a[2]
 
 
+def _centre_grid_case():
+    """Six views of the 190° fisheye packed for the planar centre search, four centres (one far
+    outside the image, where the fit has no solution) and the normalising length."""
+    from raycal.calibrate import init as I
+    obs, _ = simulate_views(kb190(), n_views=6, sigma_px=0.1, seed=3)
+    views = [(obs.object_points(v), np.asarray(v.pixels, float)) for v in obs.views]
+    pk = I._PlanarPack(views, [I.plane_frame(X) for X, _ in views])
+    cs = [np.array(c) for c in ([511.5, 383.5], [470.0, 410.0], [560.0, 350.0], [-5e4, -5e4])]
+    return pk, cs, 0.5 * np.hypot(*obs.image_size)
+
+
 def test_centre_grid_in_one_pass_equals_one_centre_at_a_time():
     """The centre search's grid level in one vectorised pass (``_fit_at_centres_planar``) gives
     every centre's polynomial, poses and cost of the one-centre fit (to round-off: the same
     element-wise operations), including a centre where the fit has no solution."""
     from raycal.calibrate import init as I
-    truth = kb190()
-    obs, _ = simulate_views(truth, n_views=6, sigma_px=0.1, seed=3)
-    views = [(obs.object_points(v), np.asarray(v.pixels, float)) for v in obs.views]
-    w, h = obs.image_size
-    N = 0.5 * np.hypot(w, h)
-    pk = I._PlanarPack(views, [I.plane_frame(X) for X, _ in views])
-    cs = [np.array(c) for c in ([511.5, 383.5], [470.0, 410.0], [560.0, 350.0], [-5e4, -5e4])]
+    pk, cs, N = _centre_grid_case()
     batch = I._fit_at_centres_planar(pk, cs, N)
     assert len(batch) == len(cs) and sum(b is not None for b in batch) >= 3
     for c, b in zip(cs, batch):
@@ -377,13 +382,7 @@ def test_joint_stage_of_all_centres_is_that_of_each_centre():
     (``_joint_stage2_all``) gives each centre's polynomial, poses and cost of the centre-by-centre
     reference (``_joint_stage2``) bit for bit, None where that gives None."""
     from raycal.calibrate import init as I
-    truth = kb190()
-    obs, _ = simulate_views(truth, n_views=6, sigma_px=0.1, seed=3)
-    views = [(obs.object_points(v), np.asarray(v.pixels, float)) for v in obs.views]
-    w, h = obs.image_size
-    N = 0.5 * np.hypot(w, h)
-    pk = I._PlanarPack(views, [I.plane_frame(X) for X, _ in views])
-    cs = [np.array(c) for c in ([511.5, 383.5], [470.0, 410.0], [560.0, 350.0], [-5e4, -5e4])]
+    pk, cs, N = _centre_grid_case()
     calls = []
     orig = I._joint_stage2_all
 
