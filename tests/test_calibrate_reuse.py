@@ -29,7 +29,9 @@ def test_nested_calibration_shares_the_init_and_the_result_is_unchanged(real_dat
     # without sharing: every call computes afresh; the same bits
     monkeypatch.setattr(reuse, "once", lambda kind, arrays, extra, compute: compute())
     ref = calibrate(obs, "rational")
-    assert calls == {"init": 4, "scatter": 4}
+    # (per call: one init — the nested pinhole's converged Zhang start needs no generic start —
+    # and three scatters: that pinhole's start test and result check, the rational's check)
+    assert calls == {"init": 3, "scatter": 5}
     assert np.array_equal(res.model.params, ref.model.params)
     assert np.array_equal(res.poses, ref.poses, equal_nan=True)
     assert res.rms_px == ref.rms_px and res.n_outliers == ref.n_outliers

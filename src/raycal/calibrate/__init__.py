@@ -23,7 +23,8 @@ Models that contain the distortion-free pinhole (OpenCV's family and others) als
 from the perspective start OpenCV uses (:mod:`.zhang`: homographies, principal point at the
 image centre, no distortion); the better final fit of the two is kept (:func:`_best_fit`), so a
 fit reaches at least the minimum OpenCV's procedure reaches and the generic start's basin does
-not decide alone. A model that contains a simpler registered one (``nests``: ``rational`` ⊃
+not decide alone. The perspective start is refined first: where it converges to a fit that
+explains the corners to their own scatter (:func:`_settled`), the generic start is not run. A model that contains a simpler registered one (``nests``: ``rational`` ⊃
 ``pinhole`` ⊃ …) also starts from that model's fit (:mod:`.nested`), so it never ends above it.
 
 A name ending in ``+ff`` calibrates the base model and then applies the free-function refinement
@@ -140,6 +141,34 @@ def _best_fit(sols, k):
     return int(np.argmin(scores))
 
 
+def _free_mask(cls, m, fixed):
+    """Mask of the estimated parameters of start model ``m`` (``fixed`` held); an unknown name
+    in ``fixed`` is an :class:`InputError`."""
+    names = m.names()
+    bad = [f for f in fixed if f not in names]
+    if bad:
+        raise InputError(f"--fix {bad}: not parameters of {cls.kind} (parameters: {', '.join(names)})")
+    return np.array([n not in fixed for n in names])
+
+
+def _settled(sol, obs, data, used):
+    """Whether a start's refined fit ``sol`` is one the other starts need not be tried for: it
+    converged (the solver's own test), it is not a broken fit by the result's own checks
+    (:func:`.quality.fit_failure`), and it explains the corners to their own scatter (inlier
+    RMS per coordinate at most the detections' σ, :func:`.quality.detection_scatter`): another
+    basin could then lower the cost by no more than the noise. Otherwise the next start runs."""
+    from .quality import fit_failure
+    if sol is None or isinstance(sol, Exception) or not sol.converged or sol.sigma_known:
+        return False            # (whitened residuals have no pixel scatter to compare with)
+    n_in = int(sum(int(m.sum()) for m, a in zip(sol.inliers, sol.active) if a))
+    n_all = int(sum(len(q) for _, q, _ in data))
+    rms, ref = _fit_rms(sol), _scatter(obs, used)
+    if not (np.isfinite(ref) and rms / np.sqrt(2.0) <= ref):
+        return False
+    return fit_failure(rms_px=rms, n_points=n_in, n_all=n_all, image_size=obs.image_size,
+                       sigma_ref=ref, sigma0=sol.sigma0, sigma_known=sol.sigma_known) is None
+
+
 def _scatter(obs, used):
     """The detections' scatter of the used views (:func:`.quality.detection_scatter`; shared
     with a nested model's calibration: :mod:`.reuse`)."""
@@ -245,30 +274,43 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                               f"calibration needs at least {need} views of the target")
     check_view_geometry(obs, used)
     info = {}
+    opts = dict(loss=loss, loss_scale=loss_scale, outlier_p=outlier_p, reject=reject,
+                max_iter=max_iter, need=need)
+    early = {}                  # start label → its fit, refined before the other starts ran
     if start is None:
         idx = np.flatnonzero(used)
         views = [(data[i][0], data[i][1]) for i in idx]
         starts, err = [], None
-        try:
-            # (shared with a nested model's calibration of the same views: .reuse)
-            poly, P = reuse.once("generic_init", [a for v in views for a in v],
-                                 (tuple(obs.image_size), bool(search_centre)),
-                                 lambda: generic_init(views, obs.image_size,
-                                                      search_centre=search_centre))
-            q_all = np.concatenate([data[i][1] for i in idx])
-            m0, init_rms = fit_model_to_rays(cls, obs.image_size, q_all, poly.rays(q_all),
-                                             centre=poly.c, focal=poly.focal_px, config=config,
-                                             fixed=fixed)
-            starts.append((m0, _expand(P, idx, V), init_rms, "generic"))
-            info["init_centre"] = poly.c.tolist()
-            info["init_focal_px"] = float(poly.focal_px)
-        except DegenerateError as e:
-            err = e
         # the perspective (Zhang) start OpenCV descends from: a model started only from the
         # generic rays can end in another basin (or not be able to take them at all)
         ps = perspective_start(cls, views, obs.image_size, config=config, fixed=fixed)
         if ps is not None:
-            starts.append((ps[0], _expand(ps[1], idx, V), ps[2], "perspective"))
+            ps = (ps[0], _expand(ps[1], idx, V), ps[2], "perspective")
+            try:
+                early["perspective"] = _refine(obs, data, used.copy(), ps[0], ps[1],
+                                               _free_mask(cls, ps[0], fixed), posed=True, **opts)
+            except DegenerateError as e:   # reported in the starts' order below
+                early["perspective"] = e
+        # the generic start: the fallback where the perspective one does not converge to a fit
+        # (a model of the perspective family whose Zhang start converges needs no second start)
+        if not _settled(early.get("perspective"), obs, data, used):
+            try:
+                # (shared with a nested model's calibration of the same views: .reuse)
+                poly, P = reuse.once("generic_init", [a for v in views for a in v],
+                                     (tuple(obs.image_size), bool(search_centre)),
+                                     lambda: generic_init(views, obs.image_size,
+                                                          search_centre=search_centre))
+                q_all = np.concatenate([data[i][1] for i in idx])
+                m0, init_rms = fit_model_to_rays(cls, obs.image_size, q_all, poly.rays(q_all),
+                                                 centre=poly.c, focal=poly.focal_px,
+                                                 config=config, fixed=fixed)
+                starts.append((m0, _expand(P, idx, V), init_rms, "generic"))
+                info["init_centre"] = poly.c.tolist()
+                info["init_focal_px"] = float(poly.focal_px)
+            except DegenerateError as e:
+                err = e
+        if ps is not None:
+            starts.append(ps)
         if cls.nests and not fixed and not config:
             # the fit of the model this one contains: a richer model ends at least as low
             from .nested import nested_start
@@ -281,18 +323,16 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     else:
         starts = [(start.copy(), np.full((V, 6), np.nan), float("nan"), "given")]
     names = starts[0][0].names()
-    bad = [f for f in fixed if f not in names]
-    if bad:
-        raise InputError(f"--fix {bad}: not parameters of {cls.kind} (parameters: {', '.join(names)})")
-    free = np.array([n not in fixed for n in names])
+    free = _free_mask(cls, starts[0][0], fixed)
     k_out = float(np.sqrt(chi2_quantile(1.0 - outlier_p, 2)))
     fits, err = [], None
     from ..progress import track
     for m_s, P_s, rms_s, label in track(starts, desc=f"calibrate {cls.kind} (starts)"):
         try:
-            sol_s = _refine(obs, data, used.copy(), m_s, P_s, free, loss=loss,
-                            loss_scale=loss_scale, outlier_p=outlier_p, reject=reject,
-                            max_iter=max_iter, need=need, posed=label in ("perspective", "nested"))
+            sol_s = early.get(label) or _refine(obs, data, used.copy(), m_s, P_s, free,
+                                                posed=label in ("perspective", "nested"), **opts)
+            if isinstance(sol_s, DegenerateError):
+                raise sol_s
         except DegenerateError as e:       # the first start's reason is the one reported
             err = err or e
             continue
