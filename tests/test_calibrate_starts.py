@@ -60,3 +60,33 @@ def test_unconverged_perspective_fit_falls_back_to_the_generic_start(real_data, 
     calls = _count_init(monkeypatch)
     res = calibrate(obs, "pinhole", max_iter=2, force=True)      # no LM run can converge in 2
     assert calls["init"] == 1 and "generic" in res.info["starts_whitened_rms"]
+
+
+def test_ray_fit_stops_at_the_first_start_that_is_good_enough(real_data, monkeypatch):
+    # the perspective start's exactness test (zhang.EXACT_PX) needs one exact fit, not the best
+    # of five focal starts: the first start that reaches it is returned, and it is exact
+    from raycal.calibrate import zhang
+    from raycal.models import registry
+    from raycal import solver
+    obs = _load(real_data, "Ladybug")
+    views = [(obs.object_points(v), np.asarray(v.pixels, float)) for v in obs.views]
+    K, _ = zhang.zhang_init(views, obs.image_size)
+    q = np.concatenate([p for _, p in views])
+    d = np.c_[q, np.ones(len(q))] @ np.linalg.inv(K).T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    kw = dict(centre=K[:2, 2], focal=float(np.sqrt(K[0, 0] * K[1, 1])))
+    n = {"solve": 0}
+    sv = solver.solve
+
+    def count(*a, **k):
+        n["solve"] += 1
+        return sv(*a, **k)
+    monkeypatch.setattr(solver, "solve", count)
+    cls = registry.get("pinhole")
+    m_all, rms_all = init.fit_model_to_rays(cls, obs.image_size, q, d, **kw)
+    n_all, n["solve"] = n["solve"], 0
+    m1, rms1 = init.fit_model_to_rays(cls, obs.image_size, q, d, good_px=zhang.EXACT_PX, **kw)
+    assert rms1 <= zhang.EXACT_PX and rms_all <= zhang.EXACT_PX
+    assert n["solve"] < n_all                     # the other focal starts were not run
+    # the same pinhole to round-off (the rays are an exact pinhole's: K)
+    np.testing.assert_allclose(m1.params, m_all.params, rtol=1e-9)

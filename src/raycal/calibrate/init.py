@@ -613,12 +613,15 @@ def _same_point(g, h, rtol=1e-8):
     return bool(np.all(np.abs(g - h) <= rtol * np.maximum(np.abs(g), np.abs(h))))
 
 
-def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=None, fixed=()):
+def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=None, fixed=(),
+                      good_px=None):
     """Fit model ``cls`` to pixels and their unit rays; returns ``(model, rms_px)``.
 
     The start is :func:`start_values` (focal parameters at their declared multiple of
     ``focal``, e.g. ``1 + ξ`` for the unified model); several multiples of ``focal`` are tried
-    besides, as the linear initialisation's near-axis focal may be off on strong distortion."""
+    besides, as the linear initialisation's near-axis focal may be off on strong distortion.
+    ``good_px``: the first start whose fit reaches this RMS is returned (a caller that only
+    needs a fit that good, e.g. an exact one, does not pay for the other starts)."""
     if hasattr(cls, "fit_rays"):
         m = cls.fit_rays(pixels, dirs, image_size)
         r = m.project(dirs) - pixels
@@ -694,6 +697,8 @@ def fit_model_to_rays(cls, image_size, pixels, dirs, *, centre, focal, config=No
         rms = float(np.sqrt(np.mean(np.sum(r[n_ok] ** 2, 1)))) * (len(r) / n_ok.sum())
         if best is None or rms < best[1]:
             best = (mm, rms)
+        if good_px is not None and rms <= good_px:
+            break
     if best is None:
         raise DegenerateError(f"model {cls.kind!r} cannot represent the initial rays "
                               f"(no start converged); it may not suit this camera's field of view")

@@ -135,7 +135,7 @@ def perspective_start(cls, views, image_size, *, config=None, fixed=()):
     try:
         m0, rms = fit_model_to_rays(cls, image_size, q, d, centre=K[:2, 2],
                                     focal=float(np.sqrt(K[0, 0] * K[1, 1])), config=config,
-                                    fixed=fixed)
+                                    fixed=fixed, good_px=EXACT_PX)
     except (DegenerateError, ValueError, np.linalg.LinAlgError):
         return None
     if not rms <= EXACT_PX:
