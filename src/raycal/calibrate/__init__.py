@@ -329,8 +329,9 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     from ..progress import track
     for m_s, P_s, rms_s, label in track(starts, desc=f"calibrate {cls.kind} (starts)"):
         try:
-            sol_s = early.get(label) or _refine(obs, data, used.copy(), m_s, P_s, free,
-                                                posed=label in ("perspective", "nested"), **opts)
+            sol_s = early[label] if label in early else _refine(
+                obs, data, used.copy(), m_s, P_s, free, posed=label in ("perspective", "nested"),
+                **opts)
             if isinstance(sol_s, DegenerateError):
                 raise sol_s
         except DegenerateError as e:       # the first start's reason is the one reported
