@@ -163,6 +163,35 @@ def test_rendered_mahalanobis(blur, noise):
     assert 1.6 <= m2.mean() <= 2.6, m2.mean()
 
 
+@pytest.mark.parametrize("blur", [0.5, 0.8])
+def test_bayer_axis_aligned_mahalanobis(blur):
+    """A colour sensor's two-pixel lattice: boards rendered through an RGGB mosaic (sensor noise 1
+    grey level), demosaiced by OpenCV and converted to grey, with the board's edges within 1° of
+    the pixel axes (as the OpenCV sample images left01 / left04 / left12, whose calibration
+    residuals alternate with floor(c) mod 2): the mean squared Mahalanobis error of the detected
+    corners against the renderer's exact projections is in the issue's [1.6, 2.6] band (ideal
+    2). Measured before the lattice term (raycal.detect.lattice_phase): 21.7 and 4.08 — the
+    error ±0.011 / ±0.004 px periodic in the corner's position mod 2 px adds up along an
+    axis-aligned edge, the misfit term propagated it as white noise."""
+    from raycal.sim import presets
+    cam = presets.camera("thesis-pinhole")
+    tgt = targets.chessboard(9, 6, 0.03)
+    rng = np.random.default_rng(0)
+    m2 = []
+    for k in range(4):
+        px = (512 + rng.uniform(-150, 150), 384 + rng.uniform(-100, 100))
+        rv, tv = facing_pose(cam, px, 1.0, tgt, rng.normal(0, 0.15, 2), rng.normal(0, 0.005))
+        res = render_view(cam, tgt, rv, tv, blur_sigma=blur, noise_sigma=1.0, seed=k, mosaic="RGGB")
+        grey = cv2.cvtColor(cv2.cvtColor(res.image, cv2.COLOR_BayerRG2BGR), cv2.COLOR_BGR2GRAY)
+        det = detect_chessboard(grey, 9, 6)
+        assert det is not None and det.n >= 0.8 * len(res.ids)
+        truth = dict(zip(res.ids.tolist(), res.pixels))
+        e = np.array([det.pixels[i] - truth[int(d)] for i, d in enumerate(det.ids)])
+        m2.append(mahalanobis2(e, det.cov_px))
+    m2 = np.concatenate(m2)
+    assert 1.6 <= m2.mean() <= 2.6, m2.mean()
+
+
 def test_blur_curvature_shift():
     """A noise-free 190° fisheye board blurred by 2.5 px: the blur variance measured at the
     saddles is the renderer's (2.5² + pixel area 1/12 + the refinement's 0.7² pre-smoothing +

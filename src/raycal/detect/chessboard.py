@@ -51,6 +51,7 @@ import numpy as np
 
 from .covariance import (corner_covariance, noise_autocov, noise_sigma, small_square_autocov,
                          white_autocov)
+from .lattice_phase import lattice_phase_variance
 from .refine import blur_curvature_shift, prepare, refine_symmetric, xjunction_ok
 
 
@@ -386,6 +387,8 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
     t, kn = _line_geometry(np.where(ok[..., None], px, np.nan))
     d, _ = blur_curvature_shift(prep, px.reshape(-1, 2), t.reshape(-1, 2, 2), kn.reshape(-1, 2, 2), rad)
     px = px - np.where(ok[..., None], d.reshape(rows, cols, 2), 0.0)
+    # an error locked to the sensor's two-pixel lattice (demosaicing), measured on the grid
+    cov = cov + lattice_phase_variance(px, ok)[..., :, None] * np.eye(2)
     return px, cov, ok
 
 

@@ -1,0 +1,67 @@
+"""Corner error locked to a two-pixel lattice (Bayer demosaicing), measured on the board's grid.
+
+A colour sensor samples each channel on a two-pixel lattice; the demosaiced (and grey-converted)
+image is therefore not shift-invariant by one pixel, and a point-symmetric corner fit errs by a
+periodic function of the corner's position modulo 2 px, ``b_a(c) = β_s sin(π c_a) + β_c cos(π
+c_a)`` per coordinate a (to first order in the lattice's harmonic). Along an edge tilted against
+the pixel axes the lattice phase runs through its cycle within the window and the error averages
+out; along an edge within a few degrees of an axis it adds up over the whole edge. The corner's
+own residuals cannot show it (it repeats identically on both sides of the junction), so the
+misfit term of :func:`.covariance.corner_covariance`, propagated as white noise, understates it
+(rendered Bayer boards within 1° of the axes: mean squared Mahalanobis error 4–22,
+``tests/test_corner_covariance.py::test_bayer_axis_aligned_mahalanobis``; the OpenCV sample
+images left01 / left04 / left12 with edges < 3° off the axes: second differences of the
+calibration residuals 2.1–2.9× the prediction, their residuals alternating with floor(c) mod 2).
+
+What the grid shows: the detected corners of one image are a smooth function of the board
+indices (perspective, distortion: a polynomial of total degree ≤ 5 in the normalised indices)
+plus the lattice term plus independent errors (detection, printing). :func:`lattice_phase_variance`
+fits both by least squares per coordinate; where the two lattice coefficients are significant
+(F test, ``alpha``) their mean square over the phase, less the estimate's own variance,
+``(|β̂|² − tr Cov β̂)/2``, is that coordinate's added variance for every corner of the image.
+No lattice term: zero (a tilted board, a monochrome sensor, too few corners).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def lattice_phase_variance(px, ok, alpha: float = 0.01, degree: int = 5) -> np.ndarray:
+    """Added variance ``(rows, cols, 2)`` px² per coordinate for a grid of corners ``px (rows,
+    cols, 2)`` (``ok (rows, cols)`` bool: usable corners); see the module docstring. Zero where
+    the lattice term is not significant at ``alpha`` or fewer than 12 residual degrees of
+    freedom remain."""
+    from scipy.stats import f as fdist
+    px = np.asarray(px, dtype=np.float64)
+    rows, cols = px.shape[:2]
+    out = np.zeros((rows, cols, 2))
+    m = np.asarray(ok, bool) & np.all(np.isfinite(px), -1)
+    jj, ii = np.mgrid[0:rows, 0:cols]
+    u = (ii - (cols - 1) / 2) / max(cols - 1, 1)
+    v = (jj - (rows - 1) / 2) / max(rows - 1, 1)
+    powers = [(a, b) for a in range(min(degree, cols - 2)) for b in range(min(degree, rows - 2))
+              if a + b <= degree]
+    if not powers:
+        return out
+    base = np.stack([u[m] ** a * v[m] ** b for a, b in powers], 1)
+    q = base.shape[1]
+    dof = int(m.sum()) - q - 2
+    if dof < 12:
+        return out
+    for a in range(2):
+        y = px[..., a][m]
+        x = np.concatenate([base, np.sin(np.pi * y)[:, None], np.cos(np.pi * y)[:, None]], 1)
+        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+        rss1 = float(np.sum((y - x @ coef) ** 2))
+        c0, *_ = np.linalg.lstsq(base, y, rcond=None)
+        rss0 = float(np.sum((y - base @ c0) ** 2))
+        s2 = rss1 / dof
+        if not s2 > 0:
+            continue
+        F = 0.5 * (rss0 - rss1) / s2
+        if not fdist.sf(F, 2, dof) < alpha:
+            continue
+        beta = coef[q:]
+        covb = s2 * np.linalg.pinv(x.T @ x)[q:, q:]
+        out[..., a] = max(0.0, 0.5 * (float(beta @ beta) - float(np.trace(covb))))
+    return out
