@@ -44,7 +44,7 @@ from _report import table, write_section  # noqa: E402
 from bench_target_variance import DATA, MODELS, SUBSET, _obs  # noqa: E402
 import raycal.detect.chessboard as cb  # noqa: E402
 import raycal.detect.refine as refine  # noqa: E402
-from raycal.analysis.corner_differences import second_differences  # noqa: E402
+from raycal.analysis.corner_differences import second_differences, view_ratios  # noqa: E402
 from raycal.calibrate import calibrate  # noqa: E402
 from raycal.detect import detect_chessboard  # noqa: E402
 from raycal.detect.covariance import corner_covariance, noise_sigma  # noqa: E402
@@ -189,6 +189,41 @@ def cross_view(obs, res, h=25.0):
 SIZES = {"opencv-left": (9, 6), "Fisheye2": (6, 8), "MiniOmni": (7, 11)}
 
 
+def _tilt(v, cols, rows):
+    """Median angle (°) of the board's rows and columns to the nearest pixel axis."""
+    g = np.full((rows * cols, 2), np.nan)
+    g[v.ids] = v.pixels
+    g = g.reshape(rows, cols, 2)
+    d = np.concatenate([(g[:, 1:] - g[:, :-1]).reshape(-1, 2), (g[1:] - g[:-1]).reshape(-1, 2)])
+    a = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
+    return float(np.nanmedian(np.abs((a + 45) % 90 - 45)))
+
+
+def lattice_rows(root, camera, label):
+    """Per view: edge tilt, the lattice term (added σ per coordinate), and the second-difference
+    ratio of the weighted calibration without / with the term (the detector's covariances
+    without it: :func:`raycal.detect.lattice_phase.lattice_phase_variance` patched to zero)."""
+    cols, rows = SIZES[camera]
+    orig = cb.lattice_phase_variance
+    cb.lattice_phase_variance = lambda px, ok, **k: np.zeros(np.shape(px)[:2] + (2,))
+    try:
+        before = _obs(root, camera)
+    finally:
+        cb.lattice_phase_variance = orig
+    after = _obs(root, camera)
+    rb, ra = calibrate(before, MODELS[camera]), calibrate(after, MODELS[camera])
+    out = []
+    for vb, va, d0, d1 in zip(before.views, after.views, view_ratios(before, rb), view_ratios(after, ra)):
+        add = np.sqrt(np.maximum(np.median(np.diagonal(va.cov_px - vb.cov_px, axis1=1, axis2=2), 0), 0))
+        out.append([label, camera, Path(va.image or "").name or "?", f"{_tilt(va, cols, rows):.1f}",
+                    f"{add[0]:.3f} / {add[1]:.3f}", f"{d0:.2f}", f"{d1:.2f}"])
+        print(out[-1], flush=True)
+    tot = [label, camera, "all", "–", "–", f"{second_differences(before, rb)[0]:.2f}",
+           f"{second_differences(after, ra)[0]:.2f}"]
+    print(tot, flush=True)
+    return out + [tot], (rb.sigma0, ra.sigma0)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--full", action="store_true", help="also MiniOmni's 15 views (RAYCAL_DATA)")
@@ -205,6 +240,12 @@ def main():
         ratio, v21 = second_differences(obs, res)
         cal_rows.append(["subset", cam, MODELS[cam], str(len(obs.views)), f"{ratio:.2f}", f"{v21:.2f}", "–", "–"])
         print(cal_rows[-1], flush=True)
+    lat, s0 = [], []
+    for label, root in (("subset", SUBSET),) + ((("full", DATA),) if a.full else ()):
+        for cam in ("opencv-left", "Fisheye2"):
+            rows_, (b, f) = lattice_rows(root, cam, label)
+            lat += rows_
+            s0.append(f"{label} {cam} {MODELS[cam]}: {b:.2f} → {f:.2f}")
     if a.full:
         obs = _obs(DATA, "MiniOmni")
         res = calibrate(obs, "scaramuzza")
@@ -217,7 +258,13 @@ def main():
     text = (table(["camera", "image", "pred σ px", "misfit share", "shading energy",
                    "shading shift / σ", "corr. misfit ×", "blur×κ d2 / σ"], img_rows)
             + "\n\n" + table(["data", "camera", "model", "views", "d2 ratio", "Var d2/d1",
-                              "cross-view corr. < 4 px", "8–16 px"], cal_rows) + NOTE)
+                              "cross-view corr. < 4 px", "8–16 px"], cal_rows)
+            + "\n\n**Two-pixel lattice term** (raycal.detect.lattice_phase): per view, the board edges' "
+            "angle to the nearest pixel axis, the term's added σ (x / y, median over the corners), and "
+            "the second-difference ratio of the weighted calibration without → with it\n\n"
+            + table(["data", "camera", "image", "edge tilt °", "lattice σ px x / y", "d2 ratio without",
+                     "d2 ratio with"], lat)
+            + "\nσ̂0 of the weighted calibration without → with the term: " + "; ".join(s0) + NOTE)
     print(text)
     write_section("detcov_diagnostics", "Detector covariance on real images: what the corner "
                   "images show (bench_detcov_diagnostics, issue 11)", text)
@@ -256,6 +303,20 @@ fixed in the image: the mirror's surface) and repeat at the same board point
 (bench_target_variance: F by point id): errors of the geometry, which no corner image can show,
 and which belong in the model or in a variance component of their own, not in the detector's
 covariance.
+
+Reading (OpenCV left): the views whose d2 ratio was 2–2.9 (left01, left04, left12) are the
+three whose board edges lie within 3° of the pixel axes, and their residuals alternate with
+floor(c) mod 2 (±0.03–0.06 px by the parity of the corner's pixel, in x and y; < 0.015 px on
+the tilted views): an error locked to the sensor's two-pixel lattice (demosaicing), which a
+tilted edge averages over its window and an axis-aligned edge adds up — the corner's own
+residuals cannot show it (it is the same on both sides of the junction), so neither the white
+nor the correlated misfit propagation sees it. Rendered RGGB boards, demosaiced, within 1° of
+the axes reproduce it (mean Mahalanobis² 21.7 / 4.1 at blur 0.5 / 0.8 px, in band when
+tilted). The lattice term measures it on each image's grid (the corners against a smooth
+function of the board indices plus sin/cos(π c), F test at 1 %) and adds its mean square to
+the significant coordinate. left08's excess is a 0.36 px step of the residuals between board
+columns 4 and 5 in that view only (0.01–0.10 in the others): a discontinuity of that image or
+of the board in that view, not a lattice error, and left alone.
 """
 
 if __name__ == "__main__":

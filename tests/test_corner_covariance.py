@@ -289,12 +289,13 @@ def _board_frame_residuals(obs, res):
 # 1.01 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.76 / 8.06 (MiniOmni since
 # its squares' noise is measured, small_square_autocov: 3.55 / 4.43 / 7.11 with the white
 # fallback; 4.13 / 2.24 / 7.41 also without the warp: Fisheye2's board sags by 0.36 / 0.92 mm).
-# OpenCV left: the pixel group's excess is corner-to-corner (second differences of the residuals
-# along the rows and columns, which cancel any smooth model or pose error, are 2.6× and 2.0× the
-# detector's prediction in left01 / left04, the two images with the smallest predicted σ, and
-# 1.1–1.4× in the others; rational leaves the same 2.17): the detector's covariance is too small
-# on those images, not a model error; nor JPEG's doing (rendered boards JPEG-compressed at
-# quality 50–90 keep a mean Mahalanobis² of 1.1–1.95, bench_target_variance --jpeg).
+# OpenCV left: the pixel group's excess was corner-to-corner (second differences of the residuals
+# along the rows and columns, which cancel any smooth model or pose error, were 2.6× and 2.0× the
+# detector's prediction in left01 / left04): those images' board edges lie within 2° of the pixel
+# axes, and their residuals alternate with floor(c) mod 2 — an error locked to the sensor's
+# two-pixel lattice (demosaicing) that adds up along an axis-aligned edge. The detector's lattice
+# term (raycal.detect.lattice_phase, test_bayer_axis_aligned_mahalanobis) brings them to 1.05 /
+# 1.02, the subset's σ̂0 to 1.35 and its pixel group's to 1.45 (measured).
 # MiniOmni: a board error of ~1 mm is not printing; scaramuzza leaves a systematic field by the
 # model-error test (p ≈ 0), so the VCE takes a model error common to the four similar views for
 # the board's. No model both fits and brings σ̂0 under 2 (bench_ff_sigma0, subset / full 15
@@ -313,9 +314,7 @@ _REAL_OPEN = {"MiniOmni": "measured σ̂0 4.06 (pixel group 5.08): scaramuzza do
                           "MiniOmni (model-error test), its misfit read as a 1.0 mm board error; "
                           "scaramuzza+ff's own σ̂0 6.28 (still systematic); the corner-to-corner "
                           "excess is fixed in the image and on the board (geometry)"}
-_PIXEL_OPEN = {"opencv-left": "pixel group σ̂0 2.17: the detector's covariance is too small on "
-                              "left01 / left04 (corner-to-corner residuals 2.6× / 2.0× predicted)",
-               "MiniOmni": "pixel group σ̂0 5.08: scaramuzza does not fit MiniOmni"}
+_PIXEL_OPEN = {"MiniOmni": "pixel group σ̂0 5.08: scaramuzza does not fit MiniOmni"}
 
 
 @pytest.mark.parametrize("camera", ["opencv-left", "Fisheye2", "MiniOmni"])
@@ -376,6 +375,19 @@ def test_real_excess_is_target_error(real_data):
     obs, res = _real_fit("Fisheye2", real_data)
     ratio, _ = second_differences(obs, res)
     assert 0.7 <= ratio <= 1.4, ratio
+
+
+def test_real_axis_aligned_views(real_data):
+    """The OpenCV sample views whose board edges lie within 2° of the pixel axes (left01, left04):
+    the corner-to-corner part of the weighted calibration's residuals (second differences along
+    the board's rows and columns, which cancel any smooth field) is what the detector's
+    covariances predict, ratio within [0.7, 1.4] in every view (1 when honest; the band of
+    test_real_excess_is_target_error). Measured before the two-pixel lattice term
+    (raycal.detect.lattice_phase): 2.6 and 2.0 on left01 / left04, 1.1–1.4 on the others."""
+    from raycal.analysis.corner_differences import view_ratios
+    obs, res = _real_fit("opencv-left", real_data)
+    ratios = view_ratios(obs, res)
+    assert all(0.7 <= x <= 1.4 for x in ratios), ratios
 
 
 # ---------------------------------------------------------------- raycal simulate rendering flags

@@ -19,7 +19,11 @@ plus the lattice term plus independent errors (detection, printing). :func:`latt
 fits both by least squares per coordinate; where the two lattice coefficients are significant
 (F test, ``alpha``) their mean square over the phase, less the estimate's own variance,
 ``(|β̂|² − tr Cov β̂)/2``, is that coordinate's added variance for every corner of the image.
-No lattice term: zero (a tilted board, a monochrome sensor, too few corners).
+No lattice term: zero (a tilted board, a monochrome sensor, too few corners) — and zero where
+the smooth model does not describe the grid (its residuals correlated between neighbouring
+corners along the rows or the columns beyond three standard errors, as on strongly curved
+catadioptric boards): a structured remainder would read as a lattice term by chance, the F
+test assuming independent errors.
 """
 from __future__ import annotations
 
@@ -54,7 +58,10 @@ def lattice_phase_variance(px, ok, alpha: float = 0.01, degree: int = 5) -> np.n
         coef, *_ = np.linalg.lstsq(x, y, rcond=None)
         rss1 = float(np.sum((y - x @ coef) ** 2))
         c0, *_ = np.linalg.lstsq(base, y, rcond=None)
-        rss0 = float(np.sum((y - base @ c0) ** 2))
+        r0 = y - base @ c0
+        rss0 = float(np.sum(r0 ** 2))
+        if _neighbour_correlated(r0, m):
+            continue                    # the smooth model does not describe this grid
         s2 = rss1 / dof
         if not s2 > 0:
             continue
@@ -65,3 +72,17 @@ def lattice_phase_variance(px, ok, alpha: float = 0.01, degree: int = 5) -> np.n
         covb = s2 * np.linalg.pinv(x.T @ x)[q:, q:]
         out[..., a] = max(0.0, 0.5 * (float(beta @ beta) - float(np.trace(covb))))
     return out
+
+
+def _neighbour_correlated(r, mask) -> bool:
+    """Are the residuals ``r`` (of the grid's usable corners ``mask``) correlated between
+    neighbouring corners along the rows or along the columns beyond three standard errors
+    (1/√pairs)?"""
+    g = np.full(mask.shape, np.nan)
+    g[mask] = r
+    ms = float(np.mean(r * r))
+    for a, b in ((g[:, :-1], g[:, 1:]), (g[:-1], g[1:])):
+        prod = (a * b)[np.isfinite(a * b)]
+        if prod.size >= 10 and np.mean(prod) / ms > 3.0 / np.sqrt(prod.size):
+            return True
+    return False
