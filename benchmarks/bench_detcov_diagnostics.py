@@ -314,7 +314,10 @@ nor the correlated misfit propagation sees it. Rendered RGGB boards, demosaiced,
 the axes reproduce it (mean Mahalanobis² 21.7 / 4.1 at blur 0.5 / 0.8 px, in band when
 tilted). The lattice term measures it on each image's grid (the corners against a smooth
 function of the board indices plus sin/cos(π c), F test at 1 %) and adds its mean square to
-the significant coordinate. left08's excess is a 0.36 px step of the residuals between board
+the significant coordinate: left01 / left04 2.86 / 2.27 → 1.04 / 1.11; left12 2.13 → 1.64
+(its y coordinate withheld: the smooth model's residuals there correlate between neighbouring
+corners, and a structured remainder would pass the F test by chance — the same guard keeps
+the term off MiniOmni15's curved rows, where it read 0.4 px). left08's excess is a 0.36 px step of the residuals between board
 columns 4 and 5 in that view only (0.01–0.10 in the others): a discontinuity of that image or
 of the board in that view, not a lattice error, and left alone.
 """

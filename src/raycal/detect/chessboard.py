@@ -30,6 +30,9 @@ Pipeline (:func:`detect_chessboard`)
        curved edges (lens distortion) towards their centres of curvature, and so the symmetric
        centre, by ``σ²κ/2`` per edge: subtracted, with σ² measured at each saddle and κ from the
        board's lines through the neighbouring corners (:func:`.refine.blur_curvature_shift`).
+       An error locked to the sensor's two-pixel lattice (demosaicing), which adds up along edges
+       near the pixel axes and which no corner's residuals show, is measured on the grid and
+       added per coordinate (:mod:`.lattice_phase`).
 
 Partial boards (``partial=True``)
     When the full board is not found, ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` gives the
