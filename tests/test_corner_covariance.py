@@ -284,9 +284,10 @@ def _board_frame_residuals(obs, res):
 
 # measured on the repository subset (pinhole / kannala-brandt / scaramuzza) with the default
 # board-warp estimation (--warp auto) and the target points' σ estimated where the residuals
-# repeat at the same board point: σ̂0 1.95 / 1.76 / 4.06; the pixel group alone 2.17 / 1.76 /
-# 5.08; estimated target σ 0.077 ± 0.004 mm / not estimated (F = 1.47, p = 0.0046 ≥ 0.001) /
-# 1.01 ± 0.05 mm. With the nominal board (target_sigma=0): 3.82 / 1.76 / 8.06 (MiniOmni since
+# repeat at the same board point: σ̂0 1.35 / 1.76 / 4.06; the pixel group alone 1.45 / 1.76 /
+# 5.08; estimated target σ 0.073 ± 0.004 mm / not estimated (F = 1.47, p = 0.0046 ≥ 0.001) /
+# 1.01 ± 0.05 mm (OpenCV left before the detector's lattice term: 1.95, 2.17, 0.077 mm). With
+# the nominal board (target_sigma=0): 2.96 (3.82 before) / 1.76 / 8.06 (MiniOmni since
 # its squares' noise is measured, small_square_autocov: 3.55 / 4.43 / 7.11 with the white
 # fallback; 4.13 / 2.24 / 7.41 also without the warp: Fisheye2's board sags by 0.36 / 0.92 mm).
 # OpenCV left: the pixel group's excess was corner-to-corner (second differences of the residuals
