@@ -320,6 +320,15 @@ corners, and a structured remainder would pass the F test by chance — the same
 the term off MiniOmni15's curved rows, where it read 0.4 px). left08's excess is a 0.36 px step of the residuals between board
 columns 4 and 5 in that view only (0.01–0.10 in the others): a discontinuity of that image or
 of the board in that view, not a lattice error, and left alone.
+
+Rendered checks of the term (bench_detect.py --rendered --views 3, before → after): detection
+accuracy unchanged (the term changes covariances only: pinhole / fisheye190 / catadioptric
+median 0.0081 / 0.0084 / 0.0151 px at blur 0.8); mean Mahalanobis² 1.737 / 2.086 / 2.015 →
+1.737 / 2.086 / 1.913; the issue's blur × noise grid (pinhole and 190° fisheye) unchanged,
+1.74–2.19 in every cell. RGGB boards demosaiced, 9×6 at ≈ 36 px squares, noise 1, 4 views
+(tests/test_corner_covariance.py::test_bayer_axis_aligned_mahalanobis): within 1° of the axes
+21.7 / 4.08 → 1.91 / 2.14 at blur 0.5 / 0.8 px; tilted by 0.2 rad 2.38 / 2.23 → 1.54 / 2.03
+(the term fires on the sharper tilted renders too and slightly overstates there).
 """
 
 if __name__ == "__main__":
