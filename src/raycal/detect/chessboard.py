@@ -30,6 +30,9 @@ Pipeline (:func:`detect_chessboard`)
        curved edges (lens distortion) towards their centres of curvature, and so the symmetric
        centre, by ``σ²κ/2`` per edge: subtracted, with σ² measured at each saddle and κ from the
        board's lines through the neighbouring corners (:func:`.refine.blur_curvature_shift`).
+       An error locked to the sensor's two-pixel lattice (demosaicing), which adds up along edges
+       near the pixel axes and which no corner's residuals show, is measured on the grid and
+       added per coordinate (:mod:`.lattice_phase`).
 
 Partial boards (``partial=True``)
     When the full board is not found, ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` gives the
@@ -51,6 +54,7 @@ import numpy as np
 
 from .covariance import (corner_covariance, noise_autocov, noise_sigma, small_square_autocov,
                          white_autocov)
+from .lattice_phase import lattice_phase_variance
 from .refine import blur_curvature_shift, prepare, refine_symmetric, xjunction_ok
 
 
@@ -386,6 +390,8 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
     t, kn = _line_geometry(np.where(ok[..., None], px, np.nan))
     d, _ = blur_curvature_shift(prep, px.reshape(-1, 2), t.reshape(-1, 2, 2), kn.reshape(-1, 2, 2), rad)
     px = px - np.where(ok[..., None], d.reshape(rows, cols, 2), 0.0)
+    # an error locked to the sensor's two-pixel lattice (demosaicing), measured on the grid
+    cov = cov + lattice_phase_variance(px, ok)[..., :, None] * np.eye(2)
     return px, cov, ok
 
 
