@@ -88,3 +88,33 @@ def test_native_conditioning_verdicts_equal_numpy(real_data):
         b = refine_symmetric(prep, pts, rad, native=True, **kw)
         assert np.array_equal(a.ok, b.ok)
         assert a.ok[:10].all() and 0.05 < a.ok[10:].mean() < 0.95
+
+
+def test_native_blur_shift_equals_numpy(real_data, monkeypatch):
+    # reference: the NumPy line geometry and blur × curvature shift (the same function with
+    # native=False), on the grids refine_grid hands it for OpenCV left images and a fisheye view
+    # (curved lines, shifts up to ~0.01 px), with corners dropped at random (missing neighbours,
+    # NaN directions and straight-line fallbacks); libm's erf/sin/acos may differ from SciPy's and
+    # NumPy's in the last bit, hence 1e-12 relative
+    calls = []
+    orig = cb.blur_shift_grid
+
+    def record(*a, **k):
+        calls.append(a)
+        return orig(*a, **k)
+
+    monkeypatch.setattr(cb, "blur_shift_grid", record)
+    for k in (1, 4):
+        assert detect_chessboard(_left(real_data, k), 9, 6) is not None
+    fish = cv2.imread(str(real_data / "ocamcalib" / "Fisheye2" / "Fisheye2_2.jpg"), cv2.IMREAD_GRAYSCALE)
+    assert detect_chessboard(fish, 6, 8, mirrored=None) is not None
+    rng = np.random.default_rng(5)
+    nonzero = 0
+    for prep, px, ok, rad in calls:
+        for drop in (0.0, 0.15, 0.4):
+            okk = ok & (rng.random(ok.shape) >= drop)
+            a = orig(prep, px, okk, rad, native=True)
+            b = orig(prep, px, okk, rad, native=False)
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-18)
+            nonzero += np.count_nonzero(np.abs(b) > 1e-4)
+    assert nonzero > 100

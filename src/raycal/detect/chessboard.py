@@ -53,6 +53,11 @@ from .covariance import (corner_covariance, noise_autocov, noise_sigma, small_sq
                          white_autocov)
 from .refine import blur_curvature_shift, prepare, refine_symmetric, xjunction_ok
 
+try:                                        # the compiled blur × curvature shift (cpp/python/_detectfast.cpp)
+    from ..core import _detectfast as _native_fast
+except ImportError:                         # not built: the NumPy implementation
+    _native_fast = None
+
 
 @dataclass
 class Detection:
@@ -383,10 +388,26 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
         ok = ok & (ratio <= 5.0)
     # blur on curved edges moves the symmetric centre by σ²κ/2 per edge (refine.blur_curvature_shift);
     # the edges' directions and curvatures are those of the board's lines through the good corners
-    t, kn = _line_geometry(np.where(ok[..., None], px, np.nan))
-    d, _ = blur_curvature_shift(prep, px.reshape(-1, 2), t.reshape(-1, 2, 2), kn.reshape(-1, 2, 2), rad)
+    d = blur_shift_grid(prep, px, ok, rad)
     px = px - np.where(ok[..., None], d.reshape(rows, cols, 2), 0.0)
     return px, cov, ok
+
+
+def blur_shift_grid(prep, px, ok, rad, native: bool | None = None) -> np.ndarray:
+    """The blur × curvature shift ``(rows·cols, 2)`` of every corner of grid ``px (rows, cols, 2)``
+    (:func:`.refine.blur_curvature_shift`), with the line directions and curvatures of
+    :func:`_line_geometry` through the ``ok`` corners; ``native``: the compiled form
+    (``raycal.core._detectfast``, the same arithmetic to round-off), default when built."""
+    if native is None:
+        native = _native_fast is not None
+    if native:
+        out = _native_fast.blur_shift_grid(np.ascontiguousarray(prep.img, dtype=np.float64),
+                                           np.ascontiguousarray(px, dtype=np.float64),
+                                           np.ascontiguousarray(ok, dtype=bool),
+                                           np.ascontiguousarray(rad, dtype=np.float64))
+        return out[:2 * ok.size].reshape(-1, 2)
+    t, kn = _line_geometry(np.where(ok[..., None], px, np.nan))
+    return blur_curvature_shift(prep, px.reshape(-1, 2), t.reshape(-1, 2, 2), kn.reshape(-1, 2, 2), rad)[0]
 
 
 def _curvature_vector(a, b, c):
