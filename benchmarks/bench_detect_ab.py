@@ -2,7 +2,7 @@
 (e.g. `git archive <commit> | tar -x -C DIR` built with tools/dev-build) is loaded as a second
 package beside this one, and both are interleaved per image with OpenCV classic + cornerSubPix and
 SB on the OpenCV sample left*.jpg (9×6), one thread, best of --repeats CPU time per image, mean
-over the images; the two trees' corners are asserted identical. Prints the ratios (BENCHMARKS.md
+over the images; the two trees' corners and covariances are asserted equal (1e-12 relative). Prints the ratios (BENCHMARKS.md
 "Detection speed (issue 17, third round)")."""
 from __future__ import annotations
 
@@ -52,10 +52,16 @@ def main():
     imgs = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in sorted((DATA / "opencv_samples").glob("left*.jpg"))]
     cv2.setNumThreads(1)
     tot = dict.fromkeys(fns, 0.0)
+    worst = {"px": 0.0, "cov": 0.0}
     with threadpool_limits(1):
         for im in imgs:
             d0, d1 = fns["before"](im), fns["after"](im)
-            assert np.array_equal(d0.ids, d1.ids) and np.array_equal(d0.pixels, d1.pixels)
+            assert np.array_equal(d0.ids, d1.ids)
+            # positions bit-identical or within 1e-12 relative, covariances within 1e-12 relative
+            dpx = np.abs(d0.pixels - d1.pixels).max()
+            dcov = np.abs(d0.cov_px - d1.cov_px).max() / np.abs(d0.cov_px).max()
+            assert dpx <= 1e-12 * np.abs(d0.pixels).max() and dcov <= 1e-12, (dpx, dcov)
+            worst["px"], worst["cov"] = max(worst["px"], dpx), max(worst["cov"], dcov)
             best = dict.fromkeys(fns, np.inf)
             for _ in range(a.repeats):
                 for k, f in fns.items():
@@ -64,6 +70,8 @@ def main():
                     best[k] = min(best[k], time.process_time() - t)
             for k in fns:
                 tot[k] += best[k] / len(imgs)
+    print(f"largest difference after − before: positions {worst['px']:.2e} px, covariances "
+          f"{worst['cov']:.2e} relative")
     print("CPU ms per image:", {k: round(v * 1e3, 2) for k, v in tot.items()})
     print(f"ratio to classic + cornerSubPix: {tot['before'] / tot['classic']:.2f} → {tot['after'] / tot['classic']:.2f}; "
           f"to SB: {tot['before'] / tot['SB']:.3f} → {tot['after'] / tot['SB']:.3f}")

@@ -16,37 +16,39 @@
 namespace raycal {
 namespace cornernoise {
 
-#ifdef RAYCAL_CORNERNOISE_AVX2
-// the four lag sums of one row, four pixels at a time (AVX2 + FMA)
-__attribute__((target("avx2,fma"))) inline void row_sums_avx2(const double* a0, const double* a1,
-                                                               const double* b0, const double* b1,
-                                                               int64_t xa, int64_t xb, double* s) {
-  __m256d s00 = _mm256_setzero_pd(), s01 = s00, s10 = s00, s11 = s00;
+// four doubles as one GCC vector: an AVX2 register (FMA contracted) in the avx2 clone below
+typedef double cn_v4d __attribute__((vector_size(32), aligned(8)));
+
+// the four lag sums of one row, four pixels at a time (kSimd) or one by one; inlined into the
+// lag loop so that its sums stay in registers
+template <bool kSimd>
+inline __attribute__((always_inline)) void row_sums(const double* a0, const double* a1, const double* b0,
+                                                    const double* b1, int64_t xa, int64_t xb, double* s) {
   int64_t x = xa;
-  for (; x + 3 <= xb; x += 4) {
-    const __m256d p0 = _mm256_loadu_pd(a0 + x), p1 = _mm256_loadu_pd(a1 + x);
-    const __m256d q0 = _mm256_loadu_pd(b0 + x), q1 = _mm256_loadu_pd(b1 + x);
-    s00 = _mm256_fmadd_pd(p0, q0, s00); s01 = _mm256_fmadd_pd(p0, q1, s01);
-    s10 = _mm256_fmadd_pd(p1, q0, s10); s11 = _mm256_fmadd_pd(p1, q1, s11);
+  if (kSimd) {
+    cn_v4d s00 = {0, 0, 0, 0}, s01 = s00, s10 = s00, s11 = s00;
+    for (; x + 3 <= xb; x += 4) {
+      const cn_v4d p0 = *(const cn_v4d*)(a0 + x), p1 = *(const cn_v4d*)(a1 + x);
+      const cn_v4d q0 = *(const cn_v4d*)(b0 + x), q1 = *(const cn_v4d*)(b1 + x);
+      s00 += p0 * q0; s01 += p0 * q1;
+      s10 += p1 * q0; s11 += p1 * q1;
+    }
+    s[0] += (s00[0] + s00[1]) + (s00[2] + s00[3]);
+    s[1] += (s01[0] + s01[1]) + (s01[2] + s01[3]);
+    s[2] += (s10[0] + s10[1]) + (s10[2] + s10[3]);
+    s[3] += (s11[0] + s11[1]) + (s11[2] + s11[3]);
   }
-  double t[4][4];
-  _mm256_storeu_pd(t[0], s00); _mm256_storeu_pd(t[1], s01);
-  _mm256_storeu_pd(t[2], s10); _mm256_storeu_pd(t[3], s11);
-  for (int k = 0; k < 4; ++k) s[k] += (t[k][0] + t[k][1]) + (t[k][2] + t[k][3]);
   for (; x <= xb; ++x) {
     s[0] += a0[x] * b0[x]; s[1] += a0[x] * b1[x]; s[2] += a1[x] * b0[x]; s[3] += a1[x] * b1[x];
   }
 }
-#endif
 
-// u0, u1: the two channels (row stride s); [y0, y1] x [x0, x1]: a box holding their nonzeros (reads
-// stay inside it); acov (2L+1)^2 row-major. noise and q: 2x2 row-major (noise symmetrised).
-inline void quadform(const double* u0, const double* u1, int64_t s, int64_t y0, int64_t y1,
-                     int64_t x0, int64_t x1, const double* acov, int64_t L, double* noise, double* q,
-                     bool simd = false) {
-#ifndef RAYCAL_CORNERNOISE_AVX2
-  simd = false;
-#endif
+// the body of quadform (below), compiled once per instruction set
+template <bool kSimd>
+inline __attribute__((always_inline)) void quadform_body(const double* u0, const double* u1, int64_t s,
+                                                         int64_t y0, int64_t y1, int64_t x0, int64_t x1,
+                                                         const double* acov, int64_t L, double* noise,
+                                                         double* q) {
   double q00 = 0, q01 = 0, q10 = 0, q11 = 0;
   // lags d and -d together: m(-d) = m(d)^T, so only the half-plane dy > 0 or (dy = 0, dx >= 0) is
   // summed, d = 0 once
@@ -63,16 +65,14 @@ inline void quadform(const double* u0, const double* u1, int64_t s, int64_t y0, 
         if (yy < 0 || yy >= s) continue;
         const int64_t xa = std::max({x0, x0 - dx, -dx}), xb = std::min({x1, x1 - dx, s - 1 - dx});
         const double *a0 = u0 + y * s, *a1 = u1 + y * s, *b0 = u0 + yy * s + dx, *b1 = u1 + yy * s + dx;
-#ifdef RAYCAL_CORNERNOISE_AVX2
-        if (simd) {
+        if (kSimd) {          // the row's sums first, then added (the order of the former kernel)
           double r[4] = {0, 0, 0, 0};
-          row_sums_avx2(a0, a1, b0, b1, xa, xb, r);
+          row_sums<true>(a0, a1, b0, b1, xa, xb, r);
           s00 += r[0]; s01 += r[1]; s10 += r[2]; s11 += r[3];
-          continue;
-        }
-#endif
-        for (int64_t x = xa; x <= xb; ++x) {
-          s00 += a0[x] * b0[x]; s01 += a0[x] * b1[x]; s10 += a1[x] * b0[x]; s11 += a1[x] * b1[x];
+        } else {
+          double r[4] = {s00, s01, s10, s11};
+          row_sums<false>(a0, a1, b0, b1, xa, xb, r);
+          s00 = r[0]; s01 = r[1]; s10 = r[2]; s11 = r[3];
         }
       }
       if (zero_lag) {
@@ -90,6 +90,27 @@ inline void quadform(const double* u0, const double* u1, int64_t s, int64_t y0, 
       w00 += a * a; w01 += a * b; w11 += b * b;
     }
   q[0] = w00; q[1] = q[2] = w01; q[3] = w11;
+}
+
+#ifdef RAYCAL_CORNERNOISE_AVX2
+__attribute__((target("avx2,fma"))) inline void quadform_avx2(const double* u0, const double* u1, int64_t s,
+                                                               int64_t y0, int64_t y1, int64_t x0, int64_t x1,
+                                                               const double* acov, int64_t L, double* noise,
+                                                               double* q) {
+  quadform_body<true>(u0, u1, s, y0, y1, x0, x1, acov, L, noise, q);
+}
+#endif
+
+// u0, u1: the two channels (row stride s); [y0, y1] x [x0, x1]: a box holding their nonzeros (reads
+// stay inside it); acov (2L+1)^2 row-major. noise and q: 2x2 row-major (noise symmetrised).
+// simd: the AVX2 clone (the caller has checked the CPU)
+inline void quadform(const double* u0, const double* u1, int64_t s, int64_t y0, int64_t y1,
+                     int64_t x0, int64_t x1, const double* acov, int64_t L, double* noise, double* q,
+                     bool simd = false) {
+#ifdef RAYCAL_CORNERNOISE_AVX2
+  if (simd) { quadform_avx2(u0, u1, s, y0, y1, x0, x1, acov, L, noise, q); return; }
+#endif
+  quadform_body<false>(u0, u1, s, y0, y1, x0, x1, acov, L, noise, q);
 }
 
 }  // namespace cornernoise
