@@ -184,16 +184,23 @@ NB_MODULE(_detect, m) {
         const int64_t h = (int64_t)img.shape(0), w = (int64_t)img.shape(1);
         if (h < 3 || w < 3) throw std::invalid_argument("laplacian_median: image of at least 3x3 expected");
         const uint8_t* p = img.data();
-        std::vector<int64_t> hist(16 * 255 + 1, 0);
+        const size_t nh = 16 * 255 + 1;
+        std::vector<int64_t> hist(nh, 0);
         {
           nb::gil_scoped_release rel;
+          // the responses of a row first (vectorises), then counted into four histograms by x mod 4
+          // (runs of equal responses in flat regions would serialise on one counter), summed
+          std::vector<int32_t> row((size_t)w);
+          std::vector<int64_t> h4(4 * nh, 0);
           for (int64_t y = 1; y < h - 1; ++y) {
             const uint8_t *a = p + (y - 1) * w, *b = p + y * w, *c = p + (y + 1) * w;
             for (int64_t x = 1; x < w - 1; ++x) {
               const int v = (a[x - 1] + a[x + 1] + c[x - 1] + c[x + 1]) - 2 * (a[x] + c[x] + b[x - 1] + b[x + 1]) + 4 * b[x];
-              ++hist[v < 0 ? -v : v];
+              row[x] = v < 0 ? -v : v;
             }
+            for (int64_t x = 1; x < w - 1; ++x) ++h4[(size_t)(x & 3) * nh + (size_t)row[x]];
           }
+          for (size_t v = 0; v < nh; ++v) hist[v] = (h4[v] + h4[nh + v]) + (h4[2 * nh + v] + h4[3 * nh + v]);
         }
         const int64_t n = (h - 2) * (w - 2);
         // np.searchsorted(cumsum, t) (left): the first value whose cumulative count reaches t

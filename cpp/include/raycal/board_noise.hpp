@@ -119,16 +119,14 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
     const double* dn = b + (y == h - 1 ? h - 1 : y + 1) * w;
     const double dyd = (y == 0 || y == h - 1) ? 1.0 : 2.0;
     const double* r = b + y * w;
-    for (int64_t x = 0; x < w; ++x) {
-      double gx;
-      if (x == 0) gx = r[1] - r[0];
-      else if (x == w - 1) gx = r[x] - r[x - 1];
-      else gx = (r[x + 1] - r[x - 1]) / 2.0;
-      const double gy = (dn[x] - up[x]) / dyd;
-      // sqrt of the sum of squares, not hypot (no overflow here; equal after the float cast
-      // but for ties at the last bit)
-      g[y * w + x] = (float)std::sqrt(gx * gx + gy * gy);
-    }
+    float* gy_row = g.data() + y * w;
+    // sqrt of the sum of squares, not hypot (no overflow here; equal after the float cast
+    // but for ties at the last bit); the border columns apart, so that the interior vectorises
+    auto mag = [](double gx, double gy) { return (float)std::sqrt(gx * gx + gy * gy); };
+    gy_row[0] = mag(r[1] - r[0], (dn[0] - up[0]) / dyd);
+    for (int64_t x = 1; x < w - 1; ++x)
+      gy_row[x] = mag((r[x + 1] - r[x - 1]) / 2.0, (dn[x] - up[x]) / dyd);
+    gy_row[w - 1] = mag(r[w - 1] - r[w - 2], (dn[w - 1] - up[w - 1]) / dyd);
   }
   // 3. threshold: a tenth of the region's 99th percentile
   std::vector<float>& gr = buf.gr;

@@ -209,14 +209,13 @@ def square_parity(gray, g) -> tuple[int, float]:
     in the same sense for ≥ 90 % of the pairs), so illumination gradients and vignetting do not
     matter; contrast is the median difference in grey levels."""
     centres = 0.25 * (g[:-1, :-1] + g[:-1, 1:] + g[1:, :-1] + g[1:, 1:])
-    vals = []
-    for t in (0.0, 0.3):
-        for corner in (g[:-1, :-1], g[:-1, 1:], g[1:, :-1], g[1:, 1:]):
-            p = centres + t * (corner - centres)
-            x = np.clip(np.round(p[..., 0]).astype(int), 0, gray.shape[1] - 1)
-            y = np.clip(np.round(p[..., 1]).astype(int), 0, gray.shape[0] - 1)
-            vals.append(gray[y, x].astype(np.float64))
-    v = np.median(np.stack(vals), 0)
+    # the centre and the points 0.3 of the way to each of its four corners, sampled in one go
+    corners = np.stack([g[:-1, :-1], g[:-1, 1:], g[1:, :-1], g[1:, 1:]])
+    t = np.array([0.0, 0.3])[:, None, None, None, None]
+    p = (centres + t * (corners - centres)).reshape((8,) + centres.shape)
+    x = np.clip(np.round(p[..., 0]).astype(int), 0, gray.shape[1] - 1)
+    y = np.clip(np.round(p[..., 1]).astype(int), 0, gray.shape[0] - 1)
+    v = np.median(gray[y, x].astype(np.float64), 0)
     i, j = np.mgrid[0:v.shape[0], 0:v.shape[1]]
     sgn = np.where((i + j) % 2 == 0, 1.0, -1.0)
     # difference "odd minus even" for horizontally and vertically adjacent pairs
