@@ -418,7 +418,7 @@ class Refiner {
       }
       if (STORE) {
         store_lanes<NP>(k, K, wt, r, jac, pxc, pyc, x0, y0, wx, wy, *ev);
-        continue;
+        if (!mm) continue;          // with mm: the sums too (zero-weight lanes add exact zeros)
       }
       int t = 0;
       for (int a = 0; a < NP; ++a) {
@@ -427,7 +427,7 @@ class Refiner {
         for (int b = a; b < NP; ++b) { acc[t] = _mm256_fmadd_pd(wj, jac[b], acc[t]); ++t; }
       }
     }
-    if (STORE) return;
+    if (STORE && !mm) return;
     alignas(32) double l[4];
     int t = 0;
     for (int a = 0; a < NP; ++a) {
@@ -497,8 +497,10 @@ class Refiner {
   }
 
   // evaluate(), four pixels at a time where AVX2 is available (the same quantities; FMA
-  // contraction may round them differently in the last bit)
-  void evaluate_any(const double* c, const double* base, const double* quad, double rad, Eval& e) {
+  // contraction may round them differently in the last bit); there, with mm and g, also the
+  // normal matrix and gradient of the same pass (true when they were written)
+  bool evaluate_any(const double* c, const double* base, const double* quad, double rad, Eval& e,
+                    double* mm = nullptr, double* g = nullptr) {
 #ifdef RAYCAL_SYMCORNER_AVX2
     if (avx2_) {
       const int K = (int)kx_.size(), np = o_.quadratic ? 8 : 2;
@@ -506,12 +508,13 @@ class Refiner {
       e.wt.resize(K); e.r.resize(K); e.jac.resize((size_t)np * K);
       e.pxi.resize(K); e.pyi.resize(K); e.qx0.resize(K); e.qy0.resize(K);
       e.wx.resize(4 * (size_t)K); e.wy.resize(4 * (size_t)K);
-      if (o_.quadratic) accumulate_avx2<8, true>(c, base, quad, rad, nullptr, nullptr, &e);
-      else accumulate_avx2<2, true>(c, base, quad, rad, nullptr, nullptr, &e);
-      return;
+      if (o_.quadratic) accumulate_avx2<8, true>(c, base, quad, rad, mm, g, &e);
+      else accumulate_avx2<2, true>(c, base, quad, rad, mm, g, &e);
+      return mm != nullptr;
     }
 #endif
     evaluate(c, base, quad, rad, e);
+    return false;
   }
 
   // the normal matrix and gradient at (c, quad) for the model in use, AVX2 where available
@@ -575,8 +578,9 @@ class Refiner {
       }
     }
     if (o_.want_cov) {            // the per-pixel quantities are kept for the covariance
-      evaluate_any(c, base, quad, rad, ev_);
-      normal(ev_, np, mm, g);
+      // the normal matrix from the same pass where it is vectorised (the iteration's sums, in
+      // its order), else from the stored quantities
+      if (!evaluate_any(c, base, quad, rad, ev_, mm, g)) normal(ev_, np, mm, g);
     } else {                      // only the normal matrix: the same sums, four pixels at a time
       accumulate_any(c, base, quad, rad, mm, g);
     }
