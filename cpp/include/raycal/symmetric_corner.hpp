@@ -659,6 +659,53 @@ class Refiner {
         out[(4 + a) * 8 + 4 + d] = tmp[8 + a][d];   // [4:8, 4:8]
       }
   }
+
+  // outer8_avx2 in pieces: rows [ylo, yhi] added to the 12 accumulators kept in ``state``
+  // (48 doubles, zero at the start), the same sums in the same order
+  static __attribute__((target("avx2,fma"))) void outer8_rows_avx2(const double* A, int64_t side, int64_t ylo,
+                                                                  int64_t yhi, int64_t xlo, int64_t xhi,
+                                                                  double* state) {
+    __m256d lo0 = _mm256_loadu_pd(state), lo1 = _mm256_loadu_pd(state + 4);
+    __m256d lo2 = _mm256_loadu_pd(state + 8), lo3 = _mm256_loadu_pd(state + 12);
+    __m256d hi0 = _mm256_loadu_pd(state + 16), hi1 = _mm256_loadu_pd(state + 20);
+    __m256d hi2 = _mm256_loadu_pd(state + 24), hi3 = _mm256_loadu_pd(state + 28);
+    __m256d hh0 = _mm256_loadu_pd(state + 32), hh1 = _mm256_loadu_pd(state + 36);
+    __m256d hh2 = _mm256_loadu_pd(state + 40), hh3 = _mm256_loadu_pd(state + 44);
+    for (int64_t y = ylo; y <= yhi; ++y)
+      for (int64_t x = xlo; x <= xhi; ++x) {
+        const double* b = A + (y * side + x) * 8;
+        const __m256d bl = _mm256_loadu_pd(b), bh = _mm256_loadu_pd(b + 4);
+        __m256d t = _mm256_broadcast_sd(b + 0);
+        lo0 = _mm256_fmadd_pd(t, bl, lo0); hi0 = _mm256_fmadd_pd(t, bh, hi0);
+        t = _mm256_broadcast_sd(b + 1);
+        lo1 = _mm256_fmadd_pd(t, bl, lo1); hi1 = _mm256_fmadd_pd(t, bh, hi1);
+        t = _mm256_broadcast_sd(b + 2);
+        lo2 = _mm256_fmadd_pd(t, bl, lo2); hi2 = _mm256_fmadd_pd(t, bh, hi2);
+        t = _mm256_broadcast_sd(b + 3);
+        lo3 = _mm256_fmadd_pd(t, bl, lo3); hi3 = _mm256_fmadd_pd(t, bh, hi3);
+        hh0 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 4), bh, hh0);
+        hh1 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 5), bh, hh1);
+        hh2 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 6), bh, hh2);
+        hh3 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 7), bh, hh3);
+      }
+    _mm256_storeu_pd(state, lo0); _mm256_storeu_pd(state + 4, lo1);
+    _mm256_storeu_pd(state + 8, lo2); _mm256_storeu_pd(state + 12, lo3);
+    _mm256_storeu_pd(state + 16, hi0); _mm256_storeu_pd(state + 20, hi1);
+    _mm256_storeu_pd(state + 24, hi2); _mm256_storeu_pd(state + 28, hi3);
+    _mm256_storeu_pd(state + 32, hh0); _mm256_storeu_pd(state + 36, hh1);
+    _mm256_storeu_pd(state + 40, hh2); _mm256_storeu_pd(state + 44, hh3);
+  }
+
+  // the 8x8 sum from outer8_rows_avx2's accumulators (as outer8_avx2 writes it)
+  static void outer8_finish(const double* state, double* out) {
+    for (int a = 0; a < 4; ++a)
+      for (int d = 0; d < 4; ++d) {
+        out[a * 8 + d] = state[4 * a + d];
+        out[a * 8 + 4 + d] = state[16 + 4 * a + d];
+        out[(4 + d) * 8 + a] = state[16 + 4 * a + d];
+        out[(4 + a) * 8 + 4 + d] = state[32 + 4 * a + d];
+      }
+  }
 #endif
 
   // the patch work of run(): compiled once per instruction set (inlined into both callers)
@@ -750,8 +797,29 @@ class Refiner {
     ylo = std::max<int64_t>(ylo - kr, 0); yhi = std::min<int64_t>(yhi + kr, side - 1);
     xlo = std::max<int64_t>(xlo - kr, 0); xhi = std::min<int64_t>(xhi + kr, side - 1);
     box_[0] = ylo; box_[1] = yhi; box_[2] = xlo; box_[3] = xhi;
+    double eye[64], mi[64], minv[64];
+    for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
+    if (!invert(ok ? mn : eye, mi, np)) invert(eye, mi, np);
+    for (int i = 0; i < np; ++i)
+      for (int j = 0; j < np; ++j) minv[i * np + j] = mi[i * np + j] / sc[i] / sc[j];
+    double* u = influence;
+    if (!u && o_.acov) {        // the maps in a work buffer (only its box is read)
+      if (U_.size() != (size_t)(2 * npatch)) U_.assign((size_t)(2 * npatch), 0.0);
+      u = U_.data();
+    }
+    double bbt[64] = {0};
+    // with AVX2 and 8 parameters the two smoothing passes, the influence rows and the outer
+    // product run row by row (the row pass kr rows ahead of the column pass), so that the rows
+    // they share stay in the L1 cache; every value is the same expression as in the separate passes
+    bool fused = false;
+#ifdef RAYCAL_SYMCORNER_AVX2
+    fused = np == 8 && avx2_ && kr > 0;
+#endif
+    alignas(32) double ostate[48] = {0};
     if (kr > 0) {
-      for (int64_t y = ylo; y <= yhi; ++y)
+      for (int64_t yy = ylo; yy <= yhi + (fused ? kr : 0); ++yy) {
+       if (yy <= yhi) {
+        const int64_t y = yy;
         for (int64_t x = xlo; x <= xhi; ++x) {
           double* dst = T_.data() + (y * side + x) * np;
           const int tlo = (int)std::max<int64_t>(-kr, -x), thi = (int)std::min<int64_t>(kr, side - 1 - x);
@@ -785,7 +853,11 @@ class Refiner {
             for (int a = 0; a < np; ++a) dst[a] = s[a];
           }
         }
-      for (int64_t y = ylo; y <= yhi; ++y) {
+       }
+       if (!fused && yy < yhi) continue;
+       // the column pass: all rows (separate passes), or the row kr behind (fused)
+       for (int64_t y = fused ? yy - kr : ylo; y <= (fused ? yy - kr : yhi); ++y) {
+        if (y < ylo) continue;
         double* dst = A_.data() + (y * side + xlo) * np;
         const int tlo = (int)std::max<int64_t>(-kr, -y), thi = (int)std::min<int64_t>(kr, side - 1 - y);
         for (int64_t x = 0; x <= xhi - xlo; ++x) {
@@ -820,11 +892,26 @@ class Refiner {
             for (int a = 0; a < np; ++a) dst[x * np + a] = s[a];
           }
         }
+        if (fused) {              // the row's influence values and outer-product terms
+          if (u)
+            for (int a = 0; a < 2; ++a)
+              for (int64_t x = xlo; x <= xhi; ++x) {
+                const double* b = A_.data() + (y * side + x) * np;
+                double s = 0;
+                for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
+                u[a * npatch + y * side + x] = s;
+              }
+#ifdef RAYCAL_SYMCORNER_AVX2
+          outer8_rows_avx2(A_.data(), side, y, y, xlo, xhi, ostate);
+#endif
+        }
+       }
       }
     }
-    double bbt[64] = {0};
 #ifdef RAYCAL_SYMCORNER_AVX2
-    if (np == 8 && avx2_) {
+    if (fused) {
+      outer8_finish(ostate, bbt);
+    } else if (np == 8 && avx2_) {
       outer8_avx2(A_.data(), side, ylo, yhi, xlo, xhi, bbt);
     } else
 #endif
@@ -838,11 +925,6 @@ class Refiner {
         }
       for (int i = 0; i < np * np; ++i) bbt[i] = acc[i];
     }
-    double eye[64], mi[64], minv[64];
-    for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
-    if (!invert(ok ? mn : eye, mi, np)) invert(eye, mi, np);
-    for (int i = 0; i < np; ++i)
-      for (int j = 0; j < np; ++j) minv[i * np + j] = mi[i * np + j] / sc[i] / sc[j];
     // cov = (M^-1 BBt M^-1)[:2, :2]; tr(M^-1 BBt)
     double mb[64];
     for (int i = 0; i < np; ++i)
@@ -920,12 +1002,7 @@ class Refiner {
     res.dof = sw * sw / std::max(sw2, 1e-300) / o_.dof_div;
     res.origin[0] = bx - off;
     res.origin[1] = by - off;
-    double* u = influence;
-    if (!u && o_.acov) {        // the maps in a work buffer (only its box is read)
-      if (U_.size() != (size_t)(2 * npatch)) U_.assign((size_t)(2 * npatch), 0.0);
-      u = U_.data();
-    }
-    if (u) {                    // zero outside the box (the caller's array is zeroed)
+    if (u && !fused) {          // zero outside the box (the caller's array is zeroed)
       for (int a = 0; a < 2; ++a)
         for (int64_t y = ylo; y <= yhi; ++y)
           for (int64_t x = xlo; x <= xhi; ++x) {
