@@ -80,41 +80,61 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   std::vector<double>&tmp = buf.a, &bl = buf.b;
   tmp.resize(N);
   bl.resize(N);
+  // Steps 1-5 decide "flat" only at region pixels: the dilated gradient is needed on the
+  // region's bounding box, the gradient near px around it, the blur one more px around that and
+  // its row pass kr rows further (all clipped to the array). Each value is computed by the same
+  // expression as over the whole array (reflect-101 at the array's edges), so flat is the same.
+  int64_t ry0 = h, ry1 = -1, rx0 = w, rx1 = -1;
+  for (int64_t y = 0; y < h; ++y) {
+    const uint8_t* rr = reg + y * w;
+    for (int64_t x = 0; x < w; ++x)
+      if (rr[x]) { ry0 = std::min(ry0, y); ry1 = y; rx0 = std::min(rx0, x); rx1 = std::max(rx1, x); }
+  }
+  if (ry1 < 0) return;
+  auto clampr = [&](int64_t v) { return std::min<int64_t>(std::max<int64_t>(v, 0), h - 1); };
+  auto clampc = [&](int64_t v) { return std::min<int64_t>(std::max<int64_t>(v, 0), w - 1); };
+  const int64_t gy0 = clampr(ry0 - near), gy1 = clampr(ry1 + near);     // gradient rows, columns
+  const int64_t gx0 = clampc(rx0 - near), gx1 = clampc(rx1 + near);
+  const int64_t by0 = clampr(gy0 - 1), by1 = clampr(gy1 + 1);           // blur rows, columns
+  const int64_t bx0 = clampc(gx0 - 1), bx1 = clampc(gx1 + 1);
   // 1. Gaussian blur sigma 1.5 (13 taps, reflect-101 border), rows then columns
   const int nk = 13, kr = 6;
   const std::vector<double> k = gaussian_taps(nk, 1.5);
-  for (int64_t y = 0; y < h; ++y) {
+  // the row pass on the rows the column pass reads (its reflected rows lie inside this range)
+  const int64_t ty0 = clampr(by0 - kr), ty1 = clampr(by1 + kr);
+  for (int64_t y = ty0; y <= ty1; ++y) {
     const double* row = f + y * w;
     double* o = tmp.data() + y * w;
     // the interior tap by tap across the row (vectorises; each pixel's sum in tap order)
-    const int64_t xa = std::min<int64_t>(kr, w), xb = std::max<int64_t>(w - kr, xa);
+    const int64_t ia = std::min<int64_t>(kr, w), ib = std::max<int64_t>(w - kr, ia);
+    const int64_t xa = std::max(ia, bx0), xb = std::max(std::min(ib, bx1 + 1), xa);
     std::fill(o + xa, o + xb, 0.0);
     for (int t = 0; t < nk; ++t) {
       const double kt = k[t];
       const double* src = row + (t - kr);
       for (int64_t x = xa; x < xb; ++x) o[x] += kt * src[x];
     }
-    for (int64_t x = 0; x < w; ++x) {
-      if (x >= xa && x < xb) continue;
+    for (int64_t x = bx0; x <= bx1; ++x) {
+      if (x >= ia && x < ib) continue;
       double s = 0;
       for (int t = 0; t < nk; ++t) s += k[t] * row[reflect101(x + t - kr, w)];
       o[x] = s;
     }
   }
-  for (int64_t y = 0; y < h; ++y) {
+  for (int64_t y = by0; y <= by1; ++y) {
     double* acc = bl.data() + y * w;
-    std::fill(acc, acc + w, 0.0);
+    std::fill(acc + bx0, acc + bx1 + 1, 0.0);
     for (int t = 0; t < nk; ++t) {
       const double kt = k[t];
       const double* src = tmp.data() + reflect101(y + t - kr, h) * w;
-      for (int64_t x = 0; x < w; ++x) acc[x] += kt * src[x];
+      for (int64_t x = bx0; x <= bx1; ++x) acc[x] += kt * src[x];
     }
   }
   // 2. gradient magnitude (numpy.gradient: central differences, one-sided at the border), float32
   std::vector<float>& g = buf.g;
   g.resize(N);
   const double* b = bl.data();
-  for (int64_t y = 0; y < h; ++y) {
+  for (int64_t y = gy0; y <= gy1; ++y) {
     const double* up = b + (y == 0 ? 0 : y - 1) * w;
     const double* dn = b + (y == h - 1 ? h - 1 : y + 1) * w;
     const double dyd = (y == 0 || y == h - 1) ? 1.0 : 2.0;
@@ -123,44 +143,47 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
     // sqrt of the sum of squares, not hypot (no overflow here; equal after the float cast
     // but for ties at the last bit); the border columns apart, so that the interior vectorises
     auto mag = [](double gx, double gy) { return (float)std::sqrt(gx * gx + gy * gy); };
-    gy_row[0] = mag(r[1] - r[0], (dn[0] - up[0]) / dyd);
-    for (int64_t x = 1; x < w - 1; ++x)
+    if (gx0 == 0) gy_row[0] = mag(r[1] - r[0], (dn[0] - up[0]) / dyd);
+    const int64_t xe = std::min(gx1, w - 2);
+    for (int64_t x = std::max<int64_t>(gx0, 1); x <= xe; ++x)
       gy_row[x] = mag((r[x + 1] - r[x - 1]) / 2.0, (dn[x] - up[x]) / dyd);
-    gy_row[w - 1] = mag(r[w - 1] - r[w - 2], (dn[w - 1] - up[w - 1]) / dyd);
+    if (gx1 == w - 1) gy_row[w - 1] = mag(r[w - 1] - r[w - 2], (dn[w - 1] - up[w - 1]) / dyd);
   }
   // 3. threshold: a tenth of the region's 99th percentile
   std::vector<float>& gr = buf.gr;
   gr.clear();
-  for (size_t i = 0; i < N; ++i)
-    if (reg[i]) gr.push_back(g[i]);
+  for (int64_t y = ry0; y <= ry1; ++y)
+    for (int64_t x = rx0; x <= rx1; ++x) {
+      const size_t i = (size_t)(y * w + x);
+      if (reg[i]) gr.push_back(g[i]);
+    }
   if (gr.empty()) return;
   const double thr = 0.1 * (double)(float)percentile_linear(gr, 99.0);
   // 4. dilation by a (2 near + 1)^2 square (max over the pixels inside the image), rows then
   //    columns; only its comparison with thr is needed
   std::vector<float>& gt = buf.gt;
   gt.resize(N);
-  for (int64_t y = 0; y < h; ++y) {
+  for (int64_t y = gy0; y <= gy1; ++y) {
     const float* r = g.data() + y * w;
     float* o = gt.data() + y * w;
-    std::copy(r, r + w, o);
+    std::copy(r + rx0, r + rx1 + 1, o + rx0);
     for (int64_t t = 1; t <= near; ++t) {      // offset by offset across the row (vectorises)
-      for (int64_t x = 0; x + t < w; ++x) o[x] = std::max(o[x], r[x + t]);
-      for (int64_t x = t; x < w; ++x) o[x] = std::max(o[x], r[x - t]);
+      for (int64_t x = rx0; x <= std::min(rx1, w - 1 - t); ++x) o[x] = std::max(o[x], r[x + t]);
+      for (int64_t x = std::max(rx0, t); x <= rx1; ++x) o[x] = std::max(o[x], r[x - t]);
     }
   }
   // 5. flat pixels: in the region, no strong gradient near, at least ``lag`` inside the array
   std::vector<uint8_t>& flat = buf.flat;
   flat.assign(N, 0);
-  std::vector<float>& col = g;                 // g is no longer needed: the column maxima
-  for (int64_t y = lag; y < h - lag; ++y) {
-    float* m = col.data();
-    std::fill(m, m + w, -std::numeric_limits<float>::infinity());
+  std::vector<float> m((size_t)w);             // the column maxima
+  for (int64_t y = std::max(lag, ry0); y <= std::min(h - lag - 1, ry1); ++y) {
+    std::fill(m.begin() + rx0, m.begin() + rx1 + 1, -std::numeric_limits<float>::infinity());
     const int64_t y1 = std::min(h - 1, y + near);
     for (int64_t yy = std::max<int64_t>(0, y - near); yy <= y1; ++yy) {
       const float* r = gt.data() + yy * w;
-      for (int64_t x = 0; x < w; ++x) m[x] = std::max(m[x], r[x]);
+      for (int64_t x = rx0; x <= rx1; ++x) m[x] = std::max(m[x], r[x]);
     }
-    for (int64_t x = lag; x < w - lag; ++x) {
+    for (int64_t x = std::max(lag, rx0); x <= std::min(w - lag - 1, rx1); ++x) {
       const size_t i = (size_t)(y * w + x);
       flat[i] = reg[i] && (double)m[x] < thr;
     }
