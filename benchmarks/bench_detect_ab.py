@@ -1,9 +1,10 @@
 """Detection CPU time of two raycal trees in one process (issue 17): the tree given by --before
-(e.g. `git archive <commit> | tar -x -C DIR` built with tools/dev-build) is loaded as a second
+(e.g. `git worktree add --detach DIR main` built with tools/dev-build) is loaded as a second
 package beside this one, and both are interleaved per image with OpenCV classic + cornerSubPix and
 SB on the OpenCV sample left*.jpg (9×6), one thread, best of --repeats CPU time per image, mean
-over the images; the two trees' corners and covariances are asserted equal (1e-12 relative). Prints the ratios (BENCHMARKS.md
-"Detection speed (issue 17, third round)")."""
+over the images; the two trees' corners (ids, positions) and covariances are asserted equal to
+1e-12 relative. Prints the ratios (BENCHMARKS.md "Detection speed (issue 17, third round)" and
+"(issue 17, fourth round)")."""
 from __future__ import annotations
 
 import argparse
