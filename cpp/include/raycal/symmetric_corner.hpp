@@ -722,15 +722,15 @@ class Refiner {
     const int64_t bx = (int64_t)base[0], by = (int64_t)base[1];
     static const double selfw[3] = {1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0};
     static const int offs[4] = {-1, 0, 1, 2};
-    // A_ and T_ hold zeros outside the box written by the previous corner: clear that box only
+    // A_ holds zeros outside the box written by the previous corner: clear that box only (T_ is
+    // written on this corner's box below; only the kr rows the column pass reads around it are
+    // cleared there)
     if (A_.size() != (size_t)npatch * np) {
       A_.assign((size_t)npatch * np, 0.0);
       T_.assign((size_t)npatch * np, 0.0);
     } else if (box_[1] >= 0) {
-      for (int64_t y = box_[0]; y <= box_[1]; ++y) {
+      for (int64_t y = box_[0]; y <= box_[1]; ++y)
         std::fill(A_.begin() + (y * side + box_[2]) * np, A_.begin() + (y * side + box_[3] + 1) * np, 0.0);
-        std::fill(T_.begin() + (y * side + box_[2]) * np, T_.begin() + (y * side + box_[3] + 1) * np, 0.0);
-      }
     }
     int64_t bylo = side, byhi = -1, bxlo = side, bxhi = -1;
     for (int k = 0; k < K; ++k) {
@@ -817,6 +817,10 @@ class Refiner {
 #endif
     alignas(32) double ostate[48] = {0};
     if (kr > 0) {
+      // the rows outside the box that the column pass reads: zeros (as everywhere outside it)
+      for (int64_t y = std::max<int64_t>(ylo - kr, 0); y <= std::min<int64_t>(yhi + kr, side - 1); ++y)
+        if (y < ylo || y > yhi)
+          std::fill(T_.begin() + (y * side + xlo) * np, T_.begin() + (y * side + xhi + 1) * np, 0.0);
       for (int64_t yy = ylo; yy <= yhi + (fused ? kr : 0); ++yy) {
        if (yy <= yhi) {
         const int64_t y = yy;
