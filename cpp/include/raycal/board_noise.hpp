@@ -193,13 +193,23 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   std::vector<double>&rc = buf.a, &rs = buf.b, &cnt = buf.c, &sum = buf.d;   // tmp, bl are done
   cnt.resize(N);
   sum.resize(N);
-  for (int64_t y = 0; y < h; ++y) {
+  // Flat pixels lie in the region's box: the running sums start where their state is exactly
+  // zero (nothing flat has entered yet: rows ry0 - bh - 1, columns rx0 - bh - 1, or the array's
+  // start) and run to the box's end; the rows and columns before add or subtract exact zeros
+  // in the full-array recurrence, so every stored value is the same. Only the box's columns are
+  // stored.
+  const int64_t ra = std::max<int64_t>(ry0 - 2 * bh - 2, 0), rb = std::min<int64_t>(ry1 + bh + 1, h - 1);
+  for (int64_t y = ra; y <= rb; ++y) {
     const uint8_t* fl = flat.data() + y * w;
     const double* fr = f + y * w;
     double a = 0, s = 0;
-    for (int64_t xx = 0; xx <= std::min(w - 1, bh); ++xx)
-      if (fl[xx]) { a += 1.0; s += fr[xx]; }
-    for (int64_t x = 0; x < w; ++x) {
+    int64_t xs = rx0 - bh - 1;
+    if (xs <= 0) {
+      xs = 0;
+      for (int64_t xx = 0; xx <= std::min(w - 1, bh); ++xx)
+        if (fl[xx]) { a += 1.0; s += fr[xx]; }
+    }
+    for (int64_t x = xs; x <= rx1; ++x) {
       rc[y * w + x] = a;
       rs[y * w + x] = s;
       const int64_t in = x + bh + 1, outx = x - bh;
@@ -208,35 +218,54 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
     }
   }
   {
-    double* a = cnt.data();
-    double* s = sum.data();
-    std::fill(a, a + w, 0.0);
-    std::fill(s, s + w, 0.0);
-    for (int64_t yy = 0; yy <= std::min(h - 1, bh); ++yy)
-      for (int64_t x = 0; x < w; ++x) { a[x] += rc[yy * w + x]; s[x] += rs[yy * w + x]; }
-    for (int64_t y = 1; y < h; ++y) {
-      const double* pa = cnt.data() + (y - 1) * w;
-      const double* ps = sum.data() + (y - 1) * w;
-      double* na = cnt.data() + y * w;
-      double* ns = sum.data() + y * w;
+    const int64_t nx = rx1 - rx0 + 1;
+    int64_t ys = ry0 - bh - 1;
+    if (ys <= 0) {
+      ys = 0;
+      double* a = cnt.data() + rx0;
+      double* s = sum.data() + rx0;
+      std::fill(a, a + nx, 0.0);
+      std::fill(s, s + nx, 0.0);
+      for (int64_t yy = 0; yy <= std::min(h - 1, bh); ++yy)
+        for (int64_t x = 0; x < nx; ++x) { a[x] += rc[yy * w + rx0 + x]; s[x] += rs[yy * w + rx0 + x]; }
+    } else {
+      std::fill(cnt.begin() + ys * w + rx0, cnt.begin() + ys * w + rx0 + nx, 0.0);
+      std::fill(sum.begin() + ys * w + rx0, sum.begin() + ys * w + rx0 + nx, 0.0);
+    }
+    for (int64_t y = ys + 1; y <= ry1; ++y) {
+      const double* pa = cnt.data() + (y - 1) * w + rx0;
+      const double* ps = sum.data() + (y - 1) * w + rx0;
+      double* na = cnt.data() + y * w + rx0;
+      double* ns = sum.data() + y * w + rx0;
       const int64_t in = y + bh, outy = y - bh - 1;
-      for (int64_t x = 0; x < w; ++x) { na[x] = pa[x]; ns[x] = ps[x]; }
+      for (int64_t x = 0; x < nx; ++x) { na[x] = pa[x]; ns[x] = ps[x]; }
       if (in < h)
-        for (int64_t x = 0; x < w; ++x) { na[x] += rc[in * w + x]; ns[x] += rs[in * w + x]; }
+        for (int64_t x = 0; x < nx; ++x) { na[x] += rc[in * w + rx0 + x]; ns[x] += rs[in * w + rx0 + x]; }
       if (outy >= 0)
-        for (int64_t x = 0; x < w; ++x) { na[x] -= rc[outy * w + x]; ns[x] -= rs[outy * w + x]; }
+        for (int64_t x = 0; x < nx; ++x) { na[x] -= rc[outy * w + rx0 + x]; ns[x] -= rs[outy * w + rx0 + x]; }
     }
   }
-  // 7. flat pixels with a quarter of their box flat; residuals from the box mean (in rc)
+  // 7. flat pixels with a quarter of their box flat; residuals from the box mean (in rc); e is
+  //    zero elsewhere on the rows the lag products read
   std::vector<double>& e = buf.a;
   double csum = 0;
-  for (size_t i = 0; i < N; ++i) {
-    e[i] = 0.0;
-    if (!flat[i]) continue;
-    if (!(cnt[i] >= 0.25 * (double)(box * box))) { flat[i] = 0; continue; }
-    e[i] = f[i] - sum[i] / std::max(cnt[i], 1.0);
-    ++out.nflat;
-    csum += cnt[i];
+  {
+    const int64_t ea = std::max<int64_t>(ry0 - lag, 0), eb = std::min<int64_t>(ry1 + lag, h - 1);
+    for (int64_t y = ea; y <= eb; ++y) {
+      double* er = e.data() + y * w;
+      if (y < ry0 || y > ry1) { std::fill(er, er + w, 0.0); continue; }
+      std::fill(er, er + rx0, 0.0);
+      std::fill(er + rx1 + 1, er + w, 0.0);
+      for (int64_t x = rx0; x <= rx1; ++x) {
+        const size_t i = (size_t)(y * w + x);
+        e[i] = 0.0;
+        if (!flat[i]) continue;
+        if (!(cnt[i] >= 0.25 * (double)(box * box))) { flat[i] = 0; continue; }
+        e[i] = f[i] - sum[i] / std::max(cnt[i], 1.0);
+        ++out.nflat;
+        csum += cnt[i];
+      }
+    }
   }
   if (out.nflat == 0) return;
   out.nbar = csum / (double)out.nflat;
@@ -245,10 +274,10 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   std::vector<double> ps((size_t)(L * L), 0.0), pc((size_t)(L * L), 0.0);
   // each row's span of flat pixels (e and flat are zero outside it: the sums need no more)
   std::vector<int64_t> xs0((size_t)h, 0), xs1((size_t)h, -1);
-  for (int64_t y = lag; y < h - lag; ++y) {
+  for (int64_t y = std::max(lag, ry0); y <= std::min(h - lag - 1, ry1); ++y) {   // flat: in the box
     const uint8_t* fr = flat.data() + y * w;
     int64_t a = w, b = -1;
-    for (int64_t x = 0; x < w; ++x)
+    for (int64_t x = rx0; x <= rx1; ++x)
       if (fr[x]) { a = std::min(a, x); b = x; }
     xs0[y] = a;
     xs1[y] = b;
