@@ -309,7 +309,7 @@ def stage_profile(passes=2):
                         ("corner_covariance", "corner covariances (misfit pooling; lag sums in the refinement)"),
                         ("noise_sigma", "noise σ (board window)"), ("prepare", "smoothing (board window)"),
                         ("xjunction_ok", "X-junction checks"),
-                        ("blur_curvature_shift", "blur × curvature correction"),
+                        ("blur_shift_grid", "blur × curvature correction"),
                         ("canonical_order", "orientation"), ("_predict_from_neighbours", "second-chance prediction")):
         wrap(name, label)
     gen = cb._candidates
