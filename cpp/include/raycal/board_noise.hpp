@@ -80,89 +80,110 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   std::vector<double>&tmp = buf.a, &bl = buf.b;
   tmp.resize(N);
   bl.resize(N);
+  // Steps 1-5 decide "flat" only at region pixels: the dilated gradient is needed on the
+  // region's bounding box, the gradient near px around it, the blur one more px around that and
+  // its row pass kr rows further (all clipped to the array). Each value is computed by the same
+  // expression as over the whole array (reflect-101 at the array's edges), so flat is the same.
+  int64_t ry0 = h, ry1 = -1, rx0 = w, rx1 = -1;
+  for (int64_t y = 0; y < h; ++y) {
+    const uint8_t* rr = reg + y * w;
+    for (int64_t x = 0; x < w; ++x)
+      if (rr[x]) { ry0 = std::min(ry0, y); ry1 = y; rx0 = std::min(rx0, x); rx1 = std::max(rx1, x); }
+  }
+  if (ry1 < 0) return;
+  auto clampr = [&](int64_t v) { return std::min<int64_t>(std::max<int64_t>(v, 0), h - 1); };
+  auto clampc = [&](int64_t v) { return std::min<int64_t>(std::max<int64_t>(v, 0), w - 1); };
+  const int64_t gy0 = clampr(ry0 - near), gy1 = clampr(ry1 + near);     // gradient rows, columns
+  const int64_t gx0 = clampc(rx0 - near), gx1 = clampc(rx1 + near);
+  const int64_t by0 = clampr(gy0 - 1), by1 = clampr(gy1 + 1);           // blur rows, columns
+  const int64_t bx0 = clampc(gx0 - 1), bx1 = clampc(gx1 + 1);
   // 1. Gaussian blur sigma 1.5 (13 taps, reflect-101 border), rows then columns
   const int nk = 13, kr = 6;
   const std::vector<double> k = gaussian_taps(nk, 1.5);
-  for (int64_t y = 0; y < h; ++y) {
+  // the row pass on the rows the column pass reads (its reflected rows lie inside this range)
+  const int64_t ty0 = clampr(by0 - kr), ty1 = clampr(by1 + kr);
+  for (int64_t y = ty0; y <= ty1; ++y) {
     const double* row = f + y * w;
     double* o = tmp.data() + y * w;
     // the interior tap by tap across the row (vectorises; each pixel's sum in tap order)
-    const int64_t xa = std::min<int64_t>(kr, w), xb = std::max<int64_t>(w - kr, xa);
+    const int64_t ia = std::min<int64_t>(kr, w), ib = std::max<int64_t>(w - kr, ia);
+    const int64_t xa = std::max(ia, bx0), xb = std::max(std::min(ib, bx1 + 1), xa);
     std::fill(o + xa, o + xb, 0.0);
     for (int t = 0; t < nk; ++t) {
       const double kt = k[t];
       const double* src = row + (t - kr);
       for (int64_t x = xa; x < xb; ++x) o[x] += kt * src[x];
     }
-    for (int64_t x = 0; x < w; ++x) {
-      if (x >= xa && x < xb) continue;
+    for (int64_t x = bx0; x <= bx1; ++x) {
+      if (x >= ia && x < ib) continue;
       double s = 0;
       for (int t = 0; t < nk; ++t) s += k[t] * row[reflect101(x + t - kr, w)];
       o[x] = s;
     }
   }
-  for (int64_t y = 0; y < h; ++y) {
+  for (int64_t y = by0; y <= by1; ++y) {
     double* acc = bl.data() + y * w;
-    std::fill(acc, acc + w, 0.0);
+    std::fill(acc + bx0, acc + bx1 + 1, 0.0);
     for (int t = 0; t < nk; ++t) {
       const double kt = k[t];
       const double* src = tmp.data() + reflect101(y + t - kr, h) * w;
-      for (int64_t x = 0; x < w; ++x) acc[x] += kt * src[x];
+      for (int64_t x = bx0; x <= bx1; ++x) acc[x] += kt * src[x];
     }
   }
   // 2. gradient magnitude (numpy.gradient: central differences, one-sided at the border), float32
   std::vector<float>& g = buf.g;
   g.resize(N);
   const double* b = bl.data();
-  for (int64_t y = 0; y < h; ++y) {
+  for (int64_t y = gy0; y <= gy1; ++y) {
     const double* up = b + (y == 0 ? 0 : y - 1) * w;
     const double* dn = b + (y == h - 1 ? h - 1 : y + 1) * w;
     const double dyd = (y == 0 || y == h - 1) ? 1.0 : 2.0;
     const double* r = b + y * w;
-    for (int64_t x = 0; x < w; ++x) {
-      double gx;
-      if (x == 0) gx = r[1] - r[0];
-      else if (x == w - 1) gx = r[x] - r[x - 1];
-      else gx = (r[x + 1] - r[x - 1]) / 2.0;
-      const double gy = (dn[x] - up[x]) / dyd;
-      // sqrt of the sum of squares, not hypot (no overflow here; equal after the float cast
-      // but for ties at the last bit)
-      g[y * w + x] = (float)std::sqrt(gx * gx + gy * gy);
-    }
+    float* gy_row = g.data() + y * w;
+    // sqrt of the sum of squares, not hypot (no overflow here; equal after the float cast
+    // but for ties at the last bit); the border columns apart, so that the interior vectorises
+    auto mag = [](double gx, double gy) { return (float)std::sqrt(gx * gx + gy * gy); };
+    if (gx0 == 0) gy_row[0] = mag(r[1] - r[0], (dn[0] - up[0]) / dyd);
+    const int64_t xe = std::min(gx1, w - 2);
+    for (int64_t x = std::max<int64_t>(gx0, 1); x <= xe; ++x)
+      gy_row[x] = mag((r[x + 1] - r[x - 1]) / 2.0, (dn[x] - up[x]) / dyd);
+    if (gx1 == w - 1) gy_row[w - 1] = mag(r[w - 1] - r[w - 2], (dn[w - 1] - up[w - 1]) / dyd);
   }
   // 3. threshold: a tenth of the region's 99th percentile
   std::vector<float>& gr = buf.gr;
   gr.clear();
-  for (size_t i = 0; i < N; ++i)
-    if (reg[i]) gr.push_back(g[i]);
+  for (int64_t y = ry0; y <= ry1; ++y)
+    for (int64_t x = rx0; x <= rx1; ++x) {
+      const size_t i = (size_t)(y * w + x);
+      if (reg[i]) gr.push_back(g[i]);
+    }
   if (gr.empty()) return;
   const double thr = 0.1 * (double)(float)percentile_linear(gr, 99.0);
   // 4. dilation by a (2 near + 1)^2 square (max over the pixels inside the image), rows then
   //    columns; only its comparison with thr is needed
   std::vector<float>& gt = buf.gt;
   gt.resize(N);
-  for (int64_t y = 0; y < h; ++y) {
+  for (int64_t y = gy0; y <= gy1; ++y) {
     const float* r = g.data() + y * w;
     float* o = gt.data() + y * w;
-    std::copy(r, r + w, o);
+    std::copy(r + rx0, r + rx1 + 1, o + rx0);
     for (int64_t t = 1; t <= near; ++t) {      // offset by offset across the row (vectorises)
-      for (int64_t x = 0; x + t < w; ++x) o[x] = std::max(o[x], r[x + t]);
-      for (int64_t x = t; x < w; ++x) o[x] = std::max(o[x], r[x - t]);
+      for (int64_t x = rx0; x <= std::min(rx1, w - 1 - t); ++x) o[x] = std::max(o[x], r[x + t]);
+      for (int64_t x = std::max(rx0, t); x <= rx1; ++x) o[x] = std::max(o[x], r[x - t]);
     }
   }
   // 5. flat pixels: in the region, no strong gradient near, at least ``lag`` inside the array
   std::vector<uint8_t>& flat = buf.flat;
   flat.assign(N, 0);
-  std::vector<float>& col = g;                 // g is no longer needed: the column maxima
-  for (int64_t y = lag; y < h - lag; ++y) {
-    float* m = col.data();
-    std::fill(m, m + w, -std::numeric_limits<float>::infinity());
+  std::vector<float> m((size_t)w);             // the column maxima
+  for (int64_t y = std::max(lag, ry0); y <= std::min(h - lag - 1, ry1); ++y) {
+    std::fill(m.begin() + rx0, m.begin() + rx1 + 1, -std::numeric_limits<float>::infinity());
     const int64_t y1 = std::min(h - 1, y + near);
     for (int64_t yy = std::max<int64_t>(0, y - near); yy <= y1; ++yy) {
       const float* r = gt.data() + yy * w;
-      for (int64_t x = 0; x < w; ++x) m[x] = std::max(m[x], r[x]);
+      for (int64_t x = rx0; x <= rx1; ++x) m[x] = std::max(m[x], r[x]);
     }
-    for (int64_t x = lag; x < w - lag; ++x) {
+    for (int64_t x = std::max(lag, rx0); x <= std::min(w - lag - 1, rx1); ++x) {
       const size_t i = (size_t)(y * w + x);
       flat[i] = reg[i] && (double)m[x] < thr;
     }
@@ -172,13 +193,23 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   std::vector<double>&rc = buf.a, &rs = buf.b, &cnt = buf.c, &sum = buf.d;   // tmp, bl are done
   cnt.resize(N);
   sum.resize(N);
-  for (int64_t y = 0; y < h; ++y) {
+  // Flat pixels lie in the region's box: the running sums start where their state is exactly
+  // zero (nothing flat has entered yet: rows ry0 - bh - 1, columns rx0 - bh - 1, or the array's
+  // start) and run to the box's end; the rows and columns before add or subtract exact zeros
+  // in the full-array recurrence, so every stored value is the same. Only the box's columns are
+  // stored.
+  const int64_t ra = std::max<int64_t>(ry0 - 2 * bh - 2, 0), rb = std::min<int64_t>(ry1 + bh + 1, h - 1);
+  for (int64_t y = ra; y <= rb; ++y) {
     const uint8_t* fl = flat.data() + y * w;
     const double* fr = f + y * w;
     double a = 0, s = 0;
-    for (int64_t xx = 0; xx <= std::min(w - 1, bh); ++xx)
-      if (fl[xx]) { a += 1.0; s += fr[xx]; }
-    for (int64_t x = 0; x < w; ++x) {
+    int64_t xs = rx0 - bh - 1;
+    if (xs <= 0) {
+      xs = 0;
+      for (int64_t xx = 0; xx <= std::min(w - 1, bh); ++xx)
+        if (fl[xx]) { a += 1.0; s += fr[xx]; }
+    }
+    for (int64_t x = xs; x <= rx1; ++x) {
       rc[y * w + x] = a;
       rs[y * w + x] = s;
       const int64_t in = x + bh + 1, outx = x - bh;
@@ -187,35 +218,54 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
     }
   }
   {
-    double* a = cnt.data();
-    double* s = sum.data();
-    std::fill(a, a + w, 0.0);
-    std::fill(s, s + w, 0.0);
-    for (int64_t yy = 0; yy <= std::min(h - 1, bh); ++yy)
-      for (int64_t x = 0; x < w; ++x) { a[x] += rc[yy * w + x]; s[x] += rs[yy * w + x]; }
-    for (int64_t y = 1; y < h; ++y) {
-      const double* pa = cnt.data() + (y - 1) * w;
-      const double* ps = sum.data() + (y - 1) * w;
-      double* na = cnt.data() + y * w;
-      double* ns = sum.data() + y * w;
+    const int64_t nx = rx1 - rx0 + 1;
+    int64_t ys = ry0 - bh - 1;
+    if (ys <= 0) {
+      ys = 0;
+      double* a = cnt.data() + rx0;
+      double* s = sum.data() + rx0;
+      std::fill(a, a + nx, 0.0);
+      std::fill(s, s + nx, 0.0);
+      for (int64_t yy = 0; yy <= std::min(h - 1, bh); ++yy)
+        for (int64_t x = 0; x < nx; ++x) { a[x] += rc[yy * w + rx0 + x]; s[x] += rs[yy * w + rx0 + x]; }
+    } else {
+      std::fill(cnt.begin() + ys * w + rx0, cnt.begin() + ys * w + rx0 + nx, 0.0);
+      std::fill(sum.begin() + ys * w + rx0, sum.begin() + ys * w + rx0 + nx, 0.0);
+    }
+    for (int64_t y = ys + 1; y <= ry1; ++y) {
+      const double* pa = cnt.data() + (y - 1) * w + rx0;
+      const double* ps = sum.data() + (y - 1) * w + rx0;
+      double* na = cnt.data() + y * w + rx0;
+      double* ns = sum.data() + y * w + rx0;
       const int64_t in = y + bh, outy = y - bh - 1;
-      for (int64_t x = 0; x < w; ++x) { na[x] = pa[x]; ns[x] = ps[x]; }
+      for (int64_t x = 0; x < nx; ++x) { na[x] = pa[x]; ns[x] = ps[x]; }
       if (in < h)
-        for (int64_t x = 0; x < w; ++x) { na[x] += rc[in * w + x]; ns[x] += rs[in * w + x]; }
+        for (int64_t x = 0; x < nx; ++x) { na[x] += rc[in * w + rx0 + x]; ns[x] += rs[in * w + rx0 + x]; }
       if (outy >= 0)
-        for (int64_t x = 0; x < w; ++x) { na[x] -= rc[outy * w + x]; ns[x] -= rs[outy * w + x]; }
+        for (int64_t x = 0; x < nx; ++x) { na[x] -= rc[outy * w + rx0 + x]; ns[x] -= rs[outy * w + rx0 + x]; }
     }
   }
-  // 7. flat pixels with a quarter of their box flat; residuals from the box mean (in rc)
+  // 7. flat pixels with a quarter of their box flat; residuals from the box mean (in rc); e is
+  //    zero elsewhere on the rows the lag products read
   std::vector<double>& e = buf.a;
   double csum = 0;
-  for (size_t i = 0; i < N; ++i) {
-    e[i] = 0.0;
-    if (!flat[i]) continue;
-    if (!(cnt[i] >= 0.25 * (double)(box * box))) { flat[i] = 0; continue; }
-    e[i] = f[i] - sum[i] / std::max(cnt[i], 1.0);
-    ++out.nflat;
-    csum += cnt[i];
+  {
+    const int64_t ea = std::max<int64_t>(ry0 - lag, 0), eb = std::min<int64_t>(ry1 + lag, h - 1);
+    for (int64_t y = ea; y <= eb; ++y) {
+      double* er = e.data() + y * w;
+      if (y < ry0 || y > ry1) { std::fill(er, er + w, 0.0); continue; }
+      std::fill(er, er + rx0, 0.0);
+      std::fill(er + rx1 + 1, er + w, 0.0);
+      for (int64_t x = rx0; x <= rx1; ++x) {
+        const size_t i = (size_t)(y * w + x);
+        e[i] = 0.0;
+        if (!flat[i]) continue;
+        if (!(cnt[i] >= 0.25 * (double)(box * box))) { flat[i] = 0; continue; }
+        e[i] = f[i] - sum[i] / std::max(cnt[i], 1.0);
+        ++out.nflat;
+        csum += cnt[i];
+      }
+    }
   }
   if (out.nflat == 0) return;
   out.nbar = csum / (double)out.nflat;
@@ -224,10 +274,10 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   std::vector<double> ps((size_t)(L * L), 0.0), pc((size_t)(L * L), 0.0);
   // each row's span of flat pixels (e and flat are zero outside it: the sums need no more)
   std::vector<int64_t> xs0((size_t)h, 0), xs1((size_t)h, -1);
-  for (int64_t y = lag; y < h - lag; ++y) {
+  for (int64_t y = std::max(lag, ry0); y <= std::min(h - lag - 1, ry1); ++y) {   // flat: in the box
     const uint8_t* fr = flat.data() + y * w;
     int64_t a = w, b = -1;
-    for (int64_t x = 0; x < w; ++x)
+    for (int64_t x = rx0; x <= rx1; ++x)
       if (fr[x]) { a = std::min(a, x); b = x; }
     xs0[y] = a;
     xs1[y] = b;

@@ -418,7 +418,7 @@ class Refiner {
       }
       if (STORE) {
         store_lanes<NP>(k, K, wt, r, jac, pxc, pyc, x0, y0, wx, wy, *ev);
-        continue;
+        if (!mm) continue;          // with mm: the sums too (zero-weight lanes add exact zeros)
       }
       int t = 0;
       for (int a = 0; a < NP; ++a) {
@@ -427,7 +427,7 @@ class Refiner {
         for (int b = a; b < NP; ++b) { acc[t] = _mm256_fmadd_pd(wj, jac[b], acc[t]); ++t; }
       }
     }
-    if (STORE) return;
+    if (STORE && !mm) return;
     alignas(32) double l[4];
     int t = 0;
     for (int a = 0; a < NP; ++a) {
@@ -497,8 +497,10 @@ class Refiner {
   }
 
   // evaluate(), four pixels at a time where AVX2 is available (the same quantities; FMA
-  // contraction may round them differently in the last bit)
-  void evaluate_any(const double* c, const double* base, const double* quad, double rad, Eval& e) {
+  // contraction may round them differently in the last bit); there, with mm and g, also the
+  // normal matrix and gradient of the same pass (true when they were written)
+  bool evaluate_any(const double* c, const double* base, const double* quad, double rad, Eval& e,
+                    double* mm = nullptr, double* g = nullptr) {
 #ifdef RAYCAL_SYMCORNER_AVX2
     if (avx2_) {
       const int K = (int)kx_.size(), np = o_.quadratic ? 8 : 2;
@@ -506,12 +508,13 @@ class Refiner {
       e.wt.resize(K); e.r.resize(K); e.jac.resize((size_t)np * K);
       e.pxi.resize(K); e.pyi.resize(K); e.qx0.resize(K); e.qy0.resize(K);
       e.wx.resize(4 * (size_t)K); e.wy.resize(4 * (size_t)K);
-      if (o_.quadratic) accumulate_avx2<8, true>(c, base, quad, rad, nullptr, nullptr, &e);
-      else accumulate_avx2<2, true>(c, base, quad, rad, nullptr, nullptr, &e);
-      return;
+      if (o_.quadratic) accumulate_avx2<8, true>(c, base, quad, rad, mm, g, &e);
+      else accumulate_avx2<2, true>(c, base, quad, rad, mm, g, &e);
+      return mm != nullptr;
     }
 #endif
     evaluate(c, base, quad, rad, e);
+    return false;
   }
 
   // the normal matrix and gradient at (c, quad) for the model in use, AVX2 where available
@@ -575,8 +578,9 @@ class Refiner {
       }
     }
     if (o_.want_cov) {            // the per-pixel quantities are kept for the covariance
-      evaluate_any(c, base, quad, rad, ev_);
-      normal(ev_, np, mm, g);
+      // the normal matrix from the same pass where it is vectorised (the iteration's sums, in
+      // its order), else from the stored quantities
+      if (!evaluate_any(c, base, quad, rad, ev_, mm, g)) normal(ev_, np, mm, g);
     } else {                      // only the normal matrix: the same sums, four pixels at a time
       accumulate_any(c, base, quad, rad, mm, g);
     }
@@ -655,6 +659,53 @@ class Refiner {
         out[(4 + a) * 8 + 4 + d] = tmp[8 + a][d];   // [4:8, 4:8]
       }
   }
+
+  // outer8_avx2 in pieces: rows [ylo, yhi] added to the 12 accumulators kept in ``state``
+  // (48 doubles, zero at the start), the same sums in the same order
+  static __attribute__((target("avx2,fma"))) void outer8_rows_avx2(const double* A, int64_t side, int64_t ylo,
+                                                                  int64_t yhi, int64_t xlo, int64_t xhi,
+                                                                  double* state) {
+    __m256d lo0 = _mm256_loadu_pd(state), lo1 = _mm256_loadu_pd(state + 4);
+    __m256d lo2 = _mm256_loadu_pd(state + 8), lo3 = _mm256_loadu_pd(state + 12);
+    __m256d hi0 = _mm256_loadu_pd(state + 16), hi1 = _mm256_loadu_pd(state + 20);
+    __m256d hi2 = _mm256_loadu_pd(state + 24), hi3 = _mm256_loadu_pd(state + 28);
+    __m256d hh0 = _mm256_loadu_pd(state + 32), hh1 = _mm256_loadu_pd(state + 36);
+    __m256d hh2 = _mm256_loadu_pd(state + 40), hh3 = _mm256_loadu_pd(state + 44);
+    for (int64_t y = ylo; y <= yhi; ++y)
+      for (int64_t x = xlo; x <= xhi; ++x) {
+        const double* b = A + (y * side + x) * 8;
+        const __m256d bl = _mm256_loadu_pd(b), bh = _mm256_loadu_pd(b + 4);
+        __m256d t = _mm256_broadcast_sd(b + 0);
+        lo0 = _mm256_fmadd_pd(t, bl, lo0); hi0 = _mm256_fmadd_pd(t, bh, hi0);
+        t = _mm256_broadcast_sd(b + 1);
+        lo1 = _mm256_fmadd_pd(t, bl, lo1); hi1 = _mm256_fmadd_pd(t, bh, hi1);
+        t = _mm256_broadcast_sd(b + 2);
+        lo2 = _mm256_fmadd_pd(t, bl, lo2); hi2 = _mm256_fmadd_pd(t, bh, hi2);
+        t = _mm256_broadcast_sd(b + 3);
+        lo3 = _mm256_fmadd_pd(t, bl, lo3); hi3 = _mm256_fmadd_pd(t, bh, hi3);
+        hh0 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 4), bh, hh0);
+        hh1 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 5), bh, hh1);
+        hh2 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 6), bh, hh2);
+        hh3 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 7), bh, hh3);
+      }
+    _mm256_storeu_pd(state, lo0); _mm256_storeu_pd(state + 4, lo1);
+    _mm256_storeu_pd(state + 8, lo2); _mm256_storeu_pd(state + 12, lo3);
+    _mm256_storeu_pd(state + 16, hi0); _mm256_storeu_pd(state + 20, hi1);
+    _mm256_storeu_pd(state + 24, hi2); _mm256_storeu_pd(state + 28, hi3);
+    _mm256_storeu_pd(state + 32, hh0); _mm256_storeu_pd(state + 36, hh1);
+    _mm256_storeu_pd(state + 40, hh2); _mm256_storeu_pd(state + 44, hh3);
+  }
+
+  // the 8x8 sum from outer8_rows_avx2's accumulators (as outer8_avx2 writes it)
+  static void outer8_finish(const double* state, double* out) {
+    for (int a = 0; a < 4; ++a)
+      for (int d = 0; d < 4; ++d) {
+        out[a * 8 + d] = state[4 * a + d];
+        out[a * 8 + 4 + d] = state[16 + 4 * a + d];
+        out[(4 + d) * 8 + a] = state[16 + 4 * a + d];
+        out[(4 + a) * 8 + 4 + d] = state[32 + 4 * a + d];
+      }
+  }
 #endif
 
   // the patch work of run(): compiled once per instruction set (inlined into both callers)
@@ -671,15 +722,15 @@ class Refiner {
     const int64_t bx = (int64_t)base[0], by = (int64_t)base[1];
     static const double selfw[3] = {1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0};
     static const int offs[4] = {-1, 0, 1, 2};
-    // A_ and T_ hold zeros outside the box written by the previous corner: clear that box only
+    // A_ holds zeros outside the box written by the previous corner: clear that box only (T_ is
+    // written on this corner's box below; only the kr rows the column pass reads around it are
+    // cleared there)
     if (A_.size() != (size_t)npatch * np) {
       A_.assign((size_t)npatch * np, 0.0);
       T_.assign((size_t)npatch * np, 0.0);
     } else if (box_[1] >= 0) {
-      for (int64_t y = box_[0]; y <= box_[1]; ++y) {
+      for (int64_t y = box_[0]; y <= box_[1]; ++y)
         std::fill(A_.begin() + (y * side + box_[2]) * np, A_.begin() + (y * side + box_[3] + 1) * np, 0.0);
-        std::fill(T_.begin() + (y * side + box_[2]) * np, T_.begin() + (y * side + box_[3] + 1) * np, 0.0);
-      }
     }
     int64_t bylo = side, byhi = -1, bxlo = side, bxhi = -1;
     for (int k = 0; k < K; ++k) {
@@ -746,8 +797,33 @@ class Refiner {
     ylo = std::max<int64_t>(ylo - kr, 0); yhi = std::min<int64_t>(yhi + kr, side - 1);
     xlo = std::max<int64_t>(xlo - kr, 0); xhi = std::min<int64_t>(xhi + kr, side - 1);
     box_[0] = ylo; box_[1] = yhi; box_[2] = xlo; box_[3] = xhi;
+    double eye[64], mi[64], minv[64];
+    for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
+    if (!invert(ok ? mn : eye, mi, np)) invert(eye, mi, np);
+    for (int i = 0; i < np; ++i)
+      for (int j = 0; j < np; ++j) minv[i * np + j] = mi[i * np + j] / sc[i] / sc[j];
+    double* u = influence;
+    if (!u && o_.acov) {        // the maps in a work buffer (only its box is read)
+      if (U_.size() != (size_t)(2 * npatch)) U_.assign((size_t)(2 * npatch), 0.0);
+      u = U_.data();
+    }
+    double bbt[64] = {0};
+    // with AVX2 and 8 parameters the two smoothing passes, the influence rows and the outer
+    // product run row by row (the row pass kr rows ahead of the column pass), so that the rows
+    // they share stay in the L1 cache; every value is the same expression as in the separate passes
+    bool fused = false;
+#ifdef RAYCAL_SYMCORNER_AVX2
+    fused = np == 8 && avx2_ && kr > 0;
+#endif
+    alignas(32) double ostate[48] = {0};
     if (kr > 0) {
-      for (int64_t y = ylo; y <= yhi; ++y)
+      // the rows outside the box that the column pass reads: zeros (as everywhere outside it)
+      for (int64_t y = std::max<int64_t>(ylo - kr, 0); y <= std::min<int64_t>(yhi + kr, side - 1); ++y)
+        if (y < ylo || y > yhi)
+          std::fill(T_.begin() + (y * side + xlo) * np, T_.begin() + (y * side + xhi + 1) * np, 0.0);
+      for (int64_t yy = ylo; yy <= yhi + (fused ? kr : 0); ++yy) {
+       if (yy <= yhi) {
+        const int64_t y = yy;
         for (int64_t x = xlo; x <= xhi; ++x) {
           double* dst = T_.data() + (y * side + x) * np;
           const int tlo = (int)std::max<int64_t>(-kr, -x), thi = (int)std::min<int64_t>(kr, side - 1 - x);
@@ -781,7 +857,11 @@ class Refiner {
             for (int a = 0; a < np; ++a) dst[a] = s[a];
           }
         }
-      for (int64_t y = ylo; y <= yhi; ++y) {
+       }
+       if (!fused && yy < yhi) continue;
+       // the column pass: all rows (separate passes), or the row kr behind (fused)
+       for (int64_t y = fused ? yy - kr : ylo; y <= (fused ? yy - kr : yhi); ++y) {
+        if (y < ylo) continue;
         double* dst = A_.data() + (y * side + xlo) * np;
         const int tlo = (int)std::max<int64_t>(-kr, -y), thi = (int)std::min<int64_t>(kr, side - 1 - y);
         for (int64_t x = 0; x <= xhi - xlo; ++x) {
@@ -816,11 +896,26 @@ class Refiner {
             for (int a = 0; a < np; ++a) dst[x * np + a] = s[a];
           }
         }
+        if (fused) {              // the row's influence values and outer-product terms
+          if (u)
+            for (int a = 0; a < 2; ++a)
+              for (int64_t x = xlo; x <= xhi; ++x) {
+                const double* b = A_.data() + (y * side + x) * np;
+                double s = 0;
+                for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
+                u[a * npatch + y * side + x] = s;
+              }
+#ifdef RAYCAL_SYMCORNER_AVX2
+          outer8_rows_avx2(A_.data(), side, y, y, xlo, xhi, ostate);
+#endif
+        }
+       }
       }
     }
-    double bbt[64] = {0};
 #ifdef RAYCAL_SYMCORNER_AVX2
-    if (np == 8 && avx2_) {
+    if (fused) {
+      outer8_finish(ostate, bbt);
+    } else if (np == 8 && avx2_) {
       outer8_avx2(A_.data(), side, ylo, yhi, xlo, xhi, bbt);
     } else
 #endif
@@ -834,11 +929,6 @@ class Refiner {
         }
       for (int i = 0; i < np * np; ++i) bbt[i] = acc[i];
     }
-    double eye[64], mi[64], minv[64];
-    for (int i = 0; i < np * np; ++i) eye[i] = (i % (np + 1) == 0) ? 1.0 : 0.0;
-    if (!invert(ok ? mn : eye, mi, np)) invert(eye, mi, np);
-    for (int i = 0; i < np; ++i)
-      for (int j = 0; j < np; ++j) minv[i * np + j] = mi[i * np + j] / sc[i] / sc[j];
     // cov = (M^-1 BBt M^-1)[:2, :2]; tr(M^-1 BBt)
     double mb[64];
     for (int i = 0; i < np; ++i)
@@ -916,12 +1006,7 @@ class Refiner {
     res.dof = sw * sw / std::max(sw2, 1e-300) / o_.dof_div;
     res.origin[0] = bx - off;
     res.origin[1] = by - off;
-    double* u = influence;
-    if (!u && o_.acov) {        // the maps in a work buffer (only its box is read)
-      if (U_.size() != (size_t)(2 * npatch)) U_.assign((size_t)(2 * npatch), 0.0);
-      u = U_.data();
-    }
-    if (u) {                    // zero outside the box (the caller's array is zeroed)
+    if (u && !fused) {          // zero outside the box (the caller's array is zeroed)
       for (int a = 0; a < 2; ++a)
         for (int64_t y = ylo; y <= yhi; ++y)
           for (int64_t x = xlo; x <= xhi; ++x) {

@@ -57,6 +57,11 @@ from .covariance import (corner_covariance, noise_autocov, noise_sigma, small_sq
 from .lattice_phase import lattice_phase_variance
 from .refine import blur_curvature_shift, prepare, refine_symmetric, xjunction_ok
 
+try:                                        # the compiled blur × curvature shift (cpp/python/_detectfast.cpp)
+    from ..core import _detectfast as _native_fast
+except ImportError:                         # not built: the NumPy implementation
+    _native_fast = None
+
 
 @dataclass
 class Detection:
@@ -208,14 +213,13 @@ def square_parity(gray, g) -> tuple[int, float]:
     in the same sense for ≥ 90 % of the pairs), so illumination gradients and vignetting do not
     matter; contrast is the median difference in grey levels."""
     centres = 0.25 * (g[:-1, :-1] + g[:-1, 1:] + g[1:, :-1] + g[1:, 1:])
-    vals = []
-    for t in (0.0, 0.3):
-        for corner in (g[:-1, :-1], g[:-1, 1:], g[1:, :-1], g[1:, 1:]):
-            p = centres + t * (corner - centres)
-            x = np.clip(np.round(p[..., 0]).astype(int), 0, gray.shape[1] - 1)
-            y = np.clip(np.round(p[..., 1]).astype(int), 0, gray.shape[0] - 1)
-            vals.append(gray[y, x].astype(np.float64))
-    v = np.median(np.stack(vals), 0)
+    # the centre and the points 0.3 of the way to each of its four corners, sampled in one go
+    corners = np.stack([g[:-1, :-1], g[:-1, 1:], g[1:, :-1], g[1:, 1:]])
+    t = np.array([0.0, 0.3])[:, None, None, None, None]
+    p = (centres + t * (corners - centres)).reshape((8,) + centres.shape)
+    x = np.clip(np.round(p[..., 0]).astype(int), 0, gray.shape[1] - 1)
+    y = np.clip(np.round(p[..., 1]).astype(int), 0, gray.shape[0] - 1)
+    v = np.median(gray[y, x].astype(np.float64), 0)
     i, j = np.mgrid[0:v.shape[0], 0:v.shape[1]]
     sgn = np.where((i + j) % 2 == 0, 1.0, -1.0)
     # difference "odd minus even" for horizontally and vertically adjacent pairs
@@ -387,12 +391,28 @@ def refine_grid(gray_f, g, sigma_n, window: float = 0.5, max_radius: float = 12.
         ok = ok & (ratio <= 5.0)
     # blur on curved edges moves the symmetric centre by σ²κ/2 per edge (refine.blur_curvature_shift);
     # the edges' directions and curvatures are those of the board's lines through the good corners
-    t, kn = _line_geometry(np.where(ok[..., None], px, np.nan))
-    d, _ = blur_curvature_shift(prep, px.reshape(-1, 2), t.reshape(-1, 2, 2), kn.reshape(-1, 2, 2), rad)
+    d = blur_shift_grid(prep, px, ok, rad)
     px = px - np.where(ok[..., None], d.reshape(rows, cols, 2), 0.0)
     # an error locked to the sensor's two-pixel lattice (demosaicing), measured on the grid
     cov = cov + lattice_phase_variance(px, ok)[..., :, None] * np.eye(2)
     return px, cov, ok
+
+
+def blur_shift_grid(prep, px, ok, rad, native: bool | None = None) -> np.ndarray:
+    """The blur × curvature shift ``(rows·cols, 2)`` of every corner of grid ``px (rows, cols, 2)``
+    (:func:`.refine.blur_curvature_shift`), with the line directions and curvatures of
+    :func:`_line_geometry` through the ``ok`` corners; ``native``: the compiled form
+    (``raycal.core._detectfast``, the same arithmetic to round-off), default when built."""
+    if native is None:
+        native = _native_fast is not None
+    if native:
+        out = _native_fast.blur_shift_grid(np.ascontiguousarray(prep.img, dtype=np.float64),
+                                           np.ascontiguousarray(px, dtype=np.float64),
+                                           np.ascontiguousarray(ok, dtype=bool),
+                                           np.ascontiguousarray(rad, dtype=np.float64))
+        return out[:2 * ok.size].reshape(-1, 2)
+    t, kn = _line_geometry(np.where(ok[..., None], px, np.nan))
+    return blur_curvature_shift(prep, px.reshape(-1, 2), t.reshape(-1, 2, 2), kn.reshape(-1, 2, 2), rad)[0]
 
 
 def _curvature_vector(a, b, c):
