@@ -35,42 +35,48 @@ def lattice_phase_variance(px, ok, alpha: float = 0.01, degree: int = 5) -> np.n
     cols, 2)`` (``ok (rows, cols)`` bool: usable corners); see the module docstring. Zero where
     the lattice term is not significant at ``alpha`` or fewer than 12 residual degrees of
     freedom remain."""
-    from scipy.stats import f as fdist
+    from scipy.special import fdtrc
     px = np.asarray(px, dtype=np.float64)
     rows, cols = px.shape[:2]
     out = np.zeros((rows, cols, 2))
     m = np.asarray(ok, bool) & np.all(np.isfinite(px), -1)
-    jj, ii = np.mgrid[0:rows, 0:cols]
+    jj, ii = np.nonzero(m)
     u = (ii - (cols - 1) / 2) / max(cols - 1, 1)
     v = (jj - (rows - 1) / 2) / max(rows - 1, 1)
-    powers = [(a, b) for a in range(min(degree, cols - 2)) for b in range(min(degree, rows - 2))
-              if a + b <= degree]
-    if not powers:
+    pa, pb = np.meshgrid(np.arange(min(degree, cols - 2)), np.arange(min(degree, rows - 2)),
+                         indexing="ij")
+    keep = (pa + pb <= degree).ravel()
+    if not keep.any():
         return out
-    base = np.stack([u[m] ** a * v[m] ** b for a, b in powers], 1)
+    base = (u[:, None] ** pa.ravel()[keep]) * (v[:, None] ** pb.ravel()[keep])
     q = base.shape[1]
     dof = int(m.sum()) - q - 2
     if dof < 12:
         return out
+    qb = np.linalg.qr(base)[0]                 # orthonormal basis of the smooth model
     for a in range(2):
         y = px[..., a][m]
-        x = np.concatenate([base, np.sin(np.pi * y)[:, None], np.cos(np.pi * y)[:, None]], 1)
-        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
-        rss1 = float(np.sum((y - x @ coef) ** 2))
-        c0, *_ = np.linalg.lstsq(base, y, rcond=None)
-        r0 = y - base @ c0
-        rss0 = float(np.sum(r0 ** 2))
+        r0 = y - qb @ (qb.T @ y)
         if _neighbour_correlated(r0, m):
             continue                    # the smooth model does not describe this grid
+        # the lattice columns orthogonalised against the smooth model: the nested F test and
+        # the coefficients' covariance from their 2×2 normal matrix
+        h = np.stack([np.sin(np.pi * y), np.cos(np.pi * y)], 1)
+        h = h - qb @ (qb.T @ h)
+        n2 = h.T @ h
+        if not np.linalg.det(n2) > 1e-24 * np.trace(n2) ** 2:   # cond(n2) < ~1e12
+            continue
+        n2i = np.linalg.inv(n2)
+        beta = n2i @ (h.T @ r0)
+        rss0 = float(r0 @ r0)
+        rss1 = rss0 - float(beta @ (h.T @ r0))
         s2 = rss1 / dof
         if not s2 > 0:
             continue
         F = 0.5 * (rss0 - rss1) / s2
-        if not fdist.sf(F, 2, dof) < alpha:
+        if not fdtrc(2, dof, F) < alpha:
             continue
-        beta = coef[q:]
-        covb = s2 * np.linalg.pinv(x.T @ x)[q:, q:]
-        out[..., a] = max(0.0, 0.5 * (float(beta @ beta) - float(np.trace(covb))))
+        out[..., a] = max(0.0, 0.5 * (float(beta @ beta) - s2 * float(np.trace(n2i))))
     return out
 
 
