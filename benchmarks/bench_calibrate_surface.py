@@ -138,9 +138,12 @@ def _mahalanobis_d2(sim, model, poses, ref, n_pix=400, seed=0):
     """Squared Mahalanobis distances of the true rays from the calibrated ones at ``n_pix``
     observed corner pixels (a fixed random sample per seed), reduced 4-D line space
     (:func:`raycal.analysis.ray_mahalanobis.ray_mahalanobis`): a central surface's blocks have
-    rank 2 (its rays pass through the origin), so the expectation is 2 per ray, not 4. Two
+    rank 2 (its rays pass through the origin), so the expectation is 2 per ray, not 4. Three
     gauges:
 
+    * ``compare``: the model file's own frame against the truth's, as ``raycal compare truth
+      model`` (no alignment) measures — the start model's frame, into which the surface is
+      turned (:mod:`raycal.calibrate.surface.frame_gauge`): the gauge of the Done-when;
     * ``ref``: the one the adjustment fixes (the reference view's rotation), the truth rotated
       by ``R_est,ref R_true,refᵀ``: every pixel shares the reference rotation's error, so one
       calibration's mean is nearly one χ²₃ draw (it scatters by a factor of ~2 between seeds);
@@ -153,8 +156,9 @@ def _mahalanobis_d2(sim, model, poses, ref, n_pix=400, seed=0):
     rng = np.random.default_rng(seed)
     q = q[rng.choice(len(q), n_pix, replace=False)]
     out = {}
-    for g in ("ref", "free"):
-        r = ray_mahalanobis(sim.camera, model, q, R=Ra, gauge="reference" if g == "ref" else g)
+    for g in ("compare", "ref", "free"):
+        r = ray_mahalanobis(sim.camera, model, q, R=np.eye(3) if g == "compare" else Ra,
+                            gauge="free" if g == "free" else "reference")
         out.update({f"maha_{g}_mean_d2": r["mean_d2"], f"maha_{g}_expected": r["expected"],
                     f"maha_{g}_ratio": r["ratio"], f"maha_{g}_median_d2": float(np.median(r["d2"])),
                     f"maha_{g}_rank_min": int(r["rank"].min()),
@@ -214,7 +218,7 @@ def covariance_mc(draws=24, views=8, control=8, sandwich=True, seed=3):
 
 
 #: version of the per-seed evaluation cached beside the calibrations (bump when it changes)
-EVAL_VERSION = 1
+EVAL_VERSION = 2
 
 
 def _fisheye_seed(s, views, init, cache):
@@ -285,7 +289,7 @@ def fisheye(seeds, views=114, seed0=0, init=None, cache=None):
                 "surf_deg_max": float(a.max()), "surf_deg_mean": float(a.mean()),
                 "kb_deg_mean": float(np.mean([x["kb_deg"] for x in rows])),
                 "seeds_within_0.05": int((a <= 0.05).sum())}
-        for g in ("ref", "free"):
+        for g in ("compare", "ref", "free"):
             r = np.array([x[f"maha_{g}_ratio"] for x in rows])
             summ[f"maha_{g}_ratio_mean"] = float(r.mean())
             summ[f"maha_{g}_ratio_se"] = float(r.std(ddof=1) / np.sqrt(len(r))) if len(r) > 1 \

@@ -223,14 +223,16 @@ def _central(obs, start, frames, cfg, loss, loss_scale, reject, outlier_p, max_i
                                 *_poses(out_c, R0, t0), ref, True, cfg, loss, loss_scale,
                                 reject, outlier_p, max_iter, progress, prior=(target, w_dir),
                                 span=span)
-    elif span is not None and len(prob_c.prior_cols):
-        # no shrinkage, but the unsupported control points' prior is centred on the start too:
-        # the same adjustment (warm-started at its minimum) for the covariance only
+    elif span is not None:
+        # no shrinkage, but the unsupported control points' prior is centred on the start too,
+        # and the frame reported is the start's (.frame_gauge): the same adjustment
+        # (warm-started at its minimum) for the covariance only
         import dataclasses
         _, o2 = _run_ba(surf0.with_params(out_c.ctrl.reshape(-1)), views,
                         *_poses(out_c, R0, t0), ref, True, cfg, loss, loss_scale, reject,
                         outlier_p, max_iter, progress, prior=(target, w_dir), span=span)
-        out_c = dataclasses.replace(out_c, ctrl_cov=o2.ctrl_cov)
+        out_c = dataclasses.replace(out_c, ctrl_cov=o2.ctrl_cov, start_span=o2.start_span,
+                                    start_cov=o2.start_cov)
     if span is None:
         out_c = _data_covariance(out_c, cov_data)
     if log:
@@ -508,6 +510,12 @@ def _align_frame(out, surf0, pm, views, central):
     Dg = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     Rg = (U @ Dg @ Vt).T
     t = np.zeros(3)
+    if central and out.start_cov is not None and out.ctrl_cov is not None:
+        # the covariance into the frame reported (the start's, not the reference board's)
+        from .frame_gauge import start_aligned_covariance
+        import dataclasses
+        out = dataclasses.replace(out, ctrl_cov=start_aligned_covariance(
+            s, q[ok], out.ctrl_cov, out.start_span, out.start_cov))
     if not central:
         Lr = _ba.transform_lines(Ls[ok], Rg, np.zeros(3))
         cs = plucker.closest_point(Lr)

@@ -59,6 +59,12 @@ class BAResult:
     history: list = field(default_factory=list)
     n_eff: float = float("nan")      # free parameters, a prior-held share removed (tr W H⁻¹)
     message: str = ""
+    #: with a start span (``set_start_span``): the span over every control coordinate (zero
+    #: off the free ones; tangent to the parameterisation constraints) and the start's
+    #: covariance in its coordinates
+    #: (× σ0², ``Cov(θ̂, β) = F Σ_β``, :func:`start_aware_covariance`); else ``None``
+    start_span: np.ndarray | None = None
+    start_cov: np.ndarray | None = None
 
 
 #: weight of the parameterisation constraints (:meth:`SurfaceBA.norm_rows`), in units of
@@ -451,7 +457,7 @@ class _Factor:
         return 0.5 * (X + X.T)
 
 
-def start_aware_covariance(S, Sinv, prior_cols, prior_w, F):
+def start_aware_covariance(S, Sinv, prior_cols, prior_w, F, return_start=False):
     """Control block of the covariance (cost units; × σ0²) of the estimate shrunk toward a
     start that was fitted to the same data. ``S``: the reduced normal matrix with the prior
     (poses eliminated), ``Sinv`` its inverse, the prior ``W`` diagonal on ``prior_cols``
@@ -467,7 +473,9 @@ def start_aware_covariance(S, Sinv, prior_cols, prior_w, F):
     ``FᵀAF → Fᵀ S_A F`` with ``S_A = S − W`` (the poses' Schur complement of ``A``) and
     ``H⁻¹ A F → S⁻¹ S_A F = F − S⁻¹ W F``: no pose block is formed. Undeterminable
     combinations of ``F`` (eigenvalues of ``Fᵀ S_A F`` below 1e-12 of the largest) are left
-    out of ``Σ_s``."""
+    out of ``Σ_s``. ``return_start``: also the start's covariance in the span's coordinates,
+    ``Σ_β = (Fᵀ S_A F)⁺`` (``δ_s = F β``), whose cross-covariance with the estimate is
+    ``Cov(θ̂, β) = H⁻¹ (A + W) F Σ_β = F Σ_β`` (:mod:`.frame_gauge` needs both)."""
     pc = np.asarray(prior_cols, int)
     pw = np.broadcast_to(np.asarray(prior_w, dtype=np.float64), (len(pc),))
     WF = np.zeros_like(F)
@@ -480,7 +488,8 @@ def start_aware_covariance(S, Sinv, prior_cols, prior_w, F):
     FU = F @ Uk
     YU = (F - Sinv @ WF) @ Uk
     C = Sinv - (Sinv[:, pc] * pw) @ Sinv[pc, :] + FU @ FU.T - YU @ YU.T
-    return 0.5 * (C + C.T)
+    C = 0.5 * (C + C.T)
+    return (C, Uk @ Uk.T) if return_start else C
 
 
 def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True, span=None):
@@ -490,7 +499,8 @@ def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True, span=Non
     free pose coordinates). ``prior = (columns, weight)``: a diagonal prior included in ``H``;
     the blocks returned are then those of the sandwich ``H⁻¹ (H − Λ) H⁻¹`` (the prior's centre
     is given, not a random observation: see :func:`_adjust`; ``sandwich=False``: of ``H⁻¹``),
-    and the prior's share of the free parameters ``tr(Λ H⁻¹)``."""
+    and the prior's share of the free parameters ``tr(Λ H⁻¹)``; with ``span`` the control block
+    is :func:`start_aware_covariance` and the start's ``Σ_β`` is returned last (else ``None``)."""
     ncf = prob.ncf
     H = H.tocsr()
     Hcc = H[:ncf, :ncf]
@@ -517,9 +527,9 @@ def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True, span=Non
     held = float(np.sum(pw * np.diag(Sinv)[pc_])) if len(pc_) else 0.0
     if not sandwich:
         pc_ = np.zeros(0, int)
-    Sstart = None
+    Sstart, Sbeta = None, None
     if span is not None and sandwich:
-        Sstart = start_aware_covariance(S, Sinv, pc_, pw, span)
+        Sstart, Sbeta = start_aware_covariance(S, Sinv, pc_, pw, span, return_start=True)
     if len(pc_):
         # H⁻¹ Λ H⁻¹ (Λ lives in the control block): control part S⁻¹ Λ S⁻¹, pose part M Λ Mᵀ
         Sinv = Sinv - (Sinv[:, pc_] * pw) @ Sinv[pc_, :]
@@ -537,7 +547,7 @@ def _schur_solve(prob, H, b, want_cov=False, prior=None, sandwich=True, span=Non
             Mp = M[cols][:, pc_]
             blk = blk - (Mp * pw) @ Mp.T
         pose_blocks.append((cols, blk))
-    return x, (Sinv if Sstart is None else Sstart), pose_blocks, held
+    return x, (Sinv if Sstart is None else Sstart), pose_blocks, held, Sbeta
 
 
 #: report the covariance of the estimate over noise draws with the prior's centre given,
@@ -729,7 +739,7 @@ def _adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outli
     # coordinate a stiff prior holds, 0 where the data dominate); minus the pinned views and the
     # parameterisation constraints (norm_rows: 1 per control point, 2 non-central) of the
     # control points no prior holds
-    _, Sinv, pblocks, held = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True,
+    _, Sinv, pblocks, held, Sbeta = _schur_solve(prob, H, np.zeros(prob.n), want_cov=True,
                                           prior=(prob.prior_cols, prob.prior_w), sandwich=SANDWICH,
                                           span=span)
     n_eff = prob.n - int(pin.sum()) - held
@@ -767,7 +777,15 @@ def _adjust(prob: SurfaceBA, *, loss="huber", loss_scale=2.0, reject=True, outli
     return BAResult(ctrl=ctrl, R=R, t=t, active=active, residuals=residuals, inliers=inliers,
                     sigma0=sigma0, sigma_known=prob.sigma_known, converged=converged,
                     iterations=it_total, ctrl_cov=cc, pose_cov=pose_cov,
-                    regularised=prob.regularised, history=history, n_eff=float(n_eff))
+                    regularised=prob.regularised, history=history, n_eff=float(n_eff),
+                    start_span=None if Sbeta is None else _full_rows(span, ff, ncp),
+                    start_cov=None if Sbeta is None else s2 * Sbeta)
+
+
+def _full_rows(X, rows, n):
+    out = np.zeros((n,) + X.shape[1:])
+    out[rows] = X
+    return out
 
 
 def transform_lines(ctrl, R, t):
