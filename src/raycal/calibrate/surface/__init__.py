@@ -661,6 +661,8 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
     cov_note = B["cov_note"] if chosen else (
         "the non-central adjustment's with the prior's centre (the start) taken as given: the "
         "start's own scatter is not included (optimistic where the prior holds the surface)")
+    if chosen and out.start_cov is not None:
+        cov_note += "; in the start model's frame, the model's (frame_gauge)"
     out = _align_frame(out, surf0, pm, views, chosen)
     if cfg["mirror"]:
         # planar boards fix the camera only up to a reflection; a camera seeing the world
