@@ -70,8 +70,13 @@ def aligned_covariance(S, P, G, Fk, Skk):
     Z = PF @ Skk @ PF.T
     X = S @ P.T                                        # Σ Pᵀ
     D = X - TY
-    C = S - G @ D.T - D @ G.T + G @ (P @ X + Z) @ G.T
-    return 0.5 * (C + C.T)
+    # S − G Dᵀ − D Gᵀ + G (P X + Z) Gᵀ = S + U K Uᵀ with U = [G D]: one n × n temporary
+    U = np.concatenate([G, D], 1)
+    K = np.block([[P @ X + Z, -np.eye(3)], [-np.eye(3), np.zeros((3, 3))]])
+    C = S + (U @ K) @ U.T
+    C += C.T
+    C *= 0.5
+    return C
 
 
 def start_aligned_covariance(surf, pixels, ctrl_cov, span, start_cov, n_rot=3):
