@@ -26,7 +26,8 @@ and the pose blocks of ``σ0² H⁻¹ (H − Λ) H⁻¹`` (``Λ`` the prior: the
 with the prior's centre given; :data:`SANDWICH`), by the Schur complement ``S``; when the
 prior's centre is a start fitted to the same data (``set_start_span``), the control block is
 that of the shrunk estimate with the start's scatter (:func:`start_aware_covariance`; the pose
-blocks stay the sandwich's).
+blocks stay the sandwich's), in this gauge; the pipeline carries it into the start's frame, the
+model's (:mod:`.frame_gauge`).
 """
 from __future__ import annotations
 
@@ -61,8 +62,8 @@ class BAResult:
     message: str = ""
     #: with a start span (``set_start_span``): the span over every control coordinate (zero
     #: off the free ones; tangent to the parameterisation constraints) and the start's
-    #: covariance in its coordinates
-    #: (× σ0², ``Cov(θ̂, β) = F Σ_β``, :func:`start_aware_covariance`); else ``None``
+    #: covariance ``Σ_β`` in its coordinates (× σ0²; ``Cov(θ̂, β) = F Σ_β``,
+    #: :func:`start_aware_covariance`), for :mod:`.frame_gauge`; else ``None``
     start_span: np.ndarray | None = None
     start_cov: np.ndarray | None = None
 
