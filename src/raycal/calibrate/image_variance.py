@@ -46,9 +46,10 @@ from ..geometry import so3
 #: significance level of the likelihood-ratio test that switches the field on (that of the
 #: target-point σ, :mod:`.target_variance`)
 ALPHA = 1e-3
-#: the support radii profiled, as fractions of the corner spacing; those beyond one spacing are
-#: there to recognise a smooth model error (the profile peaking beyond the spacing)
-LENGTH_FRACTIONS = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
+#: the image-fixed field's support radii profiled, as fractions of the corner spacing
+LENGTH_FRACTIONS = (0.125, 0.25, 0.5, 1.0)
+#: the smooth nuisance components' support radii (fractions of the corner spacing)
+SMOOTH_FRACTIONS = (2.0, 4.0)
 #: the dense estimator's size limit (observations = 2 × corners)
 MAX_OBSERVATIONS = 9000
 ITERATIONS = 30
@@ -173,11 +174,14 @@ def board_matrix(lin):
     return _blocks_to_sparse(len(lin.key), I, J, lin.JX[I] @ np.swapaxes(lin.JX[J], 1, 2))
 
 
-def field_matrix(q, length):
+def field_matrix(q, length, view=None):
     """``k(|x_i − x_j| / ℓ) I₂`` over all corner pairs within ``ℓ`` (diagonal included), and the
-    number of pairs of corners within ``ℓ`` (each counted once, i ≠ j)."""
+    number of pairs of corners within ``ℓ`` (each counted once, i ≠ j); with ``view`` (the view
+    of each corner) only pairs of the same view: a field of its own in every view."""
     from scipy.spatial import cKDTree
     pairs = cKDTree(q).query_pairs(length, output_type="ndarray")
+    if view is not None:
+        pairs = pairs[view[pairs[:, 0]] == view[pairs[:, 1]]]
     n = len(q)
     I = np.r_[np.arange(n), pairs[:, 0], pairs[:, 1]]
     J = np.r_[np.arange(n), pairs[:, 1], pairs[:, 0]]
@@ -282,56 +286,72 @@ def estimate_image_fixed(result, free=None, lengths=None, alpha=ALPHA):
     VX = board_matrix(lin)
     h = lin.spacing
     lengths = [f * h for f in LENGTH_FRACTIONS] if lengths is None else list(lengths)
-    # without the field: detector (given) + per-corner excess + board
-    th0, cov0, ll0, _ = reml(lin.y, lin.J, V0, [VE, VX])
+    rep = {"determined": False, "spacing_px": h, "lengths_px": lengths, "observations": n,
+           "unknowns": u, "undetermined_columns": lin.dropped, "alpha": alpha}
+    # detector (given) + per-corner excess + board
+    th00, cov00, ll00, _ = reml(lin.y, lin.J, V0, [VE, VX])
+    # smooth structure over more than a corner spacing: shared by the views (a model error of
+    # the camera model) and per view (board warp, corner errors correlated between neighbours)
+    best = None
+    for ell in [f * h for f in SMOOTH_FRACTIONS]:
+        VS, _ = field_matrix(lin.q, ell)
+        VW, _ = field_matrix(lin.q, ell, lin.view)
+        th, cov, ll, _ = reml(lin.y, lin.J, V0, [VE, VX, VS, VW], theta0=list(th00) + [1e-3] * 2)
+        if best is None or ll > best[3]:
+            best = (ell, th, cov, ll, VS, VW)
+    ell_s, th_s, cov_s, ll_s, VS, VW = best
+    lr_s = max(2.0 * (ll_s - ll00), 0.0)
+    p_s = float(chdtrc(3, lr_s))
+    smooth = p_s < alpha and (th_s[2] > 0 or th_s[3] > 0)
+    rep["smooth"] = {"length_px": ell_s, "shared_sigma_px": math.sqrt(th_s[2]),
+                     "per_view_sigma_px": math.sqrt(th_s[3]), "p_value": p_s, "lr": lr_s,
+                     "in_decomposition": smooth}
+    if smooth:
+        nuis, names, th_n, cov_n, ll_n = ([VE, VX, VS, VW], ["excess", "board", "smooth_shared",
+                                          "smooth_per_view"], th_s, cov_s, ll_s)
+    else:
+        nuis, names, th_n, cov_n, ll_n = [VE, VX], ["excess", "board"], th00, cov00, ll00
+    # the image-fixed field within a corner spacing, beside the nuisance components
     best, profile = None, []
-    for ell in lengths:
-        VI, npairs = field_matrix(lin.q, ell)
+    for ell in [x for x in lengths if x <= h * (1 + 1e-9)]:
         cross = _cross_pairs(lin, ell)
         if cross == 0:
             continue
-        th, cov, ll, it = reml(lin.y, lin.J, V0, [VE, VX, VI], theta0=list(th0) + [1e-3])
-        profile.append({"length_px": ell, "loglik_gain": ll - ll0, "sigma_px": math.sqrt(th[2]),
+        VI, _ = field_matrix(lin.q, ell)
+        th, cov, ll, it = reml(lin.y, lin.J, V0, nuis + [VI], theta0=list(th_n) + [1e-3])
+        profile.append({"length_px": ell, "loglik_gain": ll - ll_n, "sigma_px": math.sqrt(th[-1]),
                         "excess_px": math.sqrt(th[0]), "cross_pairs": cross, "iterations": it})
         if best is None or ll > best[3]:
             best = (ell, th, cov, ll, VI, cross, it)
-    rep = {"determined": False, "spacing_px": h, "lengths_px": lengths, "observations": n,
-           "undetermined_columns": lin.dropped, "profile": profile,
-           "unknowns": u, "alpha": alpha}
-    if best is None:
-        rep["reason"] = ("no corners of different views come within the field's support "
-                         f"(≤ {max(lengths):.3g} px) of each other: the views do not overlap in "
-                         "the image")
-        rep["decomposition"] = _decomp(lin, V0, [VE, VX], th0, cov0, ("excess", "board"))
-        return rep
-    ell, th, cov, ll, VI, cross, it = best
-    lr = max(2.0 * (ll - ll0), 0.0)
-    p = float(chdtrc(2, lr))
-    rep.update(length_px=ell, pairs=cross, p_value=p, lr=lr, iterations=it,
-               sigma_px=math.sqrt(th[2]), sigma_sd_px=(math.sqrt(cov[2, 2]) / (2 * math.sqrt(th[2]))
-                                                      if th[2] > 0 else None),
-               decomposition=_decomp(lin, V0, [VE, VX, VI], th, cov, ("excess", "board", "image")))
-    # σ̂0 and intrinsics' σ of the calibration's stochastic model: detector and board (the
-    # board's σ of the no-field decomposition), and with the field its own
+    rep["profile"] = profile
+
     def sigma0(C):
         _, Py, _, M = _reml_terms(C, lin.J, lin.y)
         return math.sqrt(float(lin.y @ Py) / (n - u)), M
 
-    s0_without, M_w = sigma0((V0 + th0[1] * VX).toarray())
+    # σ̂0 of the calibration's stochastic model: the detector's covariances and the board's σ
+    # (the smooth components and the excess are not in it: they are what σ̂0 is to show)
+    s0_without, M_w = sigma0((V0 + th_n[1] * VX).toarray())
     rep.update(sigma0=s0_without, sigma0_without=s0_without,
-               decomposition_without=_decomp(lin, V0, [VE, VX], th0, cov0, ("excess", "board")))
-    if ell > h * (1.0 + 1e-9):
-        rep.update(smooth_model_error=True,
-                   reason=f"the residuals of different views are correlated beyond the corner "
-                          f"spacing (the likelihood is highest at a support of {ell:.3g} px > "
-                          f"{h:.3g} px): a smooth model error of the camera model (see the "
-                          "model-error test), not an image-fixed noise; not switched on")
-    elif p < alpha and th[2] > 0:
-        s0, M = sigma0((V0 + th[1] * VX + th[2] * VI).toarray())
+               decomposition=_decomp(lin, V0, nuis, th_n, cov_n, names))
+    if best is None:
+        rep["reason"] = ("no corners of different views come within a corner spacing "
+                         f"({h:.3g} px) of each other: the views do not overlap in the image")
+        return rep
+    ell, th, cov, ll, VI, cross, it = best
+    lr = max(2.0 * (ll - ll_n), 0.0)
+    p = float(chdtrc(2, lr))
+    s2 = th[-1]
+    rep.update(length_px=ell, pairs=cross, p_value=p, lr=lr, iterations=it,
+               sigma_px=math.sqrt(s2),
+               sigma_sd_px=(math.sqrt(cov[-1, -1]) / (2 * math.sqrt(s2)) if s2 > 0 else None))
+    if p < alpha and s2 > 0:
+        s0, M = sigma0((V0 + th[1] * VX + s2 * VI).toarray())
         nf = len(lin.names)
         sd_w = np.sqrt(np.diag(np.linalg.inv(M_w))[:nf])
         sd = np.sqrt(np.diag(np.linalg.inv(M))[:nf])
         rep.update(determined=True, sigma0=s0,
+                   decomposition=_decomp(lin, V0, nuis + [VI], th, cov, names + ["image"]),
                    intrinsics_sigma_ratio=dict(zip(lin.names, (sd / sd_w).tolist())))
     else:
         rep["reason"] = (f"the field is not determined by the data (likelihood ratio "
