@@ -19,7 +19,7 @@ from raycal.sim import presets
 NOISE = 0.05     # px, stated as cov_px (the detector's covariance is the truth)
 
 
-def _with_field(sigma, frac, seed=4, views=12):
+def _with_field(sigma, frac, seed=4, views=10):
     """A simulated pinhole calibration with an image-fixed field of σ ``sigma`` px (per
     coordinate) and Wendland support ``frac`` × the corner spacing added to every view's corners
     (one sample of the field at all corners of all views: the same error at the same pixel)."""
@@ -50,7 +50,7 @@ def test_injected_image_fixed_field_is_recovered():
     # The estimate lies within 3 of its own standard deviations of 0.1 px, the support chosen
     # by the REML profile is the injected one (a grid value), and the calibration's σ̂0 with the
     # field in its stochastic model is 1 within ±0.1 (sampling spread 1/√(2r) ≈ 0.02 at
-    # r ≈ 1200, plus the components' estimation) — without it σ̂0 ≈ √(1 + 4) ≈ 2.2
+    # r ≈ 1000, plus the components' estimation) — without it σ̂0 ≈ √(1 + 4) ≈ 2.2
     assert 0.5 in LENGTH_FRACTIONS
     obs, ell = _with_field(0.1, 0.5)
     res = calibrate(obs, "pinhole", target_sigma=0.0)
@@ -74,3 +74,15 @@ def test_no_field_is_not_switched_on():
     rep = image_fixed_component(calibrate(obs, "pinhole", target_sigma=0.0))
     assert not rep["determined"] and rep["reason"], rep
     assert abs(rep["sigma0"] - 1.0) < 0.1, rep["sigma0"]
+
+
+def test_smooth_shared_error_is_not_absorbed():
+    # truth: an error shared by the views but smooth (support 4 corner spacings: what a camera
+    # model that does not fit leaves). It is reported as the smooth shared component, the
+    # short image-fixed field is not switched on, and σ̂0 keeps showing it (> 1.5; the
+    # detector's share of the variance is 1/5 at σ 0.1 px beside 0.05 px noise)
+    obs, _ = _with_field(0.1, 4.0)
+    rep = image_fixed_component(calibrate(obs, "pinhole", target_sigma=0.0))
+    assert rep["smooth"]["in_decomposition"] and rep["smooth"]["p_value"] < 1e-3, rep["smooth"]
+    assert not rep["determined"], rep
+    assert rep["sigma0"] > 1.5, rep["sigma0"]
