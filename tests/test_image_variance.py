@@ -45,28 +45,6 @@ def _with_field(sigma, frac, seed=4, views=10):
     return Observations(obs.image_size, obs.targets, out, obs.units, obs.source), ell
 
 
-def test_injected_image_fixed_field_is_recovered():
-    # truth: a field of σ 0.1 px (2× the detector noise) and support half a corner spacing.
-    # The estimate lies within 3 of its own standard deviations of 0.1 px, the support chosen
-    # by the REML profile is the injected one (a grid value), and the calibration's σ̂0 with the
-    # field in its stochastic model is 1 within ±0.1 (sampling spread 1/√(2r) ≈ 0.02 at
-    # r ≈ 1000, plus the components' estimation) — without it σ̂0 ≈ √(1 + 4) ≈ 2.2
-    assert 0.5 in LENGTH_FRACTIONS
-    obs, ell = _with_field(0.1, 0.5)
-    res = calibrate(obs, "pinhole", target_sigma=0.0)
-    rep = image_fixed_component(res)
-    assert rep["determined"] and rep["p_value"] < 1e-3, rep
-    assert abs(rep["sigma_px"] - 0.1) <= 3 * rep["sigma_sd_px"], rep
-    assert rep["sigma_sd_px"] < 0.03, rep                # informative (≤ 30 % of σ)
-    assert abs(rep["length_px"] / rep["spacing_px"] - 0.5) < 1e-9, rep["profile"]
-    assert abs(rep["spacing_px"] - ell / 0.5) < 0.01 * rep["spacing_px"]   # the same corners
-    assert abs(rep["sigma0"] - 1.0) < 0.1, rep["sigma0"]
-    assert rep["sigma0_without"] > 1.5, rep["sigma0_without"]
-    # the white excess of the decomposition is 0 within its spread: the detector is honest
-    ex = rep["decomposition"]["excess"]
-    assert ex["sigma"] < 0.02 or ex["sigma"] <= 3 * ex["sigma_sd"], ex
-
-
 def test_no_field_is_not_switched_on():
     # truth: no field; pixel noise = the stated cov_px. The component is not switched on, with
     # the reason reported, and σ̂0 (detector as given) is 1 within ±0.1 (as above)
@@ -86,3 +64,40 @@ def test_smooth_shared_error_is_not_absorbed():
     assert rep["smooth"]["in_decomposition"] and rep["smooth"]["p_value"] < 1e-3, rep["smooth"]
     assert not rep["determined"], rep
     assert rep["sigma0"] > 1.5, rep["sigma0"]
+
+
+def test_injected_image_fixed_field_is_recovered(tmp_path):
+    # truth: a field of σ 0.1 px (2× the detector noise) and support half a corner spacing.
+    # Through calibrate --image-fixed --json: the estimate lies within 3 of its own standard
+    # deviations of 0.1 px, the support chosen by the REML profile is the injected one (a grid
+    # value), and the calibration's σ̂0 with the field in its stochastic model is 1 within ±0.1
+    # (sampling spread 1/√(2r) ≈ 0.02 at r ≈ 1000, plus the components' estimation) — without
+    # it σ̂0 ≈ √(1 + 4) ≈ 2.2; the report and σ̂0 also in the model file
+    import json
+    import subprocess
+    import sys
+    from conftest import cli_env
+    from raycal.observations import save
+    assert 0.5 in LENGTH_FRACTIONS
+    obs, ell = _with_field(0.1, 0.5)
+    f = tmp_path / "obs.json"
+    save(obs, f)
+    r = subprocess.run([sys.executable, "-m", "raycal.cli.main", "calibrate", str(f), "--model",
+                        "pinhole", "--target-sigma", "0", "--image-fixed", "-o",
+                        str(tmp_path / "m.json"), "--json"],
+                       capture_output=True, text=True, env=cli_env(), timeout=300)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)["image_fixed"]
+    assert rep["determined"] and rep["p_value"] < 1e-3, rep
+    assert abs(rep["sigma_px"] - 0.1) <= 3 * rep["sigma_sd_px"], rep
+    assert rep["sigma_sd_px"] < 0.03, rep                # informative (≤ 30 % of σ)
+    assert abs(rep["length_px"] / rep["spacing_px"] - 0.5) < 1e-9, rep["profile"]
+    assert abs(rep["spacing_px"] - ell / 0.5) < 0.01 * rep["spacing_px"]   # the same corners
+    assert abs(rep["sigma0"] - 1.0) < 0.1, rep["sigma0"]
+    assert rep["sigma0_without"] > 1.5, rep["sigma0_without"]
+    # the white excess of the decomposition is 0 within its spread: the detector is honest
+    ex = rep["decomposition"]["excess"]
+    assert ex["sigma"] < 0.02 or ex["sigma"] <= 3 * ex["sigma_sd"], ex
+    md = json.loads((tmp_path / "m.json").read_text())["metadata"]
+    assert md["image_fixed"]["determined"] and md["sigma0_without_image_fixed"] > 1.5, md
+    assert md["sigma0"] == rep["sigma0"], md["sigma0"]

@@ -164,7 +164,8 @@ def _resolve(model):
 @reuse.scoped
 def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0, reject=True,
               outlier_p=1e-4, max_iter=200, ff_options=None, search_centre=True,
-              force=False, warp="auto", target_sigma=None, snooping=True) -> CalibrationResult:
+              force=False, warp="auto", target_sigma=None, snooping=True,
+              image_fixed=False) -> CalibrationResult:
     """Calibrate ``model`` (a registered name, a class, or an instance used as the initial guess)
     from :class:`~raycal.observations.Observations`.
 
@@ -179,7 +180,16 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     (:mod:`.warp`; ``metadata["warp"]``); ``target_sigma``: σ (m) of the target points to
     model (default: what the targets state, ``point_cov``/``point_sigma``; ``0``: none).
     ``snooping`` (with ``reject``): data snooping after the robust stage (:mod:`.snooping`), its
-    report in ``info["snooping"]``."""
+    report in ``info["snooping"]``. ``image_fixed``: estimate an error fixed in the image and
+    shared by the views (:func:`.image_variance.apply_image_fixed`; ``metadata["image_fixed"]``),
+    in σ̂0 and the covariance where the data determine it."""
+    if image_fixed:
+        from .image_variance import apply_image_fixed
+        return apply_image_fixed(calibrate(
+            obs, model, fixed=fixed, config=config, loss=loss, loss_scale=loss_scale,
+            reject=reject, outlier_p=outlier_p, max_iter=max_iter, ff_options=ff_options,
+            search_centre=search_centre, force=force, warp=warp, target_sigma=target_sigma,
+            snooping=snooping))
     if isinstance(model, str) and model.endswith("+ff"):
         from . import freefunction as ff
         # the base model may leave a systematic misfit (that is what the refinement is for):

@@ -262,6 +262,36 @@ def image_fixed_component(result, free=None, lengths=None, alpha=ALPHA):
         return estimate_image_fixed(result, free, lengths, alpha)
 
 
+def apply_image_fixed(result):
+    """Carry the image-fixed field into the calibration ``result`` where the data determine it:
+    ``metadata["image_fixed"]`` always holds the report (with the reason when the field is off;
+    only ``cov_px`` data can show it); when on, ``result.sigma0`` and ``metadata["sigma0"]`` are
+    the σ̂0 with the field in the stochastic model (the fit's own kept as
+    ``metadata["sigma0_without_image_fixed"]``) and the model's covariance of the determined
+    intrinsics is the generalised one (the fit's estimate itself is unchanged: module)."""
+    obs = result.observations
+    if obs is None or not obs.views or any(v.cov_px is None for v in obs.views):
+        rep = {"determined": False, "reason": "the views state no pixel covariances (cov_px): "
+               "an image-fixed error is estimated beside known pixel covariances only"}
+    else:
+        rep = image_fixed_component(result)
+    m = result.model
+    cov = rep.pop("intrinsics_covariance", None)
+    if rep["determined"]:
+        m.metadata["sigma0_without_image_fixed"] = result.sigma0
+        result.sigma0 = m.metadata["sigma0"] = rep["sigma0"]
+        if m.covariance is not None and cov is not None:
+            names = list(m.names())
+            idx = [names.index(n) for n in cov["names"]]
+            C = np.zeros_like(m.covariance)
+            rest = [j for j in range(len(names)) if j not in idx]
+            C[np.ix_(rest, rest)] = m.covariance[np.ix_(rest, rest)]
+            C[np.ix_(idx, idx)] = np.asarray(cov["matrix"])
+            m.covariance = C
+    m.metadata["image_fixed"] = rep
+    return result
+
+
 def estimate_image_fixed(result, free=None, lengths=None, alpha=ALPHA):
     """Decompose the weighted calibration's residual covariance and estimate the image-fixed
     field (see module). ``result``: a :class:`~.CalibrationResult` with ``cov_px`` on every
@@ -305,7 +335,7 @@ def estimate_image_fixed(result, free=None, lengths=None, alpha=ALPHA):
     smooth = p_s < alpha and (th_s[2] > 0 or th_s[3] > 0)
     rep["smooth"] = {"length_px": ell_s, "shared_sigma_px": math.sqrt(th_s[2]),
                      "per_view_sigma_px": math.sqrt(th_s[3]), "p_value": p_s, "lr": lr_s,
-                     "in_decomposition": smooth}
+                     "in_decomposition": bool(smooth)}
     if smooth:
         nuis, names, th_n, cov_n, ll_n = ([VE, VX, VS, VW], ["excess", "board", "smooth_shared",
                                           "smooth_per_view"], th_s, cov_s, ll_s)
@@ -352,7 +382,9 @@ def estimate_image_fixed(result, free=None, lengths=None, alpha=ALPHA):
         sd = np.sqrt(np.diag(np.linalg.inv(M))[:nf])
         rep.update(determined=True, sigma0=s0,
                    decomposition=_decomp(lin, V0, nuis + [VI], th, cov, names + ["image"]),
-                   intrinsics_sigma_ratio=dict(zip(lin.names, (sd / sd_w).tolist())))
+                   intrinsics_sigma_ratio=dict(zip(lin.names, (sd / sd_w).tolist())),
+                   intrinsics_covariance={"names": lin.names,
+                                          "matrix": np.linalg.inv(M)[:nf, :nf].tolist()})
     else:
         rep["reason"] = (f"the field is not determined by the data (likelihood ratio "
                          f"{lr:.3g}, p = {p:.2g} ≥ {alpha:g}, {cross} corner pairs of "

@@ -41,6 +41,10 @@ def add_arguments(p):
                    help="σ of every target point coordinate to model (mm; default: what the "
                         "observation file's targets state as point_sigma/point_cov, else estimated "
                         "from the data where the residuals repeat at the same board point; 0: none)")
+    p.add_argument("--image-fixed", action="store_true",
+                   help="estimate an error fixed in the image and shared by the views (a mirror's "
+                        "or lens's surface error) as a variance component beside the detector's "
+                        "cov_px; in sigma0 and the covariance where the data determine it")
     p.add_argument("--uncertainty-plot", metavar="PNG", help="also write a projection-uncertainty map")
     p.add_argument("--no-snooping", action="store_true",
                    help="skip the data snooping (Baarda/Pope tests of the standardised residuals) "
@@ -118,7 +122,7 @@ def run(args) -> dict:
     res = calibrate(obs, name, fixed=fixed, config=config or None, loss=args.loss,
                     reject=not args.no_reject, force=args.force, warp=args.warp,
                     target_sigma=None if args.target_sigma is None else 1e-3 * args.target_sigma,
-                    snooping=not args.no_snooping)
+                    snooping=not args.no_snooping, image_fixed=args.image_fixed)
     save(res.model, args.output)
     from ..calibrate.snooping import rejected_file
     from ..io.atomic import atomic_write_text
@@ -135,6 +139,8 @@ def run(args) -> dict:
         out["target_points"] = res.model.metadata["target_points"]
     if res.model.metadata.get("target_sigma_mm") is not None:
         out["target_sigma_mm"] = res.model.metadata["target_sigma_mm"]
+    if "image_fixed" in res.model.metadata:
+        out["image_fixed"] = res.model.metadata["image_fixed"]
     from ..analysis.model_error import model_error
     try:
         out["model_error"] = model_error(res)
