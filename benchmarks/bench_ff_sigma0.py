@@ -25,10 +25,10 @@ CASES = {"MiniOmni": ["scaramuzza", "scaramuzza+ff"], "opencv-left": ["pinhole",
          "Fisheye2": ["kannala-brandt", "kannala-brandt+ff"]}
 
 
-def row(label, root, camera, model):
+def row(label, root, camera, model, image_fixed=False):
     obs = _obs(root, camera)
     t0 = time.perf_counter()
-    res = calibrate(obs, model, force=True)
+    res = calibrate(obs, model, force=True, image_fixed=image_fixed)
     dt = time.perf_counter() - t0
     me = model_error(res)
     own = res.info.get("free_function", {}).get("sigma0") or {}
@@ -43,7 +43,19 @@ def row(label, root, camera, model):
             f"{own['redundancy']:.0f}" if "redundancy" in own else str(md.get("redundancy", "–")),
             (f"{ts['value']:.3f}" if ts.get("estimated") else "not estimated")
             + (" (base)" if "base_target_sigma_mm" in md else ""),
-            _field(res, gate), f"{dt:.1f}"]
+            _field(res, gate)] + ([_image_fixed(md)] if image_fixed else []) + [f"{dt:.1f}"]
+
+
+def _image_fixed(md):
+    """The image-fixed field (``--image-fixed``): on with its σ and support, else why not."""
+    r = md.get("image_fixed") or {}
+    if r.get("determined"):
+        return (f"on: {r['sigma_px']:.3f} ± {r['sigma_sd_px'] or float('nan'):.3f} px, ℓ {r['length_px']:.1f} px "
+                f"(σ̂0 without {md['sigma0_without_image_fixed']:.2f})")
+    if "p_value" in r:
+        sm = " (smooth shared error in the decomposition)" if r["smooth"]["in_decomposition"] else ""
+        return f"off: p = {r['p_value']:.2g} at ℓ {r['length_px']:.1f} px{sm}"
+    return "off: " + r.get("reason", "–")
 
 
 def _field(res, gate):
@@ -63,6 +75,8 @@ def main():
     ap.add_argument("--surface", action="store_true", help="also --model surface on the MiniOmni subset (minutes)")
     ap.add_argument("--cameras", default=",".join(CASES))
     ap.add_argument("--section", default="ff_sigma0", help="BENCHMARKS.md section to write")
+    ap.add_argument("--image-fixed", action="store_true", help="calibrate with image_fixed=True "
+                    "(the image-fixed field as a variance component, calibrate/image_variance.py)")
     ap.add_argument("--models", default="", help="only these models (comma list; default: every "
                     "model of each camera) — e.g. the plain ones, the +ff rows unchanged")
     a = ap.parse_args()
@@ -73,9 +87,10 @@ def main():
             extra = ["surface"] if a.surface and cam == "MiniOmni" and label == "subset" else []
             for m in CASES[cam] + extra:
                 if not only or m in only:
-                    rows.append(row(label, root, cam, m))
+                    rows.append(row(label, root, cam, m, a.image_fixed))
     head = ["data", "camera", "model", "views", "RMS px", "model-error test", "σ̂0", "base σ̂0",
-            "field eff. params", "redundancy", "target σ mm", "field", "s"]
+            "field eff. params", "redundancy", "target σ mm", "field"] + (
+                ["image-fixed field"] if a.image_fixed else []) + ["s"]
     text = table(head, rows) + NOTE
     print(text)
     title = ("σ̂0 with a model that fits: the free-function layer's own σ̂0 (bench_ff_sigma0, "

@@ -76,18 +76,22 @@ def main():
 
 
 NOTE = """
-Calibrations weighted by the detector's covariances on the nominal board (`target_sigma=0`),
-linearised at their solution; the residual covariance decomposed by REML
+Calibrations weighted by the detector's covariances on the nominal board (`target_sigma=0`,
+`force=True`), linearised at their solution; the residual covariance decomposed by REML
 (`calibrate/image_variance.py`) into the detector's covariances *as given* (coefficient 1), a
-white per-corner excess `σ_e² I`, the board-point error `σ_X² J_X J_Xᵀ` and an image-fixed field
-`s² k(|x_i − x_j|/ℓ)` shared by all views (Wendland kernel, support ℓ profiled over 1/8 … 4 corner
-spacings). *share*: the component's part of the expected weighted square sum (the detector's
-share is 1/σ̂0² of the nominal fit); *excess / board* without the field; *with field*: the
-decomposition at the profile's peak ℓ; *LR p*: the field against none (χ², 2 dof); *field*: on
-only where p < 0.001 and the peak lies within one corner spacing — a peak beyond it is a smooth
-model error of the camera model, not noise; *σ̂0 det.+board*: the GLS variance factor with the
-detector's covariances and the board's σ (what `target_variance` does); *σ̂0 reported*: with the
-field where it is on; *s*: the decomposition's wall time (one BLAS thread).
+white per-corner *excess* `σ_e² I`, the *board*-point error `σ_X² J_X J_Xᵀ`, and — where the
+likelihood-ratio test (χ², 3 dof, p < 0.001) keeps them — two *smooth* components at 2 or 4
+corner spacings (the better): a field *shared* by all views (what a camera model that does not
+fit leaves) and one of its own *per view* (board warp, corner errors correlated between
+neighbours). Each as σ ± its standard deviation (share of the expected weighted square sum);
+*detector share* = the detector covariances' part (1/σ̂0² when nothing else). *image-fixed σ*:
+the field shared by the views within one corner spacing (Wendland support ℓ profiled over
+1/8 … 1 spacing, beside the other components), its likelihood-ratio p against none (χ², 2 dof);
+*field* on where p < 0.001. *σ̂0 det.+board*: the generalised least-squares variance factor
+with the detector's covariances and the board's σ only (the excess and the smooth components
+are what it is to show); *σ̂0 reported*: with the image-fixed field where it is on (what
+`calibrate --image-fixed` reports), else the same; *s*: the decomposition's wall time (one BLAS
+thread, shared machine).
 """
 
 
