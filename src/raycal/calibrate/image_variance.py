@@ -16,23 +16,30 @@ maximum likelihood (REML, Fisher scoring = iterated MINQUE; Koch 1999, Förstner
 * the detector's covariances ``C_det`` *as given* (coefficient 1: their honesty stays visible),
 * a remaining per-corner excess ``σ_e² I`` (white: what second differences along the board show),
 * the board-point error ``σ_X² J_X J_Xᵀ`` (the same target point in every view, through ``∂q/∂X``),
-* the image-fixed field ``s² K(ℓ)``,
+* smooth components over more than a corner spacing ``h`` (support 2 or 4 ``h``, the better),
+  kept where the likelihood-ratio test does (3 dof, :data:`ALPHA`): a field shared by the views
+  (what a camera model that does not fit leaves — the model-error test's concern) and one of
+  its own per view (board warp, corner errors correlated between neighbours),
+* the image-fixed field within one corner spacing, ``s² K(ℓ)``, ``ℓ`` profiled over
+  :data:`LENGTH_FRACTIONS` × ``h`` (``h`` the median nearest-neighbour distance in a view),
 
-all non-negative. ``ℓ`` is profiled on a grid of fractions of the corner spacing ``h`` (median
-nearest-neighbour distance in a view): a field correlated over more than a corner spacing is a
-smooth model error, confounded with the camera model, not a noise component. The field is
-switched on only where the data determine it: the likelihood-ratio test against ``s = 0``
-(χ² with 2 dof for ``s`` and ``ℓ``, conservative for the boundary) at :data:`ALPHA`; corners of
-different views that do not come within ``ℓ`` of each other give it no information and it stays
-off, with the reason reported.
+all non-negative. The field is switched on only where the data determine it: the
+likelihood-ratio test against ``s = 0`` beside the other components (χ² with 2 dof for ``s``
+and ``ℓ``, conservative for the boundary) at :data:`ALPHA`; corners of different views that do
+not come within ``ℓ`` of each other give it no information and it stays off, with the reason
+reported. Smooth structure is reported, never absorbed into the field.
 
 Exact and cheap: the estimation uses the exact dense generalised least squares of the linearised
 problem (one Cholesky factor of ``C`` per iteration; a few thousand observations take seconds).
 The calibration's solver keeps its block-diagonal (per-corner 2×2) weights — its estimate is
 unbiased whatever the field — and the field enters its *stochastic model* here: ``sigma0`` is
-``√(yᵀ P y / (n − u))`` with ``C = C_det + σ_X² J_X J_Xᵀ + s² K`` (the per-corner excess left
-out: that is what σ̂0 measures, a detector question no component can honestly absorb), and the
-intrinsics' covariance is the generalised one ``(Jᵀ C⁻¹ J)⁻¹``.
+``√(yᵀ P y / (n − u))`` with ``C = C_det + σ_X² J_X J_Xᵀ + s² K`` (the per-corner excess and the
+smooth components left out: they are what σ̂0 is to show — a detector question and a model
+error that no component can honestly absorb), and the intrinsics' covariance is the generalised
+one ``(Jᵀ C⁻¹ J)⁻¹``. Why not a block-diagonal cluster GLS in the solver: the board component
+links every view of a point, so the clusters of the exact covariance are not small; at these
+sizes the dense factor is exact and takes seconds. A free-function (``X+ff``) field is taken
+as known (its parameters are not among the unknowns).
 """
 from __future__ import annotations
 
