@@ -20,6 +20,7 @@ from _report import table, write_section  # noqa: E402
 from bench_target_variance import DATA, SUBSET, _obs  # noqa: E402
 from raycal.analysis.model_error import model_error  # noqa: E402
 from raycal.calibrate import calibrate  # noqa: E402
+from raycal.errors import InputError  # noqa: E402
 
 CASES = {"MiniOmni": ["scaramuzza", "scaramuzza+ff"], "opencv-left": ["pinhole", "pinhole+ff"],
          "Fisheye2": ["kannala-brandt", "kannala-brandt+ff"]}
@@ -30,7 +31,10 @@ def row(label, root, camera, model, image_fixed=False):
     t0 = time.perf_counter()
     res = calibrate(obs, model, force=True, image_fixed=image_fixed)
     dt = time.perf_counter() - t0
-    me = model_error(res)
+    try:
+        me = model_error(res)
+    except InputError as e:           # a test without power (the fit absorbs the offsets)
+        me = {"verdict": "untestable", "p_value": float("nan"), "why": str(e)}
     own = res.info.get("free_function", {}).get("sigma0") or {}
     md = res.model.metadata
     ts = md.get("target_sigma_mm") or md.get("base_target_sigma_mm") or {}

@@ -22,6 +22,7 @@ from bench_target_variance import DATA, SUBSET, _obs  # noqa: E402
 from raycal.analysis.model_error import model_error  # noqa: E402
 from raycal.calibrate import calibrate  # noqa: E402
 from raycal.calibrate.image_variance import image_fixed_component  # noqa: E402
+from raycal.errors import InputError  # noqa: E402
 
 CASES = {"MiniOmni": ["scaramuzza", "scaramuzza+ff"], "Fisheye2": ["kannala-brandt"],
          "opencv-left": ["pinhole"]}
@@ -37,7 +38,10 @@ def _s(c, unit=""):
 def row(label, root, camera, model):
     obs = _obs(root, camera)
     res = calibrate(obs, model, target_sigma=0.0, force=True)
-    me = model_error(res)
+    try:
+        me = model_error(res)
+    except InputError as e:           # a test without power (the fit absorbs the offsets)
+        me = {"verdict": "untestable", "p_value": float("nan"), "why": str(e)}
     t0 = time.perf_counter()
     rep = image_fixed_component(res)
     dt = time.perf_counter() - t0

@@ -245,3 +245,20 @@ def test_offset_statistic_is_the_linearised_models_wherever_it_is_linearised():
     # the model's nonlinearity over σ = 0.3 px (k1 = −0.25, boards at 0.4 m) moves T by less
     # than a tenth of its null spread √(2q) (measured 0.19 of 6.3): p by a few per mille
     assert abs(at_sol["T"] - at_truth["T"]) < 0.1 * np.sqrt(2 * at_sol["q"])
+
+
+def test_a_test_without_power_is_not_a_fit():
+    # a grid so fine (32 × 24 cells, one point each may count) that the per-cell offsets leave
+    # the fit of 3 simulated views (134 points) no redundancy (240 testable offsets against a
+    # redundancy of 241; the F test needs ≥ 2 beside them): the test has no power and says so
+    # (one line, InputError) instead of the cell means' analysis of variance, which ignores
+    # what the fit absorbs, reading "fits" (what a 4-view surface fit reported: p = 1 at σ̂0
+    # 9.6). (That analysis's rejection still stands: test_flags_a_model_that_cannot_represent)
+    from raycal.calibrate import calibrate
+    from raycal.errors import InputError
+    from raycal.sim import presets
+    sim = presets.simulate("thesis-pinhole", views=3, noise=0.05, seed=1)
+    res = calibrate(sim.observations, "pinhole", target_sigma=0.0)
+    with pytest.raises(InputError, match="no redundancy"):
+        model_error(res, grid=(32, 24), min_count=1)
+    assert model_error(res)["verdict"] in ("fits", "systematic")     # the default grid tests

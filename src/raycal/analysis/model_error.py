@@ -96,7 +96,7 @@ def model_error(result, alpha: float = ALPHA, grid=(8, 6), min_count: int = 5) -
     idx = np.searchsorted(used, cell)
     n_c = np.bincount(idx).astype(float)
     nested = _nested(result, grid, min_count, alpha)
-    if nested is not None:
+    if nested is not None and "no_power" not in nested:
         return nested
 
     def sums(x):
@@ -116,6 +116,8 @@ def model_error(result, alpha: float = ALPHA, grid=(8, 6), min_count: int = 5) -
     # covariances), else 2C × the within-cell variance per coordinate
     noise_b = float(np.sum(np.bincount(idx, tr) / n_c)) if known else d1 * ssw_px / d2
     systematic = float(np.sqrt(max(0.0, ssb_px - noise_b) / N))
+    if nested is not None and p >= alpha:
+        raise _no_power(result.model, *nested["no_power"])
     return {"p_value": p, "systematic_px": systematic,
             "verdict": "fits" if p >= alpha else "systematic", "F": float(F), "dof": [d1, d2],
             "cells": C, "points": N, "alpha": alpha, "method": "anova"}
@@ -187,6 +189,16 @@ def _adjusted_offset_test(adj, groups, n_groups):
     return t
 
 
+def _no_power(model, qd, f):
+    """The error of a test without power: the fit absorbs the offsets or leaves no redundancy
+    (raised where the fallback analysis of variance does not reject: its acceptance would be
+    read as "fits")."""
+    return InputError(f"model-error test: the {model.kind} fit leaves no redundancy to test "
+                      f"per-cell offsets against ({qd} testable offsets, redundancy {f}): its "
+                      "own parameters absorb them; the test cannot tell a systematic error "
+                      "here (more views, or a coarser grid)")
+
+
 def _nested(result, grid, min_count, alpha):
     """The test of per-cell offsets as additional parameters of the calibration (module
     docstring); ``None`` when the result has no model and poses to linearise at."""
@@ -227,7 +239,10 @@ def _nested(result, grid, min_count, alpha):
     T, qd, f = t["T"], t["q"], t["n_obs"] - t["n_unknowns"]
     N = int(sum(int((m & (g >= 0)).sum()) for m, g in zip(masks, groups)))
     if qd < 1 or f - qd < 2:
-        return None
+        # the fit's own parameters absorb the per-cell offsets (or leave no redundancy beside
+        # them): this test has no power. The analysis of variance of the residuals' cell means
+        # ignores what the fit absorbs: its rejection stands (conservative), its "fits" does not
+        return {"no_power": (qd, f)}
     known = all(v.cov_px is not None for v in obs.views)
     omega, priors_ok = t["omega"], True
     if "r_prior" in t:
@@ -240,7 +255,7 @@ def _nested(result, grid, min_count, alpha):
         rp = max(t["r_prior"], 1.0)
         priors_ok = abs(t["omega_prior"] / rp - 1.0) <= 4.0 * np.sqrt(2.0 / rp)
         if f - qd < 2:
-            return None
+            return {"no_power": (qd, f)}
     s2_alt = max(omega - T, 0.0) / (f - qd)                 # σ̂² with the offsets in the model
     if known and priors_ok and abs(omega / f - 1.0) <= 4.0 * np.sqrt(2.0 / f):
         stat, p, dof, s2 = T / qd, float(chi2.sf(T, qd)), [qd], 1.0
