@@ -94,8 +94,9 @@ the field shared by the views within one corner spacing (Wendland support ℓ pr
 *field* on where p < 0.001. *σ̂0 det.+board*: the generalised least-squares variance factor
 with the detector's covariances and the board's σ only (the excess and the smooth components
 are what it is to show); *σ̂0 reported*: with the image-fixed field where it is on (what
-`calibrate --image-fixed` reports), else the same; *s*: the decomposition's wall time (one BLAS
-thread, shared machine).
+`calibrate --image-fixed` reports then; where the field is off `calibrate` keeps the fit's own
+σ̂0 untouched), else the same; *s*: the decomposition's wall time (one BLAS thread, shared
+machine; 8 dense REML fits of ≈ 2300 observations for the full MiniOmni set).
 """
 
 
