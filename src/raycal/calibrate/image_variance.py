@@ -59,6 +59,8 @@ LENGTH_FRACTIONS = (0.125, 0.25, 0.5, 1.0)
 SMOOTH_FRACTIONS = (2.0, 4.0)
 #: the dense estimator's size limit (observations = 2 × corners)
 MAX_OBSERVATIONS = 9000
+#: … and intrinsics (a generic surface model's control points are left out)
+MAX_PARAMS = 200
 ITERATIONS = 30
 TOL = 1e-4
 
@@ -280,6 +282,9 @@ def apply_image_fixed(result):
     if obs is None or not obs.views or any(v.cov_px is None for v in obs.views):
         rep = {"determined": False, "reason": "the views state no pixel covariances (cov_px): "
                "an image-fixed error is estimated beside known pixel covariances only"}
+    elif result.model.n_params > MAX_PARAMS:
+        rep = {"determined": False, "reason": f"a model of {result.model.n_params} parameters: "
+               f"the dense estimator takes at most {MAX_PARAMS} intrinsics"}
     else:
         rep = image_fixed_component(result)
     m = result.model
