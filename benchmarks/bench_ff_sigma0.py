@@ -95,7 +95,7 @@ def main():
     head = ["data", "camera", "model", "views", "RMS px", "model-error test", "σ̂0", "base σ̂0",
             "field eff. params", "redundancy", "target σ mm", "field"] + (
                 ["image-fixed field"] if a.image_fixed else []) + ["s"]
-    text = table(head, rows) + NOTE
+    text = table(head, rows) + NOTE + (IMAGE_FIXED_NOTE if a.image_fixed else "")
     print(text)
     title = ("σ̂0 with a model that fits: the free-function layer's own σ̂0 (bench_ff_sigma0, "
              "issue 11)")
@@ -114,6 +114,9 @@ nominal or warped board, the board the refinement fits); *field*: the model-erro
 the held-out check's decision. The model-error test of a fit with estimated target points (the
 plain models' default) is of that fit's own target-point adjustment: residuals of the corrected
 points, the corrections as unknowns with their priors (`analysis/model_error.py`).
+"""
+
+IMAGE_FIXED_NOTE = """*image-fixed field* (`--image-fixed`, `calibrate/image_variance.py`): the field shared by the views within one corner spacing, on where the REML likelihood-ratio test keeps it (p < 0.001) — then *σ̂0* is the generalised one with it in the stochastic model (the fit's own in brackets), the fit itself unchanged; off, σ̂0 is the fit's own. The decomposition behind it: section image_variance.
 """
 
 
