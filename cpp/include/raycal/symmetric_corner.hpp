@@ -623,45 +623,9 @@ class Refiner {
   }
 
 #ifdef RAYCAL_SYMCORNER_AVX2
-  // sum of b b^T over the box of an 8-channel patch (pixel-major), four lanes at a time: the upper
-  // blocks [0:4, 0:8] then [4:8, 4:8] (12 accumulators in registers), mirrored
-  static __attribute__((target("avx2,fma"))) void outer8_avx2(const double* A, int64_t side, int64_t ylo,
-                                                             int64_t yhi, int64_t xlo, int64_t xhi,
-                                                             double* out) {
-    __m256d lo0 = _mm256_setzero_pd(), lo1 = lo0, lo2 = lo0, lo3 = lo0;
-    __m256d hi0 = lo0, hi1 = lo0, hi2 = lo0, hi3 = lo0;
-    __m256d hh0 = lo0, hh1 = lo0, hh2 = lo0, hh3 = lo0;
-    for (int64_t y = ylo; y <= yhi; ++y)
-      for (int64_t x = xlo; x <= xhi; ++x) {
-        const double* b = A + (y * side + x) * 8;
-        const __m256d bl = _mm256_loadu_pd(b), bh = _mm256_loadu_pd(b + 4);
-        __m256d t = _mm256_broadcast_sd(b + 0);
-        lo0 = _mm256_fmadd_pd(t, bl, lo0); hi0 = _mm256_fmadd_pd(t, bh, hi0);
-        t = _mm256_broadcast_sd(b + 1);
-        lo1 = _mm256_fmadd_pd(t, bl, lo1); hi1 = _mm256_fmadd_pd(t, bh, hi1);
-        t = _mm256_broadcast_sd(b + 2);
-        lo2 = _mm256_fmadd_pd(t, bl, lo2); hi2 = _mm256_fmadd_pd(t, bh, hi2);
-        t = _mm256_broadcast_sd(b + 3);
-        lo3 = _mm256_fmadd_pd(t, bl, lo3); hi3 = _mm256_fmadd_pd(t, bh, hi3);
-        hh0 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 4), bh, hh0);
-        hh1 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 5), bh, hh1);
-        hh2 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 6), bh, hh2);
-        hh3 = _mm256_fmadd_pd(_mm256_broadcast_sd(b + 7), bh, hh3);
-      }
-    const __m256d* acc[12] = {&lo0, &lo1, &lo2, &lo3, &hi0, &hi1, &hi2, &hi3, &hh0, &hh1, &hh2, &hh3};
-    double tmp[12][4];
-    for (int i = 0; i < 12; ++i) _mm256_storeu_pd(tmp[i], *acc[i]);
-    for (int a = 0; a < 4; ++a)
-      for (int d = 0; d < 4; ++d) {
-        out[a * 8 + d] = tmp[a][d];                 // [0:4, 0:4]
-        out[a * 8 + 4 + d] = tmp[4 + a][d];         // [0:4, 4:8]
-        out[(4 + d) * 8 + a] = tmp[4 + a][d];       // its mirror
-        out[(4 + a) * 8 + 4 + d] = tmp[8 + a][d];   // [4:8, 4:8]
-      }
-  }
-
-  // outer8_avx2 in pieces: rows [ylo, yhi] added to the 12 accumulators kept in ``state``
-  // (48 doubles, zero at the start), the same sums in the same order
+  // sum of b b^T over rows [ylo, yhi] of the box of an 8-channel patch (pixel-major), four lanes
+  // at a time, added to the 12 accumulators kept in ``state`` (48 doubles, zero at the start):
+  // the upper blocks [0:4, 0:8] then [4:8, 4:8]; outer8_finish mirrors them into the 8x8 sum
   static __attribute__((target("avx2,fma"))) void outer8_rows_avx2(const double* A, int64_t side, int64_t ylo,
                                                                   int64_t yhi, int64_t xlo, int64_t xhi,
                                                                   double* state) {
@@ -696,7 +660,7 @@ class Refiner {
     _mm256_storeu_pd(state + 40, hh2); _mm256_storeu_pd(state + 44, hh3);
   }
 
-  // the 8x8 sum from outer8_rows_avx2's accumulators (as outer8_avx2 writes it)
+  // the 8x8 sum from outer8_rows_avx2's accumulators
   static void outer8_finish(const double* state, double* out) {
     for (int a = 0; a < 4; ++a)
       for (int d = 0; d < 4; ++d) {
@@ -916,7 +880,9 @@ class Refiner {
     if (fused) {
       outer8_finish(ostate, bbt);
     } else if (np == 8 && avx2_) {
-      outer8_avx2(A_.data(), side, ylo, yhi, xlo, xhi, bbt);
+      double st[48] = {0};
+      outer8_rows_avx2(A_.data(), side, ylo, yhi, xlo, xhi, st);
+      outer8_finish(st, bbt);
     } else
 #endif
     {
