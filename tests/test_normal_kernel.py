@@ -89,3 +89,42 @@ def test_native_schur_step_matches_numpy(lam, n_local, monkeypatch):
     if n_local:
         bad[0] = -np.eye(n_local)                      # not positive definite
         assert lm._native_normal.schur_step(st.A, st.bg, st.Bb, bad, st.lb, lam) is None
+
+
+class _SparseGlobal(_Random):
+    """A target-point adjustment's structure: 4 shared global columns (intrinsics) and three
+    columns of each of 10 board points, every residual group touching the shared columns and
+    its own point's only (the compiled assembly's sparse path: fewer than half the columns)."""
+
+    n_global = 4 + 3 * 10
+
+    def __init__(self, rng, white):
+        super().__init__(rng, white)
+        self.Jg = []
+        for k in self.K:
+            J = np.zeros((k, 2, self.n_global))
+            J[:, :, :4] = rng.normal(size=(k, 2, 4))
+            pts = rng.integers(0, 10, k)
+            for i, p in enumerate(pts):
+                J[i, :, 4 + 3 * p:7 + 3 * p] = rng.normal(size=(2, 3))
+            self.Jg.append(J)
+
+
+@pytest.mark.parametrize("white", [False, True])
+def test_native_sparse_assembly_matches_numpy(white, monkeypatch):
+    rng = np.random.default_rng(11)
+    prob = _SparseGlobal(rng, white)
+    g, L = rng.normal(size=prob.n_global) * 0.1, rng.normal(size=(4, 6)) * 0.1
+    masks = [rng.uniform(size=k) > 0.2 for k in prob.K]
+    free = np.ones(prob.n_global, bool)
+    free[5] = False
+    args = (prob, g, L, np.ones(4, bool), masks, True, "huber", 1.5, 0.8, free)
+    st = lm._evaluate(*args)
+    monkeypatch.setattr(lm, "_native_normal", None)
+    ref = lm._evaluate(*args)
+    for k in ("A", "bg", "Bb", "Db", "lb"):
+        a, b = getattr(st, k), getattr(ref, k)
+        assert a.shape == b.shape
+        # zero where NumPy's is zero (the skipped products), the rest to round-off
+        np.testing.assert_array_equal(a == 0, b == 0)
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())

@@ -32,6 +32,35 @@ static Out zeros(std::initializer_list<size_t> shape) {
   return Out(data, sh.size(), sh.data(), owner);
 }
 
+// schur::accumulate_rows over the global columns nz only (the others' entries of tg are zero):
+// every entry receives the same nonzero terms in the same order, and a skipped term is an exact
+// zero added to a sum that starts at +0, so the result is the same bit for bit.
+static void accumulate_sparse(size_t rows, const double* tg, const double* tl, const double* tr,
+                              const std::vector<size_t>& nz, size_t nf, size_t nl, double* a,
+                              double* gv, double* Bk, double* Dk, double* lk) {
+  const size_t m = nz.size();
+  for (size_t i = 0; i < rows; ++i) {
+    const double* gi = tg + i * nf;
+    const double* li = tl + i * nl;
+    const double ri = tr[i];
+    for (size_t pi = 0; pi < m; ++pi) {
+      const size_t p = nz[pi];
+      const double gp = gi[p];
+      double* ap = a + p * nf;
+      for (size_t qi = pi; qi < m; ++qi) ap[nz[qi]] += gp * gi[nz[qi]];
+      gv[p] -= gp * ri;
+      double* bp = Bk + p * nl;
+      for (size_t qq = 0; qq < nl; ++qq) bp[qq] += gp * li[qq];
+    }
+    for (size_t p = 0; p < nl; ++p) {
+      const double lp = li[p];
+      double* dp = Dk + p * nl;
+      for (size_t qq = p; qq < nl; ++qq) dp[qq] += lp * li[qq];
+      lk[p] -= lp * ri;
+    }
+  }
+}
+
 // The accumulation of assemble (whitening switched at compile time: the un-whitened case is
 // the common one and runs without the per-entry branch).
 template <bool WHITE>
@@ -41,6 +70,8 @@ static void accumulate(const double* jg, const double* jl, const double* r, cons
                        double* D, double* l) {
   (void)N;
   std::vector<double> tg(d * nf), tl(d * nl), tr(d);
+  std::vector<size_t> nz;
+  nz.reserve(nf);
   for (size_t b = 0; b < P; ++b) {
     double *Bk = B + b * nf * nl, *Dk = D + b * nl * nl, *lk = l + b * nl;
     for (int64_t k = st[b]; k < st[b + 1]; ++k) {
@@ -70,8 +101,20 @@ static void accumulate(const double* jg, const double* jl, const double* r, cons
           tl[i * nl + j] = sw * s;
         }
       }
-      raycal::schur::accumulate_rows<0, 0>(d, tg.data(), tl.data(), tr.data(), nf, nl, a, g, Bk, Dk,
-                                           lk);
+      // the global columns this group touches: a target-point adjustment's group sees its
+      // own point's three of thousands, the dense accumulation spent O(nf²) per group on zeros
+      nz.clear();
+      for (size_t j = 0; j < nf; ++j)
+        for (size_t i = 0; i < d; ++i)
+          if (tg[i * nf + j] != 0.0) {
+            nz.push_back(j);
+            break;
+          }
+      if (2 * nz.size() > nf)
+        raycal::schur::accumulate_rows<0, 0>(d, tg.data(), tl.data(), tr.data(), nf, nl, a, g, Bk,
+                                             Dk, lk);
+      else
+        accumulate_sparse(d, tg.data(), tl.data(), tr.data(), nz, nf, nl, a, g, Bk, Dk, lk);
     }
     for (size_t p = 0; p < nl; ++p)
       for (size_t q = 0; q < p; ++q) Dk[p * nl + q] = Dk[q * nl + p];
