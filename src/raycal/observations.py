@@ -38,7 +38,15 @@ class Target:
 
     def lookup(self, ids) -> np.ndarray:
         """Object points of the given ids ``(K,) -> (K, 3)``."""
-        index = {int(i): k for k, i in enumerate(self.ids)}
+        # the id → row index, kept while ``ids`` holds the same values (a calibration looks up
+        # every view's points dozens of times)
+        key = np.asarray(self.ids).tobytes()
+        cached = self.__dict__.get("_index")
+        if cached is None or cached[0] != key:
+            cached = (key, {int(i): k for k, i in enumerate(self.ids)})
+            self.__dict__["_index"] = cached
+        index = cached[1]
+        ids = ids.tolist() if isinstance(ids, np.ndarray) else ids
         return self.points[[index[int(i)] for i in ids]]
 
     @property

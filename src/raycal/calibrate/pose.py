@@ -89,6 +89,21 @@ def _median_error(model, X, q, pose):
     return float(np.median(e))
 
 
+def _median_errors(model, X, q, poses):
+    """:func:`_median_error` of each of ``poses`` (the views' points ``X``/``q`` per pose, or
+    one ``(X, q)`` for all), with one projection of all their points (the projection is per
+    point, so each value is the one of :func:`_median_error`)."""
+    if not len(poses):
+        return []
+    Xs = X if isinstance(X, list) else [X] * len(poses)
+    qs = q if isinstance(q, list) else [q] * len(poses)
+    Y = np.concatenate([so3.transform(p[:3], p[3:], Xi) for p, Xi in zip(poses, Xs)])
+    e = np.linalg.norm(model.project(Y) - np.concatenate(qs), axis=1)
+    e[~np.isfinite(e)] = 1e9
+    ends = np.cumsum([len(qi) for qi in qs])
+    return [float(np.median(e[s1 - len(qi):s1])) for qi, s1 in zip(qs, ends)]
+
+
 def refine_pose(model, X, q, rvec, tvec, cov=None, robust=True):
     """LM refinement of one pose with fixed intrinsics (Huber loss + outlier rejection).
 
@@ -109,15 +124,15 @@ def _best_hypothesis(model, X, q, *, robust=True, candidates=(), ransac_skip_px=
     if robust and ransac_skip_px is not None:
         hyps = [np.concatenate(h) for h in _pnp_candidates(d, X, ransac=False)]
         hyps += [np.asarray(c, float) for c in candidates if np.all(np.isfinite(c))]
-        errs = [_median_error(model, X, q, h) for h in hyps]
+        errs = _median_errors(model, X, q, hyps)
         if not (errs and min(errs) <= ransac_skip_px):
             hr = [np.concatenate(h) for h in _pnp_candidates(d, X, ransac=True, plain=False)]
             hyps += hr
-            errs += [_median_error(model, X, q, h) for h in hr]
+            errs += _median_errors(model, X, q, hr)
     else:
         hyps = [np.concatenate(h) for h in _pnp_candidates(d, X, ransac=robust)]
         hyps += [np.asarray(c, float) for c in candidates if np.all(np.isfinite(c))]
-        errs = [_median_error(model, X, q, h) for h in hyps]
+        errs = _median_errors(model, X, q, hyps)
     if not hyps:
         raise DegenerateError("no pose hypothesis for the view (too few valid rays)")
     i = int(np.argmin(errs))
@@ -173,11 +188,15 @@ def estimate_poses(model, views, used, candidates, *, ransac_skip_px=None):
         free = np.zeros(model.n_params, bool)
         sol = solve(prob, model.params, np.where(np.isfinite(P), P, 0.0), free=free, active=act.copy(),
                     loss="huber", reject=True, covariance=False, min_block_inliers=1)
+        # the refined poses' median errors, one projection for all views
+        chk = [i for i in np.flatnonzero(act) if sol.active[i] and np.all(np.isfinite(sol.L[i]))]
+        med = dict(zip(chk, _median_errors(model, [views[i][0] for i in chk],
+                                           [np.asarray(views[i][1], float) for i in chk],
+                                           [sol.L[i] for i in chk])))
         for i in np.flatnonzero(act):
             X, q, cov = views[i]
             g = sol.L[i]
-            if not sol.active[i] or not np.all(np.isfinite(g)) or \
-                    _median_error(model, X, q, g) > 2.0 * errs[i] + 0.5:
+            if i not in med or med[i] > 2.0 * errs[i] + 0.5:
                 g = refine_pose(model, X, q, P[i, :3], P[i, 3:], cov, robust=False).g
             if np.all(np.isfinite(g)):
                 P[i] = g

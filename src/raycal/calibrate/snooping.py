@@ -179,12 +179,30 @@ def snoop_solution(problem, sol, *, free, bounds=None, min_view_points=6, alpha=
     changed = False
     readmitted = 0
     rounds = 0
+    last = [None, None, None, {}]   # solution and inlier sets of the last hat blocks; them; tests
+
+    def blocks_at(cur):
+        # the hat blocks at (cur, masks, active), reused where none of them changed since the
+        # last call (a round that re-admits nothing, a final test at the last round's point)
+        key = active.tobytes() + b"".join(m.tobytes() for m in masks)
+        if last[0] is not cur or last[1] != key:
+            last[:] = [cur, key, hat_blocks(problem, cur.g, cur.L, active, masks, free), {}]
+        return last[2]
+
+    def stats(hb, b, known, s0, f):
+        # _stats of block b of the last hat blocks (the same arguments give the same tests)
+        k = (b, known, s0, f, masks[b].tobytes())
+        if hb is not last[2]:
+            return _stats(hb[b], masks[b], known, s0, f)
+        if k not in last[3]:
+            last[3][k] = _stats(hb[b], masks[b], known, s0, f)
+        return last[3][k]
     for rnd in range(max_rounds + 1):
         known, s0, f = _sigma(cur, masks, active)
-        hb = hat_blocks(problem, cur.g, cur.L, active, masks, free)
+        hb = blocks_at(cur)
         picks = {}
-        for b, blk in hb.items():
-            T, val, p = _stats(blk, masks[b], known, s0, f)
+        for b in hb:
+            T, val, p = stats(hb, b, known, s0, f)
             if rnd == 0:
                 # robust-stage rejections that their own prediction test accepts come back
                 back = ~masks[b] & np.isfinite(T) & (p >= a0)
@@ -220,10 +238,10 @@ def snoop_solution(problem, sol, *, free, bounds=None, min_view_points=6, alpha=
     known, s0, f = _sigma(cur, masks, active)
     n_test = max(sum(int(masks[b].sum()) for b in range(B) if active[b]), 1)
     a0 = 1.0 - (1.0 - alpha) ** (1.0 / n_test)
-    hb = hat_blocks(problem, cur.g, cur.L, active, masks, free) if active.any() else {}
+    hb = blocks_at(cur) if active.any() else {}
     points = []
-    for b, blk in hb.items():
-        T, val, p = _stats(blk, masks[b], known, s0, f)
+    for b in hb:
+        T, val, p = stats(hb, b, known, s0, f)
         r = cur.residuals[b]
         for k in np.flatnonzero(~masks[b] & np.all(np.isfinite(r), 1)):
             points.append({"view": int(b), "index": int(k),
