@@ -157,3 +157,39 @@ def test_compiled_evaluation_is_the_python_one(real_data, rng):
     for k in ("r", "Jg", "Jl", "wn", "rw", "sizes"):
         assert np.array_equal(getattr(a, k), getattr(b, k), equal_nan=True), k
         assert np.shape(getattr(a, k)) == np.shape(getattr(b, k)), k
+
+
+def test_compiled_run_takes_the_fallback_steps_in_compiled_code(real_data, monkeypatch):
+    # the rational model's flat numerator/denominator valley: damped systems the compiled
+    # Cholesky cannot factorise (from this start: 36 of 145 Huber iterations); the run takes
+    # lm.py's NumPy fallback step there and goes on in compiled code (no Python evaluation),
+    # reaching the Python loop's iterate bit for bit
+    obs, data, m, L0 = _start(real_data, "Ladybug", "rational", np.random.default_rng(0))
+    prob = ReprojectionProblem(m, data)
+    calls = {"step": 0, "evaluate": 0}
+    step, evaluate = lm._step_fallback, lm._evaluate
+
+    def counted_step(*a, **k):
+        calls["step"] += 1
+        return step(*a, **k)
+
+    def counted_evaluate(*a, **k):
+        calls["evaluate"] += 1
+        return evaluate(*a, **k)
+    monkeypatch.setattr(lm, "_step_fallback", counted_step)
+    monkeypatch.setattr(lm, "_evaluate", counted_evaluate)
+    masks = [np.ones(len(d[0]), bool) for d in data]
+    keep = lm_native._lm
+    g, L, st, it, conv = lm.levenberg_marquardt(
+        prob, m.params, L0, active=np.ones(len(data), bool), masks=masks, loss="huber",
+        sigma=0.5, max_iter=300, bounds=m.bounds())
+    assert calls["step"] > 0 and calls["evaluate"] == 0     # fallback steps, all compiled
+    lm_native._lm = None
+    try:
+        ref = lm.levenberg_marquardt(prob, m.params, L0, active=np.ones(len(data), bool),
+                                     masks=masks, loss="huber", sigma=0.5, max_iter=300,
+                                     bounds=m.bounds())
+    finally:
+        lm_native._lm = keep
+    _same((g, L, st.cost, st.n, it, conv, st), (ref[0], ref[1], ref[2].cost, ref[2].n, ref[3],
+                                                ref[4], ref[2]))

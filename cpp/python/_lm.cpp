@@ -31,7 +31,7 @@ NB_MODULE(_lm, m) {
   m.def("run", [](int kind, int n_params, In field, bool unrestricted, In g0, In lo, In hi,
                   InI free, In L0, In X, In q, InB mask, InI blocks, InI starts, InB active,
                   int loss, double c, double sigma, int max_iter, double tol, double lam,
-                  int it0, int n_global, In Bw, InI wcol, In model) {
+                  int it0, int n_global, In Bw, InI wcol, In model, nb::object step) {
     if (kind == 0 && n_params != 9 && n_params != 12 && n_params != 16)
       throw std::invalid_argument("n_params must be 9, 12 or 16 (untilted Brown family)");
     if (kind == 1 && n_params != 8) throw std::invalid_argument("Kannala-Brandt has 8 parameters");
@@ -101,12 +101,33 @@ NB_MODULE(_lm, m) {
     std::vector<uint8_t> act(active.data(), active.data() + B);
     rl::Run out;
     rl::State st;
+    const size_t nf = pr.free.size();
+    // the step where the compiled factorisation fails: step(A, bg, Bb, Db, lb, lam) →
+    // (dg, dl, pred) or None (lm.py _step's NumPy fallbacks on this state's normal equations)
+    rl::StepFallback fb = nullptr;
+    if (!step.is_none()) {
+      fb = [&step, nf, nl](const rl::State& s, double lam_, std::vector<double>& dg,
+                            std::vector<double>& dl, double& pred) -> bool {
+        nb::gil_scoped_acquire acq;
+        const size_t Q = s.pb.size();
+        nb::object res = step(owned(s.A, {nf, nf}), owned(s.bg, {nf}), owned(s.Bb, {Q, nf, nl}),
+                              owned(s.Db, {Q, nl, nl}), owned(s.lb, {Q, nl}), lam_);
+        if (res.is_none()) return false;
+        nb::tuple t = nb::cast<nb::tuple>(res);
+        auto a = nb::cast<nb::ndarray<const double, nb::c_contig, nb::device::cpu>>(t[0]);
+        auto b = nb::cast<nb::ndarray<const double, nb::c_contig, nb::device::cpu>>(t[1]);
+        dg.assign(a.data(), a.data() + a.size());
+        dl.assign(b.data(), b.data() + b.size());
+        pred = nb::cast<double>(t[2]);
+        return true;
+      };
+    }
     {
       nb::gil_scoped_release rel;
-      out = rl::run(pr, g, L, B, act, max_iter, tol, lam, st, it0);
+      out = rl::run(pr, g, L, B, act, max_iter, tol, lam, st, it0, fb);
     }
     // the state at (g, L): lm.py's _Raw and _State pieces
-    const size_t Q = st.pb.size(), nf = pr.free.size();
+    const size_t Q = st.pb.size();
     nb::dict state;
     state["r"] = owned(st.r, {n, 2});
     state["Jg"] = owned(st.Jg, {n, 2, ng});
@@ -126,7 +147,9 @@ NB_MODULE(_lm, m) {
   }, "kind"_a, "n_params"_a, "field"_a, "unrestricted"_a, "g"_a, "lo"_a, "hi"_a, "free"_a,
      "L"_a, "X"_a, "q"_a, "mask"_a, "blocks"_a, "starts"_a, "active"_a, "loss"_a, "c"_a,
      "sigma"_a, "max_iter"_a, "tol"_a, "lam"_a, "it0"_a, "n_global"_a, "Bw"_a, "wcol"_a, "model"_a,
+     "step"_a = nb::none(),
      "(g, L, iterations, converged, lam, status) of levenberg_marquardt (lm.py) from iteration "
-     "it0 with damping lam; status 1: a Cholesky factorisation failed at iteration `iterations` "
+     "it0 with damping lam; where a Cholesky factorisation fails, step(A, bg, Bb, Db, lb, lam) "
+     "gives (dg, dl, pred) or None; without step, status 1: it failed at iteration `iterations` "
      "(the caller continues there in Python).");
 }

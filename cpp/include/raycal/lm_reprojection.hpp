@@ -9,13 +9,15 @@
 //
 // Not covered (the caller runs the Python loop instead): whitening (point covariances), losses
 // other than linear and Huber. Where a Cholesky factorisation of the damped system fails, the
-// run stops with status kFallback and the caller continues in Python (its pseudo-inverse and
-// least-squares fallbacks) from the returned iterate, damping and iteration.
+// run asks the caller's step fallback (lm.py _step's pseudo-inverse and least-squares solves on
+// this state's normal equations) for the step and goes on; without one it stops with status
+// kFallback and the caller continues in Python from the returned iterate, damping and iteration.
 #pragma once
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <functional>
 #include <vector>
 
 #include "raycal/reprojection.hpp"
@@ -270,11 +272,17 @@ struct Run {
   Status status = kDone;
 };
 
+// The step where the compiled damped Schur solve fails to factorise: (state, λ) → δg (nf),
+// δl (P × nl, P = nl ? |pb| : 0) and the predicted decrease; false where that step fails too
+// (lm.py: a LinAlgError, treated as a non-finite step).
+using StepFallback = std::function<bool(const State&, double, std::vector<double>&,
+                                        std::vector<double>&, double&)>;
+
 // levenberg_marquardt of lm.py from iteration `it0` (1 at the start) with damping lam; st: the
 // state at the returned (g, L).
 inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L, size_t B,
                const std::vector<uint8_t>& active, int max_iter, double tol, double lam,
-               State& st, int it0 = 1) {
+               State& st, int it0 = 1, const StepFallback& fallback = nullptr) {
   const size_t nf = pr.free.size(), nl = pr.nl;
   State sn;
   evaluate(pr, g.data(), L.data(), st);
@@ -284,13 +292,17 @@ inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L
   double pred = 0;
   int it = it0 - 1;
   for (it = it0; it <= max_iter; ++it) {
-    if (!schur_step(st, nf, nl, lam, dg, dl, pred)) {
-      out.status = kFallback;
-      out.it = it;
-      out.lam = lam;
-      return out;
-    }
     bool fin = true;
+    if (!schur_step(st, nf, nl, lam, dg, dl, pred)) {
+      if (!fallback) {
+        out.status = kFallback;
+        out.it = it;
+        out.lam = lam;
+        return out;
+      }
+      const size_t P = nl ? st.pb.size() : 0;
+      fin = fallback(st, lam, dg, dl, pred) && dg.size() == nf && dl.size() == P * nl;
+    }
     for (double v : dg) fin = fin && std::isfinite(v);
     for (double v : dl) fin = fin && std::isfinite(v);
     if (!fin) {

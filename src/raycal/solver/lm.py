@@ -273,6 +273,35 @@ def _step(problem, st, lam, nf, nl):
             if P == len(st.pb):
                 return dg, dl, pred
             return dg, np.zeros((len(st.pb), nl)), pred
+    return _step_fallback(st, lam, nf, nl)
+
+
+class _Pieces:
+    """The normal-equation pieces of a state (what :func:`_step_fallback` reads)."""
+
+    __slots__ = ("A", "bg", "Bb", "Db", "lb", "pb")
+
+
+def _native_step_fallback(nf, nl):
+    """The compiled run's step where its factorisation fails (``raycal.core._lm``):
+    :func:`_step_fallback` on the state's pieces, ``None`` where that raises ``LinAlgError``
+    (the Python loop's failed step, damped more)."""
+    def step(A, bg, Bb, Db, lb, lam):
+        st = _Pieces()
+        st.A, st.bg, st.Bb, st.Db, st.lb = A, bg, Bb, Db, lb
+        st.pb = range(len(lb))
+        try:
+            dg, dl, pred = _step_fallback(st, lam, nf, nl)
+        except np.linalg.LinAlgError:
+            return None
+        return (np.ascontiguousarray(dg, dtype=np.float64),
+                np.ascontiguousarray(dl, dtype=np.float64).reshape(-1), float(pred))
+    return step
+
+
+def _step_fallback(st, lam, nf, nl):
+    """:func:`_step` in NumPy (the reference, and the fallbacks where a factorisation fails:
+    per-block pseudo-inverse, least squares of the scaled reduced system)."""
     A = st.A
     bg = st.bg
     dA = np.diag(A).copy()
@@ -326,7 +355,8 @@ def levenberg_marquardt(problem: ResidualProblem, g, L, *, free=None, bounds=Non
     # the compiled loop where the problem and the loss allow it (lm_native: the same iterate)
     nat = _lm_native.run(problem, g, L, free=free, lo=lo, hi=hi, active=active, masks=masks,
                          loss=loss, loss_scale=loss_scale, sigma=sigma, max_iter=max_iter,
-                         tol=tol, lam=lam0) if masks is not None else None
+                         tol=tol, lam=lam0, step=_native_step_fallback(nf, nl)
+                         ) if masks is not None else None
     if nat is not None:
         g, L, it_n, conv_n, lam_n, fallback, pieces = nat
         if not fallback:

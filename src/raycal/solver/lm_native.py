@@ -23,11 +23,13 @@ _LOSSES = {"linear": 0, "huber": 1}
 
 
 def run(problem, g, L, *, free, lo, hi, active, masks, loss, loss_scale, sigma, max_iter, tol,
-        lam):
+        lam, step=None):
     """``(g, L, iterations, converged, lam, fallback, pieces)`` of the compiled run, or
-    ``None`` where it does not apply (the caller runs the Python loop). ``fallback``: a damped
-    system failed to factorise at iteration ``iterations``; the caller continues from there in
-    Python. ``pieces``: the state at the final point, for :func:`as_state`."""
+    ``None`` where it does not apply (the caller runs the Python loop). ``step(A, bg, Bb, Db,
+    lb, lam) → (dg, dl, pred) | None``: the step where a damped system fails to factorise
+    (the Python loop's fallbacks; the run goes on in compiled code). Without it, ``fallback``:
+    a damped system failed to factorise at iteration ``iterations``; the caller continues from
+    there in Python. ``pieces``: the state at the final point, for :func:`as_state`."""
     if _lm is None or loss not in _LOSSES or problem.n_local not in (0, 6):
         return None
     spec_f = getattr(problem, "native_spec", None)
@@ -54,7 +56,7 @@ def run(problem, g, L, *, free, lo, hi, active, masks, loss, loss_scale, sigma, 
         float(sigma), int(max_iter), float(tol), float(lam), 1, int(problem.n_global),
         np.ascontiguousarray(spec.get("Bw", np.zeros((0, 0))), np.float64),
         np.ascontiguousarray(spec.get("wcol", np.zeros(0, np.int64)), np.int64),
-        np.ascontiguousarray(spec.get("model_params", np.zeros(0)), np.float64))
+        np.ascontiguousarray(spec.get("model_params", np.zeros(0)), np.float64), step)
     return g2, L2, int(it), bool(conv), float(lam), status == 1, (blocks, sizes, state)
 
 
