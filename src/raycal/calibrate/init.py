@@ -26,11 +26,20 @@ parameters at their neutral values — never from a class's example values.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from ..errors import DegenerateError
 from ..geometry import so3
 from ..solver.problem import ResidualProblem
+
+try:  # pragma: no cover - depends on the build
+    from ..core import _initgrid as _native_grid
+except ImportError:  # pragma: no cover
+    _native_grid = None
+if os.environ.get("RAYCAL_NATIVE", "1") == "0":     # the NumPy sums below (the reference)
+    _native_grid = None
 
 DEGREE = 4
 
@@ -331,12 +340,23 @@ def _fit_at_centres_planar(pk, cs, N):
     p = (pk.q - pk.c) / N
     u, v = p[:, 0], p[:, 1]
     x, y = pk.xy[:, 0], pk.xy[:, 1]
+    # the per-view sums in compiled code where built (raycal.core._initgrid: numpy's sums, the
+    # same bits; the NumPy expressions below are the reference)
+    nat = _native_grid is not None
+    if nat:
+        seg = np.append(pk.starts, len(p)).astype(np.int64)
+        u, v = np.ascontiguousarray(u), np.ascontiguousarray(v)
+        x, y = np.ascontiguousarray(x), np.ascontiguousarray(y)
     # stage 1: null vector of M per view (column-scaled Gram matrix, smallest eigenvector)
-    M = np.stack([v * x, v * y, -u * x, -u * y, v, -u], -1)
-    sc = np.sqrt(pk.sum(M * M))
-    sc[sc == 0] = 1.0
-    Ms = M / sc[rep]
-    G = _sym_from_tril(pk.sum(Ms[:, _TRI6[0]] * Ms[:, _TRI6[1]]), 6)   # products are symmetric
+    if nat:
+        sc, G = _native_grid.stage1(u, v, x, y, seg)
+        G = _sym_from_tril(G, 6)
+    else:
+        M = np.stack([v * x, v * y, -u * x, -u * y, v, -u], -1)
+        sc = np.sqrt(pk.sum(M * M))
+        sc[sc == 0] = 1.0
+        Ms = M / sc[rep]
+        G = _sym_from_tril(pk.sum(Ms[:, _TRI6[0]] * Ms[:, _TRI6[1]]), 6)   # products are symmetric
     _, EV = np.linalg.eigh(G)
     h = EV[:, :, 0] / sc
     h = h / np.linalg.norm(h, axis=1, keepdims=True)
@@ -350,7 +370,8 @@ def _fit_at_centres_planar(pk, cs, N):
     with np.errstate(divide="ignore", invalid="ignore"):
         r32 = np.where(big, -Aq / np.where(big, r31, 1.0), np.sqrt(np.maximum(Bq - Cq, 0.0)))
     basis = _stage2_basis(p)
-    b2 = basis[:, _TRI4[0]] * basis[:, _TRI4[1]]      # basis_i basis_j, i ≥ j (both candidates)
+    if not nat:
+        b2 = basis[:, _TRI4[0]] * basis[:, _TRI4[1]]  # basis_i basis_j, i ≥ j (both candidates)
     pp = u * u + v * v
     mm = pk.sum(pp)                                    # m_tᵀ m_t per view
     cands = []
@@ -359,27 +380,37 @@ def _fit_at_centres_planar(pk, cs, N):
         c2 = np.stack([r12, r22, sgn3 * r32], -1)
         lam = 1.0 / np.sqrt(0.5 * (np.sum(c1 * c1, 1) + np.sum(c2 * c2, 1)))
         c1, c2, tt = c1 * lam[:, None], c2 * lam[:, None], np.stack([t1, t2], -1) * lam[:, None]
-        A = c1[rep, 0] * x + c2[rep, 0] * y + tt[rep, 0]
-        B = c1[rep, 1] * x + c2[rep, 1] * y + tt[rep, 1]
-        flip = pk.sum(A * u + B * v) < 0
+        if nat:
+            flip = _native_grid.flip_sums(np.stack([c1[:, 0], c2[:, 0], tt[:, 0], c1[:, 1],
+                                                    c2[:, 1], tt[:, 1]], 1), x, y, u, v, seg) < 0
+        else:
+            A = c1[rep, 0] * x + c2[rep, 0] * y + tt[rep, 0]
+            B = c1[rep, 1] * x + c2[rep, 1] * y + tt[rep, 1]
+            flip = pk.sum(A * u + B * v) < 0
         sg = np.where(flip, -1.0, 1.0)[:, None]
         c1, c2, tt = c1 * sg, c2 * sg, tt * sg
         Uu, _, Vt = np.linalg.svd(np.stack([c1, c2], 2), full_matrices=False)
         C12 = Uu @ Vt
         Rp = np.stack([C12[:, :, 0], C12[:, :, 1], _cross(C12[:, :, 0], C12[:, :, 1])], 2)
         # stage-2 pieces of this candidate, per point: rows (basis·A, −p_x, p_x Z) and (basis·B, −p_y, p_y Z)
-        Y = np.einsum("kij,kj->ki", Rp[rep], pk.Xl)
-        A = Y[:, 0] + tt[rep, 0]
-        B = Y[:, 1] + tt[rep, 1]
-        Z = Y[:, 2]
-        AB = A * A + B * B
-        Ap = A * u + B * v
-        MtM = _sym_from_tril(pk.sum(b2 * AB[:, None]), 4)                      # (V, 4, 4)
-        Mm = -pk.sum(basis * Ap[:, None])
-        Mb = pk.sum(basis * (Ap * Z)[:, None])
-        mb = -pk.sum(pp * Z)
-        bb = pk.sum(pp * Z * Z)
-        cands.append(dict(R=Rp, t12=tt, A=A, B=B, Z=Z, MtM=MtM, Mm=Mm, Mb=Mb, mb=mb, bb=bb))
+        if nat:
+            MtM, Mm, Mb, mb, bb = _native_grid.stage2(np.ascontiguousarray(Rp), pk.Xl,
+                                                      np.ascontiguousarray(tt), u, v, basis,
+                                                      pp, seg)
+            MtM = _sym_from_tril(MtM, 4)
+        else:
+            Y = np.einsum("kij,kj->ki", Rp[rep], pk.Xl)
+            A = Y[:, 0] + tt[rep, 0]
+            B = Y[:, 1] + tt[rep, 1]
+            Z = Y[:, 2]
+            AB = A * A + B * B
+            Ap = A * u + B * v
+            MtM = _sym_from_tril(pk.sum(b2 * AB[:, None]), 4)                  # (V, 4, 4)
+            Mm = -pk.sum(basis * Ap[:, None])
+            Mb = pk.sum(basis * (Ap * Z)[:, None])
+            mb = -pk.sum(pp * Z)
+            bb = pk.sum(pp * Z * Z)
+        cands.append(dict(R=Rp, t12=tt, MtM=MtM, Mm=Mm, Mb=Mb, mb=mb, bb=bb))
 
     def solve_views(cd, k):
         """Per-view 2-column system (the sign test): residual |M a + m t − b|² per view and a0."""
@@ -447,6 +478,11 @@ def _joint_stage2_all(sel, mm, pk, N):
     tw = tv - np.einsum("vij,vj->vi", Rw, pk.o)
     Rw = np.where(pk.own[:, None, None], R, Rw)
     tw = np.where(pk.own[:, None], tv, tw)
+    if _native_grid is not None:        # the same per-point terms and sums, compiled
+        cost = _native_grid.joint_cost(pk.q, pk.X, pk.cs, float(N), np.ascontiguousarray(a),
+                                       np.ascontiguousarray(Rw), np.ascontiguousarray(tw),
+                                       np.append(pk.starts, len(pk.q)).astype(np.int64))
+        return _joint_results(pk, a, good, Rw, tw, cost, N)
     # PolyBackprojection.rays at every point with its centre's polynomial
     ap = np.repeat(a, K, axis=0)
     p = (pk.q - pk.c) / float(N)
@@ -460,8 +496,14 @@ def _joint_stage2_all(sel, mm, pk, N):
     Yc = np.einsum("kij,kj->ki", Rw[pk.rep], pk.X) + tw[pk.rep]
     Yc = Yc / np.linalg.norm(Yc, axis=1, keepdims=True)
     cost = np.mean(np.sum(_cross(d, Yc) ** 2, axis=1).reshape(C, K), axis=1)
+    return _joint_results(pk, a, good, Rw, tw, cost, N)
+
+
+def _joint_results(pk, a, good, Rw, tw, cost, N):
+    """Per centre of ``pk``: ``(poly, poses, cost)``, ``None`` where its fit is not good."""
+    V0 = pk.V0
     out = []
-    for ci in range(C):
+    for ci in range(pk.C):
         if not good[ci]:
             out.append(None)
             continue
