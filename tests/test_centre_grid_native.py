@@ -39,6 +39,13 @@ def test_stage1_sums_are_numpys(rng):
     assert np.array_equal(Gl, np.add.reduceat(Ms[:, i] * Ms[:, j], st, axis=0))
 
 
+def test_basis_is_numpys(rng, monkeypatch):
+    p = _terms(rng, 500, 2)
+    b = init._stage2_basis(p)
+    monkeypatch.setattr(init, "_native_grid", None)
+    assert np.array_equal(b, init._stage2_basis(p))
+
+
 def test_candidate_sums_are_numpys(rng):
     sizes, seg, st, n = _segments(rng)
     S = len(sizes)

@@ -99,7 +99,19 @@ NB_MODULE(_initgrid, m) {
   }, "R"_a, "Xl"_a, "tt"_a, "u"_a, "v"_a, "basis"_a, "pp"_a, "starts"_a,
      "(MtM (S, 10), Mm (S, 4), Mb (S, 4), mb (S,), bb (S,)): the stage-2 pieces of one pose "
      "candidate (rotation R, translation tt) per segment (numpy's sums).");
-  m.def("joint_cost", [](In q, In X, In cs, double N, In a, In Rw, In tw, InI starts) {
+  m.def("basis", [](In p, size_t degree) {
+    if (p.ndim() != 2 || p.shape(1) != 2 || degree < 1)
+      throw std::invalid_argument("p: (N, 2), degree ≥ 1");
+    const size_t N = p.shape(0);
+    Out out = zeros({N, degree});
+    {
+      nb::gil_scoped_release rel;
+      cg::basis(p.data(), N, degree, out.data());
+    }
+    return out;
+  }, "p"_a, "degree"_a, "(1, ρ², …, ρ^degree) per point, ρ = |p| (init.py _stage2_basis).");
+  m.def("joint_cost", [](In q, In X, In cs, double N, In a, In Rw, In tw, InI starts,
+                         In basis) {
     const size_t n = q.shape(0);
     if (q.ndim() != 2 || q.shape(1) != 2 || X.ndim() != 2 || X.shape(0) != n || X.shape(1) != 3)
       throw std::invalid_argument("q: (N, 2), X: (N, 3)");
@@ -111,13 +123,15 @@ NB_MODULE(_initgrid, m) {
     if (Rw.ndim() != 3 || Rw.shape(0) != S || Rw.shape(1) != 3 || Rw.shape(2) != 3 ||
         tw.ndim() != 2 || tw.shape(0) != S || tw.shape(1) != 3)
       throw std::invalid_argument("Rw: (S, 3, 3), tw: (S, 3)");
+    if (basis.ndim() != 2 || basis.shape(0) != n || basis.shape(1) != a.shape(1))
+      throw std::invalid_argument("basis: (N, degree)");
     Out cost = zeros({C});
     {
       nb::gil_scoped_release rel;
       cg::joint_cost(q.data(), X.data(), cs.data(), N, a.data(), a.shape(1), Rw.data(),
-                     tw.data(), starts.data(), S, C, n / C, cost.data());
+                     tw.data(), starts.data(), S, C, n / C, basis.data(), cost.data());
     }
     return cost;
-  }, "q"_a, "X"_a, "cs"_a, "N"_a, "a"_a, "Rw"_a, "tw"_a, "starts"_a,
+  }, "q"_a, "X"_a, "cs"_a, "N"_a, "a"_a, "Rw"_a, "tw"_a, "starts"_a, "basis"_a,
      "The angular cost of each centre's polynomial and poses (init.py _joint_stage2_all).");
 }

@@ -104,6 +104,19 @@ inline void flip_sums(const double* cand, const double* x, const double* y, cons
   }
 }
 
+// init.py _stage2_basis: per point ρ = |p| (np.linalg.norm) and (1, ρ², ρ³, …, ρ^degree) —
+// ρ² as numpy's square (ρ ρ), the higher powers by libm's pow as numpy's power. out: (N, degree).
+inline void basis(const double* p, size_t N, size_t degree, double* out) {
+  std::vector<double> ex(degree + 1);
+  for (size_t j = 0; j <= degree; ++j) ex[j] = static_cast<double>(j);
+  for (size_t i = 0; i < N; ++i) {
+    const double rho = std::sqrt(p[2 * i] * p[2 * i] + p[2 * i + 1] * p[2 * i + 1]);
+    double* o = out + degree * i;
+    o[0] = 1.0;
+    for (size_t j = 2; j <= degree; ++j) o[j - 1] = j == 2 ? rho * rho : std::pow(rho, ex[j]);
+  }
+}
+
 // np.einsum("kij,kj->ki", R, X) for one 3 × 3 R (row-major) and point X: numpy's
 // sum-of-products order for three terms, (R_i0 X0 + R_i2 X2) + R_i1 X1.
 inline void rotate_einsum(const double* R, const double* X, double* Y) {
@@ -154,15 +167,15 @@ inline void stage2(const double* R, const double* Xl, const double* tt, const do
 
 // The angular cost of each centre's fit (init.py _joint_stage2_all): per point of centre c
 // (points c K .. (c + 1) K, segment k = its view with pose (Rw_k, tw_k)), p = (q − c_c) / N,
-// ρ = |p|, f = a0 + Σ_{j ≥ 2} a_{j−1} ρ^j (numpy's power), d = (p, f) / |·|,
+// ρ = |p|, f = a0 + Σ_{j ≥ 2} a_{j−1} ρ^j (ρ^j from bs), d = (p, f) / |·|,
 // Y = Rw_k X + tw_k, Y /= |Y|, e = |d × Y|²; cost_c = mean of e over its points (numpy's
 // pairwise sum over the K terms, then / K). a: (C, degree), Rw: (S, 3, 3), tw: (S, 3).
+// bs: basis(p) of the same points (N, degree), so that no power is computed twice.
 inline void joint_cost(const double* q, const double* X, const double* cs, double N,
                        const double* a, size_t degree, const double* Rw, const double* tw,
-                       const int64_t* starts, size_t S, size_t C, size_t K, double* cost) {
+                       const int64_t* starts, size_t S, size_t C, size_t K, const double* bs,
+                       double* cost) {
   std::vector<double> e(std::max<size_t>(K, 1));
-  std::vector<double> ex(degree + 1);
-  for (size_t j = 0; j <= degree; ++j) ex[j] = static_cast<double>(j);
   size_t k = 0;
   for (size_t c = 0; c < C; ++c) {
     const double* ac = a + degree * c;
@@ -170,12 +183,8 @@ inline void joint_cost(const double* q, const double* X, const double* cs, doubl
       const size_t pt = c * K + i;
       while (k + 1 < S && static_cast<size_t>(starts[k + 1]) <= pt) ++k;
       const double p0 = (q[2 * pt] - cs[2 * c]) / N, p1 = (q[2 * pt + 1] - cs[2 * c + 1]) / N;
-      const double rho = std::sqrt(p0 * p0 + p1 * p1);
       double f = 0.0;
-      for (size_t j = 2; j <= degree; ++j) {
-        const double rj = j == 2 ? rho * rho : std::pow(rho, ex[j]);
-        f = f + ac[j - 1] * rj;
-      }
+      for (size_t j = 2; j <= degree; ++j) f = f + ac[j - 1] * bs[degree * pt + j - 1];
       f = ac[0] + f;
       const double nd = std::sqrt((p0 * p0 + p1 * p1) + f * f);
       const double d0 = p0 / nd, d1 = p1 / nd, d2 = f / nd;

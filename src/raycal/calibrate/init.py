@@ -161,6 +161,8 @@ def _stage1(p, X, pf=_NOT_GIVEN):
 
 
 def _stage2_basis(p):
+    if _native_grid is not None:        # the same operations, compiled
+        return _native_grid.basis(np.ascontiguousarray(p, dtype=np.float64), DEGREE)
     rho = np.linalg.norm(p, axis=1)
     return np.stack([np.ones_like(rho)] + [rho ** k for k in range(2, DEGREE + 1)], -1)
 
@@ -444,7 +446,7 @@ def _fit_at_centres_planar(pk, cs, N):
                for k in ("R", "t12", "MtM", "Mm", "Mb", "mb")}
     V0, K = pk.V0, len(pk.q) // pk.C
     try:
-        return _joint_stage2_all(sel_all, mm, pk, N)
+        return _joint_stage2_all(sel_all, mm, pk, N, basis)
     except np.linalg.LinAlgError:           # a singular centre: one at a time (None for it)
         pass
     out = []
@@ -456,7 +458,7 @@ def _fit_at_centres_planar(pk, cs, N):
     return out
 
 
-def _joint_stage2_all(sel, mm, pk, N):
+def _joint_stage2_all(sel, mm, pk, N, basis=None):
     """:func:`_joint_stage2` at every centre of ``pk`` at once: the same element-wise operations
     and, per centre, the same sums (over its views in order, over its points pairwise) and the
     same LAPACK solve, so the same bits; the per-centre Python overhead was most of a grid
@@ -479,9 +481,12 @@ def _joint_stage2_all(sel, mm, pk, N):
     Rw = np.where(pk.own[:, None, None], R, Rw)
     tw = np.where(pk.own[:, None], tv, tw)
     if _native_grid is not None:        # the same per-point terms and sums, compiled
+        if basis is None:               # (_stage2_basis of the points, the centres' p)
+            basis = _stage2_basis((pk.q - pk.c) / float(N))
         cost = _native_grid.joint_cost(pk.q, pk.X, pk.cs, float(N), np.ascontiguousarray(a),
                                        np.ascontiguousarray(Rw), np.ascontiguousarray(tw),
-                                       np.append(pk.starts, len(pk.q)).astype(np.int64))
+                                       np.append(pk.starts, len(pk.q)).astype(np.int64),
+                                       np.ascontiguousarray(basis))
         return _joint_results(pk, a, good, Rw, tw, cost, N)
     # PolyBackprojection.rays at every point with its centre's polynomial
     ap = np.repeat(a, K, axis=0)
