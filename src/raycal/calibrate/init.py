@@ -46,7 +46,16 @@ DEGREE = 4
 
 def plane_frame(X):
     """For points on a plane: ``(o, Q, xy)`` with ``X = o + Q [x, y, 0]`` (``Q`` a rotation);
-    ``None`` if not planar."""
+    ``None`` if not planar. (Computed once per point set within a calibration: the views of
+    one board share it, and the pipeline asks for it at several stages.)"""
+    from . import reuse
+    X = np.asarray(X)
+    return reuse.within("plane_frame", (X.dtype.str, X.shape, X.strides, X.tobytes()),
+                        lambda: _plane_frame(X),
+                        lambda pf: None if pf is None else tuple(a.copy() for a in pf))
+
+
+def _plane_frame(X):
     o = X.mean(axis=0)
     U, s, Vt = np.linalg.svd(X - o, full_matrices=False)
     if Vt.shape[0] < 3:

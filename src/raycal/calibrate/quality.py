@@ -41,9 +41,13 @@ def check_view_geometry(obs, used) -> None:
     """Raise :class:`~raycal.errors.DegenerateError` naming the first used view whose target
     points are coincident or collinear (fewer than 4 distinct points off one line)."""
     from ..errors import DegenerateError
+    passed = set()          # point sets already checked (the views of one board share theirs)
     for i in np.flatnonzero(used):
         v = obs.views[i]
         X = obs.object_points(v)
+        key = (X.shape, X.tobytes())
+        if key in passed:
+            continue
         ext = float(np.max(np.ptp(X, axis=0))) if len(X) else 0.0
         tol = COINCIDENT_REL * max(ext, 1e-300)
         where = f"view {i} ({v.image})"
@@ -66,6 +70,7 @@ def check_view_geometry(obs, used) -> None:
             raise DegenerateError(f"{where}: its {len(X)} target points lie on one "
                                   "line; a pose needs at least 4 points not on one line — use a "
                                   "2-D target or remove the view")
+        passed.add(key)
 
 
 def _quadratic_terms(d):

@@ -48,3 +48,17 @@ def once(kind, arrays, extra, compute):
     if key not in memo:
         memo[key] = compute()
     return copy.deepcopy(memo[key])
+
+
+def within(kind, key, compute, clone):
+    """``compute()``, or ``clone`` of its result for the same ``kind`` and ``key`` (bytes or
+    any hashable) within the open scope (outside one: ``compute()``): for small, frequent
+    results (a view's plane frame) where :func:`once`'s hashing and deep copy would cost
+    more than the computation."""
+    memo = _memo.get()
+    if memo is None:
+        return compute()
+    k = (kind, key)
+    if k not in memo:
+        memo[k] = compute()
+    return clone(memo[k])
