@@ -190,13 +190,20 @@ def snoop_solution(problem, sol, *, free, bounds=None, min_view_points=6, alpha=
         return last[2]
 
     def stats(hb, b, known, s0, f):
-        # _stats of block b of the last hat blocks (the same arguments give the same tests)
-        k = (b, known, s0, f, masks[b].tobytes())
-        if hb is not last[2]:
-            return _stats(hb[b], masks[b], known, s0, f)
-        if k not in last[3]:
-            last[3][k] = _stats(hb[b], masks[b], known, s0, f)
-        return last[3][k]
+        # _stats of block b of the hat blocks hb (the last ones), computed for all its blocks
+        # at once (per point the same operations; one call instead of one per view) and kept
+        # for the same arguments
+        bl = list(hb)
+        k = (known, s0, f, b"".join(masks[c].tobytes() for c in bl))
+        if last[3].get("hb") is not hb or last[3].get("key") != k:
+            T, val, p = _stats((np.concatenate([hb[c][0] for c in bl]),
+                                np.concatenate([hb[c][1] for c in bl])),
+                               np.concatenate([masks[c] for c in bl]), known, s0, f)
+            ends = np.cumsum([len(masks[c]) for c in bl])
+            last[3] = {"hb": hb, "key": k, "val": {
+                c: (T[e - len(masks[c]):e], val[e - len(masks[c]):e], p[e - len(masks[c]):e])
+                for c, e in zip(bl, ends.tolist())}}
+        return last[3]["val"][b]
     for rnd in range(max_rounds + 1):
         known, s0, f = _sigma(cur, masks, active)
         hb = blocks_at(cur)
