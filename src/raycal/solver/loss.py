@@ -52,7 +52,19 @@ def robust_sigma(norms: np.ndarray, dim: int = 2) -> float:
     norms = norms[np.isfinite(norms)]
     if norms.size == 0:
         return 1.0
-    return float(np.median(norms) / np.sqrt(chi2_quantile(0.5, dim)))
+    return float(_median(norms) / np.sqrt(chi2_quantile(0.5, dim)))
+
+
+def _median(x):
+    """``np.median`` of a finite 1-D array (the middle order statistic, or the mean of the
+    two: the same value) without its generic axis and NaN handling, which cost more than the
+    partition on the few hundred norms of a calibration's rounds."""
+    n = x.size
+    h = n // 2
+    if n % 2:
+        return np.partition(x, h)[h]
+    v = np.partition(x, [h - 1, h])
+    return (v[h - 1] + v[h]) / 2.0
 
 
 def chi2_quantile(p: float, dim: int) -> float:
