@@ -9,6 +9,8 @@ Perturbation convention: Jacobians are with respect to the rotation *vector* its
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -36,9 +38,31 @@ def _coeffs(theta):
     return a, b, c
 
 
+def _coeffs_one(theta):
+    """:func:`_coeffs` of one angle in Python floats: the same operations (libm's sin, cos
+    and pow, as numpy's), without a dozen 0-d array operations per rotation."""
+    t2 = theta * theta
+    if theta < 1e-4:
+        return (1 - t2 / 6 + t2 * t2 / 120, 0.5 - t2 / 24 + t2 * t2 / 720,
+                1.0 / 6 - t2 / 120 + t2 * t2 / 5040)
+    t = theta
+    st = math.sin(t)
+    return st / t, (1 - math.cos(t)) / (t * t), (t - st) / (t ** 3)
+
+
+def _norm3(x, y, z):
+    """``np.linalg.norm`` of one 3-vector (its sum order)."""
+    return math.sqrt((x * x + y * y) + z * z)
+
+
 def exp(r: np.ndarray) -> np.ndarray:
     """Rotation vector ``(..., 3)`` → rotation matrix ``(..., 3, 3)`` (Rodrigues)."""
     r = np.asarray(r, dtype=np.float64)
+    if r.shape == (3,):             # one rotation: the same values by scalar arithmetic
+        x, y, z = r.tolist()
+        a, b, _ = _coeffs_one(_norm3(x, y, z))
+        K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        return np.eye(3) + a * K + b * (K @ K)
     th = np.linalg.norm(r, axis=-1)
     a, b, _ = _coeffs(th)
     K = skew(r)
@@ -50,6 +74,16 @@ def log(R: np.ndarray) -> np.ndarray:
 
     Robust at θ → 0 and θ → π (where the axis comes from the symmetric part)."""
     R = np.asarray(R, dtype=np.float64)
+    if R.shape == (3, 3):           # one rotation away from π: the same values by scalar arithmetic
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+        a0, a1, a2 = r21 - r12, r02 - r20, r10 - r01
+        s1 = _norm3(a0, a1, a2)
+        th = math.atan2(s1, ((r00 + r11) + r22) - 1.0)
+        if th < 1e-6:
+            return np.array([0.5 * a0, 0.5 * a1, 0.5 * a2])
+        if not th > np.pi - 1e-3:
+            f = th / s1
+            return np.array([f * a0, f * a1, f * a2])
     a = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
                   R[..., 1, 0] - R[..., 0, 1]], -1)
     tr = np.trace(R, axis1=-2, axis2=-1)
@@ -77,6 +111,11 @@ def log(R: np.ndarray) -> np.ndarray:
 def left_jacobian(r: np.ndarray) -> np.ndarray:
     """``J_l(r) = I + b [r]× + c [r]×²`` with b, c as in :func:`_coeffs`."""
     r = np.asarray(r, dtype=np.float64)
+    if r.shape == (3,):             # one rotation: the same values by scalar arithmetic
+        x, y, z = r.tolist()
+        _, b, c = _coeffs_one(_norm3(x, y, z))
+        K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        return np.eye(3) + b * K + c * (K @ K)
     th = np.linalg.norm(r, axis=-1)
     _, b, c = _coeffs(th)
     K = skew(r)
