@@ -14,6 +14,7 @@
 #include <stdexcept>
 #include <vector>
 
+#include "raycal/hat_sums.hpp"
 #include "raycal/schur.hpp"
 
 namespace nb = nanobind;
@@ -127,4 +128,24 @@ NB_MODULE(_normal, m) {
   }, "Jg"_a, "Jl"_a, "rw"_a, "W"_a, "w"_a, "free"_a, "starts"_a,
      "(A, bg, Bb, Db, lb) of the whitened, weighted groups; W: (N,d,d) or an empty array "
      "(identity); w = 0 leaves a group out; starts: (P+1,) row offsets of the blocks.");
+  m.def("hat_sums", [](In G, In H, InI sizes) {
+    if (G.ndim() != 3 || H.ndim() != 3 || G.shape(0) != H.shape(0) || G.shape(1) != H.shape(1))
+      throw std::invalid_argument("G: (N, d, nf), H: (N, d, nl)");
+    const size_t N = G.shape(0), d = G.shape(1), nf = G.shape(2), nl = H.shape(2);
+    const size_t nb = sizes.shape(0);
+    int64_t tot = 0;
+    for (size_t b = 0; b < nb; ++b) {
+      if (sizes.data()[b] < 0) throw std::invalid_argument("sizes must not be negative");
+      tot += sizes.data()[b];
+    }
+    if (tot != static_cast<int64_t>(N)) throw std::invalid_argument("sizes must sum to N");
+    Out A = zeros({nf, nf}), Bb = zeros({nb, nf, nl}), Db = zeros({nb, nl, nl});
+    {
+      nb::gil_scoped_release rel;
+      raycal::hat::sums(G.data(), H.data(), N, d, nf, nl, sizes.data(), nb, A.data(), Bb.data(),
+                        Db.data());
+    }
+    return nb::make_tuple(A, Bb, Db);
+  }, "G"_a, "H"_a, "sizes"_a,
+     "(A, Bb, Db) of data snooping's hat blocks (redundancy.py hat_blocks) in numpy's order.");
 }

@@ -93,9 +93,14 @@ def hat_blocks(problem, g, L, active, masks, free):
     blocks, raw, W, G, H, e, fin, inm, bid = _whitened(problem, g, L, active, free, masks)
     G0, H0 = np.where(fin[:, None, None], G, 0.0), np.where(fin[:, None, None], H, 0.0)
     Gm, Hm = G0 * inm[:, None, None], H0 * inm[:, None, None]
-    A = np.einsum("kdi,kdj->ij", Gm, Gm)
-    Bb = _block_sums(np.einsum("kdi,kdj->kij", Gm, Hm), raw.sizes)
-    Db = _block_sums(np.einsum("kdi,kdj->kij", Hm, Hm), raw.sizes)
+    nat = getattr(_lm._native_normal, "hat_sums", None)
+    if nat is not None and nl:          # the same sums in numpy's order, compiled
+        A, Bb, Db = nat(np.ascontiguousarray(Gm), np.ascontiguousarray(Hm),
+                        np.asarray(raw.sizes, np.int64))
+    else:
+        A = np.einsum("kdi,kdj->ij", Gm, Gm)
+        Bb = _block_sums(np.einsum("kdi,kdj->kij", Gm, Hm), raw.sizes)
+        Db = _block_sums(np.einsum("kdi,kdj->kij", Hm, Hm), raw.sizes)
     Dinv = _pinv_blocks(Db) if nl else Db
     S = A - (np.einsum("bij,bjk,blk->il", Bb, Dinv, Bb) if nl else 0.0)
     Sinv = _pinv_scaled(S) if len(S) else S
