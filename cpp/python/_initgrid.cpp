@@ -10,24 +10,17 @@
 #include <stdexcept>
 #include <vector>
 
+#include "ndarray_io.hpp"
 #include "raycal/centre_grid.hpp"
 
 namespace nb = nanobind;
 using namespace nb::literals;
 namespace cg = raycal::centre_grid;
 
-using In = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;
-using InI = nb::ndarray<const int64_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
-using Out = nb::ndarray<nb::numpy, double>;
-
-static Out zeros(std::initializer_list<size_t> shape) {
-  size_t n = 1;
-  for (size_t s : shape) n *= s;
-  double* data = new double[std::max<size_t>(n, 1)]();
-  nb::capsule owner(data, [](void* p) noexcept { delete[] static_cast<double*>(p); });
-  std::vector<size_t> sh(shape);
-  return Out(data, sh.size(), sh.data(), owner);
-}
+using raycal_py::In;
+using raycal_py::InI;
+using raycal_py::Out;
+using raycal_py::zeros;
 
 // segment starts (S + 1 entries: the last is N), non-decreasing, within [0, N]
 static size_t check_starts(const InI& starts, size_t N) {

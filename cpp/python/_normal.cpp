@@ -14,53 +14,17 @@
 #include <stdexcept>
 #include <vector>
 
+#include "ndarray_io.hpp"
 #include "raycal/hat_sums.hpp"
 #include "raycal/schur.hpp"
 
 namespace nb = nanobind;
 using namespace nb::literals;
 
-using In = nb::ndarray<const double, nb::c_contig, nb::device::cpu>;
-using InI = nb::ndarray<const int64_t, nb::ndim<1>, nb::c_contig, nb::device::cpu>;
-using Out = nb::ndarray<nb::numpy, double>;
-
-static Out zeros(std::initializer_list<size_t> shape) {
-  size_t n = 1;
-  for (size_t s : shape) n *= s;
-  double* data = new double[std::max<size_t>(n, 1)]();
-  nb::capsule owner(data, [](void* p) noexcept { delete[] static_cast<double*>(p); });
-  std::vector<size_t> sh(shape);
-  return Out(data, sh.size(), sh.data(), owner);
-}
-
-// schur::accumulate_rows over the global columns nz only (the others' entries of tg are zero):
-// every entry receives the same nonzero terms in the same order, and a skipped term is an exact
-// zero added to a sum that starts at +0, so the result is the same bit for bit.
-static void accumulate_sparse(size_t rows, const double* tg, const double* tl, const double* tr,
-                              const std::vector<size_t>& nz, size_t nf, size_t nl, double* a,
-                              double* gv, double* Bk, double* Dk, double* lk) {
-  const size_t m = nz.size();
-  for (size_t i = 0; i < rows; ++i) {
-    const double* gi = tg + i * nf;
-    const double* li = tl + i * nl;
-    const double ri = tr[i];
-    for (size_t pi = 0; pi < m; ++pi) {
-      const size_t p = nz[pi];
-      const double gp = gi[p];
-      double* ap = a + p * nf;
-      for (size_t qi = pi; qi < m; ++qi) ap[nz[qi]] += gp * gi[nz[qi]];
-      gv[p] -= gp * ri;
-      double* bp = Bk + p * nl;
-      for (size_t qq = 0; qq < nl; ++qq) bp[qq] += gp * li[qq];
-    }
-    for (size_t p = 0; p < nl; ++p) {
-      const double lp = li[p];
-      double* dp = Dk + p * nl;
-      for (size_t qq = p; qq < nl; ++qq) dp[qq] += lp * li[qq];
-      lk[p] -= lp * ri;
-    }
-  }
-}
+using raycal_py::In;
+using raycal_py::InI;
+using raycal_py::Out;
+using raycal_py::zeros;
 
 // The accumulation of assemble (whitening switched at compile time: the un-whitened case is
 // the common one and runs without the per-entry branch).
@@ -115,7 +79,7 @@ static void accumulate(const double* jg, const double* jl, const double* r, cons
         raycal::schur::accumulate_rows<0, 0>(d, tg.data(), tl.data(), tr.data(), nf, nl, a, g, Bk,
                                              Dk, lk);
       else
-        accumulate_sparse(d, tg.data(), tl.data(), tr.data(), nz, nf, nl, a, g, Bk, Dk, lk);
+        raycal::schur::accumulate_rows_at(d, tg.data(), tl.data(), tr.data(), nz, nf, nl, a, g, Bk, Dk, lk);
     }
     for (size_t p = 0; p < nl; ++p)
       for (size_t q = 0; q < p; ++q) Dk[p * nl + q] = Dk[q * nl + p];

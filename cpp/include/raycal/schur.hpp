@@ -15,6 +15,19 @@ namespace schur {
 
 constexpr size_t kMaxLocal = 64;  // local parameters per block
 
+// One whitened row's local part (tl row li, residual ri) added to its block's Dk (upper
+// triangle) and lk.
+template <int NL>
+inline void accumulate_local(const double* li, double ri, size_t nl_, double* Dk, double* lk) {
+  const size_t nl = NL ? NL : nl_;
+  for (size_t p = 0; p < nl; ++p) {
+    const double lp = li[p];
+    double* dp = Dk + p * nl;
+    for (size_t qq = p; qq < nl; ++qq) dp[qq] += lp * li[qq];
+    lk[p] -= lp * ri;
+  }
+}
+
 // A residual group's whitened rows (tg: rows × nf, tl: rows × nl, tr: rows) added to the
 // normal equations of its block (upper triangles of a and Dk; gv, Bk, lk), every entry receiving
 // the same sums in the same order whichever caller. NF, NL > 0: the sizes at compile time
@@ -36,12 +49,32 @@ inline void accumulate_rows(size_t rows, const double* tg, const double* tl, con
       double* bp = Bk + p * nl;
       for (size_t qq = 0; qq < nl; ++qq) bp[qq] += gp * li[qq];
     }
-    for (size_t p = 0; p < nl; ++p) {
-      const double lp = li[p];
-      double* dp = Dk + p * nl;
-      for (size_t qq = p; qq < nl; ++qq) dp[qq] += lp * li[qq];
-      lk[p] -= lp * ri;
+    accumulate_local<NL>(li, ri, nl, Dk, lk);
+  }
+}
+
+// accumulate_rows over the global columns nz only, where the other entries of tg are zero (a
+// target-point adjustment's group touches its own point's three of thousands of columns): every
+// entry receives the same nonzero terms in the same order, and a skipped term is an exact zero
+// added to a sum that starts at +0, so the result is the same bit for bit.
+inline void accumulate_rows_at(size_t rows, const double* tg, const double* tl, const double* tr,
+                               const std::vector<size_t>& nz, size_t nf, size_t nl, double* a,
+                               double* gv, double* Bk, double* Dk, double* lk) {
+  const size_t m = nz.size();
+  for (size_t i = 0; i < rows; ++i) {
+    const double* gi = tg + i * nf;
+    const double* li = tl + i * nl;
+    const double ri = tr[i];
+    for (size_t pi = 0; pi < m; ++pi) {
+      const size_t p = nz[pi];
+      const double gp = gi[p];
+      double* ap = a + p * nf;
+      for (size_t qi = pi; qi < m; ++qi) ap[nz[qi]] += gp * gi[nz[qi]];
+      gv[p] -= gp * ri;
+      double* bp = Bk + p * nl;
+      for (size_t qq = 0; qq < nl; ++qq) bp[qq] += gp * li[qq];
     }
+    accumulate_local<0>(li, ri, nl, Dk, lk);
   }
 }
 
