@@ -140,6 +140,10 @@ def _problem(model, obs, data, act, free):
     from ..calibrate.problem import ReprojectionProblem
     from ..calibrate.warp import WarpProblem, warp_layout
     from ..targets.warp import N_PARAMS
+    from ..calibrate.flex import flex_problem
+    fp = flex_problem(model, obs, act, free)
+    if fp is not None:           # the per-view deformation it estimated (its unknowns counted)
+        return fp
     g = np.asarray(model.params, float)
     warp = (getattr(model, "metadata", None) or {}).get("warp") or {}
     est = {t for t, w in warp.items() if w.get("estimated")}

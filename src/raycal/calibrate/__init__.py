@@ -194,7 +194,7 @@ def _resolve(model):
 def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0, reject=True,
               outlier_p=1e-4, max_iter=200, ff_options=None, search_centre=True,
               force=False, warp="auto", target_sigma=None, snooping=True,
-              image_fixed=False) -> CalibrationResult:
+              image_fixed=False, flex="none") -> CalibrationResult:
     """Calibrate ``model`` (a registered name, a class, or an instance used as the initial guess)
     from :class:`~raycal.observations.Observations`.
 
@@ -211,14 +211,16 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     ``snooping`` (with ``reject``): data snooping after the robust stage (:mod:`.snooping`), its
     report in ``info["snooping"]``. ``image_fixed``: estimate an error fixed in the image and
     shared by the views (:func:`.image_variance.apply_image_fixed`; ``metadata["image_fixed"]``),
-    in σ̂0 and the covariance where the data determine it."""
+    in σ̂0 and the covariance where the data determine it. ``flex``: ``"none"``, ``"quadratic"``,
+    ``"cubic"`` or ``"auto"`` — the target's own in-plane deformation in each view (:mod:`.flex`;
+    ``metadata["flex"]``), its coefficients counted among the unknowns."""
     if image_fixed:
         from .image_variance import apply_image_fixed
         return apply_image_fixed(calibrate(
             obs, model, fixed=fixed, config=config, loss=loss, loss_scale=loss_scale,
             reject=reject, outlier_p=outlier_p, max_iter=max_iter, ff_options=ff_options,
             search_centre=search_centre, force=force, warp=warp, target_sigma=target_sigma,
-            snooping=snooping))
+            snooping=snooping, flex=flex))
     if isinstance(model, str) and model.endswith("+ff"):
         from . import freefunction as ff
         # the base model may leave a systematic misfit (that is what the refinement is for):
@@ -229,6 +231,10 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
             raise InputError(f"{model}: the free-function refinement works on the nominal (or "
                              "warped) board; a target-point σ cannot be combined with it "
                              "(drop --target-sigma or the +ff)")
+        if flex != "none":
+            raise InputError(f"{model}: the free-function refinement works on the nominal (or "
+                             "warped) board; the per-view deformation cannot be combined with "
+                             "it (drop --flex or the +ff)")
         base = calibrate(obs, model[:-3], fixed=fixed, config=config, loss=loss,
                          loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter,
                          force=True, warp=warp, target_sigma=0.0, snooping=snooping)
@@ -372,7 +378,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                                          loss_scale=loss_scale, outlier_p=outlier_p,
                                          reject=reject, max_iter=max_iter,
                                          estimate_sigma=estimate_target_sigma,
-                                         after_warp=after_warp)
+                                         after_warp=after_warp, flex=flex)
     if sol.active.sum() < need:
         raise DegenerateError(f"fewer than {need} views remain after outlier rejection; the model does "
                               f"not fit these data ({cls.kind})")
@@ -416,6 +422,9 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                       redundancy=int(2 * n_in - int(free.sum()) - 6 * int(sol.active.sum())
                                      - targets_report["extra_params"]),
                       warp=targets_report["warp"])
+    if "flex" in targets_report:
+        m.metadata["flex"] = targets_report["flex"]
+        info["flex"] = targets_report["flex"]
     if targets_report["target_points"] is not None:
         m.metadata["target_points"] = targets_report["target_points"]
     if targets_report.get("target_sigma") is not None:

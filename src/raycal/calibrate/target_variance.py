@@ -35,7 +35,7 @@ import numpy as np
 from ..geometry import so3
 from ..solver import solve
 from .problem import sqrt_info_from_cov
-from .warp import AUTO_ALPHA, N_PARAMS, target_point_setup
+from .warp import AUTO_ALPHA, n_per, target_point_setup
 
 #: significance level of the point-repeat test (the same strict level as ``warp="auto"``)
 ALPHA = AUTO_ALPHA
@@ -84,7 +84,7 @@ def point_repeat_test(model, data, obs, sol, per_view=None, w=None):
         Xv = X.copy()
         if per_view is not None and per_view[v] is not None and w is not None:
             Bv, off = per_view[v]
-            Xv = Xv + Bv @ w[off:off + N_PARAMS]
+            Xv = Xv + Bv @ w[off:off + Bv.shape[2]]
         R = so3.exp(sol.L[v][:3])
         _, JP, _ = model.project(Xv[ok] @ R.T + sol.L[v][3:], jacobians=True)
         J = JP @ R                                                   # ∂q/∂X (K, 2, 3)
@@ -153,7 +153,7 @@ def estimate_target_sigma(model, data, obs, sol, free, per_view, offsets, kept, 
     deviation, mm), ``estimated``, ``determined``, the test's ``F``/``p_value``/``dof``,
     ``views_per_point``, ``redundancy`` and ``iterations`` of the estimation, or ``reason``."""
     nm = model.n_params
-    n_warp = N_PARAMS * len(offsets)
+    n_warp = n_per(per_view) * len(offsets)
     g_full = np.asarray(getattr(sol, "g_full", sol.g), float)
     w = g_full[nm:nm + n_warp] if n_warp and kept else None
     m = model.with_params(g_full[:nm])

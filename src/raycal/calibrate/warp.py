@@ -87,6 +87,16 @@ def warp_layout(obs, used):
     return offsets, per_view
 
 
+def n_per(per_view):
+    """Parameters per column block of a layout's bases (``per_view`` entries ``(B (K, 3, k),
+    offset)``): ``k`` — the warp's :data:`N_PARAMS`, or a per-view flex's
+    (:mod:`raycal.calibrate.flex`)."""
+    for pv in per_view or ():
+        if pv is not None:
+            return int(pv[0].shape[2])
+    return N_PARAMS
+
+
 class WarpProblem(ReprojectionProblem):
     """:class:`ReprojectionProblem` plus ``N_PARAMS`` global warp parameters per planar target:
     ``g = [θ | w]``, object points ``X + B w`` (``B`` the per-point warp basis),
@@ -97,6 +107,7 @@ class WarpProblem(ReprojectionProblem):
         self.n_model = model.n_params
         self.n_global = self.n_model + int(n_warp)
         self.per_view = per_view
+        self.n_per = n_per(per_view)
 
     def _with(self, g):
         return super()._with(np.asarray(g)[:self.n_model])
@@ -108,7 +119,7 @@ class WarpProblem(ReprojectionProblem):
             for b in blocks:
                 K = len(self.views[b][0])
                 pv = self.per_view[b]
-                Bs.append(np.zeros((K, 3, N_PARAMS)) if pv is None else pv[0])
+                Bs.append(np.zeros((K, 3, self.n_per)) if pv is None else pv[0])
                 cols.append(np.full(K, -1 if pv is None else pv[1], np.int64))
             self._wkey = key
             self._wval = (np.concatenate(Bs), np.concatenate(cols))
@@ -137,8 +148,8 @@ class WarpProblem(ReprojectionProblem):
             return (out + (sizes,)) if jac else (out, None, None, sizes)
         has = col >= 0
         if has.any():
-            ws = np.zeros((len(X), N_PARAMS))
-            ws[has] = w[col[has][:, None] + np.arange(N_PARAMS)]
+            ws = np.zeros((len(X), self.n_per))
+            ws[has] = w[col[has][:, None] + np.arange(self.n_per)]
             X = X + np.einsum("kij,kj->ki", B, ws)
         Lb = np.asarray(L, dtype=np.float64)[blocks]
         if not jac:
@@ -156,7 +167,7 @@ class WarpProblem(ReprojectionProblem):
             Jw = -(JP @ R) @ B                                   # (N, 2, 2)
             for c in np.unique(col[has]):
                 rows = col == c
-                Jg[rows, :, nm + c:nm + c + N_PARAMS] = Jw[rows]
+                Jg[rows, :, nm + c:nm + c + self.n_per] = Jw[rows]
         return obs - uv, Jg, Jl, sizes
 
 
@@ -270,7 +281,8 @@ class TargetPointProblem(ResidualProblem):
         n_o = len(rows)
         self.X = np.stack([data[v][0][k] for _, v, k in rows])
         self.q = np.stack([data[v][1][k] for _, v, k in rows])
-        self.B = np.zeros((n_o, 3, N_PARAMS))
+        self.n_per = k = n_per(per_view)
+        self.B = np.zeros((n_o, 3, k))
         self.wcol = np.full(n_o, -1, np.int64)
         for j, (_, v, k) in enumerate(rows):
             pv = per_view[v] if per_view is not None else None
@@ -330,10 +342,10 @@ class TargetPointProblem(ResidualProblem):
         """Object points of every observation row: ``(1 + s) X + B w + δ``."""
         g = np.asarray(g, float)
         s = np.where(self.scol >= 0, g[np.maximum(self.scol, 0)], 0.0)
-        ws = np.zeros((len(self.X), N_PARAMS))
+        ws = np.zeros((len(self.X), self.n_per))
         has = self.wcol >= 0
         if has.any():
-            ws[has] = g[self.wcol[has][:, None] + np.arange(N_PARAMS)]
+            ws[has] = g[self.wcol[has][:, None] + np.arange(self.n_per)]
         return (1.0 + s)[:, None] * self.X + np.einsum("kij,kj->ki", self.B, ws) + \
             np.asarray(L, float)[self.o_block]
 
@@ -367,7 +379,7 @@ class TargetPointProblem(ResidualProblem):
             has = self.wcol >= 0
             if has.any():
                 Jw = -JPR[has] @ self.B[has]
-                cw = self.wcol[has][:, None] + np.arange(N_PARAMS)
+                cw = self.wcol[has][:, None] + np.arange(self.n_per)
                 Jg[ro[has][:, None], :, cw] = np.swapaxes(Jw, 1, 2)
             hs = self.scol >= 0
             if hs.any():
@@ -436,7 +448,8 @@ def target_point_setup(model, data, obs, sol, g_full, free, per_view, offsets, k
     intrinsics and warp) and its start: ``(problem, g0, L0, free, (lo, hi))`` — the warps not
     kept fixed at zero, the point corrections at zero."""
     nm = model.n_params
-    n_warp = N_PARAMS * len(offsets)
+    k = n_per(per_view)
+    n_warp = k * len(offsets)
     views = [int(v) for v in np.flatnonzero(sol.active)]
     masks = [sol.inliers[v] & np.all(np.isfinite(sol.residuals[v]), axis=1)
              if sol.active[v] else None for v in range(len(data))]
@@ -450,8 +463,8 @@ def target_point_setup(model, data, obs, sol, g_full, free, per_view, offsets, k
     fr[:nm] = free
     for t, off in offsets.items():
         if t not in kept:
-            fr[nm + off:nm + off + N_PARAMS] = False
-            g0[nm + off:nm + off + N_PARAMS] = 0.0
+            fr[nm + off:nm + off + k] = False
+            g0[nm + off:nm + off + k] = 0.0
     lo = np.full(prob.n_global, -np.inf)
     hi = np.full(prob.n_global, np.inf)
     lo[:nm], hi[:nm] = model.bounds()
@@ -484,7 +497,8 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
     """The target-point adjustment from the solution ``sol`` (its inliers, poses, warp in
     ``sol.g[nm:]``); returns ``(full g, L, solution in per-view form, report)``."""
     nm = model.n_params
-    n_warp = N_PARAMS * len(offsets)
+    kp = n_per(per_view)
+    n_warp = kp * len(offsets)
     views = [int(v) for v in np.flatnonzero(sol.active)]
     masks = [sol.inliers[v] & np.all(np.isfinite(sol.residuals[v]), axis=1)
              if sol.active[v] else None for v in range(len(data))]
@@ -561,7 +575,7 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
             Xe = (1.0 + g[sc]) * Xe
         if per_view is not None and per_view[v] is not None and n_warp:
             Bv, off = per_view[v]
-            Xe = Xe + Bv @ g[nm + off:nm + off + N_PARAMS]
+            Xe = Xe + Bv @ g[nm + off:nm + off + kp]
         for k, i in enumerate(obs.views[v].ids):
             d = delta.get((t.name, index[int(i)]))
             if d is not None:
@@ -603,7 +617,7 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
 # -- the stage calibrate() runs ---------------------------------------------------------------
 def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, loss="huber",
                    loss_scale=2.0, outlier_p=1e-4, reject=True, max_iter=200,
-                   estimate_sigma=None, after_warp=None):
+                   estimate_sigma=None, after_warp=None, flex="none"):
     """The imperfect-target stage after the flat refinement ``sol`` (see module). Returns
     ``(solution, report)``: the solution in the form of the flat one (model parameters,
     per-view poses, residuals, inliers, covariances) and ``report`` with ``"warp"`` (per target
@@ -617,14 +631,15 @@ def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, 
     reprojection problem (:class:`WarpProblem` with the kept warps free, or the flat
     :class:`ReprojectionProblem`) and its solution before the warp is reported and before the
     target-point adjustment — the data snooping, so that its tests use the final model's
-    redundancy."""
+    redundancy. ``flex``: the per-view deformation stage after it (:mod:`.flex`; ``report["flex"]``).
+    """
     if warp not in WARP_MODES:
         raise InputError(f"warp={warp!r}: choose one of {', '.join(WARP_MODES)}")
     import scipy.linalg  # noqa: F401  (loads scipy's BLAS, so that its thread pool is limited too)
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=STAGE_BLAS_THREADS, user_api="blas"):
         return _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale,
-                               outlier_p, reject, max_iter, estimate_sigma, after_warp)
+                               outlier_p, reject, max_iter, estimate_sigma, after_warp, flex)
 
 
 def _declined(sw, flat, n_added):
@@ -652,7 +667,7 @@ def _declined(sw, flat, n_added):
 
 
 def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale, outlier_p,
-                    reject, max_iter, estimate_sigma=None, after_warp=None):
+                    reject, max_iter, estimate_sigma=None, after_warp=None, flex="none"):
     nm = m0.n_params
     covs = target_point_covariances(obs, target_sigma)
     used_t = {obs.views[v].target for v in np.flatnonzero(sol.active)}
@@ -734,6 +749,22 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
         cur.g_full = np.asarray(cur.g, float)
     if offsets and not kept:
         cur.g_full = np.concatenate([cur.g, np.zeros(N_PARAMS * len(offsets))])
+    flexed = None
+    if flex != "none":
+        # the per-view deformation (.flex) on the warped board: from here on the stage's
+        # layout is the flex's (one column block per view), the warp's sag baked into the points
+        from .flex import flex_stage, warped_data
+        data_w = warped_data(data, per_view, cur.g_full[nm:] if kept else None)
+        flexed = flex_stage(obs, data_w, cur, m0, free, flex, loss=loss, loss_scale=loss_scale,
+                            outlier_p=outlier_p, reject=reject, max_iter=max_iter)
+        report["flex"] = flexed.report
+        if flexed.kept:
+            data, per_view, offsets = flexed.data, flexed.per_view, flexed.offsets
+            kept = set(offsets)
+            cur = flexed.sol
+            report["extra_params"] += flexed.n_params
+        else:
+            flexed = None
     if not model_points and target_sigma is None and warp != "none" and estimate_sigma:
         # no stated point accuracy: estimated from the data where they determine it (after the
         # warp, whose smooth shape the per-point test would otherwise take for point errors,
@@ -746,7 +777,10 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
     if model_points:
         g, C, cur2, tp = _adjust_targets(m0, data, obs, cur, free, per_view, offsets, kept, covs,
                                          max_iter)
-        for t in kept:
+        if flexed is not None:
+            from .flex import update_report
+            update_report(report["flex"], obs, offsets, per_view, g, C, nm)
+        for t in (kept if flexed is None else ()):
             off = offsets[t]
             sl = slice(nm + off, nm + off + N_PARAMS)
             report["warp"][t].update(sag_mm=[1e3 * float(x) for x in g[sl]],
