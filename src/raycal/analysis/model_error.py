@@ -24,7 +24,10 @@ residuals of neighbouring points (they share the pose and the intrinsics). A pla
 variance of the cell means ignores both and is conservative (fewer rejections than α for a model
 that fits, and less power; tests/test_model_error.py measures both). The detection noise itself is
 assumed independent between points (the observation format has no cross-point covariance):
-corner errors correlated between neighbours would read as systematic error.
+corner errors correlated between neighbours would read as systematic error — ``per_view=True``
+puts such an error, estimated per view, into the stochastic model of the test
+(:mod:`raycal.calibrate.view_variance`); a per-view board flex estimated by the calibration
+(:mod:`raycal.calibrate.flex`) is counted among its unknowns, like the target-point corrections.
 
 **With adjusted target points** (the calibration estimated corrections ``δ_j`` of the board's
 points with their prior ``N(0, Σ_X)``: :mod:`raycal.calibrate.warp`,
@@ -62,10 +65,17 @@ def _whiten(r, cov):
     return np.linalg.solve(L, r[..., None])[..., 0]
 
 
-def model_error(result, alpha: float = ALPHA, grid=(8, 6), min_count: int = 5) -> dict:
+def model_error(result, alpha: float = ALPHA, grid=(8, 6), min_count: int = 5,
+                per_view: bool = False) -> dict:
     """The model-error test of a :class:`~raycal.calibrate.result.CalibrationResult` (inlier
     residuals of every used view): ``{"p_value", "systematic_px", "verdict": "fits" |
-    "systematic", "F", "dof", "cells", "points"}``."""
+    "systematic", "F", "dof", "cells", "points"}``. ``per_view``: with a per-view smooth error
+    (corner errors correlated between neighbours of a view) in the stochastic model where the
+    data keep it (generalised least squares, :func:`raycal.calibrate.view_variance.model_error_gls`;
+    ``cov_px`` data only)."""
+    if per_view:
+        from ..calibrate.view_variance import model_error_gls
+        return model_error_gls(result, alpha, grid, min_count)
     obs = result.observations
     if obs is None:
         raise InputError("model-error test: the calibration result carries no observations")

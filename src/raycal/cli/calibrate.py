@@ -37,6 +37,10 @@ def add_arguments(p):
     p.add_argument("--warp", default="auto", choices=("none", "paraboloid", "auto"),
                    help="board warp per planar target (mrcal's paraboloid, sag in mm): auto (default) "
                         "keeps it where the data determine it and flatness is rejected at p < 0.001")
+    p.add_argument("--flex", default="none", choices=("none", "quadratic", "cubic", "auto"),
+                   help="the board's own out-of-plane shape in each view (per-view flex, "
+                        "coefficients in mm): auto keeps the degree an F test keeps at p < 0.001; "
+                        "none (default) takes the board as rigid between views")
     p.add_argument("--target-sigma", type=float, default=None, metavar="MM",
                    help="σ of every target point coordinate to model (mm; default: what the "
                         "observation file's targets state as point_sigma/point_cov, else estimated "
@@ -122,7 +126,8 @@ def run(args) -> dict:
     res = calibrate(obs, name, fixed=fixed, config=config or None, loss=args.loss,
                     reject=not args.no_reject, force=args.force, warp=args.warp,
                     target_sigma=None if args.target_sigma is None else 1e-3 * args.target_sigma,
-                    snooping=not args.no_snooping, image_fixed=args.image_fixed)
+                    snooping=not args.no_snooping, image_fixed=args.image_fixed,
+                    flex=args.flex)
     save(res.model, args.output)
     from ..calibrate.snooping import rejected_file
     from ..io.atomic import atomic_write_text
@@ -135,6 +140,8 @@ def run(args) -> dict:
     out = res.to_json()
     out["model"] = res.model.kind if not name.endswith("+ff") else name
     out["warp"] = res.model.metadata.get("warp", {})
+    if res.model.metadata.get("flex") is not None:
+        out["flex"] = res.model.metadata["flex"]
     if res.model.metadata.get("target_points") is not None:
         out["target_points"] = res.model.metadata["target_points"]
     if res.model.metadata.get("target_sigma_mm") is not None:
