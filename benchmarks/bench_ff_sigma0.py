@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
@@ -26,15 +28,33 @@ CASES = {"MiniOmni": ["scaramuzza", "scaramuzza+ff"], "opencv-left": ["pinhole",
          "Fisheye2": ["kannala-brandt", "kannala-brandt+ff"]}
 
 
-def row(label, root, camera, model, image_fixed=False):
+def row(label, root, camera, model, image_fixed=False, flex="none", per_view=False):
     obs = _obs(root, camera)
     t0 = time.perf_counter()
-    res = calibrate(obs, model, force=True, image_fixed=image_fixed)
+    fl = "none" if model.endswith("+ff") else flex     # the +ff refinement takes no flex
+    res = calibrate(obs, model, force=True, image_fixed=image_fixed, flex=fl)
     dt = time.perf_counter() - t0
     try:
         me = model_error(res)
     except InputError as e:           # a test without power (the fit absorbs the offsets)
         me = {"verdict": "untestable", "p_value": float("nan"), "why": str(e)}
+    extra = []
+    if flex != "none":
+        extra.append(_flex(res.model.metadata.get("flex")))
+    if per_view:
+        t1 = time.perf_counter()
+        try:
+            g = model_error(res, per_view=True)
+            pv = g["per_view"]
+            extra += [f"{g['verdict']} (p = {g['p_value']:.2g})", f"{g['sigma0']:.2f}",
+                      (f"{pv['per_view_sigma_px']:.3f} ± {pv['per_view_sigma_sd_px'] or float('nan'):.3f}"
+                       f" at ℓ {pv['length_px']:.0f} ({'in' if pv['in_model'] else 'out'}, "
+                       f"p = {pv['p_value']:.2g})"),
+                      f"{pv['shared_sigma_px']:.3f}", f"{pv['excess_sigma_px']:.3f}",
+                      f"{time.perf_counter() - t1:.0f}"]
+            print("  gls", g["verdict"], g["p_value"], g["sigma0"], pv, flush=True)
+        except InputError as e:
+            extra += [f"untestable: {e}"] + ["–"] * 5
     own = res.info.get("free_function", {}).get("sigma0") or {}
     md = res.model.metadata
     ts = md.get("target_sigma_mm") or md.get("base_target_sigma_mm") or {}
@@ -47,7 +67,19 @@ def row(label, root, camera, model, image_fixed=False):
             f"{own['redundancy']:.0f}" if "redundancy" in own else str(md.get("redundancy", "–")),
             (f"{ts['value']:.3f}" if ts.get("estimated") else "not estimated")
             + (" (base)" if "base_target_sigma_mm" in md else ""),
-            _field(res, gate)] + ([_image_fixed(md)] if image_fixed else []) + [f"{dt:.1f}"]
+            _field(res, gate)] + ([_image_fixed(md)] if image_fixed else []) + extra + [f"{dt:.1f}"]
+
+
+def _flex(r):
+    """The per-view flex (``--flex``): its degree and the F tests, the views' RMS displacement."""
+    if not r:
+        return "–"
+    tests = ", ".join(f"deg {t['degree']}: p = {t['p_value']:.2g}" for t in r.get("tests", []))
+    if not r.get("estimated"):
+        return f"off ({tests or r.get('reason', '')})"
+    rms = [v["rms_mm"] for v in r["views"].values()]
+    return (f"degree {r['degree']} ({tests}); RMS {np.median(rms):.3f} mm median, "
+            f"{max(rms):.3f} max")
 
 
 def _image_fixed(md):
@@ -83,6 +115,10 @@ def main():
                     "(the image-fixed field as a variance component, calibrate/image_variance.py)")
     ap.add_argument("--models", default="", help="only these models (comma list; default: every "
                     "model of each camera) — e.g. the plain ones, the +ff rows unchanged")
+    ap.add_argument("--flex", default="none", help="calibrate with this per-view flex "
+                    "(calibrate/flex.py; none|quadratic|cubic|auto; not for the +ff rows)")
+    ap.add_argument("--per-view", action="store_true", help="also the model-error test with "
+                    "the per-view smooth component in its stochastic model (calibrate/view_variance.py)")
     a = ap.parse_args()
     only = set(filter(None, a.models.split(",")))
     rows = []
@@ -91,11 +127,15 @@ def main():
             extra = ["surface"] if a.surface and cam == "MiniOmni" and label == "subset" else []
             for m in CASES[cam] + extra:
                 if not only or m in only:
-                    rows.append(row(label, root, cam, m, a.image_fixed))
+                    rows.append(row(label, root, cam, m, a.image_fixed, a.flex, a.per_view))
     head = ["data", "camera", "model", "views", "RMS px", "model-error test", "σ̂0", "base σ̂0",
             "field eff. params", "redundancy", "target σ mm", "field"] + (
-                ["image-fixed field"] if a.image_fixed else []) + ["s"]
-    text = table(head, rows) + NOTE + (IMAGE_FIXED_NOTE if a.image_fixed else "")
+                ["image-fixed field"] if a.image_fixed else []) + (
+                ["per-view flex"] if a.flex != "none" else []) + (
+                ["GLS test (per-view component)", "GLS σ̂0", "per-view σ px", "shared σ px",
+                 "excess σ px", "GLS s"] if a.per_view else []) + ["s"]
+    text = table(head, rows) + NOTE + (IMAGE_FIXED_NOTE if a.image_fixed else "") + (
+        FLEX_NOTE if a.flex != "none" or a.per_view else "")
     print(text)
     title = ("σ̂0 with a model that fits: the free-function layer's own σ̂0 (bench_ff_sigma0, "
              "issue 11)")
@@ -117,6 +157,9 @@ points, the corrections as unknowns with their priors (`analysis/model_error.py`
 """
 
 IMAGE_FIXED_NOTE = """*image-fixed field* (`--image-fixed`, `calibrate/image_variance.py`): the field shared by the views within one corner spacing, on where the REML likelihood-ratio test keeps it (p < 0.001) — then *σ̂0* is the generalised one with it in the stochastic model (the fit's own in brackets), the fit itself unchanged; off, σ̂0 is the fit's own. The decomposition behind it: section image_variance.
+"""
+
+FLEX_NOTE = """*per-view flex* (`--flex`, `calibrate/flex.py`): the board's out-of-plane shape per view (quadratic: 3, cubic: 7 coefficients per view), the degree an F test keeps at p < 0.001, its coefficients among the unknowns of the fit and of the model-error test; the `+ff` rows take no flex. *GLS test* (`model_error(per_view=True)`, `calibrate/view_variance.py`): the model-error test with a per-view smooth component (Wendland field within ℓ between corners of the same view, ℓ 2/4/8 corner spacings) in its stochastic model where the likelihood-ratio test keeps it (p < 0.001), estimated by REML beside a field shared by the views, a white excess and the board's σ (the shared field and the excess stay out of the test's model: they are what it is to show); *GLS σ̂0* with the detector's covariances, the board's σ and the per-view component; *per-view / shared / excess σ*: the REML decomposition.
 """
 
 

@@ -18,7 +18,9 @@ spacings, the best), ``C_det`` as given (coefficient 1). The components are esti
 excess, so that a camera-model error goes to the shared field, not to the per-view one; only
 the per-view component (and the board's) enters ``C``, and only where the likelihood-ratio test
 keeps it (χ², 1 dof, :data:`ALPHA`). The excess and the shared field stay out of ``C``: they
-are what σ̂0 and the test are to show.
+are what σ̂0 and the test are to show. Where the calibration put an image-fixed field into its
+stochastic model (``--image-fixed``, :mod:`.image_variance`) it is re-estimated beside them and
+kept in ``C``.
 
 The test (:func:`model_error_gls`) is the model-error test's offset test in that stochastic
 model: with ``P = C⁻¹ − C⁻¹J (JᵀC⁻¹J)⁻¹ JᵀC⁻¹`` (``J``: free intrinsics and poses, linearised at
@@ -68,12 +70,17 @@ def per_view_component(result, free=None):
     V0 = iv._det_matrix(lin)
     VE = sparse.identity(n, format="csr")
     VX = iv.board_matrix(lin)
+    # the image-fixed field where the calibration put it into its stochastic model
+    # (--image-fixed, .image_variance): re-estimated here beside the others, and kept in C
+    imf = (getattr(result.model, "metadata", None) or {}).get("image_fixed") or {}
+    extra = [iv.field_matrix(lin.q, float(imf["length_px"]))[0]] if imf.get("determined") else []
     best = None
     for ell in [f * lin.spacing for f in LENGTH_FRACTIONS]:
         VS, _ = iv.field_matrix(lin.q, ell)
         VW, _ = iv.field_matrix(lin.q, ell, lin.view)
-        th, cov, ll, _ = iv.reml(lin.y, lin.J, V0, [VE, VX, VS, VW])
-        th0, _, ll0, _ = iv.reml(lin.y, lin.J, V0, [VE, VX, VS], theta0=list(th[:3]))
+        th, cov, ll, _ = iv.reml(lin.y, lin.J, V0, [VE, VX, VS, VW] + extra)
+        th0, _, ll0, _ = iv.reml(lin.y, lin.J, V0, [VE, VX, VS] + extra,
+                                 theta0=list(th[:3]) + list(th[4:]))
         if best is None or ll > best["ll"]:
             best = dict(ell=ell, th=th, cov=cov, ll=ll, ll0=ll0, th0=th0, VW=VW)
     lr = max(2.0 * (best["ll"] - best["ll0"]), 0.0)
@@ -81,6 +88,8 @@ def per_view_component(result, free=None):
     th = best["th"]
     on = p < ALPHA and th[3] > 0
     C = V0 + th[1] * VX + (th[3] * best["VW"] if on else 0.0 * VX)
+    if extra:
+        C = C + th[4] * extra[0]
     rep = {"in_model": bool(on), "alpha": ALPHA, "p_value": p, "lr": lr,
            "length_px": best["ell"], "spacing_px": lin.spacing,
            "per_view_sigma_px": math.sqrt(max(th[3], 0.0)),
@@ -88,7 +97,8 @@ def per_view_component(result, free=None):
                                     if th[3] > 0 else None),
            "shared_sigma_px": math.sqrt(max(th[2], 0.0)),
            "excess_sigma_px": math.sqrt(max(th[0], 0.0)),
-           "board_sigma_mm": math.sqrt(max(th[1], 0.0)), "observations": n, "unknowns": u}
+           "board_sigma_mm": math.sqrt(max(th[1], 0.0)), "observations": n, "unknowns": u,
+           "image_fixed_sigma_px": math.sqrt(max(th[4], 0.0)) if extra else None}
     return lin, C.toarray(), rep
 
 
