@@ -75,7 +75,7 @@ def model_error(result, alpha: float = ALPHA, grid=(8, 6), min_count: int = 5,
     ``cov_px`` data only)."""
     if per_view:
         from ..calibrate.view_variance import model_error_gls
-        return model_error_gls(result, alpha, grid, min_count)
+        return model_error_gls(result, image_cells, alpha, grid, min_count)
     obs = result.observations
     if obs is None:
         raise InputError("model-error test: the calibration result carries no observations")

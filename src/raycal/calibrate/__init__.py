@@ -371,6 +371,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
             info["snooping"] = describe(sn, obs)
             return s
     # imperfect targets: board warp and uncertain target points (.warp)
+    from .flex import flex_stage
     from .target_variance import estimate_target_sigma
     from .warp import refine_targets
     sol, targets_report = refine_targets(obs, data, sol, m0.unrestricted(), free, warp=warp,
@@ -378,7 +379,8 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                                          loss_scale=loss_scale, outlier_p=outlier_p,
                                          reject=reject, max_iter=max_iter,
                                          estimate_sigma=estimate_target_sigma,
-                                         after_warp=after_warp, flex=flex)
+                                         after_warp=after_warp, flex=flex,
+                                         flex_stage=flex_stage)
     if sol.active.sum() < need:
         raise DegenerateError(f"fewer than {need} views remain after outlier rejection; the model does "
                               f"not fit these data ({cls.kind})")

@@ -39,7 +39,8 @@ from ..errors import InputError
 from ..solver import solve
 from ..targets import flex as tflex
 from ..targets.warp import N_PARAMS
-from .warp import AUTO_ALPHA, MIN_VIEW_POINTS, WarpProblem, _declined, _strip
+from .warp import (AUTO_ALPHA, MIN_VIEW_POINTS, WarpProblem, _declined, _strip, warp_layout,
+                   warped_data)
 
 FLEX_MODES = ("none", "quadratic", "cubic", "auto")
 DEGREE = {"quadratic": 2, "cubic": 3}
@@ -61,19 +62,6 @@ def flex_layout(obs, used, degree):
     return offsets, per_view
 
 
-def warped_data(data, per_view_w, g_warp):
-    """``data`` with the estimated board warp baked into the object points (``per_view_w`` and
-    the warp vector ``g_warp`` of :mod:`.warp`; ``None``: unchanged)."""
-    if per_view_w is None or g_warp is None or not np.any(g_warp):
-        return list(data)
-    out = []
-    for (X, q, c), pv in zip(data, per_view_w):
-        if pv is not None:
-            X = X + pv[0] @ g_warp[pv[1]:pv[1] + N_PARAMS]
-        out.append((X, q, c))
-    return out
-
-
 @dataclass
 class FlexStage:
     """What :func:`flex_stage` decided: the report, and where kept the solution (in the form
@@ -89,6 +77,12 @@ class FlexStage:
     @property
     def kept(self):
         return self.sol is not None
+
+    def update(self, obs, g, C, nm):
+        """The report's coefficients and σ after the target-point adjustment re-estimated them
+        (``g``/``C`` its globals and covariance)."""
+        self.report["views"] = view_report(obs, self.offsets, self.per_view, g[nm:], C, nm,
+                                           self.report["degree"])
 
 
 def _inlier_data(data, sol, per_view):
@@ -193,12 +187,6 @@ def view_report(obs, offsets, per_view, w, C, nm, degree):
     return out
 
 
-def update_report(report, obs, offsets, per_view, g, C, nm):
-    """The report's coefficients and σ after the target-point adjustment re-estimated them
-    (``g``/``C`` its globals and covariance)."""
-    report["views"] = view_report(obs, offsets, per_view, g[nm:], C, nm, report["degree"])
-
-
 def flex_problem(model, obs, act, free):
     """The calibration's reprojection problem with its estimated flex at its solution (for the
     model-error test of a fit without adjusted target points): ``(problem, g, free)`` or
@@ -207,7 +195,6 @@ def flex_problem(model, obs, act, free):
     fl = md.get("flex") or {}
     if not fl.get("estimated"):
         return None
-    from .warp import warp_layout
     data = [(obs.object_points(v), np.asarray(v.pixels, float), v.cov_px) for v in obs.views]
     warp = md.get("warp") or {}
     offs_w, pv_w = warp_layout(obs, act)

@@ -46,8 +46,7 @@ ALPHA = 1e-3
 LENGTH_FRACTIONS = (2.0, 4.0, 8.0)
 
 
-def _cells(lin, image_size, grid, min_count):
-    from ..analysis.model_error import image_cells
+def _cells(lin, image_size, grid, min_count, image_cells):
     c = image_cells(lin.q, image_size, grid)
     counts = np.bincount(c, minlength=grid[0] * grid[1])
     used = np.flatnonzero(counts >= min_count)
@@ -102,10 +101,11 @@ def per_view_component(result, free=None):
     return lin, C.toarray(), rep
 
 
-def model_error_gls(result, alpha=0.05, grid=(8, 6), min_count=5, free=None) -> dict:
+def model_error_gls(result, image_cells, alpha=0.05, grid=(8, 6), min_count=5, free=None) -> dict:
     """The model-error test with the per-view smooth component in the stochastic model (module):
     ``{"p_value", "verdict", "F", "dof", "sigma0", "systematic_px", "cells", "points",
-    "method": "gls-F", "per_view": report}``."""
+    "method": "gls-F", "per_view": report}``; ``image_cells(q, image_size, grid)``: the cell
+    of each pixel (:func:`raycal.analysis.model_error.image_cells`, the test's own cells)."""
     from scipy.stats import f as fdist
     obs = result.observations
     if obs is None:
@@ -113,7 +113,7 @@ def model_error_gls(result, alpha=0.05, grid=(8, 6), min_count=5, free=None) -> 
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=1, user_api="blas"):
         lin, C, rep = per_view_component(result, free)
-        grp, ng = _cells(lin, obs.image_size, grid, min_count)
+        grp, ng = _cells(lin, obs.image_size, grid, min_count, image_cells)
         n, u = lin.J.shape
         P, Py, _, _ = iv._reml_terms(C, lin.J, lin.y)
         rows = np.flatnonzero(grp >= 0)

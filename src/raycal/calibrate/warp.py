@@ -97,6 +97,19 @@ def n_per(per_view):
     return N_PARAMS
 
 
+def warped_data(data, per_view_w, g_warp):
+    """``data`` with the estimated board warp baked into the object points (``per_view_w`` and
+    the warp vector ``g_warp`` of :func:`warp_layout`; ``None``: unchanged)."""
+    if per_view_w is None or g_warp is None or not np.any(g_warp):
+        return list(data)
+    out = []
+    for (X, q, c), pv in zip(data, per_view_w):
+        if pv is not None:
+            X = X + pv[0] @ g_warp[pv[1]:pv[1] + N_PARAMS]
+        out.append((X, q, c))
+    return out
+
+
 class WarpProblem(ReprojectionProblem):
     """:class:`ReprojectionProblem` plus ``N_PARAMS`` global warp parameters per planar target:
     ``g = [θ | w]``, object points ``X + B w`` (``B`` the per-point warp basis),
@@ -617,7 +630,7 @@ def _adjust_targets(model, data, obs, sol, free, per_view, offsets, kept, covs, 
 # -- the stage calibrate() runs ---------------------------------------------------------------
 def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, loss="huber",
                    loss_scale=2.0, outlier_p=1e-4, reject=True, max_iter=200,
-                   estimate_sigma=None, after_warp=None, flex="none"):
+                   estimate_sigma=None, after_warp=None, flex="none", flex_stage=None):
     """The imperfect-target stage after the flat refinement ``sol`` (see module). Returns
     ``(solution, report)``: the solution in the form of the flat one (model parameters,
     per-view poses, residuals, inliers, covariances) and ``report`` with ``"warp"`` (per target
@@ -631,7 +644,8 @@ def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, 
     reprojection problem (:class:`WarpProblem` with the kept warps free, or the flat
     :class:`ReprojectionProblem`) and its solution before the warp is reported and before the
     target-point adjustment — the data snooping, so that its tests use the final model's
-    redundancy. ``flex``: the per-view deformation stage after it (:mod:`.flex`; ``report["flex"]``).
+    redundancy. ``flex``: the per-view flex stage after it (``flex_stage``,
+    :func:`.flex.flex_stage`; ``report["flex"]``).
     """
     if warp not in WARP_MODES:
         raise InputError(f"warp={warp!r}: choose one of {', '.join(WARP_MODES)}")
@@ -639,7 +653,8 @@ def refine_targets(obs, data, sol, m0, free, *, warp="auto", target_sigma=None, 
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=STAGE_BLAS_THREADS, user_api="blas"):
         return _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale,
-                               outlier_p, reject, max_iter, estimate_sigma, after_warp, flex)
+                               outlier_p, reject, max_iter, estimate_sigma, after_warp, flex,
+                               flex_stage)
 
 
 def _declined(sw, flat, n_added):
@@ -667,7 +682,8 @@ def _declined(sw, flat, n_added):
 
 
 def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_scale, outlier_p,
-                    reject, max_iter, estimate_sigma=None, after_warp=None, flex="none"):
+                    reject, max_iter, estimate_sigma=None, after_warp=None, flex="none",
+                    flex_stage=None):
     nm = m0.n_params
     covs = target_point_covariances(obs, target_sigma)
     used_t = {obs.views[v].target for v in np.flatnonzero(sol.active)}
@@ -750,10 +766,11 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
     if offsets and not kept:
         cur.g_full = np.concatenate([cur.g, np.zeros(N_PARAMS * len(offsets))])
     flexed = None
+    if flex != "none" and flex_stage is None:
+        raise InputError(f"flex={flex!r}: no flex stage given (raycal.calibrate.flex.flex_stage)")
     if flex != "none":
         # the per-view deformation (.flex) on the warped board: from here on the stage's
         # layout is the flex's (one column block per view), the warp's sag baked into the points
-        from .flex import flex_stage, warped_data
         data_w = warped_data(data, per_view, cur.g_full[nm:] if kept else None)
         flexed = flex_stage(obs, data_w, cur, m0, free, flex, loss=loss, loss_scale=loss_scale,
                             outlier_p=outlier_p, reject=reject, max_iter=max_iter)
@@ -778,8 +795,7 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
         g, C, cur2, tp = _adjust_targets(m0, data, obs, cur, free, per_view, offsets, kept, covs,
                                          max_iter)
         if flexed is not None:
-            from .flex import update_report
-            update_report(report["flex"], obs, offsets, per_view, g, C, nm)
+            flexed.update(obs, g, C, nm)
         for t in (kept if flexed is None else ()):
             off = offsets[t]
             sl = slice(nm + off, nm + off + N_PARAMS)
