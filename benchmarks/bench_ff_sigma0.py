@@ -115,6 +115,8 @@ def main():
                     "(the image-fixed field as a variance component, calibrate/image_variance.py)")
     ap.add_argument("--models", default="", help="only these models (comma list; default: every "
                     "model of each camera) — e.g. the plain ones, the +ff rows unchanged")
+    ap.add_argument("--add-models", default="", help="models to add to every camera's list "
+                    "(comma list), e.g. rational")
     ap.add_argument("--flex", default="none", help="calibrate with this per-view flex "
                     "(calibrate/flex.py; none|quadratic|cubic|auto; not for the +ff rows)")
     ap.add_argument("--per-view", action="store_true", help="also the model-error test with "
@@ -125,7 +127,8 @@ def main():
     for label, root in (("subset", SUBSET),) + (() if a.subset_only else (("full", DATA),)):
         for cam in a.cameras.split(","):
             extra = ["surface"] if a.surface and cam == "MiniOmni" and label == "subset" else []
-            for m in CASES[cam] + extra:
+            added = [m for m in a.add_models.split(",") if m and m not in CASES[cam]]
+            for m in CASES[cam] + added + extra:
                 if not only or m in only:
                     rows.append(row(label, root, cam, m, a.image_fixed, a.flex, a.per_view))
     head = ["data", "camera", "model", "views", "RMS px", "model-error test", "σ̂0", "base σ̂0",

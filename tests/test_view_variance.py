@@ -57,3 +57,19 @@ def test_rigid_boards_leave_the_component_out():
         me = model_error(_fit(obs), per_view=True)
         out += not me["per_view"]["in_model"]
     assert out >= 3
+
+
+def test_opencv_left_subset_fits_with_the_per_view_component(real_data):
+    """The 6 OpenCV left views in the repository, pinhole weighted by the detector's
+    covariances (defaults): the plain test reads "systematic" (p ≈ 3e-4: corners of a view
+    correlated between neighbours), the GLS test "fits" at α = 5 % and both σ̂0 lie in issue
+    11's band [0.5, 2] (measured 1.35, GLS 1.12; BENCHMARKS.md section flex11_gls, where the
+    13-view set still reads "systematic", p ≈ 0.02)."""
+    from raycal.detect import detect_images
+    from raycal.targets import chessboard
+    paths = sorted((real_data / "opencv_samples").glob("left*.jpg"))
+    res = calibrate(detect_images(paths, chessboard(9, 6, 0.025)), "pinhole")
+    assert model_error(res)["verdict"] == "systematic"
+    me = model_error(res, per_view=True)
+    assert me["per_view"]["in_model"] and me["verdict"] == "fits"
+    assert 0.5 <= res.sigma0 <= 2.0 and 0.5 <= me["sigma0"] <= 2.0

@@ -110,6 +110,10 @@ def model_error_gls(result, image_cells, alpha=0.05, grid=(8, 6), min_count=5, f
     obs = result.observations
     if obs is None:
         raise InputError("model-error test: the calibration result carries no observations")
+    if ((getattr(result.model, "metadata", None) or {}).get("flex") or {}).get("estimated"):
+        raise InputError("model-error test with the per-view component: it linearises on the "
+                         "nominal board, and this calibration estimated a per-view flex; "
+                         "calibrate without --flex (the component takes a per-view error)")
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=1, user_api="blas"):
         lin, C, rep = per_view_component(result, free)
