@@ -164,3 +164,30 @@ def test_flex_refuses_bad_modes_and_the_free_function():
         _fit(obs, "sinusoidal")
     with pytest.raises(InputError, match="flex"):
         calibrate(obs, "pinhole+ff", flex="auto")
+
+
+def test_cli_flex_json_and_refusal(tmp_path):
+    """``raycal calibrate --flex auto --json`` reports the flex (on the flexed simulation: the
+    degree kept and every view's coefficients); ``--flex`` with ``+ff`` is one line, exit 2,
+    nothing written."""
+    import json
+    import subprocess
+    import sys
+    from conftest import cli_env
+    from raycal.observations import save
+    obs, _ = _simulate(0)
+    save(obs, tmp_path / "obs.json")
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "raycal", "calibrate", tmp_path / "obs.json",
+                               "--model", *args], capture_output=True, text=True, env=cli_env(),
+                              cwd=tmp_path, timeout=300)
+    r = run("pinhole", "--flex", "auto", "--warp", "none", "--target-sigma", "0",
+            "-o", tmp_path / "m.json", "--json")
+    assert r.returncode == 0, r.stderr
+    fl = json.loads(r.stdout)["flex"]
+    assert fl["estimated"] and fl["degree"] in (2, 3) and len(fl["views"]) == 10
+    r = run("pinhole+ff", "--flex", "auto", "-o", tmp_path / "ff.json")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "flex" in r.stderr
+    assert not (tmp_path / "ff.json").exists()
