@@ -212,7 +212,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
     report in ``info["snooping"]``. ``image_fixed``: estimate an error fixed in the image and
     shared by the views (:func:`.image_variance.apply_image_fixed`; ``metadata["image_fixed"]``),
     in σ̂0 and the covariance where the data determine it. ``flex``: ``"none"``, ``"quadratic"``,
-    ``"cubic"`` or ``"auto"`` — the target's own in-plane deformation in each view (:mod:`.flex`;
+    ``"cubic"`` or ``"auto"`` — the board's own out-of-plane shape in each view (:mod:`.flex`;
     ``metadata["flex"]``), its coefficients counted among the unknowns."""
     if image_fixed:
         from .image_variance import apply_image_fixed
@@ -233,7 +233,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
                              "(drop --target-sigma or the +ff)")
         if flex != "none":
             raise InputError(f"{model}: the free-function refinement works on the nominal (or "
-                             "warped) board; the per-view deformation cannot be combined with "
+                             "warped) board; the per-view flex cannot be combined with "
                              "it (drop --flex or the +ff)")
         base = calibrate(obs, model[:-3], fixed=fixed, config=config, loss=loss,
                          loss_scale=loss_scale, reject=reject, outlier_p=outlier_p, max_iter=max_iter,

@@ -1,15 +1,13 @@
-"""Per-view target deformation ("flex") in the parametric calibration: the board's own shape in
-each view as unknowns of the adjustment.
+"""Per-view board flex in the parametric calibration: the board's own out-of-plane shape in
+each view (:mod:`raycal.targets.flex`) as unknowns of the adjustment.
 
-A hand-held board (and the corners found on it) is not the same rigid pattern in every view:
-the residuals of real sets (OpenCV left, BENCHMARKS.md section ``flex11``) carry a smooth field
-of a few hundredths of a pixel that differs from view to view, in the board's coordinates, and
-does not repeat between views (so it is no lens error). The board warp of :mod:`.warp` (one
-paraboloid shared by the views) cannot take it, and the model-error test
-(:mod:`raycal.analysis.model_error`) reads it as a systematic error of any camera model. The
-out-of-plane paraboloid estimated per view does not take it either (measured, same section):
-what does is an *in-plane* displacement of the board's points, smooth in the board's
-coordinates, of each view (:mod:`raycal.targets.flex`: quadratic, or up to cubic).
+A hand-held board bends a little differently in every view; the board warp of :mod:`.warp` (one
+paraboloid shared by the views) cannot take that. Here every view of a planar target gets its
+own low-order shape along the board's normal. On the OpenCV left images the flex is
+significant (F test p ≪ 1e-3) and lowers σ̂0, but it is not the per-view error the model-error
+test reads there: what takes that is an in-plane field that contains each view's perspective,
+which leaves the focal length undetermined — not shipped (BENCHMARKS.md section ``flex11``;
+the variance-component alternative is :mod:`.view_variance`).
 
 The stage runs after the board warp (whose estimated sag is kept, baked into the board's
 points) and the data snooping, before the target-point adjustment, which then carries the
@@ -17,7 +15,7 @@ flex coefficients among its unknowns (so the model-error test of that adjustment
 as it counts the point corrections):
 
 * ``flex="quadratic"`` / ``"cubic"``: every view of a planar target gets the coefficients of
-  that degree (``2·3`` / ``2·7`` per view), estimated jointly with intrinsics and poses by the
+  that degree (3 / 7 per view), estimated jointly with intrinsics and poses by the
   robust pipeline (:class:`.warp.WarpProblem` with one column block per view);
 * ``flex="auto"``: degree by degree (none → quadratic → cubic), on the current fit's inliers
   by plain least squares, the F test of the added coefficients (``F = (ΔΩ/Δp) / (Ω/f)``, which
@@ -150,7 +148,7 @@ def flex_stage(obs, data, sol, m0, free, mode, *, loss="huber", loss_scale=2.0, 
     else:
         chosen = degrees[0]
     if chosen is None:
-        report["reason"] = (f"no per-view deformation is significant (p = "
+        report["reason"] = (f"no per-view flex is significant (p = "
                             f"{report['tests'][0]['p_value']:.2g} ≥ {AUTO_ALPHA:g})")
         return FlexStage(report)
     prob, offsets, per_view, n, bnds = problem(chosen, data, False)
@@ -161,7 +159,7 @@ def flex_stage(obs, data, sol, m0, free, mode, *, loss="huber", loss_scale=2.0, 
     if mode == "auto":
         why = _declined(sf, sol, n)
         if why:
-            report["reason"] = why.replace("warp", "per-view deformation")
+            report["reason"] = why.replace("warp", "per-view flex")
             return FlexStage(report)
     out = _strip(sf, nm)
     out.g_full = sf.g

@@ -769,7 +769,7 @@ def _refine_targets(obs, data, sol, m0, free, warp, target_sigma, loss, loss_sca
     if flex != "none" and flex_stage is None:
         raise InputError(f"flex={flex!r}: no flex stage given (raycal.calibrate.flex.flex_stage)")
     if flex != "none":
-        # the per-view deformation (.flex) on the warped board: from here on the stage's
+        # the per-view flex (.flex) on the warped board: from here on the stage's
         # layout is the flex's (one column block per view), the warp's sag baked into the points
         data_w = warped_data(data, per_view, cur.g_full[nm:] if kept else None)
         flexed = flex_stage(obs, data_w, cur, m0, free, flex, loss=loss, loss_scale=loss_scale,
