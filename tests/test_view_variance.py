@@ -73,3 +73,30 @@ def test_opencv_left_subset_fits_with_the_per_view_component(real_data):
     me = model_error(res, per_view=True)
     assert me["per_view"]["in_model"] and me["verdict"] == "fits"
     assert 0.5 <= res.sigma0 <= 2.0 and 0.5 <= me["sigma0"] <= 2.0
+
+
+def test_cli_per_view_test_json_and_refusal(tmp_path):
+    """``calibrate --per-view-test --json``: the model-error entry is the GLS test's (flexed
+    boards, the true model: "fits", as above); with ``--flex`` it is refused before any work
+    (one line, exit 2, nothing written)."""
+    import json
+    import subprocess
+    import sys
+    from conftest import cli_env
+    from raycal.observations import save
+    obs, _ = _simulate(200, views=5)
+    save(obs, tmp_path / "obs.json")
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "raycal", "calibrate", tmp_path / "obs.json",
+                               "--model", "pinhole", "--warp", "none", "--target-sigma", "0",
+                               *args], capture_output=True, text=True, env=cli_env(),
+                              cwd=tmp_path, timeout=300)
+    r = run("--per-view-test", "-o", tmp_path / "m.json", "--json")
+    assert r.returncode == 0, r.stderr
+    me = json.loads(r.stdout)["model_error"]
+    assert me["method"] == "gls-F" and me["verdict"] == "fits" and me["per_view"]["in_model"]
+    r = run("--per-view-test", "--flex", "auto", "-o", tmp_path / "f.json")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "--per-view-test" in r.stderr
+    assert not (tmp_path / "f.json").exists()

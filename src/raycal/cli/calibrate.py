@@ -49,6 +49,10 @@ def add_arguments(p):
                    help="estimate an error fixed in the image and shared by the views (a mirror's "
                         "or lens's surface error) as a variance component beside the detector's "
                         "cov_px; in sigma0 and the covariance where the data determine it")
+    p.add_argument("--per-view-test", action="store_true",
+                   help="the model-error test with a per-view smooth error (corners of a view "
+                        "correlated between neighbours) in its stochastic model where the data "
+                        "keep it (GLS; cov_px data; not with --flex)")
     p.add_argument("--uncertainty-plot", metavar="PNG", help="also write a projection-uncertainty map")
     p.add_argument("--no-snooping", action="store_true",
                    help="skip the data snooping (Baarda/Pope tests of the standardised residuals) "
@@ -110,7 +114,13 @@ def run(args) -> dict:
     if args.target_sigma is not None and not (math.isfinite(args.target_sigma)
                                               and args.target_sigma >= 0):
         raise InputError("--target-sigma must be a non-negative number of millimetres")
+    if args.per_view_test and args.flex != "none":
+        raise InputError("--per-view-test linearises on the nominal board: it takes the per-view "
+                         "error that --flex models; drop one of them")
     obs = observations.load(args.observations)
+    if args.per_view_test and any(v.cov_px is None for v in obs.views):
+        raise InputError(f"--per-view-test: {args.observations} has views without cov_px; the "
+                         "per-view component is estimated beside known pixel covariances only")
     name = args.model
     extra = {}
     if name == "auto":
@@ -150,7 +160,7 @@ def run(args) -> dict:
         out["image_fixed"] = res.model.metadata["image_fixed"]
     from ..analysis.model_error import model_error
     try:
-        out["model_error"] = model_error(res)
+        out["model_error"] = model_error(res, per_view=args.per_view_test)
     except InputError:             # too few points over the image to test: null, not a failure
         out["model_error"] = None
     out["snooping"] = res.info.get("snooping")
@@ -218,7 +228,8 @@ def format_text(r):
               f"pixels alone {ts['sigma0_px_group']:.3g}")
     me = r.get("model_error")
     if me:
-        print(f"model-error test: {me['verdict']} (p = {me['p_value']:.3g}); the model leaves about "
+        gls = " (per-view component in the stochastic model)" if me.get("method") == "gls-F" else ""
+        print(f"model-error test{gls}: {me['verdict']} (p = {me['p_value']:.3g}); the model leaves about "
               f"{me['systematic_px']:.3f} px of systematic error over {me['cells']} image cells")
     sn = r.get("snooping")
     if sn:
