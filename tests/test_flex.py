@@ -104,9 +104,8 @@ def test_true_model_fits_with_the_flex_and_not_without():
     """The model that generated the data, 20 seeds: with the flex estimated it passes the
     model-error test at α = 5 % in at least 17 (a correct test rejects Bin(20, 0.05): ≤ 3 in
     98.4 % of runs), its σ̂0 is that of the simulated noise (mean within 0.9–1.1: σ̂0² has
-    sd √(2/f) ≈ 0.04 for f ≈ 900) and the recovered coefficients are within 4 σ̂ of the
-    truth's order; without it the same data read "systematic" in most seeds (the flex moves
-    corners by ≈ 0.1–0.3 px, 1–3 σ)."""
+    sd √(2/f) ≈ 0.04 for f ≈ 900); without it the same data read "systematic" in at least 5
+    of the first 6 seeds (the flex moves corners by ≈ 0.1–0.3 px, 1–3 σ)."""
     rej_on, rej_off, s0 = 0, 0, []
     for seed in range(20):
         obs, _ = _simulate(seed)
