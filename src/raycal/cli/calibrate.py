@@ -37,6 +37,10 @@ def add_arguments(p):
     p.add_argument("--warp", default="auto", choices=("none", "paraboloid", "auto"),
                    help="board warp per planar target (mrcal's paraboloid, sag in mm): auto (default) "
                         "keeps it where the data determine it and flatness is rejected at p < 0.001")
+    p.add_argument("--flex", default="none", choices=("none", "quadratic", "cubic", "auto"),
+                   help="the board's own out-of-plane shape in each view (per-view flex, "
+                        "coefficients in mm): auto keeps the degree an F test keeps at p < 0.001; "
+                        "none (default) takes the board as rigid between views")
     p.add_argument("--target-sigma", type=float, default=None, metavar="MM",
                    help="σ of every target point coordinate to model (mm; default: what the "
                         "observation file's targets state as point_sigma/point_cov, else estimated "
@@ -45,6 +49,10 @@ def add_arguments(p):
                    help="estimate an error fixed in the image and shared by the views (a mirror's "
                         "or lens's surface error) as a variance component beside the detector's "
                         "cov_px; in sigma0 and the covariance where the data determine it")
+    p.add_argument("--per-view-test", action="store_true",
+                   help="the model-error test with a per-view smooth error (corners of a view "
+                        "correlated between neighbours) in its stochastic model where the data "
+                        "keep it (GLS; cov_px data; not with --flex)")
     p.add_argument("--uncertainty-plot", metavar="PNG", help="also write a projection-uncertainty map")
     p.add_argument("--no-snooping", action="store_true",
                    help="skip the data snooping (Baarda/Pope tests of the standardised residuals) "
@@ -106,7 +114,13 @@ def run(args) -> dict:
     if args.target_sigma is not None and not (math.isfinite(args.target_sigma)
                                               and args.target_sigma >= 0):
         raise InputError("--target-sigma must be a non-negative number of millimetres")
+    if args.per_view_test and args.flex != "none":
+        raise InputError("--per-view-test linearises on the nominal board: it takes the per-view "
+                         "error that --flex models; drop one of them")
     obs = observations.load(args.observations)
+    if args.per_view_test and any(v.cov_px is None for v in obs.views):
+        raise InputError(f"--per-view-test: {args.observations} has views without cov_px; the "
+                         "per-view component is estimated beside known pixel covariances only")
     name = args.model
     extra = {}
     if name == "auto":
@@ -122,7 +136,8 @@ def run(args) -> dict:
     res = calibrate(obs, name, fixed=fixed, config=config or None, loss=args.loss,
                     reject=not args.no_reject, force=args.force, warp=args.warp,
                     target_sigma=None if args.target_sigma is None else 1e-3 * args.target_sigma,
-                    snooping=not args.no_snooping, image_fixed=args.image_fixed)
+                    snooping=not args.no_snooping, image_fixed=args.image_fixed,
+                    flex=args.flex)
     save(res.model, args.output)
     from ..calibrate.snooping import rejected_file
     from ..io.atomic import atomic_write_text
@@ -135,6 +150,8 @@ def run(args) -> dict:
     out = res.to_json()
     out["model"] = res.model.kind if not name.endswith("+ff") else name
     out["warp"] = res.model.metadata.get("warp", {})
+    if res.model.metadata.get("flex") is not None:
+        out["flex"] = res.model.metadata["flex"]
     if res.model.metadata.get("target_points") is not None:
         out["target_points"] = res.model.metadata["target_points"]
     if res.model.metadata.get("target_sigma_mm") is not None:
@@ -143,7 +160,7 @@ def run(args) -> dict:
         out["image_fixed"] = res.model.metadata["image_fixed"]
     from ..analysis.model_error import model_error
     try:
-        out["model_error"] = model_error(res)
+        out["model_error"] = model_error(res, per_view=args.per_view_test)
     except InputError:             # too few points over the image to test: null, not a failure
         out["model_error"] = None
     out["snooping"] = res.info.get("snooping")
@@ -211,7 +228,8 @@ def format_text(r):
               f"pixels alone {ts['sigma0_px_group']:.3g}")
     me = r.get("model_error")
     if me:
-        print(f"model-error test: {me['verdict']} (p = {me['p_value']:.3g}); the model leaves about "
+        gls = " (per-view component in the stochastic model)" if me.get("method") == "gls-F" else ""
+        print(f"model-error test{gls}: {me['verdict']} (p = {me['p_value']:.3g}); the model leaves about "
               f"{me['systematic_px']:.3f} px of systematic error over {me['cells']} image cells")
     sn = r.get("snooping")
     if sn:
