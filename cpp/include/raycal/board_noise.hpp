@@ -64,9 +64,10 @@ struct Buffers {
 };
 constexpr size_t kKeep = (size_t)4 << 20;
 
-// f: the cropped image (h*w), reg: the region mask; lag L, box 4L+1 (see noise_autocov); the
-// body of flat_noise, compiled once per instruction set
-inline __attribute__((always_inline)) void flat_noise_body(const double* f, const uint8_t* reg,
+// f: the cropped image (h rows of w, row stride fs), reg: the region mask (row stride rs); lag
+// L, box 4L+1 (see noise_autocov); the body of flat_noise, compiled once per instruction set
+inline __attribute__((always_inline)) void flat_noise_body(const double* f, int64_t fs,
+                                                           const uint8_t* reg, int64_t rstride,
                                                            int64_t h, int64_t w, int64_t lag,
                                                            FlatNoise& out) {
   const int64_t L = 2 * lag + 1, box = 4 * lag + 1, near = lag + 2, bh = box / 2;
@@ -86,7 +87,7 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   // expression as over the whole array (reflect-101 at the array's edges), so flat is the same.
   int64_t ry0 = h, ry1 = -1, rx0 = w, rx1 = -1;
   for (int64_t y = 0; y < h; ++y) {
-    const uint8_t* rr = reg + y * w;
+    const uint8_t* rr = reg + y * rstride;
     for (int64_t x = 0; x < w; ++x)
       if (rr[x]) { ry0 = std::min(ry0, y); ry1 = y; rx0 = std::min(rx0, x); rx1 = std::max(rx1, x); }
   }
@@ -103,7 +104,7 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   // the row pass on the rows the column pass reads (its reflected rows lie inside this range)
   const int64_t ty0 = clampr(by0 - kr), ty1 = clampr(by1 + kr);
   for (int64_t y = ty0; y <= ty1; ++y) {
-    const double* row = f + y * w;
+    const double* row = f + y * fs;
     double* o = tmp.data() + y * w;
     // the interior tap by tap across the row (vectorises; each pixel's sum in tap order)
     const int64_t ia = std::min<int64_t>(kr, w), ib = std::max<int64_t>(w - kr, ia);
@@ -155,7 +156,7 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   for (int64_t y = ry0; y <= ry1; ++y)
     for (int64_t x = rx0; x <= rx1; ++x) {
       const size_t i = (size_t)(y * w + x);
-      if (reg[i]) gr.push_back(g[i]);
+      if (reg[y * rstride + x]) gr.push_back(g[i]);
     }
   if (gr.empty()) return;
   const double thr = 0.1 * (double)(float)percentile_linear(gr, 99.0);
@@ -185,7 +186,7 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
     }
     for (int64_t x = std::max(lag, rx0); x <= std::min(w - lag - 1, rx1); ++x) {
       const size_t i = (size_t)(y * w + x);
-      flat[i] = reg[i] && (double)m[x] < thr;
+      flat[i] = reg[y * rstride + x] && (double)m[x] < thr;
     }
   }
   // 6. box counts and sums of the flat pixels (zero outside the array), rows then columns, as
@@ -201,7 +202,7 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
   const int64_t ra = std::max<int64_t>(ry0 - 2 * bh - 2, 0), rb = std::min<int64_t>(ry1 + bh + 1, h - 1);
   for (int64_t y = ra; y <= rb; ++y) {
     const uint8_t* fl = flat.data() + y * w;
-    const double* fr = f + y * w;
+    const double* fr = f + y * fs;
     double a = 0, s = 0;
     int64_t xs = rx0 - bh - 1;
     if (xs <= 0) {
@@ -261,7 +262,7 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
         e[i] = 0.0;
         if (!flat[i]) continue;
         if (!(cnt[i] >= 0.25 * (double)(box * box))) { flat[i] = 0; continue; }
-        e[i] = f[i] - sum[i] / std::max(cnt[i], 1.0);
+        e[i] = f[y * fs + x] - sum[i] / std::max(cnt[i], 1.0);
         ++out.nflat;
         csum += cnt[i];
       }
@@ -311,23 +312,28 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, cons
 }
 
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
-__attribute__((target("avx2,fma"))) inline void flat_noise_avx2(const double* f, const uint8_t* reg,
+__attribute__((target("avx2,fma"))) inline void flat_noise_avx2(const double* f, int64_t fs,
+                                                                 const uint8_t* reg, int64_t rs,
                                                                  int64_t h, int64_t w, int64_t lag,
                                                                  FlatNoise& out) {
-  flat_noise_body(f, reg, h, w, lag, out);
+  flat_noise_body(f, fs, reg, rs, h, w, lag, out);
 }
 #endif
 
-// the passes four (AVX2) or two pixels at a time, chosen at run time (no -march in the build)
-inline FlatNoise flat_noise(const double* f, const uint8_t* reg, int64_t h, int64_t w, int64_t lag) {
+// the passes four (AVX2) or two pixels at a time, chosen at run time (no -march in the build);
+// fs, rs: the row strides of f and reg (elements; a crop of a larger array is read in place)
+inline FlatNoise flat_noise(const double* f, const uint8_t* reg, int64_t h, int64_t w, int64_t lag,
+                            int64_t fs = -1, int64_t rs = -1) {
+  if (fs < 0) fs = w;
+  if (rs < 0) rs = w;
   FlatNoise out;
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
   if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
-    flat_noise_avx2(f, reg, h, w, lag, out);
+    flat_noise_avx2(f, fs, reg, rs, h, w, lag, out);
     return out;
   }
 #endif
-  flat_noise_body(f, reg, h, w, lag, out);
+  flat_noise_body(f, fs, reg, rs, h, w, lag, out);
   return out;
 }
 

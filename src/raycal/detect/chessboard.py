@@ -328,9 +328,10 @@ def board_noise(gray_f, g, sigma_n):
         else g.reshape(-1, 2)
     mask = np.zeros((h, w), np.uint8)
     cv2.fillPoly(mask, [np.round(outline).astype(np.int32).reshape(-1, 1, 2)], 1)
-    acov = noise_autocov(gray_f, mask.astype(bool))
+    region = mask.view(bool)                    # 0/1 bytes: a bool view, no copy
+    acov = noise_autocov(gray_f, region)
     if acov is None:
-        acov = small_square_autocov(gray_f, mask.astype(bool))
+        acov = small_square_autocov(gray_f, region)
     return acov if acov is not None else white_autocov(sigma_n)
 
 

@@ -150,8 +150,8 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
     reg = np.asarray(region, bool)[y0:y1, x0:x1]
     if _native_noise is not None and min(f.shape) > 2 * lag:
         # the same steps in one compiled pass (cpp/include/raycal/board_noise.hpp)
-        c, nflat, nbar = _native_noise.flat_noise(np.ascontiguousarray(f),
-                                                  np.ascontiguousarray(reg).view(np.uint8), lag)
+        # the crops read in place (rows strided; only a copy when the pixels are not contiguous)
+        c, nflat, nbar = _native_noise.flat_noise(_rows(f), _rows(reg).view(np.uint8), lag)
         if nflat < 500:
             return None
         return _finish_autocov(c, lag, box, nflat, nbar)
@@ -183,6 +183,11 @@ def noise_autocov(image, region=None, lag: int = 3) -> np.ndarray | None:
                 both = flat[iy + dy, ix + dx]
                 c[dy + lag, dx + lag] = np.mean(e0[both] * e[iy + dy, ix + dx][both])
     return _finish_autocov(c, lag, box, nflat, float(np.mean(cnt[flat])))
+
+
+def _rows(a):
+    """``a`` (2-D) itself when its pixels are contiguous within rows, else a contiguous copy."""
+    return a if a.strides[1] == a.itemsize and a.strides[0] >= 0 else np.ascontiguousarray(a)
 
 
 def _finish_autocov(c, lag, box, nflat, nbar):

@@ -40,20 +40,12 @@ def lattice_phase_variance(px, ok, alpha: float = 0.01, degree: int = 5) -> np.n
     rows, cols = px.shape[:2]
     out = np.zeros((rows, cols, 2))
     m = np.asarray(ok, bool) & np.all(np.isfinite(px), -1)
-    jj, ii = np.nonzero(m)
-    u = (ii - (cols - 1) / 2) / max(cols - 1, 1)
-    v = (jj - (rows - 1) / 2) / max(rows - 1, 1)
-    pa, pb = np.meshgrid(np.arange(min(degree, cols - 2)), np.arange(min(degree, rows - 2)),
-                         indexing="ij")
-    keep = (pa + pb <= degree).ravel()
-    if not keep.any():
+    qb = _smooth_basis(m, degree)
+    if qb is None:
         return out
-    base = (u[:, None] ** pa.ravel()[keep]) * (v[:, None] ** pb.ravel()[keep])
-    q = base.shape[1]
-    dof = int(m.sum()) - q - 2
+    dof = int(m.sum()) - qb.shape[1] - 2
     if dof < 12:
         return out
-    qb = np.linalg.qr(base)[0]                 # orthonormal basis of the smooth model
     for a in range(2):
         y = px[..., a][m]
         r0 = y - qb @ (qb.T @ y)
@@ -78,6 +70,34 @@ def lattice_phase_variance(px, ok, alpha: float = 0.01, degree: int = 5) -> np.n
             continue
         out[..., a] = max(0.0, 0.5 * (float(beta @ beta) - s2 * float(np.trace(n2i))))
     return out
+
+
+_BASES: dict = {}          # (mask, degree) -> basis: one board's grids share it from image to image
+
+
+def _smooth_basis(m, degree):
+    """Orthonormal basis ``(K, q)`` of the smooth model (monomials ``u^a v^b``, ``a + b ≤
+    degree``, in the normalised indices) on the usable corners ``m (rows, cols)``; None when the
+    grid is too small for any. Cached per mask: the same arrays as computed afresh."""
+    key = (m.shape, m.tobytes(), degree)
+    if key in _BASES:
+        return _BASES[key]
+    rows, cols = m.shape
+    jj, ii = np.nonzero(m)
+    u = (ii - (cols - 1) / 2) / max(cols - 1, 1)
+    v = (jj - (rows - 1) / 2) / max(rows - 1, 1)
+    pa, pb = np.meshgrid(np.arange(min(degree, cols - 2)), np.arange(min(degree, rows - 2)),
+                         indexing="ij")
+    keep = (pa + pb <= degree).ravel()
+    qb = None
+    if keep.any():
+        base = (u[:, None] ** pa.ravel()[keep]) * (v[:, None] ** pb.ravel()[keep])
+        qb = np.linalg.qr(base)[0]
+        qb.flags.writeable = False
+    if len(_BASES) >= 16:
+        _BASES.pop(next(iter(_BASES)))
+    _BASES[key] = qb
+    return qb
 
 
 def _neighbour_correlated(r, mask) -> bool:

@@ -609,20 +609,37 @@ def refine_symmetric(image, pixels, radius, *, sigma_n: float, max_iter: int = 3
     return out
 
 
+_NO_ACOV = np.zeros((0, 0))
+_KERNELS: dict = {}
+
+
+def _native_kernels(presmooth):
+    """The compiled estimator's constants for ``presmooth``: the pre-smoothing taps, the
+    residual kernel and the degrees of freedom's divisor ``2 (Σ ρ²)²`` (computed once; the same
+    values as afresh)."""
+    out = _KERNELS.get(presmooth)
+    if out is None:
+        kern = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
+        ke = residual_kernel(presmooth, "bspline")
+        ka = np.convolve(ke, ke)
+        rho = ka / ka[(len(ka) - 1) // 2]
+        for a in (kern, ke):
+            a.flags.writeable = False
+        out = _KERNELS[presmooth] = (np.ascontiguousarray(kern), ke, float(2.0 * np.sum(rho * rho) ** 2))
+    return out
+
+
 def _refine_native(prep, at_px, c, rad, max_shift, rmax, *, sigma_n, max_iter, tol, presmooth,
                    quadratic, settle, inflate, want_cov, want_influence, acov=None):
     """:func:`refine_symmetric` (B-spline) by the compiled estimator, one call for all corners."""
-    kern = gaussian_kernel(presmooth) if presmooth > 0 else np.ones(1)
-    ke = residual_kernel(presmooth, "bspline")
-    ka = np.convolve(ke, ke)
-    rho = ka / ka[(len(ka) - 1) // 2]
-    ac = np.zeros((0, 0)) if acov is None else np.ascontiguousarray(acov, dtype=np.float64)
+    kern, ke, dof_div = _native_kernels(presmooth)
+    ac = _NO_ACOV if acov is None else np.ascontiguousarray(acov, dtype=np.float64)
     px, ok, sres, dof, cov, infl, org, noise, q = _native.refine_symmetric(
         np.ascontiguousarray(prep.img, dtype=np.float64), np.ascontiguousarray(at_px, dtype=np.float64),
         np.ascontiguousarray(c), np.ascontiguousarray(rad), np.ascontiguousarray(max_shift, dtype=np.float64),
-        np.ascontiguousarray(kern), float(sigma_n), int(max_iter), float(tol), float(settle),
+        kern, float(sigma_n), int(max_iter), float(tol), float(settle),
         bool(quadratic), bool(inflate), bool(want_cov), bool(want_influence), int(rmax),
-        float(2.0 * np.sum(rho * rho) ** 2), ac)
+        dof_div, ac)
     ok = np.asarray(ok, bool)
     if not want_cov:
         nan = np.full(len(c), np.nan)
