@@ -55,11 +55,49 @@ inline double percentile_linear(std::vector<float>& v, double q) {
   return t >= 0.5 ? b - d * (1.0 - t) : a + d * t;     // numpy's _lerp
 }
 
+// percentile_linear(v, q) for q near the top (the 99th): the two order statistics it reads
+// lie, but for a sample that says otherwise (then the full selection), among the values at or
+// above a pivot taken from a strided sample of v, which are selected instead of all of v. The
+// same result (order statistics are values); v is not reordered here, sub is a work buffer
+inline double percentile_linear_top(const std::vector<float>& v, double q, std::vector<float>& sub) {
+  const size_t n = v.size();
+  if (n < 4096) { sub.assign(v.begin(), v.end()); return percentile_linear(sub, q); }
+  const size_t lo = (size_t)std::floor(q / 100.0 * (double)(n - 1));
+  const size_t stride = n / 1024;
+  sub.clear();
+  for (size_t i = 0; i < n; i += stride) sub.push_back(v[i]);
+  // a sample rank ~2.5 % of the sample below the target rank's share (~4 standard deviations
+  // of a random sample's rank; a pivot too high falls back to the full selection)
+  const double share = (double)lo / (double)n;
+  const size_t k = (size_t)std::max(0.0, std::floor((share - 0.025) * (double)sub.size()));
+  std::nth_element(sub.begin(), sub.begin() + k, sub.end());
+  const float pivot = sub[k];
+  size_t below = 0;
+  for (size_t i = 0; i < n; ++i) below += v[i] < pivot;     // NaN-free (gradient magnitudes)
+  if (below > lo) { sub.assign(v.begin(), v.end()); return percentile_linear(sub, q); }
+  sub.resize(n - below + 1);               // + 1: the slot the last value below may take
+  size_t m = 0;
+  for (size_t i = 0; i < n; ++i) {
+    sub[m] = v[i];
+    m += !(v[i] < pivot);
+  }
+  sub.resize(m);
+  // ranks lo, lo + 1 of v are ranks lo - below, lo - below + 1 of sub
+  const double idx = q / 100.0 * (double)(n - 1);
+  const size_t l2 = lo - below;
+  std::nth_element(sub.begin(), sub.begin() + l2, sub.end());
+  const double a = sub[l2];
+  const double bb = (lo + 1 > n - 1) ? a : (double)*std::min_element(sub.begin() + l2 + 1, sub.end());
+  const double t = idx - (double)lo;
+  const double d = bb - a;
+  return t >= 0.5 ? bb - d * (1.0 - t) : a + d * t;      // numpy's _lerp
+}
+
 // work buffers kept between calls (a fresh allocation of this size is page-faulted in every call);
 // released after a call on a region larger than kKeep pixels
 struct Buffers {
   std::vector<double> a, b, c, d;
-  std::vector<float> g, gt, gr;
+  std::vector<float> g, gt, gr, sub;
   std::vector<uint8_t> flat;
 };
 constexpr size_t kKeep = (size_t)4 << 20;
@@ -138,28 +176,35 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
   for (int64_t y = gy0; y <= gy1; ++y) {
     const double* up = b + (y == 0 ? 0 : y - 1) * w;
     const double* dn = b + (y == h - 1 ? h - 1 : y + 1) * w;
-    const double dyd = (y == 0 || y == h - 1) ? 1.0 : 2.0;
+    // numpy's division by the spacing (2 inside, 1 at the border) as the product by its
+    // reciprocal, a power of two: the same value, without a division per pixel
+    const double ydiv = (y == 0 || y == h - 1) ? 1.0 : 0.5;
     const double* r = b + y * w;
     float* gy_row = g.data() + y * w;
     // sqrt of the sum of squares, not hypot (no overflow here; equal after the float cast
     // but for ties at the last bit); the border columns apart, so that the interior vectorises
     auto mag = [](double gx, double gy) { return (float)std::sqrt(gx * gx + gy * gy); };
-    if (gx0 == 0) gy_row[0] = mag(r[1] - r[0], (dn[0] - up[0]) / dyd);
+    if (gx0 == 0) gy_row[0] = mag(r[1] - r[0], (dn[0] - up[0]) * ydiv);
     const int64_t xe = std::min(gx1, w - 2);
     for (int64_t x = std::max<int64_t>(gx0, 1); x <= xe; ++x)
-      gy_row[x] = mag((r[x + 1] - r[x - 1]) / 2.0, (dn[x] - up[x]) / dyd);
-    if (gx1 == w - 1) gy_row[w - 1] = mag(r[w - 1] - r[w - 2], (dn[w - 1] - up[w - 1]) / dyd);
+      gy_row[x] = mag((r[x + 1] - r[x - 1]) * 0.5, (dn[x] - up[x]) * ydiv);
+    if (gx1 == w - 1) gy_row[w - 1] = mag(r[w - 1] - r[w - 2], (dn[w - 1] - up[w - 1]) * ydiv);
   }
   // 3. threshold: a tenth of the region's 99th percentile
   std::vector<float>& gr = buf.gr;
-  gr.clear();
-  for (int64_t y = ry0; y <= ry1; ++y)
+  gr.resize((size_t)((ry1 - ry0 + 1) * (rx1 - rx0 + 1)));
+  size_t ng = 0;
+  for (int64_t y = ry0; y <= ry1; ++y) {       // the region's values in order, without branches
+    const uint8_t* rg = reg + y * rstride;
+    const float* gg = g.data() + y * w;
     for (int64_t x = rx0; x <= rx1; ++x) {
-      const size_t i = (size_t)(y * w + x);
-      if (reg[y * rstride + x]) gr.push_back(g[i]);
+      gr[ng] = gg[x];
+      ng += rg[x] != 0;
     }
+  }
+  gr.resize(ng);
   if (gr.empty()) return;
-  const double thr = 0.1 * (double)(float)percentile_linear(gr, 99.0);
+  const double thr = 0.1 * (double)(float)percentile_linear_top(gr, 99.0, buf.sub);
   // 4. dilation by a (2 near + 1)^2 square (max over the pixels inside the image), rows then
   //    columns; only its comparison with thr is needed
   std::vector<float>& gt = buf.gt;
@@ -176,18 +221,21 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
   // 5. flat pixels: in the region, no strong gradient near, at least ``lag`` inside the array
   std::vector<uint8_t>& flat = buf.flat;
   flat.assign(N, 0);
-  std::vector<float> m((size_t)w);             // the column maxima
+  std::vector<float> mv((size_t)w);            // the column maxima
+  float* __restrict m = mv.data();
   for (int64_t y = std::max(lag, ry0); y <= std::min(h - lag - 1, ry1); ++y) {
-    std::fill(m.begin() + rx0, m.begin() + rx1 + 1, -std::numeric_limits<float>::infinity());
-    const int64_t y1 = std::min(h - 1, y + near);
-    for (int64_t yy = std::max<int64_t>(0, y - near); yy <= y1; ++yy) {
-      const float* r = gt.data() + yy * w;
-      for (int64_t x = rx0; x <= rx1; ++x) m[x] = std::max(m[x], r[x]);
+    const int64_t y1 = std::min(h - 1, y + near), yb = std::max<int64_t>(0, y - near);
+    std::copy(gt.data() + yb * w + rx0, gt.data() + yb * w + rx1 + 1, m + rx0);
+    for (int64_t yy = yb + 1; yy <= y1; ++yy) {
+      const float* __restrict r = gt.data() + yy * w;
+      for (int64_t x = rx0; x <= rx1; ++x) m[x] = r[x] > m[x] ? r[x] : m[x];   // no NaN here
     }
-    for (int64_t x = std::max(lag, rx0); x <= std::min(w - lag - 1, rx1); ++x) {
-      const size_t i = (size_t)(y * w + x);
-      flat[i] = reg[y * rstride + x] && (double)m[x] < thr;
-    }
+    const float thrf = (float)thr;             // m < thr in double <=> m < thrf or m == thrf < thr
+    const bool tie_lt = (double)thrf < thr;
+    const uint8_t* __restrict rg = reg + y * rstride;
+    uint8_t* __restrict fl = flat.data() + y * w;
+    for (int64_t x = std::max(lag, rx0); x <= std::min(w - lag - 1, rx1); ++x)
+      fl[x] = (uint8_t)(rg[x] != 0 && (m[x] < thrf || (tie_lt && m[x] == thrf) ? 1 : 0));
   }
   // 6. box counts and sums of the flat pixels (zero outside the array), rows then columns, as
   //    running sums (exact for counts and for integer-valued images)
@@ -249,7 +297,7 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
   // 7. flat pixels with a quarter of their box flat; residuals from the box mean (in rc); e is
   //    zero elsewhere on the rows the lag products read
   std::vector<double>& e = buf.a;
-  double csum = 0;
+  int64_t csum = 0;               // box counts are integers: their sum is exact in any order
   {
     const int64_t ea = std::max<int64_t>(ry0 - lag, 0), eb = std::min<int64_t>(ry1 + lag, h - 1);
     for (int64_t y = ea; y <= eb; ++y) {
@@ -257,19 +305,28 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
       if (y < ry0 || y > ry1) { std::fill(er, er + w, 0.0); continue; }
       std::fill(er, er + rx0, 0.0);
       std::fill(er + rx1 + 1, er + w, 0.0);
+      // without branches (the same values): keep = flat with a quarter of its box flat
+      const double qbox = 0.25 * (double)(box * box);
+      const double* __restrict fr = f + y * fs;
+      const double* __restrict cr = cnt.data() + y * w;
+      const double* __restrict sr = sum.data() + y * w;
+      uint8_t* __restrict fl = flat.data() + y * w;
+      double* __restrict ee = e.data() + y * w;
+      int64_t nf = 0, cs = 0;
       for (int64_t x = rx0; x <= rx1; ++x) {
-        const size_t i = (size_t)(y * w + x);
-        e[i] = 0.0;
-        if (!flat[i]) continue;
-        if (!(cnt[i] >= 0.25 * (double)(box * box))) { flat[i] = 0; continue; }
-        e[i] = f[y * fs + x] - sum[i] / std::max(cnt[i], 1.0);
-        ++out.nflat;
-        csum += cnt[i];
+        const bool keep = fl[x] && cr[x] >= qbox;
+        const double v = fr[x] - sr[x] / std::max(cr[x], 1.0);
+        ee[x] = keep ? v : 0.0;
+        fl[x] = keep;
+        nf += keep;
+        cs += keep ? (int64_t)cr[x] : 0;
       }
+      out.nflat += nf;
+      csum += cs;
     }
   }
   if (out.nflat == 0) return;
-  out.nbar = csum / (double)out.nflat;
+  out.nbar = (double)csum / (double)out.nflat;
   // 8. mean lag products over the flat pairs, lag by lag over the rows (e is zero off the flat
   //    pixels, so only the count needs the mask); lag -d pairs the same pixels as d
   std::vector<double> ps((size_t)(L * L), 0.0), pc((size_t)(L * L), 0.0);
