@@ -93,6 +93,9 @@ inline double percentile_linear_top(const std::vector<float>& v, double q, std::
   return t >= 0.5 ? bb - d * (1.0 - t) : a + d * t;      // numpy's _lerp
 }
 
+// four doubles (GCC vector: AVX2 or two SSE2 halves, as the clone is compiled), unaligned
+typedef double v4du __attribute__((vector_size(32), aligned(8)));
+
 // work buffers kept between calls (a fresh allocation of this size is page-faulted in every call);
 // released after a call on a region larger than kKeep pixels
 struct Buffers {
@@ -147,11 +150,18 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
     // the interior tap by tap across the row (vectorises; each pixel's sum in tap order)
     const int64_t ia = std::min<int64_t>(kr, w), ib = std::max<int64_t>(w - kr, ia);
     const int64_t xa = std::max(ia, bx0), xb = std::max(std::min(ib, bx1 + 1), xa);
-    std::fill(o + xa, o + xb, 0.0);
-    for (int t = 0; t < nk; ++t) {
-      const double kt = k[t];
-      const double* src = row + (t - kr);
-      for (int64_t x = xa; x < xb; ++x) o[x] += kt * src[x];
+    // four pixels at a time with their 13-tap sums in a register (the sums of a tap-by-tap
+    // accumulation across the row: from 0, tap 0 first)
+    int64_t x = xa;
+    for (; x + 4 <= xb; x += 4) {
+      v4du acc = {0.0, 0.0, 0.0, 0.0};
+      for (int t = 0; t < nk; ++t) acc += k[t] * *(const v4du*)(row + x + (t - kr));
+      *(v4du*)(o + x) = acc;
+    }
+    for (; x < xb; ++x) {
+      double acc = 0.0;
+      for (int t = 0; t < nk; ++t) acc += k[t] * row[x + (t - kr)];
+      o[x] = acc;
     }
     for (int64_t x = bx0; x <= bx1; ++x) {
       if (x >= ia && x < ib) continue;
@@ -161,12 +171,19 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
     }
   }
   for (int64_t y = by0; y <= by1; ++y) {
-    double* acc = bl.data() + y * w;
-    std::fill(acc + bx0, acc + bx1 + 1, 0.0);
-    for (int t = 0; t < nk; ++t) {
-      const double kt = k[t];
-      const double* src = tmp.data() + reflect101(y + t - kr, h) * w;
-      for (int64_t x = bx0; x <= bx1; ++x) acc[x] += kt * src[x];
+    double* out_row = bl.data() + y * w;
+    const double* src[nk];
+    for (int t = 0; t < nk; ++t) src[t] = tmp.data() + reflect101(y + t - kr, h) * w;
+    int64_t x = bx0;                   // four pixels at a time, tap sums in a register (as above)
+    for (; x + 4 <= bx1 + 1; x += 4) {
+      v4du acc = {0.0, 0.0, 0.0, 0.0};
+      for (int t = 0; t < nk; ++t) acc += k[t] * *(const v4du*)(src[t] + x);
+      *(v4du*)(out_row + x) = acc;
+    }
+    for (; x <= bx1; ++x) {
+      double acc = 0.0;
+      for (int t = 0; t < nk; ++t) acc += k[t] * src[t][x];
+      out_row[x] = acc;
     }
   }
   // 2. gradient magnitude (numpy.gradient: central differences, one-sided at the border), float32
@@ -327,42 +344,49 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
   }
   if (out.nflat == 0) return;
   out.nbar = (double)csum / (double)out.nflat;
-  // 8. mean lag products over the flat pairs, lag by lag over the rows (e is zero off the flat
-  //    pixels, so only the count needs the mask); lag -d pairs the same pixels as d
+  // 8. mean lag products over the flat pairs, over the rows and, within a row, lag by lag (the
+  //    rows a row pairs with stay in the L1 cache; each lag's sum runs over the rows in the same
+  //    order as lag by lag over all rows: the same sums); e is zero off the flat pixels, so only
+  //    the count needs the mask; lag -d pairs the same pixels as d
   std::vector<double> ps((size_t)(L * L), 0.0), pc((size_t)(L * L), 0.0);
   // each row's span of flat pixels (e and flat are zero outside it: the sums need no more)
   std::vector<int64_t> xs0((size_t)h, 0), xs1((size_t)h, -1);
   for (int64_t y = std::max(lag, ry0); y <= std::min(h - lag - 1, ry1); ++y) {   // flat: in the box
     const uint8_t* fr = flat.data() + y * w;
-    int64_t a = w, b = -1;
-    for (int64_t x = rx0; x <= rx1; ++x)
-      if (fr[x]) { a = std::min(a, x); b = x; }
-    xs0[y] = a;
-    xs1[y] = b;
+    int64_t a = rx0, b = rx1;
+    while (a <= rx1 && !fr[a]) ++a;
+    while (b >= a && !fr[b]) --b;
+    xs0[y] = a <= rx1 ? a : w;
+    xs1[y] = a <= rx1 ? b : -1;
   }
-  for (int64_t dy = 0; dy <= lag; ++dy)
-    for (int64_t dx = -lag; dx <= lag; ++dx) {
-      if (dy == 0 && dx < 0) continue;
-      double sp = 0, cp = 0;
-      for (int64_t y = lag; y < h - lag; ++y) {
-        const double* e0 = e.data() + y * w;
+  for (int64_t y = lag; y < h - lag; ++y) {
+    const int64_t xa = xs0[y], xb = xs1[y] + 1;
+    if (xb <= xa) continue;
+    const double* e0 = e.data() + y * w;
+    const uint8_t* f0 = flat.data() + y * w;
+    for (int64_t dy = 0; dy <= lag; ++dy)
+      for (int64_t dx = -lag; dx <= lag; ++dx) {
+        if (dy == 0 && dx < 0) continue;
         const double* e1 = e.data() + (y + dy) * w + dx;
-        const uint8_t* f0 = flat.data() + y * w;
         const uint8_t* f1 = flat.data() + (y + dy) * w + dx;
-        const int64_t xa = xs0[y], xb = xs1[y] + 1;
-        if (xb <= xa) continue;
         double s4[4] = {0, 0, 0, 0};
         int64_t x = xa;
         for (; x + 4 <= xb; x += 4)
           for (int q = 0; q < 4; ++q) s4[q] += e0[x + q] * e1[x + q];
         for (; x < xb; ++x) s4[0] += e0[x] * e1[x];
-        int64_t c = 0;
+        int32_t c = 0;                     // at most a row's width
         for (x = xa; x < xb; ++x) c += f0[x] & f1[x];
-        sp += (s4[0] + s4[1]) + (s4[2] + s4[3]);
-        cp += (double)c;
+        const size_t li = (size_t)((dy + lag) * L + (dx + lag));
+        ps[li] += (s4[0] + s4[1]) + (s4[2] + s4[3]);
+        pc[li] += (double)c;
       }
-      ps[(dy + lag) * L + (dx + lag)] = ps[(-dy + lag) * L + (-dx + lag)] = sp;
-      pc[(dy + lag) * L + (dx + lag)] = pc[(-dy + lag) * L + (-dx + lag)] = cp;
+  }
+  for (int64_t dy = 0; dy <= lag; ++dy)            // lag -d: the same pairs as d
+    for (int64_t dx = -lag; dx <= lag; ++dx) {
+      if (dy == 0 && dx < 0) continue;
+      const size_t li = (size_t)((dy + lag) * L + (dx + lag)), lm = (size_t)((-dy + lag) * L + (-dx + lag));
+      ps[lm] = ps[li];
+      pc[lm] = pc[li];
     }
   for (size_t i = 0; i < (size_t)(L * L); ++i)
     out.c[i] = pc[i] > 0 ? ps[i] / pc[i] : std::numeric_limits<double>::quiet_NaN();
