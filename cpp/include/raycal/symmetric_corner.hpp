@@ -660,6 +660,48 @@ class Refiner {
     _mm256_storeu_pd(state + 40, hh2); _mm256_storeu_pd(state + 44, hh3);
   }
 
+  // the influence values u_a = sum_d minv[a, d] b_d (a = 0, 1) of row y, columns [xlo, xhi], of an
+  // 8-channel patch (pixel-major) into u0, u1 (side x side): four pixels at a time, their
+  // channels transposed into lanes; each pixel's sum in channel order from 0, as the scalar
+  // loop forms it (the same values)
+  static __attribute__((target("avx2,fma"))) void influence_row_avx2(const double* A, int64_t side, int64_t y,
+                                                                    int64_t xlo, int64_t xhi,
+                                                                    const double* minv, double* u0,
+                                                                    double* u1) {
+    int64_t x = xlo;
+    for (; x + 4 <= xhi + 1; x += 4) {
+      const double* b = A + (y * side + x) * 8;
+      __m256d c[8];
+      for (int h = 0; h < 2; ++h) {       // channels 4h .. 4h + 3 of the four pixels
+        const __m256d p0 = _mm256_loadu_pd(b + 4 * h), p1 = _mm256_loadu_pd(b + 8 + 4 * h);
+        const __m256d p2 = _mm256_loadu_pd(b + 16 + 4 * h), p3 = _mm256_loadu_pd(b + 24 + 4 * h);
+        const __m256d t0 = _mm256_unpacklo_pd(p0, p1), t1 = _mm256_unpackhi_pd(p0, p1);
+        const __m256d t2 = _mm256_unpacklo_pd(p2, p3), t3 = _mm256_unpackhi_pd(p2, p3);
+        c[4 * h + 0] = _mm256_permute2f128_pd(t0, t2, 0x20);
+        c[4 * h + 1] = _mm256_permute2f128_pd(t1, t3, 0x20);
+        c[4 * h + 2] = _mm256_permute2f128_pd(t0, t2, 0x31);
+        c[4 * h + 3] = _mm256_permute2f128_pd(t1, t3, 0x31);
+      }
+      __m256d s0 = _mm256_setzero_pd(), s1 = _mm256_setzero_pd();
+      for (int d = 0; d < 8; ++d) {
+        s0 = _mm256_fmadd_pd(_mm256_set1_pd(minv[d]), c[d], s0);
+        s1 = _mm256_fmadd_pd(_mm256_set1_pd(minv[8 + d]), c[d], s1);
+      }
+      _mm256_storeu_pd(u0 + y * side + x, s0);
+      _mm256_storeu_pd(u1 + y * side + x, s1);
+    }
+    for (; x <= xhi; ++x) {
+      const double* b = A + (y * side + x) * 8;
+      double s0 = 0, s1 = 0;
+      for (int d = 0; d < 8; ++d) {
+        s0 = std::fma(minv[d], b[d], s0);
+        s1 = std::fma(minv[8 + d], b[d], s1);
+      }
+      u0[y * side + x] = s0;
+      u1[y * side + x] = s1;
+    }
+  }
+
   // the 8x8 sum from outer8_rows_avx2's accumulators
   static void outer8_finish(const double* state, double* out) {
     for (int a = 0; a < 4; ++a)
@@ -861,6 +903,9 @@ class Refiner {
           }
         }
         if (fused) {              // the row's influence values and outer-product terms
+#ifdef RAYCAL_SYMCORNER_AVX2
+          if (u) influence_row_avx2(A_.data(), side, y, xlo, xhi, minv, u, u + npatch);
+#else
           if (u)
             for (int a = 0; a < 2; ++a)
               for (int64_t x = xlo; x <= xhi; ++x) {
@@ -869,6 +914,7 @@ class Refiner {
                 for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
                 u[a * npatch + y * side + x] = s;
               }
+#endif
 #ifdef RAYCAL_SYMCORNER_AVX2
           outer8_rows_avx2(A_.data(), side, y, y, xlo, xhi, ostate);
 #endif
