@@ -47,6 +47,7 @@ Partial boards (``partial=True``)
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import cv2
@@ -103,6 +104,29 @@ _FIND_MAX = 2048
 #: that fails costs it seconds at 1024×768 (quads linked at every dilation), a quarter of that
 #: on the half-size copy, whereas a search that succeeds costs milliseconds at either size
 _CLASSIC_CHECK = 720
+
+
+class _Work(threading.local):
+    """Per-thread work buffers for the board window's full-size float arrays (the window as
+    float, its smoothing, the B-spline values): fresh arrays of this size are page-faulted in by
+    every detection (~10 % of one on the OpenCV sample images). Views of one flat buffer per
+    name, grown as needed; windows above ``_WORK_MAX`` pixels get new arrays (no memory held)."""
+
+    def __init__(self):
+        self.flat = {}
+
+    def get(self, name, shape, dtype=np.float64):
+        n = int(np.prod(shape))
+        if n > _WORK_MAX:
+            return np.empty(shape, dtype)
+        b = self.flat.get(name)
+        if b is None or b.size < n or b.dtype != dtype:
+            b = self.flat[name] = np.empty(n, dtype)
+        return b[:n].reshape(shape)
+
+
+_WORK_MAX = 1 << 20
+_work = _Work()
 
 
 def _find_scale(shape) -> int:
@@ -552,9 +576,12 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
             x0, y0, x1, y1 = board_window(gray.shape, g)
             o = np.array([x0, y0], np.float64)
             gray_w = gray[y0:y1, x0:x1]
-            gray_f = gray_w.astype(np.float64)
+            # the window's float arrays in this thread's work buffers (none outlives the call)
+            gray_f = _work.get("f", gray_w.shape)
+            gray_f[...] = gray_w
             sigma_n = noise_sigma(gray_w)
-            prep = prepare(gray_f)
+            prep = prepare(gray_f, out=_work.get("s", gray_w.shape),
+                           at_out=_work.get("a", gray_w.shape))
             g = g - o
             px, cov, ok = refine_grid(gray_f, g, sigma_n, prep=prep)
             if ok.mean() < min_fraction or ok.sum() < 4:

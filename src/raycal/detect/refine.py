@@ -182,14 +182,27 @@ def gaussian_kernel(sigma: float) -> np.ndarray:
     return k / k.sum()
 
 
-def smooth(img: np.ndarray, sigma: float) -> np.ndarray:
-    """Separable Gaussian smoothing with replicated borders."""
+def smooth(img: np.ndarray, sigma: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Separable Gaussian smoothing with replicated borders; ``out``: a float64 array of the
+    image's shape to write it into (a work buffer; default a new array)."""
     if sigma <= 0:
         return np.asarray(img, dtype=np.float64)
     import cv2
     k = gaussian_kernel(sigma)
-    return cv2.sepFilter2D(np.asarray(img, dtype=np.float64), cv2.CV_64F, k, k,
-                           borderType=cv2.BORDER_REPLICATE)
+    return _filter_into(np.asarray(img, dtype=np.float64), k, out)
+
+
+def _filter_into(img, k, out):
+    """``cv2.sepFilter2D(img, CV_64F, k, k)`` with replicated borders, into ``out`` when it is
+    a float64 array of ``img``'s shape (OpenCV then writes in place: the same values)."""
+    import cv2
+    if out is not None and out.shape == img.shape and out.dtype == np.float64 and out.flags.c_contiguous:
+        res = cv2.sepFilter2D(img, cv2.CV_64F, k, k, dst=out, borderType=cv2.BORDER_REPLICATE)
+        if res is out or np.shares_memory(res, out):
+            return out
+        out[...] = res
+        return out
+    return cv2.sepFilter2D(img, cv2.CV_64F, k, k, borderType=cv2.BORDER_REPLICATE)
 
 
 class Prepared:
@@ -197,10 +210,11 @@ class Prepared:
     (``np.gradient``) ``gx``, ``gy`` are computed on first use (bicubic sampling derives them from
     its own taps and needs them only at the border)."""
 
-    def __init__(self, img, gx=None, gy=None, presmooth: float = 0.7):
+    def __init__(self, img, gx=None, gy=None, presmooth: float = 0.7, at_out=None):
         self.img = img
         self._g = (gx, gy) if gx is not None and gy is not None else None
         self.presmooth = float(presmooth)
+        self._at_out = at_out          # a work buffer for at_pixels (None: a new array)
 
     def _grad(self):
         if self._g is None:
@@ -213,9 +227,7 @@ class Prepared:
         """The cubic B-spline with coefficients ``img`` at the integer pixels (the stencil
         1/6, 2/3, 1/6 in x and y; replicated border)."""
         if getattr(self, "_at", None) is None:
-            import cv2
-            self._at = cv2.sepFilter2D(self.img, cv2.CV_64F, _BS_SELF, _BS_SELF,
-                                       borderType=cv2.BORDER_REPLICATE)
+            self._at = _filter_into(self.img, _BS_SELF, getattr(self, "_at_out", None))
         return self._at
 
     @property
@@ -227,8 +239,13 @@ class Prepared:
         return self._grad()[1]
 
 
-def prepare(image, presmooth: float = 0.7) -> Prepared:
-    return Prepared(smooth(np.asarray(image, dtype=np.float64), presmooth), presmooth=presmooth)
+def prepare(image, presmooth: float = 0.7, out=None, at_out=None) -> Prepared:
+    """The image smoothed for :func:`refine_symmetric`; ``out``, ``at_out``: float64 work
+    buffers of the image's shape for the smoothed image and its B-spline values at the pixels
+    (a caller that refines many images reuses them instead of faulting in new pages; the
+    values are the same)."""
+    return Prepared(smooth(np.asarray(image, dtype=np.float64), presmooth, out=out),
+                    presmooth=presmooth, at_out=at_out)
 
 
 def _sample(prep, x, y, cubic, interior=False, bspline=False):
