@@ -300,6 +300,30 @@ class Refiner {
   static inline __attribute__((target("avx2,fma"), always_inline)) void store_lanes(
       int k, int K, __m256d wt, __m256d r, const __m256d* jac, __m256d pxc, __m256d pyc,
       __m256d x0, __m256d y0, const __m256d* wx, const __m256d* wy, Eval& e) {
+    if (k + 4 <= K) {   // a whole block: vector stores (the same values; pixel indices and tap
+                        // origins are exact non-negative integers: converted through 2^52)
+      const __m256d magic = _mm256_set1_pd(4503599627370496.0);
+      const __m256i mbits = _mm256_castpd_si256(magic);
+#define RAYCAL_TO_I64(v, dst) \
+  _mm256_storeu_si256((__m256i*)(dst), _mm256_sub_epi64(_mm256_castpd_si256(_mm256_add_pd((v), magic)), mbits))
+      _mm256_storeu_pd(e.wt.data() + k, wt);
+      _mm256_storeu_pd(e.r.data() + k, r);
+      RAYCAL_TO_I64(pxc, e.pxi.data() + k); RAYCAL_TO_I64(pyc, e.pyi.data() + k);
+      RAYCAL_TO_I64(x0, e.qx0.data() + k); RAYCAL_TO_I64(y0, e.qy0.data() + k);
+#undef RAYCAL_TO_I64
+      for (int a = 0; a < NP; ++a) _mm256_storeu_pd(e.jac.data() + (size_t)a * K + k, jac[a]);
+      for (int q = 0; q < 2; ++q) {      // the taps of each pixel together: a 4x4 transpose
+        const __m256d* v = q == 0 ? wx : wy;
+        double* dst = (q == 0 ? e.wx.data() : e.wy.data()) + 4 * (size_t)k;
+        const __m256d t0 = _mm256_unpacklo_pd(v[0], v[1]), t1 = _mm256_unpackhi_pd(v[0], v[1]);
+        const __m256d t2 = _mm256_unpacklo_pd(v[2], v[3]), t3 = _mm256_unpackhi_pd(v[2], v[3]);
+        _mm256_storeu_pd(dst, _mm256_permute2f128_pd(t0, t2, 0x20));
+        _mm256_storeu_pd(dst + 4, _mm256_permute2f128_pd(t1, t3, 0x20));
+        _mm256_storeu_pd(dst + 8, _mm256_permute2f128_pd(t0, t2, 0x31));
+        _mm256_storeu_pd(dst + 12, _mm256_permute2f128_pd(t1, t3, 0x31));
+      }
+      return;
+    }
     alignas(32) double l[20 + 2 * NP];
     _mm256_store_pd(l, wt); _mm256_store_pd(l + 4, r);
     _mm256_store_pd(l + 8, pxc); _mm256_store_pd(l + 12, pyc);
