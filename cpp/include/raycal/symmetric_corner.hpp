@@ -1000,6 +1000,27 @@ class Refiner {
     double sks = 0;
     for (int a = 0; a < 3; ++a)
       for (int b = 0; b < 3; ++b) sks += selfw[a] * RAYCAL_KF(a - b) * selfw[b];
+    // the K(d) values the sums below read depend on the pixel only through its offset from the
+    // partner's tap origin, pxi - qx0 (pyi - qy0): tabulated per offset over the range present
+    // (the same values, without the clamped index arithmetic per term)
+    int64_t dxlo = 0, dxhi = -1, dylo = 0, dyhi = -1;
+    for (int k = 0; k < K; ++k) {
+      if (e.wt[k] == 0.0) continue;
+      const int64_t dx = e.pxi[k] - e.qx0[k], dy = e.pyi[k] - e.qy0[k];
+      if (dxhi < dxlo) { dxlo = dxhi = dx; dylo = dyhi = dy; continue; }
+      dxlo = std::min(dxlo, dx); dxhi = std::max(dxhi, dx);
+      dylo = std::min(dylo, dy); dyhi = std::max(dyhi, dy);
+    }
+    std::vector<double>& ktx = ktx_;
+    std::vector<double>& kty = kty_;
+    ktx.resize((size_t)(12 * std::max<int64_t>(dxhi - dxlo + 1, 0)));
+    kty.resize((size_t)(12 * std::max<int64_t>(dyhi - dylo + 1, 0)));
+    for (int64_t d = dxlo; d <= dxhi; ++d)
+      for (int a = 0; a < 3; ++a)
+        for (int i = 0; i < 4; ++i) ktx[(size_t)(12 * (d - dxlo) + 4 * a + i)] = RAYCAL_KF(d + (a - 1) - offs[i]);
+    for (int64_t d = dylo; d <= dyhi; ++d)
+      for (int a = 0; a < 3; ++a)
+        for (int i = 0; i < 4; ++i) kty[(size_t)(12 * (d - dylo) + 4 * a + i)] = RAYCAL_KF(d + (a - 1) - offs[i]);
     double ewt = 0, ewr = 0, sw = 0, sw2 = 0;
     for (int k = 0; k < K; ++k) {
       const double wt = e.wt[k];
@@ -1008,6 +1029,8 @@ class Refiner {
       if (wt == 0.0) continue;
       const double* wx = e.wx.data() + 4 * k;
       const double* wy = e.wy.data() + 4 * k;
+      const double* tx = ktx.data() + 12 * (e.pxi[k] - e.qx0[k] - dxlo);
+      const double* ty = kty.data() + 12 * (e.pyi[k] - e.qy0[k] - dylo);
       double sx = 0, sy = 0;
       for (int i = 0; i < 4; ++i) {
         sx += kmat[i][i] * wx[i] * wx[i];
@@ -1021,8 +1044,8 @@ class Refiner {
       for (int a = 0; a < 3; ++a) {
         double sxa = 0, sya = 0;
         for (int i = 0; i < 4; ++i) {
-          sxa += wx[i] * RAYCAL_KF(e.pxi[k] + (a - 1) - e.qx0[k] - offs[i]);
-          sya += wy[i] * RAYCAL_KF(e.pyi[k] + (a - 1) - e.qy0[k] - offs[i]);
+          sxa += wx[i] * tx[4 * a + i];
+          sya += wy[i] * ty[4 * a + i];
         }
         cx += selfw[a] * sxa;
         cy += selfw[a] * sya;
@@ -1062,7 +1085,7 @@ class Refiner {
   bool avx2_ = false;
   int64_t box_[4] = {0, -1, 0, -1};
   int64_t sc_box_[4] = {0, -1, 0, -1};
-  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_, U_;
+  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_, U_, ktx_, kty_;
   Eval ev_;
 };
 
