@@ -601,21 +601,26 @@ class Refiner {
         base[1] = std::nearbyint(c[1]);
       }
     }
-    if (o_.want_cov) {            // the per-pixel quantities are kept for the covariance
-      // the normal matrix from the same pass where it is vectorised (the iteration's sums, in
-      // its order), else from the stored quantities
-      if (!evaluate_any(c, base, quad, rad, ev_, mm, g)) normal(ev_, np, mm, g);
-    } else {                      // only the normal matrix: the same sums, four pixels at a time
-      accumulate_any(c, base, quad, rad, mm, g);
-    }
-    for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
-    for (int i = 0; i < np; ++i)
-      for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j];
-    // the Jacobi test only where the cheap bound (tenfold margin) does not already pass
-    const bool cond = condbound::surely_below(mn, np, 1e9) || sym_cond_ok(mn, np);
-    bool ok = (converged || last < o_.settle) && cond &&
-              std::max(std::fabs(c[0] - c0[0]), std::fabs(c[1] - c0[1])) <= max_shift;
-    ok = ok && c[0] >= 0 && c[0] <= im_.w - 1 && c[1] >= 0 && c[1] <= im_.h - 1;
+    // the verdict's parts that do not need the final normal matrix
+    const bool settled = (converged || last < o_.settle) &&
+                         std::max(std::fabs(c[0] - c0[0]), std::fabs(c[1] - c0[1])) <= max_shift &&
+                         c[0] >= 0 && c[0] <= im_.w - 1 && c[1] >= 0 && c[1] <= im_.h - 1;
+    bool cond = false;
+    if (o_.want_cov || settled) {
+      if (o_.want_cov) {          // the per-pixel quantities are kept for the covariance
+        // the normal matrix from the same pass where it is vectorised (the iteration's sums, in
+        // its order), else from the stored quantities
+        if (!evaluate_any(c, base, quad, rad, ev_, mm, g)) normal(ev_, np, mm, g);
+      } else {                    // only the normal matrix: the same sums, four pixels at a time
+        accumulate_any(c, base, quad, rad, mm, g);
+      }
+      for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
+      for (int i = 0; i < np; ++i)
+        for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j];
+      // the Jacobi test only where the cheap bound (tenfold margin) does not already pass
+      cond = condbound::surely_below(mn, np, 1e9) || sym_cond_ok(mn, np);
+    }   // else (no covariance wanted, the corner fails anyway): no final pass
+    const bool ok = settled && cond;
     res.c[0] = c[0];
     res.c[1] = c[1];
     res.ok = ok;

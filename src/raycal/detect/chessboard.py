@@ -212,20 +212,24 @@ def grid_is_consistent(g, max_turn_deg: float = 60.0, max_ratio: float = 2.5) ->
     ``max_turn_deg`` and change length by less than ``max_ratio`` (wrong orderings jump or fold back,
     while even strong fisheye or mirror distortion bends a row by well under 60° per square)."""
     cr = _cell_cross(g)
-    if not (np.all(cr > 0) or np.all(cr < 0)):
+    if not ((cr > 0).all() or (cr < 0).all()):
         return False
     cmin = np.cos(np.radians(max_turn_deg))
     for axis in (0, 1):
-        gg = np.moveaxis(g, axis, 0)
-        st = gg[1:] - gg[:-1]
-        ln = np.linalg.norm(st, axis=-1)
-        if np.any(ln <= 1e-6):
+        # steps along the axis and their lengths (np.linalg.norm's sqrt of the sum of squares)
+        st = g[1:] - g[:-1] if axis == 0 else g[:, 1:] - g[:, :-1]
+        sx, sy = st[..., 0], st[..., 1]
+        ln = np.sqrt(sx * sx + sy * sy)
+        if (ln <= 1e-6).any():
             return False
-        if gg.shape[0] < 3:
+        if g.shape[axis] < 3:
             continue
-        cos = np.sum(st[1:] * st[:-1], -1) / (ln[1:] * ln[:-1])
-        ratio = ln[1:] / ln[:-1]
-        if np.any(cos < cmin) or np.any(ratio > max_ratio) or np.any(ratio < 1.0 / max_ratio):
+        a, b = (slice(1, None), slice(None, -1))
+        cut = (a, b) if axis == 0 else ((slice(None), a), (slice(None), b))
+        i1, i0 = cut
+        cos = (sx[i1] * sx[i0] + sy[i1] * sy[i0]) / (ln[i1] * ln[i0])
+        ratio = ln[i1] / ln[i0]
+        if (cos < cmin).any() or (ratio > max_ratio).any() or (ratio < 1.0 / max_ratio).any():
             return False
     return True
 
@@ -243,7 +247,9 @@ def square_parity(gray, g) -> tuple[int, float]:
     p = (centres + t * (corners - centres)).reshape((8,) + centres.shape)
     x = np.clip(np.round(p[..., 0]).astype(int), 0, gray.shape[1] - 1)
     y = np.clip(np.round(p[..., 1]).astype(int), 0, gray.shape[0] - 1)
-    v = np.median(gray[y, x].astype(np.float64), 0)
+    # the median of the eight samples (np.median's mean of the middle two of the sorted values)
+    srt = np.sort(gray[y, x].astype(np.float64), 0)
+    v = (srt[3] + srt[4]) / 2.0
     i, j = np.mgrid[0:v.shape[0], 0:v.shape[1]]
     sgn = np.where((i + j) % 2 == 0, 1.0, -1.0)
     # difference "odd minus even" for horizontally and vertically adjacent pairs
@@ -473,6 +479,11 @@ def _line_geometry(g):
     return t, kn
 
 
+def _side_row(a, side, j):
+    """Row ``j`` of ``np.rot90(a, side, axes=(0, 1))`` (the grid seen from its side ``side``)."""
+    return (a[j], a[:, -1 - j], a[-1 - j, ::-1], a[::-1, j])[side]
+
+
 def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float = 12.0,
                  prep=None) -> bool:
     """Does the board continue beyond the grid? For each of the four sides, extrapolate the row of
@@ -485,22 +496,22 @@ def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float
     # the four sides' probes are refined in one batch (corners are independent in the estimator)
     preds, rads, shifts, sides, need = [], [], [], [], []
     for side in range(4):
-        g = np.rot90(px, side, axes=(0, 1))
-        o = np.rot90(ok, side)
-        s_ = np.rot90(sp, side)
-        if g.shape[0] < 2:
+        # rows 0 and 1 of the grid turned by side × 90° (np.rot90), by slicing
+        if (rows if side % 2 == 0 else cols) < 2:
             continue
-        good = o[0] & o[1]
+        o0, o1 = _side_row(ok, side, 0), _side_row(ok, side, 1)
+        good = o0 & o1
         if good.sum() < 2:
             continue
-        pred = 2 * g[0][good] - g[1][good]
-        rad = np.clip(window * s_[0][good], 2.0, max_radius)
+        pred = 2 * _side_row(px, side, 0)[good] - _side_row(px, side, 1)[good]
+        s0 = _side_row(sp, side, 0)[good]
+        rad = np.clip(window * s0, 2.0, max_radius)
         inside = (pred[:, 0] > 2) & (pred[:, 0] < w - 3) & (pred[:, 1] > 2) & (pred[:, 1] < h - 3)
         if inside.sum() < 2:
             continue
         preds.append(pred[inside])
         rads.append(rad[inside])
-        shifts.append(np.full(int(inside.sum()), float(max(0.25 * s_[0][good].min(), 1.0))))
+        shifts.append(np.full(int(inside.sum()), float(max(0.25 * s0.min(), 1.0))))
         sides.append(np.full(int(inside.sum()), len(need)))
         need.append(0.5 * good.sum())
     if not preds:
