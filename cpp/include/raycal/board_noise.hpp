@@ -252,7 +252,7 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
     const uint8_t* __restrict rg = reg + y * rstride;
     uint8_t* __restrict fl = flat.data() + y * w;
     for (int64_t x = std::max(lag, rx0); x <= std::min(w - lag - 1, rx1); ++x)
-      fl[x] = (uint8_t)(rg[x] != 0 && (m[x] < thrf || (tie_lt && m[x] == thrf) ? 1 : 0));
+      fl[x] = (uint8_t)((rg[x] != 0) & ((m[x] < thrf) | (tie_lt & (m[x] == thrf))));
   }
   // 6. box counts and sums of the flat pixels (zero outside the array), rows then columns, as
   //    running sums (exact for counts and for integer-valued images)
@@ -369,13 +369,22 @@ inline __attribute__((always_inline)) void flat_noise_body(const double* f, int6
         if (dy == 0 && dx < 0) continue;
         const double* e1 = e.data() + (y + dy) * w + dx;
         const uint8_t* f1 = flat.data() + (y + dy) * w + dx;
-        double s4[4] = {0, 0, 0, 0};
+        // four lanes (lane q: the pixels xa + q + 4 i in order), the rest on lane 0
+        v4du acc = {0.0, 0.0, 0.0, 0.0};
         int64_t x = xa;
-        for (; x + 4 <= xb; x += 4)
-          for (int q = 0; q < 4; ++q) s4[q] += e0[x + q] * e1[x + q];
+        for (; x + 4 <= xb; x += 4) acc += *(const v4du*)(e0 + x) * *(const v4du*)(e1 + x);
+        double s4[4] = {acc[0], acc[1], acc[2], acc[3]};
         for (; x < xb; ++x) s4[0] += e0[x] * e1[x];
-        int32_t c = 0;                     // at most a row's width
-        for (x = xa; x < xb; ++x) c += f0[x] & f1[x];
+        // the pairs both flat: the flags are 0/1 bytes, so eight at a time the byte sum of their
+        // AND is its product with 0x0101.. shifted down (exact counts)
+        int64_t c = 0;
+        for (x = xa; x + 8 <= xb; x += 8) {
+          uint64_t w0, w1;
+          __builtin_memcpy(&w0, f0 + x, 8);
+          __builtin_memcpy(&w1, f1 + x, 8);
+          c += (int64_t)(((w0 & w1) * 0x0101010101010101ULL) >> 56);
+        }
+        for (; x < xb; ++x) c += f0[x] & f1[x];
         const size_t li = (size_t)((dy + lag) * L + (dx + lag));
         ps[li] += (s4[0] + s4[1]) + (s4[2] + s4[3]);
         pc[li] += (double)c;
