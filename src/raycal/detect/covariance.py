@@ -251,14 +251,14 @@ def _combine(noise, q, sigma_res, acov, lag, presmooth, dof, pool, kernel):
     """:func:`corner_covariance` from its noise and white terms ``(N, 2, 2)``."""
     from .refine import residual_kernel
     # a truncated autocovariance need not be positive definite: fall back to its lag-0 term
-    ev = np.linalg.eigvalsh(np.where(np.isfinite(noise), noise, 0.0))
-    bad = ~(ev[:, 0] > 0)
+    bad = ~_surely_pd(noise)
+    if bad.any():                       # the eigenvalue test where the cheap one is not sure
+        ev = np.linalg.eigvalsh(np.where(np.isfinite(noise[bad]), noise[bad], 0.0))
+        bad[bad] = ~(ev[:, 0] > 0)
     noise[bad] = acov[lag, lag] * q[bad]
     k = residual_kernel(presmooth) if kernel is None else np.asarray(kernel, dtype=np.float64)
-    k2 = np.convolve(k, k)
-    r2 = (len(k2) - 1) // 2
-    kk = np.array([k2[r2 + d] if abs(d) <= r2 else 0.0 for d in range(-lag, lag + 1)])
-    s2n = float(np.sum(acov * np.outer(kk, kk)) / (k2[r2] ** 2))
+    kk, k20 = _lag_weights(k, lag)
+    s2n = float(np.sum(acov * np.outer(kk, kk)) / (k20 ** 2))
     # misfit: the excess of σ̂² over the noise's level beyond two standard errors of chance
     # (σ̂² ~ σ̂_n² χ²_ν / ν has the standard deviation σ̂_n² √(2/ν))
     chance = 0.0 if dof is None else 2.0 * s2n * np.sqrt(2.0 / np.maximum(np.asarray(dof, float), 1.0))
@@ -268,6 +268,35 @@ def _combine(noise, q, sigma_res, acov, lag, presmooth, dof, pool, kernel):
         # misfit that moves a corner (aliasing, JPEG, defocus) is a property of the imaging
         excess = np.full_like(excess, np.nanmedian(excess))
     return noise + excess[:, None, None] * q
+
+
+def _surely_pd(m):
+    """``(N,)`` bool: 2×2 symmetric matrices ``m (N, 2, 2)`` (lower triangle, as eigvalsh
+    reads them) that are positive definite with a margin no rounding of an eigenvalue solver
+    can cross: ``a > 0`` and ``a d − c² > 10⁻⁶ (a + d)²`` give ``λ_min > 10⁻⁶ (a + d)``.
+    False for the rest (NaN included), which need the eigenvalue test."""
+    a, c, d = m[:, 0, 0], m[:, 1, 0], m[:, 1, 1]
+    with np.errstate(invalid="ignore"):
+        return (a > 0) & (a * d - c * c > 1e-6 * (a + d) ** 2)
+
+
+_LAG_W: dict = {}
+
+
+def _lag_weights(k, lag):
+    """The residual kernel's autocorrelation ``K(d)`` at lags ``-lag..lag`` (zero beyond its
+    reach) and ``K(0)``, for :func:`_combine` (cached per kernel and lag: the same values)."""
+    key = (k.tobytes(), lag)
+    out = _LAG_W.get(key)
+    if out is None:
+        k2 = np.convolve(k, k)
+        r2 = (len(k2) - 1) // 2
+        kk = np.array([k2[r2 + d] if abs(d) <= r2 else 0.0 for d in range(-lag, lag + 1)])
+        kk.flags.writeable = False
+        if len(_LAG_W) >= 16:
+            _LAG_W.pop(next(iter(_LAG_W)))
+        out = _LAG_W[key] = (kk, float(k2[r2]))
+    return out
 
 
 def structure_tensor(gx: np.ndarray, gy: np.ndarray, w: np.ndarray) -> np.ndarray:
