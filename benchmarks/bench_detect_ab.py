@@ -3,8 +3,8 @@
 package beside this one, and both are interleaved per image with OpenCV classic + cornerSubPix and
 SB on the OpenCV sample left*.jpg (9×6), one thread, best of --repeats CPU time per image, mean
 over the images; the two trees' corners (ids, positions) and covariances are asserted equal to
-1e-12 relative. Prints the ratios (BENCHMARKS.md "Detection speed (issue 17, third round)" and
-"(issue 17, fourth round)")."""
+1e-12 relative. Prints the ratios (BENCHMARKS.md "Detection speed (issue 17, third round)",
+"(issue 17, fourth round)" and "(issue 17, fifth round)")."""
 from __future__ import annotations
 
 import argparse
