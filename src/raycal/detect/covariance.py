@@ -294,7 +294,10 @@ def _lag_weights(k, lag):
         kk = np.array([k2[r2 + d] if abs(d) <= r2 else 0.0 for d in range(-lag, lag + 1)])
         kk.flags.writeable = False
         if len(_LAG_W) >= 16:
-            _LAG_W.pop(next(iter(_LAG_W)))
+            try:                    # the oldest entry (another thread may change the dict)
+                _LAG_W.pop(next(iter(_LAG_W)), None)
+            except (RuntimeError, StopIteration):
+                pass
         out = _LAG_W[key] = (kk, float(k2[r2]))
     return out
 

@@ -80,8 +80,9 @@ def _smooth_basis(m, degree):
     degree``, in the normalised indices) on the usable corners ``m (rows, cols)``; None when the
     grid is too small for any. Cached per mask: the same arrays as computed afresh."""
     key = (m.shape, m.tobytes(), degree)
-    if key in _BASES:
-        return _BASES[key]
+    hit = _BASES.get(key, _BASES)           # one lookup (another thread may evict meanwhile)
+    if hit is not _BASES:
+        return hit
     rows, cols = m.shape
     jj, ii = np.nonzero(m)
     u = (ii - (cols - 1) / 2) / max(cols - 1, 1)
@@ -95,7 +96,10 @@ def _smooth_basis(m, degree):
         qb = np.linalg.qr(base)[0]
         qb.flags.writeable = False
     if len(_BASES) >= 16:
-        _BASES.pop(next(iter(_BASES)))
+        try:                    # the oldest entry (another thread may change the dict)
+            _BASES.pop(next(iter(_BASES)), None)
+        except (RuntimeError, StopIteration):
+            pass
     _BASES[key] = qb
     return qb
 
