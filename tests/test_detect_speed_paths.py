@@ -3,6 +3,7 @@ per-thread work buffers of detect_chessboard (no state leaks between images or t
 flat-noise pass reading crops in place (row strides), and corner_covariance's cheap
 positive-definiteness test (the eigenvalue test's verdicts)."""
 import threading
+import weakref
 
 import cv2
 import numpy as np
@@ -42,6 +43,31 @@ def test_work_buffers_keep_detections_independent(real_data):
         t.join()
     for i in (0, 1):
         assert _same(out[i][0], ref[i]) and _same(out[i][1], ref[i + 2]) and _same(out[i][2], ref[i])
+
+
+def test_work_buffers_never_overwrite_arrays_still_held(real_data, monkeypatch):
+    # a wrapper that keeps refine_grid's arguments (as tests replaying calls do): the arrays it
+    # holds keep their values through later detections; without such a holder the buffers are
+    # reused (the point of them)
+    import raycal.detect.chessboard as cb
+    held, orig = [], cb.refine_grid
+
+    def keep(gray_f, g, sigma_n, **k):
+        held.append((gray_f, gray_f.copy(), k["prep"], k["prep"].img.copy()))
+        return orig(gray_f, g, sigma_n, **k)
+
+    monkeypatch.setattr(cb, "refine_grid", keep)
+    for k in (1, 2, 3, 1):
+        assert detect_chessboard(_left(real_data, k), 9, 6) is not None
+    for a, a0, prep, s0 in held:
+        assert np.array_equal(a, a0) and np.array_equal(prep.img, s0)
+    monkeypatch.setattr(cb, "refine_grid", orig)
+    held.clear()
+    detect_chessboard(_left(real_data, 3), 9, 6)         # the largest window of the three
+    buf = weakref.ref(cb._work.flat["f"])               # (a strong reference would count as a holder)
+    for k in (1, 2, 3):
+        detect_chessboard(_left(real_data, k), 9, 6)
+        assert cb._work.flat["f"] is buf()
 
 
 def test_prepare_into_buffers_equals_fresh_arrays(real_data):

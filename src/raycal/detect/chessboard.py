@@ -47,6 +47,7 @@ Partial boards (``partial=True``)
 """
 from __future__ import annotations
 
+import sys
 import threading
 from dataclasses import dataclass, field
 
@@ -110,7 +111,10 @@ class _Work(threading.local):
     """Per-thread work buffers for the board window's full-size float arrays (the window as
     float, its smoothing, the B-spline values): fresh arrays of this size are page-faulted in by
     every detection (~10 % of one on the OpenCV sample images). Views of one flat buffer per
-    name, grown as needed; windows above ``_WORK_MAX`` pixels get new arrays (no memory held)."""
+    name, grown as needed; a buffer is reused only when no view of it is alive any more (its
+    reference count: an array kept by a caller, e.g. a wrapper recording the arguments of
+    ``refine_grid``, is never overwritten); windows above ``_WORK_MAX`` pixels get new arrays
+    (no memory held)."""
 
     def __init__(self):
         self.flat = {}
@@ -120,7 +124,8 @@ class _Work(threading.local):
         if n > _WORK_MAX:
             return np.empty(shape, dtype)
         b = self.flat.get(name)
-        if b is None or b.size < n or b.dtype != dtype:
+        # references: the dict, b, getrefcount's argument; more = a view still in use somewhere
+        if b is None or b.size < n or b.dtype != dtype or sys.getrefcount(b) > 3:
             b = self.flat[name] = np.empty(n, dtype)
         return b[:n].reshape(shape)
 
