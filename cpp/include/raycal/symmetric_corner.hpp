@@ -300,6 +300,30 @@ class Refiner {
   static inline __attribute__((target("avx2,fma"), always_inline)) void store_lanes(
       int k, int K, __m256d wt, __m256d r, const __m256d* jac, __m256d pxc, __m256d pyc,
       __m256d x0, __m256d y0, const __m256d* wx, const __m256d* wy, Eval& e) {
+    if (k + 4 <= K) {   // a whole block: vector stores (the same values; pixel indices and tap
+                        // origins are exact non-negative integers: converted through 2^52)
+      const __m256d magic = _mm256_set1_pd(4503599627370496.0);
+      const __m256i mbits = _mm256_castpd_si256(magic);
+#define RAYCAL_TO_I64(v, dst) \
+  _mm256_storeu_si256((__m256i*)(dst), _mm256_sub_epi64(_mm256_castpd_si256(_mm256_add_pd((v), magic)), mbits))
+      _mm256_storeu_pd(e.wt.data() + k, wt);
+      _mm256_storeu_pd(e.r.data() + k, r);
+      RAYCAL_TO_I64(pxc, e.pxi.data() + k); RAYCAL_TO_I64(pyc, e.pyi.data() + k);
+      RAYCAL_TO_I64(x0, e.qx0.data() + k); RAYCAL_TO_I64(y0, e.qy0.data() + k);
+#undef RAYCAL_TO_I64
+      for (int a = 0; a < NP; ++a) _mm256_storeu_pd(e.jac.data() + (size_t)a * K + k, jac[a]);
+      for (int q = 0; q < 2; ++q) {      // the taps of each pixel together: a 4x4 transpose
+        const __m256d* v = q == 0 ? wx : wy;
+        double* dst = (q == 0 ? e.wx.data() : e.wy.data()) + 4 * (size_t)k;
+        const __m256d t0 = _mm256_unpacklo_pd(v[0], v[1]), t1 = _mm256_unpackhi_pd(v[0], v[1]);
+        const __m256d t2 = _mm256_unpacklo_pd(v[2], v[3]), t3 = _mm256_unpackhi_pd(v[2], v[3]);
+        _mm256_storeu_pd(dst, _mm256_permute2f128_pd(t0, t2, 0x20));
+        _mm256_storeu_pd(dst + 4, _mm256_permute2f128_pd(t1, t3, 0x20));
+        _mm256_storeu_pd(dst + 8, _mm256_permute2f128_pd(t0, t2, 0x31));
+        _mm256_storeu_pd(dst + 12, _mm256_permute2f128_pd(t1, t3, 0x31));
+      }
+      return;
+    }
     alignas(32) double l[20 + 2 * NP];
     _mm256_store_pd(l, wt); _mm256_store_pd(l + 4, r);
     _mm256_store_pd(l + 8, pxc); _mm256_store_pd(l + 12, pyc);
@@ -577,21 +601,26 @@ class Refiner {
         base[1] = std::nearbyint(c[1]);
       }
     }
-    if (o_.want_cov) {            // the per-pixel quantities are kept for the covariance
-      // the normal matrix from the same pass where it is vectorised (the iteration's sums, in
-      // its order), else from the stored quantities
-      if (!evaluate_any(c, base, quad, rad, ev_, mm, g)) normal(ev_, np, mm, g);
-    } else {                      // only the normal matrix: the same sums, four pixels at a time
-      accumulate_any(c, base, quad, rad, mm, g);
-    }
-    for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
-    for (int i = 0; i < np; ++i)
-      for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j];
-    // the Jacobi test only where the cheap bound (tenfold margin) does not already pass
-    const bool cond = condbound::surely_below(mn, np, 1e9) || sym_cond_ok(mn, np);
-    bool ok = (converged || last < o_.settle) && cond &&
-              std::max(std::fabs(c[0] - c0[0]), std::fabs(c[1] - c0[1])) <= max_shift;
-    ok = ok && c[0] >= 0 && c[0] <= im_.w - 1 && c[1] >= 0 && c[1] <= im_.h - 1;
+    // the verdict's parts that do not need the final normal matrix
+    const bool settled = (converged || last < o_.settle) &&
+                         std::max(std::fabs(c[0] - c0[0]), std::fabs(c[1] - c0[1])) <= max_shift &&
+                         c[0] >= 0 && c[0] <= im_.w - 1 && c[1] >= 0 && c[1] <= im_.h - 1;
+    bool cond = false;
+    if (o_.want_cov || settled) {
+      if (o_.want_cov) {          // the per-pixel quantities are kept for the covariance
+        // the normal matrix from the same pass where it is vectorised (the iteration's sums, in
+        // its order), else from the stored quantities
+        if (!evaluate_any(c, base, quad, rad, ev_, mm, g)) normal(ev_, np, mm, g);
+      } else {                    // only the normal matrix: the same sums, four pixels at a time
+        accumulate_any(c, base, quad, rad, mm, g);
+      }
+      for (int i = 0; i < np; ++i) sc[i] = std::sqrt(std::max(mm[i * np + i], 1e-300));
+      for (int i = 0; i < np; ++i)
+        for (int j = 0; j < np; ++j) mn[i * np + j] = mm[i * np + j] / sc[i] / sc[j];
+      // the Jacobi test only where the cheap bound (tenfold margin) does not already pass
+      cond = condbound::surely_below(mn, np, 1e9) || sym_cond_ok(mn, np);
+    }   // else (no covariance wanted, the corner fails anyway): no final pass
+    const bool ok = settled && cond;
     res.c[0] = c[0];
     res.c[1] = c[1];
     res.ok = ok;
@@ -658,6 +687,48 @@ class Refiner {
     _mm256_storeu_pd(state + 24, hi2); _mm256_storeu_pd(state + 28, hi3);
     _mm256_storeu_pd(state + 32, hh0); _mm256_storeu_pd(state + 36, hh1);
     _mm256_storeu_pd(state + 40, hh2); _mm256_storeu_pd(state + 44, hh3);
+  }
+
+  // the influence values u_a = sum_d minv[a, d] b_d (a = 0, 1) of row y, columns [xlo, xhi], of an
+  // 8-channel patch (pixel-major) into u0, u1 (side x side): four pixels at a time, their
+  // channels transposed into lanes; each pixel's sum in channel order from 0, as the scalar
+  // loop forms it (the same values)
+  static __attribute__((target("avx2,fma"))) void influence_row_avx2(const double* A, int64_t side, int64_t y,
+                                                                    int64_t xlo, int64_t xhi,
+                                                                    const double* minv, double* u0,
+                                                                    double* u1) {
+    int64_t x = xlo;
+    for (; x + 4 <= xhi + 1; x += 4) {
+      const double* b = A + (y * side + x) * 8;
+      __m256d c[8];
+      for (int h = 0; h < 2; ++h) {       // channels 4h .. 4h + 3 of the four pixels
+        const __m256d p0 = _mm256_loadu_pd(b + 4 * h), p1 = _mm256_loadu_pd(b + 8 + 4 * h);
+        const __m256d p2 = _mm256_loadu_pd(b + 16 + 4 * h), p3 = _mm256_loadu_pd(b + 24 + 4 * h);
+        const __m256d t0 = _mm256_unpacklo_pd(p0, p1), t1 = _mm256_unpackhi_pd(p0, p1);
+        const __m256d t2 = _mm256_unpacklo_pd(p2, p3), t3 = _mm256_unpackhi_pd(p2, p3);
+        c[4 * h + 0] = _mm256_permute2f128_pd(t0, t2, 0x20);
+        c[4 * h + 1] = _mm256_permute2f128_pd(t1, t3, 0x20);
+        c[4 * h + 2] = _mm256_permute2f128_pd(t0, t2, 0x31);
+        c[4 * h + 3] = _mm256_permute2f128_pd(t1, t3, 0x31);
+      }
+      __m256d s0 = _mm256_setzero_pd(), s1 = _mm256_setzero_pd();
+      for (int d = 0; d < 8; ++d) {
+        s0 = _mm256_fmadd_pd(_mm256_set1_pd(minv[d]), c[d], s0);
+        s1 = _mm256_fmadd_pd(_mm256_set1_pd(minv[8 + d]), c[d], s1);
+      }
+      _mm256_storeu_pd(u0 + y * side + x, s0);
+      _mm256_storeu_pd(u1 + y * side + x, s1);
+    }
+    for (; x <= xhi; ++x) {
+      const double* b = A + (y * side + x) * 8;
+      double s0 = 0, s1 = 0;
+      for (int d = 0; d < 8; ++d) {
+        s0 = std::fma(minv[d], b[d], s0);
+        s1 = std::fma(minv[8 + d], b[d], s1);
+      }
+      u0[y * side + x] = s0;
+      u1[y * side + x] = s1;
+    }
   }
 
   // the 8x8 sum from outer8_rows_avx2's accumulators
@@ -861,6 +932,9 @@ class Refiner {
           }
         }
         if (fused) {              // the row's influence values and outer-product terms
+#ifdef RAYCAL_SYMCORNER_AVX2
+          if (u) influence_row_avx2(A_.data(), side, y, xlo, xhi, minv, u, u + npatch);
+#else
           if (u)
             for (int a = 0; a < 2; ++a)
               for (int64_t x = xlo; x <= xhi; ++x) {
@@ -869,6 +943,7 @@ class Refiner {
                 for (int d = 0; d < np; ++d) s += minv[a * np + d] * b[d];
                 u[a * npatch + y * side + x] = s;
               }
+#endif
 #ifdef RAYCAL_SYMCORNER_AVX2
           outer8_rows_avx2(A_.data(), side, y, y, xlo, xhi, ostate);
 #endif
@@ -930,6 +1005,27 @@ class Refiner {
     double sks = 0;
     for (int a = 0; a < 3; ++a)
       for (int b = 0; b < 3; ++b) sks += selfw[a] * RAYCAL_KF(a - b) * selfw[b];
+    // the K(d) values the sums below read depend on the pixel only through its offset from the
+    // partner's tap origin, pxi - qx0 (pyi - qy0): tabulated per offset over the range present
+    // (the same values, without the clamped index arithmetic per term)
+    int64_t dxlo = 0, dxhi = -1, dylo = 0, dyhi = -1;
+    for (int k = 0; k < K; ++k) {
+      if (e.wt[k] == 0.0) continue;
+      const int64_t dx = e.pxi[k] - e.qx0[k], dy = e.pyi[k] - e.qy0[k];
+      if (dxhi < dxlo) { dxlo = dxhi = dx; dylo = dyhi = dy; continue; }
+      dxlo = std::min(dxlo, dx); dxhi = std::max(dxhi, dx);
+      dylo = std::min(dylo, dy); dyhi = std::max(dyhi, dy);
+    }
+    std::vector<double>& ktx = ktx_;
+    std::vector<double>& kty = kty_;
+    ktx.resize((size_t)(12 * std::max<int64_t>(dxhi - dxlo + 1, 0)));
+    kty.resize((size_t)(12 * std::max<int64_t>(dyhi - dylo + 1, 0)));
+    for (int64_t d = dxlo; d <= dxhi; ++d)
+      for (int a = 0; a < 3; ++a)
+        for (int i = 0; i < 4; ++i) ktx[(size_t)(12 * (d - dxlo) + 4 * a + i)] = RAYCAL_KF(d + (a - 1) - offs[i]);
+    for (int64_t d = dylo; d <= dyhi; ++d)
+      for (int a = 0; a < 3; ++a)
+        for (int i = 0; i < 4; ++i) kty[(size_t)(12 * (d - dylo) + 4 * a + i)] = RAYCAL_KF(d + (a - 1) - offs[i]);
     double ewt = 0, ewr = 0, sw = 0, sw2 = 0;
     for (int k = 0; k < K; ++k) {
       const double wt = e.wt[k];
@@ -938,6 +1034,8 @@ class Refiner {
       if (wt == 0.0) continue;
       const double* wx = e.wx.data() + 4 * k;
       const double* wy = e.wy.data() + 4 * k;
+      const double* tx = ktx.data() + 12 * (e.pxi[k] - e.qx0[k] - dxlo);
+      const double* ty = kty.data() + 12 * (e.pyi[k] - e.qy0[k] - dylo);
       double sx = 0, sy = 0;
       for (int i = 0; i < 4; ++i) {
         sx += kmat[i][i] * wx[i] * wx[i];
@@ -951,8 +1049,8 @@ class Refiner {
       for (int a = 0; a < 3; ++a) {
         double sxa = 0, sya = 0;
         for (int i = 0; i < 4; ++i) {
-          sxa += wx[i] * RAYCAL_KF(e.pxi[k] + (a - 1) - e.qx0[k] - offs[i]);
-          sya += wy[i] * RAYCAL_KF(e.pyi[k] + (a - 1) - e.qy0[k] - offs[i]);
+          sxa += wx[i] * tx[4 * a + i];
+          sya += wy[i] * ty[4 * a + i];
         }
         cx += selfw[a] * sxa;
         cy += selfw[a] * sya;
@@ -992,7 +1090,7 @@ class Refiner {
   bool avx2_ = false;
   int64_t box_[4] = {0, -1, 0, -1};
   int64_t sc_box_[4] = {0, -1, 0, -1};
-  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_, U_;
+  std::vector<double> kx_, ky_, kxp_, kyp_, A_, T_, U_, ktx_, kty_;
   Eval ev_;
 };
 

@@ -47,6 +47,8 @@ Partial boards (``partial=True``)
 """
 from __future__ import annotations
 
+import sys
+import threading
 from dataclasses import dataclass, field
 
 import cv2
@@ -103,6 +105,33 @@ _FIND_MAX = 2048
 #: that fails costs it seconds at 1024×768 (quads linked at every dilation), a quarter of that
 #: on the half-size copy, whereas a search that succeeds costs milliseconds at either size
 _CLASSIC_CHECK = 720
+
+
+class _Work(threading.local):
+    """Per-thread work buffers for the board window's full-size float arrays (the window as
+    float, its smoothing, the B-spline values): fresh arrays of this size are page-faulted in by
+    every detection (~10 % of one on the OpenCV sample images). Views of one flat buffer per
+    name, grown as needed; a buffer is reused only when no view of it is alive any more (its
+    reference count: an array kept by a caller, e.g. a wrapper recording the arguments of
+    ``refine_grid``, is never overwritten); windows above ``_WORK_MAX`` pixels get new arrays
+    (no memory held)."""
+
+    def __init__(self):
+        self.flat = {}
+
+    def get(self, name, shape, dtype=np.float64):
+        n = int(np.prod(shape))
+        if n > _WORK_MAX:
+            return np.empty(shape, dtype)
+        b = self.flat.get(name)
+        # references: the dict, b, getrefcount's argument; more = a view still in use somewhere
+        if b is None or b.size < n or b.dtype != dtype or sys.getrefcount(b) > 3:
+            b = self.flat[name] = np.empty(n, dtype)
+        return b[:n].reshape(shape)
+
+
+_WORK_MAX = 1 << 20
+_work = _Work()
 
 
 def _find_scale(shape) -> int:
@@ -188,20 +217,24 @@ def grid_is_consistent(g, max_turn_deg: float = 60.0, max_ratio: float = 2.5) ->
     ``max_turn_deg`` and change length by less than ``max_ratio`` (wrong orderings jump or fold back,
     while even strong fisheye or mirror distortion bends a row by well under 60° per square)."""
     cr = _cell_cross(g)
-    if not (np.all(cr > 0) or np.all(cr < 0)):
+    if not ((cr > 0).all() or (cr < 0).all()):
         return False
     cmin = np.cos(np.radians(max_turn_deg))
     for axis in (0, 1):
-        gg = np.moveaxis(g, axis, 0)
-        st = gg[1:] - gg[:-1]
-        ln = np.linalg.norm(st, axis=-1)
-        if np.any(ln <= 1e-6):
+        # steps along the axis and their lengths (np.linalg.norm's sqrt of the sum of squares)
+        st = g[1:] - g[:-1] if axis == 0 else g[:, 1:] - g[:, :-1]
+        sx, sy = st[..., 0], st[..., 1]
+        ln = np.sqrt(sx * sx + sy * sy)
+        if (ln <= 1e-6).any():
             return False
-        if gg.shape[0] < 3:
+        if g.shape[axis] < 3:
             continue
-        cos = np.sum(st[1:] * st[:-1], -1) / (ln[1:] * ln[:-1])
-        ratio = ln[1:] / ln[:-1]
-        if np.any(cos < cmin) or np.any(ratio > max_ratio) or np.any(ratio < 1.0 / max_ratio):
+        a, b = (slice(1, None), slice(None, -1))
+        cut = (a, b) if axis == 0 else ((slice(None), a), (slice(None), b))
+        i1, i0 = cut
+        cos = (sx[i1] * sx[i0] + sy[i1] * sy[i0]) / (ln[i1] * ln[i0])
+        ratio = ln[i1] / ln[i0]
+        if (cos < cmin).any() or (ratio > max_ratio).any() or (ratio < 1.0 / max_ratio).any():
             return False
     return True
 
@@ -219,7 +252,9 @@ def square_parity(gray, g) -> tuple[int, float]:
     p = (centres + t * (corners - centres)).reshape((8,) + centres.shape)
     x = np.clip(np.round(p[..., 0]).astype(int), 0, gray.shape[1] - 1)
     y = np.clip(np.round(p[..., 1]).astype(int), 0, gray.shape[0] - 1)
-    v = np.median(gray[y, x].astype(np.float64), 0)
+    # the median of the eight samples (np.median's mean of the middle two of the sorted values)
+    srt = np.sort(gray[y, x].astype(np.float64), 0)
+    v = (srt[3] + srt[4]) / 2.0
     i, j = np.mgrid[0:v.shape[0], 0:v.shape[1]]
     sgn = np.where((i + j) % 2 == 0, 1.0, -1.0)
     # difference "odd minus even" for horizontally and vertically adjacent pairs
@@ -328,9 +363,10 @@ def board_noise(gray_f, g, sigma_n):
         else g.reshape(-1, 2)
     mask = np.zeros((h, w), np.uint8)
     cv2.fillPoly(mask, [np.round(outline).astype(np.int32).reshape(-1, 1, 2)], 1)
-    acov = noise_autocov(gray_f, mask.astype(bool))
+    region = mask.view(bool)                    # 0/1 bytes: a bool view, no copy
+    acov = noise_autocov(gray_f, region)
     if acov is None:
-        acov = small_square_autocov(gray_f, mask.astype(bool))
+        acov = small_square_autocov(gray_f, region)
     return acov if acov is not None else white_autocov(sigma_n)
 
 
@@ -448,6 +484,11 @@ def _line_geometry(g):
     return t, kn
 
 
+def _side_row(a, side, j):
+    """Row ``j`` of ``np.rot90(a, side, axes=(0, 1))`` (the grid seen from its side ``side``)."""
+    return (a[j], a[:, -1 - j], a[-1 - j, ::-1], a[::-1, j])[side]
+
+
 def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float = 12.0,
                  prep=None) -> bool:
     """Does the board continue beyond the grid? For each of the four sides, extrapolate the row of
@@ -460,22 +501,22 @@ def grid_extends(gray_f, px, ok, sigma_n, window: float = 0.5, max_radius: float
     # the four sides' probes are refined in one batch (corners are independent in the estimator)
     preds, rads, shifts, sides, need = [], [], [], [], []
     for side in range(4):
-        g = np.rot90(px, side, axes=(0, 1))
-        o = np.rot90(ok, side)
-        s_ = np.rot90(sp, side)
-        if g.shape[0] < 2:
+        # rows 0 and 1 of the grid turned by side × 90° (np.rot90), by slicing
+        if (rows if side % 2 == 0 else cols) < 2:
             continue
-        good = o[0] & o[1]
+        o0, o1 = _side_row(ok, side, 0), _side_row(ok, side, 1)
+        good = o0 & o1
         if good.sum() < 2:
             continue
-        pred = 2 * g[0][good] - g[1][good]
-        rad = np.clip(window * s_[0][good], 2.0, max_radius)
+        pred = 2 * _side_row(px, side, 0)[good] - _side_row(px, side, 1)[good]
+        s0 = _side_row(sp, side, 0)[good]
+        rad = np.clip(window * s0, 2.0, max_radius)
         inside = (pred[:, 0] > 2) & (pred[:, 0] < w - 3) & (pred[:, 1] > 2) & (pred[:, 1] < h - 3)
         if inside.sum() < 2:
             continue
         preds.append(pred[inside])
         rads.append(rad[inside])
-        shifts.append(np.full(int(inside.sum()), float(max(0.25 * s_[0][good].min(), 1.0))))
+        shifts.append(np.full(int(inside.sum()), float(max(0.25 * s0.min(), 1.0))))
         sides.append(np.full(int(inside.sum()), len(need)))
         need.append(0.5 * good.sum())
     if not preds:
@@ -551,9 +592,12 @@ def detect_chessboard(image, cols: int, rows: int, *, mirrored: bool | None = Fa
             x0, y0, x1, y1 = board_window(gray.shape, g)
             o = np.array([x0, y0], np.float64)
             gray_w = gray[y0:y1, x0:x1]
-            gray_f = gray_w.astype(np.float64)
+            # the window's float arrays in this thread's work buffers (none outlives the call)
+            gray_f = _work.get("f", gray_w.shape)
+            gray_f[...] = gray_w
             sigma_n = noise_sigma(gray_w)
-            prep = prepare(gray_f)
+            prep = prepare(gray_f, out=_work.get("s", gray_w.shape),
+                           at_out=_work.get("a", gray_w.shape))
             g = g - o
             px, cov, ok = refine_grid(gray_f, g, sigma_n, prep=prep)
             if ok.mean() < min_fraction or ok.sum() < 4:
