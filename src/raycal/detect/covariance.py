@@ -59,6 +59,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import memo
+
 try:                                        # compiled inner loops (cpp/python/_detect.cpp)
     from ..core import _detect as _native
 except ImportError:
@@ -293,12 +295,7 @@ def _lag_weights(k, lag):
         r2 = (len(k2) - 1) // 2
         kk = np.array([k2[r2 + d] if abs(d) <= r2 else 0.0 for d in range(-lag, lag + 1)])
         kk.flags.writeable = False
-        if len(_LAG_W) >= 16:
-            try:                    # the oldest entry (another thread may change the dict)
-                _LAG_W.pop(next(iter(_LAG_W)), None)
-            except (RuntimeError, StopIteration):
-                pass
-        out = _LAG_W[key] = (kk, float(k2[r2]))
+        out = memo.store(_LAG_W, key, (kk, float(k2[r2])))
     return out
 
 

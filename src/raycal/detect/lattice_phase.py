@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import memo
+
 
 def lattice_phase_variance(px, ok, alpha: float = 0.01, degree: int = 5) -> np.ndarray:
     """Added variance ``(rows, cols, 2)`` px² per coordinate for a grid of corners ``px (rows,
@@ -95,13 +97,7 @@ def _smooth_basis(m, degree):
         base = (u[:, None] ** pa.ravel()[keep]) * (v[:, None] ** pb.ravel()[keep])
         qb = np.linalg.qr(base)[0]
         qb.flags.writeable = False
-    if len(_BASES) >= 16:
-        try:                    # the oldest entry (another thread may change the dict)
-            _BASES.pop(next(iter(_BASES)), None)
-        except (RuntimeError, StopIteration):
-            pass
-    _BASES[key] = qb
-    return qb
+    return memo.store(_BASES, key, qb)
 
 
 def _neighbour_correlated(r, mask) -> bool:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .warp import plane_axes
+from .warp import board_coordinates
 
 DEGREES = (2, 3)
 
@@ -38,14 +38,9 @@ def basis(points, degree, reference=None):
     """``(K, 3, n_params(degree))`` displacement of each of ``points`` per unit coefficient;
     extent and plane from ``reference`` (all the target's points; default ``points``).
     ``None`` for a non-planar target."""
-    ref = np.asarray(points if reference is None else reference, dtype=np.float64)
-    fr = plane_axes(ref)
-    if fr is None:
+    bc = board_coordinates(points, reference)
+    if bc is None:
         return None
-    o, Q = fr
-    uv_ref = (ref - o) @ Q[:, :2]
-    lo, hi = uv_ref.min(axis=0), uv_ref.max(axis=0)
-    span = np.where(hi > lo, hi - lo, 1.0)
-    r = 2.0 * ((np.asarray(points, dtype=np.float64) - o) @ Q[:, :2] - lo) / span - 1.0
+    r, Q = bc
     f = np.stack([r[:, 0] ** a * r[:, 1] ** b for a, b in monomials(degree)], axis=-1)
     return Q[:, 2][None, :, None] * f[:, None, :]

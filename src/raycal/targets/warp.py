@@ -39,10 +39,11 @@ def plane_axes(points):
     return o, Q
 
 
-def basis(points, reference=None):
-    """``(K, 3, 2)`` displacement of each of ``points`` per unit ``(s_x, s_y)`` (metres per
-    metre of sag); the board's extent and plane come from ``reference`` (all the target's
-    points; default ``points``). ``None`` for a non-planar target."""
+def board_coordinates(points, reference=None):
+    """``(r, Q)``: ``points``' in-plane coordinates scaled to [−1, 1] over the board's extent
+    (``(K, 2)``) and the plane's axes ``Q`` (its normal ``Q[:, 2]``), extent and plane from
+    ``reference`` (all the target's points; default ``points``); ``None`` for a non-planar
+    target."""
     ref = np.asarray(points if reference is None else reference, dtype=np.float64)
     fr = plane_axes(ref)
     if fr is None:
@@ -52,7 +53,17 @@ def basis(points, reference=None):
     lo, hi = uv_ref.min(axis=0), uv_ref.max(axis=0)
     span = np.where(hi > lo, hi - lo, 1.0)
     uv = (np.asarray(points, dtype=np.float64) - o) @ Q[:, :2]
-    r = 2.0 * (uv - lo) / span - 1.0
+    return 2.0 * (uv - lo) / span - 1.0, Q
+
+
+def basis(points, reference=None):
+    """``(K, 3, 2)`` displacement of each of ``points`` per unit ``(s_x, s_y)`` (metres per
+    metre of sag); the board's extent and plane come from ``reference`` (all the target's
+    points; default ``points``). ``None`` for a non-planar target."""
+    bc = board_coordinates(points, reference)
+    if bc is None:
+        return None
+    r, Q = bc
     f = 1.0 - r ** 2                                 # (K, 2)
     return Q[:, 2][None, :, None] * f[:, None, :]
 
