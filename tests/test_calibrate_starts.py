@@ -13,15 +13,20 @@ def _load(real_data, cam):
     return observations.load(real_data / "ocamcalib" / cam / "urban_subpixel.obs.json")
 
 
-def _count_init(monkeypatch):
-    calls = {"init": 0}
-    gi = init.generic_init
+def _count(monkeypatch, module, name, key):
+    """``{key: n}``: how often ``module.name`` is called from here on."""
+    calls = {key: 0}
+    fn = getattr(module, name)
 
     def count(*a, **k):
-        calls["init"] += 1
-        return gi(*a, **k)
-    monkeypatch.setattr(init, "generic_init", count)
+        calls[key] += 1
+        return fn(*a, **k)
+    monkeypatch.setattr(module, name, count)
     return calls
+
+
+def _count_init(monkeypatch):
+    return _count(monkeypatch, init, "generic_init", "init")
 
 
 def test_converged_perspective_start_skips_the_generic_start_and_ends_where_both_do(
@@ -75,13 +80,7 @@ def test_ray_fit_stops_at_the_first_start_that_is_good_enough(real_data, monkeyp
     d = np.c_[q, np.ones(len(q))] @ np.linalg.inv(K).T
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     kw = dict(centre=K[:2, 2], focal=float(np.sqrt(K[0, 0] * K[1, 1])))
-    n = {"solve": 0}
-    sv = solver.solve
-
-    def count(*a, **k):
-        n["solve"] += 1
-        return sv(*a, **k)
-    monkeypatch.setattr(solver, "solve", count)
+    n = _count(monkeypatch, solver, "solve", "solve")
     cls = registry.get("pinhole")
     m_all, rms_all = init.fit_model_to_rays(cls, obs.image_size, q, d, **kw)
     n_all, n["solve"] = n["solve"], 0
