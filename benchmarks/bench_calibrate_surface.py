@@ -325,7 +325,8 @@ def conic(seeds, views=86, seed0=0, init=None, mirror=True):
         if init is not None:
             cfg["init"] = init
         t0 = time.time()
-        su = calibrate(sim.observations, "surface", config=cfg)
+        # kept when broken (the default refuses it): the row records why, and it does not count
+        su = calibrate(sim.observations, "surface", config=cfg, force=True)
         ts = time.time() - t0
         R, t = _pose_align(sim, su)
         qd = np.concatenate([v.pixels for v in sim.observations.views])
@@ -344,7 +345,8 @@ def conic(seeds, views=86, seed0=0, init=None, mirror=True):
                          pixels=cs["pixels"], tip_mask=su.model.metadata.get("tip_mask"),
                          mirror_det=float(np.linalg.det(Rm)), surf_mirror_deg=cm["mean_deg"],
                          surf_mirror_de_mm=cm["de_mm"],
-                         beats_thesis=bool(not su.model.metadata["central"]
+                         fit_failure=su.fit_failure,
+                         beats_thesis=bool(not su.model.metadata["central"] and not su.fit_failure
                                            and cs["mean_deg"] < THESIS_CONIC_DEG
                                            and cs["de_mm"] < THESIS_CONIC_MM),
                          param=best["model"], param_rms=best["rms_px"],

@@ -8,7 +8,7 @@ from conftest import numeric_jacobian
 from raycal.calibrate import calibrate
 from raycal.calibrate.surface import ba, parse_config
 from raycal.calibrate.surface.grid import choose_grid
-from raycal.errors import InputError
+from raycal.errors import DegenerateError, InputError
 from raycal.geometry import so3
 from raycal.models.surface import SurfaceModel
 from raycal.sim import presets
@@ -376,3 +376,19 @@ def test_tangent_covariance_equals_the_block_diagonal_product():
     for k in range(m):
         Bd[3 * k:3 * k + 3, 2 * k:2 * k + 2] = B[k]
     assert np.allclose(tangent_covariance(C, B), Bd.T @ C @ Bd, rtol=1e-12, atol=1e-12)
+
+
+def test_a_surface_that_does_not_fit_is_refused_not_returned():
+    """A clearly broken surface fit is refused as the parametric ones are (issue 11: "refuse to
+    write a model whose fit is clearly broken"; :func:`raycal.calibrate.quality.fit_failure`):
+    a central surface on a coarse grid cannot hold the non-central conic catadioptric camera
+    (000 §5.1.3.2; 12 views, σ = 0.1 px: its RMS is tens of the noise). Without ``force`` the
+    pipeline raises; with it the fit is kept and the reason is in the model's metadata."""
+    sim = presets.simulate("thesis-conic-catadioptric", views=12, noise=0.1, seed=0)
+    cfg = {"central": "true", "control": "8x6", "init": "scaramuzza", "mirror": "true"}
+    with pytest.raises(DegenerateError, match="does not fit these data"):
+        calibrate(sim.observations, "surface", config=cfg)
+    res = calibrate(sim.observations, "surface", config=cfg, force=True)
+    # the noise gives √2·0.1 px per point: the fit is more than 10× that
+    assert res.rms_px > 10 * np.sqrt(2) * 0.1
+    assert res.fit_failure and res.model.metadata["fit_failure"] == res.fit_failure

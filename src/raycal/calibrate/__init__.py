@@ -191,6 +191,28 @@ def _resolve(model):
 
 
 @reuse.scoped
+def _refuse_broken(res, obs, name, force):
+    """The broken-fit check (:func:`.quality.fit_failure`) of a result that did not come
+    through the parametric solver (``X+ff``, the surface model): raise
+    :class:`DegenerateError`, or with ``force`` keep the reason in ``metadata["fit_failure"]``.
+    Returns ``res``."""
+    from .quality import detection_scatter, fit_failure
+    failure = fit_failure(rms_px=res.rms_px, n_points=res.n_points,
+                          n_all=res.n_points + res.n_outliers, image_size=obs.image_size,
+                          sigma_ref=detection_scatter(obs), sigma0=res.sigma0,
+                          sigma_known=res.sigma_known)
+    if failure and not force:
+        raise DegenerateError(f"the {name} fit does not fit these data: {failure}; try "
+                              "another model (e.g. --model auto) or check the detections "
+                              "(--force / force=True keeps the broken fit)")
+    res.model.metadata.pop("fit_failure", None)
+    res.info.pop("fit_failure", None)
+    if failure:
+        res.model.metadata["fit_failure"] = res.info["fit_failure"] = failure
+    res.fit_failure = failure
+    return res
+
+
 def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0, reject=True,
               outlier_p=1e-4, max_iter=200, ff_options=None, search_centre=True,
               force=False, warp="auto", target_sigma=None, snooping=True,
@@ -241,20 +263,7 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
         res = ff.refine_if_systematic(base, **(ff_options or {}))
         if res.observations is None:        # views named by image in summaries
             res.observations = obs
-        from .quality import detection_scatter, fit_failure
-        failure = fit_failure(rms_px=res.rms_px, n_points=res.n_points,
-                              n_all=res.n_points + res.n_outliers, image_size=obs.image_size,
-                              sigma_ref=detection_scatter(obs), sigma0=res.sigma0,
-                              sigma_known=res.sigma_known)
-        if failure and not force:
-            raise DegenerateError(f"the {model} fit does not fit these data: {failure}; try "
-                                  "another model (e.g. --model auto) or check the detections "
-                                  "(--force / force=True keeps the broken fit)")
-        res.model.metadata.pop("fit_failure", None)
-        res.info.pop("fit_failure", None)
-        if failure:
-            res.model.metadata["fit_failure"] = res.info["fit_failure"] = failure
-        res.fit_failure = failure
+        _refuse_broken(res, obs, model, force)
         res.undetermined = res.undetermined or list(base.undetermined)
         res.n_unprojectable = int(sum(int((~np.all(np.isfinite(r), axis=1)).sum())
                                       for r, P in zip(res.residuals, res.poses)
@@ -267,10 +276,15 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
 
     cls, start = _resolve(model)
     if cls.kind == "surface" and start is None:
-        from .surface import calibrate_surface
-        return calibrate_surface(obs, config=config, loss=loss, loss_scale=loss_scale,
-                                 reject=reject, outlier_p=outlier_p, fixed=fixed,
-                                 parametric=calibrate)
+        from .surface import calibrate_surface, parse_config
+        res = calibrate_surface(obs, config=config, loss=loss, loss_scale=loss_scale,
+                                reject=reject, outlier_p=outlier_p, fixed=fixed,
+                                parametric=calibrate)
+        # the thesis pipeline is the thesis's procedure reproduced, views its incremental loop
+        # cannot pose included (reported in info["unposed"]): its result is returned as it is
+        if parse_config(config)["method"] == "thesis":
+            return res
+        return _refuse_broken(res, obs, "surface", force)
     if not cls.estimable:
         raise InputError(f"model {cls.kind!r} is a simulated ground-truth camera, not a model to "
                          "estimate; choose a camera model such as kannala-brandt, mei or scaramuzza")
