@@ -15,6 +15,11 @@ from .joint import joint_field
 from .redundancy import effective_sigma0
 from .views import predict, view_arrays
 
+#: the joint field's candidate RBF spacings, as divisors of the image's shorter side (chosen by
+#: point-wise held-out error, then gated by whole held-out views)
+SPACING_DIVISORS = (6.0, 10.0, 16.0, 24.0)
+
+
 def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=None, basis="svd",
            passes=3, folds=5, seed=0, guard=True):
     """The free-function refinement of a calibration (001 §4.4): local field from the residuals
@@ -54,8 +59,8 @@ def refine(result, obs=None, *, method="joint", threshold_px=0.01, n=None, step=
         # the zero field
         nact = len([i for i in range(len(data)) if np.all(np.isfinite(poses[i]))])
         m0 = min(w, h)
-        cands = [m0 / 6.0, m0 / 10.0, m0 / 16.0, m0 / 24.0]
-        spacing, cv_tab = cands[1], []
+        cands = [m0 / d for d in SPACING_DIVISORS]
+        spacing, cv_tab = m0 / 10.0, []
         if guard and nact >= 6:
             # the scale by point-wise k-fold error at the calibration's coverage; then whether
             # the field helps at all by whole held-out views (poses from their own points)
