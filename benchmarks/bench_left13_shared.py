@@ -128,9 +128,11 @@ def terms_rows(res, model):
     return rows, rep
 
 
-def profile_rows(res, model):
-    """REML of the shared field at supports 4 / 8 / 16 corner spacings beside the per-view one
-    at 8 / 12: its σ and the likelihood-ratio p of its presence (χ², 1 dof)."""
+def profile_rows(res, model, cells=((8.0, 4.0), (8.0, 8.0), (8.0, 16.0), (12.0, 4.0), (12.0, 8.0),
+                                    (12.0, 16.0))):
+    """REML of the shared field at supports of ``fs`` corner spacings beside the per-view one
+    at ``fw`` (``cells``: (fw, fs) pairs): its σ and the likelihood-ratio p of its presence
+    (χ², 1 dof)."""
     from scipy import sparse
     from scipy.special import chdtrc
     lin = iv.Linearised(res)
@@ -139,17 +141,66 @@ def profile_rows(res, model):
     VE = sparse.identity(len(lin.y), format="csr")
     VX = iv.board_matrix(lin)
     rows = []
-    for fw in (8.0, 12.0):
+    for fw, fs in cells:
         VW, _ = iv.field_matrix(lin.q, fw * sp, lin.view)
-        for fs in (4.0, 8.0, 16.0):
-            VS, _ = iv.field_matrix(lin.q, fs * sp)
-            th, _, ll, _ = iv.reml(lin.y, lin.J, V0, [VE, VX, VS, VW])
-            _, _, ll0, _ = iv.reml(lin.y, lin.J, V0, [VE, VX, VW], theta0=[th[0], th[1], th[3]])
-            lr = max(2 * (ll - ll0), 0.0)
-            rows.append([model, f"{fw:.0f} ({fw * sp:.0f} px)", f"{fs:.0f} ({fs * sp:.0f} px)",
-                         f"{math.sqrt(th[2]):.4f}", f"{math.sqrt(th[3]):.3f}", f"{ll:.1f}",
-                         f"{chdtrc(1, lr):.2g}"])
-            print(rows[-1], flush=True)
+        VS, _ = iv.field_matrix(lin.q, fs * sp)
+        th, _, ll, _ = iv.reml(lin.y, lin.J, V0, [VE, VX, VS, VW])
+        _, _, ll0, _ = iv.reml(lin.y, lin.J, V0, [VE, VX, VW], theta0=[th[0], th[1], th[3]])
+        lr = max(2 * (ll - ll0), 0.0)
+        rows.append([model, f"{fw:.0f} ({fw * sp:.0f} px)", f"{fs:.0f} ({fs * sp:.0f} px)",
+                     f"{math.sqrt(th[2]):.4f}", f"{math.sqrt(th[3]):.3f}", f"{ll:.1f}",
+                     f"{chdtrc(1, lr):.2g}"])
+        print(rows[-1], flush=True)
+    return rows
+
+
+def split_half_rows(res, model, degrees=(2, 3), splits=40, draws=20, seed=0):
+    """Does the shared field repeat across the views? The part of a shared polynomial field of
+    the image that no parameter of the fit absorbs (whitened by the test's covariance ``C``),
+    estimated by GLS on one random half of the views and on the other: the correlation of the
+    two estimates over ``splits`` splits, against residuals drawn from ``N(0, C)`` (no shared
+    field; ``draws`` draws, the mean of 10 splits each)."""
+    from scipy.linalg import cholesky, solve_triangular
+    lin, C, _ = per_view_component(res)
+    W, H = res.observations.image_size
+    qp = lin.q - lin.y.reshape(-1, 2)
+    Lf = cholesky(C, lower=True)
+    Qj, _ = np.linalg.qr(solve_triangular(Lf, lin.J, lower=True))
+    rowv = np.repeat(lin.view, 2)
+    nv = int(lin.view.max()) + 1
+    rng = np.random.default_rng(seed + 1)
+    rows = []
+    for deg in degrees:
+        x, y = (qp[:, 0] - W / 2) / (W / 2), (qp[:, 1] - H / 2) / (W / 2)
+        G = np.array([np.c_[m * (1 - c), m * c].ravel() for d in range(deg + 1)
+                      for i in range(d + 1) for m in [x ** (d - i) * y ** i] for c in (0, 1)]).T
+        Gw = solve_triangular(Lf, G, lower=True)
+        Gr = Gw - Qj @ (Qj.T @ Gw)
+        U, sv, _ = np.linalg.svd(Gr, full_matrices=False)
+        U = U[:, sv > 1e-8 * sv[0]]
+        Gp = Lf @ U
+
+        def stat(yy, n, sd):
+            r_ = np.random.default_rng(sd)
+            out = []
+            for _ in range(n):
+                perm = r_.permutation(nv)
+                f = []
+                for hv in (perm[:nv // 2], perm[nv // 2:]):
+                    r = np.isin(rowv, hv)
+                    J = lin.J[r]
+                    J = J[:, np.linalg.norm(J, axis=0) > 0]
+                    L = cholesky(C[np.ix_(r, r)], lower=True)
+                    Mw = solve_triangular(L, np.hstack([J, Gp[r]]), lower=True)
+                    b = np.linalg.lstsq(Mw, solve_triangular(L, yy[r], lower=True), rcond=None)[0]
+                    f.append(U @ b[-U.shape[1]:])
+                out.append(float(f[0] @ f[1] / np.linalg.norm(f[0]) / np.linalg.norm(f[1])))
+            return np.array(out)
+        c = stat(lin.y, splits, seed)
+        null = np.array([stat(Lf @ rng.standard_normal(len(lin.y)), 10, k).mean() for k in range(draws)])
+        rows.append([model, str(deg), str(U.shape[1]), f"{c.mean():+.2f} ± {c.std():.2f}",
+                     f"{null.mean():+.2f} ± {null.std():.2f}"])
+        print(rows[-1], flush=True)
     return rows
 
 
@@ -192,19 +243,27 @@ def main():
     ap.add_argument("--models", default="pinhole,rational")
     ap.add_argument("--render", default="1.0:1.0,2.0:2.0", help="blur:noise cells of the rendered check")
     ap.add_argument("--section", default="left13_shared")
+    ap.add_argument("--profile", default="8:4,8:8,8:16,12:4,12:8,12:16",
+                    help="per-view:shared supports (corner spacings) of the REML profile; 'none' to skip")
+    ap.add_argument("--split-half", action="store_true", help="also the split-half check of the "
+                    "shared field (pinhole; minutes)")
     a = ap.parse_args()
     from threadpoolctl import threadpool_limits
     obs = _obs(DATA, "opencv-left")
     t0 = time.perf_counter()
-    trows, prow, rrows = [], [], []
+    trows, prow, rrows, hrows = [], [], [], []
     with threadpool_limits(limits=1, user_api="blas"):
         for m in a.models.split(","):
             res = calibrate(obs, m, force=True)
             rows, rep = terms_rows(res, m)
             trows += rows
             if m == "pinhole":
-                prow = profile_rows(res, m)
+                if a.profile != "none":
+                    prow = profile_rows(res, m, [tuple(float(x) for x in c.split(":"))
+                                                 for c in a.profile.split(",")])
                 base = res
+                if a.split_half:
+                    hrows = split_half_rows(res, m)
         for cell in filter(None, a.render.split(",")):
             b, n = (float(x) for x in cell.split(":"))
             rrows.append(rendered_rows(base, b, n))
@@ -212,14 +271,18 @@ def main():
     text = ("**Error terms shared by the views, as unknowns of the per-view GLS test** (13 views, "
             "the test's own stochastic model: detector covariances, board σ, per-view field)\n\n"
             + table(["model", "added term", "added unknowns (rank)", "GLS p", "GLS σ̂0", "estimate"], trows)
-            + "\n\n**REML profile of the shared field** (pinhole, 13 views)\n\n"
-            + table(["model", "per-view ℓ spacings", "shared ℓ spacings", "shared σ px", "per-view σ px",
-                     "REML log-lik.", "LR p (shared)"], prow)
+            + ("\n\n**REML profile of the shared field** (pinhole, 13 views)\n\n"
+               + table(["model", "per-view ℓ spacings", "shared ℓ spacings", "shared σ px",
+                        "per-view σ px", "REML log-lik.", "LR p (shared)"], prow) if prow else "")
             + "\n\n**Detector error on rendered boards at the calibrated poses** (pinhole camera and "
               "poses of the 13-view fit, supersample 4, exact corners as truth)\n\n"
             + table(["blur px", "noise grey", "views", "error RMS px", "per-view smooth (quadratic) px "
                      "median / max", "σ̂0", "model-error test", "GLS test", "shared σ px",
                      "per-view σ px"], rrows)
+            + ("\n\n**Split halves of the views** (pinhole): the shared field's unabsorbed part "
+               "estimated on each half, their correlation\n\n"
+               + table(["model", "degree", "unabsorbed columns", "correlation (40 splits)",
+                        "null: N(0, C) residuals"], hrows) if hrows else "")
             + f"\n\nTotal {time.perf_counter() - t0:.0f} s.\n" + NOTE)
     print(text)
     write_section(a.section, "The field shared by the OpenCV left views (bench_left13_shared, issue 11)", text)
