@@ -28,3 +28,19 @@ def test_sums_by_point_are_the_one_at_a_time_sums(rng):
         for key, p in index.items():
             assert np.array_equal(A2[p], A[key]) and np.array_equal(b2[p], b[key])
             assert n2[p] == n[key]
+
+
+def test_point_keys_number_points_in_order_of_first_appearance(rng):
+    """``_point_keys`` (one ``np.unique`` over all views) against the dict filled point after
+    point that it replaces: the same key of every point, several targets, negative and sparse
+    ids, an empty view."""
+    for trial in range(30):
+        views, index, ref = [], {}, []
+        for v in range(int(rng.integers(1, 10))):
+            t = int(rng.integers(0, 3))
+            ids = rng.choice(np.arange(-50, 400, 7), int(rng.integers(0, 40)), replace=False)
+            views.append((t, ids))
+            ref.append([index.setdefault((t, int(i)), len(index)) for i in ids])
+        keys, n = tv._point_keys(views)
+        assert n == len(index)
+        assert [list(map(int, k)) for k in keys] == ref

@@ -38,8 +38,13 @@ try:  # pragma: no cover - depends on the build
     from ..core import _initgrid as _native_grid
 except ImportError:  # pragma: no cover
     _native_grid = None
+try:  # pragma: no cover - depends on the build
+    from ..core import _smalleig as _native_eig
+except ImportError:  # pragma: no cover
+    _native_eig = None
 if os.environ.get("RAYCAL_NATIVE", "1") == "0":     # the NumPy sums below (the reference)
     _native_grid = None
+    _native_eig = None
 
 DEGREE = 4
 
@@ -304,6 +309,36 @@ _TRI6 = np.tril_indices(6)
 _TRI4 = np.tril_indices(4)
 
 
+def _min_eigvec(G):
+    """Per symmetric matrix of ``G`` (``(S, n, n)``) the unit eigenvector of its smallest
+    eigenvalue: compiled Jacobi rotations for n = 6 where built (``raycal.core._smalleig``;
+    one LAPACK call per tiny matrix costs more in overhead than in arithmetic), LAPACK's
+    ``eigh`` for the rest (and the rows the kernel declines). Equal to round-off and up to
+    sign (the sign is arbitrary either way)."""
+    if _native_eig is None or G.shape[1:] != (6, 6) or not len(G):
+        return np.linalg.eigh(G)[1][:, :, 0]
+    h, ok = _native_eig.min_eigvec6(np.ascontiguousarray(G, dtype=np.float64))
+    ok = ok.astype(bool)
+    if not ok.all():
+        h[~ok] = np.linalg.eigh(G[~ok])[1][:, :, 0]
+    return h
+
+
+def _polar32(A):
+    """Per ``(3, 2)`` matrix of ``A`` its polar factor (the orthonormal pair nearest to the two
+    columns, ``U Vᵀ`` of the thin SVD): closed form where compiled (``_smalleig.polar32``),
+    LAPACK's SVD for the rest and for (nearly) dependent columns. Equal to round-off."""
+    if _native_eig is None or not len(A):
+        Uu, _, Vt = np.linalg.svd(A, full_matrices=False)
+        return Uu @ Vt
+    P, ok = _native_eig.polar32(np.ascontiguousarray(A, dtype=np.float64))
+    ok = ok.astype(bool)
+    if not ok.all():
+        Uu, _, Vt = np.linalg.svd(A[~ok], full_matrices=False)
+        P[~ok] = Uu @ Vt
+    return P
+
+
 def _sym_from_tril(vals, n):
     """``(V, n(n+1)/2)`` lower-triangle entries (``np.tril_indices`` order) → ``(V, n, n)``."""
     i, j = np.tril_indices(n)
@@ -368,8 +403,7 @@ def _fit_at_centres_planar(pk, cs, N):
         sc[sc == 0] = 1.0
         Ms = M / sc[rep]
         G = _sym_from_tril(pk.sum(Ms[:, _TRI6[0]] * Ms[:, _TRI6[1]]), 6)   # products are symmetric
-    _, EV = np.linalg.eigh(G)
-    h = EV[:, :, 0] / sc
+    h = _min_eigvec(G) / sc
     h = h / np.linalg.norm(h, axis=1, keepdims=True)
     r11, r12, r21, r22, t1, t2 = h.T
     Aq = r11 * r12 + r21 * r22
@@ -400,8 +434,7 @@ def _fit_at_centres_planar(pk, cs, N):
             flip = pk.sum(A * u + B * v) < 0
         sg = np.where(flip, -1.0, 1.0)[:, None]
         c1, c2, tt = c1 * sg, c2 * sg, tt * sg
-        Uu, _, Vt = np.linalg.svd(np.stack([c1, c2], 2), full_matrices=False)
-        C12 = Uu @ Vt
+        C12 = _polar32(np.stack([c1, c2], 2))
         Rp = np.stack([C12[:, :, 0], C12[:, :, 1], _cross(C12[:, :, 0], C12[:, :, 1])], 2)
         # stage-2 pieces of this candidate, per point: rows (basis·A, −p_x, p_x Z) and (basis·B, −p_y, p_y Z)
         if nat:

@@ -47,6 +47,29 @@ VCE_ITERATIONS = 15
 VCE_TOL = 2e-3
 
 
+def _point_keys(views):
+    """Per view ``(target code, point ids)`` → ``(keys per view, number of keys)``: the target
+    points numbered in order of first appearance over the views in order (what a dict filled
+    point after point gives), by one ``np.unique`` over all points."""
+    if not views:
+        return [], 0
+    ids = [np.asarray(i, np.int64) for _, i in views]
+    allid = np.concatenate(ids)
+    lo = int(allid.min()) if len(allid) else 0
+    span = (int(allid.max()) - lo + 1) if len(allid) else 1
+    if span * (len(views) + 1) >= 2 ** 62:      # ids too far apart to pack: one at a time
+        index = {}
+        return [[index.setdefault((t, int(i)), len(index)) for i in iv]
+                for (t, _), iv in zip(views, ids)], len(index)
+    packed = np.concatenate([t * span + (iv - lo) for (t, _), iv in zip(views, ids)])
+    _, first, inv = np.unique(packed, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    k = rank[inv.ravel()]
+    ends = np.cumsum([len(iv) for iv in ids])
+    return [k[e - len(iv):e] for iv, e in zip(ids, ends)], len(first)
+
+
 def _sums_by_point(keys, JJ, Jr, n_keys):
     """``(A (P, 3, 3), b (P, 3), n (P,))``: the per-point terms summed by point key in their
     order (0 + first + second …, as accumulating them one at a time)."""
@@ -74,7 +97,7 @@ def point_repeat_test(model, data, obs, sol, per_view=None, w=None):
     (``moment_sigma_m``, m, NaN when not positive: a start value)."""
     from scipy.special import fdtrc        # F survival function (scipy.stats: seconds to import)
     s_px = 1.0 if sol.sigma_known else max(float(sol.sigma0), 1e-12)
-    index, keys, JJ, Jr, ssq = {}, [], [], [], 0.0
+    tcode, keys, JJ, Jr, ssq = {}, [], [], [], 0.0
     for v in np.flatnonzero(sol.active):
         X, q, cov = data[v]
         r = np.asarray(sol.residuals[v], float)
@@ -96,11 +119,11 @@ def point_repeat_test(model, data, obs, sol, per_view=None, w=None):
         # per target point (numbered in order of first appearance): Σ JᵀJ and Σ Jᵀr over its
         # views, in view order (the batched products and sequential sums below give the bits
         # of adding Jk.T @ Jk point after point)
-        keys.append([index.setdefault((tname, int(i)), len(index))
-                     for i in np.asarray(obs.views[v].ids)[ok]])
+        keys.append((tcode.setdefault(tname, len(tcode)), np.asarray(obs.views[v].ids)[ok]))
         JJ.append(np.swapaxes(Jw, 1, 2) @ Jw)
         Jr.append((np.swapaxes(Jw, 1, 2) @ rw[..., None])[..., 0])
-    A, b, n = _sums_by_point(keys, JJ, Jr, len(index))
+    keys, n_keys = _point_keys(keys)
+    A, b, n = _sums_by_point(keys, JJ, Jr, n_keys)
     ssb, f_b, mom = 0.0, 0, []
     f_obs = 2 * int(n.sum())
     rep = np.flatnonzero(n >= 2)                    # points seen at least twice, in key order
