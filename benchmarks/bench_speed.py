@@ -101,8 +101,8 @@ def ratios(repeats, log):
             u_r, u_c = min(u_r, a), min(u_c, b)
         rows.append([cam, model, f"{res.rms_px:.4f} / {res.n_outliers}",
                      f"{int(res.info['iterations'])}", cname, f"{rms_cv:.4f}",
-                     f"{t_r * 1e3:.0f}", f"{t_c * 1e3:.1f}", f"{t_r / t_c:.1f}",
-                     f"{u_r * 1e3:.0f}", f"{u_c * 1e3:.1f}", f"{u_r / u_c:.1f}"])
+                     f"{t_r * 1e3:.0f}", f"{t_c * 1e3:.1f}", f"{t_r / t_c:.2f}",
+                     f"{u_r * 1e3:.0f}", f"{u_c * 1e3:.1f}", f"{u_r / u_c:.2f}"])
         log(" | ".join(rows[-1]))
     return rows
 

@@ -85,6 +85,7 @@ struct State {
   int64_t n = 0;
   std::vector<double> A, bg, Bb, Db, lb;  // Bb/Db/lb: the views with used points (pb)
   std::vector<int64_t> pb;                // indices into Problem::blocks
+  std::vector<int64_t> nuse;              // used points per evaluated view (for assemble)
 };
 
 inline void accumulate_point(const double* tg, const double* tl, const double* tr, size_t nf,
@@ -116,14 +117,16 @@ inline void accumulate_point(const double* tg, const double* tl, const double* t
   schur::accumulate_rows<0, 0>(2, tg, tl, tr, nf, nl, a, gv, Bk, Dk, lk);
 }
 
-inline void evaluate(const Problem& pr, const double* g, const double* L, State& st) {
+// The per-point part of lm.py _evaluate at (g, L): residuals, Jacobians, norms, used points,
+// IRLS weights and the cost (no normal equations: see assemble).
+inline void evaluate_terms(const Problem& pr, const double* g, const double* L, State& st) {
   const int np = pr.n_params, ng = pr.n_global;
   const size_t nwp = pr.nwp;
   const double* wv = g + np;
   const bool posed = pr.model != nullptr;
   const double* mp = posed ? pr.model : g;
   double jg_model[2 * kMaxParams];
-  const size_t n = pr.n, nf = pr.free.size(), P = pr.blocks.size();
+  const size_t n = pr.n, P = pr.blocks.size();
   st.r.assign(2 * n, 0.0);
   st.Jg.assign(2 * ng * n, 0.0);
   st.Jl.assign(12 * n, 0.0);
@@ -147,7 +150,8 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
   };
   std::vector<double> rh;      // ρ of the used points, in order
   rh.reserve(n);
-  std::vector<int64_t> nuse(P, 0);
+  st.nuse.assign(P, 0);
+  std::vector<int64_t>& nuse = st.nuse;
   st.cost = 0.0;
   st.n = 0;
   const double s2 = pr.sigma * pr.sigma;
@@ -203,7 +207,15 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
     st.cost += s2 * pairwise_sum(rh.data() + r0, rh.size() - r0);
     st.n += nuse[b];
   }
-  // the assembly of cpp/python/_normal.cpp (accumulate<false>), over the views with used points
+}
+
+// The normal-equation pieces of a state from evaluate_terms: the assembly of
+// cpp/python/_normal.cpp (accumulate<false>), over the views with used points. Separate so that
+// a trial point the LM refuses (a cost increase) is not assembled: the same sums where it is.
+inline void assemble(const Problem& pr, State& st) {
+  const int ng = pr.n_global;
+  const size_t nf = pr.free.size(), P = pr.blocks.size();
+  const std::vector<int64_t>& nuse = st.nuse;
   st.pb.clear();
   for (size_t b = 0; b < P; ++b)
     if (nuse[b] > 0) st.pb.push_back(static_cast<int64_t>(b));
@@ -237,6 +249,12 @@ inline void evaluate(const Problem& pr, const double* g, const double* L, State&
   }
   for (size_t p = 0; p < nf; ++p)
     for (size_t qq = 0; qq < p; ++qq) a[p * nf + qq] = a[qq * nf + p];
+}
+
+// lm.py _evaluate at (g, L): the point terms and the normal equations.
+inline void evaluate(const Problem& pr, const double* g, const double* L, State& st) {
+  evaluate_terms(pr, g, L, st);
+  assemble(pr, st);
 }
 
 // The damped Schur step of lm.py _step on the state's normal equations (schur.hpp).
@@ -333,7 +351,7 @@ inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L
       if (active[b])
         for (size_t i = 0; i < nl; ++i) ok = ok && std::isfinite(Ln[6 * b + i]);
     if (ok) {
-      evaluate(pr, gn.data(), Ln.data(), sn);
+      evaluate_terms(pr, gn.data(), Ln.data(), sn);
       ok = std::isfinite(sn.cost) && sn.cost <= st.cost && sn.n == st.n;
     }
     if (ok) {
@@ -341,6 +359,7 @@ inline Run run(const Problem& pr, std::vector<double>& g, std::vector<double>& L
       g.swap(gn);
       L.swap(Ln);
       std::swap(st, sn);
+      assemble(pr, st);          // only an accepted point needs its normal equations
       lam = std::max(lam / 3.0, 1e-12);
       if (rel < tol || (pred <= tol * std::max(st.cost, 1e-300))) {
         out.converged = true;
