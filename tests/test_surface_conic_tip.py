@@ -8,6 +8,7 @@ several σ, and the adjustment bent the whole field (BENCHMARKS: 0.009° → 1.6
 The scene is a 400 px window about the tip so that the grid stays small.
 """
 import numpy as np
+import pytest
 
 from raycal.calibrate.init import plane_frame
 from raycal.calibrate.surface import adjust_from_axial, parse_config
@@ -113,22 +114,39 @@ def test_noncentral_surface_from_axial_start_keeps_its_accuracy():
     assert a_surf.mean() < 0.1 * THESIS_DEG, (a_surf.mean(), a_start.mean())
 
 
-def test_candidates_are_compared_on_the_corners_both_model():
-    """A candidate that leaves corners out by design (the tip mask: NaN residuals) is compared
-    with the others on the corners all of them model. Reference: constructed residuals — the
-    masked candidate fits every common corner at 0.5 σ, the other at 1 σ; counting each
-    masked corner at the rejection cap (18.4 for p = 1e-4) made the worse one win."""
+def _pick(*residuals):
     from types import SimpleNamespace as NS
 
     from raycal.calibrate.surface import _pick_noncentral
-    n, masked = 400, 100
-    good = np.full((n, 2), 0.5 / np.sqrt(2))
-    good[:masked] = np.nan
-    worse = np.full((n, 2), 1.0 / np.sqrt(2))
-    out = lambda r: NS(residuals=[r], sigma_known=True, sigma0=1.0)
+    out = lambda r: NS(residuals=[r], sigma_known=True, sigma0=1.0)   # noqa: E731
     prob = NS(Wpx=None)
-    pick = _pick_noncentral([("central adjustment", prob, out(worse), None),
-                             ("axial fit", prob, out(good), None)], 1e-4)
+    return _pick_noncentral([(f"c{i}", prob, out(r), None) for i, r in enumerate(residuals)], 1e-4)
+
+
+def _field(n, sigmas):
+    """Residuals of ``n`` corners whose whitened squares are ``sigmas²`` (NaN: left out)."""
+    r = np.zeros((n, 2))
+    r[:, 0] = sigmas
+    return r
+
+
+def test_a_masked_corner_costs_what_a_fitting_model_pays():
+    """A candidate that leaves corners out by design (the tip mask: NaN residuals) is charged
+    there the expected truncated cost of a model that fits, 2(1 − e^(−cap/2)) (χ²₂ truncated at
+    the rejection cap, 18.4 for p = 1e-4). Constructed references: (1) the masked candidate fits
+    every common corner at 0.5 σ, the other at 1 σ — counting each masked corner at the cap
+    made the worse one win; (2) conic seed 10 (BENCHMARKS, issue 12): the masked candidate a
+    little worse on the common corners (per corner 2.2 against 1.9), the other misfitting the
+    masked ones at 4 σ — leaving them out of both costs kept the misfit (0.25 px RMS at σ =
+    0.1 px); (3) the other fits the masked corners at the noise: it models more at no loss and
+    keeps its lead on the common corners."""
+    n, masked = 400, 100
+    mask = np.arange(n) < masked
+    good = _field(n, np.where(mask, np.nan, 0.5))
+    pick = _pick(_field(n, np.ones(n)), good)
     assert pick["chosen"] == 1
-    assert pick["corners_compared"] == n - masked
-    assert pick["corners_left_out"] == [0, masked]
+    assert pick["corners_compared"] == n and pick["corners_left_out"] == [0, masked]
+    assert pick["left_out_cost"] == pytest.approx(2.0 * (1 - np.exp(-0.5 * 18.4207)), rel=1e-4)
+    axial = _field(n, np.where(mask, np.nan, np.sqrt(2.2)))
+    assert _pick(_field(n, np.where(mask, 4.0, np.sqrt(1.9))), axial)["chosen"] == 1
+    assert _pick(_field(n, np.where(mask, np.sqrt(2.0), np.sqrt(1.9))), axial)["chosen"] == 0

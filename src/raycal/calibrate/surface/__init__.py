@@ -444,13 +444,16 @@ def _rms(out):
 def _pick_noncentral(cands, outlier_p):
     """Index of the non-central adjustment with the lowest truncated cost (each residual's
     whitened square, capped at the rejection threshold: a candidate cannot win by rejecting
-    points) over the corners every candidate models. A corner one candidate leaves out by
-    design (inside the axial candidate's tip mask, NaN) is left out of every candidate's cost:
-    counting it at the cap charged that candidate the whole cap for each masked corner, so
-    the central-adjustment candidate won for any sizeable tip mask; the number each candidate
-    leaves out is reported beside its cost."""
+    points) over the corners any candidate models. A corner a candidate leaves out by design
+    (inside the axial candidate's tip mask, NaN) costs it what a model that fits would pay
+    there, E[min(χ²₂, cap)] = 2(1 − e^(−cap/2)): neutral against a candidate that fits the
+    corner, a gain against one that misfits it. (Charged the cap, the central adjustment won
+    for any sizeable mask; left out of every cost, the central adjustment's misfit inside the
+    mask was invisible and it won at 2.5 σ RMS — conic seed 10, BENCHMARKS.) The number each
+    candidate leaves out is reported beside its cost."""
     from ...solver import loss as _loss
     k2 = float(_loss.chi2_quantile(1 - outlier_p, 2))
+    fit_cost = 2.0 * (1.0 - math.exp(-0.5 * k2))
     s2 = min((1.0 if o.sigma_known else o.sigma0 ** 2) for _, _, o, _ in cands)
     e2s = []
     for _, prob, out, _ in cands:
@@ -458,11 +461,13 @@ def _pick_noncentral(cands, outlier_p):
         if prob.Wpx is not None:
             r = np.einsum("nij,nj->ni", prob.Wpx, r)
         e2s.append(np.sum(r ** 2, 1) / s2)
-    common = np.logical_and.reduce([np.isfinite(e) for e in e2s])
-    costs = [float(np.minimum(e[common], k2).sum()) for e in e2s]
+    modelled = np.logical_or.reduce([np.isfinite(e) for e in e2s])
+    costs = [float(np.where(np.isfinite(e), np.minimum(e, k2), fit_cost)[modelled].sum())
+             for e in e2s]
     left_out = [int((~np.isfinite(e)).sum()) for e in e2s]
     return {"chosen": int(np.argmin(costs)), "truncated_cost": costs,
-            "corners_compared": int(common.sum()), "corners_left_out": left_out}
+            "corners_compared": int(modelled.sum()), "corners_left_out": left_out,
+            "left_out_cost": fit_cost}
 
 
 def _chi2(prob, out, mask):
