@@ -190,7 +190,6 @@ def _resolve(model):
     return registry.get(str(model)), None
 
 
-@reuse.scoped
 def _refuse_broken(res, obs, name, force):
     """The broken-fit check (:func:`.quality.fit_failure`) of a result that did not come
     through the parametric solver (``X+ff``, the surface model): raise
@@ -213,6 +212,7 @@ def _refuse_broken(res, obs, name, force):
     return res
 
 
+@reuse.scoped
 def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0, reject=True,
               outlier_p=1e-4, max_iter=200, ff_options=None, search_centre=True,
               force=False, warp="auto", target_sigma=None, snooping=True,
