@@ -190,14 +190,16 @@ def _resolve(model):
     return registry.get(str(model)), None
 
 
-def _refuse_broken(res, obs, name, force):
+def _refuse_broken(res, obs, name, force, excluded=0):
     """The broken-fit check (:func:`.quality.fit_failure`) of a result that did not come
     through the parametric solver (``X+ff``, the surface model): raise
     :class:`DegenerateError`, or with ``force`` keep the reason in ``metadata["fit_failure"]``.
-    Returns ``res``."""
+    ``excluded``: corners outside the model's valid domain by design (a surface's tip mask,
+    reported in its metadata), not counted as lost. Returns ``res``."""
     from .quality import detection_scatter, fit_failure
     failure = fit_failure(rms_px=res.rms_px, n_points=res.n_points,
-                          n_all=res.n_points + res.n_outliers, image_size=obs.image_size,
+                          n_all=res.n_points + res.n_outliers - excluded,
+                          image_size=obs.image_size,
                           sigma_ref=detection_scatter(obs), sigma0=res.sigma0,
                           sigma_known=res.sigma_known)
     if failure and not force:
@@ -284,7 +286,11 @@ def calibrate(obs, model, *, fixed=(), config=None, loss="huber", loss_scale=2.0
         # cannot pose included (reported in info["unposed"]): its result is returned as it is
         if parse_config(config)["method"] == "thesis":
             return res
-        return _refuse_broken(res, obs, "surface", force)
+        masked = 0
+        if res.model.mask is not None:      # the corners inside a cone's tip mask (.surface.tip)
+            q = np.concatenate([np.asarray(v.pixels, float) for v in obs.views])
+            masked = int((~np.all(np.isfinite(res.model.backproject(q)), 1)).sum())
+        return _refuse_broken(res, obs, "surface", force, excluded=masked)
     if not cls.estimable:
         raise InputError(f"model {cls.kind!r} is a simulated ground-truth camera, not a model to "
                          "estimate; choose a camera model such as kannala-brandt, mei or scaramuzza")
