@@ -32,8 +32,8 @@ fit (:mod:`.axial`) when the data are non-central (``axial=auto``: the non-centr
 adjusted from the central one already passes Schwarz's criterion; ``axial=true|false`` forces
 it); the candidate with the lower truncated cost is kept. A cone's tip (the axial ray field
 jumps across the axis's image) is masked where the grid cannot represent the axial start
-(:mod:`.tip`), and the corners inside the mask are left out of that adjustment (they count as
-rejected in the truncated cost: the model has no rays there).
+(:mod:`.tip`), and the corners inside the mask are left out of that adjustment (the model has
+no rays there; the truncated cost charges them what a fitting model pays, :func:`_pick_noncentral`).
 
 The camera frame is the start model's (its rotation is held through a reference view); a
 non-central surface's frame is that view's pose in the start model.
