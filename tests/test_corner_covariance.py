@@ -14,7 +14,7 @@ from raycal import targets
 from raycal.analysis.corner_differences import second_differences
 from raycal.calibrate import calibrate
 from raycal.cli.main import main
-from raycal.detect import detect_chessboard, detect_images
+from raycal.detect import detect_chessboard, detect_image, detect_images
 from raycal.detect.chessboard import _local_spacing, board_noise
 from raycal.detect.covariance import corner_covariance, mahalanobis2, noise_sigma
 from raycal.detect.refine import refine_symmetric
@@ -376,6 +376,31 @@ def test_real_excess_is_target_error(real_data):
     obs, res = _real_fit("Fisheye2", real_data)
     ratio, _ = second_differences(obs, res)
     assert 0.7 <= ratio <= 1.4, ratio
+
+
+@pytest.mark.parametrize("blur", [1.0, 1.5])
+def test_real_miniomni_geometry_is_not_the_excess(real_data, blur):
+    """Why MiniOmni's σ̂0 is far above 2 is not how the detector treats its geometry (curved
+    rows, squares of a few pixels): boards rendered through the subset's own scaramuzza fit at
+    its four calibrated poses (noise 2 grey levels, the blur given) are detected with the
+    Done-when's honest mean squared Mahalanobis error, [1.6, 2.6] against the simulation's
+    truth (measured 1.96 / 1.88), while the real views' residuals of that fit
+    are more than 4× what the same detector predicts (σ̂0 measured 8.06 on the nominal board)."""
+    from raycal.sim import render
+    obs, res = _real_fit("MiniOmni", real_data, 0.0)
+    assert res.sigma0 > 4.0, res.sigma0
+    tgt = obs.targets[obs.views[0].target]
+    m2 = []
+    for k, pose in enumerate(res.poses):
+        r = render.render_target(res.model, tgt, pose[:3], pose[3:], supersample=4,
+                                 blur_sigma=blur, noise_sigma=2.0, seed=k)
+        det = detect_image(r.image, tgt, mirrored=None)
+        assert det is not None and det.n >= 0.9 * len(r.ids), k
+        truth = dict(zip(np.asarray(r.ids).tolist(), np.asarray(r.pixels)))
+        e = np.asarray(det.pixels) - np.array([truth[int(i)] for i in det.ids])
+        m2.append(mahalanobis2(e, det.cov_px))
+    m2 = np.concatenate(m2)
+    assert 1.6 <= m2.mean() <= 2.6, m2.mean()
 
 
 def test_real_axis_aligned_views(real_data):
