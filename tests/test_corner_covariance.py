@@ -311,6 +311,8 @@ def _board_frame_residuals(obs, res):
 # 1.3–2× in variance (and 2–8× on Fisheye2, where the covariances are honest), and what remains
 # correlates between views at the same image point (the mirror's surface) and repeats at the
 # same board point: errors of the geometry, not of the detection.
+# Rendered through the subset's own fit at its poses (the same curved rows and small squares),
+# the detector's covariances are honest (test_real_miniomni_geometry_is_not_the_excess).
 _REAL_OPEN = {"MiniOmni": "measured σ̂0 4.06 (pixel group 5.08): scaramuzza does not fit "
                           "MiniOmni (model-error test), its misfit read as a 1.0 mm board error; "
                           "scaramuzza+ff's own σ̂0 6.28 (still systematic); the corner-to-corner "
