@@ -392,3 +392,39 @@ def test_a_surface_that_does_not_fit_is_refused_not_returned():
     # the noise gives √2·0.1 px per point: the fit is more than 10× that
     assert res.rms_px > 10 * np.sqrt(2) * 0.1
     assert res.fit_failure and res.model.metadata["fit_failure"] == res.fit_failure
+
+
+@pytest.mark.parametrize("fail_from", [2, 1])
+def test_a_failed_noncentral_candidate_is_dropped_not_fatal(monkeypatch, fail_from):
+    """A non-central candidate whose adjustment fails (outlier rejection empties the reference
+    view: conic seed 1 at 86 views, the central adjustment's re-run held toward its central
+    start, BENCHMARKS stop 18) is dropped and reported, not raised: the pipeline goes on with
+    the other candidates, and with none left it returns the central surface and says why.
+    ``fail_from``: the central adjustment's non-central runs fail from the 2nd (the prior
+    re-run, seed 1's case) or from the 1st. Injected failures on the 12-view conic
+    catadioptric on the coarse 8x6 grid, where the axial start cannot be represented either
+    (its fit is kept with ``force``: tests the control flow, not the accuracy — that is the
+    86-view benchmark's)."""
+    import sys
+    from raycal.calibrate import surface as surf_mod
+    run_ba = surf_mod._run_ba
+    calls = []
+
+    def failing(*a, **kw):
+        if sys._getframe(1).f_code.co_name == "calibrate_surface" and a[5] is False:
+            calls.append(1)
+            if len(calls) >= fail_from:
+                raise DegenerateError("surface calibration: the reference view lost its points "
+                                      "in outlier rejection (injected)")
+        return run_ba(*a, **kw)
+
+    monkeypatch.setattr(surf_mod, "_run_ba", failing)
+    sim = presets.simulate("thesis-conic-catadioptric", views=12, noise=0.1, seed=0)
+    cfg = {"control": "8x6", "init": "scaramuzza", "mirror": "true"}
+    res = calibrate(sim.observations, "surface", config=cfg, force=True)
+    ncs = res.info["noncentral_start"]
+    assert len(calls) == fail_from
+    assert "injected" in ncs["failed"]["central adjustment"]
+    # the axial start fails on this grid too: no candidate is left
+    assert ncs["candidates"] == [] and res.model.metadata["central"]
+    assert res.info["central_test"]["note"] == "no non-central adjustment succeeded: central"

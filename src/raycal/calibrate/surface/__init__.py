@@ -34,6 +34,8 @@ it); the candidate with the lower truncated cost is kept. A cone's tip (the axia
 jumps across the axis's image) is masked where the grid cannot represent the axial start
 (:mod:`.tip`), and the corners inside the mask are left out of that adjustment (the model has
 no rays there; the truncated cost charges them what a fitting model pays, :func:`_pick_noncentral`).
+A candidate whose adjustment fails (outlier rejection empties the reference view) is dropped
+and named in ``info["noncentral_start"]["failed"]``; with none left the surface is central.
 
 The camera frame is the start model's (its rotation is held through a reference view); a
 non-central surface's frame is that view's pose in the start model.
@@ -333,6 +335,12 @@ def _poses(out, R0, t0):
             np.where(out.active[:, None], out.t, t0))
 
 
+#: how a non-central candidate's adjustment fails on data it does not suit (outlier rejection
+#: empties the reference view, a singular system): the candidate is dropped and reported, the
+#: others remain
+_CANDIDATE_FAILURES = (DegenerateError, np.linalg.LinAlgError)
+
+
 def _axial_candidate(views, pm, R0, t0, image_size, surf0, ref, cfg, loss, loss_scale, reject,
                      outlier_p, max_iter, progress, log):
     """The non-central adjustment started from the axial fit (:mod:`.axial`), or ``None`` when
@@ -622,37 +630,69 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
     if False in kinds:
         surf_c = surf0.with_params(out_c.ctrl.reshape(-1))
         Rs, ts = _poses(out_c, R0, t0)
-        prob_n, out_n = _run_ba(surf_c, views, Rs, ts, ref, False, cfg, loss, loss_scale,
-                                reject, outlier_p, max_iter, progress, prior=(target, w_dir))
-        # the moments' prior strength likewise (a central start: toward zero moments)
-        w_mom, sh_m = prior_weights(prob_n, out_n, target, _s2(out_n), ("moments",))
-        shrink.update(sh_m)
-        if sh_m.get("moments", {}).get("tau", 1.0) == 0.0:
-            # the data ask for no moment at all: the non-central surface is the central one
-            kinds = [True]
-        elif np.any(w_mom > 0):
-            prob_n, out_n = _run_ba(surf0.with_params(out_n.ctrl.reshape(-1)), views,
-                                    *_poses(out_n, Rs, ts), ref, False, cfg, loss, loss_scale,
+        cands, failed = [], {}
+        try:
+            prob_n, out_n = _run_ba(surf_c, views, Rs, ts, ref, False, cfg, loss, loss_scale,
                                     reject, outlier_p, max_iter, progress,
-                                    prior=(target, np.maximum(w_dir, w_mom)))
-        cands = [("central adjustment", prob_n, out_n, surf0)]
+                                    prior=(target, w_dir))
+        except _CANDIDATE_FAILURES as e:
+            # no non-central adjustment from the central one: the axial start is the other way
+            prob_n = out_n = None
+            failed["central adjustment"] = str(e)
+        if prob_n is not None:
+            # the moments' prior strength likewise (a central start: toward zero moments)
+            w_mom, sh_m = prior_weights(prob_n, out_n, target, _s2(out_n), ("moments",))
+            shrink.update(sh_m)
+            if sh_m.get("moments", {}).get("tau", 1.0) == 0.0:
+                # the data ask for no moment at all: the non-central surface is the central one
+                kinds = [True]
+            elif np.any(w_mom > 0):
+                try:
+                    prob_p, out_p = _run_ba(surf0.with_params(out_n.ctrl.reshape(-1)), views,
+                                            *_poses(out_n, Rs, ts), ref, False, cfg, loss,
+                                            loss_scale, reject, outlier_p, max_iter, progress,
+                                            prior=(target, np.maximum(w_dir, w_mom)))
+                except _CANDIDATE_FAILURES as e:
+                    # held toward its central start, the adjustment lost the reference view:
+                    # not a candidate (its unregularised run still says whether to go axial)
+                    failed["central adjustment"] = str(e)
+                else:
+                    prob_n, out_n = prob_p, out_p
+            if "central adjustment" not in failed:
+                cands.append(("central adjustment", prob_n, out_n, surf0))
         ax = None
-        if cfg["axial"] == "true" or (cfg["axial"] == "auto" and (
-                cfg["central"] == "false" or _central_test(prob_c, out_c, prob_n, out_n)[1])):
+        if (cfg["axial"] == "true" or (cfg["axial"] == "auto" and (
+                cfg["central"] == "false" or prob_n is None
+                or _central_test(prob_c, out_c, prob_n, out_n)[1]))):
             ax = _axial_candidate(views, pm, R0, t0, obs.image_size, surf0, ref, cfg, loss,
                                   loss_scale, reject, outlier_p, max_iter, progress, log)
         if ax is not None:
             cands.append(ax[:4])
             axial_info = ax[4]
-        ncs = _pick_noncentral(cands, outlier_p)
-        nc_from, prob_n, out_n, base_n = cands[ncs["chosen"]]
-        ncs["candidates"] = [c[0] for c in cands]
-        if log:
-            log(f"surface: non-central start from the {nc_from}")
-        runs[False] = (prob_n, out_n)
-        bases[False] = base_n
+        if failed and log:
+            for k, why in failed.items():
+                log(f"surface: the non-central {k} failed ({why})")
+        if not cands:
+            # no non-central surface could be adjusted at all: central (reported)
+            if cfg["central"] == "false":
+                raise DegenerateError("surface calibration: no non-central adjustment "
+                                      f"succeeded ({'; '.join(failed.values())})")
+            ncs = {"candidates": [], "failed": failed}
+        else:
+            ncs = _pick_noncentral(cands, outlier_p)
+            nc_from, prob_n, out_n, base_n = cands[ncs["chosen"]]
+            ncs["candidates"] = [c[0] for c in cands]
+            if failed:
+                ncs["failed"] = failed
+            if log:
+                log(f"surface: non-central start from the {nc_from}")
+            runs[False] = (prob_n, out_n)
+            bases[False] = base_n
         if cfg["central"] == "false":
             chosen = False
+        elif not cands:
+            chosen = True
+            test = {"note": "no non-central adjustment succeeded: central"}
         elif False not in kinds:
             chosen = True
             test = {"note": "the moments' prior strength is zero (evidence): central"}
