@@ -346,6 +346,7 @@ def conic(seeds, views=86, seed0=0, init=None, mirror=True):
                          mirror_det=float(np.linalg.det(Rm)), surf_mirror_deg=cm["mean_deg"],
                          surf_mirror_de_mm=cm["de_mm"],
                          fit_failure=su.fit_failure,
+                         candidates=ncs or None, central_test=su.info.get("central_test"),
                          beats_thesis=bool(not su.model.metadata["central"] and not su.fit_failure
                                            and cs["mean_deg"] < THESIS_CONIC_DEG
                                            and cs["de_mm"] < THESIS_CONIC_MM),

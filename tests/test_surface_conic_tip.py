@@ -114,11 +114,14 @@ def test_noncentral_surface_from_axial_start_keeps_its_accuracy():
     assert a_surf.mean() < 0.1 * THESIS_DEG, (a_surf.mean(), a_start.mean())
 
 
-def _pick(*residuals):
+def _pick(*residuals, by_design=True):
+    """The candidates' choice; their NaN corners are left out by design (a tip mask) or, with
+    ``by_design=False``, corners they cannot model."""
     from types import SimpleNamespace as NS
 
     from raycal.calibrate.surface import _pick_noncentral
-    out = lambda r: NS(residuals=[r], sigma_known=True, sigma0=1.0)   # noqa: E731
+    out = lambda r: NS(residuals=[r], sigma_known=True, sigma0=1.0,   # noqa: E731
+                       left_out=[np.isnan(r[:, 0])] if by_design else None)
     prob = NS(Wpx=None)
     return _pick_noncentral([(f"c{i}", prob, out(r), None) for i, r in enumerate(residuals)], 1e-4)
 
@@ -139,7 +142,7 @@ def test_a_masked_corner_costs_what_a_fitting_model_pays():
     little worse on the common corners (per corner 2.2 against 1.9), the other misfitting the
     masked ones at 4 σ — leaving them out of both costs kept the misfit (0.25 px RMS at σ =
     0.1 px); (3) the other fits the masked corners at the noise: it models more at no loss and
-    keeps its lead on the common corners."""
+    keeps its lead on the common corners; (4) below."""
     n, masked = 400, 100
     mask = np.arange(n) < masked
     good = _field(n, np.where(mask, np.nan, 0.5))
@@ -150,3 +153,11 @@ def test_a_masked_corner_costs_what_a_fitting_model_pays():
     axial = _field(n, np.where(mask, np.nan, np.sqrt(2.2)))
     assert _pick(_field(n, np.where(mask, 4.0, np.sqrt(1.9))), axial)["chosen"] == 1
     assert _pick(_field(n, np.where(mask, np.sqrt(2.0), np.sqrt(1.9))), axial)["chosen"] == 0
+
+    # (4) corners a candidate cannot model, not by design (unprojectable, a dropped view), cost
+    # the cap like rejected ones: fitting the rest at 0.5 σ does not buy them off (charged what a
+    # fitting model pays, as every NaN corner was before, this candidate won)
+    pick = _pick(_field(n, np.ones(n)), good, by_design=False)
+    assert pick["chosen"] == 0
+    assert pick["corners_left_out"] == [0, 0] and pick["corners_unmodelled"] == [0, masked]
+    assert pick["truncated_cost"][1] == pytest.approx((n - masked) * 0.25 + masked * pick["cap"])

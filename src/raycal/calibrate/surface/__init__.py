@@ -452,30 +452,35 @@ def _rms(out):
 def _pick_noncentral(cands, outlier_p):
     """Index of the non-central adjustment with the lowest truncated cost (each residual's
     whitened square, capped at the rejection threshold: a candidate cannot win by rejecting
-    points) over the corners any candidate models. A corner a candidate leaves out by design
-    (inside the axial candidate's tip mask, NaN) costs it what a model that fits would pay
-    there, E[min(χ²₂, cap)] = 2(1 − e^(−cap/2)): neutral against a candidate that fits the
-    corner, a gain against one that misfits it. (Charged the cap, the central adjustment won
-    for any sizeable mask; left out of every cost, the central adjustment's misfit inside the
-    mask was invisible and it won at 2.5 σ RMS — conic seed 10, BENCHMARKS.) The number each
-    candidate leaves out is reported beside its cost."""
+    points) over every corner. A corner a candidate leaves out by design (inside the axial
+    candidate's tip mask: ``out.left_out``) costs it what a model that fits would pay there,
+    E[min(χ²₂, cap)] = 2(1 − e^(−cap/2)): neutral against a candidate that fits the corner, a
+    gain against one that misfits it. Any other corner a candidate cannot model (no residual:
+    unprojectable, or its view dropped) costs the cap, as a rejected one does. (Charged the cap
+    for the tip mask, the central adjustment won for any sizeable mask; left out of every cost,
+    the central adjustment's misfit inside the mask was invisible and it won at 2.5 σ RMS —
+    conic seed 10, BENCHMARKS.) The numbers each candidate leaves out and cannot model are
+    reported beside its cost."""
     from ...solver import loss as _loss
     k2 = float(_loss.chi2_quantile(1 - outlier_p, 2))
     fit_cost = 2.0 * (1.0 - math.exp(-0.5 * k2))
     s2 = min((1.0 if o.sigma_known else o.sigma0 ** 2) for _, _, o, _ in cands)
-    e2s = []
+    costs, left_out, unmodelled = [], [], []
     for _, prob, out, _ in cands:
         r = np.concatenate(out.residuals)
         if prob.Wpx is not None:
             r = np.einsum("nij,nj->ni", prob.Wpx, r)
-        e2s.append(np.sum(r ** 2, 1) / s2)
-    modelled = np.logical_or.reduce([np.isfinite(e) for e in e2s])
-    costs = [float(np.where(np.isfinite(e), np.minimum(e, k2), fit_cost)[modelled].sum())
-             for e in e2s]
-    left_out = [int((~np.isfinite(e)).sum()) for e in e2s]
+        e2 = np.sum(r ** 2, 1) / s2
+        fin = np.isfinite(e2)
+        lo = (np.concatenate(out.left_out) if getattr(out, "left_out", None) is not None
+              else np.zeros(len(e2), bool)) & ~fin
+        costs.append(float(np.where(fin, np.minimum(np.where(fin, e2, 0.0), k2),
+                                    np.where(lo, fit_cost, k2)).sum()))
+        left_out.append(int(lo.sum()))
+        unmodelled.append(int((~fin & ~lo).sum()))
     return {"chosen": int(np.argmin(costs)), "truncated_cost": costs,
-            "corners_compared": int(modelled.sum()), "corners_left_out": left_out,
-            "left_out_cost": fit_cost}
+            "corners_compared": int(len(e2)), "corners_left_out": left_out,
+            "corners_unmodelled": unmodelled, "left_out_cost": fit_cost, "cap": k2}
 
 
 def _chi2(prob, out, mask):

@@ -66,6 +66,9 @@ class BAResult:
     #: :func:`start_aware_covariance`), for :mod:`.frame_gauge`; else ``None``
     start_span: np.ndarray | None = None
     start_cov: np.ndarray | None = None
+    #: per view (K,) bool: the corners left out by design (inside a cone's tip mask,
+    #: :func:`.tip.expand`; residuals NaN there), else ``None``
+    left_out: list | None = None
 
 
 #: weight of the parameterisation constraints (:meth:`SurfaceBA.norm_rows`), in units of

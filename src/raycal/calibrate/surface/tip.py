@@ -108,7 +108,8 @@ def keep_outside(views, centre, radius):
 
 def expand(out, keeps, prob=None, views=None):
     """An adjustment of the kept corners with per-corner residuals (NaN) and inliers (False)
-    restored at the left-out corners, so that it lines up with the full ``views``; ``prob``'s
+    restored at the left-out corners (marked in ``out.left_out``), so that it lines up with the
+    full ``views``; ``prob``'s
     whitening (``Wpx``, used when candidates are compared over every corner) is likewise
     extended to the full views' corners (their ``cov_px``)."""
     res, inl = [], []
@@ -119,6 +120,7 @@ def expand(out, keeps, prob=None, views=None):
         res.append(rr)
         inl.append(ii)
     out.residuals, out.inliers = res, inl
+    out.left_out = [~np.asarray(k, bool) for k in keeps]
     if prob is not None and prob.Wpx is not None and views is not None:
         prob.Wpx = np.linalg.inv(np.linalg.cholesky(np.concatenate([v[2] for v in views])))
     return out
