@@ -428,3 +428,25 @@ def test_a_failed_noncentral_candidate_is_dropped_not_fatal(monkeypatch, fail_fr
     # the axial start fails on this grid too: no candidate is left
     assert ncs["candidates"] == [] and res.model.metadata["central"]
     assert res.info["central_test"]["note"] == "no non-central adjustment succeeded: central"
+
+
+@pytest.mark.parametrize("ratio, tried", [(2.0, True), (np.inf, False)])
+def test_a_central_misfit_asks_for_the_axial_start(monkeypatch, ratio, tried):
+    """``axial=auto`` tries the axial start where the central surface misfits (its RMS above
+    ``AXIAL_MISFIT_RATIO`` × the detections' scatter), even where the non-central adjustment
+    from the central one does not pass Schwarz's criterion (stuck at its central start: conic
+    seed 3 at 86 views ended as a 0.51 px central surface, BENCHMARKS stop 18). The 12-view
+    conic catadioptric (000 §5.1.3.2) on the coarse 8x6 grid, whose central surface misses by
+    about 9× the detections' scatter (measured 9.25); the criterion is made to refuse, and the axial start is recorded, not
+    run (the gate is tested, not the axial path)."""
+    from raycal.calibrate import surface as surf_mod
+    tried_axial = []
+    monkeypatch.setattr(surf_mod, "AXIAL_MISFIT_RATIO", ratio)
+    monkeypatch.setattr(surf_mod, "_central_test", lambda *a: ({"note": "refused (test)"}, False))
+    monkeypatch.setattr(surf_mod, "_axial_candidate", lambda *a: tried_axial.append(1))
+    sim = presets.simulate("thesis-conic-catadioptric", views=12, noise=0.1, seed=0)
+    cfg = {"control": "8x6", "init": "scaramuzza", "mirror": "true"}
+    res = calibrate(sim.observations, "surface", config=cfg, force=True)
+    # well above the default ratio: with the ratio at infinity only the ratio holds it back
+    assert res.info["noncentral_start"]["central_misfit_ratio"] > 4
+    assert bool(tried_axial) == tried

@@ -29,8 +29,10 @@ mirrored rays and boards predict the same corners). The starts are right-handed 
 that sees the world through one mirror (a catadioptric camera) is left-handed, and
 ``mirror=true`` reports that image. The non-central adjustment is also started from an axial
 fit (:mod:`.axial`) when the data are non-central (``axial=auto``: the non-central surface
-adjusted from the central one already passes Schwarz's criterion; ``axial=true|false`` forces
-it); the candidate with the lower truncated cost is kept. A cone's tip (the axial ray field
+adjusted from the central one already passes Schwarz's criterion, or the central surface
+misfits — RMS above :data:`AXIAL_MISFIT_RATIO` × the detections' scatter — where that
+adjustment may be stuck at its central start; ``axial=true|false`` forces it); the candidate
+with the lower truncated cost is kept. A cone's tip (the axial ray field
 jumps across the axis's image) is masked where the grid cannot represent the axial start
 (:mod:`.tip`), and the corners inside the mask are left out of that adjustment (the model has
 no rays there; the truncated cost charges them what a fitting model pays, :func:`_pick_noncentral`).
@@ -335,10 +337,25 @@ def _poses(out, R0, t0):
             np.where(out.active[:, None], out.t, t0))
 
 
+#: the axial start is tried (``axial=auto``) where the central surface's per-coordinate RMS
+#: exceeds this multiple of the detections' scatter (:func:`..quality.detection_scatter`): a
+#: misfit variance at least three times the noise's, which a central camera's surface does
+#: not leave
+AXIAL_MISFIT_RATIO = 2.0
 #: how a non-central candidate's adjustment fails on data it does not suit (outlier rejection
 #: empties the reference view, a singular system): the candidate is dropped and reported, the
 #: others remain
 _CANDIDATE_FAILURES = (DegenerateError, np.linalg.LinAlgError)
+
+
+def _misfit_ratio(out, obs):
+    """Per-coordinate RMS of an adjustment's inliers over the detections' own scatter (NaN where
+    the scatter cannot be measured; infinite on noise-free data that the fit misses)."""
+    from ..quality import detection_scatter
+    rms, sc = _rms(out) / math.sqrt(2.0), detection_scatter(obs)
+    if not np.isfinite(sc) or not np.isfinite(rms):
+        return float("nan")
+    return rms / sc if sc > 0 else (math.inf if rms > 0 else 0.0)
 
 
 def _axial_candidate(views, pm, R0, t0, image_size, surf0, ref, cfg, loss, loss_scale, reject,
@@ -635,7 +652,7 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
     if False in kinds:
         surf_c = surf0.with_params(out_c.ctrl.reshape(-1))
         Rs, ts = _poses(out_c, R0, t0)
-        cands, failed = [], {}
+        cands, failed, no_moments = [], {}, False
         try:
             prob_n, out_n = _run_ba(surf_c, views, Rs, ts, ref, False, cfg, loss, loss_scale,
                                     reject, outlier_p, max_iter, progress,
@@ -649,8 +666,9 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
             w_mom, sh_m = prior_weights(prob_n, out_n, target, _s2(out_n), ("moments",))
             shrink.update(sh_m)
             if sh_m.get("moments", {}).get("tau", 1.0) == 0.0:
-                # the data ask for no moment at all: the non-central surface is the central one
-                kinds = [True]
+                # the data ask this adjustment for no moment at all: its non-central surface is
+                # the central one (an axial start may still find the moments it could not)
+                no_moments = True
             elif np.any(w_mom > 0):
                 try:
                     prob_p, out_p = _run_ba(surf0.with_params(out_n.ctrl.reshape(-1)), views,
@@ -666,14 +684,23 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
             if "central adjustment" not in failed:
                 cands.append(("central adjustment", prob_n, out_n, surf0))
         ax = None
+        # the central surface's misfit against the detections' own scatter: a central camera's
+        # dense surface reaches it, so a misfit well above it asks for the axial start even
+        # where the adjustment from the central one found no moments (stuck at its start)
+        misfit = _misfit_ratio(out_c, obs)
         if (cfg["axial"] == "true" or (cfg["axial"] == "auto" and (
-                cfg["central"] == "false" or prob_n is None
+                cfg["central"] == "false" or prob_n is None or misfit > AXIAL_MISFIT_RATIO
                 or _central_test(prob_c, out_c, prob_n, out_n)[1]))):
             ax = _axial_candidate(views, pm, R0, t0, obs.image_size, surf0, ref, cfg, loss,
                                   loss_scale, reject, outlier_p, max_iter, progress, log)
         if ax is not None:
             cands.append(ax[:4])
             axial_info = ax[4]
+        if no_moments and (ax is None or cfg["central"] == "false"):
+            # nothing non-central beyond the central surface (kept where asked for)
+            kinds = [True]
+        elif no_moments:
+            cands = [c for c in cands if c[0] != "central adjustment"]
         if failed and log:
             for k, why in failed.items():
                 log(f"surface: the non-central {k} failed ({why})")
@@ -682,11 +709,12 @@ def calibrate_surface(obs, *, config=None, loss="huber", loss_scale=2.0, reject=
             if cfg["central"] == "false":
                 raise DegenerateError("surface calibration: no non-central adjustment "
                                       f"succeeded ({'; '.join(failed.values())})")
-            ncs = {"candidates": [], "failed": failed}
+            ncs = {"candidates": [], "failed": failed, "central_misfit_ratio": float(misfit)}
         else:
             ncs = _pick_noncentral(cands, outlier_p)
             nc_from, prob_n, out_n, base_n = cands[ncs["chosen"]]
             ncs["candidates"] = [c[0] for c in cands]
+            ncs["central_misfit_ratio"] = float(misfit)
             if failed:
                 ncs["failed"] = failed
             if log:
