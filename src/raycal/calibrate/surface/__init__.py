@@ -491,8 +491,9 @@ def _pick_noncentral(cands, outlier_p):
         fin = np.isfinite(e2)
         lo = (np.concatenate(out.left_out) if getattr(out, "left_out", None) is not None
               else np.zeros(len(e2), bool)) & ~fin
-        costs.append(float(np.where(fin, np.minimum(np.where(fin, e2, 0.0), k2),
-                                    np.where(lo, fit_cost, k2)).sum()))
+        cost = np.where(lo, fit_cost, k2)
+        cost[fin] = np.minimum(e2[fin], k2)
+        costs.append(float(cost.sum()))
         left_out.append(int(lo.sum()))
         unmodelled.append(int((~fin & ~lo).sum()))
     return {"chosen": int(np.argmin(costs)), "truncated_cost": costs,
